@@ -1,0 +1,186 @@
+"""Where the data lives, and how users get it.
+
+Resolution order for the data root: ``$MCMC_COORD_DATA``; else ``../shared/data`` beside the
+project checkout when it exists; else the project's own ``data/`` folder, which ``make data``
+(``mcmc-coord data fetch``) fills from the public GitHub sources listed in
+``configs/datasets.toml``. No data file is ever part of the repository.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import sys
+import tempfile
+import tomllib
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from .errors import DataMissingError
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = PROJECT_ROOT / "configs"
+DATASETS_FILE = CONFIG_DIR / "datasets.toml"
+
+
+
+@dataclass(frozen=True)
+class SourceFile:
+    src: str  # path in the repository
+    dst: str  # path in the dataset folder
+    sha256: str  # expected hash ("" = not checked, e.g. licence texts)
+
+
+@dataclass(frozen=True)
+class DatasetSource:
+    name: str
+    repo: str
+    ref: str
+    license: str
+    description: str
+    files: tuple[SourceFile, ...]
+
+    def url(self, f: SourceFile) -> str:
+        return f"https://raw.githubusercontent.com/{self.repo}/{self.ref}/{f.src}"
+
+
+def load_sources(path: Path = DATASETS_FILE) -> dict[str, DatasetSource]:
+    raw = tomllib.loads(path.read_text())
+    return {name: DatasetSource(name, e["repo"], e["ref"], e.get("license", ""), e.get("description", ""),
+                                tuple(SourceFile(f["src"], f["dst"], f.get("sha256", "")) for f in e["files"]))
+            for name, e in raw.get("dataset", {}).items()}
+
+
+def candidate_roots() -> list[Path]:
+    roots = []
+    env = os.environ.get("MCMC_COORD_DATA")
+    if env:
+        roots.append(Path(env).expanduser())
+    roots.append(PROJECT_ROOT.parent / "shared" / "data")
+    roots.append(PROJECT_ROOT / "data")
+    return roots
+
+
+def data_root(required: bool = True) -> Path | None:
+    """The first existing data root, in the documented order."""
+    env = os.environ.get("MCMC_COORD_DATA")
+    if env:
+        root = Path(env).expanduser()
+        if not root.is_dir() and required:
+            raise DataMissingError(f"$MCMC_COORD_DATA points to {root}, which is not a folder")
+        return root
+    for root in candidate_roots():
+        if root.is_dir() and any(root.iterdir()):
+            return root
+    if required:
+        raise DataMissingError(
+            "no data found (looked in: " + ", ".join(str(p) for p in candidate_roots())
+            + "). Run `make data` (or `mcmc-coord data fetch`) to download the public datasets."
+        )
+    return None
+
+
+def dataset_dir(name: str) -> Path:
+    root = data_root()
+    path = root / name
+    if not path.is_dir():
+        known = ", ".join(sorted(load_sources())) if DATASETS_FILE.exists() else "?"
+        raise DataMissingError(
+            f"dataset '{name}' is not in {root} (known datasets: {known}). "
+            f"Run `make data` (or `mcmc-coord data fetch {name}`) to download it."
+        )
+    return path
+
+
+def dataset_file(dataset: str, relative: str) -> Path:
+    path = dataset_dir(dataset) / relative
+    if not path.exists():
+        raise DataMissingError(f"dataset '{dataset}' has no file '{relative}' (looked for {path})")
+    return path
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# --- fetch for users -------------------------------------------------------------------------
+
+
+def _download(url: str) -> bytes:
+    req = urllib.request.Request(url, headers={"User-Agent": "mcmc_coord-fetch"})
+    with urllib.request.urlopen(req, timeout=120) as resp:
+        return resp.read()
+
+
+def fetch_dataset(source: DatasetSource, target: Path, download=_download, log=print) -> list[Path]:
+    """Download every file of ``source`` into ``target``, checking hashes.
+
+    Files go to a temporary folder that replaces ``target`` only when all of them arrived and
+    verified, so an interrupted or failed fetch leaves nothing half-written.
+    """
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{source.name}-", dir=target.parent))
+    try:
+        written = []
+        for f in source.files:
+            url = source.url(f)
+            try:
+                blob = download(url)
+            except OSError as exc:
+                raise DataMissingError(f"{source.name}: download of {url} failed ({exc}); check the network, "
+                                       "or set $MCMC_COORD_DATA to a local copy") from None
+            digest = hashlib.sha256(blob).hexdigest()
+            if f.sha256 and digest != f.sha256:
+                raise DataMissingError(f"{source.name}: {url} has SHA-256 {digest[:12]}..., expected "
+                                       f"{f.sha256[:12]}... (the upstream file changed; see configs/datasets.toml)")
+            out = (tmp / f.dst).resolve()
+            if not str(out).startswith(str(tmp.resolve()) + os.sep):
+                raise DataMissingError(f"{source.name}: refusing to write outside the dataset folder: {f.dst}")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_bytes(blob)
+            written.append(target / f.dst)
+            log(f"  {f.dst} ({len(blob) / 1e6:.2f} MB)")
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+        return written
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def fetch(names: list[str] | None = None, root: Path | None = None, log=print, download=_download) -> Path:
+    """Download the named datasets (all by default) into ``root`` (default: the project's ``data/``)."""
+    sources = load_sources()
+    names = names or sorted(sources)
+    unknown = [n for n in names if n not in sources]
+    if unknown:
+        raise DataMissingError(f"unknown dataset(s): {', '.join(unknown)} (known: {', '.join(sorted(sources))})")
+    root = Path(root) if root else PROJECT_ROOT / "data"
+    for name in names:
+        if (root / name).is_dir():
+            log(f"{name}: already present in {root / name}")
+            continue
+        src = sources[name]
+        log(f"{name}: {len(src.files)} files from github.com/{src.repo}@{src.ref} (license {src.license})")
+        fetch_dataset(src, root / name, download=download, log=log)
+    return root
+
+
+def ensure_data(names: list[str] | None = None, log=print) -> Path:
+    """The data root, fetching the datasets first when no root holds them."""
+    root = data_root(required=False)
+    if root is not None and all((root / n).is_dir() for n in (names or [])):
+        return root
+    if os.environ.get("MCMC_COORD_DATA"):
+        raise DataMissingError(f"$MCMC_COORD_DATA={os.environ['MCMC_COORD_DATA']} lacks {names}")
+    log("data not found locally; fetching the public sources (see configs/datasets.toml)")
+    return fetch(names, log=log)
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m mcmc_coord.datasets`
+    print(data_root(required=False) or "no data root", file=sys.stderr)

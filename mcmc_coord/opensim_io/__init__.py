@@ -1,0 +1,7 @@
+"""The only package that imports OpenSim.
+
+``prepare`` turns a configured trial into a :class:`mcmc_coord.trial.PreparedTrial`;
+``reference_tools`` runs OpenSim's own analyses (JointReaction, StaticOptimization, inverse
+dynamics) as yardsticks for tests and for generating withheld-effect data. Import the submodules
+explicitly; importing this package does not import OpenSim.
+"""

@@ -1,0 +1,127 @@
+"""Weight-vector samplers over per-muscle levels (1, 10, 100 by default).
+
+Samplers know nothing of schedulers: the Markov-chain sampler takes any ``map``-like callable
+to evaluate the statistic its target needs. Every sampler returns the weights of the sampled
+muscles (the analysed leg's); sample 0 is always all ones, the classic static optimisation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SamplerError
+from .formats import DataFileError, read_mat
+
+
+
+def expand_weights(muscles: tuple[str, ...], sampled: tuple[str, ...], leg_weights: np.ndarray) -> np.ndarray:
+    """(S, len(sampled)) weights of the sampled muscles -> (S, M) for every model muscle (1 elsewhere)."""
+    index = {m: i for i, m in enumerate(muscles)}
+    out = np.ones((leg_weights.shape[0], len(muscles)))
+    out[:, [index[m] for m in sampled]] = leg_weights
+    return out
+
+
+def leg_muscles(muscles: tuple[str, ...], leg: str) -> tuple[str, ...]:
+    return tuple(m for m in muscles if m.endswith("_" + leg))
+
+
+@dataclass
+class IIDSampler:
+    """Independent uniform levels per muscle, seeded."""
+
+    n_muscles: int
+    levels: tuple[float, ...] = (1.0, 10.0, 100.0)
+    seed: int = 0
+
+    def draw(self, n: int) -> np.ndarray:
+        rng = np.random.default_rng(self.seed)
+        out = rng.choice(np.asarray(self.levels, dtype=float), size=(n, self.n_muscles))
+        out[0] = 1.0
+        return out
+
+
+@dataclass
+class ReplaySampler:
+    """Rows of a weight file, mapped to the sampled muscles by name.
+
+    Sample 0 is the all-ones reference; sample k >= 1 is row k-1 of the file. Names ending in
+    ``_l`` or ``_r`` match the same muscle of either leg (the published Monte Carlo set names the
+    left leg and was applied to the right).
+    """
+
+    rows: np.ndarray  # (R, K) weights
+    names: tuple[str, ...]  # (K,) muscle names of the columns
+    sampled: tuple[str, ...]
+    strict_levels: tuple[float, ...] | None = (1.0, 10.0, 100.0)
+
+    def __post_init__(self):
+        if self.rows.ndim != 2 or self.rows.shape[1] != len(self.names):
+            raise SamplerError(f"weight file has {self.rows.shape[1] if self.rows.ndim == 2 else '?'} columns "
+                               f"but {len(self.names)} muscle names")
+        if self.strict_levels is not None and not np.isin(self.rows, self.strict_levels).all():
+            bad = np.unique(self.rows[~np.isin(self.rows, self.strict_levels)])[:5]
+            raise SamplerError(f"weight file holds levels outside {self.strict_levels}: {bad.tolist()}")
+        stem = lambda name: name[:-2] if name[-2:] in ("_l", "_r") else name  # noqa: E731
+        by_stem = {stem(n): k for k, n in enumerate(self.names)}
+        if len(by_stem) != len(self.names):
+            raise SamplerError("weight file names a muscle twice")
+        missing = [m for m in self.sampled if stem(m) not in by_stem]
+        extra = sorted(set(by_stem) - {stem(m) for m in self.sampled})
+        if missing or extra:
+            raise SamplerError("weight file muscles do not match the model's analysed leg: "
+                               f"missing {missing[:6]}, not in model {extra[:6]}")
+        self._order = np.array([by_stem[stem(m)] for m in self.sampled])
+
+    @property
+    def available(self) -> int:
+        return self.rows.shape[0] + 1
+
+    def draw(self, n: int) -> np.ndarray:
+        if n > self.available:
+            raise SamplerError(f"asked for {n} samples; the weight file holds {self.rows.shape[0]} rows "
+                               f"(+ the all-ones reference = {self.available})")
+        out = np.ones((n, len(self.sampled)))
+        out[1:] = self.rows[: n - 1][:, self._order]
+        return out
+
+
+def read_weight_file(path: str | Path, names_file: str | Path | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Weights and column names from ``.mat`` (``W_set`` + a names file), CSV or Parquet."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataFileError(f"weight file not found: {path}")
+    suffix = path.suffix.lower()
+    if suffix == ".mat":
+        data = read_mat(path)
+        keys = [k for k in data if not k.startswith("__")]
+        if len(keys) != 1:
+            raise DataFileError(f"{path}: expected one matrix, found {keys}")
+        rows = np.asarray(data[keys[0]], dtype=float)
+        names_path = Path(names_file) if names_file else path.with_name("muscle_names_left.mat")
+        if not names_path.is_file():
+            raise DataFileError(f"{path}: the muscle names of its columns are needed ({names_path} not found)")
+        names_data = read_mat(names_path)
+        nkeys = [k for k in names_data if not k.startswith("__")]
+        names = tuple(str(n) for n in np.atleast_1d(names_data[nkeys[0]]))
+        return rows, names
+    if suffix == ".csv":
+        import csv
+
+        with path.open(newline="") as fh:
+            table = list(csv.reader(fh))
+        header = [h.strip() for h in table[0]]
+        body = np.array([[float(v) for v in r] for r in table[1:] if r])
+        if header and header[0] == "sample":
+            header, body = header[1:], body[:, 1:]
+        return body, tuple(h[2:] if h.startswith("w_") else h for h in header)
+    if suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(path)
+        names = [n for n in table.column_names if n != "sample"]
+        rows = np.column_stack([table[n].to_numpy() for n in names])
+        return rows, tuple(n[2:] if n.startswith("w_") else n for n in names)
+    raise DataFileError(f"{path}: unsupported weight file format (use .mat, .csv or .parquet)")

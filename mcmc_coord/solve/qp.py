@@ -1,0 +1,74 @@
+"""The general path: one QP per problem through qpsolvers (osqp by default, any backend).
+
+It cross-checks the fast path, and serves constraint types the fast path lacks (general linear
+inequalities such as EMG ratio pairs). It solves the whole frame at once, without the block
+decomposition the fast path relies on, so agreement between the two also checks that split.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+
+#: tight settings: the cross-check asks for 1e-5 in activation and 1e-6 N.m in moments
+SOLVER_SETTINGS = {
+    "osqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200_000, "polishing": True, "verbose": False},
+    "clarabel": {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12},
+}
+
+
+class QPSolverError(RuntimeError):
+    """A QP backend failed or is not installed."""
+
+
+@dataclass
+class FrameQP:
+    a: np.ndarray  # (B, M)
+    r: np.ndarray  # (B, C)
+    lam: np.ndarray  # (B, C) multipliers of the moment constraints (sign: H x = A^T lam + bounds)
+
+
+def available_solvers() -> list[str]:
+    return list(qpsolvers.available_solvers)
+
+
+def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: np.ndarray,
+                ha: np.ndarray, hr: np.ndarray, s: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                solver: str = "osqp", G: np.ndarray | None = None, h: np.ndarray | None = None) -> FrameQP:
+    """B full-frame problems: MA (M, C); cap, passive, ha, lb, ub (B, M); moments (C,) or (B, C).
+
+    Optional ``G x <= h`` rows act on the muscle activations only: G (K, M), h (B, K) or (K,).
+    """
+    if solver not in qpsolvers.available_solvers:
+        raise QPSolverError(f"QP solver '{solver}' is not installed (available: {', '.join(available_solvers())})")
+    B, M = cap.shape
+    C = MA.shape[1]
+    moments = np.broadcast_to(moments, (B, C))
+    settings = SOLVER_SETTINGS.get(solver, {})
+    a = np.zeros((B, M))
+    r = np.zeros((B, C))
+    lam = np.zeros((B, C))
+    reserve_block = sp.diags(s)
+    for k in range(B):
+        A = sp.hstack([sp.csc_matrix(MA.T * cap[k]), reserve_block], format="csc")
+        P = sp.diags(np.concatenate([ha[k], hr]), format="csc")
+        b = moments[k] - passive[k] @ MA
+        lower = np.concatenate([lb[k], np.full(C, -np.inf)])
+        upper = np.concatenate([ub[k], np.full(C, np.inf)])
+        Gk = hk = None
+        if G is not None:
+            Gk = sp.hstack([sp.csc_matrix(G), sp.csc_matrix((G.shape[0], C))], format="csc")
+            hk = np.broadcast_to(h, (B, G.shape[0]))[k]
+        problem = qpsolvers.Problem(P, np.zeros(M + C), Gk, hk, A, b, lower, upper)
+        with warnings.catch_warnings():  # osqp 1.x announces a future default of raise_error
+            warnings.simplefilter("ignore", PendingDeprecationWarning)
+            sol = qpsolvers.solve_problem(problem, solver=solver, **settings)
+        if not sol.found:
+            raise QPSolverError(f"{solver} found no solution for problem {k}")
+        a[k], r[k] = sol.x[:M], sol.x[M:]
+        # qpsolvers' Lagrangian is 1/2 x'Px + y'(Ax - b): our lam (H x = A^T lam) is -y
+        lam[k] = -sol.y
+    return FrameQP(np.clip(a, lb, ub), r, lam)

@@ -1,0 +1,87 @@
+"""How a prepared trial becomes per-frame QP data: coordinate blocks and muscle capacities."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..trial import PreparedTrial
+
+
+@dataclass(frozen=True)
+class Block:
+    """Coordinates coupled through shared muscles (in practice: one leg), or one reserve-only
+    coordinate (pelvis, lumbar, a replaced contralateral leg)."""
+
+    coordinates: np.ndarray  # indices into trial.coordinates
+    muscles: np.ndarray  # indices into trial.muscles
+
+
+def coordinate_blocks(moment_arms: np.ndarray) -> list[Block]:
+    """Connected components of the muscle-coordinate graph over all frames."""
+    crossing = np.any(moment_arms != 0.0, axis=0)  # (M, C)
+    M, C = crossing.shape
+    parent = list(range(C))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for m in range(M):
+        cs = np.nonzero(crossing[m])[0]
+        for c in cs[1:]:
+            parent[find(c)] = find(cs[0])
+    groups: dict[int, list[int]] = {}
+    for c in range(C):
+        groups.setdefault(find(c), []).append(c)
+    blocks = []
+    for cs in groups.values():
+        cs = np.array(sorted(cs))
+        muscles = np.nonzero(crossing[:, cs].any(axis=1))[0]
+        blocks.append(Block(cs, muscles))
+    return sorted(blocks, key=lambda b: int(b.coordinates[0]))
+
+
+def idle_muscles(moment_arms: np.ndarray) -> np.ndarray:
+    """Muscles with no moment arm about any matched coordinate (their optimum is the lower bound)."""
+    return np.nonzero(~np.any(moment_arms != 0.0, axis=(0, 2)))[0]
+
+
+def interpolation_weights(grid: np.ndarray, activation: np.ndarray):
+    """Grid cell and fraction of each activation (clamped to the grid: the muscle model clamps
+    activation to [minimum_activation, 1] before equilibrating, and the grid spans that range)."""
+    x = np.clip(activation, grid[0], grid[-1])
+    hi = np.clip(np.searchsorted(grid, x, side="right"), 1, grid.size - 1)
+    lo = hi - 1
+    return lo, (x - grid[lo]) / (grid[hi] - grid[lo])
+
+
+def interpolate_table(table: np.ndarray, cell: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    """``table[g, m]`` at the cells and fractions of ``interpolation_weights`` (linear)."""
+    cols = np.arange(table.shape[1])[None, :]
+    return table[cell, cols] * (1.0 - frac) + table[cell + 1, cols] * frac
+
+
+def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.ndarray):
+    """Active capacity and passive force (B, M) of every muscle at ``frame``.
+
+    Compliant tendons: the muscle is equilibrated at the previous frame's activation (the
+    reference procedure), read off the frame's equilibrium tables. Rigid tendons: the tables are
+    constant in activation.
+    """
+    a = np.clip(previous_activation, trial.min_activation, 1.0)
+    if trial.tendon == "rigid":
+        shape = previous_activation.shape
+        return (np.broadcast_to(trial.active_capacity[frame, 0], shape),
+                np.broadcast_to(trial.passive_force[frame, 0], shape))
+    cell, frac = interpolation_weights(trial.activation_grid, a)
+    return (interpolate_table(trial.active_capacity[frame], cell, frac),
+            interpolate_table(trial.passive_force[frame], cell, frac))
+
+
+def reported_tendon_force(trial: PreparedTrial, frame: int, activation: np.ndarray) -> np.ndarray:
+    """The tendon force OpenSim reports after equilibrating at the solved (clamped) activation."""
+    a = np.clip(activation, trial.min_activation, 1.0)
+    return interpolate_table(trial.tendon_force[frame], *interpolation_weights(trial.activation_grid, a))

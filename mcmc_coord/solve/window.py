@@ -1,0 +1,172 @@
+"""Weighted static optimisation over a trial window, for a batch of weight vectors at once.
+
+Frames are solved in order because compliant tendons carry state: at frame k each muscle is
+equilibrated at its own activation of frame k-1 (frame 0: ``initial_activation``), exactly the
+reference procedure, but for every weight vector of the batch in one vectorised step. The
+solution keeps its own optimality residuals so it can be asked whether it is optimal.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import SolveError
+from ..trial import PreparedTrial
+from . import newton, qp
+from .structure import coordinate_blocks, frame_capacity, idle_muscles, reported_tendon_force
+
+
+
+@dataclass
+class SOSolution:
+    """Result of ``solve_window``; S weight vectors x F frames.
+
+    activations (S,F,M), reserves (S,F,C) reserve controls, forces (S,F,M) tendon forces that
+    balance the moments (``cap * a + passive``), reserve_actuation (S,F,C) in N.m or N.
+    moment_residual (S,F): max |moment error| over coordinates (N.m); dual_residual (S,F): max
+    violation of stationarity/bound-multiplier signs; iterations, converged (S,F).
+    reported_* : the reference implementation's post-hoc report (activations clamped at the
+    muscle's minimum, tendon force after re-equilibrating at that activation), when asked for.
+    """
+
+    activations: np.ndarray
+    reserves: np.ndarray
+    forces: np.ndarray
+    reserve_actuation: np.ndarray
+    moment_residual: np.ndarray
+    dual_residual: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    cost: np.ndarray
+    backend: str
+    reported_activations: np.ndarray | None = None
+    reported_forces: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+    def is_optimal(self, eps_moment: float = 1e-6, eps_dual: float = 1e-6) -> bool:
+        return bool(np.all(self.moment_residual <= eps_moment) and np.all(self.dual_residual <= eps_dual))
+
+    def actuator_forces(self, report: str = "consistent") -> np.ndarray:
+        """(S, F, M + C): muscle forces then reserve actuations, the order of the reaction map."""
+        forces = self.forces if report == "consistent" else self.reported_forces
+        if forces is None:
+            raise SolveError("no reference-style report was computed (solve with report='reference')")
+        return np.concatenate([forces, self.reserve_actuation], axis=2)
+
+
+def moment_residual(trial: PreparedTrial, forces: np.ndarray, reserve_actuation: np.ndarray) -> np.ndarray:
+    """Max |sum_i F_i r_ic + reserve_c - M_ID,c| per (sample, frame), from forces alone."""
+    out = np.empty(forces.shape[:2])
+    for f in range(forces.shape[1]):
+        moments = forces[:, f] @ trial.moment_arms[f] + reserve_actuation[:, f]
+        out[:, f] = np.abs(moments - trial.id_moments[f]).max(axis=1)
+    return out
+
+
+def _check_inputs(trial: PreparedTrial, weights: np.ndarray, bounds):
+    weights = np.atleast_2d(np.asarray(weights, dtype=float))
+    if weights.shape[1] != trial.n_muscles:
+        raise SolveError(f"weights have {weights.shape[1]} columns; the trial has {trial.n_muscles} muscles")
+    if not np.all(np.isfinite(weights)) or np.any(weights <= 0):
+        raise SolveError("weights must be positive and finite")
+    F, M = trial.n_frames, trial.n_muscles
+    if bounds is None:
+        lb, ub = np.zeros((F, M)), np.ones((F, M))
+    else:
+        lb, ub = (np.broadcast_to(np.asarray(x, dtype=float), (F, M)) for x in bounds)
+        if np.any(lb > ub + 1e-12) or np.any(lb < 0) or np.any(ub > 1):
+            raise SolveError("activation bounds must satisfy 0 <= lb <= ub <= 1")
+    return weights, lb, ub
+
+
+def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: float = 1.0,
+                 bounds=None, backend: str = "newton", qp_solver: str = "osqp", report: str = "consistent",
+                 tol: float = 1e-9, progress=None) -> SOSolution:
+    """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
+
+    weights: (S, M) per-muscle weights; bounds: optional (lb, ub) of shape (F, M) (e.g. EMG
+    tolerance bands); backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem).
+    """
+    weights, lb_all, ub_all = _check_inputs(trial, weights, bounds)
+    if backend not in ("newton", "qp"):
+        raise SolveError(f"unknown backend {backend!r} (newton or qp)")
+    S, F, M, C = weights.shape[0], trial.n_frames, trial.n_muscles, len(trial.coordinates)
+    blocks = coordinate_blocks(trial.moment_arms)
+    idle = idle_muscles(trial.moment_arms)
+    s = trial.reserve_strength
+    ha = 2.0 * weights
+    hr = np.full(C, 2.0 * reserve_weight)
+    out = {k: np.zeros((S, F, M)) for k in ("activations", "forces")}
+    reserves = np.zeros((S, F, C))
+    mres, dres, cost = np.zeros((S, F)), np.zeros((S, F)), np.zeros((S, F))
+    iters, conv = np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool)
+    rep_a = np.zeros((S, F, M)) if report == "reference" else None
+    rep_f = np.zeros((S, F, M)) if report == "reference" else None
+    a_prev = np.full((S, M), trial.initial_activation)
+    lam_prev: dict[int, np.ndarray] = {}
+    fallback = 0
+    for f in range(F):
+        cap, passive = frame_capacity(trial, f, a_prev)
+        lb, ub = lb_all[f], ub_all[f]
+        a = np.empty((S, M))
+        r = np.empty((S, C))
+        a[:, idle] = lb[idle]
+        stationarity = np.zeros(S)
+        if backend == "newton":
+            for k, blk in enumerate(blocks):
+                cs, ms = blk.coordinates, blk.muscles
+                if ms.size == 0:  # reserve only: r = M_ID / strength
+                    r[:, cs] = trial.id_moments[f, cs] / s[cs]
+                    continue
+                MA = trial.moment_arms[f][np.ix_(ms, cs)]
+                b = trial.id_moments[f, cs][None, :] - passive[:, ms] @ MA
+                sol = newton.solve_block(MA, cap[:, ms], b, ha[:, ms], hr[cs], s[cs], lb[ms], ub[ms],
+                                         lam0=lam_prev.get(k), tol=tol)
+                lam_prev[k] = sol.lam
+                a[:, ms], r[:, cs] = sol.a, sol.r
+                iters[:, f] = np.maximum(iters[:, f], sol.iterations)
+                conv[:, f] &= sol.converged
+                stationarity = np.maximum(stationarity, _stationarity(
+                    sol.a, ha[:, ms], cap[:, ms] * (sol.lam @ MA.T), lb[ms], ub[ms]))
+            stuck = np.nonzero(~conv[:, f])[0]
+        else:
+            stuck = np.arange(S)
+        if stuck.size:  # the general path: every problem (backend "qp"), or the rare Newton failure
+            res = qp.solve_frame(trial.moment_arms[f], cap[stuck], passive[stuck], trial.id_moments[f], ha[stuck],
+                                 hr, s, np.broadcast_to(lb, (stuck.size, M)), np.broadcast_to(ub, (stuck.size, M)),
+                                 solver=qp_solver)
+            a[stuck], r[stuck] = res.a, res.r
+            stationarity[stuck] = np.maximum(
+                _stationarity(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T), lb, ub),
+                np.abs(hr * res.r - s * res.lam).max(axis=1))
+            conv[stuck, f] = True
+            if backend == "newton":
+                fallback += stuck.size
+        force = cap * a + passive
+        out["activations"][:, f], out["forces"][:, f], reserves[:, f] = a, force, r
+        dres[:, f] = stationarity
+        cost[:, f] = (weights * a * a).sum(axis=1) + reserve_weight * (r * r).sum(axis=1)
+        if report == "reference":
+            rep_a[:, f] = np.clip(a, trial.min_activation, 1.0)
+            rep_f[:, f] = reported_tendon_force(trial, f, a)
+        a_prev = a
+        if progress is not None:
+            progress(f + 1, F)
+    actuation = reserves * s
+    mres[:] = moment_residual(trial, out["forces"], actuation)
+    return SOSolution(out["activations"], reserves, out["forces"], actuation, mres, dres, iters, conv, cost,
+                      backend, rep_a, rep_f, {"blocks": [b.coordinates.tolist() for b in blocks],
+                                                "qp_fallbacks": fallback})
+
+
+def _stationarity(a, ha, t, lb, ub) -> np.ndarray:
+    """KKT check of the muscle variables: gradient ``ha a - A^T lam`` must vanish where a bound
+    is inactive, be >= 0 at the lower and <= 0 at the upper bound. Scaled by the gradient size."""
+    g = ha * a - t
+    at_lb = a <= lb + 1e-12
+    at_ub = a >= ub - 1e-12
+    viol = np.where(at_lb & at_ub, 0.0, np.where(at_lb, np.maximum(-g, 0.0),
+                    np.where(at_ub, np.maximum(g, 0.0), np.abs(g))))
+    scale = 1.0 + np.abs(t).max(axis=1)
+    return viol.max(axis=1) / scale

@@ -1,0 +1,167 @@
+"""Parquet results: one file per chunk of samples, written atomically, and a run manifest.
+
+Layout of a run folder ``RUN``::
+
+    RUN/manifest.json                                        config, versions, seeds, chunks
+    RUN/results/trial=<trial>/condition=<cond>/chunk-00000.parquet   one row per (sample, frame)
+    RUN/weights/trial=<trial>/chunk-00000.parquet                     one row per sample
+
+Result columns: ``trial, condition, sample, frame, time``, then ``act_<muscle>``,
+``force_<muscle>`` (N), ``reserve_<coordinate>`` (N.m or N), ``jcf_<joint>_x|y|z|res`` (N, on
+child in child frame unless configured otherwise), and the solver's own checks
+``so_moment_residual`` (N.m) and ``so_iterations``. Weight columns: ``sample, w_<muscle>``.
+Values are float32 (7 significant digits: 0.001 N at 5 kN); the solver works in float64.
+
+A chunk file is complete or absent: it is written to a temporary name, its row count and
+SHA-256 are recorded, and it is renamed into place. ``verify_chunk`` rejects truncated or
+corrupted files, so a resumed run recomputes them.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .contact import JointLoads
+from .solve import SOSolution
+from .trial import PreparedTrial
+
+MANIFEST = "manifest.json"
+COMPRESSION = "zstd"
+
+
+@dataclass(frozen=True)
+class ChunkKey:
+    trial: str
+    condition: str
+    index: int
+
+    def results_path(self, run: Path) -> Path:
+        return Path(run) / "results" / f"trial={self.trial}" / f"condition={self.condition}" / f"chunk-{self.index:05d}.parquet"
+
+    def weights_path(self, run: Path) -> Path:
+        return Path(run) / "weights" / f"trial={self.trial}" / f"chunk-{self.index:05d}.parquet"
+
+
+def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol: SOSolution,
+                 loads: JointLoads, report: str = "consistent") -> pa.Table:
+    """Long table, sample-major: rows (s, f) for every sample s and frame f."""
+    S, F = sol.activations.shape[:2]
+    acts = sol.activations if report == "consistent" else sol.reported_activations
+    forces = sol.forces if report == "consistent" else sol.reported_forces
+    flat = lambda x: np.ascontiguousarray(x.reshape(S * F, *x.shape[2:]), dtype=np.float32)  # noqa: E731
+    cols: dict[str, pa.Array] = {
+        "trial": pa.DictionaryArray.from_arrays(np.zeros(S * F, dtype=np.int8), [trial.name]),
+        "condition": pa.DictionaryArray.from_arrays(np.zeros(S * F, dtype=np.int8), [condition]),
+        "sample": pa.array(np.repeat(samples.astype(np.int32), F)),
+        "frame": pa.array(np.tile(np.arange(F, dtype=np.int16), S)),
+        "time": pa.array(np.tile(trial.time, S)),
+    }
+    a, fm = flat(acts), flat(forces)
+    for m, name in enumerate(trial.muscles):
+        cols[f"act_{name}"] = pa.array(a[:, m])
+    for m, name in enumerate(trial.muscles):
+        cols[f"force_{name}"] = pa.array(fm[:, m])
+    res = flat(sol.reserve_actuation)
+    for c, name in enumerate(trial.coordinates):
+        cols[f"reserve_{name}"] = pa.array(res[:, c])
+    jf, jr = flat(loads.forces), flat(loads.resultant)
+    for j, name in enumerate(loads.joints):
+        for k, axis in enumerate("xyz"):
+            cols[f"jcf_{name}_{axis}"] = pa.array(jf[:, j, k])
+        cols[f"jcf_{name}_res"] = pa.array(jr[:, j])
+    cols["so_moment_residual"] = pa.array(flat(sol.moment_residual))
+    cols["so_iterations"] = pa.array(sol.iterations.reshape(-1).astype(np.int16))
+    return pa.table(cols)
+
+
+def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray) -> pa.Table:
+    cols = {"sample": pa.array(samples.astype(np.int32))}
+    for m, name in enumerate(trial.muscles):
+        cols[f"w_{name}"] = pa.array(weights[:, m].astype(np.float64))
+    return pa.table(cols)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_atomic(table: pa.Table, path: Path) -> dict:
+    """Write ``table`` to ``path`` via a temporary file + rename; return its record."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    pq.write_table(table, tmp, compression=COMPRESSION)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    digest = _sha256(tmp)
+    tmp.replace(path)
+    return {"path": str(path), "rows": table.num_rows, "sha256": digest, "bytes": path.stat().st_size}
+
+
+def verify_chunk(path: Path, rows: int | None = None, sha256: str | None = None) -> bool:
+    """A chunk is usable when it parses, has the expected rows, and (if known) the same hash."""
+    try:
+        if sha256 is not None and _sha256(path) != sha256:
+            return False
+        meta = pq.read_metadata(path)
+        return rows is None or meta.num_rows == rows
+    except (OSError, pa.ArrowException):
+        return False
+
+
+# --- manifest ---------------------------------------------------------------------------------
+
+
+def read_manifest(run: Path) -> dict | None:
+    path = Path(run) / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        raise ValueError(f"{path} is not valid JSON; move the run folder aside or repair it") from None
+
+
+def write_manifest(run: Path, manifest: dict) -> None:
+    run = Path(run)
+    run.mkdir(parents=True, exist_ok=True)
+    tmp = run / f".{MANIFEST}.{os.getpid()}.tmp"
+    manifest = {**manifest, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    tmp.write_text(json.dumps(manifest, indent=1, default=str))
+    tmp.replace(run / MANIFEST)
+
+
+# --- reading back -----------------------------------------------------------------------------
+
+
+def result_files(run: Path, trial: str | None = None, condition: str | None = None) -> list[Path]:
+    base = Path(run) / "results"
+    pattern = f"trial={trial or '*'}/condition={condition or '*'}/chunk-*.parquet"
+    return sorted(base.glob(pattern))
+
+
+def read_results(run: Path, columns: list[str] | None = None, trial: str | None = None,
+                 condition: str | None = None) -> pa.Table:
+    """Concatenate the chunk files (only the requested columns are read from disk)."""
+    files = result_files(run, trial, condition)
+    if not files:
+        raise FileNotFoundError(f"no result chunks under {Path(run) / 'results'} for trial={trial} condition={condition}")
+    return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
+
+
+def read_weights(run: Path, trial: str | None = None) -> pa.Table:
+    files = sorted((Path(run) / "weights").glob(f"trial={trial or '*'}/chunk-*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"no weight chunks under {Path(run) / 'weights'}")
+    return pa.concat_tables([pq.read_table(f) for f in files])

@@ -1,0 +1,80 @@
+"""The batched dual Newton solver on synthetic problems with answers known by construction."""
+import numpy as np
+import pytest
+
+from mcmc_coord.solve import newton, qp
+
+
+def random_block(rng, B=40, n=14, m=4):
+    MA = rng.normal(0, 0.04, (n, m)) * (rng.random((n, m)) < 0.6)
+    cap = rng.uniform(200, 3000, (B, n))
+    a_true = rng.uniform(0, 0.6, (B, n))
+    b = np.einsum("bn,nm->bm", cap * a_true, MA) + rng.normal(0, 5, (B, m))
+    ha = 2 * rng.choice([1.0, 10.0, 100.0], (B, n))
+    hr = np.full(m, 2.0)
+    s = np.ones(m)
+    return MA, cap, b, ha, hr, s
+
+
+def test_interior_solution_matches_closed_form(rng):
+    """With no bound active the optimum is x = H^-1 A^T (A H^-1 A^T)^-1 b."""
+    MA = rng.normal(0, 0.05, (10, 3))
+    cap = np.full((1, 10), 1000.0)
+    ha = np.full((1, 10), 2.0)
+    hr, s = np.full(3, 2.0), np.ones(3)
+    b = np.array([[5.0, -3.0, 2.0]])
+    A = np.hstack([MA.T * cap[0], np.diag(s)])
+    H = np.concatenate([ha[0], hr])
+    x = (A / H) .T @ np.linalg.solve((A / H) @ A.T, b[0])
+    assert np.all(np.abs(x[:10]) < 10)  # so the wide bounds below are inactive
+    sol = newton.solve_block(MA, cap, b, ha, hr, s, lb=-10.0, ub=10.0)
+    assert sol.converged.all()
+    np.testing.assert_allclose(np.concatenate([sol.a[0], sol.r[0]]), x, atol=1e-10)
+
+
+def test_matches_osqp_with_active_bounds(rng):
+    MA, cap, b, ha, hr, s = random_block(rng)
+    sol = newton.solve_block(MA, cap, b, ha, hr, s, 0.0, 1.0)
+    assert sol.converged.all() and sol.residual.max() < 1e-9
+    ref = qp.solve_frame(MA, cap, np.zeros_like(cap), b, ha, hr, s, np.zeros_like(cap), np.ones_like(cap))
+    assert np.abs(sol.a - ref.a).max() < 1e-6
+    assert np.abs(sol.r - ref.r).max() < 1e-5
+    # some bounds really are active, otherwise the test would not test them
+    assert ((sol.a <= 1e-12) | (sol.a >= 1 - 1e-12)).any()
+
+
+def test_saturated_muscles_leave_the_rest_to_reserves(rng):
+    """Moments no muscle set can reach are met exactly, by the reserves."""
+    MA, cap, b, ha, hr, s = random_block(rng, B=5)
+    b = b * 200.0
+    sol = newton.solve_block(MA, cap, b, ha, hr, s, 0.0, 1.0)
+    assert sol.converged.all()
+    moments = (cap * sol.a) @ MA + s * sol.r
+    np.testing.assert_allclose(moments, b, atol=1e-8)
+    assert np.abs(sol.r).max() > 10.0
+
+
+def test_warm_start_gives_same_answer_in_fewer_iterations(rng):
+    MA, cap, b, ha, hr, s = random_block(rng)
+    cold = newton.solve_block(MA, cap, b, ha, hr, s, 0.0, 1.0)
+    warm = newton.solve_block(MA, cap, b * 1.01, ha, hr, s, 0.0, 1.0, lam0=cold.lam)
+    again = newton.solve_block(MA, cap, b * 1.01, ha, hr, s, 0.0, 1.0)
+    np.testing.assert_allclose(warm.a, again.a, atol=1e-9)
+    assert warm.iterations.sum() <= again.iterations.sum()
+
+
+def test_bound_per_problem_is_respected(rng):
+    MA, cap, b, ha, hr, s = random_block(rng, B=8)
+    lb = np.clip(rng.uniform(-0.1, 0.3, cap.shape), 0, None)
+    ub = np.clip(lb + 0.04, None, 1)
+    sol = newton.solve_block(MA, cap, b, ha, hr, s, lb, ub)
+    assert sol.converged.all()
+    assert np.all(sol.a >= lb - 1e-15) and np.all(sol.a <= ub + 1e-15)
+    ref = qp.solve_frame(MA, cap, np.zeros_like(cap), b, ha, hr, s, lb, ub)
+    assert np.abs(sol.a - ref.a).max() < 1e-6
+
+
+def test_qp_path_reports_missing_solver():
+    with pytest.raises(qp.QPSolverError, match="not installed"):
+        qp.solve_frame(np.ones((2, 1)), np.ones((1, 2)), np.zeros((1, 2)), np.ones(1), np.ones((1, 2)),
+                       np.ones(1), np.ones(1), np.zeros((1, 2)), np.ones((1, 2)), solver="no-such-solver")
