@@ -237,7 +237,10 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
         ef.setDataSource(source)
         model.addForce(ef)
 
-    state = model.initSystem()
+    try:
+        state = model.initSystem()
+    except RuntimeError as exc:
+        raise ModelSetupError(f"{model_path.name}: OpenSim could not initialise the model: {exc}") from None
     muscles = [model.getMuscles().get(i) for i in range(model.getMuscles().getSize())]
     reserves = [osim.CoordinateActuator.safeDownCast(model.getForceSet().get(f"{c}_reserve")) for c in coordinates]
     return BuiltModel(model, state, muscles, tuple(m.getName() for m in muscles), coordinates,

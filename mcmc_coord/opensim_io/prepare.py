@@ -134,8 +134,10 @@ def load_kinematics(model: osim.Model, table: Table, lowpass_hz: float, held: tu
             values = np.deg2rad(values)
         q[:, k] = values
     if not np.all(np.isfinite(q)):
-        bad = sorted({names[k] for k in np.where(~np.isfinite(q))[1]})
-        raise PrepareError(f"{table.source}: NaN or infinite values in coordinate(s) {', '.join(bad)}")
+        rows, cols = np.where(~np.isfinite(q))
+        bad = sorted({names[k] for k in cols})
+        raise PrepareError(f"{table.source}: NaN or infinite values in coordinate(s) {', '.join(bad)} "
+                           f"(first at t={table.time[rows.min()]:.4f} s)")
     free = [k for k, c in enumerate(cset) if not c.get_locked() and names[k] not in couplers]
     if lowpass_hz and lowpass_hz > 0:
         fs = 1.0 / float(np.median(dt))
@@ -245,6 +247,19 @@ def id_moments(model: osim.Model, table: Table, coordinates, frame_time: np.ndar
     if not np.all(np.isfinite(out)):
         raise PrepareError(f"{table.source}: NaN inverse-dynamics values inside the window")
     return out
+
+
+def check_external_forces(table: Table, specs) -> None:
+    """Every external force must find its x/y/z columns (OpenSim's own message is cryptic)."""
+    for spec in specs:
+        for what, prefix in (("force", spec.force_identifier), ("point", spec.point_identifier),
+                             ("torque", spec.torque_identifier)):
+            if what == "torque" and not prefix:
+                continue
+            missing = [prefix + a for a in "xyz" if not table.has(prefix + a)]
+            if missing:
+                raise PrepareError(f"{table.source}: external force '{spec.name}' needs {what} column(s) "
+                                   f"{', '.join(missing)}, which the file lacks")
 
 
 def grf_vertical(table: Table, specs, frame_time: np.ndarray) -> np.ndarray:
@@ -386,6 +401,8 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     specs = external_force_specs(cfg, files)
+    grf_table = read_storage(files.grf)
+    check_external_forces(grf_table, specs)
     try:
         built = build_model(cfg, files.model, files.grf, specs)
     except (ModelSetupError, DataFileError) as exc:
@@ -399,7 +416,6 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         moments = compute_inverse_dynamics(built, kin, rows)
     else:
         moments = id_moments(model, read_storage(files.inverse_dynamics), built.coordinates, frame_time)
-    grf_table = read_storage(files.grf)
     if frame_time[0] < grf_table.time[0] - 1e-9 or frame_time[-1] > grf_table.time[-1] + 1e-9:
         raise PrepareError(f"GRF data in {files.grf} does not cover the window")
     grf = grf_vertical(grf_table, specs, frame_time)

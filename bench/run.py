@@ -1,0 +1,182 @@
+"""Benchmarks behind the README's speed and memory figures: `make bench` (writes bench/results/*.json).
+
+solver: 10,000 weight vectors x the whole Uhlrich window, compliant tendons, contact forces
+included, on a pool of worker processes (one per core); beside it osqp (through qpsolvers) on a
+subset of the same weights, in the same run, with the agreement of the two.
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one thread per worker process; set before numpy loads
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+sys.path.insert(0, str(ROOT))
+
+_TRIAL = None
+
+
+def _load(folder: str) -> None:
+    global _TRIAL
+    from mcmc_coord.trial import PreparedTrial
+
+    _TRIAL = PreparedTrial.load(folder)
+
+
+def _solve(weights: np.ndarray) -> dict:
+    from mcmc_coord.contact import joint_loads
+    from mcmc_coord.solve import solve_window
+
+    t0 = time.perf_counter()
+    sol = solve_window(_TRIAL, weights)
+    loads = joint_loads(_TRIAL, sol.actuator_forces())
+    return {"seconds": time.perf_counter() - t0, "max_residual": float(sol.moment_residual.max()),
+            "converged": bool(sol.converged.all()), "fallbacks": sol.info["qp_fallbacks"],
+            "max_knee_bw": float(loads.in_body_weights().max()), "iterations_mean": float(sol.iterations.mean())}
+
+
+def machine() -> dict:
+    return {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}
+
+
+def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int) -> dict:
+    from mcmc_coord.config import load_config
+    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
+    from mcmc_coord.solve import solve_window
+
+    cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")
+    trial, folder = prepare(cfg)
+    sampled = leg_muscles(trial.muscles, trial.leg)
+    weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
+    chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers, initializer=_load, initargs=(str(folder),)) as pool:
+        parts = list(pool.map(_solve, chunks))
+    wall = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    subset = weights[:osqp_samples]
+    qp = solve_window(trial, subset, backend="qp", qp_solver="osqp")
+    osqp_s = (time.perf_counter() - t1) / osqp_samples
+    fast = solve_window(trial, subset)
+    rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return {
+        "benchmark": "solver", "trial": trial.name, "tendon_mode": trial.tendon, "samples": samples,
+        "frames": trial.n_frames, "muscles": trial.n_muscles, "reserves": len(trial.coordinates),
+        "joints": len(trial.joints), "workers": workers, "chunk_size": chunk,
+        "wall_s": round(wall, 2), "s_per_sample_per_core": round(wall * workers / samples, 5),
+        "osqp_samples": osqp_samples, "osqp_s_per_sample": round(osqp_s, 4),
+        "speedup_vs_osqp": round(osqp_s * samples / wall, 1),
+        "speedup_vs_osqp_per_core": round(osqp_s * samples / (wall * workers), 1),
+        "max_activation_diff_vs_osqp": float(np.abs(fast.activations - qp.activations).max()),
+        "max_moment_residual": max(p["max_residual"] for p in parts),
+        "all_converged": all(p["converged"] for p in parts), "qp_fallbacks": sum(p["fallbacks"] for p in parts),
+        "newton_iterations_mean": round(float(np.mean([p["iterations_mean"] for p in parts])), 2),
+        "peak_rss_mib": round(rss_self + rss_children * workers, 1),
+        "peak_rss_parent_mib": round(rss_self, 1), "peak_rss_worker_mib": round(rss_children, 1),
+        "published_solver_hours_same_work": round(0.68 * trial.n_frames * samples / 3600, 1),
+        "machine": machine(),
+    }
+
+
+def bench_validation() -> dict:
+    """Agreement figures quoted in the README: vs reference_so/, vs OpenSim's JointReaction."""
+    from mcmc_coord.config import load_config
+    from mcmc_coord.contact import joint_loads
+    from mcmc_coord.datasets import dataset_dir
+    from mcmc_coord.formats import read_storage
+    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.opensim_io.reference_tools import TrialModel
+    from mcmc_coord.solve import moment_residual, solve_window
+
+    cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1_reference.toml")
+    trial, _ = prepare(cfg)
+    sol = solve_window(trial, np.ones((1, trial.n_muscles)), report="reference")
+    base = dataset_dir("uhlrich2022_sub1") / "reference_so"
+    ref_f = read_storage(base / "results_forces.sto")
+    ref_a = read_storage(base / "results_states.sto").columns([f"/forceset/{m}/activation" for m in trial.muscles])
+    ref_j = read_storage(base / "results_JointReaction_JointRxn_ReactionLoads.sto")
+    F = ref_f.columns(trial.muscles)
+    top = np.argsort(-F.max(axis=0))[:20]
+    r = [float(np.corrcoef(F[:, m], sol.reported_forces[0][:, m])[0, 1]) for m in top]
+    rmse = [float(np.sqrt(np.mean((F[:, m] - sol.reported_forces[0][:, m]) ** 2)) / trial.max_isometric_force[m]) for m in top]
+    bodies = {"hip": "femur", "walker_knee": "tibia", "patellofemoral": "patella", "ankle": "talus"}
+    jcf = {}
+    for report in ("reference", "consistent"):
+        loads = joint_loads(trial, sol.actuator_forces(report))
+        for j, joint in enumerate(trial.joints):
+            b, side = joint.rsplit("_", 1)
+            cols = [f"{joint}_on_{bodies[b]}_{side}_in_{bodies[b]}_{side}_f{a}" for a in "xyz"]
+            ref_res = np.linalg.norm(ref_j.columns(cols), axis=1)
+            jcf.setdefault(report, {})[joint] = round(float(np.abs(ref_res - loads.resultant[0, :, j]).max()
+                                                            / trial.body_weight_n * 100), 3)
+    ref_u = np.concatenate([F, ref_f.columns([f"{c}_reserve" for c in trial.coordinates])], axis=1)
+    # OpenSim's JointReaction analysis on three Monte Carlo solutions
+    model = TrialModel(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"))
+    rng = np.random.default_rng(7)
+    mc = solve_window(trial, rng.choice([1.0, 10.0, 100.0], (3, trial.n_muscles)))
+    forces = mc.actuator_forces()
+    ours = joint_loads(trial, forces)
+    worst = 0.0
+    for s in range(3):
+        table = model.joint_reaction_analysis(forces[s], trial.joints)
+        for j, joint in enumerate(trial.joints):
+            b, side = joint.rsplit("_", 1)
+            cols = [f"{joint}_on_{bodies[b]}_{side}_in_{bodies[b]}_{side}_f{a}" for a in "xyz"]
+            worst = max(worst, float(np.abs(table.columns(cols) - ours.forces[s, :, j]).max()))
+    return {
+        "benchmark": "validation", "trial": trial.name,
+        "reference_top20_muscles_min_r": round(min(r), 5), "reference_top20_muscles_max_rmse_pct_fmax": round(100 * max(rmse), 3),
+        "reference_max_activation_diff": round(float(np.abs(ref_a - sol.reported_activations[0]).max()), 4),
+        "reference_jcf_resultant_max_diff_pct_bw": jcf["reference"],
+        "consistent_forces_jcf_vs_reference_max_diff_pct_bw": jcf["consistent"],
+        "consistent_forces_moment_residual_nm": float(sol.moment_residual.max()),
+        "reference_report_moment_residual_nm": round(float(moment_residual(trial, F[None], ref_u[None, :, trial.n_muscles:]).max()), 3),
+        "joint_reaction_analysis_max_diff_pct_bw": worst / trial.body_weight_n * 100,
+    }
+
+
+BENCHMARKS = {"solver": None, "validation": bench_validation}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("which", nargs="*", help=f"benchmarks to run (default: all): {', '.join(BENCHMARKS)}")
+    p.add_argument("--samples", type=int, default=10_000)
+    p.add_argument("--osqp-samples", type=int, default=40)
+    p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)))
+    p.add_argument("--chunk", type=int, default=500)
+    args = p.parse_args(argv)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    unknown = sorted(set(args.which) - set(BENCHMARKS))
+    if unknown:
+        p.error(f"unknown benchmark(s): {', '.join(unknown)}")
+    for which in args.which or list(BENCHMARKS):
+        if which == "solver":
+            result = bench_solver(args.samples, args.osqp_samples, args.workers, args.chunk)
+        else:
+            result = BENCHMARKS[which]()
+        path = RESULTS / f"{which}.json"
+        path.write_text(json.dumps(result, indent=1) + "\n")
+        print(json.dumps(result, indent=1))
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""prepare + run work for every configured trial of the shared datasets."""
+import json
+
+import numpy as np
+import pytest
+
+from mcmc_coord.cli import main
+from mcmc_coord.config import load_config
+from mcmc_coord.store import read_results, read_weights
+
+from conftest import CONFIGS, trial_configs
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("config", trial_configs(), ids=lambda p: p.stem)
+def test_prepare_and_run(config, cache_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["run", str(config), "--samples", "6", "--chunk-size", "4", "--out", str(out),
+                 "--cache", str(cache_dir), "--scheduler", "inline"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    cfg = load_config(config)
+    table = read_results(out)
+    frames = table["frame"].to_numpy().max() + 1
+    assert table.num_rows == 6 * frames
+    assert sorted(set(table["sample"].to_numpy())) == list(range(6))
+    assert table["so_moment_residual"].to_numpy().max() < 1e-4  # float32 storage of a ~1e-12 residual
+    jcf = [c for c in table.column_names if c.startswith("jcf_") and c.endswith("_res")]
+    assert len(jcf) == 8
+    assert all(np.isfinite(table[c].to_numpy()).all() for c in jcf)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"][f"{cfg.trial.name}/unconstrained"] is True
+    weights = read_weights(out)
+    w = np.column_stack([weights[c].to_numpy() for c in weights.column_names if c.startswith("w_")])
+    assert weights["sample"].to_numpy().tolist() == list(range(6))
+    assert (w[0] == 1).all() and set(np.unique(w[1:])) <= {1.0, 10.0, 100.0}
+
+
+def test_computed_inverse_dynamics_agrees_with_opensim_id_files(data_dir):
+    """Our ID (filtered kinematics, InverseDynamicsSolver) vs the ID files OpenSim's tool made."""
+    from mcmc_coord.formats import read_storage
+    from mcmc_coord.opensim_io import prepare as P
+    from mcmc_coord.opensim_io.model import build_model
+
+    for subject in ("PA02", "TD05"):
+        cfg = load_config(CONFIGS / f"kainz2024_{subject}.toml")
+        files = P.resolve_files(cfg)
+        built = build_model(cfg, files.model, files.grf, P.external_force_specs(cfg, files))
+        kin = P.load_kinematics(built.model, read_storage(files.coordinates), 6.0, cfg.model.skip_coordinates)
+        rows = P.window_rows(kin.time, cfg.trial.start, cfg.trial.end, "")
+        ours = P.compute_inverse_dynamics(built, kin, rows)
+        theirs = P.id_moments(built.model, read_storage(files.inverse_dynamics), built.coordinates, kin.time[rows])
+        for k, c in enumerate(built.coordinates):
+            if c.startswith(("hip", "knee", "ankle", "subtalar")):
+                rms = np.sqrt(np.mean((ours[:, k] - theirs[:, k]) ** 2))
+                assert rms <= 0.03 * np.ptp(theirs[:, k]) + 0.05, (subject, c, rms)

@@ -1,0 +1,116 @@
+"""Parquet layout, atomic chunks, manifest and resume on a synthetic trial (no OpenSim)."""
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from mcmc_coord.config import config_from_dict
+from mcmc_coord.errors import RunError
+from mcmc_coord.runner import execute
+from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
+from mcmc_coord.solve import solve_window
+from mcmc_coord.store import read_results, read_weights, verify_chunk
+from mcmc_coord.trial import PreparedTrial
+
+from synthetic import synthetic_trial
+
+RAW = {"name": "synthetic", "trial": {"dataset": "none", "name": "synthetic", "model": "m", "coordinates": "c",
+                                      "inverse_dynamics": "i", "grf": "g", "start": 0.0, "end": 1.0, "leg": "l",
+                                      "external_loads": "x.xml"},
+       "run": {"chunk_size": 4}}
+
+
+def weights_for(trial, n, seed=0):
+    sampled = leg_muscles(trial.muscles, "l")
+    return expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=seed).draw(n))
+
+
+def run(trial, out, n=10, **kw):
+    cfg = config_from_dict(RAW, "synthetic")
+    return execute(cfg, trial, weights_for(trial, n), out, condition="unconstrained", sampler_info={"name": "iid"}, **kw)
+
+
+def test_schema_and_values(tmp_path):
+    trial = synthetic_trial()
+    manifest = run(trial, tmp_path)
+    table = read_results(tmp_path)
+    assert table.num_rows == 10 * trial.n_frames
+    names = table.column_names
+    assert names[:5] == ["trial", "condition", "sample", "frame", "time"]
+    for m in trial.muscles:
+        assert f"act_{m}" in names and f"force_{m}" in names
+    for c in trial.coordinates:
+        assert f"reserve_{c}" in names
+    for j in trial.joints:
+        assert all(f"jcf_{j}_{a}" in names for a in ("x", "y", "z", "res"))
+    sol = solve_window(trial, weights_for(trial, 10))
+    acts = np.column_stack([table[f"act_{m}"].to_numpy() for m in trial.muscles]).reshape(10, trial.n_frames, -1)
+    np.testing.assert_allclose(acts, sol.activations, atol=1e-6)
+    res = table["jcf_knee_l_res"].to_numpy()
+    xyz = np.column_stack([table[f"jcf_knee_l_{a}"].to_numpy() for a in "xyz"])
+    np.testing.assert_allclose(res, np.linalg.norm(xyz, axis=1), rtol=1e-5)
+    w = read_weights(tmp_path)
+    assert w["sample"].to_numpy().tolist() == list(range(10))
+    assert len(manifest["chunks"]) == 3
+
+
+def test_rerun_skips_verified_chunks_and_redoes_damaged_ones(tmp_path):
+    trial = synthetic_trial()
+    first = run(trial, tmp_path)
+    records = sorted(first["chunks"].values(), key=lambda r: r["index"])
+    calls = []
+
+    def counting_map(task, specs):
+        for spec in specs:
+            calls.append(spec.index)
+            yield task(spec)
+
+    run(trial, tmp_path, map_fn=counting_map)
+    assert calls == []
+    damaged = records[1]["results"]["path"]
+    with open(damaged, "r+b") as fh:  # truncate: the file no longer parses
+        fh.truncate(100)
+    assert not verify_chunk(tmp_path / damaged, records[1]["results"]["rows"], records[1]["results"]["sha256"])
+    run(trial, tmp_path, map_fn=counting_map)
+    assert calls == [1]
+    table = read_results(tmp_path)
+    assert sorted(set(table["sample"].to_numpy())) == list(range(10))
+    assert table.num_rows == 10 * trial.n_frames
+
+
+def test_a_different_plan_in_the_same_folder_is_refused(tmp_path):
+    trial = synthetic_trial()
+    run(trial, tmp_path, n=10)
+    before = (tmp_path / "manifest.json").read_text()
+    with pytest.raises(RunError, match="differs in: samples, weights_sha256"):
+        run(trial, tmp_path, n=12)
+    assert (tmp_path / "manifest.json").read_text() == before
+
+
+def test_same_seed_same_bytes(tmp_path):
+    trial = synthetic_trial()
+    run(trial, tmp_path / "a")
+    run(trial, tmp_path / "b")
+    for fa in sorted((tmp_path / "a").rglob("*.parquet")):
+        fb = tmp_path / "b" / fa.relative_to(tmp_path / "a")
+        assert pq.read_table(fa).equals(pq.read_table(fb))
+
+
+def test_prepared_trial_roundtrip_without_pickle(tmp_path):
+    trial = synthetic_trial()
+    trial.save(tmp_path / "t")
+    back = PreparedTrial.load(tmp_path / "t")
+    np.testing.assert_array_equal(back.reaction_map, trial.reaction_map)
+    assert back.muscles == trial.muscles
+    info = json.loads((tmp_path / "t" / "trial.json").read_text())
+    assert info["format_version"] == 1
+    with np.load(tmp_path / "t" / "arrays.npz", allow_pickle=False) as npz:
+        assert all(npz[k].dtype != object for k in npz.files)
+
+
+def test_rigid_and_compliant_synthetic_trials_solve(tmp_path):
+    for tendon in ("rigid", "compliant"):
+        trial = synthetic_trial(tendon=tendon)
+        sol = solve_window(trial, weights_for(trial, 5))
+        assert sol.is_optimal()
