@@ -151,7 +151,53 @@ def bench_validation() -> dict:
     }
 
 
-BENCHMARKS = {"solver": None, "validation": bench_validation}
+def _timed_run(samples: int, workers: int, out: Path) -> dict:
+    import subprocess
+
+    cmd = [sys.executable, "-m", "mcmc_coord.cli", "run", str(ROOT / "configs" / "uhlrich2022_sub1.toml"),
+           "--samples", str(samples), "--workers", str(workers), "--out", str(out)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr)
+    manifest = json.loads((out / "manifest.json").read_text())
+    size = sum(p.stat().st_size for p in out.rglob("*.parquet"))
+    return {"samples": samples, "workers": workers, "wall_s": round(wall, 2), "chunks": len(manifest["chunks"]),
+            "samples_per_s": round(samples / wall, 1), "parquet_mib": round(size / 2**20, 1)}
+
+
+def bench_run() -> dict:
+    """`make run` on the default configuration end to end (CLI start, cluster start, Parquet),
+    with the prepared trial already cached; and a scaling series in samples and workers."""
+    import shutil
+    import tempfile
+
+    from mcmc_coord.config import load_config
+    from mcmc_coord.opensim_io.prepare import prepare
+
+    prepare(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"))
+    series = []
+    with tempfile.TemporaryDirectory(prefix="mcmc_coord_bench_") as tmp:
+        for workers in (1, 2):
+            for samples in (1000, 5000, 10000):
+                out = Path(tmp) / f"{samples}-{workers}"
+                series.append(_timed_run(samples, workers, out))
+                shutil.rmtree(out)
+    full = next(r for r in series if r["samples"] == 10000 and r["workers"] == 2)
+    one = next(r for r in series if r["samples"] == 10000 and r["workers"] == 1)
+    two = [r for r in series if r["workers"] == 2]
+    x, y = np.array([r["samples"] for r in two], float), np.array([r["wall_s"] for r in two])
+    slope, fixed = np.polyfit(x, y, 1)
+    r2 = 1 - ((y - (slope * x + fixed)) ** 2).sum() / ((y - y.mean()) ** 2).sum()
+    return {"benchmark": "run", "config": "configs/uhlrich2022_sub1.toml", **full,
+            "speedup_2_vs_1_workers": round(one["wall_s"] / full["wall_s"], 2),
+            "linear_fit_2_workers": {"fixed_s": round(fixed, 2), "s_per_1000_samples": round(1000 * slope, 2),
+                                     "r2": round(float(r2), 4)},
+            "series": series, "machine": machine()}
+
+
+BENCHMARKS = {"solver": None, "validation": bench_validation, "run": bench_run}
 
 
 def main(argv=None) -> int:

@@ -2,12 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from . import __version__
 from .config import RunConfig, load_config
@@ -45,9 +42,11 @@ class Progress:
             print(line, file=sys.stderr, flush=True)
 
 
-def make_sampler(cfg: RunConfig, trial, data_root=None):
+def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
+    """The configured sampler over the analysed leg's muscles, and those muscles' names."""
     from .datasets import dataset_dir
-    from .samplers import IIDSampler, ReplaySampler, leg_muscles, read_weight_file
+    from .samplers import IIDSampler, MetropolisSampler, ReplaySampler, leg_muscles, read_weight_file
+    from .targets import make_target
 
     sampled = leg_muscles(trial.muscles, trial.leg)
     run = cfg.run
@@ -59,7 +58,9 @@ def make_sampler(cfg: RunConfig, trial, data_root=None):
             path = (Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)) / path
         rows, names = read_weight_file(path)
         return ReplaySampler(rows, names, sampled, run.levels), sampled
-    raise ConfigError(f"sampler {run.sampler!r} is not available yet")
+    target = make_target(run.target, run.beta, trial, sampled)
+    return MetropolisSampler(len(sampled), run.levels, run.seed, run.chains, run.burn_in, run.thin,
+                             run.proposal_size, target, map_fn, batches=2), sampled
 
 
 def cmd_prepare(args) -> int:
@@ -75,7 +76,7 @@ def cmd_prepare(args) -> int:
 
 def _apply_overrides(cfg: RunConfig, args) -> RunConfig:
     changes = {}
-    for key in ("samples", "sampler", "seed", "condition", "report"):
+    for key in ("samples", "sampler", "seed", "condition", "report", "target"):
         value = getattr(args, key, None)
         if value is not None:
             changes[key] = value
@@ -89,9 +90,12 @@ def _apply_overrides(cfg: RunConfig, args) -> RunConfig:
 
 
 def cmd_run(args) -> int:
+    from workers.cluster import open_executor
+
     from .datasets import ensure_data
+    from .diagnostics import run_diagnostics
     from .opensim_io.prepare import prepare
-    from .runner import execute
+    from .runner import RunLock, execute, write_draws
     from .samplers import expand_weights
 
     cfg = _apply_overrides(load_config(args.config), args)
@@ -100,24 +104,44 @@ def cmd_run(args) -> int:
         raise ConfigError(f"condition {cfg.run.condition!r} is not available yet (unconstrained only)")
     ensure_data([cfg.trial.dataset], log=_log)
     t0 = time.perf_counter()
-    trial, folder = prepare(cfg, cache=args.cache, log=_log if args.verbose else None)
-    _log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles ({time.perf_counter() - t0:.1f} s, cache {folder})")
-    sampler, sampled = make_sampler(cfg, trial)
-    leg = sampler.draw(cfg.run.samples)
-    weights = expand_weights(trial.muscles, sampled, leg)
-    info = {"name": cfg.run.sampler, "seed": cfg.run.seed, "levels": list(cfg.run.levels),
-            "sampled_muscles": list(sampled), **({"weight_file": cfg.run.weight_file} if cfg.run.weight_file else {})}
-    from workers.cluster import executor_for
-
-    with executor_for(trial, scheduler=args.scheduler, n_workers=args.workers, log=_log) as (map_fn, task, n):
-        _log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} on {n} worker(s) -> {out}")
-        manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition, sampler_info=info, map_fn=map_fn,
-                           task=task, progress=Progress(f"{trial.name}/{cfg.run.condition}"))
+    with open_executor(args.scheduler, args.workers) as executor:
+        _log(f"executor: {executor.description}")
+        trial, folder = prepare(cfg, cache=args.cache, log=_log if args.verbose else None)
+        _log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
+             f"({time.perf_counter() - t0:.1f} s; cache {folder})")
+        map_fn = executor.bind(trial)
+        sampler, sampled = make_sampler(cfg, trial, map_fn)
+        draws = sampler.run(cfg.run.samples) if hasattr(sampler, "run") else None
+        leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
+        weights = expand_weights(trial.muscles, sampled, leg)
+        info = sampler_info(cfg, sampled, draws)
+        with RunLock(out):
+            _log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
+            extra = {"versions": trial.meta.get("versions", {}), "input_sha256": trial.meta.get("input_sha256", {})}
+            manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition, sampler_info=info,
+                               map_fn=map_fn, progress=Progress(f"{trial.name}/{cfg.run.condition}"),
+                               extra_manifest=extra)
+            if draws is not None:
+                write_draws(out, trial.name, draws)
+            diag = run_diagnostics(out, trial, cfg.run.condition, draws)
     wall = time.perf_counter() - t0
     n_chunks = sum(1 for r in manifest["chunks"].values() if r["trial"] == trial.name)
-    _log(f"done in {wall:.1f} s: {weights.shape[0]} samples, {n_chunks} chunks")
+    _log(f"done in {wall:.1f} s: {weights.shape[0]} samples, {n_chunks} chunks; knee peak "
+         f"ESS {diag['knee_peak']['ess']:.0f}, R-hat {diag['knee_peak']['rhat']:.3f}")
     print(out.resolve() / "results")
     return 0
+
+
+def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
+    run = cfg.run
+    info = {"name": run.sampler, "seed": run.seed, "levels": list(run.levels), "sampled_muscles": list(sampled)}
+    if run.sampler == "replay":
+        info["weight_file"] = run.weight_file
+    if run.sampler == "mcmc":
+        info.update({"chains": run.chains, "burn_in": run.burn_in, "thin": run.thin,
+                     "proposal_size": run.proposal_size, "target": run.target, "beta": run.beta,
+                     "acceptance": [round(float(a), 4) for a in draws.acceptance]})
+    return info
 
 
 def cmd_data(args) -> int:
@@ -147,11 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("config")
     pr.add_argument("--samples", type=int)
     pr.add_argument("--sampler", choices=["iid", "mcmc", "replay"])
+    pr.add_argument("--target", help="mcmc target: uniform, knee_impulse_high|low, knee_peak_high|low")
     pr.add_argument("--seed", type=int)
     pr.add_argument("--condition")
     pr.add_argument("--report", choices=["consistent", "reference"])
     pr.add_argument("--chunk-size", type=int, dest="chunk_size")
-    pr.add_argument("--scheduler", help="address of a running dask scheduler (default: a local cluster)")
+    pr.add_argument("--scheduler", help="address of a running dask scheduler (default: a local cluster; "
+                    "'inline': no dask)")
     pr.add_argument("--workers", type=int, help="local cluster size (default: one per core)")
     pr.add_argument("--out", type=Path, help="run folder (default: runs/<config name>)")
     pr.add_argument("--cache", type=Path)

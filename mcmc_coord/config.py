@@ -19,6 +19,9 @@ from .errors import ConfigError
 
 
 
+TARGETS = ("uniform", "knee_impulse_high", "knee_impulse_low", "knee_peak_high", "knee_peak_low")
+
+
 @dataclass(frozen=True)
 class ExternalForceSpec:
     """One OpenSim ExternalForce: columns ``<force_identifier>x/y/z`` etc. of the GRF file."""
@@ -94,6 +97,15 @@ class RunSpec:
     levels: tuple[float, ...] = (1.0, 10.0, 100.0)
     weight_file: str = ""
     chunk_size: int = 500
+    # Metropolis-Hastings (sampler = "mcmc"): chains side by side, burn-in and thinning in steps,
+    # proposal_size muscles change level per step; target "uniform" or a tempered target
+    # exp(beta * statistic / statistic of the all-ones solution) that favours high or low knee loads
+    chains: int = 8
+    burn_in: int = 200
+    thin: int = 13
+    proposal_size: int = 3
+    target: str = "uniform"
+    beta: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -216,6 +228,12 @@ def validate(cfg: RunConfig) -> None:
         problems.append("run.levels must be positive weights")
     if run.chunk_size < 1:
         problems.append("run.chunk_size must be at least 1")
+    if run.target not in TARGETS:
+        problems.append(f"run.target must be one of {', '.join(TARGETS)}, not {run.target!r}")
+    if run.chains < 1 or run.thin < 1 or run.burn_in < 0 or run.proposal_size < 1:
+        problems.append("run.chains, run.thin and run.proposal_size must be >= 1 and run.burn_in >= 0")
+    if run.beta <= 0:
+        problems.append("run.beta must be positive")
     if problems:
         raise ConfigError(f"{cfg.source or cfg.name}: " + "; ".join(problems))
 

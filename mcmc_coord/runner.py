@@ -11,6 +11,7 @@ run ends with every sample exactly once.
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,6 +63,19 @@ def compute_chunk(trial: PreparedTrial, spec: ChunkSpec) -> dict:
             "max_iterations": int(sol.iterations.max())}
 
 
+def run_chunk(spec: ChunkSpec, trial: PreparedTrial) -> dict:
+    """The task form ``(item, trial)`` every executor runs."""
+    return compute_chunk(trial, spec)
+
+
+def inline_map(trial: PreparedTrial) -> Callable:
+    """An executor without a cluster: ``task(item, trial)`` for each item, in this process."""
+    def map_fn(task, items):
+        for item in items:
+            yield task(item, trial)
+    return map_fn
+
+
 def weights_digest(weights: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(weights, dtype=np.float64).tobytes()).hexdigest()
 
@@ -102,14 +116,61 @@ def pending_chunks(run: Path, manifest: dict | None, specs: list[ChunkSpec], tri
     return todo
 
 
+class RunLock:
+    """One run at a time per folder: ``RUN/.lock`` holds the owner's pid; a dead owner's lock is taken over."""
+
+    def __init__(self, run: Path):
+        self.path = Path(run) / ".lock"
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            owner = int(self.path.read_text().strip() or 0)
+        except (FileNotFoundError, ValueError):
+            owner = 0
+        if owner and owner != os.getpid() and _alive(owner):
+            raise RunError(f"{self.path.parent} is in use by another run (pid {owner}); wait for it or use another --out")
+        self.path.write_text(str(os.getpid()))
+        return self
+
+    def __exit__(self, *exc):
+        self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def write_draws(run: Path, trial_name: str, draws) -> Path:
+    """Chain provenance of every sample (chain, step, log target), for the diagnostics."""
+    import pyarrow as pa
+
+    table = pa.table({"sample": np.arange(draws.chain.size, dtype=np.int32), "chain": draws.chain.astype(np.int32),
+                      "step": draws.step.astype(np.int64), "log_target": draws.log_target})
+    path = Path(run) / "sampler" / f"trial={trial_name}" / "draws.parquet"
+    write_atomic(table, path)
+    return path
+
+
+def _remove_stale_temporaries(run: Path) -> None:
+    """Temporary files of a killed run (never valid results: they were not renamed)."""
+    for tmp in list(run.glob("results/**/.chunk-*.tmp")) + list(run.glob("weights/**/.chunk-*.tmp")):
+        tmp.unlink(missing_ok=True)
+
+
 def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
             task: Callable | None = None, bounds=None, progress=None, extra_manifest: dict | None = None) -> dict:
     """Run (or resume) every chunk; returns the final manifest.
 
-    ``map_fn(task, specs)`` yields chunk records as they finish, in any order; ``task`` defaults
-    to ``compute_chunk`` bound to ``trial`` (a distributed executor passes its own, which finds
-    the trial already on the worker).
+    ``map_fn(task, specs)`` yields ``task(spec, trial)`` records as chunks finish, in any order
+    (default: in this process); a distributed executor finds the trial already on its workers.
     """
     run = Path(run)
     this_plan = plan(cfg, trial, weights, condition, sampler_info)
@@ -127,8 +188,9 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, cfg.run.report, cfg.reserves.weight, bounds)
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)
-    map_fn = map_fn or map
-    task = task or (lambda spec: compute_chunk(trial, spec))
+    map_fn = map_fn or inline_map(trial)
+    task = task or run_chunk
+    _remove_stale_temporaries(run)
     finished = len(specs) - len(todo)
     if progress:
         progress(finished, len(specs), weights.shape[0] * finished // max(len(specs), 1))

@@ -125,3 +125,92 @@ def read_weight_file(path: str | Path, names_file: str | Path | None = None) -> 
         rows = np.column_stack([table[n].to_numpy() for n in names])
         return rows, tuple(n[2:] if n.startswith("w_") else n for n in names)
     raise DataFileError(f"{path}: unsupported weight file format (use .mat, .csv or .parquet)")
+
+
+@dataclass
+class ChainDraws:
+    """What a Markov chain run produced: weights (N, m) in sample order, with provenance."""
+
+    weights: np.ndarray
+    chain: np.ndarray  # (N,) chain of each sample (-1 for the all-ones reference, sample 0)
+    step: np.ndarray  # (N,) step of that chain at which the draw was kept
+    acceptance: np.ndarray  # (chains,) accepted proposals / proposals, burn-in included
+    log_target: np.ndarray  # (N,) log target density of each kept draw (0 for a uniform target)
+
+
+@dataclass
+class MetropolisSampler:
+    """Metropolis-Hastings on {levels}^m.
+
+    A proposal changes the level of ``k`` randomly chosen muscles, each to one of the other levels
+    (uniformly), which is symmetric, so a move is accepted with probability
+    min(1, pi(x') / pi(x)). ``log_target(weights (B, m)) -> (B,)`` is the log density up to a
+    constant; ``None`` is the uniform target (every move accepted). Several chains run side by side;
+    their proposals are evaluated in batches through ``map_fn(log_target, batches)``, so a cluster
+    can evaluate them, but the sampler never imports one. Chains start from independent uniform
+    draws, discard ``burn_in`` steps and keep every ``thin``-th state.
+    """
+
+    n_muscles: int
+    levels: tuple[float, ...] = (1.0, 10.0, 100.0)
+    seed: int = 0
+    chains: int = 8
+    burn_in: int = 200
+    thin: int = 13
+    k: int = 3
+    log_target: object = None
+    map_fn: object = None
+    batches: int = 1
+
+    def __post_init__(self):
+        if not 1 <= self.k <= self.n_muscles:
+            raise SamplerError(f"mcmc proposal size k={self.k} must be between 1 and {self.n_muscles}")
+        if self.chains < 1 or self.thin < 1 or self.burn_in < 0:
+            raise SamplerError("mcmc needs chains >= 1, thin >= 1, burn_in >= 0")
+        if len(self.levels) < 2:
+            raise SamplerError("mcmc needs at least two weight levels")
+
+    def _evaluate(self, idx: np.ndarray) -> np.ndarray:
+        if self.log_target is None:
+            return np.zeros(idx.shape[0])
+        weights = np.asarray(self.levels, dtype=float)[idx]
+        parts = np.array_split(weights, min(self.batches, weights.shape[0]))
+        mapper = self.map_fn or map
+        return np.concatenate([np.asarray(v, dtype=float) for v in mapper(self.log_target, parts)])
+
+    def run(self, n: int) -> ChainDraws:
+        """``n`` samples in all: sample 0 = all ones, then the chains' kept draws interleaved."""
+        rng = np.random.default_rng(self.seed)
+        C, m, L = self.chains, self.n_muscles, len(self.levels)
+        wanted = n - 1
+        per_chain = -(-wanted // C) if wanted > 0 else 0
+        steps = self.burn_in + per_chain * self.thin
+        state = rng.integers(0, L, size=(C, m))
+        logp = self._evaluate(state)
+        accepted = np.zeros(C)
+        kept_idx = np.zeros((per_chain, C, m), dtype=np.int64)
+        kept_logp = np.zeros((per_chain, C))
+        kept_step = np.zeros((per_chain, C), dtype=np.int64)
+        for t in range(1, steps + 1):
+            proposal = state.copy()
+            which = np.argsort(rng.random((C, m)), axis=1)[:, : self.k]
+            shift = rng.integers(1, L, size=(C, self.k))
+            rows = np.arange(C)[:, None]
+            proposal[rows, which] = (proposal[rows, which] + shift) % L
+            logp_new = self._evaluate(proposal)
+            accept = np.log(rng.random(C)) < (logp_new - logp)
+            state[accept], logp[accept] = proposal[accept], logp_new[accept]
+            accepted += accept
+            if t > self.burn_in and (t - self.burn_in) % self.thin == 0:
+                j = (t - self.burn_in) // self.thin - 1
+                kept_idx[j], kept_logp[j], kept_step[j] = state, logp, t
+        levels = np.asarray(self.levels, dtype=float)
+        order = kept_idx.reshape(-1, m)[:wanted]
+        weights = np.vstack([np.ones((1, m)), levels[order]])
+        chain = np.concatenate([[-1], np.tile(np.arange(C), per_chain)[:wanted]])
+        step = np.concatenate([[0], kept_step.reshape(-1)[:wanted]])
+        logt = np.concatenate([[0.0], kept_logp.reshape(-1)[:wanted]])
+        return ChainDraws(weights, chain, step, accepted / max(steps, 1), logt)
+
+    def draw(self, n: int) -> np.ndarray:
+        return self.run(n).weights

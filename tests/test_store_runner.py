@@ -64,7 +64,7 @@ def test_rerun_skips_verified_chunks_and_redoes_damaged_ones(tmp_path):
     def counting_map(task, specs):
         for spec in specs:
             calls.append(spec.index)
-            yield task(spec)
+            yield task(spec, trial)
 
     run(trial, tmp_path, map_fn=counting_map)
     assert calls == []

@@ -1,10 +1,7 @@
-"""What runs on a worker: one chunk of samples of one prepared trial."""
+"""What runs on a worker. Every task takes ``(item, trial)``: the trial is already there."""
 from __future__ import annotations
 
-from mcmc_coord.runner import ChunkSpec, compute_chunk
-from mcmc_coord.trial import PreparedTrial
+from mcmc_coord.runner import run_chunk as solve_chunk  # one chunk of samples -> Parquet files
+from mcmc_coord.targets import SolutionTarget  # Markov-chain target densities are tasks too
 
-
-def solve_chunk(spec: ChunkSpec, trial: PreparedTrial) -> dict:
-    """The trial arrives once per worker (scattered with broadcast); specs are small."""
-    return compute_chunk(trial, spec)
+__all__ = ["solve_chunk", "SolutionTarget"]
