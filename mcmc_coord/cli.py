@@ -94,19 +94,19 @@ def cmd_run(args) -> int:
 
     from .datasets import ensure_data
     from .diagnostics import run_diagnostics
+    from .effects import apply_effects
     from .opensim_io.prepare import prepare
     from .runner import RunLock, execute, write_draws
     from .samplers import expand_weights
 
     cfg = _apply_overrides(load_config(args.config), args)
     out = Path(args.out or Path("runs") / cfg.name)
-    if cfg.run.condition != "unconstrained":
-        raise ConfigError(f"condition {cfg.run.condition!r} is not available yet (unconstrained only)")
     ensure_data([cfg.trial.dataset], log=_log)
     t0 = time.perf_counter()
     with open_executor(args.scheduler, args.workers) as executor:
         _log(f"executor: {executor.description}")
         trial, folder = prepare(cfg, cache=args.cache, log=_log if args.verbose else None)
+        trial = apply_effects(trial, cfg.effects)
         _log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
              f"({time.perf_counter() - t0:.1f} s; cache {folder})")
         map_fn = executor.bind(trial)
@@ -115,12 +115,13 @@ def cmd_run(args) -> int:
         leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
         weights = expand_weights(trial.muscles, sampled, leg)
         info = sampler_info(cfg, sampled, draws)
+        bounds = condition_bounds(cfg, trial)
         with RunLock(out):
             _log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
             extra = {"versions": trial.meta.get("versions", {}), "input_sha256": trial.meta.get("input_sha256", {})}
             manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition, sampler_info=info,
                                map_fn=map_fn, progress=Progress(f"{trial.name}/{cfg.run.condition}"),
-                               extra_manifest=extra)
+                               extra_manifest=extra, bounds=bounds)
             if draws is not None:
                 write_draws(out, trial.name, draws)
             diag = run_diagnostics(out, trial, cfg.run.condition, draws)
@@ -128,8 +129,30 @@ def cmd_run(args) -> int:
     n_chunks = sum(1 for r in manifest["chunks"].values() if r["trial"] == trial.name)
     _log(f"done in {wall:.1f} s: {weights.shape[0]} samples, {n_chunks} chunks; knee peak "
          f"ESS {diag['knee_peak']['ess']:.0f}, R-hat {diag['knee_peak']['rhat']:.3f}")
+    carried = diag["reserves"]["frames_carried"]
+    if carried:
+        _log(f"warning: in {len(carried)} frame(s) the analysed leg's reserves carry more than "
+             f"{diag['reserves']['threshold']} (max {diag['reserves']['max']:.1f}); see {out}/diagnostics/")
     print(out.resolve() / "results")
     return 0
+
+
+def condition_bounds(cfg: RunConfig, trial, data_root=None):
+    """Activation bounds of the run's condition: None (unconstrained) or the EMG tolerance band."""
+    if cfg.run.condition == "unconstrained":
+        return None
+    from .datasets import dataset_dir
+    from .emg import ActivationDynamics, EMGMapping, emg_targets, read_emg, tracking_bounds
+
+    e = cfg.emg
+    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
+    table = read_emg(base / (e.file or cfg.trial.emg))
+    dynamics = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
+    mapping = EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, dict(e.scale))
+    targets = emg_targets(table, mapping, trial.muscles, trial.time, dynamics)
+    for w in targets.warnings:
+        _log(f"warning: {w}")
+    return tracking_bounds(targets, e.tolerance)
 
 
 def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
@@ -142,6 +165,15 @@ def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
                      "proposal_size": run.proposal_size, "target": run.target, "beta": run.beta,
                      "acceptance": [round(float(a), 4) for a in draws.acceptance]})
     return info
+
+
+def cmd_report(args) -> int:
+    from .report import build
+
+    out = build(args.run, args.out)
+    _log(f"report written: {out} (numbers in {out.with_suffix('.json')})")
+    print(out)
+    return 0
 
 
 def cmd_data(args) -> int:
@@ -183,6 +215,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--cache", type=Path)
     pr.add_argument("-v", "--verbose", action="store_true")
     pr.set_defaults(func=cmd_run)
+
+    pp2 = sub.add_parser("report", help="one HTML page with the bands, tables and diagnostics of a run")
+    pp2.add_argument("run", type=Path)
+    pp2.add_argument("--out", type=Path, help="default: RUN/report.html")
+    pp2.set_defaults(func=cmd_report)
 
     pd = sub.add_parser("data", help="where the data is, or fetch it")
     pd.add_argument("action", choices=["where", "fetch"])

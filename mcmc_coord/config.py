@@ -19,6 +19,7 @@ from .errors import ConfigError
 
 
 
+CONDITIONS = ("unconstrained", "emg_constrained")
 TARGETS = ("uniform", "knee_impulse_high", "knee_impulse_low", "knee_peak_high", "knee_peak_low")
 
 
@@ -109,6 +110,34 @@ class RunSpec:
 
 
 @dataclass(frozen=True)
+class EMGSpec:
+    """Measured EMG and how it maps to muscles (see ``mcmc_coord.emg``)."""
+
+    file: str = ""  # default: trial.emg
+    channels: dict = field(default_factory=dict)  # channel -> [muscles]
+    scale: dict = field(default_factory=dict)  # channel -> amplitude factor (EMG not normalised to MVC)
+    tolerance: float = 0.02  # |a - emg| <= tolerance in the emg_constrained condition
+    activation_dynamics: bool = False  # seed 000 eqs. 1-2 on the EMG before synchronisation
+    c1: float = -0.5
+    c2: float = -0.5
+    shape: float = -0.1
+    delay_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class EffectSpec:
+    """Changes applied to the prepared trial before solving (see ``mcmc_coord.effects``)."""
+
+    label: str = ""  # appended to the trial name in the results: "<trial>+<label>"
+    strength: dict = field(default_factory=dict)  # muscle group -> factor on max isometric force
+    strength_leg: str = ""  # default: the analysed leg
+
+    @property
+    def active(self) -> bool:
+        return bool(self.strength)
+
+
+@dataclass(frozen=True)
 class RunConfig:
     name: str
     trial: TrialSpec
@@ -116,6 +145,8 @@ class RunConfig:
     reserves: ReserveSpec = field(default_factory=ReserveSpec)
     reactions: ReactionSpec = field(default_factory=ReactionSpec)
     run: RunSpec = field(default_factory=RunSpec)
+    effects: EffectSpec = field(default_factory=EffectSpec)
+    emg: EMGSpec = field(default_factory=EMGSpec)
     source: str = ""
 
     def prepare_key(self) -> dict[str, Any]:
@@ -143,7 +174,9 @@ def _build(cls, table: dict, where: str):
         raise ConfigError(f"[{where}] unknown key(s): {', '.join(unknown)} (allowed: {', '.join(fields)})")
     kwargs = {}
     for key, value in table.items():
-        if isinstance(value, list):
+        if isinstance(value, dict):
+            value = dict(value)
+        elif isinstance(value, list):
             value = tuple(value)
         kwargs[key] = value
     try:
@@ -154,7 +187,7 @@ def _build(cls, table: dict, where: str):
 
 def config_from_dict(raw: dict, source: str = "") -> RunConfig:
     raw = dict(raw)
-    unknown = sorted(set(raw) - {"name", "trial", "model", "reserves", "reactions", "run"})
+    unknown = sorted(set(raw) - {"name", "trial", "model", "reserves", "reactions", "run", "effects", "emg"})
     if unknown:
         raise ConfigError(f"{source}: unknown section(s): {', '.join(unknown)}")
     if "trial" not in raw:
@@ -170,6 +203,8 @@ def config_from_dict(raw: dict, source: str = "") -> RunConfig:
         reserves=_build(ReserveSpec, raw.get("reserves", {}), "reserves"),
         reactions=_build(ReactionSpec, raw.get("reactions", {}), "reactions"),
         run=_build(RunSpec, raw.get("run", {}), "run"),
+        effects=_build(EffectSpec, raw.get("effects", {}), "effects"),
+        emg=_build(EMGSpec, raw.get("emg", {}), "emg"),
         source=source,
     )
     validate(cfg)
@@ -234,6 +269,25 @@ def validate(cfg: RunConfig) -> None:
         problems.append("run.chains, run.thin and run.proposal_size must be >= 1 and run.burn_in >= 0")
     if run.beta <= 0:
         problems.append("run.beta must be positive")
+    if run.condition not in CONDITIONS:
+        problems.append(f"run.condition must be one of {', '.join(CONDITIONS)}, not {run.condition!r}")
+    if run.condition == "emg_constrained":
+        if not cfg.emg.channels:
+            problems.append("condition emg_constrained needs [emg.channels] (channel = [muscles])")
+        if not (cfg.emg.file or t.emg):
+            problems.append("condition emg_constrained needs an EMG file (trial.emg or emg.file)")
+    if not cfg.emg.tolerance > 0:
+        problems.append("emg.tolerance must be positive")
+    for channel, muscles in cfg.emg.channels.items():
+        if not isinstance(muscles, (list, tuple)) or not muscles:
+            problems.append(f"emg.channels.{channel} must be a list of muscle names")
+    eff = cfg.effects
+    if eff.active and not eff.label:
+        problems.append("[effects] needs a label (it names the changed trial in the results)")
+    if any(not isinstance(v, (int, float)) or v <= 0 for v in eff.strength.values()):
+        problems.append("[effects] strength factors must be positive numbers")
+    if eff.strength_leg not in ("", "l", "r"):
+        problems.append("effects.strength_leg must be 'l' or 'r'")
     if problems:
         raise ConfigError(f"{cfg.source or cfg.name}: " + "; ".join(problems))
 

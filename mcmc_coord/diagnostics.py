@@ -73,6 +73,28 @@ def bandwidth_curve(curves: np.ndarray, counts=None) -> dict:
     return {int(n): float((running_max[n - 1] - running_min[n - 1]).mean()) for n in counts}
 
 
+RESERVE_THRESHOLD = 1.0  # N.m (N for translations): above this a reserve carries real load
+
+
+def reserve_load(run, trial, condition: str) -> dict:
+    """Frames where the analysed leg's reserves carry load (constraints the muscles cannot meet)."""
+    from .store import read_results
+
+    cols = [f"reserve_{c}" for c in trial.coordinates if c.endswith("_" + trial.leg)]
+    table = read_results(run, columns=["frame", *cols], trial=trial.name, condition=condition)
+    frames = table["frame"].to_numpy()
+    values = np.abs(np.column_stack([table[c].to_numpy() for c in cols]))
+    load = values.max(axis=1)
+    carried = {}
+    for f in np.unique(frames[load > RESERVE_THRESHOLD]):
+        sel = frames == f
+        per_coord = values[sel].max(axis=0)
+        carried[int(f)] = {"time": float(trial.time[f]), "samples": int((load[sel] > RESERVE_THRESHOLD).sum()),
+                           "max": float(load[sel].max()), "coordinate": cols[int(per_coord.argmax())][8:]}
+    return {"threshold": RESERVE_THRESHOLD, "coordinates": [c[8:] for c in cols],
+            "max": float(load.max()) if load.size else 0.0, "frames_carried": carried}
+
+
 def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     """Diagnostics of a finished run, written to ``RUN/diagnostics/<trial>-<condition>.json``.
 
@@ -105,6 +127,7 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
         out[name] = {"ess": effective_sample_size(chains), "rhat": split_rhat(chains),
                      "mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
     out["bandwidth_vs_samples_bw"] = bandwidth_curve(curves)
+    out["reserves"] = reserve_load(run, trial, condition)
     if draws is not None:
         out["acceptance"] = [float(a) for a in draws.acceptance]
     path = Path(run) / "diagnostics" / f"{trial.name}-{condition}.json"

@@ -86,6 +86,7 @@ def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: s
         "samples": int(weights.shape[0]), "chunk_size": cfg.run.chunk_size, "report": cfg.run.report,
         "reserve_weight": cfg.reserves.weight, "weights_sha256": weights_digest(weights),
         "trial_cache_key": trial.meta.get("cache_key", ""), "sampler": sampler_info,
+        "effects": trial.meta.get("effects", []),
     }
 
 
@@ -158,6 +159,23 @@ def write_draws(run: Path, trial_name: str, draws) -> Path:
     return path
 
 
+def write_trial_info(run: Path, trial: PreparedTrial) -> Path:
+    """What analysis needs of the trial besides the results (time, GRF, body weight, names)."""
+    import json
+
+    info = {"name": trial.name, "leg": trial.leg, "body_weight_n": trial.body_weight_n, "time": trial.time.tolist(),
+            "grf_vertical": trial.grf_vertical.tolist(), "muscles": list(trial.muscles),
+            "coordinates": list(trial.coordinates), "joints": list(trial.joints), "tendon": trial.tendon,
+            "max_isometric_force": trial.max_isometric_force.tolist(), "effects": trial.meta.get("effects", []),
+            "cache_key": trial.meta.get("cache_key", "")}
+    path = Path(run) / "trials" / f"{trial.name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(info))
+    tmp.replace(path)
+    return path
+
+
 def _remove_stale_temporaries(run: Path) -> None:
     """Temporary files of a killed run (never valid results: they were not renamed)."""
     for tmp in list(run.glob("results/**/.chunk-*.tmp")) + list(run.glob("weights/**/.chunk-*.tmp")):
@@ -185,6 +203,7 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     manifest.setdefault("chunks", {})
     manifest.update(extra_manifest or {})
     manifest["config"] = cfg.to_dict()
+    write_trial_info(run, trial)
     specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, cfg.run.report, cfg.reserves.weight, bounds)
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)

@@ -139,3 +139,9 @@ def test_missing_dataset_names_the_fetch_command(tmp_path, monkeypatch):
     (tmp_path / "empty").mkdir()
     with pytest.raises(McmcCoordError, match="make data"):
         prepare(config_from_dict(base_raw(), "x"), cache=tmp_path / "cache")
+
+
+def test_unknown_dataset(capsys, tmp_path, monkeypatch):
+    raw = base_raw()
+    raw["trial"]["dataset"] = "no_such_dataset"
+    expect_failure(capsys, tmp_path, raw, "unknown dataset(s): no_such_dataset", monkeypatch)

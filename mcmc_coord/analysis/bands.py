@@ -1,0 +1,237 @@
+"""Solution bands of a Monte Carlo run and the metrics of the Monte Carlo paper (seed 001).
+
+Everything here is a pure function of arrays. ``load_bands`` (reading only the Parquet columns it
+needs) builds the arrays; the rest computes, per joint of the analysed leg, the band over the
+stance phase normalised to 101 points and the paper's tables and figures' numbers:
+
+- Table 2: knee band width (and the band's min and max) at the two characteristic peaks of the
+  vertical GRF;
+- Table 3: mean +- SD over stance of the band width of hip, knee and ankle, for all solutions
+  and for the 10th-90th percentile band;
+- Fig. 5: hip and ankle impulse of the solutions with the smallest / largest knee impulse,
+  relative to the smallest / largest impulse of the band;
+- Fig. 6: knee force of those solutions minus the reference (all weights 1) at the two peaks;
+- Figs. 7-8: percent change of the impulse of the ten main knee muscles vs the reference;
+- Fig. 9: the weight vectors of those two strategies.
+
+Units: contact forces in body weights (BW); impulses are areas under the time-normalised curve
+(BW x % stance), so they compare across subjects of different stance durations.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .curves import joint_for
+
+STANCE_THRESHOLD_N = 20.0
+POINTS = 101
+#: the ten primary knee muscles of seed 001 (VL, VM, RF, BFL, SART, TFL, SM, ST, LG, MG)
+KNEE_MUSCLES = ("vaslat", "vasmed", "recfem", "bflh", "sart", "tfl", "semimem", "semiten", "gaslat", "gasmed")
+JOINT_KINDS = ("hip", "knee", "ankle")
+
+
+@dataclass
+class Bands:
+    """Time-normalised curves of one (trial, condition) of a run.
+
+    curves[kind]: (S, 101) resultant contact force in BW; grf: (101,) vertical GRF of the analysed
+    foot in BW; samples: (S,) sample numbers (row 0 is sample 0, the all-ones reference);
+    muscle_impulse[muscle]: (S,) area under its force over normalised stance (N x % stance).
+    """
+
+    trial: str
+    condition: str
+    leg: str
+    body_weight_n: float
+    stance_s: tuple[float, float]
+    joints: dict[str, str]
+    samples: np.ndarray
+    curves: dict[str, np.ndarray]
+    grf: np.ndarray
+    weights: np.ndarray
+    weight_names: tuple[str, ...]
+    muscle_impulse: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def pct(self) -> np.ndarray:
+        return np.linspace(0.0, 100.0, POINTS)
+
+    @property
+    def peaks(self) -> tuple[int, int]:
+        return grf_peaks(self.grf)
+
+    @property
+    def reference(self) -> int:
+        return int(np.nonzero(self.samples == 0)[0][0])
+
+
+# --- pure functions --------------------------------------------------------------------------
+
+
+def stance_window(time: np.ndarray, grf: np.ndarray, threshold: float = STANCE_THRESHOLD_N) -> tuple[float, float]:
+    """First contiguous block of frames with vertical GRF above the threshold."""
+    contact = grf > threshold
+    if not contact.any():
+        raise ValueError(f"no frame of the window has a vertical GRF above {threshold} N: no stance to analyse")
+    first = int(np.argmax(contact))
+    rest = np.nonzero(~contact[first:])[0]
+    last = first + (int(rest[0]) - 1 if rest.size else contact.size - 1 - first)
+    if last <= first:
+        raise ValueError("the stance phase in this window is a single frame")
+    return float(time[first]), float(time[last])
+
+
+def normalise(time: np.ndarray, curves: np.ndarray, window: tuple[float, float], points: int = POINTS) -> np.ndarray:
+    """Curves (..., F) sampled at ``time`` -> (..., points) evenly over ``window`` (linear)."""
+    t = np.linspace(window[0], window[1], points)
+    hi = np.clip(np.searchsorted(time, t, side="right"), 1, time.size - 1)
+    lo = hi - 1
+    frac = np.clip((t - time[lo]) / (time[hi] - time[lo]), 0.0, 1.0)
+    return curves[..., lo] * (1.0 - frac) + curves[..., hi] * frac
+
+
+def grf_peaks(grf: np.ndarray) -> tuple[int, int]:
+    """The two characteristic peaks of the vertical GRF: maxima of the first and second half."""
+    half = grf.size // 2
+    return int(np.argmax(grf[:half])), int(half + np.argmax(grf[half:]))
+
+
+def band(curves: np.ndarray, reference: int = 0) -> dict[str, np.ndarray]:
+    """Band of (S, P) curves: min, max, 10th/90th percentile, median and the reference solution."""
+    p10, median, p90 = np.percentile(curves, [10, 50, 90], axis=0)
+    return {"min": curves.min(axis=0), "max": curves.max(axis=0), "p10": p10, "p90": p90,
+            "median": median, "reference": curves[reference]}
+
+
+def bandwidth(curves: np.ndarray, percentiles: tuple[float, float] | None = None) -> np.ndarray:
+    """Width of the band at every point: max - min, or between two percentiles."""
+    if percentiles is None:
+        return curves.max(axis=0) - curves.min(axis=0)
+    lo, hi = np.percentile(curves, percentiles, axis=0)
+    return hi - lo
+
+
+def area(curves: np.ndarray, pct: np.ndarray | None = None, between: tuple[int, int] | None = None) -> np.ndarray:
+    """Area under each curve over % stance, optionally between two point indices (inclusive)."""
+    pct = np.linspace(0.0, 100.0, curves.shape[-1]) if pct is None else pct
+    if between is not None:
+        a, b = between
+        curves, pct = curves[..., a:b + 1], pct[a:b + 1]
+    return np.trapezoid(curves, pct, axis=-1)
+
+
+def relative_area_difference(unconstrained: np.ndarray, constrained: np.ndarray, between: tuple[int, int]) -> np.ndarray:
+    """RAD per weight vector (%): (area constrained - area unconstrained) / area unconstrained x 100,
+    between the two GRF peaks (seed 001). Rows of both arrays must be the same weight vectors."""
+    a_u, a_c = area(unconstrained, between=between), area(constrained, between=between)
+    return (a_c - a_u) / a_u * 100.0
+
+
+def extremes(knee: np.ndarray) -> tuple[int, int]:
+    """Rows of the solutions with the smallest and the largest knee impulse."""
+    imp = area(knee)
+    return int(np.argmin(imp)), int(np.argmax(imp))
+
+
+# --- the paper's numbers for one run ----------------------------------------------------------
+
+
+def summarise(b: Bands) -> dict:
+    """All per-subject numbers of seed 001 for one (trial, condition); JSON-able."""
+    i1, i2 = b.peaks
+    ref = b.reference
+    knee = b.curves["knee"]
+    lo, hi = extremes(knee)
+    out = {"trial": b.trial, "condition": b.condition, "samples": int(b.samples.size),
+           "stance_s": list(b.stance_s), "peaks_pct": [i1, i2], "joints": b.joints}
+    out["table2_knee_peaks"] = {
+        name: {"bandwidth": float(knee[:, i].max() - knee[:, i].min()), "min": float(knee[:, i].min()),
+               "max": float(knee[:, i].max()), "bandwidth_10_90": float(bandwidth(knee[:, i:i + 1], (10, 90))[0])}
+        for name, i in (("peak1", i1), ("peak2", i2))}
+    out["table3_stance"] = {}
+    for kind, curves in b.curves.items():
+        full, inner = bandwidth(curves), bandwidth(curves, (10, 90))
+        out["table3_stance"][kind] = {"mean": float(full.mean()), "sd": float(full.std(ddof=1)),
+                                      "mean_10_90": float(inner.mean()), "sd_10_90": float(inner.std(ddof=1))}
+    auc = {kind: area(c) for kind, c in b.curves.items()}
+    out["fig5_cross_joint_pct"] = {
+        kind: {"min_knee_vs_band_min": float((auc[kind][lo] - auc[kind].min()) / auc[kind].min() * 100),
+               "max_knee_vs_band_max": float((auc[kind].max() - auc[kind][hi]) / auc[kind].max() * 100)}
+        for kind in ("hip", "ankle") if kind in auc}
+    out["fig6_peak_differences_bw"] = {
+        "max_minus_ref": [float(knee[hi, i] - knee[ref, i]) for i in (i1, i2)],
+        "min_minus_ref": [float(knee[lo, i] - knee[ref, i]) for i in (i1, i2)]}
+    out["fig78_knee_muscle_impulse_pct"] = {
+        "min_knee": {m: _pct_change(v[lo], v[ref]) for m, v in b.muscle_impulse.items()},
+        "max_knee": {m: _pct_change(v[hi], v[ref]) for m, v in b.muscle_impulse.items()}}
+    out["fig9_weights"] = {"names": list(b.weight_names), "min_knee": b.weights[lo].tolist(),
+                           "max_knee": b.weights[hi].tolist(),
+                           "min_knee_sample": int(b.samples[lo]), "max_knee_sample": int(b.samples[hi])}
+    out["reference_knee_peaks_bw"] = [float(knee[ref, i1]), float(knee[ref, i2])]
+    return out
+
+
+def _pct_change(value: float, reference: float) -> float:
+    return float((value - reference) / reference * 100.0) if reference > 1e-9 else float("nan")
+
+
+# --- reading a run ----------------------------------------------------------------------------
+
+
+def trial_info(run: Path, trial: str) -> dict:
+    path = Path(run) / "trials" / f"{trial}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: was {run} written by `mcmc-coord run`?")
+    return json.loads(path.read_text())
+
+
+def run_trials(run: Path) -> list[str]:
+    return sorted(p.stem for p in (Path(run) / "trials").glob("*.json"))
+
+
+def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrained") -> Bands:
+    """Read the columns the band analysis needs from a run folder."""
+    from ..store import read_results, read_weights
+
+    run = Path(run)
+    if trial is None:
+        trials = run_trials(run)
+        if len(trials) != 1:
+            raise ValueError(f"{run} holds trials {trials}; name one")
+        trial = trials[0]
+    info = trial_info(run, trial)
+    leg, joints_all = info["leg"], info["joints"]
+    joints = {kind: joint_for(joints_all, kind, leg) for kind in JOINT_KINDS}
+    muscles = [f"{m}_{leg}" for m in KNEE_MUSCLES if f"{m}_{leg}" in info["muscles"]]
+    columns = ["sample", "frame"] + [f"jcf_{j}_res" for j in joints.values()] + [f"force_{m}" for m in muscles]
+    table = read_results(run, columns=columns, trial=trial, condition=condition)
+    samples_col, frames = table["sample"].to_numpy(), table["frame"].to_numpy()
+    samples, row = np.unique(samples_col, return_inverse=True)
+    F = len(info["time"])
+    if table.num_rows != samples.size * F:
+        raise ValueError(f"{run}: {table.num_rows} rows for {samples.size} samples x {F} frames; is the run complete?")
+
+    def grid(name):
+        out = np.zeros((samples.size, F))
+        out[row, frames] = table[name].to_numpy()
+        return out
+
+    time = np.asarray(info["time"])
+    grf_leg = np.asarray(info["grf_vertical"])[:, 0 if leg == "l" else 1]
+    window = stance_window(time, grf_leg)
+    bw = info["body_weight_n"]
+    curves = {kind: normalise(time, grid(f"jcf_{j}_res") / bw, window) for kind, j in joints.items()}
+    impulses = {m: area(normalise(time, grid(f"force_{m}"), window)) for m in muscles}
+    wt = read_weights(run, trial)
+    w_samples = wt["sample"].to_numpy()
+    sampled = [f"w_{m}" for m in info["muscles"] if m.endswith("_" + leg)]
+    order = np.searchsorted(w_samples, samples) if np.all(np.diff(w_samples) > 0) else None
+    if order is None or not np.array_equal(w_samples[order], samples):
+        raise ValueError(f"{run}: weights and results of {trial} do not hold the same samples")
+    weights = np.column_stack([wt[c].to_numpy()[order] for c in sampled])
+    return Bands(trial, condition, leg, bw, window, joints, samples, curves,
+                 normalise(time, grf_leg / bw, window), weights, tuple(c[2:] for c in sampled), impulses)

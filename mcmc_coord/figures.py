@@ -1,0 +1,118 @@
+"""Figures in the style of the Monte Carlo paper (matplotlib, headless). Each returns a Figure."""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .analysis.bands import Bands, band  # noqa: E402
+
+COLOURS = {"unconstrained": "#303030", "emg_constrained": "#1f5fbf"}
+
+
+def band_axes(ax, pct, curves, peaks, colour="#303030", label=None, reference=0):
+    """Light full band, darker 10-90 band, dashed median, reference line, lines at the GRF peaks."""
+    b = band(curves, reference)
+    ax.fill_between(pct, b["min"], b["max"], color=colour, alpha=0.18, lw=0, label=f"{label or ''} all solutions".strip())
+    ax.fill_between(pct, b["p10"], b["p90"], color=colour, alpha=0.45, lw=0, label="10th-90th percentile")
+    ax.plot(pct, b["median"], "--", color=colour, lw=1.2, label="median")
+    ax.plot(pct, b["reference"], color="white", lw=1.6)
+    ax.plot(pct, b["reference"], color=colour, lw=0.6, label="reference (all weights 1)")
+    for p in peaks:
+        ax.axvline(pct[p], color="#c0392b", lw=0.8)
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("stance (%)")
+    return b
+
+
+def band_figure(bands: Bands, kinds=("hip", "knee", "ankle"), title: str | None = None):
+    fig, axes = plt.subplots(1, len(kinds), figsize=(4.2 * len(kinds), 3.4), sharex=True)
+    axes = np.atleast_1d(axes)
+    for ax, kind in zip(axes, kinds):
+        band_axes(ax, bands.pct, bands.curves[kind], bands.peaks, COLOURS.get(bands.condition, "#303030"),
+                  reference=bands.reference)
+        ax.set_title(f"{kind} ({bands.joints[kind]})")
+        ax.set_ylabel("contact force (BW)")
+    axes[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(title or f"{bands.trial}: {bands.samples.size} solutions, {bands.condition}", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def comparison_figure(unconstrained: Bands, constrained: Bands, kind: str = "knee"):
+    """Unconstrained (black) and EMG-constrained (blue) bands of one joint."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for b in (unconstrained, constrained):
+        band_axes(ax, b.pct, b.curves[kind], b.peaks, COLOURS.get(b.condition, "#888888"), label=b.condition,
+                  reference=b.reference)
+    ax.set_ylabel(f"{kind} contact force (BW)")
+    ax.set_title(f"{unconstrained.trial}: {kind}")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def radar_figure(ratios: dict[str, float], title: str = "band width ratio EMG / unconstrained"):
+    names = list(ratios)
+    values = [ratios[n] for n in names]
+    angles = np.linspace(0, 2 * np.pi, len(names), endpoint=False).tolist()
+    fig = plt.figure(figsize=(4.2, 4.2))
+    ax = fig.add_subplot(111, polar=True)
+    ax.plot(angles + angles[:1], values + values[:1], color="#1f5fbf")
+    ax.fill(angles + angles[:1], values + values[:1], color="#1f5fbf", alpha=0.25)
+    ax.set_xticks(angles)
+    ax.set_xticklabels(names, fontsize=8)
+    ax.set_ylim(0, max(1.0, max(values) * 1.1))
+    ax.set_title(title, fontsize=9)
+    return fig
+
+
+def boxplot_figure(groups: dict[str, dict[str, list[float]]], ylabel: str, title: str):
+    """groups: series name -> {category -> values}; side by side boxes per category."""
+    cats = sorted({c for g in groups.values() for c in g})
+    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(cats)), 3.6))
+    width = 0.8 / max(len(groups), 1)
+    colours = ["#1f5fbf", "#c0392b", "#27ae60", "#8e44ad"]
+    for k, (name, data) in enumerate(groups.items()):
+        pos = np.arange(len(cats)) + (k - (len(groups) - 1) / 2) * width
+        values = [data.get(c, []) for c in cats]
+        bp = ax.boxplot(values, positions=pos, widths=width * 0.9, patch_artist=True, showfliers=False)
+        for patch in bp["boxes"]:
+            patch.set(facecolor=colours[k % len(colours)], alpha=0.5)
+        ax.plot([], [], color=colours[k % len(colours)], lw=6, alpha=0.5, label=name)
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xticks(np.arange(len(cats)))
+    ax.set_xticklabels(cats, rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str):
+    """Weights (levels 1, 10, 100) of extreme strategies: one row per subject."""
+    names = list(rows)
+    data = np.log10(np.array([rows[n] for n in names], dtype=float))
+    fig, ax = plt.subplots(figsize=(max(6, 0.22 * len(columns)), 0.35 * len(names) + 1.6))
+    im = ax.imshow(data, aspect="auto", cmap="viridis", vmin=0, vmax=2)
+    ax.set_yticks(range(len(names)))
+    ax.set_yticklabels(names, fontsize=8)
+    ax.set_xticks(range(len(columns)))
+    ax.set_xticklabels([c.rsplit("_", 1)[0] for c in columns], rotation=90, fontsize=7)
+    cbar = fig.colorbar(im, ax=ax, ticks=[0, 1, 2])
+    cbar.ax.set_yticklabels(["1", "10", "100"])
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def to_png(fig, dpi: int = 110) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    return buf.getvalue()

@@ -1,0 +1,122 @@
+"""``mcmc-coord report RUN``: one self-contained HTML page (figures embedded as PNG)."""
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import figures
+from .analysis.bands import load_bands, run_trials, summarise
+from .store import read_manifest
+
+
+def _img(fig) -> str:
+    return f'<img src="data:image/png;base64,{base64.b64encode(figures.to_png(fig)).decode()}">'
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(c))}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 1e-2 or abs(value) >= 1e4 else f"{value:.2f}"
+    return str(value)
+
+
+STYLE = """body{font-family:sans-serif;max-width:1150px;margin:2em auto;color:#222}
+table{border-collapse:collapse;margin:.6em 0 1.2em}td,th{border:1px solid #bbb;padding:3px 7px;font-size:13px}
+th{background:#eee}img{max-width:100%}h2{border-bottom:1px solid #ccc}.note{color:#555;font-size:13px}
+pre{background:#f6f6f6;padding:.6em;font-size:12px;overflow-x:auto}"""
+
+
+def trial_section(run: Path, trial: str, conditions: list[str]) -> tuple[str, dict]:
+    parts, summaries = [], {}
+    for condition in conditions:
+        b = load_bands(run, trial, condition)
+        s = summarise(b)
+        summaries[condition] = s
+        t2, t3 = s["table2_knee_peaks"], s["table3_stance"]
+        parts.append(f"<h3>{html.escape(trial)} / {html.escape(condition)}: {s['samples']} solutions</h3>")
+        parts.append(_img(figures.band_figure(b)))
+        parts.append("<p>Knee band at the two peaks of the vertical GRF (BW; Table 2 of the Monte Carlo paper):</p>")
+        parts.append(_table(["", "band width", "min", "max", "10-90 width"],
+                            [[k, v["bandwidth"], v["min"], v["max"], v["bandwidth_10_90"]] for k, v in t2.items()]))
+        parts.append("<p>Band width over stance, mean &plusmn; SD (BW; Table 3):</p>")
+        parts.append(_table(["joint", "all solutions", "10-90 percentile"],
+                            [[k, f"{v['mean']:.2f} ± {v['sd']:.2f}", f"{v['mean_10_90']:.2f} ± {v['sd_10_90']:.2f}"]
+                             for k, v in t3.items()]))
+        f6, f5 = s["fig6_peak_differences_bw"], s["fig5_cross_joint_pct"]
+        parts.append(_table(["extreme knee strategy", "peak 1 - ref (BW)", "peak 2 - ref (BW)",
+                             "hip AUC vs band extreme (%)", "ankle AUC vs band extreme (%)"],
+                            [["min knee impulse", *f6["min_minus_ref"], f5["hip"]["min_knee_vs_band_min"],
+                              f5["ankle"]["min_knee_vs_band_min"]],
+                             ["max knee impulse", *f6["max_minus_ref"], f5["hip"]["max_knee_vs_band_max"],
+                              f5["ankle"]["max_knee_vs_band_max"]]]))
+        muscles = s["fig78_knee_muscle_impulse_pct"]
+        parts.append(_img(figures.boxplot_figure(
+            {k: {m: [v] for m, v in d.items()} for k, d in muscles.items()},
+            "impulse change vs reference (%)", "knee muscles of the extreme strategies (Figs. 7-8)")))
+        w = s["fig9_weights"]
+        parts.append(_img(figures.heatmap_figure({"min knee": w["min_knee"], "max knee": w["max_knee"]},
+                                                 w["names"], "weights of the extreme strategies (Fig. 9)")))
+    return "\n".join(parts), summaries
+
+
+def build(run: Path, out: Path | None = None) -> Path:
+    run = Path(run)
+    manifest = read_manifest(run)
+    if manifest is None:
+        raise FileNotFoundError(f"{run} has no manifest.json: not a run folder")
+    out = Path(out) if out else run / "report.html"
+    plans = manifest.get("plans", {})
+    by_trial: dict[str, list[str]] = {}
+    for key in plans:
+        trial, condition = key.split("/", 1)
+        if manifest.get("complete", {}).get(key):
+            by_trial.setdefault(trial, []).append(condition)
+    body = [f"<h1>mcmc_coord report: {html.escape(run.name)}</h1>"]
+    cfg = manifest.get("config", {})
+    body.append('<p class="note">Contact forces are resultants on the child body, in body weights; '
+                "stance is normalised to 101 points (vertical GRF of the analysed foot above 20 N); impulses are "
+                "areas under the normalised curves. Reference = sample 0, all weights 1.</p>")
+    if any("simulated" in t for t in by_trial):
+        body.append('<p class="note"><b>Trials marked "simulated" carry literature strength losses applied to '
+                    "the model; they are not measured subjects.</b></p>")
+    summaries = {}
+    for trial in sorted(by_trial) or run_trials(run):
+        section, s = trial_section(run, trial, sorted(by_trial.get(trial, ["unconstrained"])))
+        body.append(f"<h2>{html.escape(trial)}</h2>{section}")
+        summaries[trial] = s
+        for condition in by_trial.get(trial, []):
+            diag = run / "diagnostics" / f"{trial}-{condition}.json"
+            if diag.is_file():
+                d = json.loads(diag.read_text())
+                body.append(f"<h4>sampler diagnostics ({html.escape(condition)})</h4>")
+                rows = [[k, d[k]["ess"], d[k]["rhat"], d[k]["min"], d[k]["max"]] for k in ("knee_peak", "knee_impulse")]
+                body.append(_table(["statistic", "ESS", "split R-hat", "min", "max"], rows))
+                curve = d["bandwidth_vs_samples_bw"]
+                body.append(_table(["samples"] + list(curve), [["knee band width (BW)"] + list(curve.values())]))
+                if "acceptance" in d:
+                    body.append(f"<p>acceptance per chain: {', '.join(f'{a:.2f}' for a in d['acceptance'])}</p>")
+    body.append("<h2>What was run</h2>")
+    for key, plan in plans.items():
+        body.append(f"<p><b>{html.escape(key)}</b>: {plan['samples']} samples, sampler "
+                    f"{html.escape(json.dumps({k: v for k, v in plan['sampler'].items() if k != 'sampled_muscles'}))}</p>")
+    body.append(f"<pre>{html.escape(json.dumps({'config': cfg, 'versions': manifest.get('versions', {})}, indent=1))}</pre>")
+    page = f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(run.name)}</title>" \
+           f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>"
+    out.write_text(page)
+    (out.with_suffix(".json")).write_text(json.dumps(summaries, indent=1, default=_json_default))
+    return out
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o))

@@ -1,0 +1,51 @@
+"""Effects on a prepared trial reproduce what OpenSim gives for the changed model."""
+import numpy as np
+import pytest
+
+from mcmc_coord.config import load_config
+from mcmc_coord.effects import GROUPS, SIMULATED_AGEING, muscle_groups, scale_strength, strength_factors
+from mcmc_coord.errors import ConfigError
+from mcmc_coord.solve.structure import interpolate_table, interpolation_weights
+
+from conftest import CONFIGS
+
+pytestmark = pytest.mark.slow
+
+
+def test_groups_come_from_moment_arms(uhlrich):
+    groups = muscle_groups(uhlrich)
+    assert set(groups) == set(GROUPS)
+    assert {"vasmed_l", "vaslat_l", "vasint_l", "recfem_l"} <= set(groups["knee_extensors"])
+    assert {"soleus_l", "gasmed_l", "gaslat_l"} <= set(groups["ankle_plantarflexors"])
+    assert {"tibant_l"} <= set(groups["ankle_dorsiflexors"])
+    assert {"glmed1_l", "glmed2_l", "glmed3_l"} <= set(groups["hip_abductors"])
+    assert "soleus_l" not in groups["knee_crossing"] and "gasmed_l" not in groups["hip_crossing"]
+    assert all(m.endswith("_l") for ms in groups.values() for m in ms)
+    assert set(groups["hip_flexors"]).isdisjoint(groups["hip_extensors"])
+
+
+def test_strength_scaling_equals_opensim_with_the_changed_model(uhlrich, rng):
+    """Scale max isometric forces in OpenSim, re-equilibrate, compare with the scaled tables."""
+    from mcmc_coord.opensim_io.reference_tools import TrialModel
+
+    factors = strength_factors(uhlrich, SIMULATED_AGEING)
+    assert (factors < 1).sum() > 20
+    scaled = scale_strength(uhlrich, factors, "aged")
+    model = TrialModel(load_config(CONFIGS / "uhlrich2022_sub1.toml"))
+    for mu, f in zip(model.built.muscles, factors):
+        mu.setMaxIsometricForce(mu.getMaxIsometricForce() * f)
+    model.built.state = model.built.model.initSystem()
+    a = rng.uniform(0.01, 1.0, uhlrich.n_muscles)
+    for frame in (3, 25):
+        eq = model.equilibrium(frame, a)
+        cell, frac = interpolation_weights(uhlrich.activation_grid, a[None])
+        tendon = interpolate_table(scaled.tendon_force[frame], cell, frac)[0]
+        assert np.abs(tendon - eq["tendon"]).max() < 1.0
+        direct = interpolate_table(scaled.active_capacity[frame], cell, frac)[0]
+        np.testing.assert_allclose(direct, eq["capacity"], rtol=2e-3, atol=0.5)
+    assert scaled.name == "walking_baseline1+aged"
+
+
+def test_unknown_group_is_an_error(uhlrich):
+    with pytest.raises(ConfigError, match="unknown muscle group"):
+        strength_factors(uhlrich, {"quads": 0.5})
