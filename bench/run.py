@@ -197,7 +197,38 @@ def bench_run() -> dict:
             "series": series, "machine": machine()}
 
 
-BENCHMARKS = {"solver": None, "validation": bench_validation, "run": bench_run}
+def bench_analysis() -> dict:
+    """All tables of one 10,000-sample trial: read the Parquet columns, normalise, summarise,
+    compare conditions (the run is made first when runs/uhlrich2022_sub1 lacks it)."""
+    from mcmc_coord.analysis.bands import load_bands, summarise
+    from mcmc_coord.analysis.compare import compare_conditions
+    from mcmc_coord.config import load_config
+    from mcmc_coord.pipeline import run_complete
+
+    run = ROOT / "runs" / "uhlrich2022_sub1"
+    cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")
+    for condition in ("unconstrained", "emg_constrained"):
+        if not run_complete(run, cfg.with_run(condition=condition)):
+            import subprocess
+
+            subprocess.run([sys.executable, "-m", "mcmc_coord.cli", "run", str(ROOT / "configs" / "uhlrich2022_sub1.toml"),
+                            "--condition", condition, "--out", str(run)], check=True, capture_output=True)
+    t0 = time.perf_counter()
+    unc = load_bands(run, condition="unconstrained")
+    t_load = time.perf_counter() - t0
+    summary = summarise(unc)
+    t_one = time.perf_counter() - t0
+    emg = load_bands(run, condition="emg_constrained")
+    summarise(emg)
+    compare_conditions(unc, emg)
+    wall = time.perf_counter() - t0
+    return {"benchmark": "analysis", "samples": int(unc.samples.size), "points": 101, "joints": 3,
+            "wall_s": round(wall, 3), "one_condition_all_tables_s": round(t_one, 3), "read_s": round(t_load, 3),
+            "two_conditions_and_comparison_s": round(wall, 3), "knee_stance_bandwidth_bw": summary["table3_stance"]["knee"],
+            "machine": machine()}
+
+
+BENCHMARKS = {"solver": None, "validation": bench_validation, "run": bench_run, "analysis": bench_analysis}
 
 
 def main(argv=None) -> int:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from . import __version__
 from .config import RunConfig, load_config
-from .errors import ConfigError, McmcCoordError
+from .errors import McmcCoordError
 
 
 def _log(msg: str) -> None:
@@ -42,27 +42,6 @@ class Progress:
             print(line, file=sys.stderr, flush=True)
 
 
-def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
-    """The configured sampler over the analysed leg's muscles, and those muscles' names."""
-    from .datasets import dataset_dir
-    from .samplers import IIDSampler, MetropolisSampler, ReplaySampler, leg_muscles, read_weight_file
-    from .targets import make_target
-
-    sampled = leg_muscles(trial.muscles, trial.leg)
-    run = cfg.run
-    if run.sampler == "iid":
-        return IIDSampler(len(sampled), run.levels, run.seed), sampled
-    if run.sampler == "replay":
-        path = Path(run.weight_file)
-        if not path.is_absolute():
-            path = (Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)) / path
-        rows, names = read_weight_file(path)
-        return ReplaySampler(rows, names, sampled, run.levels), sampled
-    target = make_target(run.target, run.beta, trial, sampled)
-    return MetropolisSampler(len(sampled), run.levels, run.seed, run.chains, run.burn_in, run.thin,
-                             run.proposal_size, target, map_fn, batches=2), sampled
-
-
 def cmd_prepare(args) -> int:
     from .opensim_io.prepare import prepare
 
@@ -93,41 +72,17 @@ def cmd_run(args) -> int:
     from workers.cluster import open_executor
 
     from .datasets import ensure_data
-    from .diagnostics import run_diagnostics
-    from .effects import apply_effects
-    from .opensim_io.prepare import prepare
-    from .runner import RunLock, execute, write_draws
-    from .samplers import expand_weights
+    from .pipeline import run_config
 
     cfg = _apply_overrides(load_config(args.config), args)
     out = Path(args.out or Path("runs") / cfg.name)
     ensure_data([cfg.trial.dataset], log=_log)
-    t0 = time.perf_counter()
     with open_executor(args.scheduler, args.workers) as executor:
         _log(f"executor: {executor.description}")
-        trial, folder = prepare(cfg, cache=args.cache, log=_log if args.verbose else None)
-        trial = apply_effects(trial, cfg.effects)
-        _log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
-             f"({time.perf_counter() - t0:.1f} s; cache {folder})")
-        map_fn = executor.bind(trial)
-        sampler, sampled = make_sampler(cfg, trial, map_fn)
-        draws = sampler.run(cfg.run.samples) if hasattr(sampler, "run") else None
-        leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
-        weights = expand_weights(trial.muscles, sampled, leg)
-        info = sampler_info(cfg, sampled, draws)
-        bounds = condition_bounds(cfg, trial)
-        with RunLock(out):
-            _log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
-            extra = {"versions": trial.meta.get("versions", {}), "input_sha256": trial.meta.get("input_sha256", {})}
-            manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition, sampler_info=info,
-                               map_fn=map_fn, progress=Progress(f"{trial.name}/{cfg.run.condition}"),
-                               extra_manifest=extra, bounds=bounds)
-            if draws is not None:
-                write_draws(out, trial.name, draws)
-            diag = run_diagnostics(out, trial, cfg.run.condition, draws)
-    wall = time.perf_counter() - t0
-    n_chunks = sum(1 for r in manifest["chunks"].values() if r["trial"] == trial.name)
-    _log(f"done in {wall:.1f} s: {weights.shape[0]} samples, {n_chunks} chunks; knee peak "
+        summary = run_config(cfg, out, executor, cache=args.cache, log=_log, verbose=args.verbose,
+                             progress=Progress(f"{cfg.trial.name}/{cfg.run.condition}"))
+    diag = summary.diagnostics
+    _log(f"done in {summary.seconds:.1f} s: {summary.samples} samples, {summary.chunks} chunks; knee peak "
          f"ESS {diag['knee_peak']['ess']:.0f}, R-hat {diag['knee_peak']['rhat']:.3f}")
     carried = diag["reserves"]["frames_carried"]
     if carried:
@@ -137,42 +92,32 @@ def cmd_run(args) -> int:
     return 0
 
 
-def condition_bounds(cfg: RunConfig, trial, data_root=None):
-    """Activation bounds of the run's condition: None (unconstrained) or the EMG tolerance band."""
-    if cfg.run.condition == "unconstrained":
-        return None
-    from .datasets import dataset_dir
-    from .emg import ActivationDynamics, EMGMapping, emg_targets, read_emg, tracking_bounds
-
-    e = cfg.emg
-    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
-    table = read_emg(base / (e.file or cfg.trial.emg))
-    dynamics = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
-    mapping = EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, dict(e.scale))
-    targets = emg_targets(table, mapping, trial.muscles, trial.time, dynamics)
-    for w in targets.warnings:
-        _log(f"warning: {w}")
-    return tracking_bounds(targets, e.tolerance)
-
-
-def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
-    run = cfg.run
-    info = {"name": run.sampler, "seed": run.seed, "levels": list(run.levels), "sampled_muscles": list(sampled)}
-    if run.sampler == "replay":
-        info["weight_file"] = run.weight_file
-    if run.sampler == "mcmc":
-        info.update({"chains": run.chains, "burn_in": run.burn_in, "thin": run.thin,
-                     "proposal_size": run.proposal_size, "target": run.target, "beta": run.beta,
-                     "acceptance": [round(float(a), 4) for a in draws.acceptance]})
-    return info
-
-
 def cmd_report(args) -> int:
     from .report import build
 
     out = build(args.run, args.out)
     _log(f"report written: {out} (numbers in {out.with_suffix('.json')})")
     print(out)
+    return 0
+
+
+def cmd_cohort(args) -> int:
+    import contextlib
+
+    from workers.cluster import open_executor
+
+    from .analysis.cohorts import load_cohort
+    from .datasets import CONFIG_DIR
+    from .pipeline import run_cohort
+
+    cohort = load_cohort(args.cohort)
+    out = Path(args.out or Path("runs") / f"cohort-{cohort.name}")
+    ctx = open_executor(args.scheduler, args.workers) if args.run_missing else contextlib.nullcontext(None)
+    with ctx as executor:
+        page = run_cohort(cohort, args.configs or CONFIG_DIR, out, executor, args.run_missing, args.samples,
+                          args.cache, log=_log)
+    _log(f"cohort report: {page} (tables: {page.with_name('cohort.md')})")
+    print(page)
     return 0
 
 
@@ -220,6 +165,17 @@ def build_parser() -> argparse.ArgumentParser:
     pp2.add_argument("run", type=Path)
     pp2.add_argument("--out", type=Path, help="default: RUN/report.html")
     pp2.set_defaults(func=cmd_report)
+
+    pc = sub.add_parser("cohort", help="tables and figures comparing groups of runs")
+    pc.add_argument("cohort", type=Path, help="cohort file, e.g. configs/cohorts/kainz_td_vs_pa.toml")
+    pc.add_argument("--run-missing", action="store_true", help="run members without a complete run first")
+    pc.add_argument("--samples", type=int, help="samples per member (default: each configuration's)")
+    pc.add_argument("--configs", type=Path, help="folder of the member configurations (default: configs/)")
+    pc.add_argument("--scheduler")
+    pc.add_argument("--workers", type=int)
+    pc.add_argument("--cache", type=Path)
+    pc.add_argument("--out", type=Path, help="default: runs/cohort-<name>")
+    pc.set_defaults(func=cmd_cohort)
 
     pd = sub.add_parser("data", help="where the data is, or fetch it")
     pd.add_argument("action", choices=["where", "fetch"])

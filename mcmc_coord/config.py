@@ -130,7 +130,7 @@ class EffectSpec:
 
     label: str = ""  # appended to the trial name in the results: "<trial>+<label>"
     strength: dict = field(default_factory=dict)  # muscle group -> factor on max isometric force
-    strength_leg: str = ""  # default: the analysed leg
+    strength_leg: str = "both"  # "both", "l", "r", or "" for the analysed leg
 
     @property
     def active(self) -> bool:
@@ -286,8 +286,8 @@ def validate(cfg: RunConfig) -> None:
         problems.append("[effects] needs a label (it names the changed trial in the results)")
     if any(not isinstance(v, (int, float)) or v <= 0 for v in eff.strength.values()):
         problems.append("[effects] strength factors must be positive numbers")
-    if eff.strength_leg not in ("", "l", "r"):
-        problems.append("effects.strength_leg must be 'l' or 'r'")
+    if eff.strength_leg not in ("", "l", "r", "both"):
+        problems.append("effects.strength_leg must be 'both', 'l', 'r' or '' (the analysed leg)")
     if problems:
         raise ConfigError(f"{cfg.source or cfg.name}: " + "; ".join(problems))
 

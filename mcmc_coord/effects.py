@@ -63,7 +63,11 @@ def muscle_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tup
 
 
 def strength_factors(trial: PreparedTrial, groups: dict[str, float], leg: str | None = None) -> np.ndarray:
-    """Per-muscle factor; a muscle in several scaled groups takes the strongest change."""
+    """Per-muscle factor; a muscle in several scaled groups takes the strongest change.
+    ``leg``: "l", "r", "both", or None for the analysed leg."""
+    if leg == "both":
+        left, right = strength_factors(trial, groups, "l"), strength_factors(trial, groups, "r")
+        return np.where(np.abs(np.log(left)) >= np.abs(np.log(right)), left, right)
     known = muscle_groups(trial, leg)
     factors = np.ones(trial.n_muscles)
     index = {m: i for i, m in enumerate(trial.muscles)}

@@ -92,6 +92,25 @@ def boxplot_figure(groups: dict[str, dict[str, list[float]]], ylabel: str, title
     return fig
 
 
+def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str):
+    """Grouped bars: series name -> {category -> value} (one subject)."""
+    cats = list(next(iter(series.values())))
+    fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(cats)), 3.4))
+    width = 0.8 / max(len(series), 1)
+    colours = ["#1f5fbf", "#c0392b", "#27ae60", "#8e44ad"]
+    for k, (name, data) in enumerate(series.items()):
+        pos = np.arange(len(cats)) + (k - (len(series) - 1) / 2) * width
+        ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colours[k % len(colours)], alpha=0.7, label=name)
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xticks(np.arange(len(cats)))
+    ax.set_xticklabels(cats, rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str):
     """Weights (levels 1, 10, 100) of extreme strategies: one row per subject."""
     names = list(rows)

@@ -10,6 +10,7 @@ import numpy as np
 
 from . import figures
 from .analysis.bands import load_bands, run_trials, summarise
+from .analysis.compare import compare_conditions
 from .store import read_manifest
 
 
@@ -59,12 +60,31 @@ def trial_section(run: Path, trial: str, conditions: list[str]) -> tuple[str, di
                              ["max knee impulse", *f6["max_minus_ref"], f5["hip"]["max_knee_vs_band_max"],
                               f5["ankle"]["max_knee_vs_band_max"]]]))
         muscles = s["fig78_knee_muscle_impulse_pct"]
-        parts.append(_img(figures.boxplot_figure(
-            {k: {m: [v] for m, v in d.items()} for k, d in muscles.items()},
+        parts.append(_img(figures.bar_figure(
+            {f"{k.replace('_', ' ')} impulse": d for k, d in muscles.items()},
             "impulse change vs reference (%)", "knee muscles of the extreme strategies (Figs. 7-8)")))
         w = s["fig9_weights"]
         parts.append(_img(figures.heatmap_figure({"min knee": w["min_knee"], "max knee": w["max_knee"]},
                                                  w["names"], "weights of the extreme strategies (Fig. 9)")))
+    if {"unconstrained", "emg_constrained"} <= set(conditions):
+        u, c = load_bands(run, trial, "unconstrained"), load_bands(run, trial, "emg_constrained")
+        comp = compare_conditions(u, c)
+        summaries["comparison"] = comp
+        parts.append("<h3>unconstrained vs EMG-constrained (same weight vectors)</h3>")
+        parts.append(_img(figures.comparison_figure(u, c)))
+        parts.append(_img(figures.radar_figure(comp["bandwidth_ratio"])))
+        rad = comp["rad_knee_pct"]
+        parts.append(_table(["", "hip", "knee", "ankle"],
+                            [["band width ratio, stance", *[comp["bandwidth_ratio"][k] for k in ("hip", "knee", "ankle")]],
+                             ["band width ratio, between peaks",
+                              *[comp["bandwidth_ratio_between_peaks"][k] for k in ("hip", "knee", "ankle")]]]))
+        w = comp["wilcoxon_knee_area"]
+        parts.append(_table(["knee RAD (between peaks)", "mean (%)", "SD (%)", "simulations"],
+                            [["increase (EMG larger)", rad["increase"]["mean"], rad["increase"]["sd"], rad["increase"]["n"]],
+                             ["decrease (unconstrained larger)", rad["decrease"]["mean"], rad["decrease"]["sd"],
+                              rad["decrease"]["n"]]]))
+        parts.append(f"<p>Wilcoxon signed-rank test on the knee areas: p = {w['p']:.3g} "
+                     f"(median difference {w['median_difference']:.3g} BW x % stance).</p>")
     return "\n".join(parts), summaries
 
 
@@ -120,3 +140,71 @@ def _json_default(o):
     if isinstance(o, np.generic):
         return o.item()
     raise TypeError(type(o))
+
+
+def build_cohort(cohort, bands_by_name: dict, tables: dict, out_dir: Path) -> Path:
+    """Cohort page: per-group knee bands, Fig. 5-9 across subjects, Tables 2-3 with tests."""
+    from .analysis.cohorts import markdown_tables
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    body = [f"<h1>cohort {html.escape(cohort.name)}</h1>", f"<p>{html.escape(cohort.description)}</p>"]
+    if cohort.simulated:
+        body.append(f'<p class="note"><b>Simulated groups: {html.escape(", ".join(cohort.simulated))}. Their models '
+                    "carry literature strength changes; they are not measured subjects.</b></p>")
+    for group, names in cohort.groups.items():
+        fig, axes = figures.plt.subplots(1, len(names), figsize=(3.0 * len(names), 2.8), sharey=True, squeeze=False)
+        for ax, n in zip(axes[0], names):
+            b = bands_by_name[n]
+            figures.band_axes(ax, b.pct, b.curves["knee"], b.peaks, reference=b.reference)
+            ax.set_title(b.trial, fontsize=8)
+        axes[0][0].set_ylabel("knee contact force (BW)")
+        fig.suptitle(f"{group}{' (simulated)' if group in cohort.simulated else ''}: knee bands", fontsize=10)
+        fig.tight_layout()
+        body.append(_img(fig))
+    subjects = tables["subjects"]
+    fig6 = {}
+    for g, names in cohort.groups.items():
+        fig6[g] = {k: [subjects[n][k] for n in names] for k in ("fig6_max_minus_ref_peak1", "fig6_max_minus_ref_peak2",
+                                                                  "fig6_min_minus_ref_peak1", "fig6_min_minus_ref_peak2")}
+    body.append(_img(figures.boxplot_figure(fig6, "BW", "extreme knee strategies minus reference at the peaks (Fig. 6)")))
+    fig5 = {g: {k: [subjects[n][k] for n in names] for k in ("fig5_hip_min_knee_pct", "fig5_ankle_min_knee_pct",
+                                                              "fig5_hip_max_knee_pct", "fig5_ankle_max_knee_pct")}
+            for g, names in cohort.groups.items()}
+    body.append(_img(figures.boxplot_figure(fig5, "%", "hip and ankle impulse of the extreme knee strategies (Fig. 5)")))
+    for which in ("min_knee", "max_knee"):
+        data = {}
+        for g, names in cohort.groups.items():
+            vals: dict[str, list[float]] = {}
+            for n in names:
+                for m, v in bands_summary(bands_by_name[n])["fig78_knee_muscle_impulse_pct"][which].items():
+                    vals.setdefault(m.rsplit("_", 1)[0], []).append(v)
+            data[g] = vals
+        body.append(_img(figures.boxplot_figure(data, "impulse change vs reference (%)",
+                                                f"knee muscles, {which.replace('_', ' ')} strategy (Figs. 7-8)")))
+        rows, columns = {}, None
+        for g, names in cohort.groups.items():
+            for n in names:
+                w = bands_summary(bands_by_name[n])["fig9_weights"]
+                columns = [c.rsplit("_", 1)[0] for c in w["names"]]
+                rows[f"{n} ({g})"] = w[which]
+        body.append(_img(figures.heatmap_figure(rows, columns, f"weights of the {which.replace('_', ' ')} strategy (Fig. 9)")))
+    md = markdown_tables(tables)
+    body.append(f"<h2>Tables</h2><pre>{html.escape(md)}</pre>")
+    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(cohort.name)}</title>"
+            f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>")
+    out = out_dir / "cohort.html"
+    out.write_text(page)
+    (out_dir / "cohort.md").write_text(md + "\n")
+    (out_dir / "cohort.json").write_text(json.dumps(tables, indent=1, default=_json_default))
+    return out
+
+
+_SUMMARY_CACHE: dict[int, dict] = {}
+
+
+def bands_summary(b) -> dict:
+    key = id(b)
+    if key not in _SUMMARY_CACHE:
+        _SUMMARY_CACHE[key] = summarise(b)
+    return _SUMMARY_CACHE[key]

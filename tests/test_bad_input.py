@@ -2,7 +2,6 @@
 import shutil
 import tomllib
 
-import numpy as np
 import pytest
 
 from mcmc_coord.cli import main

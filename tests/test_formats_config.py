@@ -9,7 +9,7 @@ from mcmc_coord.config import config_from_dict, load_config
 from mcmc_coord.errors import ConfigError, DataFileError, DataMissingError
 from mcmc_coord.formats import read_storage, read_table, write_storage
 
-from conftest import CONFIGS, trial_configs
+from conftest import trial_configs
 
 
 def test_storage_roundtrip(tmp_path):

@@ -78,3 +78,13 @@ def test_qp_path_reports_missing_solver():
     with pytest.raises(qp.QPSolverError, match="not installed"):
         qp.solve_frame(np.ones((2, 1)), np.ones((1, 2)), np.zeros((1, 2)), np.ones(1), np.ones((1, 2)),
                        np.ones(1), np.ones(1), np.zeros((1, 2)), np.ones((1, 2)), solver="no-such-solver")
+
+
+def test_linear_cost_term_matches_osqp(rng):
+    """A linear term (EMG tracking: gamma (a - e)^2 = gamma a^2 - 2 gamma e a + const) in both paths."""
+    MA, cap, b, ha, hr, s = random_block(rng, B=10)
+    qa = -rng.uniform(0, 2, cap.shape)
+    sol = newton.solve_block(MA, cap, b, ha, hr, s, 0.0, 1.0, qa=qa)
+    assert sol.converged.all()
+    ref = qp.solve_frame(MA, cap, np.zeros_like(cap), b, ha, hr, s, np.zeros_like(cap), np.ones_like(cap), qa=qa)
+    assert np.abs(sol.a - ref.a).max() < 1e-6

@@ -2,12 +2,12 @@
 
 For one block of coordinates (one leg) and a batch of B independent problems::
 
-    minimise   sum_i ha_i/2 a_i^2 + sum_c hr_c/2 r_c^2
+    minimise   sum_i ha_i/2 a_i^2 + qa_i a_i + sum_c hr_c/2 r_c^2
     subject to sum_i MA[i,c] cap_i a_i + s_c r_c = b_c     for every coordinate c
                lb_i <= a_i <= ub_i
 
 (``ha = 2 w``: the cost ``sum w a^2`` of the papers). The Hessian is diagonal, so for given
-multipliers ``lam`` the minimiser is explicit, ``a = clip(cap * (MA @ lam) / ha, lb, ub)``,
+multipliers ``lam`` the minimiser is explicit, ``a = clip((cap * (MA @ lam) - qa) / ha, lb, ub)``,
 ``r = s * lam / hr``, and the dual function is convex, piecewise quadratic and C1 with gradient
 ``A x(lam) - b`` (the moment residual). Newton's method on it needs an m x m system per problem
 (m = coordinates of the block, 6 for a leg); the generalised Jacobian
@@ -43,16 +43,18 @@ def _dual_value(t, ha, lb, ub, lam, s, hr, b):
 
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
-                max_iter: int = 60) -> BlockSolution:
+                max_iter: int = 60, qa=None) -> BlockSolution:
     """Solve B problems that share the moment-arm matrix ``MA`` (n muscles x m coordinates).
 
     cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).
+    ``qa`` (broadcastable to (B, n)) adds a linear term ``qa . a`` to the cost (EMG tracking).
     ``lam0`` warm-starts the multipliers (the previous frame's are a good guess).
     """
     B, n = cap.shape
     m = MA.shape[1]
     lb = np.broadcast_to(lb, (B, n))
     ub = np.broadcast_to(ub, (B, n))
+    qa = np.broadcast_to(0.0 if qa is None else qa, (B, n))
     hr = np.broadcast_to(hr, (B, m))
     s = np.broadcast_to(s, (B, m))
     lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=float, copy=True)
@@ -62,9 +64,9 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
     residual = np.full(B, np.inf)
     idx = np.arange(B)
     for it in range(max_iter + 1):
-        c, l, u, h = cap[idx], lb[idx], ub[idx], ha[idx]
+        c, l, u, h, q = cap[idx], lb[idx], ub[idx], ha[idx], qa[idx]
         ss, hh, bb, lm = s[idx], hr[idx], b[idx], lam[idx]
-        t = c * (lm @ MA.T)
+        t = c * (lm @ MA.T) - q
         a = np.clip(t / h, l, u)
         F = (c * a) @ MA + ss * ss * lm / hh - bb
         res = np.abs(F).max(axis=1)
@@ -72,8 +74,8 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
         todo = res > tol
         if not todo.any() or it == max_iter:
             break
-        idx, c, l, u, h, ss, hh, bb, lm, t, F = (
-            x[todo] for x in (idx, c, l, u, h, ss, hh, bb, lm, t, F))
+        idx, c, l, u, h, q, ss, hh, bb, lm, t, F = (
+            x[todo] for x in (idx, c, l, u, h, q, ss, hh, bb, lm, t, F))
         iterations[idx] += 1
         x = t / h
         free = (x > l) & (x < u)
@@ -87,13 +89,13 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
         p = np.arange(idx.size)  # rows whose step is not accepted yet
         for _ in range(40):
             trial = lm[p] + alpha[p, None] * step[p]
-            phi = _dual_value(c[p] * (trial @ MA.T), h[p], l[p], u[p], trial, ss[p], hh[p], bb[p])
+            phi = _dual_value(c[p] * (trial @ MA.T) - q[p], h[p], l[p], u[p], trial, ss[p], hh[p], bb[p])
             ok = phi <= phi0[p] + 1e-4 * alpha[p] * slope[p] + 1e-12 * np.abs(phi0[p])
             p = p[~ok]
             if p.size == 0:
                 break
             alpha[p] *= 0.5
         lam[idx] = lm + alpha[:, None] * step
-    a = np.clip(cap * (lam @ MA.T) / ha, lb, ub)
+    a = np.clip((cap * (lam @ MA.T) - qa) / ha, lb, ub)
     r = s * lam / hr
     return BlockSolution(a, r, lam, residual, iterations, residual <= tol)

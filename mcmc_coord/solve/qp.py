@@ -37,16 +37,19 @@ def available_solvers() -> list[str]:
 
 def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: np.ndarray,
                 ha: np.ndarray, hr: np.ndarray, s: np.ndarray, lb: np.ndarray, ub: np.ndarray,
-                solver: str = "osqp", G: np.ndarray | None = None, h: np.ndarray | None = None) -> FrameQP:
+                solver: str = "osqp", G: np.ndarray | None = None, h: np.ndarray | None = None,
+                qa: np.ndarray | None = None) -> FrameQP:
     """B full-frame problems: MA (M, C); cap, passive, ha, lb, ub (B, M); moments (C,) or (B, C).
 
-    Optional ``G x <= h`` rows act on the muscle activations only: G (K, M), h (B, K) or (K,).
+    Optional ``G x <= h`` rows act on the muscle activations only: G (K, M), h (B, K) or (K,);
+    optional ``qa`` (B, M) is a linear cost term on the activations.
     """
     if solver not in qpsolvers.available_solvers:
         raise QPSolverError(f"QP solver '{solver}' is not installed (available: {', '.join(available_solvers())})")
     B, M = cap.shape
     C = MA.shape[1]
     moments = np.broadcast_to(moments, (B, C))
+    qa = np.broadcast_to(0.0 if qa is None else qa, (B, M))
     settings = SOLVER_SETTINGS.get(solver, {})
     a = np.zeros((B, M))
     r = np.zeros((B, C))
@@ -62,7 +65,7 @@ def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: n
         if G is not None:
             Gk = sp.hstack([sp.csc_matrix(G), sp.csc_matrix((G.shape[0], C))], format="csc")
             hk = np.broadcast_to(h, (B, G.shape[0]))[k]
-        problem = qpsolvers.Problem(P, np.zeros(M + C), Gk, hk, A, b, lower, upper)
+        problem = qpsolvers.Problem(P, np.concatenate([qa[k], np.zeros(C)]), Gk, hk, A, b, lower, upper)
         with warnings.catch_warnings():  # osqp 1.x announces a future default of raise_error
             warnings.simplefilter("ignore", PendingDeprecationWarning)
             sol = qpsolvers.solve_problem(problem, solver=solver, **settings)

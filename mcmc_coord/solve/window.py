@@ -82,11 +82,14 @@ def _check_inputs(trial: PreparedTrial, weights: np.ndarray, bounds):
 
 def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: float = 1.0,
                  bounds=None, backend: str = "newton", qp_solver: str = "osqp", report: str = "consistent",
-                 tol: float = 1e-9, progress=None) -> SOSolution:
+                 tol: float = 1e-9, progress=None, linear: np.ndarray | None = None,
+                 reserve_weights: np.ndarray | None = None) -> SOSolution:
     """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
 
     weights: (S, M) per-muscle weights; bounds: optional (lb, ub) of shape (F, M) (e.g. EMG
-    tolerance bands); backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem).
+    tolerance bands); linear: optional (F, M) linear cost on activations (EMG tracking);
+    reserve_weights: optional (C,) per-reserve weights (default: ``reserve_weight`` for all);
+    backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem).
     """
     weights, lb_all, ub_all = _check_inputs(trial, weights, bounds)
     if backend not in ("newton", "qp"):
@@ -96,7 +99,9 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     idle = idle_muscles(trial.moment_arms)
     s = trial.reserve_strength
     ha = 2.0 * weights
-    hr = np.full(C, 2.0 * reserve_weight)
+    wr = np.full(C, float(reserve_weight)) if reserve_weights is None else np.asarray(reserve_weights, float)
+    hr = 2.0 * wr
+    lin = np.zeros((F, M)) if linear is None else np.broadcast_to(np.asarray(linear, float), (F, M))
     out = {k: np.zeros((S, F, M)) for k in ("activations", "forces")}
     reserves = np.zeros((S, F, C))
     mres, dres, cost = np.zeros((S, F)), np.zeros((S, F)), np.zeros((S, F))
@@ -111,7 +116,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
         lb, ub = lb_all[f], ub_all[f]
         a = np.empty((S, M))
         r = np.empty((S, C))
-        a[:, idle] = lb[idle]
+        a[:, idle] = np.clip(-lin[f, idle] / ha[:, idle], lb[idle], ub[idle])
         stationarity = np.zeros(S)
         if backend == "newton":
             for k, blk in enumerate(blocks):
@@ -122,23 +127,23 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
                 MA = trial.moment_arms[f][np.ix_(ms, cs)]
                 b = trial.id_moments[f, cs][None, :] - passive[:, ms] @ MA
                 sol = newton.solve_block(MA, cap[:, ms], b, ha[:, ms], hr[cs], s[cs], lb[ms], ub[ms],
-                                         lam0=lam_prev.get(k), tol=tol)
+                                         lam0=lam_prev.get(k), tol=tol, qa=lin[f, ms])
                 lam_prev[k] = sol.lam
                 a[:, ms], r[:, cs] = sol.a, sol.r
                 iters[:, f] = np.maximum(iters[:, f], sol.iterations)
                 conv[:, f] &= sol.converged
                 stationarity = np.maximum(stationarity, _stationarity(
-                    sol.a, ha[:, ms], cap[:, ms] * (sol.lam @ MA.T), lb[ms], ub[ms]))
+                    sol.a, ha[:, ms], cap[:, ms] * (sol.lam @ MA.T) - lin[f, ms], lb[ms], ub[ms]))
             stuck = np.nonzero(~conv[:, f])[0]
         else:
             stuck = np.arange(S)
         if stuck.size:  # the general path: every problem (backend "qp"), or the rare Newton failure
             res = qp.solve_frame(trial.moment_arms[f], cap[stuck], passive[stuck], trial.id_moments[f], ha[stuck],
                                  hr, s, np.broadcast_to(lb, (stuck.size, M)), np.broadcast_to(ub, (stuck.size, M)),
-                                 solver=qp_solver)
+                                 solver=qp_solver, qa=np.broadcast_to(lin[f], (stuck.size, M)))
             a[stuck], r[stuck] = res.a, res.r
             stationarity[stuck] = np.maximum(
-                _stationarity(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T), lb, ub),
+                _stationarity(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T) - lin[f], lb, ub),
                 np.abs(hr * res.r - s * res.lam).max(axis=1))
             conv[stuck, f] = True
             if backend == "newton":
@@ -146,7 +151,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
         force = cap * a + passive
         out["activations"][:, f], out["forces"][:, f], reserves[:, f] = a, force, r
         dres[:, f] = stationarity
-        cost[:, f] = (weights * a * a).sum(axis=1) + reserve_weight * (r * r).sum(axis=1)
+        cost[:, f] = (weights * a * a).sum(axis=1) + (lin[f] * a).sum(axis=1) + (wr * r * r).sum(axis=1)
         if report == "reference":
             rep_a[:, f] = np.clip(a, trial.min_activation, 1.0)
             rep_f[:, f] = reported_tendon_force(trial, f, a)

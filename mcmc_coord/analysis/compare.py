@@ -1,0 +1,41 @@
+"""Unconstrained vs EMG-constrained solutions of the same weight vectors (seed 001, Table 1, Fig. 1).
+
+Band width ratio (constrained / unconstrained mean band width, over stance and between the two
+GRF peaks), relative area difference (RAD) per weight vector between the peaks, and the Wilcoxon
+signed-rank test on the paired areas. The comparison window is between the peaks, as the seed
+does, because EMG artefacts at the start of stance would otherwise dominate.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import wilcoxon
+
+from .bands import Bands, area, bandwidth, relative_area_difference
+
+
+def compare_conditions(unconstrained: Bands, constrained: Bands) -> dict:
+    if not np.array_equal(unconstrained.samples, constrained.samples):
+        raise ValueError("the two conditions hold different samples; run both with the same seed and sampler")
+    i1, i2 = unconstrained.peaks
+    out = {"trial": unconstrained.trial, "samples": int(unconstrained.samples.size), "peaks_pct": [i1, i2],
+           "bandwidth_ratio": {}, "bandwidth_ratio_between_peaks": {}}
+    for kind in unconstrained.curves:
+        u, c = unconstrained.curves[kind], constrained.curves[kind]
+        out["bandwidth_ratio"][kind] = float(bandwidth(c).mean() / bandwidth(u).mean())
+        out["bandwidth_ratio_between_peaks"][kind] = float(bandwidth(c[:, i1:i2 + 1]).mean()
+                                                           / bandwidth(u[:, i1:i2 + 1]).mean())
+    rad = relative_area_difference(unconstrained.curves["knee"], constrained.curves["knee"], (i1, i2))
+    inc, dec = rad[rad > 0], -rad[rad < 0]
+    out["rad_knee_pct"] = {
+        "increase": {"mean": float(inc.mean()) if inc.size else 0.0, "sd": float(inc.std(ddof=1)) if inc.size > 1 else 0.0,
+                     "n": int(inc.size)},
+        "decrease": {"mean": float(dec.mean()) if dec.size else 0.0, "sd": float(dec.std(ddof=1)) if dec.size > 1 else 0.0,
+                     "n": int(dec.size)},
+        "mean": float(rad.mean())}
+    a_u = area(unconstrained.curves["knee"], between=(i1, i2))
+    a_c = area(constrained.curves["knee"], between=(i1, i2))
+    test = wilcoxon(a_c, a_u)
+    out["wilcoxon_knee_area"] = {"statistic": float(test.statistic), "p": float(test.pvalue),
+                                 "median_difference": float(np.median(a_c - a_u)),
+                                 "constrained_larger": bool(np.median(a_c - a_u) > 0)}
+    return out

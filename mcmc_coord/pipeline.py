@@ -1,0 +1,150 @@
+"""One configured run end to end: prepare -> effects -> weights -> chunks on an executor -> diagnostics.
+
+The CLI and the cohort runner call ``run_config``; everything it does is a call into the
+library with plain data, in the order of the data flow.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import RunConfig
+from .diagnostics import run_diagnostics
+from .effects import apply_effects
+from .runner import RunLock, execute, write_draws
+from .samplers import MetropolisSampler, expand_weights
+
+
+@dataclass
+class RunSummary:
+    out: Path
+    trial: str
+    condition: str
+    samples: int
+    chunks: int
+    seconds: float
+    diagnostics: dict
+
+
+def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
+    """The configured sampler over the analysed leg's muscles, and those muscles' names."""
+    from .datasets import dataset_dir
+    from .samplers import IIDSampler, ReplaySampler, leg_muscles, read_weight_file
+    from .targets import make_target
+
+    sampled = leg_muscles(trial.muscles, trial.leg)
+    run = cfg.run
+    if run.sampler == "iid":
+        return IIDSampler(len(sampled), run.levels, run.seed), sampled
+    if run.sampler == "replay":
+        path = Path(run.weight_file)
+        if not path.is_absolute():
+            path = (Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)) / path
+        rows, names = read_weight_file(path)
+        return ReplaySampler(rows, names, sampled, run.levels), sampled
+    target = make_target(run.target, run.beta, trial, sampled)
+    return MetropolisSampler(len(sampled), run.levels, run.seed, run.chains, run.burn_in, run.thin,
+                             run.proposal_size, target, map_fn, batches=2), sampled
+
+
+def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):
+    """Activation bounds of the run's condition: None (unconstrained) or the EMG tolerance band."""
+    if cfg.run.condition == "unconstrained":
+        return None
+    from .datasets import dataset_dir
+    from .emg import ActivationDynamics, EMGMapping, emg_targets, read_emg, tracking_bounds
+
+    e = cfg.emg
+    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
+    table = read_emg(base / (e.file or cfg.trial.emg))
+    dynamics = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
+    mapping = EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, dict(e.scale))
+    targets = emg_targets(table, mapping, trial.muscles, trial.time, dynamics)
+    for w in targets.warnings:
+        log(f"warning: {w}")
+    return tracking_bounds(targets, e.tolerance)
+
+
+def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
+    run = cfg.run
+    info = {"name": run.sampler, "seed": run.seed, "levels": list(run.levels), "sampled_muscles": list(sampled)}
+    if run.sampler == "replay":
+        info["weight_file"] = run.weight_file
+    if run.sampler == "mcmc":
+        info.update({"chains": run.chains, "burn_in": run.burn_in, "thin": run.thin,
+                     "proposal_size": run.proposal_size, "target": run.target, "beta": run.beta,
+                     "acceptance": [round(float(a), 4) for a in draws.acceptance]})
+    return info
+
+
+def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, log=print, progress=None,
+               verbose: bool = False) -> RunSummary:
+    """Run (or resume) one configured (trial, condition) into the run folder ``out``."""
+    from .opensim_io.prepare import prepare
+
+    t0 = time.perf_counter()
+    trial, folder = prepare(cfg, cache=cache, log=log if verbose else None)
+    trial = apply_effects(trial, cfg.effects)
+    log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
+        f"({time.perf_counter() - t0:.1f} s; cache {folder})")
+    map_fn = executor.bind(trial)
+    sampler, sampled = make_sampler(cfg, trial, map_fn)
+    draws = sampler.run(cfg.run.samples) if isinstance(sampler, MetropolisSampler) else None
+    leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
+    weights = expand_weights(trial.muscles, sampled, leg)
+    bounds = condition_bounds(cfg, trial, log=log)
+    with RunLock(out):
+        log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
+        extra = {"versions": trial.meta.get("versions", {}), "input_sha256": trial.meta.get("input_sha256", {})}
+        manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition,
+                           sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
+                           extra_manifest=extra, bounds=bounds)
+        if draws is not None:
+            write_draws(out, trial.name, draws)
+        diag = run_diagnostics(out, trial, cfg.run.condition, draws)
+    chunks = sum(1 for r in manifest["chunks"].values()
+                 if r["trial"] == trial.name and r["condition"] == cfg.run.condition)
+    return RunSummary(Path(out), trial.name, cfg.run.condition, int(weights.shape[0]), chunks,
+                      time.perf_counter() - t0, diag)
+
+
+def trial_label(cfg: RunConfig) -> str:
+    """The trial name a configuration's results carry (with its effects label)."""
+    return f"{cfg.trial.name}+{cfg.effects.label}" if cfg.effects.active else cfg.trial.name
+
+
+def run_complete(out: Path, cfg: RunConfig) -> bool:
+    from .store import read_manifest
+
+    manifest = read_manifest(out) or {}
+    key = f"{trial_label(cfg)}/{cfg.run.condition}"
+    return bool(manifest.get("complete", {}).get(key)) and manifest["plans"][key]["samples"] == cfg.run.samples
+
+
+def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
+               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
+    """Tables and figures of a cohort; runs the missing members first when asked."""
+    from .analysis.bands import load_bands
+    from .analysis.cohorts import cohort_tables
+    from .config import load_config
+    from .errors import RunError
+    from .report import bands_summary, build_cohort
+
+    bands, summaries = {}, {}
+    for names in cohort.groups.values():
+        for name in names:
+            cfg = load_config(Path(config_dir) / f"{name}.toml")
+            if samples:
+                cfg = cfg.with_run(samples=samples)
+            folder = cohort.run_folder(name)
+            if not run_complete(folder, cfg):
+                if not run_missing or executor is None:
+                    raise RunError(f"{folder} holds no complete {cfg.run.samples}-sample run of {name}; "
+                                   f"run `mcmc-coord run configs/{name}.toml --out {folder}` or pass --run-missing")
+                log(f"cohort {cohort.name}: running {name}")
+                run_config(cfg, folder, executor, cache=cache, log=log)
+            bands[name] = load_bands(folder, trial_label(cfg), cfg.run.condition)
+            summaries[name] = bands_summary(bands[name])
+    tables = cohort_tables(cohort, summaries)
+    return build_cohort(cohort, bands, tables, out_dir)

@@ -1,0 +1,73 @@
+"""The notebooks run top to bottom, and the cohort command makes its tables, on small runs."""
+import json
+from pathlib import Path
+
+import pytest
+
+from mcmc_coord.cli import main
+
+from conftest import CONFIGS, ROOT
+
+pytestmark = pytest.mark.slow
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9]*.py"))
+MEMBERS = {"TD": ["kainz2024_TD01", "kainz2024_TD03"], "PA": ["kainz2024_PA01", "kainz2024_PA02"]}
+
+
+@pytest.fixture(scope="module")
+def small_runs(tmp_path_factory, cache_dir):
+    runs = tmp_path_factory.mktemp("runs")
+    common = ["--cache", str(cache_dir), "--scheduler", "inline"]
+    uhlrich = str(CONFIGS / "uhlrich2022_sub1.toml")
+    for condition in ("unconstrained", "emg_constrained"):
+        assert main(["run", uhlrich, "--samples", "500", "--condition", condition, "--out",
+                     str(runs / "uhlrich2022_sub1"), *common]) == 0
+    for names in MEMBERS.values():
+        for name in names:
+            assert main(["run", str(CONFIGS / f"{name}.toml"), "--samples", "200", "--out", str(runs / name), *common]) == 0
+    cohort = runs / "cohort.toml"
+    groups = "\n".join(f'{g} = [{", ".join(repr(n).replace(chr(39), chr(34)) for n in ns)}]' for g, ns in MEMBERS.items())
+    cohort.write_text(f'name = "small"\nruns = "{runs}"\n[groups]\n{groups}\n')
+    return runs, cohort
+
+
+def test_cohort_command(small_runs, tmp_path, capsys):
+    runs, cohort = small_runs
+    assert main(["cohort", str(cohort), "--samples", "200", "--out", str(tmp_path / "out")]) == 0
+    tables = json.loads((tmp_path / "out" / "cohort.json").read_text())
+    assert set(tables["subjects"]) == {n for ns in MEMBERS.values() for n in ns}
+    assert tables["tests"]["TD vs PA"]["knee_stance_bw"]["test"] == "Mann-Whitney U"
+    md = (tmp_path / "out" / "cohort.md").read_text()
+    assert "Avg TD" in md and "Avg PA" in md
+    assert (tmp_path / "out" / "cohort.html").stat().st_size > 10_000
+
+
+def test_cohort_without_runs_names_the_command(small_runs, tmp_path, capsys):
+    runs, cohort = small_runs
+    assert main(["cohort", str(cohort), "--samples", "300", "--out", str(tmp_path / "x")]) == 2
+    assert "--run-missing" in capsys.readouterr().err
+
+
+def test_report_of_a_run_with_both_conditions(small_runs, tmp_path):
+    runs, _ = small_runs
+    assert main(["report", str(runs / "uhlrich2022_sub1"), "--out", str(tmp_path / "r.html")]) == 0
+    page = (tmp_path / "r.html").read_text()
+    assert page.count("data:image/png;base64") >= 8 and "Wilcoxon" in page
+    numbers = json.loads((tmp_path / "r.json").read_text())["walking_baseline1"]
+    assert 0 < numbers["comparison"]["bandwidth_ratio"]["knee"] < 1
+
+
+@pytest.mark.parametrize("notebook", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs(notebook, small_runs, monkeypatch):
+    import jupytext
+    from nbclient import NotebookClient
+
+    runs, cohort = small_runs
+    monkeypatch.setenv("MCMC_COORD_RUN", str(runs / "uhlrich2022_sub1"))
+    monkeypatch.setenv("MCMC_COORD_COHORT", str(cohort))
+    monkeypatch.setenv("MCMC_COORD_RUNS", str(runs))
+    monkeypatch.setenv("MCMC_COORD_CONFIGS", str(CONFIGS))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = jupytext.read(notebook)
+    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(notebook.parent)}}).execute()
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not errors
