@@ -121,6 +121,84 @@ def cmd_cohort(args) -> int:
     return 0
 
 
+def cmd_modes(args) -> int:
+    import json
+
+    from .emg import ActivationDynamics, emg_targets
+    from .modes import MODES, mode_metrics, run_mode
+    from .opensim_io.prepare import prepare
+    from .pipeline import emg_for
+
+    cfg = load_config(args.config)
+    trial, _ = prepare(cfg, cache=args.cache)
+    table, mapping = emg_for(cfg)
+    e = cfg.emg
+    dyn = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
+    targets = emg_targets(table, mapping, trial.muscles, trial.time, dyn)
+    results = {}
+    weights = {"alpha": e.assisted_alpha, "beta": e.assisted_beta, "gamma": e.assisted_gamma}
+    for mode in MODES:
+        res = run_mode(mode, trial, targets.values, **weights)
+        results[mode] = mode_metrics(trial, res, targets.values)
+    _print_modes(results)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+def _print_modes(results: dict) -> None:
+    coords = list(next(iter(results.values()))["moments"])
+    print(f"{'mode':20s} " + " ".join(f"{c[:14]:>16s}" for c in coords) + "  EMG R2 (median) max reserve")
+    for mode, m in results.items():
+        cells = " ".join(f"{m['moments'][c]['r2']:7.3f}/{m['moments'][c]['rmse_nm_per_kg']:.3f}" for c in coords)
+        exc = m.get("excitations", {})
+        med = float(__import__("numpy").median([v["r2"] for v in exc.values()])) if exc else float("nan")
+        print(f"{mode:20s} {cells}   {med:8.3f}   {m['max_reserve_nm']:8.2f}")
+    print("(cells: moment R2 / RMSE in N.m/kg, muscles only, vs inverse dynamics; EMG R2: median over channels)")
+
+
+def cmd_calibrate(args) -> int:
+    import json
+
+    from .calibration import CalibrationTrial, calibrate
+    from .emg import ActivationDynamics, emg_targets
+    from .modes import MODES, mode_metrics, run_mode
+    from .opensim_io.prepare import prepare
+    from .pipeline import emg_for, stride_configs
+
+    cfg = load_config(args.config)
+    strides = stride_configs(cfg, args.strides)
+    table, mapping = emg_for(cfg)
+    trials = [prepare(c, cache=args.cache)[0] for c in strides]
+    cal, held = trials[: args.calibrate_on], trials[args.calibrate_on:]
+    muscles = tuple(m for ms in mapping.channels.values() for m in ms)
+    make = lambda t: CalibrationTrial(t, table, mapping)  # noqa: E731
+    _log(f"calibrating {len(muscles)} strengths{' + activation dynamics' if args.dynamics else ''} on "
+         f"{len(cal)} stride(s) ({args.objective}, {args.mode}); evaluating on {len(held)}")
+    result = calibrate([make(t) for t in cal], muscles, mode=args.mode, calibrate_dynamics=args.dynamics,
+                       objective=args.objective, maxiter=args.maxiter, seed=args.seed, log=_log)
+    factors = __import__("numpy").ones(trials[0].n_muscles)
+    for m, f in result.strength.items():
+        factors[trials[0].muscles.index(m)] = f
+    dyn = ActivationDynamics(**result.dynamics) if result.dynamics else None
+    evaluation = {}
+    for t in held:
+        before_emg = emg_targets(table, mapping, t.muscles, t.time).values
+        after_emg = emg_targets(table, mapping, t.muscles, t.time, dyn).values if dyn else before_emg
+        evaluation[t.name] = {
+            mode: {"before": mode_metrics(t, run_mode(mode, t, before_emg), before_emg),
+                   "after": mode_metrics(t, run_mode(mode, t, after_emg, strength=factors[None]), after_emg)}
+            for mode in MODES}
+    out = {"calibration": result.to_dict(), "calibration_trials": [t.name for t in cal],
+           "held_out": evaluation, "objective": args.objective, "mode": args.mode}
+    _log(f"objective {result.objective_before:.4g} -> {result.objective_after:.4g} in {result.seconds:.1f} s "
+         f"({result.evaluations} evaluations)")
+    print(json.dumps({k: v for k, v in out["calibration"].items()}, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
 def cmd_data(args) -> int:
     from .datasets import data_root, fetch
 
@@ -176,6 +254,25 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--cache", type=Path)
     pc.add_argument("--out", type=Path, help="default: runs/cohort-<name>")
     pc.set_defaults(func=cmd_cohort)
+
+    pm = sub.add_parser("modes", help="EMG-driven, -hybrid, -assisted and SO on one trial, with R2/RMSE")
+    pm.add_argument("config")
+    pm.add_argument("--json", type=Path)
+    pm.add_argument("--cache", type=Path)
+    pm.set_defaults(func=cmd_modes)
+
+    pk = sub.add_parser("calibrate", help="calibrate strengths (and activation dynamics) on strides of a trial")
+    pk.add_argument("config")
+    pk.add_argument("--strides", type=int, default=6, help="consecutive stances from the configured window")
+    pk.add_argument("--calibrate-on", type=int, default=4, dest="calibrate_on")
+    pk.add_argument("--objective", choices=["minMoments", "minJCF"], default="minMoments")
+    pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid")
+    pk.add_argument("--dynamics", action="store_true", help="also calibrate A, C1, C2")
+    pk.add_argument("--maxiter", type=int, default=40)
+    pk.add_argument("--seed", type=int, default=0)
+    pk.add_argument("--json", type=Path)
+    pk.add_argument("--cache", type=Path)
+    pk.set_defaults(func=cmd_calibrate)
 
     pd = sub.add_parser("data", help="where the data is, or fetch it")
     pd.add_argument("action", choices=["where", "fetch"])

@@ -122,6 +122,11 @@ class EMGSpec:
     c2: float = -0.5
     shape: float = -0.1
     delay_s: float = 0.0
+    # EMG-assisted mode (seed 000 eq. 5): weights of the moment error (per N.m^2), of the squared
+    # activations and of the squared EMG deviation
+    assisted_alpha: float = 1.0
+    assisted_beta: float = 1.0
+    assisted_gamma: float = 100.0
 
 
 @dataclass(frozen=True)

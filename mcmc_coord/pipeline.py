@@ -148,3 +148,60 @@ def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missi
             summaries[name] = bands_summary(bands[name])
     tables = cohort_tables(cohort, summaries)
     return build_cohort(cohort, bands, tables, out_dir)
+
+
+def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre: float = 0.02,
+                   post: float = 0.10) -> list[tuple[float, float]]:
+    """Every complete stance of the analysed foot in the recording, as (start, end) windows padded
+    like the reference run (20 ms before heel strike, 100 ms after toe-off), kept inside the
+    coordinates' time range."""
+    import numpy as np
+
+    from .datasets import dataset_dir
+    from .formats import read_storage
+    from .opensim_io.model import read_external_loads
+
+    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
+    specs = cfg.trial.external_forces or read_external_loads(base / cfg.trial.external_loads)[0]
+    grf = read_storage(base / cfg.trial.grf)
+    kin = read_storage(base / cfg.trial.coordinates)
+    fy = sum(grf.column(s.force_identifier + "y") for s in specs if s.applied_to_body.endswith("_" + cfg.trial.leg))
+    contact = np.asarray(fy) > threshold
+    edges = np.diff(contact.astype(int))
+    on, off = np.nonzero(edges == 1)[0] + 1, np.nonzero(edges == -1)[0] + 1
+    windows = []
+    for s in on:
+        later = off[off > s]
+        if not later.size:
+            break
+        start, end = grf.time[s] - pre, grf.time[later[0] - 1] + post
+        if start >= kin.time[0] and end <= kin.time[-1]:
+            windows.append((round(float(start), 4), round(float(end), 4)))
+    return windows
+
+
+def stride_configs(cfg: RunConfig, n: int, data_root=None) -> list[RunConfig]:
+    """``n`` consecutive stance windows starting with the configured one (or the next)."""
+    import dataclasses
+
+    windows = [w for w in stance_windows(cfg, data_root) if w[1] > cfg.trial.start]
+    if len(windows) < n:
+        raise ValueError(f"the recording holds {len(windows)} complete stances after {cfg.trial.start} s; asked for {n}")
+    out = []
+    for start, end in windows[:n]:
+        trial = dataclasses.replace(cfg.trial, start=start, end=end, name=f"{cfg.trial.name}@{start:.2f}")
+        out.append(dataclasses.replace(cfg, trial=trial))
+    return out
+
+
+def emg_for(cfg: RunConfig, data_root=None):
+    """The configuration's EMG table and channel mapping."""
+    from .datasets import dataset_dir
+    from .emg import EMGMapping, read_emg
+
+    e = cfg.emg
+    if not e.channels:
+        raise ValueError(f"{cfg.name}: no [emg.channels] in the configuration")
+    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
+    return read_emg(base / (e.file or cfg.trial.emg)), EMGMapping({c: tuple(ms) for c, ms in e.channels.items()},
+                                                                 dict(e.scale))

@@ -88,3 +88,33 @@ def test_linear_cost_term_matches_osqp(rng):
     assert sol.converged.all()
     ref = qp.solve_frame(MA, cap, np.zeros_like(cap), b, ha, hr, s, np.zeros_like(cap), np.ones_like(cap), qa=qa)
     assert np.abs(sol.a - ref.a).max() < 1e-6
+
+
+@pytest.mark.parametrize("p", [1.5, 3.0, 4.0])
+def test_cost_exponent_matches_a_general_nlp_solver(p):
+    """min sum w a^p + w_r r^2 s.t. moments, 0 <= a <= 1 (iteratively reweighted QPs on the Newton
+    path) vs scipy's SLSQP on the same problem: same cost to 0.1 %, activations to 0.01."""
+    from scipy.optimize import minimize
+
+    from mcmc_coord.solve import solve_window
+
+    from synthetic import synthetic_trial
+
+    trial = synthetic_trial(frames=1, per_leg=6, seed=7, tendon="rigid")
+    weights = np.random.default_rng(1).choice([1.0, 10.0], (2, trial.n_muscles))
+    sol = solve_window(trial, weights, exponent=p)
+    assert sol.converged.all() and sol.moment_residual.max() < 1e-8
+    MA, cap, pas = trial.moment_arms[0], trial.active_capacity[0, 0], trial.passive_force[0, 0]
+    M, C = MA.shape
+    s = trial.reserve_strength
+    b = trial.id_moments[0] - pas @ MA
+    for k in range(2):
+        def cost(x):
+            return (weights[k] * np.abs(x[:M]) ** p).sum() + (x[M:] ** 2).sum()
+
+        cons = {"type": "eq", "fun": lambda x: (cap * x[:M]) @ MA + s * x[M:] - b}
+        ref = minimize(cost, np.concatenate([np.full(M, 0.1), np.zeros(C)]), constraints=[cons],
+                       bounds=[(0, 1)] * M + [(None, None)] * C, method="SLSQP", options={"ftol": 1e-15, "maxiter": 3000})
+        ours = np.concatenate([sol.activations[k, 0], sol.reserves[k, 0]])
+        assert cost(ours) <= cost(ref.x) * (1 + 1e-3) + 1e-9
+        assert np.abs(sol.activations[k, 0] - ref.x[:M]).max() < 0.01

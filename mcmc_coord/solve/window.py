@@ -64,36 +64,59 @@ def moment_residual(trial: PreparedTrial, forces: np.ndarray, reserve_actuation:
     return out
 
 
-def _check_inputs(trial: PreparedTrial, weights: np.ndarray, bounds):
+def _check_inputs(trial: PreparedTrial, weights: np.ndarray, bounds, strength):
     weights = np.atleast_2d(np.asarray(weights, dtype=float))
     if weights.shape[1] != trial.n_muscles:
         raise SolveError(f"weights have {weights.shape[1]} columns; the trial has {trial.n_muscles} muscles")
     if not np.all(np.isfinite(weights)) or np.any(weights <= 0):
         raise SolveError("weights must be positive and finite")
-    F, M = trial.n_frames, trial.n_muscles
+    S, F, M = weights.shape[0], trial.n_frames, trial.n_muscles
     if bounds is None:
-        lb, ub = np.zeros((F, M)), np.ones((F, M))
+        lb, ub = np.zeros((1, F, M)), np.ones((1, F, M))
     else:
-        lb, ub = (np.broadcast_to(np.asarray(x, dtype=float), (F, M)) for x in bounds)
+        lb, ub = (np.asarray(x, dtype=float) for x in bounds)
+        lb, ub = (x[None] if x.ndim == 2 else x for x in (lb, ub))
+        try:
+            lb, ub = np.broadcast_to(lb, (lb.shape[0], F, M)), np.broadcast_to(ub, (ub.shape[0], F, M))
+        except ValueError:
+            raise SolveError(f"bounds must have shape (F, M) or (S, F, M) with F={F}, M={M}") from None
+        if lb.shape[0] not in (1, S) or ub.shape[0] not in (1, S):
+            raise SolveError("per-sample bounds need one (F, M) block per weight vector")
         if np.any(lb > ub + 1e-12) or np.any(lb < 0) or np.any(ub > 1):
             raise SolveError("activation bounds must satisfy 0 <= lb <= ub <= 1")
-    return weights, lb, ub
+    if strength is not None:
+        strength = np.broadcast_to(np.asarray(strength, dtype=float), (S, M))
+        if np.any(strength <= 0):
+            raise SolveError("strength factors must be positive")
+    return weights, lb, ub, strength
 
 
 def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: float = 1.0,
                  bounds=None, backend: str = "newton", qp_solver: str = "osqp", report: str = "consistent",
                  tol: float = 1e-9, progress=None, linear: np.ndarray | None = None,
-                 reserve_weights: np.ndarray | None = None) -> SOSolution:
+                 reserve_weights: np.ndarray | None = None, strength: np.ndarray | None = None,
+                 exponent=None) -> SOSolution:
     """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
 
-    weights: (S, M) per-muscle weights; bounds: optional (lb, ub) of shape (F, M) (e.g. EMG
-    tolerance bands); linear: optional (F, M) linear cost on activations (EMG tracking);
+    weights: (S, M) per-muscle weights; bounds: optional (lb, ub) of shape (F, M), or (S, F, M)
+    per weight vector (e.g. EMG tolerance bands); linear: optional (F, M) or (S, F, M) linear cost
+    on activations (EMG tracking); strength: optional (S, M) factors on the maximum isometric
+    force per weight vector (exact for Millard muscles, see ``effects``); exponent: the muscles'
+    cost ``w a^p`` (scalar or (S,), default 2; fast path only for p != 2);
     reserve_weights: optional (C,) per-reserve weights (default: ``reserve_weight`` for all);
     backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem).
     """
-    weights, lb_all, ub_all = _check_inputs(trial, weights, bounds)
+    weights, lb_all, ub_all, strength = _check_inputs(trial, weights, bounds, strength)
     if backend not in ("newton", "qp"):
         raise SolveError(f"unknown backend {backend!r} (newton or qp)")
+    p_all = None if exponent is None else np.broadcast_to(np.asarray(exponent, dtype=float), (weights.shape[0],))
+    if p_all is not None and np.all(p_all == 2.0):
+        p_all = None
+    if p_all is not None:
+        if np.any(p_all <= 1.0):
+            raise SolveError("cost exponent must be > 1")
+        if backend == "qp" or linear is not None:
+            raise SolveError("a cost exponent other than 2 is solved by the Newton path without linear terms only")
     S, F, M, C = weights.shape[0], trial.n_frames, trial.n_muscles, len(trial.coordinates)
     blocks = coordinate_blocks(trial.moment_arms)
     idle = idle_muscles(trial.moment_arms)
@@ -101,7 +124,8 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     ha = 2.0 * weights
     wr = np.full(C, float(reserve_weight)) if reserve_weights is None else np.asarray(reserve_weights, float)
     hr = 2.0 * wr
-    lin = np.zeros((F, M)) if linear is None else np.broadcast_to(np.asarray(linear, float), (F, M))
+    lin = np.zeros((1, F, M)) if linear is None else np.asarray(linear, float)
+    lin = lin[None] if lin.ndim == 2 else lin
     out = {k: np.zeros((S, F, M)) for k in ("activations", "forces")}
     reserves = np.zeros((S, F, C))
     mres, dres, cost = np.zeros((S, F)), np.zeros((S, F)), np.zeros((S, F))
@@ -113,37 +137,58 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     fallback = 0
     for f in range(F):
         cap, passive = frame_capacity(trial, f, a_prev)
-        lb, ub = lb_all[f], ub_all[f]
-        a = np.empty((S, M))
+        if strength is not None:
+            cap, passive = cap * strength, passive * strength
+        lb, ub = np.broadcast_to(lb_all[:, f], (S, M)), np.broadcast_to(ub_all[:, f], (S, M))
+        q = np.broadcast_to(lin[:, f], (S, M))
+        a = np.zeros((S, M)) if f == 0 or p_all is None else out["activations"][:, f - 1].copy()
         r = np.empty((S, C))
-        a[:, idle] = np.clip(-lin[f, idle] / ha[:, idle], lb[idle], ub[idle])
+        a[:, idle] = np.clip(-q[:, idle] / ha[:, idle], lb[:, idle], ub[:, idle])
         stationarity = np.zeros(S)
         if backend == "newton":
-            for k, blk in enumerate(blocks):
-                cs, ms = blk.coordinates, blk.muscles
-                if ms.size == 0:  # reserve only: r = M_ID / strength
-                    r[:, cs] = trial.id_moments[f, cs] / s[cs]
-                    continue
-                MA = trial.moment_arms[f][np.ix_(ms, cs)]
-                b = trial.id_moments[f, cs][None, :] - passive[:, ms] @ MA
-                sol = newton.solve_block(MA, cap[:, ms], b, ha[:, ms], hr[cs], s[cs], lb[ms], ub[ms],
-                                         lam0=lam_prev.get(k), tol=tol, qa=lin[f, ms])
-                lam_prev[k] = sol.lam
-                a[:, ms], r[:, cs] = sol.a, sol.r
-                iters[:, f] = np.maximum(iters[:, f], sol.iterations)
-                conv[:, f] &= sol.converged
-                stationarity = np.maximum(stationarity, _stationarity(
-                    sol.a, ha[:, ms], cap[:, ms] * (sol.lam @ MA.T) - lin[f, ms], lb[ms], ub[ms]))
+            h_eff = ha if p_all is None else _irls_weights(weights, a_prev, p_all)
+            for sweep in range(1 if p_all is None else IRLS_MAX):
+                a_old = a.copy()
+                stationarity = np.zeros(S)
+                for k, blk in enumerate(blocks):
+                    cs, ms = blk.coordinates, blk.muscles
+                    if ms.size == 0:  # reserve only: r = M_ID / strength
+                        r[:, cs] = trial.id_moments[f, cs] / s[cs]
+                        continue
+                    MA = trial.moment_arms[f][np.ix_(ms, cs)]
+                    b = trial.id_moments[f, cs][None, :] - passive[:, ms] @ MA
+                    sol = newton.solve_block(MA, cap[:, ms], b, h_eff[:, ms], hr[cs], s[cs], lb[:, ms], ub[:, ms],
+                                             lam0=lam_prev.get(k), tol=tol, qa=q[:, ms])
+                    lam_prev[k] = sol.lam
+                    a[:, ms], r[:, cs] = sol.a, sol.r
+                    iters[:, f] = np.maximum(iters[:, f], sol.iterations)
+                    conv[:, f] &= sol.converged
+                    t_lam = cap[:, ms] * (sol.lam @ MA.T) - q[:, ms]
+                    stationarity = np.maximum(stationarity, _stationarity(
+                        sol.a, h_eff[:, ms] if p_all is None else ha[:, ms], t_lam, lb[:, ms], ub[:, ms], p_all))
+                if p_all is None:
+                    break
+                change = np.abs(a - a_old).max() if sweep else np.inf
+                if change < IRLS_TOL:
+                    break
+                # damp the weights geometrically for p > 2 (they grow with the activation, and an
+                # undamped update can flip a muscle between 0 and 1 forever)
+                h_new = _irls_weights(weights, a, p_all)
+                h_eff = np.where(p_all[:, None] > 2.0, np.sqrt(h_eff * h_new), h_new)
+            else:
+                conv[:, f] = False
             stuck = np.nonzero(~conv[:, f])[0]
+            if stuck.size and p_all is not None:
+                raise SolveError(f"frame {f}: {stuck.size} cost-exponent problems did not converge")
         else:
             stuck = np.arange(S)
         if stuck.size:  # the general path: every problem (backend "qp"), or the rare Newton failure
             res = qp.solve_frame(trial.moment_arms[f], cap[stuck], passive[stuck], trial.id_moments[f], ha[stuck],
-                                 hr, s, np.broadcast_to(lb, (stuck.size, M)), np.broadcast_to(ub, (stuck.size, M)),
-                                 solver=qp_solver, qa=np.broadcast_to(lin[f], (stuck.size, M)))
+                                 hr, s, lb[stuck], ub[stuck], solver=qp_solver, qa=q[stuck])
             a[stuck], r[stuck] = res.a, res.r
             stationarity[stuck] = np.maximum(
-                _stationarity(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T) - lin[f], lb, ub),
+                _stationarity(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T) - q[stuck],
+                              lb[stuck], ub[stuck]),
                 np.abs(hr * res.r - s * res.lam).max(axis=1))
             conv[stuck, f] = True
             if backend == "newton":
@@ -151,10 +196,11 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
         force = cap * a + passive
         out["activations"][:, f], out["forces"][:, f], reserves[:, f] = a, force, r
         dres[:, f] = stationarity
-        cost[:, f] = (weights * a * a).sum(axis=1) + (lin[f] * a).sum(axis=1) + (wr * r * r).sum(axis=1)
+        power = a * a if p_all is None else a ** p_all[:, None]
+        cost[:, f] = (weights * power).sum(axis=1) + (q * a).sum(axis=1) + (wr * r * r).sum(axis=1)
         if report == "reference":
             rep_a[:, f] = np.clip(a, trial.min_activation, 1.0)
-            rep_f[:, f] = reported_tendon_force(trial, f, a)
+            rep_f[:, f] = reported_tendon_force(trial, f, a) * (1.0 if strength is None else strength)
         a_prev = a
         if progress is not None:
             progress(f + 1, F)
@@ -165,10 +211,34 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
                                                 "qp_fallbacks": fallback})
 
 
-def _stationarity(a, ha, t, lb, ub) -> np.ndarray:
-    """KKT check of the muscle variables: gradient ``ha a - A^T lam`` must vanish where a bound
-    is inactive, be >= 0 at the lower and <= 0 at the upper bound. Scaled by the gradient size."""
-    g = ha * a - t
+#: cost exponents other than 2 are solved by iteratively reweighted QPs (w a^p ~ c a^2 with
+#: c = p/2 w a^(p-2) at the current activation; a fixed point satisfies the KKT conditions of the
+#: original problem), each QP by the Newton path, until activations change by less than IRLS_TOL
+IRLS_TOL = 1e-9
+IRLS_MAX = 400
+#: activation below which the weight is held (1e-4 for p < 2 keeps it finite; 0.01 for p > 2
+#: keeps near-zero muscles from becoming free, which stalls the Newton solves). Muscles below it
+#: carry negligible force; the KKT check uses the same floored weights.
+IRLS_FLOOR = {False: 1e-4, True: 1e-2}
+
+
+def _floor(p: np.ndarray) -> np.ndarray:
+    return np.where(p > 2.0, IRLS_FLOOR[True], IRLS_FLOOR[False])[:, None]
+
+
+def _irls_weights(weights: np.ndarray, a: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Hessian 2 c of the quadratic model of w a^p at ``a`` (floored, so zero activations stay finite)."""
+    return p[:, None] * weights * np.maximum(a, _floor(p)) ** (p[:, None] - 2.0)
+
+
+def _stationarity(a, ha, t, lb, ub, p=None) -> np.ndarray:
+    """KKT check of the muscle variables: gradient ``ha a - A^T lam`` (``p w a^(p-1) - A^T lam``
+    for a cost exponent p) must vanish where a bound is inactive, be >= 0 at the lower and <= 0 at
+    the upper bound. Scaled by the gradient size."""
+    if p is None:
+        g = ha * a - t
+    else:  # gradient of w a^p, with the IRLS floor as in the weights
+        g = p[:, None] * 0.5 * ha * np.maximum(a, _floor(p)) ** (p[:, None] - 2.0) * a - t
     at_lb = a <= lb + 1e-12
     at_ub = a >= ub - 1e-12
     viol = np.where(at_lb & at_ub, 0.0, np.where(at_lb, np.maximum(-g, 0.0),

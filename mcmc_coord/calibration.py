@@ -1,0 +1,170 @@
+"""Calibration of muscle strength and activation dynamics on calibration trials (seed 000 eqs. 3-4).
+
+Parameters: the maximum isometric force of chosen muscles (factor 0.5-2.5; seed 000 Table 1:
+50-250 %), and optionally the activation-dynamics shape factor A (-3, 0) and recursive
+coefficients C1, C2 (-0.95, -0.05). Objective ``minMoments`` (eq. 3): sum over trials and
+degrees of freedom (hip flexion, hip adduction, knee, ankle of the analysed leg) of the squared
+error between the moments the muscles produce in the chosen mode and the inverse-dynamics
+moments, normalised by the variance of those moments. ``minJCF`` (eq. 4) adds ``w`` times the peak
+contact force of a joint (default: the knee), with ``w`` chosen so both terms start at the same
+size.
+
+Every candidate is evaluated exactly: strength changes scale the muscles' tabulated forces (exact
+for Millard muscles, ``effects``), activation dynamics are recomputed from the raw EMG. Optimal
+fibre and tendon slack lengths change the muscle equilibrium non-linearly and would need OpenSim
+for every candidate; they are not calibrated here (see the README).
+
+The optimiser is scipy's ``differential_evolution`` (global, population based) with a
+vectorised objective: a whole population is one batched solve.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import differential_evolution
+
+from .analysis.curves import joint_for
+from .contact import joint_loads
+from .emg import ActivationDynamics, EMGMapping, emg_targets
+from .formats import Table
+from .modes import emg_assisted, emg_driven, emg_hybrid
+from .trial import PreparedTrial
+
+DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
+STRENGTH_BOUNDS = (0.5, 2.5)
+SHAPE_BOUNDS = (-3.0, 0.0)
+C_BOUNDS = (-0.95, -0.05)
+
+
+@dataclass
+class CalibrationTrial:
+    trial: PreparedTrial
+    emg: Table | None = None  # raw EMG (None: ``fixed_emg`` is used as is)
+    mapping: EMGMapping | None = None
+    fixed_emg: np.ndarray | None = None  # (F, M) activations when no dynamics are calibrated
+
+
+@dataclass
+class CalibrationResult:
+    muscles: tuple[str, ...]
+    strength: dict[str, float]
+    dynamics: dict[str, float] | None
+    objective_before: float
+    objective_after: float
+    evaluations: int
+    seconds: float
+    history: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("muscles", "strength", "dynamics", "objective_before",
+                                             "objective_after", "evaluations", "seconds")}
+
+
+def _activations(ct: CalibrationTrial, dyn: list[ActivationDynamics] | None) -> np.ndarray:
+    """(P, F, M) EMG-derived activations for P candidate dynamics (or the fixed ones)."""
+    if dyn is None or ct.emg is None:
+        base = ct.fixed_emg if ct.fixed_emg is not None else emg_targets(ct.emg, ct.mapping, ct.trial.muscles, ct.trial.time).values
+        return base[None]
+    return np.stack([emg_targets(ct.emg, ct.mapping, ct.trial.muscles, ct.trial.time, d).values for d in dyn])
+
+
+def moment_error(trial: PreparedTrial, muscle_moments: np.ndarray) -> np.ndarray:
+    """Eq. 3 terms summed over the DOFs: (P,) for (P, F, C) predicted moments."""
+    cols = [trial.coordinates.index(f"{d}_{trial.leg}") for d in DOFS if f"{d}_{trial.leg}" in trial.coordinates]
+    measured = trial.id_moments[:, cols]
+    var = measured.var(axis=0)
+    return (((muscle_moments[:, :, cols] - measured[None]) ** 2).sum(axis=1) / (var * trial.n_frames)).sum(axis=1)
+
+
+class Objective:
+    """Vectorised eq. 3 / eq. 4 over candidate parameter columns."""
+
+    def __init__(self, trials: list[CalibrationTrial], muscles: tuple[str, ...], mode: str = "emg_hybrid",
+                 calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
+                 jcf_weight: float | None = None):
+        self.trials, self.muscles, self.mode = trials, muscles, mode
+        self.calibrate_dynamics, self.objective, self.jcf_joint = calibrate_dynamics, objective, jcf_joint
+        self.jcf_weight = jcf_weight
+        self.index = [trials[0].trial.muscles.index(m) for m in muscles]
+        self.evaluations = 0
+
+    @property
+    def bounds(self) -> list[tuple[float, float]]:
+        b = [STRENGTH_BOUNDS] * len(self.muscles)
+        if self.calibrate_dynamics:
+            b += [SHAPE_BOUNDS, C_BOUNDS, C_BOUNDS]
+        return b
+
+    def unpack(self, x: np.ndarray):
+        """x: (N, P) -> strength (P, M) and dynamics per candidate (or None)."""
+        x = np.atleast_2d(x.T).T if x.ndim == 1 else x
+        P = x.shape[1]
+        M = self.trials[0].trial.n_muscles
+        strength = np.ones((P, M))
+        strength[:, self.index] = x[: len(self.muscles)].T
+        dyn = None
+        if self.calibrate_dynamics:
+            A, c1, c2 = x[len(self.muscles):]
+            dyn = [ActivationDynamics(c1=float(c1[p]), c2=float(c2[p]), shape=float(A[p])) for p in range(P)]
+        return strength, dyn
+
+    def parts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        strength, dyn = self.unpack(np.asarray(x, dtype=float).reshape(len(self.bounds), -1))
+        P = strength.shape[0]
+        err, peak = np.zeros(P), np.zeros(P)
+        for ct in self.trials:
+            emg = np.broadcast_to(_activations(ct, dyn), (P, ct.trial.n_frames, ct.trial.n_muscles))
+            if self.mode == "emg_driven":
+                res = emg_driven(ct.trial, emg, strength)
+            elif self.mode == "emg_hybrid":
+                res = emg_hybrid(ct.trial, emg, np.ones((P, ct.trial.n_muscles)), strength)
+            elif self.mode == "emg_assisted":
+                res = emg_assisted(ct.trial, emg, strength=strength)
+            else:
+                raise ValueError(f"calibration mode must be emg_driven, emg_hybrid or emg_assisted, not {self.mode!r}")
+            err += moment_error(ct.trial, res.muscle_moments)
+            if self.objective == "minJCF":
+                joint = joint_for(ct.trial.joints, self.jcf_joint, ct.trial.leg)
+                loads = joint_loads(ct.trial, res.actuator_forces())
+                peak += loads.resultant[:, :, ct.trial.joints.index(joint)].max(axis=1)
+        self.evaluations += P
+        return err, peak
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        err, peak = self.parts(x)
+        if self.objective == "minJCF":
+            return err + self.jcf_weight * peak
+        return err
+
+
+def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode: str = "emg_hybrid",
+              calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
+              maxiter: int = 60, popsize: int = 10, seed: int = 0, log=None) -> CalibrationResult:
+    if objective not in ("minMoments", "minJCF"):
+        raise ValueError("objective must be minMoments or minJCF")
+    t0 = time.perf_counter()
+    obj = Objective(trials, muscles, mode, calibrate_dynamics, objective, jcf_joint)
+    start = np.array([1.0] * len(muscles) + ([-0.1, -0.5, -0.5] if calibrate_dynamics else []))[:, None]
+    if objective == "minJCF":
+        err0, peak0 = obj.parts(start)
+        obj.jcf_weight = float(err0[0] / max(peak0[0], 1e-9))
+    before = float(obj(start)[0])
+    history = []
+
+    def callback(xk, convergence=None):
+        history.append(float(obj(np.asarray(xk)[:, None])[0]))
+        if log:
+            log(f"calibration generation {len(history)}: objective {history[-1]:.4g}")
+
+    res = differential_evolution(obj, obj.bounds, vectorized=True, updating="deferred", maxiter=maxiter,
+                                 popsize=popsize, seed=seed, tol=1e-6, polish=False, callback=callback,
+                                 x0=start[:, 0])
+    strength, dyn = obj.unpack(res.x[:, None])
+    dynamics = None
+    if calibrate_dynamics:
+        d = dyn[0]
+        dynamics = {"shape": d.shape, "c1": d.c1, "c2": d.c2}
+    return CalibrationResult(tuple(muscles), {m: float(strength[0, obj.index[k]]) for k, m in enumerate(muscles)},
+                             dynamics, before, float(res.fun), obj.evaluations, time.perf_counter() - t0, history)

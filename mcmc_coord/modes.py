@@ -1,0 +1,145 @@
+"""Neural-solution modes of seed 000 (EMG-driven, EMG-hybrid, EMG-assisted, static optimisation).
+
+All four use the trial's muscle model (compliant tendons equilibrated at the previous frame's
+activation) and the same reserves; they differ in how activations are chosen:
+
+- ``emg_driven``: activations are the EMG-derived activations (muscles without EMG stay at 0);
+  no optimisation. The moments the muscles miss are reported (and carried by the reserves).
+- ``emg_hybrid``: EMG-mapped muscles fixed at their EMG, the others by static optimisation.
+- ``emg_assisted`` (seed 000 eq. 5): alpha * E_moment + beta * sum of squared activations +
+  gamma * E_EMG. The moment error of each analysed-leg coordinate is a reserve (strength 1) with
+  weight alpha, and gamma (a - emg)^2 = gamma a^2 - 2 gamma emg a + const is a diagonal term plus a
+  linear one, so the batched fast path solves it.
+- ``static_optimisation``: the weighted SO of the rest of the engine.
+
+Metrics (seed 000 Tables 2-3 style): R^2 (coefficient of determination) and RMSE in N.m/kg of
+every analysed-leg joint moment produced by the muscles against inverse dynamics, and R^2 and
+RMSE of the activations against the EMG of the mapped muscles. In these static modes an
+excitation equals its activation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .contact import joint_loads
+from .solve import solve_window
+from .solve.structure import frame_capacity
+from .trial import PreparedTrial
+
+MODES = ("static_optimisation", "emg_driven", "emg_hybrid", "emg_assisted")
+
+
+@dataclass
+class ModeResult:
+    mode: str
+    activations: np.ndarray  # (S, F, M)
+    forces: np.ndarray  # (S, F, M)
+    reserve_actuation: np.ndarray  # (S, F, C)
+    muscle_moments: np.ndarray  # (S, F, C) moments the muscles produce
+
+    def actuator_forces(self) -> np.ndarray:
+        return np.concatenate([self.forces, self.reserve_actuation], axis=2)
+
+
+def _moments(trial: PreparedTrial, forces: np.ndarray) -> np.ndarray:
+    return np.stack([forces[:, f] @ trial.moment_arms[f] for f in range(trial.n_frames)], axis=1)
+
+
+def emg_driven(trial: PreparedTrial, emg: np.ndarray, strength: np.ndarray | None = None) -> ModeResult:
+    """emg: (F, M) or (S, F, M) activations (NaN = no EMG: held at 0)."""
+    emg = np.nan_to_num(np.asarray(emg, dtype=float))
+    emg = emg[None] if emg.ndim == 2 else emg
+    S, F, M = emg.shape
+    strength = np.ones((S, M)) if strength is None else np.broadcast_to(strength, (S, M))
+    a_prev = np.full((S, M), trial.initial_activation)
+    forces = np.zeros((S, F, M))
+    for f in range(F):
+        cap, passive = frame_capacity(trial, f, a_prev)
+        forces[:, f] = (cap * emg[:, f] + passive) * strength
+        a_prev = emg[:, f]
+    moments = _moments(trial, forces)
+    reserves = trial.id_moments[None] - moments
+    return ModeResult("emg_driven", emg.copy(), forces, reserves, moments)
+
+
+def _from_solution(mode: str, trial: PreparedTrial, sol) -> ModeResult:
+    return ModeResult(mode, sol.activations, sol.forces, sol.reserve_actuation, _moments(trial, sol.forces))
+
+
+def emg_hybrid(trial: PreparedTrial, emg: np.ndarray, weights: np.ndarray | None = None,
+               strength: np.ndarray | None = None) -> ModeResult:
+    emg = np.asarray(emg, dtype=float)
+    mapped = ~np.isnan(emg)
+    fixed = np.clip(np.nan_to_num(emg), 0.0, 1.0)
+    lb = np.where(mapped, fixed, 0.0)
+    ub = np.where(mapped, fixed, 1.0)
+    weights = np.ones((1 if emg.ndim == 2 else emg.shape[0], trial.n_muscles)) if weights is None else weights
+    return _from_solution("emg_hybrid", trial, solve_window(trial, weights, bounds=(lb, ub), strength=strength))
+
+
+def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta: float = 1.0, gamma: float = 100.0,
+                 strength: np.ndarray | None = None) -> ModeResult:
+    emg = np.asarray(emg, dtype=float)
+    mapped = ~np.isnan(emg)
+    target = np.nan_to_num(emg)
+    S = 1 if emg.ndim == 2 else emg.shape[0]
+    mapped_any = mapped if emg.ndim == 2 else mapped[0]
+    weights = np.broadcast_to(beta + gamma * mapped_any.any(axis=0), (S, trial.n_muscles))
+    linear = np.where(mapped, -2.0 * gamma * target, 0.0)
+    analysed = np.array([c.endswith("_" + trial.leg) for c in trial.coordinates])
+    reserve_weights = np.where(analysed & (trial.reserve_strength == 1.0), alpha, 1.0)
+    sol = solve_window(trial, weights, linear=linear, reserve_weights=reserve_weights, strength=strength)
+    return _from_solution("emg_assisted", trial, sol)
+
+
+def static_optimisation(trial: PreparedTrial, weights: np.ndarray | None = None,
+                        strength: np.ndarray | None = None) -> ModeResult:
+    weights = np.ones((1, trial.n_muscles)) if weights is None else weights
+    return _from_solution("static_optimisation", trial, solve_window(trial, weights, strength=strength))
+
+
+def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> ModeResult:
+    if mode == "static_optimisation":
+        return static_optimisation(trial, kw.get("weights"), kw.get("strength"))
+    if emg is None:
+        raise ValueError(f"mode {mode} needs EMG")
+    if mode == "emg_driven":
+        return emg_driven(trial, emg, kw.get("strength"))
+    if mode == "emg_hybrid":
+        return emg_hybrid(trial, emg, kw.get("weights"), kw.get("strength"))
+    if mode == "emg_assisted":
+        return emg_assisted(trial, emg, kw.get("alpha", 1.0), kw.get("beta", 1.0), kw.get("gamma", 100.0), kw.get("strength"))
+    raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
+
+
+def r_squared(measured: np.ndarray, predicted: np.ndarray, axis=0) -> np.ndarray:
+    ss_res = ((measured - predicted) ** 2).sum(axis=axis)
+    ss_tot = ((measured - measured.mean(axis=axis, keepdims=True)) ** 2).sum(axis=axis)
+    return 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, np.nan)
+
+
+def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | None, sample: int = 0) -> dict:
+    mass = trial.body_weight_n / 9.80665
+    coords = [k for k, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg) and trial.reserve_strength[k] == 1.0]
+    measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]
+    out = {"mode": result.mode, "moments": {}}
+    r2 = r_squared(measured, predicted)
+    rmse = np.sqrt(((measured - predicted) ** 2).mean(axis=0)) / mass
+    for j, k in enumerate(coords):
+        out["moments"][trial.coordinates[k]] = {"r2": float(r2[j]), "rmse_nm_per_kg": float(rmse[j])}
+    if emg is not None:
+        e = emg if emg.ndim == 2 else emg[sample]
+        mapped = np.nonzero(~np.isnan(e[0]))[0]
+        act = result.activations[sample][:, mapped]
+        target = e[:, mapped]
+        r2e = r_squared(target, act)
+        rmsee = np.sqrt(((target - act) ** 2).mean(axis=0))
+        out["excitations"] = {trial.muscles[m]: {"r2": float(r2e[j]), "rmse": float(rmsee[j])}
+                              for j, m in enumerate(mapped)}
+    loads = joint_loads(trial, result.actuator_forces()[sample:sample + 1])
+    bw = loads.in_body_weights()[0]
+    out["peak_contact_bw"] = {j: float(bw[:, k].max()) for k, j in enumerate(trial.joints) if j.endswith("_" + trial.leg)}
+    out["max_reserve_nm"] = float(np.abs(result.reserve_actuation[sample][:, coords]).max())
+    return out
