@@ -36,12 +36,25 @@ def _load(folder: str) -> None:
     _TRIAL = PreparedTrial.load(folder)
 
 
+_BOUNDS = None
+
+
+def _set_bounds(bounds) -> None:
+    global _BOUNDS
+    _BOUNDS = bounds
+
+
+def _load_with_bounds(folder: str, bounds) -> None:
+    _load(folder)
+    _set_bounds(bounds)
+
+
 def _solve(weights: np.ndarray) -> dict:
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.solve import solve_window
 
     t0 = time.perf_counter()
-    sol = solve_window(_TRIAL, weights)
+    sol = solve_window(_TRIAL, weights, bounds=_BOUNDS)
     loads = joint_loads(_TRIAL, sol.actuator_forces())
     return {"seconds": time.perf_counter() - t0, "max_residual": float(sol.moment_residual.max()),
             "converged": bool(sol.converged.all()), "fallbacks": sol.info["qp_fallbacks"],
@@ -68,6 +81,14 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int) -> d
         parts = list(pool.map(_solve, chunks))
     wall = time.perf_counter() - t0
 
+    from mcmc_coord.pipeline import condition_bounds
+
+    bounds = condition_bounds(cfg.with_run(condition="emg_constrained"), trial, log=lambda m: None)
+    t2 = time.perf_counter()
+    with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), bounds)) as pool:
+        emg_parts = list(pool.map(_solve, chunks))
+    wall_emg = time.perf_counter() - t2
+
     t1 = time.perf_counter()
     subset = weights[:osqp_samples]
     qp = solve_window(trial, subset, backend="qp", qp_solver="osqp")
@@ -90,6 +111,10 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int) -> d
         "peak_rss_mib": round(rss_self + rss_children * workers, 1),
         "peak_rss_parent_mib": round(rss_self, 1), "peak_rss_worker_mib": round(rss_children, 1),
         "published_solver_hours_same_work": round(0.68 * trial.n_frames * samples / 3600, 1),
+        "emg_constrained": {"wall_s": round(wall_emg, 2), "ratio_to_unconstrained": round(wall_emg / wall, 2),
+                            "all_converged": all(p["converged"] for p in emg_parts),
+                            "qp_fallbacks": sum(p["fallbacks"] for p in emg_parts),
+                            "max_moment_residual": max(p["max_residual"] for p in emg_parts)},
         "machine": machine(),
     }
 

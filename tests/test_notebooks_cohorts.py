@@ -1,6 +1,6 @@
 """The notebooks run top to bottom, and the cohort command makes its tables, on small runs."""
 import json
-from pathlib import Path
+
 
 import pytest
 

@@ -43,7 +43,7 @@ def _dual_value(t, ha, lb, ub, lam, s, hr, b):
 
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
-                max_iter: int = 60, qa=None) -> BlockSolution:
+                max_iter: int = 200, qa=None) -> BlockSolution:
     """Solve B problems that share the moment-arm matrix ``MA`` (n muscles x m coordinates).
 
     cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).
