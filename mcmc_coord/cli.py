@@ -8,7 +8,7 @@ from pathlib import Path
 
 from . import __version__
 from .config import RunConfig, load_config
-from .errors import McmcCoordError
+from .errors import ConfigError, McmcCoordError
 
 
 def _log(msg: str) -> None:
@@ -199,6 +199,41 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_diagnose(args) -> int:
+    import json
+
+    from .datasets import CONFIG_DIR
+    from .pipeline import find_configs, run_diagnosis, stride_configs
+
+    cfgs = []
+    for trial in args.trial:
+        cfgs += find_configs(args.dataset, trial, args.configs or CONFIG_DIR)
+    if args.strides:
+        if len(cfgs) != 1:
+            raise ConfigError("--strides needs exactly one trial")
+        cfgs = stride_configs(cfgs[0], args.strides)
+    measured = args.measured if len(args.measured) > 1 else args.measured[0]
+    if isinstance(measured, list) and len(measured) != len(cfgs):
+        raise ConfigError(f"{len(measured)} --measured files for {len(cfgs)} trials")
+    _log(f"diagnosing {len(cfgs)} trial(s): {', '.join(c.trial.name for c in cfgs)}"
+         f"{' (leave-one-trial-out)' if len(cfgs) > 1 else ' (one trial: fits are in-sample)'}")
+    result = run_diagnosis(cfgs, measured, args.preset, args.mc_samples, cache=args.cache, log=_log)
+    _log(f"verdict: {result['verdict']} {result['verdict_params']} ({result['seconds']} s)")
+    for r in result["ranking"][:5]:
+        _log(f"  {r['effect']:45s} {r['gap_before']:.3f} -> {r['gap_after']:.3f}  shrink {r['shrink_pct']:5.1f} %  {r['params']}")
+    text = json.dumps(result, indent=1, default=float)
+    if args.json:
+        Path(args.json).write_text(text)
+    if args.report:
+        from .report import build_diagnosis
+
+        build_diagnosis(result, Path(args.report))
+        _log(f"report: {args.report}")
+    if not args.json:
+        print(text)
+    return 0
+
+
 def cmd_data(args) -> int:
     from .datasets import data_root, fetch
 
@@ -273,6 +308,21 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--json", type=Path)
     pk.add_argument("--cache", type=Path)
     pk.set_defaults(func=cmd_calibrate)
+
+    pg = sub.add_parser("diagnose", help="where the simulation leaves a measurement, and which effect explains it")
+    pg.add_argument("--dataset", required=True)
+    pg.add_argument("--trial", action="append", required=True, help="trial name (repeatable), or 'all'")
+    pg.add_argument("--measured", action="append", required=True,
+                    help="measured file (per trial, or one with a {trial} placeholder, or 'emg')")
+    pg.add_argument("--preset", choices=["opensim-so"], help="reproduce OpenSim's StaticOptimization tool")
+    pg.add_argument("--strides", type=int, help="split one trial into this many consecutive stances")
+    pg.add_argument("--mc-samples", type=int, default=200, dest="mc_samples",
+                    help="Monte Carlo weight vectors for the band and the coordination effect")
+    pg.add_argument("--json", type=Path)
+    pg.add_argument("--report", type=Path)
+    pg.add_argument("--configs", type=Path)
+    pg.add_argument("--cache", type=Path)
+    pg.set_defaults(func=cmd_diagnose)
 
     pd = sub.add_parser("data", help="where the data is, or fetch it")
     pd.add_argument("action", choices=["where", "fetch"])

@@ -71,6 +71,20 @@ class ModelSpec:
     # sub-millimetre arms of the gastrocnemii about hip and pelvis); "crossing": only the
     # coordinates a muscle's path anatomically spans (fewer OpenSim calls, smaller blocks)
     moment_arms: str = "all"
+    # "equilibrium": the muscles' own model, equilibrated (compliant tendons as the reference
+    # implementation); "opensim_so": what OpenSim's StaticOptimization tool uses (rigid-tendon
+    # active fibre force per unit activation, its pennation projection, no passive force)
+    muscle_model: str = "equilibrium"
+    # "filtfilt": Butterworth forwards-backwards + central differences (the reference
+    # implementation); "opensim": OpenSim's AnalyzeTool (padded IIR low-pass, quintic GCV splines)
+    kinematics: str = "filtfilt"
+    # "skip": coupled coordinates (the patella's) are left out of moment matching; "project": their
+    # generalised force is added to the independent coordinate through the coupler (what OpenSim's
+    # StaticOptimization does by matching accelerations under the constraints)
+    coupled: str = "skip"
+    # lower bound of muscle activations in the optimisation: "zero" (the reference implementation)
+    # or "min_activation" (the muscle's minimum, as OpenSim's StaticOptimization uses)
+    activation_floor: str = "zero"
 
 
 @dataclass(frozen=True)
@@ -243,6 +257,14 @@ def validate(cfg: RunConfig) -> None:
         problems.append(f"model.tendon must be 'compliant' or 'rigid', not {m.tendon!r}")
     if m.contralateral not in ("muscles", "actuators"):
         problems.append(f"model.contralateral must be 'muscles' or 'actuators', not {m.contralateral!r}")
+    if m.muscle_model not in ("equilibrium", "opensim_so"):
+        problems.append(f"model.muscle_model must be 'equilibrium' or 'opensim_so', not {m.muscle_model!r}")
+    if m.kinematics not in ("filtfilt", "opensim"):
+        problems.append(f"model.kinematics must be 'filtfilt' or 'opensim', not {m.kinematics!r}")
+    if m.coupled not in ("skip", "project"):
+        problems.append(f"model.coupled must be 'skip' or 'project', not {m.coupled!r}")
+    if m.activation_floor not in ("zero", "min_activation"):
+        problems.append(f"model.activation_floor must be 'zero' or 'min_activation', not {m.activation_floor!r}")
     if m.moment_arms not in ("all", "crossing"):
         problems.append(f"model.moment_arms must be 'all' or 'crossing', not {m.moment_arms!r}")
     if not (0.0 < m.initial_activation <= 1.0):
@@ -295,6 +317,29 @@ def validate(cfg: RunConfig) -> None:
         problems.append("effects.strength_leg must be 'both', 'l', 'r' or '' (the analysed leg)")
     if problems:
         raise ConfigError(f"{cfg.source or cfg.name}: " + "; ".join(problems))
+
+
+#: named sets of changes to a configuration
+PRESETS = {
+    # reproduce OpenSim's StaticOptimization tool: its muscle treatment, kinematics processing,
+    # acceleration matching under the couplers, activation bounds; inverse dynamics from the same
+    # kinematics (the tool matches accelerations, so no ID file enters)
+    "opensim-so": {"model": {"muscle_model": "opensim_so", "kinematics": "opensim", "coupled": "project",
+                             "activation_floor": "min_activation"},
+                   "trial": {"inverse_dynamics": "compute"}},
+}
+
+
+def apply_preset(cfg: RunConfig, preset: str | None) -> RunConfig:
+    if not preset:
+        return cfg
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    changes = PRESETS[preset]
+    out = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **changes.get("model", {})),
+                              trial=dataclasses.replace(cfg.trial, **changes.get("trial", {})))
+    validate(out)
+    return out
 
 
 def stable_hash(obj: Any) -> str:

@@ -49,9 +49,16 @@ def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
 
 
 def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):
-    """Activation bounds of the run's condition: None (unconstrained) or the EMG tolerance band."""
+    """Activation bounds of the run: the configured floor, intersected with the EMG tolerance band
+    in the emg_constrained condition; None when they are the plain [0, 1]."""
+    import numpy as np
+
+    floor = None
+    if cfg.model.activation_floor == "min_activation":
+        lb = np.broadcast_to(trial.min_activation, (trial.n_frames, trial.n_muscles)).copy()
+        floor = (lb, np.ones_like(lb))
     if cfg.run.condition == "unconstrained":
-        return None
+        return floor
     from .datasets import dataset_dir
     from .emg import ActivationDynamics, EMGMapping, emg_targets, read_emg, tracking_bounds
 
@@ -63,7 +70,11 @@ def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):
     targets = emg_targets(table, mapping, trial.muscles, trial.time, dynamics)
     for w in targets.warnings:
         log(f"warning: {w}")
-    return tracking_bounds(targets, e.tolerance)
+    lb, ub = tracking_bounds(targets, e.tolerance)
+    if floor is not None:
+        lb = np.maximum(lb, floor[0])
+        ub = np.maximum(ub, lb)
+    return lb, ub
 
 
 def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
@@ -205,3 +216,95 @@ def emg_for(cfg: RunConfig, data_root=None):
     base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
     return read_emg(base / (e.file or cfg.trial.emg)), EMGMapping({c: tuple(ms) for c, ms in e.channels.items()},
                                                                  dict(e.scale))
+
+
+def find_configs(dataset: str, trial: str, config_dir: Path) -> list[RunConfig]:
+    """The shipped configuration(s) of a dataset's trial (``all``: every trial of the dataset).
+    Variants (simulated effects, the reference report) are left out."""
+    from .config import load_config
+    from .errors import ConfigError
+
+    found = {}
+    for path in sorted(Path(config_dir).glob("*.toml")):
+        if path.name == "datasets.toml":
+            continue
+        cfg = load_config(path)
+        if cfg.trial.dataset != dataset or cfg.effects.active or cfg.run.report != "consistent":
+            continue
+        if trial in ("all", cfg.trial.name):
+            found.setdefault(cfg.trial.name, cfg)
+    if not found:
+        raise ConfigError(f"no configuration of dataset {dataset!r} has trial {trial!r} (configs in {config_dir})")
+    return list(found.values())
+
+
+def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: str | None = None,
+                      mc_samples: int = 200, seed: int = 0, cache: Path | None = None, log=print):
+    """Prepared trials, their measurements aligned to the frames, and the Monte Carlo bands."""
+    import dataclasses
+
+    import numpy as np
+
+    from .analysis.bands import stance_window
+    from .config import apply_preset
+    from .diagnose.effects import TrialContext
+    from .diagnose.engine import TrialTarget
+    from .diagnose.measured import read_measured
+    from .emg import emg_targets
+    from .opensim_io.prepare import prepare
+    from .samplers import IIDSampler, expand_weights, leg_muscles
+
+    targets, bands = [], []
+    for k, cfg in enumerate(cfgs):
+        cfg = apply_preset(cfg, preset)
+        trial, _ = prepare(cfg, cache=cache)
+        rigid = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, tendon="rigid"))
+        sampled = leg_muscles(trial.muscles, trial.leg)
+        mc = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), cfg.run.levels, seed).draw(mc_samples))
+        ctx = TrialContext(trial, condition_bounds(cfg, trial, log=log),
+                           {"rigid": lambda rigid=rigid: prepare(rigid, cache=cache)[0]}, mc)
+        grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
+        on, off = stance_window(trial.time, grf)
+        scored = (trial.time >= on) & (trial.time <= off)
+        span = trial.meta.get("coordinates_span_s", [trial.time[0], trial.time[-1]])
+        pct_cycle = (trial.time - span[0]) / (span[1] - span[0]) * 100.0
+        pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
+        source = measured[k] if isinstance(measured, list) else measured
+        if source == "emg":
+            table, mapping = emg_for(cfg)
+            emg = emg_targets(table, mapping, trial.muscles, trial.time).values
+            targets.append(TrialTarget(ctx, emg=emg, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
+            bands.append(None)
+            continue
+        path = Path(source.replace("{trial}", trial.name))
+        if not path.is_absolute() and not path.exists():
+            from .datasets import dataset_dir
+
+            path = dataset_dir(cfg.trial.dataset) / path
+        loads = read_measured(path, trial.name, ctx.joints).at_frames(trial.time, tuple(span))
+        targets.append(TrialTarget(ctx, loads=loads, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
+        from .diagnose.effects import Coordination
+
+        sim = Coordination("coordination", "sample", 0, mc_samples - 1, 0).simulate(ctx, np.arange(mc_samples))
+        bands.append({kind: (sim.loads[kind].min(axis=0), sim.loads[kind].max(axis=0)) for kind in sim.loads})
+        log(f"{trial.name}: measured {', '.join(loads)} from {path.name}; {int(scored.sum())} scored frames")
+    return targets, (bands if all(b is not None for b in bands) else None)
+
+
+def run_diagnosis(cfgs: list[RunConfig], measured, preset: str | None = None, mc_samples: int = 200,
+                  effects=None, cache: Path | None = None, log=print) -> dict:
+    from .diagnose.effects import library
+    from .diagnose.engine import diagnose
+
+    targets, bands = diagnosis_targets(cfgs, measured, preset, mc_samples, cache=cache, log=log)
+    if effects is None:
+        all_rigid = all(t.ctx.trial.tendon == "rigid" or all(t.ctx.trial.meta.get("muscle_tendon_rigid", [False]))
+                        for t in targets)
+        effects = library(mc_samples, with_tendon=not all_rigid)
+    result = diagnose(targets, effects, bands=bands, log=log)
+    if bands:
+        fractions = [w["value"] for w in result["where"] if w["metric"] == "inside_band_fraction" and w["phase_pct"] == "all"]
+        result["band_contains_measurement"] = float(sum(fractions) / len(fractions))
+    result["preset"] = preset or "none"
+    result["effects"] = [e.name for e in effects]
+    return result

@@ -169,7 +169,10 @@ def crossing_matrix(model: osim.Model, muscles, coordinates: tuple[str, ...]) ->
     return out
 
 
-def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_forces) -> BuiltModel:
+def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_forces,
+                strength: dict[str, float] | None = None, with_external: bool = True) -> BuiltModel:
+    """``strength``: factors on named muscles' max isometric force (a model carrying an effect);
+    ``with_external=False`` leaves the ground reactions to a tool that applies its own."""
     if not model_path.is_file():
         raise DataFileError(f"model file not found: {model_path}")
     model = osim.Model(str(model_path))
@@ -194,6 +197,9 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
         forces.remove(forces.getIndex(name))
 
     muscles = [model.getMuscles().get(i) for i in range(model.getMuscles().getSize())]
+    for name, factor in (strength or {}).items():
+        mu = model.getMuscles().get(name)
+        mu.setMaxIsometricForce(mu.getMaxIsometricForce() * float(factor))
     if not muscles:
         raise ModelSetupError(f"{model_path.name}: no muscles left in the model")
     if cfg.model.tendon == "rigid":
@@ -221,7 +227,7 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
 
     source = osim.Storage(str(grf_path))
     bodies = {model.getBodySet().get(i).getName() for i in range(model.getBodySet().getSize())} | {"ground"}
-    for spec in external_forces:
+    for spec in external_forces if with_external else ():
         for body in (spec.applied_to_body, spec.force_expressed_in_body, spec.point_expressed_in_body):
             if body not in bodies:
                 raise ModelSetupError(f"external force '{spec.name}' names unknown body '{body}'")

@@ -157,6 +157,77 @@ def load_kinematics(model: osim.Model, table: Table, lowpass_hz: float, held: tu
     return Kinematics(table.time.copy(), names, q, qdot, qddot)
 
 
+def opensim_kinematics(model: osim.Model, path: Path, table: Table, lowpass_hz: float,
+                       held: tuple[str, ...] = ()) -> Kinematics:
+    """Coordinates, speeds and accelerations as OpenSim's AnalyzeTool makes them for its analyses.
+
+    The storage is padded by half its length and IIR low-pass filtered, converted to radians, and
+    fitted with quintic GCV splines; speeds are the splines' derivatives at every (padded) row,
+    accelerations the derivatives of quintic GCV splines through those speeds (the targets of
+    OpenSim's StaticOptimization). Evaluated at the file's own rows.
+    """
+    names = tuple(c.getName() for c in model.getCoordinateSet())
+    couplers = coupled_coordinates(model)
+    sto = osim.Storage(str(path))
+    if lowpass_hz and lowpass_hz > 0:
+        sto.pad(sto.getSize() // 2)
+        sto.lowpassIIR(float(lowpass_hz))
+    if sto.isInDegrees():
+        model.getSimbodyEngine().convertDegreesToRadians(sto)
+    q_spline = osim.GCVSplineSet(5, sto)
+    spline_of = {}
+    for i in range(q_spline.getSize()):
+        name = _coordinate_label(q_spline.get(i).getName())
+        if name is not None:
+            spline_of[name] = q_spline.get(i)
+    padded = osim.ArrayDouble()
+    sto.getTimeColumn(padded)
+    padded = np.array([padded.get(i) for i in range(padded.getSize())])
+    free = [c for c in model.getCoordinateSet() if not c.get_locked() and c.getName() not in couplers]
+    for c in free:
+        if c.getName() not in spline_of and c.getName() not in held:
+            raise PrepareError(f"{path}: no column for coordinate '{c.getName()}'")
+    d0, d1 = osim.StdVectorInt([0]), osim.Vector(1, 0.0)
+
+    def value(f, t, deriv=False):
+        d1.set(0, float(t))
+        return f.calcDerivative(d0, d1) if deriv else f.calcValue(d1)
+
+    u_sto = osim.Storage()
+    labels = osim.ArrayStr()
+    labels.append("time")
+    fitted = [c.getName() for c in free if c.getName() in spline_of]
+    for name in fitted:
+        labels.append(name)
+    u_sto.setColumnLabels(labels)
+    for t in padded:
+        u_sto.append(float(t), osim.Vector([value(spline_of[nm], t, True) for nm in fitted]))
+    u_spline = osim.GCVSplineSet(5, u_sto)
+    n, index = table.time.size, {nm: k for k, nm in enumerate(names)}
+    q, qdot, qddot = np.zeros((n, len(names))), np.zeros((n, len(names))), np.zeros((n, len(names)))
+    for k, c in enumerate(model.getCoordinateSet()):
+        nm = c.getName()
+        if nm in couplers:
+            continue
+        if nm not in fitted:
+            q[:, k] = c.getDefaultValue()
+            continue
+        q[:, k] = [value(spline_of[nm], t) for t in table.time]
+        qdot[:, k] = [value(spline_of[nm], t, True) for t in table.time]
+        qddot[:, k] = [value(u_spline.get(nm), t, True) for t in table.time]
+    for dep, (func, independent) in couplers.items():
+        x = osim.Vector(len(independent), 0.0)
+        for r in range(n):
+            for i, nm in enumerate(independent):
+                x.set(i, float(q[r, index[nm]]))
+            q[r, index[dep]] = func.calcValue(x)
+            # chain rule through the coupler (first derivatives only: the couplers are linear here)
+            grad = [func.calcDerivative(osim.StdVectorInt([i]), x) for i in range(len(independent))]
+            qdot[r, index[dep]] = sum(g * qdot[r, index[nm]] for g, nm in zip(grad, independent))
+            qddot[r, index[dep]] = sum(g * qddot[r, index[nm]] for g, nm in zip(grad, independent))
+    return Kinematics(table.time.copy(), names, q, qdot, qddot)
+
+
 def window_rows(time: np.ndarray, start: float, end: float, source: str, stride: int = 1) -> np.ndarray:
     """Rows nearest to start and end, inclusive (as the reference implementation selects them),
     every ``stride``-th row in between."""
@@ -174,9 +245,24 @@ def window_rows(time: np.ndarray, start: float, end: float, source: str, stride:
 # --- inverse dynamics ------------------------------------------------------------------------
 
 
+def project_coupled(moments: np.ndarray, tau_dependent: np.ndarray, dependent: str, coupler, coordinates,
+                    kin: Kinematics, rows: np.ndarray) -> None:
+    """Add a dependent coordinate's generalised force to its independent coordinates, weighted by
+    the coupler's derivative (the reduced-coordinate balance OpenSim's SO enforces). In place."""
+    func, independent = coupler
+    index = {nm: k for k, nm in enumerate(kin.names)}
+    x = osim.Vector(len(independent), 0.0)
+    for f, row in enumerate(rows):
+        for i, nm in enumerate(independent):
+            x.set(i, float(kin.q[row, index[nm]]))
+        for i, nm in enumerate(independent):
+            if nm in coordinates:
+                moments[f, coordinates.index(nm)] += func.calcDerivative(osim.StdVectorInt([i]), x) * tau_dependent[f]
+
+
 def id_column(model: osim.Model, coordinate: str) -> str:
     c = model.getCoordinateSet().get(coordinate)
-    return f"{coordinate}_{'force' if c.getMotionType() == 2 else 'moment'}"
+    return f"{coordinate}_{'moment' if c.getMotionType() == 1 else 'force'}"  # 2: translational, 3: coupled
 
 
 def speed_order(built: BuiltModel) -> list[str]:
@@ -194,7 +280,8 @@ def speed_order(built: BuiltModel) -> list[str]:
     return order
 
 
-def compute_inverse_dynamics(built: BuiltModel, kin: Kinematics, rows: np.ndarray) -> np.ndarray:
+def compute_inverse_dynamics(built: BuiltModel, kin: Kinematics, rows: np.ndarray,
+                             extra: tuple[str, ...] = ()) -> np.ndarray:
     """Generalised forces of the matched coordinates from the trial's own filtered kinematics.
 
     OpenSim's InverseDynamicsSolver with the external loads and gravity, muscles and reserves
@@ -211,8 +298,9 @@ def compute_inverse_dynamics(built: BuiltModel, kin: Kinematics, rows: np.ndarra
         order = speed_order(built)
         index = {n: k for k, n in enumerate(kin.names)}
         solver = osim.InverseDynamicsSolver(model)
-        out = np.zeros((rows.size, len(built.coordinates)))
-        pick = [order.index(c) for c in built.coordinates]
+        wanted = tuple(built.coordinates) + tuple(extra)
+        out = np.zeros((rows.size, len(wanted)))
+        pick = [order.index(c) for c in wanted]
         locked = {c.getName() for c in model.getCoordinateSet() if c.get_locked()}
         for f, row in enumerate(rows):
             _set_kinematics(built, kin, int(row))
@@ -226,6 +314,24 @@ def compute_inverse_dynamics(built: BuiltModel, kin: Kinematics, rows: np.ndarra
         for act in actuators:
             act.setAppliesForce(s, True)
     return out
+
+
+def _write_loads_xml(specs, grf: Path, path: Path) -> None:
+    """An OpenSim ExternalLoads XML for the given forces, with an absolute data file path."""
+    loads = osim.ExternalLoads()
+    for spec in specs:
+        ef = osim.ExternalForce()
+        ef.setName(spec.name)
+        ef.set_applied_to_body(spec.applied_to_body)
+        ef.set_force_expressed_in_body(spec.force_expressed_in_body)
+        ef.set_point_expressed_in_body(spec.point_expressed_in_body)
+        ef.set_force_identifier(spec.force_identifier)
+        ef.set_point_identifier(spec.point_identifier)
+        if spec.torque_identifier:
+            ef.set_torque_identifier(spec.torque_identifier)
+        loads.cloneAndAppend(ef)
+    loads.setDataFileName(str(Path(grf).resolve()))
+    loads.printToXML(str(path))
 
 
 def external_force_specs(cfg: RunConfig, files: TrialFiles):
@@ -385,6 +491,15 @@ def _equilibrium_tables(built: BuiltModel, grid: np.ndarray):
     return cap, passive, tendon
 
 
+def _opensim_so_tables(built: BuiltModel, grid: np.ndarray):
+    """OpenSim StaticOptimization's force per unit activation (rigid tendon, its pennation
+    projection, no passive force), constant in activation: tabulated at the grid's two ends."""
+    s = built.state
+    f1 = np.array([mu.calcInextensibleTendonActiveFiberForce(s, 1.0) for mu in built.muscles])
+    cap = np.tile(f1, (grid.size, 1))
+    return cap, np.zeros_like(cap), grid[:, None] * cap
+
+
 def _moment_arms(built: BuiltModel, pairs: str) -> np.ndarray:
     s = built.state
     cset = built.model.getCoordinateSet()
@@ -409,13 +524,22 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         raise PrepareError(str(exc)) from None
     model = built.model
     kin_table = read_storage(files.coordinates)
-    kin = load_kinematics(model, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
+    if cfg.model.kinematics == "opensim":
+        kin = opensim_kinematics(model, files.coordinates, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
+    else:
+        kin = load_kinematics(model, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
     rows = window_rows(kin.time, cfg.trial.start, cfg.trial.end, str(files.coordinates), cfg.trial.frame_stride)
     frame_time = kin.time[rows]
+    couplers = coupled_coordinates(model)
+    dependent = tuple(couplers) if cfg.model.coupled == "project" else ()
     if files.inverse_dynamics is None:
-        moments = compute_inverse_dynamics(built, kin, rows)
+        everything = compute_inverse_dynamics(built, kin, rows, dependent)
     else:
-        moments = id_moments(model, read_storage(files.inverse_dynamics), built.coordinates, frame_time)
+        everything = id_moments(model, read_storage(files.inverse_dynamics), built.coordinates + dependent, frame_time)
+    moments = everything[:, : len(built.coordinates)]
+    for k, dep in enumerate(dependent):
+        project_coupled(moments, everything[:, len(built.coordinates) + k], dep, couplers[dep], built.coordinates,
+                        kin, rows)
     if frame_time[0] < grf_table.time[0] - 1e-9 or frame_time[-1] > grf_table.time[-1] + 1e-9:
         raise PrepareError(f"GRF data in {files.grf} does not cover the window")
     grf = grf_vertical(grf_table, specs, frame_time)
@@ -425,7 +549,9 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
     min_act = np.array([osim.Millard2012EquilibriumMuscle.safeDownCast(mu).get_minimum_activation()
                         if osim.Millard2012EquilibriumMuscle.safeDownCast(mu) else 0.0 for mu in built.muscles])
     low = float(max(min_act.min(), 1e-3))
-    grid = activation_grid(cfg.model.activation_grid, low) if cfg.model.tendon == "compliant" else np.array([low, 1.0])
+    so_model = cfg.model.muscle_model == "opensim_so"
+    grid = (activation_grid(cfg.model.activation_grid, low) if cfg.model.tendon == "compliant" and not so_model
+            else np.array([low, 1.0]))
     F, M, C, J = rows.size, len(built.muscles), len(built.coordinates), len(joints)
     arrays = {
         "moment_arms": np.zeros((F, M, C)), "active_capacity": np.zeros((F, grid.size, M)),
@@ -436,7 +562,7 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         _set_kinematics(built, kin, int(row))
         arrays["moment_arms"][f] = _moment_arms(built, cfg.model.moment_arms)
         try:
-            cap, passive, tendon = _equilibrium_tables(built, grid)
+            cap, passive, tendon = _opensim_so_tables(built, grid) if so_model else _equilibrium_tables(built, grid)
         except RuntimeError as exc:
             raise PrepareError(f"muscle equilibrium failed at t={frame_time[f]:.4f} s: {exc}") from None
         arrays["active_capacity"][f], arrays["passive_force"][f], arrays["tendon_force"][f] = cap, passive, tendon
@@ -452,6 +578,7 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         "versions": versions(),
         "external_forces": [vars(s) for s in specs],
         "frame_rows": [int(rows[0]), int(rows[-1])],
+        "coordinates_span_s": [float(kin.time[0]), float(kin.time[-1])],
         "ik_rate_hz": kin_table.rate_hz(),
         "prepare_seconds": round(time.perf_counter() - t0, 2),
         "crossing": built.crossing.tolist(),
@@ -462,7 +589,7 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
     return PreparedTrial(
         name=cfg.trial.name, muscles=built.muscle_names, coordinates=built.coordinates,
         all_coordinates=all_names, joints=joints, leg=cfg.trial.leg, body_weight_n=float(mass * gravity),
-        tendon=cfg.model.tendon, initial_activation=cfg.model.initial_activation,
+        tendon="rigid" if so_model else cfg.model.tendon, initial_activation=cfg.model.initial_activation,
         time=frame_time, q=kin.q[rows], qdot=kin.qdot[rows], id_moments=moments,
         activation_grid=grid, max_isometric_force=np.array([mu.getMaxIsometricForce() for mu in built.muscles]),
         min_activation=min_act, reserve_strength=built.reserve_strength, grf_vertical=grf, meta=meta, **arrays,

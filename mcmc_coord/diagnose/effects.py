@@ -1,0 +1,175 @@
+"""The effect library: unmodelled effects as parameterised changes, each applied where it belongs.
+
+Every effect has a stable name, a parameter with its range, and ``simulate(ctx, values)`` that
+returns the analysed leg's hip, knee and ankle resultant contact forces (newtons) and the
+activations for a grid of parameter values, as one batched solve where the solver allows it.
+
+| name                    | parameter | range       | applied in                                      |
+|-------------------------|-----------|-------------|-------------------------------------------------|
+| strength:<group>        | scale     | 0.5 - 1.5   | solver: max isometric force of the group's muscles (exact for Millard muscles) |
+| cost_exponent           | p         | 1.5 - 4     | solver: sum w a^p (iteratively reweighted QPs)  |
+| jcf_penalty             | alpha     | 0 - 50      | solver: + alpha |F_knee|^2 / BW^2 (a QP, qpsolvers path) |
+| passive_force           | scale     | 0 - 2       | solver: passive fibre force scaled (tables as prepared) |
+| tendon_compliance       | rigid     | {0, 1}      | prepare: every tendon rigid (a second prepared trial) |
+| coordination            | sample    | Monte Carlo set | solver: the weight vector of the band that fits best |
+
+Muscle groups (``strength:...``) come from the moment arms (``mcmc_coord.effects``), for the
+analysed leg. Effects that need EMG (activation dynamics, EMG tracking) act in the EMG diagnosis.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..analysis.curves import joint_for
+from ..contact import joint_loads
+from ..effects import GROUPS, muscle_groups
+from ..solve import solve_window
+from ..solve.penalty import solve_penalised
+from ..trial import PreparedTrial
+
+KINDS = ("hip", "knee", "ankle")
+
+
+@dataclass
+class TrialContext:
+    """One trial as the diagnosis sees it: the base prepared trial, solver bounds, lazily the
+    variants that need their own prepare, and the Monte Carlo weight set."""
+
+    trial: PreparedTrial
+    bounds: tuple | None = None
+    variants: dict[str, Callable[[], PreparedTrial]] = field(default_factory=dict)
+    mc_weights: np.ndarray | None = None
+    _cache: dict = field(default_factory=dict)
+
+    @property
+    def joints(self) -> dict[str, str]:
+        return {k: joint_for(self.trial.joints, k, self.trial.leg) for k in KINDS}
+
+    def variant(self, name: str) -> PreparedTrial:
+        if name not in self._cache:
+            self._cache[name] = self.variants[name]()
+        return self._cache[name]
+
+
+@dataclass
+class Simulation:
+    """Results for G parameter values: loads[kind] (G, F) newtons, activations (G, F, M)."""
+
+    loads: dict[str, np.ndarray]
+    activations: np.ndarray
+
+
+def _simulate_weights(trial: PreparedTrial, weights: np.ndarray, bounds, **kw) -> Simulation:
+    sol = solve_window(trial, weights, bounds=bounds, **kw)
+    jl = joint_loads(trial, sol.actuator_forces())
+    kinds = {k: joint_for(trial.joints, k, trial.leg) for k in KINDS}
+    return Simulation({k: jl.resultant[:, :, trial.joints.index(j)] for k, j in kinds.items()}, sol.activations)
+
+
+@dataclass(frozen=True)
+class Effect:
+    name: str
+    parameter: str
+    low: float
+    high: float
+    neutral: float
+    discrete: bool = False
+    batched: bool = True
+
+    def grid(self, n: int = 25) -> np.ndarray:
+        return np.linspace(self.low, self.high, n)
+
+    def simulate(self, ctx: TrialContext, values: np.ndarray) -> Simulation:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Strength(Effect):
+    group: str = ""
+
+    def factors(self, trial: PreparedTrial, values: np.ndarray) -> np.ndarray:
+        members = set(muscle_groups(trial)[self.group])
+        mask = np.array([m in members for m in trial.muscles])
+        return np.where(mask[None, :], np.asarray(values, float)[:, None], 1.0)
+
+    def simulate(self, ctx, values):
+        t = ctx.trial
+        return _simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, strength=self.factors(t, values))
+
+
+@dataclass(frozen=True)
+class CostExponent(Effect):
+    def simulate(self, ctx, values):
+        t = ctx.trial
+        return _simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, exponent=np.asarray(values, float))
+
+
+@dataclass(frozen=True)
+class PassiveForce(Effect):
+    def simulate(self, ctx, values):
+        parts = [_simulate_weights(dataclasses.replace(ctx.trial, passive_force=ctx.trial.passive_force * v),
+                                   np.ones((1, ctx.trial.n_muscles)), ctx.bounds) for v in values]
+        return _stack(parts)
+
+
+@dataclass(frozen=True)
+class TendonCompliance(Effect):
+    def grid(self, n: int = 25) -> np.ndarray:
+        return np.array([0.0, 1.0])
+
+    def simulate(self, ctx, values):
+        parts = []
+        for v in values:
+            trial = ctx.variant("rigid") if v >= 0.5 else ctx.trial
+            parts.append(_simulate_weights(trial, np.ones((1, trial.n_muscles)), ctx.bounds))
+        return _stack(parts)
+
+
+@dataclass(frozen=True)
+class JcfPenalty(Effect):
+    def simulate(self, ctx, values):
+        t = ctx.trial
+        knee = ctx.joints["knee"]
+        parts = []
+        for v in values:
+            res = solve_penalised(t, float(v), knee, bounds=ctx.bounds)
+            u = np.concatenate([res["forces"], res["reserve_actuation"]], axis=1)[None]
+            jl = joint_loads(t, u)
+            parts.append(Simulation({k: jl.resultant[:, :, t.joints.index(j)] for k, j in ctx.joints.items()},
+                                    res["activations"][None]))
+        return _stack(parts)
+
+
+@dataclass(frozen=True)
+class Coordination(Effect):
+    def grid(self, n: int = 25) -> np.ndarray:
+        return np.arange(self.high + 1, dtype=float)
+
+    def simulate(self, ctx, values):
+        t = ctx.trial
+        idx = np.asarray(values, dtype=int)
+        return _simulate_weights(t, ctx.mc_weights[idx], ctx.bounds)
+
+
+def _stack(parts: list[Simulation]) -> Simulation:
+    return Simulation({k: np.concatenate([p.loads[k] for p in parts]) for k in parts[0].loads},
+                      np.concatenate([p.activations for p in parts]))
+
+
+def library(mc_samples: int = 0, with_penalty: bool = True, with_tendon: bool = True) -> list[Effect]:
+    """Every effect of the registry, in a stable order (``with_tendon=False`` when the trials'
+    tendons are rigid already: the effect would change nothing)."""
+    effects: list[Effect] = [Strength(f"strength:{g}", "scale", 0.5, 1.5, 1.0, group=g) for g in GROUPS]
+    effects.append(CostExponent("cost_exponent", "p", 1.5, 4.0, 2.0))
+    if with_penalty:
+        effects.append(JcfPenalty("jcf_penalty", "alpha", 0.0, 50.0, 0.0, batched=False))
+    effects.append(PassiveForce("passive_force", "scale", 0.0, 2.0, 1.0, batched=False))
+    if with_tendon:
+        effects.append(TendonCompliance("tendon_compliance", "rigid", 0.0, 1.0, 0.0, discrete=True, batched=False))
+    if mc_samples:
+        effects.append(Coordination("coordination", "sample", 0.0, float(mc_samples - 1), 0.0, discrete=True))
+    return effects

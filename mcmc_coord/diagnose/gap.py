@@ -1,0 +1,84 @@
+"""Where the simulation leaves the measurement: gap metrics (seed 002), phases, band containment.
+
+Metrics of one curve pair over the scored window (the analysed foot's stance): RMSE in % body
+weight, R^2 (coefficient of determination of the measured curve), and for each of the two peaks
+of the measured curve (maxima of the first and second half of stance) the magnitude error in %
+of the measured peak and the timing error in % of the gait cycle (the simulated peak is the
+simulated maximum in the same half). Across trials, the gap (simulated - measured, on stance
+normalised to 101 points) is tested point by point against zero (one-sample t-test,
+Benjamini-Hochberg at 5 %); runs of significant points are the phases where the gap is real.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import ttest_1samp
+
+PHASES = {"loading response": (0, 20), "mid-stance": (20, 50), "terminal stance": (50, 80), "pre-swing": (80, 100)}
+
+
+def rmse(sim: np.ndarray, meas: np.ndarray) -> float:
+    ok = ~np.isnan(meas)
+    return float(np.sqrt(np.mean((sim[ok] - meas[ok]) ** 2)))
+
+
+def r_squared(sim: np.ndarray, meas: np.ndarray) -> float:
+    ok = ~np.isnan(meas)
+    m, s = meas[ok], sim[ok]
+    tot = ((m - m.mean()) ** 2).sum()
+    return float(1.0 - ((m - s) ** 2).sum() / tot) if tot > 0 else float("nan")
+
+
+def peaks(sim: np.ndarray, meas: np.ndarray, pct_cycle: np.ndarray) -> list[dict]:
+    ok = np.nonzero(~np.isnan(meas))[0]
+    half = ok[: ok.size // 2], ok[ok.size // 2:]
+    out = []
+    for name, rows in zip(("peak1", "peak2"), half):
+        im, is_ = rows[np.argmax(meas[rows])], rows[np.argmax(sim[rows])]
+        out.append({"peak": name, "measured": float(meas[im]), "simulated": float(sim[is_]),
+                    "magnitude_error_pct": float((sim[is_] - meas[im]) / meas[im] * 100.0),
+                    "timing_error_pct_cycle": float(pct_cycle[is_] - pct_cycle[im])})
+    return out
+
+
+def gap_metrics(sim: np.ndarray, meas: np.ndarray, bw: float, pct_cycle: np.ndarray) -> dict:
+    """sim, meas in newtons over the scored frames."""
+    return {"rmse_bw": rmse(sim, meas) / bw, "rmse_pct_bw": rmse(sim, meas) / bw * 100.0,
+            "r2": r_squared(sim, meas), "peaks": peaks(sim, meas, pct_cycle)}
+
+
+def significant_phases(gaps: np.ndarray, alpha: float = 0.05, min_points: int = 3) -> list[dict]:
+    """gaps: (trials, 101) on % stance. Runs of at least ``min_points`` contiguous points whose mean
+    gap differs from 0 (isolated points are the false discoveries a 5 % rate allows)."""
+    n = gaps.shape[0]
+    if n < 3:
+        return []
+    res = ttest_1samp(gaps, 0.0, axis=0)
+    p = np.nan_to_num(res.pvalue, nan=1.0)
+    order = np.argsort(p)
+    ranked = p[order] * p.size / (np.arange(p.size) + 1)
+    thresh = np.minimum.accumulate(ranked[::-1])[::-1]
+    significant = np.zeros(p.size, dtype=bool)
+    significant[order] = thresh <= alpha
+    phases, start = [], None
+    for i, sig in enumerate(np.append(significant, False)):
+        if sig and start is None:
+            start = i
+        elif not sig and start is not None:
+            if i - start >= min_points:
+                phases.append({"from_pct": start, "to_pct": i - 1, "mean_gap": float(gaps[:, start:i].mean())})
+            start = None
+    return phases
+
+
+def band_containment(meas: np.ndarray, lo: np.ndarray, hi: np.ndarray, pct_stance: np.ndarray) -> dict:
+    """Fraction of frames whose measurement lies inside the Monte Carlo band, overall and per phase.
+
+    Inside: a different coordination of the same model can explain it. Outside: the model itself
+    has to change."""
+    ok = ~np.isnan(meas)
+    inside = (meas >= lo) & (meas <= hi)
+    out = {"all": float(inside[ok].mean()) if ok.any() else float("nan")}
+    for phase, (a, b) in PHASES.items():
+        sel = ok & (pct_stance >= a) & (pct_stance <= b)
+        out[phase] = float(inside[sel].mean()) if sel.any() else float("nan")
+    return out

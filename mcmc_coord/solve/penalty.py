@@ -1,0 +1,56 @@
+"""Static optimisation with a contact-force term in the objective (seed 002, the jcf_penalty effect).
+
+    minimise  sum_i w_i a_i^2 + w_r sum_c r_c^2 + alpha * |F_joint(x)|^2 / BW^2
+
+F_joint is the joint's reaction force, affine in the actuator forces (the prepared map), so the
+term is a quadratic of rank 3 and the problem stays a QP (seed 002 used alpha |F| / BW; its
+square keeps the problem smooth and convex). The Hessian is no longer diagonal, so this runs
+through the general qpsolvers path, frame by frame with the same tendon procedure as the rest.
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+
+from ..trial import PreparedTrial
+from .qp import SOLVER_SETTINGS, QPSolverError
+from .structure import frame_capacity
+
+
+def solve_penalised(trial: PreparedTrial, alpha: float, joint: str, weights: np.ndarray | None = None,
+                    bounds=None, reserve_weight: float = 1.0, solver: str = "osqp") -> dict[str, np.ndarray]:
+    """One weight vector: activations (F, M), forces (F, M), reserve actuation (F, C)."""
+    F, M, C = trial.n_frames, trial.n_muscles, len(trial.coordinates)
+    w = np.ones(M) if weights is None else np.asarray(weights, dtype=float).reshape(M)
+    j = trial.joints.index(joint)
+    s = trial.reserve_strength
+    lb_all, ub_all = (np.zeros((F, M)), np.ones((F, M))) if bounds is None else bounds
+    a_prev = np.full((1, M), trial.initial_activation)
+    acts, forces, reserves = np.zeros((F, M)), np.zeros((F, M)), np.zeros((F, C))
+    scale = 2.0 * alpha / trial.body_weight_n ** 2
+    for f in range(F):
+        cap, passive = frame_capacity(trial, f, a_prev)
+        cap, passive = cap[0], passive[0]
+        G = trial.reaction_map[f, j, 3:]  # (3, M + C): newtons per actuator unit force
+        Gx = np.hstack([G[:, :M] * cap, G[:, M:] * s])  # per activation / per reserve control
+        g0 = trial.reaction_base[f, j, 3:] + G[:, :M] @ passive
+        P = np.diag(np.concatenate([2.0 * w, np.full(C, 2.0 * reserve_weight)])) + scale * Gx.T @ Gx
+        q = scale * Gx.T @ g0
+        A = np.hstack([trial.moment_arms[f].T * cap, np.diag(s)])
+        b = trial.id_moments[f] - passive @ trial.moment_arms[f]
+        lower = np.concatenate([lb_all[f], np.full(C, -np.inf)])
+        upper = np.concatenate([ub_all[f], np.full(C, np.inf)])
+        problem = qpsolvers.Problem(sp.csc_matrix(P), q, None, None, sp.csc_matrix(A), b, lower, upper)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PendingDeprecationWarning)
+            sol = qpsolvers.solve_problem(problem, solver=solver, **SOLVER_SETTINGS.get(solver, {}))
+        if not sol.found:
+            raise QPSolverError(f"{solver}: no solution at frame {f} (jcf penalty {alpha})")
+        a = np.clip(sol.x[:M], lb_all[f], ub_all[f])
+        acts[f], reserves[f] = a, sol.x[M:] * s
+        forces[f] = cap * a + passive
+        a_prev = a[None]
+    return {"activations": acts, "forces": forces, "reserve_actuation": reserves}

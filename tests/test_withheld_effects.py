@@ -1,0 +1,74 @@
+"""Withheld-effect cases made by OpenSim's own tools (never this project's solver), diagnosed blind.
+
+A reduced set runs here (two strides, a control, a strength change and a cost exponent); the
+full confusion matrix over all cases is `make bench ARGS=withheld` (bench/results/withheld.json).
+"""
+import numpy as np
+import pytest
+
+from mcmc_coord.config import apply_preset, load_config
+from mcmc_coord.contact import joint_loads
+from mcmc_coord.formats import read_storage
+from mcmc_coord.pipeline import condition_bounds, run_diagnosis, stride_configs
+from mcmc_coord.solve import solve_window
+
+from conftest import CONFIGS
+
+pytestmark = pytest.mark.slow
+CASES = ("control", "knee_extensors_0.70", "cost_exponent_3")
+
+
+@pytest.fixture(scope="module")
+def strides(data_dir):
+    return stride_configs(load_config(CONFIGS / "uhlrich2022_sub1.toml"), 2)
+
+
+@pytest.fixture(scope="module")
+def generated(strides, tmp_path_factory, cache_dir):
+    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.opensim_io.withheld import CASES as ALL, generate
+
+    out = tmp_path_factory.mktemp("withheld")
+    files = {}
+    for case in (c for c in ALL if c.name in CASES):
+        files[case.name] = []
+        for cfg in strides:
+            cfg = apply_preset(cfg, "opensim-so")
+            trial, _ = prepare(cfg, cache=cache_dir)
+            files[case.name].append(str(generate(case, cfg, trial, out / case.name / cfg.trial.name)))
+    return files
+
+
+def test_preset_reproduces_opensim_static_optimization(strides, generated, cache_dir):
+    """Activations within 0.02 and contact forces within 2 % BW of OpenSim's tool (control case)."""
+    from mcmc_coord.opensim_io.prepare import prepare
+
+    cfg = apply_preset(strides[0], "opensim-so")
+    trial, _ = prepare(cfg, cache=cache_dir)
+    sol = solve_window(trial, np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial))
+    loads = joint_loads(trial, sol.actuator_forces())
+    reaction = generated["control"][0]
+    act = read_storage(reaction.replace("_jr_JointReaction_ReactionLoads", "_StaticOptimization_activation"))
+    rx = read_storage(reaction)
+    rows = [int(np.argmin(np.abs(act.time - t))) for t in trial.time]
+    assert np.abs(act.columns(list(trial.muscles))[rows] - sol.activations[0]).max() < 0.02
+    bodies = {"hip": "femur", "walker_knee": "tibia", "ankle": "talus"}
+    for kind, body in bodies.items():
+        joint = f"{kind}_{trial.leg}"
+        cols = [f"{joint}_on_{body}_{trial.leg}_in_{body}_{trial.leg}_f{a}" for a in "xyz"]
+        theirs = np.linalg.norm(rx.columns(cols)[rows], axis=1)
+        ours = loads.resultant[0, :, trial.joints.index(joint)]
+        assert np.abs(theirs - ours).max() / trial.body_weight_n < 0.02, joint
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_diagnosis_names_the_withheld_effect(case, strides, generated, cache_dir):
+    res = run_diagnosis(strides, generated[case], preset="opensim-so", mc_samples=50, cache=cache_dir,
+                        log=lambda m: None)
+    truth = {"control": ("none", None), "knee_extensors_0.70": ("strength:knee_extensors", 0.70),
+             "cost_exponent_3": ("cost_exponent", 3.0)}[case]
+    assert res["verdict"] == truth[0], res["ranking"][:3]
+    if truth[1] is not None:
+        value = next(iter(res["verdict_params"].values()))
+        tolerance = 0.10 if truth[0].startswith("strength") else 0.3
+        assert abs(value - truth[1]) <= tolerance, value
