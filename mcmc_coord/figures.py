@@ -74,7 +74,7 @@ def boxplot_figure(groups: dict[str, dict[str, list[float]]], ylabel: str, title
     cats = sorted({c for g in groups.values() for c in g})
     fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(cats)), 3.6))
     width = 0.8 / max(len(groups), 1)
-    colours = ["#1f5fbf", "#c0392b", "#27ae60", "#8e44ad"]
+    colours = COLOURS_SERIES
     for k, (name, data) in enumerate(groups.items()):
         pos = np.arange(len(cats)) + (k - (len(groups) - 1) / 2) * width
         values = [data.get(c, []) for c in cats]
@@ -82,6 +82,13 @@ def boxplot_figure(groups: dict[str, dict[str, list[float]]], ylabel: str, title
         for patch in bp["boxes"]:
             patch.set(facecolor=colours[k % len(colours)], alpha=0.5)
         ax.plot([], [], color=colours[k % len(colours)], lw=6, alpha=0.5, label=name)
+    return _categorical(fig, ax, cats, ylabel, title)
+
+
+COLOURS_SERIES = ["#1f5fbf", "#c0392b", "#27ae60", "#8e44ad"]
+
+
+def _categorical(fig, ax, cats, ylabel, title):
     ax.axhline(0, color="k", lw=0.6)
     ax.set_xticks(np.arange(len(cats)))
     ax.set_xticklabels(cats, rotation=45, ha="right", fontsize=8)
@@ -97,18 +104,11 @@ def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str):
     cats = list(next(iter(series.values())))
     fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(cats)), 3.4))
     width = 0.8 / max(len(series), 1)
-    colours = ["#1f5fbf", "#c0392b", "#27ae60", "#8e44ad"]
+    colours = COLOURS_SERIES
     for k, (name, data) in enumerate(series.items()):
         pos = np.arange(len(cats)) + (k - (len(series) - 1) / 2) * width
         ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colours[k % len(colours)], alpha=0.7, label=name)
-    ax.axhline(0, color="k", lw=0.6)
-    ax.set_xticks(np.arange(len(cats)))
-    ax.set_xticklabels(cats, rotation=45, ha="right", fontsize=8)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
+    return _categorical(fig, ax, cats, ylabel, title)
 
 
 def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str):

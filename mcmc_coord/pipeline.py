@@ -270,10 +270,15 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
         pct_cycle = (trial.time - span[0]) / (span[1] - span[0]) * 100.0
         pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
         source = measured[k] if isinstance(measured, list) else measured
-        if source == "emg":
+        if cfg.emg.channels:
             table, mapping = emg_for(cfg)
-            emg = emg_targets(table, mapping, trial.muscles, trial.time).values
-            targets.append(TrialTarget(ctx, emg=emg, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
+            ctx.emg = emg_targets(table, mapping, trial.muscles, trial.time).values
+        if source == "emg":
+            if ctx.emg is None:
+                from .errors import ConfigError
+
+                raise ConfigError(f"{cfg.name}: --measured emg needs [emg.channels] in the configuration")
+            targets.append(TrialTarget(ctx, emg=ctx.emg, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
             bands.append(None)
             continue
         path = Path(source.replace("{trial}", trial.name))
@@ -300,7 +305,8 @@ def run_diagnosis(cfgs: list[RunConfig], measured, preset: str | None = None, mc
     if effects is None:
         all_rigid = all(t.ctx.trial.tendon == "rigid" or all(t.ctx.trial.meta.get("muscle_tendon_rigid", [False]))
                         for t in targets)
-        effects = library(mc_samples, with_tendon=not all_rigid)
+        emg = "target" if targets[0].emg is not None else ("available" if all(t.ctx.emg is not None for t in targets) else "")
+        effects = library(mc_samples, with_tendon=not all_rigid, emg=emg)
     result = diagnose(targets, effects, bands=bands, log=log)
     if bands:
         fractions = [w["value"] for w in result["where"] if w["metric"] == "inside_band_fraction" and w["phase_pct"] == "all"]

@@ -18,7 +18,6 @@ corrupted files, so a resumed run recomputes them.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -30,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .contact import JointLoads
+from .datasets import file_sha256
 from .solve import SOSolution
 from .trial import PreparedTrial
 
@@ -89,14 +89,6 @@ def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray
     return pa.table(cols)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_atomic(table: pa.Table, path: Path) -> dict:
     """Write ``table`` to ``path`` via a temporary file + rename; return its record."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -104,7 +96,7 @@ def write_atomic(table: pa.Table, path: Path) -> dict:
     pq.write_table(table, tmp, compression=COMPRESSION)
     with open(tmp, "rb") as fh:
         os.fsync(fh.fileno())
-    digest = _sha256(tmp)
+    digest = file_sha256(tmp)
     tmp.replace(path)
     return {"path": str(path), "rows": table.num_rows, "sha256": digest, "bytes": path.stat().st_size}
 
@@ -112,7 +104,7 @@ def write_atomic(table: pa.Table, path: Path) -> dict:
 def verify_chunk(path: Path, rows: int | None = None, sha256: str | None = None) -> bool:
     """A chunk is usable when it parses, has the expected rows, and (if known) the same hash."""
     try:
-        if sha256 is not None and _sha256(path) != sha256:
+        if sha256 is not None and file_sha256(path) != sha256:
             return False
         meta = pq.read_metadata(path)
         return rows is None or meta.num_rows == rows

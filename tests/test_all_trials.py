@@ -6,6 +6,7 @@ import pytest
 
 from mcmc_coord.cli import main
 from mcmc_coord.config import load_config
+from mcmc_coord.pipeline import trial_label
 from mcmc_coord.store import read_results, read_weights
 
 from conftest import CONFIGS, trial_configs
@@ -30,7 +31,7 @@ def test_prepare_and_run(config, cache_dir, tmp_path, capsys):
     assert len(jcf) == 8
     assert all(np.isfinite(table[c].to_numpy()).all() for c in jcf)
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["complete"][f"{cfg.trial.name}/unconstrained"] is True
+    assert manifest["complete"][f"{trial_label(cfg)}/unconstrained"] is True
     weights = read_weights(out)
     w = np.column_stack([weights[c].to_numpy() for c in weights.column_names if c.startswith("w_")])
     assert weights["sample"].to_numpy().tolist() == list(range(6))

@@ -12,9 +12,11 @@ activations for a grid of parameter values, as one batched solve where the solve
 | passive_force           | scale     | 0 - 2       | solver: passive fibre force scaled (tables as prepared) |
 | tendon_compliance       | rigid     | {0, 1}      | prepare: every tendon rigid (a second prepared trial) |
 | coordination            | sample    | Monte Carlo set | solver: the weight vector of the band that fits best |
+| electromechanical_delay | delay_s   | 0 - 0.12 s  | EMG targets: activations compared with the EMG d seconds earlier |
+| emg_tracking            | tolerance | 0.02 - 0.5  | solver: EMG-mapped activations within the tolerance of their EMG (trials with EMG) |
 
 Muscle groups (``strength:...``) come from the moment arms (``mcmc_coord.effects``), for the
-analysed leg. Effects that need EMG (activation dynamics, EMG tracking) act in the EMG diagnosis.
+analysed leg. The EMG effects join the library when the trials have EMG.
 """
 from __future__ import annotations
 
@@ -43,6 +45,7 @@ class TrialContext:
     bounds: tuple | None = None
     variants: dict[str, Callable[[], PreparedTrial]] = field(default_factory=dict)
     mc_weights: np.ndarray | None = None
+    emg: np.ndarray | None = None  # (F, M) EMG-derived activations (NaN unmapped), where the trial has EMG
     _cache: dict = field(default_factory=dict)
 
     @property
@@ -155,14 +158,46 @@ class Coordination(Effect):
         return _simulate_weights(t, ctx.mc_weights[idx], ctx.bounds)
 
 
+@dataclass(frozen=True)
+class ElectromechanicalDelay(Effect):
+    """Activations lag the EMG: compare a(t + d) with EMG(t) (the measurement side of the
+    activation dynamics; only for EMG targets)."""
+
+    def simulate(self, ctx, values):
+        base = _simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), ctx.bounds)
+        t = ctx.trial.time
+        acts = np.stack([np.stack([np.interp(t + d, t, base.activations[0][:, m]) for m in range(ctx.trial.n_muscles)], axis=1)
+                         for d in values])
+        return Simulation({k: np.repeat(v, len(values), axis=0) for k, v in base.loads.items()}, acts)
+
+
+@dataclass(frozen=True)
+class EmgTracking(Effect):
+    """EMG-constrained SO: the EMG-mapped muscles' activations within ``tolerance`` of their EMG
+    (only for trials with EMG)."""
+
+    def simulate(self, ctx, values):
+        parts = []
+        for tol in values:
+            lb = np.where(np.isnan(ctx.emg), 0.0, np.clip(ctx.emg - tol, 0, 1))
+            ub = np.where(np.isnan(ctx.emg), 1.0, np.clip(ctx.emg + tol, 0, 1))
+            if ctx.bounds is not None:
+                lb = np.maximum(lb, ctx.bounds[0])
+                ub = np.maximum(ub, lb)
+            parts.append(_simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), (lb, ub)))
+        return _stack(parts)
+
+
 def _stack(parts: list[Simulation]) -> Simulation:
     return Simulation({k: np.concatenate([p.loads[k] for p in parts]) for k in parts[0].loads},
                       np.concatenate([p.activations for p in parts]))
 
 
-def library(mc_samples: int = 0, with_penalty: bool = True, with_tendon: bool = True) -> list[Effect]:
+def library(mc_samples: int = 0, with_penalty: bool = True, with_tendon: bool = True, emg: str = "") -> list[Effect]:
     """Every effect of the registry, in a stable order (``with_tendon=False`` when the trials'
-    tendons are rigid already: the effect would change nothing)."""
+    tendons are rigid already: the effect would change nothing). ``emg``: "target" when EMG is the
+    measurement (adds the electromechanical delay), "available" when the trials have EMG besides
+    the measured loads (adds EMG tracking)."""
     effects: list[Effect] = [Strength(f"strength:{g}", "scale", 0.5, 1.5, 1.0, group=g) for g in GROUPS]
     effects.append(CostExponent("cost_exponent", "p", 1.5, 4.0, 2.0))
     if with_penalty:
@@ -172,4 +207,8 @@ def library(mc_samples: int = 0, with_penalty: bool = True, with_tendon: bool = 
         effects.append(TendonCompliance("tendon_compliance", "rigid", 0.0, 1.0, 0.0, discrete=True, batched=False))
     if mc_samples:
         effects.append(Coordination("coordination", "sample", 0.0, float(mc_samples - 1), 0.0, discrete=True))
+    if emg == "target":
+        effects.append(ElectromechanicalDelay("electromechanical_delay", "delay_s", 0.0, 0.12, 0.0, batched=False))
+    if emg == "available":
+        effects.append(EmgTracking("emg_tracking", "tolerance", 0.02, 0.5, 1.0, batched=False))
     return effects

@@ -106,7 +106,12 @@ def fit_candidate(cand: Candidate, targets: list[TrialTarget], base: list[float]
                       "shrink_pct": (before - after) / before * 100.0 if before > 0 else 0.0})
     shrink = np.array([f["shrink_pct"] for f in folds])
     params = np.array([f["params"] for f in folds])
-    return {"effect": cand.name, "params": dict(zip(cand.params, params.mean(axis=0).tolist())),
+    if cand.discrete:  # a value that was fitted, not an average of them: the most frequent one
+        values, counts = np.unique(params, axis=0, return_counts=True)
+        central = values[np.argmax(counts)]
+    else:
+        central = params.mean(axis=0)
+    return {"effect": cand.name, "params": dict(zip(cand.params, central.tolist())),
             "params_sd": dict(zip(cand.params, params.std(axis=0).tolist())),
             "gap_before": float(np.mean([f["gap_before"] for f in folds])),
             "gap_after": float(np.mean([f["gap_after"] for f in folds])),
@@ -177,6 +182,24 @@ def where(targets: list[TrialTarget], base_sims: list[Simulation], bands: list[d
     return out
 
 
+def held_out_metrics(best: dict, effects: list[Effect], targets: list[TrialTarget], base_sims) -> list[dict]:
+    """RMSE (% BW), R^2 and peak errors of each held-out trial, plain model vs the best effect
+    fitted without that trial."""
+    effect = next(e for e in effects if e.name == best["effect"])
+    out = []
+    for fold in best["folds"]:
+        t = targets[fold["held_out"]]
+        after = effect.simulate(t.ctx, np.array([fold["params"][0]]))
+        row = {"trial": t.ctx.trial.name, "effect": effect.name, "params": fold["params"]}
+        for label, sim in (("before", base_sims[fold["held_out"]]), ("after", after)):
+            row[label] = {}
+            for kind, meas in t.loads.items():
+                ok = t.scored & ~np.isnan(meas)
+                row[label][kind] = gap_metrics(sim.loads[kind][0, ok], meas[ok], t.bw, t.pct_cycle[ok])
+        out.append(row)
+    return out
+
+
 def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, bands: list[dict] | None = None,
              log=None) -> dict:
     log = log or (lambda msg: None)
@@ -207,7 +230,9 @@ def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, 
     verdict = "none"
     if not noisy and credible(single_best):
         verdict = single_best["effect"]
-    return {"gap_metric": "activation RMSE over EMG-mapped muscles" if targets[0].emg is not None
+    held_out = held_out_metrics(single_best, effects, targets, base_sims) if targets[0].emg is None else []
+    return {"held_out_metrics": held_out,
+            "gap_metric": "activation RMSE over EMG-mapped muscles" if targets[0].emg is not None
             else f"RMSE in BW, mean over {', '.join(targets[0].loads)}",
             "trials": [t.ctx.trial.name for t in targets], "gap_before_per_trial": base,
             "where": where(targets, base_sims, bands), "ranking": ranking, "verdict": verdict,

@@ -169,6 +169,19 @@ def crossing_matrix(model: osim.Model, muscles, coordinates: tuple[str, ...]) ->
     return out
 
 
+def external_force(spec: ExternalForceSpec) -> osim.ExternalForce:
+    ef = osim.ExternalForce()
+    ef.setName(spec.name)
+    ef.set_applied_to_body(spec.applied_to_body)
+    ef.set_force_expressed_in_body(spec.force_expressed_in_body)
+    ef.set_point_expressed_in_body(spec.point_expressed_in_body)
+    ef.set_force_identifier(spec.force_identifier)
+    ef.set_point_identifier(spec.point_identifier)
+    if spec.torque_identifier:
+        ef.set_torque_identifier(spec.torque_identifier)
+    return ef
+
+
 def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_forces,
                 strength: dict[str, float] | None = None, with_external: bool = True) -> BuiltModel:
     """``strength``: factors on named muscles' max isometric force (a model carrying an effect);
@@ -231,15 +244,7 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
         for body in (spec.applied_to_body, spec.force_expressed_in_body, spec.point_expressed_in_body):
             if body not in bodies:
                 raise ModelSetupError(f"external force '{spec.name}' names unknown body '{body}'")
-        ef = osim.ExternalForce()
-        ef.setName(spec.name)
-        ef.set_applied_to_body(spec.applied_to_body)
-        ef.set_force_expressed_in_body(spec.force_expressed_in_body)
-        ef.set_point_expressed_in_body(spec.point_expressed_in_body)
-        ef.set_force_identifier(spec.force_identifier)
-        ef.set_point_identifier(spec.point_identifier)
-        if spec.torque_identifier:
-            ef.set_torque_identifier(spec.torque_identifier)
+        ef = external_force(spec)
         ef.setDataSource(source)
         model.addForce(ef)
 

@@ -32,7 +32,8 @@ from ..datasets import dataset_dir, file_sha256
 from ..errors import PrepareError
 from ..formats import DataFileError, Table, read_storage
 from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
-from .model import BuiltModel, ModelSetupError, build_model, coupled_coordinates, read_external_loads
+from .model import (BuiltModel, ModelSetupError, build_model, coupled_coordinates, external_force,
+                    read_external_loads)
 
 DEFAULT_JOINTS = ("hip", "walker_knee", "knee", "patellofemoral", "ankle")
 
@@ -145,16 +146,26 @@ def load_kinematics(model: osim.Model, table: Table, lowpass_hz: float, held: tu
             raise PrepareError(f"ik_lowpass_hz={lowpass_hz} is not below the Nyquist frequency {fs / 2:.1f} Hz")
         b, a = butter(2, lowpass_hz / (fs / 2))
         q[:, free] = filtfilt(b, a, q[:, free], axis=0)
-    index = {nm: k for k, nm in enumerate(names)}
-    for dep, (func, independent) in couplers.items():
-        x = osim.Vector(len(independent), 0.0)
-        for r in range(n):
-            for i, nm in enumerate(independent):
-                x.set(i, float(q[r, index[nm]]))
-            q[r, index[dep]] = func.calcValue(x)
+    apply_couplers(couplers, names, q)
     qdot = np.gradient(q, table.time, axis=0)
     qddot = np.gradient(qdot, table.time, axis=0)
     return Kinematics(table.time.copy(), names, q, qdot, qddot)
+
+
+def apply_couplers(couplers, names, q, qdot=None, qddot=None) -> None:
+    """Dependent coordinates from their coupler function, in place; with ``qdot``/``qddot`` also
+    their rates by the chain rule (first derivatives: the couplers of these models are linear)."""
+    index = {nm: k for k, nm in enumerate(names)}
+    for dep, (func, independent) in couplers.items():
+        x = osim.Vector(len(independent), 0.0)
+        for r in range(q.shape[0]):
+            for i, nm in enumerate(independent):
+                x.set(i, float(q[r, index[nm]]))
+            q[r, index[dep]] = func.calcValue(x)
+            if qdot is not None:
+                grad = [func.calcDerivative(osim.StdVectorInt([i]), x) for i in range(len(independent))]
+                qdot[r, index[dep]] = sum(g * qdot[r, index[nm]] for g, nm in zip(grad, independent))
+                qddot[r, index[dep]] = sum(g * qddot[r, index[nm]] for g, nm in zip(grad, independent))
 
 
 def opensim_kinematics(model: osim.Model, path: Path, table: Table, lowpass_hz: float,
@@ -203,7 +214,7 @@ def opensim_kinematics(model: osim.Model, path: Path, table: Table, lowpass_hz: 
     for t in padded:
         u_sto.append(float(t), osim.Vector([value(spline_of[nm], t, True) for nm in fitted]))
     u_spline = osim.GCVSplineSet(5, u_sto)
-    n, index = table.time.size, {nm: k for k, nm in enumerate(names)}
+    n = table.time.size
     q, qdot, qddot = np.zeros((n, len(names))), np.zeros((n, len(names))), np.zeros((n, len(names)))
     for k, c in enumerate(model.getCoordinateSet()):
         nm = c.getName()
@@ -215,16 +226,7 @@ def opensim_kinematics(model: osim.Model, path: Path, table: Table, lowpass_hz: 
         q[:, k] = [value(spline_of[nm], t) for t in table.time]
         qdot[:, k] = [value(spline_of[nm], t, True) for t in table.time]
         qddot[:, k] = [value(u_spline.get(nm), t, True) for t in table.time]
-    for dep, (func, independent) in couplers.items():
-        x = osim.Vector(len(independent), 0.0)
-        for r in range(n):
-            for i, nm in enumerate(independent):
-                x.set(i, float(q[r, index[nm]]))
-            q[r, index[dep]] = func.calcValue(x)
-            # chain rule through the coupler (first derivatives only: the couplers are linear here)
-            grad = [func.calcDerivative(osim.StdVectorInt([i]), x) for i in range(len(independent))]
-            qdot[r, index[dep]] = sum(g * qdot[r, index[nm]] for g, nm in zip(grad, independent))
-            qddot[r, index[dep]] = sum(g * qddot[r, index[nm]] for g, nm in zip(grad, independent))
+    apply_couplers(couplers, names, q, qdot, qddot)
     return Kinematics(table.time.copy(), names, q, qdot, qddot)
 
 
@@ -320,16 +322,7 @@ def _write_loads_xml(specs, grf: Path, path: Path) -> None:
     """An OpenSim ExternalLoads XML for the given forces, with an absolute data file path."""
     loads = osim.ExternalLoads()
     for spec in specs:
-        ef = osim.ExternalForce()
-        ef.setName(spec.name)
-        ef.set_applied_to_body(spec.applied_to_body)
-        ef.set_force_expressed_in_body(spec.force_expressed_in_body)
-        ef.set_point_expressed_in_body(spec.point_expressed_in_body)
-        ef.set_force_identifier(spec.force_identifier)
-        ef.set_point_identifier(spec.point_identifier)
-        if spec.torque_identifier:
-            ef.set_torque_identifier(spec.torque_identifier)
-        loads.cloneAndAppend(ef)
+        loads.cloneAndAppend(external_force(spec))
     loads.setDataFileName(str(Path(grf).resolve()))
     loads.printToXML(str(path))
 
