@@ -1,8 +1,9 @@
 """Benchmarks behind the README's speed and memory figures: `make bench` (writes bench/results/*.json).
 
 solver: 10,000 weight vectors x the whole Uhlrich window, compliant tendons, contact forces
-included, on a pool of worker processes (one per core); beside it osqp (through qpsolvers) on a
-subset of the same weights, in the same run, with the agreement of the two.
+included, on a pool of worker processes (one per core), unconstrained and EMG-constrained in
+turn (``--repeats`` times, best wall time of each kept, every time recorded); beside it osqp
+(through qpsolvers) on a subset of the same weights, in the same run, with the agreement of the two.
 """
 from __future__ import annotations
 
@@ -65,7 +66,7 @@ def machine() -> dict:
     return {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}
 
 
-def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int) -> dict:
+def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repeats: int = 3) -> dict:
     from mcmc_coord.config import load_config
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
@@ -76,18 +77,22 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int) -> d
     sampled = leg_muscles(trial.muscles, trial.leg)
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
     chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
-    t0 = time.perf_counter()
-    with ProcessPoolExecutor(workers, initializer=_load, initargs=(str(folder),)) as pool:
-        parts = list(pool.map(_solve, chunks))
-    wall = time.perf_counter() - t0
 
     from mcmc_coord.pipeline import condition_bounds
 
     bounds = condition_bounds(cfg.with_run(condition="emg_constrained"), trial, log=lambda m: None)
-    t2 = time.perf_counter()
-    with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), bounds)) as pool:
-        emg_parts = list(pool.map(_solve, chunks))
-    wall_emg = time.perf_counter() - t2
+    walls: dict[str, list[float]] = {"unconstrained": [], "emg_constrained": []}
+    results: dict[str, list[dict]] = {}
+    # the two conditions alternate, and each keeps its best wall time: on a shared machine a
+    # single sequential pair measured the neighbours as much as the solver
+    for _ in range(repeats):
+        for condition, bd in (("unconstrained", None), ("emg_constrained", bounds)):
+            t0 = time.perf_counter()
+            with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), bd)) as pool:
+                results[condition] = list(pool.map(_solve, chunks))
+            walls[condition].append(round(time.perf_counter() - t0, 2))
+    parts, emg_parts = results["unconstrained"], results["emg_constrained"]
+    wall, wall_emg = min(walls["unconstrained"]), min(walls["emg_constrained"])
 
     t1 = time.perf_counter()
     subset = weights[:osqp_samples]
@@ -100,7 +105,8 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int) -> d
         "benchmark": "solver", "trial": trial.name, "tendon_mode": trial.tendon, "samples": samples,
         "frames": trial.n_frames, "muscles": trial.n_muscles, "reserves": len(trial.coordinates),
         "joints": len(trial.joints), "workers": workers, "chunk_size": chunk,
-        "wall_s": round(wall, 2), "s_per_sample_per_core": round(wall * workers / samples, 5),
+        "repeats": repeats, "wall_s": round(wall, 2), "wall_s_all": walls["unconstrained"],
+        "s_per_sample_per_core": round(wall * workers / samples, 5),
         "osqp_samples": osqp_samples, "osqp_s_per_sample": round(osqp_s, 4),
         "speedup_vs_osqp": round(osqp_s * samples / wall, 1),
         "speedup_vs_osqp_per_core": round(osqp_s * samples / (wall * workers), 1),
@@ -111,7 +117,9 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int) -> d
         "peak_rss_mib": round(rss_self + rss_children * workers, 1),
         "peak_rss_parent_mib": round(rss_self, 1), "peak_rss_worker_mib": round(rss_children, 1),
         "published_solver_hours_same_work": round(0.68 * trial.n_frames * samples / 3600, 1),
-        "emg_constrained": {"wall_s": round(wall_emg, 2), "ratio_to_unconstrained": round(wall_emg / wall, 2),
+        "emg_constrained": {"wall_s": round(wall_emg, 2), "wall_s_all": walls["emg_constrained"],
+                            "ratio_to_unconstrained": round(wall_emg / wall, 2),
+                            "newton_iterations_mean": round(float(np.mean([p["iterations_mean"] for p in emg_parts])), 2),
                             "all_converged": all(p["converged"] for p in emg_parts),
                             "qp_fallbacks": sum(p["fallbacks"] for p in emg_parts),
                             "max_moment_residual": max(p["max_residual"] for p in emg_parts)},
@@ -334,6 +342,7 @@ def main(argv=None) -> int:
     p.add_argument("--osqp-samples", type=int, default=40)
     p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)))
     p.add_argument("--chunk", type=int, default=500)
+    p.add_argument("--repeats", type=int, default=3, help="solver: runs per condition (best kept)")
     args = p.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(args.which) - set(BENCHMARKS))
@@ -341,7 +350,7 @@ def main(argv=None) -> int:
         p.error(f"unknown benchmark(s): {', '.join(unknown)}")
     for which in args.which or list(BENCHMARKS):
         if which == "solver":
-            result = bench_solver(args.samples, args.osqp_samples, args.workers, args.chunk)
+            result = bench_solver(args.samples, args.osqp_samples, args.workers, args.chunk, args.repeats)
         else:
             result = BENCHMARKS[which]()
         path = RESULTS / f"{which}.json"

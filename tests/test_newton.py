@@ -118,3 +118,32 @@ def test_cost_exponent_matches_a_general_nlp_solver(p):
         ours = np.concatenate([sol.activations[k, 0], sol.reserves[k, 0]])
         assert cost(ours) <= cost(ref.x) * (1 + 1e-3) + 1e-9
         assert np.abs(sol.activations[k, 0] - ref.x[:M]).max() < 0.01
+
+
+def test_line_search_finds_the_root_of_the_directional_derivative(rng):
+    # random piecewise-linear derivatives, many with narrow bands and steep pieces (the EMG case
+    # where halving and regula falsi both stalled)
+    B, n = 400, 30
+    h = rng.uniform(2, 200, (B, n))
+    lb = rng.uniform(0, 0.5, (B, n)) * (rng.random((B, n)) < 0.5)
+    width = np.where(rng.random((B, n)) < 0.3, rng.uniform(0, 0.03, (B, n)), rng.uniform(0, 1, (B, n)))
+    ub = np.minimum(1.0, lb + width)
+    t = rng.normal(0, 50, (B, n))
+    g = rng.normal(0, 1, (B, n)) * 10 ** rng.uniform(0, 4, (B, n))
+    k_reserve = rng.uniform(0, 10, B)
+    shift = rng.uniform(-1e4, -1, B) - (g * np.clip(t / h, lb, ub)).sum(axis=1)
+
+    def derivative(alpha):
+        return (g * np.clip((t + alpha[:, None] * g) / h, lb, ub)).sum(axis=1) + k_reserve * alpha + shift
+
+    slope0, slope1 = derivative(np.zeros(B)), derivative(np.ones(B))
+    assert np.all(slope0 < 0)
+    inside = slope1 > 0
+    assert 50 < inside.sum() < B  # both cases occur
+    root = newton._derivative_root(t[inside], g[inside], h[inside], lb[inside], ub[inside],
+                                   k_reserve[inside], slope0[inside])
+    alpha = np.ones(B)
+    alpha[inside] = root
+    assert np.all((alpha > 0) & (alpha <= 1))
+    scale = np.abs(slope0) + np.abs(slope1)
+    assert np.max(np.abs(derivative(alpha)[inside]) / scale[inside]) < 1e-10

@@ -12,9 +12,13 @@ multipliers ``lam`` the minimiser is explicit, ``a = clip((cap * (MA @ lam) - qa
 ``A x(lam) - b`` (the moment residual). Newton's method on it needs an m x m system per problem
 (m = coordinates of the block, 6 for a leg); the generalised Jacobian
 ``MA^T diag(cap^2 * free / ha) MA + diag(s^2 / hr)`` is positive definite because every matched
-coordinate has a reserve, so every problem is feasible and every step well defined. A
-backtracking line search on the dual function makes it globally convergent; once the active set
-is found the step is exact, so the final residual is at round-off level.
+coordinate has a reserve, so every problem is feasible and every step well defined. An exact
+line search on the dual function makes it globally convergent: along a Newton direction the dual
+is convex and piecewise quadratic, so its derivative is monotone and piecewise linear with one
+kink where each muscle meets a bound, and its root is found exactly by sorting those kinks.
+(Halving steps instead left a tail of problems needing tens of iterations when narrow EMG bands
+made the active set flip at every full step.) Once the active set is found the step is exact, so the final residual is at
+round-off level.
 
 Pure numpy: arrays in, arrays out.
 """
@@ -35,10 +39,52 @@ class BlockSolution:
     converged: np.ndarray  # (B,) bool
 
 
-def _dual_value(t, ha, lb, ub, lam, s, hr, b):
-    a = np.clip(t / ha, lb, ub)
-    psi = t * a - 0.5 * ha * a * a
-    return psi.sum(axis=1) + 0.5 * ((s * lam) ** 2 / hr).sum(axis=1) - (b * lam).sum(axis=1)
+def _line_search(t, g, h, l, u, lam, step, q_r, b, slope0) -> np.ndarray:
+    """Step length minimising the dual along ``step`` (per row): 1 when the minimum lies at or
+    beyond the full Newton step, else the exact root of the dual's directional derivative.
+
+    t, g: ``cap * (MA @ lam) - qa`` at the current multipliers and its change per unit step; the
+    derivative is ``slope0`` at 0 and grows with curvature ``q_r . step^2`` (reserves) plus
+    ``g_i^2 / h_i`` while muscle i is strictly inside its bounds, which for each muscle is one
+    interval of the step length. Sorting the interval ends gives the piecewise-linear derivative
+    exactly; iterative root finders stall on it when a narrow EMG band makes one piece very steep.
+    """
+    alpha = np.ones(t.shape[0])
+    ta = t + g
+    a = np.clip(ta / h, l, u)
+    slope1 = (g * a).sum(axis=1) + ((q_r * (lam + step) - b) * step).sum(axis=1)
+    p = np.nonzero(slope1 > 1e-12 * np.abs(slope0))[0]
+    if p.size:
+        alpha[p] = _derivative_root(t[p], g[p], h[p], l[p], u[p], (q_r[p] * step[p] ** 2).sum(axis=1), slope0[p])
+    return alpha
+
+
+def _derivative_root(t, g, h, l, u, k_reserve, slope0) -> np.ndarray:
+    """Root in [0, 1] of the piecewise-linear derivative (rows where it is negative at 0 and
+    positive at 1)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        at_l, at_u = (h * l - t) / g, (h * u - t) / g
+    moving = g != 0
+    enter = np.where(moving, np.maximum(np.minimum(at_l, at_u), 0.0), np.inf)
+    leave = np.where(moving, np.maximum(at_l, at_u), np.inf)
+    k = np.where(moving & (leave > 0.0), g * g / h, 0.0)
+    events = np.concatenate([enter, leave], axis=1)
+    change = np.concatenate([k, -k], axis=1)
+    events = np.where(change != 0.0, np.minimum(events, 2.0), 2.0)  # only [0, 1] matters
+    order = np.argsort(events, axis=1)
+    at = np.take_along_axis(events, order, axis=1)
+    after = k_reserve[:, None] + np.cumsum(np.take_along_axis(change, order, axis=1), axis=1)
+    before = np.concatenate([k_reserve[:, None], after[:, :-1]], axis=1)
+    start = np.concatenate([np.zeros((at.shape[0], 1)), at[:, :-1]], axis=1)
+    slope_at = slope0[:, None] + np.cumsum(before * (at - start), axis=1)  # derivative at each event
+    # the root lies in the piece ending at the first event where the derivative is >= 0; the
+    # sentinel events at 2 make sure there is one
+    first = np.argmax(slope_at >= 0.0, axis=1)
+    rows = np.arange(at.shape[0])
+    x0, kk = start[rows, first], before[rows, first]
+    d0 = np.where(first > 0, slope_at[rows, first - 1], slope0)
+    root = x0 - d0 / np.where(kk > 0.0, kk, np.inf)
+    return np.clip(root, 0.0, 1.0)
 
 
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
@@ -83,18 +129,8 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
         J = (weights @ outer).reshape(-1, m, m)
         J[:, diag, diag] += ss * ss / hh
         step = -np.linalg.solve(J, F[:, :, None])[:, :, 0]
-        phi0 = _dual_value(t, h, l, u, lm, ss, hh, bb)
-        slope = (F * step).sum(axis=1)
-        alpha = np.ones(idx.size)
-        p = np.arange(idx.size)  # rows whose step is not accepted yet
-        for _ in range(40):
-            trial = lm[p] + alpha[p, None] * step[p]
-            phi = _dual_value(c[p] * (trial @ MA.T) - q[p], h[p], l[p], u[p], trial, ss[p], hh[p], bb[p])
-            ok = phi <= phi0[p] + 1e-4 * alpha[p] * slope[p] + 1e-12 * np.abs(phi0[p])
-            p = p[~ok]
-            if p.size == 0:
-                break
-            alpha[p] *= 0.5
+        q_r = ss * ss / hh
+        alpha = _line_search(t, c * (step @ MA.T), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
         lam[idx] = lm + alpha[:, None] * step
     a = np.clip((cap * (lam @ MA.T) - qa) / ha, lb, ub)
     r = s * lam / hr
