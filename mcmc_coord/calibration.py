@@ -9,10 +9,14 @@ moments, normalised by the variance of those moments. ``minJCF`` (eq. 4) adds ``
 contact force of a joint (default: the knee), with ``w`` chosen so both terms start at the same
 size.
 
-Every candidate is evaluated exactly: strength changes scale the muscles' tabulated forces (exact
-for Millard muscles, ``effects``), activation dynamics are recomputed from the raw EMG. Optimal
-fibre and tendon slack lengths change the muscle equilibrium non-linearly and would need OpenSim
-for every candidate; they are not calibrated here (see the README).
+Strength changes are exact for every candidate (they scale the muscles' tabulated forces, exact
+for Millard muscles, ``effects``), and activation dynamics are recomputed from the raw EMG. With
+``calibrate_lengths`` the optimal fibre and tendon slack lengths of the same muscles are searched
+too (factors 0.85-1.15, seed 000 Table 1). They move the muscle equilibrium non-linearly, so the
+search reads each candidate's tables off a grid OpenSim made beforehand (``solve.variants``,
+interpolation error about 0.2 % of the maximum isometric force at the 95th percentile for the
+default 7 x 25 grid); the caller then tabulates the calibrated lengths exactly with OpenSim and
+reports the objective again (``objective_at``): the numbers reported are exact.
 
 The optimiser is scipy's ``differential_evolution`` (global, population based) with a
 vectorised objective: a whole population is one batched solve.
@@ -30,12 +34,14 @@ from .contact import joint_loads
 from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
 from .modes import emg_assisted, emg_driven, emg_hybrid
+from .solve.variants import LengthTables
 from .trial import PreparedTrial
 
 DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
 STRENGTH_BOUNDS = (0.5, 2.5)
 SHAPE_BOUNDS = (-3.0, 0.0)
 C_BOUNDS = (-0.95, -0.05)
+LENGTH_BOUNDS = (0.85, 1.15)  # optimal fibre and tendon slack length factors (seed 000 Table 1)
 
 
 @dataclass
@@ -44,6 +50,7 @@ class CalibrationTrial:
     emg: Table | None = None  # raw EMG (None: ``fixed_emg`` is used as is)
     mapping: EMGMapping | None = None
     fixed_emg: np.ndarray | None = None  # (F, M) activations when no dynamics are calibrated
+    lengths: LengthTables | None = None  # needed to calibrate fibre and tendon slack lengths
 
 
 @dataclass
@@ -56,10 +63,14 @@ class CalibrationResult:
     evaluations: int
     seconds: float
     history: list[float] = field(default_factory=list)
+    lengths: dict[str, tuple[float, float]] | None = None  # muscle -> (fibre, tendon) factors
+    jcf_weight: float | None = None
+    objective_after_exact: float | None = None  # with OpenSim's tables at the calibrated lengths
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("muscles", "strength", "dynamics", "objective_before",
-                                             "objective_after", "evaluations", "seconds")}
+        return {k: getattr(self, k) for k in ("muscles", "strength", "dynamics", "lengths", "objective_before",
+                                             "objective_after", "objective_after_exact", "evaluations",
+                                             "seconds")}
 
 
 def _activations(ct: CalibrationTrial, dyn: list[ActivationDynamics] | None) -> np.ndarray:
@@ -83,8 +94,11 @@ class Objective:
 
     def __init__(self, trials: list[CalibrationTrial], muscles: tuple[str, ...], mode: str = "emg_hybrid",
                  calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
-                 jcf_weight: float | None = None):
+                 jcf_weight: float | None = None, calibrate_lengths: bool = False):
+        if calibrate_lengths and any(ct.lengths is None or ct.lengths.muscles != tuple(muscles) for ct in trials):
+            raise ValueError("length calibration needs every trial's LengthTables of exactly the calibrated muscles")
         self.trials, self.muscles, self.mode = trials, muscles, mode
+        self.calibrate_lengths = calibrate_lengths
         self.calibrate_dynamics, self.objective, self.jcf_joint = calibrate_dynamics, objective, jcf_joint
         self.jcf_weight = jcf_weight
         self.index = [trials[0].trial.muscles.index(m) for m in muscles]
@@ -95,33 +109,49 @@ class Objective:
         b = [STRENGTH_BOUNDS] * len(self.muscles)
         if self.calibrate_dynamics:
             b += [SHAPE_BOUNDS, C_BOUNDS, C_BOUNDS]
+        if self.calibrate_lengths:  # within the tables' grids too: the surrogate does not extrapolate
+            for axis in ("fibre_factors", "tendon_factors"):
+                lo = max([LENGTH_BOUNDS[0]] + [float(getattr(ct.lengths, axis)[0]) for ct in self.trials])
+                hi = min([LENGTH_BOUNDS[1]] + [float(getattr(ct.lengths, axis)[-1]) for ct in self.trials])
+                b += [(lo, hi)] * len(self.muscles)
         return b
 
+    def start(self) -> np.ndarray:
+        """The uncalibrated model: factors 1, and the default activation dynamics."""
+        return np.array([1.0] * len(self.muscles) + ([-0.1, -0.5, -0.5] if self.calibrate_dynamics else [])
+                        + [1.0] * (2 * len(self.muscles) if self.calibrate_lengths else 0))
+
     def unpack(self, x: np.ndarray):
-        """x: (N, P) -> strength (P, M) and dynamics per candidate (or None)."""
+        """x: (N, P) -> strength (P, M), dynamics per candidate (or None), (fibre, tendon) factors
+        (P, k) each (or None)."""
         x = np.atleast_2d(x.T).T if x.ndim == 1 else x
         P = x.shape[1]
         M = self.trials[0].trial.n_muscles
         strength = np.ones((P, M))
         strength[:, self.index] = x[: len(self.muscles)].T
-        dyn = None
+        k = len(self.muscles)
+        dyn = lengths = None
         if self.calibrate_dynamics:
-            A, c1, c2 = x[len(self.muscles):]
+            A, c1, c2 = x[k:k + 3]
             dyn = [ActivationDynamics(c1=float(c1[p]), c2=float(c2[p]), shape=float(A[p])) for p in range(P)]
-        return strength, dyn
+        if self.calibrate_lengths:
+            rest = x[k + (3 if self.calibrate_dynamics else 0):]
+            lengths = (rest[:k].T, rest[k:].T)
+        return strength, dyn, lengths
 
     def parts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        strength, dyn = self.unpack(np.asarray(x, dtype=float).reshape(len(self.bounds), -1))
+        strength, dyn, lengths = self.unpack(np.asarray(x, dtype=float).reshape(len(self.bounds), -1))
         P = strength.shape[0]
         err, peak = np.zeros(P), np.zeros(P)
         for ct in self.trials:
             emg = np.broadcast_to(_activations(ct, dyn), (P, ct.trial.n_frames, ct.trial.n_muscles))
+            variants = None if lengths is None else ct.lengths.variants(ct.trial.muscles, *lengths)
             if self.mode == "emg_driven":
-                res = emg_driven(ct.trial, emg, strength)
+                res = emg_driven(ct.trial, emg, strength, variants)
             elif self.mode == "emg_hybrid":
-                res = emg_hybrid(ct.trial, emg, np.ones((P, ct.trial.n_muscles)), strength)
+                res = emg_hybrid(ct.trial, emg, np.ones((P, ct.trial.n_muscles)), strength, variants)
             elif self.mode == "emg_assisted":
-                res = emg_assisted(ct.trial, emg, strength=strength)
+                res = emg_assisted(ct.trial, emg, strength=strength, variants=variants)
             else:
                 raise ValueError(f"calibration mode must be emg_driven, emg_hybrid or emg_assisted, not {self.mode!r}")
             err += moment_error(ct.trial, res.muscle_moments)
@@ -141,12 +171,14 @@ class Objective:
 
 def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode: str = "emg_hybrid",
               calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
-              maxiter: int = 60, popsize: int = 10, seed: int = 0, log=None) -> CalibrationResult:
+              maxiter: int = 60, popsize: int = 10, seed: int = 0, calibrate_lengths: bool = False,
+              log=None) -> CalibrationResult:
     if objective not in ("minMoments", "minJCF"):
         raise ValueError("objective must be minMoments or minJCF")
     t0 = time.perf_counter()
-    obj = Objective(trials, muscles, mode, calibrate_dynamics, objective, jcf_joint)
-    start = np.array([1.0] * len(muscles) + ([-0.1, -0.5, -0.5] if calibrate_dynamics else []))[:, None]
+    obj = Objective(trials, muscles, mode, calibrate_dynamics, objective, jcf_joint,
+                    calibrate_lengths=calibrate_lengths)
+    start = obj.start()[:, None]
     if objective == "minJCF":
         err0, peak0 = obj.parts(start)
         obj.jcf_weight = float(err0[0] / max(peak0[0], 1e-9))
@@ -161,10 +193,25 @@ def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode:
     res = differential_evolution(obj, obj.bounds, vectorized=True, updating="deferred", maxiter=maxiter,
                                  popsize=popsize, seed=seed, tol=1e-6, polish=False, callback=callback,
                                  x0=start[:, 0])
-    strength, dyn = obj.unpack(res.x[:, None])
+    strength, dyn, lengths = obj.unpack(res.x[:, None])
     dynamics = None
     if calibrate_dynamics:
         d = dyn[0]
         dynamics = {"shape": d.shape, "c1": d.c1, "c2": d.c2}
+    fitted = None if lengths is None else {m: (float(lengths[0][0, k]), float(lengths[1][0, k]))
+                                           for k, m in enumerate(muscles)}
     return CalibrationResult(tuple(muscles), {m: float(strength[0, obj.index[k]]) for k, m in enumerate(muscles)},
-                             dynamics, before, float(res.fun), obj.evaluations, time.perf_counter() - t0, history)
+                             dynamics, before, float(res.fun), obj.evaluations, time.perf_counter() - t0, history,
+                             fitted, obj.jcf_weight)
+
+
+def objective_at(trials: list[CalibrationTrial], result: CalibrationResult, *, mode: str = "emg_hybrid",
+                 objective: str = "minMoments", jcf_joint: str = "knee") -> float:
+    """The objective of a calibration result's strengths and dynamics on ``trials`` whose tables
+    already hold the calibrated lengths (made by OpenSim): the exact value of the surrogate's optimum."""
+    obj = Objective(trials, result.muscles, mode, result.dynamics is not None, objective, jcf_joint,
+                    jcf_weight=result.jcf_weight)
+    x = [result.strength[m] for m in result.muscles]
+    if result.dynamics is not None:
+        x += [result.dynamics["shape"], result.dynamics["c1"], result.dynamics["c2"]]
+    return float(obj(np.array(x)[:, None])[0])

@@ -11,6 +11,16 @@ from .config import RunConfig, load_config
 from .errors import ConfigError, McmcCoordError
 
 
+def _length_grid(text: str) -> tuple[int, int]:
+    try:
+        n_fibre, n_tendon = (int(n) for n in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FIBRExTENDON grid points, e.g. 7x25; got {text!r}") from None
+    if min(n_fibre, n_tendon) < 3:
+        raise argparse.ArgumentTypeError("at least 3 grid points per axis (cubic interpolation)")
+    return n_fibre, n_tendon
+
+
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -160,7 +170,9 @@ def _print_modes(results: dict) -> None:
 def cmd_calibrate(args) -> int:
     import json
 
-    from .calibration import CalibrationTrial, calibrate
+    import numpy as np
+
+    from .calibration import CalibrationTrial, calibrate, objective_at
     from .emg import ActivationDynamics, emg_targets
     from .modes import MODES, mode_metrics, run_mode
     from .opensim_io.prepare import prepare
@@ -172,22 +184,39 @@ def cmd_calibrate(args) -> int:
     trials = [prepare(c, cache=args.cache)[0] for c in strides]
     cal, held = trials[: args.calibrate_on], trials[args.calibrate_on:]
     muscles = tuple(m for ms in mapping.channels.values() for m in ms)
-    make = lambda t: CalibrationTrial(t, table, mapping)  # noqa: E731
-    _log(f"calibrating {len(muscles)} strengths{' + activation dynamics' if args.dynamics else ''} on "
-         f"{len(cal)} stride(s) ({args.objective}, {args.mode}); evaluating on {len(held)}")
-    result = calibrate([make(t) for t in cal], muscles, mode=args.mode, calibrate_dynamics=args.dynamics,
-                       objective=args.objective, maxiter=args.maxiter, seed=args.seed, log=_log)
-    factors = __import__("numpy").ones(trials[0].n_muscles)
+    lengths = [None] * len(cal)
+    if args.lengths:
+        from .opensim_io.lengths import length_tables
+
+        lengths = [length_tables(c, t, muscles, points=args.length_grid, log=_log) for c, t in zip(strides, cal)]
+    what = ["strengths"] + (["activation dynamics"] if args.dynamics else []) + (["lengths"] if args.lengths else [])
+    _log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({args.objective}, "
+         f"{args.mode}); evaluating on {len(held)}")
+    result = calibrate([CalibrationTrial(t, table, mapping, lengths=lt) for t, lt in zip(cal, lengths)], muscles,
+                       mode=args.mode, calibrate_dynamics=args.dynamics, objective=args.objective,
+                       maxiter=args.maxiter, seed=args.seed, calibrate_lengths=args.lengths, log=_log)
+    if result.lengths:
+        # the search read the tables off a grid; re-tabulate the calibrated lengths with OpenSim
+        from .opensim_io.lengths import with_lengths
+
+        cal = [with_lengths(c, t, result.lengths) for c, t in zip(strides, cal)]
+        held = [with_lengths(c, t, result.lengths) for c, t in zip(strides[args.calibrate_on:], held)]
+        result.objective_after_exact = objective_at([CalibrationTrial(t, table, mapping) for t in cal], result,
+                                                    mode=args.mode, objective=args.objective)
+        _log(f"objective at the calibrated lengths: {result.objective_after:.4g} on the grid, "
+             f"{result.objective_after_exact:.4g} with OpenSim's tables")
+    factors = np.ones(trials[0].n_muscles)
     for m, f in result.strength.items():
         factors[trials[0].muscles.index(m)] = f
     dyn = ActivationDynamics(**result.dynamics) if result.dynamics else None
     evaluation = {}
-    for t in held:
+    for t, t_after in zip(trials[args.calibrate_on:], held):
         before_emg = emg_targets(table, mapping, t.muscles, t.time).values
         after_emg = emg_targets(table, mapping, t.muscles, t.time, dyn).values if dyn else before_emg
         evaluation[t.name] = {
             mode: {"before": mode_metrics(t, run_mode(mode, t, before_emg), before_emg),
-                   "after": mode_metrics(t, run_mode(mode, t, after_emg, strength=factors[None]), after_emg)}
+                   "after": mode_metrics(t_after, run_mode(mode, t_after, after_emg, strength=factors[None]),
+                                         after_emg)}
             for mode in MODES}
     out = {"calibration": result.to_dict(), "calibration_trials": [t.name for t in cal],
            "held_out": evaluation, "objective": args.objective, "mode": args.mode}
@@ -296,13 +325,17 @@ def build_parser() -> argparse.ArgumentParser:
     pm.add_argument("--cache", type=Path)
     pm.set_defaults(func=cmd_modes)
 
-    pk = sub.add_parser("calibrate", help="calibrate strengths (and activation dynamics) on strides of a trial")
+    pk = sub.add_parser("calibrate", help="calibrate strengths (activation dynamics, lengths) on strides of a trial")
     pk.add_argument("config")
     pk.add_argument("--strides", type=int, default=6, help="consecutive stances from the configured window")
     pk.add_argument("--calibrate-on", type=int, default=4, dest="calibrate_on")
     pk.add_argument("--objective", choices=["minMoments", "minJCF"], default="minMoments")
     pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid")
     pk.add_argument("--dynamics", action="store_true", help="also calibrate A, C1, C2")
+    pk.add_argument("--lengths", action="store_true",
+                    help="also calibrate optimal fibre and tendon slack lengths (OpenSim tabulates a grid first)")
+    pk.add_argument("--length-grid", default=(7, 25), type=_length_grid, dest="length_grid",
+                    help="grid points on the fibre x tendon factor axes (default 7x25)")
     pk.add_argument("--maxiter", type=int, default=40)
     pk.add_argument("--seed", type=int, default=0)
     pk.add_argument("--json", type=Path)

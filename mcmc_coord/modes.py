@@ -47,7 +47,8 @@ def _moments(trial: PreparedTrial, forces: np.ndarray) -> np.ndarray:
     return np.stack([forces[:, f] @ trial.moment_arms[f] for f in range(trial.n_frames)], axis=1)
 
 
-def emg_driven(trial: PreparedTrial, emg: np.ndarray, strength: np.ndarray | None = None) -> ModeResult:
+def emg_driven(trial: PreparedTrial, emg: np.ndarray, strength: np.ndarray | None = None,
+               variants=None) -> ModeResult:
     """emg: (F, M) or (S, F, M) activations (NaN = no EMG: held at 0)."""
     emg = np.nan_to_num(np.asarray(emg, dtype=float))
     emg = emg[None] if emg.ndim == 2 else emg
@@ -56,7 +57,7 @@ def emg_driven(trial: PreparedTrial, emg: np.ndarray, strength: np.ndarray | Non
     a_prev = np.full((S, M), trial.initial_activation)
     forces = np.zeros((S, F, M))
     for f in range(F):
-        cap, passive = frame_capacity(trial, f, a_prev)
+        cap, passive = frame_capacity(trial, f, a_prev, variants)
         forces[:, f] = (cap * emg[:, f] + passive) * strength
         a_prev = emg[:, f]
     moments = _moments(trial, forces)
@@ -69,18 +70,19 @@ def _from_solution(mode: str, trial: PreparedTrial, sol) -> ModeResult:
 
 
 def emg_hybrid(trial: PreparedTrial, emg: np.ndarray, weights: np.ndarray | None = None,
-               strength: np.ndarray | None = None) -> ModeResult:
+               strength: np.ndarray | None = None, variants=None) -> ModeResult:
     emg = np.asarray(emg, dtype=float)
     mapped = ~np.isnan(emg)
     fixed = np.clip(np.nan_to_num(emg), 0.0, 1.0)
     lb = np.where(mapped, fixed, 0.0)
     ub = np.where(mapped, fixed, 1.0)
     weights = np.ones((1 if emg.ndim == 2 else emg.shape[0], trial.n_muscles)) if weights is None else weights
-    return _from_solution("emg_hybrid", trial, solve_window(trial, weights, bounds=(lb, ub), strength=strength))
+    return _from_solution("emg_hybrid", trial, solve_window(trial, weights, bounds=(lb, ub), strength=strength,
+                                                          variants=variants))
 
 
 def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta: float = 1.0, gamma: float = 100.0,
-                 strength: np.ndarray | None = None) -> ModeResult:
+                 strength: np.ndarray | None = None, variants=None) -> ModeResult:
     emg = np.asarray(emg, dtype=float)
     mapped = ~np.isnan(emg)
     target = np.nan_to_num(emg)
@@ -90,27 +92,30 @@ def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta
     linear = np.where(mapped, -2.0 * gamma * target, 0.0)
     analysed = np.array([c.endswith("_" + trial.leg) for c in trial.coordinates])
     reserve_weights = np.where(analysed & (trial.reserve_strength == 1.0), alpha, 1.0)
-    sol = solve_window(trial, weights, linear=linear, reserve_weights=reserve_weights, strength=strength)
+    sol = solve_window(trial, weights, linear=linear, reserve_weights=reserve_weights, strength=strength,
+                       variants=variants)
     return _from_solution("emg_assisted", trial, sol)
 
 
 def static_optimisation(trial: PreparedTrial, weights: np.ndarray | None = None,
-                        strength: np.ndarray | None = None) -> ModeResult:
+                        strength: np.ndarray | None = None, variants=None) -> ModeResult:
     weights = np.ones((1, trial.n_muscles)) if weights is None else weights
-    return _from_solution("static_optimisation", trial, solve_window(trial, weights, strength=strength))
+    return _from_solution("static_optimisation", trial, solve_window(trial, weights, strength=strength,
+                                                                     variants=variants))
 
 
 def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> ModeResult:
     if mode == "static_optimisation":
-        return static_optimisation(trial, kw.get("weights"), kw.get("strength"))
+        return static_optimisation(trial, kw.get("weights"), kw.get("strength"), kw.get("variants"))
     if emg is None:
         raise ValueError(f"mode {mode} needs EMG")
     if mode == "emg_driven":
-        return emg_driven(trial, emg, kw.get("strength"))
+        return emg_driven(trial, emg, kw.get("strength"), kw.get("variants"))
     if mode == "emg_hybrid":
-        return emg_hybrid(trial, emg, kw.get("weights"), kw.get("strength"))
+        return emg_hybrid(trial, emg, kw.get("weights"), kw.get("strength"), kw.get("variants"))
     if mode == "emg_assisted":
-        return emg_assisted(trial, emg, kw.get("alpha", 1.0), kw.get("beta", 1.0), kw.get("gamma", 100.0), kw.get("strength"))
+        return emg_assisted(trial, emg, kw.get("alpha", 1.0), kw.get("beta", 1.0), kw.get("gamma", 100.0), kw.get("strength"),
+                            kw.get("variants"))
     raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
 
 

@@ -50,3 +50,93 @@ def test_calibration_recovers_planted_strength(uhlrich):
 
 def test_moment_error_is_zero_for_exact_moments(uhlrich):
     assert moment_error(uhlrich, uhlrich.id_moments[None])[0] == 0.0
+
+
+@pytest.fixture(scope="module")
+def uhlrich_cfg():
+    from conftest import CONFIGS
+    from mcmc_coord.config import load_config
+
+    return load_config(CONFIGS / "uhlrich2022_sub1.toml")
+
+
+PLANTED_LENGTHS = {"soleus_l": (1.0, 0.96), "vasmed_l": (1.05, 1.0)}  # (fibre, tendon slack) factors
+
+
+@pytest.fixture(scope="module")
+def length_grid(uhlrich, uhlrich_cfg):
+    from mcmc_coord.opensim_io.lengths import length_tables
+
+    return length_tables(uhlrich_cfg, uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08))
+
+
+def test_length_variants_on_grid_nodes_solve_like_opensim_tables(uhlrich, uhlrich_cfg, length_grid):
+    from mcmc_coord.opensim_io.lengths import with_lengths
+
+    # grid node (fibre 1.04, tendon 0.96) for soleus and (0.96, 1.06) for vasmed: the surrogate is
+    # OpenSim's own table there, so the solve must equal the one on the re-tabulated trial
+    nodes = {"soleus_l": (1.04, 0.96), "vasmed_l": (0.96, 1.06)}
+    exact = with_lengths(uhlrich_cfg, uhlrich, nodes)
+    fibre = np.array([[nodes[m][0] for m in length_grid.muscles]])
+    tendon = np.array([[nodes[m][1] for m in length_grid.muscles]])
+    variants = length_grid.variants(uhlrich.muscles, fibre, tendon)
+    weights = np.ones((1, uhlrich.n_muscles))
+    a = solve_window(uhlrich, weights, variants=variants, report="reference")
+    b = solve_window(exact, weights, report="reference")
+    assert np.abs(a.forces - b.forces).max() < 1e-6 * uhlrich.max_isometric_force.max()
+    assert np.abs(a.reported_forces - b.reported_forces).max() < 1e-6 * uhlrich.max_isometric_force.max()
+    # and the lengths matter: the plain trial differs
+    plain = solve_window(uhlrich, weights)
+    assert np.abs(plain.forces - b.forces).max() > 10.0
+
+
+def test_length_surrogate_between_nodes_is_close_to_opensim(uhlrich, uhlrich_cfg, length_grid):
+    from mcmc_coord.opensim_io.lengths import LengthTabulator
+    from mcmc_coord.solve.variants import TABLES
+
+    tab = LengthTabulator(uhlrich_cfg, uhlrich, length_grid.muscles)
+    mid_f = 0.5 * (length_grid.fibre_factors[1:] + length_grid.fibre_factors[:-1])  # cell centres: worst case
+    mid_t = 0.5 * (length_grid.tendon_factors[1:] + length_grid.tendon_factors[:-1])
+    fmax = uhlrich.max_isometric_force[[uhlrich.muscles.index(m) for m in length_grid.muscles]]
+    errors = []
+    for f, t in ((mid_f[0], mid_t[2]), (mid_f[2], mid_t[5]), (mid_f[3], mid_t[7])):
+        k = len(length_grid.muscles)
+        exact = tab.tables(np.full(k, f), np.full(k, t))
+        v = length_grid.variants(uhlrich.muscles, np.full((1, k), f), np.full((1, k), t))
+        for frame in range(0, uhlrich.n_frames, 4):
+            for g in range(0, uhlrich.activation_grid.size, 6):
+                act = np.full((1, k), uhlrich.activation_grid[g])
+                for n, name in enumerate(TABLES):
+                    errors.append(np.abs(v.value(name, frame, uhlrich.activation_grid, act)[0] - exact[n, frame, g]) / fmax)
+    errors = np.concatenate(errors)
+    assert np.percentile(errors, 95) < 0.005 and errors.max() < 0.03, (np.percentile(errors, 95), errors.max())
+
+
+def test_calibration_recovers_planted_lengths(uhlrich, uhlrich_cfg, length_grid):
+    from mcmc_coord.calibration import objective_at
+    from mcmc_coord.opensim_io.lengths import with_lengths
+
+    truth = with_lengths(uhlrich_cfg, uhlrich, PLANTED_LENGTHS)
+    emg = solve_window(truth, np.ones((1, uhlrich.n_muscles))).activations[0]  # "measured" EMG of every muscle
+    result = calibrate([CalibrationTrial(uhlrich, fixed_emg=emg, lengths=length_grid)], tuple(PLANTED_LENGTHS),
+                       mode="emg_driven", maxiter=60, popsize=8, seed=1, calibrate_lengths=True)
+    for m, (fibre, tendon) in PLANTED_LENGTHS.items():
+        assert abs(result.lengths[m][0] - fibre) < 0.01 and abs(result.lengths[m][1] - tendon) < 0.01, result.lengths
+        assert abs(result.strength[m] - 1.0) < 0.05
+    assert result.objective_after < 1e-4 * result.objective_before
+    calibrated = with_lengths(uhlrich_cfg, uhlrich, result.lengths)  # exact tables at the calibrated lengths
+    exact = objective_at([CalibrationTrial(calibrated, fixed_emg=emg)], result, mode="emg_driven")
+    assert exact < 1e-4 * result.objective_before
+
+
+def test_cubic_weights_reproduce_linear_and_quadratic_functions():
+    from mcmc_coord.solve.variants import _cubic_weights
+
+    nodes = np.linspace(0.85, 1.15, 7)
+    x = np.linspace(0.85, 1.15, 301)[None, :]
+    w = _cubic_weights(nodes, x)
+    assert np.allclose(w.sum(axis=2), 1.0)
+    assert np.allclose(w @ (3 * nodes - 2), 3 * x - 2)  # linear: everywhere, end cells included
+    inner = (x > nodes[1]) & (x < nodes[-2])
+    assert np.allclose((w @ nodes ** 2)[inner], (x ** 2)[inner])  # quadratic: away from the ends
+    assert np.allclose(_cubic_weights(nodes, nodes[None, 2:3])[0, 0], np.eye(7)[2])  # nodes are exact

@@ -463,25 +463,41 @@ class ReactionProbe:
         return base, columns
 
 
+def _muscle_forces(mu, s) -> tuple[float, float, float]:
+    """Active capacity (force per unit activation along the tendon), passive force along the
+    tendon and tendon force of an equilibrated muscle."""
+    cos_alpha = mu.getCosPennationAngle(s)
+    cap = mu.getActiveForceLengthMultiplier(s) * mu.getForceVelocityMultiplier(s) * mu.getMaxIsometricForce() * cos_alpha
+    return cap, max(mu.getPassiveFiberForce(s), 0.0) * cos_alpha, mu.getTendonForce(s)
+
+
 def _equilibrium_tables(built: BuiltModel, grid: np.ndarray):
     """Active capacity, passive force and tendon force of every muscle at each grid activation."""
     s, model = built.state, built.model
-    M = len(built.muscles)
-    cap = np.zeros((grid.size, M))
-    passive = np.zeros((grid.size, M))
-    tendon = np.zeros((grid.size, M))
+    out = np.zeros((3, grid.size, len(built.muscles)))
     for g, a in enumerate(grid):
         for mu in built.muscles:
             mu.setActivation(s, float(a))
         model.equilibrateMuscles(s)
         model.realizeDynamics(s)
         for m, mu in enumerate(built.muscles):
-            cos_alpha = mu.getCosPennationAngle(s)
-            cap[g, m] = (mu.getActiveForceLengthMultiplier(s) * mu.getForceVelocityMultiplier(s)
-                         * mu.getMaxIsometricForce() * cos_alpha)
-            passive[g, m] = max(mu.getPassiveFiberForce(s), 0.0) * cos_alpha
-            tendon[g, m] = mu.getTendonForce(s)
-    return cap, passive, tendon
+            out[:, g, m] = _muscle_forces(mu, s)
+    return out[0], out[1], out[2]
+
+
+def muscle_tables(built: BuiltModel, muscles: list, grid: np.ndarray):
+    """``_equilibrium_tables`` of some Millard muscles only: each is equilibrated on its own (its
+    equilibrium depends on its own state only), identical values at a fraction of the cost."""
+    s = built.state
+    out = np.zeros((3, grid.size, len(muscles)))
+    for g, a in enumerate(grid):
+        for mu in muscles:
+            mu.setActivation(s, float(a))
+            mu.computeInitialFiberEquilibrium(s)
+        built.model.realizeVelocity(s)
+        for m, mu in enumerate(muscles):
+            out[:, g, m] = _muscle_forces(mu, s)
+    return out[0], out[1], out[2]
 
 
 def _opensim_so_tables(built: BuiltModel, grid: np.ndarray):
@@ -504,6 +520,17 @@ def _moment_arms(built: BuiltModel, pairs: str) -> np.ndarray:
     return out
 
 
+def window_kinematics(cfg: RunConfig, files: TrialFiles, model: osim.Model):
+    """The coordinates table, the filtered kinematics and the rows of the analysis window."""
+    kin_table = read_storage(files.coordinates)
+    if cfg.model.kinematics == "opensim":
+        kin = opensim_kinematics(model, files.coordinates, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
+    else:
+        kin = load_kinematics(model, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
+    rows = window_rows(kin.time, cfg.trial.start, cfg.trial.end, str(files.coordinates), cfg.trial.frame_stride)
+    return kin_table, kin, rows
+
+
 def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
     """Run OpenSim over the trial window. Pure extraction: nothing is written."""
     log = log or (lambda msg: None)
@@ -516,12 +543,7 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
     except (ModelSetupError, DataFileError) as exc:
         raise PrepareError(str(exc)) from None
     model = built.model
-    kin_table = read_storage(files.coordinates)
-    if cfg.model.kinematics == "opensim":
-        kin = opensim_kinematics(model, files.coordinates, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
-    else:
-        kin = load_kinematics(model, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
-    rows = window_rows(kin.time, cfg.trial.start, cfg.trial.end, str(files.coordinates), cfg.trial.frame_stride)
+    kin_table, kin, rows = window_kinematics(cfg, files, model)
     frame_time = kin.time[rows]
     couplers = coupled_coordinates(model)
     dependent = tuple(couplers) if cfg.model.coupled == "project" else ()

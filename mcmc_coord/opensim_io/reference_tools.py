@@ -13,7 +13,7 @@ import opensim as osim
 from ..config import RunConfig
 from ..formats import Table, read_storage, write_storage
 from .model import build_model
-from .prepare import _set_kinematics, external_force_specs, load_kinematics, resolve_files, window_rows
+from .prepare import _muscle_forces, _set_kinematics, external_force_specs, resolve_files, window_kinematics
 
 
 class TrialModel:
@@ -23,10 +23,7 @@ class TrialModel:
         self.cfg = cfg
         self.files = resolve_files(cfg, data_root)
         self.built = build_model(cfg, self.files.model, self.files.grf, external_force_specs(cfg, self.files))
-        self.kin = load_kinematics(self.built.model, read_storage(self.files.coordinates), cfg.trial.ik_lowpass_hz,
-                                   cfg.model.skip_coordinates)
-        self.rows = window_rows(self.kin.time, cfg.trial.start, cfg.trial.end, str(self.files.coordinates),
-                                cfg.trial.frame_stride)
+        _, self.kin, self.rows = window_kinematics(cfg, self.files, self.built.model)
 
     @property
     def actuator_names(self) -> list[str]:
@@ -43,14 +40,8 @@ class TrialModel:
             mu.setActivation(s, float(a))
         self.built.model.equilibrateMuscles(s)
         self.built.model.realizeDynamics(s)
-        out = {"capacity": [], "passive": [], "tendon": []}
-        for mu in self.built.muscles:
-            cos_alpha = mu.getCosPennationAngle(s)
-            out["capacity"].append(mu.getActiveForceLengthMultiplier(s) * mu.getForceVelocityMultiplier(s)
-                                   * mu.getMaxIsometricForce() * cos_alpha)
-            out["passive"].append(max(mu.getPassiveFiberForce(s), 0.0) * cos_alpha)
-            out["tendon"].append(mu.getTendonForce(s))
-        return {k: np.asarray(v) for k, v in out.items()}
+        cap, passive, tendon = np.array([_muscle_forces(mu, s) for mu in self.built.muscles]).T
+        return {"capacity": cap, "passive": passive, "tendon": tendon}
 
     def joint_reaction_analysis(self, actuator_forces: np.ndarray, joints, frames=None) -> Table:
         """OpenSim's JointReaction analysis with its forces file (F, M + C) and our kinematics.

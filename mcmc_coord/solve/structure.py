@@ -64,24 +64,35 @@ def interpolate_table(table: np.ndarray, cell: np.ndarray, frac: np.ndarray) -> 
     return table[cell, cols] * (1.0 - frac) + table[cell + 1, cols] * frac
 
 
-def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.ndarray):
+def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.ndarray, variants=None):
     """Active capacity and passive force (B, M) of every muscle at ``frame``.
 
     Compliant tendons: the muscle is equilibrated at the previous frame's activation (the
     reference procedure), read off the frame's equilibrium tables. Rigid tendons: the tables are
-    constant in activation.
+    constant in activation. ``variants`` (``variants.LengthVariants``): per-sample tables of some
+    muscles with other fibre/tendon lengths.
     """
     a = np.clip(previous_activation, trial.min_activation, 1.0)
     if trial.tendon == "rigid":
         shape = previous_activation.shape
-        return (np.broadcast_to(trial.active_capacity[frame, 0], shape),
-                np.broadcast_to(trial.passive_force[frame, 0], shape))
-    cell, frac = interpolation_weights(trial.activation_grid, a)
-    return (interpolate_table(trial.active_capacity[frame], cell, frac),
-            interpolate_table(trial.passive_force[frame], cell, frac))
+        cap = np.broadcast_to(trial.active_capacity[frame, 0], shape)
+        passive = np.broadcast_to(trial.passive_force[frame, 0], shape)
+    else:
+        cell, frac = interpolation_weights(trial.activation_grid, a)
+        cap = interpolate_table(trial.active_capacity[frame], cell, frac)
+        passive = interpolate_table(trial.passive_force[frame], cell, frac)
+    if variants is not None:
+        cap, passive = np.array(cap), np.array(passive)
+        k = variants.index
+        cap[:, k] = variants.value("active_capacity", frame, trial.activation_grid, a[:, k])
+        passive[:, k] = variants.value("passive_force", frame, trial.activation_grid, a[:, k])
+    return cap, passive
 
 
-def reported_tendon_force(trial: PreparedTrial, frame: int, activation: np.ndarray) -> np.ndarray:
+def reported_tendon_force(trial: PreparedTrial, frame: int, activation: np.ndarray, variants=None) -> np.ndarray:
     """The tendon force OpenSim reports after equilibrating at the solved (clamped) activation."""
     a = np.clip(activation, trial.min_activation, 1.0)
-    return interpolate_table(trial.tendon_force[frame], *interpolation_weights(trial.activation_grid, a))
+    force = interpolate_table(trial.tendon_force[frame], *interpolation_weights(trial.activation_grid, a))
+    if variants is not None:
+        force[:, variants.index] = variants.value("tendon_force", frame, trial.activation_grid, a[:, variants.index])
+    return force

@@ -95,7 +95,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
                  bounds=None, backend: str = "newton", qp_solver: str = "osqp", report: str = "consistent",
                  tol: float = 1e-9, progress=None, linear: np.ndarray | None = None,
                  reserve_weights: np.ndarray | None = None, strength: np.ndarray | None = None,
-                 exponent=None) -> SOSolution:
+                 exponent=None, variants=None) -> SOSolution:
     """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
 
     weights: (S, M) per-muscle weights; bounds: optional (lb, ub) of shape (F, M), or (S, F, M)
@@ -104,9 +104,13 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     force per weight vector (exact for Millard muscles, see ``effects``); exponent: the muscles'
     cost ``w a^p`` (scalar or (S,), default 2; fast path only for p != 2);
     reserve_weights: optional (C,) per-reserve weights (default: ``reserve_weight`` for all);
+    variants: optional ``variants.LengthVariants`` (one per weight vector): muscles whose optimal
+    fibre / tendon slack lengths differ per weight vector;
     backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem).
     """
     weights, lb_all, ub_all, strength = _check_inputs(trial, weights, bounds, strength)
+    if variants is not None and variants.n_samples != weights.shape[0]:
+        raise SolveError(f"{variants.n_samples} length variants for {weights.shape[0]} weight vectors")
     if backend not in ("newton", "qp"):
         raise SolveError(f"unknown backend {backend!r} (newton or qp)")
     p_all = None if exponent is None else np.broadcast_to(np.asarray(exponent, dtype=float), (weights.shape[0],))
@@ -136,7 +140,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     lam_prev: dict[int, np.ndarray] = {}
     fallback = 0
     for f in range(F):
-        cap, passive = frame_capacity(trial, f, a_prev)
+        cap, passive = frame_capacity(trial, f, a_prev, variants)
         if strength is not None:
             cap, passive = cap * strength, passive * strength
         lb, ub = np.broadcast_to(lb_all[:, f], (S, M)), np.broadcast_to(ub_all[:, f], (S, M))
@@ -200,7 +204,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
         cost[:, f] = (weights * power).sum(axis=1) + (q * a).sum(axis=1) + (wr * r * r).sum(axis=1)
         if report == "reference":
             rep_a[:, f] = np.clip(a, trial.min_activation, 1.0)
-            rep_f[:, f] = reported_tendon_force(trial, f, a) * (1.0 if strength is None else strength)
+            rep_f[:, f] = reported_tendon_force(trial, f, a, variants) * (1.0 if strength is None else strength)
         a_prev = a
         if progress is not None:
             progress(f + 1, F)
