@@ -176,8 +176,14 @@ def ensure_data(names: list[str] | None = None, log=print) -> Path:
     root = data_root(required=False)
     if root is not None and all((root / n).is_dir() for n in (names or [])):
         return root
+    sources = load_sources()
+    unknown = [n for n in names or [] if n not in sources]
+    if unknown:  # no data root can help: say so whichever root is in use
+        raise DataMissingError(f"unknown dataset(s): {', '.join(unknown)} (known: {', '.join(sorted(sources))})")
     if os.environ.get("MCMC_COORD_DATA"):
-        raise DataMissingError(f"$MCMC_COORD_DATA={os.environ['MCMC_COORD_DATA']} lacks {names}")
+        missing = [n for n in names or [] if root is None or not (root / n).is_dir()]
+        raise DataMissingError(f"$MCMC_COORD_DATA={os.environ['MCMC_COORD_DATA']} lacks {', '.join(missing)}; "
+                               "point it at a folder holding them, or unset it and run `make data`")
     log("data not found locally; fetching the public sources (see configs/datasets.toml)")
     return fetch(names, log=log)
 
