@@ -181,14 +181,16 @@ def cmd_calibrate(args) -> int:
     cfg = load_config(args.config)
     strides = stride_configs(cfg, args.strides)
     table, mapping = emg_for(cfg)
-    trials = [prepare(c, cache=args.cache)[0] for c in strides]
+    prepared = [prepare(c, cache=args.cache) for c in strides]
+    trials = [t for t, _ in prepared]
     cal, held = trials[: args.calibrate_on], trials[args.calibrate_on:]
     muscles = tuple(m for ms in mapping.channels.values() for m in ms)
     lengths = [None] * len(cal)
     if args.lengths:
         from .opensim_io.lengths import length_tables
 
-        lengths = [length_tables(c, t, muscles, points=args.length_grid, log=_log) for c, t in zip(strides, cal)]
+        lengths = [length_tables(c, t, muscles, points=args.length_grid, log=_log, cache=folder)
+                   for c, (t, folder) in zip(strides[: args.calibrate_on], prepared[: args.calibrate_on])]
     what = ["strengths"] + (["activation dynamics"] if args.dynamics else []) + (["lengths"] if args.lengths else [])
     _log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({args.objective}, "
          f"{args.mode}); evaluating on {len(held)}")

@@ -64,10 +64,20 @@ PLANTED_LENGTHS = {"soleus_l": (1.0, 0.96), "vasmed_l": (1.05, 1.0)}  # (fibre, 
 
 
 @pytest.fixture(scope="module")
-def length_grid(uhlrich, uhlrich_cfg):
+def length_grid(uhlrich, uhlrich_cfg, tmp_path_factory):
     from mcmc_coord.opensim_io.lengths import length_tables
 
-    return length_tables(uhlrich_cfg, uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08))
+    folder = tmp_path_factory.mktemp("lengths")
+    made = length_tables(uhlrich_cfg, uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08),
+                         cache=folder)
+    # the second call reads the cache: same tables, and no OpenSim (the model would need data)
+    (entry,) = (folder / "lengths").glob("*.npz")
+    again = length_tables(None, uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08), cache=folder)
+    assert again.muscles == made.muscles
+    for name in ("fibre_factors", "tendon_factors", "active_capacity", "passive_force", "tendon_force"):
+        assert np.array_equal(getattr(again, name), getattr(made, name))
+    assert entry.is_file()
+    return again
 
 
 def test_length_variants_on_grid_nodes_solve_like_opensim_tables(uhlrich, uhlrich_cfg, length_grid):
@@ -140,3 +150,24 @@ def test_cubic_weights_reproduce_linear_and_quadratic_functions():
     inner = (x > nodes[1]) & (x < nodes[-2])
     assert np.allclose((w @ nodes ** 2)[inner], (x ** 2)[inner])  # quadratic: away from the ends
     assert np.allclose(_cubic_weights(nodes, nodes[None, 2:3])[0, 0], np.eye(7)[2])  # nodes are exact
+
+
+def test_calibrate_command_with_lengths_reports_the_exact_objective(tmp_path, cache_dir, data_dir):
+    import json
+
+    from conftest import CONFIGS
+    from mcmc_coord.cli import main
+
+    out = tmp_path / "calibration.json"
+    code = main(["calibrate", str(CONFIGS / "uhlrich2022_sub1.toml"), "--strides", "2", "--calibrate-on", "1",
+                 "--lengths", "--length-grid", "3x5", "--maxiter", "2", "--json", str(out), "--cache", str(cache_dir)])
+    assert code == 0
+    res = json.loads(out.read_text())
+    cal = res["calibration"]
+    assert len(cal["lengths"]) == len(cal["muscles"]) == 7
+    assert all(0.85 <= f <= 1.15 and 0.85 <= t <= 1.15 for f, t in cal["lengths"].values())
+    assert cal["objective_after"] <= cal["objective_before"]
+    assert np.isfinite(cal["objective_after_exact"])
+    (held,) = res["held_out"].values()
+    assert set(held) == {"static_optimisation", "emg_driven", "emg_hybrid", "emg_assisted"}
+    assert res["calibration_trials"][0] not in res["held_out"]

@@ -9,6 +9,7 @@ equilibrated on its own (``prepare.muscle_tables``, about 5 ms per frame for sev
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -16,9 +17,9 @@ import numpy as np
 import opensim as osim
 
 from ..calibration import LENGTH_BOUNDS
-from ..config import RunConfig
+from ..config import RunConfig, stable_hash
 from ..errors import PrepareError
-from ..solve.variants import LengthTables
+from ..solve.variants import TABLES, LengthTables
 from ..trial import PreparedTrial
 from .prepare import muscle_tables
 from .reference_tools import TrialModel
@@ -64,11 +65,42 @@ class LengthTabulator(TrialModel):
         return out
 
 
-def length_tables(cfg: RunConfig, trial: PreparedTrial, muscles, points=(7, 13), bounds=LENGTH_BOUNDS,
-                  data_root: Path | None = None, log=None) -> LengthTables:
+def length_tables(cfg: RunConfig, trial: PreparedTrial, muscles, points=(7, 25), bounds=LENGTH_BOUNDS,
+                  data_root: Path | None = None, log=None, cache: Path | None = None) -> LengthTables:
     """Tables of ``muscles`` on a grid of (fibre, tendon) factors within ``bounds``, ``points``
     per axis. The tendon axis needs more: for long-tendon muscles (gastrocnemii, soleus) a few
-    per cent of tendon slack length move the fibre across much of its force-length curve."""
+    per cent of tendon slack length move the fibre across much of its force-length curve.
+
+    ``cache``: the prepared trial's folder. Its name already changes with the trial's inputs and
+    with this package's OpenSim code, so tables kept under it are never stale.
+    """
+    path = None
+    if cache is not None:
+        key = stable_hash({"muscles": list(muscles), "points": list(np.atleast_1d(points)), "bounds": list(bounds)})
+        path = Path(cache) / "lengths" / f"{key[:16]}.npz"
+        if path.is_file():
+            return _load(path)
+    tables = _tabulate(cfg, trial, muscles, points, bounds, data_root, log)
+    if path is not None:
+        _save(tables, path)
+    return tables
+
+
+def _save(tables: LengthTables, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial.npz")
+    np.savez(tmp, muscles=np.array(tables.muscles), fibre_factors=tables.fibre_factors,
+             tendon_factors=tables.tendon_factors, **{name: getattr(tables, name) for name in TABLES})
+    os.replace(tmp, path)  # a killed run leaves no half-written entry
+
+
+def _load(path: Path) -> LengthTables:
+    with np.load(path, allow_pickle=False) as z:
+        return LengthTables(tuple(str(m) for m in z["muscles"]), z["fibre_factors"], z["tendon_factors"],
+                            *(z[name] for name in TABLES))
+
+
+def _tabulate(cfg, trial, muscles, points, bounds, data_root, log) -> LengthTables:
     t0 = time.perf_counter()
     tab = LengthTabulator(cfg, trial, muscles, data_root)
     n_fibre, n_tendon = (points, points) if np.isscalar(points) else points
