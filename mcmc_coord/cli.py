@@ -11,6 +11,16 @@ from .config import RunConfig, load_config
 from .errors import ConfigError, McmcCoordError
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _length_grid(text: str) -> tuple[int, int]:
     try:
         n_fibre, n_tendon = (int(n) for n in text.lower().split("x"))
@@ -19,6 +29,13 @@ def _length_grid(text: str) -> tuple[int, int]:
     if min(n_fibre, n_tendon) < 3:
         raise argparse.ArgumentTypeError("at least 3 grid points per axis (cubic interpolation)")
     return n_fibre, n_tendon
+
+
+def _headless() -> None:
+    """Commands that draw only write files: no display needed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
 
 
 def _log(msg: str) -> None:
@@ -103,6 +120,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_report(args) -> int:
+    _headless()
     from .report import build
 
     out = build(args.run, args.out)
@@ -112,6 +130,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_cohort(args) -> int:
+    _headless()
     import contextlib
 
     from workers.cluster import open_executor
@@ -140,8 +159,9 @@ def cmd_modes(args) -> int:
     from .pipeline import emg_for
 
     cfg = load_config(args.config)
+    table, mapping = emg_for(cfg)  # before OpenSim: a config without EMG fails at once
+    _log(f"preparing {cfg.trial.name} (OpenSim, unless cached)")
     trial, _ = prepare(cfg, cache=args.cache)
-    table, mapping = emg_for(cfg)
     e = cfg.emg
     dyn = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
     targets = emg_targets(table, mapping, trial.muscles, trial.time, dyn)
@@ -179,9 +199,15 @@ def cmd_calibrate(args) -> int:
     from .pipeline import emg_for, stride_configs
 
     cfg = load_config(args.config)
+    if not 0 < args.calibrate_on < args.strides:
+        raise ConfigError(f"--calibrate-on must be between 1 and --strides - 1 ({args.strides - 1}) so that "
+                          "strides are left to evaluate on")
     strides = stride_configs(cfg, args.strides)
     table, mapping = emg_for(cfg)
-    prepared = [prepare(c, cache=args.cache) for c in strides]
+    prepared = []
+    for k, c in enumerate(strides):
+        _log(f"preparing stride {k + 1}/{len(strides)} ({c.trial.start:.2f}-{c.trial.end:.2f} s; OpenSim, unless cached)")
+        prepared.append(prepare(c, cache=args.cache))
     trials = [t for t, _ in prepared]
     cal, held = trials[: args.calibrate_on], trials[args.calibrate_on:]
     muscles = tuple(m for ms in mapping.channels.values() for m in ms)
@@ -231,6 +257,7 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_diagnose(args) -> int:
+    _headless()
     import json
 
     from .datasets import CONFIG_DIR
@@ -329,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pk = sub.add_parser("calibrate", help="calibrate strengths (activation dynamics, lengths) on strides of a trial")
     pk.add_argument("config")
-    pk.add_argument("--strides", type=int, default=6, help="consecutive stances from the configured window")
+    pk.add_argument("--strides", type=_positive_int, default=6, help="consecutive stances from the configured window")
     pk.add_argument("--calibrate-on", type=int, default=4, dest="calibrate_on")
     pk.add_argument("--objective", choices=["minMoments", "minJCF"], default="minMoments")
     pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid")
@@ -351,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="measured file (per trial, or one with a {trial} placeholder, or 'emg')")
     pg.add_argument("--preset", choices=["opensim-so"], help="reproduce OpenSim's StaticOptimization tool")
     pg.add_argument("--strides", type=int, help="split one trial into this many consecutive stances")
-    pg.add_argument("--mc-samples", type=int, default=200, dest="mc_samples",
+    pg.add_argument("--mc-samples", type=_positive_int, default=200, dest="mc_samples",
                     help="Monte Carlo weight vectors for the band and the coordination effect")
     pg.add_argument("--json", type=Path)
     pg.add_argument("--report", type=Path)

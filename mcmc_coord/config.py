@@ -20,6 +20,11 @@ from .errors import ConfigError
 
 
 CONDITIONS = ("unconstrained", "emg_constrained")
+#: the allowed values of the [model] switches (the first is the default)
+MODEL_CHOICES = {"tendon": ("compliant", "rigid"), "contralateral": ("muscles", "actuators"),
+                 "muscle_model": ("equilibrium", "opensim_so"), "kinematics": ("filtfilt", "opensim"),
+                 "coupled": ("skip", "project"), "activation_floor": ("zero", "min_activation"),
+                 "moment_arms": ("all", "crossing")}
 TARGETS = ("uniform", "knee_impulse_high", "knee_impulse_low", "knee_peak_high", "knee_peak_low")
 
 
@@ -253,20 +258,9 @@ def validate(cfg: RunConfig) -> None:
         problems.append("trial.frame_stride must be at least 1")
     if bool(t.external_loads) == bool(t.external_forces):
         problems.append("give exactly one of trial.external_loads (XML) or [[trial.external_forces]]")
-    if m.tendon not in ("compliant", "rigid"):
-        problems.append(f"model.tendon must be 'compliant' or 'rigid', not {m.tendon!r}")
-    if m.contralateral not in ("muscles", "actuators"):
-        problems.append(f"model.contralateral must be 'muscles' or 'actuators', not {m.contralateral!r}")
-    if m.muscle_model not in ("equilibrium", "opensim_so"):
-        problems.append(f"model.muscle_model must be 'equilibrium' or 'opensim_so', not {m.muscle_model!r}")
-    if m.kinematics not in ("filtfilt", "opensim"):
-        problems.append(f"model.kinematics must be 'filtfilt' or 'opensim', not {m.kinematics!r}")
-    if m.coupled not in ("skip", "project"):
-        problems.append(f"model.coupled must be 'skip' or 'project', not {m.coupled!r}")
-    if m.activation_floor not in ("zero", "min_activation"):
-        problems.append(f"model.activation_floor must be 'zero' or 'min_activation', not {m.activation_floor!r}")
-    if m.moment_arms not in ("all", "crossing"):
-        problems.append(f"model.moment_arms must be 'all' or 'crossing', not {m.moment_arms!r}")
+    for key, allowed in MODEL_CHOICES.items():
+        if getattr(m, key) not in allowed:
+            problems.append(f"model.{key} must be {' or '.join(map(repr, allowed))}, not {getattr(m, key)!r}")
     if not (0.0 < m.initial_activation <= 1.0):
         problems.append("model.initial_activation must be in (0, 1]")
     if m.activation_grid < 8:

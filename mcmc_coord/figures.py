@@ -1,13 +1,13 @@
-"""Figures in the style of the Monte Carlo paper (matplotlib, headless). Each returns a Figure."""
+"""Figures in the style of the Monte Carlo paper (matplotlib). Each returns a Figure.
+
+The backend is left to the caller: notebooks keep their inline one; the command line, which
+only writes files, selects Agg (``cli``)."""
 from __future__ import annotations
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .analysis.bands import Bands, band  # noqa: E402
+from .analysis.bands import Bands, band
 
 COLOURS = {"unconstrained": "#303030", "emg_constrained": "#1f5fbf"}
 

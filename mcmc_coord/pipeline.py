@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import RunConfig
+from .errors import ConfigError
 from .diagnostics import run_diagnostics
 from .effects import apply_effects
 from .runner import RunLock, execute, write_draws
@@ -136,11 +137,11 @@ def run_complete(out: Path, cfg: RunConfig) -> bool:
 def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
                samples: int | None = None, cache: Path | None = None, log=print) -> Path:
     """Tables and figures of a cohort; runs the missing members first when asked."""
-    from .analysis.bands import load_bands
+    from .analysis.bands import load_bands, summarise
     from .analysis.cohorts import cohort_tables
     from .config import load_config
     from .errors import RunError
-    from .report import bands_summary, build_cohort
+    from .report import build_cohort
 
     bands, summaries = {}, {}
     for names in cohort.groups.values():
@@ -156,9 +157,9 @@ def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missi
                 log(f"cohort {cohort.name}: running {name}")
                 run_config(cfg, folder, executor, cache=cache, log=log)
             bands[name] = load_bands(folder, trial_label(cfg), cfg.run.condition)
-            summaries[name] = bands_summary(bands[name])
+            summaries[name] = summarise(bands[name])
     tables = cohort_tables(cohort, summaries)
-    return build_cohort(cohort, bands, tables, out_dir)
+    return build_cohort(cohort, bands, summaries, tables, out_dir)
 
 
 def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre: float = 0.02,
@@ -197,7 +198,7 @@ def stride_configs(cfg: RunConfig, n: int, data_root=None) -> list[RunConfig]:
 
     windows = [w for w in stance_windows(cfg, data_root) if w[1] > cfg.trial.start]
     if len(windows) < n:
-        raise ValueError(f"the recording holds {len(windows)} complete stances after {cfg.trial.start} s; asked for {n}")
+        raise ConfigError(f"the recording holds {len(windows)} complete stances after {cfg.trial.start} s; asked for {n}")
     out = []
     for start, end in windows[:n]:
         trial = dataclasses.replace(cfg.trial, start=start, end=end, name=f"{cfg.trial.name}@{start:.2f}")
@@ -212,17 +213,23 @@ def emg_for(cfg: RunConfig, data_root=None):
 
     e = cfg.emg
     if not e.channels:
-        raise ValueError(f"{cfg.name}: no [emg.channels] in the configuration")
+        raise ConfigError(f"{cfg.name}: no [emg.channels] in the configuration")
     base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
     return read_emg(base / (e.file or cfg.trial.emg)), EMGMapping({c: tuple(ms) for c, ms in e.channels.items()},
                                                                  dict(e.scale))
+
+
+def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
+    from .opensim_io.prepare import prepare
+
+    log(f"preparing {cfg.trial.name}{f' ({what})' if what else ''}: OpenSim, unless cached")
+    return prepare(cfg, cache=cache)[0]
 
 
 def find_configs(dataset: str, trial: str, config_dir: Path) -> list[RunConfig]:
     """The shipped configuration(s) of a dataset's trial (``all``: every trial of the dataset).
     Variants (simulated effects, the reference report) are left out."""
     from .config import load_config
-    from .errors import ConfigError
 
     found = {}
     for path in sorted(Path(config_dir).glob("*.toml")):
@@ -257,12 +264,13 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     targets, bands = [], []
     for k, cfg in enumerate(cfgs):
         cfg = apply_preset(cfg, preset)
+        log(f"diagnose: preparing {cfg.trial.name} ({k + 1}/{len(cfgs)}; OpenSim, unless cached)")
         trial, _ = prepare(cfg, cache=cache)
         rigid = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, tendon="rigid"))
         sampled = leg_muscles(trial.muscles, trial.leg)
         mc = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), cfg.run.levels, seed).draw(mc_samples))
         ctx = TrialContext(trial, condition_bounds(cfg, trial, log=log),
-                           {"rigid": lambda rigid=rigid: prepare(rigid, cache=cache)[0]}, mc)
+                           {"rigid": lambda rigid=rigid: _prepare_logged(rigid, cache, log, "rigid tendons")}, mc)
         grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
         on, off = stance_window(trial.time, grf)
         scored = (trial.time >= on) & (trial.time <= off)

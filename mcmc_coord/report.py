@@ -105,9 +105,10 @@ def build(run: Path, out: Path | None = None) -> Path:
     body.append('<p class="note">Contact forces are resultants on the child body, in body weights; '
                 "stance is normalised to 101 points (vertical GRF of the analysed foot above 20 N); impulses are "
                 "areas under the normalised curves. Reference = sample 0, all weights 1.</p>")
-    if any("simulated" in t for t in by_trial):
-        body.append('<p class="note"><b>Trials marked "simulated" carry literature strength losses applied to '
-                    "the model; they are not measured subjects.</b></p>")
+    changed = sorted({k.split("/", 1)[0] for k, plan in manifest.get("plans", {}).items() if plan.get("effects")})
+    if changed:  # from what the run applied, not from the trial's name
+        body.append(f'<p class="note"><b>{html.escape(", ".join(changed))}: the model carries simulated changes '
+                    "(e.g. literature strength losses); these are not measured subjects.</b></p>")
     summaries = {}
     for trial in sorted(by_trial) or run_trials(run):
         section, s = trial_section(run, trial, sorted(by_trial.get(trial, ["unconstrained"])))
@@ -142,7 +143,7 @@ def _json_default(o):
     raise TypeError(type(o))
 
 
-def build_cohort(cohort, bands_by_name: dict, tables: dict, out_dir: Path) -> Path:
+def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out_dir: Path) -> Path:
     """Cohort page: per-group knee bands, Fig. 5-9 across subjects, Tables 2-3 with tests."""
     from .analysis.cohorts import markdown_tables
 
@@ -177,7 +178,7 @@ def build_cohort(cohort, bands_by_name: dict, tables: dict, out_dir: Path) -> Pa
         for g, names in cohort.groups.items():
             vals: dict[str, list[float]] = {}
             for n in names:
-                for m, v in bands_summary(bands_by_name[n])["fig78_knee_muscle_impulse_pct"][which].items():
+                for m, v in summaries[n]["fig78_knee_muscle_impulse_pct"][which].items():
                     vals.setdefault(m.rsplit("_", 1)[0], []).append(v)
             data[g] = vals
         body.append(_img(figures.boxplot_figure(data, "impulse change vs reference (%)",
@@ -185,7 +186,7 @@ def build_cohort(cohort, bands_by_name: dict, tables: dict, out_dir: Path) -> Pa
         rows, columns = {}, None
         for g, names in cohort.groups.items():
             for n in names:
-                w = bands_summary(bands_by_name[n])["fig9_weights"]
+                w = summaries[n]["fig9_weights"]
                 columns = [c.rsplit("_", 1)[0] for c in w["names"]]
                 rows[f"{n} ({g})"] = w[which]
         body.append(_img(figures.heatmap_figure(rows, columns, f"weights of the {which.replace('_', ' ')} strategy (Fig. 9)")))
@@ -198,16 +199,6 @@ def build_cohort(cohort, bands_by_name: dict, tables: dict, out_dir: Path) -> Pa
     (out_dir / "cohort.md").write_text(md + "\n")
     (out_dir / "cohort.json").write_text(json.dumps(tables, indent=1, default=_json_default))
     return out
-
-
-_SUMMARY_CACHE: dict[int, dict] = {}
-
-
-def bands_summary(b) -> dict:
-    key = id(b)
-    if key not in _SUMMARY_CACHE:
-        _SUMMARY_CACHE[key] = summarise(b)
-    return _SUMMARY_CACHE[key]
 
 
 def build_diagnosis(result: dict, out: Path) -> Path:

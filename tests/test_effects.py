@@ -49,3 +49,26 @@ def test_strength_scaling_equals_opensim_with_the_changed_model(uhlrich, rng):
 def test_unknown_group_is_an_error(uhlrich):
     with pytest.raises(ConfigError, match="unknown muscle group"):
         strength_factors(uhlrich, {"quads": 0.5})
+
+
+def test_contact_force_penalty_matches_moments_and_lowers_the_knee_load(uhlrich):
+    from mcmc_coord.contact import joint_loads
+    from mcmc_coord.solve import solve_window
+    from mcmc_coord.solve.penalty import solve_penalised
+    from mcmc_coord.solve.window import moment_residual
+
+    knee = f"walker_knee_{uhlrich.leg}" if f"walker_knee_{uhlrich.leg}" in uhlrich.joints else next(
+        j for j in uhlrich.joints if "knee" in j and j.endswith("_" + uhlrich.leg))
+    k = uhlrich.joints.index(knee)
+
+    def knee_load(res):
+        forces = np.concatenate([res["forces"], res["reserve_actuation"]], axis=1)[None]
+        return joint_loads(uhlrich, forces).in_body_weights()[0, :, k]
+
+    plain = solve_window(uhlrich, np.ones((1, uhlrich.n_muscles)))
+    zero = solve_penalised(uhlrich, 0.0, knee)  # no penalty: plain static optimisation
+    assert np.abs(zero["activations"] - plain.activations[0]).max() < 1e-4
+    strong = solve_penalised(uhlrich, 50.0, knee)
+    for res in (zero, strong):
+        assert moment_residual(uhlrich, res["forces"][None], res["reserve_actuation"][None]).max() < 1e-4
+    assert knee_load(strong).max() < knee_load(zero).max() - 0.1  # BW

@@ -66,8 +66,11 @@ def test_notebook_runs(notebook, small_runs, monkeypatch):
     monkeypatch.setenv("MCMC_COORD_COHORT", str(cohort))
     monkeypatch.setenv("MCMC_COORD_RUNS", str(runs))
     monkeypatch.setenv("MCMC_COORD_CONFIGS", str(CONFIGS))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.delenv("MPLBACKEND", raising=False)
     nb = jupytext.read(notebook)
+    # execute() raises on the first failing cell; what is left to check is that figures show
     NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(notebook.parent)}}).execute()
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
-    assert not errors
+    images = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if "image/png" in o.get("data", {})]
+    if "plt." in notebook.read_text() or "figures." in notebook.read_text():
+        assert images, f"{notebook.name} drew no figure"

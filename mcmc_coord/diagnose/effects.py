@@ -181,9 +181,9 @@ class EmgTracking(Effect):
         for tol in values:
             lb = np.where(np.isnan(ctx.emg), 0.0, np.clip(ctx.emg - tol, 0, 1))
             ub = np.where(np.isnan(ctx.emg), 1.0, np.clip(ctx.emg + tol, 0, 1))
-            if ctx.bounds is not None:
+            if ctx.bounds is not None:  # within the run's own bounds (floor, or its EMG band)
                 lb = np.maximum(lb, ctx.bounds[0])
-                ub = np.maximum(ub, lb)
+                ub = np.maximum(np.minimum(ub, ctx.bounds[1]), lb)
             parts.append(_simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), (lb, ub)))
         return _stack(parts)
 

@@ -22,10 +22,10 @@ def rmse(sim: np.ndarray, meas: np.ndarray) -> float:
 
 
 def r_squared(sim: np.ndarray, meas: np.ndarray) -> float:
+    from ..modes import r_squared as r2
+
     ok = ~np.isnan(meas)
-    m, s = meas[ok], sim[ok]
-    tot = ((m - m.mean()) ** 2).sum()
-    return float(1.0 - ((m - s) ** 2).sum() / tot) if tot > 0 else float("nan")
+    return float(r2(meas[ok], sim[ok]))
 
 
 def peaks(sim: np.ndarray, meas: np.ndarray, pct_cycle: np.ndarray) -> list[dict]:

@@ -3,7 +3,7 @@
 Used by length calibration: a grid of factors once before the search (the surrogate of
 ``solve.variants``), and the calibrated lengths exactly after it. Changing the two properties
 needs a new system (``initSystem``, about 0.03 s for a gait model); each muscle is then
-equilibrated on its own (``prepare.muscle_tables``, about 5 ms per frame for seven muscles over the
+equilibrated on its own (``prepare._equilibrium_tables``, about 5 ms per frame for seven muscles over the
 48-point activation grid), so a 7 x 7 grid over four strides takes well under a minute.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ from ..config import RunConfig, stable_hash
 from ..errors import PrepareError
 from ..solve.variants import TABLES, LengthTables
 from ..trial import PreparedTrial
-from .prepare import muscle_tables
+from .prepare import _equilibrium_tables
 from .reference_tools import TrialModel
 
 class LengthTabulator(TrialModel):
@@ -58,7 +58,7 @@ class LengthTabulator(TrialModel):
         for frame in range(self.rows.size):
             self.set_frame(frame)
             try:
-                out[:, frame] = muscle_tables(self.built, self.handles, self.grid)
+                out[:, frame] = _equilibrium_tables(self.built, self.grid, self.handles)
             except RuntimeError as exc:
                 raise PrepareError(f"muscle equilibrium failed at frame {frame} with fibre factors {fibre} and "
                                    f"tendon factors {tendon}: {exc}") from None

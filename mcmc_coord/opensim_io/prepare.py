@@ -471,31 +471,26 @@ def _muscle_forces(mu, s) -> tuple[float, float, float]:
     return cap, max(mu.getPassiveFiberForce(s), 0.0) * cos_alpha, mu.getTendonForce(s)
 
 
-def _equilibrium_tables(built: BuiltModel, grid: np.ndarray):
-    """Active capacity, passive force and tendon force of every muscle at each grid activation."""
+def _equilibrium_tables(built: BuiltModel, grid: np.ndarray, muscles: list | None = None):
+    """Active capacity, passive force and tendon force of every muscle at each grid activation.
+
+    ``muscles``: some Millard muscles only, each equilibrated on its own (a muscle's equilibrium
+    depends on its own state only): the same values at a fraction of the model-wide cost.
+    """
     s, model = built.state, built.model
-    out = np.zeros((3, grid.size, len(built.muscles)))
+    chosen = built.muscles if muscles is None else muscles
+    out = np.zeros((3, grid.size, len(chosen)))
     for g, a in enumerate(grid):
-        for mu in built.muscles:
+        for mu in chosen:
             mu.setActivation(s, float(a))
-        model.equilibrateMuscles(s)
-        model.realizeDynamics(s)
-        for m, mu in enumerate(built.muscles):
-            out[:, g, m] = _muscle_forces(mu, s)
-    return out[0], out[1], out[2]
-
-
-def muscle_tables(built: BuiltModel, muscles: list, grid: np.ndarray):
-    """``_equilibrium_tables`` of some Millard muscles only: each is equilibrated on its own (its
-    equilibrium depends on its own state only), identical values at a fraction of the cost."""
-    s = built.state
-    out = np.zeros((3, grid.size, len(muscles)))
-    for g, a in enumerate(grid):
-        for mu in muscles:
-            mu.setActivation(s, float(a))
-            mu.computeInitialFiberEquilibrium(s)
-        built.model.realizeVelocity(s)
-        for m, mu in enumerate(muscles):
+            if muscles is not None:
+                mu.computeInitialFiberEquilibrium(s)
+        if muscles is None:
+            model.equilibrateMuscles(s)
+            model.realizeDynamics(s)
+        else:
+            model.realizeVelocity(s)
+        for m, mu in enumerate(chosen):
             out[:, g, m] = _muscle_forces(mu, s)
     return out[0], out[1], out[2]
 

@@ -9,14 +9,10 @@ through the general qpsolvers path, frame by frame with the same tendon procedur
 """
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
-import qpsolvers
-import scipy.sparse as sp
 
 from ..trial import PreparedTrial
-from .qp import SOLVER_SETTINGS, QPSolverError
+from .qp import solve_frame
 from .structure import frame_capacity
 
 
@@ -33,24 +29,13 @@ def solve_penalised(trial: PreparedTrial, alpha: float, joint: str, weights: np.
     scale = 2.0 * alpha / trial.body_weight_n ** 2
     for f in range(F):
         cap, passive = frame_capacity(trial, f, a_prev)
-        cap, passive = cap[0], passive[0]
         G = trial.reaction_map[f, j, 3:]  # (3, M + C): newtons per actuator unit force
-        Gx = np.hstack([G[:, :M] * cap, G[:, M:] * s])  # per activation / per reserve control
-        g0 = trial.reaction_base[f, j, 3:] + G[:, :M] @ passive
-        P = np.diag(np.concatenate([2.0 * w, np.full(C, 2.0 * reserve_weight)])) + scale * Gx.T @ Gx
-        q = scale * Gx.T @ g0
-        A = np.hstack([trial.moment_arms[f].T * cap, np.diag(s)])
-        b = trial.id_moments[f] - passive @ trial.moment_arms[f]
-        lower = np.concatenate([lb_all[f], np.full(C, -np.inf)])
-        upper = np.concatenate([ub_all[f], np.full(C, np.inf)])
-        problem = qpsolvers.Problem(sp.csc_matrix(P), q, None, None, sp.csc_matrix(A), b, lower, upper)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", PendingDeprecationWarning)
-            sol = qpsolvers.solve_problem(problem, solver=solver, **SOLVER_SETTINGS.get(solver, {}))
-        if not sol.found:
-            raise QPSolverError(f"{solver}: no solution at frame {f} (jcf penalty {alpha})")
-        a = np.clip(sol.x[:M], lb_all[f], ub_all[f])
-        acts[f], reserves[f] = a, sol.x[M:] * s
-        forces[f] = cap * a + passive
-        a_prev = a[None]
+        Gx = np.hstack([G[:, :M] * cap[0], G[:, M:] * s])  # per activation / per reserve control
+        g0 = trial.reaction_base[f, j, 3:] + G[:, :M] @ passive[0]
+        res = solve_frame(trial.moment_arms[f], cap, passive, trial.id_moments[f], 2.0 * w[None],
+                          np.full(C, 2.0 * reserve_weight), s, lb_all[f][None], ub_all[f][None], solver=solver,
+                          extra=(scale * Gx.T @ Gx, scale * Gx.T @ g0))
+        acts[f], reserves[f] = res.a[0], res.r[0] * s
+        forces[f] = cap[0] * res.a[0] + passive[0]
+        a_prev = res.a
     return {"activations": acts, "forces": forces, "reserve_actuation": reserves}

@@ -1,7 +1,7 @@
 """The general path: one QP per problem through qpsolvers (osqp by default, any backend).
 
-It cross-checks the fast path, and serves constraint types the fast path lacks (general linear
-inequalities such as EMG ratio pairs). It solves the whole frame at once, without the block
+It cross-checks the fast path, and serves objectives the fast path lacks (a non-diagonal
+Hessian, such as a contact-force term: ``penalty``). It solves the whole frame at once, without the block
 decomposition the fast path relies on, so agreement between the two also checks that split.
 """
 from __future__ import annotations
@@ -37,12 +37,13 @@ def available_solvers() -> list[str]:
 
 def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: np.ndarray,
                 ha: np.ndarray, hr: np.ndarray, s: np.ndarray, lb: np.ndarray, ub: np.ndarray,
-                solver: str = "osqp", G: np.ndarray | None = None, h: np.ndarray | None = None,
-                qa: np.ndarray | None = None) -> FrameQP:
+                solver: str = "osqp", qa: np.ndarray | None = None,
+                extra: tuple[np.ndarray, np.ndarray] | None = None) -> FrameQP:
     """B full-frame problems: MA (M, C); cap, passive, ha, lb, ub (B, M); moments (C,) or (B, C).
 
-    Optional ``G x <= h`` rows act on the muscle activations only: G (K, M), h (B, K) or (K,);
-    optional ``qa`` (B, M) is a linear cost term on the activations.
+    Optional ``qa`` (B, M) is a linear cost term on the activations; optional ``extra`` = (P, q)
+    adds ``1/2 x'Px + q'x`` over x = (activations, reserve controls): P (M + C, M + C), q
+    (M + C,) or (B, M + C).
     """
     if solver not in qpsolvers.available_solvers:
         raise QPSolverError(f"QP solver '{solver}' is not installed (available: {', '.join(available_solvers())})")
@@ -58,14 +59,14 @@ def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: n
     for k in range(B):
         A = sp.hstack([sp.csc_matrix(MA.T * cap[k]), reserve_block], format="csc")
         P = sp.diags(np.concatenate([ha[k], hr]), format="csc")
+        q = np.concatenate([qa[k], np.zeros(C)])
+        if extra is not None:
+            P = sp.csc_matrix(P + extra[0])
+            q = q + np.broadcast_to(extra[1], (B, M + C))[k]
         b = moments[k] - passive[k] @ MA
         lower = np.concatenate([lb[k], np.full(C, -np.inf)])
         upper = np.concatenate([ub[k], np.full(C, np.inf)])
-        Gk = hk = None
-        if G is not None:
-            Gk = sp.hstack([sp.csc_matrix(G), sp.csc_matrix((G.shape[0], C))], format="csc")
-            hk = np.broadcast_to(h, (B, G.shape[0]))[k]
-        problem = qpsolvers.Problem(P, np.concatenate([qa[k], np.zeros(C)]), Gk, hk, A, b, lower, upper)
+        problem = qpsolvers.Problem(P, q, None, None, A, b, lower, upper)
         with warnings.catch_warnings():  # osqp 1.x announces a future default of raise_error
             warnings.simplefilter("ignore", PendingDeprecationWarning)
             sol = qpsolvers.solve_problem(problem, solver=solver, **settings)
