@@ -153,18 +153,16 @@ def cmd_cohort(args) -> int:
 def cmd_modes(args) -> int:
     import json
 
-    from .emg import ActivationDynamics, emg_targets
     from .modes import MODES, mode_metrics, run_mode
     from .opensim_io.prepare import prepare
-    from .pipeline import emg_for
+    from .pipeline import emg_for, emg_targets_for
 
     cfg = load_config(args.config)
-    table, mapping = emg_for(cfg)  # before OpenSim: a config without EMG fails at once
+    emg_for(cfg)  # before OpenSim: a config without EMG fails at once
     _log(f"preparing {cfg.trial.name} (OpenSim, unless cached)")
     trial, _ = prepare(cfg, cache=args.cache)
     e = cfg.emg
-    dyn = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
-    targets = emg_targets(table, mapping, trial.muscles, trial.time, dyn)
+    targets = emg_targets_for(cfg, trial)
     results = {}
     weights = {"alpha": e.assisted_alpha, "beta": e.assisted_beta, "gamma": e.assisted_gamma}
     for mode in MODES:

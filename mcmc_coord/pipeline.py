@@ -60,18 +60,12 @@ def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):
         floor = (lb, np.ones_like(lb))
     if cfg.run.condition == "unconstrained":
         return floor
-    from .datasets import dataset_dir
-    from .emg import ActivationDynamics, EMGMapping, emg_targets, read_emg, tracking_bounds
+    from .emg import tracking_bounds
 
-    e = cfg.emg
-    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
-    table = read_emg(base / (e.file or cfg.trial.emg))
-    dynamics = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
-    mapping = EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, dict(e.scale))
-    targets = emg_targets(table, mapping, trial.muscles, trial.time, dynamics)
+    targets = emg_targets_for(cfg, trial, data_root)
     for w in targets.warnings:
         log(f"warning: {w}")
-    lb, ub = tracking_bounds(targets, e.tolerance)
+    lb, ub = tracking_bounds(targets, cfg.emg.tolerance)
     if floor is not None:
         lb = np.maximum(lb, floor[0])
         ub = np.maximum(ub, lb)
@@ -226,6 +220,17 @@ def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
     return prepare(cfg, cache=cache)[0]
 
 
+def emg_targets_for(cfg: RunConfig, trial, data_root=None):
+    """The configuration's EMG on the trial's frames and muscles, with its activation dynamics
+    when configured (``emg.EMGTargets``)."""
+    from .emg import ActivationDynamics, emg_targets
+
+    e = cfg.emg
+    table, mapping = emg_for(cfg, data_root)
+    dynamics = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
+    return emg_targets(table, mapping, trial.muscles, trial.time, dynamics)
+
+
 def find_configs(dataset: str, trial: str, config_dir: Path) -> list[RunConfig]:
     """The shipped configuration(s) of a dataset's trial (``all``: every trial of the dataset).
     Variants (simulated effects, the reference report) are left out."""
@@ -257,7 +262,6 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     from .diagnose.effects import TrialContext
     from .diagnose.engine import TrialTarget
     from .diagnose.measured import read_measured
-    from .emg import emg_targets
     from .opensim_io.prepare import prepare
     from .samplers import IIDSampler, expand_weights, leg_muscles
 
@@ -279,8 +283,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
         pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
         source = measured[k] if isinstance(measured, list) else measured
         if cfg.emg.channels:
-            table, mapping = emg_for(cfg)
-            ctx.emg = emg_targets(table, mapping, trial.muscles, trial.time).values
+            ctx.emg = emg_targets_for(cfg, trial).values
         if source == "emg":
             if ctx.emg is None:
                 from .errors import ConfigError
