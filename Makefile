@@ -1,20 +1,23 @@
 # mcmc_coord: make targets (see README). Every target sets up the environment first.
-PYTHON ?= python3.11
+# PYTHON: the newest supported CPython found (OpenSim 4.6 has wheels for 3.11-3.13), or PYTHON=...
+PYTHON ?= $(shell for p in python3.13 python3.12 python3.11; do command -v $$p >/dev/null 2>&1 && { echo $$p; break; }; done)
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 CONFIG ?= configs/uhlrich2022_sub1.toml
 ARGS   ?=
 
-.PHONY: setup data run test test-fast bench clean
+.PHONY: setup data run test test-fast lint bench clean print-python
 
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
-	@command -v $(PYTHON) >/dev/null || { echo "needs $(PYTHON) (the opensim wheel on PyPI is for CPython 3.11); set PYTHON=..."; exit 1; }
+	@test -n "$(PYTHON)" || { echo "needs CPython 3.11, 3.12 or 3.13 (python3.13/3.12/3.11 on PATH), or PYTHON=..."; exit 1; }
+	@$(PYTHON) -c 'import sys; sys.exit(not (3, 11) <= sys.version_info[:2] <= (3, 13))' 2>/dev/null || \
+		{ echo "$(PYTHON) is not CPython 3.11-3.13 (the versions OpenSim 4.6 publishes wheels for); set PYTHON=..."; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	$(BIN)/python -c "import opensim, numpy, scipy, osqp, qpsolvers, dask.distributed, pyarrow; print('environment ready: opensim', opensim.GetVersion())"
+	$(BIN)/python -c "import sys, opensim, numpy, scipy, osqp, qpsolvers, dask.distributed, pyarrow; print('environment ready: python', sys.version.split()[0], '/ opensim', opensim.GetVersion())"
 	@touch $@
 
 data: setup
@@ -30,8 +33,14 @@ test: setup
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow" $(ARGS)
 
+lint: setup
+	$(BIN)/ruff check mcmc_coord workers tests bench notebooks
+
 bench: setup
 	$(BIN)/python bench/run.py $(ARGS)
 
+print-python:
+	@echo $(PYTHON)
+
 clean:
-	rm -rf $(VENV) cache .pytest_cache
+	rm -rf $(VENV) .venv-* cache .pytest_cache

@@ -3,7 +3,7 @@
 Resolution order for the data root: ``$MCMC_COORD_DATA``; else ``../shared/data`` beside the
 project checkout when it exists; else the project's own ``data/`` folder, which ``make data``
 (``mcmc-coord data fetch``) fills from the public GitHub sources listed in
-``configs/datasets.toml``. No data file is ever part of the repository.
+``mcmc_coord/datasets.toml`` (package data). No data file is ever part of the repository.
 """
 from __future__ import annotations
 
@@ -20,7 +20,17 @@ from .errors import DataMissingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = PROJECT_ROOT / "configs"
-DATASETS_FILE = CONFIG_DIR / "datasets.toml"
+DATASETS_FILE = Path(__file__).resolve().with_name("datasets.toml")
+
+
+def default_fetch_root() -> Path:
+    """Where ``data fetch`` puts data: the checkout's ``data/`` (the README's workflow), or, for a
+    package installed from a wheel (no checkout around it), a per-user folder rather than
+    site-packages."""
+    if (PROJECT_ROOT / "pyproject.toml").is_file():
+        return PROJECT_ROOT / "data"
+    base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
+    return Path(base) / "mcmc_coord" / "data"
 
 
 
@@ -57,7 +67,7 @@ def candidate_roots() -> list[Path]:
     if env:
         roots.append(Path(env).expanduser())
     roots.append(PROJECT_ROOT.parent / "shared" / "data")
-    roots.append(PROJECT_ROOT / "data")
+    roots.append(default_fetch_root())
     return roots
 
 
@@ -136,7 +146,7 @@ def fetch_dataset(source: DatasetSource, target: Path, download=_download, log=p
             digest = hashlib.sha256(blob).hexdigest()
             if f.sha256 and digest != f.sha256:
                 raise DataMissingError(f"{source.name}: {url} has SHA-256 {digest[:12]}..., expected "
-                                       f"{f.sha256[:12]}... (the upstream file changed; see configs/datasets.toml)")
+                                       f"{f.sha256[:12]}... (the upstream file changed; see mcmc_coord/datasets.toml)")
             out = (tmp / f.dst).resolve()
             if not str(out).startswith(str(tmp.resolve()) + os.sep):
                 raise DataMissingError(f"{source.name}: refusing to write outside the dataset folder: {f.dst}")
@@ -160,7 +170,7 @@ def fetch(names: list[str] | None = None, root: Path | None = None, log=print, d
     unknown = [n for n in names if n not in sources]
     if unknown:
         raise DataMissingError(f"unknown dataset(s): {', '.join(unknown)} (known: {', '.join(sorted(sources))})")
-    root = Path(root) if root else PROJECT_ROOT / "data"
+    root = Path(root) if root else default_fetch_root()
     for name in names:
         if (root / name).is_dir():
             log(f"{name}: already present in {root / name}")
@@ -184,7 +194,7 @@ def ensure_data(names: list[str] | None = None, log=print) -> Path:
         missing = [n for n in names or [] if root is None or not (root / n).is_dir()]
         raise DataMissingError(f"$MCMC_COORD_DATA={os.environ['MCMC_COORD_DATA']} lacks {', '.join(missing)}; "
                                "point it at a folder holding them, or unset it and run `make data`")
-    log("data not found locally; fetching the public sources (see configs/datasets.toml)")
+    log("data not found locally; fetching the public sources (see mcmc_coord/datasets.toml)")
     return fetch(names, log=log)
 
 

@@ -6,11 +6,17 @@ Layout of a run folder ``RUN``::
     RUN/results/trial=<trial>/condition=<cond>/chunk-00000.parquet   one row per (sample, frame)
     RUN/weights/trial=<trial>/chunk-00000.parquet                     one row per sample
 
-Result columns: ``trial, condition, sample, frame, time``, then ``act_<muscle>``,
+Result columns: ``sample, frame, time``, then ``act_<muscle>``,
 ``force_<muscle>`` (N), ``reserve_<coordinate>`` (N.m or N), ``jcf_<joint>_x|y|z|res`` (N, on
 child in child frame unless configured otherwise), and the solver's own checks
 ``so_moment_residual`` (N.m) and ``so_iterations``. Weight columns: ``sample, w_<muscle>``.
 Values are float32 (7 significant digits: 0.001 N at 5 kN); the solver works in float64.
+
+``trial`` and ``condition`` are hive partitions: they live in the folder names only, never as
+columns inside the files. A column of the same name inside the files clashes with the partition
+field that pandas and ``pyarrow.dataset`` infer (``Unable to merge``), so the files leave them out
+and every reader (pandas, polars, duckdb, pyarrow.dataset; ``read_results`` here) adds them from
+the path. A reader of single files (MATLAB's ``parquetread``) takes them from the folder names.
 
 A chunk file is complete or absent: it is written to a temporary name, its row count and
 SHA-256 are recorded, and it is renamed into place. ``verify_chunk`` rejects truncated or
@@ -58,8 +64,6 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
     forces = sol.forces if report == "consistent" else sol.reported_forces
     flat = lambda x: np.ascontiguousarray(x.reshape(S * F, *x.shape[2:]), dtype=np.float32)  # noqa: E731
     cols: dict[str, pa.Array] = {
-        "trial": pa.DictionaryArray.from_arrays(np.zeros(S * F, dtype=np.int8), [trial.name]),
-        "condition": pa.DictionaryArray.from_arrays(np.zeros(S * F, dtype=np.int8), [condition]),
         "sample": pa.array(np.repeat(samples.astype(np.int32), F)),
         "frame": pa.array(np.tile(np.arange(F, dtype=np.int16), S)),
         "time": pa.array(np.tile(trial.time, S)),
@@ -143,13 +147,37 @@ def result_files(run: Path, trial: str | None = None, condition: str | None = No
     return sorted(base.glob(pattern))
 
 
+PARTITIONS = ("trial", "condition")
+
+
+def _partition_values(path: Path) -> dict[str, str]:
+    """``trial=<t>/condition=<c>`` folder names of a chunk file."""
+    return dict(part.split("=", 1) for part in path.parent.parts[-2:] if "=" in part)
+
+
+def _read_chunk(path: Path, columns: list[str] | None) -> pa.Table:
+    """One chunk with its partition columns first (from the path, as hive readers do)."""
+    wanted = None if columns is None else [c for c in columns if c not in PARTITIONS]
+    table = pq.read_table(path, columns=wanted)
+    # run folders written before the partitions moved out of the files still carry the columns
+    table = table.drop_columns([c for c in PARTITIONS if c in table.column_names])
+    values = _partition_values(path)
+    for i, name in enumerate(p for p in PARTITIONS if columns is None or p in columns):
+        table = table.add_column(i, name, pa.array([values[name]] * table.num_rows, pa.string()))
+    if columns is not None:
+        table = table.select(columns)
+    return table
+
+
 def read_results(run: Path, columns: list[str] | None = None, trial: str | None = None,
                  condition: str | None = None) -> pa.Table:
-    """Concatenate the chunk files (only the requested columns are read from disk)."""
+    """Concatenate the chunk files (only the requested columns are read from disk).
+
+    ``trial`` and ``condition`` come from the partition folders, as string columns."""
     files = result_files(run, trial, condition)
     if not files:
         raise FileNotFoundError(f"no result chunks under {Path(run) / 'results'} for trial={trial} condition={condition}")
-    return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
+    return pa.concat_tables([_read_chunk(f, columns) for f in files])
 
 
 def read_weights(run: Path, trial: str | None = None) -> pa.Table:

@@ -124,7 +124,7 @@ class PreparedTrial:
         return folder
 
     @classmethod
-    def load(cls, folder: str | Path) -> "PreparedTrial":
+    def load(cls, folder: str | Path) -> PreparedTrial:
         folder = Path(folder)
         meta_path, npz_path = folder / "trial.json", folder / "arrays.npz"
         if not meta_path.is_file() or not npz_path.is_file():

@@ -88,7 +88,7 @@ def test_data_root_order(tmp_path, monkeypatch):
 
 
 def test_every_dataset_file_is_listed_with_its_source(data_dir):
-    """configs/datasets.toml covers every file the configs use, with matching hashes."""
+    """mcmc_coord/datasets.toml covers every file the configs use, with matching hashes."""
     sources = datasets.load_sources()
     for name, src in sources.items():
         for f in src.files:

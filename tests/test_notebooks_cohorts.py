@@ -74,3 +74,18 @@ def test_notebook_runs(notebook, small_runs, monkeypatch):
               if "image/png" in o.get("data", {})]
     if "plt." in notebook.read_text() or "figures." in notebook.read_text():
         assert images, f"{notebook.name} drew no figure"
+
+
+def test_reading_and_reporting_a_run_never_imports_opensim(small_runs, tmp_path):
+    """A laptop without OpenSim (or a notebook server) can analyse a run made elsewhere.
+    Planted bug this catches: any ``import opensim`` reached from report/analysis code."""
+    import subprocess
+    import sys
+
+    runs, _ = small_runs
+    code = ("import sys; sys.modules['opensim'] = None\n"  # any import of opensim now raises ImportError
+            "from mcmc_coord.cli import main\n"
+            f"sys.exit(main(['report', {str(runs / 'uhlrich2022_sub1')!r}, '--out', {str(tmp_path / 'r.html')!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "r.html").is_file()

@@ -44,7 +44,7 @@ class LengthTables:
             if table.shape[:2] != shape or table.shape[-1] != len(self.muscles):
                 raise SolveError(f"{name} has shape {table.shape}; expected {shape} + (F, G, {len(self.muscles)})")
 
-    def variants(self, muscle_names, fibre: np.ndarray, tendon: np.ndarray) -> "LengthVariants":
+    def variants(self, muscle_names, fibre: np.ndarray, tendon: np.ndarray) -> LengthVariants:
         """Per-sample variants for (S, k) factors (clipped to the grid) on the trial ``muscle_names``."""
         fibre, tendon = np.atleast_2d(fibre), np.atleast_2d(tendon)
         k = len(self.muscles)

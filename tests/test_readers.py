@@ -1,0 +1,99 @@
+"""A run folder opens in the readers users already have: pandas, polars, duckdb, pyarrow.dataset.
+
+Planted bug this catches: a ``trial`` or ``condition`` column written inside the chunk files
+(pandas and pyarrow.dataset then fail with ``Unable to merge``), or partition values that do not
+survive a reader (a trial name with ``+``, as simulated-effect trials have).
+"""
+import dataclasses
+
+import numpy as np
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+import pytest
+
+from mcmc_coord.config import config_from_dict
+from mcmc_coord.runner import execute
+from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
+from mcmc_coord.store import read_results
+
+from synthetic import synthetic_trial
+
+TRIALS = ("walk1", "walk1+strength-knee_0.7")
+CONDITIONS = ("unconstrained", "emg_constrained")
+SAMPLES = 7
+
+
+def _run(trial, out, condition):
+    raw = {"name": "readers", "trial": {"dataset": "none", "name": trial.name, "model": "m", "coordinates": "c",
+                                        "inverse_dynamics": "i", "grf": "g", "start": 0.0, "end": 1.0, "leg": "l",
+                                        "external_loads": "x.xml"},
+           "run": {"chunk_size": 3}}
+    sampled = leg_muscles(trial.muscles, "l")
+    weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=1).draw(SAMPLES))
+    execute(config_from_dict(raw, "readers"), trial, weights, out, condition=condition, sampler_info={"name": "iid"})
+
+
+@pytest.fixture(scope="module")
+def run_folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    base = synthetic_trial()
+    for name in TRIALS:
+        for condition in CONDITIONS:
+            _run(dataclasses.replace(base, name=name), out, condition)
+    return out
+
+
+def _check(frame_rows, trial_col, condition_col, act, expected):
+    """Every (trial, condition) has all its rows, with the values read_results gives."""
+    assert len(frame_rows) == len(TRIALS) * len(CONDITIONS) * SAMPLES * expected["frames"]
+    assert sorted(set(trial_col)) == sorted(TRIALS)
+    assert sorted(set(condition_col)) == sorted(CONDITIONS)
+    np.testing.assert_array_equal(np.sort(np.asarray(act, dtype=np.float32)), expected["act"])
+
+
+@pytest.fixture(scope="module")
+def expected(run_folder):
+    table = read_results(run_folder)
+    trial = synthetic_trial()
+    return {"frames": trial.n_frames, "muscle": f"act_{trial.muscles[0]}",
+            "act": np.sort(table[f"act_{trial.muscles[0]}"].to_numpy())}
+
+
+def test_files_hold_no_partition_columns(run_folder):
+    for f in (run_folder / "results").rglob("*.parquet"):
+        names = pq.read_schema(f).names
+        assert "trial" not in names and "condition" not in names
+
+
+def test_read_results_adds_partitions(run_folder):
+    table = read_results(run_folder, columns=["trial", "condition", "sample"], trial=TRIALS[1],
+                         condition=CONDITIONS[1])
+    assert table.column_names == ["trial", "condition", "sample"]
+    assert set(table["trial"].to_pylist()) == {TRIALS[1]}
+    assert set(table["condition"].to_pylist()) == {CONDITIONS[1]}
+
+
+def test_pandas(run_folder, expected):
+    pd = pytest.importorskip("pandas")
+    df = pd.read_parquet(run_folder / "results")
+    _check(df, df["trial"].astype(str), df["condition"].astype(str), df[expected["muscle"]], expected)
+
+
+def test_polars(run_folder, expected):
+    pl = pytest.importorskip("polars")
+    df = pl.read_parquet(str(run_folder / "results" / "**" / "*.parquet"), hive_partitioning=True)
+    _check(df, df["trial"].to_list(), df["condition"].to_list(), df[expected["muscle"]].to_numpy(), expected)
+
+
+def test_duckdb(run_folder, expected):
+    duckdb = pytest.importorskip("duckdb")
+    rel = duckdb.sql(f"select trial, condition, \"{expected['muscle']}\" as a from "
+                     f"read_parquet('{run_folder / 'results'}/**/*.parquet', hive_partitioning = true)")
+    rows = rel.fetchall()
+    _check(rows, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows], expected)
+
+
+def test_pyarrow_dataset(run_folder, expected):
+    table = ds.dataset(run_folder / "results", format="parquet", partitioning="hive").to_table()
+    _check(range(table.num_rows), table["trial"].to_pylist(), table["condition"].to_pylist(),
+           table[expected["muscle"]].to_numpy(), expected)
