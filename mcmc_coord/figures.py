@@ -128,6 +128,28 @@ def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str)
     return fig
 
 
+#: vector formats the report writes besides the embedded PNG; no dates in the metadata, so the
+#: same run gives byte-identical files
+VECTOR_FORMATS = {"svg": {"Date": None}, "pdf": {"CreationDate": None, "ModDate": None}}
+
+
+def to_files(fig, stem, formats=tuple(VECTOR_FORMATS)) -> list:
+    """Save ``fig`` as ``<stem>.<format>`` for each format (SVG, PDF); returns the paths.
+
+    The figure stays open (``to_png`` closes it)."""
+    from pathlib import Path
+
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for fmt in formats:
+        path = stem.with_name(f"{stem.name}.{fmt}")
+        with plt.rc_context({"svg.hashsalt": "mcmc_coord"}):  # fixed SVG element ids, not random ones
+            fig.savefig(path, format=fmt, metadata=VECTOR_FORMATS.get(fmt))
+        paths.append(path)
+    return paths
+
+
 def to_png(fig, dpi: int = 110) -> bytes:
     import io
 
