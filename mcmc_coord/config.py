@@ -5,27 +5,41 @@ model is turned into a static-optimisation problem (tendons, reserves, contralat
 coordinates left out of moment matching, joints whose reactions are mapped) and how the
 Monte Carlo run samples weight vectors. Every field has the default a user would expect;
 unknown keys are errors, so a typo never silently falls back to a default.
+
+Validation (``validate``) has three layers, all before any data is read:
+
+1. types, derived from the dataclass annotations (``check_types``): an ``int`` field takes
+   integers only (not 2.5, "2" or true), a ``float`` field integers or finite floats (never a
+   string, a bool, nan or inf), tuples and tables are checked element by element, ``Literal``
+   fields take one of their values;
+2. physical ranges, one declarative table (``RULES``): masses, frequencies, tolerances, weights,
+   levels, strengths positive, counts at least 1, ...;
+3. relations between fields (start < end, replay needs a weight file, ...), and names that end
+   up in file and folder names (``safe_name``) or data paths that must stay in the dataset
+   folder (``datasets.data_path``).
+
+Every message names the key path (``run.samples``), the value and what is expected.
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
 import json
+import math
+import re
 import tomllib
+import types
+import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
 
-
-
-CONDITIONS = ("unconstrained", "emg_constrained")
-#: the allowed values of the [model] switches (the first is the default)
-MODEL_CHOICES = {"tendon": ("compliant", "rigid"), "contralateral": ("muscles", "actuators"),
-                 "muscle_model": ("equilibrium", "opensim_so"), "kinematics": ("filtfilt", "opensim"),
-                 "coupled": ("skip", "project"), "activation_floor": ("zero", "min_activation"),
-                 "moment_arms": ("all", "crossing")}
-TARGETS = ("uniform", "knee_impulse_high", "knee_impulse_low", "knee_peak_high", "knee_peak_low")
+Condition = Literal["unconstrained", "emg_constrained"]
+Target = Literal["uniform", "knee_impulse_high", "knee_impulse_low", "knee_peak_high", "knee_peak_low"]
+CONDITIONS = get_args(Condition)
+TARGETS = get_args(Target)
 
 
 @dataclass(frozen=True)
@@ -51,10 +65,10 @@ class TrialSpec:
     grf: str
     start: float
     end: float
-    leg: str
+    leg: Literal["l", "r"]
     external_loads: str = ""  # OpenSim ExternalLoads XML; alternative to external_forces
     external_forces: tuple[ExternalForceSpec, ...] = ()
-    ik_lowpass_hz: float = 6.0  # 2nd-order Butterworth, zero lag; <= 0 switches filtering off
+    ik_lowpass_hz: float = 6.0  # 2nd-order Butterworth, zero lag; 0 switches filtering off
     frame_stride: int = 1  # analyse every n-th row of the coordinates file (e.g. 10 for 1000 Hz data)
     emg: str = ""
     body_mass_kg: float | None = None  # default: the model's total mass
@@ -66,8 +80,8 @@ class TrialSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    tendon: str = "compliant"  # "compliant": the reference procedure; "rigid": every tendon rigid
-    contralateral: str = "muscles"  # "muscles" keeps them; "actuators" replaces them by reserves
+    tendon: Literal["compliant", "rigid"] = "compliant"  # "compliant": the reference procedure; "rigid": every tendon rigid
+    contralateral: Literal["muscles", "actuators"] = "muscles"  # "muscles" keeps them; "actuators" replaces them by reserves
     skip_coordinates: tuple[str, ...] = ()
     initial_activation: float = 0.125  # tendon state of the first frame (reference implementation)
     activation_grid: int = 48  # points of the per-frame equilibrium tables (compliant tendons)
@@ -75,21 +89,21 @@ class ModelSpec:
     # implementation and OpenSim's own dynamics see them (the wrapping solver reports
     # sub-millimetre arms of the gastrocnemii about hip and pelvis); "crossing": only the
     # coordinates a muscle's path anatomically spans (fewer OpenSim calls, smaller blocks)
-    moment_arms: str = "all"
+    moment_arms: Literal["all", "crossing"] = "all"
     # "equilibrium": the muscles' own model, equilibrated (compliant tendons as the reference
     # implementation); "opensim_so": what OpenSim's StaticOptimization tool uses (rigid-tendon
     # active fibre force per unit activation, its pennation projection, no passive force)
-    muscle_model: str = "equilibrium"
+    muscle_model: Literal["equilibrium", "opensim_so"] = "equilibrium"
     # "filtfilt": Butterworth forwards-backwards + central differences (the reference
     # implementation); "opensim": OpenSim's AnalyzeTool (padded IIR low-pass, quintic GCV splines)
-    kinematics: str = "filtfilt"
+    kinematics: Literal["filtfilt", "opensim"] = "filtfilt"
     # "skip": coupled coordinates (the patella's) are left out of moment matching; "project": their
     # generalised force is added to the independent coordinate through the coupler (what OpenSim's
     # StaticOptimization does by matching accelerations under the constraints)
-    coupled: str = "skip"
+    coupled: Literal["skip", "project"] = "skip"
     # lower bound of muscle activations in the optimisation: "zero" (the reference implementation)
     # or "min_activation" (the muscle's minimum, as OpenSim's StaticOptimization uses)
-    activation_floor: str = "zero"
+    activation_floor: Literal["zero", "min_activation"] = "zero"
 
 
 @dataclass(frozen=True)
@@ -103,17 +117,17 @@ class ReserveSpec:
 @dataclass(frozen=True)
 class ReactionSpec:
     joints: tuple[str, ...] = ()  # empty: hip, knee, patellofemoral and ankle of both legs
-    on: str = "child"
-    expressed_in: str = "child"
+    on: Literal["child", "parent"] = "child"
+    expressed_in: Literal["child", "parent", "ground"] = "child"
 
 
 @dataclass(frozen=True)
 class RunSpec:
     samples: int = 10_000
-    sampler: str = "iid"
+    sampler: Literal["iid", "mcmc", "replay"] = "iid"
     seed: int = 0
-    condition: str = "unconstrained"
-    report: str = "consistent"  # "consistent": forces that match the moments; "reference": post-hoc
+    condition: Condition = "unconstrained"
+    report: Literal["consistent", "reference"] = "consistent"  # "consistent": forces that match the moments; "reference": post-hoc
     levels: tuple[float, ...] = (1.0, 10.0, 100.0)
     weight_file: str = ""
     chunk_size: int = 500
@@ -124,7 +138,7 @@ class RunSpec:
     burn_in: int = 200
     thin: int = 13
     proposal_size: int = 3
-    target: str = "uniform"
+    target: Target = "uniform"
     beta: float = 10.0
 
 
@@ -133,8 +147,8 @@ class EMGSpec:
     """Measured EMG and how it maps to muscles (see ``mcmc_coord.emg``)."""
 
     file: str = ""  # default: trial.emg
-    channels: dict = field(default_factory=dict)  # channel -> [muscles]
-    scale: dict = field(default_factory=dict)  # channel -> amplitude factor (EMG not normalised to MVC)
+    channels: dict[str, tuple[str, ...]] = field(default_factory=dict)  # channel -> [muscles]
+    scale: dict[str, float] = field(default_factory=dict)  # channel -> amplitude factor (EMG not normalised to MVC)
     tolerance: float = 0.02  # |a - emg| <= tolerance in the emg_constrained condition
     activation_dynamics: bool = False  # seed 000 eqs. 1-2 on the EMG before synchronisation
     c1: float = -0.5
@@ -153,8 +167,8 @@ class EffectSpec:
     """Changes applied to the prepared trial before solving (see ``mcmc_coord.effects``)."""
 
     label: str = ""  # appended to the trial name in the results: "<trial>+<label>"
-    strength: dict = field(default_factory=dict)  # muscle group -> factor on max isometric force
-    strength_leg: str = "both"  # "both", "l", "r", or "" for the analysed leg
+    strength: dict[str, float] = field(default_factory=dict)  # muscle group -> factor on max isometric force
+    strength_leg: Literal["both", "l", "r", ""] = "both"  # "both", "l", "r", or "" for the analysed leg
 
     @property
     def active(self) -> bool:
@@ -185,13 +199,15 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    def with_run(self, **changes) -> "RunConfig":
+    def with_run(self, **changes) -> RunConfig:
         return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes))
 
 
 def _build(cls, table: dict, where: str):
+    """The section's dataclass from its TOML table; only unknown and missing keys are checked here
+    (types and ranges are ``validate``'s, so CLI overrides get the same checks)."""
     if not isinstance(table, dict):
-        raise ConfigError(f"[{where}] must be a table")
+        raise ConfigError(f"[{where}] must be a table, not {table!r}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(fields))
     if unknown:
@@ -209,19 +225,27 @@ def _build(cls, table: dict, where: str):
         raise ConfigError(f"[{where}] {exc}") from None
 
 
+SECTIONS = ("trial", "model", "reserves", "reactions", "run", "effects", "emg")
+
+
 def config_from_dict(raw: dict, source: str = "") -> RunConfig:
     raw = dict(raw)
-    unknown = sorted(set(raw) - {"name", "trial", "model", "reserves", "reactions", "run", "effects", "emg"})
+    unknown = sorted(set(raw) - {"name", *SECTIONS})
     if unknown:
         raise ConfigError(f"{source}: unknown section(s): {', '.join(unknown)}")
     if "trial" not in raw:
         raise ConfigError(f"{source}: missing [trial] section")
+    if not isinstance(raw["trial"], dict):
+        raise ConfigError(f"{source}: [trial] must be a table")
     trial_raw = dict(raw["trial"])
-    forces = tuple(_build(ExternalForceSpec, f, "trial.external_forces") for f in trial_raw.pop("external_forces", []))
+    forces_raw = trial_raw.pop("external_forces", [])
+    if not isinstance(forces_raw, list):
+        raise ConfigError(f"{source}: trial.external_forces must be [[trial.external_forces]] tables")
+    forces = tuple(_build(ExternalForceSpec, f, "trial.external_forces") for f in forces_raw)
     trial = _build(TrialSpec, {**trial_raw}, "trial")
     trial = dataclasses.replace(trial, external_forces=forces)
     cfg = RunConfig(
-        name=str(raw.get("name") or Path(source).stem or trial.name),
+        name=raw.get("name") or Path(source).stem or trial.name,  # not str(): a number is reported
         trial=trial,
         model=_build(ModelSpec, raw.get("model", {}), "model"),
         reserves=_build(ReserveSpec, raw.get("reserves", {}), "reserves"),
@@ -235,7 +259,9 @@ def config_from_dict(raw: dict, source: str = "") -> RunConfig:
     return cfg
 
 
-def load_config(path: str | Path) -> RunConfig:
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Read and validate a TOML configuration; ``overrides`` maps dotted keys (``run.samples``,
+    ``emg.tolerance``) to values that replace the file's before validation."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"configuration file not found: {path}")
@@ -243,72 +269,274 @@ def load_config(path: str | Path) -> RunConfig:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML ({exc})") from None
+    for key, value in (overrides or {}).items():
+        _set_dotted(raw, key, value)
     return config_from_dict(raw, str(path))
 
 
-def validate(cfg: RunConfig) -> None:
-    """Checks that need no data files; data-dependent checks happen in ``prepare``."""
-    t, m, r, run = cfg.trial, cfg.model, cfg.reserves, cfg.run
+def _set_dotted(raw: dict, key: str, value: Any) -> None:
+    *sections, leaf = key.split(".")
+    table = raw
+    for name in sections:
+        table = table.setdefault(name, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"--set {key}: {name} is not a section")
+    table[leaf] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key=value`` with a TOML value (``run.samples=500``, ``run.levels=[1, 10]``); a value that is
+    not TOML is taken as a string (``trial.leg=l``)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set expects key=value (e.g. run.samples=500), got {text!r}")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return key.strip(), parsed
+
+
+# --- layer 1: types from the annotations -------------------------------------------------------
+
+
+def _describe(tp) -> str:
+    """What a value of annotation ``tp`` looks like, for messages."""
+    origin, args = get_origin(tp), get_args(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(map(repr, args))
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args if a is not type(None))
+    if origin is tuple:
+        return f"a list of {_plural(args[0])}"
+    if origin is dict:
+        return f"a table of {_plural(args[1])}"
+    return {int: "an integer", float: "a finite number", str: "a string", bool: "true or false"}.get(
+        tp, getattr(tp, "__name__", str(tp)))
+
+
+def _plural(tp) -> str:
+    if get_origin(tp) is tuple:
+        return f"lists of {_plural(get_args(tp)[0])}"
+    return {int: "integers", float: "finite numbers", str: "strings"}.get(tp, _describe(tp))
+
+
+def _show(value) -> str:
+    """A value as the TOML file spelled it (lists, true/false), for messages."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_show(v) for v in value) + "]"
+    return repr(value)
+
+
+def _type_ok(value, tp) -> bool:
+    """Shallow: containers are checked element by element in ``_type_problems``."""
+    origin, args = get_origin(tp), get_args(tp)
+    if tp is Any:
+        return True
+    if origin is Literal:
+        return isinstance(value, str) and value in args
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, a) for a in args)
+    if tp is type(None):
+        return value is None
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:  # bool is an int subclass: `samples = true` must not mean 1
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tp is float:  # nan and inf pass every `> 0` test the wrong way, so they stop here
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if tp is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        return isinstance(value, (list, tuple))
+    if origin is dict:
+        return isinstance(value, dict)
+    if dataclasses.is_dataclass(tp):
+        return isinstance(value, tp)
+    return isinstance(value, tp)
+
+
+def _type_problems(value, tp, key: str) -> list[str]:
+    if not _type_ok(value, tp):
+        return [f"{key} must be {_describe(tp)}, not {_show(value)}"]
+    origin, args = get_origin(tp), get_args(tp)
+    if dataclasses.is_dataclass(value):
+        return check_types(value, key)
+    if origin is tuple:
+        return [p for i, v in enumerate(value) for p in _type_problems(v, args[0], f"{key}[{i}]")]
+    if origin is dict:
+        return [p for k, v in value.items() for p in
+                _type_problems(k, str, f"{key} key") + _type_problems(v, args[1], f"{key}.{k}")]
+    return []
+
+
+def check_types(obj, where: str = "") -> list[str]:
+    """Every field of the dataclass ``obj`` (recursively) against its annotation."""
+    hints = typing.get_type_hints(type(obj))
+    out = []
+    for f in dataclasses.fields(obj):
+        out += _type_problems(getattr(obj, f.name), hints[f.name], f"{where}.{f.name}" if where else f.name)
+    return out
+
+
+# --- layer 2: physical ranges --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Rule:
+    """``key`` (a dotted path into RunConfig) must satisfy ``ok``; ``each``: every element of a
+    list, or every value of a table, must."""
+
+    key: str
+    ok: Callable[[Any], bool]
+    expected: str
+    each: bool = False
+
+
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _at_least(n):
+    return lambda v: v >= n
+
+
+RULES: tuple[Rule, ...] = (
+    Rule("trial.body_mass_kg", lambda v: v is None or v > 0, "a positive mass in kg (or leave it out: the model's)"),
+    Rule("trial.ik_lowpass_hz", _at_least(0), "a cut-off frequency >= 0 Hz (0: no filtering)"),
+    Rule("trial.frame_stride", _at_least(1), "at least 1"),
+    Rule("model.initial_activation", lambda v: 0 < v <= 1, "an activation in (0, 1]"),
+    Rule("model.activation_grid", _at_least(8), "at least 8 grid points"),
+    Rule("reserves.ipsilateral_strength", _positive, "a positive strength (N.m per unit control)"),
+    Rule("reserves.contralateral_strength", _positive, "a positive strength (N.m per unit control)"),
+    Rule("reserves.residual_strength", _positive, "a positive strength (N.m per unit control)"),
+    Rule("reserves.weight", _positive, "a positive weight"),
+    Rule("run.samples", _at_least(1), "at least 1"),
+    Rule("run.seed", _at_least(0), "at least 0"),
+    Rule("run.levels", bool, "a non-empty list of positive weights"),
+    Rule("run.levels", _positive, "a positive weight", each=True),
+    Rule("run.chunk_size", _at_least(1), "at least 1"),
+    Rule("run.chains", _at_least(1), "at least 1"),
+    Rule("run.burn_in", _at_least(0), "at least 0"),
+    Rule("run.thin", _at_least(1), "at least 1"),
+    Rule("run.proposal_size", _at_least(1), "at least 1"),
+    Rule("run.beta", _positive, "a positive inverse temperature"),
+    Rule("emg.tolerance", _positive, "a positive activation tolerance"),
+    Rule("emg.scale", _positive, "a positive amplitude factor", each=True),
+    Rule("emg.channels", bool, "a non-empty list of muscle names", each=True),
+    Rule("emg.c1", lambda v: -1 < v < 1, "a coefficient in (-1, 1) (stable filter)"),
+    Rule("emg.c2", lambda v: -1 < v < 1, "a coefficient in (-1, 1) (stable filter)"),
+    Rule("emg.shape", lambda v: -3 <= v <= 0, "a shape factor A in [-3, 0]"),
+    Rule("emg.delay_s", _at_least(0), "a delay >= 0 s"),
+    Rule("emg.assisted_alpha", _positive, "a positive weight"),
+    Rule("emg.assisted_beta", _positive, "a positive weight"),
+    Rule("emg.assisted_gamma", _at_least(0), "a weight >= 0"),
+    Rule("effects.strength", _positive, "a positive factor on the maximum isometric force", each=True),
+)
+
+
+def _lookup(cfg: RunConfig, key: str):
+    value = cfg
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def check_ranges(cfg: RunConfig, rules: tuple[Rule, ...] = RULES) -> list[str]:
+    out = []
+    for rule in rules:
+        value = _lookup(cfg, rule.key)
+        if not rule.each:
+            items = [(rule.key, value)]
+        elif isinstance(value, dict):
+            items = [(f"{rule.key}.{k}", v) for k, v in value.items()]
+        else:
+            items = [(f"{rule.key}[{i}]", v) for i, v in enumerate(value)]
+        out += [f"{k} must be {rule.expected}, not {_show(v)}" for k, v in items if not rule.ok(v)]
+    return out
+
+
+# --- layer 3: names, paths, relations ------------------------------------------------------------
+
+#: names that become file or folder names: no separators, no leading dot or dash, no '..'
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._+@-]*")
+
+
+def safe_name_problem(value: str, key: str) -> str | None:
+    """Why ``value`` cannot be a file or folder name (None if it can). '@' is allowed because
+    stride windows are named ``<trial>@<start>``, '+' because effect trials are ``<trial>+<label>``."""
+    if SAFE_NAME.fullmatch(value) and ".." not in value:
+        return None
+    return (f"{key} must be a name of letters, digits and . _ + @ - (not starting with '.' or '-', "
+            f"no '..'; it becomes a file or folder name), not {value!r}")
+
+
+def check_names(cfg: RunConfig) -> list[str]:
+    names = {"name": cfg.name, "trial.name": cfg.trial.name, "trial.dataset": cfg.trial.dataset}
+    if cfg.effects.label:
+        names["effects.label"] = cfg.effects.label
+    return [p for k, v in names.items() if (p := safe_name_problem(v, k))]
+
+
+def data_paths(cfg: RunConfig) -> dict[str, str]:
+    """Every configured path into the dataset folder, by key."""
+    t = cfg.trial
+    paths = {"trial.model": t.model, "trial.coordinates": t.coordinates, "trial.grf": t.grf,
+             "trial.external_loads": t.external_loads, "trial.emg": t.emg, "emg.file": cfg.emg.file,
+             "run.weight_file": cfg.run.weight_file}
+    if t.inverse_dynamics != "compute":
+        paths["trial.inverse_dynamics"] = t.inverse_dynamics
+    return {k: v for k, v in paths.items() if v}
+
+
+def check_paths(cfg: RunConfig) -> list[str]:
+    from .datasets import data_path
+
+    out = []
+    for key, rel in data_paths(cfg).items():
+        try:
+            data_path(Path("<dataset folder>"), rel, key)  # the check prepare applies to the real folder
+        except ConfigError as exc:
+            out.append(str(exc))
+    return out
+
+
+def check_relations(cfg: RunConfig) -> list[str]:
+    t, run, e = cfg.trial, cfg.run, cfg.emg
     problems = []
-    if t.leg not in ("l", "r"):
-        problems.append(f"trial.leg must be 'l' or 'r', not {t.leg!r}")
-    if not (t.end > t.start):
-        problems.append(f"trial window is empty: start={t.start} end={t.end}")
-    if t.frame_stride < 1:
-        problems.append("trial.frame_stride must be at least 1")
+    if not t.end > t.start:
+        problems.append(f"trial window is empty: start={t.start} end={t.end} (expected start < end)")
     if bool(t.external_loads) == bool(t.external_forces):
         problems.append("give exactly one of trial.external_loads (XML) or [[trial.external_forces]]")
-    for key, allowed in MODEL_CHOICES.items():
-        if getattr(m, key) not in allowed:
-            problems.append(f"model.{key} must be {' or '.join(map(repr, allowed))}, not {getattr(m, key)!r}")
-    if not (0.0 < m.initial_activation <= 1.0):
-        problems.append("model.initial_activation must be in (0, 1]")
-    if m.activation_grid < 8:
-        problems.append("model.activation_grid must be at least 8 points")
-    for key in ("ipsilateral_strength", "contralateral_strength", "residual_strength", "weight"):
-        if not getattr(r, key) > 0:
-            problems.append(f"reserves.{key} must be positive")
-    if cfg.reactions.on not in ("child", "parent"):
-        problems.append("reactions.on must be 'child' or 'parent'")
-    if cfg.reactions.expressed_in not in ("child", "parent", "ground"):
-        problems.append("reactions.expressed_in must be 'child', 'parent' or 'ground'")
-    if run.samples < 1:
-        problems.append("run.samples must be at least 1")
-    if run.sampler not in ("iid", "mcmc", "replay"):
-        problems.append(f"run.sampler must be iid, mcmc or replay, not {run.sampler!r}")
     if run.sampler == "replay" and not run.weight_file:
         problems.append("run.sampler = 'replay' needs run.weight_file")
-    if run.report not in ("consistent", "reference"):
-        problems.append("run.report must be 'consistent' or 'reference'")
-    if not run.levels or any(not (lv > 0) for lv in run.levels):
-        problems.append("run.levels must be positive weights")
-    if run.chunk_size < 1:
-        problems.append("run.chunk_size must be at least 1")
-    if run.target not in TARGETS:
-        problems.append(f"run.target must be one of {', '.join(TARGETS)}, not {run.target!r}")
-    if run.chains < 1 or run.thin < 1 or run.burn_in < 0 or run.proposal_size < 1:
-        problems.append("run.chains, run.thin and run.proposal_size must be >= 1 and run.burn_in >= 0")
-    if run.beta <= 0:
-        problems.append("run.beta must be positive")
-    if run.condition not in CONDITIONS:
-        problems.append(f"run.condition must be one of {', '.join(CONDITIONS)}, not {run.condition!r}")
+    if len(set(run.levels)) != len(run.levels):
+        problems.append(f"run.levels must be distinct weights, not {list(run.levels)!r}")
     if run.condition == "emg_constrained":
-        if not cfg.emg.channels:
+        if not e.channels:
             problems.append("condition emg_constrained needs [emg.channels] (channel = [muscles])")
-        if not (cfg.emg.file or t.emg):
+        if not (e.file or t.emg):
             problems.append("condition emg_constrained needs an EMG file (trial.emg or emg.file)")
-    if not cfg.emg.tolerance > 0:
-        problems.append("emg.tolerance must be positive")
-    for channel, muscles in cfg.emg.channels.items():
-        if not isinstance(muscles, (list, tuple)) or not muscles:
-            problems.append(f"emg.channels.{channel} must be a list of muscle names")
-    eff = cfg.effects
-    if eff.active and not eff.label:
+    driven = [m for ms in e.channels.values() for m in ms]
+    twice = sorted({m for m in driven if driven.count(m) > 1})
+    if twice:
+        problems.append(f"emg.channels drive muscle(s) from two channels: {', '.join(twice)}")
+    unmapped = sorted(set(e.scale) - set(e.channels))
+    if unmapped:
+        problems.append(f"emg.scale names channel(s) not in emg.channels: {', '.join(unmapped)}")
+    if cfg.effects.active and not cfg.effects.label:
         problems.append("[effects] needs a label (it names the changed trial in the results)")
-    if any(not isinstance(v, (int, float)) or v <= 0 for v in eff.strength.values()):
-        problems.append("[effects] strength factors must be positive numbers")
-    if eff.strength_leg not in ("", "l", "r", "both"):
-        problems.append("effects.strength_leg must be 'both', 'l', 'r' or '' (the analysed leg)")
+    return problems
+
+
+def validate(cfg: RunConfig) -> None:
+    """Checks that need no data files (data-dependent checks happen in ``prepare`` and in
+    ``pipeline.check_inputs``). Ranges and relations are only checked on well-typed values."""
+    problems = check_types(cfg)
+    if not problems:
+        problems = check_ranges(cfg) + check_names(cfg) + check_paths(cfg) + check_relations(cfg)
     if problems:
         raise ConfigError(f"{cfg.source or cfg.name}: " + "; ".join(problems))
 

@@ -4,6 +4,11 @@ Resolution order for the data root: ``$MCMC_COORD_DATA``; else ``../shared/data`
 project checkout when it exists; else the project's own ``data/`` folder, which ``make data``
 (``mcmc-coord data fetch``) fills from the public GitHub sources listed in
 ``mcmc_coord/datasets.toml`` (package data). No data file is ever part of the repository.
+
+Path containment lives here too (``ensure_inside``, ``data_path``): every name or relative path
+that comes from a configuration or a data file and becomes a path is joined through them, so
+``name = "../../x"`` can neither read outside the dataset folder nor write outside a run folder
+or cache.
 """
 from __future__ import annotations
 
@@ -16,7 +21,7 @@ import tomllib
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
-from .errors import DataMissingError
+from .errors import ConfigError, DataMissingError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = PROJECT_ROOT / "configs"
@@ -90,9 +95,30 @@ def data_root(required: bool = True) -> Path | None:
     return None
 
 
+def ensure_inside(root: Path, path: Path, what: str = "") -> Path:
+    """``path``, if it lies inside ``root`` (lexically: '..' is resolved, symlinks are not, so a
+    data folder that links elsewhere on purpose keeps working); a ConfigError otherwise."""
+    root_n, path_n = os.path.normpath(os.path.abspath(root)), os.path.normpath(os.path.abspath(path))
+    if os.path.commonpath([root_n, path_n]) != root_n:
+        raise ConfigError(f"{what + ': ' if what else ''}refusing to use {path}: it lies outside {root}")
+    return Path(path)
+
+
+def data_path(base: Path, relative: str, what: str = "") -> Path:
+    """A configured data file: absolute paths as given, relative ones inside ``base`` (the dataset
+    folder). The one place a configured path is joined to the data."""
+    if Path(relative).is_absolute():
+        return Path(relative)
+    try:
+        return ensure_inside(base, Path(base) / relative)
+    except ConfigError:
+        raise ConfigError(f"{what or 'data path'} must be a path inside {base} (or an absolute path), "
+                          f"not {relative!r}") from None
+
+
 def dataset_dir(name: str) -> Path:
     root = data_root()
-    path = root / name
+    path = ensure_inside(root, root / name, "trial.dataset")
     if not path.is_dir():
         known = ", ".join(sorted(load_sources())) if DATASETS_FILE.exists() else "?"
         raise DataMissingError(
@@ -103,7 +129,7 @@ def dataset_dir(name: str) -> Path:
 
 
 def dataset_file(dataset: str, relative: str) -> Path:
-    path = dataset_dir(dataset) / relative
+    path = data_path(dataset_dir(dataset), relative)
     if not path.exists():
         raise DataMissingError(f"dataset '{dataset}' has no file '{relative}' (looked for {path})")
     return path

@@ -11,6 +11,13 @@ EMG-constrained static optimisation (the reference implementation's ``useEmgCons
 keeps each mapped muscle's activation within ``tolerance`` of its EMG:
 ``|a - max(emg, 0)| <= 0.02``. These are bounds on single activations, so the batched fast path
 solves them directly.
+
+Missing samples (NaN, inf) are never read as "no EMG": one inside the span the window's frames
+interpolate from (and, with activation dynamics, the electromechanical delay before it) is an
+error naming channel and time. One outside that span must not reach the window either: the
+recursive filter runs only over the finite stretch of EMG that ends at the window, from rest, and
+that stretch must be long enough for the filter to forget its initial state, or it is an error.
+Without NaN the stretch starts at the file's first sample, as it always did.
 """
 from __future__ import annotations
 
@@ -46,10 +53,20 @@ class ActivationDynamics:
         if self.delay_s < 0:
             raise ConfigError("electromechanical delay must be >= 0")
 
+    def delay_samples(self, rate_hz: float) -> int:
+        return int(round(self.delay_s * rate_hz))
+
+    def settle_samples(self, tol: float = 1e-3) -> int:
+        """Samples after which a start from rest is forgotten to ``tol``: the filter's poles are
+        -C1 and -C2, so its transient decays like max(|C1|, |C2|)^k (twice that many samples for
+        the k r^k of a double pole)."""
+        r = max(abs(self.c1), abs(self.c2), 1e-6)
+        return 2 * int(np.ceil(np.log(tol) / np.log(r)))
+
     def neural(self, excitation: np.ndarray, rate_hz: float) -> np.ndarray:
         """Eq. 1 along axis 0 (time) of (T, channels) excitations; u starts at rest (0)."""
         e = np.asarray(excitation, dtype=float)
-        d = int(round(self.delay_s * rate_hz))
+        d = self.delay_samples(rate_hz)
         alpha = (1.0 + self.c1) * (1.0 + self.c2)
         b1, b2 = self.c1 + self.c2, self.c1 * self.c2
         u = np.zeros_like(e)
@@ -95,29 +112,66 @@ def read_emg(path: str | Path) -> Table:
     return table
 
 
-def emg_targets(table: Table, mapping: EMGMapping, muscles: tuple[str, ...], frame_time: np.ndarray,
-                dynamics: ActivationDynamics | None = None) -> EMGTargets:
-    """Synchronise, process and map EMG to the analysed frames (see module docstring)."""
+def _read_span(time: np.ndarray, t0: float, t1: float) -> tuple[int, int]:
+    """First and last EMG sample that linear interpolation at frames in [t0, t1] reads."""
+    i0 = max(int(np.searchsorted(time, t0, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(time, t1, side="left")), time.size - 1)
+    return i0, i1
+
+
+def _finite_stretch(table: Table, channel: str, x: np.ndarray, t0: float, t1: float,
+                    dynamics: ActivationDynamics | None) -> int:
+    """Index where the processing of ``channel`` may start: 0 for a clean signal; after the last
+    missing sample before the window when the activation dynamics have time to settle. Raises
+    when a missing sample lies in the span the window reads."""
+    time = table.time
+    i0, i1 = _read_span(time, t0, t1)
+    rate = table.rate_hz()
+    lo = max(i0 - (dynamics.delay_samples(rate) if dynamics else 0), 0)
+    bad = np.flatnonzero(~np.isfinite(x[: i1 + 1]))
+    inside = bad[bad >= lo]
+    if inside.size:
+        j = int(inside[0])
+        raise DataFileError(f"{table.source}: EMG channel {channel} is {x[j]} at t={time[j]:.4f} s, inside the "
+                            f"analysed window {t0:.3f}-{t1:.3f} s (or the EMG it interpolates from)")
+    if not bad.size or dynamics is None:
+        return 0
+    start = int(bad[-1]) + 1
+    need = dynamics.settle_samples()
+    if lo - start < need:
+        raise DataFileError(
+            f"{table.source}: EMG channel {channel} is {x[bad[-1]]} at t={time[bad[-1]]:.4f} s, "
+            f"{t0 - time[bad[-1]]:.3f} s before the analysed window; the activation dynamics need "
+            f"{need / rate:.3f} s of finite EMG before it (plus the delay) to forget their start")
+    return start
+
+
+def channel_targets(table: Table, mapping: EMGMapping, frame_time: np.ndarray,
+                    dynamics: ActivationDynamics | None = None) -> tuple[np.ndarray, list[str]]:
+    """Per-channel EMG at the frames (F, C), processed as the module docstring says, and warnings.
+    Needs no model: the pipeline calls it before OpenSim to fail early on bad EMG."""
     missing = [c for c in mapping.channels if not table.has(c)]
     if missing:
         raise DataFileError(f"{table.source}: EMG channel(s) {', '.join(missing)} not in the file "
                             f"(channels: {', '.join(table.labels)})")
-    index = {m: i for i, m in enumerate(muscles)}
-    unknown = sorted({m for ms in mapping.channels.values() for m in ms if m not in index})
-    if unknown:
-        raise ConfigError(f"EMG mapping names muscle(s) not in the model: {', '.join(unknown)}")
-    twice = sorted({m for m in index if sum(m in ms for ms in mapping.channels.values()) > 1})
-    if twice:
-        raise ConfigError(f"EMG mapping drives muscle(s) from two channels: {', '.join(twice)}")
-    if frame_time[0] < table.time[0] - 1e-9 or frame_time[-1] > table.time[-1] + 1e-9:
+    t0, t1 = float(frame_time[0]), float(frame_time[-1])
+    if t0 < table.time[0] - 1e-9 or t1 > table.time[-1] + 1e-9:
         raise DataFileError(f"{table.source}: EMG covers {table.time[0]:.3f}-{table.time[-1]:.3f} s, "
-                            f"not the analysed window {frame_time[0]:.3f}-{frame_time[-1]:.3f} s")
-    names = list(mapping.channels)
-    raw = table.columns(names) * np.array([mapping.scale.get(c, 1.0) for c in names])
+                            f"not the analysed window {t0:.3f}-{t1:.3f} s")
     if dynamics is not None:
         dynamics.check()
-        raw = dynamics(np.clip(raw, 0.0, None), table.rate_hz())
-    synced = np.column_stack([np.interp(frame_time, table.time, raw[:, k]) for k in range(len(names))])
+    names = list(mapping.channels)
+    _, i1 = _read_span(table.time, t0, t1)
+    raw = table.columns(names) * np.array([mapping.scale.get(c, 1.0) for c in names])
+    starts = [_finite_stretch(table, c, raw[:, k], t0, t1, dynamics) for k, c in enumerate(names)]
+    synced = np.empty((frame_time.size, len(names)))
+    for s in sorted(set(starts)):  # channels sharing a start are filtered together (usually all: 0)
+        cols = [k for k in range(len(names)) if starts[k] == s]
+        seg = raw[s: i1 + 1, cols]
+        if dynamics is not None:  # causal: the stretch up to the window is all it needs
+            seg = dynamics(np.clip(seg, 0.0, None), table.rate_hz())
+        for j, k in enumerate(cols):
+            synced[:, k] = np.interp(frame_time, table.time[s: i1 + 1], seg[:, j])
     synced = np.clip(synced, 0.0, None)
     warnings = []
     for k, c in enumerate(names):
@@ -125,8 +179,22 @@ def emg_targets(table: Table, mapping: EMGMapping, muscles: tuple[str, ...], fra
             raise DataFileError(f"{table.source}: EMG channel {c} is zero over the whole window")
         if synced[:, k].max() > 1.0 + 1e-9:
             warnings.append(f"EMG channel {c} exceeds 1 (max {synced[:, k].max():.2f}) in the window")
+    return synced, warnings
+
+
+def emg_targets(table: Table, mapping: EMGMapping, muscles: tuple[str, ...], frame_time: np.ndarray,
+                dynamics: ActivationDynamics | None = None) -> EMGTargets:
+    """Synchronise, process and map EMG to the analysed frames (see module docstring)."""
+    index = {m: i for i, m in enumerate(muscles)}
+    unknown = sorted({m for ms in mapping.channels.values() for m in ms if m not in index})
+    if unknown:
+        raise ConfigError(f"EMG mapping names muscle(s) not in the model: {', '.join(unknown)}")
+    twice = sorted({m for m in index if sum(m in ms for ms in mapping.channels.values()) > 1})
+    if twice:
+        raise ConfigError(f"EMG mapping drives muscle(s) from two channels: {', '.join(twice)}")
+    synced, warnings = channel_targets(table, mapping, frame_time, dynamics)
     values = np.full((frame_time.size, len(muscles)), np.nan)
-    for k, c in enumerate(names):
+    for k, c in enumerate(mapping.channels):
         for m in mapping.channels[c]:
             values[:, index[m]] = synced[:, k]
     return EMGTargets(muscles, values, dict(mapping.channels), warnings)
@@ -136,6 +204,12 @@ def tracking_bounds(targets: EMGTargets, tolerance: float = 0.02) -> tuple[np.nd
     """Activation bounds (F, M): mapped muscles within ``tolerance`` of their EMG, others [0, 1]."""
     if not tolerance > 0:
         raise ConfigError("EMG tolerance must be positive")
+    # NaN marks an unmapped muscle (whole column); a NaN in a mapped one would drop its bound
+    partial = np.isnan(targets.values).any(axis=0) & ~np.isnan(targets.values).all(axis=0)
+    if partial.any():
+        m = int(np.flatnonzero(partial)[0])
+        f = int(np.flatnonzero(np.isnan(targets.values[:, m]))[0])
+        raise DataFileError(f"EMG target of {targets.muscles[m]} is NaN at frame {f}: refusing to leave it unbounded")
     lb = np.where(np.isnan(targets.values), 0.0, np.clip(targets.values - tolerance, 0.0, 1.0))
     ub = np.where(np.isnan(targets.values), 1.0, np.clip(targets.values + tolerance, 0.0, 1.0))
     # EMG above 1 + tolerance would leave an empty interval: hold the muscle at full activation

@@ -28,7 +28,7 @@ from scipy.signal import butter, filtfilt
 
 from .. import __version__
 from ..config import RunConfig, stable_hash
-from ..datasets import dataset_dir, file_sha256
+from ..datasets import data_path, dataset_dir, ensure_inside, file_sha256
 from ..errors import PrepareError
 from ..formats import DataFileError, Table, read_storage
 from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
@@ -66,7 +66,7 @@ def resolve_files(cfg: RunConfig, root: Path | None = None) -> TrialFiles:
     base = Path(root) / t.dataset if root else dataset_dir(t.dataset)
 
     def need(rel: str, what: str) -> Path:
-        path = base / rel
+        path = data_path(base, rel, f"trial.{what}")
         if not path.is_file():
             raise PrepareError(f"{what} file not found: {path} (trial.{what} = {rel!r})")
         return path
@@ -640,6 +640,7 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
     files = resolve_files(cfg, data_root)
     key = stable_hash({"config": cfg.prepare_key(), "inputs": files.hashes(), "versions": versions()})
     folder = Path(cache or cache_root()) / "prepared" / f"{cfg.trial.dataset}-{cfg.trial.name}-{key[:16]}"
+    ensure_inside(Path(cache or cache_root()) / "prepared", folder, "trial name")  # it may be rmtree'd below
     if not force and (folder / "trial.json").is_file():
         try:
             return PreparedTrial.load(folder), folder
