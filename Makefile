@@ -1,6 +1,7 @@
 # mcmc_coord: make targets (see README). Every target sets up the environment first.
-# PYTHON: the newest supported CPython found (OpenSim 4.6 has wheels for 3.11-3.13), or PYTHON=...
-PYTHON ?= $(shell for p in python3.13 python3.12 python3.11; do command -v $$p >/dev/null 2>&1 && { echo $$p; break; }; done)
+# PYTHON: the newest supported CPython that runs here (OpenSim 4.6 has wheels for 3.11-3.13), or
+# PYTHON=... (a pyenv shim of a version that is not active does not run, so each is tried).
+PYTHON ?= $(shell for p in python3.13 python3.12 python3.11; do $$p -c 'import sys' >/dev/null 2>&1 && { echo $$p; break; }; done)
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 CONFIG ?= configs/uhlrich2022_sub1.toml

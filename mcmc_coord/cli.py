@@ -1,4 +1,10 @@
-"""The ``mcmc-coord`` command line: thin wrappers over the library."""
+"""The ``mcmc-coord`` command line: thin wrappers over the library.
+
+Every command reads a TOML configuration (``configs/*.toml``) or a run folder, logs to stderr
+(``--quiet``: warnings and errors only) and prints its main product (a path, a table, JSON) to
+stdout. Input errors exit with status 2 and one line; an interrupted run exits 130 and resumes
+when the same command is given again.
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,8 +13,9 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .config import RunConfig, load_config
+from .config import CONDITIONS, TARGETS, RunConfig, load_config
 from .errors import ConfigError, McmcCoordError
+from .store import write_text_atomic
 
 
 def _positive_int(text: str) -> int:
@@ -38,12 +45,24 @@ def _headless() -> None:
     matplotlib.use("Agg")
 
 
+_QUIET = False
+
+
 def _log(msg: str) -> None:
+    """Progress and information on stderr; ``--quiet`` keeps only warnings."""
+    if not _QUIET or msg.startswith("warning"):
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _error(msg: str) -> None:
+    """Errors print whatever ``--quiet`` says."""
     print(msg, file=sys.stderr, flush=True)
 
 
 class Progress:
-    """A one-line terminal progress bar with ETA (quiet when stderr is not a terminal)."""
+    """A one-line terminal progress bar with ETA (a line per tenth when stderr is not a terminal;
+    nothing with ``--quiet``). Before the first chunk of this session finishes there is no rate,
+    so no ETA is shown rather than a made-up one."""
 
     def __init__(self, label: str, unit: str = "samples"):
         self.label, self.unit = label, unit
@@ -51,28 +70,43 @@ class Progress:
         self.start_units: int | None = None
         self.tty = sys.stderr.isatty()
 
-    def __call__(self, done: int, total: int, units: int) -> None:
+    def line(self, done: int, total: int, units: int) -> str:
         if self.start_units is None:
-            self.start_units = units
+            self.start_units = units  # chunks verified from an earlier run are not this run's rate
         elapsed = time.perf_counter() - self.t0
-        rate = (units - self.start_units) / elapsed if elapsed > 0 else 0.0
-        left = (total - done) * (units / max(done, 1)) if done else 0
-        eta = left / rate if rate > 0 else float("nan")
         width = 28
         bar = "#" * int(width * done / max(total, 1))
-        line = (f"{self.label} [{bar:<{width}}] {done}/{total} chunks, {units} {self.unit}, "
-                f"{rate:,.0f} {self.unit}/s, ETA {eta:5.0f} s" if done < total else
-                f"{self.label} [{bar:<{width}}] {done}/{total} chunks, {units} {self.unit} in {elapsed:.1f} s")
+        head = f"{self.label} [{bar:<{width}}] {done}/{total} chunks, {units} {self.unit}"
+        if done >= total:
+            return f"{head} in {elapsed:.1f} s"
+        rate = (units - self.start_units) / elapsed if elapsed > 0 else 0.0
+        if rate <= 0:
+            return f"{head}, starting"
+        left = (total - done) * units / max(done, 1)
+        return f"{head}, {rate:,.0f} {self.unit}/s, ETA {left / rate:.0f} s"
+
+    def __call__(self, done: int, total: int, units: int) -> None:
+        if _QUIET:
+            return
+        line = self.line(done, total, units)
         if self.tty:
             print("\r" + line, end="" if done < total else "\n", file=sys.stderr, flush=True)
         elif done == total or done % max(total // 10, 1) == 0:
             print(line, file=sys.stderr, flush=True)
 
 
+def _config(args) -> RunConfig:
+    """The configuration file with ``--set key=value`` overrides applied, validated."""
+    from .config import parse_override
+
+    overrides = dict(parse_override(text) for text in getattr(args, "set", None) or [])
+    return load_config(args.config, overrides)
+
+
 def cmd_prepare(args) -> int:
     from .opensim_io.prepare import prepare
 
-    cfg = load_config(args.config)
+    cfg = _config(args)
     trial, folder = prepare(cfg, cache=args.cache, force=args.force, log=_log if args.verbose else None)
     _log(f"prepared {trial.name}: {trial.n_frames} frames, {trial.n_muscles} muscles, "
          f"{len(trial.coordinates)} reserves, joints {', '.join(trial.joints)}")
@@ -86,7 +120,7 @@ def _apply_overrides(cfg: RunConfig, args) -> RunConfig:
         value = getattr(args, key, None)
         if value is not None:
             changes[key] = value
-    if getattr(args, "chunk_size", None):
+    if getattr(args, "chunk_size", None) is not None:
         changes["chunk_size"] = args.chunk_size
     cfg = cfg.with_run(**changes)
     from .config import validate
@@ -96,15 +130,15 @@ def _apply_overrides(cfg: RunConfig, args) -> RunConfig:
 
 
 def cmd_run(args) -> int:
-    from workers.cluster import open_executor
+    from workers.cluster import ClusterSpec, open_executor
 
     from .datasets import ensure_data
     from .pipeline import run_config
 
-    cfg = _apply_overrides(load_config(args.config), args)
+    cfg = _apply_overrides(_config(args), args)
     out = Path(args.out or Path("runs") / cfg.name)
     ensure_data([cfg.trial.dataset], log=_log)
-    with open_executor(args.scheduler, args.workers) as executor:
+    with open_executor(ClusterSpec.from_args(args), log=_log) as executor:
         _log(f"executor: {executor.description}")
         summary = run_config(cfg, out, executor, cache=args.cache, log=_log, verbose=args.verbose,
                              progress=Progress(f"{cfg.trial.name}/{cfg.run.condition}"))
@@ -123,7 +157,7 @@ def cmd_report(args) -> int:
     _headless()
     from .report import build
 
-    out = build(args.run, args.out)
+    out = build(args.run, args.out, log=_log)  # a damaged chunk is an error, an unfinished run a warning
     _log(f"report written: {out} (numbers in {out.with_suffix('.json')})")
     print(out)
     return 0
@@ -133,7 +167,7 @@ def cmd_cohort(args) -> int:
     _headless()
     import contextlib
 
-    from workers.cluster import open_executor
+    from workers.cluster import ClusterSpec, open_executor
 
     from .analysis.cohorts import load_cohort
     from .datasets import CONFIG_DIR
@@ -141,7 +175,7 @@ def cmd_cohort(args) -> int:
 
     cohort = load_cohort(args.cohort)
     out = Path(args.out or Path("runs") / f"cohort-{cohort.name}")
-    ctx = open_executor(args.scheduler, args.workers) if args.run_missing else contextlib.nullcontext(None)
+    ctx = open_executor(ClusterSpec.from_args(args), log=_log) if args.run_missing else contextlib.nullcontext(None)
     with ctx as executor:
         page = run_cohort(cohort, args.configs or CONFIG_DIR, out, executor, args.run_missing, args.samples,
                           args.cache, log=_log)
@@ -157,7 +191,7 @@ def cmd_modes(args) -> int:
     from .opensim_io.prepare import prepare
     from .pipeline import emg_for, emg_targets_for
 
-    cfg = load_config(args.config)
+    cfg = _config(args)
     emg_for(cfg)  # before OpenSim: a config without EMG fails at once
     _log(f"preparing {cfg.trial.name} (OpenSim, unless cached)")
     trial, _ = prepare(cfg, cache=args.cache)
@@ -170,17 +204,19 @@ def cmd_modes(args) -> int:
         results[mode] = mode_metrics(trial, res, targets.values)
     _print_modes(results)
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
+        write_text_atomic(args.json, json.dumps(results, indent=1))
     return 0
 
 
 def _print_modes(results: dict) -> None:
+    import numpy as np
+
     coords = list(next(iter(results.values()))["moments"])
     print(f"{'mode':20s} " + " ".join(f"{c[:14]:>16s}" for c in coords) + "  EMG R2 (median) max reserve")
     for mode, m in results.items():
         cells = " ".join(f"{m['moments'][c]['r2']:7.3f}/{m['moments'][c]['rmse_nm_per_kg']:.3f}" for c in coords)
         exc = m.get("excitations", {})
-        med = float(__import__("numpy").median([v["r2"] for v in exc.values()])) if exc else float("nan")
+        med = float(np.median([v["r2"] for v in exc.values()])) if exc else float("nan")
         print(f"{mode:20s} {cells}   {med:8.3f}   {m['max_reserve_nm']:8.2f}")
     print("(cells: moment R2 / RMSE in N.m/kg, muscles only, vs inverse dynamics; EMG R2: median over channels)")
 
@@ -196,7 +232,7 @@ def cmd_calibrate(args) -> int:
     from .opensim_io.prepare import prepare
     from .pipeline import emg_for, stride_configs
 
-    cfg = load_config(args.config)
+    cfg = _config(args)
     if not 0 < args.calibrate_on < args.strides:
         raise ConfigError(f"--calibrate-on must be between 1 and --strides - 1 ({args.strides - 1}) so that "
                           "strides are left to evaluate on")
@@ -250,7 +286,7 @@ def cmd_calibrate(args) -> int:
          f"({result.evaluations} evaluations)")
     print(json.dumps({k: v for k, v in out["calibration"].items()}, indent=1))
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+        write_text_atomic(args.json, json.dumps(out, indent=1))
     return 0
 
 
@@ -279,7 +315,7 @@ def cmd_diagnose(args) -> int:
         _log(f"  {r['effect']:45s} {r['gap_before']:.3f} -> {r['gap_after']:.3f}  shrink {r['shrink_pct']:5.1f} %  {r['params']}")
     text = json.dumps(result, indent=1, default=float)
     if args.json:
-        Path(args.json).write_text(text)
+        write_text_atomic(args.json, text)
     if args.report:
         from .report import build_diagnosis
 
@@ -287,6 +323,19 @@ def cmd_diagnose(args) -> int:
         _log(f"report: {args.report}")
     if not args.json:
         print(text)
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_strategy
+
+    result = export_strategy(args.run, args.sample, args.fmt, args.out, args.trial, args.condition)
+    _log(f"exported {result.trial}/{result.condition} sample {result.sample} ({result.criterion}; knee peak "
+         f"{result.knee_peak_bw:.3f} BW) as {result.fmt}")
+    for note in result.notes:
+        _log(f"note: {note}")
+    for path in result.paths:
+        print(path)
     return 0
 
 
@@ -301,103 +350,181 @@ def cmd_data(args) -> int:
     return 0
 
 
+CONFIG_HELP = "TOML configuration of one trial, e.g. configs/uhlrich2022_sub1.toml"
+CACHE_HELP = "prepared-trial cache folder (default: $MCMC_COORD_CACHE, else ./cache)"
+SET_HELP = ("override one configuration value before validation, as a dotted key and a TOML value "
+            "(repeatable), e.g. --set run.levels='[1, 10]' --set emg.tolerance=0.05")
+
+EXAMPLES = {
+    "prepare": "mcmc-coord prepare configs/uhlrich2022_sub1.toml -v",
+    "run": ("mcmc-coord run configs/uhlrich2022_sub1.toml\n"
+            "  mcmc-coord run configs/uhlrich2022_sub1.toml --samples 500 --out runs/small --scheduler inline\n"
+            "  mcmc-coord run configs/uhlrich2022_sub1.toml --condition emg_constrained --set emg.tolerance=0.05"),
+    "report": "mcmc-coord report runs/uhlrich2022_sub1",
+    "cohort": "mcmc-coord cohort configs/cohorts/kainz_td_vs_pa.toml --run-missing --samples 1000",
+    "modes": "mcmc-coord modes configs/uhlrich2022_sub1.toml --json modes.json",
+    "calibrate": "mcmc-coord calibrate configs/uhlrich2022_sub1.toml --strides 6 --calibrate-on 4 --dynamics",
+    "diagnose": ("mcmc-coord diagnose --dataset bicer2022_gc5 --trial all "
+                 "--measured eTibia_data.mat --json gap.json --report gap.html"),
+    "data": "mcmc-coord data where\n  mcmc-coord data fetch uhlrich2022_sub1",
+}
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the examples' line breaks."""
+
+
+def _subcommand(sub, name: str, help: str, func) -> argparse.ArgumentParser:
+    example = EXAMPLES.get(name)
+    sp = sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".",
+                        formatter_class=_Formatter, epilog=f"example:\n  {example}" if example else None)
+    sp.set_defaults(func=func)
+    return sp
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mcmc-coord", description=__doc__)
+    from workers.cluster import add_cluster_arguments
+
+    p = argparse.ArgumentParser(prog="mcmc-coord", description=__doc__.replace("``", ""), formatter_class=_Formatter,
+                                epilog="'mcmc-coord COMMAND --help' describes each command.")
     p.add_argument("--version", action="version", version=f"mcmc-coord {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("-q", "--quiet", action="store_true", help="print warnings and errors only (no progress)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    pp = sub.add_parser("prepare", help="run OpenSim once on a trial and cache the arrays")
-    pp.add_argument("config")
-    pp.add_argument("--cache", type=Path, help="cache folder (default: $MCMC_COORD_CACHE or ./cache)")
-    pp.add_argument("--force", action="store_true", help="prepare again even when cached")
-    pp.add_argument("-v", "--verbose", action="store_true")
-    pp.set_defaults(func=cmd_prepare)
+    pp = _subcommand(sub, "prepare", "run OpenSim once on a trial and cache the arrays", cmd_prepare)
+    pp.add_argument("config", help=CONFIG_HELP)
+    pp.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    pp.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pp.add_argument("--force", action="store_true", help="prepare again even when a valid cache entry exists")
+    pp.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step")
 
-    pr = sub.add_parser("run", help="solve N weight vectors and write Parquet results")
-    pr.add_argument("config")
-    pr.add_argument("--samples", type=int)
-    pr.add_argument("--sampler", choices=["iid", "mcmc", "replay"])
-    pr.add_argument("--target", help="mcmc target: uniform, knee_impulse_high|low, knee_peak_high|low")
-    pr.add_argument("--seed", type=int)
-    pr.add_argument("--condition")
-    pr.add_argument("--report", choices=["consistent", "reference"])
-    pr.add_argument("--chunk-size", type=int, dest="chunk_size")
-    pr.add_argument("--scheduler", help="address of a running dask scheduler (default: a local cluster; "
-                    "'inline': no dask)")
-    pr.add_argument("--workers", type=int, help="local cluster size (default: one per core)")
-    pr.add_argument("--out", type=Path, help="run folder (default: runs/<config name>)")
-    pr.add_argument("--cache", type=Path)
-    pr.add_argument("-v", "--verbose", action="store_true")
-    pr.set_defaults(func=cmd_run)
+    pr = _subcommand(sub, "run", "solve N weight vectors and write Parquet results", cmd_run)
+    pr.add_argument("config", help=CONFIG_HELP)
+    pr.add_argument("--samples", type=_positive_int,
+                    help="weight vectors to solve, sample 0 = all ones (default: run.samples, 10000 in the shipped configs)")
+    pr.add_argument("--sampler", choices=["iid", "mcmc", "replay"],
+                    help="iid: independent uniform levels; mcmc: Metropolis-Hastings; replay: rows of run.weight_file "
+                         "(default: run.sampler, iid)")
+    pr.add_argument("--target", choices=list(TARGETS),
+                    help="mcmc target density (default: run.target, uniform)")
+    pr.add_argument("--seed", type=int, help="random seed of the sampler (default: run.seed, 0)")
+    pr.add_argument("--condition", choices=list(CONDITIONS),
+                    help="emg_constrained bounds activations by the EMG band (default: run.condition, unconstrained)")
+    pr.add_argument("--report", choices=["consistent", "reference"],
+                    help="reported forces: consistent with the matched moments, or the reference implementation's "
+                         "post-hoc report (default: run.report, consistent)")
+    pr.add_argument("--chunk-size", type=_positive_int, dest="chunk_size",
+                    help="samples per task and per Parquet file (default: run.chunk_size, 500)")
+    pr.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    add_cluster_arguments(pr)  # --scheduler, --workers, --cluster slurm|pbs, --jobs, ... (workers/cluster.py)
+    pr.add_argument("--out", type=Path, help="run folder; the same folder again resumes (default: runs/<config name>)")
+    pr.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pr.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step of prepare")
 
-    pp2 = sub.add_parser("report", help="one HTML page with the bands, tables and diagnostics of a run")
-    pp2.add_argument("run", type=Path)
-    pp2.add_argument("--out", type=Path, help="default: RUN/report.html")
-    pp2.set_defaults(func=cmd_report)
+    pp2 = _subcommand(sub, "report", "one HTML page with the bands, tables and diagnostics of a run", cmd_report)
+    pp2.add_argument("run", type=Path, help="run folder (the one `mcmc-coord run` wrote, e.g. runs/uhlrich2022_sub1)")
+    pp2.add_argument("--out", type=Path, help="HTML file; its numbers go beside it as .json (default: RUN/report.html)")
 
-    pc = sub.add_parser("cohort", help="tables and figures comparing groups of runs")
+    pc = _subcommand(sub, "cohort", "tables and figures comparing groups of runs", cmd_cohort)
     pc.add_argument("cohort", type=Path, help="cohort file, e.g. configs/cohorts/kainz_td_vs_pa.toml")
     pc.add_argument("--run-missing", action="store_true", help="run members without a complete run first")
-    pc.add_argument("--samples", type=int, help="samples per member (default: each configuration's)")
+    pc.add_argument("--samples", type=_positive_int, help="samples per member (default: each configuration's run.samples)")
     pc.add_argument("--configs", type=Path, help="folder of the member configurations (default: configs/)")
-    pc.add_argument("--scheduler")
-    pc.add_argument("--workers", type=int)
-    pc.add_argument("--cache", type=Path)
-    pc.add_argument("--out", type=Path, help="default: runs/cohort-<name>")
-    pc.set_defaults(func=cmd_cohort)
+    add_cluster_arguments(pc)
+    pc.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pc.add_argument("--out", type=Path, help="cohort report folder (default: runs/cohort-<name>)")
 
-    pm = sub.add_parser("modes", help="EMG-driven, -hybrid, -assisted and SO on one trial, with R2/RMSE")
-    pm.add_argument("config")
-    pm.add_argument("--json", type=Path)
-    pm.add_argument("--cache", type=Path)
-    pm.set_defaults(func=cmd_modes)
+    pm = _subcommand(sub, "modes", "EMG-driven, -hybrid, -assisted and SO on one trial, with R2/RMSE", cmd_modes)
+    pm.add_argument("config", help=CONFIG_HELP + " (with [emg] channels)")
+    pm.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    pm.add_argument("--json", type=Path, help="also write the metrics table as JSON to this file")
+    pm.add_argument("--cache", type=Path, help=CACHE_HELP)
 
-    pk = sub.add_parser("calibrate", help="calibrate strengths (activation dynamics, lengths) on strides of a trial")
-    pk.add_argument("config")
-    pk.add_argument("--strides", type=_positive_int, default=6, help="consecutive stances from the configured window")
-    pk.add_argument("--calibrate-on", type=int, default=4, dest="calibrate_on")
-    pk.add_argument("--objective", choices=["minMoments", "minJCF"], default="minMoments")
-    pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid")
-    pk.add_argument("--dynamics", action="store_true", help="also calibrate A, C1, C2")
+    pk = _subcommand(sub, "calibrate", "calibrate strengths (activation dynamics, lengths) on strides of a trial",
+                     cmd_calibrate)
+    pk.add_argument("config", help=CONFIG_HELP + " (with [emg] channels)")
+    pk.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    pk.add_argument("--strides", type=_positive_int, default=6,
+                    help="consecutive stances cut from the configured window (default: 6)")
+    pk.add_argument("--calibrate-on", type=int, default=4, dest="calibrate_on",
+                    help="the first K strides calibrate, the rest evaluate (default: 4)")
+    pk.add_argument("--objective", choices=["minMoments", "minJCF"], default="minMoments",
+                    help="calibration objective (default: minMoments)")
+    pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid",
+                    help="neural-solution mode the calibration drives (default: emg_hybrid)")
+    pk.add_argument("--dynamics", action="store_true", help="also calibrate the activation dynamics A, C1, C2")
     pk.add_argument("--lengths", action="store_true",
                     help="also calibrate optimal fibre and tendon slack lengths (OpenSim tabulates a grid first)")
     pk.add_argument("--length-grid", default=(7, 25), type=_length_grid, dest="length_grid",
-                    help="grid points on the fibre x tendon factor axes (default 7x25)")
-    pk.add_argument("--maxiter", type=int, default=40)
-    pk.add_argument("--seed", type=int, default=0)
-    pk.add_argument("--json", type=Path)
-    pk.add_argument("--cache", type=Path)
-    pk.set_defaults(func=cmd_calibrate)
+                    help="grid points on the fibre x tendon factor axes (default: 7x25)")
+    pk.add_argument("--maxiter", type=_positive_int, default=40,
+                    help="differential-evolution generations (default: 40)")
+    pk.add_argument("--seed", type=int, default=0, help="seed of the global search (default: 0)")
+    pk.add_argument("--json", type=Path, help="also write calibration and held-out metrics as JSON to this file")
+    pk.add_argument("--cache", type=Path, help=CACHE_HELP)
 
-    pg = sub.add_parser("diagnose", help="where the simulation leaves a measurement, and which effect explains it")
-    pg.add_argument("--dataset", required=True)
+    pg = _subcommand(sub, "diagnose", "where the simulation leaves a measurement, and which effect explains it",
+                     cmd_diagnose)
+    pg.add_argument("--dataset", required=True, help="dataset name, as in configs/*.toml [trial] dataset")
     pg.add_argument("--trial", action="append", required=True, help="trial name (repeatable), or 'all'")
     pg.add_argument("--measured", action="append", required=True,
                     help="measured file (per trial, or one with a {trial} placeholder, or 'emg')")
-    pg.add_argument("--preset", choices=["opensim-so"], help="reproduce OpenSim's StaticOptimization tool")
-    pg.add_argument("--strides", type=int, help="split one trial into this many consecutive stances")
+    pg.add_argument("--preset", choices=["opensim-so"],
+                    help="reproduce OpenSim's StaticOptimization tool as the baseline (default: plain weighted SO)")
+    pg.add_argument("--strides", type=_positive_int, help="split one trial into this many consecutive stances")
     pg.add_argument("--mc-samples", type=_positive_int, default=200, dest="mc_samples",
-                    help="Monte Carlo weight vectors for the band and the coordination effect")
-    pg.add_argument("--json", type=Path)
-    pg.add_argument("--report", type=Path)
-    pg.add_argument("--configs", type=Path)
-    pg.add_argument("--cache", type=Path)
-    pg.set_defaults(func=cmd_diagnose)
+                    help="Monte Carlo weight vectors for the band and the coordination effect (default: 200)")
+    pg.add_argument("--json", type=Path, help="write the result as JSON to this file (else it is printed)")
+    pg.add_argument("--report", type=Path, help="also write an HTML page of the gap and the ranking")
+    pg.add_argument("--configs", type=Path, help="folder of the trial configurations (default: configs/)")
+    pg.add_argument("--cache", type=Path, help=CACHE_HELP)
 
-    pd = sub.add_parser("data", help="where the data is, or fetch it")
-    pd.add_argument("action", choices=["where", "fetch"])
-    pd.add_argument("names", nargs="*")
-    pd.add_argument("--root", type=Path, help="fetch into this folder (default: the project's data/)")
-    pd.set_defaults(func=cmd_data)
+    pe = sub.add_parser(
+        "export", help="write one strategy (sample) of a run as OpenSim .sto, CSV or MATLAB .mat files",
+        description="Write one sample of a run: activations (OpenSim states storage, /forceset/<muscle>/activation), "
+                    "muscle forces (N) and reserves (N.m; StaticOptimization _force.sto columns), joint contact "
+                    "forces (N; JointReaction ReactionLoads labels <joint>_on_<body>_in_<frame>_fx|fy|fz, no "
+                    "moments) and the sample's weights. Values are the run's Parquet values. OpenSim is not needed.",
+        epilog="example:\n  mcmc-coord export runs/uhlrich2022_sub1 --sample min-knee --out exports/min-knee\n"
+               "  mcmc-coord export runs/uhlrich2022_sub1 --sample 42 --format mat --condition unconstrained "
+               "--out exports",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    pe.add_argument("run", type=Path, help="run folder written by `mcmc-coord run`")
+    pe.add_argument("--sample", required=True, metavar="ref|min-knee|max-knee|N",
+                    help="ref (sample 0, all weights 1); min-knee / max-knee (lowest / highest peak resultant "
+                         "contact force of the analysed knee over the window's frames); or a sample number N")
+    pe.add_argument("--format", choices=["sto", "csv", "mat"], default="sto", dest="fmt",
+                    help="sto: OpenSim storages (weights as CSV); csv: one CSV per table; mat: one MATLAB file "
+                         "with a struct per table (default: sto)")
+    pe.add_argument("--trial", help="trial to export (needed when the run holds several)")
+    pe.add_argument("--condition", help="condition, e.g. unconstrained or emg_constrained (needed when the run "
+                                        "holds several)")
+    pe.add_argument("--out", type=Path, required=True, help="folder for the files (created if missing)")
+    pe.set_defaults(func=cmd_export)
+
+    pd = _subcommand(sub, "data", "where the data is, or fetch it", cmd_data)
+    pd.add_argument("action", choices=["where", "fetch"], help="where: print the data root; fetch: download")
+    pd.add_argument("names", nargs="*", help="datasets to fetch (default: all in mcmc_coord/datasets.toml)")
+    pd.add_argument("--root", type=Path,
+                    help="fetch into this folder (default: the checkout's data/, or ~/.local/share/mcmc_coord/data)")
+    for sp in sub.choices.values():  # -q after the command too; SUPPRESS keeps a -q given before it
+        sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                        help="print warnings and errors only (no progress)")
     return p
 
 
 def main(argv=None) -> int:
+    global _QUIET
     args = build_parser().parse_args(argv)
+    _QUIET = bool(getattr(args, "quiet", False))
     try:
         return args.func(args)
     except McmcCoordError as exc:
-        _log(f"mcmc-coord {args.command}: error: {exc}")
+        _error(f"mcmc-coord {args.command}: error: {exc}")
+        return 2
+    except OSError as exc:  # unreadable input, read-only or full output folder: the user's to fix
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        _error(f"mcmc-coord {args.command}: error: {exc.strerror or exc}{where}")
         return 2
     except KeyboardInterrupt:
         _log("interrupted; finished chunks are kept, run the same command again to resume")

@@ -103,7 +103,6 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     order as one chain. The band width (mean over frames of max - min) is given against the
     number of samples used, to show whether the band has converged.
     """
-    import json
     from pathlib import Path
 
     from .analysis.curves import impulse, joint_for
@@ -130,7 +129,7 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     out["reserves"] = reserve_load(run, trial, condition)
     if draws is not None:
         out["acceptance"] = [float(a) for a in draws.acceptance]
-    path = Path(run) / "diagnostics" / f"{trial.name}-{condition}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1))
+    from .store import write_json_atomic
+
+    write_json_atomic(Path(run) / "diagnostics" / f"{trial.name}-{condition}.json", out)
     return out

@@ -5,6 +5,7 @@ library with plain data, in the order of the data flow.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +14,8 @@ from .config import RunConfig
 from .errors import ConfigError
 from .diagnostics import run_diagnostics
 from .effects import apply_effects
-from .runner import RunLock, execute, write_draws
+from .lock import RunLock
+from .runner import TrialRef, execute, write_draws
 from .samplers import MetropolisSampler, expand_weights
 
 
@@ -30,7 +32,6 @@ class RunSummary:
 
 def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
     """The configured sampler over the analysed leg's muscles, and those muscles' names."""
-    from .datasets import dataset_dir
     from .samplers import IIDSampler, ReplaySampler, leg_muscles, read_weight_file
     from .targets import make_target
 
@@ -39,10 +40,7 @@ def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
     if run.sampler == "iid":
         return IIDSampler(len(sampled), run.levels, run.seed), sampled
     if run.sampler == "replay":
-        path = Path(run.weight_file)
-        if not path.is_absolute():
-            path = (Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)) / path
-        rows, names = read_weight_file(path)
+        rows, names = read_weight_file(weight_file_path(cfg, data_root))
         return ReplaySampler(rows, names, sampled, run.levels), sampled
     target = make_target(run.target, run.beta, trial, sampled)
     return MetropolisSampler(len(sampled), run.levels, run.seed, run.chains, run.burn_in, run.thin,
@@ -90,11 +88,19 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     from .opensim_io.prepare import prepare
 
     t0 = time.perf_counter()
+    # workers may run in other working directories (PBS starts jobs in $HOME): every path they
+    # are given is absolute (lexically; symlinks are kept, they may be how nodes share a disk)
+    out = Path(os.path.abspath(out))
+    cache = Path(os.path.abspath(cache)) if cache is not None else None
+    check_inputs(cfg, log=log)  # EMG, weight file: fail before OpenSim, not after it
     trial, folder = prepare(cfg, cache=cache, log=log if verbose else None)
     trial = apply_effects(trial, cfg.effects)
+    # a worker without the scattered trial reads it from the cache and applies the same effects
+    ref = TrialRef(os.path.abspath(folder), trial.meta.get("cache_key", ""), trial.name,
+                   cfg.effects if cfg.effects.active else None)
     log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
         f"({time.perf_counter() - t0:.1f} s; cache {folder})")
-    map_fn = executor.bind(trial)
+    map_fn = executor.bind(trial, ref)
     sampler, sampled = make_sampler(cfg, trial, map_fn)
     draws = sampler.run(cfg.run.samples) if isinstance(sampler, MetropolisSampler) else None
     leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
@@ -163,14 +169,14 @@ def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre:
     coordinates' time range."""
     import numpy as np
 
-    from .datasets import dataset_dir
+    from .datasets import data_path
     from .formats import read_storage
     from .opensim_io.model import read_external_loads
 
-    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
-    specs = cfg.trial.external_forces or read_external_loads(base / cfg.trial.external_loads)[0]
-    grf = read_storage(base / cfg.trial.grf)
-    kin = read_storage(base / cfg.trial.coordinates)
+    base = dataset_base(cfg, data_root)
+    specs = cfg.trial.external_forces or read_external_loads(data_path(base, cfg.trial.external_loads))[0]
+    grf = read_storage(data_path(base, cfg.trial.grf, "trial.grf"))
+    kin = read_storage(data_path(base, cfg.trial.coordinates, "trial.coordinates"))
     fy = sum(grf.column(s.force_identifier + "y") for s in specs if s.applied_to_body.endswith("_" + cfg.trial.leg))
     contact = np.asarray(fy) > threshold
     edges = np.diff(contact.astype(int))
@@ -200,17 +206,84 @@ def stride_configs(cfg: RunConfig, n: int, data_root=None) -> list[RunConfig]:
     return out
 
 
+def dataset_base(cfg: RunConfig, data_root=None) -> Path:
+    """The configuration's dataset folder (under ``data_root`` when given)."""
+    from .datasets import dataset_dir, ensure_inside
+
+    if data_root is None:
+        return dataset_dir(cfg.trial.dataset)
+    return ensure_inside(Path(data_root), Path(data_root) / cfg.trial.dataset, "trial.dataset")
+
+
+def weight_file_path(cfg: RunConfig, data_root=None) -> Path:
+    from .datasets import data_path
+
+    return data_path(dataset_base(cfg, data_root), cfg.run.weight_file, "run.weight_file")
+
+
 def emg_for(cfg: RunConfig, data_root=None):
     """The configuration's EMG table and channel mapping."""
-    from .datasets import dataset_dir
+    from .datasets import data_path
     from .emg import EMGMapping, read_emg
 
     e = cfg.emg
     if not e.channels:
         raise ConfigError(f"{cfg.name}: no [emg.channels] in the configuration")
-    base = Path(data_root) / cfg.trial.dataset if data_root else dataset_dir(cfg.trial.dataset)
-    return read_emg(base / (e.file or cfg.trial.emg)), EMGMapping({c: tuple(ms) for c, ms in e.channels.items()},
-                                                                 dict(e.scale))
+    if not (e.file or cfg.trial.emg):
+        raise ConfigError(f"{cfg.name}: no EMG file in the configuration (trial.emg or emg.file)")
+    key = "emg.file" if e.file else "trial.emg"
+    path = data_path(dataset_base(cfg, data_root), e.file or cfg.trial.emg, key)
+    return read_emg(path), EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, dict(e.scale))
+
+
+def emg_dynamics(cfg: RunConfig):
+    """The configured activation dynamics, or None."""
+    from .emg import ActivationDynamics
+
+    e = cfg.emg
+    return ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
+
+
+def window_frame_times(cfg: RunConfig, data_root=None):
+    """The frame times prepare will analyse, from the coordinates file alone (its rows nearest to
+    start and end, every frame_stride-th between, as ``prepare.window_rows``); None when the window
+    is not in the file (prepare reports that)."""
+    import numpy as np
+
+    from .datasets import data_path
+    from .formats import read_storage
+
+    t = cfg.trial
+    time = read_storage(data_path(dataset_base(cfg, data_root), t.coordinates, "trial.coordinates")).time
+    if time.size < 2:
+        return None
+    first, last = int(np.argmin(np.abs(time - t.start))), int(np.argmin(np.abs(time - t.end)))
+    return time[first: last + 1: t.frame_stride] if last > first else None
+
+
+def check_emg_inputs(cfg: RunConfig, data_root=None, log=print) -> None:
+    """Every EMG check that needs no model, before OpenSim: channels in the file, EMG covering the
+    window, no NaN in it (nor, with activation dynamics, too close before it), no channel zero
+    throughout. Mapped muscle names are checked after prepare (they need the model)."""
+    from .emg import channel_targets
+
+    table, mapping = emg_for(cfg, data_root)
+    frames = window_frame_times(cfg, data_root)
+    if frames is None:
+        return
+    for w in channel_targets(table, mapping, frames, emg_dynamics(cfg))[1]:
+        log(f"warning: {w}")
+
+
+def check_inputs(cfg: RunConfig, data_root=None, log=print) -> None:
+    """The run's input checks that need no OpenSim; ``run_config`` calls it before prepare, so bad
+    EMG or a missing weight file fails in a second, not after the trial is prepared."""
+    from .samplers import read_weight_file
+
+    if cfg.run.condition == "emg_constrained":
+        check_emg_inputs(cfg, data_root, log=lambda msg: None)  # the run logs the warnings again
+    if cfg.run.sampler == "replay":
+        read_weight_file(weight_file_path(cfg, data_root))
 
 
 def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
@@ -223,12 +296,10 @@ def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
 def emg_targets_for(cfg: RunConfig, trial, data_root=None):
     """The configuration's EMG on the trial's frames and muscles, with its activation dynamics
     when configured (``emg.EMGTargets``)."""
-    from .emg import ActivationDynamics, emg_targets
+    from .emg import emg_targets
 
-    e = cfg.emg
     table, mapping = emg_for(cfg, data_root)
-    dynamics = ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
-    return emg_targets(table, mapping, trial.muscles, trial.time, dynamics)
+    return emg_targets(table, mapping, trial.muscles, trial.time, emg_dynamics(cfg))
 
 
 def find_configs(dataset: str, trial: str, config_dir: Path) -> list[RunConfig]:
@@ -250,6 +321,20 @@ def find_configs(dataset: str, trial: str, config_dir: Path) -> list[RunConfig]:
     return list(found.values())
 
 
+def measured_spec(source: str, cfg: RunConfig):
+    """A ``--measured`` argument for one configuration: ``{trial}`` replaced by its trial name, a
+    relative path that does not exist from here taken inside the dataset folder."""
+    import dataclasses
+
+    from .datasets import data_path, dataset_dir
+    from .diagnose.measured import MeasuredSpec
+
+    spec = MeasuredSpec.parse(source.replace("{trial}", cfg.trial.name))
+    if spec.path.is_absolute() or spec.path.exists():
+        return spec
+    return dataclasses.replace(spec, path=data_path(dataset_dir(cfg.trial.dataset), str(spec.path), "--measured"))
+
+
 def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: str | None = None,
                       mc_samples: int = 200, seed: int = 0, cache: Path | None = None, log=print):
     """Prepared trials, their measurements aligned to the frames, and the Monte Carlo bands."""
@@ -261,13 +346,21 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     from .config import apply_preset
     from .diagnose.effects import TrialContext
     from .diagnose.engine import TrialTarget
-    from .diagnose.measured import read_measured
+    from .diagnose.measured import check_measured, read_measured
     from .opensim_io.prepare import prepare
     from .samplers import IIDSampler, expand_weights, leg_muscles
 
+    cfgs = [apply_preset(cfg, preset) for cfg in cfgs]
+    sources = [measured[k] if isinstance(measured, list) else measured for k in range(len(cfgs))]
+    for cfg, source in zip(cfgs, sources):  # before OpenSim: bad EMG or measured files fail at once
+        if source == "emg" and not cfg.emg.channels:
+            raise ConfigError(f"{cfg.name}: --measured emg needs [emg.channels] in the configuration")
+        if cfg.emg.channels:
+            check_emg_inputs(cfg, log=lambda msg: None)
+        if source != "emg":
+            check_measured(measured_spec(source, cfg), cfg.trial.name)
     targets, bands = [], []
     for k, cfg in enumerate(cfgs):
-        cfg = apply_preset(cfg, preset)
         log(f"diagnose: preparing {cfg.trial.name} ({k + 1}/{len(cfgs)}; OpenSim, unless cached)")
         trial, _ = prepare(cfg, cache=cache)
         rigid = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, tendon="rigid"))
@@ -281,23 +374,16 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
         span = trial.meta.get("coordinates_span_s", [trial.time[0], trial.time[-1]])
         pct_cycle = (trial.time - span[0]) / (span[1] - span[0]) * 100.0
         pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
-        source = measured[k] if isinstance(measured, list) else measured
+        source = sources[k]
         if cfg.emg.channels:
             ctx.emg = emg_targets_for(cfg, trial).values
         if source == "emg":
-            if ctx.emg is None:
-                from .errors import ConfigError
-
-                raise ConfigError(f"{cfg.name}: --measured emg needs [emg.channels] in the configuration")
             targets.append(TrialTarget(ctx, emg=ctx.emg, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
             bands.append(None)
             continue
-        path = Path(source.replace("{trial}", trial.name))
-        if not path.is_absolute() and not path.exists():
-            from .datasets import dataset_dir
-
-            path = dataset_dir(cfg.trial.dataset) / path
-        loads = read_measured(path, trial.name, ctx.joints).at_frames(trial.time, tuple(span))
+        spec = measured_spec(source, cfg)
+        path = spec.path
+        loads = read_measured(spec, trial.name, ctx.joints).at_frames(trial.time, tuple(span))
         targets.append(TrialTarget(ctx, loads=loads, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
         from .diagnose.effects import Coordination
 

@@ -1,9 +1,12 @@
-"""``mcmc-coord report RUN``: one self-contained HTML page (figures embedded as PNG)."""
+"""``mcmc-coord report RUN``: one self-contained HTML page (figures embedded as PNG), and every
+figure of it as SVG and PDF under ``RUN/figures/`` (listed in the report's JSON under ``figures``)."""
 from __future__ import annotations
 
 import base64
 import html
 import json
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +14,25 @@ import numpy as np
 from . import figures
 from .analysis.bands import load_bands, run_trials, summarise
 from .analysis.compare import compare_conditions
-from .store import read_manifest
+from .store import check_run, read_manifest
 
 
-def _img(fig) -> str:
+@dataclass
+class FigureFiles:
+    """Writes each report figure as ``<folder>/<name>.svg`` and ``.pdf``; ``written`` lists the paths."""
+
+    folder: Path
+    written: list[Path] = field(default_factory=list)
+
+    def save(self, fig, name: str) -> None:
+        safe = re.sub(r"[^A-Za-z0-9._+-]+", "_", name)  # trial names may hold anything a config allows
+        self.written += figures.to_files(fig, self.folder / safe)
+
+
+def _img(fig, files: FigureFiles | None = None, name: str = "") -> str:
+    """The PNG tag for the page; with ``files``, the figure is also written as SVG and PDF first."""
+    if files is not None:
+        files.save(fig, name)
     return f'<img src="data:image/png;base64,{base64.b64encode(figures.to_png(fig)).decode()}">'
 
 
@@ -36,7 +54,7 @@ th{background:#eee}img{max-width:100%}h2{border-bottom:1px solid #ccc}.note{colo
 pre{background:#f6f6f6;padding:.6em;font-size:12px;overflow-x:auto}"""
 
 
-def trial_section(run: Path, trial: str, conditions: list[str]) -> tuple[str, dict]:
+def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFiles | None = None) -> tuple[str, dict]:
     parts, summaries = [], {}
     for condition in conditions:
         b = load_bands(run, trial, condition)
@@ -44,7 +62,7 @@ def trial_section(run: Path, trial: str, conditions: list[str]) -> tuple[str, di
         summaries[condition] = s
         t2, t3 = s["table2_knee_peaks"], s["table3_stance"]
         parts.append(f"<h3>{html.escape(trial)} / {html.escape(condition)}: {s['samples']} solutions</h3>")
-        parts.append(_img(figures.band_figure(b)))
+        parts.append(_img(figures.band_figure(b), files, f"{trial}_{condition}_bands"))
         parts.append("<p>Knee band at the two peaks of the vertical GRF (BW; Table 2 of the Monte Carlo paper):</p>")
         parts.append(_table(["", "band width", "min", "max", "10-90 width"],
                             [[k, v["bandwidth"], v["min"], v["max"], v["bandwidth_10_90"]] for k, v in t2.items()]))
@@ -62,17 +80,19 @@ def trial_section(run: Path, trial: str, conditions: list[str]) -> tuple[str, di
         muscles = s["fig78_knee_muscle_impulse_pct"]
         parts.append(_img(figures.bar_figure(
             {f"{k.replace('_', ' ')} impulse": d for k, d in muscles.items()},
-            "impulse change vs reference (%)", "knee muscles of the extreme strategies (Figs. 7-8)")))
+            "impulse change vs reference (%)", "knee muscles of the extreme strategies (Figs. 7-8)"),
+            files, f"{trial}_{condition}_knee_muscles"))
         w = s["fig9_weights"]
         parts.append(_img(figures.heatmap_figure({"min knee": w["min_knee"], "max knee": w["max_knee"]},
-                                                 w["names"], "weights of the extreme strategies (Fig. 9)")))
+                                                 w["names"], "weights of the extreme strategies (Fig. 9)"),
+                          files, f"{trial}_{condition}_extreme_weights"))
     if {"unconstrained", "emg_constrained"} <= set(conditions):
         u, c = load_bands(run, trial, "unconstrained"), load_bands(run, trial, "emg_constrained")
         comp = compare_conditions(u, c)
         summaries["comparison"] = comp
         parts.append("<h3>unconstrained vs EMG-constrained (same weight vectors)</h3>")
-        parts.append(_img(figures.comparison_figure(u, c)))
-        parts.append(_img(figures.radar_figure(comp["bandwidth_ratio"])))
+        parts.append(_img(figures.comparison_figure(u, c), files, f"{trial}_knee_comparison"))
+        parts.append(_img(figures.radar_figure(comp["bandwidth_ratio"]), files, f"{trial}_bandwidth_ratio"))
         rad = comp["rad_knee_pct"]
         parts.append(_table(["", "hip", "knee", "ankle"],
                             [["band width ratio, stance", *[comp["bandwidth_ratio"][k] for k in ("hip", "knee", "ankle")]],
@@ -88,11 +108,15 @@ def trial_section(run: Path, trial: str, conditions: list[str]) -> tuple[str, di
     return "\n".join(parts), summaries
 
 
-def build(run: Path, out: Path | None = None) -> Path:
+def build(run: Path, out: Path | None = None, log=None) -> Path:
+    """The HTML report of a run folder (default ``RUN/report.html``, numbers beside it as JSON).
+
+    Every chunk is first checked against its SHA-256 (``store.check_run``): damaged or missing
+    chunks raise ``RunError``; an unfinished (trial, condition) is left out of the page with a
+    warning through ``log`` and a note on the page."""
     run = Path(run)
+    status = check_run(run, log=log)
     manifest = read_manifest(run)
-    if manifest is None:
-        raise FileNotFoundError(f"{run} has no manifest.json: not a run folder")
     out = Path(out) if out else run / "report.html"
     plans = manifest.get("plans", {})
     by_trial: dict[str, list[str]] = {}
@@ -101,6 +125,10 @@ def build(run: Path, out: Path | None = None) -> Path:
         if manifest.get("complete", {}).get(key):
             by_trial.setdefault(trial, []).append(condition)
     body = [f"<h1>mcmc_coord report: {html.escape(run.name)}</h1>"]
+    for key in status.incomplete:
+        p = status.plans[key]
+        body.append(f'<p class="note"><b>{html.escape(key)} is unfinished ({p["verified"]} of {p["chunks"]} chunks) '
+                    "and is not shown; run the same command again to finish it.</b></p>")
     cfg = manifest.get("config", {})
     body.append('<p class="note">Contact forces are resultants on the child body, in body weights; '
                 "stance is normalised to 101 points (vertical GRF of the analysed foot above 20 N); impulses are "
@@ -110,8 +138,9 @@ def build(run: Path, out: Path | None = None) -> Path:
         body.append(f'<p class="note"><b>{html.escape(", ".join(changed))}: the model carries simulated changes '
                     "(e.g. literature strength losses); these are not measured subjects.</b></p>")
     summaries = {}
+    files = FigureFiles(run / "figures")
     for trial in sorted(by_trial) or run_trials(run):
-        section, s = trial_section(run, trial, sorted(by_trial.get(trial, ["unconstrained"])))
+        section, s = trial_section(run, trial, sorted(by_trial.get(trial, ["unconstrained"])), files)
         body.append(f"<h2>{html.escape(trial)}</h2>{section}")
         summaries[trial] = s
         for condition in by_trial.get(trial, []):
@@ -133,7 +162,8 @@ def build(run: Path, out: Path | None = None) -> Path:
     page = f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(run.name)}</title>" \
            f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>"
     out.write_text(page)
-    (out.with_suffix(".json")).write_text(json.dumps(summaries, indent=1, default=_json_default))
+    listed = {"figures": [str(p.relative_to(run)) for p in files.written]}  # relative: the run folder may move
+    (out.with_suffix(".json")).write_text(json.dumps({**summaries, **listed}, indent=1, default=_json_default))
     return out
 
 

@@ -15,15 +15,17 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
 from .config import RunConfig
 from .contact import joint_loads
-from .errors import RunError
+from .datasets import ensure_inside
+from .errors import PreparedTrialError, RunError
 from .solve import solve_window
-from .store import ChunkKey, read_manifest, result_table, verify_chunk, weights_table, write_atomic, write_manifest
+from .store import (ChunkKey, read_manifest, result_table, verify_chunk, weights_table, write_atomic, write_json_atomic,
+                    write_manifest)
 from .trial import PreparedTrial
 
 
@@ -76,33 +78,123 @@ def inline_map(trial: PreparedTrial) -> Callable:
     return map_fn
 
 
+@dataclass(frozen=True)
+class TrialRef:
+    """Where a worker finds the run's trial without the client: the prepare-cache entry (an
+    absolute path on a filesystem the workers share), its cache key, and the effects the client
+    applied after prepare. Small and picklable, unlike the trial itself; used when the scattered
+    copy is lost (every worker holding it left) or cannot reach a worker."""
+
+    folder: str  # absolute prepared-trial folder in the cache
+    cache_key: str
+    name: str  # the trial's name after effects: a check that the same effects were applied
+    effects: object = None  # config.EffectSpec, applied after loading; None: no effects
+
+    def load(self) -> PreparedTrial:
+        from .effects import apply_effects
+
+        try:
+            trial = PreparedTrial.load(self.folder)
+        except PreparedTrialError as exc:
+            raise PreparedTrialError(f"{exc} (the cache must be on a filesystem every worker sees at the "
+                                     "same absolute path)") from None
+        if trial.meta.get("cache_key") != self.cache_key:
+            raise PreparedTrialError(f"{self.folder} holds another preparation of {trial.name} than the run's "
+                                     f"(cache key {trial.meta.get('cache_key', '')[:16]} != {self.cache_key[:16]})")
+        trial = apply_effects(trial, self.effects) if self.effects is not None else trial
+        if trial.name != self.name:
+            raise PreparedTrialError(f"{self.folder}: loaded as {trial.name}, the run's trial is {self.name}")
+        return trial
+
+
+_LOADED: dict[tuple, PreparedTrial] = {}
+
+
+def loaded_trial(ref: TrialRef) -> PreparedTrial:
+    """The referenced trial, read once per process (a worker runs many chunks of one trial)."""
+    key = (ref.folder, ref.cache_key, ref.name)
+    if key not in _LOADED:
+        _LOADED.clear()  # runs (cohort members) follow each other: keep only the current trial
+        _LOADED[key] = ref.load()
+    return _LOADED[key]
+
+
+def with_trial(item, task: Callable, trial: PreparedTrial | None = None, ref: TrialRef | None = None):
+    """A task as a cluster runs it: ``task(item, trial)`` with the scattered trial when the
+    scheduler handed one over, else with the trial ``ref`` points to."""
+    if trial is None:
+        if ref is None:
+            raise RunError("a task reached a worker without its trial and without a cache reference")
+        trial = loaded_trial(ref)
+    return task(item, trial)
+
+
 def weights_digest(weights: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(weights, dtype=np.float64).tobytes()).hexdigest()
 
 
-def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: str, sampler_info: dict) -> dict:
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def plan_settings(cfg: RunConfig) -> dict:
+    """Every configuration value that can change a result, as dotted keys (``emg.tolerance``).
+    Only the configuration's name and file location are left out: a renamed or moved copy of the
+    same settings resumes."""
+    import json
+
+    raw = {k: v for k, v in cfg.to_dict().items() if k not in ("name", "source")}
+    # JSON round trip: tuples become lists, as they read back from the manifest
+    return json.loads(json.dumps(_flatten(raw), default=str))
+
+
+def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: str, sampler_info: dict,
+         bounds=None) -> dict:
+    """What a run folder's (trial, condition) holds. A resume must match it exactly: the weights,
+    the activation bounds (EMG file content and tolerance, floors), the prepared trial and every
+    setting."""
+    bounds_digest = "" if bounds is None else hashlib.sha256(
+        b"".join(np.ascontiguousarray(b, dtype=np.float64).tobytes() for b in bounds)).hexdigest()
     return {
         "trial": trial.name, "dataset": cfg.trial.dataset, "condition": condition,
         "samples": int(weights.shape[0]), "chunk_size": cfg.run.chunk_size, "report": cfg.run.report,
         "reserve_weight": cfg.reserves.weight, "weights_sha256": weights_digest(weights),
+        "bounds_sha256": bounds_digest,
         "trial_cache_key": trial.meta.get("cache_key", ""), "sampler": sampler_info,
-        "effects": trial.meta.get("effects", []),
+        "effects": trial.meta.get("effects", []), "settings": plan_settings(cfg),
     }
+
+
+def plan_differences(old: dict, new: dict) -> list[str]:
+    """The plan keys (and dotted settings) in which two plans differ."""
+    keys = sorted(k for k in set(old) | set(new) if k != "settings" and old.get(k) != new.get(k))
+    a, b = old.get("settings", {}), new.get("settings", {})
+    return keys + sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
 def chunk_specs(run: Path, weights: np.ndarray, condition: str, chunk_size: int, report: str,
                 reserve_weight: float, bounds=None) -> list[ChunkSpec]:
+    run = os.path.abspath(run)  # workers write the chunks: a relative path would land in their cwd
     specs = []
     for index, start in enumerate(range(0, weights.shape[0], chunk_size)):
         samples = np.arange(start, min(start + chunk_size, weights.shape[0]))
         lower, upper = (None, None) if bounds is None else bounds
-        specs.append(ChunkSpec(str(run), condition, index, samples, weights[samples], report, reserve_weight,
+        specs.append(ChunkSpec(run, condition, index, samples, weights[samples], report, reserve_weight,
                                lower, upper))
     return specs
 
 
 def pending_chunks(run: Path, manifest: dict | None, specs: list[ChunkSpec], trial_name: str) -> list[ChunkSpec]:
-    """Chunks without a verified file (missing, truncated or corrupted ones are redone)."""
+    """Chunks without a verified file (missing, truncated or corrupted ones are redone).
+
+    Files are looked for where this folder's layout puts them, never at a path stored in the
+    manifest: a copied run folder is verified against its own files."""
     done = {}
     if manifest:
         for rec in manifest.get("chunks", {}).values():
@@ -110,42 +202,24 @@ def pending_chunks(run: Path, manifest: dict | None, specs: list[ChunkSpec], tri
     todo = []
     for spec in specs:
         rec = done.get((trial_name, spec.condition, spec.index))
-        if rec and verify_chunk(Path(rec["results"]["path"]), rec["results"]["rows"], rec["results"]["sha256"]) \
-                and verify_chunk(Path(rec["weights"]["path"]), rec["weights"]["rows"], rec["weights"]["sha256"]):
+        key = spec.key(trial_name)
+        if rec and verify_chunk(key.results_path(run), rec["results"]["rows"], rec["results"]["sha256"]) \
+                and verify_chunk(key.weights_path(run), rec["weights"]["rows"], rec["weights"]["sha256"]):
             continue
         todo.append(spec)
     return todo
 
 
-class RunLock:
-    """One run at a time per folder: ``RUN/.lock`` holds the owner's pid; a dead owner's lock is taken over."""
-
-    def __init__(self, run: Path):
-        self.path = Path(run) / ".lock"
-
-    def __enter__(self):
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            owner = int(self.path.read_text().strip() or 0)
-        except (FileNotFoundError, ValueError):
-            owner = 0
-        if owner and owner != os.getpid() and _alive(owner):
-            raise RunError(f"{self.path.parent} is in use by another run (pid {owner}); wait for it or use another --out")
-        self.path.write_text(str(os.getpid()))
-        return self
-
-    def __exit__(self, *exc):
-        self.path.unlink(missing_ok=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def _relative_record(run: Path, record: dict) -> dict:
+    """A chunk record with its file paths relative to the run folder (the folder can move)."""
+    record = dict(record)
+    for part in ("results", "weights"):
+        entry = dict(record[part])
+        path = Path(entry["path"])
+        if path.is_absolute() and path.is_relative_to(run.resolve()):
+            entry["path"] = path.relative_to(run.resolve()).as_posix()
+        record[part] = entry
+    return record
 
 
 def write_draws(run: Path, trial_name: str, draws) -> Path:
@@ -161,19 +235,12 @@ def write_draws(run: Path, trial_name: str, draws) -> Path:
 
 def write_trial_info(run: Path, trial: PreparedTrial) -> Path:
     """What analysis needs of the trial besides the results (time, GRF, body weight, names)."""
-    import json
-
     info = {"name": trial.name, "leg": trial.leg, "body_weight_n": trial.body_weight_n, "time": trial.time.tolist(),
             "grf_vertical": trial.grf_vertical.tolist(), "muscles": list(trial.muscles),
             "coordinates": list(trial.coordinates), "joints": list(trial.joints), "tendon": trial.tendon,
             "max_isometric_force": trial.max_isometric_force.tolist(), "effects": trial.meta.get("effects", []),
             "cache_key": trial.meta.get("cache_key", "")}
-    path = Path(run) / "trials" / f"{trial.name}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(info))
-    tmp.replace(path)
-    return path
+    return write_json_atomic(Path(run) / "trials" / f"{trial.name}.json", info)
 
 
 def _remove_stale_temporaries(run: Path) -> None:
@@ -191,14 +258,19 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     (default: in this process); a distributed executor finds the trial already on its workers.
     """
     run = Path(run)
-    this_plan = plan(cfg, trial, weights, condition, sampler_info)
+    ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
+    this_plan = plan(cfg, trial, weights, condition, sampler_info, bounds)
     manifest = read_manifest(run) or {}
     runs = manifest.setdefault("plans", {})
     plan_key = f"{trial.name}/{condition}"
     if plan_key in runs and runs[plan_key] != this_plan:
-        diff = sorted(k for k in this_plan if runs[plan_key].get(k) != this_plan[k])
-        raise RunError(f"{run} already holds a different {plan_key} run (differs in: {', '.join(diff)}); "
-                       "use another --out folder, or remove that one")
+        chunks_of_plan = [r for r in manifest.get("chunks", {}).values()
+                          if (r["trial"], r["condition"]) == (trial.name, condition)]
+        if chunks_of_plan:  # results exist: never mix two settings in one folder
+            diff = plan_differences(runs[plan_key], this_plan)
+            raise RunError(f"{run} already holds a different {plan_key} run (differs in: {', '.join(diff)}); "
+                           "use another --out folder, or remove that one")
+        # a plan that failed before its first chunk holds nothing: the corrected run replaces it
     runs[plan_key] = this_plan
     manifest.setdefault("chunks", {})
     manifest.update(extra_manifest or {})
@@ -214,6 +286,7 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     if progress:
         progress(finished, len(specs), weights.shape[0] * finished // max(len(specs), 1))
     for record in map_fn(task, todo):
+        record = _relative_record(run, record)
         manifest["chunks"][f"{record['trial']}/{record['condition']}/{record['index']:05d}"] = record
         write_manifest(run, manifest)
         finished += 1

@@ -138,6 +138,17 @@ class ChainDraws:
     log_target: np.ndarray  # (N,) log target density of each kept draw (0 for a uniform target)
 
 
+@dataclass(frozen=True)
+class _IndexedTarget:
+    """``(index, weights) -> (index, log density)``: the index survives any map's ordering."""
+
+    log_target: object
+
+    def __call__(self, item, *context):
+        index, weights = item
+        return index, self.log_target(weights, *context)
+
+
 @dataclass
 class MetropolisSampler:
     """Metropolis-Hastings on {levels}^m.
@@ -174,9 +185,11 @@ class MetropolisSampler:
         if self.log_target is None:
             return np.zeros(idx.shape[0])
         weights = np.asarray(self.levels, dtype=float)[idx]
-        parts = np.array_split(weights, min(self.batches, weights.shape[0]))
+        parts = list(enumerate(np.array_split(weights, min(self.batches, weights.shape[0]))))
         mapper = self.map_fn or map
-        return np.concatenate([np.asarray(v, dtype=float) for v in mapper(self.log_target, parts)])
+        # a cluster's map yields in completion order: each batch carries its index back
+        done = dict(mapper(_IndexedTarget(self.log_target), parts))
+        return np.concatenate([np.asarray(done[i], dtype=float) for i, _ in parts])
 
     def run(self, n: int) -> ChainDraws:
         """``n`` samples in all: sample 0 = all ones, then the chains' kept draws interleaved."""

@@ -34,10 +34,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .contact import JointLoads
+from typing import TYPE_CHECKING
+
 from .datasets import file_sha256
-from .solve import SOSolution
-from .trial import PreparedTrial
+from .errors import RunError
+
+if TYPE_CHECKING:  # readers of a run folder need none of the solver's imports
+    from .contact import JointLoads
+    from .solve import SOSolution
+    from .trial import PreparedTrial
 
 MANIFEST = "manifest.json"
 COMPRESSION = "zstd"
@@ -124,18 +129,98 @@ def read_manifest(run: Path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        raise ValueError(f"{path} is not valid JSON; move the run folder aside or repair it") from None
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        manifest = None
+    if not isinstance(manifest, dict):
+        raise RunError(f"{path} is damaged (not a JSON object); the chunk files are untouched: move the run "
+                       "folder aside and run again into a new --out, or restore the manifest")
+    return manifest
+
+
+def write_text_atomic(path: Path, text: str) -> Path:
+    """Write a text file through a temporary file, fsync and rename: a reader sees the old or the
+    new file, never half of one (a kill or a full disk mid-write leaves the old one)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json_atomic(path: Path, obj) -> Path:
+    return write_text_atomic(path, json.dumps(obj, indent=1, default=str))
 
 
 def write_manifest(run: Path, manifest: dict) -> None:
+    write_json_atomic(Path(run) / MANIFEST, {**manifest, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """What a run folder holds against what its manifest promises."""
+
+    plans: dict[str, dict]  # "trial/condition" -> {"chunks": expected, "verified": n, "complete": bool}
+    corrupt: tuple[str, ...]  # chunk files whose size or SHA-256 differ from the manifest's record
+    missing: tuple[str, ...]  # recorded chunk files that are gone
+
+    @property
+    def incomplete(self) -> tuple[str, ...]:
+        return tuple(k for k, p in self.plans.items() if not p["complete"])
+
+    @property
+    def ok(self) -> bool:
+        return not self.corrupt and not self.missing and not self.incomplete
+
+
+def verify_run(run: Path) -> RunStatus:
+    """Check every recorded chunk of a run folder against its SHA-256 (at the folder's own layout
+    paths, so a copied folder is checked against its own files)."""
     run = Path(run)
-    run.mkdir(parents=True, exist_ok=True)
-    tmp = run / f".{MANIFEST}.{os.getpid()}.tmp"
-    manifest = {**manifest, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    tmp.write_text(json.dumps(manifest, indent=1, default=str))
-    tmp.replace(run / MANIFEST)
+    manifest = read_manifest(run)
+    if manifest is None:
+        raise RunError(f"{run} is not a run folder (no {MANIFEST})")
+    corrupt, missing, plans = [], [], {}
+    for key, plan in manifest.get("plans", {}).items():
+        expected = -(-int(plan["samples"]) // int(plan["chunk_size"]))
+        plans[key] = {"chunks": expected, "verified": 0}
+    for rec in manifest.get("chunks", {}).values():
+        ck = ChunkKey(rec["trial"], rec["condition"], int(rec["index"]))
+        for part, path in (("results", ck.results_path(run)), ("weights", ck.weights_path(run))):
+            if not path.is_file():
+                missing.append(str(path.relative_to(run)))
+            elif not verify_chunk(path, rec[part]["rows"], rec[part]["sha256"]):
+                corrupt.append(str(path.relative_to(run)))
+        plan = plans.get(f"{rec['trial']}/{rec['condition']}")
+        if plan is not None:
+            plan["verified"] += 1
+    for plan in plans.values():
+        plan["complete"] = plan["verified"] >= plan["chunks"]
+    return RunStatus(plans, tuple(sorted(set(corrupt))), tuple(sorted(set(missing))))
+
+
+def check_run(run: Path, log=None) -> RunStatus:
+    """``verify_run`` for readers: damaged or missing chunks are an error (their numbers would be
+    wrong or absent without a word); an unfinished run is reported through ``log``."""
+    status = verify_run(run)
+    bad = status.corrupt + status.missing
+    if bad:
+        raise RunError(f"{run}: {len(bad)} chunk file(s) fail their check against the manifest "
+                       f"({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''}); run the same `mcmc-coord run` "
+                       "command on this folder to recompute them")
+    if status.incomplete and log:
+        for key in status.incomplete:
+            p = status.plans[key]
+            log(f"warning: {run}: {key} is incomplete ({p['verified']} of {p['chunks']} chunks); the numbers cover "
+                "the finished chunks only. Run the same command again to finish it")
+    return status
 
 
 # --- reading back -----------------------------------------------------------------------------

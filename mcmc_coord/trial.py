@@ -10,6 +10,7 @@ points, J joints, A = M + C actuators (muscles first, then reserves).
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -133,7 +134,8 @@ class PreparedTrial:
             info = json.loads(meta_path.read_text())
             with np.load(npz_path, allow_pickle=False) as npz:
                 arrays = {k: npz[k] for k in ARRAY_FIELDS}
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            # a truncated or bit-flipped npz fails its zip CRC here: prepare rebuilds the entry
             raise PreparedTrialError(f"damaged prepared trial in {folder}: {exc}") from None
         if info.pop("format_version", None) != FORMAT_VERSION:
             raise PreparedTrialError(f"{folder}: prepared with another format version; prepare again")

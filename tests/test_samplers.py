@@ -83,6 +83,18 @@ def test_mcmc_evaluates_its_target_through_any_map():
     assert calls and all(c == 2 for c in calls)
 
 
+def test_mcmc_is_the_same_whatever_order_a_map_yields_in():
+    """Planted bug: batches joined in the order a cluster finishes them (dask's as_completed)."""
+    def reversed_map(fn, batches):
+        return list(reversed([fn(b) for b in batches]))
+
+    kw = dict(chains=4, burn_in=5, thin=1, k=1, log_target=lambda w: -np.log(w).sum(axis=1), batches=4)
+    a = MetropolisSampler(6, **kw).run(40)
+    b = MetropolisSampler(6, map_fn=reversed_map, **kw).run(40)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    np.testing.assert_array_equal(a.log_target, b.log_target)
+
+
 def test_ess_and_rhat_on_known_chains():
     rng = np.random.default_rng(0)
     iid = rng.normal(size=(4, 2000))

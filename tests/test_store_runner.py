@@ -68,10 +68,10 @@ def test_rerun_skips_verified_chunks_and_redoes_damaged_ones(tmp_path):
 
     run(trial, tmp_path, map_fn=counting_map)
     assert calls == []
-    damaged = records[1]["results"]["path"]
+    damaged = tmp_path / records[1]["results"]["path"]  # relative to the run folder
     with open(damaged, "r+b") as fh:  # truncate: the file no longer parses
         fh.truncate(100)
-    assert not verify_chunk(tmp_path / damaged, records[1]["results"]["rows"], records[1]["results"]["sha256"])
+    assert not verify_chunk(damaged, records[1]["results"]["rows"], records[1]["results"]["sha256"])
     run(trial, tmp_path, map_fn=counting_map)
     assert calls == [1]
     table = read_results(tmp_path)

@@ -1,5 +1,7 @@
-"""Worker side and cluster launch of mcmc_coord runs (dask.distributed).
+"""Cluster launch of mcmc_coord runs (dask.distributed, dask-jobqueue).
 
-``tasks`` holds what runs on a worker; ``cluster`` starts or connects to a cluster and hands the
-runner a ``map``-like executor. The library itself never imports dask.
+``cluster`` starts or joins a cluster and hands the runner a ``map``-like executor. What runs on
+a worker is library code (``mcmc_coord.runner.with_trial`` around ``run_chunk`` or a sampler's
+target), so a worker needs this package installed, never OpenSim. The library itself never
+imports dask.
 """
