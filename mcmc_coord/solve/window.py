@@ -64,7 +64,9 @@ def moment_residual(trial: PreparedTrial, forces: np.ndarray, reserve_actuation:
     return out
 
 
-def _check_inputs(trial: PreparedTrial, weights: np.ndarray, bounds, strength):
+def check_problem_arrays(trial: PreparedTrial, weights: np.ndarray, bounds, strength):
+    """Weights (S, M) positive and finite, bounds (F, M) or (S, F, M) within [0, 1], strengths
+    positive; returns them as arrays (bounds broadcast to (1 or S, F, M))."""
     weights = np.atleast_2d(np.asarray(weights, dtype=float))
     if weights.shape[1] != trial.n_muscles:
         raise SolveError(f"weights have {weights.shape[1]} columns; the trial has {trial.n_muscles} muscles")
@@ -108,7 +110,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     fibre / tendon slack lengths differ per weight vector;
     backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem).
     """
-    weights, lb_all, ub_all, strength = _check_inputs(trial, weights, bounds, strength)
+    weights, lb_all, ub_all, strength = check_problem_arrays(trial, weights, bounds, strength)
     if variants is not None and variants.n_samples != weights.shape[0]:
         raise SolveError(f"{variants.n_samples} length variants for {weights.shape[0]} weight vectors")
     if backend not in ("newton", "qp"):

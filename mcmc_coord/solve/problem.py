@@ -1,0 +1,121 @@
+"""The static-optimisation problem as one object, and the simulation it gives (solution + loads).
+
+As in qpsolvers, a problem carries every input of the optimisation and can check itself before
+any solve; its solution keeps the problem and can say whether it is optimal. ``simulate`` is the
+one place where a solve is followed by the contact forces, for every caller (runs, targets,
+modes, the diagnosis).
+
+Shapes: S weight vectors, F frames, M muscles, C reserves (the trial's matched coordinates).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..contact import JointLoads, joint_loads
+from ..trial import PreparedTrial
+from .window import SOSolution, SolveError, check_problem_arrays, solve_window
+
+#: solutions used for results must match the moments to this (N.m) and satisfy stationarity to
+#: this (scaled) tolerance; the fast path reaches ~1e-12
+OPTIMAL_MOMENT_NM = 1e-6
+OPTIMAL_DUAL = 1e-6
+
+
+@dataclass(frozen=True)
+class SOProblem:
+    """``min sum_i w_i a_i^p + q.a + sum_c w_r,c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
+
+    weights: (S, M) per-muscle weights w (> 0).
+    bounds: optional (lb, ub), each (F, M) or (S, F, M); default [0, 1].
+    linear: optional (F, M) or (S, F, M) linear cost q on activations (EMG tracking).
+    reserve_weight: w_r of every reserve, or reserve_weights (C,) per reserve.
+    strength: optional (S, M) factors on the maximum isometric force (exact for Millard muscles).
+    exponent: the muscles' cost exponent p (scalar or (S,); default 2).
+    variants: optional ``variants.LengthVariants``, one per weight vector.
+    report: ``"consistent"`` (forces that match the moments) or ``"reference"`` (the reference
+        implementation's post-hoc report).
+    backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers per problem, ``qp_solver``).
+    """
+
+    weights: np.ndarray
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
+    linear: np.ndarray | None = None
+    reserve_weight: float = 1.0
+    reserve_weights: np.ndarray | None = None
+    strength: np.ndarray | None = None
+    exponent: Any = None
+    variants: Any = None
+    report: str = "consistent"
+    backend: str = "newton"
+    qp_solver: str = "osqp"
+    tol: float = 1e-9
+
+    @property
+    def n_samples(self) -> int:
+        return int(np.atleast_2d(self.weights).shape[0])
+
+    def check(self, trial: PreparedTrial) -> SOProblem:
+        """Raise ``SolveError`` naming the first input that does not fit ``trial``; returns self."""
+        if self.report not in ("consistent", "reference"):
+            raise SolveError(f"unknown report {self.report!r} (consistent or reference)")
+        if self.backend not in ("newton", "qp"):
+            raise SolveError(f"unknown backend {self.backend!r} (newton or qp)")
+        check_problem_arrays(trial, self.weights, self.bounds, self.strength)
+        if self.reserve_weights is not None and np.shape(self.reserve_weights) != (len(trial.coordinates),):
+            raise SolveError(f"reserve_weights need one value per reserve ({len(trial.coordinates)})")
+        if not np.isfinite(self.reserve_weight) or self.reserve_weight <= 0:
+            raise SolveError("the reserve weight must be positive and finite")
+        return self
+
+
+@dataclass
+class Simulation:
+    """A solved problem and the joint loads of its forces."""
+
+    problem: SOProblem
+    solution: SOSolution
+    loads: JointLoads
+    info: dict = field(default_factory=dict)
+
+    def is_optimal(self, eps_moment: float = OPTIMAL_MOMENT_NM, eps_dual: float = OPTIMAL_DUAL) -> bool:
+        return self.solution.is_optimal(eps_moment, eps_dual)
+
+    def residuals(self) -> dict:
+        """The solver's own checks, for manifests: max moment and dual residual, iterations, fallbacks."""
+        sol = self.solution
+        return {"max_moment_residual": float(sol.moment_residual.max()),
+                "max_dual_residual": float(sol.dual_residual.max()),
+                "max_iterations": int(sol.iterations.max()),
+                "qp_fallbacks": int(sol.info.get("qp_fallbacks", 0))}
+
+
+def solve(trial: PreparedTrial, problem: SOProblem) -> SOSolution:
+    """Solve ``problem`` on every frame of ``trial`` (the solution keeps its problem in ``info``)."""
+    problem.check(trial)
+    sol = solve_window(trial, problem.weights, bounds=problem.bounds, linear=problem.linear,
+                       reserve_weight=problem.reserve_weight, reserve_weights=problem.reserve_weights,
+                       strength=problem.strength, exponent=problem.exponent, variants=problem.variants,
+                       report=problem.report, backend=problem.backend, qp_solver=problem.qp_solver, tol=problem.tol)
+    sol.info["problem"] = problem
+    return sol
+
+
+def simulate(trial: PreparedTrial, problem: SOProblem) -> Simulation:
+    """Solve, then apply the trial's contact-force maps to the reported forces."""
+    sol = solve(trial, problem)
+    return Simulation(problem, sol, joint_loads(trial, sol.actuator_forces(problem.report)))
+
+
+def require_optimal(sim: Simulation, what: str) -> Simulation:
+    """Raise ``SolveError`` unless every (sample, frame) converged and passes the KKT check."""
+    sol = sim.solution
+    if not sol.converged.all():
+        raise SolveError(f"{what}: {int((~sol.converged).sum())} (sample, frame) problems did not converge")
+    if not sim.is_optimal():
+        r = sim.residuals()
+        raise SolveError(f"{what}: solution not optimal (moment residual {r['max_moment_residual']:.2e} N.m, "
+                         f"dual residual {r['max_dual_residual']:.2e}; bounds {OPTIMAL_MOMENT_NM:g} / {OPTIMAL_DUAL:g})")
+    return sim
