@@ -236,7 +236,7 @@ def bench_analysis() -> dict:
     from mcmc_coord.analysis.bands import load_bands, summarise
     from mcmc_coord.analysis.compare import compare_conditions
     from mcmc_coord.config import load_config
-    from mcmc_coord.pipeline import run_complete
+    from mcmc_coord.analysis.cohorts import run_complete
 
     run = ROOT / "runs" / "uhlrich2022_sub1"
     cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")
@@ -267,7 +267,7 @@ def _withheld_case(args):
     from mcmc_coord.config import apply_preset, load_config
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.opensim_io.withheld import CASES, generate
-    from mcmc_coord.pipeline import stride_configs
+    from mcmc_coord.strides import stride_configs
 
     cfg = apply_preset(stride_configs(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"), 3)[stride_index], "opensim-so")
     trial, _ = prepare(cfg)
@@ -283,7 +283,8 @@ def bench_withheld() -> dict:
     from mcmc_coord.config import apply_preset, load_config
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.opensim_io.withheld import CASES
-    from mcmc_coord.pipeline import run_diagnosis, stride_configs
+    from mcmc_coord.diagnose.workflow import run_diagnosis
+    from mcmc_coord.strides import stride_configs
 
     strides = stride_configs(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"), 3)
     for s in strides:
@@ -319,7 +320,7 @@ def bench_withheld() -> dict:
 def bench_diagnose() -> dict:
     """diagnose on one trial (GC5 ss1, in-vivo knee force) with the full effect library."""
     from mcmc_coord.datasets import CONFIG_DIR
-    from mcmc_coord.pipeline import find_configs, run_diagnosis
+    from mcmc_coord.diagnose.workflow import find_configs, run_diagnosis
 
     cfgs = find_configs("bicer2022_gc5", "GC5_ss1", CONFIG_DIR)
     run_diagnosis(cfgs, "eTibia_data.mat", mc_samples=10, log=lambda m: None)  # prepare the trial (and rigid variant)

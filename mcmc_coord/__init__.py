@@ -4,5 +4,24 @@ Layers (data flows one way): configuration -> prepare (OpenSim, once per trial, 
 sampler (weight vectors) -> workers (batched static optimisation + contact forces) -> Parquet
 -> analysis / diagnosis -> report. The numerical core (``mcmc_coord.solve``,
 ``mcmc_coord.contact``) takes arrays and returns arrays: no OpenSim, no I/O.
+
+The public API (``help(mcmc_coord.run)`` and so on)::
+
+    import mcmc_coord as mc
+    cfg = mc.load_config("configs/uhlrich2022_sub1.toml", overrides={"run.samples": 500})
+    run = mc.run(cfg, "runs/small")                 # a Run: the folder it wrote
+    run.bands().curves["knee"]                      # (samples, 101) knee contact force, BW
+    run = mc.open_run("runs/uhlrich2022_sub1")      # a folder made earlier, on any machine
+    gap = mc.diagnose("bicer2022_gc5", "all", "eTibia_data.mat")
+
+Importing the package imports neither OpenSim nor dask; the workflows load them when they need
+them (prepare: OpenSim; run with a cluster: dask).
 """
 __version__ = "0.1.0"
+
+from .api import Diagnosis, calibrate, cohort, diagnose, load_config, modes, prepare, run  # noqa: E402
+from .run_folder import Run, open_run  # noqa: E402
+from .solve import SOProblem, SOSolution, simulate, solve  # noqa: E402
+
+__all__ = ["Diagnosis", "Run", "SOProblem", "SOSolution", "__version__", "calibrate", "cohort", "diagnose",
+           "load_config", "modes", "open_run", "prepare", "run", "simulate", "solve"]

@@ -215,3 +215,94 @@ def objective_at(trials: list[CalibrationTrial], result: CalibrationResult, *, m
     if result.dynamics is not None:
         x += [result.dynamics["shape"], result.dynamics["c1"], result.dynamics["c2"]]
     return float(obj(np.array(x)[:, None])[0])
+
+
+# --- the calibration workflow: strides of a configured trial, calibrate, evaluate held out -----
+
+
+@dataclass
+class CalibrationReport:
+    """``mcmc-coord calibrate``: the calibration, the strides it used and every mode's metrics
+    before and after on the held-out strides."""
+
+    calibration: CalibrationResult
+    calibration_trials: list[str]
+    held_out: dict[str, dict]  # trial -> mode -> {"before": metrics, "after": metrics}
+    objective: str
+    mode: str
+
+    def to_dict(self) -> dict:
+        return {"calibration": self.calibration.to_dict(), "calibration_trials": self.calibration_trials,
+                "held_out": self.held_out, "objective": self.objective, "mode": self.mode}
+
+
+def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective: str = "minMoments",
+                     mode: str = "emg_hybrid", dynamics: bool = False, lengths: bool = False,
+                     length_grid: tuple[int, int] = (7, 25), maxiter: int = 40, seed: int = 0, cache=None,
+                     log=None) -> CalibrationReport:
+    """Cut ``strides`` consecutive stances from the configured recording, calibrate strengths
+    (and, if asked, activation dynamics and fibre/tendon slack lengths) of the EMG-mapped muscles
+    on the first ``calibrate_on``, and evaluate every mode before and after on the rest."""
+    from .emg import emg_for
+    from .errors import ConfigError
+    from .opensim_io.prepare import prepare
+    from .strides import stride_configs
+
+    log = log or (lambda msg: None)
+    if not 0 < calibrate_on < strides:
+        raise ConfigError(f"calibrate_on must be between 1 and strides - 1 ({strides - 1}) so that strides are "
+                          "left to evaluate on")
+    configs = stride_configs(cfg, strides)
+    table, mapping = emg_for(cfg)
+    prepared = []
+    for k, c in enumerate(configs):
+        log(f"preparing stride {k + 1}/{len(configs)} ({c.trial.start:.2f}-{c.trial.end:.2f} s; OpenSim, unless cached)")
+        prepared.append(prepare(c, cache=cache))
+    trials = [t for t, _ in prepared]
+    cal, held = trials[:calibrate_on], trials[calibrate_on:]
+    muscles = tuple(m for ms in mapping.channels.values() for m in ms)
+    tables = [None] * len(cal)
+    if lengths:
+        from .opensim_io.lengths import length_tables
+
+        tables = [length_tables(c, t, muscles, points=length_grid, log=log, cache=folder)
+                  for c, (t, folder) in zip(configs[:calibrate_on], prepared[:calibrate_on])]
+    what = ["strengths"] + (["activation dynamics"] if dynamics else []) + (["lengths"] if lengths else [])
+    log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({objective}, {mode}); "
+        f"evaluating on {len(held)}")
+    result = calibrate([CalibrationTrial(t, table, mapping, lengths=lt) for t, lt in zip(cal, tables)], muscles,
+                       mode=mode, calibrate_dynamics=dynamics, objective=objective, maxiter=maxiter, seed=seed,
+                       calibrate_lengths=lengths, log=log)
+    if result.lengths:  # the search read the tables off a grid: re-tabulate the result with OpenSim
+        from .opensim_io.lengths import with_lengths
+
+        cal = [with_lengths(c, t, result.lengths) for c, t in zip(configs, cal)]
+        held = [with_lengths(c, t, result.lengths) for c, t in zip(configs[calibrate_on:], held)]
+        result.objective_after_exact = objective_at([CalibrationTrial(t, table, mapping) for t in cal], result,
+                                                    mode=mode, objective=objective)
+        log(f"objective at the calibrated lengths: {result.objective_after:.4g} on the grid, "
+            f"{result.objective_after_exact:.4g} with OpenSim's tables")
+    log(f"objective {result.objective_before:.4g} -> {result.objective_after:.4g} in {result.seconds:.1f} s "
+        f"({result.evaluations} evaluations)")
+    evaluation = _held_out_metrics(trials[calibrate_on:], held, table, mapping, result)
+    return CalibrationReport(result, [t.name for t in cal], evaluation, objective, mode)
+
+
+def _held_out_metrics(before: list[PreparedTrial], after: list[PreparedTrial], table, mapping,
+                      result: CalibrationResult) -> dict:
+    """Every mode on each held-out stride, with the initial and the calibrated parameters."""
+    from .modes import MODES, mode_metrics, run_mode
+
+    factors = np.ones(before[0].n_muscles)
+    for m, f in result.strength.items():
+        factors[before[0].muscles.index(m)] = f
+    dyn = ActivationDynamics(**result.dynamics) if result.dynamics else None
+    out = {}
+    for t, t_after in zip(before, after):
+        before_emg = emg_targets(table, mapping, t.muscles, t.time).values
+        after_emg = emg_targets(table, mapping, t.muscles, t.time, dyn).values if dyn else before_emg
+        out[t.name] = {mode: {"before": mode_metrics(t, run_mode(mode, t, before_emg), before_emg),
+                              "after": mode_metrics(t_after, run_mode(mode, t_after, after_emg, strength=factors[None]),
+                                                    after_emg)}
+                       for mode in MODES}
+    return out

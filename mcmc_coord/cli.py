@@ -106,8 +106,7 @@ def _config(args) -> RunConfig:
 def cmd_prepare(args) -> int:
     from .opensim_io.prepare import prepare
 
-    cfg = _config(args)
-    trial, folder = prepare(cfg, cache=args.cache, force=args.force, log=_log if args.verbose else None)
+    trial, folder = prepare(_config(args), cache=args.cache, force=args.force, log=_log if args.verbose else None)
     _log(f"prepared {trial.name}: {trial.n_frames} frames, {trial.n_muscles} muscles, "
          f"{len(trial.coordinates)} reserves, joints {', '.join(trial.joints)}")
     print(folder)
@@ -130,26 +129,22 @@ def _apply_overrides(cfg: RunConfig, args) -> RunConfig:
 
 
 def cmd_run(args) -> int:
-    from workers.cluster import ClusterSpec, open_executor
+    from workers.cluster import ClusterSpec
 
-    from .datasets import ensure_data
-    from .pipeline import run_config
+    from . import api
 
     cfg = _apply_overrides(_config(args), args)
     out = Path(args.out or Path("runs") / cfg.name)
-    ensure_data([cfg.trial.dataset], log=_log)
-    with open_executor(ClusterSpec.from_args(args), log=_log) as executor:
-        _log(f"executor: {executor.description}")
-        summary = run_config(cfg, out, executor, cache=args.cache, log=_log, verbose=args.verbose,
-                             progress=Progress(f"{cfg.trial.name}/{cfg.run.condition}"))
-    diag = summary.diagnostics
+    run = api.run(cfg, out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log, verbose=args.verbose,
+                  progress=Progress(f"{cfg.trial.name}/{cfg.run.condition}"))
+    summary, diag = run.summary, run.summary.diagnostics
     _log(f"done in {summary.seconds:.1f} s: {summary.samples} samples, {summary.chunks} chunks; knee peak "
          f"ESS {diag['knee_peak']['ess']:.0f}, R-hat {diag['knee_peak']['rhat']:.3f}")
     carried = diag["reserves"]["frames_carried"]
     if carried:
         _log(f"warning: in {len(carried)} frame(s) the analysed leg's reserves carry more than "
-             f"{diag['reserves']['threshold']} (max {diag['reserves']['max']:.1f}); see {out}/diagnostics/")
-    print(out.resolve() / "results")
+             f"{diag['reserves']['threshold']} (max {diag['reserves']['max']:.1f}); see {run.path}/diagnostics/")
+    print(run.path.resolve() / "results")
     return 0
 
 
@@ -165,20 +160,12 @@ def cmd_report(args) -> int:
 
 def cmd_cohort(args) -> int:
     _headless()
-    import contextlib
+    from workers.cluster import ClusterSpec
 
-    from workers.cluster import ClusterSpec, open_executor
+    from . import api
 
-    from .analysis.cohorts import load_cohort
-    from .datasets import CONFIG_DIR
-    from .pipeline import run_cohort
-
-    cohort = load_cohort(args.cohort)
-    out = Path(args.out or Path("runs") / f"cohort-{cohort.name}")
-    ctx = open_executor(ClusterSpec.from_args(args), log=_log) if args.run_missing else contextlib.nullcontext(None)
-    with ctx as executor:
-        page = run_cohort(cohort, args.configs or CONFIG_DIR, out, executor, args.run_missing, args.samples,
-                          args.cache, log=_log)
+    page = api.cohort(args.cohort, args.out, configs=args.configs, run_missing=args.run_missing, samples=args.samples,
+                      executor=ClusterSpec.from_args(args), cache=args.cache, log=_log)
     _log(f"cohort report: {page} (tables: {page.with_name('cohort.md')})")
     print(page)
     return 0
@@ -187,24 +174,12 @@ def cmd_cohort(args) -> int:
 def cmd_modes(args) -> int:
     import json
 
-    from .modes import MODES, mode_metrics, run_mode
-    from .opensim_io.prepare import prepare
-    from .pipeline import emg_for, emg_targets_for
+    from . import api
 
-    cfg = _config(args)
-    emg_for(cfg)  # before OpenSim: a config without EMG fails at once
-    _log(f"preparing {cfg.trial.name} (OpenSim, unless cached)")
-    trial, _ = prepare(cfg, cache=args.cache)
-    e = cfg.emg
-    targets = emg_targets_for(cfg, trial)
-    results = {}
-    weights = {"alpha": e.assisted_alpha, "beta": e.assisted_beta, "gamma": e.assisted_gamma}
-    for mode in MODES:
-        res = run_mode(mode, trial, targets.values, **weights)
-        results[mode] = mode_metrics(trial, res, targets.values)
-    _print_modes(results)
+    report = api.modes(_config(args), cache=args.cache, log=_log)
+    _print_modes(report.metrics)
     if args.json:
-        write_text_atomic(args.json, json.dumps(results, indent=1))
+        write_text_atomic(args.json, json.dumps(report.to_dict()["modes"], indent=1))
     return 0
 
 
@@ -224,67 +199,13 @@ def _print_modes(results: dict) -> None:
 def cmd_calibrate(args) -> int:
     import json
 
-    import numpy as np
+    from . import api
 
-    from .calibration import CalibrationTrial, calibrate, objective_at
-    from .emg import ActivationDynamics, emg_targets
-    from .modes import MODES, mode_metrics, run_mode
-    from .opensim_io.prepare import prepare
-    from .pipeline import emg_for, stride_configs
-
-    cfg = _config(args)
-    if not 0 < args.calibrate_on < args.strides:
-        raise ConfigError(f"--calibrate-on must be between 1 and --strides - 1 ({args.strides - 1}) so that "
-                          "strides are left to evaluate on")
-    strides = stride_configs(cfg, args.strides)
-    table, mapping = emg_for(cfg)
-    prepared = []
-    for k, c in enumerate(strides):
-        _log(f"preparing stride {k + 1}/{len(strides)} ({c.trial.start:.2f}-{c.trial.end:.2f} s; OpenSim, unless cached)")
-        prepared.append(prepare(c, cache=args.cache))
-    trials = [t for t, _ in prepared]
-    cal, held = trials[: args.calibrate_on], trials[args.calibrate_on:]
-    muscles = tuple(m for ms in mapping.channels.values() for m in ms)
-    lengths = [None] * len(cal)
-    if args.lengths:
-        from .opensim_io.lengths import length_tables
-
-        lengths = [length_tables(c, t, muscles, points=args.length_grid, log=_log, cache=folder)
-                   for c, (t, folder) in zip(strides[: args.calibrate_on], prepared[: args.calibrate_on])]
-    what = ["strengths"] + (["activation dynamics"] if args.dynamics else []) + (["lengths"] if args.lengths else [])
-    _log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({args.objective}, "
-         f"{args.mode}); evaluating on {len(held)}")
-    result = calibrate([CalibrationTrial(t, table, mapping, lengths=lt) for t, lt in zip(cal, lengths)], muscles,
-                       mode=args.mode, calibrate_dynamics=args.dynamics, objective=args.objective,
-                       maxiter=args.maxiter, seed=args.seed, calibrate_lengths=args.lengths, log=_log)
-    if result.lengths:
-        # the search read the tables off a grid; re-tabulate the calibrated lengths with OpenSim
-        from .opensim_io.lengths import with_lengths
-
-        cal = [with_lengths(c, t, result.lengths) for c, t in zip(strides, cal)]
-        held = [with_lengths(c, t, result.lengths) for c, t in zip(strides[args.calibrate_on:], held)]
-        result.objective_after_exact = objective_at([CalibrationTrial(t, table, mapping) for t in cal], result,
-                                                    mode=args.mode, objective=args.objective)
-        _log(f"objective at the calibrated lengths: {result.objective_after:.4g} on the grid, "
-             f"{result.objective_after_exact:.4g} with OpenSim's tables")
-    factors = np.ones(trials[0].n_muscles)
-    for m, f in result.strength.items():
-        factors[trials[0].muscles.index(m)] = f
-    dyn = ActivationDynamics(**result.dynamics) if result.dynamics else None
-    evaluation = {}
-    for t, t_after in zip(trials[args.calibrate_on:], held):
-        before_emg = emg_targets(table, mapping, t.muscles, t.time).values
-        after_emg = emg_targets(table, mapping, t.muscles, t.time, dyn).values if dyn else before_emg
-        evaluation[t.name] = {
-            mode: {"before": mode_metrics(t, run_mode(mode, t, before_emg), before_emg),
-                   "after": mode_metrics(t_after, run_mode(mode, t_after, after_emg, strength=factors[None]),
-                                         after_emg)}
-            for mode in MODES}
-    out = {"calibration": result.to_dict(), "calibration_trials": [t.name for t in cal],
-           "held_out": evaluation, "objective": args.objective, "mode": args.mode}
-    _log(f"objective {result.objective_before:.4g} -> {result.objective_after:.4g} in {result.seconds:.1f} s "
-         f"({result.evaluations} evaluations)")
-    print(json.dumps({k: v for k, v in out["calibration"].items()}, indent=1))
+    report = api.calibrate(_config(args), args.strides, args.calibrate_on, objective=args.objective, mode=args.mode,
+                           dynamics=args.dynamics, lengths=args.lengths, length_grid=args.length_grid,
+                           maxiter=args.maxiter, seed=args.seed, cache=args.cache, log=_log)
+    out = report.to_dict()
+    print(json.dumps(out["calibration"], indent=1))
     if args.json:
         write_text_atomic(args.json, json.dumps(out, indent=1))
     return 0
@@ -295,7 +216,8 @@ def cmd_diagnose(args) -> int:
     import json
 
     from .datasets import CONFIG_DIR
-    from .pipeline import find_configs, run_diagnosis, stride_configs
+    from .diagnose.workflow import find_configs, run_diagnosis
+    from .strides import stride_configs
 
     cfgs = []
     for trial in args.trial:

@@ -128,13 +128,6 @@ def dataset_dir(name: str) -> Path:
     return path
 
 
-def dataset_file(dataset: str, relative: str) -> Path:
-    path = data_path(dataset_dir(dataset), relative)
-    if not path.exists():
-        raise DataMissingError(f"dataset '{dataset}' has no file '{relative}' (looked for {path})")
-    return path
-
-
 def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -226,3 +219,21 @@ def ensure_data(names: list[str] | None = None, log=print) -> Path:
 
 if __name__ == "__main__":  # pragma: no cover - `python -m mcmc_coord.datasets`
     print(data_root(required=False) or "no data root", file=sys.stderr)
+
+
+# --- a configuration's files ------------------------------------------------------------
+
+
+def dataset_base(cfg, data_root=None) -> Path:
+    """The configuration's dataset folder (under ``data_root`` when given)."""
+    from .datasets import dataset_dir, ensure_inside
+
+    if data_root is None:
+        return dataset_dir(cfg.trial.dataset)
+    return ensure_inside(Path(data_root), Path(data_root) / cfg.trial.dataset, "trial.dataset")
+
+
+def path(cfg, rel: str, key: str, data_root=None) -> Path:
+    """The one way a configured data path becomes a file path: ``rel`` inside the configuration's
+    dataset folder (absolute paths as given), never outside it; ``key`` names the setting in errors."""
+    return data_path(dataset_base(cfg, data_root), rel, key)

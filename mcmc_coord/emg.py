@@ -23,11 +23,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import ConfigError, DataFileError
 from .formats import Table, read_table
+
+if TYPE_CHECKING:
+    from .config import RunConfig
 
 
 @dataclass(frozen=True)
@@ -215,3 +219,62 @@ def tracking_bounds(targets: EMGTargets, tolerance: float = 0.02) -> tuple[np.nd
     # EMG above 1 + tolerance would leave an empty interval: hold the muscle at full activation
     lb = np.minimum(lb, ub)
     return lb, ub
+
+
+# --- a configuration's EMG (the files it names, before and after prepare) --------------------
+
+
+def emg_for(cfg: RunConfig, data_root=None) -> tuple[Table, EMGMapping]:
+    """The configuration's EMG table and channel mapping."""
+    from . import datasets
+
+    e = cfg.emg
+    if not e.channels:
+        raise ConfigError(f"{cfg.name}: no [emg.channels] in the configuration")
+    if not (e.file or cfg.trial.emg):
+        raise ConfigError(f"{cfg.name}: no EMG file in the configuration (trial.emg or emg.file)")
+    key = "emg.file" if e.file else "trial.emg"
+    path = datasets.path(cfg, e.file or cfg.trial.emg, key, data_root)
+    return read_emg(path), EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, dict(e.scale))
+
+
+def emg_dynamics(cfg: RunConfig):
+    """The configured activation dynamics, or None."""
+    e = cfg.emg
+    return ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
+
+
+def window_frame_times(cfg: RunConfig, data_root=None):
+    """The frame times prepare will analyse, from the coordinates file alone (its rows nearest to
+    start and end, every frame_stride-th between, as ``prepare.window_rows``); None when the window
+    is not in the file (prepare reports that)."""
+    import numpy as np
+
+    from . import datasets
+    from .formats import read_storage
+
+    t = cfg.trial
+    time = read_storage(datasets.path(cfg, t.coordinates, "trial.coordinates", data_root)).time
+    if time.size < 2:
+        return None
+    first, last = int(np.argmin(np.abs(time - t.start))), int(np.argmin(np.abs(time - t.end)))
+    return time[first: last + 1: t.frame_stride] if last > first else None
+
+
+def check_emg_inputs(cfg: RunConfig, data_root=None, log=print) -> None:
+    """Every EMG check that needs no model, before OpenSim: channels in the file, EMG covering the
+    window, no NaN in it (nor, with activation dynamics, too close before it), no channel zero
+    throughout. Mapped muscle names are checked after prepare (they need the model)."""
+    table, mapping = emg_for(cfg, data_root)
+    frames = window_frame_times(cfg, data_root)
+    if frames is None:
+        return
+    for w in channel_targets(table, mapping, frames, emg_dynamics(cfg))[1]:
+        log(f"warning: {w}")
+
+
+def emg_targets_for(cfg: RunConfig, trial, data_root=None):
+    """The configuration's EMG on the trial's frames and muscles, with its activation dynamics
+    when configured (``emg.EMGTargets``)."""
+    table, mapping = emg_for(cfg, data_root)
+    return emg_targets(table, mapping, trial.muscles, trial.time, emg_dynamics(cfg))

@@ -148,3 +148,31 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
     out["peak_contact_bw"] = {j: float(bw[:, k].max()) for k, j in enumerate(trial.joints) if j.endswith("_" + trial.leg)}
     out["max_reserve_nm"] = float(np.abs(result.reserve_actuation[sample][:, coords]).max())
     return out
+
+
+@dataclass
+class ModesReport:
+    """``mcmc-coord modes``: the metrics of every mode on one configured trial."""
+
+    trial: str
+    metrics: dict[str, dict]  # mode -> mode_metrics(...)
+
+    def to_dict(self) -> dict:
+        return {"trial": self.trial, "modes": self.metrics}
+
+
+def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
+    """Prepare the configured trial (OpenSim, unless cached), map its EMG, run every mode with
+    the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
+    from .emg import emg_for, emg_targets_for
+    from .opensim_io.prepare import prepare
+
+    log = log or (lambda msg: None)
+    emg_for(cfg)  # before OpenSim: a configuration without EMG fails at once
+    log(f"preparing {cfg.trial.name} (OpenSim, unless cached)")
+    trial, _ = prepare(cfg, cache=cache)
+    targets = emg_targets_for(cfg, trial).values
+    e = cfg.emg
+    weights = {"alpha": e.assisted_alpha, "beta": e.assisted_beta, "gamma": e.assisted_gamma}
+    metrics = {mode: mode_metrics(trial, run_mode(mode, trial, targets, **weights), targets) for mode in MODES}
+    return ModesReport(trial.name, metrics)

@@ -20,11 +20,10 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 from .config import RunConfig
-from .contact import joint_loads
 from .datasets import ensure_inside
 from .errors import PreparedTrialError, RunError
-from .solve import solve_window
-from .store import (ChunkKey, read_manifest, result_table, verify_chunk, weights_table, write_atomic, write_json_atomic,
+from .solve import SOProblem, require_optimal, simulate
+from .store import (ChunkKey, RunLayout, read_manifest, result_table, verify_chunk, weights_table, write_atomic, write_json_atomic,
                     write_manifest)
 from .trial import PreparedTrial
 
@@ -46,28 +45,21 @@ class ChunkSpec:
         return ChunkKey(trial_name, self.condition, self.index)
 
 
-def compute_chunk(trial: PreparedTrial, spec: ChunkSpec) -> dict:
-    """Solve one chunk and write its results and weights. Returns the manifest record."""
+def compute_chunk(spec: ChunkSpec, trial: PreparedTrial) -> dict:
+    """The task every executor runs, ``task(item, trial)``: solve one chunk, check that every
+    solution is optimal (moments matched and KKT stationarity, not only "converged"), write its
+    results and weights. Returns the manifest record, with the solver's residuals and fallbacks."""
     t0 = time.perf_counter()
     bounds = None if spec.lower is None else (spec.lower, spec.upper)
-    sol = solve_window(trial, spec.weights, reserve_weight=spec.reserve_weight, bounds=bounds, report=spec.report)
-    if not sol.converged.all():
-        bad = int((~sol.converged).sum())
-        raise RuntimeError(f"chunk {spec.index}: {bad} (sample, frame) problems did not converge")
-    loads = joint_loads(trial, sol.actuator_forces(spec.report))
+    problem = SOProblem(spec.weights, bounds=bounds, reserve_weight=spec.reserve_weight, report=spec.report)
+    sim = require_optimal(simulate(trial, problem), f"chunk {spec.index}")
     key = spec.key(trial.name)
-    res = write_atomic(result_table(trial, spec.condition, spec.samples, sol, loads, spec.report), key.results_path(Path(spec.run)))
+    table = result_table(trial, spec.condition, spec.samples, sim.solution, sim.loads, spec.report)
+    res = write_atomic(table, key.results_path(Path(spec.run)))
     wts = write_atomic(weights_table(trial, spec.samples, spec.weights), key.weights_path(Path(spec.run)))
     return {"index": spec.index, "trial": trial.name, "condition": spec.condition,
             "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size),
-            "results": res, "weights": wts, "seconds": round(time.perf_counter() - t0, 3),
-            "max_moment_residual": float(sol.moment_residual.max()),
-            "max_iterations": int(sol.iterations.max())}
-
-
-def run_chunk(spec: ChunkSpec, trial: PreparedTrial) -> dict:
-    """The task form ``(item, trial)`` every executor runs."""
-    return compute_chunk(trial, spec)
+            "results": res, "weights": wts, "seconds": round(time.perf_counter() - t0, 3), **sim.residuals()}
 
 
 def inline_map(trial: PreparedTrial) -> Callable:
@@ -100,7 +92,7 @@ class TrialRef:
                                      "same absolute path)") from None
         if trial.meta.get("cache_key") != self.cache_key:
             raise PreparedTrialError(f"{self.folder} holds another preparation of {trial.name} than the run's "
-                                     f"(cache key {trial.meta.get('cache_key', '')[:16]} != {self.cache_key[:16]})")
+                                     f"(cache key {trial.cache_key[:16]} != {self.cache_key[:16]})")
         trial = apply_effects(trial, self.effects) if self.effects is not None else trial
         if trial.name != self.name:
             raise PreparedTrialError(f"{self.folder}: loaded as {trial.name}, the run's trial is {self.name}")
@@ -166,8 +158,8 @@ def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: s
         "samples": int(weights.shape[0]), "chunk_size": cfg.run.chunk_size, "report": cfg.run.report,
         "reserve_weight": cfg.reserves.weight, "weights_sha256": weights_digest(weights),
         "bounds_sha256": bounds_digest,
-        "trial_cache_key": trial.meta.get("cache_key", ""), "sampler": sampler_info,
-        "effects": trial.meta.get("effects", []), "settings": plan_settings(cfg),
+        "trial_cache_key": trial.cache_key, "sampler": sampler_info,
+        "effects": trial.effects, "settings": plan_settings(cfg),
     }
 
 
@@ -223,11 +215,13 @@ def _relative_record(run: Path, record: dict) -> dict:
 
 
 def write_draws(run: Path, trial_name: str, draws) -> Path:
-    """Chain provenance of every sample (chain, step, log target), for the diagnostics."""
+    """Chain provenance of every sample, for the diagnostics: chain, step, log target; a
+    replica-exchange run adds rung, inverse temperature, temperature, accepted and the statistic
+    (``draws.provenance()``)."""
     import pyarrow as pa
 
-    table = pa.table({"sample": np.arange(draws.chain.size, dtype=np.int32), "chain": draws.chain.astype(np.int32),
-                      "step": draws.step.astype(np.int64), "log_target": draws.log_target})
+    table = pa.table({"sample": np.arange(draws.chain.size, dtype=np.int32),
+                      **{k: np.asarray(v) for k, v in draws.provenance().items()}})
     path = Path(run) / "sampler" / f"trial={trial_name}" / "draws.parquet"
     write_atomic(table, path)
     return path
@@ -238,9 +232,9 @@ def write_trial_info(run: Path, trial: PreparedTrial) -> Path:
     info = {"name": trial.name, "leg": trial.leg, "body_weight_n": trial.body_weight_n, "time": trial.time.tolist(),
             "grf_vertical": trial.grf_vertical.tolist(), "muscles": list(trial.muscles),
             "coordinates": list(trial.coordinates), "joints": list(trial.joints), "tendon": trial.tendon,
-            "max_isometric_force": trial.max_isometric_force.tolist(), "effects": trial.meta.get("effects", []),
-            "cache_key": trial.meta.get("cache_key", "")}
-    return write_json_atomic(Path(run) / "trials" / f"{trial.name}.json", info)
+            "max_isometric_force": trial.max_isometric_force.tolist(), "effects": trial.effects,
+            "cache_key": trial.cache_key}
+    return write_json_atomic(RunLayout(run).trial_info(trial.name), info)
 
 
 def _remove_stale_temporaries(run: Path) -> None:
@@ -251,7 +245,7 @@ def _remove_stale_temporaries(run: Path) -> None:
 
 def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
-            task: Callable | None = None, bounds=None, progress=None, extra_manifest: dict | None = None) -> dict:
+            bounds=None, progress=None, extra_manifest: dict | None = None) -> dict:
     """Run (or resume) every chunk; returns the final manifest.
 
     ``map_fn(task, specs)`` yields ``task(spec, trial)`` records as chunks finish, in any order
@@ -280,12 +274,11 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)
     map_fn = map_fn or inline_map(trial)
-    task = task or run_chunk
     _remove_stale_temporaries(run)
     finished = len(specs) - len(todo)
     if progress:
         progress(finished, len(specs), weights.shape[0] * finished // max(len(specs), 1))
-    for record in map_fn(task, todo):
+    for record in map_fn(compute_chunk, todo):
         record = _relative_record(run, record)
         manifest["chunks"][f"{record['trial']}/{record['condition']}/{record['index']:05d}"] = record
         write_manifest(run, manifest)

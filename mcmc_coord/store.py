@@ -1,10 +1,14 @@
 """Parquet results: one file per chunk of samples, written atomically, and a run manifest.
 
-Layout of a run folder ``RUN``::
+Layout of a run folder ``RUN`` (``RunLayout``, the one place these paths are built)::
 
-    RUN/manifest.json                                        config, versions, seeds, chunks
+    RUN/manifest.json                                                config, versions, plans, chunks
     RUN/results/trial=<trial>/condition=<cond>/chunk-00000.parquet   one row per (sample, frame)
-    RUN/weights/trial=<trial>/chunk-00000.parquet                     one row per sample
+    RUN/weights/trial=<trial>/chunk-00000.parquet                    one row per sample
+    RUN/trials/<trial>.json                                          time, GRF, body weight, names
+    RUN/sampler/trial=<trial>/draws.parquet                          Markov-chain provenance
+    RUN/diagnostics/<trial>-<cond>.json                              ESS, R-hat, reserves, band width
+    RUN/report.html, RUN/report.json, RUN/figures/                   written by ``report.build``
 
 Result columns: ``sample, frame, time``, then ``act_<muscle>``,
 ``force_<muscle>`` (N), ``reserve_<coordinate>`` (N.m or N), ``jcf_<joint>_x|y|z|res`` (N, on
@@ -49,16 +53,50 @@ COMPRESSION = "zstd"
 
 
 @dataclass(frozen=True)
+class RunLayout:
+    """Where every file of a run folder lives (see the module docstring)."""
+
+    root: Path
+
+    @property
+    def manifest(self) -> Path:
+        return Path(self.root) / MANIFEST
+
+    def results(self, trial: str, condition: str, index: int) -> Path:
+        return Path(self.root) / "results" / f"trial={trial}" / f"condition={condition}" / f"chunk-{index:05d}.parquet"
+
+    def weights(self, trial: str, index: int) -> Path:
+        return Path(self.root) / "weights" / f"trial={trial}" / f"chunk-{index:05d}.parquet"
+
+    def trial_info(self, trial: str) -> Path:
+        return Path(self.root) / "trials" / f"{trial}.json"
+
+    def draws(self, trial: str) -> Path:
+        return Path(self.root) / "sampler" / f"trial={trial}" / "draws.parquet"
+
+    def diagnostics(self, trial: str, condition: str) -> Path:
+        return Path(self.root) / "diagnostics" / f"{trial}-{condition}.json"
+
+    @property
+    def figures(self) -> Path:
+        return Path(self.root) / "figures"
+
+    @property
+    def report(self) -> Path:
+        return Path(self.root) / "report.html"
+
+
+@dataclass(frozen=True)
 class ChunkKey:
     trial: str
     condition: str
     index: int
 
     def results_path(self, run: Path) -> Path:
-        return Path(run) / "results" / f"trial={self.trial}" / f"condition={self.condition}" / f"chunk-{self.index:05d}.parquet"
+        return RunLayout(run).results(self.trial, self.condition, self.index)
 
     def weights_path(self, run: Path) -> Path:
-        return Path(run) / "weights" / f"trial={self.trial}" / f"chunk-{self.index:05d}.parquet"
+        return RunLayout(run).weights(self.trial, self.index)
 
 
 def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol: SOSolution,

@@ -27,6 +27,11 @@ ARRAY_FIELDS = (
 
 
 
+def leg_muscles(muscles: tuple[str, ...], leg: str) -> tuple[str, ...]:
+    """The muscles of one leg (Rajagopal naming: suffix ``_l`` or ``_r``)."""
+    return tuple(m for m in muscles if m.endswith("_" + leg))
+
+
 @dataclass
 class PreparedTrial:
     """Per-frame arrays of one trial (see module docstring for the shape letters).
@@ -78,13 +83,29 @@ class PreparedTrial:
         return len(self.muscles)
 
     @property
-    def reserves(self) -> tuple[str, ...]:
-        return tuple(f"{c}_reserve" for c in self.coordinates)
+    def leg_muscles(self) -> tuple[str, ...]:
+        """The analysed leg's muscles (the ones a run samples weights for)."""
+        return leg_muscles(self.muscles, self.leg)
+
+    # typed views of what prepare and apply_effects record in ``meta``
 
     @property
-    def leg_muscles(self) -> tuple[int, ...]:
-        """Indices of the analysed leg's muscles (suffix ``_l`` or ``_r``)."""
-        return tuple(i for i, m in enumerate(self.muscles) if m.endswith("_" + self.leg))
+    def cache_key(self) -> str:
+        """SHA-256 of the prepare inputs, configuration and versions ('' for hand-made trials)."""
+        return self.meta.get("cache_key", "")
+
+    @property
+    def effects(self) -> list:
+        """Simulated model changes applied after prepare (``effects.apply_effects``), in order."""
+        return self.meta.get("effects", [])
+
+    @property
+    def versions(self) -> dict:
+        return self.meta.get("versions", {})
+
+    @property
+    def input_sha256(self) -> dict:
+        return self.meta.get("input_sha256", {})
 
     def check(self) -> None:
         F, M, C, G, J = (self.time.size, len(self.muscles), len(self.coordinates),

@@ -10,11 +10,13 @@ import json
 import os
 from pathlib import Path
 
+import mcmc_coord as mc
 from mcmc_coord import figures
-from mcmc_coord.analysis.bands import load_bands, summarise
+from mcmc_coord.analysis.bands import summarise
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))
-bands = load_bands(RUN, condition="unconstrained")
+run = mc.open_run(RUN)
+bands = run.bands(condition="unconstrained")
 print(bands.trial, bands.samples.size, "solutions; stance", bands.stance_s, "s; GRF peaks at", bands.peaks, "% stance")
 
 # %%
@@ -30,7 +32,7 @@ print(json.dumps(summary["table3_stance"], indent=1))
 # the band.
 
 # %%
-diag = json.loads((RUN / "diagnostics" / f"{bands.trial}-unconstrained.json").read_text())
+diag = run.diagnostics(condition="unconstrained")
 curve = diag["bandwidth_vs_samples_bw"]
 ax = figures.plt.figure(figsize=(4, 3)).gca()
 ax.semilogx([int(k) for k in curve], list(curve.values()), "o-")

@@ -14,13 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
+import mcmc_coord as mc
 from mcmc_coord import figures
-from mcmc_coord.analysis.bands import load_bands, relative_area_difference
+from mcmc_coord.analysis.bands import relative_area_difference
 from mcmc_coord.analysis.compare import compare_conditions
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))
-unc = load_bands(RUN, condition="unconstrained")
-emg = load_bands(RUN, condition="emg_constrained")
+run = mc.open_run(RUN)
+unc = run.bands(condition="unconstrained")
+emg = run.bands(condition="emg_constrained")
 comparison = compare_conditions(unc, emg)
 print(json.dumps({k: comparison[k] for k in ("bandwidth_ratio", "bandwidth_ratio_between_peaks", "rad_knee_pct")}, indent=1))
 print("Wilcoxon p =", comparison["wilcoxon_knee_area"]["p"])

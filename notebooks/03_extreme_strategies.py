@@ -9,11 +9,13 @@
 import os
 from pathlib import Path
 
+import mcmc_coord as mc
 from mcmc_coord import figures
-from mcmc_coord.analysis.bands import extremes, load_bands, summarise
+from mcmc_coord.analysis.bands import extremes, summarise
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))
-bands = load_bands(RUN, condition="unconstrained")
+run = mc.open_run(RUN)
+bands = run.bands(condition="unconstrained")
 summary = summarise(bands)
 low, high = extremes(bands.curves["knee"])
 print("lowest knee impulse: sample", bands.samples[low], "; highest: sample", bands.samples[high])

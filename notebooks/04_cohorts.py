@@ -9,9 +9,8 @@
 import os
 from pathlib import Path
 
-from mcmc_coord.analysis.bands import load_bands, summarise
+import mcmc_coord as mc
 from mcmc_coord.analysis.cohorts import cohort_tables, load_cohort, markdown_tables
-from mcmc_coord.config import load_config
 from mcmc_coord.pipeline import trial_label
 
 COHORT = Path(os.environ.get("MCMC_COORD_COHORT", "../configs/cohorts/kainz_td_vs_pa.toml"))
@@ -21,9 +20,9 @@ cohort = load_cohort(COHORT)
 summaries = {}
 for names in cohort.groups.values():
     for name in names:
-        cfg = load_config(CONFIGS / f"{name}.toml")
-        folder = cohort.run_folder(name, RUNS)
-        summaries[name] = summarise(load_bands(folder, trial_label(cfg), cfg.run.condition))
+        cfg = mc.load_config(CONFIGS / f"{name}.toml")
+        run = mc.open_run(cohort.run_folder(name, RUNS))
+        summaries[name] = run.summary_tables(trial_label(cfg), cfg.run.condition)
 tables = cohort_tables(cohort, summaries)
 print(markdown_tables(tables))
 

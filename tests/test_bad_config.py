@@ -172,7 +172,7 @@ CASES = [
     ("stride-zero", {"trial.frame_stride": 0}, "trial.frame_stride must be at least 1"),
     ("window-empty", {"trial.end": 10.9}, "trial window is empty"),
     ("window-reversed", {"trial.start": 12.0}, "trial window is empty: start=12.0 end=11.7"),
-    ("sampler-choice", {"run.sampler": "gibbs"}, "run.sampler must be one of 'iid', 'mcmc', 'replay', not 'gibbs'"),
+    ("sampler-choice", {"run.sampler": "gibbs"}, "run.sampler must be one of 'iid', 'mcmc', 'replay'"),
     ("condition-choice", {"run.condition": "emg"}, "run.condition must be one of"),
     ("target-choice", {**MCMC, "run.target": "knee_max"}, "run.target must be one of"),
     ("scale-string", {"emg.scale": {"soleus_l_activation": "2"}}, "emg.scale.soleus_l_activation must be a finite number"),

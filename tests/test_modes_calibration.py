@@ -166,7 +166,11 @@ def test_calibrate_command_with_lengths_reports_the_exact_objective(tmp_path, ca
     cal = res["calibration"]
     assert len(cal["lengths"]) == len(cal["muscles"]) == 7
     assert all(0.85 <= f <= 1.15 and 0.85 <= t <= 1.15 for f, t in cal["lengths"].values())
-    assert cal["objective_after"] <= cal["objective_before"]
+    # strict, and away from the start: differential_evolution seeds its population with x0, so
+    # "<=" holds even for a search that found nothing (planted bug: returning x0, or ignoring res.x)
+    assert cal["objective_after"] < 0.99 * cal["objective_before"]
+    assert any(abs(f - 1.0) > 1e-6 for f in cal["strength"].values()) or \
+        any(abs(f - 1.0) > 1e-6 or abs(t - 1.0) > 1e-6 for f, t in cal["lengths"].values())
     assert np.isfinite(cal["objective_after_exact"])
     (held,) = res["held_out"].values()
     assert set(held) == {"static_optimisation", "emg_driven", "emg_hybrid", "emg_assisted"}

@@ -57,7 +57,7 @@ def test_report_of_a_run_with_both_conditions(small_runs, tmp_path):
 
 
 @pytest.mark.parametrize("notebook", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(notebook, small_runs, monkeypatch):
+def test_notebook_runs(notebook, small_runs, monkeypatch, cache_dir):
     import jupytext
     from nbclient import NotebookClient
 
@@ -66,6 +66,7 @@ def test_notebook_runs(notebook, small_runs, monkeypatch):
     monkeypatch.setenv("MCMC_COORD_COHORT", str(cohort))
     monkeypatch.setenv("MCMC_COORD_RUNS", str(runs))
     monkeypatch.setenv("MCMC_COORD_CONFIGS", str(CONFIGS))
+    monkeypatch.setenv("MCMC_COORD_CACHE", str(cache_dir))  # 00_quickstart prepares through the API
     monkeypatch.delenv("MPLBACKEND", raising=False)
     nb = jupytext.read(notebook)
     # execute() raises on the first failing cell; what is left to check is that figures show

@@ -183,13 +183,17 @@ def _pct_change(value: float, reference: float) -> float:
 
 
 def trial_info(run: Path, trial: str) -> dict:
-    path = Path(run) / "trials" / f"{trial}.json"
+    """What a run recorded of a trial besides the results (``RUN/trials/<trial>.json``)."""
+    from ..store import RunLayout
+
+    path = RunLayout(run).trial_info(trial)
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: was {run} written by `mcmc-coord run`?")
     return json.loads(path.read_text())
 
 
 def run_trials(run: Path) -> list[str]:
+    """The trials a run folder holds."""
     return sorted(p.stem for p in (Path(run) / "trials").glob("*.json"))
 
 

@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import mannwhitneyu, wilcoxon
 
+from ..config import RunConfig
+
 from ..errors import ConfigError
 
 METRICS = {
@@ -151,3 +153,43 @@ def markdown_tables(tables: dict) -> str:
                                                          "knee_stance_bw", "ankle_stance_bw")))
         lines.append(f"({next(iter(tests.values()))['test']})")
     return "\n".join(lines)
+
+
+# --- the cohort workflow: run the missing members, then tables and figures ---------------------
+
+
+def run_complete(out: Path, cfg: RunConfig) -> bool:
+    from ..pipeline import trial_label
+    from ..store import read_manifest
+
+    manifest = read_manifest(out) or {}
+    key = f"{trial_label(cfg)}/{cfg.run.condition}"
+    return bool(manifest.get("complete", {}).get(key)) and manifest["plans"][key]["samples"] == cfg.run.samples
+
+
+def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
+               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
+    """Tables and figures of a cohort; runs the missing members first when asked."""
+    from ..pipeline import run_config, trial_label
+    from .bands import load_bands, summarise
+    from ..config import load_config
+    from ..errors import RunError
+    from ..report import build_cohort
+
+    bands, summaries = {}, {}
+    for names in cohort.groups.values():
+        for name in names:
+            cfg = load_config(Path(config_dir) / f"{name}.toml")
+            if samples:
+                cfg = cfg.with_run(samples=samples)
+            folder = cohort.run_folder(name)
+            if not run_complete(folder, cfg):
+                if not run_missing or executor is None:
+                    raise RunError(f"{folder} holds no complete {cfg.run.samples}-sample run of {name}; "
+                                   f"run `mcmc-coord run configs/{name}.toml --out {folder}` or pass --run-missing")
+                log(f"cohort {cohort.name}: running {name}")
+                run_config(cfg, folder, executor, cache=cache, log=log)
+            bands[name] = load_bands(folder, trial_label(cfg), cfg.run.condition)
+            summaries[name] = summarise(bands[name])
+    tables = cohort_tables(cohort, summaries)
+    return build_cohort(cohort, bands, summaries, tables, out_dir)

@@ -38,8 +38,6 @@ class SOSolution:
     dual_residual: np.ndarray
     iterations: np.ndarray
     converged: np.ndarray
-    cost: np.ndarray
-    backend: str
     reported_activations: np.ndarray | None = None
     reported_forces: np.ndarray | None = None
     info: dict = field(default_factory=dict)
@@ -95,7 +93,7 @@ def check_problem_arrays(trial: PreparedTrial, weights: np.ndarray, bounds, stre
 
 def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: float = 1.0,
                  bounds=None, backend: str = "newton", qp_solver: str = "osqp", report: str = "consistent",
-                 tol: float = 1e-9, progress=None, linear: np.ndarray | None = None,
+                 tol: float = 1e-9, linear: np.ndarray | None = None,
                  reserve_weights: np.ndarray | None = None, strength: np.ndarray | None = None,
                  exponent=None, variants=None) -> SOSolution:
     """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
@@ -134,7 +132,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     lin = lin[None] if lin.ndim == 2 else lin
     out = {k: np.zeros((S, F, M)) for k in ("activations", "forces")}
     reserves = np.zeros((S, F, C))
-    mres, dres, cost = np.zeros((S, F)), np.zeros((S, F)), np.zeros((S, F))
+    mres, dres = np.zeros((S, F)), np.zeros((S, F))
     iters, conv = np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool)
     rep_a = np.zeros((S, F, M)) if report == "reference" else None
     rep_f = np.zeros((S, F, M)) if report == "reference" else None
@@ -202,18 +200,14 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
         force = cap * a + passive
         out["activations"][:, f], out["forces"][:, f], reserves[:, f] = a, force, r
         dres[:, f] = stationarity
-        power = a * a if p_all is None else a ** p_all[:, None]
-        cost[:, f] = (weights * power).sum(axis=1) + (q * a).sum(axis=1) + (wr * r * r).sum(axis=1)
         if report == "reference":
             rep_a[:, f] = np.clip(a, trial.min_activation, 1.0)
             rep_f[:, f] = reported_tendon_force(trial, f, a, variants) * (1.0 if strength is None else strength)
         a_prev = a
-        if progress is not None:
-            progress(f + 1, F)
     actuation = reserves * s
     mres[:] = moment_residual(trial, out["forces"], actuation)
-    return SOSolution(out["activations"], reserves, out["forces"], actuation, mres, dres, iters, conv, cost,
-                      backend, rep_a, rep_f, {"blocks": [b.coordinates.tolist() for b in blocks],
+    return SOSolution(out["activations"], reserves, out["forces"], actuation, mres, dres, iters, conv,
+                      rep_a, rep_f, {"blocks": [b.coordinates.tolist() for b in blocks],
                                                 "qp_fallbacks": fallback})
 
 

@@ -1,0 +1,189 @@
+"""The library's workflows, as a notebook calls them (the CLI is a thin layer over these).
+
+Each takes a configuration (a ``RunConfig`` or the path of a TOML file) and plain options, and
+returns a typed result with ``to_dict()``::
+
+    import mcmc_coord as mc
+    cfg = mc.load_config("configs/uhlrich2022_sub1.toml", overrides={"run.samples": 500})
+    run = mc.run(cfg, "runs/small", executor="local")      # or "inline", or "tcp://host:8786"
+    bands = run.bands()                                     # knee/hip/ankle bands over stance
+    run.report()
+    gap = mc.diagnose("bicer2022_gc5", "all", "eTibia_data.mat")
+    gap.verdict, gap.ranking[0]
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import RunConfig, load_config
+from .errors import ConfigError
+from .run_folder import Run, open_run
+
+__all__ = ["Diagnosis", "calibrate", "cohort", "diagnose", "load_config", "modes", "open_run", "prepare", "run"]
+
+
+def _config(config: RunConfig | str | Path, overrides: dict | None = None) -> RunConfig:
+    if isinstance(config, RunConfig):
+        if overrides:
+            raise ConfigError("overrides apply to a configuration file; change a RunConfig with dataclasses.replace")
+        return config
+    return load_config(config, overrides)
+
+
+def prepare(config: RunConfig | str | Path, cache: Path | None = None, force: bool = False, log=None):
+    """The prepared trial of a configuration (OpenSim once, then the cache): a
+    ``trial.PreparedTrial`` of plain arrays (moment arms, muscle tables, ID moments, contact maps)."""
+    from .opensim_io.prepare import prepare as prepare_trial
+
+    return prepare_trial(_config(config), cache=cache, force=force, log=log)[0]
+
+
+@contextlib.contextmanager
+def _executor(executor, log):
+    """An open executor from ``"inline"``, ``"local"``, a scheduler address, a
+    ``workers.cluster.ClusterSpec``, or an executor already open (anything with ``bind``)."""
+    if hasattr(executor, "bind"):
+        yield executor
+        return
+    from workers.cluster import ClusterSpec, open_executor
+
+    if isinstance(executor, ClusterSpec):
+        spec = executor
+    elif executor in (None, "local"):
+        spec = ClusterSpec()
+    else:
+        spec = ClusterSpec(scheduler=str(executor))
+    with open_executor(spec, log=log or (lambda msg: None)) as ex:
+        yield ex
+
+
+def run(config: RunConfig | str | Path, out: str | Path | None = None, *, executor="inline",
+        overrides: dict | None = None, cache: Path | None = None, log=None, progress=None,
+        verbose: bool = False) -> Run:
+    """Solve the configured weight vectors and write the run folder ``out`` (default
+    ``runs/<config name>``); the same folder again resumes. Returns the folder as a ``Run``
+    whose ``summary`` holds the timing and diagnostics.
+
+    executor: ``"inline"`` (this process, no dask; the default in a notebook), ``"local"`` (a dask
+    cluster of this machine's cores), a scheduler address, a ``ClusterSpec`` or an open executor.
+    overrides: dotted configuration keys, e.g. ``{"run.samples": 500, "run.condition": "emg_constrained"}``.
+    log: a callable for progress lines (``print``); verbose: also log each OpenSim step of prepare.
+    """
+    from .datasets import ensure_data
+    from .pipeline import run_config
+
+    cfg = _config(config, overrides)
+    out = Path(out) if out is not None else Path("runs") / cfg.name
+    log = log or (lambda msg: None)
+    ensure_data([cfg.trial.dataset], log=log)
+    with _executor(executor, log) as ex:
+        log(f"executor: {ex.description}")
+        summary = run_config(cfg, out, ex, cache=cache, log=log, progress=progress, verbose=verbose)
+    result = open_run(out)
+    result.summary = summary
+    return result
+
+
+@dataclass
+class Diagnosis:
+    """The sim-to-real gap diagnosis: ``verdict``, the ``ranking`` of effects (each with
+    ``effect``, ``params``, ``shrink_pct``), ``where`` the gap is; everything else in ``result``."""
+
+    result: dict
+
+    @property
+    def verdict(self) -> str:
+        return self.result["verdict"]
+
+    @property
+    def ranking(self) -> list[dict]:
+        return self.result["ranking"]
+
+    @property
+    def where(self) -> list[dict]:
+        return self.result["where"]
+
+    def report(self, out: str | Path) -> Path:
+        from .report import build_diagnosis
+
+        return build_diagnosis(self.result, Path(out))
+
+    def to_dict(self) -> dict:
+        return self.result
+
+
+def diagnosis_configs(dataset: str, trials: str | list[str] = "all", strides: int | None = None,
+                      configs: Path | None = None) -> list[RunConfig]:
+    """The shipped configurations of a dataset's trials (``"all"``: every one), or one trial cut
+    into ``strides`` consecutive stances."""
+    from .datasets import CONFIG_DIR
+    from .diagnose.workflow import find_configs
+    from .strides import stride_configs
+
+    cfgs = []
+    for trial in [trials] if isinstance(trials, str) else trials:
+        cfgs += find_configs(dataset, trial, configs or CONFIG_DIR)
+    if strides:
+        if len(cfgs) != 1:
+            raise ConfigError("strides needs exactly one trial")
+        cfgs = stride_configs(cfgs[0], strides)
+    return cfgs
+
+
+def diagnose(dataset: str, trials: str | list[str] = "all", measured: str | list[str] = "emg", *,
+             preset: str | None = None, strides: int | None = None, mc_samples: int = 200,
+             configs: Path | None = None, cache: Path | None = None, log=None) -> Diagnosis:
+    """Where the simulation leaves a measurement, which unmodelled effect explains it, and how
+    much the gap shrinks with it, held out across trials (or strides).
+
+    measured: one file for all trials (``{trial}`` is replaced by each trial's name), one per
+    trial, or ``"emg"`` (the configuration's EMG). Files are recognised by content: eTibia
+    ``.mat``, an OpenSim JointReaction storage, or a curve (``FILE:knee=COLUMN``)."""
+    from .diagnose.workflow import run_diagnosis
+
+    cfgs = diagnosis_configs(dataset, trials, strides, configs)
+    if isinstance(measured, list) and len(measured) == 1:
+        measured = measured[0]
+    if isinstance(measured, list) and len(measured) != len(cfgs):
+        raise ConfigError(f"{len(measured)} measured files for {len(cfgs)} trials")
+    log = log or (lambda msg: None)
+    log(f"diagnosing {len(cfgs)} trial(s): {', '.join(c.trial.name for c in cfgs)}"
+        f"{' (leave-one-trial-out)' if len(cfgs) > 1 else ' (one trial: fits are in-sample)'}")
+    return Diagnosis(run_diagnosis(cfgs, measured, preset, mc_samples, cache=cache, log=log))
+
+
+def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: int = 4, *, cache: Path | None = None,
+              log=None, **options):
+    """Calibrate strengths (``dynamics=True``: activation dynamics; ``lengths=True``: fibre and
+    tendon slack lengths) of the EMG-mapped muscles on the first strides and evaluate every mode on
+    the rest: a ``calibration.CalibrationReport``. Options: ``objective`` ("minMoments" | "minJCF"),
+    ``mode`` ("emg_driven" | "emg_hybrid" | "emg_assisted"), ``length_grid``, ``maxiter``, ``seed``."""
+    from .calibration import calibrate_config
+
+    return calibrate_config(_config(config), strides, calibrate_on, cache=cache, log=log, **options)
+
+
+def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None):
+    """EMG-driven, -hybrid, -assisted and static optimisation on one trial, with moment and EMG
+    R^2/RMSE: a ``modes.ModesReport``."""
+    from .modes import modes_for_config
+
+    return modes_for_config(_config(config), cache=cache, log=log)
+
+
+def cohort(cohort_file: str | Path, out: str | Path | None = None, *, configs: Path | None = None,
+           run_missing: bool = False, samples: int | None = None, executor="local", cache: Path | None = None,
+           log=None) -> Path:
+    """Tables and figures comparing groups of runs (``configs/cohorts/*.toml``); with
+    ``run_missing`` the members without a complete run are run first. Returns the HTML page."""
+    from .analysis.cohorts import load_cohort, run_cohort
+    from .datasets import CONFIG_DIR
+
+    c = load_cohort(cohort_file)
+    out = Path(out) if out is not None else Path("runs") / f"cohort-{c.name}"
+    log = log or (lambda msg: None)
+    ctx = _executor(executor, log) if run_missing else contextlib.nullcontext(None)
+    with ctx as ex:
+        return run_cohort(c, configs or CONFIG_DIR, out, ex, run_missing, samples, cache, log=log)
