@@ -1,6 +1,6 @@
-"""Calibration of muscle strength and activation dynamics on calibration trials (seed 000 eqs. 3-4).
+"""Calibration of muscle strength and activation dynamics on calibration trials (the EMG-informed HJCF paper, eqs. 3-4).
 
-Parameters: the maximum isometric force of chosen muscles (factor 0.5-2.5; seed 000 Table 1:
+Parameters: the maximum isometric force of chosen muscles (factor 0.5-2.5; the EMG-informed HJCF paper, Table 1:
 50-250 %), and optionally the activation-dynamics shape factor A (-3, 0) and recursive
 coefficients C1, C2 (-0.95, -0.05). Objective ``minMoments`` (eq. 3): sum over trials and
 degrees of freedom (hip flexion, hip adduction, knee, ankle of the analysed leg) of the squared
@@ -12,7 +12,7 @@ size.
 Strength changes are exact for every candidate (they scale the muscles' tabulated forces, exact
 for Millard muscles, ``effects``), and activation dynamics are recomputed from the raw EMG. With
 ``calibrate_lengths`` the optimal fibre and tendon slack lengths of the same muscles are searched
-too (factors 0.85-1.15, seed 000 Table 1). They move the muscle equilibrium non-linearly, so the
+too (factors 0.85-1.15, the EMG-informed HJCF paper, Table 1). They move the muscle equilibrium non-linearly, so the
 search reads each candidate's tables off a grid OpenSim made beforehand (``solve.variants``,
 interpolation error about 0.2 % of the maximum isometric force at the 95th percentile for the
 default 7 x 25 grid); the caller then tabulates the calibrated lengths exactly with OpenSim and
@@ -41,11 +41,12 @@ DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
 STRENGTH_BOUNDS = (0.5, 2.5)
 SHAPE_BOUNDS = (-3.0, 0.0)
 C_BOUNDS = (-0.95, -0.05)
-LENGTH_BOUNDS = (0.85, 1.15)  # optimal fibre and tendon slack length factors (seed 000 Table 1)
+LENGTH_BOUNDS = (0.85, 1.15)  # optimal fibre and tendon slack length factors (the EMG-informed HJCF paper, Table 1)
 
 
 @dataclass
 class CalibrationTrial:
+    """One calibration stride: its prepared trial and EMG (raw, with its mapping, or fixed activations)."""
     trial: PreparedTrial
     emg: Table | None = None  # raw EMG (None: ``fixed_emg`` is used as is)
     mapping: EMGMapping | None = None
@@ -55,6 +56,7 @@ class CalibrationTrial:
 
 @dataclass
 class CalibrationResult:
+    """Calibrated strength factors (and dynamics, lengths), objective before and after, cost of the search."""
     muscles: tuple[str, ...]
     strength: dict[str, float]
     dynamics: dict[str, float] | None
@@ -173,6 +175,7 @@ def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode:
               calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
               maxiter: int = 60, popsize: int = 10, seed: int = 0, calibrate_lengths: bool = False,
               log=None) -> CalibrationResult:
+    """Differential evolution over strength factors (and activation dynamics, lengths) of ``muscles`` on ``trials``."""
     if objective not in ("minMoments", "minJCF"):
         raise ValueError("objective must be minMoments or minJCF")
     t0 = time.perf_counter()

@@ -104,6 +104,7 @@ def _config(args) -> RunConfig:
 
 
 def cmd_prepare(args) -> int:
+    """``mcmc-coord prepare``: prepare (or find cached) a configured trial; prints the cache folder."""
     from .opensim_io.prepare import prepare
 
     trial, folder = prepare(_config(args), cache=args.cache, force=args.force, log=_log if args.verbose else None)
@@ -129,6 +130,7 @@ def _apply_overrides(cfg: RunConfig, args) -> RunConfig:
 
 
 def cmd_run(args) -> int:
+    """``mcmc-coord run``: ``api.run`` with the command line's overrides and cluster; prints the results folder."""
     from workers.cluster import ClusterSpec
 
     from . import api
@@ -149,6 +151,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_report(args) -> int:
+    """``mcmc-coord report``: ``report.build`` of a run folder; prints the HTML path."""
     _headless()
     from .report import build
 
@@ -159,6 +162,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_cohort(args) -> int:
+    """``mcmc-coord cohort``: ``api.cohort``; prints the cohort page."""
     _headless()
     from workers.cluster import ClusterSpec
 
@@ -172,6 +176,7 @@ def cmd_cohort(args) -> int:
 
 
 def cmd_modes(args) -> int:
+    """``mcmc-coord modes``: ``api.modes``; prints the metrics table."""
     import json
 
     from . import api
@@ -197,6 +202,7 @@ def _print_modes(results: dict) -> None:
 
 
 def cmd_calibrate(args) -> int:
+    """``mcmc-coord calibrate``: ``api.calibrate``; prints the calibration as JSON."""
     import json
 
     from . import api
@@ -232,14 +238,18 @@ def cmd_diagnose(args) -> int:
     _log(f"diagnosing {len(cfgs)} trial(s): {', '.join(c.trial.name for c in cfgs)}"
          f"{' (leave-one-trial-out)' if len(cfgs) > 1 else ' (one trial: fits are in-sample)'}")
     result = run_diagnosis(cfgs, measured, args.preset, args.mc_samples, cache=args.cache, log=_log)
-    _log(f"verdict: {result['verdict']} {result['verdict_params']} ({result['seconds']} s)")
-    for r in result["ranking"][:5]:
-        _log(f"  {r['effect']:45s} {r['gap_before']:.3f} -> {r['gap_after']:.3f}  shrink {r['shrink_pct']:5.1f} %  {r['params']}")
+    _log(f"verdict: {result['verdict_text']} {result['verdict_params']} ({result['seconds']} s)")
+    for label, rows in (("physical", result["ranking_physical"]), ("objective", result["ranking_objective"])):
+        _log(f" {label} effects:")
+        for r in rows[:5]:
+            edge = [k for k, v in (r["at_edge"] or {}).items() if v]
+            _log(f"  {r['effect']:45s} {r['gap_before']:.3f} -> {r['gap_after']:.3f}  shrink {r['shrink_pct']:5.1f} %"
+                 f"  support {r['support']:.2f}  {r['params']}{'  AT RANGE EDGE: ' + ', '.join(edge) if edge else ''}")
     text = json.dumps(result, indent=1, default=float)
     if args.json:
         write_text_atomic(args.json, text)
     if args.report:
-        from .report import build_diagnosis
+        from .diagnose.report import build_diagnosis
 
         build_diagnosis(result, Path(args.report))
         _log(f"report: {args.report}")
@@ -249,6 +259,7 @@ def cmd_diagnose(args) -> int:
 
 
 def cmd_export(args) -> int:
+    """``mcmc-coord export``: ``export.export_strategy``; prints the written files."""
     from .export import export_strategy
 
     result = export_strategy(args.run, args.sample, args.fmt, args.out, args.trial, args.condition)
@@ -262,6 +273,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_data(args) -> int:
+    """``mcmc-coord data where|fetch``: the data root, or download the datasets."""
     from .datasets import data_root, fetch
 
     if args.action == "where":
@@ -305,6 +317,7 @@ def _subcommand(sub, name: str, help: str, func) -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``mcmc-coord`` argument parser (every option with its unit, default and an example)."""
     from workers.cluster import add_cluster_arguments
 
     p = argparse.ArgumentParser(prog="mcmc-coord", description=__doc__.replace("``", ""), formatter_class=_Formatter,
@@ -436,6 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one command; input errors exit 2 with one line, an interrupt 130 (the run resumes)."""
     global _QUIET
     args = build_parser().parse_args(argv)
     _QUIET = bool(getattr(args, "quiet", False))

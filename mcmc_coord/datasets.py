@@ -41,6 +41,7 @@ def default_fetch_root() -> Path:
 
 @dataclass(frozen=True)
 class SourceFile:
+    """One file of a dataset: its path upstream, its path in the dataset folder, its SHA-256."""
     src: str  # path in the repository
     dst: str  # path in the dataset folder
     sha256: str  # expected hash ("" = not checked, e.g. licence texts)
@@ -48,6 +49,7 @@ class SourceFile:
 
 @dataclass(frozen=True)
 class DatasetSource:
+    """A public dataset: the repository and ref it is fetched from, its licence and files."""
     name: str
     repo: str
     ref: str
@@ -60,6 +62,7 @@ class DatasetSource:
 
 
 def load_sources(path: Path = DATASETS_FILE) -> dict[str, DatasetSource]:
+    """The dataset registry (``mcmc_coord/datasets.toml``) by dataset name."""
     raw = tomllib.loads(path.read_text())
     return {name: DatasetSource(name, e["repo"], e["ref"], e.get("license", ""), e.get("description", ""),
                                 tuple(SourceFile(f["src"], f["dst"], f.get("sha256", "")) for f in e["files"]))
@@ -67,6 +70,7 @@ def load_sources(path: Path = DATASETS_FILE) -> dict[str, DatasetSource]:
 
 
 def candidate_roots() -> list[Path]:
+    """The data roots looked at, in order: ``$MCMC_COORD_DATA``, ``../shared/data``, the fetch folder."""
     roots = []
     env = os.environ.get("MCMC_COORD_DATA")
     if env:
@@ -117,6 +121,7 @@ def data_path(base: Path, relative: str, what: str = "") -> Path:
 
 
 def dataset_dir(name: str) -> Path:
+    """The folder of dataset ``name`` under the data root (``DataMissingError`` naming ``make data``)."""
     root = data_root()
     path = ensure_inside(root, root / name, "trial.dataset")
     if not path.is_dir():
@@ -129,6 +134,7 @@ def dataset_dir(name: str) -> Path:
 
 
 def file_sha256(path: Path) -> str:
+    """SHA-256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):

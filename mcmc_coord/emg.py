@@ -2,7 +2,7 @@
 
 Everything but ``read_emg`` is a pure function of arrays. The processing order is:
 normalised EMG (channels) -> optional scale per channel -> optional activation dynamics of
-seed 000 (eq. 1, second-order recursive filter with electromechanical delay; eq. 2, non-linear
+the EMG-informed HJCF paper (eq. 1, second-order recursive filter with electromechanical delay; eq. 2, non-linear
 shape factor), applied at the EMG file's own sampling rate -> synchronised to the analysed frames
 (linear interpolation, as the reference implementation) -> negative values clipped -> mapped to
 muscles (one channel may drive several muscles).
@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class ActivationDynamics:
-    """Seed 000 eqs. 1-2 (Lloyd and Besier 2003), per EMG sample:
+    """The EMG-informed HJCF paper, eqs. 1-2 (Lloyd and Besier 2003), per EMG sample:
 
         u(t) = alpha e(t - d) - (C1 + C2) u(t - 1) - C1 C2 u(t - 2)
         a(t) = (exp(A u(t)) - 1) / (exp(A) - 1)
@@ -91,6 +91,7 @@ class ActivationDynamics:
 
 @dataclass(frozen=True)
 class EMGMapping:
+    """Which muscles each EMG channel drives, and the amplitude factor of channels not normalised to MVC."""
     channels: dict[str, tuple[str, ...]]  # channel -> muscles it drives
     scale: dict[str, float] = field(default_factory=dict)  # channel -> amplitude factor
 
@@ -110,6 +111,7 @@ class EMGTargets:
 
 
 def read_emg(path: str | Path) -> Table:
+    """An EMG table (``.sto``/``.mot``/``.csv``): time (s) and one column per channel."""
     table = read_table(path)
     if table.time.size < 2:
         raise DataFileError(f"{path}: needs at least two EMG samples")

@@ -28,6 +28,7 @@ def band_axes(ax, pct, curves, peaks, colour="#303030", label=None, reference=0)
 
 
 def band_figure(bands: Bands, kinds=("hip", "knee", "ankle"), title: str | None = None):
+    """Hip, knee and ankle bands over stance (full band, 10th-90th percentile, median, reference)."""
     fig, axes = plt.subplots(1, len(kinds), figsize=(4.2 * len(kinds), 3.4), sharex=True)
     axes = np.atleast_1d(axes)
     for ax, kind in zip(axes, kinds):
@@ -55,6 +56,7 @@ def comparison_figure(unconstrained: Bands, constrained: Bands, kind: str = "kne
 
 
 def radar_figure(ratios: dict[str, float], title: str = "band width ratio EMG / unconstrained"):
+    """Band-width ratios on a radar, one axis per label."""
     names = list(ratios)
     values = [ratios[n] for n in names]
     angles = np.linspace(0, 2 * np.pi, len(names), endpoint=False).tolist()
@@ -151,6 +153,7 @@ def to_files(fig, stem, formats=tuple(VECTOR_FORMATS)) -> list:
 
 
 def to_png(fig, dpi: int = 110) -> bytes:
+    """A figure as PNG bytes (closed afterwards)."""
     import io
 
     buf = io.BytesIO()

@@ -1,4 +1,4 @@
-"""Neural-solution modes of seed 000 (EMG-driven, EMG-hybrid, EMG-assisted, static optimisation).
+"""Neural-solution modes of the EMG-informed HJCF paper (EMG-driven, EMG-hybrid, EMG-assisted, static optimisation).
 
 All four use the trial's muscle model (compliant tendons equilibrated at the previous frame's
 activation) and the same reserves; they differ in how activations are chosen:
@@ -6,13 +6,13 @@ activation) and the same reserves; they differ in how activations are chosen:
 - ``emg_driven``: activations are the EMG-derived activations (muscles without EMG stay at 0);
   no optimisation. The moments the muscles miss are reported (and carried by the reserves).
 - ``emg_hybrid``: EMG-mapped muscles fixed at their EMG, the others by static optimisation.
-- ``emg_assisted`` (seed 000 eq. 5): alpha * E_moment + beta * sum of squared activations +
+- ``emg_assisted`` (the EMG-informed HJCF paper, eq. 5): alpha * E_moment + beta * sum of squared activations +
   gamma * E_EMG. The moment error of each analysed-leg coordinate is a reserve (strength 1) with
   weight alpha, and gamma (a - emg)^2 = gamma a^2 - 2 gamma emg a + const is a diagonal term plus a
   linear one, so the batched fast path solves it.
 - ``static_optimisation``: the weighted SO of the rest of the engine.
 
-Metrics (seed 000 Tables 2-3 style): R^2 (coefficient of determination) and RMSE in N.m/kg of
+Metrics (the EMG-informed HJCF paper, Tables 2-3 style): R^2 (coefficient of determination) and RMSE in N.m/kg of
 every analysed-leg joint moment produced by the muscles against inverse dynamics, and R^2 and
 RMSE of the activations against the EMG of the mapped muscles. In these static modes an
 excitation equals its activation.
@@ -33,6 +33,7 @@ MODES = ("static_optimisation", "emg_driven", "emg_hybrid", "emg_assisted")
 
 @dataclass
 class ModeResult:
+    """One mode's solution for S weight vectors: activations, forces, reserves and the muscles' moments."""
     mode: str
     activations: np.ndarray  # (S, F, M)
     forces: np.ndarray  # (S, F, M)
@@ -71,6 +72,7 @@ def _from_solution(mode: str, trial: PreparedTrial, sol) -> ModeResult:
 
 def emg_hybrid(trial: PreparedTrial, emg: np.ndarray, weights: np.ndarray | None = None,
                strength: np.ndarray | None = None, variants=None) -> ModeResult:
+    """EMG-mapped muscles fixed at their EMG, the others by static optimisation."""
     emg = np.asarray(emg, dtype=float)
     mapped = ~np.isnan(emg)
     fixed = np.clip(np.nan_to_num(emg), 0.0, 1.0)
@@ -83,6 +85,7 @@ def emg_hybrid(trial: PreparedTrial, emg: np.ndarray, weights: np.ndarray | None
 
 def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta: float = 1.0, gamma: float = 100.0,
                  strength: np.ndarray | None = None, variants=None) -> ModeResult:
+    """alpha x moment error + beta x squared activations + gamma x squared EMG deviation (the EMG-informed HJCF paper, eq. 5)."""
     emg = np.asarray(emg, dtype=float)
     mapped = ~np.isnan(emg)
     target = np.nan_to_num(emg)
@@ -99,12 +102,14 @@ def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta
 
 def static_optimisation(trial: PreparedTrial, weights: np.ndarray | None = None,
                         strength: np.ndarray | None = None, variants=None) -> ModeResult:
+    """Weighted static optimisation (all weights 1 by default)."""
     weights = np.ones((1, trial.n_muscles)) if weights is None else weights
     return _from_solution("static_optimisation", trial, solve_window(trial, weights, strength=strength,
                                                                      variants=variants))
 
 
 def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> ModeResult:
+    """Run ``mode`` (one of ``MODES``) on ``trial`` with EMG ``emg`` (F, M; NaN = unmapped)."""
     if mode == "static_optimisation":
         return static_optimisation(trial, kw.get("weights"), kw.get("strength"), kw.get("variants"))
     if emg is None:
@@ -120,12 +125,14 @@ def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> M
 
 
 def r_squared(measured: np.ndarray, predicted: np.ndarray, axis=0) -> np.ndarray:
+    """Coefficient of determination 1 - SS_res / SS_tot of ``predicted`` against ``measured`` along ``axis``."""
     ss_res = ((measured - predicted) ** 2).sum(axis=axis)
     ss_tot = ((measured - measured.mean(axis=axis, keepdims=True)) ** 2).sum(axis=axis)
     return 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, np.nan)
 
 
 def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | None, sample: int = 0) -> dict:
+    """Moment R^2 and RMSE (N.m/kg) of the analysed leg, EMG R^2/RMSE, peak contact forces (BW), max reserve (N.m)."""
     mass = trial.body_weight_n / 9.80665
     coords = [k for k, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg) and trial.reserve_strength[k] == 1.0]
     measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]

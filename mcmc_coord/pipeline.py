@@ -79,6 +79,7 @@ def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):
 
 
 def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
+    """The sampler's settings and, for a Markov chain, its acceptance rates (for the plan and the report)."""
     run = cfg.run
     info = {"name": run.sampler, "seed": run.seed, "levels": list(run.levels), "sampled_muscles": list(sampled)}
     if run.sampler == "replay":

@@ -55,6 +55,7 @@ pre{background:#f6f6f6;padding:.6em;font-size:12px;overflow-x:auto}"""
 
 
 def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFiles | None = None) -> tuple[str, dict]:
+    """HTML of one trial's conditions (bands, tables, strategies, diagnostics) and its numbers."""
     parts, summaries = [], {}
     for condition in conditions:
         b = load_bands(run, trial, condition)

@@ -31,6 +31,7 @@ from .trial import PreparedTrial
 
 @dataclass(frozen=True)
 class ChunkSpec:
+    """One chunk of a run: its samples and weights, report mode, reserve weight and activation bounds."""
     run: str
     condition: str
     index: int

@@ -3,7 +3,7 @@
 #
 # The same weight vectors solved without and with EMG tracking (`|a - emg| <= 0.02` for the
 # EMG-mapped muscles): band width ratio, relative area difference (RAD) per weight vector between
-# the two GRF peaks, Wilcoxon signed-rank test (seed 001, Table 1 and Fig. 1). The run folder needs
+# the two GRF peaks, Wilcoxon signed-rank test (the Monte Carlo knee paper, Table 1 and Fig. 1). The run folder needs
 # both conditions: `mcmc-coord run CONFIG` and `mcmc-coord run CONFIG --condition emg_constrained`
 # with the same `--out`.
 

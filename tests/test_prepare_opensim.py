@@ -90,7 +90,7 @@ def test_reaction_map_is_affine(uhlrich, model, rng):
     assert np.abs(direct - predicted).max() < 1e-6
 
 
-def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir):
+def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir, monkeypatch):
     """A second prepare reuses the cache; changing an input file prepares again."""
     import shutil
 
@@ -105,8 +105,16 @@ def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir):
     raw["trial"]["start"], raw["trial"]["end"] = 11.0, 11.1
     cfg = config_from_dict(raw, "cache-test")
     first, folder1 = prepare(cfg, cache=tmp_path / "cache", data_root=root)
+    import mcmc_coord.opensim_io.prepare as prepare_module
+
+    def no_opensim(*args, **kwargs):  # a cache hit must not extract again
+        raise AssertionError("cache miss: prepare ran OpenSim for an unchanged trial")
+
+    monkeypatch.setattr(prepare_module, "extract", no_opensim)
     again, folder2 = prepare(cfg, cache=tmp_path / "cache", data_root=root)
-    assert folder1 == folder2 and again.meta["prepare_seconds"] == first.meta["prepare_seconds"]
+    monkeypatch.undo()
+    assert folder1 == folder2
+    np.testing.assert_array_equal(again.id_moments, first.id_moments)
     id_file = root / "uhlrich2022_sub1" / "results_id.sto"
     id_file.write_text(id_file.read_text().replace("endheader", "endheader", 1) + "\n")
     changed, folder3 = prepare(cfg, cache=tmp_path / "cache", data_root=root)

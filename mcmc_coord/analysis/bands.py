@@ -1,4 +1,4 @@
-"""Solution bands of a Monte Carlo run and the metrics of the Monte Carlo paper (seed 001).
+"""Solution bands of a Monte Carlo run and the metrics of the Monte Carlo paper (the Monte Carlo knee paper).
 
 Everything here is a pure function of arrays. ``load_bands`` (reading only the Parquet columns it
 needs) builds the arrays; the rest computes, per joint of the analysed leg, the band over the
@@ -29,7 +29,7 @@ from .curves import joint_for
 
 STANCE_THRESHOLD_N = 20.0
 POINTS = 101
-#: the ten primary knee muscles of seed 001 (VL, VM, RF, BFL, SART, TFL, SM, ST, LG, MG)
+#: the ten primary knee muscles of the Monte Carlo knee paper (VL, VM, RF, BFL, SART, TFL, SM, ST, LG, MG)
 KNEE_MUSCLES = ("vaslat", "vasmed", "recfem", "bflh", "sart", "tfl", "semimem", "semiten", "gaslat", "gasmed")
 JOINT_KINDS = ("hip", "knee", "ankle")
 
@@ -126,7 +126,7 @@ def area(curves: np.ndarray, pct: np.ndarray | None = None, between: tuple[int, 
 
 def relative_area_difference(unconstrained: np.ndarray, constrained: np.ndarray, between: tuple[int, int]) -> np.ndarray:
     """RAD per weight vector (%): (area constrained - area unconstrained) / area unconstrained x 100,
-    between the two GRF peaks (seed 001). Rows of both arrays must be the same weight vectors."""
+    between the two GRF peaks (the Monte Carlo knee paper). Rows of both arrays must be the same weight vectors."""
     a_u, a_c = area(unconstrained, between=between), area(constrained, between=between)
     return (a_c - a_u) / a_u * 100.0
 
@@ -141,7 +141,7 @@ def extremes(knee: np.ndarray) -> tuple[int, int]:
 
 
 def summarise(b: Bands) -> dict:
-    """All per-subject numbers of seed 001 for one (trial, condition); JSON-able."""
+    """All per-subject numbers of the Monte Carlo knee paper for one (trial, condition); JSON-able."""
     i1, i2 = b.peaks
     ref = b.reference
     knee = b.curves["knee"]

@@ -46,6 +46,7 @@ METRICS = {
 
 @dataclass(frozen=True)
 class Cohort:
+    """Groups of runs to compare (``configs/cohorts/*.toml``): names, groups of members, where their runs are."""
     name: str
     groups: dict[str, tuple[str, ...]]
     runs: str = "runs"
@@ -61,6 +62,7 @@ class Cohort:
 
 
 def load_cohort(path: str | Path) -> Cohort:
+    """Read and check a cohort file."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"cohort file not found: {path}")
@@ -83,11 +85,13 @@ def load_cohort(path: str | Path) -> Cohort:
 
 
 def group_stats(values: list[float]) -> dict:
+    """Mean and SD of a per-subject statistic over a group."""
     v = np.asarray(values, dtype=float)
     return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if v.size > 1 else float("nan"), "n": int(v.size)}
 
 
 def compare(a: list[float], b: list[float], paired: bool) -> dict:
+    """Between-group test of a statistic: Mann-Whitney U, or Wilcoxon signed-rank for paired cohorts."""
     if min(len(a), len(b)) < 2:
         return {"test": "none (fewer than two subjects in a group)", "p": float("nan")}
     if paired:
@@ -124,7 +128,7 @@ def _pm(stat: dict) -> str:
 
 
 def markdown_tables(tables: dict) -> str:
-    """Tables 2 and 3 of seed 001 as Markdown (for notes and papers)."""
+    """Tables 2 and 3 of the Monte Carlo knee paper as Markdown (for notes and papers)."""
     lines = []
     if tables["simulated_groups"]:
         lines.append(f"**Simulated groups (not measured subjects): {', '.join(tables['simulated_groups'])}.**\n")
@@ -159,6 +163,7 @@ def markdown_tables(tables: dict) -> str:
 
 
 def run_complete(out: Path, cfg: RunConfig) -> bool:
+    """Whether ``out`` holds the complete run of ``cfg`` with its configured sample count."""
     from ..pipeline import trial_label
     from ..store import read_manifest
 

@@ -1,4 +1,4 @@
-"""Unconstrained vs EMG-constrained solutions of the same weight vectors (seed 001, Table 1, Fig. 1).
+"""Unconstrained vs EMG-constrained solutions of the same weight vectors (the Monte Carlo knee paper, Table 1, Fig. 1).
 
 Band width ratio (constrained / unconstrained mean band width, over stance and between the two
 GRF peaks), relative area difference (RAD) per weight vector between the peaks, and the Wilcoxon
@@ -14,6 +14,7 @@ from .bands import Bands, area, bandwidth, relative_area_difference
 
 
 def compare_conditions(unconstrained: Bands, constrained: Bands) -> dict:
+    """Unconstrained vs EMG-constrained bands of the same weight vectors: band width ratios, RAD between the GRF peaks, Wilcoxon signed-rank."""
     if not np.array_equal(unconstrained.samples, constrained.samples):
         raise ValueError("the two conditions hold different samples; run both with the same seed and sampler")
     i1, i2 = unconstrained.peaks

@@ -10,6 +10,7 @@ def impulse(time: np.ndarray, curves: np.ndarray) -> np.ndarray:
 
 
 def peak(curves: np.ndarray) -> np.ndarray:
+    """Maximum over frames (last axis) of each curve."""
     return curves.max(axis=-1)
 
 
