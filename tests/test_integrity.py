@@ -214,3 +214,17 @@ def test_same_settings_under_another_name_resume(tmp_path):
     renamed["name"] = "renamed"
     run(trial, tmp_path, raw=renamed)
     assert np.unique(read_results(tmp_path)["sample"].to_numpy()).size == N
+
+
+def test_an_unwritable_output_is_one_line_exit_2(tmp_path, capsys):
+    """A folder that cannot be written (here: its parent is a file; a read-only or full disk
+    raises the same OSError family) is the user's to fix: one line, exit 2, no traceback.
+    Planted bug: OSError escaping main() (exit 1 with a traceback)."""
+    trial = synthetic_trial()
+    run(trial, tmp_path / "run")
+    (tmp_path / "file").write_text("not a folder")
+    code = main(["export", str(tmp_path / "run"), "--sample", "ref", "--format", "csv", "--out",
+                 str(tmp_path / "file" / "exports")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "error" in err and "file" in err
+    assert verify_run(tmp_path / "run").ok
