@@ -1,10 +1,18 @@
 """Markov-chain diagnostics: effective sample size, split R-hat, band width vs sample count.
 
-ESS follows Geyer's initial monotone sequence on the chains' combined autocorrelation, R-hat the
-split-chain Gelman-Rubin statistic (both as in Vehtari et al. 2021, without rank normalisation).
-Inputs are plain arrays; an i.i.d. run is one chain.
+``split_rhat`` and ``effective_sample_size`` are the classic split-chain Gelman-Rubin statistic
+and Geyer's initial monotone sequence ESS. The run diagnostics report their rank-normalised
+forms (Vehtari, Gelman, Simpson, Carpenter & Buerkner 2021, "Rank-normalization, folding, and
+localization: an improved R-hat"): ``rank_rhat`` (the larger of the bulk and the folded-tail
+R-hat on split, rank-normalised chains), ``ess_bulk`` and ``ess_tail`` (the smaller ESS of the
+5 % and 95 % quantile indicators), which stay honest on heavy tails and discrete statistics.
+They are plain numpy, checked against AR(1) chains with known ESS and against arviz-stats
+(tests/test_tempering.py). Inputs are (chains, draws) arrays; an i.i.d. run is one chain.
+A run is flagged when R-hat > ``RHAT_MAX`` or bulk ESS < ``ESS_MIN`` (``chain_warnings``).
 """
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 
@@ -55,6 +63,84 @@ def effective_sample_size(chains: np.ndarray) -> float:
     return float(min(C * n / max(tau, 1e-12), C * n * np.log10(C * n)))
 
 
+RHAT_MAX = 1.01  # Vehtari et al. 2021: use the draws only below this
+ESS_MIN = 100  # bulk ESS below this: quantiles and the mean are not reliable
+
+
+def _split(chains: np.ndarray) -> np.ndarray:
+    """(C, n) -> (2C, n // 2): first and second halves as separate chains (the middle draw of an
+    odd n is dropped), so a drift within a chain shows as disagreement between chains."""
+    C, n = chains.shape
+    half = n // 2
+    return np.concatenate([chains[:, :half], chains[:, n - half:]], axis=0)
+
+
+def rank_normalise(x: np.ndarray) -> np.ndarray:
+    """Normal scores of the pooled ranks (average ranks for ties), Blom's offset 3/8."""
+    from scipy.special import ndtri
+    from scipy.stats import rankdata
+
+    ranks = rankdata(x, method="average", axis=None).reshape(x.shape)
+    return ndtri((ranks - 0.375) / (x.size + 0.25))
+
+
+def _rhat(chains: np.ndarray) -> float:
+    """Gelman-Rubin on chains that are already split."""
+    m, k = chains.shape
+    W = chains.var(axis=1, ddof=1).mean()
+    if not np.isfinite(W) or W == 0:
+        return float("nan")
+    B = k * chains.mean(axis=1).var(ddof=1)
+    return float(np.sqrt(((k - 1) / k * W + B / k) / W))
+
+
+def rank_rhat(chains: np.ndarray) -> float:
+    """Rank-normalised split R-hat: max of bulk and tail (folded) R-hat. nan if too short or
+    constant."""
+    if chains.shape[1] < 4 or np.ptp(chains) == 0:
+        return float("nan")
+    split = _split(chains)
+    bulk = _rhat(rank_normalise(split))
+    tail = _rhat(rank_normalise(np.abs(split - np.median(split))))
+    return float(np.nanmax([bulk, tail]))
+
+
+def ess_bulk(chains: np.ndarray) -> float:
+    """ESS of the rank-normalised split chains (location and spread of the bulk)."""
+    if chains.shape[1] < 4 or np.ptp(chains) == 0:
+        return float("nan")
+    return effective_sample_size(rank_normalise(_split(chains)))
+
+
+def ess_tail(chains: np.ndarray, prob: float = 0.05) -> float:
+    """min ESS of the indicators x <= q_prob and x <= q_(1-prob) on split chains."""
+    if chains.shape[1] < 4 or np.ptp(chains) == 0:
+        return float("nan")
+    split = _split(chains)
+    out = []
+    for q in np.quantile(split, [prob, 1 - prob]):
+        indicator = (split <= q).astype(float)
+        out.append(effective_sample_size(indicator) if np.ptp(indicator) > 0 else float("nan"))
+    return float(np.nanmin(out)) if not np.isnan(out).all() else float("nan")
+
+
+def chain_summary(chains: np.ndarray) -> dict:
+    """Rank-normalised R-hat, bulk and tail ESS of (C, n) chains (nan where undefined)."""
+    return {"rhat": rank_rhat(chains), "ess_bulk": ess_bulk(chains), "ess_tail": ess_tail(chains),
+            "chains": int(chains.shape[0]), "draws": int(chains.size)}
+
+
+def chain_warnings(name: str, summary: dict, rhat_max: float = RHAT_MAX, ess_min: float = ESS_MIN) -> list[str]:
+    """Sentences for a statistic whose chains have not converged (empty when they have)."""
+    out = []
+    rhat, ess = summary["rhat"], summary["ess_bulk"]
+    if not rhat <= rhat_max:  # nan too: a constant or too short chain has not shown convergence
+        out.append(f"{name}: R-hat {rhat:.3f} > {rhat_max} (the chains disagree: run longer, add rungs or lower beta)")
+    if not ess >= ess_min:
+        out.append(f"{name}: bulk ESS {ess:.0f} < {ess_min} (too few independent draws for quantiles or means)")
+    return out
+
+
 def by_chain(values: np.ndarray, chain: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
     """Arrange per-sample values into (C, n) by chain id (samples with chain < 0 are left out)."""
     order = np.arange(values.size) if order is None else order
@@ -95,41 +181,79 @@ def reserve_load(run, trial, condition: str) -> dict:
             "max": float(load.max()) if load.size else 0.0, "frames_carried": carried}
 
 
-def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
-    """Diagnostics of a finished run, written to ``RUN/diagnostics/<trial>-<condition>.json``.
-
-    Per sample: the analysed knee's peak contact force (BW) and impulse (BW s). ESS and R-hat are
-    computed per chain for Markov-chain runs (draws in chain order), else over the samples in
-    order as one chain. The band width (mean over frames of max - min) is given against the
-    number of samples used, to show whether the band has converged.
-    """
-    from pathlib import Path
-
+def knee_statistics(run, trial, condition: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per sample the analysed knee's peak (BW) and impulse (BW s), and its (S, F) curves in BW."""
     from .analysis.curves import impulse, joint_for
     from .store import read_results
 
-    knee = joint_for(trial.joints, "knee", trial.leg)
-    column = f"jcf_{knee}_res"
+    column = f"jcf_{joint_for(trial.joints, 'knee', trial.leg)}_res"
     table = read_results(run, columns=["sample", "frame", column], trial=trial.name, condition=condition)
     samples, frames = table["sample"].to_numpy(), table["frame"].to_numpy()
-    S, F = samples.max() + 1, frames.max() + 1
-    curves = np.zeros((S, F))
+    curves = np.zeros((samples.max() + 1, frames.max() + 1))
     curves[samples, frames] = table[column].to_numpy() / trial.body_weight_n
-    stats = {"knee_peak": curves.max(axis=1), "knee_impulse": impulse(trial.time, curves)}
-    out = {"trial": trial.name, "condition": condition, "samples": int(S), "joint": knee}
+    return {"knee_peak": curves.max(axis=1), "knee_impulse": impulse(trial.time, curves)}, curves
+
+
+def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
+    """Diagnostics of a finished run, written to ``RUN/diagnostics/<trial>-<condition>.json``.
+
+    Per sample: the analysed knee's peak contact force (BW) and impulse (BW s). Rank-normalised
+    split R-hat (``rhat``), bulk ESS (``ess``) and tail ESS are computed per chain for
+    Markov-chain runs (draws in chain order), else over the samples in order as one chain;
+    ``warnings`` lists a Markov-chain run's statistics with R-hat > 1.01 or bulk ESS < 100. The
+    band width (mean over frames of max - min) is given against the number of samples used, to
+    show whether the band has converged.
+    """
+    from .analysis.curves import joint_for
+    from .store import write_json_atomic
+
+    stats, curves = knee_statistics(run, trial, condition)
+    out = {"trial": trial.name, "condition": condition, "samples": int(curves.shape[0]),
+           "joint": joint_for(trial.joints, "knee", trial.leg), "warnings": []}
     for name, values in stats.items():
         if draws is not None:
             order = np.lexsort((draws.step, draws.chain))
             chains = by_chain(values, draws.chain, order)
         else:
             chains = values[1:][None, :]
-        out[name] = {"ess": effective_sample_size(chains), "rhat": split_rhat(chains),
+        summary = chain_summary(chains)
+        out[name] = {"ess": summary["ess_bulk"], "ess_tail": summary["ess_tail"], "rhat": summary["rhat"],
                      "mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
+        if draws is not None:
+            out["warnings"] += chain_warnings(name, summary)
     out["bandwidth_vs_samples_bw"] = bandwidth_curve(curves)
     out["reserves"] = reserve_load(run, trial, condition)
     if draws is not None:
         out["acceptance"] = [float(a) for a in draws.acceptance]
+    write_json_atomic(Path(run) / "diagnostics" / f"{trial.name}-{condition}.json", out)
+    return out
+
+
+def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, base: dict) -> dict:
+    """A replica-exchange run's diagnostics: ``base`` (``run_diagnostics`` over all solves) with
+    the knee's ESS and R-hat replaced by those of the cold chain after adaptation, and a
+    ``tempering`` block: the target statistic's cold-chain R-hat, bulk and tail ESS, the frozen
+    ladder, swap rates per neighbouring pair, move acceptance per rung, and the extremes found
+    (over every solved proposal). Warnings when the cold chain has not converged."""
     from .store import write_json_atomic
 
+    stats, _ = knee_statistics(run, trial, condition)
+    stats = {"target": draws.value, **stats}
+    cold = {name: chain_summary(draws.cold_trace(values)) for name, values in stats.items()}
+    out = dict(base)
+    for name in ("knee_peak", "knee_impulse"):
+        out[name] = {**base[name], "ess": cold[name]["ess_bulk"], "ess_tail": cold[name]["ess_tail"],
+                     "rhat": cold[name]["rhat"], "chains_of": "cold chain after adaptation"}
+    lo, hi = int(np.argmin(draws.value)), int(np.argmax(draws.value))
+    out["tempering"] = {
+        "target": target_name, "cold_chain": cold, "steps": int(draws.state.shape[0] - 1),
+        "adapt_steps": int(draws.adapt_steps), "ladder_beta": draws.ladder.tolist(),
+        "ladder_beta_initial": draws.ladder_history[0].tolist(), "swap_rate": draws.swap_rate.tolist(),
+        "acceptance_per_rung": draws.acceptance.tolist(), "reference_value": float(draws.reference),
+        "lowest": {"value": float(draws.value[lo]), "sample": lo}, "highest": {"value": float(draws.value[hi]), "sample": hi},
+        "accepted_fraction": float(draws.accepted[draws.step > 0].mean()) if (draws.step > 0).any() else float("nan")}
+    out["warnings"] = chain_warnings(f"cold chain, {target_name}", cold["target"])
+    out["note"] = ("all solves of a tempered run are biased toward the target's direction (the cold chain samples "
+                   "the tilted target, hotter rungs flatter versions of it): their band is no uniform Monte Carlo band")
     write_json_atomic(Path(run) / "diagnostics" / f"{trial.name}-{condition}.json", out)
     return out

@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import SamplerError
 from .formats import DataFileError, read_mat
+from .trial import leg_muscles  # noqa: F401  (the samplers' muscles: one leg)
 
 
 
@@ -24,8 +25,6 @@ def expand_weights(muscles: tuple[str, ...], sampled: tuple[str, ...], leg_weigh
     return out
 
 
-def leg_muscles(muscles: tuple[str, ...], leg: str) -> tuple[str, ...]:
-    return tuple(m for m in muscles if m.endswith("_" + leg))
 
 
 @dataclass
@@ -136,6 +135,10 @@ class ChainDraws:
     step: np.ndarray  # (N,) step of that chain at which the draw was kept
     acceptance: np.ndarray  # (chains,) accepted proposals / proposals, burn-in included
     log_target: np.ndarray  # (N,) log target density of each kept draw (0 for a uniform target)
+
+    def provenance(self) -> dict[str, np.ndarray]:
+        """Columns of ``RUN/sampler/trial=<t>/draws.parquet`` (besides ``sample``)."""
+        return {"chain": self.chain.astype(np.int32), "step": self.step.astype(np.int64), "log_target": self.log_target}
 
 
 @dataclass(frozen=True)

@@ -1,23 +1,204 @@
-"""Solution statistics, and tempered Markov-chain targets built on them.
+"""Solution statistics, and the tempered targets built on them.
 
-A target is a picklable callable ``(weights of the sampled muscles (B, m), trial) -> log density
-(B,)``, so an executor can evaluate it next to a trial that is already on the worker.
+A target favours high or low values of one statistic of the solution:
+
+- a joint's contact force: ``knee_impulse_low``, ``hip_peak_high``, ... (``<joint>_<statistic>_<direction>``
+  with joint ``hip | knee | ankle | patellofemoral`` of the analysed leg, statistic ``peak`` (BW)
+  or ``impulse`` (BW s, trapezoid over the window));
+- a weighted sum of joints' statistics, as a table: ``{terms = {knee = 1.0, hip = 0.5},
+  statistic = "peak", direction = "low"}`` favours a low knee peak and penalises the hip peak
+  rising with it (the value is ``sum coefficient * statistic``; a negative coefficient rewards
+  that joint rising);
+- the summed force of muscles: ``force:glmed+glmin_impulse_high``, or
+  ``{muscles = ["glmed", "glmin"], statistic = "impulse", direction = "high"}`` (BW, BW s); a
+  name matches the analysed leg's muscle of that name or, failing that, every one it begins
+  (``glmed``: glmed1-3).
+
+The table form ``{joint = "knee", statistic = "impulse", direction = "low"}`` is the same as
+``knee_impulse_low``. ``parse_target`` needs no trial (configuration checks use it);
+``resolve`` names the result columns on a trial. Statistics are computed from the result columns
+exactly as they are stored (float32), so a resumed run recomputes them bit for bit from Parquet.
+
+The log density is ``sign * beta * value / value(all ones)`` (``tempering.LinearTarget``). The
+``mcmc`` sampler's ``SolutionTarget`` solves its proposals itself; the ``tempering`` sampler gets
+the statistic back from the chunk tasks that write the results (``edge_run``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 
-from .analysis.curves import impulse, joint_for, peak
-from .contact import joint_loads
-from .samplers import expand_weights
-from .solve import solve_window
-from .trial import PreparedTrial
+JOINT_KINDS = ("hip", "knee", "ankle", "patellofemoral")
+STATISTICS = ("peak", "impulse")
+DIRECTIONS = ("high", "low")
+TABLE_KEYS = ("joint", "terms", "muscles", "statistic", "direction")
+#: what a configuration's ``run.target`` may be, for messages
+TARGET_FORMS = ("'uniform', '<joint>_<peak|impulse>_<high|low>' (joint: hip, knee, ankle, patellofemoral), "
+                "'force:<muscle>[+<muscle>...]_<peak|impulse>_<high|low>', or a table with one of "
+                "joint / terms / muscles and statistic, direction")
 
 
-def solution_statistics(trial: PreparedTrial, weights: np.ndarray, report: str = "consistent") -> dict[str, np.ndarray]:
+class TargetError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """What a target favours (no trial needed): the statistic of joints' contact forces
+    (``joints``: (kind, coefficient) pairs) or of the summed force of ``muscles``."""
+
+    statistic: Literal["peak", "impulse"]
+    direction: Literal["high", "low"]
+    joints: tuple[tuple[str, float], ...] = ()
+    muscles: tuple[str, ...] = ()
+
+    @property
+    def sign(self) -> float:
+        return 1.0 if self.direction == "high" else -1.0
+
+    @property
+    def name(self) -> str:
+        """A readable name (the string form where one exists)."""
+        tail = f"{self.statistic}_{self.direction}"
+        if self.muscles:
+            return f"force:{'+'.join(self.muscles)}_{tail}"
+        if len(self.joints) == 1 and self.joints[0][1] == 1.0:
+            return f"{self.joints[0][0]}_{tail}"
+        terms = "+".join(f"{c:g}*{j}" for j, c in self.joints).replace("+-", "-")
+        return f"({terms})_{tail}"
+
+
+def parse_target(value: str | dict[str, Any]) -> TargetSpec | None:
+    """``run.target`` -> a spec (None: the uniform target); ``TargetError`` says what is wrong."""
+    if isinstance(value, str):
+        return None if value == "uniform" else _parse_string(value)
+    if isinstance(value, dict):
+        return _parse_table(value)
+    raise TargetError(f"a target is a string or a table, not {value!r}")
+
+
+def _split_tail(text: str) -> tuple[str, str, str]:
+    head, _, direction = text.rpartition("_")
+    head, _, statistic = head.rpartition("_")
+    if not head or statistic not in STATISTICS or direction not in DIRECTIONS:
+        raise TargetError(f"{text!r} does not end in _<peak|impulse>_<high|low>")
+    return head, statistic, direction
+
+
+def _parse_string(text: str) -> TargetSpec:
+    head, statistic, direction = _split_tail(text)
+    if head.startswith("force:"):
+        muscles = tuple(m for m in head[len("force:"):].split("+"))
+        return _checked(TargetSpec(statistic, direction, muscles=muscles))
+    return _checked(TargetSpec(statistic, direction, joints=((head, 1.0),)))
+
+
+def _parse_table(table: dict) -> TargetSpec:
+    unknown = sorted(set(table) - set(TABLE_KEYS))
+    if unknown:
+        raise TargetError(f"unknown target key(s) {', '.join(unknown)} (allowed: {', '.join(TABLE_KEYS)})")
+    given = [k for k in ("joint", "terms", "muscles") if k in table]
+    if len(given) != 1:
+        raise TargetError("a target table needs exactly one of joint, terms, muscles")
+    statistic, direction = table.get("statistic"), table.get("direction")
+    if statistic not in STATISTICS or direction not in DIRECTIONS:
+        raise TargetError(f"target statistic must be one of {STATISTICS} and direction one of {DIRECTIONS}, "
+                          f"not {statistic!r}, {direction!r}")
+    if "joint" in table:
+        return _checked(TargetSpec(statistic, direction, joints=((table["joint"], 1.0),)))
+    if "muscles" in table:
+        muscles = table["muscles"]
+        if isinstance(muscles, str) or not all(isinstance(m, str) for m in muscles):
+            raise TargetError(f"target muscles must be a list of names, not {muscles!r}")
+        return _checked(TargetSpec(statistic, direction, muscles=tuple(muscles)))
+    terms = table["terms"]
+    if not isinstance(terms, dict) or not terms:
+        raise TargetError(f"target terms must be a table joint = coefficient, not {terms!r}")
+    bad = [k for k, v in terms.items() if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v)]
+    if bad:
+        raise TargetError(f"target terms need finite numbers as coefficients ({', '.join(bad)})")
+    if all(v == 0 for v in terms.values()):
+        raise TargetError("target terms are all zero")
+    return _checked(TargetSpec(statistic, direction, joints=tuple((k, float(v)) for k, v in terms.items())))
+
+
+def _checked(spec: TargetSpec) -> TargetSpec:
+    bad = [j for j, _ in spec.joints if j not in JOINT_KINDS]
+    if bad:
+        raise TargetError(f"unknown joint(s) {', '.join(map(repr, bad))} (one of {', '.join(JOINT_KINDS)})")
+    if spec.muscles == () and not spec.joints or any(not m for m in spec.muscles):
+        raise TargetError("a muscle target needs muscle names")
+    return spec
+
+
+# --- on a trial -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TargetStatistic:
+    """The statistic of a spec on one trial, from result columns: picklable, so a chunk task
+    computes it beside the results it writes, and the client recomputes it from Parquet."""
+
+    spec: TargetSpec
+    columns: tuple[str, ...]  # result columns (jcf_<joint>_res or force_<muscle>), N
+    coefficients: tuple[float, ...]  # per column (muscles: 1, summed before the statistic)
+    body_weight_n: float
+    time: tuple[float, ...]
+
+    def from_curves(self, curves: dict[str, np.ndarray]) -> np.ndarray:
+        """(S,) statistic from {column: (S, F) N}."""
+        time = np.asarray(self.time)
+        stat = (lambda c: c.max(axis=-1)) if self.spec.statistic == "peak" else (lambda c: np.trapezoid(c, time, axis=-1))
+        bw = [np.asarray(curves[c], dtype=np.float64) / self.body_weight_n for c in self.columns]
+        if self.spec.muscles:
+            return stat(sum(bw))
+        return sum(k * stat(c) for k, c in zip(self.coefficients, bw))
+
+    def from_table(self, table) -> np.ndarray:
+        """(S,) from a sample-major result table (rows (s, f), as ``store.result_table`` writes)."""
+        F = len(self.time)
+        return self.from_curves({c: table.column(c).to_numpy().reshape(-1, F) for c in self.columns})
+
+
+def resolve(spec: TargetSpec, trial) -> TargetStatistic:
+    """The result columns of ``spec`` on ``trial`` (analysed leg); ``TargetError`` if a muscle
+    name matches none."""
+    from .analysis.curves import joint_for
+
+    if spec.muscles:
+        leg = [m for m in trial.muscles if m.endswith("_" + trial.leg)]
+        stems = {m: m[: -len(trial.leg) - 1] for m in leg}
+        chosen = []
+        for name in spec.muscles:
+            exact = [m for m in leg if stems[m] == name or m == name]
+            found = exact or [m for m in leg if stems[m].startswith(name)]
+            if not found:
+                raise TargetError(f"target muscle {name!r} matches no muscle of leg {trial.leg}")
+            chosen += [m for m in found if m not in chosen]
+        columns, coefficients = tuple(f"force_{m}" for m in chosen), (1.0,) * len(chosen)
+    else:
+        columns = tuple(f"jcf_{joint_for(trial.joints, kind, trial.leg)}_res" for kind, _ in spec.joints)
+        coefficients = tuple(c for _, c in spec.joints)
+    return TargetStatistic(spec, columns, coefficients, float(trial.body_weight_n), tuple(float(t) for t in trial.time))
+
+
+def statistic_of_solution(stat: TargetStatistic, trial, sol, loads, report: str = "consistent") -> np.ndarray:
+    """The statistic of a solved batch, through the stored (float32) columns."""
+    from .store import result_table
+
+    samples = np.arange(sol.activations.shape[0])
+    table = result_table(trial, "x", samples, sol, loads, report).select(list(stat.columns))
+    return stat.from_table(table)
+
+
+def solution_statistics(trial, weights: np.ndarray, report: str = "consistent") -> dict[str, np.ndarray]:
     """Peak (BW) and impulse (BW s) of the analysed knee's resultant contact force per weight vector."""
+    from .analysis.curves import impulse, joint_for, peak
+    from .contact import joint_loads
+    from .solve import solve_window
+
     sol = solve_window(trial, weights, report=report)
     loads = joint_loads(trial, sol.actuator_forces(report))
     knee = loads.in_body_weights()[:, :, trial.joints.index(joint_for(trial.joints, "knee", trial.leg))]
@@ -26,22 +207,33 @@ def solution_statistics(trial: PreparedTrial, weights: np.ndarray, report: str =
 
 @dataclass(frozen=True)
 class SolutionTarget:
-    """log pi(w) = sign * beta * statistic(w) / statistic(all ones)."""
+    """For the ``mcmc`` sampler: log pi(w) = sign * beta * statistic(w) / statistic(all ones),
+    solving the proposals itself."""
 
-    statistic: str  # "knee_impulse" or "knee_peak"
+    statistic: TargetStatistic
     sign: float
     beta: float
     reference: float
     sampled: tuple[str, ...]
 
-    def __call__(self, weights: np.ndarray, trial: PreparedTrial) -> np.ndarray:
-        full = expand_weights(trial.muscles, self.sampled, weights)
-        return self.sign * self.beta * solution_statistics(trial, full)[self.statistic] / self.reference
+    def values(self, weights: np.ndarray, trial) -> np.ndarray:
+        from .contact import joint_loads
+        from .samplers import expand_weights
+        from .solve import solve_window
+
+        sol = solve_window(trial, expand_weights(trial.muscles, self.sampled, weights))
+        return statistic_of_solution(self.statistic, trial, sol, joint_loads(trial, sol.actuator_forces()))
+
+    def __call__(self, weights: np.ndarray, trial) -> np.ndarray:
+        return self.sign * self.beta * self.values(weights, trial) / abs(self.reference)
 
 
-def make_target(name: str, beta: float, trial: PreparedTrial, sampled: tuple[str, ...]) -> SolutionTarget | None:
-    if name == "uniform":
+def make_target(name, beta: float, trial, sampled: tuple[str, ...]) -> SolutionTarget | None:
+    """The ``mcmc`` sampler's target for ``run.target`` (None: uniform)."""
+    spec = parse_target(name)
+    if spec is None:
         return None
-    statistic, _, direction = name.rpartition("_")
-    reference = float(solution_statistics(trial, np.ones((1, trial.n_muscles)))[statistic][0])
-    return SolutionTarget(statistic, 1.0 if direction == "high" else -1.0, beta, reference, sampled)
+    stat = resolve(spec, trial)
+    probe = SolutionTarget(stat, spec.sign, beta, 1.0, sampled)
+    reference = float(probe.values(np.ones((1, len(sampled))), trial)[0])
+    return SolutionTarget(stat, spec.sign, beta, reference, sampled)

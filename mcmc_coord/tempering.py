@@ -1,0 +1,345 @@
+"""Replica exchange (parallel tempering) over weight vectors {levels}^m.
+
+``chains`` independent replica-exchange ensembles run side by side. Each has ``rungs`` replicas
+at inverse temperatures 1 = b_0 > b_1 > ... > b_{R-1} = ``beta_min``; replica r samples
+pi(w)^{b_r}, so the cold rung samples the target and the hot rungs move almost freely. A step:
+
+1. every replica of every chain proposes a move that changes ``k`` randomly chosen muscles, each
+   to one of the other levels, uniformly (``proposal = "uniform"``, symmetric), or to a level
+   drawn from that rung's per-muscle level frequencies learned while adapting (``"marginal"``,
+   an independence-type proposal per muscle, Hastings-corrected, frozen with the ladder);
+2. all chains x rungs proposals are evaluated in ONE batched call ``evaluate(step, weights)``
+   (a run splits it into the executor's pieces; every solved proposal is kept as a result);
+3. each replica accepts with probability min(1, exp(b_r (log pi(w') - log pi(w))));
+4. every ``swap_every`` steps neighbouring rungs (r, r+1) exchange states with probability
+   min(1, exp((b_r - b_{r+1}) (log pi(w_{r+1}) - log pi(w_r)))). Even and odd pairs alternate
+   (the deterministic even-odd scheme, non-reversible: Okabe et al. 2001; Syed et al. 2022).
+
+During the first ``adapt_steps`` steps the log-temperature gaps adapt toward equal swap
+acceptance between every neighbouring pair, the ends fixed (Robbins-Monro as in Miasojedow,
+Moulines & Vihola 2013; the log-gap parametrisation of Vousden, Farr & Mandel 2016); then the
+ladder is frozen, so the cold chain after ``adapt_steps`` is an exact (non-adaptive) Markov chain
+targeting pi. Diagnostics use the cold chain from there on.
+
+The sampler knows nothing of solvers, files or schedulers: ``evaluate`` may be a cheap synthetic
+function (tests), a map over a cluster (``MapEvaluator``) or the run's chunk writer
+(``edge_run``). It is deterministic given the seed and the values ``evaluate`` returns.
+
+Sample numbering: step t's batch is samples t*B .. t*B + B - 1 (B = chains x rungs), ordered by
+chain then rung; step 0 evaluates the initial states, and sample 0 (chain 0, cold rung) starts at
+all ones, the classic static optimisation.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from .errors import SamplerError
+
+
+class Evaluator(Protocol):
+    """``(step, leg weights (B, m)) -> statistic (B,)``: one batched evaluation per step."""
+
+    def __call__(self, step: int, weights: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class LinearTarget:
+    """log pi(w) = sign * beta * value(w) / |reference|, reference the all-ones value when
+    ``relative`` (so beta is unit-free: 10 favours 10 % more knee impulse by a factor e), else 1."""
+
+    sign: float = 1.0
+    beta: float = 1.0
+    relative: bool = True
+
+    def log_density(self, values: np.ndarray, reference: float) -> np.ndarray:
+        scale = abs(reference) if self.relative else 1.0
+        if scale == 0 or not np.isfinite(scale):
+            raise SamplerError(f"the target's reference value (all weights 1) is {reference}: cannot scale by it")
+        return self.sign * self.beta * np.asarray(values, dtype=float) / scale
+
+
+@dataclass
+class TemperingDraws:
+    """Every solved proposal of a replica-exchange run, in sample order, with provenance."""
+
+    weights: np.ndarray  # (N, m) levels of the sampled muscles
+    value: np.ndarray  # (N,) the target's statistic
+    log_target: np.ndarray  # (N,) log pi (cold, beta 1)
+    step: np.ndarray  # (N,) step that proposed it (0: the initial states)
+    chain: np.ndarray  # (N,)
+    rung: np.ndarray  # (N,) 0 = cold
+    beta: np.ndarray  # (N,) inverse temperature of that rung when it was proposed
+    accepted: np.ndarray  # (N,) bool: the proposal became its replica's state (initial states: True)
+    state: np.ndarray  # (T + 1, C, R) sample number of each replica's state after step t (after swaps)
+    ladder: np.ndarray  # (R,) frozen inverse temperatures
+    ladder_history: np.ndarray  # (swap rounds while adapting + 1, R)
+    adapt_steps: int
+    swap_attempts: np.ndarray  # (R - 1,) after adaptation
+    swap_accepts: np.ndarray  # (R - 1,)
+    move_attempts: np.ndarray  # (R,) after adaptation
+    move_accepts: np.ndarray  # (R,)
+    reference: float  # the all-ones value (sample 0)
+
+    @property
+    def swap_rate(self) -> np.ndarray:
+        return self.swap_accepts / np.maximum(self.swap_attempts, 1)
+
+    @property
+    def acceptance(self) -> np.ndarray:
+        """Move acceptance per rung (after adaptation)."""
+        return self.move_accepts / np.maximum(self.move_attempts, 1)
+
+    def cold_trace(self, values: np.ndarray | None = None, burn: bool = True) -> np.ndarray:
+        """(C, T') of ``values`` (default: the statistic) along each chain's cold rung."""
+        values = self.value if values is None else values
+        first = self.adapt_steps + 1 if burn else 0
+        return np.asarray(values)[self.state[first:, :, 0].T]
+
+    def provenance(self) -> dict[str, np.ndarray]:
+        """Columns of ``RUN/sampler/trial=<t>/draws.parquet`` (besides ``sample``)."""
+        return {"step": self.step.astype(np.int64), "chain": self.chain.astype(np.int32),
+                "rung": self.rung.astype(np.int32), "beta": self.beta, "temperature": 1.0 / self.beta,
+                "accepted": self.accepted, "log_target": self.log_target, "value": self.value}
+
+
+@dataclass
+class ReplicaExchange:
+    """Replica exchange on {levels}^m; see the module docstring."""
+
+    n_muscles: int
+    evaluate: Evaluator
+    target: LinearTarget = field(default_factory=LinearTarget)
+    levels: tuple[float, ...] = (1.0, 10.0, 100.0)
+    seed: int = 0
+    chains: int = 8
+    rungs: int = 5
+    k: int = 3
+    swap_every: int = 1
+    beta_min: float = 0.05
+    ladder: Literal["adaptive", "geometric"] = "adaptive"
+    adapt_steps: int = 50
+    #: Robbins-Monro gain kappa_n = adapt_gain / (1 + n / adapt_decay) over swap rounds n
+    adapt_gain: float = 1.0
+    adapt_decay: float = 10.0
+    #: "uniform": a changed muscle takes one of its other levels, uniformly (symmetric); "marginal":
+    #: it draws its level from the rung's per-muscle level frequencies learned while adapting,
+    #: mixed with ``floor`` of the uniform (frozen after, Hastings-corrected). Near-additive
+    #: statistics make the target close to a product of marginals, which this proposal matches.
+    proposal: Literal["uniform", "marginal"] = "uniform"
+    floor: float = 0.2
+
+    def __post_init__(self):
+        if not 1 <= self.k <= self.n_muscles:
+            raise SamplerError(f"proposal size k={self.k} must be between 1 and {self.n_muscles}")
+        if self.chains < 1 or self.rungs < 1 or self.swap_every < 1 or self.adapt_steps < 0:
+            raise SamplerError("tempering needs chains >= 1, rungs >= 1, swap_every >= 1, adapt_steps >= 0")
+        if not 0 < self.beta_min < 1 and self.rungs > 1:
+            raise SamplerError(f"beta_min={self.beta_min} must be in (0, 1)")
+        if len(self.levels) < 2:
+            raise SamplerError("tempering needs at least two weight levels")
+
+    @property
+    def batch(self) -> int:
+        return self.chains * self.rungs
+
+    def steps_for(self, solves: int) -> int:
+        """Steps after the initial one that ``solves`` evaluations pay for (a whole batch each)."""
+        if solves % self.batch:
+            raise SamplerError(f"{solves} solves is not a multiple of chains x rungs = {self.batch}")
+        return solves // self.batch - 1
+
+    def run(self, steps: int) -> TemperingDraws:
+        """The initial states (step 0) and ``steps`` steps: (steps + 1) x chains x rungs solves."""
+        rng = np.random.default_rng(self.seed)
+        run = _Run(self, steps)
+        run.initialise(rng)
+        for t in range(1, steps + 1):
+            run.move(t, rng)
+            if t % self.swap_every == 0 and self.rungs > 1:
+                run.swap(t, rng)
+            run.state[t] = run.current
+        return run.draws()
+
+
+def geometric_ladder(rungs: int, beta_min: float) -> np.ndarray:
+    """Inverse temperatures 1 .. beta_min, equally spaced in log temperature."""
+    if rungs == 1:
+        return np.ones(1)
+    return beta_min ** (np.arange(rungs) / (rungs - 1))
+
+
+def ladder_from_gaps(log_gaps: np.ndarray, beta_min: float) -> np.ndarray:
+    """Inverse temperatures whose log-temperature gaps are proportional to exp(log_gaps), from 1
+    down to beta_min exactly (softmax: the gaps stay positive and sum to -log beta_min)."""
+    g = np.exp(log_gaps - log_gaps.max())
+    log_t = np.concatenate([[0.0], np.cumsum(-np.log(beta_min) * g / g.sum())])
+    return np.exp(-log_t)
+
+
+class _Run:
+    """The mutable state of one ``ReplicaExchange.run`` (kept out of the settings dataclass)."""
+
+    def __init__(self, s: ReplicaExchange, steps: int):
+        self.s, self.steps = s, steps
+        C, R, m = s.chains, s.rungs, s.n_muscles
+        B = C * R
+        N = (steps + 1) * B
+        self.idx = np.zeros((N, m), dtype=np.int8)  # level indices of every solved proposal
+        self.value = np.zeros(N)
+        self.logp = np.zeros(N)
+        self.beta_of = np.ones(N)
+        self.accepted = np.zeros(N, dtype=bool)
+        self.current = np.zeros((C, R), dtype=np.int64)  # sample number of each replica's state
+        self.state = np.zeros((steps + 1, C, R), dtype=np.int64)
+        self.betas = geometric_ladder(R, s.beta_min)
+        self.log_gaps = np.zeros(max(R - 1, 1))
+        self.smoothed = np.full(max(R - 1, 0), np.nan)  # swap acceptance estimate per pair while adapting
+        self.history = [self.betas.copy()]
+        self.rounds = 0
+        self.swap_attempts, self.swap_accepts = np.zeros(max(R - 1, 0)), np.zeros(max(R - 1, 0))
+        self.move_attempts, self.move_accepts = np.zeros(R), np.zeros(R)
+        self.reference = np.nan
+        self.level_counts = np.zeros((R, m, len(s.levels)))  # states seen per rung while adapting
+        self.q = np.full((R, m, len(s.levels)), 1.0 / len(s.levels))  # the marginal proposal
+
+    def _evaluate(self, t: int, idx: np.ndarray) -> np.ndarray:
+        B = self.s.batch
+        weights = np.asarray(self.s.levels, dtype=float)[idx]
+        values = np.asarray(self.s.evaluate(t, weights), dtype=float)
+        if values.shape != (B,):
+            raise SamplerError(f"step {t}: the evaluator returned shape {values.shape}, expected ({B},)")
+        rows = slice(t * B, (t + 1) * B)
+        self.idx[rows], self.value[rows] = idx, values
+        self.beta_of[rows] = np.tile(self.betas, self.s.chains)
+        return values
+
+    def initialise(self, rng: np.random.Generator) -> None:
+        s = self.s
+        idx = rng.integers(0, len(s.levels), size=(s.batch, s.n_muscles)).astype(np.int8)
+        idx[0] = 0  # sample 0: all weights at the lowest level (1: the classic static optimisation)
+        values = self._evaluate(0, idx)
+        self.reference = float(values[0])
+        self.logp[: s.batch] = s.target.log_density(values, self.reference)
+        self.accepted[: s.batch] = True
+        self.current[:] = np.arange(s.batch).reshape(s.chains, s.rungs)
+        self.state[0] = self.current
+
+    def move(self, t: int, rng: np.random.Generator) -> None:
+        s = self.s
+        C, R, m, L = s.chains, s.rungs, s.n_muscles, len(s.levels)
+        flat = self.current.reshape(-1)
+        proposal = self.idx[flat].copy()
+        which = np.argsort(rng.random((C * R, m)), axis=1)[:, : s.k]
+        rows = np.arange(C * R)[:, None]
+        old = proposal[rows, which].astype(np.int64)
+        if s.proposal == "uniform":
+            # shift by 1 .. L-1 (mod L): every other level equally likely, and the reverse move
+            # (shift by L - that) just as likely, so the proposal is symmetric
+            new_levels = (old + rng.integers(1, L, size=(C * R, s.k))) % L
+            log_hastings = np.zeros(C * R)
+        else:
+            q = self.q[np.tile(np.arange(R), C)[:, None], which]  # (B, k, L)
+            new_levels = (rng.random((C * R, s.k, 1)) > np.cumsum(q, axis=-1)).sum(axis=-1).clip(0, L - 1)
+            # q(w' -> w) / q(w -> w'): the muscles are chosen alike both ways, only the levels differ
+            pick = lambda lv: np.take_along_axis(q, lv[..., None], axis=-1)[..., 0]  # noqa: E731
+            log_hastings = (np.log(pick(old)) - np.log(pick(new_levels))).sum(axis=1)
+        proposal[rows, which] = new_levels
+        values = self._evaluate(t, proposal)
+        new = np.arange(t * C * R, (t + 1) * C * R)
+        self.logp[new] = s.target.log_density(values, self.reference)
+        betas = np.tile(self.betas, C)
+        accept = np.log(rng.random(C * R)) < betas * (self.logp[new] - self.logp[flat]) + log_hastings
+        self.accepted[new] = accept
+        self.current = np.where(accept, new, flat).reshape(C, R)
+        if t > s.adapt_steps:
+            self.move_attempts += C
+            self.move_accepts += accept.reshape(C, R).sum(axis=0)
+        elif s.proposal == "marginal":
+            self._learn_marginals()
+
+    def _learn_marginals(self) -> None:
+        """Per rung, the level frequencies of each muscle among the states so far, mixed with the
+        uniform (``floor``) so that no level becomes unreachable."""
+        s = self.s
+        L = len(s.levels)
+        held = self.idx[self.current]  # (C, R, m)
+        self.level_counts += (held[..., None] == np.arange(L)).sum(axis=0)
+        freq = self.level_counts / self.level_counts.sum(axis=-1, keepdims=True)
+        self.q = (1 - s.floor) * freq + s.floor / L
+
+    def swap(self, t: int, rng: np.random.Generator) -> None:
+        s = self.s
+        pairs = np.arange(self.rounds % 2, s.rungs - 1, 2)  # even pairs, then odd pairs, alternating
+        self.rounds += 1
+        u = np.log(rng.random((s.chains, pairs.size)))
+        if not pairs.size:
+            return
+        lo, hi = self.current[:, pairs], self.current[:, pairs + 1]
+        log_alpha = (self.betas[pairs] - self.betas[pairs + 1]) * (self.logp[hi] - self.logp[lo])
+        accept = u < log_alpha
+        self.current[:, pairs] = np.where(accept, hi, lo)
+        self.current[:, pairs + 1] = np.where(accept, lo, hi)
+        if t <= s.adapt_steps:
+            self._adapt(pairs, np.minimum(1.0, np.exp(np.minimum(log_alpha, 0.0))).mean(axis=0))
+        else:
+            self.swap_attempts[pairs] += s.chains
+            self.swap_accepts[pairs] += accept.sum(axis=0)
+
+    def _adapt(self, pairs: np.ndarray, alpha: np.ndarray) -> None:
+        """Robbins-Monro step toward equal swap acceptance: a pair that swaps more often than the
+        average gets a wider gap. The acceptance probabilities (not the 0/1 outcomes) are used:
+        the same expectation, less noise."""
+        s = self.s
+        if s.ladder != "adaptive" or s.rungs < 3:
+            return
+        seen = np.isnan(self.smoothed[pairs])
+        self.smoothed[pairs] = np.where(seen, alpha, self.smoothed[pairs] + 0.3 * (alpha - self.smoothed[pairs]))
+        known = ~np.isnan(self.smoothed)
+        if known.all():
+            gain = s.adapt_gain / (1.0 + self.rounds / s.adapt_decay)
+            self.log_gaps += gain * (self.smoothed - self.smoothed.mean())
+            self.betas = ladder_from_gaps(self.log_gaps, s.beta_min)
+            self.history.append(self.betas.copy())
+
+    def draws(self) -> TemperingDraws:
+        s = self.s
+        C, R = s.chains, s.rungs
+        n = np.arange(self.idx.shape[0])
+        within = n % (C * R)
+        return TemperingDraws(
+            weights=np.asarray(s.levels, dtype=float)[self.idx], value=self.value, log_target=self.logp,
+            step=n // (C * R), chain=within // R, rung=within % R, beta=self.beta_of, accepted=self.accepted,
+            state=self.state, ladder=self.betas, ladder_history=np.array(self.history), adapt_steps=s.adapt_steps,
+            swap_attempts=self.swap_attempts, swap_accepts=self.swap_accepts, move_attempts=self.move_attempts,
+            move_accepts=self.move_accepts, reference=self.reference)
+
+
+@dataclass(frozen=True)
+class _Indexed:
+    """``(index, weights) -> (index, statistic)``: the index survives any map's ordering."""
+
+    statistic: Callable
+
+    def __call__(self, item, *context):
+        index, weights = item
+        return index, self.statistic(weights, *context)
+
+
+@dataclass
+class MapEvaluator:
+    """An ``Evaluator`` on any ``map_fn(task, items)`` (builtin ``map``, a cluster's map that
+    yields in completion order): the batch is cut into ``pieces`` evaluated in parallel and put
+    back in order by their index. ``statistic(weights (b, m), *context) -> (b,)``."""
+
+    statistic: Callable
+    map_fn: Callable | None = None
+    pieces: int = 1
+
+    def __call__(self, step: int, weights: np.ndarray) -> np.ndarray:
+        parts = list(enumerate(np.array_split(weights, min(self.pieces, weights.shape[0]))))
+        done = dict((self.map_fn or map)(_Indexed(self.statistic), parts))
+        return np.concatenate([np.asarray(done[i], dtype=float) for i, _ in parts])

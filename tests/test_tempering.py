@@ -1,0 +1,256 @@
+"""Replica exchange, rank-normalised diagnostics, tempered runs and target forms, on problems with
+known answers (no OpenSim; the run tests use the synthetic trial).
+
+Planted bugs each test catches (checked by planting them):
+
+- cold-chain chi-square: swap acceptance without the temperature difference
+  (``log_alpha = logp[hi] - logp[lo]``); an asymmetric uniform proposal (always shift by +1);
+  the marginal proposal without its Hastings term;
+- needle: acceptance with the target's sign flipped; proposals drawn but never applied;
+- map order: pieces joined in the order the map yields them (a cluster's completion order);
+- ladder: the Robbins-Monro step with its sign reversed (gaps shrink where swaps are easy);
+- diagnostics: R-hat without the folded (tail) part; ranks not normalised (raw values);
+- resume: the statistic computed from the float64 solution instead of the stored float32 columns
+  (the read-back path then differs and the chain takes another path); steps re-solved on resume.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from scipy.stats import chisquare
+
+from mcmc_coord.config import config_from_dict
+from mcmc_coord.diagnostics import chain_warnings, ess_bulk, ess_tail, rank_rhat, split_rhat
+from mcmc_coord.errors import ConfigError
+from mcmc_coord.tempering import LinearTarget, MapEvaluator, ReplicaExchange, geometric_ladder
+from mcmc_coord.targets import TargetError, parse_target
+
+from synthetic import synthetic_trial
+
+M, LAMBDA = 12, 1.0
+
+
+def log_levels(step, w):
+    """sum of log10 levels: with log pi = lambda * this, each muscle is independently at level j
+    with probability proportional to exp(lambda * j)."""
+    return np.log10(w).round().sum(axis=1)
+
+
+def exact_pmf(m=M, lam=LAMBDA) -> np.ndarray:
+    p = np.exp(lam * np.arange(3))
+    p /= p.sum()
+    pmf = np.array([1.0])
+    for _ in range(m):
+        pmf = np.convolve(pmf, p)
+    return pmf
+
+
+@pytest.mark.parametrize("proposal", ["uniform", "marginal"])
+def test_cold_chain_reproduces_a_known_distribution(proposal):
+    sampler = ReplicaExchange(M, log_levels, LinearTarget(1.0, LAMBDA, relative=False), seed=1, chains=8, rungs=4,
+                              k=2, beta_min=0.05, adapt_steps=100, proposal=proposal)
+    draws = sampler.run(2500)
+    values = draws.cold_trace()[:, ::5].reshape(-1).astype(int)  # thinned: near-independent draws
+    expected = exact_pmf() * values.size
+    observed = np.bincount(values, minlength=expected.size)
+    keep = expected > 5
+    obs, exp = np.append(observed[keep], observed[~keep].sum()), np.append(expected[keep], expected[~keep].sum())
+    assert chisquare(obs, exp).pvalue > 0.01
+    assert (draws.swap_rate > 0.2).all() and (draws.acceptance > 0.1).all()
+    assert rank_rhat(draws.cold_trace()) < 1.01
+
+
+def needle_value(step, w):
+    """12 key muscles must be 100; on top, 3 more must be 1 all at once (no partial credit)."""
+    level = np.log10(w).round()
+    guided = (level[:, :12] == 2).sum(axis=1)
+    jackpot = (guided == 12) & (level[:, 12:15] == 0).all(axis=1)
+    return guided + 10.0 * jackpot
+
+
+def test_finds_a_planted_needle_that_iid_misses():
+    solves = 8000
+    sampler = ReplicaExchange(40, needle_value, LinearTarget(1.0, 6.0, relative=False), seed=0, chains=8, rungs=5,
+                              k=3, beta_min=0.05, adapt_steps=40)
+    draws = sampler.run(sampler.steps_for(solves))
+    assert draws.value.size == solves
+    best = int(np.argmax(draws.value))
+    assert draws.value[best] == 22
+    np.testing.assert_array_equal(draws.weights[best, :15], [100.0] * 12 + [1.0] * 3)
+    iid = 10.0 ** np.random.default_rng(0).integers(0, 3, size=(solves, 40))
+    assert needle_value(0, iid).max() < 22
+
+
+def test_the_same_whatever_order_a_map_yields_in():
+    def reversed_map(task, items):
+        return list(reversed([task(i) for i in items]))
+
+    def statistic(w):
+        return np.log(w).sum(axis=1) * np.arange(1, w.shape[0] + 1) / w.shape[0]  # depends on the row order
+
+    kw = dict(target=LinearTarget(-1.0, 0.3, relative=False), chains=3, rungs=3, k=2, adapt_steps=5)
+    a = ReplicaExchange(8, MapEvaluator(statistic, map, pieces=3), **kw).run(30)
+    b = ReplicaExchange(8, MapEvaluator(statistic, reversed_map, pieces=3), **kw).run(30)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    np.testing.assert_array_equal(a.value, b.value)
+
+
+def test_adaptive_ladder_equalises_swap_rates():
+    # a wide ladder on 30 muscles: geometric spacing swaps easily at the hot end, rarely at the cold
+    kw = dict(target=LinearTarget(1.0, 2.0, relative=False), chains=8, rungs=6, k=2, beta_min=0.01, seed=3)
+    geo = ReplicaExchange(30, log_levels, ladder="geometric", adapt_steps=300, **kw).run(900)
+    ada = ReplicaExchange(30, log_levels, ladder="adaptive", adapt_steps=300, **kw).run(900)
+    np.testing.assert_allclose(geo.ladder, geometric_ladder(6, 0.01))
+    assert ada.ladder[0] == 1.0 and np.isclose(ada.ladder[-1], 0.01) and (np.diff(ada.ladder) < 0).all()
+    assert np.ptp(ada.swap_rate) < 0.5 * np.ptp(geo.swap_rate)
+
+
+def test_every_solve_is_kept_with_its_provenance():
+    sampler = ReplicaExchange(6, log_levels, LinearTarget(1.0, 0.5, relative=False), chains=2, rungs=3, k=1,
+                              adapt_steps=2)
+    d = sampler.run(10)
+    assert d.value.size == 11 * 6 and (d.weights[0] == 1).all() and d.rung[0] == 0 and d.chain[0] == 0
+    np.testing.assert_array_equal(d.value, log_levels(0, d.weights))  # every solve, in sample order
+    assert d.accepted[:6].all() and set(np.unique(d.step)) == set(range(11))
+    assert (d.beta[d.rung == 0] == 1).all() and (d.beta[d.rung == 2] < d.beta[d.rung == 1]).all()
+    # a replica's state is a sample proposed at or before that step
+    assert (d.step[d.state] <= np.arange(11)[:, None, None]).all()
+
+
+# --- diagnostics ------------------------------------------------------------------------------
+
+
+def ar1(rho, chains, n, rng):
+    x = np.zeros((chains, n))
+    for t in range(1, n):
+        x[:, t] = rho * x[:, t - 1] + rng.normal(size=chains)
+    return x
+
+
+def test_rank_diagnostics_on_known_chains():
+    rng = np.random.default_rng(0)
+    iid = rng.normal(size=(4, 1000))
+    assert abs(rank_rhat(iid) - 1) < 0.01 and 0.85 * 4000 < ess_bulk(iid) < 1.15 * 4000
+    x = ar1(0.9, 4, 5000, rng)
+    expected = 20000 * (1 - 0.9) / (1 + 0.9)
+    assert 0.75 * expected < ess_bulk(x) < 1.25 * expected and ess_tail(x) > 0
+    # one chain with three times the spread: the means agree, so classic split R-hat misses it;
+    # the folded (tail) rank R-hat does not
+    scaled = rng.normal(size=(4, 1000)) * np.array([[1.0], [1.0], [1.0], [3.0]])
+    assert split_rhat(scaled) < 1.01 < rank_rhat(scaled)
+    shifted = rng.normal(size=(4, 1000)) + np.array([[0.0], [0.0], [0.0], [1.0]])
+    assert rank_rhat(shifted) > 1.05
+    # heavy tails: ranks make R-hat and ESS finite and stable where raw moments are not
+    cauchy = rng.standard_cauchy(size=(4, 1000))
+    assert abs(rank_rhat(cauchy) - 1) < 0.02 and ess_bulk(cauchy) > 2000
+    assert chain_warnings("x", {"rhat": 1.02, "ess_bulk": 500}) and chain_warnings("x", {"rhat": 1.0, "ess_bulk": 50})
+    assert not chain_warnings("x", {"rhat": 1.005, "ess_bulk": 500})
+
+
+def test_rank_diagnostics_agree_with_arviz_stats():
+    """Reference values from arviz-stats 0.8.0 (``array_stats.rhat``/``ess``) on these chains."""
+    rng = np.random.default_rng(0)
+    rng.normal(size=(4, 1000))
+    x = ar1(0.9, 4, 2000, rng)
+    assert rank_rhat(x) == pytest.approx(1.0030184, abs=1e-6)
+    assert ess_bulk(x) == pytest.approx(464.716, rel=1e-4)
+    assert ess_tail(x) == pytest.approx(894.406, rel=1e-4)
+
+
+# --- target forms -----------------------------------------------------------------------------
+
+
+def test_target_forms():
+    assert parse_target("uniform") is None
+    knee = parse_target("knee_impulse_low")
+    assert knee == parse_target({"joint": "knee", "statistic": "impulse", "direction": "low"})
+    assert knee.sign == -1 and knee.name == "knee_impulse_low"
+    hip = parse_target("hip_peak_high")
+    assert hip.joints == (("hip", 1.0),) and hip.statistic == "peak"
+    mix = parse_target({"terms": {"knee": 1.0, "hip": 0.5}, "statistic": "peak", "direction": "low"})
+    assert mix.joints == (("knee", 1.0), ("hip", 0.5))
+    mus = parse_target("force:glmed+glmin_impulse_high")
+    assert mus.muscles == ("glmed", "glmin") and mus == parse_target(
+        {"muscles": ["glmed", "glmin"], "statistic": "impulse", "direction": "high"})
+    for bad in ("knee_max", "elbow_peak_low", "force:_peak_low", {"joint": "knee"},
+                {"joint": "knee", "terms": {"hip": 1}, "statistic": "peak", "direction": "low"}):
+        with pytest.raises(TargetError):
+            parse_target(bad)
+
+
+RAW = {"name": "synthetic", "trial": {"dataset": "none", "name": "synthetic", "model": "m", "coordinates": "c",
+                                      "inverse_dynamics": "i", "grf": "g", "start": 0.0, "end": 1.0, "leg": "l",
+                                      "external_loads": "x.xml"},
+       "run": {"sampler": "tempering", "target": "knee_impulse_high", "samples": 240, "chains": 4, "rungs": 3,
+               "pieces": 2, "proposal_size": 2}}
+
+
+def test_config_checks_tempering_settings():
+    assert config_from_dict(RAW, "x").run.proposal == "marginal"
+    for change, needle in (({"samples": 250}, "multiple of run.chains x run.rungs = 12"),
+                           ({"pieces": 5}, "must divide"), ({"target": "uniform"}, "needs a run.target"),
+                           ({"beta_min": 0.0}, "run.beta_min must be"), ({"target": "knee_max"}, "run.target must be one of")):
+        with pytest.raises(ConfigError, match=needle):
+            config_from_dict({**RAW, "run": {**RAW["run"], **change}}, "x")
+
+
+# --- a tempered run on the synthetic trial ------------------------------------------------------
+
+
+class CountingMap:
+    """inline map that counts solved chunks, and can fail after ``fail_after`` of them (a kill)."""
+
+    def __init__(self, trial, fail_after=None):
+        self.trial, self.fail_after, self.solved = trial, fail_after, 0
+
+    def __call__(self, task, items):
+        for item in items:
+            if self.fail_after is not None and self.solved >= self.fail_after:
+                raise KeyboardInterrupt("killed")
+            self.solved += 1
+            yield task(item, self.trial)
+
+
+def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path):
+    from mcmc_coord.analysis.edges import run_statistic
+    from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.store import read_results, verify_run
+
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    whole, _, diag = run_tempering(cfg, trial, tmp_path / "whole", CountingMap(trial), log=lambda m: None)
+    assert diag["tempering"]["target"] == "knee_impulse_high" and "warnings" in diag
+    draws = pq.read_table(tmp_path / "whole" / "sampler" / "trial=synthetic" / "draws.parquet")
+    assert draws.num_rows == 240 and {"step", "chain", "rung", "temperature", "accepted", "log_target"} <= set(
+        draws.column_names)
+    # the statistic the chain used is the one the stored results give
+    np.testing.assert_array_equal(run_statistic(tmp_path / "whole", "synthetic", "unconstrained", "knee_impulse_high"),
+                                  whole.value)
+    assert read_results(tmp_path / "whole", columns=["sample"]).num_rows == 240 * trial.n_frames
+
+    killed = CountingMap(trial, fail_after=23)
+    with pytest.raises(KeyboardInterrupt):
+        run_tempering(cfg, trial, tmp_path / "resumed", killed, log=lambda m: None)
+    again = CountingMap(trial)
+    resumed, _, _ = run_tempering(cfg, trial, tmp_path / "resumed", again, log=lambda m: None)
+    # only the steps the killed run had not finished are solved (its manifest is written per step:
+    # the half-done step 11 is solved again, steps 0-10 are read back)
+    assert again.solved == 40 - 22
+    for name in ("weights", "value", "state", "accepted", "ladder"):
+        np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
+    a = read_results(tmp_path / "whole").sort_by("sample")
+    b = read_results(tmp_path / "resumed").sort_by("sample")
+    assert a.equals(b)
+    assert verify_run(tmp_path / "resumed").ok
+
+
+def test_edge_map_names_the_muscles_that_make_the_edge():
+    from mcmc_coord.analysis.edges import edge_map
+
+    rng = np.random.default_rng(1)
+    w = 10.0 ** rng.integers(0, 3, size=(4000, 5))
+    values = -np.log10(w[:, 2]) + 0.01 * rng.normal(size=4000)  # low weight on muscle c: high value
+    out = edge_map(values, w, ("a", "b", "c", "d", "e"), top=0.05)
+    assert out["high"]["required"] == {"c": 1.0} and out["low"]["required"] == {"c": 100.0}
+    assert out["high"]["value"] == values[out["high"]["sample"]] and out["distinct_vectors"] <= 4000
