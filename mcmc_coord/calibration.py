@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from .analysis.curves import joint_for
+from .analysis.curves import joint_for, stance_frames
 from .contact import joint_loads
 from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
@@ -52,6 +52,7 @@ class CalibrationTrial:
     mapping: EMGMapping | None = None
     fixed_emg: np.ndarray | None = None  # (F, M) activations when no dynamics are calibrated
     lengths: LengthTables | None = None  # needed to calibrate fibre and tendon slack lengths
+    dynamics: ActivationDynamics | None = None  # the configured [emg] dynamics, when they are not calibrated
 
 
 @dataclass
@@ -78,7 +79,8 @@ class CalibrationResult:
 def _activations(ct: CalibrationTrial, dyn: list[ActivationDynamics] | None) -> np.ndarray:
     """(P, F, M) EMG-derived activations for P candidate dynamics (or the fixed ones)."""
     if dyn is None or ct.emg is None:
-        base = ct.fixed_emg if ct.fixed_emg is not None else emg_targets(ct.emg, ct.mapping, ct.trial.muscles, ct.trial.time).values
+        base = ct.fixed_emg if ct.fixed_emg is not None else emg_targets(ct.emg, ct.mapping, ct.trial.muscles,
+                                                                         ct.trial.time, ct.dynamics).values
         return base[None]
     return np.stack([emg_targets(ct.emg, ct.mapping, ct.trial.muscles, ct.trial.time, d).values for d in dyn])
 
@@ -96,13 +98,15 @@ class Objective:
 
     def __init__(self, trials: list[CalibrationTrial], muscles: tuple[str, ...], mode: str = "emg_hybrid",
                  calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
-                 jcf_weight: float | None = None, calibrate_lengths: bool = False):
+                 jcf_weight: float | None = None, calibrate_lengths: bool = False,
+                 assisted: tuple[float, float, float] = (1.0, 1.0, 100.0)):
         if calibrate_lengths and any(ct.lengths is None or ct.lengths.muscles != tuple(muscles) for ct in trials):
             raise ValueError("length calibration needs every trial's LengthTables of exactly the calibrated muscles")
         self.trials, self.muscles, self.mode = trials, muscles, mode
         self.calibrate_lengths = calibrate_lengths
         self.calibrate_dynamics, self.objective, self.jcf_joint = calibrate_dynamics, objective, jcf_joint
         self.jcf_weight = jcf_weight
+        self.assisted = assisted
         self.index = [trials[0].trial.muscles.index(m) for m in muscles]
         self.evaluations = 0
 
@@ -153,14 +157,17 @@ class Objective:
             elif self.mode == "emg_hybrid":
                 res = emg_hybrid(ct.trial, emg, np.ones((P, ct.trial.n_muscles)), strength, variants)
             elif self.mode == "emg_assisted":
-                res = emg_assisted(ct.trial, emg, strength=strength, variants=variants)
+                a_, b_, g_ = self.assisted
+                res = emg_assisted(ct.trial, emg, a_, b_, g_, strength=strength, variants=variants)
             else:
                 raise ValueError(f"calibration mode must be emg_driven, emg_hybrid or emg_assisted, not {self.mode!r}")
             err += moment_error(ct.trial, res.muscle_moments)
             if self.objective == "minJCF":
                 joint = joint_for(ct.trial.joints, self.jcf_joint, ct.trial.leg)
                 loads = joint_loads(ct.trial, res.actuator_forces())
-                peak += loads.resultant[:, :, ct.trial.joints.index(joint)].max(axis=1)
+                # eq. 4's peak: the largest contact force of stance (peak 1 or 2), never a swing frame
+                frames = stance_frames(ct.trial.grf_vertical[:, 0 if ct.trial.leg == "l" else 1])
+                peak += loads.resultant[:, frames, ct.trial.joints.index(joint)].max(axis=1)
         self.evaluations += P
         return err, peak
 
@@ -174,13 +181,13 @@ class Objective:
 def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode: str = "emg_hybrid",
               calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
               maxiter: int = 60, popsize: int = 10, seed: int = 0, calibrate_lengths: bool = False,
-              log=None) -> CalibrationResult:
+              log=None, assisted: tuple[float, float, float] = (1.0, 1.0, 100.0)) -> CalibrationResult:
     """Differential evolution over strength factors (and activation dynamics, lengths) of ``muscles`` on ``trials``."""
     if objective not in ("minMoments", "minJCF"):
         raise ValueError("objective must be minMoments or minJCF")
     t0 = time.perf_counter()
     obj = Objective(trials, muscles, mode, calibrate_dynamics, objective, jcf_joint,
-                    calibrate_lengths=calibrate_lengths)
+                    calibrate_lengths=calibrate_lengths, assisted=assisted)
     start = obj.start()[:, None]
     if objective == "minJCF":
         err0, peak0 = obj.parts(start)
@@ -209,11 +216,12 @@ def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode:
 
 
 def objective_at(trials: list[CalibrationTrial], result: CalibrationResult, *, mode: str = "emg_hybrid",
-                 objective: str = "minMoments", jcf_joint: str = "knee") -> float:
+                 objective: str = "minMoments", jcf_joint: str = "knee",
+                 assisted: tuple[float, float, float] = (1.0, 1.0, 100.0)) -> float:
     """The objective of a calibration result's strengths and dynamics on ``trials`` whose tables
     already hold the calibrated lengths (made by OpenSim): the exact value of the surrogate's optimum."""
     obj = Objective(trials, result.muscles, mode, result.dynamics is not None, objective, jcf_joint,
-                    jcf_weight=result.jcf_weight)
+                    jcf_weight=result.jcf_weight, assisted=assisted)
     x = [result.strength[m] for m in result.muscles]
     if result.dynamics is not None:
         x += [result.dynamics["shape"], result.dynamics["c1"], result.dynamics["c2"]]
@@ -233,16 +241,20 @@ class CalibrationReport:
     held_out: dict[str, dict]  # trial -> mode -> {"before": metrics, "after": metrics}
     objective: str
     mode: str
+    jcf_joint: str = "knee"
+    statistics: dict = field(default_factory=dict)  # RM-ANOVA + Bonferroni over the held-out strides
+    baseline: str = ""  # what "before" means (dynamics of the uncalibrated model)
 
     def to_dict(self) -> dict:
         return {"calibration": self.calibration.to_dict(), "calibration_trials": self.calibration_trials,
-                "held_out": self.held_out, "objective": self.objective, "mode": self.mode}
+                "held_out": self.held_out, "objective": self.objective, "mode": self.mode,
+                "jcf_joint": self.jcf_joint, "baseline": self.baseline, "statistics": self.statistics}
 
 
 def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective: str = "minMoments",
                      mode: str = "emg_hybrid", dynamics: bool = False, lengths: bool = False,
                      length_grid: tuple[int, int] = (7, 25), maxiter: int = 40, seed: int = 0, cache=None,
-                     log=None) -> CalibrationReport:
+                     log=None, jcf_joint: str = "knee", write_config=None) -> CalibrationReport:
     """Cut ``strides`` consecutive stances from the configured recording, calibrate strengths
     (and, if asked, activation dynamics and fibre/tendon slack lengths) of the EMG-mapped muscles
     on the first ``calibrate_on``, and evaluate every mode before and after on the rest."""
@@ -273,39 +285,151 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     what = ["strengths"] + (["activation dynamics"] if dynamics else []) + (["lengths"] if lengths else [])
     log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({objective}, {mode}); "
         f"evaluating on {len(held)}")
-    result = calibrate([CalibrationTrial(t, table, mapping, lengths=lt) for t, lt in zip(cal, tables)], muscles,
-                       mode=mode, calibrate_dynamics=dynamics, objective=objective, maxiter=maxiter, seed=seed,
-                       calibrate_lengths=lengths, log=log)
+    from .emg import emg_dynamics
+
+    e = cfg.emg
+    assisted = (e.assisted_alpha, e.assisted_beta, e.assisted_gamma)
+    # not calibrated: the configured [emg] dynamics (or none) hold before and after; calibrated: the
+    # uncalibrated model starts from the paper's initial values (A = -0.1, C1 = C2 = -0.5)
+    configured = None if dynamics else emg_dynamics(cfg)
+    result = calibrate([CalibrationTrial(t, table, mapping, lengths=lt, dynamics=configured) for t, lt in zip(cal, tables)],
+                       muscles, mode=mode, calibrate_dynamics=dynamics, objective=objective, jcf_joint=jcf_joint,
+                       maxiter=maxiter, seed=seed, calibrate_lengths=lengths, log=log, assisted=assisted)
     if result.lengths:  # the search read the tables off a grid: re-tabulate the result with OpenSim
         from .opensim_io.lengths import with_lengths
 
         cal = [with_lengths(c, t, result.lengths) for c, t in zip(configs, cal)]
         held = [with_lengths(c, t, result.lengths) for c, t in zip(configs[calibrate_on:], held)]
-        result.objective_after_exact = objective_at([CalibrationTrial(t, table, mapping) for t in cal], result,
-                                                    mode=mode, objective=objective)
+        result.objective_after_exact = objective_at([CalibrationTrial(t, table, mapping, dynamics=configured) for t in cal],
+                                                    result, mode=mode, objective=objective, jcf_joint=jcf_joint,
+                                                    assisted=assisted)
         log(f"objective at the calibrated lengths: {result.objective_after:.4g} on the grid, "
             f"{result.objective_after_exact:.4g} with OpenSim's tables")
     log(f"objective {result.objective_before:.4g} -> {result.objective_after:.4g} in {result.seconds:.1f} s "
         f"({result.evaluations} evaluations)")
-    evaluation = _held_out_metrics(trials[calibrate_on:], held, table, mapping, result)
-    return CalibrationReport(result, [t.name for t in cal], evaluation, objective, mode)
+    before_dyn = ActivationDynamics() if dynamics else configured
+    baseline = ("uncalibrated: model strengths, the paper's initial activation dynamics A = -0.1, C1 = C2 = -0.5"
+                if dynamics else "uncalibrated: model strengths, " + (f"the configured [emg] dynamics {configured}"
+                                                                      if configured else "EMG without activation dynamics"))
+    kw = {"alpha": assisted[0], "beta": assisted[1], "gamma": assisted[2]}
+    evaluation = _held_out_metrics(trials[calibrate_on:], held, table, mapping, result, before_dyn, configured, kw)
+    report = CalibrationReport(result, [t.name for t in cal], evaluation, objective, mode, jcf_joint,
+                               held_out_statistics(evaluation, jcf_joint, cfg.trial.leg), baseline)
+    if write_config:
+        from .store import write_text_atomic
+
+        write_text_atomic(write_config, calibrated_config_text(cfg, report))
+        log(f"calibrated configuration written: {write_config}")
+    return report
 
 
 def _held_out_metrics(before: list[PreparedTrial], after: list[PreparedTrial], table, mapping,
-                      result: CalibrationResult) -> dict:
+                      result: CalibrationResult, before_dyn: ActivationDynamics | None = None,
+                      configured: ActivationDynamics | None = None, kw: dict | None = None) -> dict:
     """Every mode on each held-out stride, with the initial and the calibrated parameters."""
     from .modes import MODES, mode_metrics, run_mode
 
+    kw = kw or {}
     factors = np.ones(before[0].n_muscles)
     for m, f in result.strength.items():
         factors[before[0].muscles.index(m)] = f
-    dyn = ActivationDynamics(**result.dynamics) if result.dynamics else None
+    dyn = ActivationDynamics(**result.dynamics) if result.dynamics else configured
     out = {}
     for t, t_after in zip(before, after):
-        before_emg = emg_targets(table, mapping, t.muscles, t.time).values
-        after_emg = emg_targets(table, mapping, t.muscles, t.time, dyn).values if dyn else before_emg
-        out[t.name] = {mode: {"before": mode_metrics(t, run_mode(mode, t, before_emg), before_emg),
-                              "after": mode_metrics(t_after, run_mode(mode, t_after, after_emg, strength=factors[None]),
+        before_emg = emg_targets(table, mapping, t.muscles, t.time, before_dyn).values
+        after_emg = emg_targets(table, mapping, t.muscles, t.time, dyn).values
+        out[t.name] = {mode: {"before": mode_metrics(t, run_mode(mode, t, before_emg, **kw), before_emg),
+                              "after": mode_metrics(t_after, run_mode(mode, t_after, after_emg, strength=factors[None], **kw),
                                                     after_emg)}
                        for mode in MODES}
     return out
+
+
+def held_out_statistics(held_out: dict, jcf_joint: str, leg: str) -> dict:
+    """The EMG-informed HJCF paper's statistics on the held-out strides (repeated measures): per
+    calibration (before / after) a one-way RM-ANOVA across the modes, and per mode across the
+    calibrations, of the hip flexion moment R^2 (1 - SS_res/SS_tot) and the contact-force peaks 1
+    and 2 (BW) of the analysed ``jcf_joint``; Bonferroni post-hoc tests where p < 0.05. The units
+    are strides of one person: the tests are about that person's strides."""
+    from .analysis.stats import rm_anova_with_posthoc
+    from .modes import MODES
+
+    strides = list(held_out)
+    first = held_out[strides[0]][MODES[0]]["before"]
+    joint = joint_for(list(first["contact_peaks_bw"]), jcf_joint, leg)
+    hip = f"hip_flexion_{leg}"
+    metrics = {"hip_flexion_r2": lambda m: m["moments"][hip]["r2"],
+               f"{joint}_peak1_bw": lambda m: m["contact_peaks_bw"][joint]["peak1"],
+               f"{joint}_peak2_bw": lambda m: m["contact_peaks_bw"][joint]["peak2"]}
+    out = {"units": f"{len(strides)} held-out strides of one subject (repeated measures)", "across_modes": {},
+           "across_calibrations": {}}
+    for name, get in metrics.items():
+        out["across_modes"][name] = {cal: rm_anova_with_posthoc(
+            [[get(held_out[s][m][cal]) for m in MODES] for s in strides], MODES) for cal in ("before", "after")}
+        out["across_calibrations"][name] = {m: rm_anova_with_posthoc(
+            [[get(held_out[s][m][cal]) for cal in ("before", "after")] for s in strides], ("uncalibrated", "calibrated"))
+            for m in MODES}
+    return out
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _toml_key(k: str) -> str:
+    import re
+
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_value(k)
+
+
+def toml_text(raw: dict) -> str:
+    """A configuration dict as TOML (top-level keys, then tables; arrays of tables as [[...]])."""
+    lines = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in raw.items() if not isinstance(v, dict)]
+    for section, table in raw.items():
+        if not isinstance(table, dict):
+            continue
+        lines.append(f"\n[{section}]")
+        arrays = {k: v for k, v in table.items() if isinstance(v, list) and v and all(isinstance(x, dict) for x in v)}
+        for k, v in table.items():
+            if k not in arrays:
+                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in arrays.items():
+            for item in v:
+                lines.append(f"\n[[{section}.{k}]]")
+                lines += [f"{_toml_key(a)} = {_toml_value(b)}" for a, b in item.items()]
+    return "\n".join(lines) + "\n"
+
+
+def calibrated_config_text(cfg, report: CalibrationReport) -> str:
+    """The configuration with the calibration's results: ``[calibrated] strength`` per muscle and,
+    when calibrated, the activation dynamics in ``[emg]``; ``run``, ``modes`` and ``diagnose``
+    read it like any configuration (``mcmc-coord calibrate --write-config``)."""
+    import tomllib
+    from pathlib import Path
+
+    raw = tomllib.loads(Path(cfg.source).read_text()) if cfg.source and Path(cfg.source).is_file() else cfg.to_dict()
+    raw.pop("source", None)
+    r = report.calibration
+    raw["name"] = f"{cfg.name}_calibrated"
+    if r.dynamics:
+        raw.setdefault("emg", {}).update({"activation_dynamics": True, "shape": r.dynamics["shape"],
+                                          "c1": r.dynamics["c1"], "c2": r.dynamics["c2"]})
+    raw["calibrated"] = {"strength": {m: round(float(f), 6) for m, f in r.strength.items()},
+                         "source": (f"mcmc-coord calibrate: {report.objective} ({report.mode}, {report.jcf_joint}) on "
+                                    f"{', '.join(report.calibration_trials)}; objective {r.objective_before:.4g} -> "
+                                    f"{r.objective_after:.4g}")}
+    if r.lengths:
+        raw["calibrated"]["source"] += " (fibre/tendon lengths were calibrated too and are NOT in this file)"
+    head = (f"# Calibrated by `mcmc-coord calibrate` from {cfg.source or cfg.name} (the EMG-informed HJCF paper, eqs. 3-4):\n"
+            "# [calibrated] strength = per-muscle factors on the maximum isometric force; [emg] dynamics when calibrated.\n")
+    return head + toml_text(raw)

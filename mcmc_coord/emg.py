@@ -280,3 +280,63 @@ def emg_targets_for(cfg: RunConfig, trial, data_root=None):
     when configured (``emg.EMGTargets``)."""
     table, mapping = emg_for(cfg, data_root)
     return emg_targets(table, mapping, trial.muscles, trial.time, emg_dynamics(cfg))
+
+
+# --- pair constraints (the published MATLAB implementation's emgRatioPairs / equalMuscles) ----
+
+
+def pair_ties(ratio_pairs, equal_pairs, muscles: tuple[str, ...], emg_values: np.ndarray | None = None,
+              threshold: float = 0.0):
+    """``solve.Ties`` for ``[[m1, m2, ratio], ...]`` and ``[[m1, m2], ...]``: a_m1 = ratio a_m2.
+
+    A numeric ratio holds at every frame. ``"emg"`` takes the ratio from the processed EMG at each
+    frame, ``EMG_m1 / EMG_m2`` (the MATLAB implementation constrains the activation fraction
+    a1/(a1+a2) to EMG1/(EMG1+EMG2), which is the same ratio); it is dropped (NaN: the pair is free)
+    where ``EMG_m1 + EMG_m2 <= threshold`` (MATLAB's emgSumThreshold) or either EMG is zero.
+    MATLAB allows +-0.02 around the fraction; here the pair holds exactly (a linear equality, so
+    the merged-column fast path solves it). ``emg_values``: (F, M) as ``EMGTargets.values``.
+    None when no pairs are given."""
+    from .solve.extended import Ties
+
+    pairs = [tuple(p) for p in ratio_pairs] + [(p[0], p[1], 1.0) for p in equal_pairs]
+    if not pairs:
+        return None
+    index = {m: i for i, m in enumerate(muscles)}
+    unknown = sorted({m for p in pairs for m in p[:2] if m not in index})
+    if unknown:
+        raise ConfigError(f"EMG pair constraints name muscle(s) not in the model: {', '.join(unknown)}")
+    F = None if emg_values is None else emg_values.shape[0]
+    cols = []
+    for m1, m2, ratio in pairs:
+        if ratio == "emg":
+            if emg_values is None:
+                raise ConfigError(f"pair {m1}/{m2}: ratio \"emg\" needs the EMG")
+            e1, e2 = emg_values[:, index[m1]], emg_values[:, index[m2]]
+            if np.isnan(e1).any() or np.isnan(e2).any():
+                raise ConfigError(f"pair {m1}/{m2}: ratio \"emg\" needs EMG on both muscles")
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r = np.where((e1 + e2 > threshold) & (e1 > 0) & (e2 > 0), e1 / e2, np.nan)
+            cols.append(r)
+        else:
+            cols.append(float(ratio))
+    n = F if F is not None else 1
+    ratio = np.column_stack([np.broadcast_to(np.asarray(c, float), (n,)) for c in cols])
+    first = np.array([index[p[0]] for p in pairs])
+    second = np.array([index[p[1]] for p in pairs])
+    return Ties(first, second, ratio, tuple(f"{p[0]}={p[2]}*{p[1]}" for p in pairs))
+
+
+def ties_for(cfg: RunConfig, trial, data_root=None):
+    """The configuration's pair constraints on the trial's frames (None without pairs)."""
+    e = cfg.emg
+    if not (e.ratio_pairs or e.equal_pairs):
+        return None
+    values = None
+    if any(p[2] == "emg" for p in e.ratio_pairs):
+        values = emg_targets_for(cfg, trial, data_root).values
+    ties = pair_ties(e.ratio_pairs, e.equal_pairs, trial.muscles, values, e.ratio_threshold)
+    if ties.ratio.shape[0] != trial.n_frames:  # fixed ratios only: one row for every frame
+        from dataclasses import replace
+
+        ties = replace(ties, ratio=np.broadcast_to(ties.ratio[:1], (trial.n_frames, ties.ratio.shape[1])).copy())
+    return ties

@@ -12,10 +12,14 @@ activation) and the same reserves; they differ in how activations are chosen:
   linear one, so the batched fast path solves it.
 - ``static_optimisation``: the weighted SO of the rest of the engine.
 
-Metrics (the EMG-informed HJCF paper, Tables 2-3 style): R^2 (coefficient of determination) and RMSE in N.m/kg of
-every analysed-leg joint moment produced by the muscles against inverse dynamics, and R^2 and
-RMSE of the activations against the EMG of the mapped muscles. In these static modes an
-excitation equals its activation.
+Metrics (the EMG-informed HJCF paper, Tables 2-3 style): ``r2`` (coefficient of determination,
+1 - SS_res/SS_tot), ``r2_corr`` (squared Pearson correlation, ``analysis.metrics``) and RMSE in
+N.m/kg over the whole window (``rmse_nm_per_kg``) and over stance (``rmse_stance_nm_per_kg``) of
+every analysed-leg joint moment produced by the muscles against inverse dynamics, the same of the
+activations against the EMG of the mapped muscles, and the contact-force peaks of stance
+(``contact_peaks_bw``: peak 1 / peak 2 = maxima of the first / second half of the analysed
+foot's stance, GRF > 20 N; ``peak_contact_bw`` is the maximum over the whole window, swing
+padding included). In these static modes an excitation equals its activation.
 """
 from __future__ import annotations
 
@@ -101,17 +105,18 @@ def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta
 
 
 def static_optimisation(trial: PreparedTrial, weights: np.ndarray | None = None,
-                        strength: np.ndarray | None = None, variants=None) -> ModeResult:
-    """Weighted static optimisation (all weights 1 by default)."""
+                        strength: np.ndarray | None = None, variants=None, contact=None) -> ModeResult:
+    """Weighted static optimisation (all weights 1 by default); ``contact``: a ``solve.ContactTerm``
+    (the FreeBody objective of Amiri and Bull 2022)."""
     weights = np.ones((1, trial.n_muscles)) if weights is None else weights
     return _from_solution("static_optimisation", trial, solve_window(trial, weights, strength=strength,
-                                                                     variants=variants))
+                                                                     variants=variants, contact=contact))
 
 
 def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> ModeResult:
     """Run ``mode`` (one of ``MODES``) on ``trial`` with EMG ``emg`` (F, M; NaN = unmapped)."""
     if mode == "static_optimisation":
-        return static_optimisation(trial, kw.get("weights"), kw.get("strength"), kw.get("variants"))
+        return static_optimisation(trial, kw.get("weights"), kw.get("strength"), kw.get("variants"), kw.get("contact"))
     if emg is None:
         raise ValueError(f"mode {mode} needs EMG")
     if mode == "emg_driven":
@@ -136,23 +141,44 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
     mass = trial.body_weight_n / 9.80665
     coords = [k for k, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg) and trial.reserve_strength[k] == 1.0]
     measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]
-    out = {"mode": result.mode, "moments": {}}
+    from .analysis.curves import stance_frames, stance_peaks
+    from .analysis.metrics import r2_correlation
+
+    grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
+    stance = stance_frames(grf)
+    out = {"mode": result.mode, "moments": {}, "definitions": {
+        "r2": "1 - SS_res/SS_tot over the window", "r2_corr": "squared Pearson correlation over the window",
+        "rmse_nm_per_kg": "over every frame of the window", "rmse_stance_nm_per_kg": "over the stance frames",
+        "contact_peaks_bw": "maxima of the first and second half of stance (GRF > 20 N), BW",
+        "peak_contact_bw": "maximum over the whole window (swing padding included), BW"}}
     r2 = r_squared(measured, predicted)
+    r2c = r2_correlation(measured, predicted, axis=0)
     rmse = np.sqrt(((measured - predicted) ** 2).mean(axis=0)) / mass
+    rmse_st = np.sqrt(((measured[stance] - predicted[stance]) ** 2).mean(axis=0)) / mass
     for j, k in enumerate(coords):
-        out["moments"][trial.coordinates[k]] = {"r2": float(r2[j]), "rmse_nm_per_kg": float(rmse[j])}
+        out["moments"][trial.coordinates[k]] = {"r2": float(r2[j]), "r2_corr": float(r2c[j]),
+                                                "rmse_nm_per_kg": float(rmse[j]),
+                                                "rmse_stance_nm_per_kg": float(rmse_st[j])}
     if emg is not None:
         e = emg if emg.ndim == 2 else emg[sample]
         mapped = np.nonzero(~np.isnan(e[0]))[0]
         act = result.activations[sample][:, mapped]
         target = e[:, mapped]
         r2e = r_squared(target, act)
+        r2ec = r2_correlation(target, act, axis=0)
         rmsee = np.sqrt(((target - act) ** 2).mean(axis=0))
-        out["excitations"] = {trial.muscles[m]: {"r2": float(r2e[j]), "rmse": float(rmsee[j])}
+        out["excitations"] = {trial.muscles[m]: {"r2": float(r2e[j]), "r2_corr": float(r2ec[j]), "rmse": float(rmsee[j])}
                               for j, m in enumerate(mapped)}
     loads = joint_loads(trial, result.actuator_forces()[sample:sample + 1])
     bw = loads.in_body_weights()[0]
     out["peak_contact_bw"] = {j: float(bw[:, k].max()) for k, j in enumerate(trial.joints) if j.endswith("_" + trial.leg)}
+    out["contact_peaks_bw"] = {}
+    for k, j in enumerate(trial.joints):
+        if j.endswith("_" + trial.leg):
+            pk = stance_peaks(bw[:, k], grf)
+            out["contact_peaks_bw"][j] = {"peak1": float(pk["peak1"]), "peak2": float(pk["peak2"]),
+                                          "time1_s": float(trial.time[pk["frame1"]]),
+                                          "time2_s": float(trial.time[pk["frame2"]])}
     out["max_reserve_nm"] = float(np.abs(result.reserve_actuation[sample][:, coords]).max())
     return out
 
@@ -174,12 +200,25 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     from .emg import emg_for, emg_targets_for
     from .opensim_io.prepare import prepare
 
+    from .effects import apply_effects
+    from .pipeline import calibrated_strength, objective_contact
+
     log = log or (lambda msg: None)
     emg_for(cfg)  # before OpenSim: a configuration without EMG fails at once
     log(f"preparing {cfg.trial.name} (OpenSim, unless cached)")
     trial, _ = prepare(cfg, cache=cache)
+    trial = apply_effects(trial, cfg.effects)
     targets = emg_targets_for(cfg, trial).values
     e = cfg.emg
-    weights = {"alpha": e.assisted_alpha, "beta": e.assisted_beta, "gamma": e.assisted_gamma}
-    metrics = {mode: mode_metrics(trial, run_mode(mode, trial, targets, **weights), targets) for mode in MODES}
+    strength = calibrated_strength(cfg, trial)
+    kw = {"alpha": e.assisted_alpha, "beta": e.assisted_beta, "gamma": e.assisted_gamma,
+          "strength": None if strength is None else strength[None]}
+    metrics = {mode: mode_metrics(trial, run_mode(mode, trial, targets, **kw), targets) for mode in MODES}
+    contact = objective_contact(cfg, trial)
+    if contact is not None:  # the [objective] contact term: SO with it, beside plain SO
+        c = cfg.objective.contact
+        name = f"static_optimisation+contact_{c.joint}_{c.form}"
+        res = run_mode("static_optimisation", trial, targets, **kw, contact=contact)
+        res.mode = name
+        metrics[name] = mode_metrics(trial, res, targets)
     return ModesReport(trial.name, metrics)

@@ -55,6 +55,8 @@ class Bands:
     weights: np.ndarray
     weight_names: tuple[str, ...]
     muscle_impulse: dict[str, np.ndarray] = field(default_factory=dict)
+    #: (S, 101) max |reserve actuation| (N.m) over the analysed leg's coordinates, over stance
+    reserve: np.ndarray | None = None
 
     @property
     def pct(self) -> np.ndarray:
@@ -172,6 +174,9 @@ def summarise(b: Bands) -> dict:
                            "max_knee": b.weights[hi].tolist(),
                            "min_knee_sample": int(b.samples[lo]), "max_knee_sample": int(b.samples[hi])}
     out["reference_knee_peaks_bw"] = [float(knee[ref, i1]), float(knee[ref, i2])]
+    out["impulse_bw_pct_stance"] = {kind: {"min": float(v.min()), "max": float(v.max()), "reference": float(v[ref])}
+                                    for kind, v in auc.items()}
+    out["definitions"] = DEFINITIONS
     return out
 
 
@@ -211,7 +216,9 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     leg, joints_all = info["leg"], info["joints"]
     joints = {kind: joint_for(joints_all, kind, leg) for kind in JOINT_KINDS}
     muscles = [f"{m}_{leg}" for m in KNEE_MUSCLES if f"{m}_{leg}" in info["muscles"]]
-    columns = ["sample", "frame"] + [f"jcf_{j}_res" for j in joints.values()] + [f"force_{m}" for m in muscles]
+    leg_coords = [c for c in info["coordinates"] if c.endswith("_" + leg)]
+    columns = (["sample", "frame"] + [f"jcf_{j}_res" for j in joints.values()] + [f"force_{m}" for m in muscles]
+               + [f"reserve_{c}" for c in leg_coords])
     table = read_results(run, columns=columns, trial=trial, condition=condition)
     samples_col, frames = table["sample"].to_numpy(), table["frame"].to_numpy()
     samples, row = np.unique(samples_col, return_inverse=True)
@@ -230,6 +237,9 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     bw = info["body_weight_n"]
     curves = {kind: normalise(time, grid(f"jcf_{j}_res") / bw, window) for kind, j in joints.items()}
     impulses = {m: area(normalise(time, grid(f"force_{m}"), window)) for m in muscles}
+    reserve = None
+    if leg_coords:  # the largest reserve over the analysed leg's coordinates, on the stance points
+        reserve = normalise(time, np.max([np.abs(grid(f"reserve_{c}")) for c in leg_coords], axis=0), window)
     wt = read_weights(run, trial)
     w_samples = wt["sample"].to_numpy()
     sampled = [f"w_{m}" for m in info["muscles"] if m.endswith("_" + leg)]
@@ -238,4 +248,69 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
         raise ValueError(f"{run}: weights and results of {trial} do not hold the same samples")
     weights = np.column_stack([wt[c].to_numpy()[order] for c in sampled])
     return Bands(trial, condition, leg, bw, window, joints, samples, curves,
-                 normalise(time, grf_leg / bw, window), weights, tuple(c[2:] for c in sampled), impulses)
+                 normalise(time, grf_leg / bw, window), weights, tuple(c[2:] for c in sampled), impulses, reserve)
+
+
+# --- reserves inside the bands ------------------------------------------------------------------
+
+#: what every number of ``summarise`` / ``compare_conditions`` is, for the JSON outputs
+DEFINITIONS = {
+    "curves": "resultant joint contact force on the child body / body weight (BW), stance (vertical GRF of the "
+              "analysed foot > 20 N) normalised to 101 points",
+    "bandwidth": "max - min over the solutions at each stance point (BW); 'mean'/'sd' are over the 101 points",
+    "bandwidth_10_90": "90th - 10th percentile over the solutions at each stance point (BW)",
+    "impulse_bw_pct_stance": "area under the normalised curve, BW x % stance (diagnostics.json's knee_impulse is "
+                             "BW x s over the raw window frames: a different quantity)",
+    "peaks": "GRF peaks: maxima of the first and second half of stance (stance point index)",
+    "rad_pct": "(area EMG-constrained - area unconstrained) / area unconstrained x 100 between the GRF peaks, "
+               "per weight vector",
+    "reserve_nm": "max |reserve actuation| over the analysed leg's coordinates (N.m), per stance point",
+}
+
+
+def reserve_flags(b: Bands, threshold: float) -> dict[str, np.ndarray]:
+    """Samples and stance points whose analysed-leg reserves exceed ``threshold`` (N.m):
+    ``samples`` (S,) bool, ``points`` (101,) count of flagged samples per point. The reference
+    (sample 0) is flagged like any other."""
+    if b.reserve is None:
+        raise ValueError(f"{b.trial}/{b.condition}: no reserve columns were read")
+    over = b.reserve > threshold
+    return {"samples": over.any(axis=1), "points": over.sum(axis=0)}
+
+
+def filter_reserves(b: Bands, threshold: float) -> Bands:
+    """The band without the solutions whose analysed-leg reserves exceed ``threshold`` (N.m) at any
+    stance point. The reference (sample 0) is kept (it anchors the figures) even when flagged;
+    ``reserve_dependence`` says whether it was."""
+    import dataclasses
+
+    keep = ~reserve_flags(b, threshold)["samples"]
+    keep[b.reference] = True
+    if keep.sum() < 2:
+        raise ValueError(f"{b.trial}/{b.condition}: fewer than two solutions keep reserves <= {threshold} N.m")
+    return dataclasses.replace(
+        b, samples=b.samples[keep], curves={k: v[keep] for k, v in b.curves.items()}, weights=b.weights[keep],
+        muscle_impulse={k: v[keep] for k, v in b.muscle_impulse.items()}, reserve=b.reserve[keep])
+
+
+def reserve_dependence(b: Bands, threshold: float) -> dict:
+    """How much of the band depends on solutions whose reserves exceed ``threshold`` (N.m): the
+    flagged samples and stance points, and the mean band width (BW) per joint with and without them."""
+    flags = reserve_flags(b, threshold)
+    out = {"threshold_nm": float(threshold), "samples": int(b.samples.size),
+           "flagged_samples": int(flags["samples"].sum()),
+           "flagged_fraction": float(flags["samples"].mean()),
+           "reference_flagged": bool(flags["samples"][b.reference]),
+           "points_with_flagged_samples": int((flags["points"] > 0).sum()),
+           "max_reserve_nm": float(b.reserve.max()), "bandwidth_mean_bw": {}}
+    kept = None
+    try:
+        kept = filter_reserves(b, threshold)
+    except ValueError:
+        pass
+    for kind, curves in b.curves.items():
+        full = float(bandwidth(curves).mean())
+        without = float(bandwidth(kept.curves[kind]).mean()) if kept is not None else float("nan")
+        out["bandwidth_mean_bw"][kind] = {"all": full, "without_flagged": without,
+                                          "share_from_flagged_pct": (full - without) / full * 100 if full else 0.0}
+    return out

@@ -14,6 +14,21 @@ Per subject: the knee band width at the two GRF peaks (with the band's min and m
 mean +- SD over stance of the hip, knee and ankle band widths (all solutions and 10-90 band).
 Per group: mean +- SD. Between groups: Mann-Whitney U (unpaired) or Wilcoxon signed-rank
 (paired), two-sided; with fewer than two subjects per group no test is made.
+
+**EMG cohorts** (``conditions = ["unconstrained", "emg_constrained"]``): every member is run in
+both conditions with the same weight vectors, and the cohort gets the Monte Carlo paper's Table 1
+(knee RAD between the GRF peaks per unit: increase / decrease mean +- SD and counts, a star where
+the within-unit Wilcoxon says the EMG-constrained areas are larger, p < 0.05), the radar of the
+knee band-width ratio across units (axes = units, not joints: Fig. 1 right) and a Wilcoxon
+signed-rank test across units of the mean band width, unconstrained vs EMG-constrained. Where
+too few subjects have EMG, a member can stand for its strides: ``[strides] <config> = n`` makes
+n consecutive stances of that recording units of their own (``strides.stride_configs``). Strides
+of one person are repeated measures of that person: the across-unit test then says whether the
+constraint narrows the band consistently across that person's strides, not across people; every
+output says how many units and how many distinct subjects it rests on. ``compare_groups = false``
+skips the between-group tests (groups that are data sources, not populations);
+``reserve_threshold`` (N.m) adds the same numbers without the solutions whose analysed-leg
+reserves exceed it.
 """
 from __future__ import annotations
 
@@ -55,6 +70,13 @@ class Cohort:
     description: str = ""
     source: str = ""
     conditions: tuple[str, ...] = field(default=("unconstrained",))
+    strides: dict[str, int] = field(default_factory=dict)  # member config -> consecutive stances as units
+    compare_groups: bool = True
+    reserve_threshold: float | None = None
+
+    @property
+    def emg(self) -> bool:
+        return set(self.conditions) >= {"unconstrained", "emg_constrained"}
 
     def run_folder(self, config_name: str, runs: str | Path | None = None) -> Path:
         """``<runs>/<config name>``; ``runs`` overrides the cohort file's (relative to the cwd)."""
@@ -67,13 +89,28 @@ def load_cohort(path: str | Path) -> Cohort:
     if not path.is_file():
         raise ConfigError(f"cohort file not found: {path}")
     raw = tomllib.loads(path.read_text())
-    allowed = {"name", "groups", "runs", "paired", "simulated", "description", "conditions"}
+    allowed = {"name", "groups", "runs", "paired", "simulated", "description", "conditions", "strides",
+               "compare_groups", "reserve_threshold"}
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)}")
     groups = {g: tuple(v) for g, v in raw.get("groups", {}).items()}
-    if len(groups) < 2 or any(not v for v in groups.values()):
-        raise ConfigError(f"{path}: a cohort needs at least two non-empty groups")
+    conditions = tuple(raw.get("conditions", ("unconstrained",)))
+    from ..config import CONDITIONS
+
+    if not conditions or set(conditions) - set(CONDITIONS) or conditions[0] != "unconstrained":
+        raise ConfigError(f"{path}: conditions must start with 'unconstrained' and name only {', '.join(CONDITIONS)}")
+    emg = "emg_constrained" in conditions
+    if len(groups) < (1 if emg else 2) or any(not v for v in groups.values()):
+        raise ConfigError(f"{path}: a cohort needs at least two non-empty groups (one for an EMG cohort)")
+    strides = dict(raw.get("strides", {}))
+    members = {n for v in groups.values() for n in v}
+    bad = sorted(k for k, v in strides.items() if k not in members or not isinstance(v, int) or isinstance(v, bool) or v < 2)
+    if bad:
+        raise ConfigError(f"{path}: [strides] needs member names with a whole number >= 2 of stances: {', '.join(bad)}")
+    threshold = raw.get("reserve_threshold")
+    if threshold is not None and not (isinstance(threshold, (int, float)) and not isinstance(threshold, bool) and threshold > 0):
+        raise ConfigError(f"{path}: reserve_threshold must be a positive number of N.m")
     paired = bool(raw.get("paired", False))
     if paired and len({len(v) for v in groups.values()}) != 1:
         raise ConfigError(f"{path}: paired groups must have the same number of subjects")
@@ -81,7 +118,8 @@ def load_cohort(path: str | Path) -> Cohort:
     if set(simulated) - set(groups):
         raise ConfigError(f"{path}: simulated names unknown group(s) {sorted(set(simulated) - set(groups))}")
     return Cohort(raw.get("name", path.stem), groups, raw.get("runs", "runs"), paired, simulated,
-                  raw.get("description", ""), str(path), tuple(raw.get("conditions", ("unconstrained",))))
+                  raw.get("description", ""), str(path), conditions, strides,
+                  bool(raw.get("compare_groups", True)), None if threshold is None else float(threshold))
 
 
 def group_stats(values: list[float]) -> dict:
@@ -113,7 +151,7 @@ def cohort_tables(cohort: Cohort, summaries: dict[str, dict]) -> dict:
                                   "peak1": s["table2_knee_peaks"]["peak1"], "peak2": s["table2_knee_peaks"]["peak2"],
                                   "table3": s["table3_stance"]}
         out["groups"][group] = {m: group_stats([out["subjects"][n][m] for n in names]) for m in METRICS}
-    names = list(cohort.groups)
+    names = list(cohort.groups) if cohort.compare_groups else []
     for i, ga in enumerate(names):
         for gb in names[i + 1:]:
             key = f"{ga} vs {gb}"
@@ -172,29 +210,142 @@ def run_complete(out: Path, cfg: RunConfig) -> bool:
     return bool(manifest.get("complete", {}).get(key)) and manifest["plans"][key]["samples"] == cfg.run.samples
 
 
-def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
-               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
-    """Tables and figures of a cohort; runs the missing members first when asked."""
-    from ..pipeline import run_config, trial_label
-    from .bands import load_bands, summarise
-    from ..config import load_config
-    from ..errors import RunError
-    from ..report import build_cohort
+def expand_members(cohort: Cohort, config_dir: Path, samples: int | None = None) -> dict[str, list[tuple[str, RunConfig]]]:
+    """group -> [(unit name, configuration)]: each member, or its ``[strides]`` stances as units
+    named ``<config>@<start>`` (every unit a configuration of its own, run into ``<runs>/<unit>``)."""
+    import dataclasses
 
-    bands, summaries = {}, {}
-    for names in cohort.groups.values():
+    from ..config import load_config
+    from ..strides import stride_configs
+
+    out = {}
+    for group, names in cohort.groups.items():
+        units = []
         for name in names:
             cfg = load_config(Path(config_dir) / f"{name}.toml")
             if samples:
                 cfg = cfg.with_run(samples=samples)
+            if name in cohort.strides:
+                for c in stride_configs(cfg, cohort.strides[name]):
+                    unit = f"{name}@{c.trial.start:.2f}"
+                    units.append((unit, dataclasses.replace(c, name=unit)))
+            else:
+                units.append((name, cfg))
+        out[group] = units
+    return out
+
+
+def subjects_of(units: dict[str, list[tuple[str, RunConfig]]]) -> dict[str, str]:
+    """unit -> the subject (dataset/trial) it comes from, to count distinct people."""
+    return {u: f"{c.trial.dataset}/{c.trial.name.split('@')[0]}" for us in units.values() for u, c in us}
+
+
+def emg_cohort_tables(cohort: Cohort, comparisons: dict[str, dict], summaries: dict[str, dict[str, dict]],
+                      subjects: dict[str, str], groups: dict[str, list[str]]) -> dict:
+    """Table 1 over the cohort, the knee band-width ratio per unit (the radar), and the
+    across-unit Wilcoxon signed-rank tests of the mean band width, unconstrained vs EMG-constrained.
+
+    comparisons: unit -> ``compare_conditions``; summaries: unit -> condition -> ``summarise``."""
+    units = [u for g in groups.values() for u in g]
+    n_subjects = len({subjects[u] for u in units})
+    out = {"units": len(units), "subjects": n_subjects, "unit_subject": {u: subjects[u] for u in units},
+           "groups": groups, "table1": {}, "bandwidth_ratio": {}, "bandwidth_ratio_between_peaks": {},
+           "across_units": {}}
+    for u in units:
+        c = comparisons[u]
+        rad, w = c["rad_knee_pct"], c["wilcoxon_knee_area"]
+        out["table1"][u] = {"increase": rad["increase"], "decrease": rad["decrease"], "mean": rad["mean"],
+                            "wilcoxon_p": w["p"], "constrained_larger": w["constrained_larger"],
+                            "star": bool(w["p"] < 0.05 and w["constrained_larger"]), "samples": c["samples"]}
+        out["bandwidth_ratio"][u] = c["bandwidth_ratio"]
+        out["bandwidth_ratio_between_peaks"][u] = c["bandwidth_ratio_between_peaks"]
+        if "reserve_filter" in c:
+            out.setdefault("reserve_filter", {})[u] = c["reserve_filter"]
+    for kind in ("hip", "knee", "ankle"):
+        a = [summaries[u]["unconstrained"]["table3_stance"][kind]["mean"] for u in units]
+        b = [summaries[u]["emg_constrained"]["table3_stance"][kind]["mean"] for u in units]
+        test = compare(a, b, paired=True)
+        test.update({"unconstrained_mean_bw": float(np.mean(a)), "emg_constrained_mean_bw": float(np.mean(b)),
+                     "n_units": len(units)})
+        out["across_units"][f"{kind}_stance_bw"] = test
+    same = n_subjects == 1
+    out["scope"] = (f"{len(units)} unit(s) from {n_subjects} subject(s). "
+                    + ("All units are strides of one person: the across-unit Wilcoxon tests whether the EMG "
+                       "constraint changes the band width consistently across that person's strides; it says "
+                       "nothing about a population. " if same else
+                       "Strides of one person are repeated measures of that person, not independent subjects: "
+                       "the across-unit test mixes within- and between-subject variation and is descriptive. ")
+                    + (f"With {len(units)} units the smallest two-sided exact Wilcoxon p is "
+                       f"{2.0 / 2 ** len(units):.3g}." if len(units) >= 2 else "No test with fewer than two units."))
+    return out
+
+
+def emg_markdown(emg: dict) -> str:
+    """Table 1 (knee RAD) and the across-unit tests as Markdown."""
+    lines = [f"**{emg['scope']}**\n", "Knee RAD between the GRF peaks, EMG-constrained vs unconstrained (Table 1 layout; "
+             "% of the unconstrained area; * = within-unit Wilcoxon p < 0.05, EMG-constrained larger)\n",
+             "| unit | subject | increase mean±SD (%) | n | decrease mean±SD (%) | n | knee bw ratio | p |",
+             "|---|---|---|---|---|---|---|---|"]
+    for u, t in emg["table1"].items():
+        inc, dec = t["increase"], t["decrease"]
+        lines.append(f"| {u}{' *' if t['star'] else ''} | {emg['unit_subject'][u]} | {inc['mean']:.1f}±{inc['sd']:.1f} | "
+                     f"{inc['n']} | {dec['mean']:.1f}±{dec['sd']:.1f} | {dec['n']} | "
+                     f"{emg['bandwidth_ratio'][u]['knee']:.3f} | {t['wilcoxon_p']:.3g} |")
+    lines.append("\nMean band width over stance (BW), unconstrained vs EMG-constrained, across units "
+                 "(Wilcoxon signed-rank, two-sided)\n")
+    lines.append("| joint | unconstrained | EMG-constrained | units | p |\n|---|---|---|---|---|")
+    for k, t in emg["across_units"].items():
+        lines.append(f"| {k.split('_')[0]} | {t['unconstrained_mean_bw']:.2f} | {t['emg_constrained_mean_bw']:.2f} | "
+                     f"{t['n_units']} | {t['p']:.3g} |")
+    if "reserve_filter" in emg:
+        lines.append("\nWithout solutions whose analysed-leg reserves exceed the threshold (either condition)\n")
+        lines.append("| unit | threshold (N.m) | excluded pairs | knee bw ratio (all) | knee bw ratio (filtered) |\n|---|---|---|---|---|")
+        for u, f in emg["reserve_filter"].items():
+            ratio = f.get("bandwidth_ratio", {}).get("knee", float("nan"))
+            lines.append(f"| {u} | {f['threshold_nm']:g} | {f['excluded_pairs']} | "
+                         f"{emg['bandwidth_ratio'][u]['knee']:.3f} | {ratio:.3f} |")
+    return "\n".join(lines)
+
+
+def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
+               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
+    """Tables and figures of a cohort; runs the missing members (every condition) first when asked."""
+    import dataclasses
+
+    from ..pipeline import run_config, trial_label
+    from .bands import load_bands, summarise
+    from .compare import compare_conditions
+    from ..errors import RunError
+    from ..report import build_cohort
+
+    units = expand_members(cohort, config_dir, samples)
+    bands, summaries, by_condition, comparisons = {}, {}, {}, {}
+    for group_units in units.values():
+        for name, base in group_units:
             folder = cohort.run_folder(name)
-            if not run_complete(folder, cfg):
-                if not run_missing or executor is None:
-                    raise RunError(f"{folder} holds no complete {cfg.run.samples}-sample run of {name}; "
-                                   f"run `mcmc-coord run configs/{name}.toml --out {folder}` or pass --run-missing")
-                log(f"cohort {cohort.name}: running {name}")
-                run_config(cfg, folder, executor, cache=cache, log=log)
-            bands[name] = load_bands(folder, trial_label(cfg), cfg.run.condition)
-            summaries[name] = summarise(bands[name])
-    tables = cohort_tables(cohort, summaries)
-    return build_cohort(cohort, bands, summaries, tables, out_dir)
+            per = {}
+            for condition in cohort.conditions:
+                cfg = base.with_run(condition=condition)
+                if not run_complete(folder, cfg):
+                    if not run_missing or executor is None:
+                        src = name.split("@")[0]
+                        raise RunError(f"{folder} holds no complete {cfg.run.samples}-sample {condition} run of {name}; "
+                                       f"run `mcmc-coord run configs/{src}.toml --condition {condition} --out {folder}`"
+                                       f"{' (with the stride window)' if '@' in name else ''} or pass --run-missing")
+                    log(f"cohort {cohort.name}: running {name} ({condition})")
+                    run_config(cfg, folder, executor, cache=cache, log=log)
+                per[condition] = load_bands(folder, trial_label(cfg), condition)
+            bands[name] = per["unconstrained"]
+            by_condition[name] = {c: summarise(b) for c, b in per.items()}
+            summaries[name] = by_condition[name]["unconstrained"]
+            if cohort.emg:
+                comparisons[name] = compare_conditions(per["unconstrained"], per["emg_constrained"],
+                                                       cohort.reserve_threshold)
+    expanded = dataclasses.replace(cohort, groups={g: tuple(n for n, _ in us) for g, us in units.items()})
+    tables = cohort_tables(expanded, summaries)
+    emg = None
+    if cohort.emg:
+        emg = emg_cohort_tables(cohort, comparisons, by_condition, subjects_of(units),
+                                {g: [n for n, _ in us] for g, us in units.items()})
+        tables["emg"] = emg
+    return build_cohort(expanded, bands, summaries, tables, out_dir, emg=emg)

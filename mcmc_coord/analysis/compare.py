@@ -13,8 +13,46 @@ from scipy.stats import wilcoxon
 from .bands import Bands, area, bandwidth, relative_area_difference
 
 
-def compare_conditions(unconstrained: Bands, constrained: Bands) -> dict:
-    """Unconstrained vs EMG-constrained bands of the same weight vectors: band width ratios, RAD between the GRF peaks, Wilcoxon signed-rank."""
+def compare_conditions(unconstrained: Bands, constrained: Bands, reserve_threshold: float | None = None) -> dict:
+    """Unconstrained vs EMG-constrained bands of the same weight vectors: band width ratios, RAD between the GRF peaks, Wilcoxon signed-rank.
+
+    ``reserve_threshold`` (N.m): also report the ratios without the weight vectors whose
+    analysed-leg reserves exceed it in either condition (``reserve_filter``; pairs stay paired)."""
+    out = _compare(unconstrained, constrained)
+    if reserve_threshold is not None:
+        from .bands import reserve_flags
+
+        flagged = reserve_flags(unconstrained, reserve_threshold)["samples"] | \
+            reserve_flags(constrained, reserve_threshold)["samples"]
+        keep = ~flagged
+        keep[unconstrained.reference] = True
+        filt = {"threshold_nm": float(reserve_threshold), "excluded_pairs": int((~keep).sum()),
+                "flagged_unconstrained": int(reserve_flags(unconstrained, reserve_threshold)["samples"].sum()),
+                "flagged_emg_constrained": int(reserve_flags(constrained, reserve_threshold)["samples"].sum()),
+                "reference_flagged": bool(flagged[unconstrained.reference])}
+        # frames: the stance points where no solution of either condition exceeds the threshold
+        clean = ~((unconstrained.reserve > reserve_threshold).any(axis=0) | (constrained.reserve > reserve_threshold).any(axis=0))
+        filt["clean_points"] = int(clean.sum())
+        filt["bandwidth_ratio_clean_points"] = {
+            k: float(bandwidth(constrained.curves[k][:, clean]).mean() / bandwidth(unconstrained.curves[k][:, clean]).mean())
+            if clean.any() else float("nan") for k in unconstrained.curves}
+        if keep.sum() >= 3:
+            sub = _compare(_subset(unconstrained, keep), _subset(constrained, keep))
+            filt.update({k: sub[k] for k in ("samples", "bandwidth_ratio", "bandwidth_ratio_between_peaks",
+                                             "rad_knee_pct", "wilcoxon_knee_area")})
+        out["reserve_filter"] = filt
+    return out
+
+
+def _subset(b: Bands, keep: np.ndarray) -> Bands:
+    import dataclasses
+
+    return dataclasses.replace(b, samples=b.samples[keep], curves={k: v[keep] for k, v in b.curves.items()},
+                               weights=b.weights[keep], muscle_impulse={k: v[keep] for k, v in b.muscle_impulse.items()},
+                               reserve=None if b.reserve is None else b.reserve[keep])
+
+
+def _compare(unconstrained: Bands, constrained: Bands) -> dict:
     if not np.array_equal(unconstrained.samples, constrained.samples):
         raise ValueError("the two conditions hold different samples; run both with the same seed and sampler")
     i1, i2 = unconstrained.peaks
@@ -38,5 +76,6 @@ def compare_conditions(unconstrained: Bands, constrained: Bands) -> dict:
     test = wilcoxon(a_c, a_u)
     out["wilcoxon_knee_area"] = {"statistic": float(test.statistic), "p": float(test.pvalue),
                                  "median_difference": float(np.median(a_c - a_u)),
+                                 "median_difference_unit": "BW x % stance (area between the GRF peaks)",
                                  "constrained_larger": bool(np.median(a_c - a_u) > 0)}
     return out

@@ -7,8 +7,9 @@ the solution with its joint contact forces. ``solve_window`` is the same solve w
 given as keywords; ``newton`` is the fast batched path, ``qp`` the general qpsolvers path that
 cross-checks it.
 """
+from .extended import ContactTerm, Ties
 from .problem import Simulation, SOProblem, require_optimal, simulate, solve
 from .window import SOSolution, SolveError, moment_residual, solve_window
 
-__all__ = ["SOProblem", "SOSolution", "Simulation", "SolveError", "moment_residual", "require_optimal", "simulate",
+__all__ = ["ContactTerm", "SOProblem", "Ties", "SOSolution", "Simulation", "SolveError", "moment_residual", "require_optimal", "simulate",
            "solve", "solve_window"]

@@ -89,13 +89,18 @@ def _derivative_root(t, g, h, l, u, k_reserve, slope0) -> np.ndarray:
 
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
-                max_iter: int = 200, qa=None) -> BlockSolution:
+                max_iter: int = 200, qa=None, A: np.ndarray | None = None) -> BlockSolution:
     """Solve B problems that share the moment-arm matrix ``MA`` (n muscles x m coordinates).
 
     cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).
     ``qa`` (broadcastable to (B, n)) adds a linear term ``qa . a`` to the cost (EMG tracking).
     ``lam0`` warm-starts the multipliers (the previous frame's are a good guess).
+    ``A`` (B, n, m), optional: a per-problem constraint matrix used instead of ``cap * MA`` (then
+    ``cap`` and ``MA`` are ignored); merged pair columns (``a_i = rho a_j``) need it, because a
+    merged column ``cap_j MA_j + rho cap_i MA_i`` is not a shared row scaled per problem.
     """
+    if A is not None:
+        return _solve_block_general(A, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
     B, n = cap.shape
     m = MA.shape[1]
     lb = np.broadcast_to(lb, (B, n))
@@ -133,5 +138,44 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
         alpha = _line_search(t, c * (step @ MA.T), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
         lam[idx] = lm + alpha[:, None] * step
     a = np.clip((cap * (lam @ MA.T) - qa) / ha, lb, ub)
+    r = s * lam / hr
+    return BlockSolution(a, r, lam, residual, iterations, residual <= tol)
+
+
+def _solve_block_general(A, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa) -> BlockSolution:
+    """``solve_block`` with a per-problem matrix A (B, n, m): the same dual Newton method and
+    exact line search, with ``A @ lam`` in place of ``cap * (MA @ lam)``."""
+    B, n, m = A.shape
+    lb, ub = np.broadcast_to(lb, (B, n)), np.broadcast_to(ub, (B, n))
+    qa = np.broadcast_to(0.0 if qa is None else qa, (B, n))
+    hr, s = np.broadcast_to(hr, (B, m)), np.broadcast_to(s, (B, m))
+    lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=float, copy=True)
+    diag = np.arange(m)
+    iterations = np.zeros(B, dtype=np.int32)
+    residual = np.full(B, np.inf)
+    idx = np.arange(B)
+    for it in range(max_iter + 1):
+        Ai, l, u, h, q = A[idx], lb[idx], ub[idx], ha[idx], qa[idx]
+        ss, hh, bb, lm = s[idx], hr[idx], b[idx], lam[idx]
+        t = np.einsum("bnm,bm->bn", Ai, lm) - q
+        a = np.clip(t / h, l, u)
+        F = np.einsum("bn,bnm->bm", a, Ai) + ss * ss * lm / hh - bb
+        res = np.abs(F).max(axis=1)
+        residual[idx] = res
+        todo = res > tol
+        if not todo.any() or it == max_iter:
+            break
+        idx, Ai, l, u, h, q, ss, hh, bb, lm, t, F = (
+            x[todo] for x in (idx, Ai, l, u, h, q, ss, hh, bb, lm, t, F))
+        iterations[idx] += 1
+        x = t / h
+        free = (x > l) & (x < u)
+        J = np.einsum("bn,bnm,bnk->bmk", np.where(free, 1.0 / h, 0.0), Ai, Ai)
+        J[:, diag, diag] += ss * ss / hh
+        step = -np.linalg.solve(J, F[:, :, None])[:, :, 0]
+        q_r = ss * ss / hh
+        alpha = _line_search(t, np.einsum("bnm,bm->bn", Ai, step), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
+        lam[idx] = lm + alpha[:, None] * step
+    a = np.clip((np.einsum("bnm,bm->bn", A, lam) - qa) / ha, lb, ub)
     r = s * lam / hr
     return BlockSolution(a, r, lam, residual, iterations, residual <= tol)

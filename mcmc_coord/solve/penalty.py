@@ -1,9 +1,9 @@
-"""Static optimisation with a contact-force term in the objective (seed 002, the jcf_penalty effect).
+"""Static optimisation with a contact-force term in the objective (Amiri and Bull 2022, the jcf_penalty effect).
 
     minimise  sum_i w_i a_i^2 + w_r sum_c r_c^2 + alpha * |F_joint(x)|^2 / BW^2
 
 F_joint is the joint's reaction force, affine in the actuator forces (the prepared map), so the
-term is a quadratic of rank 3 and the problem stays a QP (seed 002 used alpha |F| / BW; its
+term is a quadratic of rank 3 and the problem stays a QP (Amiri and Bull 2022 used alpha |F| / BW; its
 square keeps the problem smooth and convex). The Hessian is no longer diagonal, so this runs
 through the general qpsolvers path, frame by frame with the same tendon procedure as the rest.
 """

@@ -38,6 +38,10 @@ class SOProblem:
     report: ``"consistent"`` (forces that match the moments) or ``"reference"`` (the reference
         implementation's post-hoc report).
     backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers per problem, ``qp_solver``).
+    ties: optional ``extended.Ties``: pair constraints ``a_i = rho a_j`` (EMG ratio and
+        equal-activation pairs), exact, fast path.
+    contact: optional ``extended.ContactTerm``: ``alpha |F_joint| / BW`` (linear, by iterative
+        linearisation) or ``alpha |F_joint|^2 / BW^2`` (squared, exact) in the objective.
     """
 
     weights: np.ndarray
@@ -52,6 +56,8 @@ class SOProblem:
     backend: str = "newton"
     qp_solver: str = "osqp"
     tol: float = 1e-9
+    ties: Any = None
+    contact: Any = None
 
     @property
     def n_samples(self) -> int:
@@ -98,7 +104,8 @@ def solve(trial: PreparedTrial, problem: SOProblem) -> SOSolution:
     sol = solve_window(trial, problem.weights, bounds=problem.bounds, linear=problem.linear,
                        reserve_weight=problem.reserve_weight, reserve_weights=problem.reserve_weights,
                        strength=problem.strength, exponent=problem.exponent, variants=problem.variants,
-                       report=problem.report, backend=problem.backend, qp_solver=problem.qp_solver, tol=problem.tol)
+                       report=problem.report, backend=problem.backend, qp_solver=problem.qp_solver, tol=problem.tol,
+                       ties=problem.ties, contact=problem.contact)
     sol.info["problem"] = problem
     return sol
 

@@ -38,12 +38,15 @@ def available_solvers() -> list[str]:
 def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: np.ndarray,
                 ha: np.ndarray, hr: np.ndarray, s: np.ndarray, lb: np.ndarray, ub: np.ndarray,
                 solver: str = "osqp", qa: np.ndarray | None = None,
-                extra: tuple[np.ndarray, np.ndarray] | None = None) -> FrameQP:
+                extra: tuple[np.ndarray, np.ndarray] | None = None,
+                equality: tuple[np.ndarray, np.ndarray] | None = None) -> FrameQP:
     """B full-frame problems: MA (M, C); cap, passive, ha, lb, ub (B, M); moments (C,) or (B, C).
 
     Optional ``qa`` (B, M) is a linear cost term on the activations; optional ``extra`` = (P, q)
-    adds ``1/2 x'Px + q'x`` over x = (activations, reserve controls): P (M + C, M + C), q
-    (M + C,) or (B, M + C).
+    adds ``1/2 x'Px + q'x`` over x = (activations, reserve controls): P (M + C, M + C) or one per
+    problem (B, M + C, M + C), q (M + C,) or (B, M + C). Optional ``equality`` = (E, e) adds the
+    rows ``E x = e`` (E (k, M + C), e (k,)), e.g. pair constraints ``a_i - rho a_j = 0``; ``lam``
+    keeps the multipliers of the moment rows only.
     """
     if solver not in qpsolvers.available_solvers:
         raise QPSolverError(f"QP solver '{solver}' is not installed (available: {', '.join(available_solvers())})")
@@ -61,9 +64,12 @@ def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: n
         P = sp.diags(np.concatenate([ha[k], hr]), format="csc")
         q = np.concatenate([qa[k], np.zeros(C)])
         if extra is not None:
-            P = sp.csc_matrix(P + extra[0])
+            P = sp.csc_matrix(P + (extra[0][k] if np.ndim(extra[0]) == 3 else extra[0]))
             q = q + np.broadcast_to(extra[1], (B, M + C))[k]
         b = moments[k] - passive[k] @ MA
+        if equality is not None:
+            A = sp.vstack([A, sp.csc_matrix(equality[0])], format="csc")
+            b = np.concatenate([b, equality[1]])
         lower = np.concatenate([lb[k], np.full(C, -np.inf)])
         upper = np.concatenate([ub[k], np.full(C, np.inf)])
         problem = qpsolvers.Problem(P, q, None, None, A, b, lower, upper)
@@ -74,5 +80,5 @@ def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: n
             raise QPSolverError(f"{solver} found no solution for problem {k}")
         a[k], r[k] = sol.x[:M], sol.x[M:]
         # qpsolvers' Lagrangian is 1/2 x'Px + y'(Ax - b): our lam (H x = A^T lam) is -y
-        lam[k] = -sol.y
+        lam[k] = -sol.y[:C]
     return FrameQP(np.clip(a, lb, ub), r, lam)

@@ -95,7 +95,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
                  bounds=None, backend: str = "newton", qp_solver: str = "osqp", report: str = "consistent",
                  tol: float = 1e-9, linear: np.ndarray | None = None,
                  reserve_weights: np.ndarray | None = None, strength: np.ndarray | None = None,
-                 exponent=None, variants=None) -> SOSolution:
+                 exponent=None, variants=None, ties=None, contact=None) -> SOSolution:
     """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
 
     weights: (S, M) per-muscle weights; bounds: optional (lb, ub) of shape (F, M), or (S, F, M)
@@ -106,9 +106,15 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     reserve_weights: optional (C,) per-reserve weights (default: ``reserve_weight`` for all);
     variants: optional ``variants.LengthVariants`` (one per weight vector): muscles whose optimal
     fibre / tendon slack lengths differ per weight vector;
-    backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem).
+    backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem);
+    ties: optional ``extended.Ties`` (pair constraints ``a_i = rho a_j``); contact: optional
+    ``extended.ContactTerm`` (``alpha |F_joint| / BW`` or its square in the objective); both keep
+    the fast path (``solve/extended.py``).
     """
     weights, lb_all, ub_all, strength = check_problem_arrays(trial, weights, bounds, strength)
+    if contact is not None and contact.alpha == 0:
+        contact = None  # alpha = 0 is plain SO
+    extended = ties is not None or contact is not None
     if variants is not None and variants.n_samples != weights.shape[0]:
         raise SolveError(f"{variants.n_samples} length variants for {weights.shape[0]} weight vectors")
     if backend not in ("newton", "qp"):
@@ -124,6 +130,19 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
     S, F, M, C = weights.shape[0], trial.n_frames, trial.n_muscles, len(trial.coordinates)
     blocks = coordinate_blocks(trial.moment_arms)
     idle = idle_muscles(trial.moment_arms)
+    if extended:
+        from . import extended as ext
+
+        if p_all is not None:
+            raise SolveError("pair constraints and contact terms need the cost exponent 2")
+        if ties is not None:
+            ties.check(trial)
+            if np.isin(np.concatenate([ties.first, ties.second]), idle).any():
+                raise SolveError("a pair constraint names a muscle that crosses no matched coordinate")
+        if contact is not None:
+            contact.check(trial)
+            geff, c0 = contact.maps(trial)
+        conflicts = 0
     s = trial.reserve_strength
     ha = 2.0 * weights
     wr = np.full(C, float(reserve_weight)) if reserve_weights is None else np.asarray(reserve_weights, float)
@@ -149,7 +168,27 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
         r = np.empty((S, C))
         a[:, idle] = np.clip(-q[:, idle] / ha[:, idle], lb[:, idle], ub[:, idle])
         stationarity = np.zeros(S)
-        if backend == "newton":
+        if extended:
+            pairs = ties.at(f) if ties is not None else []
+            fc = None if contact is None else ext.FrameContact(geff[f], c0[f], contact.form, contact.alpha,
+                                                               trial.body_weight_n)
+            if backend == "newton":
+                st, it, cv, nc = ext.newton_frame(trial, f, blocks, cap, passive, a, r, q, ha, hr, s, lb, ub,
+                                                  lam_prev, tol, pairs, fc)
+                stationarity, iters[:, f], conv[:, f] = st, it, cv
+                conflicts += nc
+                stuck = np.nonzero(~cv)[0]
+            else:
+                stuck = np.arange(S)
+            if stuck.size:
+                a[stuck], r[stuck], stationarity[stuck] = ext.qp_frame(
+                    trial, f, blocks, cap[stuck], passive[stuck], q[stuck], ha[stuck], hr, s, lb[stuck], ub[stuck],
+                    pairs, fc, qp_solver)
+                conv[stuck, f] = True
+                if backend == "newton":
+                    fallback += stuck.size
+            stuck = np.arange(0)
+        elif backend == "newton":
             h_eff = ha if p_all is None else _irls_weights(weights, a_prev, p_all)
             for sweep in range(1 if p_all is None else IRLS_MAX):
                 a_old = a.copy()
@@ -186,7 +225,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
                 raise SolveError(f"frame {f}: {stuck.size} cost-exponent problems did not converge")
         else:
             stuck = np.arange(S)
-        if stuck.size:  # the general path: every problem (backend "qp"), or the rare Newton failure
+        if stuck.size and not extended:  # the general path: every problem (backend "qp"), or the rare Newton failure
             res = qp.solve_frame(trial.moment_arms[f], cap[stuck], passive[stuck], trial.id_moments[f], ha[stuck],
                                  hr, s, lb[stuck], ub[stuck], solver=qp_solver, qa=q[stuck])
             a[stuck], r[stuck] = res.a, res.r
@@ -206,9 +245,11 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
         a_prev = a
     actuation = reserves * s
     mres[:] = moment_residual(trial, out["forces"], actuation)
+    info = {"blocks": [b.coordinates.tolist() for b in blocks], "qp_fallbacks": fallback}
+    if extended:
+        info["pair_bound_conflicts"] = int(conflicts)
     return SOSolution(out["activations"], reserves, out["forces"], actuation, mres, dres, iters, conv,
-                      rep_a, rep_f, {"blocks": [b.coordinates.tolist() for b in blocks],
-                                                "qp_fallbacks": fallback})
+                      rep_a, rep_f, info)
 
 
 #: cost exponents other than 2 are solved by iteratively reweighted QPs (w a^p ~ c a^2 with

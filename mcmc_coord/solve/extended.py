@@ -1,0 +1,329 @@
+"""Objective and constraint extensions of the weighted SO that keep the batched fast path.
+
+**Pair constraints** (the published MATLAB implementation's ``emgRatioPairs`` / ``equalMuscles``):
+``a_i = rho a_j`` (rho = 1: equal activations). Substituting ``a_i = rho a_j`` merges two columns:
+the merged variable ``a_j`` has the constraint column ``cap_j MA_j + rho cap_i MA_i``, the cost
+``(w_j + rho^2 w_i) a_j^2 + (q_j + rho q_i) a_j`` and the bounds ``[lb_j, ub_j] n
+[lb_i / rho, ub_i / rho]``; the problem stays a diagonal QP and the Newton path solves it with a
+per-problem matrix (``newton.solve_block(A=...)``). The pair then holds to round-off. Where the
+two bound intervals do not meet (e.g. equal pairs whose EMG bands are further apart than two
+tolerances) the tie wins: the merged variable is held at the midpoint of the two nearest bounds,
+and ``info["pair_bound_conflicts"]`` counts those (sample, frame, pair) cases.
+
+**Contact-force term** (Amiri and Bull 2022, FreeBody, eq. 1: ``sum (F/Fmax)^2 + alpha HCF/BW``,
+here with the run's weighted activations): on the moment-matched manifold the reaction force of a
+joint is affine in the muscle forces alone, ``F = c0 + Geff (cap a + p)`` with
+``Geff = G_m - G_r MA^T`` and ``c0 = base + G_r M_ID`` (the reserves' actuation is what the
+muscles leave of the ID moments), so
+
+- form ``"squared"``: ``alpha |F|^2 / BW^2`` is a rank-3 quadratic. It enters the dual Newton
+  method as three more rows with a "reserve" of weight ``alpha / BW^2``: exact, fast path.
+- form ``"linear"``: ``alpha |F| / BW`` (the paper's) is not a QP (it is a second-order cone).
+  It is solved by iterative linearisation: with ``u = F / |F|`` at the current solution the term
+  is replaced by its gradient ``alpha / BW u . F`` (a linear cost on activations, fast path), and
+  ``u`` is updated until it changes by less than ``LINEAR_TOL``. A fixed point satisfies the KKT
+  conditions of the convex original problem (|F| is differentiable wherever F != 0, and joint
+  contact forces never vanish in these problems), and the solution's dual residual is computed
+  with the final ``u``, so ``is_optimal`` certifies the original problem.
+
+Both are checked against the qpsolvers path (``backend="qp"``: explicit equality rows, a dense
+per-problem Hessian term, the same linearisation) in ``tests/test_science.py``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SolveError
+from ..trial import PreparedTrial
+
+LINEAR_TOL = 1e-11
+LINEAR_MAX = 100
+
+
+@dataclass(frozen=True)
+class Ties:
+    """``a[first[k]] = ratio[f, k] * a[second[k]]`` at frame f; a NaN ratio leaves pair k free there."""
+
+    first: np.ndarray  # (k,) muscle indices
+    second: np.ndarray  # (k,)
+    ratio: np.ndarray  # (F, k), > 0 or NaN
+    names: tuple[str, ...] = ()
+
+    def check(self, trial: PreparedTrial) -> Ties:
+        first, second = np.asarray(self.first, int), np.asarray(self.second, int)
+        ratio = np.asarray(self.ratio, float)
+        if first.shape != second.shape or ratio.shape != (trial.n_frames, first.size):
+            raise SolveError(f"pair constraints: {first.size} pairs need ratios of shape ({trial.n_frames}, {first.size})")
+        both = np.concatenate([first, second])
+        if np.unique(both).size != both.size:
+            raise SolveError("pair constraints: a muscle may appear in one pair only")
+        if np.any(both < 0) or np.any(both >= trial.n_muscles):
+            raise SolveError("pair constraints name muscles outside the trial")
+        if np.any(ratio[np.isfinite(ratio)] <= 0) or np.any(np.isinf(ratio)):
+            raise SolveError("pair ratios must be positive and finite (NaN: pair inactive at that frame)")
+        return self
+
+    def at(self, frame: int) -> list[tuple[int, int, float]]:
+        r = np.asarray(self.ratio, float)[frame]
+        return [(int(i), int(j), float(x)) for i, j, x in zip(self.first, self.second, r) if np.isfinite(x)]
+
+
+@dataclass(frozen=True)
+class ContactTerm:
+    """``alpha |F_joint| / BW`` ("linear") or ``alpha |F_joint|^2 / BW^2`` ("squared") in the
+    objective; ``joint`` is a name of ``trial.joints`` (e.g. ``hip_l``)."""
+
+    joint: str
+    form: str = "linear"
+    alpha: float = 1.0
+
+    def check(self, trial: PreparedTrial) -> ContactTerm:
+        if self.joint not in trial.joints:
+            raise SolveError(f"contact term: joint {self.joint!r} not mapped (joints: {', '.join(trial.joints)})")
+        if self.form not in ("linear", "squared"):
+            raise SolveError(f"contact term: form must be linear or squared, not {self.form!r}")
+        if not (np.isfinite(self.alpha) and self.alpha >= 0):
+            raise SolveError("contact term: alpha must be >= 0 and finite")
+        return self
+
+    def maps(self, trial: PreparedTrial) -> tuple[np.ndarray, np.ndarray]:
+        """Geff (F, 3, M) newtons per newton of muscle force and c0 (F, 3) newtons: the joint's
+        reaction force on the moment-matched manifold, ``c0 + Geff @ muscle forces``."""
+        j = trial.joints.index(self.joint)
+        M = trial.n_muscles
+        G = trial.reaction_map[:, j, 3:]  # (F, 3, M + C)
+        Gm, Gr = G[:, :, :M], G[:, :, M:]
+        geff = Gm - np.einsum("fkc,fmc->fkm", Gr, trial.moment_arms)
+        c0 = trial.reaction_base[:, j, 3:] + np.einsum("fkc,fc->fk", Gr, trial.id_moments)
+        return geff, c0
+
+
+@dataclass
+class Merged:
+    """One block's problem after merging pair columns (and adding the contact rows)."""
+
+    keep: np.ndarray  # local indices of the block muscles that stay variables
+    pairs: list[tuple[int, int, float]]  # (local i, position of j in keep, rho)
+    A: np.ndarray | None  # (B, n', m') per-problem matrix, None: shared MA_ext with cap
+    MA_ext: np.ndarray  # (n, m') moment arms (+ contact columns)
+    cap: np.ndarray  # (B, n') when A is None
+    h: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    conflicts: int = 0
+
+    def merge_vector(self, v: np.ndarray) -> np.ndarray:
+        """A per-muscle linear cost (B, n) in the merged variables: q_j + rho q_i."""
+        out = v[:, self.keep].copy()
+        for i, pj, rho in self.pairs:
+            out[:, pj] += rho * v[:, i]
+        return out
+
+    def expand(self, a_red: np.ndarray, n: int) -> np.ndarray:
+        a = np.empty((a_red.shape[0], n))
+        a[:, self.keep] = a_red
+        for i, pj, rho in self.pairs:
+            a[:, i] = rho * a_red[:, pj]
+        return a
+
+    def products(self, lam: np.ndarray) -> np.ndarray:
+        """A @ lam per problem (B, n')."""
+        if self.A is None:
+            return self.cap * (lam @ self.MA_ext[self.keep].T)
+        return np.einsum("bnm,bm->bn", self.A, lam)
+
+
+def merge_block(MA_ext: np.ndarray, cap: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                pairs_global: list[tuple[int, int, float]], ms: np.ndarray) -> Merged:
+    """Merge the pair columns of one block (muscles ``ms``); pairs must lie inside one block."""
+    local = {int(m): k for k, m in enumerate(ms)}
+    pairs = []
+    for i, j, rho in pairs_global:
+        if (i in local) != (j in local):
+            raise SolveError("a pair constraint joins muscles of different coordinate blocks")
+        if i in local:
+            pairs.append((local[i], local[j], rho))
+    n = ms.size
+    if not pairs:
+        return Merged(np.arange(n), [], None, MA_ext, cap, h, lb, ub)
+    firsts = {i for i, _, _ in pairs}
+    keep = np.array([k for k in range(n) if k not in firsts])
+    pos = {int(k): p for p, k in enumerate(keep)}
+    full = cap[:, :, None] * MA_ext[None]
+    A = full[:, keep].copy()
+    h_red, lb_red, ub_red = h[:, keep].copy(), lb[:, keep].copy(), ub[:, keep].copy()
+    out_pairs = []
+    for i, j, rho in pairs:
+        p = pos[j]
+        A[:, p] += rho * full[:, i]
+        h_red[:, p] += rho * rho * h[:, i]
+        lb_red[:, p] = np.maximum(lb_red[:, p], lb[:, i] / rho)
+        ub_red[:, p] = np.minimum(ub_red[:, p], ub[:, i] / rho)
+        out_pairs.append((i, p, rho))
+    bad = lb_red > ub_red
+    conflicts = int(bad.sum())
+    if conflicts:
+        mid = 0.5 * (lb_red + ub_red)
+        lb_red = np.where(bad, mid, lb_red)
+        ub_red = np.where(bad, mid, ub_red)
+    return Merged(keep, out_pairs, A, MA_ext, cap[:, keep], h_red, lb_red, ub_red, conflicts)
+
+
+@dataclass
+class FrameContact:
+    """The contact term at one frame: Geff (3, M), c0 (3,), form, alpha, body weight (N)."""
+
+    geff: np.ndarray
+    c0: np.ndarray
+    form: str
+    alpha: float
+    bw: float
+
+    def force(self, cap, passive, a) -> np.ndarray:
+        """(S, 3) reaction force of the joint for activations a (S, M)."""
+        return self.c0[None] + (cap * a + passive) @ self.geff.T
+
+
+def _stationarity(a, ha, t, lb, ub):
+    from .window import _stationarity as st
+
+    return st(a, ha, t, lb, ub)
+
+
+def newton_frame(trial, f, blocks, cap, passive, a, r, q, h, hr, s, lb, ub, lam_prev, tol,
+                 pairs, contact: FrameContact | None):
+    """One frame with pair constraints and/or a contact term by the batched Newton path.
+    ``a`` (idle muscles set) and ``r`` are filled in place; returns stationarity, iterations,
+    converged (S,) and the number of pair bound conflicts."""
+    S, M = cap.shape
+    stationarity = np.zeros(S)
+    iters = np.zeros(S, dtype=np.int32)
+    conv = np.ones(S, dtype=bool)
+    conflicts = 0
+    for k, blk in enumerate(blocks):
+        cs, ms = blk.coordinates, blk.muscles
+        if ms.size == 0:
+            r[:, cs] = trial.id_moments[f, cs] / s[cs]
+            continue
+        MA = trial.moment_arms[f][np.ix_(ms, cs)]
+        b = trial.id_moments[f, cs][None, :] - passive[:, ms] @ MA
+        m = cs.size
+        hr_b, s_b, MA_ext = hr[cs], s[cs], MA
+        use = contact is not None and contact.alpha > 0 and np.abs(contact.geff[:, ms]).max() > 0
+        if use:
+            g = contact.geff[:, ms]
+            others = np.setdiff1d(np.arange(M), ms)
+            c_fixed = contact.c0[None] + (cap[:, others] * a[:, others] + passive[:, others]) @ contact.geff[:, others].T \
+                + passive[:, ms] @ g.T
+            if contact.form == "squared":
+                MA_ext = np.hstack([MA, g.T])
+                b = np.hstack([b, -c_fixed])
+                hr_b = np.concatenate([hr_b, np.full(3, 2.0 * contact.alpha / contact.bw ** 2)])
+                s_b = np.concatenate([s_b, np.ones(3)])
+        merged = merge_block(MA_ext, cap[:, ms], h[:, ms], lb[:, ms], ub[:, ms], pairs, ms)
+        conflicts += merged.conflicts
+        key = (k, MA_ext.shape[1])
+
+        def solve(q_blk):
+            q_red = merged.merge_vector(q_blk)
+            sol = newton_solve(MA_ext[merged.keep], merged.cap, b, merged.h, hr_b, s_b, merged.lb, merged.ub,
+                               lam0=lam_prev.get(key), tol=tol, qa=q_red, A=merged.A)
+            lam_prev[key] = sol.lam
+            return sol, q_red
+
+        q_blk = np.array(q[:, ms])
+        if use and contact.form == "linear":
+            coef = contact.alpha / contact.bw
+            u = None
+            q_used = q_blk
+            done = np.zeros(S, dtype=bool)
+            for _ in range(LINEAR_MAX):
+                sol, q_red = solve(q_used)
+                force = c_fixed + (merged.expand(sol.a, ms.size) * cap[:, ms]) @ g.T
+                u_new = force / np.maximum(np.linalg.norm(force, axis=1, keepdims=True), 1e-12)
+                if u is not None:
+                    done = np.abs(u_new - u).max(axis=1) < LINEAR_TOL
+                    if done.all():
+                        break
+                u = u_new
+                q_used = q_blk + coef * cap[:, ms] * (u @ g)
+            conv &= done
+        else:
+            sol, q_red = solve(q_blk)
+        a[:, ms] = merged.expand(sol.a, ms.size)
+        r[:, cs] = sol.r[:, :m]
+        iters = np.maximum(iters, sol.iterations)
+        conv &= sol.converged
+        t = merged.products(sol.lam) - q_red
+        stationarity = np.maximum(stationarity, _stationarity(sol.a, merged.h, t, merged.lb, merged.ub))
+    return stationarity, iters, conv, conflicts
+
+
+def newton_solve(*args, **kw):
+    from .newton import solve_block
+
+    return solve_block(*args, **kw)
+
+
+def qp_frame(trial, f, blocks, cap, passive, q, h, hr, s, lb, ub, pairs, contact: FrameContact | None,
+             solver: str = "osqp"):
+    """The same frame through qpsolvers: pairs as explicit equality rows ``a_i - rho a_j = 0``, the
+    squared contact term as a dense per-problem Hessian term, the linear one by the same
+    linearisation. Returns a (S, M), r (S, C), stationarity (S,) (in the merged variables, with
+    the contact multipliers recovered from the force, so it checks the same KKT conditions)."""
+    from .qp import solve_frame
+
+    S, M = cap.shape
+    C = len(trial.coordinates)
+    MA = trial.moment_arms[f]
+    equality = None
+    if pairs:
+        E = np.zeros((len(pairs), M + C))
+        for k, (i, j, rho) in enumerate(pairs):
+            E[k, i], E[k, j] = 1.0, -rho
+        equality = (E, np.zeros(len(pairs)))
+    use = contact is not None and contact.alpha > 0
+    extra = None
+    qa = np.array(q)
+    if use and contact.form == "squared":
+        scale = 2.0 * contact.alpha / contact.bw ** 2
+        Gx = np.zeros((S, 3, M + C))
+        Gx[:, :, :M] = contact.geff[None] * cap[:, None, :]
+        fixed = contact.c0[None] + passive @ contact.geff.T  # (S, 3)
+        extra = (scale * np.einsum("bkx,bky->bxy", Gx, Gx), scale * np.einsum("bkx,bk->bx", Gx, fixed))
+        res = solve_frame(MA, cap, passive, trial.id_moments[f], h, hr, s, lb, ub, solver=solver, qa=qa,
+                          extra=extra, equality=equality)
+    elif use:
+        coef = contact.alpha / contact.bw
+        u = None
+        for _ in range(LINEAR_MAX):
+            res = solve_frame(MA, cap, passive, trial.id_moments[f], h, hr, s, lb, ub, solver=solver, qa=qa,
+                              equality=equality)
+            force = contact.force(cap, passive, res.a)
+            u_new = force / np.linalg.norm(force, axis=1, keepdims=True)
+            if u is not None and np.abs(u_new - u).max() < 1e-9:
+                break
+            u = u_new
+            qa = q + coef * cap * (u @ contact.geff)
+    else:
+        res = solve_frame(MA, cap, passive, trial.id_moments[f], h, hr, s, lb, ub, solver=solver, qa=qa,
+                          equality=equality)
+    a = np.array(res.a)
+    for i, j, rho in pairs:  # the solver meets the equality to its tolerance; make it exact
+        a[:, i] = rho * a[:, j]
+    stationarity = np.zeros(S)
+    for blk in blocks:
+        cs, ms = blk.coordinates, blk.muscles
+        if ms.size == 0:
+            continue
+        lam = res.lam[:, cs]
+        MA_ext = MA[np.ix_(ms, cs)]
+        if use and contact.form == "squared" and np.abs(contact.geff[:, ms]).max() > 0:
+            MA_ext = np.hstack([MA_ext, contact.geff[:, ms].T])
+            lam = np.hstack([lam, -(2.0 * contact.alpha / contact.bw ** 2) * contact.force(cap, passive, a)])
+        merged = merge_block(MA_ext, cap[:, ms], h[:, ms], lb[:, ms], ub[:, ms], pairs, ms)
+        t = merged.products(lam) - merged.merge_vector(qa[:, ms])
+        stationarity = np.maximum(stationarity, _stationarity(a[:, ms][:, merged.keep], merged.h, t, merged.lb, merged.ub))
+    return a, res.r, stationarity
