@@ -11,6 +11,13 @@ names: a muscle belongs to ``knee_crossing`` when its knee moment arm exceeds 2 
 keeps out the sub-millimetre arms OpenSim's wrapping solver reports for the gastrocnemii about the
 hip. Sign conventions are those of the Rajagopal models: positive hip_flexion, hip_adduction,
 knee_angle (flexion) and ankle_angle (dorsiflexion).
+
+Anatomical groups (``ANATOMICAL``) come from the muscle names of the Rajagopal family (Rajagopal
+2016 and its derivatives: Uhlrich, Kainz, GC5, Moco): a muscle belongs when its name without the
+leg suffix starts with one of the group's stems (``glmed`` matches glmed1-3). They answer the
+questions a clinician asks ("are the gluteal abductors weak?"), where the moment-arm groups also
+pull in every other muscle with an arm about the coordinate. A group with no member in a model is
+left out of that model's library.
 """
 from __future__ import annotations
 
@@ -38,14 +45,30 @@ GROUPS = {
     "ankle_plantarflexors": (("ankle_angle",), -1),
 }
 
-#: literature age-related strength losses (as collected in seed 002): ankle 25 %, knee extensors and
+#: anatomical group -> muscle-name stems (Rajagopal-family models; name without the _l/_r suffix)
+ANATOMICAL = {
+    "gluteal_abductors": ("glmed", "glmin", "tfl"),
+    "gluteus_maximus": ("glmax",),
+    "glmax_hamstrings": ("glmax", "bflh", "semimem", "semiten"),
+    "hamstrings": ("bflh", "bfsh", "semimem", "semiten"),
+    "adductor_group": ("addbrev", "addlong", "addmag", "grac"),
+    "iliopsoas": ("iliacus", "psoas"),
+    "quadriceps": ("recfem", "vasint", "vaslat", "vasmed"),
+    "vasti": ("vasint", "vaslat", "vasmed"),
+    "triceps_surae": ("soleus", "gasmed", "gaslat"),
+    "gastrocnemii": ("gasmed", "gaslat"),
+    "soleus": ("soleus",),
+    "dorsiflexor_group": ("tibant", "edl", "ehl"),
+}
+
+#: literature age-related strength losses (as collected by Amiri and Bull 2022): ankle 25 %, knee extensors and
 #: flexors 25 %, hip abductors 34 %, adductors 24 %, extensors 26 %
 SIMULATED_AGEING = {"ankle_crossing": 0.75, "knee_crossing": 0.75, "hip_abductors": 0.66,
                     "hip_adductors": 0.76, "hip_extensors": 0.74}
 
 
 def muscle_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tuple[str, ...]]:
-    """Every group's muscles of one leg (default: the analysed leg), from the moment arms."""
+    """Every moment-arm group's muscles of one leg (default: the analysed leg)."""
     leg = leg or trial.leg
     out = {}
     for group, (stems, rule) in GROUPS.items():
@@ -62,18 +85,34 @@ def muscle_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tup
     return out
 
 
+def anatomical_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tuple[str, ...]]:
+    """The anatomical groups with members in this model, for one leg (default: the analysed leg)."""
+    leg = leg or trial.leg
+    out = {}
+    for group, stems in ANATOMICAL.items():
+        members = tuple(m for m in trial.muscles if m.endswith("_" + leg) and m[: -len(leg) - 1].startswith(stems))
+        if members:
+            out[group] = members
+    return out
+
+
+def all_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tuple[str, ...]]:
+    """Moment-arm groups, then anatomical groups."""
+    return {**muscle_groups(trial, leg), **anatomical_groups(trial, leg)}
+
+
 def strength_factors(trial: PreparedTrial, groups: dict[str, float], leg: str | None = None) -> np.ndarray:
     """Per-muscle factor; a muscle in several scaled groups takes the strongest change.
     ``leg``: "l", "r", "both", or None for the analysed leg."""
     if leg == "both":
         left, right = strength_factors(trial, groups, "l"), strength_factors(trial, groups, "r")
         return np.where(np.abs(np.log(left)) >= np.abs(np.log(right)), left, right)
-    known = muscle_groups(trial, leg)
+    known = all_groups(trial, leg)
     factors = np.ones(trial.n_muscles)
     index = {m: i for i, m in enumerate(trial.muscles)}
     for group, factor in groups.items():
         if group not in known:
-            raise ConfigError(f"unknown muscle group {group!r} (known: {', '.join(GROUPS)})")
+            raise ConfigError(f"unknown muscle group {group!r} (known: {', '.join(known)})")
         if not factor > 0:
             raise ConfigError(f"strength factor of {group} must be positive")
         for m in known[group]:

@@ -76,3 +76,92 @@ def test_engine_recovers_a_strength_change_in_data_from_a_changed_model():
     assert top["effect"] == res["verdict"] and top["held_out"] and top["shrink_pct"] > 90
     if res["verdict"] == "strength:knee_crossing":
         assert abs(top["params"]["scale"] - 0.7) < 0.05
+
+
+# --- identifiability, support, edges ------------------------------------------------------------
+
+def _planted_targets(truth, value, seeds=(1, 2, 3)):
+    """Trials whose 'measured' loads come from ``truth`` at ``value`` (our solver: mechanics only)."""
+    targets = []
+    for seed in seeds:
+        trial = synthetic_trial(frames=10, per_leg=6, seed=seed)
+        trial.joints = ("hip_l", "knee_l", "ankle_l")
+        trial.reaction_base = np.abs(trial.reaction_base[:, :1]).repeat(3, axis=1) + 500.0
+        trial.reaction_map = 20 * np.abs(trial.reaction_map[:, :1]).repeat(3, axis=1)
+        ctx = TrialContext(trial)
+        sim = truth.simulate(ctx, np.array([value]))
+        targets.append(TrialTarget(ctx, loads={k: sim.loads[k][0] for k in ("hip", "knee", "ankle")},
+                                   scored=np.ones(trial.n_frames, bool), pct_cycle=np.linspace(0, 60, trial.n_frames),
+                                   pct_stance=np.linspace(0, 100, trial.n_frames)))
+    return targets
+
+
+KNEE = Strength("strength:knee_crossing", "scale", 0.3, 2.0, 1.0, group="knee_crossing")
+ANKLE = Strength("strength:ankle_crossing", "scale", 0.3, 2.0, 1.0, group="ankle_crossing")
+
+
+def test_two_indistinguishable_effects_are_reported_together():
+    """Planted bug caught: a verdict that names only the top effect when another explains the
+    measured quantities exactly as well (here the same muscles under a second name, as when an
+    anatomical group coincides with a moment-arm group), or that calls such a verdict identifiable."""
+    alias = Strength("strength:alias_of_knee", "scale", 0.3, 2.0, 1.0, group="knee_crossing")
+    res = diagnose(_planted_targets(KNEE, 0.7), [KNEE, alias, ANKLE], pairs=0, bootstrap=50)
+    assert set(res["verdict_effects"]) == {"strength:knee_crossing", "strength:alias_of_knee"}
+    assert res["identifiable"] is False and "indistinguishable" in res["verdict_text"]
+    assert res["verdict"] in res["verdict_effects"]
+    supports = {r["effect"]: r["support"] for r in res["ranking"]}
+    assert abs(supports["strength:knee_crossing"] - supports["strength:alias_of_knee"]) < 1e-9  # ties share
+    assert supports["strength:ankle_crossing"] < 0.05
+
+
+def test_a_distinguishable_effect_is_identifiable_with_high_support():
+    """Planted bug caught: support not computed from the effect's own refit (every effect 1/E), or a
+    rule that ties effects whose gaps differ."""
+    res = diagnose(_planted_targets(KNEE, 0.7), [KNEE, ANKLE], pairs=0, bootstrap=50)
+    assert res["verdict"] == "strength:knee_crossing" and res["identifiable"] is True
+    assert res["verdict_effects"] == ["strength:knee_crossing"]
+    top = next(r for r in res["ranking"] if r["effect"] == "strength:knee_crossing")
+    assert top["support"] > 0.9 and top["shrink_pct_ci"][0] > 50
+    assert abs(res["verdict_params"]["scale"] - 0.7) < 0.03 and res["verdict_at_edge"] == {"scale": None}
+
+
+def test_effects_stay_ranked_when_the_verdict_is_none():
+    """Planted bug caught: the ranking emptied (or shrinks dropped) when nothing is credible."""
+    res = diagnose(_planted_targets(KNEE, 1.0), [KNEE, ANKLE], pairs=0, bootstrap=20)
+    assert res["verdict"] == "none" and res["verdict_effects"] == []
+    assert {r["effect"] for r in res["ranking"]} == {"strength:knee_crossing", "strength:ankle_crossing"}
+    assert all("shrink_pct" in r and "support" in r for r in res["ranking"])
+    assert {r["effect"] for r in res["ranking_physical"]} == {"strength:knee_crossing", "strength:ankle_crossing"}
+
+
+def test_a_fit_at_the_range_edge_is_flagged():
+    """Planted bug caught: a value pinned at the range end reported as an ordinary fit (no flag),
+    or a flag on an interior fit."""
+    low = Strength("strength:knee_crossing", "scale", 0.5, 2.0, 1.0, group="knee_crossing")
+    res = diagnose(_planted_targets(KNEE, 0.3), [low, ANKLE], pairs=0, bootstrap=10)
+    row = next(r for r in res["ranking"] if r["effect"] == "strength:knee_crossing")
+    assert row["at_edge"] == {"scale": "low"} and abs(row["params"]["scale"] - 0.5) < 1e-9
+
+
+class _Bowl(Strength):
+    """A fake objective effect whose loads are the measurement plus (alpha - 300)^2 scaled: the fit
+    lies at alpha = 300, beyond the initial range 0-50."""
+
+    def simulate(self, ctx, values):
+        from mcmc_coord.diagnose.effects import Simulation
+
+        base = KNEE.simulate(ctx, np.array([1.0]))
+        bump = ((np.asarray(values, float) - 300.0) / 300.0) ** 2
+        return Simulation({k: v + 200.0 * bump[:, None] for k, v in base.loads.items()},
+                          np.repeat(base.activations, len(values), axis=0))
+
+
+def test_the_penalty_range_widens_until_the_fit_turns():
+    """Planted bug caught: a range that is never widened leaves the fit at 50 (the old
+    contact-force penalty cap) instead of finding where the gap turns."""
+    targets = _planted_targets(KNEE, 1.0)  # the measurement is the bowl's minimum
+    bowl = _Bowl("jcf_penalty", "alpha", 0.0, 50.0, 0.0, kind="objective", max_high=3200.0, group="knee_crossing")
+    res = diagnose(targets, [bowl], pairs=0, bootstrap=10)
+    row = res["ranking"][0]
+    assert row["range"]["alpha"][1] == 800.0 and abs(row["params"]["alpha"] - 300.0) < 20
+    assert row["at_edge"] == {"alpha": None}

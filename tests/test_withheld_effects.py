@@ -1,7 +1,11 @@
 """Withheld-effect cases made by OpenSim's own tools (never this project's solver), diagnosed blind.
 
 A reduced set runs here (two strides, a control, a strength change and a cost exponent); the
-full confusion matrix over all cases is `make bench ARGS=withheld` (bench/results/withheld.json).
+full confusion matrix across models is `python bench/withheld.py` (bench/results/withheld.json).
+
+Planted bugs caught: generation through this project's solver instead of OpenSim's (the preset
+check would pass trivially, so it compares activations too), a diagnosis that names the wrong
+family or reports an effect for the control, a strength or exponent fit off by more than 0.1 / 0.3.
 """
 import numpy as np
 import pytest
@@ -17,7 +21,7 @@ from mcmc_coord.solve import solve_window
 from conftest import CONFIGS
 
 pytestmark = pytest.mark.slow
-CASES = ("control", "knee_extensors_0.70", "cost_exponent_3")
+CASES = ("control", "knee_crossing_0.65", "cost_exponent_3")
 
 
 @pytest.fixture(scope="module")
@@ -67,9 +71,11 @@ def test_preset_reproduces_opensim_static_optimization(strides, generated, cache
 def test_diagnosis_names_the_withheld_effect(case, strides, generated, cache_dir):
     res = run_diagnosis(strides, generated[case], preset="opensim-so", mc_samples=50, cache=cache_dir,
                         log=lambda m: None)
-    truth = {"control": ("none", None), "knee_extensors_0.70": ("strength:knee_extensors", 0.70),
+    truth = {"control": ("none", None), "knee_crossing_0.65": ("strength:knee_crossing", 0.65),
              "cost_exponent_3": ("cost_exponent", 3.0)}[case]
     assert res["verdict"] == truth[0], res["ranking"][:3]
+    assert set(res) >= {"verdict", "ranking", "where", "verdict_effects", "identifiable"}
+    assert all({"effect", "params", "shrink_pct", "support", "at_edge"} <= set(r) for r in res["ranking"] if not r.get("pair"))
     if truth[1] is not None:
         value = next(iter(res["verdict_params"].values()))
         tolerance = 0.10 if truth[0].startswith("strength") else 0.3

@@ -4,19 +4,23 @@ Every effect has a stable name, a parameter with its range, and ``simulate(ctx, 
 returns the analysed leg's hip, knee and ankle resultant contact forces (newtons) and the
 activations for a grid of parameter values, as one batched solve where the solver allows it.
 
-| name                    | parameter | range       | applied in                                      |
-|-------------------------|-----------|-------------|-------------------------------------------------|
-| strength:<group>        | scale     | 0.5 - 1.5   | solver: max isometric force of the group's muscles (exact for Millard muscles) |
-| cost_exponent           | p         | 1.5 - 4     | solver: sum w a^p (iteratively reweighted QPs)  |
-| jcf_penalty             | alpha     | 0 - 50      | solver: + alpha |F_knee|^2 / BW^2 (a QP, qpsolvers path) |
-| passive_force           | scale     | 0 - 2       | solver: passive fibre force scaled (tables as prepared) |
-| tendon_compliance       | rigid     | {0, 1}      | prepare: every tendon rigid (a second prepared trial) |
-| coordination            | sample    | Monte Carlo set | solver: the weight vector of the band that fits best |
-| electromechanical_delay | delay_s   | 0 - 0.12 s  | EMG targets: activations compared with the EMG d seconds earlier |
-| emg_tracking            | tolerance | 0.02 - 0.5  | solver: EMG-mapped activations within the tolerance of their EMG (trials with EMG) |
+| name                    | kind      | parameter | range       | applied in                                      |
+|-------------------------|-----------|-----------|-------------|-------------------------------------------------|
+| strength:<group>        | physical  | scale     | 0.3 - 2     | solver: max isometric force of the group's muscles (exact for Millard muscles) |
+| passive_force           | physical  | scale     | 0 - 3       | solver: passive fibre force scaled (tables as prepared) |
+| tendon_compliance       | physical  | rigid     | {0, 1}      | prepare: every tendon rigid (a second prepared trial) |
+| electromechanical_delay | physical  | delay_s   | 0 - 0.12 s  | EMG targets: activations compared with the EMG d seconds earlier |
+| cost_exponent           | objective | p         | 1.2 - 4.5   | solver: sum w a^p (iteratively reweighted QPs)  |
+| jcf_penalty             | objective | alpha     | 0 - 50, widened x4 up to 3200 while the fit sits at the top | solver: + alpha |F_knee|^2 / BW^2 (a QP, qpsolvers path) |
+| coordination            | objective | sample    | Monte Carlo set | solver: the weight vector of the band that fits best |
+| emg_tracking            | objective | tolerance | 0.02 - 0.5  | solver: EMG-mapped activations within the tolerance of their EMG (trials with EMG) |
 
-Muscle groups (``strength:...``) come from the moment arms (``mcmc_coord.effects``), for the
-analysed leg. The EMG effects join the library when the trials have EMG.
+"physical" effects change the musculoskeletal model or the measurement; "objective" effects change
+what the optimisation minimises or how muscles are coordinated. They are ranked apart.
+
+Muscle groups (``strength:...``) are the moment-arm groups and the anatomical (name) groups of
+``mcmc_coord.effects`` that have members in every diagnosed trial, for the analysed leg. The EMG
+effects join the library when the trials have EMG.
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ import numpy as np
 
 from ..analysis.curves import joint_for
 from ..contact import joint_loads
-from ..effects import GROUPS, muscle_groups
+from ..effects import ANATOMICAL, GROUPS, all_groups
 from ..solve import solve_window
 from ..solve.penalty import solve_penalised
 from ..trial import PreparedTrial
@@ -75,6 +79,10 @@ def _simulate_weights(trial: PreparedTrial, weights: np.ndarray, bounds, **kw) -
 
 @dataclass(frozen=True)
 class Effect:
+    """One parameterised change. ``kind``: "physical" (model or measurement) or "objective" (what
+    the optimisation minimises, coordination); ``max_high``: the range's top may be widened (x4 at
+    a time) up to this while the fit sits at the top edge (None: fixed range)."""
+
     name: str
     parameter: str
     low: float
@@ -82,6 +90,8 @@ class Effect:
     neutral: float
     discrete: bool = False
     batched: bool = True
+    kind: str = "physical"
+    max_high: float | None = None
 
     def grid(self, n: int = 25) -> np.ndarray:
         return np.linspace(self.low, self.high, n)
@@ -95,7 +105,7 @@ class Strength(Effect):
     group: str = ""
 
     def factors(self, trial: PreparedTrial, values: np.ndarray) -> np.ndarray:
-        members = set(muscle_groups(trial)[self.group])
+        members = set(all_groups(trial).get(self.group, ()))
         mask = np.array([m in members for m in trial.muscles])
         return np.where(mask[None, :], np.asarray(values, float)[:, None], 1.0)
 
@@ -193,22 +203,38 @@ def _stack(parts: list[Simulation]) -> Simulation:
                       np.concatenate([p.activations for p in parts]))
 
 
-def library(mc_samples: int = 0, with_penalty: bool = True, with_tendon: bool = True, emg: str = "") -> list[Effect]:
+#: strength range: wide enough that plausible weakness (to 30 %) and hypertrophy (to 2x) sit inside
+STRENGTH_RANGE = (0.3, 2.0)
+
+
+def common_groups(trials: list[PreparedTrial]) -> list[str]:
+    """Muscle groups with members in every trial (analysed leg), moment-arm groups first."""
+    names = [g for g in (*GROUPS, *ANATOMICAL)]
+    present = [set(g for g, m in all_groups(t).items() if m) for t in trials]
+    return [g for g in names if all(g in p for p in present)]
+
+
+def library(mc_samples: int = 0, with_penalty: bool = True, with_tendon: bool = True, emg: str = "",
+            groups: list[str] | None = None) -> list[Effect]:
     """Every effect of the registry, in a stable order (``with_tendon=False`` when the trials'
     tendons are rigid already: the effect would change nothing). ``emg``: "target" when EMG is the
     measurement (adds the electromechanical delay), "available" when the trials have EMG besides
-    the measured loads (adds EMG tracking)."""
-    effects: list[Effect] = [Strength(f"strength:{g}", "scale", 0.5, 1.5, 1.0, group=g) for g in GROUPS]
-    effects.append(CostExponent("cost_exponent", "p", 1.5, 4.0, 2.0))
+    the measured loads (adds EMG tracking). ``groups``: the strength groups (default: the moment-arm
+    groups; ``common_groups`` adds the anatomical ones present in the trials)."""
+    lo, hi = STRENGTH_RANGE
+    effects: list[Effect] = [Strength(f"strength:{g}", "scale", lo, hi, 1.0, group=g) for g in (groups or GROUPS)]
+    effects.append(CostExponent("cost_exponent", "p", 1.2, 4.5, 2.0, kind="objective"))
     if with_penalty:
-        effects.append(JcfPenalty("jcf_penalty", "alpha", 0.0, 50.0, 0.0, batched=False))
-    effects.append(PassiveForce("passive_force", "scale", 0.0, 2.0, 1.0, batched=False))
+        effects.append(JcfPenalty("jcf_penalty", "alpha", 0.0, 50.0, 0.0, batched=False, kind="objective",
+                                  max_high=3200.0))
+    effects.append(PassiveForce("passive_force", "scale", 0.0, 3.0, 1.0, batched=False))
     if with_tendon:
         effects.append(TendonCompliance("tendon_compliance", "rigid", 0.0, 1.0, 0.0, discrete=True, batched=False))
     if mc_samples:
-        effects.append(Coordination("coordination", "sample", 0.0, float(mc_samples - 1), 0.0, discrete=True))
+        effects.append(Coordination("coordination", "sample", 0.0, float(mc_samples - 1), 0.0, discrete=True,
+                                    kind="objective"))
     if emg == "target":
         effects.append(ElectromechanicalDelay("electromechanical_delay", "delay_s", 0.0, 0.12, 0.0, batched=False))
     if emg == "available":
-        effects.append(EmgTracking("emg_tracking", "tolerance", 0.02, 0.5, 1.0, batched=False))
+        effects.append(EmgTracking("emg_tracking", "tolerance", 0.02, 0.5, 1.0, batched=False, kind="objective"))
     return effects

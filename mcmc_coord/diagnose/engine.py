@@ -6,13 +6,34 @@ per trial where the effect allows it. With several trials the fit is leave-one-t
 each held-out trial the parameter minimising the summed gap of the other trials is found (grid
 minimum refined by a parabola through its neighbours, then simulated exactly), and the gap of the
 held-out trial before and after is reported. Effects are ranked by the mean held-out shrink; the
-best pairs of the top effects are fitted on a joint grid. The verdict is the top effect when it
-shrinks the held-out gap by at least ``MIN_SHRINK_PCT`` in every fold and the gap before exceeds
-the noise floor; otherwise ``none``. The diagnosis is never told which effect is present.
+best pairs of the top effects are fitted on a joint grid. The diagnosis is never told which
+effect is present.
+
+Ranges: strength 0.3-2, cost exponent 1.2-4.5 (the IRLS solver does not converge reliably above); the contact-force penalty's range is widened x4 at a
+time (to 3200) while its fit sits at the top. A fitted value within half a grid step of a range
+end is flagged (``at_edge``: the true value may lie beyond it).
+
+Support (``support``, ``shrink_pct_ci``): a paired bootstrap over trials and, within each trial,
+over blocks of frames (block = a tenth of the scored frames, so neighbouring frames move
+together), ``BOOTSTRAP`` replicates with a fixed seed. In each replicate every effect is refitted
+on its grid (in-sample) and its gap computed; an effect's support is the share of replicates in
+which it has the smallest gap of all single effects (ties shared).
+
+Decision rule. An effect is *credible* when it shrinks the held-out gap by at least
+``MIN_SHRINK_PCT`` in every fold (one trial: in-sample) and the mean gap before exceeds
+``NOISE_FLOOR_BW``. The verdict is the credible single effect with the largest mean shrink;
+``none`` when there is none. Every other credible effect b is *indistinguishable* from the verdict
+a when the data cannot tell them apart on the measured quantities: |gap_a - gap_b| <= ``TIE_BW``
+on the full data, or b's gap is within ``TIE_BW`` of a's, or below it, in at least
+``TIE_SUPPORT`` of the paired replicates (a is not better with 95 % confidence). The verdict then
+names them all (``verdict_effects``, ``identifiable = false``). Physical and objective effects are
+also ranked apart (``ranking_physical``, ``ranking_objective``); every effect stays in the ranking
+with its shrink whatever the verdict.
 """
 from __future__ import annotations
 
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +45,10 @@ MIN_SHRINK_PCT = 30.0
 NOISE_FLOOR_BW = 0.02
 GRID = 25
 GRID_SLOW = 9
+BOOTSTRAP = 200
+TIE_BW = 0.002  # BW: gaps this close are equal for the purpose of naming an effect
+TIE_SUPPORT = 0.05
+WIDEN = 4.0
 
 
 @dataclass
@@ -41,6 +66,16 @@ class TrialTarget:
     @property
     def bw(self) -> float:
         return self.ctx.trial.body_weight_n
+
+    def frame_errors(self, sim: Simulation) -> np.ndarray:
+        """(G, F_scored) squared error per scored frame: mean over measured joints of
+        ((sim - meas) / BW)^2 (EMG: mean over mapped muscles of the squared activation error)."""
+        if self.emg is not None:
+            mapped = ~np.isnan(self.emg[0])
+            diff = sim.activations[:, self.scored][:, :, mapped] - self.emg[self.scored][:, mapped][None]
+            return np.mean(diff ** 2, axis=2)
+        sq = [((sim.loads[kind][:, self.scored] - meas[self.scored][None]) / self.bw) ** 2 for kind, meas in self.loads.items()]
+        return np.nanmean(np.stack(sq), axis=0)
 
     def loss(self, sim: Simulation) -> np.ndarray:
         """(G,) gap for every simulated parameter value."""
@@ -85,9 +120,44 @@ def _single(effect: Effect, targets: list[TrialTarget]) -> Candidate:
                      lambda i, v, e=effect: e.simulate(targets[i].ctx, v[:, 0]), effect.discrete, (effect,))
 
 
-def fit_candidate(cand: Candidate, targets: list[TrialTarget], base: list[float]) -> dict:
+def _simulate_grid(cand: Candidate, targets: list[TrialTarget]):
+    sims = [cand.simulate(i, cand.grid) for i in range(len(targets))]
+    losses = np.stack([t.loss(s) for t, s in zip(targets, sims)])  # (T, G)
+    errors = [t.frame_errors(s) for t, s in zip(targets, sims)]
+    return losses, errors
+
+
+def widened(effect: Effect, targets: list[TrialTarget]) -> tuple[Effect, Candidate, np.ndarray, list]:
+    """The effect with its range widened (x``WIDEN`` at a time, up to ``max_high``) while the fit on
+    all trials sits at the top of the range; its candidate, grid losses and frame errors."""
+    while True:
+        cand = _single(effect, targets)
+        losses, errors = _simulate_grid(cand, targets)
+        at_top = int(np.argmin(losses.sum(axis=0))) == cand.grid.shape[0] - 1
+        if not (at_top and effect.max_high and effect.high < effect.max_high):
+            return effect, cand, losses, errors
+        effect = dataclasses.replace(effect, high=min(effect.high * WIDEN, effect.max_high))
+
+
+def edge_flags(cand: Candidate, folds: list[dict]) -> dict[str, str | None]:
+    """Per parameter: "low"/"high" when any fold's fit lies within half a grid step of the range's
+    end (the true value may lie beyond it), else None."""
+    out = {}
+    for k, name in enumerate(cand.params):
+        axis = np.unique(cand.grid[:, k])
+        if cand.discrete or axis.size < 2:
+            out[name] = None
+            continue
+        half = 0.5 * float(np.min(np.diff(axis)))
+        vals = np.array([f["params"][k] for f in folds])
+        out[name] = "low" if np.any(vals <= axis[0] + half) else ("high" if np.any(vals >= axis[-1] - half) else None)
+    return out
+
+
+def fit_candidate(cand: Candidate, targets: list[TrialTarget], base: list[float], losses: np.ndarray | None = None) -> dict:
     """Grid losses per trial, then leave-one-trial-out fits (in-sample with one trial)."""
-    losses = np.stack([targets[i].loss(cand.simulate(i, cand.grid)) for i in range(len(targets))])  # (T, G)
+    if losses is None:
+        losses = np.stack([targets[i].loss(cand.simulate(i, cand.grid)) for i in range(len(targets))])  # (T, G)
     T = len(targets)
     folds = []
     for h in range(T):
@@ -116,7 +186,10 @@ def fit_candidate(cand: Candidate, targets: list[TrialTarget], base: list[float]
             "gap_before": float(np.mean([f["gap_before"] for f in folds])),
             "gap_after": float(np.mean([f["gap_after"] for f in folds])),
             "shrink_pct": float(shrink.mean()), "shrink_pct_sd": float(shrink.std()),
-            "shrinks_in_every_fold": bool((shrink > 0).all()), "held_out": T > 1, "folds": folds}
+            "shrinks_in_every_fold": bool((shrink > 0).all()),
+            "credible_in_every_fold": bool((shrink >= MIN_SHRINK_PCT).all()), "held_out": T > 1,
+            "range": {p: [float(cand.grid[:, k].min()), float(cand.grid[:, k].max())] for k, p in enumerate(cand.params)},
+            "at_edge": edge_flags(cand, folds), "folds": folds}
 
 
 def _pair(a: Effect, b: Effect, targets: list[TrialTarget]) -> Candidate:
@@ -189,7 +262,8 @@ def held_out_metrics(best: dict, effects: list[Effect], targets: list[TrialTarge
     out = []
     for fold in best["folds"]:
         t = targets[fold["held_out"]]
-        after = effect.simulate(t.ctx, np.array([fold["params"][0]]))
+        value = np.array([fold["params"][0]])
+        after = effect.simulate(t.ctx, value.astype(int) if effect.discrete and effect.name == "coordination" else value)
         row = {"trial": t.ctx.trial.name, "effect": effect.name, "params": fold["params"]}
         for label, sim in (("before", base_sims[fold["held_out"]]), ("after", after)):
             row[label] = {}
@@ -200,43 +274,216 @@ def held_out_metrics(best: dict, effects: list[Effect], targets: list[TrialTarge
     return out
 
 
+def _replicates(widths: list[int], n: int, seed: int) -> list[list[tuple[int, np.ndarray]]]:
+    """``n`` bootstrap replicates: trials drawn with replacement (when there are several), and in
+    each drawn trial blocks of a tenth of its frames drawn with replacement."""
+    rng = np.random.default_rng(seed)
+    T = len(widths)
+    out = []
+    for _ in range(n):
+        trials = rng.integers(0, T, T) if T > 1 else np.zeros(1, int)
+        rep = []
+        for t in trials:
+            F = widths[t]
+            L = max(1, F // 10)
+            starts = rng.integers(0, F - L + 1, int(np.ceil(F / L)))
+            rep.append((int(t), (starts[:, None] + np.arange(L)[None]).ravel()[:F]))
+        out.append(rep)
+    return out
+
+
+def bootstrap_gaps(errors: list[np.ndarray], reps) -> np.ndarray:
+    """(B,) gap of one effect refitted on its grid in each replicate: min over the grid of the mean
+    over drawn trials of the RMS error over drawn frames."""
+    out = np.empty(len(reps))
+    for b, rep in enumerate(reps):
+        g = np.mean([np.sqrt(np.nanmean(errors[t][:, idx], axis=1)) for t, idx in rep], axis=0)  # (G,)
+        out[b] = np.nanmin(g)
+    return out
+
+
+def support(gaps: dict[str, np.ndarray], base: np.ndarray) -> dict[str, dict]:
+    """Share of replicates each effect has the smallest gap (ties within 1e-12 shared), and the
+    5-95 % interval of its in-sample shrink."""
+    names = list(gaps)
+    G = np.stack([gaps[n] for n in names])  # (E, B)
+    best = G.min(axis=0)
+    winners = np.abs(G - best[None]) <= 1e-12
+    share = (winners / winners.sum(axis=0, keepdims=True)).mean(axis=1)
+    if not np.any(base > 0):  # a perfect baseline: no shrink to speak of
+        return {n: {"support": float(share[k]), "shrink_pct_ci": [None, None]} for k, n in enumerate(names)}
+    shrink = (base[None] - G) / np.where(base > 0, base, np.nan)[None] * 100.0
+    return {n: {"support": float(share[k]), "shrink_pct_ci": [float(np.nanpercentile(shrink[k], 5)),
+                                                              float(np.nanpercentile(shrink[k], 95))]}
+            for k, n in enumerate(names)}
+
+
+def credible(r: dict) -> bool:
+    return r["shrink_pct"] >= MIN_SHRINK_PCT and r["shrinks_in_every_fold"]
+
+
+def indistinguishable(top: str, other: str, full_gap: dict[str, float], gaps: dict[str, np.ndarray]) -> float | None:
+    """The share of paired replicates in which ``other`` is within TIE_BW of ``top`` or better
+    (returned when the pair is indistinguishable by the decision rule, else None)."""
+    share = float(np.mean(gaps[other] <= gaps[top] + TIE_BW))
+    if abs(full_gap[top] - full_gap[other]) <= TIE_BW or share >= TIE_SUPPORT:
+        return share
+    return None
+
+
+def decide(singles: list[dict], noisy: bool, full_gap: dict[str, float], gaps: dict[str, np.ndarray]) -> dict:
+    """The verdict by the module's decision rule (``singles`` sorted by mean held-out shrink)."""
+    ok = [r for r in singles if credible(r)]
+    if noisy or not ok:
+        return {"verdict": "none", "verdict_effects": [], "identifiable": True, "ties": {}}
+    top = ok[0]["effect"]
+    ties = {}
+    for r in ok[1:]:
+        share = indistinguishable(top, r["effect"], full_gap, gaps)
+        if share is not None:
+            ties[r["effect"]] = share
+    return {"verdict": top, "verdict_effects": [top, *ties], "identifiable": not ties, "ties": ties}
+
+
+def verdict_text(d: dict, measured: list[str]) -> str:
+    if d["verdict"] == "none":
+        return "none: no effect shrinks the gap credibly"
+    if d["identifiable"]:
+        return f"{d['verdict']} (identifiable: no other credible effect explains the data as well)"
+    return (f"{' or '.join(d['verdict_effects'])}: these explain the measured {', '.join(measured)} equally well "
+            "(indistinguishable on the measured quantities; more measurements are needed to tell them apart)")
+
+
+def gap_curves(targets: list[TrialTarget], base_sims: list[Simulation]) -> dict:
+    """Per measured joint the gap (simulated - measured, BW) on 0-100 % stance (101 points): per
+    trial and the mean, for the figure that localises it."""
+    if targets[0].emg is not None:
+        return {}
+    pct = np.linspace(0, 100, 101)
+    out = {}
+    for kind in targets[0].loads:
+        rows = []
+        for t, sim in zip(targets, base_sims):
+            ok = t.scored & ~np.isnan(t.loads[kind])
+            rows.append(np.interp(pct, t.pct_stance[ok], (sim.loads[kind][0, ok] - t.loads[kind][ok]) / t.bw))
+        rows = np.array(rows)
+        out[kind] = {"pct_stance": pct.tolist(), "per_trial": rows.round(4).tolist(), "mean": rows.mean(axis=0).round(4).tolist()}
+    return out
+
+
+def sparse_strength(targets: list[TrialTarget], base: list[float], max_muscles: int = 3, min_gain: float = 0.05,
+                    grid: np.ndarray | None = None) -> dict:
+    """Which muscles must change: a greedy sparse per-muscle strength fit (in-sample, all trials).
+
+    Each step tries every analysed-leg muscle not chosen yet at every grid factor, keeps the
+    (muscle, factor) that lowers the summed gap most, and stops after ``max_muscles`` or when a step
+    gains less than ``min_gain`` of the gap before. Factors on the grid edge are flagged."""
+    from .effects import _simulate_weights
+
+    grid = np.linspace(0.3, 2.0, 18) if grid is None else grid
+    t0 = targets[0].ctx.trial
+    pool = [m for m in t0.muscles if m.endswith("_" + t0.leg) and all(m in t.ctx.trial.muscles for t in targets)]
+    chosen: dict[str, float] = {}
+    total = float(np.sum(base))
+    steps = []
+    while len(chosen) < max_muscles:
+        cands = [(m, v) for m in pool if m not in chosen for v in grid]
+        loss = np.zeros(len(cands))
+        for t in targets:
+            tr = t.ctx.trial
+            idx = {m: k for k, m in enumerate(tr.muscles)}
+            S = np.ones((len(cands), tr.n_muscles))
+            for m, v in chosen.items():
+                S[:, idx[m]] = v
+            for k, (m, v) in enumerate(cands):
+                S[k, idx[m]] = v
+            loss += t.loss(_simulate_weights(tr, np.ones_like(S), t.ctx.bounds, strength=S))
+        k = int(np.argmin(loss))
+        if total - loss[k] < min_gain * float(np.sum(base)):
+            break
+        m, v = cands[k]
+        chosen[m] = float(v)
+        total = float(loss[k])
+        steps.append({"muscle": m, "factor": float(v), "gap_after": total / len(targets),
+                      "at_edge": "low" if v <= grid[0] else ("high" if v >= grid[-1] else None)})
+    return {"muscles": chosen, "gap_before": float(np.mean(base)), "gap_after": total / len(targets),
+            "shrink_pct": (1 - total / float(np.sum(base))) * 100 if np.sum(base) > 0 else 0.0,
+            "steps": steps, "in_sample": True, "grid": [float(grid[0]), float(grid[-1]), int(grid.size)]}
+
+
+def _compact(r: dict) -> dict:
+    return {k: r.get(k) for k in ("effect", "kind", "params", "shrink_pct", "support", "shrink_pct_ci", "at_edge",
+                                  "gap_before", "gap_after")}
+
+
 def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, bands: list[dict] | None = None,
-             log=None) -> dict:
+             log=None, sparse: bool = False, bootstrap: int = BOOTSTRAP, seed: int = 0) -> dict:
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     neutral = effects[0].neutral
     base_sims = [effects[0].simulate(t.ctx, np.array([neutral])) for t in targets]
     base = [float(t.loss(sim)[0]) for t, sim in zip(targets, base_sims)]
     log(f"base gap per trial: {', '.join(f'{b:.3f}' for b in base)}")
-    ranking = []
+    ranking, used, errors = [], [], {}
     for eff in effects:
         t1 = time.perf_counter()
-        ranking.append(fit_candidate(_single(eff, targets), targets, base))
-        log(f"{eff.name:28s} shrink {ranking[-1]['shrink_pct']:6.1f} %  ({time.perf_counter() - t1:.1f} s)")
-    ranking.sort(key=lambda r: -r["shrink_pct"])
-    pair_effects = [e for r in ranking for e in effects if e.name == r["effect"] and e.batched and not e.discrete
+        eff, cand, losses, errs = widened(eff, targets)
+        res = fit_candidate(cand, targets, base, losses)
+        res["kind"] = eff.kind
+        ranking.append(res)
+        used.append(eff)
+        errors[eff.name] = errs
+        log(f"{eff.name:28s} shrink {res['shrink_pct']:6.1f} %  ({time.perf_counter() - t1:.1f} s)")
+    singles = sorted(ranking, key=lambda r: -r["shrink_pct"])
+    reps = _replicates([e.shape[1] for e in errors[used[0].name]], bootstrap, seed)
+    base_errors = [t.frame_errors(s) for t, s in zip(targets, base_sims)]
+    gaps = {name: bootstrap_gaps(errs, reps) for name, errs in errors.items()}
+    sup = support(gaps, bootstrap_gaps(base_errors, reps))
+    full_gap = {r["effect"]: r["gap_after"] for r in ranking}
+    for r in ranking:
+        r.update(sup[r["effect"]])
+    pair_effects = [e for r in singles for e in used if e.name == r["effect"] and e.batched and not e.discrete
                     and e.name != "coordination"][:pairs]
     for i, a in enumerate(pair_effects):
         for b in pair_effects[i + 1:]:
             res = fit_candidate(_pair(a, b, targets), targets, base)
             res["pair"] = True
+            res["kind"] = "physical" if a.kind == b.kind == "physical" else "objective"
             ranking.append(res)
             log(f"{res['effect']:28s} shrink {res['shrink_pct']:6.1f} %")
     ranking.sort(key=lambda r: -r["shrink_pct"])
     best = ranking[0]
-    single_best = next(r for r in ranking if not r.get("pair"))
+    single_best = singles[0]
     noisy = np.mean(base) < NOISE_FLOOR_BW and targets[0].emg is None
-    credible = lambda r: r["shrink_pct"] >= MIN_SHRINK_PCT and r["shrinks_in_every_fold"]  # noqa: E731
-    verdict = "none"
-    if not noisy and credible(single_best):
-        verdict = single_best["effect"]
-    held_out = held_out_metrics(single_best, effects, targets, base_sims) if targets[0].emg is None else []
-    return {"held_out_metrics": held_out,
-            "gap_metric": "activation RMSE over EMG-mapped muscles" if targets[0].emg is not None
-            else f"RMSE in BW, mean over {', '.join(targets[0].loads)}",
-            "trials": [t.ctx.trial.name for t in targets], "gap_before_per_trial": base,
-            "where": where(targets, base_sims, bands), "ranking": ranking, "verdict": verdict,
-            "verdict_params": single_best["params"] if verdict != "none" else {},
-            "best_pair": next((r for r in ranking if r.get("pair")), None) if best.get("pair") else None,
-            "noise_floor_bw": NOISE_FLOOR_BW, "min_shrink_pct": MIN_SHRINK_PCT,
-            "seconds": round(time.perf_counter() - t0, 1)}
+    d = decide(singles, noisy, full_gap, gaps)
+    measured = list(targets[0].loads) if targets[0].emg is None else ["EMG"]
+    verdict_row = next((r for r in singles if r["effect"] == d["verdict"]), None)
+    physical = [r for r in singles if r["kind"] == "physical"]
+    objective = [r for r in singles if r["kind"] == "objective"]
+    held_out = {}
+    if targets[0].emg is None:
+        for label, row in (("best", single_best), ("best_physical", physical[0] if physical else None),
+                           ("best_objective", objective[0] if objective else None)):
+            if row is not None:
+                held_out[label] = held_out_metrics(row, used, targets, base_sims)
+    out = {"held_out_metrics": held_out.get("best", []),
+           "held_out_best_physical": held_out.get("best_physical", []),
+           "held_out_best_objective": held_out.get("best_objective", []),
+           "gap_metric": "activation RMSE over EMG-mapped muscles" if targets[0].emg is not None
+           else f"RMSE in BW, mean over {', '.join(targets[0].loads)}",
+           "trials": [t.ctx.trial.name for t in targets], "gap_before_per_trial": base,
+           "where": where(targets, base_sims, bands), "gap_curves": gap_curves(targets, base_sims),
+           "ranking": ranking, "verdict": d["verdict"],
+           "verdict_params": verdict_row["params"] if verdict_row else {},
+           "verdict_effects": d["verdict_effects"], "identifiable": d["identifiable"],
+           "indistinguishable_support": d["ties"], "verdict_text": verdict_text(d, measured),
+           "verdict_at_edge": verdict_row["at_edge"] if verdict_row else {},
+           "ranking_physical": [_compact(r) for r in physical], "ranking_objective": [_compact(r) for r in objective],
+           "best_pair": next((r for r in ranking if r.get("pair")), None) if best.get("pair") else None,
+           "noise_floor_bw": NOISE_FLOOR_BW, "min_shrink_pct": MIN_SHRINK_PCT,
+           "decision_rule": {"tie_bw": TIE_BW, "tie_support": TIE_SUPPORT, "bootstrap": bootstrap, "seed": seed}}
+    if sparse and targets[0].emg is None:
+        out["sparse_strength"] = sparse_strength(targets, base)
+        log(f"sparse strength: {out['sparse_strength']['muscles']} shrink {out['sparse_strength']['shrink_pct']:.1f} %")
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out

@@ -1,4 +1,4 @@
-"""Where the simulation leaves the measurement: gap metrics (seed 002), phases, band containment.
+"""Where the simulation leaves the measurement: gap metrics (Amiri and Bull 2022), phases, band containment.
 
 Metrics of one curve pair over the scored window (the analysed foot's stance): RMSE in % body
 weight, R^2 (coefficient of determination of the measured curve), and for each of the two peaks

@@ -112,8 +112,10 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
 
 
 def run_diagnosis(cfgs: list[RunConfig], measured, preset: str | None = None, mc_samples: int = 200,
-                  effects=None, cache: Path | None = None, log=print) -> dict:
-    from .effects import library
+                  effects=None, cache: Path | None = None, log=print, sparse: bool = True) -> dict:
+    """``effects``: the library to rank (default: every effect, strength groups of both kinds present
+    in all trials); ``sparse``: also the greedy per-muscle strength fit (load measurements only)."""
+    from .effects import common_groups, library
     from .engine import diagnose
 
     targets, bands = diagnosis_targets(cfgs, measured, preset, mc_samples, cache=cache, log=log)
@@ -121,8 +123,9 @@ def run_diagnosis(cfgs: list[RunConfig], measured, preset: str | None = None, mc
         all_rigid = all(t.ctx.trial.tendon == "rigid" or all(t.ctx.trial.meta.get("muscle_tendon_rigid", [False]))
                         for t in targets)
         emg = "target" if targets[0].emg is not None else ("available" if all(t.ctx.emg is not None for t in targets) else "")
-        effects = library(mc_samples, with_tendon=not all_rigid, emg=emg)
-    result = diagnose(targets, effects, bands=bands, log=log)
+        effects = library(mc_samples, with_tendon=not all_rigid, emg=emg,
+                          groups=common_groups([t.ctx.trial for t in targets]))
+    result = diagnose(targets, effects, bands=bands, log=log, sparse=sparse)
     if bands:
         fractions = [w["value"] for w in result["where"] if w["metric"] == "inside_band_fraction" and w["phase_pct"] == "all"]
         result["band_contains_measurement"] = float(sum(fractions) / len(fractions))

@@ -8,6 +8,15 @@ What changes relative to the model file, and why:
   coordinates are then driven by strong reserves (the published Monte Carlo runs);
 - with ``tendon = "rigid"`` every muscle ignores tendon compliance;
 - the trial's ground reaction forces are attached as ``ExternalForce`` objects.
+
+Reserve strengths (optimal forces) come from the configuration (``[reserves]``) or, with
+``reserves.actuators``, from an OpenSim actuator file (a ForceSet XML of CoordinateActuators, as
+OpenSim's tools take it): a coordinate with a CoordinateActuator in the file gets that optimal
+force. A muscle-crossed coordinate the file lacks gets the configured strength
+(``reserves.actuators_missing = "default"``) or is an error (``"error"``); pelvis, lumbar and
+coordinates no muscle crosses always take ``residual_strength`` when the file has no
+CoordinateActuator for them (the file's Point/TorqueActuator residuals act on the same fully
+determined pelvis degrees of freedom, so they cannot change any muscle force).
 """
 from __future__ import annotations
 
@@ -66,6 +75,57 @@ def read_external_loads(xml_path: Path) -> tuple[tuple[ExternalForceSpec, ...], 
     if not specs:
         raise DataFileError(f"{xml_path}: no ExternalForce entries")
     return tuple(specs), datafile
+
+
+def read_actuator_file(path: Path) -> dict[str, float]:
+    """Coordinate -> optimal force (N.m or N per unit control) of every CoordinateActuator of an
+    OpenSim ForceSet XML. Other actuators (Point/TorqueActuator residuals) are not reserves of a
+    coordinate and are left out."""
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError) as exc:
+        raise DataFileError(f"{path}: cannot read actuator (ForceSet) XML ({exc})") from None
+    out = {}
+    for node in root.iter("CoordinateActuator"):
+        coord = (node.findtext("coordinate") or "").strip()
+        force = (node.findtext("optimal_force") or "").strip()
+        if not coord:
+            continue
+        try:
+            value = float(force)
+        except ValueError:
+            raise DataFileError(f"{path}: CoordinateActuator {node.get('name')!r} has no numeric optimal_force") from None
+        if not (np.isfinite(value) and value > 0):
+            raise DataFileError(f"{path}: CoordinateActuator {node.get('name')!r} optimal_force must be positive")
+        out[coord] = value
+    if not out:
+        raise DataFileError(f"{path}: no CoordinateActuator entries (expected an OpenSim ForceSet of reserves)")
+    return out
+
+
+def reserve_strengths(cfg: RunConfig, coordinates: tuple[str, ...], crossing: np.ndarray,
+                      from_file: dict[str, float] | None) -> np.ndarray:
+    """Optimal force of each coordinate's reserve: the actuator file's where it has one, else the
+    configured strength (see the module docstring for coordinates the file lacks)."""
+    contra = cfg.trial.contralateral_leg
+    out, missing = [], []
+    for k, name in enumerate(coordinates):
+        residual = name.startswith(RESIDUAL_PREFIXES) or not crossing[:, k].any()
+        if from_file is not None and name in from_file:
+            out.append(from_file[name])
+            continue
+        if from_file is not None and not residual:
+            missing.append(name)
+        if residual:
+            contralateral = name.endswith("_" + contra) and cfg.model.contralateral == "actuators"
+            out.append(cfg.reserves.contralateral_strength if contralateral else cfg.reserves.residual_strength)
+        else:
+            out.append(cfg.reserves.ipsilateral_strength)
+    if missing and cfg.reserves.actuators_missing == "error":
+        raise ModelSetupError(f"reserves.actuators ({cfg.reserves.actuators}) has no CoordinateActuator for "
+                              f"muscle-crossed coordinate(s) {', '.join(missing)} (reserves.actuators_missing = "
+                              "'error'; 'default' gives them the configured strength)")
+    return np.asarray(out, dtype=float)
 
 
 def coupled_coordinates(model: osim.Model) -> dict[str, tuple[osim.Function, tuple[str, ...]]]:
@@ -183,9 +243,11 @@ def external_force(spec: ExternalForceSpec) -> osim.ExternalForce:
 
 
 def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_forces,
-                strength: dict[str, float] | None = None, with_external: bool = True) -> BuiltModel:
+                strength: dict[str, float] | None = None, with_external: bool = True,
+                actuators: Path | None = None) -> BuiltModel:
     """``strength``: factors on named muscles' max isometric force (a model carrying an effect);
-    ``with_external=False`` leaves the ground reactions to a tool that applies its own."""
+    ``with_external=False`` leaves the ground reactions to a tool that applies its own;
+    ``actuators``: the resolved ``reserves.actuators`` file (default: resolved from the dataset)."""
     if not model_path.is_file():
         raise DataFileError(f"model file not found: {model_path}")
     model = osim.Model(str(model_path))
@@ -221,13 +283,11 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
 
     coordinates = matched_coordinates(model, cfg.model.skip_coordinates)
     crossing = crossing_matrix(model, muscles, coordinates)
-    strength = []
-    for k, name in enumerate(coordinates):
-        if name.startswith(RESIDUAL_PREFIXES) or not crossing[:, k].any():
-            contralateral = name.endswith("_" + contra) and cfg.model.contralateral == "actuators"
-            strength.append(cfg.reserves.contralateral_strength if contralateral else cfg.reserves.residual_strength)
-        else:
-            strength.append(cfg.reserves.ipsilateral_strength)
+    if actuators is None and cfg.reserves.actuators:
+        from ..datasets import data_path, dataset_dir
+
+        actuators = data_path(dataset_dir(cfg.trial.dataset), cfg.reserves.actuators, "reserves.actuators")
+    strength = reserve_strengths(cfg, coordinates, crossing, read_actuator_file(actuators) if actuators else None)
     reserves = []
     for name, s in zip(coordinates, strength):
         act = osim.CoordinateActuator(name)

@@ -32,6 +32,7 @@ from ..datasets import data_path, dataset_dir, ensure_inside, file_sha256
 from ..errors import PrepareError
 from ..formats import DataFileError, Table, read_storage
 from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
+from . import coupled
 from .model import (BuiltModel, ModelSetupError, build_model, coupled_coordinates, external_force,
                     read_external_loads)
 
@@ -56,6 +57,7 @@ class TrialFiles:
     external_loads: Path | None
     inverse_dynamics: Path | None
     emg: Path | None
+    actuators: Path | None = None  # reserves.actuators (an OpenSim ForceSet XML)
 
     def hashes(self) -> dict[str, str]:
         return {k: file_sha256(v) for k, v in vars(self).items() if v is not None}
@@ -82,7 +84,18 @@ def resolve_files(cfg: RunConfig, root: Path | None = None) -> TrialFiles:
         external_loads=ext,
         inverse_dynamics=None if t.inverse_dynamics == "compute" else need(t.inverse_dynamics, "inverse_dynamics"),
         emg=need(t.emg, "emg") if t.emg else None,
+        actuators=_need_actuators(cfg, base),
     )
+
+
+def _need_actuators(cfg: RunConfig, base: Path) -> Path | None:
+    rel = cfg.reserves.actuators
+    if not rel:
+        return None
+    path = data_path(base, rel, "reserves.actuators")
+    if not path.is_file():
+        raise PrepareError(f"actuator file not found: {path} (reserves.actuators = {rel!r})")
+    return path
 
 
 # --- kinematics ------------------------------------------------------------------------------
@@ -534,11 +547,14 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
     grf_table = read_storage(files.grf)
     check_external_forces(grf_table, specs)
     try:
-        built = build_model(cfg, files.model, files.grf, specs)
+        built = build_model(cfg, files.model, files.grf, specs, actuators=files.actuators)
     except (ModelSetupError, DataFileError) as exc:
         raise PrepareError(str(exc)) from None
     model = built.model
     kin_table, kin, rows = window_kinematics(cfg, files, model)
+    warnings = [p.message(files.coordinates.name) for p in coupled.check(model, kin_table)]
+    for w in warnings:
+        log(f"warning: {w}")
     frame_time = kin.time[rows]
     couplers = coupled_coordinates(model)
     dependent = tuple(couplers) if cfg.model.coupled == "project" else ()
@@ -594,6 +610,9 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         "crossing": built.crossing.tolist(),
         "muscle_tendon_rigid": [bool(mu.get_ignore_tendon_compliance()) for mu in built.muscles],
         "coordinate_motion": {c: model.getCoordinateSet().get(c).getMotionType() for c in built.coordinates},
+        "reserve_strength": dict(zip(built.coordinates, built.reserve_strength.tolist())),
+        # inputs OpenSim's own tools would misread (this extraction is not affected): see opensim_io.coupled
+        "warnings": warnings,
     }
     all_names = kin.names
     return PreparedTrial(
@@ -614,13 +633,18 @@ def versions() -> dict[str, str]:
             "extraction_code": _code_digest()}
 
 
+EXTRACTION_FILES = ("__init__.py", "coupled.py", "lengths.py", "model.py", "prepare.py")
+
+
 def _code_digest() -> str:
-    """Hash of the extraction code, so a changed extraction never reuses an old cache entry."""
+    """Hash of the extraction code, so a changed extraction never reuses an old cache entry. The
+    yardstick and withheld-data modules (reference_tools.py, withheld.py) do not extract, so they
+    are left out: editing them must not invalidate every prepared trial."""
     import hashlib
 
     here = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for path in sorted(here.glob("*.py")) + [here.parent / "trial.py", here.parent / "formats.py"]:
+    for path in [here / n for n in EXTRACTION_FILES] + [here.parent / "trial.py", here.parent / "formats.py"]:
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
@@ -643,7 +667,10 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
     ensure_inside(Path(cache or cache_root()) / "prepared", folder, "trial name")  # it may be rmtree'd below
     if not force and (folder / "trial.json").is_file():
         try:
-            return PreparedTrial.load(folder), folder
+            trial = PreparedTrial.load(folder)
+            for w in trial.meta.get("warnings", []):  # said again on every use, not only when extracted
+                log(f"warning: {w}")
+            return trial, folder
         except PreparedTrialError as exc:
             log(f"cached trial unusable ({exc}); preparing again")
     trial = extract(cfg, files, log)

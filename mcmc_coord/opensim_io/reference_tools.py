@@ -4,7 +4,11 @@ Tests compare the fast code against these; they are never used in a run's hot lo
 """
 from __future__ import annotations
 
+import re
 import tempfile
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +16,7 @@ import opensim as osim
 
 from ..config import RunConfig
 from ..formats import Table, read_storage, write_storage
+from . import coupled
 from .model import build_model
 from .prepare import _muscle_forces, _set_kinematics, external_force_specs, resolve_files, window_kinematics
 
@@ -22,7 +27,8 @@ class TrialModel:
     def __init__(self, cfg: RunConfig, data_root: Path | None = None):
         self.cfg = cfg
         self.files = resolve_files(cfg, data_root)
-        self.built = build_model(cfg, self.files.model, self.files.grf, external_force_specs(cfg, self.files))
+        self.built = build_model(cfg, self.files.model, self.files.grf, external_force_specs(cfg, self.files),
+                                 actuators=self.files.actuators)
         _, self.kin, self.rows = window_kinematics(cfg, self.files, self.built.model)
 
     @property
@@ -79,38 +85,88 @@ class TrialModel:
             return read_storage(result)
 
 
-def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strength: dict[str, float] | None = None,
-                   joints=None, data_root: Path | None = None, name: str = "so",
-                   convergence: float = 1e-4, max_iterations: int = 100) -> dict[str, Path]:
-    """OpenSim's own StaticOptimization, then its JointReaction on the SO forces (two AnalyzeTool
-    passes: JointReaction reads its forces file when the run starts).
+@dataclass
+class ToolRun:
+    """Files and facts of one OpenSim StaticOptimization + JointReaction run."""
 
-    The model gets the run's reserves (the same actuators our solver has); ``strength`` scales
-    named muscles' max isometric force (a model carrying an effect), ``exponent`` is the tool's
-    activation exponent. Kinematics: the coordinates file with the configured low-pass (the tool's
-    own padding, IIR filter and GCV splines); ground reactions from the trial's external forces.
-    Returns the activation, force and reaction-load files. ``convergence`` and ``max_iterations``
-    are the tool's IPOPT settings (defaults: the tool's own; at 1e-4 its solution can sit up to
-    ~3 % BW of contact force away from the optimum in early stance, at 1e-7 it equals ours).
-    """
+    activation: Path
+    force: Path
+    reaction: Path
+    coordinates: Path  # the coordinates file the tool was given
+    failed_times: tuple[float, ...]  # frames where IPOPT reported no solution (s)
+    seconds: float
+
+    def __getitem__(self, key: str) -> Path:  # the old dict interface: out["reaction"]
+        return getattr(self, key)
+
+
+FAILED = re.compile(r"could not find a solution at time = ([-+\d.eE]+)")
+
+
+def tool_coordinates(cfg: RunConfig, files, out_dir: Path, model: osim.Model, clean: bool = True) -> Path:
+    """The coordinates file to give OpenSim's tools: a cleaned copy (``coupled.write_clean``:
+    rotational and coupler-dependent columns in radians, dependent columns from their coupler)
+    unless ``clean=False`` (the file as it is, e.g. to show what OpenSim does with it)."""
+    if not clean:
+        return files.coordinates
+    return coupled.write_clean(model, read_storage(files.coordinates), Path(out_dir) / "coordinates_clean.sto")
+
+
+def _external_loads_file(cfg: RunConfig, files, out_dir: Path) -> Path:
+    """The dataset's ExternalLoads XML with its data file made absolute, else one written from the
+    configured [[trial.external_forces]]."""
     from .prepare import _write_loads_xml
 
+    path = Path(out_dir) / "external_loads.xml"
+    if files.external_loads is not None:
+        root = ET.parse(files.external_loads)
+        node = root.getroot().find(".//datafile")
+        node.text = str(files.grf)
+        root.write(path)
+    else:
+        _write_loads_xml(external_force_specs(cfg, files), files.grf, path)
+    return path
+
+
+def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strength: dict[str, float] | None = None,
+                   joints=None, data_root: Path | None = None, name: str = "so",
+                   convergence: float = 1e-4, max_iterations: int = 100, clean_coordinates: bool = True) -> ToolRun:
+    """OpenSim's own StaticOptimization, then its JointReaction on the SO forces (two AnalyzeTool
+    passes: JointReaction reads its forces file when the run starts), set up as a user would.
+
+    The model is the dataset's, with the run's reserves (optimal forces from ``reserves.actuators``
+    where configured, e.g. the dataset's ForceSet.xml, else the configured strengths: the same
+    actuators our solver has) and the tool's ``use_model_force_set``; ``strength`` scales named
+    muscles' max isometric force (a model carrying an effect); ``exponent`` is the tool's activation exponent. Kinematics: a cleaned copy of the coordinates
+    file (``tool_coordinates``; ``clean_coordinates=False`` gives the tool the file unchanged, which
+    on files with coupled columns in degrees makes its patella speeds 57x too large), the
+    configured low-pass (the tool's padding, IIR filter and GCV splines), every
+    ``trial.frame_stride``-th row; ground reactions from the dataset's ExternalLoads XML (or the
+    configured external forces). ``convergence`` and ``max_iterations`` are the tool's IPOPT
+    settings (defaults: the tool's own; at 1e-4 its solution can sit up to ~3 % BW of contact force
+    away from the optimum in early stance). Frames where IPOPT reports no solution are counted
+    from the tool's log (``failed_times``).
+    """
+    t0 = time.perf_counter()
     files = resolve_files(cfg, data_root)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     name = name.replace(".", "p")  # OpenSim takes anything after a dot for the file extension
-    loads_xml = out_dir / "external_loads.xml"
-    _write_loads_xml(external_force_specs(cfg, files), files.grf, loads_xml)
+    loads_xml = _external_loads_file(cfg, files, out_dir)
     joints = tuple(joints or ())
+    probe = build_model(cfg, files.model, files.grf, (), with_external=False, actuators=files.actuators)
+    coords = tool_coordinates(cfg, files, out_dir, probe.model, clean_coordinates)
+    log_file = out_dir / f"{name}_opensim.log"
 
     def analyze(analysis, tool_name):
-        built = build_model(cfg, files.model, files.grf, (), strength=strength, with_external=False)
+        built = build_model(cfg, files.model, files.grf, (), strength=strength, with_external=False,
+                            actuators=files.actuators)
         tool = osim.AnalyzeTool()
         tool.setName(tool_name)
         tool.getAnalysisSet().cloneAndAppend(analysis)  # before setModel, which copies them in
         tool.setModel(built.model)
         tool.setResultsDir(str(out_dir))
-        tool.setCoordinatesFileName(str(files.coordinates))
+        tool.setCoordinatesFileName(str(coords))
         tool.setLowpassCutoffFrequency(cfg.trial.ik_lowpass_hz if cfg.trial.ik_lowpass_hz > 0 else -1)
         tool.setExternalLoadsFileName(str(loads_xml))
         tool.setInitialTime(cfg.trial.start)
@@ -124,17 +180,27 @@ def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strengt
     so.setName("StaticOptimization")
     so.setStartTime(cfg.trial.start)
     so.setEndTime(cfg.trial.end)
+    so.setStepInterval(int(cfg.trial.frame_stride))
     so.setUseModelForceSet(True)
     so.setActivationExponent(float(exponent))
     so.setUseMusclePhysiology(True)
     so.setConvergenceCriterion(float(convergence))
     so.setMaxIterations(int(max_iterations))
-    analyze(so, name)
+    level = osim.Logger.getLevelString()
+    log_file.unlink(missing_ok=True)
+    osim.Logger.setLevelString("warn")  # the "could not find a solution" lines are warnings
+    osim.Logger.addFileSink(str(log_file))
+    try:
+        analyze(so, name)
+    finally:
+        osim.Logger.removeFileSink()
+        osim.Logger.setLevelString(level)
     force = out_dir / f"{name}_StaticOptimization_force.sto"
     jr = osim.JointReaction()
     jr.setName("JointReaction")
     jr.setStartTime(cfg.trial.start)
     jr.setEndTime(cfg.trial.end)
+    jr.setStepInterval(int(cfg.trial.frame_stride))
     jr.setForcesFileName(str(force))
     names, on, frame = osim.ArrayStr(), osim.ArrayStr(), osim.ArrayStr()
     for j in joints or ("all",):
@@ -145,9 +211,12 @@ def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strengt
     jr.setOnBody(on)
     jr.setInFrame(frame)
     analyze(jr, f"{name}_jr")
-    out = {"activation": out_dir / f"{name}_StaticOptimization_activation.sto", "force": force,
-           "reaction": out_dir / f"{name}_jr_JointReaction_ReactionLoads.sto"}
-    missing = [str(p) for p in out.values() if not p.is_file()]
+    failed = tuple(float(x.rstrip(".")) for x in FAILED.findall(log_file.read_text())) if log_file.is_file() else ()
+    out = ToolRun(out_dir / f"{name}_StaticOptimization_activation.sto", force,
+                  out_dir / f"{name}_jr_JointReaction_ReactionLoads.sto", coords, failed,
+                  round(time.perf_counter() - t0, 1))
+    missing = [str(p) for p in (out.activation, out.force, out.reaction) if not p.is_file()]
     if missing:
         raise RuntimeError(f"OpenSim did not write {', '.join(missing)}")
     return out
+

@@ -24,27 +24,35 @@ class WithheldCase:
     groups: dict = field(default_factory=dict)
 
 
-#: the shipped confusion-matrix cases
+#: strength families (moment-arm groups) and magnitudes of the confusion matrix
+FAMILIES = ("knee_crossing", "hip_abductors", "hip_extensors", "ankle_plantarflexors")
+MAGNITUDES = (0.8, 0.65, 0.5)
+
+#: the shipped confusion-matrix cases. A passive-force case is not made: OpenSim's
+#: StaticOptimization tool ignores passive fibre force (it uses the rigid-tendon active force per
+#: activation), so a model with scaled passive force gives the tool's output unchanged and the
+#: case would be a second control.
 CASES = (
     WithheldCase("control", "none"),
-    WithheldCase("knee_extensors_0.70", "strength:knee_extensors", 0.70),
-    WithheldCase("hip_abductors_1.30", "strength:hip_abductors", 1.30),
-    WithheldCase("ankle_plantarflexors_0.70", "strength:ankle_plantarflexors", 0.70),
-    WithheldCase("hip_extensors_0.75", "strength:hip_extensors", 0.75),
+    *(WithheldCase(f"{g}_{m:.2f}", f"strength:{g}", m) for g in FAMILIES for m in MAGNITUDES),
     WithheldCase("cost_exponent_3", "cost_exponent", 3.0),
 )
 
 
 def generate(case: WithheldCase, cfg: RunConfig, trial: PreparedTrial, out_dir: Path) -> Path:
-    """OpenSim SO + JR on the trial's model carrying the case's effect; returns the reaction storage."""
-    from ..effects import muscle_groups
+    """OpenSim SO + JR on the trial's model carrying the case's effect; returns the reaction storage
+    (made again only when it is missing from ``out_dir``)."""
+    from ..effects import all_groups
 
     strength, exponent = None, 2.0
     if case.family.startswith("strength:"):
-        members = muscle_groups(trial)[case.family.split(":", 1)[1]]
+        members = all_groups(trial)[case.family.split(":", 1)[1]]
         strength = {m: case.value for m in members}
     elif case.family == "cost_exponent":
         exponent = case.value
+    done = Path(out_dir) / f"{case.name.replace('.', 'p')}_jr_JointReaction_ReactionLoads.sto"
+    if done.is_file():
+        return done
     out = run_opensim_so(cfg, out_dir, exponent=exponent, strength=strength, joints=trial.joints,
                          convergence=1e-7, max_iterations=1000, name=f"{case.name}")
-    return out["reaction"]
+    return out.reaction
