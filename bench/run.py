@@ -261,60 +261,16 @@ def bench_analysis() -> dict:
             "machine": machine()}
 
 
-def _withheld_case(args):
-    """One (case, stride) of OpenSim-generated data (a worker process)."""
-    case_index, stride_index, out = args
-    from mcmc_coord.config import apply_preset, load_config
-    from mcmc_coord.opensim_io.prepare import prepare
-    from mcmc_coord.opensim_io.withheld import CASES, generate
-    from mcmc_coord.strides import stride_configs
-
-    cfg = apply_preset(stride_configs(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"), 3)[stride_index], "opensim-so")
-    trial, _ = prepare(cfg)
-    case = CASES[case_index]
-    return str(generate(case, cfg, trial, Path(out) / case.name / cfg.trial.name))
-
-
 def bench_withheld() -> dict:
-    """Confusion matrix of the blind diagnosis over every shipped withheld-effect case: data made by
-    OpenSim SO + JR (tight convergence) on three strides of the Uhlrich subject with one effect."""
-    import tempfile
+    """The withheld-effect confusion matrix across models: generation and diagnosis live in
+    bench/withheld.py (``python bench/withheld.py --help``); this runs it with its defaults."""
+    import importlib.util
 
-    from mcmc_coord.config import apply_preset, load_config
-    from mcmc_coord.opensim_io.prepare import prepare
-    from mcmc_coord.opensim_io.withheld import CASES
-    from mcmc_coord.diagnose.workflow import run_diagnosis
-    from mcmc_coord.strides import stride_configs
-
-    strides = stride_configs(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"), 3)
-    for s in strides:
-        prepare(apply_preset(s, "opensim-so"))
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="mcmc_coord_withheld_") as out:
-        jobs = [(c, k, out) for c in range(len(CASES)) for k in range(len(strides))]
-        with ProcessPoolExecutor(2) as pool:
-            paths = list(pool.map(_withheld_case, jobs))
-        t_gen = time.perf_counter() - t0
-        cases, t_diag = [], []
-        for c, case in enumerate(CASES):
-            measured = paths[c * len(strides):(c + 1) * len(strides)]
-            t1 = time.perf_counter()
-            res = run_diagnosis(strides, measured, preset="opensim-so", mc_samples=100, log=lambda m: None)
-            t_diag.append(time.perf_counter() - t1)
-            value = next(iter(res["verdict_params"].values()), None)
-            cases.append({"case": case.name, "truth": case.family, "truth_value": case.value, "verdict": res["verdict"],
-                          "fitted_value": value, "magnitude_error": None if value is None or case.value is None
-                          else round(abs(value - case.value), 4),
-                          "top3": [(r["effect"], round(r["shrink_pct"], 1)) for r in res["ranking"][:3]],
-                          "gap_before_bw": [round(g, 4) for g in res["gap_before_per_trial"]]})
-    families = sorted({c["truth"] for c in cases} | {c["verdict"] for c in cases})
-    matrix = {t: {v: sum(1 for c in cases if c["truth"] == t and c["verdict"] == v) for v in families} for t in families}
-    right = sum(c["truth"] == c["verdict"] for c in cases)
-    errors = [c["magnitude_error"] for c in cases if c["magnitude_error"] is not None]
-    return {"benchmark": "withheld", "cases": cases, "right_family_pct": round(100 * right / len(cases), 1),
-            "magnitude_error_max": max(errors) if errors else None, "confusion_matrix": matrix,
-            "generation_s": round(t_gen, 1), "diagnosis_s_per_case": round(float(np.mean(t_diag)), 1),
-            "trials_per_case": len(strides), "machine": machine()}
+    spec = importlib.util.spec_from_file_location("bench_withheld", ROOT / "bench" / "withheld.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main([])
+    return json.loads((RESULTS / "withheld.json").read_text())
 
 
 def bench_diagnose() -> dict:

@@ -175,13 +175,17 @@ def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None):
 
 def cohort(cohort_file: str | Path, out: str | Path | None = None, *, configs: Path | None = None,
            run_missing: bool = False, samples: int | None = None, executor="local", cache: Path | None = None,
-           log=None) -> Path:
+           log=None, reserve_threshold: float | None = None) -> Path:
     """Tables and figures comparing groups of runs (``configs/cohorts/*.toml``); with
     ``run_missing`` the members without a complete run are run first. Returns the HTML page."""
     from .analysis.cohorts import load_cohort, run_cohort
     from .datasets import CONFIG_DIR
 
     c = load_cohort(cohort_file)
+    if reserve_threshold is not None:
+        import dataclasses
+
+        c = dataclasses.replace(c, reserve_threshold=float(reserve_threshold))
     out = Path(out) if out is not None else Path("runs") / f"cohort-{c.name}"
     log = log or (lambda msg: None)
     ctx = _executor(executor, log) if run_missing else contextlib.nullcontext(None)

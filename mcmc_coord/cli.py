@@ -129,13 +129,41 @@ def _apply_overrides(cfg: RunConfig, args) -> RunConfig:
     return cfg
 
 
+def _apply_contact(cfg: RunConfig, args) -> RunConfig:
+    """``--contact-alpha/--contact-joint/--contact-form`` into ``[objective] contact`` (validated)."""
+    import dataclasses
+
+    from .config import validate
+
+    changes = {k: getattr(args, f"contact_{k}") for k in ("alpha", "joint", "form")
+               if getattr(args, f"contact_{k}", None) is not None}
+    if not changes:
+        return cfg
+    contact = dataclasses.replace(cfg.objective.contact, **changes)
+    cfg = dataclasses.replace(cfg, objective=dataclasses.replace(cfg.objective, contact=contact))
+    validate(cfg)
+    return cfg
+
+
+def _contact_arguments(sp) -> None:
+    sp.add_argument("--contact-alpha", type=float, dest="contact_alpha", metavar="ALPHA",
+                    help="weight of a joint-contact-force term in the SO objective (Amiri and Bull 2022): "
+                         "+ ALPHA x |F|/BW (linear) or ALPHA x (|F|/BW)^2 (squared); 0 = plain SO "
+                         "(default: objective.contact.alpha, 0)")
+    sp.add_argument("--contact-joint", choices=["hip", "knee"], dest="contact_joint",
+                    help="the analysed leg's joint of that term (default: objective.contact.joint, hip)")
+    sp.add_argument("--contact-form", choices=["linear", "squared"], dest="contact_form",
+                    help="linear: |F|/BW by iterative linearisation, as the paper; squared: exact quadratic "
+                         "(default: objective.contact.form, linear)")
+
+
 def cmd_run(args) -> int:
     """``mcmc-coord run``: ``api.run`` with the command line's overrides and cluster; prints the results folder."""
     from workers.cluster import ClusterSpec
 
     from . import api
 
-    cfg = _apply_overrides(_config(args), args)
+    cfg = _apply_overrides(_apply_contact(_config(args), args), args)
     out = Path(args.out or Path("runs") / cfg.name)
     run = api.run(cfg, out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log, verbose=args.verbose,
                   progress=Progress(f"{cfg.trial.name}/{cfg.run.condition}"))
@@ -169,7 +197,8 @@ def cmd_cohort(args) -> int:
     from . import api
 
     page = api.cohort(args.cohort, args.out, configs=args.configs, run_missing=args.run_missing, samples=args.samples,
-                      executor=ClusterSpec.from_args(args), cache=args.cache, log=_log)
+                      executor=ClusterSpec.from_args(args), cache=args.cache, log=_log,
+                      reserve_threshold=args.reserve_threshold)
     _log(f"cohort report: {page} (tables: {page.with_name('cohort.md')})")
     print(page)
     return 0
@@ -181,7 +210,7 @@ def cmd_modes(args) -> int:
 
     from . import api
 
-    report = api.modes(_config(args), cache=args.cache, log=_log)
+    report = api.modes(_apply_contact(_config(args), args), cache=args.cache, log=_log)
     _print_modes(report.metrics)
     if args.json:
         write_text_atomic(args.json, json.dumps(report.to_dict()["modes"], indent=1))
@@ -209,7 +238,8 @@ def cmd_calibrate(args) -> int:
 
     report = api.calibrate(_config(args), args.strides, args.calibrate_on, objective=args.objective, mode=args.mode,
                            dynamics=args.dynamics, lengths=args.lengths, length_grid=args.length_grid,
-                           maxiter=args.maxiter, seed=args.seed, cache=args.cache, log=_log)
+                           maxiter=args.maxiter, seed=args.seed, cache=args.cache, log=_log,
+                           jcf_joint=args.jcf_joint, write_config=args.write_config)
     out = report.to_dict()
     print(json.dumps(out["calibration"], indent=1))
     if args.json:
@@ -337,11 +367,14 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("config", help=CONFIG_HELP)
     pr.add_argument("--samples", type=_positive_int,
                     help="weight vectors to solve, sample 0 = all ones (default: run.samples, 10000 in the shipped configs)")
-    pr.add_argument("--sampler", choices=["iid", "mcmc", "replay"],
-                    help="iid: independent uniform levels; mcmc: Metropolis-Hastings; replay: rows of run.weight_file "
+    pr.add_argument("--sampler", choices=["iid", "mcmc", "replay", "tempering"],
+                    help="iid: independent uniform levels (unbiased bands); replay: rows of run.weight_file; mcmc: "
+                         "Metropolis-Hastings; tempering: replica exchange toward a target, for the band edges "
                          "(default: run.sampler, iid)")
-    pr.add_argument("--target", choices=list(TARGETS),
-                    help="mcmc target density (default: run.target, uniform)")
+    pr.add_argument("--target", choices=list(TARGETS), metavar="JOINT_STAT_DIR",
+                    help="target of mcmc/tempering: uniform, or <knee|hip|ankle|patellofemoral>_<peak|impulse>_"
+                         "<low|high>, e.g. knee_impulse_low; weighted sums and muscle forces via [run] target = {...} "
+                         "(default: run.target, uniform)")
     pr.add_argument("--seed", type=int, help="random seed of the sampler (default: run.seed, 0)")
     pr.add_argument("--condition", choices=list(CONDITIONS),
                     help="emg_constrained bounds activations by the EMG band (default: run.condition, unconstrained)")
@@ -351,6 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--chunk-size", type=_positive_int, dest="chunk_size",
                     help="samples per task and per Parquet file (default: run.chunk_size, 500)")
     pr.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    _contact_arguments(pr)
     add_cluster_arguments(pr)  # --scheduler, --workers, --cluster slurm|pbs, --jobs, ... (workers/cluster.py)
     pr.add_argument("--out", type=Path, help="run folder; the same folder again resumes (default: runs/<config name>)")
     pr.add_argument("--cache", type=Path, help=CACHE_HELP)
@@ -368,12 +402,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_cluster_arguments(pc)
     pc.add_argument("--cache", type=Path, help=CACHE_HELP)
     pc.add_argument("--out", type=Path, help="cohort report folder (default: runs/cohort-<name>)")
+    pc.add_argument("--reserve-threshold", type=float, dest="reserve_threshold", metavar="NM",
+                    help="EMG cohorts: also report band-width ratios without the solutions whose analysed-leg "
+                         "reserves exceed NM N.m (default: the cohort file's reserve_threshold, none)")
 
     pm = _subcommand(sub, "modes", "EMG-driven, -hybrid, -assisted and SO on one trial, with R2/RMSE", cmd_modes)
     pm.add_argument("config", help=CONFIG_HELP + " (with [emg] channels)")
     pm.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     pm.add_argument("--json", type=Path, help="also write the metrics table as JSON to this file")
     pm.add_argument("--cache", type=Path, help=CACHE_HELP)
+    _contact_arguments(pm)
 
     pk = _subcommand(sub, "calibrate", "calibrate strengths (activation dynamics, lengths) on strides of a trial",
                      cmd_calibrate)
@@ -385,6 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the first K strides calibrate, the rest evaluate (default: 4)")
     pk.add_argument("--objective", choices=["minMoments", "minJCF"], default="minMoments",
                     help="calibration objective (default: minMoments)")
+    pk.add_argument("--jcf-joint", choices=["hip", "knee"], default="knee", dest="jcf_joint",
+                    help="joint whose peak contact force of stance minJCF adds (the EMG-informed HJCF paper's minHJCF: "
+                         "hip), and whose peaks 1/2 the held-out statistics report (default: knee)")
+    pk.add_argument("--write-config", type=Path, dest="write_config", metavar="OUT.toml",
+                    help="write the configuration with the calibrated strengths ([calibrated] strength, per muscle) "
+                         "and dynamics ([emg]) for run, modes and diagnose (default: not written)")
     pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid",
                     help="neural-solution mode the calibration drives (default: emg_hybrid)")
     pk.add_argument("--dynamics", action="store_true", help="also calibrate the activation dynamics A, C1, C2")

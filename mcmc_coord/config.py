@@ -37,9 +37,12 @@ from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
 
 Condition = Literal["unconstrained", "emg_constrained"]
-Target = Literal["uniform", "knee_impulse_high", "knee_impulse_low", "knee_peak_high", "knee_peak_low"]
+Sampler = Literal["iid", "mcmc", "replay", "tempering"]
 CONDITIONS = get_args(Condition)
-TARGETS = get_args(Target)
+#: the named targets (string forms of one joint); ``run.target`` also takes muscle and table forms
+#: (``targets.parse_target``)
+TARGETS = ("uniform",) + tuple(f"{j}_{s}_{d}" for j in ("knee", "hip", "ankle", "patellofemoral")
+                              for s in ("impulse", "peak") for d in ("high", "low"))
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,12 @@ class ReserveSpec:
     contralateral_strength: float = 100.0  # used when the contralateral muscles are replaced
     residual_strength: float = 100.0  # pelvis, lumbar and any coordinate no muscle crosses
     weight: float = 1.0
+    # an OpenSim actuator file (ForceSet XML, as OpenSim's tools take it, e.g. "0_xml/ForceSet.xml"):
+    # each coordinate's reserve gets the optimal force of the file's CoordinateActuator on it
+    actuators: str = ""
+    # a muscle-crossed coordinate the file lacks: "default" = the configured strength above,
+    # "error" = refuse the configuration (residual coordinates always fall back to residual_strength)
+    actuators_missing: Literal["default", "error"] = "default"
 
 
 @dataclass(frozen=True)
@@ -124,7 +133,7 @@ class ReactionSpec:
 @dataclass(frozen=True)
 class RunSpec:
     samples: int = 10_000
-    sampler: Literal["iid", "mcmc", "replay"] = "iid"
+    sampler: Sampler = "iid"
     seed: int = 0
     condition: Condition = "unconstrained"
     report: Literal["consistent", "reference"] = "consistent"  # "consistent": forces that match the moments; "reference": post-hoc
@@ -138,8 +147,25 @@ class RunSpec:
     burn_in: int = 200
     thin: int = 13
     proposal_size: int = 3
-    target: Target = "uniform"
+    # a string (knee_impulse_low, hip_peak_high, force:glmed_impulse_high) or a table
+    # {joint|terms|muscles, statistic, direction}; see mcmc_coord.targets
+    target: str | dict[str, Any] = "uniform"
     beta: float = 10.0
+    # replica exchange (sampler = "tempering", mcmc_coord.tempering): `chains` ensembles of `rungs`
+    # replicas; every step solves chains x rungs proposals in `pieces` parallel chunks (so
+    # run.samples must be a multiple of chains x rungs); neighbouring rungs try to swap every
+    # `swap_every` steps; inverse temperatures run from 1 (the target) to beta_min, spaced
+    # geometrically or adapted toward equal swap rates during the first adapt_fraction of the steps
+    # (then frozen; those steps are left out of the chain diagnostics, their solutions are kept)
+    rungs: int = 3
+    swap_every: int = 1
+    ladder: Literal["adaptive", "geometric"] = "adaptive"
+    beta_min: float = 0.1
+    adapt_fraction: float = 0.2
+    pieces: int = 2
+    # "marginal": changed muscles draw levels from the rung's learned level frequencies
+    # (Hastings-corrected; mixes far better on near-additive statistics); "uniform": symmetric
+    proposal: Literal["marginal", "uniform"] = "marginal"
 
 
 @dataclass(frozen=True)
@@ -150,16 +176,67 @@ class EMGSpec:
     channels: dict[str, tuple[str, ...]] = field(default_factory=dict)  # channel -> [muscles]
     scale: dict[str, float] = field(default_factory=dict)  # channel -> amplitude factor (EMG not normalised to MVC)
     tolerance: float = 0.02  # |a - emg| <= tolerance in the emg_constrained condition
-    activation_dynamics: bool = False  # seed 000 eqs. 1-2 on the EMG before synchronisation
+    activation_dynamics: bool = False  # the EMG-informed HJCF paper, eqs. 1-2 on the EMG before synchronisation
     c1: float = -0.5
     c2: float = -0.5
     shape: float = -0.1
     delay_s: float = 0.0
-    # EMG-assisted mode (seed 000 eq. 5): weights of the moment error (per N.m^2), of the squared
+    # EMG-assisted mode (the EMG-informed HJCF paper, eq. 5): weights of the moment error (per N.m^2), of the squared
     # activations and of the squared EMG deviation
     assisted_alpha: float = 1.0
     assisted_beta: float = 1.0
     assisted_gamma: float = 100.0
+    # the published MATLAB implementation's optional pair constraints, applied in the emg_constrained
+    # condition (``mcmc_coord.emg.pair_ties``): ratio_pairs = [[m1, m2, ratio], ...] holds
+    # a_m1 = ratio * a_m2 exactly, ratio a positive number or "emg" (EMG_m1 / EMG_m2 per frame, the
+    # MATLAB EMG1/(EMG1+EMG2) fraction); equal_pairs = [[m1, m2], ...] holds a_m1 = a_m2. An "emg"
+    # pair is dropped at frames where EMG_m1 + EMG_m2 <= ratio_threshold (MATLAB's emgSumThreshold)
+    # or either EMG is zero. A muscle may appear in one pair only.
+    ratio_pairs: tuple[tuple[str | float, ...], ...] = ()
+    equal_pairs: tuple[tuple[str, ...], ...] = ()
+    ratio_threshold: float = 0.0
+
+    def __post_init__(self):  # TOML gives nested lists; keep the frozen spec hashable
+        for name in ("ratio_pairs", "equal_pairs"):
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple)):
+                object.__setattr__(self, name, tuple(tuple(v) if isinstance(v, (list, tuple)) else v for v in value))
+
+
+@dataclass(frozen=True)
+class ContactSpec:
+    """A joint-contact-force term in the SO objective (Amiri and Bull 2022, eq. 1, FreeBody):
+    ``sum w a^2 + alpha * |F_joint| / BW`` (form "linear", as the paper) or
+    ``+ alpha * |F_joint|^2 / BW^2`` (form "squared"); alpha = 0 switches it off (plain SO)."""
+
+    joint: Literal["hip", "knee"] = "hip"  # the analysed leg's joint
+    form: Literal["linear", "squared"] = "linear"
+    alpha: float = 0.0
+
+
+@dataclass(frozen=True)
+class ObjectiveSpec:
+    """Terms added to the weighted-SO objective of runs and modes (see ``mcmc_coord.solve``)."""
+
+    contact: ContactSpec = field(default_factory=ContactSpec)
+
+    @property
+    def active(self) -> bool:
+        return self.contact.alpha > 0
+
+
+@dataclass(frozen=True)
+class CalibratedSpec:
+    """Per-muscle results of ``mcmc-coord calibrate --write-config`` (the EMG-informed HJCF paper):
+    factors on the maximum isometric force of named muscles, applied by every solve of runs and
+    modes (exact for Millard muscles). ``source`` says what produced them."""
+
+    strength: dict[str, float] = field(default_factory=dict)  # muscle -> factor on max isometric force
+    source: str = ""
+
+    @property
+    def active(self) -> bool:
+        return bool(self.strength)
 
 
 @dataclass(frozen=True)
@@ -185,6 +262,8 @@ class RunConfig:
     run: RunSpec = field(default_factory=RunSpec)
     effects: EffectSpec = field(default_factory=EffectSpec)
     emg: EMGSpec = field(default_factory=EMGSpec)
+    objective: ObjectiveSpec = field(default_factory=ObjectiveSpec)
+    calibrated: CalibratedSpec = field(default_factory=CalibratedSpec)
     source: str = ""
 
     def prepare_key(self) -> dict[str, Any]:
@@ -225,7 +304,17 @@ def _build(cls, table: dict, where: str):
         raise ConfigError(f"[{where}] {exc}") from None
 
 
-SECTIONS = ("trial", "model", "reserves", "reactions", "run", "effects", "emg")
+SECTIONS = ("trial", "model", "reserves", "reactions", "run", "effects", "emg", "objective", "calibrated")
+
+
+def _build_objective(table, where: str = "objective") -> ObjectiveSpec:
+    """[objective] with its nested ``contact = {joint, form, alpha}`` table."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{where}] must be a table, not {table!r}")
+    table = dict(table)
+    contact = table.pop("contact", {})
+    spec = _build(ObjectiveSpec, table, where)
+    return dataclasses.replace(spec, contact=_build(ContactSpec, contact, f"{where}.contact"))
 
 
 def config_from_dict(raw: dict, source: str = "") -> RunConfig:
@@ -253,6 +342,8 @@ def config_from_dict(raw: dict, source: str = "") -> RunConfig:
         run=_build(RunSpec, raw.get("run", {}), "run"),
         effects=_build(EffectSpec, raw.get("effects", {}), "effects"),
         emg=_build(EMGSpec, raw.get("emg", {}), "emg"),
+        objective=_build_objective(raw.get("objective", {})),
+        calibrated=_build(CalibratedSpec, raw.get("calibrated", {}), "calibrated"),
         source=source,
     )
     validate(cfg)
@@ -403,6 +494,21 @@ def _at_least(n):
     return lambda v: v >= n
 
 
+def _target_problem(value) -> str | None:
+    from .targets import TargetError, parse_target  # light: no solver imports
+
+    try:
+        parse_target(value)
+    except TargetError as exc:
+        return str(exc)
+    return None
+
+
+_TARGET_FORMS = ("'uniform', '<joint>_<peak|impulse>_<high|low>' (hip, knee, ankle, patellofemoral), "
+                 "'force:<muscle>[+<muscle>]_<peak|impulse>_<high|low>' or a table {joint|terms|muscles, "
+                 "statistic, direction}")
+
+
 RULES: tuple[Rule, ...] = (
     Rule("trial.body_mass_kg", lambda v: v is None or v > 0, "a positive mass in kg (or leave it out: the model's)"),
     Rule("trial.ik_lowpass_hz", _at_least(0), "a cut-off frequency >= 0 Hz (0: no filtering)"),
@@ -423,6 +529,12 @@ RULES: tuple[Rule, ...] = (
     Rule("run.thin", _at_least(1), "at least 1"),
     Rule("run.proposal_size", _at_least(1), "at least 1"),
     Rule("run.beta", _positive, "a positive inverse temperature"),
+    Rule("run.target", lambda v: _target_problem(v) is None, "one of " + _TARGET_FORMS),
+    Rule("run.rungs", _at_least(1), "at least 1"),
+    Rule("run.swap_every", _at_least(1), "at least 1"),
+    Rule("run.beta_min", lambda v: 0 < v < 1, "an inverse temperature in (0, 1) (the hottest rung's)"),
+    Rule("run.adapt_fraction", lambda v: 0 <= v <= 0.9, "a fraction of the steps in [0, 0.9]"),
+    Rule("run.pieces", _at_least(1), "at least 1"),
     Rule("emg.tolerance", _positive, "a positive activation tolerance"),
     Rule("emg.scale", _positive, "a positive amplitude factor", each=True),
     Rule("emg.channels", bool, "a non-empty list of muscle names", each=True),
@@ -434,6 +546,14 @@ RULES: tuple[Rule, ...] = (
     Rule("emg.assisted_beta", _positive, "a positive weight"),
     Rule("emg.assisted_gamma", _at_least(0), "a weight >= 0"),
     Rule("effects.strength", _positive, "a positive factor on the maximum isometric force", each=True),
+    Rule("emg.ratio_threshold", _at_least(0), "an EMG sum >= 0"),
+    Rule("emg.ratio_pairs", lambda v: len(v) == 3 and all(isinstance(m, str) for m in v[:2])
+         and (v[2] == "emg" or (not isinstance(v[2], (str, bool)) and v[2] > 0)),
+         "[muscle, muscle, ratio] with a positive ratio or \"emg\"", each=True),
+    Rule("emg.equal_pairs", lambda v: len(v) == 2 and all(isinstance(m, str) for m in v),
+         "[muscle, muscle]", each=True),
+    Rule("objective.contact.alpha", _at_least(0), "a weight >= 0 (0: no contact-force term)"),
+    Rule("calibrated.strength", _positive, "a positive factor on the maximum isometric force", each=True),
 )
 
 
@@ -485,7 +605,7 @@ def data_paths(cfg: RunConfig) -> dict[str, str]:
     t = cfg.trial
     paths = {"trial.model": t.model, "trial.coordinates": t.coordinates, "trial.grf": t.grf,
              "trial.external_loads": t.external_loads, "trial.emg": t.emg, "emg.file": cfg.emg.file,
-             "run.weight_file": cfg.run.weight_file}
+             "run.weight_file": cfg.run.weight_file, "reserves.actuators": cfg.reserves.actuators}
     if t.inverse_dynamics != "compute":
         paths["trial.inverse_dynamics"] = t.inverse_dynamics
     return {k: v for k, v in paths.items() if v}
@@ -512,6 +632,7 @@ def check_relations(cfg: RunConfig) -> list[str]:
         problems.append("give exactly one of trial.external_loads (XML) or [[trial.external_forces]]")
     if run.sampler == "replay" and not run.weight_file:
         problems.append("run.sampler = 'replay' needs run.weight_file")
+    problems += _tempering_relations(run)
     if len(set(run.levels)) != len(run.levels):
         problems.append(f"run.levels must be distinct weights, not {list(run.levels)!r}")
     if run.condition == "emg_constrained":
@@ -526,8 +647,44 @@ def check_relations(cfg: RunConfig) -> list[str]:
     unmapped = sorted(set(e.scale) - set(e.channels))
     if unmapped:
         problems.append(f"emg.scale names channel(s) not in emg.channels: {', '.join(unmapped)}")
+    problems += _pair_relations(e)
     if cfg.effects.active and not cfg.effects.label:
         problems.append("[effects] needs a label (it names the changed trial in the results)")
+    return problems
+
+
+def _pair_relations(e: EMGSpec) -> list[str]:
+    """Pair constraints: two distinct muscles, each in one pair only; an "emg" ratio needs both mapped."""
+    problems, seen = [], []
+    mapped = {m for ms in e.channels.values() for m in ms}
+    for key, pairs in (("emg.ratio_pairs", e.ratio_pairs), ("emg.equal_pairs", e.equal_pairs)):
+        for k, pair in enumerate(pairs):
+            if len(pair) != (3 if key == "emg.ratio_pairs" else 2):
+                continue  # the range rule names it
+            m1, m2 = pair[0], pair[1]
+            if m1 == m2:
+                problems.append(f"{key}[{k}] pairs {m1} with itself")
+            if key == "emg.ratio_pairs" and pair[2] == "emg" and not {m1, m2} <= mapped:
+                problems.append(f"{key}[{k}]: ratio \"emg\" needs both {m1} and {m2} in emg.channels")
+            seen += [m1, m2]
+    twice = sorted({m for m in seen if seen.count(m) > 1})
+    if twice:
+        problems.append(f"emg pair constraints name muscle(s) in more than one pair: {', '.join(twice)}")
+    return problems
+
+
+def _tempering_relations(run: RunSpec) -> list[str]:
+    if run.sampler != "tempering":
+        return []
+    batch = run.chains * run.rungs
+    problems = []
+    if run.target == "uniform":
+        problems.append("run.sampler = 'tempering' needs a run.target other than 'uniform' (use iid for uniform draws)")
+    if run.samples % batch or run.samples < 2 * batch:
+        problems.append(f"run.samples = {run.samples} must be a multiple of run.chains x run.rungs = {batch} "
+                        "(the solves of one step), at least two steps")
+    if batch % run.pieces:
+        problems.append(f"run.pieces = {run.pieces} must divide run.chains x run.rungs = {batch} (equal chunks)")
     return problems
 
 

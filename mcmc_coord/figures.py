@@ -160,3 +160,55 @@ def to_png(fig, dpi: int = 110) -> bytes:
     fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
     return buf.getvalue()
+
+
+def subject_radar_figure(ratios: dict[str, float], joint: str = "knee",
+                         title: str | None = None):
+    """The Monte Carlo paper's Fig. 1 (right): band-width ratio EMG-constrained / unconstrained of
+    one joint, one axis per subject (or stride), with the unconstrained reference (1) dashed."""
+    names = list(ratios)
+    values = [float(ratios[n]) for n in names]
+    if len(names) < 3:  # a polygon needs three axes: show the few units as bars instead
+        fig, ax = plt.subplots(figsize=(max(3.5, 1.2 * len(names)), 3.2))
+        ax.bar(range(len(names)), values, color="#1f5fbf", alpha=0.7)
+        ax.axhline(1.0, color="#303030", ls="--", lw=0.8, label="unconstrained (reference)")
+        ax.set_xticks(range(len(names)))
+        ax.set_xticklabels(names, fontsize=7, rotation=20)
+        ax.set_ylabel(f"{joint} band width ratio")
+        ax.legend(fontsize=7)
+        ax.set_title(title or f"{joint} band width ratio EMG / unconstrained", fontsize=9)
+        fig.tight_layout()
+        return fig
+    angles = np.linspace(0, 2 * np.pi, len(names), endpoint=False).tolist()
+    fig = plt.figure(figsize=(4.6, 4.6))
+    ax = fig.add_subplot(111, polar=True)
+    ax.plot(angles + angles[:1], [1.0] * (len(names) + 1), "--", color="#303030", lw=0.8, label="unconstrained")
+    ax.plot(angles + angles[:1], values + values[:1], color="#1f5fbf", label="EMG-constrained")
+    ax.fill(angles + angles[:1], values + values[:1], color="#1f5fbf", alpha=0.25)
+    ax.set_xticks(angles)
+    ax.set_xticklabels(names, fontsize=7)
+    ax.set_ylim(0, max(1.1, max(values) * 1.1))
+    ax.legend(fontsize=7, loc="lower right", bbox_to_anchor=(1.15, -0.1))
+    ax.set_title(title or f"{joint} band width ratio EMG / unconstrained, per unit", fontsize=9)
+    return fig
+
+
+def trace_figure(trace: np.ndarray, adapt_steps: int, ladder_history: np.ndarray, label: str):
+    """Replica exchange: the cold chain's statistic per chain against the step (the adaptation
+    steps shaded), and the inverse temperatures of the rungs while the ladder adapted."""
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.5, 3.2), gridspec_kw={"width_ratios": [3, 1.2]})
+    steps = np.arange(trace.shape[1])
+    for c in range(trace.shape[0]):
+        ax.plot(steps, trace[c], lw=0.6, alpha=0.8)
+    ax.axvspan(0, adapt_steps, color="#cccccc", alpha=0.5, lw=0, label="ladder adapting (not in diagnostics)")
+    ax.set_xlabel("step")
+    ax.set_ylabel(label)
+    ax.set_title("cold chain, one line per chain", fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    bx.plot(np.asarray(ladder_history), lw=1.0)
+    bx.set_yscale("log")
+    bx.set_xlabel("swap round while adapting")
+    bx.set_ylabel("inverse temperature")
+    bx.set_title("ladder", fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -78,6 +78,44 @@ def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):
     return lb, ub
 
 
+def condition_ties(cfg: RunConfig, trial, data_root=None):
+    """The EMG ratio and equal-activation pairs of the emg_constrained condition (``[emg]
+    ratio_pairs``, ``equal_pairs``) as ``solve.Ties``; None otherwise."""
+    if cfg.run.condition != "emg_constrained":
+        return None
+    from .emg import ties_for
+
+    return ties_for(cfg, trial, data_root)
+
+
+def objective_contact(cfg: RunConfig, trial):
+    """The ``[objective] contact`` term on the analysed leg's joint (``solve.ContactTerm``), or None."""
+    c = cfg.objective.contact
+    if not c.alpha > 0:
+        return None
+    from .analysis.curves import joint_for
+    from .solve import ContactTerm
+
+    return ContactTerm(joint_for(trial.joints, c.joint, trial.leg), c.form, c.alpha)
+
+
+def calibrated_strength(cfg: RunConfig, trial):
+    """(M,) factors of ``[calibrated] strength`` (muscle -> factor), or None."""
+    if not cfg.calibrated.active:
+        return None
+    import numpy as np
+
+    from .errors import ConfigError
+
+    unknown = sorted(set(cfg.calibrated.strength) - set(trial.muscles))
+    if unknown:
+        raise ConfigError(f"calibrated.strength names muscle(s) not in the model: {', '.join(unknown)}")
+    factors = np.ones(trial.n_muscles)
+    for m, f in cfg.calibrated.strength.items():
+        factors[trial.muscles.index(m)] = f
+    return factors
+
+
 def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
     """The sampler's settings and, for a Markov chain, its acceptance rates (for the plan and the report)."""
     run = cfg.run
@@ -110,6 +148,14 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
         f"({time.perf_counter() - t0:.1f} s; cache {folder})")
     map_fn = executor.bind(trial, ref)
+    extras = [k for k, on in (("[objective] contact", cfg.objective.active), ("[calibrated] strength", cfg.calibrated.active),
+                              ("emg pair constraints", bool(cfg.emg.ratio_pairs or cfg.emg.equal_pairs)
+                               and cfg.run.condition == "emg_constrained")) if on]
+    if extras and (cfg.run.sampler == "tempering" or (cfg.run.sampler == "mcmc" and cfg.run.target != "uniform")):
+        from .errors import ConfigError
+
+        raise ConfigError(f"{', '.join(extras)}: not applied by the target solves of a tempered sampler yet; "
+                          "use sampler iid/replay or target uniform")
     if cfg.run.sampler == "tempering":  # its solves are the run's chunks, made as the chain runs
         from .edge_run import run_tempering
 
@@ -124,12 +170,14 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
     weights = expand_weights(trial.muscles, sampled, leg)
     bounds = condition_bounds(cfg, trial, log=log)
+    ties, contact = condition_ties(cfg, trial), objective_contact(cfg, trial)
+    strength = calibrated_strength(cfg, trial)
     with RunLock(out):
         log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
         extra = {"versions": trial.versions, "input_sha256": trial.input_sha256}
         manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition,
                            sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
-                           extra_manifest=extra, bounds=bounds)
+                           extra_manifest=extra, bounds=bounds, ties=ties, contact=contact, strength=strength)
         if draws is not None:
             write_draws(out, trial.name, draws)
         diag = run_diagnostics(out, trial, cfg.run.condition, draws)

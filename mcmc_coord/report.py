@@ -12,9 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from . import figures
-from .analysis.bands import load_bands, run_trials, summarise
+from .analysis.bands import load_bands, reserve_dependence, run_trials, summarise
 from .analysis.compare import compare_conditions
 from .store import check_run, read_manifest
+
+#: reserves above this (N.m, analysed leg) flag a solution in the report (as the run diagnostics' 1 N.m)
+REPORT_RESERVE_NM = 1.0
 
 
 @dataclass
@@ -58,9 +61,14 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
     """HTML of one trial's conditions (bands, tables, strategies, diagnostics) and its numbers."""
     parts, summaries = [], {}
     for condition in conditions:
+        edges_html, edges, tempered = sampler_section(run, trial, condition, files)
+        if tempered:  # a tempered run's solutions are no uniform sample: edges only, never band tables
+            parts.append(edges_html)
+            summaries[condition] = edges
+            continue
         b = load_bands(run, trial, condition)
         s = summarise(b)
-        summaries[condition] = s
+        summaries[condition] = {**s, "edges": edges}
         t2, t3 = s["table2_knee_peaks"], s["table3_stance"]
         parts.append(f"<h3>{html.escape(trial)} / {html.escape(condition)}: {s['samples']} solutions</h3>")
         parts.append(_img(figures.band_figure(b), files, f"{trial}_{condition}_bands"))
@@ -78,6 +86,17 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                               f5["ankle"]["min_knee_vs_band_min"]],
                              ["max knee impulse", *f6["max_minus_ref"], f5["hip"]["max_knee_vs_band_max"],
                               f5["ankle"]["max_knee_vs_band_max"]]]))
+        if b.reserve is not None:
+            dep = reserve_dependence(b, REPORT_RESERVE_NM)
+            s["reserve_dependence"] = dep
+            parts.append(f"<p>Reserves inside the band: {dep['flagged_samples']} of {dep['samples']} solutions "
+                         f"({dep['flagged_fraction'] * 100:.1f} %) need more than {REPORT_RESERVE_NM:g} N.m of reserve at "
+                         f"some stance point of the analysed leg (max {dep['max_reserve_nm']:.2f} N.m"
+                         f"{'; the reference is one of them' if dep['reference_flagged'] else ''}). Mean band width "
+                         "with and without them (BW):</p>")
+            parts.append(_table(["joint", "all", "without flagged", "share from flagged (%)"],
+                                [[k, v["all"], v["without_flagged"], v["share_from_flagged_pct"]]
+                                 for k, v in dep["bandwidth_mean_bw"].items()]))
         muscles = s["fig78_knee_muscle_impulse_pct"]
         parts.append(_img(figures.bar_figure(
             {f"{k.replace('_', ' ')} impulse": d for k, d in muscles.items()},
@@ -87,9 +106,10 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
         parts.append(_img(figures.heatmap_figure({"min knee": w["min_knee"], "max knee": w["max_knee"]},
                                                  w["names"], "weights of the extreme strategies (Fig. 9)"),
                           files, f"{trial}_{condition}_extreme_weights"))
+        parts.append(edges_html)
     if {"unconstrained", "emg_constrained"} <= set(conditions):
         u, c = load_bands(run, trial, "unconstrained"), load_bands(run, trial, "emg_constrained")
-        comp = compare_conditions(u, c)
+        comp = compare_conditions(u, c, REPORT_RESERVE_NM if u.reserve is not None else None)
         summaries["comparison"] = comp
         parts.append("<h3>unconstrained vs EMG-constrained (same weight vectors)</h3>")
         parts.append(_img(figures.comparison_figure(u, c), files, f"{trial}_knee_comparison"))
@@ -104,6 +124,11 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                             [["increase (EMG larger)", rad["increase"]["mean"], rad["increase"]["sd"], rad["increase"]["n"]],
                              ["decrease (unconstrained larger)", rad["decrease"]["mean"], rad["decrease"]["sd"],
                               rad["decrease"]["n"]]]))
+        filt = comp.get("reserve_filter")
+        if filt and "bandwidth_ratio" in filt:
+            parts.append(f"<p>Without the {filt['excluded_pairs']} weight vectors whose analysed-leg reserves exceed "
+                         f"{filt['threshold_nm']:g} N.m in either condition: knee band width ratio "
+                         f"{filt['bandwidth_ratio']['knee']:.3f} (all: {comp['bandwidth_ratio']['knee']:.3f}).</p>")
         parts.append(f"<p>Wilcoxon signed-rank test on the knee areas: p = {w['p']:.3g} "
                      f"(median difference {w['median_difference']:.3g} BW x % stance).</p>")
     return "\n".join(parts), summaries
@@ -174,9 +199,11 @@ def _json_default(o):
     raise TypeError(type(o))
 
 
-def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out_dir: Path) -> Path:
-    """Cohort page: per-group knee bands, Fig. 5-9 across subjects, Tables 2-3 with tests."""
-    from .analysis.cohorts import markdown_tables
+def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out_dir: Path, emg: dict | None = None) -> Path:
+    """Cohort page: per-group knee bands, Fig. 5-9 across subjects, Tables 2-3 with tests; for an
+    EMG cohort (``emg``: ``cohorts.emg_cohort_tables``) also Table 1, the radar of the knee band-width
+    ratio across units and the across-unit Wilcoxon tests, with what the cohort can and cannot show."""
+    from .analysis.cohorts import emg_markdown, markdown_tables
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -222,13 +249,28 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
                 rows[f"{n} ({g})"] = w[which]
         body.append(_img(figures.heatmap_figure(rows, columns, f"weights of the {which.replace('_', ' ')} strategy (Fig. 9)")))
     md = markdown_tables(tables)
+    files = FigureFiles(out_dir / "figures")
+    if emg is not None:
+        body.append("<h2>Unconstrained vs EMG-constrained across units (Monte Carlo paper, Table 1, Fig. 1)</h2>")
+        body.append(f'<p class="note"><b>{html.escape(emg["scope"])}</b></p>')
+        for kind in ("knee", "hip", "ankle"):
+            ratios = {u: r[kind] for u, r in emg["bandwidth_ratio"].items()}
+            body.append(_img(figures.subject_radar_figure(ratios, kind), files, f"{cohort.name}_{kind}_ratio_radar"))
+        emd = emg_markdown(emg)
+        body.append(f"<pre>{html.escape(emd)}</pre>")
+        md = md + "\n\n" + emd
     body.append(f"<h2>Tables</h2><pre>{html.escape(md)}</pre>")
+    body.append('<p class="note">Definitions: band width = max - min over the solutions per stance point (BW; stance = '
+                "vertical GRF of the analysed foot > 20 N, 101 points); 10-90 = between the 10th and 90th percentiles; "
+                "impulses = areas under the normalised curves (BW x % stance, not the BW x s of diagnostics.json); "
+                "RAD = (area EMG-constrained - area unconstrained) / area unconstrained between the GRF peaks (%).</p>")
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(cohort.name)}</title>"
             f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>")
     out = out_dir / "cohort.html"
     out.write_text(page)
     (out_dir / "cohort.md").write_text(md + "\n")
-    (out_dir / "cohort.json").write_text(json.dumps(tables, indent=1, default=_json_default))
+    (out_dir / "cohort.json").write_text(json.dumps({**tables, "figures": [str(p.relative_to(out_dir)) for p in files.written]},
+                                                   indent=1, default=_json_default))
     return out
 
 
@@ -248,3 +290,62 @@ def build_diagnosis(result: dict, out: Path) -> Path:
             f"<body>{''.join(body)}</body></html>")
     Path(out).write_text(page)
     return Path(out)
+
+
+def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | None = None) -> tuple[str, dict, bool]:
+    """The edges of one (trial, condition) (``analysis.edges``) and, for a replica-exchange run,
+    its chain: warnings, cold-chain R-hat and ESS, trace figure, swap and acceptance per rung.
+    Returns (HTML, numbers, whether the solutions are a tempered, biased sample)."""
+    import pyarrow.parquet as pq
+
+    from .analysis.edges import edge_map, run_statistic, run_weights
+
+    sampler = read_manifest(run)["plans"][f"{trial}/{condition}"]["sampler"]
+    tempered = sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
+    target = sampler.get("target", "uniform") if tempered else "knee_impulse_high"
+    name = sampler.get("target_name", target if isinstance(target, str) else json.dumps(target))
+    weights, names = run_weights(run, trial)
+    values = run_statistic(run, trial, condition, target)
+    edges = {"statistic": name, "sampler": sampler.get("name"), **edge_map(values, weights, names)}
+    parts = []
+    if tempered:
+        parts.append(f"<h3>{html.escape(trial)} / {html.escape(condition)}: {values.size} solves, "
+                     f"{html.escape(sampler['name'])} toward {html.escape(name)}</h3>")
+        parts.append('<p class="note"><b>Tempered run: its solutions are biased toward the target (the cold chain '
+                     "samples the tilted target, the other rungs flatter versions of it), so no band, percentile or "
+                     "median of them is a Monte Carlo band; even the cold chain alone is biased by design. Use an iid "
+                     "run for bands; this run maps the edge.</b></p>")
+    else:
+        parts.append(f"<h4>edges of these {values.size} draws (compare with a replica-exchange run)</h4>")
+    diag_path = run / "diagnostics" / f"{trial}-{condition}.json"
+    diag = json.loads(diag_path.read_text()) if diag_path.is_file() else {}
+    for w in diag.get("warnings", []):
+        parts.append(f'<p class="note"><b>warning: {html.escape(w)}</b></p>')
+    rex = diag.get("tempering")
+    if rex:
+        folder = run / "sampler" / f"trial={trial}"
+        draws = pq.read_table(folder / "draws.parquet", columns=["value"])["value"].to_numpy()
+        states = pq.read_table(folder / "states.parquet")  # rows (step, chain, rung)
+        rung, sample, chain = (states[c].to_numpy() for c in ("rung", "sample", "chain"))
+        trace = draws[sample[rung == 0].reshape(-1, int(chain.max()) + 1).T]
+        hist = np.array([rex["ladder_beta_initial"], rex["ladder_beta"]])
+        parts.append(_img(figures.trace_figure(trace, rex["adapt_steps"], hist, name), files, f"{trial}_{condition}_trace"))
+        parts.append(_table(["cold chain after adaptation", "rank R-hat", "bulk ESS", "tail ESS", "draws"],
+                            [[k, v["rhat"], v["ess_bulk"], v["ess_tail"], v["draws"]] for k, v in rex["cold_chain"].items()]))
+        betas, acc = rex["ladder_beta"], rex["acceptance_per_rung"]
+        parts.append(_table(["rung", "inverse temperature", "move acceptance", "swap rate with next"],
+                            [[r, betas[r], acc[r], rex["swap_rate"][r] if r < len(betas) - 1 else ""]
+                             for r in range(len(betas))]))
+        edges["chain"] = rex
+    parts.append(_table(["", f"{name}", "sample", f"top {edges['top_count']} threshold", "muscles fixed in the top 1 %"],
+                        [[d, edges[d]["value"], edges[d]["sample"], edges[d]["threshold"],
+                          ", ".join(f"{m} {w:g}" for m, w in edges[d]["required"].items()) or "none"]
+                         for d in ("low", "high")]))
+    mean_level = {f"{d}est 1 %": [10 ** float(np.dot(np.log10(edges["levels"]), edges[d]["level_shares"][m]))
+                                  for m in names] for d in ("low", "high")}
+    rows = {f"{d}est": list(edges[d]["weights"].values()) for d in ("low", "high")} | mean_level
+    parts.append(_img(figures.heatmap_figure(rows, list(names), f"edge strategies of {name}: the extremes, and the "
+                                             "geometric mean weight among the top 1 %"), files,
+                      f"{trial}_{condition}_edge_weights"))
+    return "\n".join(parts), edges, tempered
+

@@ -41,6 +41,9 @@ class ChunkSpec:
     reserve_weight: float = 1.0
     lower: np.ndarray | None = None  # (F, M) activation bounds (EMG constraints)
     upper: np.ndarray | None = None
+    ties: object = None  # solve.Ties: EMG ratio / equal-activation pairs (emg_constrained)
+    contact: object = None  # solve.ContactTerm: [objective] contact term
+    strength: np.ndarray | None = None  # (M,) [calibrated] per-muscle factors on max isometric force
 
     def key(self, trial_name: str) -> ChunkKey:
         return ChunkKey(trial_name, self.condition, self.index)
@@ -52,7 +55,9 @@ def compute_chunk(spec: ChunkSpec, trial: PreparedTrial) -> dict:
     results and weights. Returns the manifest record, with the solver's residuals and fallbacks."""
     t0 = time.perf_counter()
     bounds = None if spec.lower is None else (spec.lower, spec.upper)
-    problem = SOProblem(spec.weights, bounds=bounds, reserve_weight=spec.reserve_weight, report=spec.report)
+    strength = None if spec.strength is None else np.broadcast_to(spec.strength, spec.weights.shape)
+    problem = SOProblem(spec.weights, bounds=bounds, reserve_weight=spec.reserve_weight, report=spec.report,
+                        ties=spec.ties, contact=spec.contact, strength=strength)
     sim = require_optimal(simulate(trial, problem), f"chunk {spec.index}")
     key = spec.key(trial.name)
     table = result_table(trial, spec.condition, spec.samples, sim.solution, sim.loads, spec.report)
@@ -148,13 +153,16 @@ def plan_settings(cfg: RunConfig) -> dict:
 
 
 def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: str, sampler_info: dict,
-         bounds=None) -> dict:
+         bounds=None, ties=None) -> dict:
     """What a run folder's (trial, condition) holds. A resume must match it exactly: the weights,
     the activation bounds (EMG file content and tolerance, floors), the prepared trial and every
     setting."""
     bounds_digest = "" if bounds is None else hashlib.sha256(
         b"".join(np.ascontiguousarray(b, dtype=np.float64).tobytes() for b in bounds)).hexdigest()
-    return {
+    extra = {}
+    if ties is not None:  # EMG-derived ratios depend on the EMG file's content, like the bounds
+        extra["ties_sha256"] = hashlib.sha256(np.ascontiguousarray(ties.ratio, dtype=np.float64).tobytes()).hexdigest()
+    return {**extra,
         "trial": trial.name, "dataset": cfg.trial.dataset, "condition": condition,
         "samples": int(weights.shape[0]), "chunk_size": cfg.run.chunk_size, "report": cfg.run.report,
         "reserve_weight": cfg.reserves.weight, "weights_sha256": weights_digest(weights),
@@ -172,14 +180,14 @@ def plan_differences(old: dict, new: dict) -> list[str]:
 
 
 def chunk_specs(run: Path, weights: np.ndarray, condition: str, chunk_size: int, report: str,
-                reserve_weight: float, bounds=None) -> list[ChunkSpec]:
+                reserve_weight: float, bounds=None, ties=None, contact=None, strength=None) -> list[ChunkSpec]:
     run = os.path.abspath(run)  # workers write the chunks: a relative path would land in their cwd
     specs = []
     for index, start in enumerate(range(0, weights.shape[0], chunk_size)):
         samples = np.arange(start, min(start + chunk_size, weights.shape[0]))
         lower, upper = (None, None) if bounds is None else bounds
         specs.append(ChunkSpec(run, condition, index, samples, weights[samples], report, reserve_weight,
-                               lower, upper))
+                               lower, upper, ties, contact, strength))
     return specs
 
 
@@ -246,7 +254,8 @@ def _remove_stale_temporaries(run: Path) -> None:
 
 def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
-            bounds=None, progress=None, extra_manifest: dict | None = None) -> dict:
+            bounds=None, progress=None, extra_manifest: dict | None = None, ties=None, contact=None,
+            strength=None) -> dict:
     """Run (or resume) every chunk; returns the final manifest.
 
     ``map_fn(task, specs)`` yields ``task(spec, trial)`` records as chunks finish, in any order
@@ -254,7 +263,7 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     """
     run = Path(run)
     ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
-    this_plan = plan(cfg, trial, weights, condition, sampler_info, bounds)
+    this_plan = plan(cfg, trial, weights, condition, sampler_info, bounds, ties)
     manifest = read_manifest(run) or {}
     runs = manifest.setdefault("plans", {})
     plan_key = f"{trial.name}/{condition}"
@@ -271,7 +280,8 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     manifest.update(extra_manifest or {})
     manifest["config"] = cfg.to_dict()
     write_trial_info(run, trial)
-    specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, cfg.run.report, cfg.reserves.weight, bounds)
+    specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, cfg.run.report, cfg.reserves.weight, bounds,
+                        ties, contact, strength)
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)
     map_fn = map_fn or inline_map(trial)
