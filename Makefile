@@ -37,8 +37,11 @@ test-fast: setup
 lint: setup
 	$(BIN)/ruff check mcmc_coord workers tests bench notebooks
 
+# solver, validation, run, analysis, diagnose (bench/run.py) and the separate-process cluster;
+# the long ones run on their own: bench/mcmc.py, bench/preset_fidelity.py, bench/withheld.py
 bench: setup
 	$(BIN)/python bench/run.py $(ARGS)
+	$(BIN)/python bench/cluster.py
 
 print-python:
 	@echo $(PYTHON)

@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import RunConfig
 from .errors import RunError
-from .runner import (ChunkSpec, _relative_record, _remove_stale_temporaries, compute_chunk, pending_chunks, plan,
+from .runner import (ChunkSpec, relative_record, remove_stale_temporaries, compute_chunk, pending_chunks, plan,
                      plan_differences, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
 from .store import read_manifest, write_atomic, write_manifest
@@ -98,7 +98,7 @@ class ChunkEvaluator:
         pending = {s.index for s in todo}
         values = {s.index: self._read_back(s) for s in specs if s.index not in pending}
         for out in self.map_fn(PieceTask(self.statistic), todo):
-            record = _relative_record(self.run, out["record"])
+            record = relative_record(self.run, out["record"])
             self.manifest["chunks"][f"{record['trial']}/{record['condition']}/{record['index']:05d}"] = record
             values[record["index"]] = np.asarray(out["values"], dtype=float)
         if todo:
@@ -182,7 +182,7 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, bounds=None, log=pri
     manifest.update(extra_manifest or {})
     write_trial_info(out, trial)
     write_manifest(out, manifest)
-    _remove_stale_temporaries(out)
+    remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
     evaluate = ChunkEvaluator(out, trial, run.condition, stat, sampled, manifest, run.pieces, map_fn, run.report,
                               cfg.reserves.weight, bounds, steps, progress)

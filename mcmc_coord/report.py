@@ -32,14 +32,14 @@ class FigureFiles:
         self.written += figures.to_files(fig, self.folder / safe)
 
 
-def _img(fig, files: FigureFiles | None = None, name: str = "") -> str:
+def figure_html(fig, files: FigureFiles | None = None, name: str = "") -> str:
     """The PNG tag for the page; with ``files``, the figure is also written as SVG and PDF first."""
     if files is not None:
         files.save(fig, name)
     return f'<img src="data:image/png;base64,{base64.b64encode(figures.to_png(fig)).decode()}">'
 
 
-def _table(header: list[str], rows: list[list]) -> str:
+def html_table(header: list[str], rows: list[list]) -> str:
     head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(c))}</td>" for c in row) + "</tr>" for row in rows)
     return f"<table><tr>{head}</tr>{body}</table>"
@@ -71,16 +71,16 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
         summaries[condition] = {**s, "edges": edges}
         t2, t3 = s["table2_knee_peaks"], s["table3_stance"]
         parts.append(f"<h3>{html.escape(trial)} / {html.escape(condition)}: {s['samples']} solutions</h3>")
-        parts.append(_img(figures.band_figure(b), files, f"{trial}_{condition}_bands"))
+        parts.append(figure_html(figures.band_figure(b), files, f"{trial}_{condition}_bands"))
         parts.append("<p>Knee band at the two peaks of the vertical GRF (BW; Table 2 of the Monte Carlo paper):</p>")
-        parts.append(_table(["", "band width", "min", "max", "10-90 width"],
+        parts.append(html_table(["", "band width", "min", "max", "10-90 width"],
                             [[k, v["bandwidth"], v["min"], v["max"], v["bandwidth_10_90"]] for k, v in t2.items()]))
         parts.append("<p>Band width over stance, mean &plusmn; SD (BW; Table 3):</p>")
-        parts.append(_table(["joint", "all solutions", "10-90 percentile"],
+        parts.append(html_table(["joint", "all solutions", "10-90 percentile"],
                             [[k, f"{v['mean']:.2f} ± {v['sd']:.2f}", f"{v['mean_10_90']:.2f} ± {v['sd_10_90']:.2f}"]
                              for k, v in t3.items()]))
         f6, f5 = s["fig6_peak_differences_bw"], s["fig5_cross_joint_pct"]
-        parts.append(_table(["extreme knee strategy", "peak 1 - ref (BW)", "peak 2 - ref (BW)",
+        parts.append(html_table(["extreme knee strategy", "peak 1 - ref (BW)", "peak 2 - ref (BW)",
                              "hip AUC vs band extreme (%)", "ankle AUC vs band extreme (%)"],
                             [["min knee impulse", *f6["min_minus_ref"], f5["hip"]["min_knee_vs_band_min"],
                               f5["ankle"]["min_knee_vs_band_min"]],
@@ -94,16 +94,16 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                          f"some stance point of the analysed leg (max {dep['max_reserve_nm']:.2f} N.m"
                          f"{'; the reference is one of them' if dep['reference_flagged'] else ''}). Mean band width "
                          "with and without them (BW):</p>")
-            parts.append(_table(["joint", "all", "without flagged", "share from flagged (%)"],
+            parts.append(html_table(["joint", "all", "without flagged", "share from flagged (%)"],
                                 [[k, v["all"], v["without_flagged"], v["share_from_flagged_pct"]]
                                  for k, v in dep["bandwidth_mean_bw"].items()]))
         muscles = s["fig78_knee_muscle_impulse_pct"]
-        parts.append(_img(figures.bar_figure(
+        parts.append(figure_html(figures.bar_figure(
             {f"{k.replace('_', ' ')} impulse": d for k, d in muscles.items()},
             "impulse change vs reference (%)", "knee muscles of the extreme strategies (Figs. 7-8)"),
             files, f"{trial}_{condition}_knee_muscles"))
         w = s["fig9_weights"]
-        parts.append(_img(figures.heatmap_figure({"min knee": w["min_knee"], "max knee": w["max_knee"]},
+        parts.append(figure_html(figures.heatmap_figure({"min knee": w["min_knee"], "max knee": w["max_knee"]},
                                                  w["names"], "weights of the extreme strategies (Fig. 9)"),
                           files, f"{trial}_{condition}_extreme_weights"))
         parts.append(edges_html)
@@ -112,15 +112,15 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
         comp = compare_conditions(u, c, REPORT_RESERVE_NM if u.reserve is not None else None)
         summaries["comparison"] = comp
         parts.append("<h3>unconstrained vs EMG-constrained (same weight vectors)</h3>")
-        parts.append(_img(figures.comparison_figure(u, c), files, f"{trial}_knee_comparison"))
-        parts.append(_img(figures.radar_figure(comp["bandwidth_ratio"]), files, f"{trial}_bandwidth_ratio"))
+        parts.append(figure_html(figures.comparison_figure(u, c), files, f"{trial}_knee_comparison"))
+        parts.append(figure_html(figures.radar_figure(comp["bandwidth_ratio"]), files, f"{trial}_bandwidth_ratio"))
         rad = comp["rad_knee_pct"]
-        parts.append(_table(["", "hip", "knee", "ankle"],
+        parts.append(html_table(["", "hip", "knee", "ankle"],
                             [["band width ratio, stance", *[comp["bandwidth_ratio"][k] for k in ("hip", "knee", "ankle")]],
                              ["band width ratio, between peaks",
                               *[comp["bandwidth_ratio_between_peaks"][k] for k in ("hip", "knee", "ankle")]]]))
         w = comp["wilcoxon_knee_area"]
-        parts.append(_table(["knee RAD (between peaks)", "mean (%)", "SD (%)", "simulations"],
+        parts.append(html_table(["knee RAD (between peaks)", "mean (%)", "SD (%)", "simulations"],
                             [["increase (EMG larger)", rad["increase"]["mean"], rad["increase"]["sd"], rad["increase"]["n"]],
                              ["decrease (unconstrained larger)", rad["decrease"]["mean"], rad["decrease"]["sd"],
                               rad["decrease"]["n"]]]))
@@ -175,9 +175,9 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
                 d = json.loads(diag.read_text())
                 body.append(f"<h4>sampler diagnostics ({html.escape(condition)})</h4>")
                 rows = [[k, d[k]["ess"], d[k]["rhat"], d[k]["min"], d[k]["max"]] for k in ("knee_peak", "knee_impulse")]
-                body.append(_table(["statistic", "ESS", "split R-hat", "min", "max"], rows))
+                body.append(html_table(["statistic", "ESS", "split R-hat", "min", "max"], rows))
                 curve = d["bandwidth_vs_samples_bw"]
-                body.append(_table(["samples"] + list(curve), [["knee band width (BW)"] + list(curve.values())]))
+                body.append(html_table(["samples"] + list(curve), [["knee band width (BW)"] + list(curve.values())]))
                 if "acceptance" in d:
                     body.append(f"<p>acceptance per chain: {', '.join(f'{a:.2f}' for a in d['acceptance'])}</p>")
     body.append("<h2>What was run</h2>")
@@ -220,17 +220,17 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
         axes[0][0].set_ylabel("knee contact force (BW)")
         fig.suptitle(f"{group}{' (simulated)' if group in cohort.simulated else ''}: knee bands", fontsize=10)
         fig.tight_layout()
-        body.append(_img(fig))
+        body.append(figure_html(fig))
     subjects = tables["subjects"]
     fig6 = {}
     for g, names in cohort.groups.items():
         fig6[g] = {k: [subjects[n][k] for n in names] for k in ("fig6_max_minus_ref_peak1", "fig6_max_minus_ref_peak2",
                                                                   "fig6_min_minus_ref_peak1", "fig6_min_minus_ref_peak2")}
-    body.append(_img(figures.boxplot_figure(fig6, "BW", "extreme knee strategies minus reference at the peaks (Fig. 6)")))
+    body.append(figure_html(figures.boxplot_figure(fig6, "BW", "extreme knee strategies minus reference at the peaks (Fig. 6)")))
     fig5 = {g: {k: [subjects[n][k] for n in names] for k in ("fig5_hip_min_knee_pct", "fig5_ankle_min_knee_pct",
                                                               "fig5_hip_max_knee_pct", "fig5_ankle_max_knee_pct")}
             for g, names in cohort.groups.items()}
-    body.append(_img(figures.boxplot_figure(fig5, "%", "hip and ankle impulse of the extreme knee strategies (Fig. 5)")))
+    body.append(figure_html(figures.boxplot_figure(fig5, "%", "hip and ankle impulse of the extreme knee strategies (Fig. 5)")))
     for which in ("min_knee", "max_knee"):
         data = {}
         for g, names in cohort.groups.items():
@@ -239,7 +239,7 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
                 for m, v in summaries[n]["fig78_knee_muscle_impulse_pct"][which].items():
                     vals.setdefault(m.rsplit("_", 1)[0], []).append(v)
             data[g] = vals
-        body.append(_img(figures.boxplot_figure(data, "impulse change vs reference (%)",
+        body.append(figure_html(figures.boxplot_figure(data, "impulse change vs reference (%)",
                                                 f"knee muscles, {which.replace('_', ' ')} strategy (Figs. 7-8)")))
         rows, columns = {}, None
         for g, names in cohort.groups.items():
@@ -247,7 +247,7 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
                 w = summaries[n]["fig9_weights"]
                 columns = [c.rsplit("_", 1)[0] for c in w["names"]]
                 rows[f"{n} ({g})"] = w[which]
-        body.append(_img(figures.heatmap_figure(rows, columns, f"weights of the {which.replace('_', ' ')} strategy (Fig. 9)")))
+        body.append(figure_html(figures.heatmap_figure(rows, columns, f"weights of the {which.replace('_', ' ')} strategy (Fig. 9)")))
     md = markdown_tables(tables)
     files = FigureFiles(out_dir / "figures")
     if emg is not None:
@@ -255,7 +255,7 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
         body.append(f'<p class="note"><b>{html.escape(emg["scope"])}</b></p>')
         for kind in ("knee", "hip", "ankle"):
             ratios = {u: r[kind] for u, r in emg["bandwidth_ratio"].items()}
-            body.append(_img(figures.subject_radar_figure(ratios, kind), files, f"{cohort.name}_{kind}_ratio_radar"))
+            body.append(figure_html(figures.subject_radar_figure(ratios, kind), files, f"{cohort.name}_{kind}_ratio_radar"))
         emd = emg_markdown(emg)
         body.append(f"<pre>{html.escape(emd)}</pre>")
         md = md + "\n\n" + emd
@@ -283,8 +283,8 @@ def build_diagnosis(result: dict, out: Path) -> Path:
     rows = [[r["effect"], json.dumps({k: round(v, 3) for k, v in r["params"].items()}), r["gap_before"], r["gap_after"],
              f"{r['shrink_pct']:.1f} ± {r['shrink_pct_sd']:.1f}", "yes" if r["shrinks_in_every_fold"] else "no"]
             for r in result["ranking"]]
-    body.append(_table(["effect", "params", "gap before", "gap after", "shrink %", "every fold"], rows))
-    body.append(_table(["trial", "joint", "metric", "value", "phase"],
+    body.append(html_table(["effect", "params", "gap before", "gap after", "shrink %", "every fold"], rows))
+    body.append(html_table(["trial", "joint", "metric", "value", "phase"],
                        [[w["trial"], w["joint"], w["metric"], w["value"], json.dumps(w["phase_pct"])] for w in result["where"]]))
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>diagnosis</title><style>{STYLE}</style></head>"
             f"<body>{''.join(body)}</body></html>")
@@ -329,22 +329,22 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
         rung, sample, chain = (states[c].to_numpy() for c in ("rung", "sample", "chain"))
         trace = draws[sample[rung == 0].reshape(-1, int(chain.max()) + 1).T]
         hist = np.array([rex["ladder_beta_initial"], rex["ladder_beta"]])
-        parts.append(_img(figures.trace_figure(trace, rex["adapt_steps"], hist, name), files, f"{trial}_{condition}_trace"))
-        parts.append(_table(["cold chain after adaptation", "rank R-hat", "bulk ESS", "tail ESS", "draws"],
+        parts.append(figure_html(figures.trace_figure(trace, rex["adapt_steps"], hist, name), files, f"{trial}_{condition}_trace"))
+        parts.append(html_table(["cold chain after adaptation", "rank R-hat", "bulk ESS", "tail ESS", "draws"],
                             [[k, v["rhat"], v["ess_bulk"], v["ess_tail"], v["draws"]] for k, v in rex["cold_chain"].items()]))
         betas, acc = rex["ladder_beta"], rex["acceptance_per_rung"]
-        parts.append(_table(["rung", "inverse temperature", "move acceptance", "swap rate with next"],
+        parts.append(html_table(["rung", "inverse temperature", "move acceptance", "swap rate with next"],
                             [[r, betas[r], acc[r], rex["swap_rate"][r] if r < len(betas) - 1 else ""]
                              for r in range(len(betas))]))
         edges["chain"] = rex
-    parts.append(_table(["", f"{name}", "sample", f"top {edges['top_count']} threshold", "muscles fixed in the top 1 %"],
+    parts.append(html_table(["", f"{name}", "sample", f"top {edges['top_count']} threshold", "muscles fixed in the top 1 %"],
                         [[d, edges[d]["value"], edges[d]["sample"], edges[d]["threshold"],
                           ", ".join(f"{m} {w:g}" for m, w in edges[d]["required"].items()) or "none"]
                          for d in ("low", "high")]))
     mean_level = {f"{d}est 1 %": [10 ** float(np.dot(np.log10(edges["levels"]), edges[d]["level_shares"][m]))
                                   for m in names] for d in ("low", "high")}
     rows = {f"{d}est": list(edges[d]["weights"].values()) for d in ("low", "high")} | mean_level
-    parts.append(_img(figures.heatmap_figure(rows, list(names), f"edge strategies of {name}: the extremes, and the "
+    parts.append(figure_html(figures.heatmap_figure(rows, list(names), f"edge strategies of {name}: the extremes, and the "
                                              "geometric mean weight among the top 1 %"), files,
                       f"{trial}_{condition}_edge_weights"))
     return "\n".join(parts), edges, tempered

@@ -211,7 +211,7 @@ def pending_chunks(run: Path, manifest: dict | None, specs: list[ChunkSpec], tri
     return todo
 
 
-def _relative_record(run: Path, record: dict) -> dict:
+def relative_record(run: Path, record: dict) -> dict:
     """A chunk record with its file paths relative to the run folder (the folder can move)."""
     record = dict(record)
     for part in ("results", "weights"):
@@ -246,7 +246,7 @@ def write_trial_info(run: Path, trial: PreparedTrial) -> Path:
     return write_json_atomic(RunLayout(run).trial_info(trial.name), info)
 
 
-def _remove_stale_temporaries(run: Path) -> None:
+def remove_stale_temporaries(run: Path) -> None:
     """Temporary files of a killed run (never valid results: they were not renamed)."""
     for tmp in list(run.glob("results/**/.chunk-*.tmp")) + list(run.glob("weights/**/.chunk-*.tmp")):
         tmp.unlink(missing_ok=True)
@@ -285,12 +285,12 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)
     map_fn = map_fn or inline_map(trial)
-    _remove_stale_temporaries(run)
+    remove_stale_temporaries(run)
     finished = len(specs) - len(todo)
     if progress:
         progress(finished, len(specs), weights.shape[0] * finished // max(len(specs), 1))
     for record in map_fn(compute_chunk, todo):
-        record = _relative_record(run, record)
+        record = relative_record(run, record)
         manifest["chunks"][f"{record['trial']}/{record['condition']}/{record['index']:05d}"] = record
         write_manifest(run, manifest)
         finished += 1

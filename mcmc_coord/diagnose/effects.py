@@ -70,7 +70,7 @@ class Simulation:
     activations: np.ndarray
 
 
-def _simulate_weights(trial: PreparedTrial, weights: np.ndarray, bounds, **kw) -> Simulation:
+def simulate_weights(trial: PreparedTrial, weights: np.ndarray, bounds, **kw) -> Simulation:
     sol = solve_window(trial, weights, bounds=bounds, **kw)
     jl = joint_loads(trial, sol.actuator_forces())
     kinds = {k: joint_for(trial.joints, k, trial.leg) for k in KINDS}
@@ -111,20 +111,20 @@ class Strength(Effect):
 
     def simulate(self, ctx, values):
         t = ctx.trial
-        return _simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, strength=self.factors(t, values))
+        return simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, strength=self.factors(t, values))
 
 
 @dataclass(frozen=True)
 class CostExponent(Effect):
     def simulate(self, ctx, values):
         t = ctx.trial
-        return _simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, exponent=np.asarray(values, float))
+        return simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, exponent=np.asarray(values, float))
 
 
 @dataclass(frozen=True)
 class PassiveForce(Effect):
     def simulate(self, ctx, values):
-        parts = [_simulate_weights(dataclasses.replace(ctx.trial, passive_force=ctx.trial.passive_force * v),
+        parts = [simulate_weights(dataclasses.replace(ctx.trial, passive_force=ctx.trial.passive_force * v),
                                    np.ones((1, ctx.trial.n_muscles)), ctx.bounds) for v in values]
         return _stack(parts)
 
@@ -138,7 +138,7 @@ class TendonCompliance(Effect):
         parts = []
         for v in values:
             trial = ctx.variant("rigid") if v >= 0.5 else ctx.trial
-            parts.append(_simulate_weights(trial, np.ones((1, trial.n_muscles)), ctx.bounds))
+            parts.append(simulate_weights(trial, np.ones((1, trial.n_muscles)), ctx.bounds))
         return _stack(parts)
 
 
@@ -165,7 +165,7 @@ class Coordination(Effect):
     def simulate(self, ctx, values):
         t = ctx.trial
         idx = np.asarray(values, dtype=int)
-        return _simulate_weights(t, ctx.mc_weights[idx], ctx.bounds)
+        return simulate_weights(t, ctx.mc_weights[idx], ctx.bounds)
 
 
 @dataclass(frozen=True)
@@ -174,7 +174,7 @@ class ElectromechanicalDelay(Effect):
     activation dynamics; only for EMG targets)."""
 
     def simulate(self, ctx, values):
-        base = _simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), ctx.bounds)
+        base = simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), ctx.bounds)
         t = ctx.trial.time
         acts = np.stack([np.stack([np.interp(t + d, t, base.activations[0][:, m]) for m in range(ctx.trial.n_muscles)], axis=1)
                          for d in values])
@@ -194,7 +194,7 @@ class EmgTracking(Effect):
             if ctx.bounds is not None:  # within the run's own bounds (floor, or its EMG band)
                 lb = np.maximum(lb, ctx.bounds[0])
                 ub = np.maximum(np.minimum(ub, ctx.bounds[1]), lb)
-            parts.append(_simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), (lb, ub)))
+            parts.append(simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), (lb, ub)))
         return _stack(parts)
 
 

@@ -206,9 +206,9 @@ def _pair(a: Effect, b: Effect, targets: list[TrialTarget]) -> Candidate:
                 strength *= eff.factors(t, values[:, col])
             elif eff.name == "cost_exponent":
                 kw["exponent"] = values[:, col]
-        from .effects import _simulate_weights
+        from .effects import simulate_weights
 
-        return _simulate_weights(t, np.ones((values.shape[0], t.n_muscles)), ctx.bounds, strength=strength, **kw)
+        return simulate_weights(t, np.ones((values.shape[0], t.n_muscles)), ctx.bounds, strength=strength, **kw)
 
     return Candidate(f"{a.name} + {b.name}", (f"{a.name}.{a.parameter}", f"{b.name}.{b.parameter}"), grid,
                      simulate, False, (a, b))
@@ -378,7 +378,7 @@ def sparse_strength(targets: list[TrialTarget], base: list[float], max_muscles: 
     Each step tries every analysed-leg muscle not chosen yet at every grid factor, keeps the
     (muscle, factor) that lowers the summed gap most, and stops after ``max_muscles`` or when a step
     gains less than ``min_gain`` of the gap before. Factors on the grid edge are flagged."""
-    from .effects import _simulate_weights
+    from .effects import simulate_weights
 
     grid = np.linspace(0.3, 2.0, 18) if grid is None else grid
     t0 = targets[0].ctx.trial
@@ -397,7 +397,7 @@ def sparse_strength(targets: list[TrialTarget], base: list[float], max_muscles: 
                 S[:, idx[m]] = v
             for k, (m, v) in enumerate(cands):
                 S[k, idx[m]] = v
-            loss += t.loss(_simulate_weights(tr, np.ones_like(S), t.ctx.bounds, strength=S))
+            loss += t.loss(simulate_weights(tr, np.ones_like(S), t.ctx.bounds, strength=S))
         k = int(np.argmin(loss))
         if total - loss[k] < min_gain * float(np.sum(base)):
             break

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..report import STYLE, _img, _table
+from ..report import STYLE, figure_html, html_table
 
 
 def gap_figure(result: dict):
@@ -58,10 +58,10 @@ def build_diagnosis(result: dict, out: Path) -> Path:
         import matplotlib.pyplot as plt
 
         fig = gap_figure(result)
-        body += ["<h2>where: the gap over stance</h2>", _img(fig)]
+        body += ["<h2>where: the gap over stance</h2>", figure_html(fig)]
         plt.close(fig)
-    body += ["<h2>physical effects</h2>", _table(head, _rows(result.get("ranking_physical", []))),
-             "<h2>objective changes</h2>", _table(head, _rows(result.get("ranking_objective", [])))]
+    body += ["<h2>physical effects</h2>", html_table(head, _rows(result.get("ranking_physical", []))),
+             "<h2>objective changes</h2>", html_table(head, _rows(result.get("ranking_objective", [])))]
     sparse = result.get("sparse_strength")
     if sparse:
         body.append(f"<h2>which muscles must change (sparse strength fit, in-sample)</h2><p>"
@@ -74,8 +74,8 @@ def build_diagnosis(result: dict, out: Path) -> Path:
                 rows.append([h["trial"], h["effect"], kind, h["before"][kind]["rmse_bw"], m["rmse_bw"]])
         if rows:
             body += [f"<h3>{label.replace('_', ' ')}: held-out RMSE (BW)</h3>",
-                     _table(["trial", "effect", "joint", "before", "after"], rows)]
-    body.append(_table(["trial", "joint", "metric", "value", "phase"],
+                     html_table(["trial", "effect", "joint", "before", "after"], rows)]
+    body.append(html_table(["trial", "joint", "metric", "value", "phase"],
                        [[w["trial"], w["joint"], w["metric"], w["value"], json.dumps(w["phase_pct"])] for w in result["where"]]))
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>diagnosis</title><style>{STYLE}</style></head>"
             f"<body>{''.join(body)}</body></html>")

@@ -53,11 +53,11 @@ class CoupledColumnProblem:
 
 
 def _column_index(table: Table) -> dict[str, int]:
-    from .prepare import _coordinate_label
+    from .prepare import coordinate_label
 
     out = {}
     for j, label in enumerate(table.labels):
-        name = _coordinate_label(label)
+        name = coordinate_label(label)
         if name is not None:
             out[name] = j
     return out

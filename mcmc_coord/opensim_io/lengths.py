@@ -21,7 +21,7 @@ from ..config import RunConfig, stable_hash
 from ..errors import PrepareError
 from ..solve.variants import TABLES, LengthTables
 from ..trial import PreparedTrial
-from .prepare import _equilibrium_tables
+from .prepare import equilibrium_tables
 from .reference_tools import TrialModel
 
 class LengthTabulator(TrialModel):
@@ -58,7 +58,7 @@ class LengthTabulator(TrialModel):
         for frame in range(self.rows.size):
             self.set_frame(frame)
             try:
-                out[:, frame] = _equilibrium_tables(self.built, self.grid, self.handles)
+                out[:, frame] = equilibrium_tables(self.built, self.grid, self.handles)
             except RuntimeError as exc:
                 raise PrepareError(f"muscle equilibrium failed at frame {frame} with fibre factors {fibre} and "
                                    f"tendon factors {tendon}: {exc}") from None

@@ -101,7 +101,7 @@ def _need_actuators(cfg: RunConfig, base: Path) -> Path | None:
 # --- kinematics ------------------------------------------------------------------------------
 
 
-def _coordinate_label(label: str) -> str | None:
+def coordinate_label(label: str) -> str | None:
     """Coordinate name of an IK column; state-path labels (``/jointset/j/c/value``) too."""
     if label.startswith("/"):
         parts = label.strip("/").split("/")
@@ -120,7 +120,7 @@ def load_kinematics(model: osim.Model, table: Table, lowpass_hz: float, held: tu
     """
     columns = {}
     for j, label in enumerate(table.labels):
-        name = _coordinate_label(label)
+        name = coordinate_label(label)
         if name is not None:
             columns[name] = j
     couplers = coupled_coordinates(model)
@@ -201,7 +201,7 @@ def opensim_kinematics(model: osim.Model, path: Path, table: Table, lowpass_hz: 
     q_spline = osim.GCVSplineSet(5, sto)
     spline_of = {}
     for i in range(q_spline.getSize()):
-        name = _coordinate_label(q_spline.get(i).getName())
+        name = coordinate_label(q_spline.get(i).getName())
         if name is not None:
             spline_of[name] = q_spline.get(i)
     padded = osim.ArrayDouble()
@@ -318,7 +318,7 @@ def compute_inverse_dynamics(built: BuiltModel, kin: Kinematics, rows: np.ndarra
         pick = [order.index(c) for c in wanted]
         locked = {c.getName() for c in model.getCoordinateSet() if c.get_locked()}
         for f, row in enumerate(rows):
-            _set_kinematics(built, kin, int(row))
+            set_kinematics(built, kin, int(row))
             udot = osim.Vector(len(order), 0.0)
             for k, name in enumerate(order):
                 if name not in locked:
@@ -331,7 +331,7 @@ def compute_inverse_dynamics(built: BuiltModel, kin: Kinematics, rows: np.ndarra
     return out
 
 
-def _write_loads_xml(specs, grf: Path, path: Path) -> None:
+def write_loads_xml(specs, grf: Path, path: Path) -> None:
     """An OpenSim ExternalLoads XML for the given forces, with an absolute data file path."""
     loads = osim.ExternalLoads()
     for spec in specs:
@@ -409,7 +409,7 @@ def reaction_joints(model: osim.Model, cfg: RunConfig) -> tuple[str, ...]:
     return tuple(f"{base}_{side}" for side in ("l", "r") for base in DEFAULT_JOINTS if f"{base}_{side}" in names)
 
 
-def _set_kinematics(built: BuiltModel, kin: Kinematics, row: int) -> None:
+def set_kinematics(built: BuiltModel, kin: Kinematics, row: int) -> None:
     s = built.state
     s.setTime(float(kin.time[row]))
     cset = built.model.getCoordinateSet()
@@ -476,7 +476,7 @@ class ReactionProbe:
         return base, columns
 
 
-def _muscle_forces(mu, s) -> tuple[float, float, float]:
+def muscle_forces(mu, s) -> tuple[float, float, float]:
     """Active capacity (force per unit activation along the tendon), passive force along the
     tendon and tendon force of an equilibrated muscle."""
     cos_alpha = mu.getCosPennationAngle(s)
@@ -484,7 +484,7 @@ def _muscle_forces(mu, s) -> tuple[float, float, float]:
     return cap, max(mu.getPassiveFiberForce(s), 0.0) * cos_alpha, mu.getTendonForce(s)
 
 
-def _equilibrium_tables(built: BuiltModel, grid: np.ndarray, muscles: list | None = None):
+def equilibrium_tables(built: BuiltModel, grid: np.ndarray, muscles: list | None = None):
     """Active capacity, passive force and tendon force of every muscle at each grid activation.
 
     ``muscles``: some Millard muscles only, each equilibrated on its own (a muscle's equilibrium
@@ -504,7 +504,7 @@ def _equilibrium_tables(built: BuiltModel, grid: np.ndarray, muscles: list | Non
         else:
             model.realizeVelocity(s)
         for m, mu in enumerate(chosen):
-            out[:, g, m] = _muscle_forces(mu, s)
+            out[:, g, m] = muscle_forces(mu, s)
     return out[0], out[1], out[2]
 
 
@@ -585,10 +585,10 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         "reaction_base": np.zeros((F, J, 6)), "reaction_map": np.zeros((F, J, 6, M + C)),
     }
     for f, row in enumerate(rows):
-        _set_kinematics(built, kin, int(row))
+        set_kinematics(built, kin, int(row))
         arrays["moment_arms"][f] = _moment_arms(built, cfg.model.moment_arms)
         try:
-            cap, passive, tendon = _opensim_so_tables(built, grid) if so_model else _equilibrium_tables(built, grid)
+            cap, passive, tendon = _opensim_so_tables(built, grid) if so_model else equilibrium_tables(built, grid)
         except RuntimeError as exc:
             raise PrepareError(f"muscle equilibrium failed at t={frame_time[f]:.4f} s: {exc}") from None
         arrays["active_capacity"][f], arrays["passive_force"][f], arrays["tendon_force"][f] = cap, passive, tendon

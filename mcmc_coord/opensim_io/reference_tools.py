@@ -18,7 +18,7 @@ from ..config import RunConfig
 from ..formats import Table, read_storage, write_storage
 from . import coupled
 from .model import build_model
-from .prepare import _muscle_forces, _set_kinematics, external_force_specs, resolve_files, window_kinematics
+from .prepare import muscle_forces, set_kinematics, external_force_specs, resolve_files, window_kinematics
 
 
 class TrialModel:
@@ -36,7 +36,7 @@ class TrialModel:
         return [m.getName() for m in self.built.muscles] + [r.getName() for r in self.built.reserves]
 
     def set_frame(self, frame: int) -> None:
-        _set_kinematics(self.built, self.kin, int(self.rows[frame]))
+        set_kinematics(self.built, self.kin, int(self.rows[frame]))
 
     def equilibrium(self, frame: int, activations: np.ndarray) -> dict[str, np.ndarray]:
         """OpenSim's equilibrium at the given per-muscle activations, read muscle by muscle."""
@@ -46,7 +46,7 @@ class TrialModel:
             mu.setActivation(s, float(a))
         self.built.model.equilibrateMuscles(s)
         self.built.model.realizeDynamics(s)
-        cap, passive, tendon = np.array([_muscle_forces(mu, s) for mu in self.built.muscles]).T
+        cap, passive, tendon = np.array([muscle_forces(mu, s) for mu in self.built.muscles]).T
         return {"capacity": cap, "passive": passive, "tendon": tendon}
 
     def joint_reaction_analysis(self, actuator_forces: np.ndarray, joints, frames=None) -> Table:
@@ -115,7 +115,7 @@ def tool_coordinates(cfg: RunConfig, files, out_dir: Path, model: osim.Model, cl
 def _external_loads_file(cfg: RunConfig, files, out_dir: Path) -> Path:
     """The dataset's ExternalLoads XML with its data file made absolute, else one written from the
     configured [[trial.external_forces]]."""
-    from .prepare import _write_loads_xml
+    from .prepare import write_loads_xml
 
     path = Path(out_dir) / "external_loads.xml"
     if files.external_loads is not None:
@@ -124,7 +124,7 @@ def _external_loads_file(cfg: RunConfig, files, out_dir: Path) -> Path:
         node.text = str(files.grf)
         root.write(path)
     else:
-        _write_loads_xml(external_force_specs(cfg, files), files.grf, path)
+        write_loads_xml(external_force_specs(cfg, files), files.grf, path)
     return path
 
 

@@ -186,8 +186,8 @@ class FrameContact:
         return self.c0[None] + (cap * a + passive) @ self.geff.T
 
 
-def _stationarity(a, ha, t, lb, ub):
-    from .window import _stationarity as st
+def stationarity_residual(a, ha, t, lb, ub):
+    from .window import stationarity_residual as st
 
     return st(a, ha, t, lb, ub)
 
@@ -257,7 +257,7 @@ def newton_frame(trial, f, blocks, cap, passive, a, r, q, h, hr, s, lb, ub, lam_
         iters = np.maximum(iters, sol.iterations)
         conv &= sol.converged
         t = merged.products(sol.lam) - q_red
-        stationarity = np.maximum(stationarity, _stationarity(sol.a, merged.h, t, merged.lb, merged.ub))
+        stationarity = np.maximum(stationarity, stationarity_residual(sol.a, merged.h, t, merged.lb, merged.ub))
     return stationarity, iters, conv, conflicts
 
 
@@ -325,5 +325,5 @@ def qp_frame(trial, f, blocks, cap, passive, q, h, hr, s, lb, ub, pairs, contact
             lam = np.hstack([lam, -(2.0 * contact.alpha / contact.bw ** 2) * contact.force(cap, passive, a)])
         merged = merge_block(MA_ext, cap[:, ms], h[:, ms], lb[:, ms], ub[:, ms], pairs, ms)
         t = merged.products(lam) - merged.merge_vector(qa[:, ms])
-        stationarity = np.maximum(stationarity, _stationarity(a[:, ms][:, merged.keep], merged.h, t, merged.lb, merged.ub))
+        stationarity = np.maximum(stationarity, stationarity_residual(a[:, ms][:, merged.keep], merged.h, t, merged.lb, merged.ub))
     return a, res.r, stationarity

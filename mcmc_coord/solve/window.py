@@ -207,7 +207,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
                     iters[:, f] = np.maximum(iters[:, f], sol.iterations)
                     conv[:, f] &= sol.converged
                     t_lam = cap[:, ms] * (sol.lam @ MA.T) - q[:, ms]
-                    stationarity = np.maximum(stationarity, _stationarity(
+                    stationarity = np.maximum(stationarity, stationarity_residual(
                         sol.a, h_eff[:, ms] if p_all is None else ha[:, ms], t_lam, lb[:, ms], ub[:, ms], p_all))
                 if p_all is None:
                     break
@@ -230,7 +230,7 @@ def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: f
                                  hr, s, lb[stuck], ub[stuck], solver=qp_solver, qa=q[stuck])
             a[stuck], r[stuck] = res.a, res.r
             stationarity[stuck] = np.maximum(
-                _stationarity(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T) - q[stuck],
+                stationarity_residual(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T) - q[stuck],
                               lb[stuck], ub[stuck]),
                 np.abs(hr * res.r - s * res.lam).max(axis=1))
             conv[stuck, f] = True
@@ -272,7 +272,7 @@ def _irls_weights(weights: np.ndarray, a: np.ndarray, p: np.ndarray) -> np.ndarr
     return p[:, None] * weights * np.maximum(a, _floor(p)) ** (p[:, None] - 2.0)
 
 
-def _stationarity(a, ha, t, lb, ub, p=None) -> np.ndarray:
+def stationarity_residual(a, ha, t, lb, ub, p=None) -> np.ndarray:
     """KKT check of the muscle variables: gradient ``ha a - A^T lam`` (``p w a^(p-1) - A^T lam``
     for a cost exponent p) must vanish where a bound is inactive, be >= 0 at the lower and <= 0 at
     the upper bound. Scaled by the gradient size."""
