@@ -106,7 +106,7 @@ class Diagnosis:
         return self.result["where"]
 
     def report(self, out: str | Path) -> Path:
-        from .report import build_diagnosis
+        from .diagnose.report import build_diagnosis
 
         return build_diagnosis(self.result, Path(out))
 

@@ -274,24 +274,6 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
     return out
 
 
-def build_diagnosis(result: dict, out: Path) -> Path:
-    """A page with the diagnosis: where the gap is, the ranking, the verdict."""
-    body = [f"<h1>diagnosis: {html.escape(', '.join(result['trials']))}</h1>",
-            f"<p>gap metric: {html.escape(result['gap_metric'])}; preset: {html.escape(result.get('preset', 'none'))}; "
-            f"band contains the measurement in {result.get('band_contains_measurement', float('nan')) * 100:.0f} % of frames</p>",
-            f"<h2>verdict: {html.escape(result['verdict'])} {html.escape(json.dumps(result['verdict_params']))}</h2>"]
-    rows = [[r["effect"], json.dumps({k: round(v, 3) for k, v in r["params"].items()}), r["gap_before"], r["gap_after"],
-             f"{r['shrink_pct']:.1f} ± {r['shrink_pct_sd']:.1f}", "yes" if r["shrinks_in_every_fold"] else "no"]
-            for r in result["ranking"]]
-    body.append(html_table(["effect", "params", "gap before", "gap after", "shrink %", "every fold"], rows))
-    body.append(html_table(["trial", "joint", "metric", "value", "phase"],
-                       [[w["trial"], w["joint"], w["metric"], w["value"], json.dumps(w["phase_pct"])] for w in result["where"]]))
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>diagnosis</title><style>{STYLE}</style></head>"
-            f"<body>{''.join(body)}</body></html>")
-    Path(out).write_text(page)
-    return Path(out)
-
-
 def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | None = None) -> tuple[str, dict, bool]:
     """The edges of one (trial, condition) (``analysis.edges``) and, for a replica-exchange run,
     its chain: warnings, cold-chain R-hat and ESS, trace figure, swap and acceptance per rung.
