@@ -5,7 +5,7 @@ For each trial, OpenSim's StaticOptimization + JointReaction run through the Ana
 from the dataset's actuator file where there is one, use_model_force_set, activation exponent 2,
 the dataset's ExternalLoads, 6 Hz low-pass, the analysed stance, IPOPT tolerance 1e-8 and 1000
 iterations, a coordinates copy whose coupler-dependent columns are in radians). The preset is
-solved with its activation floor (``pipeline.condition_bounds``) and its hip / knee / ankle
+solved with its activation floor (``conditions.condition_bounds``) and its hip / knee / ankle
 resultant contact forces of the analysed leg are compared with OpenSim's over the stance frames
 both have. Frames where IPOPT reported no solution are OpenSim's failures: they are counted,
 the RMSE is given with and without them, and at each the two costs are compared at matched
@@ -58,7 +58,7 @@ def preset_loads(cfg, cache: Path):
     from mcmc_coord.config import apply_preset
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.opensim_io.prepare import prepare
-    from mcmc_coord.pipeline import condition_bounds
+    from mcmc_coord.conditions import condition_bounds
     from mcmc_coord.solve import solve_window
 
     cfg = apply_preset(cfg, "opensim-so")
@@ -167,7 +167,7 @@ def main(argv=None) -> int:
                                "IPOPT 1e-8 / 1000 iterations) then JointReaction on its forces; dataset model + reserves "
                                "(dataset actuator file where there is one), dataset ExternalLoads, 6 Hz, analysed window, "
                                "coordinates with coupled columns in radians",
-              "preset": "opensim-so with its activation floor (pipeline.condition_bounds)",
+              "preset": "opensim-so with its activation floor (conditions.condition_bounds)",
               "all_pass": all(r["pass"] for r in rows), "trials": rows}
     if args.original:
         args.out = args.out.with_name(args.out.stem + "_original.json")

@@ -78,7 +78,7 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
     chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
 
-    from mcmc_coord.pipeline import condition_bounds
+    from mcmc_coord.conditions import condition_bounds
 
     bounds = condition_bounds(cfg.with_run(condition="emg_constrained"), trial, log=lambda m: None)
     walls: dict[str, list[float]] = {"unconstrained": [], "emg_constrained": []}

@@ -201,7 +201,7 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     from .opensim_io.prepare import prepare
 
     from .effects import apply_effects
-    from .pipeline import calibrated_strength, objective_contact
+    from .conditions import calibrated_strength, objective_contact
 
     log = log or (lambda msg: None)
     emg_for(cfg)  # before OpenSim: a configuration without EMG fails at once

@@ -14,7 +14,7 @@ from . import datasets
 from .config import RunConfig
 from .diagnostics import run_diagnostics
 from .effects import apply_effects
-from .emg import check_emg_inputs, emg_targets_for
+from .conditions import calibrated_strength, check_inputs, condition_bounds, condition_ties, objective_contact
 from .lock import RunLock
 from .runner import TrialRef, execute, write_draws
 from .samplers import MetropolisSampler, expand_weights
@@ -53,67 +53,6 @@ def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
     target = make_target(run.target, run.beta, trial, sampled)
     return MetropolisSampler(len(sampled), run.levels, run.seed, run.chains, run.burn_in, run.thin,
                              run.proposal_size, target, map_fn, batches=2), sampled
-
-
-def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):
-    """Activation bounds of the run: the configured floor, intersected with the EMG tolerance band
-    in the emg_constrained condition; None when they are the plain [0, 1]."""
-    import numpy as np
-
-    floor = None
-    if cfg.model.activation_floor == "min_activation":
-        lb = np.broadcast_to(trial.min_activation, (trial.n_frames, trial.n_muscles)).copy()
-        floor = (lb, np.ones_like(lb))
-    if cfg.run.condition == "unconstrained":
-        return floor
-    from .emg import tracking_bounds
-
-    targets = emg_targets_for(cfg, trial, data_root)
-    for w in targets.warnings:
-        log(f"warning: {w}")
-    lb, ub = tracking_bounds(targets, cfg.emg.tolerance)
-    if floor is not None:
-        lb = np.maximum(lb, floor[0])
-        ub = np.maximum(ub, lb)
-    return lb, ub
-
-
-def condition_ties(cfg: RunConfig, trial, data_root=None):
-    """The EMG ratio and equal-activation pairs of the emg_constrained condition (``[emg]
-    ratio_pairs``, ``equal_pairs``) as ``solve.Ties``; None otherwise."""
-    if cfg.run.condition != "emg_constrained":
-        return None
-    from .emg import ties_for
-
-    return ties_for(cfg, trial, data_root)
-
-
-def objective_contact(cfg: RunConfig, trial):
-    """The ``[objective] contact`` term on the analysed leg's joint (``solve.ContactTerm``), or None."""
-    c = cfg.objective.contact
-    if not c.alpha > 0:
-        return None
-    from .analysis.curves import joint_for
-    from .solve import ContactTerm
-
-    return ContactTerm(joint_for(trial.joints, c.joint, trial.leg), c.form, c.alpha)
-
-
-def calibrated_strength(cfg: RunConfig, trial):
-    """(M,) factors of ``[calibrated] strength`` (muscle -> factor), or None."""
-    if not cfg.calibrated.active:
-        return None
-    import numpy as np
-
-    from .errors import ConfigError
-
-    unknown = sorted(set(cfg.calibrated.strength) - set(trial.muscles))
-    if unknown:
-        raise ConfigError(f"calibrated.strength names muscle(s) not in the model: {', '.join(unknown)}")
-    factors = np.ones(trial.n_muscles)
-    for m, f in cfg.calibrated.strength.items():
-        factors[trial.muscles.index(m)] = f
-    return factors
 
 
 def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
@@ -190,16 +129,5 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
 def trial_label(cfg: RunConfig) -> str:
     """The trial name a configuration's results carry (with its effects label)."""
     return f"{cfg.trial.name}+{cfg.effects.label}" if cfg.effects.active else cfg.trial.name
-
-
-def check_inputs(cfg: RunConfig, data_root=None, log=print) -> None:
-    """The run's input checks that need no OpenSim; ``run_config`` calls it before prepare, so bad
-    EMG or a missing weight file fails in a second, not after the trial is prepared."""
-    from .samplers import read_weight_file
-
-    if cfg.run.condition == "emg_constrained":
-        check_emg_inputs(cfg, data_root, log=lambda msg: None)  # the run logs the warnings again
-    if cfg.run.sampler == "replay":
-        read_weight_file(datasets.path(cfg, cfg.run.weight_file, "run.weight_file", data_root))
 
 

@@ -65,7 +65,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     from .engine import TrialTarget
     from .measured import check_measured, read_measured
     from ..opensim_io.prepare import prepare
-    from ..pipeline import condition_bounds
+    from ..conditions import condition_bounds
     from ..samplers import IIDSampler, expand_weights, leg_muscles
 
     cfgs = [apply_preset(cfg, preset) for cfg in cfgs]
