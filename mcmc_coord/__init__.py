@@ -19,6 +19,11 @@ them (prepare: OpenSim; run with a cluster: dask).
 """
 __version__ = "0.1.0"
 
+# The subpackage ``diagnose`` and the module ``modes`` share their names with API functions.
+# Import them first: the import system binds a submodule to its parent's attribute only on its
+# first import, so the functions bound below stay what ``mcmc_coord.diagnose`` / ``.modes`` mean
+# however the submodules are imported later (planted bug: ``mc.diagnose`` turning into a module).
+from . import diagnose as _diagnose_package, modes as _modes_module  # noqa: E402, F401
 from .api import Diagnosis, calibrate, cohort, diagnose, load_config, modes, prepare, run  # noqa: E402
 from .run_folder import Run, open_run  # noqa: E402
 from .solve import SOProblem, SOSolution, simulate, solve  # noqa: E402

@@ -90,3 +90,18 @@ def test_quiet_still_prints_errors(capsys, tmp_path):
     """Planted bug: --quiet swallowing the one-line error of a failing command."""
     assert main(["-q", "report", str(tmp_path)]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_api_functions_survive_imports_of_same_named_submodules():
+    """Planted bug: ``mcmc_coord.diagnose`` / ``.modes`` rebound to the subpackage/module once some
+    code imports ``mcmc_coord.diagnose.engine`` (the function is then not callable)."""
+    import importlib
+
+    import mcmc_coord as mc
+
+    importlib.import_module("mcmc_coord.diagnose.engine")
+    importlib.import_module("mcmc_coord.diagnose.workflow")
+    importlib.import_module("mcmc_coord.modes")
+    assert callable(mc.diagnose) and mc.diagnose.__module__ == "mcmc_coord.api"
+    assert callable(mc.modes) and mc.modes.__module__ == "mcmc_coord.api"
+    assert set(mc.__all__) >= {"load_config", "prepare", "run", "open_run", "diagnose", "calibrate", "modes"}

@@ -223,7 +223,7 @@ def library(mc_samples: int = 0, with_penalty: bool = True, with_tendon: bool = 
     groups; ``common_groups`` adds the anatomical ones present in the trials)."""
     lo, hi = STRENGTH_RANGE
     effects: list[Effect] = [Strength(f"strength:{g}", "scale", lo, hi, 1.0, group=g) for g in (groups or GROUPS)]
-    effects.append(CostExponent("cost_exponent", "p", 1.2, 4.5, 2.0, kind="objective"))
+    effects.append(CostExponent("cost_exponent", "p", 1.5, 4.0, 2.0, kind="objective"))  # at 1.2-4.5 IRLS failed on an Uhlrich frame
     if with_penalty:
         effects.append(JcfPenalty("jcf_penalty", "alpha", 0.0, 50.0, 0.0, batched=False, kind="objective",
                                   max_high=3200.0))
