@@ -71,11 +71,12 @@ def test_engine_recovers_a_strength_change_in_data_from_a_changed_model():
                                    pct_cycle=np.linspace(0, 60, trial.n_frames), pct_stance=np.linspace(0, 100, trial.n_frames)))
     effects = [e for e in library(0, with_penalty=False, with_tendon=False) if e.name != "passive_force"]
     res = diagnose(targets, effects, pairs=0)
-    assert res["verdict"] in ("strength:knee_crossing", "strength:knee_flexors", "strength:knee_extensors")
+    # deterministic (synthetic trials, fixed seeds): exactly the planted group, alone, at its value.
+    # Planted bugs: a fit that stops at the grid's edge, or a ranking by in-sample gap
+    assert res["verdict"] == "strength:knee_crossing" and res["verdict_effects"] == ["strength:knee_crossing"]
     top = res["ranking"][0]
     assert top["effect"] == res["verdict"] and top["held_out"] and top["shrink_pct"] > 90
-    if res["verdict"] == "strength:knee_crossing":
-        assert abs(top["params"]["scale"] - 0.7) < 0.05
+    assert abs(top["params"]["scale"] - 0.7) < 0.02
 
 
 # --- identifiability, support, edges ------------------------------------------------------------

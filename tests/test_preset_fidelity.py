@@ -21,7 +21,10 @@ from conftest import CONFIGS
 BODIES = {"hip": "femur", "walker_knee": "tibia", "ankle": "talus"}
 #: one short window inside the analysed stance per dataset (s)
 WINDOWS = {"uhlrich2022_sub1": (11.0, 11.16), "bicer2022_gc5_ss1": (0.15, 0.30),
-           "kainz2024_PA02": (1.20, 1.30), "rajagopal2016_moco": (0.55, 0.70)}
+           "kainz2024_PA02": (1.20, 1.30), "rajagopal2016_moco": (0.55, 0.60)}
+#: the Moco coordinates are at 1000 Hz and its config analyses every 10th row; with a step interval
+#: the tool records half a step off that grid (0.555, 0.565, ...), so this window uses every row
+FULL_RATE = {"rajagopal2016_moco"}
 
 
 def _gc5_model_and_table(data_dir, name="GC5_ss1"):
@@ -71,7 +74,8 @@ def test_reserve_strengths_from_the_actuator_file(data_dir):
 def _window(name):
     cfg = apply_preset(load_config(CONFIGS / f"{name}.toml"), "opensim-so")
     start, end = WINDOWS[name]
-    return dataclasses.replace(cfg, trial=dataclasses.replace(cfg.trial, start=start, end=end))
+    stride = 1 if name in FULL_RATE else cfg.trial.frame_stride
+    return dataclasses.replace(cfg, trial=dataclasses.replace(cfg.trial, start=start, end=end, frame_stride=stride))
 
 
 @pytest.mark.slow

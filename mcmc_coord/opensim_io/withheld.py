@@ -8,7 +8,7 @@ is the measurement.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..config import RunConfig
@@ -21,7 +21,6 @@ class WithheldCase:
     name: str
     family: str  # the effect name the diagnosis should report ("none" for a control)
     value: float | None = None  # scale for strength effects, p for the cost exponent
-    groups: dict = field(default_factory=dict)
 
 
 #: strength families (moment-arm groups) and magnitudes of the confusion matrix
