@@ -78,5 +78,5 @@ def test_diagnosis_names_the_withheld_effect(case, strides, generated, cache_dir
     assert all({"effect", "params", "shrink_pct", "support", "at_edge"} <= set(r) for r in res["ranking"] if not r.get("pair"))
     if truth[1] is not None:
         value = next(iter(res["verdict_params"].values()))
-        tolerance = 0.10 if truth[0].startswith("strength") else 0.3
+        tolerance = 0.10  # measured: knee-crossing 0.653 for 0.65, exponent 2.987 for 3 (README)
         assert abs(value - truth[1]) <= tolerance, value
