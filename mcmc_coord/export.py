@@ -38,6 +38,7 @@ import pyarrow.parquet as pq
 from .analysis.bands import trial_info
 from .analysis.curves import joint_for, peak
 from .errors import ConfigError, DataFileError
+from .formats import exact_text, write_storage
 from .store import read_manifest, read_results, read_weights, result_files
 
 SAMPLE_NAMES = ("ref", "min-knee", "max-knee")
@@ -302,16 +303,9 @@ def strategy_tables(rows: pa.Table, info: dict, prefixes: dict[str, str],
 STO_NAMES = {"activation": "activation.sto", "force": "force.sto", "reaction": "ReactionLoads.sto"}
 
 
-def _text(values: np.ndarray) -> list[str]:
-    """Shortest decimals that read back as the same value of the array's own precision."""
-    if values.dtype == np.float32:
-        return [str(v) for v in values]  # numpy prints a float32 as its shortest round-trip form
-    return [repr(float(v)) for v in values] if values.dtype.kind == "f" else [str(int(v)) for v in values]
-
-
 def _rows(table: ExportTable, lead: np.ndarray) -> list[list[str]]:
     """Text rows: the leading column (time or the sample number), then the table's values."""
-    return [[a, *b] for a, b in zip(_text(lead), (_text(row) for row in table.data))]
+    return [[a, *b] for a, b in zip(exact_text(lead), (exact_text(row) for row in table.data))]
 
 
 def write_csv(path: Path, table: ExportTable, first: tuple[str, np.ndarray]) -> Path:
@@ -324,12 +318,8 @@ def write_csv(path: Path, table: ExportTable, first: tuple[str, np.ndarray]) -> 
 
 
 def write_sto(path: Path, table: ExportTable) -> Path:
-    """OpenSim version-1 storage (the header ``formats.write_storage`` writes), tab separated."""
-    head = (f"mcmc_coord {table.name}\nversion=1\nnRows={table.time.size}\nnColumns={len(table.labels) + 1}\n"
-            "inDegrees=no\nendheader\n")
-    lines = ["\t".join(("time", *table.labels))] + ["\t".join(r) for r in _rows(table, table.time)]
-    path.write_text(head + "\n".join(lines) + "\n")
-    return path
+    """OpenSim version-1 storage of one table (``formats.write_storage``: exact values)."""
+    return write_storage(path, table.time, list(table.labels), table.data, name=f"mcmc_coord {table.name}")
 
 
 def write_sto_set(tables: list[ExportTable], stem: Path, sample: int) -> dict[str, Path]:

@@ -115,20 +115,34 @@ def read_table(path: str | Path, time_column: str = "time") -> Table:
     raise DataFileError(f"{path}: unsupported table format '{suffix}' (use .sto, .mot or .csv)")
 
 
+def exact_text(values: np.ndarray) -> list[str]:
+    """Shortest decimals that read back as exactly the same values at the array's own precision
+    (float32 as float32, float64 as float64; integers as integers)."""
+    values = np.asarray(values)
+    if values.dtype == np.float32:
+        return [str(v) for v in values]  # numpy prints a float32 as its shortest round-trip form
+    if values.dtype.kind == "f":
+        return [repr(float(v)) for v in values]
+    return [str(int(v)) for v in values]
+
+
 def write_storage(path: str | Path, time: np.ndarray, labels, data: np.ndarray, name: str = "mcmc_coord",
-                  in_degrees: bool = False) -> None:
-    """Write an OpenSim version-1 storage file (readable by OpenSim's Storage and TimeSeriesTable)."""
-    data = np.asarray(data, dtype=float)
+                  in_degrees: bool = False) -> Path:
+    """Write an OpenSim version-1 storage file (readable by OpenSim's Storage and TimeSeriesTable).
+    Values are written exactly (``exact_text``), so a file read back holds the same numbers."""
+    data = np.asarray(data)
+    data = data if data.dtype.kind == "f" else data.astype(float)
     time = np.asarray(time, dtype=float)
     if data.shape != (time.size, len(labels)):
         raise ValueError(f"data shape {data.shape} does not match {time.size} times x {len(labels)} labels")
     out = io.StringIO()
     out.write(f"{name}\nversion=1\nnRows={time.size}\nnColumns={len(labels) + 1}\n")
     out.write(f"inDegrees={'yes' if in_degrees else 'no'}\nendheader\n")
-    out.write("time\t" + "\t".join(labels) + "\n")
-    block = np.column_stack([time, data]) if data.size else time[:, None]
-    np.savetxt(out, block, delimiter="\t", fmt="%.12g")
+    out.write("\t".join(["time", *labels]) + "\n")
+    for t, row in zip(exact_text(time), data):
+        out.write("\t".join([t, *exact_text(row)]) + "\n")
     Path(path).write_text(out.getvalue())
+    return Path(path)
 
 
 def read_mat(path: str | Path) -> dict:
