@@ -54,8 +54,9 @@ def make_replica_exchange(cfg: RunConfig, n_muscles: int, evaluate) -> ReplicaEx
     """The configured sampler (``run.*``), its evaluator given."""
     run = cfg.run
     spec = parse_target(run.target)
-    sampler = ReplicaExchange(n_muscles, evaluate, LinearTarget(spec.sign, run.beta), run.levels, run.seed,
-                              run.chains, run.rungs, run.proposal_size, run.swap_every, run.beta_min, run.ladder,
+    sampler = ReplicaExchange(n_muscles, evaluate, target=LinearTarget(spec.sign, run.beta), levels=run.levels,
+                              seed=run.seed, chains=run.chains, rungs=run.rungs, k=run.proposal_size,
+                              swap_every=run.swap_every, beta_min=run.beta_min, ladder=run.ladder,
                               proposal=run.proposal)
     sampler.adapt_steps = int(round(run.adapt_fraction * sampler.steps_for(run.samples)))  # raises if not whole steps
     return sampler

@@ -141,17 +141,6 @@ class ChainDraws:
         return {"chain": self.chain.astype(np.int32), "step": self.step.astype(np.int64), "log_target": self.log_target}
 
 
-@dataclass(frozen=True)
-class _IndexedTarget:
-    """``(index, weights) -> (index, log density)``: the index survives any map's ordering."""
-
-    log_target: object
-
-    def __call__(self, item, *context):
-        index, weights = item
-        return index, self.log_target(weights, *context)
-
-
 @dataclass
 class MetropolisSampler:
     """Metropolis-Hastings on {levels}^m.
@@ -187,12 +176,10 @@ class MetropolisSampler:
     def _evaluate(self, idx: np.ndarray) -> np.ndarray:
         if self.log_target is None:
             return np.zeros(idx.shape[0])
+        from .tempering import MapEvaluator  # batches keep their order whatever the map's
+
         weights = np.asarray(self.levels, dtype=float)[idx]
-        parts = list(enumerate(np.array_split(weights, min(self.batches, weights.shape[0]))))
-        mapper = self.map_fn or map
-        # a cluster's map yields in completion order: each batch carries its index back
-        done = dict(mapper(_IndexedTarget(self.log_target), parts))
-        return np.concatenate([np.asarray(done[i], dtype=float) for i, _ in parts])
+        return MapEvaluator(self.log_target, self.map_fn, self.batches)(0, weights)
 
     def run(self, n: int) -> ChainDraws:
         """``n`` samples in all: sample 0 = all ones, then the chains' kept draws interleaved."""

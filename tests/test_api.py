@@ -58,5 +58,7 @@ def test_run_resumes_through_the_api(small_run, cache_dir):
 def test_diagnose_through_the_api(cache_dir, data_dir):
     gap = mc.diagnose("uhlrich2022_sub1", "walking_baseline1", "emg", mc_samples=20, cache=cache_dir)
     assert isinstance(gap, mc.Diagnosis)
-    assert gap.verdict == gap.to_dict()["verdict"]
+    names = {r["effect"] for r in gap.ranking}
+    assert gap.verdict == "none" or gap.verdict in names  # a named effect of the library, or none
+    assert gap.to_dict() is gap.result
     assert gap.ranking and {"effect", "params", "shrink_pct"} <= set(gap.ranking[0])

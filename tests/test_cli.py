@@ -76,12 +76,12 @@ def test_report_of_a_folder_that_is_not_a_run(tmp_path, capsys):
 
 
 def test_quiet_keeps_warnings_only(capsys):
-    main(["-q", "data", "where"])
+    assert main(["-q", "data", "where"]) == 0
     cli._log("information")
     cli._log("warning: something")
     err = capsys.readouterr().err
     assert "information" not in err and "warning: something" in err
-    main(["data", "where"])  # without -q the next command logs again
+    assert main(["data", "where"]) == 0  # without -q the next command logs again
     cli._log("information")
     assert "information" in capsys.readouterr().err
 

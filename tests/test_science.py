@@ -140,7 +140,7 @@ def test_r2_definitions_on_a_hand_computed_curve():
     pk = peak_errors(np.array([0, 3, 1, 0, 2, 5, 1.0]), np.array([0, 1, 4, 0, 2, 6, 1.0]))
     assert pk["peak1"]["abs_error"] == pytest.approx(1.0) and pk["peak1"]["timing_error_points"] == 1
     assert pk["peak2"]["abs_error"] == pytest.approx(1.0) and pk["peak2"]["rel_error_pct"] == pytest.approx(20.0)
-    assert peak_errors(np.array([0, 3, 0, 5.0]), np.array([0, 2, 0, 4.0]))["peak1"]["abs_error"] > 0  # absolute
+    assert peak_errors(np.array([0, 3, 0, 5.0]), np.array([0, 2, 0, 4.0]))["peak1"]["abs_error"] == pytest.approx(1.0)  # |2 - 3|
 
 
 def test_rm_anova_equals_the_paired_t_test_for_two_conditions_and_bonferroni_multiplies():

@@ -253,4 +253,4 @@ def test_edge_map_names_the_muscles_that_make_the_edge():
     values = -np.log10(w[:, 2]) + 0.01 * rng.normal(size=4000)  # low weight on muscle c: high value
     out = edge_map(values, w, ("a", "b", "c", "d", "e"), top=0.05)
     assert out["high"]["required"] == {"c": 1.0} and out["low"]["required"] == {"c": 100.0}
-    assert out["high"]["value"] == values[out["high"]["sample"]] and out["distinct_vectors"] <= 4000
+    assert out["high"]["value"] == values[out["high"]["sample"]] and out["distinct_vectors"] == len(np.unique(w, axis=0))
