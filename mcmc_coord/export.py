@@ -15,9 +15,8 @@ folder and writes four tables, read straight from the run's Parquet files:
 
 Values are exactly the Parquet ones: every number is written as its shortest round-trip decimal
 (float32 results as float32, time and weights as float64), so ``float32(value read back)`` is the
-Parquet float32 bit for bit and time reads back as the same float64. (``formats.write_storage``
-prints ``%.12g``, exact for float32 but not for a float64 time like 0.30000000000000004, so the
-storages are written here.)
+Parquet float32 bit for bit and time reads back as the same float64 (``formats.write_storage``
+and ``formats.exact_text`` write them).
 
 Nothing here imports OpenSim: the child/parent body names that ReactionLoads labels carry are
 read from the configured model's XML (``manifest["config"]``) with ``xml.etree``.
@@ -25,7 +24,6 @@ read from the configured model's XML (``manifest["config"]``) with ``xml.etree``
 from __future__ import annotations
 
 import csv
-import json
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -39,7 +37,7 @@ from .analysis.bands import trial_info
 from .analysis.curves import joint_for, peak
 from .errors import ConfigError, DataFileError
 from .formats import exact_text, write_storage
-from .store import read_manifest, read_results, read_weights, result_files
+from .store import read_manifest, read_results, read_weights, result_files, write_json_atomic
 
 SAMPLE_NAMES = ("ref", "min-knee", "max-knee")
 FORMATS = ("sto", "csv", "mat")
@@ -232,14 +230,16 @@ def model_joint_bodies(model_path: Path) -> dict[str, tuple[str, str]]:
 
 
 def model_path(config: dict) -> Path | None:
-    """The configured model file under the data root (None without a data root)."""
-    from .datasets import data_root
+    """The configured model file under the data root (None without a data root). The manifest's
+    paths go through the same containment checks as a configuration's (``datasets.data_path``)."""
+    from .datasets import data_path, data_root, ensure_inside
 
     root = data_root(required=False)
     trial = config.get("trial", {})
     if root is None or not trial.get("dataset") or not trial.get("model"):
         return None
-    return Path(root) / trial["dataset"] / trial["model"]
+    base = ensure_inside(Path(root), Path(root) / trial["dataset"], "trial.dataset")
+    return data_path(base, trial["model"], "trial.model")
 
 
 def reaction_prefixes(joints: list[str], config: dict) -> tuple[dict[str, str], list[str]]:
@@ -250,11 +250,11 @@ def reaction_prefixes(joints: list[str], config: dict) -> tuple[dict[str, str], 
     """
     reactions = config.get("reactions", {})
     on, expressed = reactions.get("on", "child"), reactions.get("expressed_in", "child")
-    path = model_path(config)
-    bodies, notes = {}, []
+    bodies, notes, path = {}, [], None
     try:
+        path = model_path(config)
         bodies = model_joint_bodies(path) if path is not None else {}
-    except (OSError, ET.ParseError) as exc:
+    except (OSError, ET.ParseError, ConfigError) as exc:
         notes.append(f"model {path} could not be read ({exc.__class__.__name__})")
     missing = [j for j in joints if j not in bodies]
     if missing:
@@ -396,5 +396,5 @@ def export_strategy(run: str | Path, sample: str | int = "ref", fmt: str = "sto"
         files = write_mat(tables, stem, {**about, "notes": np.array(about["notes"], dtype=object)})
     summary = stem.with_name(f"{stem.name}_export.json")
     result = replace(result, files={**files, "summary": summary})
-    summary.write_text(json.dumps(result.to_dict(), indent=1))
+    write_json_atomic(summary, result.to_dict())
     return result

@@ -14,7 +14,7 @@ import numpy as np
 from . import figures
 from .analysis.bands import load_bands, reserve_dependence, run_trials, summarise
 from .analysis.compare import compare_conditions
-from .store import check_run, read_manifest
+from .store import check_run, read_manifest, write_text_atomic
 
 #: reserves above this (N.m, analysed leg) flag a solution in the report (as the run diagnostics' 1 N.m)
 REPORT_RESERVE_NM = 1.0
@@ -189,7 +189,7 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
            f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>"
     out.write_text(page)
     listed = {"figures": [str(p.relative_to(run)) for p in files.written]}  # relative: the run folder may move
-    (out.with_suffix(".json")).write_text(json.dumps({**summaries, **listed}, indent=1, default=_json_default))
+    write_text_atomic(out.with_suffix(".json"), json.dumps({**summaries, **listed}, indent=1, default=_json_default))
     return out
 
 
