@@ -12,7 +12,6 @@ A run is flagged when R-hat > ``RHAT_MAX`` or bulk ESS < ``ESS_MIN`` (``chain_wa
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 
@@ -205,7 +204,7 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     show whether the band has converged.
     """
     from .analysis.curves import joint_for
-    from .store import write_json_atomic
+    from .store import RunLayout, write_json_atomic
 
     stats, curves = knee_statistics(run, trial, condition)
     out = {"trial": trial.name, "condition": condition, "samples": int(curves.shape[0]),
@@ -225,7 +224,7 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     out["reserves"] = reserve_load(run, trial, condition)
     if draws is not None:
         out["acceptance"] = [float(a) for a in draws.acceptance]
-    write_json_atomic(Path(run) / "diagnostics" / f"{trial.name}-{condition}.json", out)
+    write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)
     return out
 
 
@@ -235,7 +234,7 @@ def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, b
     ``tempering`` block: the target statistic's cold-chain R-hat, bulk and tail ESS, the frozen
     ladder, swap rates per neighbouring pair, move acceptance per rung, and the extremes found
     (over every solved proposal). Warnings when the cold chain has not converged."""
-    from .store import write_json_atomic
+    from .store import RunLayout, write_json_atomic
 
     stats, _ = knee_statistics(run, trial, condition)
     stats = {"target": draws.value, **stats}
@@ -255,5 +254,5 @@ def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, b
     out["warnings"] = chain_warnings(f"cold chain, {target_name}", cold["target"])
     out["note"] = ("all solves of a tempered run are biased toward the target's direction (the cold chain samples "
                    "the tilted target, hotter rungs flatter versions of it): their band is no uniform Monte Carlo band")
-    write_json_atomic(Path(run) / "diagnostics" / f"{trial.name}-{condition}.json", out)
+    write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)
     return out

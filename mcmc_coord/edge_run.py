@@ -26,7 +26,7 @@ from .errors import RunError
 from .runner import (ChunkSpec, relative_record, remove_stale_temporaries, compute_chunk, pending_chunks, plan,
                      plan_differences, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
-from .store import read_manifest, write_atomic, write_manifest
+from .store import RunLayout, read_manifest, write_atomic, write_manifest
 from .targets import TargetStatistic, parse_target, resolve
 from .tempering import LinearTarget, ReplicaExchange, TemperingDraws
 
@@ -123,7 +123,7 @@ class ChunkEvaluator:
         return piece_values(self.statistic, key.results_path(self.run))
 
 
-def tempering_info(cfg: RunConfig, sampled, draws: TemperingDraws | None = None) -> dict:
+def tempering_info(cfg: RunConfig, sampled) -> dict:
     """The plan's sampler entry (settings only: the plan must be the same before and after)."""
     run = cfg.run
     spec = parse_target(run.target)
@@ -162,7 +162,7 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
     step, chain, rung = np.meshgrid(np.arange(T), np.arange(C), np.arange(R), indexing="ij")
     table = pa.table({"step": step.reshape(-1).astype(np.int64), "chain": chain.reshape(-1).astype(np.int32),
                       "rung": rung.reshape(-1).astype(np.int32), "sample": draws.state.reshape(-1).astype(np.int64)})
-    path = Path(run) / "sampler" / f"trial={trial_name}" / "states.parquet"
+    path = RunLayout(run).states(trial_name)
     write_atomic(table, path)
     return path
 

@@ -14,7 +14,7 @@ import numpy as np
 from . import figures
 from .analysis.bands import load_bands, reserve_dependence, run_trials, summarise
 from .analysis.compare import compare_conditions
-from .store import check_run, read_manifest, write_text_atomic
+from .store import RunLayout, check_run, read_manifest, write_text_atomic
 
 #: reserves above this (N.m, analysed leg) flag a solution in the report (as the run diagnostics' 1 N.m)
 REPORT_RESERVE_NM = 1.0
@@ -59,14 +59,14 @@ pre{background:#f6f6f6;padding:.6em;font-size:12px;overflow-x:auto}"""
 
 def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFiles | None = None) -> tuple[str, dict]:
     """HTML of one trial's conditions (bands, tables, strategies, diagnostics) and its numbers."""
-    parts, summaries = [], {}
+    parts, summaries, loaded = [], {}, {}
     for condition in conditions:
         edges_html, edges, tempered = sampler_section(run, trial, condition, files)
         if tempered:  # a tempered run's solutions are no uniform sample: edges only, never band tables
             parts.append(edges_html)
             summaries[condition] = edges
             continue
-        b = load_bands(run, trial, condition)
+        b = loaded[condition] = load_bands(run, trial, condition)
         s = summarise(b)
         summaries[condition] = {**s, "edges": edges}
         t2, t3 = s["table2_knee_peaks"], s["table3_stance"]
@@ -108,7 +108,8 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                           files, f"{trial}_{condition}_extreme_weights"))
         parts.append(edges_html)
     if {"unconstrained", "emg_constrained"} <= set(conditions):
-        u, c = load_bands(run, trial, "unconstrained"), load_bands(run, trial, "emg_constrained")
+        # read once above, unless a condition was tempered (no bands drawn for it)
+        u, c = (loaded.get(k) or load_bands(run, trial, k) for k in ("unconstrained", "emg_constrained"))
         comp = compare_conditions(u, c, REPORT_RESERVE_NM if u.reserve is not None else None)
         summaries["comparison"] = comp
         parts.append("<h3>unconstrained vs EMG-constrained (same weight vectors)</h3>")
@@ -143,7 +144,7 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     run = Path(run)
     status = check_run(run, log=log)
     manifest = read_manifest(run)
-    out = Path(out) if out else run / "report.html"
+    out = Path(out) if out else RunLayout(run).report
     plans = manifest.get("plans", {})
     by_trial: dict[str, list[str]] = {}
     for key in plans:
@@ -164,13 +165,13 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
         body.append(f'<p class="note"><b>{html.escape(", ".join(changed))}: the model carries simulated changes '
                     "(e.g. literature strength losses); these are not measured subjects.</b></p>")
     summaries = {}
-    files = FigureFiles(run / "figures")
+    files = FigureFiles(RunLayout(run).figures)
     for trial in sorted(by_trial) or run_trials(run):
         section, s = trial_section(run, trial, sorted(by_trial.get(trial, ["unconstrained"])), files)
         body.append(f"<h2>{html.escape(trial)}</h2>{section}")
         summaries[trial] = s
         for condition in by_trial.get(trial, []):
-            diag = run / "diagnostics" / f"{trial}-{condition}.json"
+            diag = RunLayout(run).diagnostics(trial, condition)
             if diag.is_file():
                 d = json.loads(diag.read_text())
                 body.append(f"<h4>sampler diagnostics ({html.escape(condition)})</h4>")
@@ -299,15 +300,15 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
                      "run for bands; this run maps the edge.</b></p>")
     else:
         parts.append(f"<h4>edges of these {values.size} draws (compare with a replica-exchange run)</h4>")
-    diag_path = run / "diagnostics" / f"{trial}-{condition}.json"
+    diag_path = RunLayout(run).diagnostics(trial, condition)
     diag = json.loads(diag_path.read_text()) if diag_path.is_file() else {}
     for w in diag.get("warnings", []):
         parts.append(f'<p class="note"><b>warning: {html.escape(w)}</b></p>')
     rex = diag.get("tempering")
     if rex:
-        folder = run / "sampler" / f"trial={trial}"
-        draws = pq.read_table(folder / "draws.parquet", columns=["value"])["value"].to_numpy()
-        states = pq.read_table(folder / "states.parquet")  # rows (step, chain, rung)
+        layout = RunLayout(run)
+        draws = pq.read_table(layout.draws(trial), columns=["value"])["value"].to_numpy()
+        states = pq.read_table(layout.states(trial))  # rows (step, chain, rung)
         rung, sample, chain = (states[c].to_numpy() for c in ("rung", "sample", "chain"))
         trace = draws[sample[rung == 0].reshape(-1, int(chain.max()) + 1).T]
         hist = np.array([rex["ladder_beta_initial"], rex["ladder_beta"]])

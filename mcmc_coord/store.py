@@ -74,6 +74,10 @@ class RunLayout:
     def draws(self, trial: str) -> Path:
         return Path(self.root) / "sampler" / f"trial={trial}" / "draws.parquet"
 
+    def states(self, trial: str) -> Path:
+        """Replica exchange: the ladder and chain states per step."""
+        return Path(self.root) / "sampler" / f"trial={trial}" / "states.parquet"
+
     def diagnostics(self, trial: str, condition: str) -> Path:
         return Path(self.root) / "diagnostics" / f"{trial}-{condition}.json"
 
