@@ -11,7 +11,7 @@ import pytest
 
 from conftest import ROOT
 
-pytestmark = pytest.mark.slow
+
 
 
 @pytest.fixture(scope="module")
