@@ -223,17 +223,11 @@ def ensure_data(names: list[str] | None = None, log=print) -> Path:
     return fetch(names, log=log)
 
 
-if __name__ == "__main__":  # pragma: no cover - `python -m mcmc_coord.datasets`
-    print(data_root(required=False) or "no data root", file=sys.stderr)
-
-
 # --- a configuration's files ------------------------------------------------------------
 
 
 def dataset_base(cfg, data_root=None) -> Path:
     """The configuration's dataset folder (under ``data_root`` when given)."""
-    from .datasets import dataset_dir, ensure_inside
-
     if data_root is None:
         return dataset_dir(cfg.trial.dataset)
     return ensure_inside(Path(data_root), Path(data_root) / cfg.trial.dataset, "trial.dataset")
@@ -243,3 +237,7 @@ def path(cfg, rel: str, key: str, data_root=None) -> Path:
     """The one way a configured data path becomes a file path: ``rel`` inside the configuration's
     dataset folder (absolute paths as given), never outside it; ``key`` names the setting in errors."""
     return data_path(dataset_base(cfg, data_root), rel, key)
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m mcmc_coord.datasets`
+    print(data_root(required=False) or "no data root", file=sys.stderr)

@@ -247,20 +247,21 @@ def emg_dynamics(cfg: RunConfig):
 
 
 def window_frame_times(cfg: RunConfig, data_root=None):
-    """The frame times prepare will analyse, from the coordinates file alone (its rows nearest to
-    start and end, every frame_stride-th between, as ``prepare.window_rows``); None when the window
-    is not in the file (prepare reports that)."""
-    import numpy as np
-
+    """The frame times prepare will analyse, from the coordinates file alone (``strides.window_rows``);
+    None when the window is not in the file (prepare reports that)."""
     from . import datasets
+    from .errors import PrepareError
     from .formats import read_storage
+    from .strides import window_rows
 
     t = cfg.trial
     time = read_storage(datasets.path(cfg, t.coordinates, "trial.coordinates", data_root)).time
     if time.size < 2:
         return None
-    first, last = int(np.argmin(np.abs(time - t.start))), int(np.argmin(np.abs(time - t.end)))
-    return time[first: last + 1: t.frame_stride] if last > first else None
+    try:
+        return time[window_rows(time, t.start, t.end, "", t.frame_stride)]
+    except PrepareError:
+        return None
 
 
 def check_emg_inputs(cfg: RunConfig, data_root=None, log=print) -> None:

@@ -1,6 +1,8 @@
-"""Stances and strides of a recording, from the analysed foot's vertical GRF (no OpenSim model).
+"""Windows, stances and strides of a recording (no OpenSim model).
 
-``stance_windows`` finds every complete stance in the force-plate file; ``stride_configs`` turns
+``window_rows`` picks the rows of a configured window (prepare and the EMG checks both need it).
+``stance_windows`` finds every complete stance in the force-plate file from the analysed foot's
+vertical GRF; ``stride_configs`` turns
 the first ``n`` of them (from the configured window on) into configurations of their own, named
 ``<trial>@<start>``, for calibration (calibrate on some strides, evaluate on the rest) and for a
 leave-one-stride-out diagnosis.
@@ -13,7 +15,21 @@ import numpy as np
 
 from . import datasets
 from .config import RunConfig
-from .errors import ConfigError
+from .errors import ConfigError, PrepareError
+
+
+def window_rows(time: np.ndarray, start: float, end: float, source: str, stride: int = 1) -> np.ndarray:
+    """Rows nearest to start and end, inclusive (as the reference implementation selects them),
+    every ``stride``-th row in between."""
+    dt = float(np.median(np.diff(time)))
+    if start < time[0] - dt / 2 or end > time[-1] + dt / 2:
+        raise PrepareError(f"window {start}-{end} s lies outside the data of {source} "
+                           f"({time[0]:.4f}-{time[-1]:.4f} s)")
+    first = int(np.argmin(np.abs(time - start)))
+    last = int(np.argmin(np.abs(time - end)))
+    if last - first < 1:
+        raise PrepareError(f"window {start}-{end} s holds fewer than 2 frames of {source}")
+    return np.arange(first, last + 1, stride)
 
 
 def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre: float = 0.02,

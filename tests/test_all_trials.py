@@ -41,17 +41,16 @@ def test_prepare_and_run(config, cache_dir, tmp_path, capsys):
 def test_computed_inverse_dynamics_agrees_with_opensim_id_files(data_dir):
     """Our ID (filtered kinematics, InverseDynamicsSolver) vs the ID files OpenSim's tool made."""
     from mcmc_coord.formats import read_storage
-    from mcmc_coord.opensim_io import prepare as P
-    from mcmc_coord.opensim_io.model import build_model
+    from mcmc_coord.opensim_io.inverse_dynamics import compute_inverse_dynamics, id_moments
+    from mcmc_coord.opensim_io.positioned import PositionedModel
 
     for subject in ("PA02", "TD05"):
         cfg = load_config(CONFIGS / f"kainz2024_{subject}.toml")
-        files = P.resolve_files(cfg)
-        built = build_model(cfg, files.model, files.grf, P.external_force_specs(cfg, files))
-        kin = P.load_kinematics(built.model, read_storage(files.coordinates), 6.0, cfg.model.skip_coordinates)
-        rows = P.window_rows(kin.time, cfg.trial.start, cfg.trial.end, "")
-        ours = P.compute_inverse_dynamics(built, kin, rows)
-        theirs = P.id_moments(built.model, read_storage(files.inverse_dynamics), built.coordinates, kin.time[rows])
+        pm = PositionedModel(cfg)  # 6 Hz Butterworth kinematics, as the configs say
+        assert cfg.trial.ik_lowpass_hz == 6.0 and cfg.model.kinematics != "opensim"
+        built = pm.built
+        ours = compute_inverse_dynamics(built, pm.kin, pm.rows)
+        theirs = id_moments(built.model, read_storage(pm.files.inverse_dynamics), built.coordinates, pm.frame_time)
         for k, c in enumerate(built.coordinates):
             if c.startswith(("hip", "knee", "ankle", "subtalar")):
                 rms = np.sqrt(np.mean((ours[:, k] - theirs[:, k]) ** 2))

@@ -77,7 +77,7 @@ def test_affine_contact_forces_match_opensim_joint_reaction(uhlrich, model, rng)
 
 def test_reaction_map_is_affine(uhlrich, model, rng):
     """Direct reactions at random forces equal base + map @ forces."""
-    from mcmc_coord.opensim_io.prepare import ReactionProbe
+    from mcmc_coord.opensim_io.reactions import ReactionProbe
 
     probe = ReactionProbe(model.built, uhlrich.joints, "child", "child")
     f = 17

@@ -25,6 +25,7 @@ import numpy as np
 import opensim as osim
 
 from ..formats import Table, write_storage
+from .kinematics import coordinate_label
 from .model import coupled_coordinates
 
 #: radians; a dependent column further than this from its coupler (somewhere) is reported
@@ -53,8 +54,6 @@ class CoupledColumnProblem:
 
 
 def _column_index(table: Table) -> dict[str, int]:
-    from .prepare import coordinate_label
-
     out = {}
     for j, label in enumerate(table.labels):
         name = coordinate_label(label)

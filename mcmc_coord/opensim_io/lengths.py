@@ -3,7 +3,7 @@
 Used by length calibration: a grid of factors once before the search (the surrogate of
 ``solve.variants``), and the calibrated lengths exactly after it. Changing the two properties
 needs a new system (``initSystem``, about 0.03 s for a gait model); each muscle is then
-equilibrated on its own (``prepare._equilibrium_tables``, about 5 ms per frame for seven muscles over the
+equilibrated on its own (``muscle_tables.equilibrium_tables``, about 5 ms per frame for seven muscles over the
 48-point activation grid), so a 7 x 7 grid over four strides takes well under a minute.
 """
 from __future__ import annotations
@@ -21,17 +21,18 @@ from ..config import RunConfig, stable_hash
 from ..errors import PrepareError
 from ..solve.variants import TABLES, LengthTables
 from ..trial import PreparedTrial
-from .prepare import equilibrium_tables
-from .reference_tools import TrialModel
+from .muscle_tables import equilibrium_tables
+from .positioned import PositionedModel
 
-class LengthTabulator(TrialModel):
+
+class LengthTabulator(PositionedModel):
     """The trial's model, positioned frame by frame, with settable lengths of ``muscles``."""
 
     def __init__(self, cfg: RunConfig, trial: PreparedTrial, muscles, data_root: Path | None = None):
         if cfg.model.muscle_model != "equilibrium":
             raise PrepareError("length calibration needs muscle_model = \"equilibrium\" (the prepared muscle tables)")
         super().__init__(cfg, data_root)
-        frame_time = self.kin.time[self.rows]
+        frame_time = self.frame_time
         if frame_time.shape != trial.time.shape or not np.allclose(frame_time, trial.time, atol=1e-9):
             raise PrepareError(f"{trial.name}: the configuration's frames are not the prepared trial's")
         self.grid = trial.activation_grid

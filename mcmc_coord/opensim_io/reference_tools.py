@@ -17,26 +17,15 @@ import opensim as osim
 from ..config import RunConfig
 from ..formats import Table, read_storage, write_storage
 from . import coupled
+from .inputs import external_force_specs, resolve_files, write_loads_xml
 from .model import build_model
-from .prepare import muscle_forces, set_kinematics, external_force_specs, resolve_files, window_kinematics
+from .muscle_tables import muscle_forces
+from .positioned import PositionedModel
 
 
-class TrialModel:
-    """The run's OpenSim model positioned at the prepared trial's frames."""
-
-    def __init__(self, cfg: RunConfig, data_root: Path | None = None):
-        self.cfg = cfg
-        self.files = resolve_files(cfg, data_root)
-        self.built = build_model(cfg, self.files.model, self.files.grf, external_force_specs(cfg, self.files),
-                                 actuators=self.files.actuators)
-        _, self.kin, self.rows = window_kinematics(cfg, self.files, self.built.model)
-
-    @property
-    def actuator_names(self) -> list[str]:
-        return [m.getName() for m in self.built.muscles] + [r.getName() for r in self.built.reserves]
-
-    def set_frame(self, frame: int) -> None:
-        set_kinematics(self.built, self.kin, int(self.rows[frame]))
+class TrialModel(PositionedModel):
+    """The run's OpenSim model positioned at the prepared trial's frames, with OpenSim's own
+    analyses (muscle equilibrium, JointReaction) as yardsticks."""
 
     def equilibrium(self, frame: int, activations: np.ndarray) -> dict[str, np.ndarray]:
         """OpenSim's equilibrium at the given per-muscle activations, read muscle by muscle."""
@@ -115,8 +104,6 @@ def tool_coordinates(cfg: RunConfig, files, out_dir: Path, model: osim.Model, cl
 def _external_loads_file(cfg: RunConfig, files, out_dir: Path) -> Path:
     """The dataset's ExternalLoads XML with its data file made absolute, else one written from the
     configured [[trial.external_forces]]."""
-    from .prepare import write_loads_xml
-
     path = Path(out_dir) / "external_loads.xml"
     if files.external_loads is not None:
         root = ET.parse(files.external_loads)

@@ -1,0 +1,88 @@
+"""The prepared-trial cache: one folder per (configuration, input files, code and library versions).
+
+A folder's name carries the first 16 hex digits of a hash over the prepare-relevant configuration
+(``RunConfig.prepare_key``), the SHA-256 of every input file and ``versions()``, which includes a
+digest of the extraction code itself, so any change to inputs, OpenSim, numpy/scipy or this
+package's extraction leads to a new folder instead of a stale hit. Entries are written to a
+``.partial`` folder and renamed, so a killed prepare never leaves a half-written entry.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import opensim as osim
+
+from .. import __version__
+from ..config import RunConfig, stable_hash
+from ..datasets import ensure_inside
+from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
+from .inputs import TrialFiles
+
+#: the modules whose code decides the prepared arrays; the yardstick and withheld-data modules
+#: (reference_tools.py, withheld.py) do not extract, so editing them keeps every cache entry valid
+EXTRACTION_FILES = ("__init__.py", "cache.py", "coupled.py", "inputs.py", "inverse_dynamics.py", "kinematics.py",
+                    "lengths.py", "model.py", "muscle_tables.py", "positioned.py", "prepare.py", "reactions.py")
+SHARED_FILES = ("trial.py", "formats.py", "strides.py")
+
+
+def versions() -> dict[str, str]:
+    import scipy
+
+    return {"mcmc_coord": __version__, "opensim": osim.GetVersion(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "python": sys.version.split()[0], "trial_format": str(FORMAT_VERSION),
+            "extraction_code": code_digest()}
+
+
+def code_digest() -> str:
+    """Hash of the extraction code, so a changed extraction never reuses an old cache entry."""
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in [here / n for n in EXTRACTION_FILES] + [here.parent / n for n in SHARED_FILES]:
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_root() -> Path:
+    """``$MCMC_COORD_CACHE``, else ``./cache``."""
+    return Path(os.environ.get("MCMC_COORD_CACHE", Path.cwd() / "cache"))
+
+
+def cache_key(cfg: RunConfig, files: TrialFiles) -> str:
+    return stable_hash({"config": cfg.prepare_key(), "inputs": files.hashes(), "versions": versions()})
+
+
+def entry(cfg: RunConfig, key: str, cache: Path | None = None) -> Path:
+    """The cache folder of a trial with this key (checked to lie inside the cache: it may be replaced)."""
+    base = Path(cache or cache_root()) / "prepared"
+    folder = base / f"{cfg.trial.dataset}-{cfg.trial.name}-{key[:16]}"
+    ensure_inside(base, folder, "trial name")
+    return folder
+
+
+def load(folder: Path, log) -> PreparedTrial | None:
+    """The cached trial, or None when there is none or it is unusable (then it is prepared again)."""
+    if not (folder / "trial.json").is_file():
+        return None
+    try:
+        trial = PreparedTrial.load(folder)
+    except PreparedTrialError as exc:
+        log(f"cached trial unusable ({exc}); preparing again")
+        return None
+    for w in trial.meta.get("warnings", []):  # said again on every use, not only when extracted
+        log(f"warning: {w}")
+    return trial
+
+
+def store(trial: PreparedTrial, cfg: RunConfig, folder: Path) -> None:
+    tmp = folder.with_name(folder.name + ".partial")
+    trial.save(tmp)
+    (tmp / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
