@@ -2,14 +2,53 @@
 
 The condition's activation bounds (floor, EMG tolerance band), its EMG ratio and equal-activation
 ties, the ``[objective]`` contact term and the ``[calibrated]`` strengths: each a function of
-(configuration, trial) returning plain arrays or ``solve`` objects (None when not asked for), and
-``check_inputs``, the run's checks of its input files that need no OpenSim.
+(configuration, trial) returning plain arrays or ``solve`` objects (None when not asked for).
+``solver_conditions`` gathers them, with the report mode and reserve weight, into one
+``SolverConditions``: every solve of a run (its chunks, a tempered sampler's target solves) builds
+its ``SOProblem`` from it, so no solve can leave one of them out. ``check_inputs`` is the run's
+checks of its input files that need no OpenSim.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
 
 from . import datasets
 from .config import RunConfig
 from .emg import check_emg_inputs, emg_targets_for
+
+
+@dataclass(frozen=True)
+class SolverConditions:
+    """Everything but the weights that a run's SO problems share (picklable: chunks carry it).
+
+    bounds: (lb, ub), each (F, M), or None for [0, 1]; ties: ``solve.Ties`` or None; contact:
+    ``solve.ContactTerm`` or None; strength: (M,) factors on the max isometric force or None.
+    """
+
+    report: str = "consistent"
+    reserve_weight: float = 1.0
+    bounds: tuple[Any, Any] | None = None
+    ties: Any = None
+    contact: Any = None
+    strength: Any = None
+
+    def problem(self, weights):
+        """The ``SOProblem`` of (S, M) ``weights`` under these conditions."""
+        import numpy as np
+
+        from .solve import SOProblem
+
+        strength = None if self.strength is None else np.broadcast_to(self.strength, np.shape(weights))
+        return SOProblem(weights, bounds=self.bounds, reserve_weight=self.reserve_weight, report=self.report,
+                         ties=self.ties, contact=self.contact, strength=strength)
+
+
+def solver_conditions(cfg: RunConfig, trial, data_root=None, log=print) -> SolverConditions:
+    """The run's ``SolverConditions``: bounds, ties, contact term and strengths the configuration asks for."""
+    return SolverConditions(cfg.run.report, cfg.reserves.weight, condition_bounds(cfg, trial, data_root, log),
+                            condition_ties(cfg, trial, data_root), objective_contact(cfg, trial),
+                            calibrated_strength(cfg, trial))
 
 
 def condition_bounds(cfg: RunConfig, trial, data_root=None, log=print):

@@ -228,8 +228,9 @@ class ObjectiveSpec:
 @dataclass(frozen=True)
 class CalibratedSpec:
     """Per-muscle results of ``mcmc-coord calibrate --write-config`` (the EMG-informed HJCF paper):
-    factors on the maximum isometric force of named muscles, applied by every solve of runs and
-    modes (exact for Millard muscles). ``source`` says what produced them."""
+    factors on the maximum isometric force of named muscles, applied by every solve of runs (the
+    Markov samplers' target solves too), modes and diagnose (exact for Millard muscles). ``source``
+    says what produced them."""
 
     strength: dict[str, float] = field(default_factory=dict)  # muscle -> factor on max isometric force
     source: str = ""

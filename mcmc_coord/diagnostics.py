@@ -203,10 +203,18 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     band width (mean over frames of max - min) is given against the number of samples used, to
     show whether the band has converged.
     """
-    from .analysis.curves import joint_for
     from .store import RunLayout, write_json_atomic
 
     stats, curves = knee_statistics(run, trial, condition)
+    out = _summary(run, trial, condition, stats, curves, draws)
+    write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)
+    return out
+
+
+def _summary(run, trial, condition: str, stats: dict, curves: np.ndarray, draws=None) -> dict:
+    """``run_diagnostics``' content from the run's knee statistics and curves (read once)."""
+    from .analysis.curves import joint_for
+
     out = {"trial": trial.name, "condition": condition, "samples": int(curves.shape[0]),
            "joint": joint_for(trial.joints, "knee", trial.leg), "warnings": []}
     for name, values in stats.items():
@@ -224,20 +232,20 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     out["reserves"] = reserve_load(run, trial, condition)
     if draws is not None:
         out["acceptance"] = [float(a) for a in draws.acceptance]
-    write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)
     return out
 
 
-def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, base: dict) -> dict:
-    """A replica-exchange run's diagnostics: ``base`` (``run_diagnostics`` over all solves) with
-    the knee's ESS and R-hat replaced by those of the cold chain after adaptation, and a
+def tempering_diagnostics(run, trial, condition: str, draws, target_name: str) -> dict:
+    """A replica-exchange run's diagnostics, written where ``run_diagnostics`` writes: its content
+    over all solves, with the knee's ESS and R-hat replaced by those of the cold chain after adaptation, and a
     ``tempering`` block: the target statistic's cold-chain R-hat, bulk and tail ESS, the frozen
     ladder, swap rates per neighbouring pair, move acceptance per rung, and the extremes found
     (over every solved proposal). Warnings when the cold chain has not converged."""
     from .store import RunLayout, write_json_atomic
 
-    stats, _ = knee_statistics(run, trial, condition)
-    stats = {"target": draws.value, **stats}
+    knee, curves = knee_statistics(run, trial, condition)  # the results are read once
+    base = _summary(run, trial, condition, knee, curves)
+    stats = {"target": draws.value, **knee}
     cold = {name: chain_summary(draws.cold_trace(values)) for name, values in stats.items()}
     out = dict(base)
     for name in ("knee_peak", "knee_impulse"):

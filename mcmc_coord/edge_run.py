@@ -2,8 +2,8 @@
 
 Every step of ``tempering.ReplicaExchange`` evaluates chains x rungs proposals in one batch. Here
 that batch is cut into ``run.pieces`` chunks, each one task on the executor (``PieceTask``:
-``runner.compute_chunk`` solves it and writes its Parquet results and weights, then the target's
-statistic is read back from the file it wrote). So every solved proposal, accepted or not, is a
+``runner.write_chunk`` solves it under the run's ``SolverConditions`` and writes its Parquet
+results and weights; the target's statistic is taken from the float32 table it wrote). So every solved proposal, accepted or not, is a
 result of the run, flagged in ``RUN/sampler/trial=<t>/draws.parquet`` by step, chain, rung,
 temperature, acceptance and log target; nothing is solved twice.
 
@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .conditions import SolverConditions
 from .config import RunConfig
 from .errors import RunError
-from .runner import (ChunkSpec, relative_record, remove_stale_temporaries, compute_chunk, pending_chunks, plan,
-                     plan_differences, write_draws, write_trial_info)
+from .runner import (ChunkSpec, chunk_specs, pending_chunks, plan, plan_differences, relative_record,
+                     remove_stale_temporaries, write_chunk, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
 from .store import RunLayout, read_manifest, write_atomic, write_manifest
 from .targets import TargetStatistic, parse_target, resolve
@@ -45,9 +46,8 @@ class PieceTask:
     statistic: TargetStatistic
 
     def __call__(self, spec: ChunkSpec, trial) -> dict:
-        record = compute_chunk(spec, trial)
-        path = spec.key(trial.name).results_path(Path(spec.run))
-        return {"record": record, "values": piece_values(self.statistic, path)}
+        record, table = write_chunk(spec, trial)
+        return {"record": record, "values": self.statistic.from_table(table)}  # the file's columns, not re-read
 
 
 def make_replica_exchange(cfg: RunConfig, n_muscles: int, evaluate) -> ReplicaExchange:
@@ -75,22 +75,16 @@ class ChunkEvaluator:
     manifest: dict
     pieces: int
     map_fn: Callable
-    report: str = "consistent"
-    reserve_weight: float = 1.0
-    bounds: tuple | None = None
+    conditions: SolverConditions = SolverConditions()
     total_steps: int = 0
     progress: Callable | None = None
     solved: int = field(default=0)  # chunks solved by this process (the rest were read back)
     read_back: int = field(default=0)
 
     def specs(self, step: int, weights: np.ndarray) -> list[ChunkSpec]:
-        lower, upper = (None, None) if self.bounds is None else self.bounds
         B = weights.shape[0]
-        size = B // self.pieces
-        return [ChunkSpec(str(self.run), self.condition, step * self.pieces + p,
-                          np.arange(step * B + p * size, step * B + (p + 1) * size),
-                          weights[p * size:(p + 1) * size], self.report, self.reserve_weight, lower, upper)
-                for p in range(self.pieces)]
+        return chunk_specs(self.run, weights, self.condition, B // self.pieces, self.conditions,
+                           first_index=step * self.pieces, first_sample=step * B)
 
     def __call__(self, step: int, leg_weights: np.ndarray) -> np.ndarray:
         weights = expand_weights(self.trial.muscles, self.sampled, leg_weights)
@@ -134,12 +128,12 @@ def tempering_info(cfg: RunConfig, sampled) -> dict:
             "proposal": run.proposal}
 
 
-def open_plan(cfg: RunConfig, trial, run: Path, info: dict, bounds) -> dict:
+def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverConditions) -> dict:
     """The manifest with this run's plan, as ``runner.execute`` keeps it: a folder holding
     chunks of a different plan is refused. The weight vectors are the chain's (seed, settings,
     trial), not known before the run: the plan records that instead of their hash."""
     manifest = read_manifest(run) or {}
-    this_plan = plan(cfg, trial, np.zeros((cfg.run.samples, 0)), cfg.run.condition, info, bounds)
+    this_plan = plan(cfg, trial, np.zeros((cfg.run.samples, 0)), cfg.run.condition, info, conditions)
     this_plan["weights_sha256"] = "replica exchange: determined by seed, settings and trial"
     key = f"{trial.name}/{cfg.run.condition}"
     plans = manifest.setdefault("plans", {})
@@ -167,11 +161,12 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
     return path
 
 
-def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, bounds=None, log=print, progress=None,
-                  extra_manifest: dict | None = None) -> tuple[TemperingDraws, dict, dict]:
+def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
+                  progress=None, extra_manifest: dict | None = None) -> tuple[TemperingDraws, dict, dict]:
     """Run (or resume) a replica-exchange run into ``out``: (draws, manifest, diagnostics).
+    ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
     The caller holds the run folder's lock."""
-    from .diagnostics import run_diagnostics, tempering_diagnostics
+    from .diagnostics import tempering_diagnostics
 
     run = cfg.run
     out = Path(out)
@@ -179,14 +174,15 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, bounds=None, log=pri
     cfg = cfg.with_run(chunk_size=batch // run.pieces)  # a chunk is one piece of one step's batch
     sampled = leg_muscles(trial.muscles, trial.leg)
     stat = resolve(parse_target(run.target), trial)
-    manifest = open_plan(cfg, trial, out, tempering_info(cfg, sampled), bounds)
+    conditions = conditions or SolverConditions(run.report, cfg.reserves.weight)
+    manifest = open_plan(cfg, trial, out, tempering_info(cfg, sampled), conditions)
     manifest.update(extra_manifest or {})
     write_trial_info(out, trial)
     write_manifest(out, manifest)
     remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
-    evaluate = ChunkEvaluator(out, trial, run.condition, stat, sampled, manifest, run.pieces, map_fn, run.report,
-                              cfg.reserves.weight, bounds, steps, progress)
+    evaluate = ChunkEvaluator(out, trial, run.condition, stat, sampled, manifest, run.pieces, map_fn, conditions,
+                              steps, progress)
     sampler = make_replica_exchange(cfg, len(sampled), evaluate)
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {run.rungs} rungs, {steps} steps "
         f"after the initial one ({run.samples} solves in chunks of {batch // run.pieces}) -> {out}")
@@ -197,8 +193,7 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, bounds=None, log=pri
     write_states(out, trial.name, draws)
     manifest["complete"] = {**manifest.get("complete", {}), f"{trial.name}/{run.condition}": True}
     write_manifest(out, manifest)
-    diag = run_diagnostics(out, trial, run.condition)
-    diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name, diag)
+    diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name)
     for w in diag["warnings"]:
         log(f"warning: {w}")
     return draws, manifest, diag

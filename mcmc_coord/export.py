@@ -37,7 +37,7 @@ from .analysis.bands import trial_info
 from .analysis.curves import joint_for, peak
 from .errors import ConfigError, DataFileError
 from .formats import exact_text, write_storage
-from .store import read_manifest, read_results, read_weights, result_files, write_json_atomic
+from .store import pick_pair, read_manifest, read_results, read_weights, result_files, write_json_atomic
 
 SAMPLE_NAMES = ("ref", "min-knee", "max-knee")
 FORMATS = ("sto", "csv", "mat")
@@ -100,13 +100,7 @@ def choose_pair(run: Path, trial: str | None, condition: str | None) -> tuple[st
     if not pairs:
         raise ConfigError(f"{run} holds no results (no {Path(run) / 'results'}/trial=*/condition=*/chunk-*.parquet); "
                           "is it a run folder?")
-    left = [p for p in pairs if (trial is None or p[0] == trial) and (condition is None or p[1] == condition)]
-    choices = ", ".join(f"--trial {t} --condition {c}" for t, c in pairs)
-    if not left:
-        raise ConfigError(f"{run} has no results for trial={trial} condition={condition}; choices: {choices}")
-    if len(left) > 1:
-        raise ConfigError(f"{run} holds several trials/conditions; name one: {choices}")
-    return left[0]
+    return pick_pair(pairs, trial, condition, run, lambda t, c: f"--trial {t} --condition {c}")
 
 
 def knee_peaks(run: Path, trial: str, condition: str, info: dict) -> tuple[str, np.ndarray, np.ndarray]:
@@ -163,24 +157,11 @@ def choose_sample(samples: np.ndarray, peaks: np.ndarray, wanted: str | int, whe
 # --- reading one sample ------------------------------------------------------------------------
 
 
-def _may_hold(path: Path, sample: int) -> bool:
-    """False when the file's row-group statistics rule the sample out (saves reading it)."""
-    meta = pq.read_metadata(path)
-    index = meta.schema.to_arrow_schema().get_field_index("sample")
-    for g in range(meta.num_row_groups):
-        stats = meta.row_group(g).column(index).statistics
-        if stats is None or not stats.has_min_max or stats.min <= sample <= stats.max:
-            return True
-    return False
-
-
 def sample_rows(run: Path, trial: str, condition: str, sample: int, frames: int) -> pa.Table:
     """The result rows of one sample, in frame order."""
-    parts = []
-    for path in result_files(run, trial, condition):
-        if _may_hold(path, sample):
-            table = pq.read_table(path)
-            parts.append(table.filter(pc.equal(table["sample"], sample)))
+    # pyarrow skips row groups whose statistics rule the sample out
+    parts = [pq.read_table(path, filters=[("sample", "=", sample)]) for path in result_files(run, trial, condition)]
+    parts = [p for p in parts if p.num_rows]
     rows = pa.concat_tables(parts).sort_by("frame") if parts else None
     if rows is None or rows.num_rows != frames:
         raise DataFileError(f"{run}: sample {sample} of {trial}/{condition} has "

@@ -14,7 +14,7 @@ from . import datasets
 from .config import RunConfig
 from .diagnostics import run_diagnostics
 from .effects import apply_effects
-from .conditions import calibrated_strength, check_inputs, condition_bounds, condition_ties, objective_contact
+from .conditions import SolverConditions, check_inputs, solver_conditions
 from .lock import RunLock
 from .runner import TrialRef, execute, write_draws
 from .samplers import MetropolisSampler, expand_weights
@@ -38,8 +38,9 @@ class RunSummary:
                 "chunks": self.chunks, "seconds": round(self.seconds, 3), "diagnostics": self.diagnostics}
 
 
-def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
-    """The configured sampler over the analysed leg's muscles, and those muscles' names."""
+def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None, conditions: SolverConditions | None = None):
+    """The configured sampler over the analysed leg's muscles, and those muscles' names. A
+    Markov chain's target solves under ``conditions`` (the run's), like its results."""
     from .samplers import IIDSampler, ReplaySampler, leg_muscles, read_weight_file
     from .targets import make_target
 
@@ -50,7 +51,7 @@ def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None):
     if run.sampler == "replay":
         rows, names = read_weight_file(datasets.path(cfg, cfg.run.weight_file, "run.weight_file", data_root))
         return ReplaySampler(rows, names, sampled, run.levels), sampled
-    target = make_target(run.target, run.beta, trial, sampled)
+    target = make_target(run.target, run.beta, trial, sampled, conditions)
     return MetropolisSampler(len(sampled), run.levels, run.seed, run.chains, run.burn_in, run.thin,
                              run.proposal_size, target, map_fn, batches=2), sampled
 
@@ -87,36 +88,26 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
         f"({time.perf_counter() - t0:.1f} s; cache {folder})")
     map_fn = executor.bind(trial, ref)
-    extras = [k for k, on in (("[objective] contact", cfg.objective.active), ("[calibrated] strength", cfg.calibrated.active),
-                              ("emg pair constraints", bool(cfg.emg.ratio_pairs or cfg.emg.equal_pairs)
-                               and cfg.run.condition == "emg_constrained")) if on]
-    if extras and (cfg.run.sampler == "tempering" or (cfg.run.sampler == "mcmc" and cfg.run.target != "uniform")):
-        from .errors import ConfigError
-
-        raise ConfigError(f"{', '.join(extras)}: not applied by the target solves of a tempered sampler yet; "
-                          "use sampler iid/replay or target uniform")
+    conditions = solver_conditions(cfg, trial, log=log)  # every solve below, the samplers' too
     if cfg.run.sampler == "tempering":  # its solves are the run's chunks, made as the chain runs
         from .edge_run import run_tempering
 
         with RunLock(out):
-            draws, manifest, diag = run_tempering(cfg, trial, out, map_fn, condition_bounds(cfg, trial, log=log), log,
+            draws, manifest, diag = run_tempering(cfg, trial, out, map_fn, conditions, log,
                                                   progress, {"versions": trial.versions, "input_sha256": trial.input_sha256})
         chunks = sum((r["trial"], r["condition"]) == (trial.name, cfg.run.condition) for r in manifest["chunks"].values())
         return RunSummary(Path(out), trial.name, cfg.run.condition, int(draws.value.size), chunks,
                           time.perf_counter() - t0, diag)
-    sampler, sampled = make_sampler(cfg, trial, map_fn)
+    sampler, sampled = make_sampler(cfg, trial, map_fn, conditions=conditions)
     draws = sampler.run(cfg.run.samples) if isinstance(sampler, MetropolisSampler) else None
     leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
     weights = expand_weights(trial.muscles, sampled, leg)
-    bounds = condition_bounds(cfg, trial, log=log)
-    ties, contact = condition_ties(cfg, trial), objective_contact(cfg, trial)
-    strength = calibrated_strength(cfg, trial)
     with RunLock(out):
         log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
         extra = {"versions": trial.versions, "input_sha256": trial.input_sha256}
         manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition,
                            sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
-                           extra_manifest=extra, bounds=bounds, ties=ties, contact=contact, strength=strength)
+                           extra_manifest=extra, conditions=conditions)
         if draws is not None:
             write_draws(out, trial.name, draws)
         diag = run_diagnostics(out, trial, cfg.run.condition, draws)

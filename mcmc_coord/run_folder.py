@@ -20,7 +20,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import ConfigError, RunError
-from .store import RunLayout, RunStatus, check_run, read_manifest, read_results, read_weights, verify_run
+from .store import (RunLayout, RunStatus, check_run, pick_pair, read_manifest, read_results, read_weights,
+                    verify_run)
 
 
 @dataclass
@@ -59,13 +60,8 @@ class Run:
         return sorted({t for t, _ in self.plans})
 
     def _pick(self, trial: str | None, condition: str | None) -> tuple[str, str]:
-        """The one (trial, condition) matching the arguments, or an error listing the choices."""
-        matching = [(t, c) for t, c in self.plans if trial in (None, t) and condition in (None, c)]
-        if len(matching) == 1:
-            return matching[0]
-        choices = ", ".join(f"trial={t} condition={c}" for t, c in self.plans) or "none"
-        what = "nothing matches" if not matching else "several match"
-        raise ConfigError(f"{self.path}: {what} trial={trial} condition={condition}; choices: {choices}")
+        """The one (trial, condition) of the plans matching the arguments, or an error listing the choices."""
+        return pick_pair(list(self.plans), trial, condition, self.path)
 
     def status(self) -> RunStatus:
         """Every chunk checked against its SHA-256; which plans are incomplete."""

@@ -19,10 +19,11 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from .conditions import SolverConditions
 from .config import RunConfig
 from .datasets import ensure_inside
 from .errors import PreparedTrialError, RunError
-from .solve import SOProblem, require_optimal, simulate
+from .solve import require_optimal, simulate
 from .store import (ChunkKey, RunLayout, read_manifest, result_table, verify_chunk, weights_table, write_atomic, write_json_atomic,
                     write_manifest)
 from .trial import PreparedTrial
@@ -31,19 +32,14 @@ from .trial import PreparedTrial
 
 @dataclass(frozen=True)
 class ChunkSpec:
-    """One chunk of a run: its samples and weights, report mode, reserve weight and activation bounds."""
+    """One chunk of a run: its samples and weights, and the run's solver conditions (report mode,
+    reserve weight, activation bounds, EMG ties, contact term, calibrated strengths)."""
     run: str
     condition: str
     index: int
     samples: np.ndarray  # sample numbers
     weights: np.ndarray  # (n, M) per-muscle weights
-    report: str = "consistent"
-    reserve_weight: float = 1.0
-    lower: np.ndarray | None = None  # (F, M) activation bounds (EMG constraints)
-    upper: np.ndarray | None = None
-    ties: object = None  # solve.Ties: EMG ratio / equal-activation pairs (emg_constrained)
-    contact: object = None  # solve.ContactTerm: [objective] contact term
-    strength: np.ndarray | None = None  # (M,) [calibrated] per-muscle factors on max isometric force
+    conditions: SolverConditions = SolverConditions()
 
     def key(self, trial_name: str) -> ChunkKey:
         return ChunkKey(trial_name, self.condition, self.index)
@@ -53,19 +49,22 @@ def compute_chunk(spec: ChunkSpec, trial: PreparedTrial) -> dict:
     """The task every executor runs, ``task(item, trial)``: solve one chunk, check that every
     solution is optimal (moments matched and KKT stationarity, not only "converged"), write its
     results and weights. Returns the manifest record, with the solver's residuals and fallbacks."""
+    return write_chunk(spec, trial)[0]
+
+
+def write_chunk(spec: ChunkSpec, trial: PreparedTrial):
+    """``compute_chunk``'s work, returning (record, the results table as written): a caller that
+    needs statistics of the results takes them from the table instead of reading the file back."""
     t0 = time.perf_counter()
-    bounds = None if spec.lower is None else (spec.lower, spec.upper)
-    strength = None if spec.strength is None else np.broadcast_to(spec.strength, spec.weights.shape)
-    problem = SOProblem(spec.weights, bounds=bounds, reserve_weight=spec.reserve_weight, report=spec.report,
-                        ties=spec.ties, contact=spec.contact, strength=strength)
-    sim = require_optimal(simulate(trial, problem), f"chunk {spec.index}")
+    sim = require_optimal(simulate(trial, spec.conditions.problem(spec.weights)), f"chunk {spec.index}")
     key = spec.key(trial.name)
-    table = result_table(trial, spec.condition, spec.samples, sim.solution, sim.loads, spec.report)
+    table = result_table(trial, spec.condition, spec.samples, sim.solution, sim.loads, spec.conditions.report)
     res = write_atomic(table, key.results_path(Path(spec.run)))
     wts = write_atomic(weights_table(trial, spec.samples, spec.weights), key.weights_path(Path(spec.run)))
-    return {"index": spec.index, "trial": trial.name, "condition": spec.condition,
-            "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size),
-            "results": res, "weights": wts, "seconds": round(time.perf_counter() - t0, 3), **sim.residuals()}
+    record = {"index": spec.index, "trial": trial.name, "condition": spec.condition,
+              "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size),
+              "results": res, "weights": wts, "seconds": round(time.perf_counter() - t0, 3), **sim.residuals()}
+    return record, table
 
 
 def inline_map(trial: PreparedTrial) -> Callable:
@@ -96,7 +95,7 @@ class TrialRef:
         except PreparedTrialError as exc:
             raise PreparedTrialError(f"{exc} (the cache must be on a filesystem every worker sees at the "
                                      "same absolute path)") from None
-        if trial.meta.get("cache_key") != self.cache_key:
+        if trial.cache_key != self.cache_key:
             raise PreparedTrialError(f"{self.folder} holds another preparation of {trial.name} than the run's "
                                      f"(cache key {trial.cache_key[:16]} != {self.cache_key[:16]})")
         trial = apply_effects(trial, self.effects) if self.effects is not None else trial
@@ -153,10 +152,11 @@ def plan_settings(cfg: RunConfig) -> dict:
 
 
 def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: str, sampler_info: dict,
-         bounds=None, ties=None) -> dict:
+         conditions: SolverConditions | None = None) -> dict:
     """What a run folder's (trial, condition) holds. A resume must match it exactly: the weights,
-    the activation bounds (EMG file content and tolerance, floors), the prepared trial and every
-    setting."""
+    the activation bounds (EMG file content and tolerance, floors), the EMG ties, the prepared
+    trial and every setting (the contact term and calibrated strengths are settings)."""
+    bounds, ties = (None, None) if conditions is None else (conditions.bounds, conditions.ties)
     bounds_digest = "" if bounds is None else hashlib.sha256(
         b"".join(np.ascontiguousarray(b, dtype=np.float64).tobytes() for b in bounds)).hexdigest()
     extra = {}
@@ -179,15 +179,15 @@ def plan_differences(old: dict, new: dict) -> list[str]:
     return keys + sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
-def chunk_specs(run: Path, weights: np.ndarray, condition: str, chunk_size: int, report: str,
-                reserve_weight: float, bounds=None, ties=None, contact=None, strength=None) -> list[ChunkSpec]:
+def chunk_specs(run: Path, weights: np.ndarray, condition: str, chunk_size: int, conditions: SolverConditions,
+                first_index: int = 0, first_sample: int = 0) -> list[ChunkSpec]:
+    """``weights`` cut into chunks of ``chunk_size``, numbered from ``first_index``, their samples
+    from ``first_sample`` (a tempered run's step is a slice of the run)."""
     run = os.path.abspath(run)  # workers write the chunks: a relative path would land in their cwd
     specs = []
-    for index, start in enumerate(range(0, weights.shape[0], chunk_size)):
-        samples = np.arange(start, min(start + chunk_size, weights.shape[0]))
-        lower, upper = (None, None) if bounds is None else bounds
-        specs.append(ChunkSpec(run, condition, index, samples, weights[samples], report, reserve_weight,
-                               lower, upper, ties, contact, strength))
+    for k, start in enumerate(range(0, weights.shape[0], chunk_size)):
+        rows = np.arange(start, min(start + chunk_size, weights.shape[0]))
+        specs.append(ChunkSpec(run, condition, first_index + k, first_sample + rows, weights[rows], conditions))
     return specs
 
 
@@ -254,16 +254,18 @@ def remove_stale_temporaries(run: Path) -> None:
 
 def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
-            bounds=None, progress=None, extra_manifest: dict | None = None, ties=None, contact=None,
-            strength=None) -> dict:
-    """Run (or resume) every chunk; returns the final manifest.
+            conditions: SolverConditions | None = None, progress=None, extra_manifest: dict | None = None) -> dict:
+    """Run (or resume) every chunk; returns the final manifest. ``conditions``: the solver
+    conditions (``conditions.solver_conditions``); default the configuration's report mode and
+    reserve weight with nothing else.
 
     ``map_fn(task, specs)`` yields ``task(spec, trial)`` records as chunks finish, in any order
     (default: in this process); a distributed executor finds the trial already on its workers.
     """
     run = Path(run)
     ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
-    this_plan = plan(cfg, trial, weights, condition, sampler_info, bounds, ties)
+    conditions = conditions or SolverConditions(cfg.run.report, cfg.reserves.weight)
+    this_plan = plan(cfg, trial, weights, condition, sampler_info, conditions)
     manifest = read_manifest(run) or {}
     runs = manifest.setdefault("plans", {})
     plan_key = f"{trial.name}/{condition}"
@@ -280,8 +282,7 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     manifest.update(extra_manifest or {})
     manifest["config"] = cfg.to_dict()
     write_trial_info(run, trial)
-    specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, cfg.run.report, cfg.reserves.weight, bounds,
-                        ties, contact, strength)
+    specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, conditions)
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)
     map_fn = map_fn or inline_map(trial)

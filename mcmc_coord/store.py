@@ -133,6 +133,23 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
     return pa.table(cols)
 
 
+def stored_curves(trial: PreparedTrial, sol: SOSolution, loads: JointLoads, columns, report: str = "consistent") -> dict:
+    """{column: (S, F) float32} of ``force_<muscle>``, ``act_<muscle>`` and ``jcf_<joint>_res``
+    columns with the values ``result_table`` stores, without building the whole table."""
+    out = {}
+    for name in columns:
+        kind, _, rest = name.partition("_")
+        if kind in ("force", "act"):
+            values = (sol.forces if report == "consistent" else sol.reported_forces) if kind == "force" else \
+                (sol.activations if report == "consistent" else sol.reported_activations)
+            out[name] = values[:, :, trial.muscles.index(rest)].astype(np.float32)
+        elif kind == "jcf" and rest.endswith("_res"):
+            out[name] = loads.resultant[:, :, loads.joints.index(rest[: -len("_res")])].astype(np.float32)
+        else:
+            raise KeyError(f"stored_curves: no curve column {name!r}")
+    return out
+
+
 def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray) -> pa.Table:
     cols = {"sample": pa.array(samples.astype(np.int32))}
     for m, name in enumerate(trial.muscles):
@@ -178,6 +195,19 @@ def read_manifest(run: Path) -> dict | None:
         raise RunError(f"{path} is damaged (not a JSON object); the chunk files are untouched: move the run "
                        "folder aside and run again into a new --out, or restore the manifest")
     return manifest
+
+
+def pick_pair(pairs, trial: str | None, condition: str | None, where, spell=None) -> tuple[str, str]:
+    """The one (trial, condition) of ``pairs`` the arguments leave (None matches any), else a
+    ``ConfigError`` listing the choices, each written by ``spell(trial, condition)``."""
+    from .errors import ConfigError
+
+    spell = spell or (lambda t, c: f"trial={t} condition={c}")
+    left = [p for p in pairs if trial in (None, p[0]) and condition in (None, p[1])]
+    if len(left) == 1:
+        return left[0]
+    what = f"nothing matches trial={trial} condition={condition}" if not left else "several trials/conditions match; name one"
+    raise ConfigError(f"{where}: {what}; choices: {', '.join(spell(t, c) for t, c in pairs) or 'none'}")
 
 
 def write_text_atomic(path: Path, text: str) -> Path:

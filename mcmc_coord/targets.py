@@ -149,8 +149,10 @@ class TargetStatistic:
 
     def from_curves(self, curves: dict[str, np.ndarray]) -> np.ndarray:
         """(S,) statistic from {column: (S, F) N}."""
+        from .analysis.curves import impulse, peak
+
         time = np.asarray(self.time)
-        stat = (lambda c: c.max(axis=-1)) if self.spec.statistic == "peak" else (lambda c: np.trapezoid(c, time, axis=-1))
+        stat = peak if self.spec.statistic == "peak" else (lambda c: impulse(time, c))
         bw = [np.asarray(curves[c], dtype=np.float64) / self.body_weight_n for c in self.columns]
         if self.spec.muscles:
             return stat(sum(bw))
@@ -168,7 +170,7 @@ def resolve(spec: TargetSpec, trial) -> TargetStatistic:
     from .analysis.curves import joint_for
 
     if spec.muscles:
-        leg = [m for m in trial.muscles if m.endswith("_" + trial.leg)]
+        leg = trial.leg_muscles
         stems = {m: m[: -len(trial.leg) - 1] for m in leg}
         chosen = []
         for name in spec.muscles:
@@ -184,56 +186,45 @@ def resolve(spec: TargetSpec, trial) -> TargetStatistic:
     return TargetStatistic(spec, columns, coefficients, float(trial.body_weight_n), tuple(float(t) for t in trial.time))
 
 
-def statistic_of_solution(stat: TargetStatistic, trial, sol, loads, report: str = "consistent") -> np.ndarray:
-    """The statistic of a solved batch, through the stored (float32) columns."""
-    from .store import result_table
+def statistic_of_solution(stat: TargetStatistic, trial, sim) -> np.ndarray:
+    """The statistic of a solved batch (``solve.Simulation``), through the stored (float32) columns."""
+    from .store import stored_curves
 
-    samples = np.arange(sol.activations.shape[0])
-    table = result_table(trial, "x", samples, sol, loads, report).select(list(stat.columns))
-    return stat.from_table(table)
-
-
-def solution_statistics(trial, weights: np.ndarray, report: str = "consistent") -> dict[str, np.ndarray]:
-    """Peak (BW) and impulse (BW s) of the analysed knee's resultant contact force per weight vector."""
-    from .analysis.curves import impulse, joint_for, peak
-    from .contact import joint_loads
-    from .solve import solve_window
-
-    sol = solve_window(trial, weights, report=report)
-    loads = joint_loads(trial, sol.actuator_forces(report))
-    knee = loads.in_body_weights()[:, :, trial.joints.index(joint_for(trial.joints, "knee", trial.leg))]
-    return {"knee_peak": peak(knee), "knee_impulse": impulse(trial.time, knee)}
+    return stat.from_curves(stored_curves(trial, sim.solution, sim.loads, stat.columns, sim.problem.report))
 
 
 @dataclass(frozen=True)
 class SolutionTarget:
     """For the ``mcmc`` sampler: log pi(w) = sign * beta * statistic(w) / statistic(all ones),
-    solving the proposals itself."""
+    solving the proposals itself under the run's solver conditions (bounds, ties, contact term,
+    strengths: the problems its results are stored from)."""
 
     statistic: TargetStatistic
     sign: float
     beta: float
     reference: float
     sampled: tuple[str, ...]
+    conditions: Any = None  # conditions.SolverConditions; None: the plain problem
 
     def values(self, weights: np.ndarray, trial) -> np.ndarray:
-        from .contact import joint_loads
+        from .conditions import SolverConditions
         from .samplers import expand_weights
-        from .solve import solve_window
+        from .solve import require_optimal, simulate
 
-        sol = solve_window(trial, expand_weights(trial.muscles, self.sampled, weights))
-        return statistic_of_solution(self.statistic, trial, sol, joint_loads(trial, sol.actuator_forces()))
+        problem = (self.conditions or SolverConditions()).problem(expand_weights(trial.muscles, self.sampled, weights))
+        sim = require_optimal(simulate(trial, problem), f"target {self.statistic.spec.name}")
+        return statistic_of_solution(self.statistic, trial, sim)
 
     def __call__(self, weights: np.ndarray, trial) -> np.ndarray:
         return self.sign * self.beta * self.values(weights, trial) / abs(self.reference)
 
 
-def make_target(name, beta: float, trial, sampled: tuple[str, ...]) -> SolutionTarget | None:
-    """The ``mcmc`` sampler's target for ``run.target`` (None: uniform)."""
+def make_target(name, beta: float, trial, sampled: tuple[str, ...], conditions=None) -> SolutionTarget | None:
+    """The ``mcmc`` sampler's target for ``run.target`` (None: uniform) under ``conditions``."""
     spec = parse_target(name)
     if spec is None:
         return None
     stat = resolve(spec, trial)
-    probe = SolutionTarget(stat, spec.sign, beta, 1.0, sampled)
+    probe = SolutionTarget(stat, spec.sign, beta, 1.0, sampled, conditions)
     reference = float(probe.values(np.ones((1, len(sampled))), trial)[0])
-    return SolutionTarget(stat, spec.sign, beta, reference, sampled)
+    return SolutionTarget(stat, spec.sign, beta, reference, sampled, conditions)

@@ -107,6 +107,19 @@ class PreparedTrial:
     def input_sha256(self) -> dict:
         return self.meta.get("input_sha256", {})
 
+    @property
+    def coordinates_span(self) -> tuple[float, float]:
+        """First and last time of the coordinates file (s): the recorded cycle around the window
+        (the window itself for hand-made trials)."""
+        span = self.meta.get("coordinates_span_s", [self.time[0], self.time[-1]])
+        return float(span[0]), float(span[1])
+
+    @property
+    def all_tendons_rigid(self) -> bool:
+        """True when no muscle has a compliant tendon, whatever ``tendon`` says (a model's own
+        ``ignore_tendon_compliance`` flags); False when prepare did not record them."""
+        return self.tendon == "rigid" or all(self.meta.get("muscle_tendon_rigid", [False]))
+
     def check(self) -> None:
         F, M, C, G, J = (self.time.size, len(self.muscles), len(self.coordinates),
                          self.activation_grid.size, len(self.joints))

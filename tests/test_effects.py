@@ -52,23 +52,20 @@ def test_unknown_group_is_an_error(uhlrich):
 
 
 def test_contact_force_penalty_matches_moments_and_lowers_the_knee_load(uhlrich):
-    from mcmc_coord.contact import joint_loads
-    from mcmc_coord.solve import solve_window
-    from mcmc_coord.solve.penalty import solve_penalised
-    from mcmc_coord.solve.window import moment_residual
+    """The jcf_penalty effect: alpha 0 is plain SO; a strong penalty still matches the moments
+    and lowers the knee's peak. Planted bugs: the penalty on another joint; alpha ignored."""
+    from mcmc_coord.diagnose.effects import JcfPenalty, TrialContext, simulate_weights
+    from mcmc_coord.solve import ContactTerm, SOProblem, simulate
 
-    knee = f"walker_knee_{uhlrich.leg}" if f"walker_knee_{uhlrich.leg}" in uhlrich.joints else next(
-        j for j in uhlrich.joints if "knee" in j and j.endswith("_" + uhlrich.leg))
-    k = uhlrich.joints.index(knee)
-
-    def knee_load(res):
-        forces = np.concatenate([res["forces"], res["reserve_actuation"]], axis=1)[None]
-        return joint_loads(uhlrich, forces).in_body_weights()[0, :, k]
-
-    plain = solve_window(uhlrich, np.ones((1, uhlrich.n_muscles)))
-    zero = solve_penalised(uhlrich, 0.0, knee)  # no penalty: plain static optimisation
-    assert np.abs(zero["activations"] - plain.activations[0]).max() < 1e-4
-    strong = solve_penalised(uhlrich, 50.0, knee)
-    for res in (zero, strong):
-        assert moment_residual(uhlrich, res["forces"][None], res["reserve_actuation"][None]).max() < 1e-4
-    assert knee_load(strong).max() < knee_load(zero).max() - 0.1  # BW
+    ctx = TrialContext(uhlrich)
+    effect = JcfPenalty("jcf_penalty", "alpha", 0.0, 50.0, 0.0, batched=False, kind="objective")
+    sims = effect.simulate(ctx, np.array([0.0, 50.0]))
+    plain = simulate_weights(uhlrich, np.ones((1, uhlrich.n_muscles)), None)
+    np.testing.assert_allclose(sims.loads["knee"][0], plain.loads["knee"][0], rtol=1e-6, atol=1e-3)
+    bw = uhlrich.body_weight_n
+    assert sims.loads["knee"][1].max() < sims.loads["knee"][0].max() - 0.1 * bw
+    strong = simulate(uhlrich, SOProblem(np.ones((1, uhlrich.n_muscles)),
+                                         contact=ContactTerm(ctx.joints["knee"], "squared", 50.0)))
+    assert strong.is_optimal()
+    np.testing.assert_allclose(strong.loads.resultant[0, :, uhlrich.joints.index(ctx.joints["knee"])],
+                               sims.loads["knee"][1], rtol=1e-9)

@@ -140,16 +140,16 @@ def test_calibration_recovers_planted_lengths(uhlrich, uhlrich_cfg, length_grid)
 
 
 def test_cubic_weights_reproduce_linear_and_quadratic_functions():
-    from mcmc_coord.solve.variants import _cubic_weights
+    from mcmc_coord.solve.variants import cubic_weights
 
     nodes = np.linspace(0.85, 1.15, 7)
     x = np.linspace(0.85, 1.15, 301)[None, :]
-    w = _cubic_weights(nodes, x)
+    w = cubic_weights(nodes, x)
     assert np.allclose(w.sum(axis=2), 1.0)
     assert np.allclose(w @ (3 * nodes - 2), 3 * x - 2)  # linear: everywhere, end cells included
     inner = (x > nodes[1]) & (x < nodes[-2])
     assert np.allclose((w @ nodes ** 2)[inner], (x ** 2)[inner])  # quadratic: away from the ends
-    assert np.allclose(_cubic_weights(nodes, nodes[None, 2:3])[0, 0], np.eye(7)[2])  # nodes are exact
+    assert np.allclose(cubic_weights(nodes, nodes[None, 2:3])[0, 0], np.eye(7)[2])  # nodes are exact
 
 
 def test_calibrate_command_with_lengths_reports_the_exact_objective(tmp_path, cache_dir, data_dir):

@@ -81,7 +81,8 @@ def _window(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(WINDOWS))
 def test_preset_matches_opensim_static_optimization(name, cache_dir, tmp_path):
-    """Hip, knee and ankle resultants of the analysed leg within 0.05 BW RMSE of OpenSim's tool."""
+    """Hip, knee and ankle resultants of the analysed leg within 0.005 BW RMSE of OpenSim's tool on
+    every frame (measured: at most 0.0009 BW, Moco; the criterion of the README is 0.05 BW)."""
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.formats import read_storage
     from mcmc_coord.opensim_io.prepare import prepare
@@ -97,11 +98,11 @@ def test_preset_matches_opensim_static_optimization(name, cache_dir, tmp_path):
     rx = read_storage(tool.reaction)
     rows = [(f, int(np.argmin(np.abs(rx.time - t)))) for f, t in enumerate(trial.time)]
     rows = [(f, k) for f, k in rows if abs(rx.time[k] - trial.time[f]) < 1e-4]
-    assert len(rows) >= 0.8 * trial.n_frames
+    assert len(rows) == trial.n_frames, (len(rows), trial.n_frames)
     f_idx, k_idx = map(list, zip(*rows))
     leg = trial.leg
     for joint, body in BODIES.items():
         j, b = f"{joint}_{leg}", f"{body}_{leg}"
         theirs = np.linalg.norm(rx.columns([f"{j}_on_{b}_in_{b}_f{a}" for a in "xyz"])[k_idx], axis=1)
         rmse = np.sqrt(np.mean((ours[f_idx, trial.joints.index(j)] - theirs) ** 2)) / trial.body_weight_n
-        assert rmse <= 0.05, (j, rmse, tool.failed_times)
+        assert rmse <= 0.005, (j, rmse, tool.failed_times)

@@ -293,3 +293,33 @@ def test_amiri_bull_strength_config_is_labelled_as_the_papers_reductions():
                                     "hip_extensors": 0.75, "hip_abductors": 0.50}
     text = (CONFIGS / "uhlrich2022_sub1_simulated_ageing.toml").read_text()
     assert "NOT the reductions that paper applied" in text
+
+
+def test_diagnosis_starts_from_the_calibrated_model_and_refuses_an_objective_term():
+    """``[calibrated] strength`` in a diagnosed configuration: the diagnosis' trial solves as the
+    run's solver with those strengths does (so every effect is fitted on top of the calibrated
+    model); an ``[objective]`` contact term, which the diagnosis fits itself, is refused before
+    any OpenSim work. Planted bugs: the calibrated factors not applied; passive force not scaled."""
+    from mcmc_coord.config import config_from_dict
+    from mcmc_coord.diagnose.workflow import calibrated_trial, diagnosis_targets
+
+    from synthetic import synthetic_trial
+
+    trial = synthetic_trial()
+    raw = {"name": "cal", "trial": {"dataset": "none", "name": "synthetic", "model": "m", "coordinates": "c",
+                                    "inverse_dynamics": "i", "grf": "g", "start": 0.0, "end": 1.0, "leg": "l",
+                                    "external_loads": "x.xml"},
+           "calibrated": {"strength": {"m1_l": 1.5, "m3_l": 0.7}}}
+    cal = calibrated_trial(config_from_dict(raw, "cal"), trial)
+    factors = np.ones(trial.n_muscles)
+    factors[[trial.muscles.index("m1_l"), trial.muscles.index("m3_l")]] = (1.5, 0.7)
+    w = 10.0 ** np.random.default_rng(5).integers(0, 3, (3, trial.n_muscles))
+    direct = simulate(trial, SOProblem(w, strength=np.broadcast_to(factors, w.shape)))
+    scaled = simulate(cal, SOProblem(w))
+    np.testing.assert_allclose(scaled.solution.forces, direct.solution.forces, rtol=1e-7, atol=1e-6)
+    np.testing.assert_allclose(scaled.loads.resultant, direct.loads.resultant, rtol=1e-7, atol=1e-6)
+    assert np.abs(simulate(trial, SOProblem(w)).solution.forces - direct.solution.forces).max() > 1.0
+
+    with_term = config_from_dict({**raw, "objective": {"contact": {"alpha": 1.0}}}, "obj")
+    with pytest.raises(ConfigError, match="jcf_penalty"):
+        diagnosis_targets([with_term], "emg")

@@ -254,3 +254,63 @@ def test_edge_map_names_the_muscles_that_make_the_edge():
     out = edge_map(values, w, ("a", "b", "c", "d", "e"), top=0.05)
     assert out["high"]["required"] == {"c": 1.0} and out["low"]["required"] == {"c": 100.0}
     assert out["high"]["value"] == values[out["high"]["sample"]] and out["distinct_vectors"] == len(np.unique(w, axis=0))
+
+
+def test_tempered_and_markov_target_solves_apply_the_runs_solver_conditions(tmp_path):
+    """Calibrated strengths, a contact term and activation bounds reach every solve: each stored
+    chunk equals the conditioned problem solved directly, the chain's values are those results'
+    statistic, and the mcmc sampler's target gives the same statistic as the stored results.
+    Planted bugs: the evaluator building its chunks without the conditions (bare weights), the
+    Markov target solving the plain problem."""
+    from mcmc_coord.conditions import SolverConditions
+    from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.runner import ChunkSpec, compute_chunk
+    from mcmc_coord.samplers import leg_muscles
+    from mcmc_coord.solve import ContactTerm, simulate
+    from mcmc_coord.store import read_results, read_weights, stored_curves
+    from mcmc_coord.targets import make_target
+
+    cfg = config_from_dict({**RAW, "run": {**RAW["run"], "samples": 48}}, "synthetic")
+    trial = synthetic_trial()
+    factors = np.linspace(0.6, 1.4, trial.n_muscles)
+    lb = np.full((trial.n_frames, trial.n_muscles), 0.02)
+    conditions = SolverConditions(strength=factors, contact=ContactTerm("knee_l", "squared", 0.5),
+                                  bounds=(lb, np.ones_like(lb)))
+    draws, _, _ = run_tempering(cfg, trial, tmp_path / "run", CountingMap(trial), conditions, log=lambda m: None)
+    weights = read_weights(tmp_path / "run").sort_by("sample")
+    w = np.column_stack([weights[f"w_{m}"].to_numpy() for m in trial.muscles])
+    direct = simulate(trial, conditions.problem(w))
+    stored = read_results(tmp_path / "run").sort_by([("sample", "ascending"), ("frame", "ascending")])
+    F = trial.n_frames
+    for column, values in stored_curves(trial, direct.solution, direct.loads,
+                                        ["jcf_knee_l_res", f"force_{trial.muscles[3]}"]).items():
+        np.testing.assert_allclose(stored[column].to_numpy().reshape(-1, F), values, rtol=1e-5, atol=1e-3)
+    plain = simulate(trial, SolverConditions().problem(w))
+    assert np.abs(plain.loads.resultant - direct.loads.resultant).max() > 1.0  # the conditions matter here
+
+    sampled = leg_muscles(trial.muscles, trial.leg)
+    target = make_target("knee_impulse_high", 1.0, trial, sampled, conditions)
+    leg_w = w[:6][:, [trial.muscles.index(m) for m in sampled]]
+    record = compute_chunk(ChunkSpec(str(tmp_path / "chunk"), "unconstrained", 0, np.arange(6), w[:6], conditions), trial)
+    assert record["samples"] == 6
+    from mcmc_coord.targets import resolve, parse_target
+
+    stat = resolve(parse_target("knee_impulse_high"), trial)
+    from_files = stat.from_table(read_results(tmp_path / "chunk").sort_by([("sample", "ascending"), ("frame", "ascending")]))
+    np.testing.assert_array_equal(target.values(leg_w, trial), from_files)
+
+
+def test_stored_curves_are_the_result_tables_columns():
+    """Planted bug: stored_curves reading the reference-mode forces in consistent mode, or float64."""
+    from mcmc_coord.solve import SOProblem, simulate
+    from mcmc_coord.store import result_table, stored_curves
+
+    trial = synthetic_trial()
+    w = 10.0 ** np.random.default_rng(3).integers(0, 3, (4, trial.n_muscles))
+    for report in ("consistent", "reference"):
+        sim = simulate(trial, SOProblem(w, report=report))
+        table = result_table(trial, "x", np.arange(4), sim.solution, sim.loads, report)
+        cols = ["jcf_knee_r_res", f"force_{trial.muscles[1]}", f"act_{trial.muscles[7]}"]
+        for name, values in stored_curves(trial, sim.solution, sim.loads, cols, report).items():
+            assert values.dtype == np.float32
+            np.testing.assert_array_equal(values, table[name].to_numpy().reshape(4, -1))

@@ -31,10 +31,9 @@ from collections.abc import Callable
 import numpy as np
 
 from ..analysis.curves import joint_for
-from ..contact import joint_loads
 from ..effects import ANATOMICAL, GROUPS, all_groups
-from ..solve import solve_window
-from ..solve.penalty import solve_penalised
+from ..solve import ContactTerm, SOProblem
+from ..solve import simulate as simulate_problem
 from ..trial import PreparedTrial
 
 KINDS = ("hip", "knee", "ankle")
@@ -71,10 +70,12 @@ class Simulation:
 
 
 def simulate_weights(trial: PreparedTrial, weights: np.ndarray, bounds, **kw) -> Simulation:
-    sol = solve_window(trial, weights, bounds=bounds, **kw)
-    jl = joint_loads(trial, sol.actuator_forces())
+    """The weighted SO of (S, M) ``weights`` under ``bounds``; ``kw``: further ``SOProblem``
+    fields (strength, exponent, contact, ...). Loads per joint kind (S, F) N, activations (S, F, M)."""
+    sim = simulate_problem(trial, SOProblem(weights, bounds=bounds, **kw))
     kinds = {k: joint_for(trial.joints, k, trial.leg) for k in KINDS}
-    return Simulation({k: jl.resultant[:, :, trial.joints.index(j)] for k, j in kinds.items()}, sol.activations)
+    return Simulation({k: sim.loads.resultant[:, :, trial.joints.index(j)] for k, j in kinds.items()},
+                      sim.solution.activations)
 
 
 @dataclass(frozen=True)
@@ -144,17 +145,14 @@ class TendonCompliance(Effect):
 
 @dataclass(frozen=True)
 class JcfPenalty(Effect):
+    """``alpha |F_knee|^2 / BW^2`` added to the objective (Amiri and Bull 2022 used ``alpha |F| / BW``;
+    the square keeps the problem smooth and convex): ``solve.ContactTerm(form="squared")``."""
+
     def simulate(self, ctx, values):
         t = ctx.trial
-        knee = ctx.joints["knee"]
-        parts = []
-        for v in values:
-            res = solve_penalised(t, float(v), knee, bounds=ctx.bounds)
-            u = np.concatenate([res["forces"], res["reserve_actuation"]], axis=1)[None]
-            jl = joint_loads(t, u)
-            parts.append(Simulation({k: jl.resultant[:, :, t.joints.index(j)] for k, j in ctx.joints.items()},
-                                    res["activations"][None]))
-        return _stack(parts)
+        ones = np.ones((1, t.n_muscles))
+        return _stack([simulate_weights(t, ones, ctx.bounds, contact=ContactTerm(ctx.joints["knee"], "squared", float(v)))
+                       for v in values])
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,17 @@ def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
     from ..opensim_io.prepare import prepare
 
     log(f"preparing {cfg.trial.name}{f' ({what})' if what else ''}: OpenSim, unless cached")
-    return prepare(cfg, cache=cache)[0]
+    return calibrated_trial(cfg, prepare(cfg, cache=cache)[0])
+
+
+def calibrated_trial(cfg: RunConfig, trial):
+    """The trial with the configuration's ``[calibrated] strength`` applied (exact: a Millard
+    muscle's tables scale with its max isometric force): the diagnosis starts from that model."""
+    from ..conditions import calibrated_strength
+    from ..effects import scale_strength
+
+    factors = calibrated_strength(cfg, trial)
+    return trial if factors is None else scale_strength(trial, factors)
 
 
 def find_configs(dataset: str, trial: str, config_dir: Path) -> list[RunConfig]:
@@ -71,6 +81,9 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     cfgs = [apply_preset(cfg, preset) for cfg in cfgs]
     sources = [measured[k] if isinstance(measured, list) else measured for k in range(len(cfgs))]
     for cfg, source in zip(cfgs, sources):  # before OpenSim: bad EMG or measured files fail at once
+        if cfg.objective.active:  # the contact term is a candidate the diagnosis fits (jcf_penalty)
+            raise ConfigError(f"{cfg.name}: diagnose ranks the contact-force term itself (jcf_penalty); "
+                              "remove [objective] contact from the configuration to diagnose it")
         if source == "emg" and not cfg.emg.channels:
             raise ConfigError(f"{cfg.name}: --measured emg needs [emg.channels] in the configuration")
         if cfg.emg.channels:
@@ -80,7 +93,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     targets, bands = [], []
     for k, cfg in enumerate(cfgs):
         log(f"diagnose: preparing {cfg.trial.name} ({k + 1}/{len(cfgs)}; OpenSim, unless cached)")
-        trial, _ = prepare(cfg, cache=cache)
+        trial = calibrated_trial(cfg, prepare(cfg, cache=cache)[0])
         rigid = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, tendon="rigid"))
         sampled = leg_muscles(trial.muscles, trial.leg)
         mc = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), cfg.run.levels, seed).draw(mc_samples))
@@ -89,7 +102,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
         grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
         on, off = stance_window(trial.time, grf)
         scored = (trial.time >= on) & (trial.time <= off)
-        span = trial.meta.get("coordinates_span_s", [trial.time[0], trial.time[-1]])
+        span = trial.coordinates_span
         pct_cycle = (trial.time - span[0]) / (span[1] - span[0]) * 100.0
         pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
         source = sources[k]
@@ -120,8 +133,7 @@ def run_diagnosis(cfgs: list[RunConfig], measured, preset: str | None = None, mc
 
     targets, bands = diagnosis_targets(cfgs, measured, preset, mc_samples, cache=cache, log=log)
     if effects is None:
-        all_rigid = all(t.ctx.trial.tendon == "rigid" or all(t.ctx.trial.meta.get("muscle_tendon_rigid", [False]))
-                        for t in targets)
+        all_rigid = all(t.ctx.trial.all_tendons_rigid for t in targets)
         emg = "target" if targets[0].emg is not None else ("available" if all(t.ctx.emg is not None for t in targets) else "")
         effects = library(mc_samples, with_tendon=not all_rigid, emg=emg,
                           groups=common_groups([t.ctx.trial for t in targets]))

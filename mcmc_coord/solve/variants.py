@@ -51,8 +51,8 @@ class LengthTables:
         if fibre.shape[1] != k or tendon.shape != fibre.shape:
             raise SolveError(f"length factors must be (S, {k}) arrays")
         index = np.array([list(muscle_names).index(m) for m in self.muscles])
-        return LengthVariants(self, index, _cubic_weights(self.fibre_factors, fibre),
-                              _cubic_weights(self.tendon_factors, tendon))
+        return LengthVariants(self, index, cubic_weights(self.fibre_factors, fibre),
+                              cubic_weights(self.tendon_factors, tendon))
 
 
 @dataclass(frozen=True)
@@ -79,7 +79,7 @@ class LengthVariants:
         return np.einsum("skl,skt,ltsk->sk", self.w_fibre, self.w_tendon, at)
 
 
-def _cubic_weights(nodes: np.ndarray, x: np.ndarray) -> np.ndarray:
+def cubic_weights(nodes: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Dense Catmull-Rom weights (S, k, n) of points ``x`` (S, k) on evenly spaced ``nodes``; the
     ghost nodes beyond the ends are linear extrapolations, so linear functions are reproduced."""
     n = nodes.size
