@@ -149,13 +149,15 @@ def test_rank_diagnostics_on_known_chains():
 
 
 def test_rank_diagnostics_agree_with_arviz_stats():
-    """Reference values from arviz-stats 0.8.0 (``array_stats.rhat``/``ess``) on these chains."""
+    """Reference values from arviz-stats 0.8.0 on these chains (``arviz_stats.base.array_stats``:
+    ``rhat(method="rank")``, ``ess(method="bulk")``, ``ess(method="tail", prob=0.05)``, chain axis 0),
+    computed 2026-12-15; ours agree to 1e-15 relative."""
     rng = np.random.default_rng(0)
     rng.normal(size=(4, 1000))
     x = ar1(0.9, 4, 2000, rng)
-    assert rank_rhat(x) == pytest.approx(1.0030184, abs=1e-6)
-    assert ess_bulk(x) == pytest.approx(464.716, rel=1e-4)
-    assert ess_tail(x) == pytest.approx(894.406, rel=1e-4)
+    assert rank_rhat(x) == pytest.approx(1.003018431669768, rel=1e-9)
+    assert ess_bulk(x) == pytest.approx(464.71573597973156, rel=1e-9)
+    assert ess_tail(x) == pytest.approx(894.4058234906204, rel=1e-9)
 
 
 # --- target forms -----------------------------------------------------------------------------
