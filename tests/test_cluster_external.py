@@ -247,14 +247,16 @@ def test_without_a_cache_reference_a_lost_trial_is_scattered_again(tmp_path, uhl
     from mcmc_coord.pipeline import make_sampler
     from mcmc_coord.runner import execute
     from mcmc_coord.samplers import expand_weights
-    from workers.cluster import open_executor
+    from workers.cluster import ClusterSpec, open_executor
 
     samples, chunk = 400, 50
     cfg = load_config(CONFIG).with_run(samples=samples, chunk_size=chunk)
     sampler, sampled = make_sampler(cfg, uhlrich)  # the weights the CLI run draws
     weights = expand_weights(uhlrich.muscles, sampled, sampler.draw(samples))
     logs = []
-    with open_executor(None, 1, log=logs.append) as ex:
+    # the nanny's new worker must import numpy, scipy and this package again: on a loaded machine
+    # that took longer than the 60 s default wait
+    with open_executor(ClusterSpec(workers=1, wait_timeout=300), log=logs.append) as ex:
         map_fn = ex.bind(uhlrich)
 
         def killing_map(task, items):
