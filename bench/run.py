@@ -288,8 +288,40 @@ def bench_diagnose() -> dict:
             "gap_before_bw": res["gap_before_per_trial"][0], "machine": machine()}
 
 
+def invivo_summary(res: dict, wall_s: float | None = None) -> dict:
+    """The five-trial GC5 diagnosis as users read it: verdict, and per held-out trial the knee RMSE
+    (BW, over stance) of the plain model, the best physical effect and the best objective change."""
+    import numpy as np
+
+    def per_trial(rows):
+        return {r["trial"]: {"effect": r["effect"], "before_bw": round(r["before"]["knee"]["rmse_bw"], 3),
+                             "after_bw": round(r["after"]["knee"]["rmse_bw"], 3)} for r in rows}
+
+    out = {"benchmark": "invivo", "data": "bicer2022_gc5 eTibia_data.mat (in-vivo total knee force), 5 trials, "
+           "leave-one-trial-out, 200 Monte Carlo samples, default preset", "target_held_out_rmse_bw": 0.25,
+           "verdict": res["verdict"], "verdict_effects": res["verdict_effects"], "identifiable": res["identifiable"],
+           "verdict_params": res["verdict_params"], "wall_s": wall_s}
+    for key in ("held_out_best_physical", "held_out_best_objective"):
+        rows = per_trial(res[key])
+        after = [r["after_bw"] for r in rows.values()]
+        out[key] = {"per_trial": rows, "mean_after_bw": round(float(np.mean(after)), 3),
+                    "max_after_bw": max(after), "meets_target": bool(max(after) <= 0.25)}
+    return out
+
+
+def bench_invivo() -> dict:
+    """``diagnose`` on the five GC5 trials against the in-vivo knee force (leave-one-trial-out)."""
+    from mcmc_coord.datasets import CONFIG_DIR
+    from mcmc_coord.diagnose.workflow import find_configs, run_diagnosis
+
+    cfgs = find_configs("bicer2022_gc5", "all", CONFIG_DIR)
+    t0 = time.perf_counter()
+    res = run_diagnosis(cfgs, "eTibia_data.mat", mc_samples=200, log=lambda m: None)
+    return {**invivo_summary(res, round(time.perf_counter() - t0, 1)), "machine": machine()}
+
+
 BENCHMARKS = {"solver": None, "validation": bench_validation, "run": bench_run, "analysis": bench_analysis,
-              "withheld": bench_withheld, "diagnose": bench_diagnose}
+              "withheld": bench_withheld, "diagnose": bench_diagnose, "invivo": bench_invivo}
 
 
 def main(argv=None) -> int:
