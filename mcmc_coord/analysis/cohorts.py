@@ -302,8 +302,10 @@ def emg_markdown(emg: dict) -> str:
         lines.append("| unit | threshold (N.m) | excluded pairs | knee bw ratio (all) | knee bw ratio (filtered) |\n|---|---|---|---|---|")
         for u, f in emg["reserve_filter"].items():
             ratio = f.get("bandwidth_ratio", {}).get("knee", float("nan"))
+            # with (nearly) every pair excluded there is no band to compare: say so instead of "nan"
+            shown = f"{ratio:.3f}" if ratio == ratio else "none (too few pairs left)"
             lines.append(f"| {u} | {f['threshold_nm']:g} | {f['excluded_pairs']} | "
-                         f"{emg['bandwidth_ratio'][u]['knee']:.3f} | {ratio:.3f} |")
+                         f"{emg['bandwidth_ratio'][u]['knee']:.3f} | {shown} |")
     return "\n".join(lines)
 
 
