@@ -64,14 +64,21 @@ def target_beta(args, target: str) -> float:
     return float(given.get(target, args.beta))
 
 
+def target_k(args, target: str) -> int:
+    """``--target-k knee_impulse_high=10``: a target's own proposal size, else ``--k``."""
+    given = dict(item.split("=", 1) for item in args.target_k)
+    return int(given.get(target, args.k))
+
+
 def bench_tempering(base, target: str, budget: int, executor, tmp: Path, args) -> dict:
-    cfg = base.with_run(**{**tempering_settings(args), "beta": target_beta(args, target)}, target=target, samples=budget)
+    own = {"beta": target_beta(args, target), "proposal_size": target_k(args, target)}
+    cfg = base.with_run(**{**tempering_settings(args), **own}, target=target, samples=budget)
     out = tmp / f"{target}-{budget}"
     diag, wall = run_one(cfg, out, executor)
     t = diag["tempering"]
     values = knee_impulse(out, diag["trial"])
     cold = t["cold_chain"]["target"]
-    return {"budget": budget, "beta": cfg.run.beta, "wall_s": round(wall, 1), "steps": t["steps"], "adapt_steps": t["adapt_steps"],
+    return {"budget": budget, "beta": cfg.run.beta, "proposal_size": cfg.run.proposal_size, "wall_s": round(wall, 1), "steps": t["steps"], "adapt_steps": t["adapt_steps"],
             "extreme": float(values.min() if target.endswith("low") else values.max()),
             "rhat": cold["rhat"], "ess_bulk": cold["ess_bulk"], "ess_tail": cold["ess_tail"],
             "cold_draws": cold["draws"], "swap_rate": [round(r, 3) for r in t["swap_rate"]],
@@ -98,6 +105,8 @@ def main(argv=None) -> int:
     p.add_argument("--beta", type=float, default=10.0)
     p.add_argument("--target-beta", nargs="*", default=[], dest="target_beta", metavar="TARGET=BETA",
                    help="a target's own beta (e.g. knee_impulse_low=15)")
+    p.add_argument("--target-k", nargs="*", default=[], dest="target_k", metavar="TARGET=K",
+                   help="a target's own proposal size (e.g. knee_impulse_high=10)")
     p.add_argument("--beta-min", type=float, default=0.1, dest="beta_min")
     p.add_argument("--k", type=int, default=10)
     p.add_argument("--adapt", type=float, default=0.2)
@@ -116,7 +125,8 @@ def main(argv=None) -> int:
     base = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")
     t_all = time.perf_counter()
     result = {"benchmark": "mcmc", "config": "configs/uhlrich2022_sub1.toml", "statistic": "knee impulse (BW s)",
-              "settings": {**tempering_settings(args), "target_beta": {t: target_beta(args, t) for t in args.targets}},
+              "settings": {**tempering_settings(args), "target_beta": {t: target_beta(args, t) for t in args.targets},
+                           "target_proposal_size": {t: target_k(args, t) for t in args.targets}},
               "budgets": args.budgets, "targets": {}}
     with tempfile.TemporaryDirectory(prefix="mcmc_coord_bench_mcmc_") as tmp, \
             open_executor(ClusterSpec(workers=args.workers), log=lambda m: None) as executor:
