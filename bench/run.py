@@ -322,11 +322,15 @@ def bench_invivo() -> dict:
 
 BENCHMARKS = {"solver": None, "validation": bench_validation, "run": bench_run, "analysis": bench_analysis,
               "withheld": bench_withheld, "diagnose": bench_diagnose, "invivo": bench_invivo}
+#: what ``make bench`` runs; the long OpenSim-driven ones (withheld: hours on six models, invivo:
+#: about 11 min) run when named
+DEFAULT = ("solver", "validation", "run", "analysis", "diagnose")
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("which", nargs="*", help=f"benchmarks to run (default: all): {', '.join(BENCHMARKS)}")
+    p.add_argument("which", nargs="*", help=f"benchmarks to run (default: {', '.join(DEFAULT)}; also: "
+                   f"{', '.join(b for b in BENCHMARKS if b not in DEFAULT)})")
     p.add_argument("--samples", type=int, default=10_000)
     p.add_argument("--osqp-samples", type=int, default=40)
     p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)))
@@ -337,7 +341,7 @@ def main(argv=None) -> int:
     unknown = sorted(set(args.which) - set(BENCHMARKS))
     if unknown:
         p.error(f"unknown benchmark(s): {', '.join(unknown)}")
-    for which in args.which or list(BENCHMARKS):
+    for which in args.which or list(DEFAULT):
         if which == "solver":
             result = bench_solver(args.samples, args.osqp_samples, args.workers, args.chunk, args.repeats)
         else:
