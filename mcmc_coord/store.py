@@ -107,8 +107,7 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
                  loads: JointLoads, report: str = "consistent") -> pa.Table:
     """Long table, sample-major: rows (s, f) for every sample s and frame f."""
     S, F = sol.activations.shape[:2]
-    acts = sol.activations if report == "consistent" else sol.reported_activations
-    forces = sol.forces if report == "consistent" else sol.reported_forces
+    acts, forces = sol.reported(report)
     flat = lambda x: np.ascontiguousarray(x.reshape(S * F, *x.shape[2:]), dtype=np.float32)  # noqa: E731
     cols: dict[str, pa.Array] = {
         "sample": pa.array(np.repeat(samples.astype(np.int32), F)),
@@ -140,8 +139,7 @@ def stored_curves(trial: PreparedTrial, sol: SOSolution, loads: JointLoads, colu
     for name in columns:
         kind, _, rest = name.partition("_")
         if kind in ("force", "act"):
-            values = (sol.forces if report == "consistent" else sol.reported_forces) if kind == "force" else \
-                (sol.activations if report == "consistent" else sol.reported_activations)
+            values = sol.reported(report)[1 if kind == "force" else 0]
             out[name] = values[:, :, trial.muscles.index(rest)].astype(np.float32)
         elif kind == "jcf" and rest.endswith("_res"):
             out[name] = loads.resultant[:, :, loads.joints.index(rest[: -len("_res")])].astype(np.float32)

@@ -45,12 +45,18 @@ class SOSolution:
     def is_optimal(self, eps_moment: float = 1e-6, eps_dual: float = 1e-6) -> bool:
         return bool(np.all(self.moment_residual <= eps_moment) and np.all(self.dual_residual <= eps_dual))
 
+    def reported(self, report: str = "consistent") -> tuple[np.ndarray, np.ndarray]:
+        """(activations, muscle forces), each (S, F, M), as ``report`` says they are reported:
+        ``"consistent"`` (they match the moments) or ``"reference"`` (the reference procedure's)."""
+        if report == "consistent":
+            return self.activations, self.forces
+        if self.reported_forces is None:
+            raise SolveError("no reference-style report was computed (solve with report='reference')")
+        return self.reported_activations, self.reported_forces
+
     def actuator_forces(self, report: str = "consistent") -> np.ndarray:
         """(S, F, M + C): muscle forces then reserve actuations, the order of the reaction map."""
-        forces = self.forces if report == "consistent" else self.reported_forces
-        if forces is None:
-            raise SolveError("no reference-style report was computed (solve with report='reference')")
-        return np.concatenate([forces, self.reserve_actuation], axis=2)
+        return np.concatenate([self.reported(report)[1], self.reserve_actuation], axis=2)
 
 
 def moment_residual(trial: PreparedTrial, forces: np.ndarray, reserve_actuation: np.ndarray) -> np.ndarray:
