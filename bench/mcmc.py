@@ -5,9 +5,13 @@ On the Uhlrich subject (configs/uhlrich2022_sub1.toml, prepared trial from the c
 "tempering"``, the run's real chunk machinery: Parquet chunks, manifest, on a local dask cluster of
 ``--workers`` processes) per budget of 1,000, 5,000 and 10,000 solves, against iid draws (one
 10,000-sample run per seed on the same cluster; the first n of them are what an n-sample iid run
-solves, the sampler is prefix-consistent). Reported per budget: the most extreme knee impulse each
-reached (BW s, over every solved weight vector), the cold chain's rank-normalised R-hat and bulk /
-tail ESS of the target statistic, swap and acceptance rates, and the wall time of the run.
+solves, the sampler is prefix-consistent). Reported per budget and tempering seed: the most extreme
+knee impulse each reached (BW s, over every solved weight vector) and the rung that reached it, the
+cold chain's (the rung at inverse temperature 1) rank-normalised R-hat and bulk / tail ESS of the
+target statistic, swap and acceptance rates, and the wall time of the run.
+
+The README's settings: ``python bench/mcmc.py --chains 4 --rungs 4 --edge-rungs 1 --beta-max 3
+--beta 7 --k 20 --proposal surrogate --seeds 0 1``.
 """
 from __future__ import annotations
 
@@ -38,9 +42,10 @@ def _cache() -> Path:
 
 
 def tempering_settings(args) -> dict:
-    return {"sampler": "tempering", "chains": args.chains, "rungs": args.rungs, "beta": args.beta,
-            "beta_min": args.beta_min, "proposal_size": args.k, "pieces": args.workers, "adapt_fraction": args.adapt,
-            "seed": args.seed, "proposal": args.proposal}
+    return {"sampler": "tempering", "chains": args.chains, "rungs": args.rungs, "edge_rungs": args.edge_rungs,
+            "beta_max": args.beta_max, "beta": args.beta, "beta_min": args.beta_min, "proposal_size": args.k,
+            "pieces": args.workers, "adapt_fraction": args.adapt, "seeds": args.seeds, "proposal": args.proposal,
+            "proposal_tilt": args.tilt}
 
 
 def run_one(cfg, out: Path, executor) -> tuple[dict, float]:
@@ -58,6 +63,16 @@ def knee_impulse(out: Path, trial: str) -> np.ndarray:
     return run_statistic(out, trial, "unconstrained", "knee_impulse_high")
 
 
+def extreme_rung(out: Path, trial: str, sample: int) -> int:
+    """The rung whose proposal reached the extreme (edge rungs come before the target's)."""
+    import pyarrow.parquet as pq
+
+    from mcmc_coord.store import RunLayout
+
+    draws = pq.read_table(RunLayout(out).draws(trial), columns=["sample", "rung"])
+    return int(draws["rung"].to_numpy()[np.flatnonzero(draws["sample"].to_numpy() == sample)[0]])
+
+
 def target_beta(args, target: str) -> float:
     """``--target-beta knee_impulse_low=15``: a target's own beta, else ``--beta``."""
     given = dict(item.split("=", 1) for item in args.target_beta)
@@ -70,16 +85,19 @@ def target_k(args, target: str) -> int:
     return int(given.get(target, args.k))
 
 
-def bench_tempering(base, target: str, budget: int, executor, tmp: Path, args) -> dict:
-    own = {"beta": target_beta(args, target), "proposal_size": target_k(args, target)}
-    cfg = base.with_run(**{**tempering_settings(args), **own}, target=target, samples=budget)
-    out = tmp / f"{target}-{budget}"
+def bench_tempering(base, target: str, budget: int, seed: int, executor, tmp: Path, args) -> dict:
+    own = {"beta": target_beta(args, target), "proposal_size": target_k(args, target), "seed": seed}
+    settings = {k: v for k, v in tempering_settings(args).items() if k != "seeds"}
+    cfg = base.with_run(**{**settings, **own}, target=target, samples=budget)
+    out = tmp / f"{target}-{budget}-{seed}"
     diag, wall = run_one(cfg, out, executor)
     t = diag["tempering"]
     values = knee_impulse(out, diag["trial"])
     cold = t["cold_chain"]["target"]
-    return {"budget": budget, "beta": cfg.run.beta, "proposal_size": cfg.run.proposal_size, "wall_s": round(wall, 1), "steps": t["steps"], "adapt_steps": t["adapt_steps"],
-            "extreme": float(values.min() if target.endswith("low") else values.max()),
+    best = int(np.argmin(values) if target.endswith("low") else np.argmax(values))
+    return {"budget": budget, "seed": seed, "beta": cfg.run.beta, "proposal_size": cfg.run.proposal_size, "wall_s": round(wall, 1), "steps": t["steps"], "adapt_steps": t["adapt_steps"],
+            "extreme": float(values[best]), "extreme_rung": extreme_rung(out, diag["trial"], best),
+            "target_rung": t["target_rung"],
             "rhat": cold["rhat"], "ess_bulk": cold["ess_bulk"], "ess_tail": cold["ess_tail"],
             "cold_draws": cold["draws"], "swap_rate": [round(r, 3) for r in t["swap_rate"]],
             "acceptance_per_rung": [round(a, 3) for a in t["acceptance_per_rung"]],
@@ -108,9 +126,12 @@ def main(argv=None) -> int:
     p.add_argument("--target-k", nargs="*", default=[], dest="target_k", metavar="TARGET=K",
                    help="a target's own proposal size (e.g. knee_impulse_high=10)")
     p.add_argument("--beta-min", type=float, default=0.1, dest="beta_min")
+    p.add_argument("--edge-rungs", type=int, default=0, dest="edge_rungs")
+    p.add_argument("--beta-max", type=float, default=2.0, dest="beta_max")
+    p.add_argument("--tilt", type=float, default=1.0)
     p.add_argument("--k", type=int, default=10)
     p.add_argument("--adapt", type=float, default=0.2)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="*", default=[0], help="tempering seeds (a row per budget and seed)")
     p.add_argument("--proposal", default="marginal")
     p.add_argument("--iid-seeds", type=int, default=3, dest="iid_seeds")
     p.add_argument("--targets", nargs="*", default=list(TARGETS))
@@ -136,8 +157,8 @@ def main(argv=None) -> int:
         for target in args.targets:
             low = target.endswith("low")
             rows = []
-            for budget in args.budgets:
-                row = bench_tempering(base, target, budget, executor, tmp, args)
+            for budget, seed in ((b, s) for b in args.budgets for s in args.seeds):
+                row = bench_tempering(base, target, budget, seed, executor, tmp, args)
                 extremes = [float(v[:budget].min() if low else v[:budget].max()) for v in iid]
                 row["iid_extreme_per_seed"] = extremes
                 if extremes:

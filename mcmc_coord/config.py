@@ -152,20 +152,34 @@ class RunSpec:
     target: str | dict[str, Any] = "uniform"
     beta: float = 10.0
     # replica exchange (sampler = "tempering", mcmc_coord.tempering): `chains` ensembles of `rungs`
-    # replicas; every step solves chains x rungs proposals in `pieces` parallel chunks (so
-    # run.samples must be a multiple of chains x rungs); neighbouring rungs try to swap every
+    # replicas; every step solves chains x (edge_rungs + rungs) proposals in `pieces` parallel chunks
+    # (so run.samples must be a multiple of that); neighbouring rungs try to swap every
     # `swap_every` steps; inverse temperatures run from 1 (the target) to beta_min, spaced
     # geometrically or adapted toward equal swap rates during the first adapt_fraction of the steps
     # (then frozen; those steps are left out of the chain diagnostics, their solutions are kept)
     rungs: int = 3
+    # replicas colder than the target (inverse temperatures geometric from beta_max down to 1,
+    # fixed): they sample the target tilted further toward the edge and reach past it, while the
+    # rung at 1 (the cold chain of the diagnostics) still samples the target exactly
+    edge_rungs: int = 0
+    beta_max: float = 2.0
     swap_every: int = 1
     ladder: Literal["adaptive", "geometric"] = "adaptive"
     beta_min: float = 0.1
     adapt_fraction: float = 0.2
     pieces: int = 2
     # "marginal": changed muscles draw levels from the rung's learned level frequencies
-    # (Hastings-corrected; mixes far better on near-additive statistics); "uniform": symmetric
-    proposal: Literal["marginal", "uniform"] = "marginal"
+    # (Hastings-corrected; mixes far better on near-additive statistics); "surrogate": from an
+    # additive fit of the target to every proposal solved while adapting, raised to
+    # proposal_tilt x the rung's beta (tilt > 1 proposes past the target; the chain stays exact);
+    # "uniform": symmetric
+    proposal: Literal["marginal", "surrogate", "uniform"] = "marginal"
+    proposal_tilt: float = 1.0
+
+    @property
+    def tempering_batch(self) -> int:
+        """Solves per replica-exchange step: every replica of every chain."""
+        return self.chains * (self.edge_rungs + self.rungs)
 
 
 @dataclass(frozen=True)
@@ -532,8 +546,11 @@ RULES: tuple[Rule, ...] = (
     Rule("run.beta", _positive, "a positive inverse temperature"),
     Rule("run.target", lambda v: _target_problem(v) is None, "one of " + _TARGET_FORMS),
     Rule("run.rungs", _at_least(1), "at least 1"),
+    Rule("run.edge_rungs", _at_least(0), "at least 0"),
+    Rule("run.beta_max", lambda v: v > 1, "an inverse temperature above 1 (the coldest edge rung's)"),
     Rule("run.swap_every", _at_least(1), "at least 1"),
     Rule("run.beta_min", lambda v: 0 < v < 1, "an inverse temperature in (0, 1) (the hottest rung's)"),
+    Rule("run.proposal_tilt", _positive, "a positive factor on the rung's beta (1: the rung's own target)"),
     Rule("run.adapt_fraction", lambda v: 0 <= v <= 0.9, "a fraction of the steps in [0, 0.9]"),
     Rule("run.pieces", _at_least(1), "at least 1"),
     Rule("emg.tolerance", _positive, "a positive activation tolerance"),
@@ -677,15 +694,15 @@ def _pair_relations(e: EMGSpec) -> list[str]:
 def _tempering_relations(run: RunSpec) -> list[str]:
     if run.sampler != "tempering":
         return []
-    batch = run.chains * run.rungs
+    batch = run.tempering_batch
     problems = []
     if run.target == "uniform":
         problems.append("run.sampler = 'tempering' needs a run.target other than 'uniform' (use iid for uniform draws)")
     if run.samples % batch or run.samples < 2 * batch:
-        problems.append(f"run.samples = {run.samples} must be a multiple of run.chains x run.rungs = {batch} "
+        problems.append(f"run.samples = {run.samples} must be a multiple of run.chains x (run.edge_rungs + run.rungs) = {batch} "
                         "(the solves of one step), at least two steps")
     if batch % run.pieces:
-        problems.append(f"run.pieces = {run.pieces} must divide run.chains x run.rungs = {batch} (equal chunks)")
+        problems.append(f"run.pieces = {run.pieces} must divide the {batch} solves of a step (equal chunks)")
     return problems
 
 

@@ -239,7 +239,8 @@ def tempering_diagnostics(run, trial, condition: str, draws, target_name: str) -
     """A replica-exchange run's diagnostics, written where ``run_diagnostics`` writes: its content
     over all solves, with the knee's ESS and R-hat replaced by those of the cold chain after adaptation, and a
     ``tempering`` block: the target statistic's cold-chain R-hat, bulk and tail ESS, the frozen
-    ladder, swap rates per neighbouring pair, move acceptance per rung, and the extremes found
+    ladder (and which rung is the target's, after any edge rungs), swap rates per neighbouring pair,
+    move acceptance per rung, and the extremes found
     (over every solved proposal). Warnings when the cold chain has not converged."""
     from .store import RunLayout, write_json_atomic
 
@@ -254,13 +255,14 @@ def tempering_diagnostics(run, trial, condition: str, draws, target_name: str) -
     lo, hi = int(np.argmin(draws.value)), int(np.argmax(draws.value))
     out["tempering"] = {
         "target": target_name, "cold_chain": cold, "steps": int(draws.state.shape[0] - 1),
-        "adapt_steps": int(draws.adapt_steps), "ladder_beta": draws.ladder.tolist(),
+        "adapt_steps": int(draws.adapt_steps), "ladder_beta": draws.ladder.tolist(), "target_rung": int(draws.target_rung),
         "ladder_beta_initial": draws.ladder_history[0].tolist(), "swap_rate": draws.swap_rate.tolist(),
         "acceptance_per_rung": draws.acceptance.tolist(), "reference_value": float(draws.reference),
         "lowest": {"value": float(draws.value[lo]), "sample": lo}, "highest": {"value": float(draws.value[hi]), "sample": hi},
         "accepted_fraction": float(draws.accepted[draws.step > 0].mean()) if (draws.step > 0).any() else float("nan")}
     out["warnings"] = chain_warnings(f"cold chain, {target_name}", cold["target"])
-    out["note"] = ("all solves of a tempered run are biased toward the target's direction (the cold chain samples "
-                   "the tilted target, hotter rungs flatter versions of it): their band is no uniform Monte Carlo band")
+    out["note"] = ("all solves of a tempered run are biased toward the target's direction (the cold chain, the rung "
+                   "at inverse temperature 1, samples the tilted target, hotter rungs flatter versions of it, edge "
+                   "rungs sharper ones): their band is no uniform Monte Carlo band")
     write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)
     return out

@@ -1,6 +1,6 @@
 """A replica-exchange run (``run.sampler = "tempering"``): the chain's solves are the run's chunks.
 
-Every step of ``tempering.ReplicaExchange`` evaluates chains x rungs proposals in one batch. Here
+Every step of ``tempering.ReplicaExchange`` evaluates every replica's proposal in one batch. Here
 that batch is cut into ``run.pieces`` chunks, each one task on the executor (``PieceTask``:
 ``runner.write_chunk`` solves it under the run's ``SolverConditions`` and writes its Parquet
 results and weights; the target's statistic is taken from the float32 table it wrote). So every solved proposal, accepted or not, is a
@@ -55,9 +55,10 @@ def make_replica_exchange(cfg: RunConfig, n_muscles: int, evaluate) -> ReplicaEx
     run = cfg.run
     spec = parse_target(run.target)
     sampler = ReplicaExchange(n_muscles, evaluate, target=LinearTarget(spec.sign, run.beta), levels=run.levels,
-                              seed=run.seed, chains=run.chains, rungs=run.rungs, k=run.proposal_size,
+                              seed=run.seed, chains=run.chains, rungs=run.rungs, edge_rungs=run.edge_rungs,
+                              beta_max=run.beta_max, k=run.proposal_size,
                               swap_every=run.swap_every, beta_min=run.beta_min, ladder=run.ladder,
-                              proposal=run.proposal)
+                              proposal=run.proposal, proposal_tilt=run.proposal_tilt)
     sampler.adapt_steps = int(round(run.adapt_fraction * sampler.steps_for(run.samples)))  # raises if not whole steps
     return sampler
 
@@ -123,9 +124,10 @@ def tempering_info(cfg: RunConfig, sampled) -> dict:
     spec = parse_target(run.target)
     return {"name": "tempering", "seed": run.seed, "levels": list(run.levels), "sampled_muscles": list(sampled),
             "target": run.target, "target_name": spec.name, "beta": run.beta, "chains": run.chains,
-            "rungs": run.rungs, "proposal_size": run.proposal_size, "swap_every": run.swap_every,
+            "rungs": run.rungs, "edge_rungs": run.edge_rungs, "beta_max": run.beta_max,
+            "proposal_size": run.proposal_size, "swap_every": run.swap_every,
             "ladder": run.ladder, "beta_min": run.beta_min, "adapt_fraction": run.adapt_fraction, "pieces": run.pieces,
-            "proposal": run.proposal}
+            "proposal": run.proposal, "proposal_tilt": run.proposal_tilt}
 
 
 def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverConditions) -> dict:
@@ -170,7 +172,7 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
 
     run = cfg.run
     out = Path(out)
-    batch = run.chains * run.rungs
+    batch = run.tempering_batch
     cfg = cfg.with_run(chunk_size=batch // run.pieces)  # a chunk is one piece of one step's batch
     sampled = leg_muscles(trial.muscles, trial.leg)
     stat = resolve(parse_target(run.target), trial)
@@ -184,7 +186,8 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     evaluate = ChunkEvaluator(out, trial, run.condition, stat, sampled, manifest, run.pieces, map_fn, conditions,
                               steps, progress)
     sampler = make_replica_exchange(cfg, len(sampled), evaluate)
-    log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {run.rungs} rungs, {steps} steps "
+    edge = f" + {run.edge_rungs} edge" if run.edge_rungs else ""
+    log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {run.rungs}{edge} rungs, {steps} steps "
         f"after the initial one ({run.samples} solves in chunks of {batch // run.pieces}) -> {out}")
     draws = sampler.run(steps)
     if evaluate.read_back:

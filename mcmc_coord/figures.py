@@ -194,7 +194,7 @@ def subject_radar_figure(ratios: dict[str, float], joint: str = "knee",
 
 
 def trace_figure(trace: np.ndarray, adapt_steps: int, ladder_history: np.ndarray, label: str):
-    """Replica exchange: the cold chain's statistic per chain against the step (the adaptation
+    """Replica exchange: the cold chain's (the rung at inverse temperature 1) statistic per chain against the step (the adaptation
     steps shaded), and the inverse temperatures of the rungs while the ladder adapted."""
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.5, 3.2), gridspec_kw={"width_ratios": [3, 1.2]})
     steps = np.arange(trace.shape[1])

@@ -275,11 +275,24 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
     return out
 
 
+def cold_chain_trace(run: Path, trial: str, target_rung: int) -> np.ndarray:
+    """(chains, steps + 1) statistic of the state each chain's target rung (inverse temperature 1,
+    after any edge rungs) held after each step, from the run's sampler files."""
+    import pyarrow.parquet as pq
+
+    layout = RunLayout(run)
+    draws = pq.read_table(layout.draws(trial), columns=["sample", "value"])
+    value = np.empty(draws.num_rows)
+    value[draws["sample"].to_numpy()] = draws["value"].to_numpy()
+    states = pq.read_table(layout.states(trial))  # rows (step, chain, rung)
+    rung, sample, chain = (states[c].to_numpy() for c in ("rung", "sample", "chain"))
+    return value[sample[rung == target_rung].reshape(-1, int(chain.max()) + 1).T]
+
+
 def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | None = None) -> tuple[str, dict, bool]:
     """The edges of one (trial, condition) (``analysis.edges``) and, for a replica-exchange run,
     its chain: warnings, cold-chain R-hat and ESS, trace figure, swap and acceptance per rung.
     Returns (HTML, numbers, whether the solutions are a tempered, biased sample)."""
-    import pyarrow.parquet as pq
 
     from .analysis.edges import edge_map, run_statistic, run_weights
 
@@ -295,7 +308,7 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
         parts.append(f"<h3>{html.escape(trial)} / {html.escape(condition)}: {values.size} solves, "
                      f"{html.escape(sampler['name'])} toward {html.escape(name)}</h3>")
         parts.append('<p class="note"><b>Tempered run: its solutions are biased toward the target (the cold chain '
-                     "samples the tilted target, the other rungs flatter versions of it), so no band, percentile or "
+                     "samples the tilted target, hotter rungs flatter versions of it, edge rungs sharper ones), so no band, percentile or "
                      "median of them is a Monte Carlo band; even the cold chain alone is biased by design. Use an iid "
                      "run for bands; this run maps the edge.</b></p>")
     else:
@@ -306,18 +319,16 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
         parts.append(f'<p class="note"><b>warning: {html.escape(w)}</b></p>')
     rex = diag.get("tempering")
     if rex:
-        layout = RunLayout(run)
-        draws = pq.read_table(layout.draws(trial), columns=["value"])["value"].to_numpy()
-        states = pq.read_table(layout.states(trial))  # rows (step, chain, rung)
-        rung, sample, chain = (states[c].to_numpy() for c in ("rung", "sample", "chain"))
-        trace = draws[sample[rung == 0].reshape(-1, int(chain.max()) + 1).T]
+        target_rung = rex.get("target_rung", 0)
+        trace = cold_chain_trace(run, trial, target_rung)
         hist = np.array([rex["ladder_beta_initial"], rex["ladder_beta"]])
         parts.append(figure_html(figures.trace_figure(trace, rex["adapt_steps"], hist, name), files, f"{trial}_{condition}_trace"))
         parts.append(html_table(["cold chain after adaptation", "rank R-hat", "bulk ESS", "tail ESS", "draws"],
                             [[k, v["rhat"], v["ess_bulk"], v["ess_tail"], v["draws"]] for k, v in rex["cold_chain"].items()]))
         betas, acc = rex["ladder_beta"], rex["acceptance_per_rung"]
-        parts.append(html_table(["rung", "inverse temperature", "move acceptance", "swap rate with next"],
-                            [[r, betas[r], acc[r], rex["swap_rate"][r] if r < len(betas) - 1 else ""]
+        roles = ["edge"] * target_rung + ["target (cold chain)"] + ["hot"] * (len(betas) - target_rung - 1)
+        parts.append(html_table(["rung", "role", "inverse temperature", "move acceptance", "swap rate with next"],
+                            [[r, roles[r], betas[r], acc[r], rex["swap_rate"][r] if r < len(betas) - 1 else ""]
                              for r in range(len(betas))]))
         edges["chain"] = rex
     parts.append(html_table(["", f"{name}", "sample", f"top {edges['top_count']} threshold", "muscles fixed in the top 1 %"],

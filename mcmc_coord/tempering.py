@@ -2,13 +2,21 @@
 
 ``chains`` independent replica-exchange ensembles run side by side. Each has ``rungs`` replicas
 at inverse temperatures 1 = b_0 > b_1 > ... > b_{R-1} = ``beta_min``; replica r samples
-pi(w)^{b_r}, so the cold rung samples the target and the hot rungs move almost freely. A step:
+pi(w)^{b_r}, so the cold rung samples the target and the hot rungs move almost freely.
+``edge_rungs`` more replicas, colder than the target (``beta_max`` >= b > 1, geometric, fixed),
+sit above it in the ladder: they sample pi^b, tilted further toward the edge than the target,
+and reach past what the target's chain reaches, while the rung at b = 1 (the "cold chain" of the
+diagnostics, ``target_rung``) still samples pi exactly (the ensemble's stationary distribution is
+the product of its rungs'). So one run both maps the edge and gives a chain that converges. A step:
 
 1. every replica of every chain proposes a move that changes ``k`` randomly chosen muscles, each
    to one of the other levels, uniformly (``proposal = "uniform"``, symmetric), or to a level
    drawn from that rung's per-muscle level frequencies learned while adapting (``"marginal"``,
-   an independence-type proposal per muscle, Hastings-corrected, frozen with the ladder);
-2. all chains x rungs proposals are evaluated in ONE batched call ``evaluate(step, weights)``
+   an independence-type proposal per muscle, Hastings-corrected, frozen with the ladder), or from
+   an additive surrogate of the target fitted to every proposal solved while adapting
+   (``"surrogate"``: level probabilities proportional to exp(tilt * b_r * theta_i[level]),
+   Hastings-corrected and frozen alike);
+2. all chains x (edge_rungs + rungs) proposals are evaluated in ONE batched call ``evaluate(step, weights)``
    (a run splits it into the executor's pieces; every solved proposal is kept as a result);
 3. each replica accepts with probability min(1, exp(b_r (log pi(w') - log pi(w))));
 4. every ``swap_every`` steps neighbouring rungs (r, r+1) exchange states with probability
@@ -25,9 +33,10 @@ The sampler knows nothing of solvers, files or schedulers: ``evaluate`` may be a
 function (tests), a map over a cluster (``MapEvaluator``) or the run's chunk writer
 (``edge_run``). It is deterministic given the seed and the values ``evaluate`` returns.
 
-Sample numbering: step t's batch is samples t*B .. t*B + B - 1 (B = chains x rungs), ordered by
-chain then rung; step 0 evaluates the initial states, and sample 0 (chain 0, cold rung) starts at
-all ones, the classic static optimisation.
+Sample numbering: step t's batch is samples t*B .. t*B + B - 1 (B = chains x (edge_rungs + rungs)),
+ordered by chain then rung (rung 0 the coldest: the first edge rung, else the target); step 0
+evaluates the initial states, and sample 0 (chain 0, rung 0) starts at all ones, the classic static
+optimisation.
 """
 from __future__ import annotations
 
@@ -83,6 +92,7 @@ class TemperingDraws:
     move_attempts: np.ndarray  # (R,) after adaptation
     move_accepts: np.ndarray  # (R,)
     reference: float  # the all-ones value (sample 0)
+    target_rung: int = 0  # the rung at inverse temperature 1 (after the edge rungs)
 
     @property
     def swap_rate(self) -> np.ndarray:
@@ -94,10 +104,10 @@ class TemperingDraws:
         return self.move_accepts / np.maximum(self.move_attempts, 1)
 
     def cold_trace(self, values: np.ndarray | None = None, burn: bool = True) -> np.ndarray:
-        """(C, T') of ``values`` (default: the statistic) along each chain's cold rung."""
+        """(C, T') of ``values`` (default: the statistic) along each chain's target rung (b = 1)."""
         values = self.value if values is None else values
         first = self.adapt_steps + 1 if burn else 0
-        return np.asarray(values)[self.state[first:, :, 0].T]
+        return np.asarray(values)[self.state[first:, :, self.target_rung].T]
 
     def provenance(self) -> dict[str, np.ndarray]:
         """Columns of ``RUN/sampler/trial=<t>/draws.parquet`` (besides ``sample``)."""
@@ -117,6 +127,9 @@ class ReplicaExchange:
     seed: int = 0
     chains: int = 8
     rungs: int = 5
+    #: replicas colder than the target, at inverse temperatures geometric from beta_max down to 1
+    edge_rungs: int = 0
+    beta_max: float = 2.0
     k: int = 3
     swap_every: int = 1
     beta_min: float = 0.05
@@ -129,8 +142,15 @@ class ReplicaExchange:
     #: it draws its level from the rung's per-muscle level frequencies learned while adapting,
     #: mixed with ``floor`` of the uniform (frozen after, Hastings-corrected). Near-additive
     #: statistics make the target close to a product of marginals, which this proposal matches.
-    proposal: Literal["uniform", "marginal"] = "uniform"
+    #: "surrogate": the same move, its level probabilities from ``additive_surrogate`` fitted to
+    #: every solved proposal (not only the states: at high beta the states stay put while
+    #: adapting, so their frequencies say little).
+    proposal: Literal["uniform", "marginal", "surrogate"] = "uniform"
     floor: float = 0.2
+    #: "surrogate" only: the learned level probabilities are pi~^{tilt * b_r}, so with tilt > 1 the
+    #: proposals reach past the rung's own target (every one is solved and kept, and the
+    #: Hastings term keeps the chain exact), while the cold chain's beta stays low enough to mix
+    proposal_tilt: float = 1.0
 
     def __post_init__(self):
         if not 1 <= self.k <= self.n_muscles:
@@ -141,25 +161,32 @@ class ReplicaExchange:
             raise SamplerError(f"beta_min={self.beta_min} must be in (0, 1)")
         if len(self.levels) < 2:
             raise SamplerError("tempering needs at least two weight levels")
+        if self.edge_rungs < 0 or (self.edge_rungs and not self.beta_max > 1):
+            raise SamplerError(f"edge_rungs={self.edge_rungs} must be >= 0, and beta_max={self.beta_max} > 1 with any")
+
+    @property
+    def ladder_size(self) -> int:
+        """Replicas per chain: the edge rungs, the target, the hot rungs."""
+        return self.edge_rungs + self.rungs
 
     @property
     def batch(self) -> int:
-        return self.chains * self.rungs
+        return self.chains * self.ladder_size
 
     def steps_for(self, solves: int) -> int:
         """Steps after the initial one that ``solves`` evaluations pay for (a whole batch each)."""
         if solves % self.batch:
-            raise SamplerError(f"{solves} solves is not a multiple of chains x rungs = {self.batch}")
+            raise SamplerError(f"{solves} solves is not a multiple of chains x (edge_rungs + rungs) = {self.batch}")
         return solves // self.batch - 1
 
     def run(self, steps: int) -> TemperingDraws:
-        """The initial states (step 0) and ``steps`` steps: (steps + 1) x chains x rungs solves."""
+        """The initial states (step 0) and ``steps`` steps: (steps + 1) x batch solves."""
         rng = np.random.default_rng(self.seed)
         run = _Run(self, steps)
         run.initialise(rng)
         for t in range(1, steps + 1):
             run.move(t, rng)
-            if t % self.swap_every == 0 and self.rungs > 1:
+            if t % self.swap_every == 0 and self.ladder_size > 1:
                 run.swap(t, rng)
             run.state[t] = run.current
         return run.draws()
@@ -172,6 +199,12 @@ def geometric_ladder(rungs: int, beta_min: float) -> np.ndarray:
     return beta_min ** (np.arange(rungs) / (rungs - 1))
 
 
+def edge_ladder(edge_rungs: int, beta_max: float) -> np.ndarray:
+    """Inverse temperatures of the edge rungs: beta_max .. just above 1, equally spaced in log
+    temperature (1 itself, the target, is not among them)."""
+    return beta_max ** (1.0 - np.arange(edge_rungs) / edge_rungs) if edge_rungs else np.zeros(0)
+
+
 def ladder_from_gaps(log_gaps: np.ndarray, beta_min: float) -> np.ndarray:
     """Inverse temperatures whose log-temperature gaps are proportional to exp(log_gaps), from 1
     down to beta_min exactly (softmax: the gaps stay positive and sum to -log beta_min)."""
@@ -180,12 +213,29 @@ def ladder_from_gaps(log_gaps: np.ndarray, beta_min: float) -> np.ndarray:
     return np.exp(-log_t)
 
 
+def additive_surrogate(idx: np.ndarray, y: np.ndarray, levels: int, ridge: float = 1.0) -> np.ndarray:
+    """(m, levels) theta of y ~ c + sum_i theta_i[idx_i] (theta_i[0] = 0), ridge least squares.
+
+    On the Uhlrich subject this explains 85 % of the knee impulse's variance across uniform draws
+    (pairwise terms among the ten strongest muscles add 7 %, at 3x the parameters). ``ridge``
+    (on the log-target's scale) keeps a level no proposal has tried yet at zero effect."""
+    idx = np.asarray(idx, dtype=np.int64)
+    n, m = idx.shape
+    X = np.ones((n, 1 + m * (levels - 1)))
+    for level in range(1, levels):
+        X[:, 1 + (level - 1) * m: 1 + level * m] = idx == level
+    penalty = ridge * np.eye(X.shape[1])
+    penalty[0, 0] = 0.0  # the intercept is free
+    coef = np.linalg.solve(X.T @ X + penalty, X.T @ np.asarray(y, dtype=float))
+    return np.concatenate([np.zeros((m, 1)), coef[1:].reshape(levels - 1, m).T], axis=1)
+
+
 class _Run:
     """The mutable state of one ``ReplicaExchange.run`` (kept out of the settings dataclass)."""
 
     def __init__(self, s: ReplicaExchange, steps: int):
         self.s, self.steps = s, steps
-        C, R, m = s.chains, s.rungs, s.n_muscles
+        C, R, m = s.chains, s.ladder_size, s.n_muscles
         B = C * R
         N = (steps + 1) * B
         self.idx = np.zeros((N, m), dtype=np.int8)  # level indices of every solved proposal
@@ -195,8 +245,9 @@ class _Run:
         self.accepted = np.zeros(N, dtype=bool)
         self.current = np.zeros((C, R), dtype=np.int64)  # sample number of each replica's state
         self.state = np.zeros((steps + 1, C, R), dtype=np.int64)
-        self.betas = geometric_ladder(R, s.beta_min)
-        self.log_gaps = np.zeros(max(R - 1, 1))
+        self.edge = edge_ladder(s.edge_rungs, s.beta_max)  # fixed: only the target's side adapts
+        self.betas = np.concatenate([self.edge, geometric_ladder(s.rungs, s.beta_min)])
+        self.log_gaps = np.zeros(max(s.rungs - 1, 1))
         self.smoothed = np.full(max(R - 1, 0), np.nan)  # swap acceptance estimate per pair while adapting
         self.history = [self.betas.copy()]
         self.rounds = 0
@@ -225,12 +276,12 @@ class _Run:
         self.reference = float(values[0])
         self.logp[: s.batch] = s.target.log_density(values, self.reference)
         self.accepted[: s.batch] = True
-        self.current[:] = np.arange(s.batch).reshape(s.chains, s.rungs)
+        self.current[:] = np.arange(s.batch).reshape(s.chains, s.ladder_size)
         self.state[0] = self.current
 
     def move(self, t: int, rng: np.random.Generator) -> None:
         s = self.s
-        C, R, m, L = s.chains, s.rungs, s.n_muscles, len(s.levels)
+        C, R, m, L = s.chains, s.ladder_size, s.n_muscles, len(s.levels)
         flat = self.current.reshape(-1)
         proposal = self.idx[flat].copy()
         which = np.argsort(rng.random((C * R, m)), axis=1)[:, : s.k]
@@ -260,6 +311,8 @@ class _Run:
             self.move_accepts += accept.reshape(C, R).sum(axis=0)
         elif s.proposal == "marginal":
             self._learn_marginals()
+        elif s.proposal == "surrogate":
+            self._fit_surrogate(t)
 
     def _learn_marginals(self) -> None:
         """Per rung, the level frequencies of each muscle among the states so far, mixed with the
@@ -271,9 +324,20 @@ class _Run:
         freq = self.level_counts / self.level_counts.sum(axis=-1, keepdims=True)
         self.q = (1 - s.floor) * freq + s.floor / L
 
+    def _fit_surrogate(self, t: int) -> None:
+        """Per rung, level probabilities proportional to pi~(w)^{tilt * b_r} of the additive
+        surrogate fitted to every proposal solved so far (accepted or not, every rung), mixed with
+        the uniform (``floor``) so that no level becomes unreachable."""
+        s = self.s
+        n = (t + 1) * s.batch
+        theta = additive_surrogate(self.idx[:n], self.logp[:n], len(s.levels))
+        logits = s.proposal_tilt * self.betas[:, None, None] * theta[None]
+        q = np.exp(logits - logits.max(axis=-1, keepdims=True))
+        self.q = (1 - s.floor) * q / q.sum(axis=-1, keepdims=True) + s.floor / len(s.levels)
+
     def swap(self, t: int, rng: np.random.Generator) -> None:
         s = self.s
-        pairs = np.arange(self.rounds % 2, s.rungs - 1, 2)  # even pairs, then odd pairs, alternating
+        pairs = np.arange(self.rounds % 2, s.ladder_size - 1, 2)  # even pairs, then odd pairs, alternating
         self.rounds += 1
         u = np.log(rng.random((s.chains, pairs.size)))
         if not pairs.size:
@@ -298,16 +362,16 @@ class _Run:
             return
         seen = np.isnan(self.smoothed[pairs])
         self.smoothed[pairs] = np.where(seen, alpha, self.smoothed[pairs] + 0.3 * (alpha - self.smoothed[pairs]))
-        known = ~np.isnan(self.smoothed)
-        if known.all():
+        hot = self.smoothed[s.edge_rungs:]  # pairs from the target down; the edge rungs stay fixed
+        if not np.isnan(hot).any():
             gain = s.adapt_gain / (1.0 + self.rounds / s.adapt_decay)
-            self.log_gaps += gain * (self.smoothed - self.smoothed.mean())
-            self.betas = ladder_from_gaps(self.log_gaps, s.beta_min)
+            self.log_gaps += gain * (hot - hot.mean())
+            self.betas = np.concatenate([self.edge, ladder_from_gaps(self.log_gaps, s.beta_min)])
             self.history.append(self.betas.copy())
 
     def draws(self) -> TemperingDraws:
         s = self.s
-        C, R = s.chains, s.rungs
+        C, R = s.chains, s.ladder_size
         n = np.arange(self.idx.shape[0])
         within = n % (C * R)
         return TemperingDraws(
@@ -315,7 +379,7 @@ class _Run:
             step=n // (C * R), chain=within // R, rung=within % R, beta=self.beta_of, accepted=self.accepted,
             state=self.state, ladder=self.betas, ladder_history=np.array(self.history), adapt_steps=s.adapt_steps,
             swap_attempts=self.swap_attempts, swap_accepts=self.swap_accepts, move_attempts=self.move_attempts,
-            move_accepts=self.move_accepts, reference=self.reference)
+            move_accepts=self.move_accepts, reference=self.reference, target_rung=s.edge_rungs)
 
 
 @dataclass(frozen=True)

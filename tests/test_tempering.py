@@ -5,15 +5,24 @@ Planted bugs each test catches (checked by planting them):
 
 - cold-chain chi-square: swap acceptance without the temperature difference
   (``log_alpha = logp[hi] - logp[lo]``); an asymmetric uniform proposal (always shift by +1);
-  the marginal proposal without its Hastings term;
+  the marginal proposal without its Hastings term; the surrogate proposal without its Hastings term
+  (untilted and tilted);
+- edge rungs: the cold trace read from rung 0 (the edge rung) instead of the target rung; the
+  edge rungs at b = 1 instead of their own inverse temperatures;
+- edge ladder: the edge rungs' inverse temperatures moved by the adaptation;
+- additive surrogate: level columns transposed (``coef.reshape(m, L - 1)``); the intercept left out;
+- surrogate mixing: theta with its sign flipped (proposals toward the low-density levels);
 - needle: acceptance with the target's sign flipped; proposals drawn but never applied;
 - map order: pieces joined in the order the map yields them (a cluster's completion order);
 - ladder: the Robbins-Monro step with its sign reversed (gaps shrink where swaps are easy);
 - diagnostics: R-hat without the folded (tail) part; ranks not normalised (raw values);
+- report trace: the states of rung 0 (the edge rung of a run with one) instead of the target rung;
 - resume: the statistic computed from the float64 solution instead of the stored float32 columns
   (the read-back path then differs and the chain takes another path); steps re-solved on resume.
 """
 from __future__ import annotations
+
+import re
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -23,7 +32,8 @@ from scipy.stats import chisquare
 from mcmc_coord.config import config_from_dict
 from mcmc_coord.diagnostics import chain_warnings, ess_bulk, ess_tail, rank_rhat, split_rhat
 from mcmc_coord.errors import ConfigError
-from mcmc_coord.tempering import LinearTarget, MapEvaluator, ReplicaExchange, geometric_ladder
+from mcmc_coord.tempering import (LinearTarget, MapEvaluator, ReplicaExchange, additive_surrogate,
+                                  geometric_ladder)
 from mcmc_coord.targets import TargetError, parse_target
 
 from synthetic import synthetic_trial
@@ -46,10 +56,11 @@ def exact_pmf(m=M, lam=LAMBDA) -> np.ndarray:
     return pmf
 
 
-@pytest.mark.parametrize("proposal", ["uniform", "marginal"])
-def test_cold_chain_reproduces_a_known_distribution(proposal):
+@pytest.mark.parametrize("proposal, tilt", [("uniform", 1.0), ("marginal", 1.0), ("surrogate", 1.0),
+                                            ("surrogate", 2.0)])
+def test_cold_chain_reproduces_a_known_distribution(proposal, tilt):
     sampler = ReplicaExchange(M, log_levels, LinearTarget(1.0, LAMBDA, relative=False), seed=1, chains=8, rungs=4,
-                              k=2, beta_min=0.05, adapt_steps=100, proposal=proposal)
+                              k=2, beta_min=0.05, adapt_steps=100, proposal=proposal, proposal_tilt=tilt)
     draws = sampler.run(2500)
     values = draws.cold_trace()[:, ::5].reshape(-1).astype(int)  # thinned: near-independent draws
     expected = exact_pmf() * values.size
@@ -59,6 +70,65 @@ def test_cold_chain_reproduces_a_known_distribution(proposal):
     assert chisquare(obs, exp).pvalue > 0.01
     assert (draws.swap_rate > 0.2).all() and (draws.acceptance > 0.1).all()
     assert rank_rhat(draws.cold_trace()) < 1.01
+
+
+def chi_square_pvalue(values: np.ndarray, pmf: np.ndarray) -> float:
+    expected = pmf * values.size
+    observed = np.bincount(values, minlength=expected.size)
+    keep = expected > 5
+    obs, exp = np.append(observed[keep], observed[~keep].sum()), np.append(expected[keep], expected[~keep].sum())
+    return chisquare(obs, exp).pvalue
+
+
+def test_edge_rungs_sample_the_sharper_target_and_leave_the_target_rung_exact():
+    sampler = ReplicaExchange(M, log_levels, LinearTarget(1.0, LAMBDA, relative=False), seed=2, chains=8, rungs=3,
+                              edge_rungs=1, beta_max=2.0, k=2, beta_min=0.1, adapt_steps=100, proposal="surrogate")
+    draws = sampler.run(2500)
+    assert draws.target_rung == 1 and draws.ladder[0] == 2.0 and draws.ladder[1] == 1.0
+    target = draws.cold_trace()[:, ::5].reshape(-1).astype(int)
+    edge = draws.value[draws.state[101::5, :, 0]].reshape(-1).astype(int)
+    assert chi_square_pvalue(target, exact_pmf()) > 0.01
+    assert chi_square_pvalue(edge, exact_pmf(lam=2 * LAMBDA)) > 0.01  # pi^2: the edge rung's own target
+    assert edge.mean() > target.mean() + 1
+
+
+def test_adaptive_ladder_keeps_the_edge_rungs_and_the_target_fixed():
+    kw = dict(target=LinearTarget(1.0, 2.0, relative=False), chains=8, rungs=5, k=2, beta_min=0.01, seed=3)
+    ada = ReplicaExchange(30, log_levels, edge_rungs=2, beta_max=4.0, adapt_steps=300, **kw).run(400)
+    np.testing.assert_allclose(ada.ladder[:3], [4.0, 2.0, 1.0])
+    assert np.isclose(ada.ladder[-1], 0.01) and (np.diff(ada.ladder) < 0).all()
+    assert not np.allclose(ada.ladder[2:], geometric_ladder(5, 0.01))  # the target's side did adapt
+    assert (ada.ladder_history[:, :3] == [4.0, 2.0, 1.0]).all()
+
+
+def test_additive_surrogate_recovers_planted_level_effects():
+    rng = np.random.default_rng(4)
+    theta = rng.normal(size=(9, 3))
+    theta[:, 0] = 0.0
+    idx = rng.integers(0, 3, size=(400, 9))
+    y = 2.5 + theta[np.arange(9), idx].sum(axis=1)
+    np.testing.assert_allclose(additive_surrogate(idx, y, 3, ridge=1e-9), theta, atol=1e-6)
+
+
+EFFECT = np.random.default_rng(5).normal(size=(20, 3)) * np.array([0.0, 1.0, 1.0])
+
+
+def heterogeneous(step, w):
+    """An additive statistic whose muscles matter unequally: per-muscle level effects ~ N(0, 1)."""
+    return EFFECT[np.arange(20), np.log10(w).round().astype(int)].sum(axis=1)
+
+
+def test_surrogate_proposal_mixes_where_learned_frequencies_do_not():
+    # every muscle changes at every step: only a proposal that knows the target's shape gets accepted
+    kw = dict(target=LinearTarget(1.0, 1.5, relative=False), seed=2, chains=6, rungs=3, k=20, beta_min=0.2,
+              adapt_steps=30)
+    ess = {}
+    for proposal in ("marginal", "surrogate"):
+        draws = ReplicaExchange(20, heterogeneous, proposal=proposal, **kw).run(300)
+        ess[proposal] = ess_bulk(draws.cold_trace())
+        if proposal == "surrogate":
+            assert draws.acceptance[0] > 0.4 and rank_rhat(draws.cold_trace()) < 1.05
+    assert ess["surrogate"] > 200 and ess["surrogate"] > 10 * ess["marginal"]
 
 
 def needle_value(step, w):
@@ -190,10 +260,13 @@ RAW = {"name": "synthetic", "trial": {"dataset": "none", "name": "synthetic", "m
 
 def test_config_checks_tempering_settings():
     assert config_from_dict(RAW, "x").run.proposal == "marginal"
-    for change, needle in (({"samples": 250}, "multiple of run.chains x run.rungs = 12"),
+    assert config_from_dict({**RAW, "run": {**RAW["run"], "edge_rungs": 1}}, "x").run.tempering_batch == 16
+    for change, needle in (({"samples": 250}, "multiple of run.chains x (run.edge_rungs + run.rungs) = 12"),
+                           ({"edge_rungs": 5}, "multiple of run.chains x (run.edge_rungs + run.rungs) = 32"),
+                           ({"edge_rungs": 1, "beta_max": 1.0}, "run.beta_max must be"),
                            ({"pieces": 5}, "must divide"), ({"target": "uniform"}, "needs a run.target"),
                            ({"beta_min": 0.0}, "run.beta_min must be"), ({"target": "knee_max"}, "run.target must be one of")):
-        with pytest.raises(ConfigError, match=needle):
+        with pytest.raises(ConfigError, match=re.escape(needle)):
             config_from_dict({**RAW, "run": {**RAW["run"], **change}}, "x")
 
 
@@ -214,15 +287,21 @@ class CountingMap:
             yield task(item, self.trial)
 
 
-def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path):
+@pytest.mark.parametrize("extra", [{}, {"edge_rungs": 1, "proposal": "surrogate", "proposal_tilt": 1.5}])
+def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra):
     from mcmc_coord.analysis.edges import run_statistic
     from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.report import cold_chain_trace
     from mcmc_coord.store import read_results, verify_run
 
-    cfg = config_from_dict(RAW, "synthetic")
+    cfg = config_from_dict({**RAW, "run": {**RAW["run"], **extra}}, "synthetic")
     trial = synthetic_trial()
     whole, _, diag = run_tempering(cfg, trial, tmp_path / "whole", CountingMap(trial), log=lambda m: None)
     assert diag["tempering"]["target"] == "knee_impulse_high" and "warnings" in diag
+    rung = diag["tempering"]["target_rung"]
+    assert rung == cfg.run.edge_rungs and diag["tempering"]["ladder_beta"][rung] == 1.0
+    # the report's trace is the target rung's (not the edge rung's), from the files
+    np.testing.assert_array_equal(cold_chain_trace(tmp_path / "whole", "synthetic", rung), whole.cold_trace(burn=False))
     draws = pq.read_table(tmp_path / "whole" / "sampler" / "trial=synthetic" / "draws.parquet")
     assert draws.num_rows == 240 and {"step", "chain", "rung", "temperature", "accepted", "log_target"} <= set(
         draws.column_names)
@@ -238,7 +317,7 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path):
     resumed, _, _ = run_tempering(cfg, trial, tmp_path / "resumed", again, log=lambda m: None)
     # only the steps the killed run had not finished are solved (its manifest is written per step:
     # the half-done step 11 is solved again, steps 0-10 are read back)
-    assert again.solved == 40 - 22
+    assert again.solved == 2 * 240 // cfg.run.tempering_batch - 22
     for name in ("weights", "value", "state", "accepted", "ladder"):
         np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
     a = read_results(tmp_path / "whole").sort_by("sample")
