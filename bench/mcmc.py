@@ -10,8 +10,8 @@ knee impulse each reached (BW s, over every solved weight vector) and the rung t
 cold chain's (the rung at inverse temperature 1) rank-normalised R-hat and bulk / tail ESS of the
 target statistic, swap and acceptance rates, and the wall time of the run.
 
-The README's settings: ``python bench/mcmc.py --chains 4 --rungs 4 --edge-rungs 1 --beta-max 3
---beta 7 --k 20 --proposal surrogate --seeds 0 1``.
+Defaults (the README's table): 4 chains x (1 edge rung at beta_max 3 + 4 rungs from 1 to 0.1),
+beta 7, 20 muscles per proposal, the surrogate proposal, tempering seeds 0 and 1.
 """
 from __future__ import annotations
 
@@ -118,21 +118,21 @@ def bench_iid(base, executor, tmp: Path, seeds: int) -> tuple[list[np.ndarray], 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--chains", type=int, default=10)
+    p.add_argument("--chains", type=int, default=4)
     p.add_argument("--rungs", type=int, default=4)
-    p.add_argument("--beta", type=float, default=10.0)
+    p.add_argument("--beta", type=float, default=7.0)
     p.add_argument("--target-beta", nargs="*", default=[], dest="target_beta", metavar="TARGET=BETA",
                    help="a target's own beta (e.g. knee_impulse_low=15)")
     p.add_argument("--target-k", nargs="*", default=[], dest="target_k", metavar="TARGET=K",
                    help="a target's own proposal size (e.g. knee_impulse_high=10)")
     p.add_argument("--beta-min", type=float, default=0.1, dest="beta_min")
-    p.add_argument("--edge-rungs", type=int, default=0, dest="edge_rungs")
-    p.add_argument("--beta-max", type=float, default=2.0, dest="beta_max")
+    p.add_argument("--edge-rungs", type=int, default=1, dest="edge_rungs")
+    p.add_argument("--beta-max", type=float, default=3.0, dest="beta_max")
     p.add_argument("--tilt", type=float, default=1.0)
-    p.add_argument("--k", type=int, default=10)
+    p.add_argument("--k", type=int, default=20)
     p.add_argument("--adapt", type=float, default=0.2)
-    p.add_argument("--seeds", type=int, nargs="*", default=[0], help="tempering seeds (a row per budget and seed)")
-    p.add_argument("--proposal", default="marginal")
+    p.add_argument("--seeds", type=int, nargs="*", default=[0, 1], help="tempering seeds (a row per budget and seed)")
+    p.add_argument("--proposal", default="surrogate")
     p.add_argument("--iid-seeds", type=int, default=3, dest="iid_seeds")
     p.add_argument("--targets", nargs="*", default=list(TARGETS))
     p.add_argument("--budgets", nargs="*", type=int, default=list(BUDGETS))

@@ -157,12 +157,12 @@ class RunSpec:
     # `swap_every` steps; inverse temperatures run from 1 (the target) to beta_min, spaced
     # geometrically or adapted toward equal swap rates during the first adapt_fraction of the steps
     # (then frozen; those steps are left out of the chain diagnostics, their solutions are kept)
-    rungs: int = 3
+    rungs: int = 4
     # replicas colder than the target (inverse temperatures geometric from beta_max down to 1,
     # fixed): they sample the target tilted further toward the edge and reach past it, while the
     # rung at 1 (the cold chain of the diagnostics) still samples the target exactly
-    edge_rungs: int = 0
-    beta_max: float = 2.0
+    edge_rungs: int = 1
+    beta_max: float = 3.0
     swap_every: int = 1
     ladder: Literal["adaptive", "geometric"] = "adaptive"
     beta_min: float = 0.1
@@ -173,7 +173,7 @@ class RunSpec:
     # additive fit of the target to every proposal solved while adapting, raised to
     # proposal_tilt x the rung's beta (tilt > 1 proposes past the target; the chain stays exact);
     # "uniform": symmetric
-    proposal: Literal["marginal", "surrogate", "uniform"] = "marginal"
+    proposal: Literal["marginal", "surrogate", "uniform"] = "surrogate"
     proposal_tilt: float = 1.0
 
     @property

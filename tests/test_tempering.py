@@ -259,9 +259,10 @@ RAW = {"name": "synthetic", "trial": {"dataset": "none", "name": "synthetic", "m
 
 
 def test_config_checks_tempering_settings():
-    assert config_from_dict(RAW, "x").run.proposal == "marginal"
-    assert config_from_dict({**RAW, "run": {**RAW["run"], "edge_rungs": 1}}, "x").run.tempering_batch == 16
-    for change, needle in (({"samples": 250}, "multiple of run.chains x (run.edge_rungs + run.rungs) = 12"),
+    run = config_from_dict(RAW, "x").run
+    assert (run.proposal, run.edge_rungs, run.beta_max, run.tempering_batch) == ("surrogate", 1, 3.0, 16)
+    assert config_from_dict({**RAW, "run": {**RAW["run"], "edge_rungs": 0}}, "x").run.tempering_batch == 12
+    for change, needle in (({"samples": 250}, "multiple of run.chains x (run.edge_rungs + run.rungs) = 16"),
                            ({"edge_rungs": 5}, "multiple of run.chains x (run.edge_rungs + run.rungs) = 32"),
                            ({"edge_rungs": 1, "beta_max": 1.0}, "run.beta_max must be"),
                            ({"pieces": 5}, "must divide"), ({"target": "uniform"}, "needs a run.target"),
@@ -287,7 +288,8 @@ class CountingMap:
             yield task(item, self.trial)
 
 
-@pytest.mark.parametrize("extra", [{}, {"edge_rungs": 1, "proposal": "surrogate", "proposal_tilt": 1.5}])
+@pytest.mark.parametrize("extra", [{"edge_rungs": 0, "proposal": "marginal"},
+                                   {"edge_rungs": 1, "proposal": "surrogate", "proposal_tilt": 1.5}])
 def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra):
     from mcmc_coord.analysis.edges import run_statistic
     from mcmc_coord.edge_run import run_tempering
