@@ -186,8 +186,8 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     evaluate = ChunkEvaluator(out, trial, run.condition, stat, sampled, manifest, run.pieces, map_fn, conditions,
                               steps, progress)
     sampler = make_replica_exchange(cfg, len(sampled), evaluate)
-    edge = f" + {run.edge_rungs} edge" if run.edge_rungs else ""
-    log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {run.rungs}{edge} rungs, {steps} steps "
+    rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
+    log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "
         f"after the initial one ({run.samples} solves in chunks of {batch // run.pieces}) -> {out}")
     draws = sampler.run(steps)
     if evaluate.read_back:
