@@ -161,12 +161,28 @@ def bandwidth_curve(curves: np.ndarray, counts=None) -> dict:
 RESERVE_THRESHOLD = 1.0  # N.m (N for translations): above this a reserve carries real load
 
 
-def reserve_load(run, trial, condition: str) -> dict:
-    """Frames where the analysed leg's reserves carry load (constraints the muscles cannot meet)."""
+def reserve_columns(trial) -> list[str]:
+    return [f"reserve_{c}" for c in trial.coordinates if c.endswith("_" + trial.leg)]
+
+
+def knee_column(trial) -> str:
+    from .analysis.curves import joint_for
+
+    return f"jcf_{joint_for(trial.joints, 'knee', trial.leg)}_res"
+
+
+def diagnostic_table(run, trial, condition: str):
+    """The result columns every run's diagnostics need (the analysed knee's contact force, the
+    analysed leg's reserves), in one read."""
     from .store import read_results
 
-    cols = [f"reserve_{c}" for c in trial.coordinates if c.endswith("_" + trial.leg)]
-    table = read_results(run, columns=["frame", *cols], trial=trial.name, condition=condition)
+    return read_results(run, columns=["sample", "frame", knee_column(trial), *reserve_columns(trial)],
+                        trial=trial.name, condition=condition)
+
+
+def reserve_load(trial, table) -> dict:
+    """Frames where the analysed leg's reserves carry load (constraints the muscles cannot meet)."""
+    cols = reserve_columns(trial)
     frames = table["frame"].to_numpy()
     values = np.abs(np.column_stack([table[c].to_numpy() for c in cols]))
     load = values.max(axis=1)
@@ -180,16 +196,13 @@ def reserve_load(run, trial, condition: str) -> dict:
             "max": float(load.max()) if load.size else 0.0, "frames_carried": carried}
 
 
-def knee_statistics(run, trial, condition: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def knee_statistics(trial, table) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per sample the analysed knee's peak (BW) and impulse (BW s), and its (S, F) curves in BW."""
-    from .analysis.curves import impulse, joint_for
-    from .store import read_results
+    from .analysis.curves import impulse
 
-    column = f"jcf_{joint_for(trial.joints, 'knee', trial.leg)}_res"
-    table = read_results(run, columns=["sample", "frame", column], trial=trial.name, condition=condition)
     samples, frames = table["sample"].to_numpy(), table["frame"].to_numpy()
     curves = np.zeros((samples.max() + 1, frames.max() + 1))
-    curves[samples, frames] = table[column].to_numpy() / trial.body_weight_n
+    curves[samples, frames] = table[knee_column(trial)].to_numpy() / trial.body_weight_n
     return {"knee_peak": curves.max(axis=1), "knee_impulse": impulse(trial.time, curves)}, curves
 
 
@@ -205,14 +218,15 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     """
     from .store import RunLayout, write_json_atomic
 
-    stats, curves = knee_statistics(run, trial, condition)
-    out = _summary(run, trial, condition, stats, curves, draws)
+    table = diagnostic_table(run, trial, condition)
+    stats, curves = knee_statistics(trial, table)
+    out = _summary(trial, condition, stats, curves, table, draws)
     write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)
     return out
 
 
-def _summary(run, trial, condition: str, stats: dict, curves: np.ndarray, draws=None) -> dict:
-    """``run_diagnostics``' content from the run's knee statistics and curves (read once)."""
+def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, draws=None) -> dict:
+    """``run_diagnostics``' content from the run's knee statistics, curves and ``diagnostic_table``."""
     from .analysis.curves import joint_for
 
     out = {"trial": trial.name, "condition": condition, "samples": int(curves.shape[0]),
@@ -229,7 +243,7 @@ def _summary(run, trial, condition: str, stats: dict, curves: np.ndarray, draws=
         if draws is not None:
             out["warnings"] += chain_warnings(name, summary)
     out["bandwidth_vs_samples_bw"] = bandwidth_curve(curves)
-    out["reserves"] = reserve_load(run, trial, condition)
+    out["reserves"] = reserve_load(trial, table)
     if draws is not None:
         out["acceptance"] = [float(a) for a in draws.acceptance]
     return out
@@ -244,8 +258,9 @@ def tempering_diagnostics(run, trial, condition: str, draws, target_name: str) -
     (over every solved proposal). Warnings when the cold chain has not converged."""
     from .store import RunLayout, write_json_atomic
 
-    knee, curves = knee_statistics(run, trial, condition)  # the results are read once
-    base = _summary(run, trial, condition, knee, curves)
+    table = diagnostic_table(run, trial, condition)  # the results are read once
+    knee, curves = knee_statistics(trial, table)
+    base = _summary(trial, condition, knee, curves, table)
     stats = {"target": draws.value, **knee}
     cold = {name: chain_summary(draws.cold_trace(values)) for name, values in stats.items()}
     out = dict(base)

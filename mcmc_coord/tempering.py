@@ -216,8 +216,8 @@ def ladder_from_gaps(log_gaps: np.ndarray, beta_min: float) -> np.ndarray:
 def additive_surrogate(idx: np.ndarray, y: np.ndarray, levels: int, ridge: float = 1.0) -> np.ndarray:
     """(m, levels) theta of y ~ c + sum_i theta_i[idx_i] (theta_i[0] = 0), ridge least squares.
 
-    On the Uhlrich subject this explains 85 % of the knee impulse's variance across uniform draws
-    (pairwise terms among the ten strongest muscles add 7 %, at 3x the parameters). ``ridge``
+    On the Uhlrich subject this explains 85 % of the knee impulse's variance over held-out uniform
+    draws (pairwise terms among the ten strongest muscles add 7 points, at 3x the parameters). ``ridge``
     (on the log-target's scale) keeps a level no proposal has tried yet at zero effect."""
     idx = np.asarray(idx, dtype=np.int64)
     n, m = idx.shape
