@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 CONFIG ?= configs/uhlrich2022_sub1.toml
 ARGS   ?=
 
-.PHONY: setup data run test test-fast lint bench clean print-python
+.PHONY: setup data run test test-fast lint docs bench clean print-python
 
 setup: $(VENV)/.installed
 
@@ -35,7 +35,17 @@ test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow" $(ARGS)
 
 lint: setup
-	$(BIN)/ruff check mcmc_coord workers tests bench notebooks
+	$(BIN)/ruff check mcmc_coord workers tests bench notebooks docs/_gen
+
+# the docs site (mkdocs.yml) into site/, warnings as errors; its tools are the `docs` extra.
+# The NO_/DISABLE_ variables silence banners that mkdocs-material and a plugin print about
+# MkDocs 2 (pyproject pins mkdocs < 2).
+docs: $(VENV)/.docs-installed
+	NO_MKDOCS_2_WARNING=1 DISABLE_MKDOCS_2_WARNING=true $(BIN)/mkdocs build --strict --site-dir site
+
+$(VENV)/.docs-installed: $(VENV)/.installed pyproject.toml
+	$(BIN)/python -m pip install --quiet -e '.[docs]'
+	@touch $@
 
 # solver, validation, run, analysis, diagnose (bench/run.py) and the separate-process cluster;
 # the long ones run on their own: bench/mcmc.py, bench/preset_fidelity.py, bench/withheld.py
@@ -47,4 +57,4 @@ print-python:
 	@echo $(PYTHON)
 
 clean:
-	rm -rf $(VENV) .venv-* cache .pytest_cache
+	rm -rf $(VENV) .venv-* cache .pytest_cache site

@@ -1,0 +1,131 @@
+"""The README stays short and agrees with the docs site; the site's nav and generated pages are whole.
+
+Fast (no mkdocs, no OpenSim): the generators of docs/_gen/pages.py are called directly, as the
+mkdocs-gen-files script calls them at build time. `make docs` (CI) builds the site itself strictly.
+"""
+from __future__ import annotations
+
+import dataclasses
+import re
+import sys
+import typing
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+sys.path.insert(0, str(DOCS / "_gen"))
+import pages  # noqa: E402
+
+README = (ROOT / "README.md").read_text()
+
+
+def _block(text: str, heading: str, lang: str) -> str:
+    """The first ```lang block after the Markdown heading ``heading``."""
+    start = re.search(rf"^#+ {re.escape(heading)}\s*$", text, re.M)
+    assert start, f"no heading {heading!r}"
+    block = re.search(rf"```{lang}\n(.*?)```", text[start.end():], re.S)
+    assert block, f"no ```{lang} block under {heading!r}"
+    return block.group(1)
+
+
+def _commands(block: str) -> list[str]:
+    return [line.split("#")[0].strip() for line in block.splitlines() if line.strip()]
+
+
+def test_readme_is_short():
+    assert len(README.splitlines()) <= 160
+
+
+def test_quick_start_commands_match_the_docs_and_the_makefile():
+    readme = _commands(_block(README, "Quick start", "sh"))
+    assert readme == ["make run", "make test"]  # CI (.ci/run) runs the README's test command
+    assert _commands(_block((DOCS / "index.md").read_text(), "Quick start", "sh")) == readme
+    makefile = (ROOT / "Makefile").read_text()
+    for command in readme:
+        assert re.search(rf"^{command.split()[1]}:", makefile, re.M), command
+    assert "make test\n" in (ROOT / ".ci" / "run").read_text() and "make docs" in (ROOT / ".ci" / "run").read_text()
+
+
+def test_api_example_is_the_docs_first_script():
+    readme = _block(README, "Python API", "python")
+    assert len(readme.strip().splitlines()) <= 12
+    assert _block((DOCS / "guide" / "python-api.md").read_text(), "Python API", "python") == readme
+
+
+def test_readme_command_list_is_the_cli():
+    listed = [line.split()[1] for line in _block(README, "Command line", "text").splitlines() if line.strip()]
+    assert sorted(listed) == sorted(pages.cli_commands())  # every command, none that is gone
+
+
+def test_readme_links_exist():
+    for target in re.findall(r"\]\(((?:docs|notebooks)/[^)#]*)", README):
+        assert (ROOT / target).exists(), target
+
+
+def _nav_paths(node) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    if isinstance(node, list):
+        return [p for item in node for p in _nav_paths(item)]
+    if isinstance(node, dict):
+        return [p for value in node.values() for p in _nav_paths(value)]
+    return []
+
+
+def test_every_nav_page_exists():
+    nav = _nav_paths(yaml.safe_load((ROOT / "mkdocs.yml").read_text())["nav"])
+    generated = set(pages.generated_pages())
+    missing = [p for p in nav if not (DOCS / p).is_file() and p not in generated]
+    assert not missing
+    assert {f"guide/notebooks/{n}.md" for n in pages.notebook_names()} <= set(nav)  # the gallery is whole
+    for helper_page in ("emg.md", "statistics.md", "reliability.md", "cluster.md", "getting-started.md"):
+        assert helper_page in nav
+
+
+def test_every_marker_renders():
+    marked = pages.pages_with_markers()
+    assert {p.relative_to(DOCS).as_posix() for p in marked} >= {
+        "reference/configuration.md", "reference/cli.md", "reference/run-folder.md", "validation.md", "performance.md"}
+    for path in marked:
+        out = pages.render_page(path.read_text())
+        assert "<!-- gen:" not in out, path
+
+
+def test_configuration_reference_lists_every_key():
+    from mcmc_coord import config as c
+
+    text = pages.config()
+    for cls, section in [(c.TrialSpec, "trial"), (c.ExternalForceSpec, "[trial.external_forces]"),
+                         (c.ContactSpec, "objective.contact"),
+                         *[(typing.get_type_hints(c.RunConfig)[s], s) for s in c.SECTIONS[1:]]]:
+        part = text.split(f"## `[{section}]`" if not section.startswith("[") else f"## `[{section}]`")[1].split("\n## ")[0]
+        for f in dataclasses.fields(cls):
+            if not dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name]) and f.name != "external_forces":
+                assert f"| `{f.name}` |" in part, (section, f.name)
+    # the keys and sections the former README's reference left out
+    for key in ("muscle_model", "kinematics", "coupled", "activation_floor", "actuators"):
+        assert f"| `{key}` |" in text
+    for section in ("emg", "objective", "calibrated", "effects"):
+        assert f"## `[{section}]`" in text
+    for rule in c.RULES:  # every range rule is shown
+        assert rule.expected.replace("|", "\\|") in text, rule.key
+    for key in pages.MEANINGS:  # no description of a key that no longer exists
+        *sections, leaf = key.split(".")
+        obj = c.RunConfig
+        for s in sections:
+            obj = {"trial": c.TrialSpec}.get(s) or typing.get_type_hints(obj)[s]
+        assert leaf in {f.name for f in dataclasses.fields(obj)}, key
+
+
+@pytest.mark.parametrize("name", ["solver", "run", "validation", "mcmc"])
+def test_rendered_numbers_come_from_the_json(name):
+    """A headline number of each benchmark appears on its page as the JSON holds it."""
+    d = pages._json(name)
+    page = pages.render_page((DOCS / ("validation.md" if name in ("validation", "mcmc") else "performance.md")).read_text())
+    value = {"solver": lambda: f"**{d['wall_s']} s**", "run": lambda: f"**{d['wall_s']} s**",
+             "validation": lambda: f"max difference {d['reference_max_activation_diff']}",
+             "mcmc": lambda: f"**{d['targets']['knee_impulse_high'][-1]['extreme']:.3f}**"}[name]()
+    assert value in page
