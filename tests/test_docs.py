@@ -129,3 +129,16 @@ def test_rendered_numbers_come_from_the_json(name):
              "validation": lambda: f"max difference {d['reference_max_activation_diff']}",
              "mcmc": lambda: f"**{d['targets']['knee_impulse_high'][-1]['extreme']:.3f}**"}[name]()
     assert value in page
+
+
+def test_architecture_names_modules_that_exist():
+    """The hand-written "which module to touch" table names only files and folders the code has."""
+    text = (DOCS / "architecture.md").read_text()
+    table = text.split("## Which module to touch for what")[1].split("\n## ")[0]
+    names = set(re.findall(r"`([\w/]+(?:\.py|\.toml|/))`", table))
+    assert len(names) > 20
+    files = {p.relative_to(ROOT).as_posix() for p in ROOT.glob("mcmc_coord/**/*")} | {
+        p.relative_to(ROOT).as_posix() for p in ROOT.glob("workers/**/*")}
+    for name in names:
+        stem = name.rstrip("/")
+        assert any(f == stem or f.endswith("/" + stem) for f in files), name

@@ -340,13 +340,14 @@ def _withheld_table(w: dict) -> str:
     controls = [r for m in w["models"].values() for r in m["rows"] if r["truth"] == "none"]
     none = sum(r["verdict"] == "none" for r in controls)
     t = w["targets"]
+    at_edge = sum(any(bool(v) for v in (r["truth_at_edge"] or {}).values()) for r in effects)
     summary = (f"Over the {o['cases']} cases: **{right} of {len(effects)}** effect cases get the planted family as "
                f"verdict ({o['family_right_pct']} %; target {t['family_right_pct']} %), the planted effect is in "
                f"the verdict's set in {in_set} of {len(effects)}; **{none} of {len(controls)}** controls are "
                f"`none` (target {t['control_none_pct']} %). Strength magnitudes are within "
                f"{o['strength_magnitude_error_max']} (mean {o['strength_magnitude_error_mean']}; target "
                f"{t['strength_magnitude_error']}), the exponent within {o['exponent_error_max']} (target "
-               f"{t['exponent_error']}).")
+               f"{t['exponent_error']}); {at_edge} fits of the planted effect sit at a range edge.")
     misses = [(name, r) for name, m in w["models"].items() for r in m["rows"]
               if r["truth"] != "none" and not r["family_right"]]
     miss = "".join(f"\n\nMissed: {name} `{r['case']}`, verdict `{r['verdict']}` (verdict set: "
@@ -409,6 +410,7 @@ def validation_mcmc() -> str:
     runs = [r for rs in d["targets"].values() for r in rs]
     further = sum(r["more_extreme_than_iid"] for r in runs)
     big = [r for r in runs if r["budget"] == max(d["budgets"])]
+    small = [r for r in runs if r["budget"] == min(d["budgets"])]
     text = (f"The {d['statistic']} of `{d['config']}`, settings: {s['chains']} chains x "
             f"({s['edge_rungs']} edge rung at beta_max {s['beta_max']} + {s['rungs']} rungs from 1 down to "
             f"{s['beta_min']}), beta {s['beta']}, {s['proposal_size']} muscles per proposal, proposal "
@@ -421,11 +423,23 @@ def validation_mcmc() -> str:
             + f"\n\nTempering reaches further than the best iid seed in **{further} of {len(runs)}** runs. At "
             f"{max(d['budgets']):,} solves the cold-chain R-hat is {min(r['rhat'] for r in big):.3f}-"
             f"{max(r['rhat'] for r in big):.3f} and the bulk ESS {min(round(r['ess_bulk']) for r in big)}-"
-            f"{max(round(r['ess_bulk']) for r in big)}.\n\nSource: {_src('mcmc')} (`python bench/mcmc.py`).\n")
+            f"{max(round(r['ess_bulk']) for r in big)}. At {min(d['budgets']):,} solves ({small[0]['steps']} steps) "
+            f"{sum(bool(r['warnings']) for r in small)} of {len(small)} runs warn that the cold chain has not "
+            f"converged. The edge rung (0) gave {sum(r['extreme_rung'] == 0 for r in runs)} of the {len(runs)} "
+            f"extremes, {sum(r['extreme_rung'] == 0 for r in d['targets']['knee_impulse_high'])} of "
+            f"{len(d['targets']['knee_impulse_high'])} on the high edge.\n\n"
+            f"Source: {_src('mcmc')} (`python bench/mcmc.py`).\n")
     return text
 
 
 # --- performance -----------------------------------------------------------------------------------
+
+#: the targets the benchmarks were set (specifications, not measurements; the JSONs that carry their
+#: own target, diagnose.json and cluster.json, are read instead)
+TARGETS = {"solver_wall_s": 30, "peak_rss_gib": 4, "emg_ratio": 1.5, "run_wall_s": 60, "analysis_s": 5}
+
+
+# --- performance (tables) --------------------------------------------------------------------------------
 
 
 def performance_solver() -> str:
@@ -433,17 +447,19 @@ def performance_solver() -> str:
     e = s["emg_constrained"]
     rows = [
         ["wall time, 10,000 weight vectors" if s["samples"] == 10000 else f"wall time, {s['samples']} samples",
-         f"best of {s['repeats']}: **{s['wall_s']} s** (all: {', '.join(map(str, s['wall_s_all']))})"],
+         f"best of {s['repeats']}: **{s['wall_s']} s** (all: {', '.join(map(str, s['wall_s_all']))}; target <= "
+         f"{TARGETS['solver_wall_s']} s)"],
         ["osqp through qpsolvers, same problems", f"{s['osqp_s_per_sample']} s per sample (sequential, "
          f"{s['osqp_samples']} samples)"],
         ["speed-up vs osqp", f"{s['speedup_vs_osqp']:g}x ({s['speedup_vs_osqp_per_core']:g}x per core)"],
         ["the published route (MATLAB fmincon + JointReaction), same work", f"{s['published_solver_hours_same_work']} h"],
         [f"peak memory (parent + {s['workers']} workers)", f"{s['peak_rss_mib']} MiB (parent "
-         f"{s['peak_rss_parent_mib']}, a worker {s['peak_rss_worker_mib']})"],
+         f"{s['peak_rss_parent_mib']}, a worker {s['peak_rss_worker_mib']}; target <= {TARGETS['peak_rss_gib']} GiB)"],
         ["mean Newton iterations per frame", s["newton_iterations_mean"]],
         ["all converged / qpsolvers fallbacks", f"{s['all_converged']} / {s['qp_fallbacks']}"],
         ["EMG-constrained, same weight vectors", f"best {e['wall_s']} s: **{e['ratio_to_unconstrained']}x** the "
-         f"unconstrained solve; {e['newton_iterations_mean']} Newton iterations, {e['qp_fallbacks']} fallbacks"],
+         f"unconstrained solve (target {TARGETS['emg_ratio']}x); {e['newton_iterations_mean']} Newton iterations, "
+         f"{e['qp_fallbacks']} fallbacks"],
     ]
     m = s["machine"]
     return (f"{s['samples']:,} weight vectors x {s['frames']} frames x {s['muscles']} muscles ({s['reserves']} "
@@ -458,7 +474,8 @@ def performance_run() -> str:
     rows = [[x["samples"], x["workers"], f"{x['wall_s']} s", x["samples_per_s"], f"{x['parquet_mib']} MiB"]
             for x in r["series"]]
     return (f"`make run` on `{r['config']}` end to end (CLI and cluster start, Parquet, diagnostics; prepared "
-            f"trial cached): **{r['wall_s']} s** for {r['samples']:,} samples with {r['workers']} workers; "
+            f"trial cached): **{r['wall_s']} s** for {r['samples']:,} samples with {r['workers']} workers (target <= "
+            f"{TARGETS['run_wall_s']} s); "
             f"speed-up 2 vs 1 workers {r['speedup_2_vs_1_workers']}x. Linear in the samples: {f['fixed_s']} s "
             f"fixed + {f['s_per_1000_samples']} s per 1,000 samples (R^2 {f['r2']}).\n\n"
             + _table(["samples", "workers", "wall time", "samples/s", "Parquet"], rows)
@@ -491,7 +508,8 @@ def performance_other() -> str:
     rows = [
         ["analysis: all tables of one trial", f"{a['one_condition_all_tables_s']} s ({a['samples']:,} samples; "
          f"reading {a['read_s']} s)", _src("analysis")],
-        ["analysis: both conditions and their comparison", f"{a['two_conditions_and_comparison_s']} s", _src("analysis")],
+        ["analysis: both conditions and their comparison", f"{a['two_conditions_and_comparison_s']} s (target <= "
+         f"{TARGETS['analysis_s']} s)", _src("analysis")],
         [f"`diagnose`, one trial ({d['trial']}), {d['effects']} effects, {d['mc_samples']}-sample band",
          f"{d['wall_s']} s (target {d['target_s']} s)", _src("diagnose")],
         ["replica exchange, 10,000 solves", f"{min(temper):g}-{max(temper):g} s", _src("mcmc")],
