@@ -554,21 +554,24 @@ def notebook_names() -> list[str]:
 
 
 def notebook_page(name: str) -> str:
-    """A notebook as a page: its Markdown cells as text, its code cells as Python blocks."""
+    """A notebook as a page: its Markdown cells as text, its code cells as Python blocks, and how to
+    run it under its title."""
     import jupytext
 
     nb = jupytext.read(NOTEBOOKS / f"{name}.py", fmt="py:percent")
-    out = [f"!!! note \"Run it\"\n    `notebooks/{name}.py` (jupytext percent format): "
-           f"`jupytext --to notebook notebooks/{name}.py` opens it in Jupyter.\n"]
+    out = []
     for cell in nb.cells:
         text = cell.source.strip()
-        if not text:
-            continue
-        out.append(text + "\n" if cell.cell_type == "markdown" else f"```python\n{text}\n```\n")
-    page = "\n".join(out)
-    if not page.lstrip("!").split("\n", 3)[-1].lstrip().startswith("# "):
-        page = f"# {name}\n\n" + page
-    return page
+        if text:
+            out.append(text + "\n" if cell.cell_type == "markdown" else f"```python\n{text}\n```\n")
+    run_it = (f"!!! note \"Run it\"\n    `notebooks/{name}.py` (jupytext percent format): "
+              f"`jupytext --to notebook notebooks/{name}.py` opens it in Jupyter; the tests execute it headless.\n")
+    if out and out[0].startswith("# "):
+        title, _, rest = out[0].partition("\n")
+        out[0:1] = [title + "\n", run_it] + ([rest.lstrip("\n")] if rest.strip() else [])
+    else:
+        out[0:0] = [f"# {name}\n", run_it]
+    return "\n".join(out)
 
 
 def notebook_title(name: str) -> str:
