@@ -55,6 +55,10 @@ def test_api_example_is_the_docs_first_script():
     assert _block((DOCS / "guide" / "python-api.md").read_text(), "Python API", "python") == readme
 
 
+def test_the_picture_is_the_docs_picture():
+    assert _block((DOCS / "index.md").read_text(), "The picture", "text") == _block(README, "The picture", "text")
+
+
 def test_readme_command_list_is_the_cli():
     listed = [line.split()[1] for line in _block(README, "Command line", "text").splitlines() if line.strip()]
     assert sorted(listed) == sorted(pages.cli_commands())  # every command, none that is gone
