@@ -136,6 +136,10 @@ class RunSpec:
     sampler: Sampler = "iid"
     seed: int = 0
     condition: Condition = "unconstrained"
+    # reserves above this flag a solution (``mcmc_coord.feasibility``): "auto" = max(2 N.m, 1.1 x the
+    # unconstrained run's largest analysed-leg reserve), a number of N.m, or "P%" of each
+    # coordinate's inverse-dynamics peak; it changes no result (it is left out of the run's plan)
+    reserve_threshold: float | str = "auto"
     report: Literal["consistent", "reference"] = "consistent"  # "consistent": forces that match the moments; "reference": post-hoc
     levels: tuple[float, ...] = (1.0, 10.0, 100.0)
     weight_file: str = ""
@@ -188,7 +192,31 @@ class EMGSpec:
 
     file: str = ""  # default: trial.emg
     channels: dict[str, tuple[str, ...]] = field(default_factory=dict)  # channel -> [muscles]
-    scale: dict[str, float] = field(default_factory=dict)  # channel -> amplitude factor (EMG not normalised to MVC)
+    # amplitude factor per channel on the processed EMG (``mcmc_coord.emg_scale``): "none" (1), a
+    # table channel -> factor, or "fit": fitted once per subject, on calibration stances held out
+    # from the analysed one (``calibration_strides`` of them; the analysed stance itself, flagged
+    # in-sample, when the recording holds no other), within ``scale_bounds``, then fixed for the run
+    scale: dict[str, float] | Literal["fit", "none"] = "none"
+    scale_bounds: tuple[float, float] = (0.2, 5.0)
+    calibration_strides: int = 2
+    # "held_out": fit on stances other than the analysed one (the analysed one when there is no
+    # other); "analysed": fit on the analysed stance itself (in-sample; recorded as such)
+    scale_calibration: Literal["held_out", "analysed"] = "held_out"
+    scale_reserve_weight: float = 1000.0  # the fit's reserve weight (heavy: feasibility first)
+    scale_gamma: float = 10.0  # the fit's weight of (a - s EMG)^2 (ties between equally feasible scales)
+    # the fit's effort weight of muscles no channel drives: "max_level" (the run's highest weight
+    # level, 100) asks the banded muscles to carry the moments even where a sample makes the
+    # others expensive, so the reserves stay low over the whole weight space; or a number
+    scale_unmapped_weight: float | Literal["max_level"] = "max_level"
+    # raw EMG (``processing = "raw"``): the Monte Carlo seed's chain (``mcmc_coord.emg_processing``):
+    # band-pass, full-wave rectification, low-pass, normalisation to each channel's maximum over
+    # ``normalise_over`` (the subject's trials: EMG files in the dataset; default: this file);
+    # "processed" (the default) takes the file as envelopes already normalised
+    processing: Literal["processed", "raw"] = "processed"
+    bandpass_hz: tuple[float, float] = (30.0, 300.0)
+    lowpass_hz: float = 6.0
+    normalise_over: tuple[str, ...] = ()
+    electromechanical_delay_s: float = 0.0  # raw route: the envelope at t drives the muscle at t + delay
     tolerance: float = 0.02  # |a - emg| <= tolerance in the emg_constrained condition
     activation_dynamics: bool = False  # the EMG-informed HJCF paper, eqs. 1-2 on the EMG before synchronisation
     c1: float = -0.5
@@ -215,6 +243,9 @@ class EMGSpec:
             value = getattr(self, name)
             if isinstance(value, (list, tuple)):
                 object.__setattr__(self, name, tuple(tuple(v) if isinstance(v, (list, tuple)) else v for v in value))
+        for name in ("scale_bounds", "bandpass_hz", "normalise_over"):
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
 
 
 @dataclass(frozen=True)
@@ -509,6 +540,12 @@ def _at_least(n):
     return lambda v: v >= n
 
 
+def _threshold_problem(value):
+    from .feasibility import threshold_problem  # light: numpy only
+
+    return threshold_problem(value)
+
+
 def _target_problem(value) -> str | None:
     from .targets import TargetError, parse_target  # light: no solver imports
 
@@ -554,7 +591,20 @@ RULES: tuple[Rule, ...] = (
     Rule("run.adapt_fraction", lambda v: 0 <= v <= 0.9, "a fraction of the steps in [0, 0.9]"),
     Rule("run.pieces", _at_least(1), "at least 1"),
     Rule("emg.tolerance", _positive, "a positive activation tolerance"),
-    Rule("emg.scale", _positive, "a positive amplitude factor", each=True),
+    Rule("emg.scale", lambda v: isinstance(v, dict) or v in ("fit", "none"),
+         "\"fit\", \"none\" or a table of channel = positive amplitude factor"),
+    Rule("emg.scale_bounds", lambda v: len(v) == 2 and 0 < v[0] <= 1.0 <= v[1],
+         "[lower, upper] with 0 < lower <= 1 <= upper"),
+    Rule("emg.calibration_strides", _at_least(1), "at least 1"),
+    Rule("emg.scale_reserve_weight", _positive, "a positive weight"),
+    Rule("emg.scale_gamma", _positive, "a positive weight"),
+    Rule("emg.scale_unmapped_weight", lambda v: v == "max_level" or (not isinstance(v, (str, bool)) and v > 0),
+         "\"max_level\" or a positive weight"),
+    Rule("emg.bandpass_hz", lambda v: len(v) == 2 and 0 < v[0] < v[1], "[low, high] with 0 < low < high (Hz)"),
+    Rule("emg.lowpass_hz", _positive, "a positive cut-off (Hz)"),
+    Rule("run.reserve_threshold", lambda v: _threshold_problem(v) is None,
+         "\"auto\", a positive number of N.m or \"P%\" of the coordinate's ID peak"),
+    Rule("emg.electromechanical_delay_s", _at_least(0), "a delay >= 0 s"),
     Rule("emg.channels", bool, "a non-empty list of muscle names", each=True),
     Rule("emg.c1", lambda v: -1 < v < 1, "a coefficient in (-1, 1) (stable filter)"),
     Rule("emg.c2", lambda v: -1 < v < 1, "a coefficient in (-1, 1) (stable filter)"),
@@ -662,7 +712,13 @@ def check_relations(cfg: RunConfig) -> list[str]:
     twice = sorted({m for m in driven if driven.count(m) > 1})
     if twice:
         problems.append(f"emg.channels drive muscle(s) from two channels: {', '.join(twice)}")
-    unmapped = sorted(set(e.scale) - set(e.channels))
+    factors = e.scale if isinstance(e.scale, dict) else {}
+    for k, v in factors.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            problems.append(f"emg.scale.{k} must be a finite number, not {_show(v)}")
+        elif v <= 0:
+            problems.append(f"emg.scale.{k} must be a positive amplitude factor, not {_show(v)}")
+    unmapped = sorted(set(factors) - set(e.channels))
     if unmapped:
         problems.append(f"emg.scale names channel(s) not in emg.channels: {', '.join(unmapped)}")
     problems += _pair_relations(e)

@@ -168,7 +168,7 @@ def channel_targets(table: Table, mapping: EMGMapping, frame_time: np.ndarray,
         dynamics.check()
     names = list(mapping.channels)
     _, i1 = _read_span(table.time, t0, t1)
-    raw = table.columns(names) * np.array([mapping.scale.get(c, 1.0) for c in names])
+    raw = table.columns(names)
     starts = [_finite_stretch(table, c, raw[:, k], t0, t1, dynamics) for k, c in enumerate(names)]
     synced = np.empty((frame_time.size, len(names)))
     for s in sorted(set(starts)):  # channels sharing a start are filtered together (usually all: 0)
@@ -178,7 +178,8 @@ def channel_targets(table: Table, mapping: EMGMapping, frame_time: np.ndarray,
             seg = dynamics(np.clip(seg, 0.0, None), table.rate_hz())
         for j, k in enumerate(cols):
             synced[:, k] = np.interp(frame_time, table.time[s: i1 + 1], seg[:, j])
-    synced = np.clip(synced, 0.0, None)
+    # the amplitude scale acts on the processed EMG, the tracking target (``emg_scale``)
+    synced = np.clip(synced, 0.0, None) * np.array([mapping.scale.get(c, 1.0) for c in names])
     warnings = []
     for k, c in enumerate(names):
         if np.all(synced[:, k] <= 1e-9):
@@ -237,7 +238,30 @@ def emg_for(cfg: RunConfig, data_root=None) -> tuple[Table, EMGMapping]:
         raise ConfigError(f"{cfg.name}: no EMG file in the configuration (trial.emg or emg.file)")
     key = "emg.file" if e.file else "trial.emg"
     path = datasets.path(cfg, e.file or cfg.trial.emg, key, data_root)
-    return read_emg(path), EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, dict(e.scale))
+    table = read_emg(path)
+    if e.processing == "raw":
+        from .emg_processing import EnvelopeSpec, processed_table
+
+        others = [read_emg(datasets.path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
+        spec = EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s)
+        table = processed_table(table, list(e.channels), others, spec)[0]
+    scale = dict(e.scale) if isinstance(e.scale, dict) else {}
+    return table, EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, scale)
+
+
+def emg_route(cfg: RunConfig, data_root=None) -> dict:
+    """Which processing route the configuration's EMG takes, for the run's info: ``processed``
+    (the file's envelopes as they are) or ``raw`` (the seed's chain, with its settings)."""
+    e = cfg.emg
+    if e.processing != "raw":
+        return {"route": "processed", "note": "the file's normalised envelopes are used as they are"}
+    from . import datasets
+    from .emg_processing import EnvelopeSpec, processed_table
+
+    table = read_emg(datasets.path(cfg, e.file or cfg.trial.emg, "emg.file" if e.file else "trial.emg", data_root))
+    others = [read_emg(datasets.path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
+    return processed_table(table, list(e.channels), others,
+                           EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s))[1]
 
 
 def emg_dynamics(cfg: RunConfig):

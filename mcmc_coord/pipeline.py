@@ -88,6 +88,13 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
         f"({time.perf_counter() - t0:.1f} s; cache {folder})")
     map_fn = executor.bind(trial, ref)
+    emg_info = None
+    if cfg.run.condition == "emg_constrained":  # fixed scales for the whole run, fitted once if asked
+        from .emg import emg_route
+        from .emg_scale import resolve_scales
+
+        cfg, emg_info = resolve_scales(cfg, trial, out, cache, log=log)
+        emg_info = {"scales": emg_info, "processing": emg_route(cfg)}
     conditions = solver_conditions(cfg, trial, log=log)  # every solve below, the samplers' too
     if cfg.run.sampler == "tempering":  # its solves are the run's chunks, made as the chain runs
         from .edge_run import run_tempering
@@ -107,14 +114,52 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
         extra = {"versions": trial.versions, "input_sha256": trial.input_sha256}
         manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition,
                            sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
-                           extra_manifest=extra, conditions=conditions)
+                           extra_manifest=extra, conditions=conditions, emg_info=emg_info)
         if draws is not None:
             write_draws(out, trial.name, draws)
         diag = run_diagnostics(out, trial, cfg.run.condition, draws)
+    diag["feasibility"] = run_feasibility(cfg, out, trial, log)
     chunks = sum(1 for r in manifest["chunks"].values()
                  if r["trial"] == trial.name and r["condition"] == cfg.run.condition)
     return RunSummary(Path(out), trial.name, cfg.run.condition, int(weights.shape[0]), chunks,
                       time.perf_counter() - t0, diag)
+
+
+def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
+    """The run's reserve verdict (``feasibility.verdict``) against ``[run] reserve_threshold``,
+    written to ``RUN/diagnostics/<trial>-<condition>-feasibility.json``; said loudly when flagged."""
+    import json
+
+    import numpy as np
+
+    from .feasibility import resolve_threshold, verdict
+    from .store import RunLayout, read_results, write_json_atomic
+
+    def leg_max(condition):
+        t = read_results(out, columns=["sample", "leg_reserve_max_nm", "leg_reserve_max_pct"], trial=trial.name,
+                         condition=condition)
+        s, first = np.unique(t["sample"].to_numpy(), return_index=True)
+        return t["leg_reserve_max_nm"].to_numpy()[first], t["leg_reserve_max_pct"].to_numpy()[first]
+
+    unconstrained = None
+    layout = RunLayout(out)
+    if cfg.run.condition != "unconstrained" and layout.diagnostics(trial.name, "unconstrained").is_file():
+        try:
+            unconstrained = float(leg_max("unconstrained")[0].max())
+        except Exception:  # an unconstrained run of an older layout (no per-solution column)
+            unconstrained = json.loads(layout.diagnostics(trial.name, "unconstrained").read_text())["reserves"]["max"]
+    nm, pct = leg_max(cfg.run.condition)
+    result = verdict(nm, pct, resolve_threshold(cfg.run.reserve_threshold, unconstrained))
+    result["unconstrained_max_nm"] = unconstrained
+    path = layout.diagnostics(trial.name, cfg.run.condition)
+    write_json_atomic(path.with_name(path.stem + "-feasibility.json"), result)
+    if result["flagged"]:
+        bar = "!" * 78
+        log(f"{bar}\n{result['message']}\n{bar}")
+    else:
+        log(f"reserves: {result['above']} of {result['solutions']} solutions above {result['threshold']} "
+            f"(largest {result['max_nm']:.2f} N.m on the {trial.leg} leg)")
+    return result
 
 
 def trial_label(cfg: RunConfig) -> str:

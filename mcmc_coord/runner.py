@@ -148,7 +148,9 @@ def plan_settings(cfg: RunConfig) -> dict:
 
     raw = {k: v for k, v in cfg.to_dict().items() if k not in ("name", "source")}
     # JSON round trip: tuples become lists, as they read back from the manifest
-    return json.loads(json.dumps(_flatten(raw), default=str))
+    flat = json.loads(json.dumps(_flatten(raw), default=str))
+    flat.pop("run.reserve_threshold", None)  # flags solutions, changes none
+    return flat
 
 
 def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: str, sampler_info: dict,
@@ -236,14 +238,28 @@ def write_draws(run: Path, trial_name: str, draws) -> Path:
     return path
 
 
-def write_trial_info(run: Path, trial: PreparedTrial) -> Path:
-    """What analysis needs of the trial besides the results (time, GRF, body weight, names)."""
+def write_trial_info(run: Path, trial: PreparedTrial, emg: dict | None = None, condition: str = "") -> Path:
+    """What analysis needs of the trial besides the results (time, GRF, body weight, names), and
+    per EMG-constrained condition its EMG record (``emg``: route, scales), kept across rewrites."""
+    import json
+
+    path = RunLayout(run).trial_info(trial.name)
+    kept = {}
+    if path.is_file():
+        try:
+            kept = json.loads(path.read_text()).get("emg", {})
+        except (OSError, ValueError):
+            kept = {}
+    if emg is not None:
+        kept[condition] = emg
     info = {"name": trial.name, "leg": trial.leg, "body_weight_n": trial.body_weight_n, "time": trial.time.tolist(),
             "grf_vertical": trial.grf_vertical.tolist(), "muscles": list(trial.muscles),
             "coordinates": list(trial.coordinates), "joints": list(trial.joints), "tendon": trial.tendon,
             "max_isometric_force": trial.max_isometric_force.tolist(), "effects": trial.effects,
             "cache_key": trial.cache_key}
-    return write_json_atomic(RunLayout(run).trial_info(trial.name), info)
+    if kept:
+        info["emg"] = kept
+    return write_json_atomic(path, info)
 
 
 def remove_stale_temporaries(run: Path) -> None:
@@ -254,7 +270,8 @@ def remove_stale_temporaries(run: Path) -> None:
 
 def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
-            conditions: SolverConditions | None = None, progress=None, extra_manifest: dict | None = None) -> dict:
+            conditions: SolverConditions | None = None, progress=None, extra_manifest: dict | None = None,
+            emg_info: dict | None = None) -> dict:
     """Run (or resume) every chunk; returns the final manifest. ``conditions``: the solver
     conditions (``conditions.solver_conditions``); default the configuration's report mode and
     reserve weight with nothing else.
@@ -266,6 +283,11 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
     conditions = conditions or SolverConditions(cfg.run.report, cfg.reserves.weight)
     this_plan = plan(cfg, trial, weights, condition, sampler_info, conditions)
+    if emg_info is not None:  # the scales and EMG route of this (trial, condition), in its plan
+        import json
+
+        emg_info = json.loads(json.dumps(emg_info, default=str))
+        this_plan["emg"] = emg_info
     manifest = read_manifest(run) or {}
     runs = manifest.setdefault("plans", {})
     plan_key = f"{trial.name}/{condition}"
@@ -281,7 +303,7 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     manifest.setdefault("chunks", {})
     manifest.update(extra_manifest or {})
     manifest["config"] = cfg.to_dict()
-    write_trial_info(run, trial)
+    write_trial_info(run, trial, emg_info, condition)
     specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, conditions)
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)

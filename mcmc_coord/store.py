@@ -12,8 +12,10 @@ Layout of a run folder ``RUN`` (``RunLayout``, the one place these paths are bui
 
 Result columns: ``sample, frame, time``, then ``act_<muscle>``,
 ``force_<muscle>`` (N), ``reserve_<coordinate>`` (N.m or N), ``jcf_<joint>_x|y|z|res`` (N, on
-child in child frame unless configured otherwise), and the solver's own checks
-``so_moment_residual`` (N.m) and ``so_iterations``. Weight columns: ``sample, w_<muscle>``.
+child in child frame unless configured otherwise), per solution (repeated on its rows) the
+analysed leg's largest reserve over the window ``leg_reserve_max_nm`` (N.m) and
+``leg_reserve_max_pct`` (% of that coordinate's inverse-dynamics peak), and the solver's own
+checks ``so_moment_residual`` (N.m) and ``so_iterations``. Weight columns: ``sample, w_<muscle>``.
 Values are float32 (7 significant digits: 0.001 N at 5 kN); the solver works in float64.
 
 ``trial`` and ``condition`` are hive partitions: they live in the folder names only, never as
@@ -127,6 +129,13 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
         for k, axis in enumerate("xyz"):
             cols[f"jcf_{name}_{axis}"] = pa.array(jf[:, j, k])
         cols[f"jcf_{name}_res"] = pa.array(jr[:, j])
+    # per solution, on each of its rows: the analysed leg's largest reserve over the window
+    # (``feasibility.leg_reserve_max``), N.m and % of that coordinate's inverse-dynamics peak
+    from .feasibility import leg_reserve_max
+
+    nm, pct, _ = leg_reserve_max(sol.reserve_actuation, trial.id_moments, trial.coordinates, trial.leg)
+    cols["leg_reserve_max_nm"] = pa.array(np.repeat(nm.astype(np.float32), F))
+    cols["leg_reserve_max_pct"] = pa.array(np.repeat(pct.astype(np.float32), F))
     cols["so_moment_residual"] = pa.array(flat(sol.moment_residual))
     cols["so_iterations"] = pa.array(sol.iterations.reshape(-1).astype(np.int16))
     return pa.table(cols)

@@ -1,0 +1,341 @@
+"""EMG amplitude scales: one bounded factor per channel, fitted once per subject (pure numpy/scipy).
+
+Normalised surface EMG is not activation: its amplitude depends on the normalisation trial,
+electrode placement and crosstalk, so a tracking band ``|a - EMG| <= tol`` around the raw
+envelope can ask muscles for less (or more) force than the joint moments need, and the reserves
+carry the rest. EMG-constrained solvers in the field therefore scale each channel: the KU Leuven
+MuscleRedundancySolver (EMG-constrained mode) has a bounded factor per muscle (``MinScale``,
+``MaxScale``) that it optimises together with the activations; CEINMS adjusts EMG-to-activation
+gains during calibration.
+
+``fit_scales`` does the former on calibration frames, as one convex QP over every frame's
+activations ``a``, reserve controls ``r`` and the channels' scales ``s``::
+
+    min  sum_f [ sum_m a_fm^2 + w_r sum_c r_fc^2 + gamma sum_(m mapped to j) (a_fm - s_j e_fj)^2 ]
+    s.t. moments matched at every frame (the trial's moment arms, capacities, reserves),
+         |a_fm - s_j e_fj| <= tol for every mapped muscle (the run's tracking band),
+         0 <= a <= 1,  lo_j <= s_j <= hi_j.
+
+The first two terms are the reference static optimisation (all weights 1) with heavy reserves
+(``w_r``), so the scales are those under which the band is feasible with the least reserve and
+effort; the ``gamma`` term breaks the tie between scales that all admit the same activations
+(it makes the fit exact when the EMG is a scaled SO solution). Compliant tendons make the
+capacities depend on the previous frame's activation: the fit is repeated with the capacities of
+its own activations (``passes``). The scales are then fixed for a whole Monte Carlo run.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import SolveError
+
+
+@dataclass(frozen=True)
+class ScaleSettings:
+    """Bounds and weights of the fit (``[emg] scale_bounds``, ``scale_reserve_weight``, ``scale_gamma``)."""
+
+    lower: float = 0.2
+    upper: float = 5.0
+    reserve_weight: float = 1000.0
+    gamma: float = 10.0
+    tolerance: float = 0.02
+    passes: int = 3
+    unmapped_weight: float = 1.0  # effort weight of the muscles no channel drives
+
+
+@dataclass(frozen=True)
+class CalibrationFrames:
+    """One calibration window: its prepared trial, its unscaled per-channel EMG (F, J) on the
+    trial's frames, and the muscles each channel drives (indices into ``trial.muscles``)."""
+
+    trial: object
+    emg: np.ndarray
+    muscles: tuple[np.ndarray, ...]
+
+
+@dataclass(frozen=True)
+class ScaleFit:
+    channels: tuple[str, ...]
+    scales: np.ndarray  # (J,)
+    at_bound: tuple[str, ...]  # channels whose scale sits on a bound
+    upper: np.ndarray  # (J,) the upper bound used (also capped so that s * max EMG - tol <= 1)
+    frames: int
+    max_reserve: float  # the fit's largest |reserve actuation| (N.m) over every coordinate and frame
+
+    def as_dict(self) -> dict[str, float]:
+        return {c: float(s) for c, s in zip(self.channels, self.scales)}
+
+
+def _previous(trial, a: np.ndarray) -> np.ndarray:
+    """(F, M) activation of the frame before each frame (frame 0: the trial's initial activation)."""
+    prev = np.empty_like(a)
+    prev[0] = trial.initial_activation
+    prev[1:] = a[:-1]
+    return prev
+
+
+def _frame_data(trial, prev: np.ndarray):
+    from .solve.structure import frame_capacity
+
+    caps, passives = [], []
+    for f in range(trial.n_frames):
+        cap, passive = frame_capacity(trial, f, prev[f][None, :])
+        caps.append(np.asarray(cap)[0])
+        passives.append(np.asarray(passive)[0])
+    return np.array(caps), np.array(passives)
+
+
+def _qp(windows: list[CalibrationFrames], prevs: list[np.ndarray], settings: ScaleSettings, upper: np.ndarray):
+    """One pass of the fit's QP; returns (scales, per-window activations, per-window reserve actuation)."""
+    import qpsolvers
+
+    J = upper.size
+    blocks_P, q_parts, rows_A, b_eq, rows_G, g_lo, g_hi, lo, hi = [], [], [], [], [], [], [], [], []
+    sizes = []
+    s_cols = []  # (row-block, column in s, coefficient) collected as sparse triplets
+    offset = 0
+    for w, prev in zip(windows, prevs):
+        trial = w.trial
+        F, M, C = trial.n_frames, trial.n_muscles, len(trial.coordinates)
+        cap, passive = _frame_data(trial, prev)
+        n = M + C
+        sizes.append((offset, F, M, C))
+        effort = np.full(M, float(settings.unmapped_weight))
+        effort[np.concatenate(w.muscles)] = 1.0
+        for f in range(F):
+            base = offset + f * n
+            diag = np.concatenate([2.0 * effort, np.full(C, 2.0 * settings.reserve_weight)])
+            lin = np.zeros(n)
+            for j, ms in enumerate(w.muscles):
+                diag[ms] += 2.0 * settings.gamma
+                # cross term -2 gamma e a s and gamma e^2 s^2 go in the (a, s) and (s, s) blocks
+                s_cols.append((base + ms, j, -2.0 * settings.gamma * w.emg[f, j]))
+                s_cols.append((None, j, 2.0 * settings.gamma * w.emg[f, j] ** 2 * len(ms)))
+            blocks_P.append(sp.diags(diag))
+            q_parts.append(lin)
+            MA = trial.moment_arms[f]
+            A = sp.hstack([sp.csr_matrix(MA.T * cap[f]), sp.diags(trial.reserve_strength)])
+            rows_A.append((base, A))
+            b_eq.append(trial.id_moments[f] - passive[f] @ MA)
+            for j, ms in enumerate(w.muscles):
+                for m in ms:
+                    rows_G.append((base + m, j, -w.emg[f, j]))
+                    g_lo.append(-settings.tolerance)
+                    g_hi.append(settings.tolerance)
+            lo.append(np.concatenate([np.zeros(M), np.full(C, -np.inf)]))
+            hi.append(np.concatenate([np.ones(M), np.full(C, np.inf)]))
+        offset += F * n
+    N = offset + J
+    diag = sp.block_diag(blocks_P + [sp.csr_matrix((J, J))], format="coo")
+    rows, cols, vals = [diag.row], [diag.col], [diag.data]
+    for row, j, v in s_cols:
+        if row is None:  # gamma e^2 s^2 per mapped muscle: P_ss = 2 gamma e^2
+            rows.append(np.array([offset + j])), cols.append(np.array([offset + j])), vals.append(np.array([v]))
+        else:  # -2 gamma e a s = 1/2 (P_as + P_sa) a s with P_as = P_sa = -2 gamma e
+            r = np.atleast_1d(row)
+            rows += [r, np.full(r.size, offset + j)]
+            cols += [np.full(r.size, offset + j), r]
+            vals += [np.full(r.size, v), np.full(r.size, v)]
+    P = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N))
+    q = np.concatenate(q_parts + [np.zeros(J)])
+    eq_blocks = []
+    for base, A in rows_A:
+        A = sp.csr_matrix(A)
+        eq_blocks.append(sp.hstack([sp.csr_matrix((A.shape[0], base)), A,
+                                    sp.csr_matrix((A.shape[0], N - base - A.shape[1]))]))
+    Aeq = sp.vstack(eq_blocks, format="csc")
+    beq = np.concatenate(b_eq)
+    k = len(rows_G)
+    cols_a = np.array([r for r, _, _ in rows_G])
+    cols_s = np.array([offset + j for _, j, _ in rows_G])
+    vals_s = np.array([v for _, _, v in rows_G])
+    G = sp.csc_matrix((np.concatenate([np.ones(k), vals_s]),
+                       (np.concatenate([np.arange(k), np.arange(k)]), np.concatenate([cols_a, cols_s]))), shape=(k, N))
+    Gall = sp.vstack([G, -G], format="csc")
+    hall = np.concatenate([np.array(g_hi), -np.array(g_lo)])
+    lower = np.concatenate(lo + [np.full(J, settings.lower)])
+    upper_x = np.concatenate(hi + [upper])
+    problem = qpsolvers.Problem(P, q, Gall, hall, Aeq, beq, lower, upper_x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PendingDeprecationWarning)
+        sol = qpsolvers.solve_problem(problem, solver="osqp", eps_abs=1e-9, eps_rel=1e-9, max_iter=400_000,
+                                      polishing=True, verbose=False)
+    if not sol.found:
+        raise SolveError("EMG scale fit: the QP found no solution (is the tracking band infeasible at every scale?)")
+    x = sol.x
+    acts, reserves = [], []
+    for (start, F, M, C), w in zip(sizes, windows):
+        block = x[start: start + F * (M + C)].reshape(F, M + C)
+        acts.append(np.clip(block[:, :M], 0.0, 1.0))
+        reserves.append(block[:, M:] * w.trial.reserve_strength)
+    return np.clip(x[offset:], settings.lower, upper), acts, reserves
+
+
+def fit_scales(channels: tuple[str, ...], windows: list[CalibrationFrames], settings: ScaleSettings = ScaleSettings(),
+               start: list[np.ndarray] | None = None) -> ScaleFit:
+    """The bounded per-channel scales of the module docstring, on ``windows``' frames.
+
+    start: per window (F, M) activations whose previous frames set the compliant tendons' state
+    in the first pass (default: the trial's initial activation everywhere)."""
+    if not windows:
+        raise SolveError("EMG scale fit: no calibration frames")
+    if not (0 < settings.lower <= 1.0 <= settings.upper):
+        raise SolveError(f"EMG scale bounds must satisfy 0 < lower <= 1 <= upper (got {settings.lower}, {settings.upper})")
+    peak = np.max([w.emg.max(axis=0) for w in windows], axis=0)
+    # a scale whose band lies above full activation somewhere cannot be tracked
+    upper = np.minimum(settings.upper, (1.0 + settings.tolerance) / np.maximum(peak, 1e-12))
+    upper = np.maximum(upper, settings.lower)
+    prevs = [np.full((w.trial.n_frames, w.trial.n_muscles), w.trial.initial_activation) if start is None
+             else _previous(w.trial, start[i]) for i, w in enumerate(windows)]
+    for _ in range(max(settings.passes, 1)):
+        scales, acts, reserves = _qp(windows, prevs, settings, upper)
+        if windows[0].trial.tendon == "rigid":
+            break
+        prevs = [_previous(w.trial, a) for w, a in zip(windows, acts)]
+    eps = 1e-6
+    at_bound = tuple(c for c, s, u in zip(channels, scales, upper)
+                     if s <= settings.lower + eps or s >= u - eps)
+    return ScaleFit(tuple(channels), scales, at_bound, upper, sum(w.trial.n_frames for w in windows),
+                    float(max(np.abs(r).max() for r in reserves)))
+
+
+# --- a configuration's scales (the edge: prepare, EMG files, the run folder) --------------------
+
+
+def calibration_windows(cfg, data_root=None, n: int = 2) -> tuple[list[tuple[float, float]], bool]:
+    """Up to ``n`` stance windows of the recording that do not overlap the analysed window,
+    nearest to it first; (windows, held_out). When the recording holds no other complete
+    stance, the analysed window itself (held_out False: the fit is in-sample)."""
+    from .strides import stance_windows
+
+    t = cfg.trial
+    try:
+        stances = stance_windows(cfg, data_root)
+    except Exception:  # a recording without a GRF stance detection (no complete stance)
+        stances = []
+    others = [w for w in stances if w[1] <= t.start or w[0] >= t.end]
+    others.sort(key=lambda w: abs(w[0] - t.start))
+    if not others:
+        return [(t.start, t.end)], False
+    return sorted(others[:n]), True
+
+
+def _window_config(cfg, window):
+    import dataclasses
+
+    start, end = window
+    if (start, end) == (cfg.trial.start, cfg.trial.end):
+        return cfg
+    trial = dataclasses.replace(cfg.trial, start=start, end=end, name=f"{cfg.trial.name}@{start:.2f}")
+    return dataclasses.replace(cfg, trial=trial)
+
+
+def _unscaled(cfg):
+    import dataclasses
+
+    return dataclasses.replace(cfg, emg=dataclasses.replace(cfg.emg, scale="none"))
+
+
+def leg_reserve_max(trial, sol) -> float:
+    """The analysed leg's largest |reserve actuation| (N.m) over every frame and sample of ``sol``."""
+    leg = [i for i, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg)]
+    return float(np.abs(sol.reserve_actuation[..., leg]).max()) if leg else 0.0
+
+
+def reference_reserves(cfg, trial, data_root=None) -> float:
+    """The analysed leg's largest reserve of the EMG-constrained reference solution (all weights 1)
+    under ``cfg``'s scales."""
+    import dataclasses
+
+    from .conditions import solver_conditions
+    from .solve import simulate
+
+    c = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition="emg_constrained"))
+    cond = solver_conditions(c, trial, data_root, log=lambda msg: None)
+    return leg_reserve_max(trial, simulate(trial, cond.problem(np.ones((1, trial.n_muscles)))).solution)
+
+
+def fit_config_scales(cfg, trial, cache=None, data_root=None, log=print) -> dict:
+    """Fit ``cfg``'s channel scales (``[emg] scale = "fit"``) on its calibration windows; returns
+    the record the run keeps (scales, bounds, windows, whether held out, reserves before/after on
+    the analysed trial)."""
+    import dataclasses
+
+    from .conditions import solver_conditions
+    from .effects import apply_effects
+    from .emg import channel_targets, emg_dynamics, emg_for
+    from .opensim_io.prepare import prepare
+    from .solve import solve
+
+    e = cfg.emg
+    if e.scale_calibration == "analysed":
+        windows, held_out = [(cfg.trial.start, cfg.trial.end)], False
+    else:
+        windows, held_out = calibration_windows(cfg, data_root, e.calibration_strides)
+    table, mapping = emg_for(_unscaled(cfg), data_root)
+    frames, starts = [], []
+    for w in windows:
+        wc = _window_config(cfg, w)
+        tr = trial if wc is cfg else apply_effects(prepare(wc, cache=cache, data_root=data_root)[0], cfg.effects)
+        emg, _ = channel_targets(table, mapping, tr.time, emg_dynamics(cfg))
+        index = {m: i for i, m in enumerate(tr.muscles)}
+        muscles = tuple(np.array([index[m] for m in mapping.channels[c]]) for c in mapping.channels)
+        frames.append(CalibrationFrames(tr, emg, muscles))
+        free = dataclasses.replace(wc, run=dataclasses.replace(wc.run, condition="unconstrained"))
+        starts.append(solve(tr, solver_conditions(free, tr, data_root, log=lambda msg: None)
+                            .problem(np.ones((1, tr.n_muscles)))).activations[0])
+    lo, hi = e.scale_bounds
+    unmapped = max(cfg.run.levels) if e.scale_unmapped_weight == "max_level" else float(e.scale_unmapped_weight)
+    settings = ScaleSettings(lo, hi, e.scale_reserve_weight, e.scale_gamma, e.tolerance, unmapped_weight=unmapped)
+    fit = fit_scales(tuple(mapping.channels), frames, settings, start=starts)
+    fitted = dataclasses.replace(cfg, emg=dataclasses.replace(e, scale=fit.as_dict()))
+    before, after = reference_reserves(_unscaled(cfg), trial, data_root), reference_reserves(fitted, trial, data_root)
+    record = {"source": "fit", "scales": fit.as_dict(), "bounds": [lo, hi],
+              "upper_used": {c: float(u) for c, u in zip(fit.channels, fit.upper)}, "at_bound": list(fit.at_bound),
+              "calibration_windows": [list(w) for w in windows], "held_out": held_out, "frames": fit.frames,
+              "calibration": e.scale_calibration,
+              "reserve_weight": e.scale_reserve_weight, "gamma": e.scale_gamma, "tolerance": e.tolerance,
+              "unmapped_weight": unmapped, "reference_leg_reserve_nm": {"unscaled": before, "scaled": after}}
+    log(f"EMG scales fitted on {len(windows)} {'held-out stance(s)' if held_out else 'analysed stance (in-sample: no other stance)'} "
+        f"({fit.frames} frames): " + ", ".join(f"{c} {s:.3f}" for c, s in fit.as_dict().items())
+        + f"; reference solution's largest {trial.leg}-leg reserve {before:.2f} -> {after:.2f} N.m")
+    return record
+
+
+def resolve_scales(cfg, trial, run_folder=None, cache=None, data_root=None, log=print):
+    """(configuration with fixed scales, record) for a run: ``"fit"`` is fitted once and kept in
+    ``RUN/emg/<trial>-scales.json`` (a resume reads it back, so the scales never change within a
+    run folder); a table or ``"none"`` is used as given."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    e = cfg.emg
+    if e.scale != "fit":
+        scales = dict(e.scale) if isinstance(e.scale, dict) else {}
+        return cfg, {"source": "configured" if scales else "none", "scales": scales}
+    path = None if run_folder is None else Path(run_folder) / "emg" / f"{trial.name}-scales.json"
+    key = {"trial_cache_key": trial.cache_key, "channels": {c: list(m) for c, m in e.channels.items()},
+           "bounds": list(e.scale_bounds), "strides": e.calibration_strides,
+           "calibration": e.scale_calibration, "tolerance": e.tolerance,
+           "reserve_weight": e.scale_reserve_weight, "gamma": e.scale_gamma, "processing": e.processing,
+           "unmapped_weight": e.scale_unmapped_weight, "levels": list(cfg.run.levels),
+           "dynamics": [e.activation_dynamics, e.c1, e.c2, e.shape, e.delay_s]}
+    record = None
+    if path is not None and path.is_file():
+        stored = json.loads(path.read_text())
+        if stored.get("key") == key:
+            record = stored
+            log(f"EMG scales read from {path}: " + ", ".join(f"{c} {s:.3f}" for c, s in record["scales"].items()))
+    if record is None:
+        record = {**fit_config_scales(cfg, trial, cache, data_root, log), "key": key}
+        if path is not None:
+            from .store import write_json_atomic
+
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(path, record)
+    return dataclasses.replace(cfg, emg=dataclasses.replace(e, scale=dict(record["scales"]))), record
