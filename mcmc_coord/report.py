@@ -16,8 +16,6 @@ from .analysis.bands import load_bands, reserve_dependence, run_trials, summaris
 from .analysis.compare import compare_conditions
 from .store import RunLayout, check_run, read_manifest, write_text_atomic
 
-#: reserves above this (N.m, analysed leg) flag a solution in the report (as the run diagnostics' 1 N.m)
-REPORT_RESERVE_NM = 1.0
 
 
 @dataclass
@@ -57,16 +55,25 @@ th{background:#eee}img{max-width:100%}h2{border-bottom:1px solid #ccc}.note{colo
 pre{background:#f6f6f6;padding:.6em;font-size:12px;overflow-x:auto}"""
 
 
-def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFiles | None = None) -> tuple[str, dict]:
-    """HTML of one trial's conditions (bands, tables, strategies, diagnostics) and its numbers."""
+def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFiles | None = None,
+                  reserve_setting="auto") -> tuple[str, dict]:
+    """HTML of one trial's conditions (bands, tables, strategies, diagnostics) and its numbers.
+    ``reserve_setting``: the run's ``[run] reserve_threshold`` (``feasibility``)."""
+    from .report_feasibility import feasibility_section, report_threshold, threshold_nm
+
     parts, summaries, loaded = [], {}, {}
+    if "unconstrained" in conditions and not _tempered(run, trial, "unconstrained"):
+        loaded["unconstrained"] = load_bands(run, trial, "unconstrained")  # the threshold derives from it
+    reserve_nm = None
     for condition in conditions:
         edges_html, edges, tempered = sampler_section(run, trial, condition, files)
         if tempered:  # a tempered run's solutions are no uniform sample: edges only, never band tables
             parts.append(edges_html)
             summaries[condition] = edges
             continue
-        b = loaded[condition] = load_bands(run, trial, condition)
+        b = loaded[condition] = loaded.get(condition) or load_bands(run, trial, condition)
+        if reserve_nm is None:
+            reserve_nm = threshold_nm(report_threshold(reserve_setting, loaded), loaded)
         s = summarise(b)
         summaries[condition] = {**s, "edges": edges}
         t2, t3 = s["table2_knee_peaks"], s["table3_stance"]
@@ -87,10 +94,10 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                              ["max knee impulse", *f6["max_minus_ref"], f5["hip"]["max_knee_vs_band_max"],
                               f5["ankle"]["max_knee_vs_band_max"]]]))
         if b.reserve is not None:
-            dep = reserve_dependence(b, REPORT_RESERVE_NM)
+            dep = reserve_dependence(b, reserve_nm)
             s["reserve_dependence"] = dep
             parts.append(f"<p>Reserves inside the band: {dep['flagged_samples']} of {dep['samples']} solutions "
-                         f"({dep['flagged_fraction'] * 100:.1f} %) need more than {REPORT_RESERVE_NM:g} N.m of reserve at "
+                         f"({dep['flagged_fraction'] * 100:.1f} %) need more than {reserve_nm:.2f} N.m of reserve at "
                          f"some stance point of the analysed leg (max {dep['max_reserve_nm']:.2f} N.m"
                          f"{'; the reference is one of them' if dep['reference_flagged'] else ''}). Mean band width "
                          "with and without them (BW):</p>")
@@ -110,7 +117,8 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
     if {"unconstrained", "emg_constrained"} <= set(conditions):
         # read once above, unless a condition was tempered (no bands drawn for it)
         u, c = (loaded.get(k) or load_bands(run, trial, k) for k in ("unconstrained", "emg_constrained"))
-        comp = compare_conditions(u, c, REPORT_RESERVE_NM if u.reserve is not None else None)
+        comp = compare_conditions(u, c, (reserve_nm or threshold_nm(report_threshold(reserve_setting, loaded), loaded))
+                                  if u.reserve is not None else None)
         summaries["comparison"] = comp
         parts.append("<h3>unconstrained vs EMG-constrained (same weight vectors)</h3>")
         parts.append(figure_html(figures.comparison_figure(u, c), files, f"{trial}_knee_comparison"))
@@ -132,7 +140,12 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                          f"{filt['bandwidth_ratio']['knee']:.3f} (all: {comp['bandwidth_ratio']['knee']:.3f}).</p>")
         parts.append(f"<p>Wilcoxon signed-rank test on the knee areas: p = {w['p']:.3g} "
                      f"(median difference {w['median_difference']:.3g} BW x % stance).</p>")
-    return "\n".join(parts), summaries
+    banner, section, feas = feasibility_section(run, trial, {k: v for k, v in loaded.items() if v is not None},
+                                                reserve_setting, files)
+    if feas:
+        summaries["feasibility"] = feas
+        parts.append(section)
+    return banner + "\n".join(parts), summaries
 
 
 def build(run: Path, out: Path | None = None, log=None) -> Path:
@@ -167,7 +180,8 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     summaries = {}
     files = FigureFiles(RunLayout(run).figures)
     for trial in sorted(by_trial) or run_trials(run):
-        section, s = trial_section(run, trial, sorted(by_trial.get(trial, ["unconstrained"])), files)
+        section, s = trial_section(run, trial, sorted(by_trial.get(trial, ["unconstrained"])), files,
+                                   cfg.get("run", {}).get("reserve_threshold", "auto"))
         body.append(f"<h2>{html.escape(trial)}</h2>{section}")
         summaries[trial] = s
         for condition in by_trial.get(trial, []):
@@ -287,6 +301,12 @@ def cold_chain_trace(run: Path, trial: str, target_rung: int) -> np.ndarray:
     states = pq.read_table(layout.states(trial))  # rows (step, chain, rung)
     rung, sample, chain = (states[c].to_numpy() for c in ("rung", "sample", "chain"))
     return value[sample[rung == target_rung].reshape(-1, int(chain.max()) + 1).T]
+
+
+def _tempered(run: Path, trial: str, condition: str) -> bool:
+    """Whether a (trial, condition)'s solutions are a tempered, biased sample (as ``sampler_section`` says)."""
+    sampler = read_manifest(run)["plans"][f"{trial}/{condition}"]["sampler"]
+    return sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
 
 
 def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | None = None) -> tuple[str, dict, bool]:

@@ -1,0 +1,152 @@
+"""EMG-constrained results that are mechanically sound (issue 20): the numbers the docs quote.
+
+    python bench/emg_feasibility.py moco                 # Moco reference solution, EMG-constrained
+    python bench/emg_feasibility.py uhlrich [--samples 1000] [--out runs/emg_feasibility]
+    python bench/emg_feasibility.py all
+
+``uhlrich`` runs the shipped configuration twice into one folder (unconstrained, then
+EMG-constrained with the fitted scales; same seed, so the weight vectors pair), then reads: the
+fitted scales, the reference solution's left-leg reserve before and after scaling, the
+per-solution largest left-leg reserve in both conditions against max(2 N.m, 1.1 x the
+unconstrained run's largest), the knee band-width ratio, and the seed's Table 1 (RAD increases
+and decreases between the GRF peaks, Wilcoxon signed-rank with effect size). ``moco`` fits the
+Moco subject's scales (in-sample: its recording holds one stance) and reports the EMG-constrained
+reference solution's knee and hip peaks (BW) and largest right-leg reserve. Results go to
+``bench/results/emg_feasibility.json`` (each part replaces its own key).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+RESULTS = ROOT / "bench" / "results" / "emg_feasibility.json"
+
+
+def _cache() -> Path | None:
+    c = os.environ.get("MCMC_COORD_TEST_CACHE")
+    return Path(c) if c else None
+
+
+def moco() -> dict:
+    import dataclasses
+
+    import numpy as np
+
+    import mcmc_coord as mc
+    from mcmc_coord.analysis.curves import joint_for
+    from mcmc_coord.conditions import solver_conditions
+    from mcmc_coord.emg_scale import resolve_scales
+    from mcmc_coord.solve import simulate
+
+    cfg = mc.load_config(ROOT / "configs" / "rajagopal2016_moco.toml", overrides={"run.condition": "emg_constrained"})
+    trial = mc.prepare(cfg, cache=_cache())
+    out = {"config": "configs/rajagopal2016_moco.toml"}
+    ones = np.ones((1, trial.n_muscles))
+    leg = [i for i, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg)]
+    for label, c in (("unscaled", dataclasses.replace(cfg, emg=dataclasses.replace(cfg.emg, scale="none"))),
+                     ("fitted", None)):
+        if c is None:
+            c, record = resolve_scales(cfg, trial, None, cache=_cache())
+            out["scales"] = record
+        sim = simulate(trial, solver_conditions(c, trial, log=lambda m: None).problem(ones))
+        peaks = {}
+        for kind in ("knee", "hip"):
+            j = sim.loads.joints.index(joint_for(sim.loads.joints, kind, trial.leg))
+            peaks[kind] = float(sim.loads.resultant[0, :, j].max() / trial.body_weight_n)
+        res = np.abs(sim.solution.reserve_actuation[0][:, leg])
+        out[label] = {"knee_peak_bw": peaks["knee"], "hip_peak_bw": peaks["hip"],
+                      "leg_reserve_max_nm": float(res.max()),
+                      "leg_reserve_max_coordinate": trial.coordinates[leg[int(res.max(axis=0).argmax())]]}
+    free = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition="unconstrained"))
+    sim = simulate(trial, solver_conditions(free, trial, log=lambda m: None).problem(ones))
+    out["unconstrained"] = {
+        "knee_peak_bw": float(sim.loads.resultant[0, :, sim.loads.joints.index(joint_for(sim.loads.joints, "knee", trial.leg))].max()
+                              / trial.body_weight_n),
+        "hip_peak_bw": float(sim.loads.resultant[0, :, sim.loads.joints.index(joint_for(sim.loads.joints, "hip", trial.leg))].max()
+                             / trial.body_weight_n),
+        "leg_reserve_max_nm": float(np.abs(sim.solution.reserve_actuation[0][:, leg]).max())}
+    f = out["fitted"]
+    out["done_when"] = {"knee_and_hip_peaks_at_most_5_bw": f["knee_peak_bw"] <= 5 and f["hip_peak_bw"] <= 5,
+                        "reserves_at_most_5_nm": f["leg_reserve_max_nm"] <= 5}
+    return out
+
+
+def uhlrich(samples: int, out_dir: Path) -> dict:
+    import numpy as np
+
+    import mcmc_coord as mc
+    from mcmc_coord.analysis.bands import load_bands
+    from mcmc_coord.analysis.rad_table import table1
+    from mcmc_coord.store import read_results
+
+    config = ROOT / "configs" / "uhlrich2022_sub1.toml"
+    timing = {}
+    for condition in ("unconstrained", "emg_constrained"):
+        t0 = time.perf_counter()
+        mc.run(config, out_dir, executor="inline", cache=_cache(), log=print,
+               overrides={"run.samples": samples, "run.condition": condition})
+        timing[condition] = round(time.perf_counter() - t0, 1)
+    trial_name = "walking_baseline1"
+
+    def leg_max(condition):
+        t = read_results(out_dir, columns=["sample", "leg_reserve_max_nm"], trial=trial_name, condition=condition)
+        _, first = np.unique(t["sample"].to_numpy(), return_index=True)
+        return t["leg_reserve_max_nm"].to_numpy()[first].astype(float)
+
+    u, c = leg_max("unconstrained"), leg_max("emg_constrained")
+    limit = max(2.0, 1.1 * float(u.max()))
+    scales = json.loads((out_dir / "emg" / f"{trial_name}-scales.json").read_text())
+    bu = load_bands(out_dir, trial_name, "unconstrained")
+    bc = load_bands(out_dir, trial_name, "emg_constrained")
+    t1 = table1(bu, bc)
+    feas = json.loads((out_dir / "diagnostics" / f"{trial_name}-emg_constrained-feasibility.json").read_text())
+    share = float((c <= limit).mean())
+    return {
+        "config": "configs/uhlrich2022_sub1.toml", "samples": samples, "seconds": timing, "out": str(out_dir),
+        "scales": {k: scales[k] for k in ("scales", "bounds", "at_bound", "calibration_windows", "held_out", "frames",
+                                           "unmapped_weight", "reference_leg_reserve_nm")},
+        "leg_reserve_max_nm": {
+            "unconstrained": {"max": float(u.max()), "median": float(np.median(u)), "p95": float(np.percentile(u, 95))},
+            "emg_constrained": {"max": float(c.max()), "median": float(np.median(c)), "p95": float(np.percentile(c, 95))}},
+        "limit_nm": limit, "share_within_limit": share, "run_feasibility": feas,
+        "knee_bandwidth_ratio": t1["bandwidth_ratio"]["knee"],
+        "knee_bandwidth_ratio_between_peaks": t1["bandwidth_ratio_between_peaks"]["knee"],
+        "table1": t1,
+        "done_when": {"95pct_within_limit": share >= 0.95, "knee_band_narrows": t1["bandwidth_ratio"]["knee"] < 1.0},
+    }
+
+
+def _write(key: str, value: dict) -> None:
+    data = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    data[key] = value
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(data, indent=1, default=float) + "\n")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("part", choices=("moco", "uhlrich", "all"))
+    p.add_argument("--samples", type=int, default=1000)
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "emg_feasibility")
+    a = p.parse_args(argv)
+    if a.part in ("moco", "all"):
+        r = moco()
+        _write("moco", r)
+        print(json.dumps({k: r[k] for k in ("unscaled", "fitted", "unconstrained", "done_when")}, indent=1))
+    if a.part in ("uhlrich", "all"):
+        r = uhlrich(a.samples, a.out)
+        _write("uhlrich", r)
+        print(json.dumps({k: r[k] for k in ("leg_reserve_max_nm", "limit_nm", "share_within_limit",
+                                             "knee_bandwidth_ratio", "done_when")}, indent=1))
+        print(json.dumps(r["table1"]["rad_knee_pct"], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
