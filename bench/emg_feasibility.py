@@ -48,7 +48,9 @@ def moco() -> dict:
     trial = mc.prepare(cfg, cache=_cache())
     out = {"config": "configs/rajagopal2016_moco.toml"}
     ones = np.ones((1, trial.n_muscles))
-    leg = [i for i, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg)]
+    from mcmc_coord.feasibility import leg_coordinates
+
+    leg = leg_coordinates(trial.coordinates, trial.leg)
     for label, c in (("unscaled", dataclasses.replace(cfg, emg=dataclasses.replace(cfg.emg, scale="none"))),
                      ("fitted", None)):
         if c is None:

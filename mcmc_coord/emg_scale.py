@@ -242,7 +242,9 @@ def _unscaled(cfg):
 
 def leg_reserve_max(trial, sol) -> float:
     """The analysed leg's largest |reserve actuation| (N.m) over every frame and sample of ``sol``."""
-    leg = [i for i, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg)]
+    from .feasibility import leg_coordinates
+
+    leg = leg_coordinates(trial.coordinates, trial.leg)
     return float(np.abs(sol.reserve_actuation[..., leg]).max()) if leg else 0.0
 
 

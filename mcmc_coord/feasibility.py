@@ -23,8 +23,13 @@ AUTO_FACTOR = 1.1
 FLAGGED_SHARE = 0.05
 
 
+#: coordinates of a leg's joints (Rajagopal/gait2392 naming); arm coordinates share the side
+#: suffix (arm_add_r, elbow_flex_r) but are no part of the analysed leg
+LEG_JOINTS = ("hip_", "knee_", "ankle_", "subtalar_", "mtp_")
+
+
 def leg_coordinates(coordinates, leg: str) -> list[int]:
-    return [i for i, c in enumerate(coordinates) if c.endswith("_" + leg)]
+    return [i for i, c in enumerate(coordinates) if c.endswith("_" + leg) and c.startswith(LEG_JOINTS)]
 
 
 def leg_reserve_max(reserve_actuation: np.ndarray, id_moments: np.ndarray, coordinates, leg: str):

@@ -216,7 +216,9 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     leg, joints_all = info["leg"], info["joints"]
     joints = {kind: joint_for(joints_all, kind, leg) for kind in JOINT_KINDS}
     muscles = [f"{m}_{leg}" for m in KNEE_MUSCLES if f"{m}_{leg}" in info["muscles"]]
-    leg_coords = [c for c in info["coordinates"] if c.endswith("_" + leg)]
+    from ..feasibility import leg_coordinates  # the leg's joints (not arm_*_r)
+
+    leg_coords = [info["coordinates"][i] for i in leg_coordinates(info["coordinates"], leg)]
     columns = (["sample", "frame"] + [f"jcf_{j}_res" for j in joints.values()] + [f"force_{m}" for m in muscles]
                + [f"reserve_{c}" for c in leg_coords])
     table = read_results(run, columns=columns, trial=trial, condition=condition)

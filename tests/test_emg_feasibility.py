@@ -1,0 +1,199 @@
+"""EMG amplitude scales, raw-EMG processing, feasibility flags and the seed's Table 1 (issue 20).
+
+Known answers: a synthetic trial whose EMG is a static-optimisation solution divided by known
+factors gets those factors back; a Gaussian burst on a 100 Hz carrier through the seed's chain
+gives its analytic envelope (2/pi x amplitude, then 1 after normalisation); a band no muscle can
+meet is flagged loudly, on the terminal and in the report.
+"""
+import numpy as np
+import pytest
+
+from mcmc_coord.analysis.rad_table import rank_biserial
+from mcmc_coord.emg_processing import EnvelopeSpec, envelope, normalise, processed_table
+from mcmc_coord.emg_scale import CalibrationFrames, ScaleSettings, fit_scales
+from mcmc_coord.feasibility import leg_reserve_max, resolve_threshold, threshold_problem, verdict
+from mcmc_coord.formats import Table
+from mcmc_coord.solve import solve_window
+
+from synthetic import synthetic_trial
+
+FACTORS = np.array([0.5, 2.0, 1.3, 0.8])
+CHANNEL_MUSCLES = (0, 1, 5, 7)  # m0_l, m1_l, m5_r, m7_r: one muscle per channel
+
+
+def _scaled_emg(trial, weights, factors):
+    a = solve_window(trial, weights).activations[0]
+    emg = np.column_stack([a[:, m] / k for m, k in zip(CHANNEL_MUSCLES, factors)])
+    return a, emg
+
+
+@pytest.mark.parametrize("unmapped_weight", [1.0, 100.0])
+def test_fitted_scales_recover_known_factors(unmapped_weight):
+    """EMG = a*/k for the SO solution a* of the fit's own objective: the fit returns k (the
+    minimiser is unique: a* is the least effort, and only s = k tracks it with zero misfit).
+    Planted bugs caught: the (a, s) cross term halved, the compliant-tendon passes dropped (one
+    pass from the initial activation)."""
+    trial = synthetic_trial(frames=12, per_leg=6, seed=3)
+    weights = np.full((1, trial.n_muscles), unmapped_weight)
+    weights[0, list(CHANNEL_MUSCLES)] = 1.0
+    a, emg = _scaled_emg(trial, weights, FACTORS)
+    assert (a[:, list(CHANNEL_MUSCLES)].max(axis=0) > 0.05).all()  # every channel carries information
+    frames = CalibrationFrames(trial, emg, tuple(np.array([m]) for m in CHANNEL_MUSCLES))
+    fit = fit_scales(("c0", "c1", "c2", "c3"), [frames],
+                     ScaleSettings(reserve_weight=1.0, tolerance=0.02, unmapped_weight=unmapped_weight))
+    np.testing.assert_allclose(fit.scales, FACTORS, rtol=0.05)  # the issue's bar
+    np.testing.assert_allclose(fit.scales, FACTORS, rtol=1e-3)  # what the QP actually reaches
+    assert fit.at_bound == ()
+
+
+def test_scales_stop_at_their_bounds():
+    """A factor outside [lower, upper] is clipped to the bound and reported there."""
+    trial = synthetic_trial(frames=12, per_leg=6, seed=3)
+    factors = np.array([0.5, 8.0, 1.3, 0.8])  # 8 > upper = 5
+    _, emg = _scaled_emg(trial, np.ones((1, trial.n_muscles)), factors)
+    frames = CalibrationFrames(trial, emg, tuple(np.array([m]) for m in CHANNEL_MUSCLES))
+    fit = fit_scales(("c0", "c1", "c2", "c3"), [frames], ScaleSettings(reserve_weight=1.0))
+    assert fit.scales[1] == pytest.approx(min(5.0, fit.upper[1]))
+    assert "c1" in fit.at_bound
+    assert np.all(fit.scales * emg.max(axis=0) - 0.02 <= 1.0 + 1e-9)  # every band meets [0, 1]
+
+
+def test_burst_through_the_seed_chain_gives_its_analytic_envelope():
+    """A Gaussian burst A(t) on a 100 Hz carrier, over a 2 Hz movement artefact and an offset:
+    band-pass 30-300 Hz removes the artefact and passes the carrier, rectification gives mean
+    (2/pi) A, the 6 Hz low-pass removes the 200 Hz ripple; zero lag (double pass) keeps A in
+    place. Planted bugs caught (error / peak): no band-pass 1.25, no rectification 1.0, single pass 0.098."""
+    fs = 2000.0
+    t = np.arange(0.0, 4.0, 1.0 / fs)
+    amp = np.exp(-0.5 * ((t - 2.0) / 0.25) ** 2)
+    raw = amp * np.sin(2 * np.pi * 100.0 * t) + 0.5 * np.sin(2 * np.pi * 2.0 * t) + 0.3
+    env = envelope(raw[:, None], fs)[:, 0]
+    core = (t > 0.5) & (t < 3.5)  # away from the filters' edge transients
+    analytic = 2.0 / np.pi * amp
+    assert np.abs(env - analytic)[core].max() <= 0.015 * analytic.max()
+    # normalised to the channel's maximum over the subject's trials: a second, half-as-strong trial
+    normed, peak = normalise([env[:, None], 0.5 * env[:, None]])
+    assert peak[0] == pytest.approx(env.max())
+    assert np.abs(normed[0][:, 0] - amp)[core].max() <= 0.015
+    assert normed[1].max() == pytest.approx(0.5)
+
+
+def test_raw_route_delay_and_its_record():
+    fs = 1000.0
+    t = np.arange(0.0, 3.0, 1.0 / fs)
+    amp = np.exp(-0.5 * ((t - 1.5) / 0.2) ** 2)
+    tab = Table(t, ("ch",), (amp * np.sin(2 * np.pi * 90.0 * t))[:, None], source="raw.sto")
+    out, info = processed_table(tab, ["ch"], spec=EnvelopeSpec(delay_s=0.05))
+    assert info["route"] == "raw" and info["electromechanical_delay_s"] == 0.05
+    assert out.time[int(np.argmax(out.data[:, 0]))] == pytest.approx(1.55, abs=2e-3)  # the peak moved by the delay
+    assert out.data.max() == pytest.approx(1.0)
+    with pytest.raises(Exception, match="Nyquist"):  # an envelope file sampled at 100 Hz is no raw EMG
+        envelope(np.ones((400, 1)), 100.0)
+
+
+def test_leg_reserve_per_solution_and_threshold():
+    res = np.zeros((2, 3, 4))
+    res[0, 1, 2] = -3.0  # knee_l
+    res[1, 2, 0] = 9.0  # pelvis: not the analysed leg
+    res[1, 0, 3] = 1.0  # ankle_r
+    ids = np.array([[0, 0, 60.0, 0], [0, 0, 20.0, 0], [0, 0, 5.0, 50.0]])
+    nm, pct, coord = leg_reserve_max(res, ids, ("pelvis_tx", "hip_l", "knee_l", "ankle_r"), "l")
+    np.testing.assert_allclose(nm, [3.0, 0.0])
+    np.testing.assert_allclose(pct, [5.0, 0.0])
+    assert coord[0] == 2
+    assert resolve_threshold("auto", None).value_nm == 2.0
+    assert resolve_threshold("auto", 1.93).value_nm == pytest.approx(2.123)
+    assert resolve_threshold("auto", 0.5).value_nm == 2.0
+    assert resolve_threshold("4%", None).exceeded(nm, pct).tolist() == [True, False]
+    assert threshold_problem("x%") and threshold_problem(-1) and threshold_problem(True)
+    assert threshold_problem("auto") is None and threshold_problem("3%") is None and threshold_problem(1.5) is None
+
+
+def _infeasible_run(tmp_path):
+    """Both conditions of the synthetic trial through the real runner; the "EMG" band pins the
+    left leg's muscles at zero, so the leg's moments fall to its reserves."""
+    import dataclasses
+
+    from mcmc_coord.conditions import SolverConditions
+    from mcmc_coord.config import load_config
+    from mcmc_coord.datasets import CONFIG_DIR
+    from mcmc_coord.runner import execute
+
+    trial = synthetic_trial(frames=8, per_leg=5, seed=1)
+    rng = np.random.default_rng(1)  # hip, knee and ankle joints of both legs, as the report reads them
+    joints = tuple(f"{j}_{s}" for s in "lr" for j in ("hip", "knee", "ankle"))
+    trial = dataclasses.replace(trial, joints=joints,
+                                reaction_base=rng.normal(0, 50, (trial.n_frames, 6, 6)),
+                                reaction_map=rng.normal(0, 0.5, (trial.n_frames, 6, 6, trial.n_muscles + 8)))
+    cfg = load_config(CONFIG_DIR / "uhlrich2022_sub1.toml")
+    weights = rng.choice([1.0, 10.0, 100.0], size=(40, trial.n_muscles))
+    weights[0] = 1.0
+    lb = np.zeros((trial.n_frames, trial.n_muscles))
+    ub = np.ones_like(lb)
+    ub[:, :5] = 0.0  # m0_l..m4_l cannot act
+    for condition, bounds in (("unconstrained", None), ("emg_constrained", (lb, ub))):
+        c = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition=condition, samples=40, chunk_size=20))
+        execute(c, trial, weights, tmp_path, condition=condition, sampler_info={"name": "iid"},
+                conditions=SolverConditions(bounds=bounds))
+    return cfg, trial
+
+
+def test_infeasible_band_is_reported_not_silent(tmp_path):
+    """The terminal gets a banner, the diagnostics a flagged verdict, the report a banner and the
+    reserve section. Planted bugs caught: the terminal line dropped (log only when not flagged),
+    the report banner dropped, the verdict read from the unconstrained results."""
+    import dataclasses
+    import json
+
+    from mcmc_coord.diagnostics import run_diagnostics
+    from mcmc_coord.pipeline import run_feasibility
+    from mcmc_coord.report import build
+
+    cfg, trial = _infeasible_run(tmp_path)
+    lines = []
+    for condition in ("unconstrained", "emg_constrained"):
+        c = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition=condition))
+        run_diagnostics(tmp_path, trial, condition)
+        result = run_feasibility(c, tmp_path, trial, log=lines.append)
+    assert result["flagged"] and result["share_above"] == 1.0
+    assert result["unconstrained_max_nm"] is not None
+    assert any("INFEASIBLE CONSTRAINT" in line for line in lines)
+    stored = json.loads((tmp_path / "diagnostics" / f"{trial.name}-emg_constrained-feasibility.json").read_text())
+    assert stored["flagged"] and stored["above"] == 40
+    page = build(tmp_path).read_text()
+    assert "INFEASIBLE CONSTRAINT" in page and "reserves and EMG constraint" in page
+    report = json.loads((tmp_path / "report.json").read_text())[trial.name]["feasibility"]
+    assert report["emg_constrained"]["flagged"] and not report["unconstrained"]["flagged"]
+    assert "table1" in report  # both conditions: the seed's Table 1 is there
+
+
+def test_feasible_run_is_not_flagged():
+    nm = np.array([0.1] * 96 + [3.0] * 4)  # 4 % above: within the 5 % allowance
+    v = verdict(nm, np.zeros_like(nm), resolve_threshold(2.0, None))
+    assert v["above"] == 4 and not v["flagged"] and "message" not in v
+    v = verdict(np.array([0.1] * 94 + [3.0] * 6), np.zeros(100), resolve_threshold(2.0, None))
+    assert v["flagged"]
+
+
+def test_rank_biserial_by_hand():
+    """(R+ - R-)/(R+ + R-): ranks of |d| = 1, 2, 3 for d = 1, -2, 3 -> (4 - 2)/6."""
+    assert rank_biserial(np.array([1.0, -2.0, 3.0])) == pytest.approx(1 / 3)
+    assert rank_biserial(np.array([1.0, 2.0, 0.0])) == 1.0
+    assert rank_biserial(np.array([-1.0, -2.0])) == -1.0
+
+
+@pytest.mark.parametrize("value, ok", [("fit", True), ("none", True), ({"soleus_l_activation": 1.5}, True),
+                                       ("fitted", False)])
+def test_scale_setting(value, ok):
+    from mcmc_coord.config import load_config
+    from mcmc_coord.datasets import CONFIG_DIR
+    from mcmc_coord.errors import ConfigError
+
+    path = CONFIG_DIR / "uhlrich2022_sub1.toml"
+    if ok:
+        assert load_config(path, overrides={"emg.scale": value}).emg.scale == value
+    else:
+        with pytest.raises(ConfigError, match="emg.scale"):
+            load_config(path, overrides={"emg.scale": value})
+    with pytest.raises(ConfigError, match="reserve_threshold"):
+        load_config(path, overrides={"run.reserve_threshold": "lots"})
