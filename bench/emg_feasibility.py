@@ -2,6 +2,7 @@
 
     python bench/emg_feasibility.py moco                 # Moco reference solution, EMG-constrained
     python bench/emg_feasibility.py uhlrich [--samples 1000] [--out runs/emg_feasibility]
+    python bench/emg_feasibility.py pushoff              # why the unscaled band needs ankle reserve
     python bench/emg_feasibility.py all
 
 ``uhlrich`` runs the shipped configuration twice into one folder (unconstrained, then
@@ -124,6 +125,40 @@ def uhlrich(samples: int, out_dir: Path) -> dict:
     }
 
 
+def pushoff() -> dict:
+    """Why the unscaled band needs ~31 N.m of left-ankle reserve: the ankle moment of each
+    plantarflexor at push-off (11.48 s) in the reference solution (all weights 1), unconstrained,
+    EMG-constrained unscaled and with the fitted scales (from this file's ``uhlrich`` part)."""
+    import numpy as np
+
+    import mcmc_coord as mc
+    from mcmc_coord.conditions import solver_conditions
+    from mcmc_coord.solve import simulate
+
+    config = ROOT / "configs" / "uhlrich2022_sub1.toml"
+    trial = mc.prepare(mc.load_config(config), cache=_cache())
+    fitted = json.loads(RESULTS.read_text())["uhlrich"]["scales"]["scales"]
+    ankle = trial.coordinates.index("ankle_angle_l")
+    f = int(np.argmin(np.abs(trial.time - 11.48)))
+    triceps = ("soleus_l", "gasmed_l", "gaslat_l")
+    out = {}
+    for label, over in (("unconstrained", {"run.condition": "unconstrained"}),
+                        ("emg_unscaled", {"run.condition": "emg_constrained", "emg.scale": "none"}),
+                        ("emg_fitted", {"run.condition": "emg_constrained", "emg.scale": fitted})):
+        cfg = mc.load_config(config, overrides=over)
+        sol = simulate(trial, solver_conditions(cfg, trial, log=lambda m: None).problem(np.ones((1, trial.n_muscles)))).solution
+        moment = sol.forces[0, f] * trial.moment_arms[f][:, ankle]
+        row = {"time_s": float(trial.time[f]), "ankle_id_nm": float(trial.id_moments[f, ankle]),
+               "ankle_reserve_nm": float(sol.reserve_actuation[0, f, ankle]),
+               "triceps_surae_nm": float(sum(moment[trial.muscles.index(m)] for m in triceps))}
+        row["other_muscles_nm"] = float(moment.sum() - row["triceps_surae_nm"])
+        for m in (*triceps, "perlong_l", "perbrev_l", "tibpost_l", "fdl_l", "fhl_l"):
+            i = trial.muscles.index(m)
+            row[m] = {"activation": float(sol.activations[0, f, i]), "ankle_moment_nm": float(moment[i])}
+        out[label] = row
+    return out
+
+
 def _write(key: str, value: dict) -> None:
     data = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     data[key] = value
@@ -133,7 +168,7 @@ def _write(key: str, value: dict) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("part", choices=("moco", "uhlrich", "all"))
+    p.add_argument("part", choices=("moco", "uhlrich", "pushoff", "all"))
     p.add_argument("--samples", type=int, default=1000)
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "emg_feasibility")
     a = p.parse_args(argv)
@@ -147,6 +182,10 @@ def main(argv=None) -> int:
         print(json.dumps({k: r[k] for k in ("leg_reserve_max_nm", "limit_nm", "share_within_limit",
                                              "knee_bandwidth_ratio", "done_when")}, indent=1))
         print(json.dumps(r["table1"]["rad_knee_pct"], indent=1))
+    if a.part in ("pushoff", "all"):
+        r = pushoff()
+        _write("pushoff", r)
+        print(json.dumps(r, indent=1))
     return 0
 
 
