@@ -197,3 +197,32 @@ def test_scale_setting(value, ok):
             load_config(path, overrides={"emg.scale": value})
     with pytest.raises(ConfigError, match="reserve_threshold"):
         load_config(path, overrides={"run.reserve_threshold": "lots"})
+
+
+def test_the_run_info_states_the_route(tmp_path):
+    """``emg_route``: "processed" for the shipped envelopes; "raw" with its settings and the
+    trials it normalised over for a raw file, whose envelopes then reach the EMG checks."""
+    from mcmc_coord.conditions import check_inputs
+    from mcmc_coord.config import load_config
+    from mcmc_coord.datasets import CONFIG_DIR
+    from mcmc_coord.emg import emg_for, emg_route
+    from mcmc_coord.formats import write_storage
+
+    path = CONFIG_DIR / "uhlrich2022_sub1.toml"
+    assert emg_route(load_config(path))["route"] == "processed"
+    fs = 2000.0
+    t = np.arange(10.0, 12.5, 1.0 / fs)
+    names = tuple(load_config(path).emg.channels)
+    amp = np.exp(-0.5 * ((t - 11.3) / 0.15) ** 2)
+    burst = np.column_stack([(0.2 + amp) * np.sin(2 * np.pi * (80.0 + 10 * k) * t) for k in range(len(names))])
+    write_storage(tmp_path / "raw.sto", t, names, burst)
+    write_storage(tmp_path / "strong.sto", t, names, 2.0 * burst)  # another trial, twice as strong
+    cfg = load_config(path, overrides={"run.condition": "emg_constrained", "emg.file": str(tmp_path / "raw.sto"),
+                                       "emg.processing": "raw", "emg.normalise_over": [str(tmp_path / "strong.sto")]})
+    route = emg_route(cfg)
+    assert route["route"] == "raw" and route["bandpass_hz"] == [30.0, 300.0] and route["lowpass_hz"] == 6.0
+    assert len(route["normalised_over"]) == 2
+    table, _ = emg_for(cfg)
+    inside = (table.time > 10.5) & (table.time < 12.0)
+    assert table.data[inside].max() == pytest.approx(0.5, rel=0.02)  # normalised to the stronger trial
+    check_inputs(cfg, log=lambda m: None)  # the envelopes pass the window checks
