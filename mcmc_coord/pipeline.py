@@ -128,26 +128,32 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
 def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
     """The run's reserve verdict (``feasibility.verdict``) against ``[run] reserve_threshold``,
     written to ``RUN/diagnostics/<trial>-<condition>-feasibility.json``; said loudly when flagged."""
-    import json
-
     import numpy as np
 
     from .feasibility import resolve_threshold, verdict
     from .store import RunLayout, read_results, write_json_atomic
 
     def leg_max(condition):
-        t = read_results(out, columns=["sample", "leg_reserve_max_nm", "leg_reserve_max_pct"], trial=trial.name,
-                         condition=condition)
+        try:
+            t = read_results(out, columns=["sample", "leg_reserve_max_nm", "leg_reserve_max_pct"], trial=trial.name,
+                             condition=condition)
+        except Exception:  # chunks written before the per-solution columns: from the reserve columns
+            from .feasibility import leg_coordinates
+
+            cols = [f"reserve_{trial.coordinates[i]}" for i in leg_coordinates(trial.coordinates, trial.leg)]
+            t = read_results(out, columns=["sample", *cols], trial=trial.name, condition=condition)
+            samples = t["sample"].to_numpy()
+            values = np.abs(np.column_stack([t[c].to_numpy() for c in cols])).max(axis=1)
+            nm = np.zeros(samples.max() + 1)
+            np.maximum.at(nm, samples, values)
+            return nm[np.unique(samples)], np.zeros(np.unique(samples).size)
         s, first = np.unique(t["sample"].to_numpy(), return_index=True)
         return t["leg_reserve_max_nm"].to_numpy()[first], t["leg_reserve_max_pct"].to_numpy()[first]
 
     unconstrained = None
     layout = RunLayout(out)
     if cfg.run.condition != "unconstrained" and layout.diagnostics(trial.name, "unconstrained").is_file():
-        try:
-            unconstrained = float(leg_max("unconstrained")[0].max())
-        except Exception:  # an unconstrained run of an older layout (no per-solution column)
-            unconstrained = json.loads(layout.diagnostics(trial.name, "unconstrained").read_text())["reserves"]["max"]
+        unconstrained = float(leg_max("unconstrained")[0].max())
     nm, pct = leg_max(cfg.run.condition)
     result = verdict(nm, pct, resolve_threshold(cfg.run.reserve_threshold, unconstrained))
     result["unconstrained_max_nm"] = unconstrained
