@@ -159,9 +159,10 @@ def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
     result["unconstrained_max_nm"] = unconstrained
     path = layout.diagnostics(trial.name, cfg.run.condition)
     write_json_atomic(path.with_name(path.stem + "-feasibility.json"), result)
-    if result["flagged"]:
-        bar = "!" * 78
-        log(f"{bar}\n{result['message']}\n{bar}")
+    if result["flagged"]:  # "warning" lines: --quiet keeps them
+        bar = "warning: " + "!" * 69
+        for line in (bar, f"warning: {result['message']}", bar):
+            log(line)
     else:
         log(f"reserves: {result['above']} of {result['solutions']} solutions above {result['threshold']} "
             f"(largest {result['max_nm']:.2f} N.m on the {trial.leg} leg)")
