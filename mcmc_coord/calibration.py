@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from .analysis.curves import joint_for, stance_frames
+from .analysis.curves import joint_for, stance_peaks
 from .contact import joint_loads
 from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
@@ -165,9 +165,11 @@ class Objective:
             if self.objective == "minJCF":
                 joint = joint_for(ct.trial.joints, self.jcf_joint, ct.trial.leg)
                 loads = joint_loads(ct.trial, res.actuator_forces())
-                # eq. 4's peak: the largest contact force of stance (peak 1 or 2), never a swing frame
-                frames = stance_frames(ct.trial.grf_vertical[:, 0 if ct.trial.leg == "l" else 1])
-                peak += loads.resultant[:, frames, ct.trial.joints.index(joint)].max(axis=1)
+                # eq. 4's peak: the larger of peak 1 and peak 2 of stance, never a swing frame nor
+                # the heel-strike transient (the package's one peak finder)
+                pk = stance_peaks(loads.resultant[:, :, ct.trial.joints.index(joint)],
+                                  ct.trial.grf_vertical[:, 0 if ct.trial.leg == "l" else 1])
+                peak += np.maximum(pk["peak1"], pk["peak2"])
         self.evaluations += P
         return err, peak
 
@@ -350,8 +352,9 @@ def held_out_statistics(held_out: dict, jcf_joint: str, leg: str) -> dict:
     calibration (before / after) a one-way RM-ANOVA across the modes, and per mode across the
     calibrations, of the hip flexion moment R^2 (1 - SS_res/SS_tot) and the contact-force peaks 1
     and 2 (BW) of the analysed ``jcf_joint``; Bonferroni post-hoc tests where p < 0.05. The units
-    are strides of one person: the tests are about that person's strides."""
-    from .analysis.stats import rm_anova_with_posthoc
+    are strides of one person: the tests are about that person's strides, and ``analysis.stats``
+    refuses them below 5 strides and flags differences within the numerical noise."""
+    from .analysis.stats import MIN_UNITS, rm_anova_with_posthoc
     from .modes import MODES
 
     strides = list(held_out)
@@ -361,14 +364,19 @@ def held_out_statistics(held_out: dict, jcf_joint: str, leg: str) -> dict:
     metrics = {"hip_flexion_r2": lambda m: m["moments"][hip]["r2"],
                f"{joint}_peak1_bw": lambda m: m["contact_peaks_bw"][joint]["peak1"],
                f"{joint}_peak2_bw": lambda m: m["contact_peaks_bw"][joint]["peak2"]}
+    units = "strides of one subject"
     out = {"units": f"{len(strides)} held-out strides of one subject (repeated measures)", "across_modes": {},
            "across_calibrations": {}}
+    if len(strides) < MIN_UNITS:
+        out["note"] = (f"{len(strides)} held-out strides: every test is refused (at least {MIN_UNITS} are needed); "
+                       "the per-stride metrics are in held_out")
     for name, get in metrics.items():
         out["across_modes"][name] = {cal: rm_anova_with_posthoc(
-            [[get(held_out[s][m][cal]) for m in MODES] for s in strides], MODES) for cal in ("before", "after")}
+            [[get(held_out[s][m][cal]) for m in MODES] for s in strides], MODES, units=units)
+            for cal in ("before", "after")}
         out["across_calibrations"][name] = {m: rm_anova_with_posthoc(
-            [[get(held_out[s][m][cal]) for cal in ("before", "after")] for s in strides], ("uncalibrated", "calibrated"))
-            for m in MODES}
+            [[get(held_out[s][m][cal]) for cal in ("before", "after")] for s in strides], ("uncalibrated", "calibrated"),
+            units=units) for m in MODES}
     return out
 
 

@@ -17,9 +17,9 @@ Metrics (the EMG-informed HJCF paper, Tables 2-3 style): ``r2`` (coefficient of 
 N.m/kg over the whole window (``rmse_nm_per_kg``) and over stance (``rmse_stance_nm_per_kg``) of
 every analysed-leg joint moment produced by the muscles against inverse dynamics, the same of the
 activations against the EMG of the mapped muscles, and the contact-force peaks of stance
-(``contact_peaks_bw``: peak 1 / peak 2 = maxima of the first / second half of the analysed
-foot's stance, GRF > 20 N; ``peak_contact_bw`` is the maximum over the whole window, swing
-padding included). In these static modes an excitation equals its activation.
+(``contact_peaks_bw``: peak 1 / peak 2 = maxima around the two vertical-GRF peaks of the analysed
+foot's stance, ``analysis.curves.stance_peaks``, clear of the heel-strike transient;
+``peak_contact_bw`` is the maximum over the whole window, swing padding and transient included). In these static modes an excitation equals its activation.
 """
 from __future__ import annotations
 
@@ -141,7 +141,7 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
     mass = trial.body_weight_n / 9.80665
     coords = [k for k, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg) and trial.reserve_strength[k] == 1.0]
     measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]
-    from .analysis.curves import stance_frames, stance_peaks
+    from .analysis.curves import PEAK_WINDOW, stance_frames, stance_peaks
     from .analysis.metrics import r2_correlation
 
     grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
@@ -149,7 +149,8 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
     out = {"mode": result.mode, "moments": {}, "definitions": {
         "r2": "1 - SS_res/SS_tot over the window", "r2_corr": "squared Pearson correlation over the window",
         "rmse_nm_per_kg": "over every frame of the window", "rmse_stance_nm_per_kg": "over the stance frames",
-        "contact_peaks_bw": "maxima of the first and second half of stance (GRF > 20 N), BW",
+        "contact_peaks_bw": f"maxima within +-{PEAK_WINDOW:.0%} of stance around the two vertical-GRF peaks (stance: GRF > 20 N; "
+                            "analysis.curves.stance_peaks), BW",
         "peak_contact_bw": "maximum over the whole window (swing padding included), BW"}}
     r2 = r_squared(measured, predicted)
     r2c = r2_correlation(measured, predicted, axis=0)

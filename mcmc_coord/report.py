@@ -14,6 +14,7 @@ import numpy as np
 from . import figures
 from .analysis.bands import load_bands, reserve_dependence, run_trials, summarise
 from .analysis.compare import compare_conditions
+from .analysis.stats import describe
 from .store import RunLayout, check_run, read_manifest, write_text_atomic
 
 #: reserves above this (N.m, analysed leg) flag a solution in the report (as the run diagnostics' 1 N.m)
@@ -130,7 +131,7 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
             parts.append(f"<p>Without the {filt['excluded_pairs']} weight vectors whose analysed-leg reserves exceed "
                          f"{filt['threshold_nm']:g} N.m in either condition: knee band width ratio "
                          f"{filt['bandwidth_ratio']['knee']:.3f} (all: {comp['bandwidth_ratio']['knee']:.3f}).</p>")
-        parts.append(f"<p>Wilcoxon signed-rank test on the knee areas: p = {w['p']:.3g} "
+        parts.append(f"<p>Knee areas between the GRF peaks, EMG-constrained vs unconstrained: {html.escape(describe(w))} "
                      f"(median difference {w['median_difference']:.3g} BW x % stance).</p>")
     return "\n".join(parts), summaries
 

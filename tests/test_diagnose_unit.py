@@ -15,12 +15,13 @@ def test_gap_metrics_of_known_curves():
     pct = np.linspace(0, 60, 61)
     meas = 1000 + 500 * np.exp(-((pct - 15) / 5) ** 2) + 700 * np.exp(-((pct - 45) / 5) ** 2)
     sim = 1.1 * np.interp(pct - 2, pct, meas)  # 10 % too high, 2 % of the cycle late
-    m = gap_metrics(sim, meas, 700.0, pct)
+    grf = 700 * (np.exp(-((pct - 15) / 8) ** 2) + np.exp(-((pct - 45) / 8) ** 2)) + 100  # GRF peaks at 15 and 45
+    m = gap_metrics(sim, meas, 700.0, pct, grf)
     np.testing.assert_allclose(m["rmse_bw"], np.sqrt(np.mean((sim - meas) ** 2)) / 700)
     p1, p2 = m["peaks"]
     assert abs(p1["timing_error_pct_cycle"] - 2) < 1e-9 and abs(p2["timing_error_pct_cycle"] - 2) < 1e-9
     assert abs(p2["magnitude_error_pct"] - 10) < 0.5
-    assert gap_metrics(meas, meas, 700.0, pct)["r2"] == 1.0
+    assert gap_metrics(meas, meas, 700.0, pct, grf)["r2"] == 1.0
 
 
 def test_significant_phases_find_the_planted_bias():

@@ -137,10 +137,12 @@ def test_r2_definitions_on_a_hand_computed_curve():
     assert r2_determination(m, m[::-1]) == pytest.approx(1 - 20 / 5)
     assert rmse(m, p) == pytest.approx(1.0)
     assert rmse(m, np.array([1.0, 2, 3, 8]), mask=np.array([1, 1, 1, 0], bool)) == pytest.approx(0.0)
-    pk = peak_errors(np.array([0, 3, 1, 0, 2, 5, 1.0]), np.array([0, 1, 4, 0, 2, 6, 1.0]))
+    grf = np.array([100, 800, 500, 300, 500, 800, 100.0])  # GRF peaks at points 1 and 5: the windows 0-2, 4-6
+    pk = peak_errors(np.array([0, 3, 1, 0, 2, 5, 1.0]), np.array([0, 1, 4, 0, 2, 6, 1.0]), grf)
     assert pk["peak1"]["abs_error"] == pytest.approx(1.0) and pk["peak1"]["timing_error_points"] == 1
     assert pk["peak2"]["abs_error"] == pytest.approx(1.0) and pk["peak2"]["rel_error_pct"] == pytest.approx(20.0)
-    assert peak_errors(np.array([0, 3, 0, 5.0]), np.array([0, 2, 0, 4.0]))["peak1"]["abs_error"] == pytest.approx(1.0)  # |2 - 3|
+    assert peak_errors(np.array([0, 3, 0, 5.0]), np.array([0, 2, 0, 4.0]),
+                       np.array([100, 800, 300, 800.0]))["peak1"]["abs_error"] == pytest.approx(1.0)  # |2 - 3|
 
 
 def test_rm_anova_equals_the_paired_t_test_for_two_conditions_and_bonferroni_multiplies():
@@ -150,15 +152,15 @@ def test_rm_anova_equals_the_paired_t_test_for_two_conditions_and_bonferroni_mul
     from scipy.stats import ttest_rel
 
     y = np.array([[45, 50, 55], [42, 42, 45], [36, 41, 43], [39, 35, 40], [51, 55, 59], [44, 49, 56.0]])
-    two = rm_anova(y[:, :2])
+    two = rm_anova(y[:, :2], units="subjects")
     t = ttest_rel(y[:, 0], y[:, 1])
     assert two["F"] == pytest.approx(t.statistic ** 2) and two["p"] == pytest.approx(t.pvalue)
-    three = rm_anova(y)
+    three = rm_anova(y, units="subjects")
     assert three["df"] == [2, 10]
     # by hand: condition means 42.83, 45.33, 49.67; SS_cond = 6 * sum((m - 45.94)^2) = 143.44
     assert three["ss"]["conditions"] == pytest.approx(143.444, abs=1e-3)
     assert three["F"] == pytest.approx(12.534, abs=1e-3)
-    post = bonferroni_posthoc(y)
+    post = bonferroni_posthoc(y, units="subjects")
     raw = ttest_rel(y[:, 0], y[:, 2]).pvalue
     assert post[1]["p_bonferroni"] == pytest.approx(min(1.0, 3 * raw))
 
@@ -189,8 +191,8 @@ def test_reserve_filter_removes_exactly_the_planted_samples():
 
 
 def test_hip_contact_peaks_are_found_in_stance():
-    """A curve whose largest values lie in the swing padding: the peaks are the maxima of each
-    half of stance (GRF > 20 N). Planted bug: one maximum over the whole window."""
+    """A curve whose largest values lie in the swing padding: the peaks are the maxima around the
+    GRF peaks of stance (GRF > 20 N). Planted bug: one maximum over the whole window."""
     grf = np.array([0, 0, 30, 600, 800, 700, 650, 800, 600, 30, 0, 0.0])
     hjcf = np.array([9, 9, 1, 3.5, 4, 3, 2, 3.8, 3, 1, 9, 9.0])
     pk = stance_peaks(hjcf, grf)
@@ -257,7 +259,7 @@ def test_emg_cohort_tables_star_and_test_across_units():
     def comp(p, larger, ratio):
         return {"samples": 100, "rad_knee_pct": {"increase": {"mean": 5.0, "sd": 1.0, "n": 60},
                                                   "decrease": {"mean": 2.0, "sd": 1.0, "n": 40}, "mean": 2.2},
-                "wilcoxon_knee_area": {"p": p, "constrained_larger": larger},
+                "wilcoxon_knee_area": {"p": p, "constrained_larger": larger, "verdict": "tested"},
                 "bandwidth_ratio": {"hip": ratio, "knee": ratio, "ankle": ratio},
                 "bandwidth_ratio_between_peaks": {"hip": ratio, "knee": ratio, "ankle": ratio}}
 

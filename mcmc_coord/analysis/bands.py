@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .curves import joint_for
+from .curves import grf_peaks, joint_for
 
 STANCE_THRESHOLD_N = 20.0
 POINTS = 101
@@ -94,12 +94,6 @@ def normalise(time: np.ndarray, curves: np.ndarray, window: tuple[float, float],
     lo = hi - 1
     frac = np.clip((t - time[lo]) / (time[hi] - time[lo]), 0.0, 1.0)
     return curves[..., lo] * (1.0 - frac) + curves[..., hi] * frac
-
-
-def grf_peaks(grf: np.ndarray) -> tuple[int, int]:
-    """The two characteristic peaks of the vertical GRF: maxima of the first and second half."""
-    half = grf.size // 2
-    return int(np.argmax(grf[:half])), int(half + np.argmax(grf[half:]))
 
 
 def band(curves: np.ndarray, reference: int = 0) -> dict[str, np.ndarray]:
@@ -261,7 +255,8 @@ DEFINITIONS = {
     "bandwidth_10_90": "90th - 10th percentile over the solutions at each stance point (BW)",
     "impulse_bw_pct_stance": "area under the normalised curve, BW x % stance (diagnostics.json's knee_impulse is "
                              "BW x s over the raw window frames: a different quantity)",
-    "peaks": "GRF peaks: maxima of the first and second half of stance (stance point index)",
+    "peaks": "GRF peaks (curves.grf_peaks): maxima of the vertical GRF in the first and second half of stance "
+             "(stance point index); Table 2 and Fig. 6 read the band at these instants, as the Monte Carlo paper",
     "rad_pct": "(area EMG-constrained - area unconstrained) / area unconstrained x 100 between the GRF peaks, "
                "per weight vector",
     "reserve_nm": "max |reserve actuation| over the analysed leg's coordinates (N.m), per stance point",

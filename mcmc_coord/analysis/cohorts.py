@@ -13,7 +13,8 @@ A cohort file (TOML) names groups of run configurations::
 Per subject: the knee band width at the two GRF peaks (with the band's min and max), and the
 mean +- SD over stance of the hip, knee and ankle band widths (all solutions and 10-90 band).
 Per group: mean +- SD. Between groups: Mann-Whitney U (unpaired) or Wilcoxon signed-rank
-(paired), two-sided; with fewer than two subjects per group no test is made.
+(paired), two-sided, each with its rank-biserial effect size (``stats``); with fewer than 5
+subjects per group, or differences within numerical noise, no test is made and the verdict says so.
 
 **EMG cohorts** (``conditions = ["unconstrained", "emg_constrained"]``): every member is run in
 both conditions with the same weight vectors, and the cohort gets the Monte Carlo paper's Table 1
@@ -37,9 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import mannwhitneyu, wilcoxon
-
 from ..config import RunConfig
+from .stats import MIN_UNITS, describe, paired_test, significant, unpaired_test
 
 from ..errors import ConfigError
 
@@ -128,15 +128,16 @@ def group_stats(values: list[float]) -> dict:
     return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if v.size > 1 else float("nan"), "n": int(v.size)}
 
 
-def compare(a: list[float], b: list[float], paired: bool) -> dict:
-    """Between-group test of a statistic: Mann-Whitney U, or Wilcoxon signed-rank for paired cohorts."""
-    if min(len(a), len(b)) < 2:
-        return {"test": "none (fewer than two subjects in a group)", "p": float("nan")}
+def compare(a: list[float], b: list[float], paired: bool, units: str = "subjects") -> dict:
+    """Between-group test of a statistic: Mann-Whitney U, or Wilcoxon signed-rank for paired
+    cohorts (``stats.unpaired_test`` / ``stats.paired_test``: effect size, refusals, units)."""
     if paired:
-        res = wilcoxon(a, b)
-        return {"test": "Wilcoxon signed-rank", "statistic": float(res.statistic), "p": float(res.pvalue)}
-    res = mannwhitneyu(a, b, alternative="two-sided")
-    return {"test": "Mann-Whitney U", "statistic": float(res.statistic), "p": float(res.pvalue)}
+        return paired_test(a, b, units=units)
+    return unpaired_test(a, b, units=units)
+
+
+def _units_label(cohort: Cohort) -> str:
+    return "units (strides of one person count as units)" if cohort.strides else "subjects"
 
 
 def cohort_tables(cohort: Cohort, summaries: dict[str, dict]) -> dict:
@@ -156,9 +157,17 @@ def cohort_tables(cohort: Cohort, summaries: dict[str, dict]) -> dict:
         for gb in names[i + 1:]:
             key = f"{ga} vs {gb}"
             out["tests"][key] = {m: compare([out["subjects"][n][m] for n in cohort.groups[ga]],
-                                            [out["subjects"][n][m] for n in cohort.groups[gb]], cohort.paired)
+                                            [out["subjects"][n][m] for n in cohort.groups[gb]], cohort.paired,
+                                            _units_label(cohort))
                                  for m in METRICS}
     return out
+
+
+def _short(test: dict) -> str:
+    """``p=0.031 (r=0.87)``, or why there is no p."""
+    if test["verdict"] == "tested":
+        return f"p={test['p']:.3g} ({test['effect_size_name'].split()[-1]}={test['effect_size']:.2f})"
+    return test["verdict"].split(":")[0]
 
 
 def _pm(stat: dict) -> str:
@@ -190,10 +199,12 @@ def markdown_tables(tables: dict) -> str:
         cells += [_pm(st[f"{j}_stance_bw_10_90"]) for j in ("hip", "knee", "ankle")]
         lines.append(f"| Avg {g} | | " + " | ".join(cells) + " |")
     for key, tests in tables["tests"].items():
-        lines.append(f"\n{key}: " + "; ".join(f"{m} p={t['p']:.3g}" for m, t in tests.items()
+        lines.append(f"\n{key}: " + "; ".join(f"{m} {_short(t)}" for m, t in tests.items()
                                                 if m in ("knee_peak1_bw", "knee_peak2_bw", "hip_stance_bw",
                                                          "knee_stance_bw", "ankle_stance_bw")))
-        lines.append(f"({next(iter(tests.values()))['test']})")
+        first = next(iter(tests.values()))
+        lines.append(f"({first['test']}, {first['effect_size_name']}; units: {first['units']}"
+                     + ("" if first["verdict"] == "tested" else f"; {first['verdict']}") + ")")
     return "\n".join(lines)
 
 
@@ -256,15 +267,18 @@ def emg_cohort_tables(cohort: Cohort, comparisons: dict[str, dict], summaries: d
         rad, w = c["rad_knee_pct"], c["wilcoxon_knee_area"]
         out["table1"][u] = {"increase": rad["increase"], "decrease": rad["decrease"], "mean": rad["mean"],
                             "wilcoxon_p": w["p"], "constrained_larger": w["constrained_larger"],
-                            "star": bool(w["p"] < 0.05 and w["constrained_larger"]), "samples": c["samples"]}
+                            "wilcoxon_effect_size": w.get("effect_size", float("nan")), "wilcoxon_verdict": w.get("verdict"),
+                            "star": bool(significant(w) and w["constrained_larger"]), "samples": c["samples"]}
         out["bandwidth_ratio"][u] = c["bandwidth_ratio"]
         out["bandwidth_ratio_between_peaks"][u] = c["bandwidth_ratio_between_peaks"]
         if "reserve_filter" in c:
             out.setdefault("reserve_filter", {})[u] = c["reserve_filter"]
+    label = ("strides of one subject" if n_subjects == 1 else "subjects" if n_subjects == len(units)
+             else f"units ({n_subjects} subjects; strides of one person count as units)")
     for kind in ("hip", "knee", "ankle"):
         a = [summaries[u]["unconstrained"]["table3_stance"][kind]["mean"] for u in units]
         b = [summaries[u]["emg_constrained"]["table3_stance"][kind]["mean"] for u in units]
-        test = compare(a, b, paired=True)
+        test = compare(a, b, paired=True, units=label)
         test.update({"unconstrained_mean_bw": float(np.mean(a)), "emg_constrained_mean_bw": float(np.mean(b)),
                      "n_units": len(units)})
         out["across_units"][f"{kind}_stance_bw"] = test
@@ -276,27 +290,30 @@ def emg_cohort_tables(cohort: Cohort, comparisons: dict[str, dict], summaries: d
                        "Strides of one person are repeated measures of that person, not independent subjects: "
                        "the across-unit test mixes within- and between-subject variation and is descriptive. ")
                     + (f"With {len(units)} units the smallest two-sided exact Wilcoxon p is "
-                       f"{2.0 / 2 ** len(units):.3g}." if len(units) >= 2 else "No test with fewer than two units."))
+                       f"{2.0 / 2 ** len(units):.3g}." if len(units) >= MIN_UNITS else
+                       f"No across-unit test with fewer than {MIN_UNITS} units."))
     return out
 
 
 def emg_markdown(emg: dict) -> str:
     """Table 1 (knee RAD) and the across-unit tests as Markdown."""
     lines = [f"**{emg['scope']}**\n", "Knee RAD between the GRF peaks, EMG-constrained vs unconstrained (Table 1 layout; "
-             "% of the unconstrained area; * = within-unit Wilcoxon p < 0.05, EMG-constrained larger)\n",
-             "| unit | subject | increase mean±SD (%) | n | decrease mean±SD (%) | n | knee bw ratio | p |",
-             "|---|---|---|---|---|---|---|---|"]
+             "% of the unconstrained area; * = within-unit Wilcoxon p < 0.05, EMG-constrained larger; "
+             "r = matched-pairs rank-biserial effect size)\n",
+             "| unit | subject | increase mean±SD (%) | n | decrease mean±SD (%) | n | knee bw ratio | p | r |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for u, t in emg["table1"].items():
         inc, dec = t["increase"], t["decrease"]
         lines.append(f"| {u}{' *' if t['star'] else ''} | {emg['unit_subject'][u]} | {inc['mean']:.1f}±{inc['sd']:.1f} | "
                      f"{inc['n']} | {dec['mean']:.1f}±{dec['sd']:.1f} | {dec['n']} | "
-                     f"{emg['bandwidth_ratio'][u]['knee']:.3f} | {t['wilcoxon_p']:.3g} |")
+                     f"{emg['bandwidth_ratio'][u]['knee']:.3f} | {t['wilcoxon_p']:.3g} | "
+                     f"{t.get('wilcoxon_effect_size', float('nan')):.2f} |")
     lines.append("\nMean band width over stance (BW), unconstrained vs EMG-constrained, across units "
                  "(Wilcoxon signed-rank, two-sided)\n")
-    lines.append("| joint | unconstrained | EMG-constrained | units | p |\n|---|---|---|---|---|")
+    lines.append("| joint | unconstrained | EMG-constrained | units | test |\n|---|---|---|---|---|")
     for k, t in emg["across_units"].items():
         lines.append(f"| {k.split('_')[0]} | {t['unconstrained_mean_bw']:.2f} | {t['emg_constrained_mean_bw']:.2f} | "
-                     f"{t['n_units']} | {t['p']:.3g} |")
+                     f"{t['n_units']} | {describe(t)} |")
     if "reserve_filter" in emg:
         lines.append("\nWithout solutions whose analysed-leg reserves exceed the threshold (either condition)\n")
         lines.append("| unit | threshold (N.m) | excluded pairs | knee bw ratio (all) | knee bw ratio (filtered) |\n|---|---|---|---|---|")

@@ -2,15 +2,16 @@
 
 Band width ratio (constrained / unconstrained mean band width, over stance and between the two
 GRF peaks), relative area difference (RAD) per weight vector between the peaks, and the Wilcoxon
-signed-rank test on the paired areas. The comparison window is between the peaks, as the seed
+signed-rank test on the paired areas (``stats.paired_test``: with its rank-biserial effect size,
+refused below 5 pairs). The comparison window is between the peaks, as the seed
 does, because EMG artefacts at the start of stance would otherwise dominate.
 """
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import wilcoxon
 
 from .bands import Bands, area, bandwidth, relative_area_difference
+from .stats import paired_test
 
 
 def compare_conditions(unconstrained: Bands, constrained: Bands, reserve_threshold: float | None = None) -> dict:
@@ -73,9 +74,9 @@ def _compare(unconstrained: Bands, constrained: Bands) -> dict:
         "mean": float(rad.mean())}
     a_u = area(unconstrained.curves["knee"], between=(i1, i2))
     a_c = area(constrained.curves["knee"], between=(i1, i2))
-    test = wilcoxon(a_c, a_u)
-    out["wilcoxon_knee_area"] = {"statistic": float(test.statistic), "p": float(test.pvalue),
-                                 "median_difference": float(np.median(a_c - a_u)),
+    # the units are the run's weight vectors, each solved in both conditions (analysis.stats' rules)
+    test = paired_test(a_c, a_u, units="weight vectors (paired solutions of one trial)")
+    out["wilcoxon_knee_area"] = {**test, "median_difference": float(np.median(a_c - a_u)),
                                  "median_difference_unit": "BW x % stance (area between the GRF peaks)",
                                  "constrained_larger": bool(np.median(a_c - a_u) > 0)}
     return out

@@ -35,17 +35,60 @@ def stance_frames(grf: np.ndarray, threshold: float = 20.0) -> np.ndarray:
     return np.arange(first, last)
 
 
-def stance_peaks(curves: np.ndarray, grf: np.ndarray, threshold: float = 20.0) -> dict:
-    """Peak 1 and peak 2 of stance of (..., F) curves: the maxima of the first and of the second
-    half of the stance frames (the analysed foot's vertical GRF above ``threshold``), as for the
-    knee in the Monte Carlo paper and HJCFpeak1/2 in the EMG-informed HJCF paper. Swing frames
-    padded around the stance never count. Returns values (...,) and frame indices."""
-    frames = stance_frames(grf, threshold)
+#: half-width of the window searched around each vertical-GRF peak, as a fraction of stance.
+#: The Monte Carlo paper reads its two characteristic peaks at the vertical-GRF peaks (Table 2)
+#: and leaves the start of stance out because of its artefacts; +-10 % of stance keeps the
+#: search on loading response / push-off and, at a typical first GRF peak near 20-25 % of
+#: stance, clear of the heel-strike transient of the first 5-8 %.
+PEAK_WINDOW = 0.10
+
+
+def grf_peaks(grf: np.ndarray, frames: np.ndarray | None = None) -> tuple[int, int]:
+    """The two characteristic peaks of the vertical GRF (loading response, push-off): the
+    maxima of the first and of the second half of ``frames`` (default: every frame is stance).
+    The heel-strike transient, at a few % of stance, stays below the loading-response peak."""
+    grf = np.asarray(grf, float)
+    frames = np.arange(grf.size) if frames is None else np.asarray(frames)
+    if frames.size < 2:
+        raise ValueError("a stance of fewer than two frames has no two GRF peaks")
     half = frames.size // 2
-    first, second = frames[:max(half, 1)], frames[half:]
-    c = np.asarray(curves)
-    i1 = first[np.argmax(c[..., first], axis=-1)]
-    i2 = second[np.argmax(c[..., second], axis=-1)]
-    return {"peak1": np.take_along_axis(c, np.atleast_1d(i1)[..., None], -1)[..., 0] if c.ndim > 1 else c[i1],
-            "peak2": np.take_along_axis(c, np.atleast_1d(i2)[..., None], -1)[..., 0] if c.ndim > 1 else c[i2],
-            "frame1": i1, "frame2": i2, "stance_frames": (int(frames[0]), int(frames[-1]))}
+    first, second = frames[:half], frames[half:]
+    return int(first[np.argmax(grf[first])]), int(second[np.argmax(grf[second])])
+
+
+def peak_windows(frames: np.ndarray, grf_frames: tuple[int, int], half_width: float = PEAK_WINDOW
+                 ) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Inclusive frame windows of peak 1 and peak 2: each GRF peak +- ``half_width`` x stance,
+    inside stance, and the two apart (peak 1 before mid-stance, peak 2 from it)."""
+    frames = np.asarray(frames)
+    w = max(1, int(round(half_width * frames.size)))
+    mid = int(frames[frames.size // 2])
+    g1, g2 = grf_frames
+    w1 = (max(int(frames[0]), g1 - w), max(min(mid - 1, g1 + w), g1))
+    w2 = (min(max(mid, g2 - w), g2), min(int(frames[-1]), g2 + w))
+    return w1, w2
+
+
+def stance_peaks(curves: np.ndarray, grf: np.ndarray, threshold: float = 20.0,
+                 half_width: float = PEAK_WINDOW) -> dict:
+    """Peak 1 and peak 2 of stance of (..., F) curves (contact forces): the curve's maxima in
+    windows around the two vertical-GRF peaks (``grf_peaks``, ``peak_windows``), as the Monte
+    Carlo paper's characteristic peaks and the EMG-informed HJCF paper's HJCFpeak1/2. Stance is
+    the analysed foot's first contiguous block of frames with ``grf`` above ``threshold``;
+    neither the heel-strike transient nor the swing padding counts. The one peak finder of the
+    package: modes, calibration (eq. 4), diagnosis and curve metrics call it.
+
+    Returns values ``peak1``/``peak2`` (...,), their frame indices ``frame1``/``frame2`` (...,),
+    ``grf_frames`` (the GRF peaks), ``windows`` (inclusive frame ranges searched) and
+    ``stance_frames`` (first, last)."""
+    frames = stance_frames(grf, threshold)
+    g = grf_peaks(grf, frames)
+    windows = peak_windows(frames, g, half_width)
+    c = np.asarray(curves, float)
+    out = {}
+    for k, (a, b) in enumerate(windows, start=1):
+        i = a + np.argmax(c[..., a:b + 1], axis=-1)
+        out[f"peak{k}"] = np.take_along_axis(c, np.asarray(i)[..., None], -1)[..., 0]
+        out[f"frame{k}"] = i
+    out.update({"grf_frames": g, "windows": windows, "stance_frames": (int(frames[0]), int(frames[-1]))})
+    return out

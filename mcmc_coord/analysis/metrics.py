@@ -12,11 +12,13 @@ Two R^2 are in use in the papers, and they differ whenever the prediction is bia
 
 RMSE is given over the whole cycle (every point) and over stance only; peak errors are absolute
 (|predicted peak - measured peak|, in the curve's unit) and relative (% of the measured peak),
-each peak the maximum of its half of the analysed span (as ``bands.grf_peaks``).
+peak 1 and 2 of both curves found by ``curves.stance_peaks`` (around the vertical-GRF peaks).
 """
 from __future__ import annotations
 
 import numpy as np
+
+from .curves import stance_peaks
 
 
 def r2_determination(measured, predicted, axis=-1) -> np.ndarray:
@@ -47,19 +49,15 @@ def rmse(measured, predicted, mask=None, axis=-1) -> np.ndarray:
     return np.sqrt(np.where(m, d2, 0.0).sum(axis=axis) / m.sum(axis=axis))
 
 
-def half_peaks(curve) -> tuple[int, int]:
-    """Indices of the maxima of the first and the second half of a 1-D curve."""
-    c = np.asarray(curve, float)
-    half = c.size // 2
-    return int(np.argmax(c[:half])), int(half + np.argmax(c[half:]))
-
-
-def peak_errors(measured, predicted) -> dict:
-    """Both peaks of each curve (maxima of each half): absolute magnitude error (curve unit),
-    relative error (% of the measured peak) and timing error (points)."""
+def peak_errors(measured, predicted, grf, threshold: float = 20.0) -> dict:
+    """Peak 1 and 2 of each curve (``curves.stance_peaks`` with the vertical GRF ``grf`` on the
+    same points): absolute magnitude error (curve unit), relative error (% of the measured peak)
+    and timing error (points)."""
     m, p = np.asarray(measured, float), np.asarray(predicted, float)
+    pm, pp = stance_peaks(m, grf, threshold), stance_peaks(p, grf, threshold)
     out = {}
-    for k, (im, ip) in enumerate(zip(half_peaks(m), half_peaks(p)), start=1):
+    for k in (1, 2):
+        im, ip = int(pm[f"frame{k}"]), int(pp[f"frame{k}"])
         err = abs(p[ip] - m[im])
         out[f"peak{k}"] = {"measured": float(m[im]), "predicted": float(p[ip]), "abs_error": float(err),
                            "rel_error_pct": float(err / abs(m[im]) * 100.0) if m[im] else float("nan"),
@@ -67,11 +65,12 @@ def peak_errors(measured, predicted) -> dict:
     return out
 
 
-def curve_agreement(measured, predicted, stance=None) -> dict:
-    """Every metric above for one pair of curves; ``stance``: boolean mask of the stance points."""
+def curve_agreement(measured, predicted, grf, stance=None) -> dict:
+    """Every metric above for one pair of curves; ``grf``: vertical GRF (N) on the same points;
+    ``stance``: boolean mask of the stance points."""
     out = {"r2_determination": float(r2_determination(measured, predicted)),
            "r2_correlation": float(r2_correlation(measured, predicted)),
-           "rmse_whole_cycle": float(rmse(measured, predicted)), **peak_errors(measured, predicted)}
+           "rmse_whole_cycle": float(rmse(measured, predicted)), **peak_errors(measured, predicted, grf)}
     if stance is not None:
         out["rmse_stance"] = float(rmse(measured, predicted, stance))
     return out

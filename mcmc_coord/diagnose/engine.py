@@ -67,6 +67,11 @@ class TrialTarget:
     def bw(self) -> float:
         return self.ctx.trial.body_weight_n
 
+    @property
+    def grf(self) -> np.ndarray:
+        """(F,) vertical GRF of the analysed foot (N): it places the peak windows."""
+        return self.ctx.trial.grf_vertical[:, 0 if self.ctx.trial.leg == "l" else 1]
+
     def frame_errors(self, sim: Simulation) -> np.ndarray:
         """(G, F_scored) squared error per scored frame: mean over measured joints of
         ((sim - meas) / BW)^2 (EMG: mean over mapped muscles of the squared activation error)."""
@@ -229,7 +234,7 @@ def where(targets: list[TrialTarget], base_sims: list[Simulation], bands: list[d
     for k, (t, sim) in enumerate(zip(targets, base_sims)):
         for kind, meas in t.loads.items():
             ok = t.scored & ~np.isnan(meas)
-            m = gap_metrics(sim.loads[kind][0, ok], meas[ok], t.bw, t.pct_cycle[ok])
+            m = gap_metrics(sim.loads[kind][0, ok], meas[ok], t.bw, t.pct_cycle[ok], t.grf[ok])
             name = t.ctx.trial.name
             out.append({"trial": name, "joint": kind, "metric": "rmse_pct_bw", "value": m["rmse_pct_bw"], "phase_pct": [0, 100]})
             out.append({"trial": name, "joint": kind, "metric": "r2", "value": m["r2"], "phase_pct": [0, 100]})
@@ -269,7 +274,7 @@ def held_out_metrics(best: dict, effects: list[Effect], targets: list[TrialTarge
             row[label] = {}
             for kind, meas in t.loads.items():
                 ok = t.scored & ~np.isnan(meas)
-                row[label][kind] = gap_metrics(sim.loads[kind][0, ok], meas[ok], t.bw, t.pct_cycle[ok])
+                row[label][kind] = gap_metrics(sim.loads[kind][0, ok], meas[ok], t.bw, t.pct_cycle[ok], t.grf[ok])
         out.append(row)
     return out
 

@@ -2,16 +2,20 @@
 
 Metrics of one curve pair over the scored window (the analysed foot's stance): RMSE in % body
 weight, R^2 (coefficient of determination of the measured curve), and for each of the two peaks
-of the measured curve (maxima of the first and second half of stance) the magnitude error in %
-of the measured peak and the timing error in % of the gait cycle (the simulated peak is the
-simulated maximum in the same half). Across trials, the gap (simulated - measured, on stance
-normalised to 101 points) is tested point by point against zero (one-sample t-test,
-Benjamini-Hochberg at 5 %); runs of significant points are the phases where the gap is real.
+of the measured curve (``analysis.curves.stance_peaks``: maxima around the two vertical-GRF peaks,
+clear of the heel-strike transient) the magnitude error in % of the measured peak and the timing
+error in % of the gait cycle (the simulated peak is the simulated maximum in the same window).
+Across trials, the gap (simulated - measured, on stance normalised to 101 points) is tested point by point against zero (one-sample t-test,
+``analysis.stats.pointwise_one_sample_t``: refused with fewer than 5 trials; Benjamini-Hochberg
+at 5 %); runs of significant points are the phases where the gap is real, each with its Cohen's
+d_z (of the trials' mean gaps over the phase).
 """
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import ttest_1samp
+
+from ..analysis.curves import stance_peaks
+from ..analysis.stats import cohens_dz, pointwise_one_sample_t
 
 PHASES = {"loading response": (0, 20), "mid-stance": (20, 50), "terminal stance": (50, 80), "pre-swing": (80, 100)}
 
@@ -28,32 +32,33 @@ def r_squared(sim: np.ndarray, meas: np.ndarray) -> float:
     return float(r2(meas[ok], sim[ok]))
 
 
-def peaks(sim: np.ndarray, meas: np.ndarray, pct_cycle: np.ndarray) -> list[dict]:
+def peaks(sim: np.ndarray, meas: np.ndarray, pct_cycle: np.ndarray, grf: np.ndarray) -> list[dict]:
+    """Peak 1 and 2 of the measured and the simulated curve, found alike (``stance_peaks``)."""
     ok = np.nonzero(~np.isnan(meas))[0]
-    half = ok[: ok.size // 2], ok[ok.size // 2:]
+    pm, ps = stance_peaks(meas[ok], grf[ok]), stance_peaks(sim[ok], grf[ok])
     out = []
-    for name, rows in zip(("peak1", "peak2"), half):
-        im, is_ = rows[np.argmax(meas[rows])], rows[np.argmax(sim[rows])]
-        out.append({"peak": name, "measured": float(meas[im]), "simulated": float(sim[is_]),
+    for k in (1, 2):
+        im, is_ = ok[int(pm[f"frame{k}"])], ok[int(ps[f"frame{k}"])]
+        out.append({"peak": f"peak{k}", "measured": float(meas[im]), "simulated": float(sim[is_]),
                     "magnitude_error_pct": float((sim[is_] - meas[im]) / meas[im] * 100.0),
                     "timing_error_pct_cycle": float(pct_cycle[is_] - pct_cycle[im])})
     return out
 
 
-def gap_metrics(sim: np.ndarray, meas: np.ndarray, bw: float, pct_cycle: np.ndarray) -> dict:
-    """sim, meas in newtons over the scored frames."""
+def gap_metrics(sim: np.ndarray, meas: np.ndarray, bw: float, pct_cycle: np.ndarray, grf: np.ndarray) -> dict:
+    """sim, meas in newtons over the scored frames; grf: the analysed foot's vertical GRF (N) on
+    the same frames (it places the peak windows)."""
     return {"rmse_bw": rmse(sim, meas) / bw, "rmse_pct_bw": rmse(sim, meas) / bw * 100.0,
-            "r2": r_squared(sim, meas), "peaks": peaks(sim, meas, pct_cycle)}
+            "r2": r_squared(sim, meas), "peaks": peaks(sim, meas, pct_cycle, grf)}
 
 
 def significant_phases(gaps: np.ndarray, alpha: float = 0.05, min_points: int = 3) -> list[dict]:
     """gaps: (trials, 101) on % stance. Runs of at least ``min_points`` contiguous points whose mean
     gap differs from 0 (isolated points are the false discoveries a 5 % rate allows)."""
-    n = gaps.shape[0]
-    if n < 3:
+    test = pointwise_one_sample_t(gaps, units="trials")
+    if test["verdict"] != "tested":
         return []
-    res = ttest_1samp(gaps, 0.0, axis=0)
-    p = np.nan_to_num(res.pvalue, nan=1.0)
+    p = np.nan_to_num(test["p"], nan=1.0)
     order = np.argsort(p)
     ranked = p[order] * p.size / (np.arange(p.size) + 1)
     thresh = np.minimum.accumulate(ranked[::-1])[::-1]
@@ -65,7 +70,9 @@ def significant_phases(gaps: np.ndarray, alpha: float = 0.05, min_points: int = 
             start = i
         elif not sig and start is not None:
             if i - start >= min_points:
-                phases.append({"from_pct": start, "to_pct": i - 1, "mean_gap": float(gaps[:, start:i].mean())})
+                phases.append({"from_pct": start, "to_pct": i - 1, "mean_gap": float(gaps[:, start:i].mean()),
+                               "effect_size_dz": cohens_dz(gaps[:, start:i].mean(axis=1)),
+                               "n": test["n"], "units": test["units"]})
             start = None
     return phases
 
