@@ -165,3 +165,37 @@ def test_cohort_tests_label_strides_and_star_only_tested_results():
     knee = out["across_units"]["knee_stance_bw"]
     assert knee["units"] == "strides of one subject" and knee["effect_size"] == pytest.approx(1.0)
     assert compare([1.0, 2.0], [3.0, 4.0], paired=False)["verdict"].startswith("refused: 2 subjects")
+
+
+def test_calibration_minjcf_peak_is_the_finders_not_the_heel_strike_spike():
+    """Eq. 4's peak term on a synthetic trial with an M-shaped GRF and a 50 kN knee reaction
+    planted 1 frame after contact: the objective's peak is max(peak 1, peak 2) of
+    ``stance_peaks`` on the same loads, far below the spike. Planted bug: the old maximum over
+    every stance frame (returns the spike)."""
+    import dataclasses
+
+    from synthetic import synthetic_trial
+
+    from mcmc_coord.calibration import CalibrationTrial, Objective
+    from mcmc_coord.contact import joint_loads
+
+    F = 30
+    t = synthetic_trial(frames=F)
+    s = np.linspace(0, 1, F)
+    grf = 100 + 700 * np.exp(-((s - 0.25) / 0.1) ** 2) + 700 * np.exp(-((s - 0.75) / 0.1) ** 2)
+    base = t.reaction_base.copy()
+    base[1, 0, 3:] = 5e4 / np.sqrt(3)  # the left knee force (components 3-5), frame 1
+    t = dataclasses.replace(t, grf_vertical=np.column_stack([grf, grf]), reaction_base=base)
+    emg = np.full((F, t.n_muscles), 0.2)
+    obj = Objective([CalibrationTrial(t, fixed_emg=emg)], ("m0_l",), mode="emg_driven", objective="minJCF")
+    x = np.array([[1.0, 1.3]])
+    _, peak = obj.parts(x)
+    from mcmc_coord.modes import emg_driven
+
+    strength = np.ones((2, t.n_muscles))
+    strength[:, 0] = x[0]
+    res = emg_driven(t, np.broadcast_to(emg, (2, F, t.n_muscles)), strength)
+    knee = joint_loads(t, res.actuator_forces()).resultant[:, :, 0]
+    assert knee[:, 1].min() > 4e4 > 10 * peak.max()
+    pk = stance_peaks(knee, grf)
+    np.testing.assert_allclose(peak, np.maximum(pk["peak1"], pk["peak2"]), rtol=1e-12)
