@@ -18,6 +18,7 @@ import mcmc_coord as mc
 from mcmc_coord import figures
 from mcmc_coord.analysis.bands import relative_area_difference
 from mcmc_coord.analysis.compare import compare_conditions
+from mcmc_coord.analysis.stats import describe
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))
 run = mc.open_run(RUN)
@@ -25,7 +26,7 @@ unc = run.bands(condition="unconstrained")
 emg = run.bands(condition="emg_constrained")
 comparison = compare_conditions(unc, emg)
 print(json.dumps({k: comparison[k] for k in ("bandwidth_ratio", "bandwidth_ratio_between_peaks", "rad_knee_pct")}, indent=1))
-print("Wilcoxon p =", comparison["wilcoxon_knee_area"]["p"])
+print("knee areas between the GRF peaks:", describe(comparison["wilcoxon_knee_area"]))  # p with its effect size
 
 # %%
 fig = figures.comparison_figure(unc, emg)
