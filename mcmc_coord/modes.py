@@ -19,7 +19,8 @@ every analysed-leg joint moment produced by the muscles against inverse dynamics
 activations against the EMG of the mapped muscles, and the contact-force peaks of stance
 (``contact_peaks_bw``: peak 1 / peak 2 = maxima around the two vertical-GRF peaks of the analysed
 foot's stance, ``analysis.curves.stance_peaks``, clear of the heel-strike transient;
-``peak_contact_bw`` is the maximum over the whole window, swing padding and transient included). In these static modes an excitation equals its activation.
+``peak_contact_bw`` is the maximum over the whole window, swing padding and transient included).
+In these static modes an excitation equals its activation.
 """
 from __future__ import annotations
 

@@ -199,3 +199,20 @@ def test_calibration_minjcf_peak_is_the_finders_not_the_heel_strike_spike():
     assert knee[:, 1].min() > 4e4 > 10 * peak.max()
     pk = stance_peaks(knee, grf)
     np.testing.assert_allclose(peak, np.maximum(pk["peak1"], pk["peak2"]), rtol=1e-12)
+
+
+def test_diagnosis_phases_are_refused_below_five_trials_and_carry_their_effect_size():
+    """A planted gap of 1 BW on 30-50 % of stance (noise SD 0.1): with 8 or 5 trials the phase is
+    found, with its d_z = mean / SD of the trials' mean gaps over the phase (by hand); with 4
+    trials no phase is reported. Planted bug: the old minimum of 3 trials (4 trials find it)."""
+    from mcmc_coord.diagnose.gap import significant_phases
+
+    rng = np.random.default_rng(0)
+    gaps = rng.normal(0, 0.1, (8, 101))
+    gaps[:, 30:51] += 1.0
+    (phase,) = significant_phases(gaps)
+    m = gaps[:, phase["from_pct"]:phase["to_pct"] + 1].mean(axis=1)
+    assert phase["effect_size_dz"] == pytest.approx(m.mean() / m.std(ddof=1))
+    assert phase["n"] == 8 and phase["units"] == "trials"
+    assert len(significant_phases(gaps[:5])) == 1
+    assert significant_phases(gaps[:4]) == []

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
 from ..config import RunConfig
 from .stats import MIN_UNITS, describe, paired_test, significant, unpaired_test
 

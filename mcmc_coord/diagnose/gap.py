@@ -5,10 +5,10 @@ weight, R^2 (coefficient of determination of the measured curve), and for each o
 of the measured curve (``analysis.curves.stance_peaks``: maxima around the two vertical-GRF peaks,
 clear of the heel-strike transient) the magnitude error in % of the measured peak and the timing
 error in % of the gait cycle (the simulated peak is the simulated maximum in the same window).
-Across trials, the gap (simulated - measured, on stance normalised to 101 points) is tested point by point against zero (one-sample t-test,
-``analysis.stats.pointwise_one_sample_t``: refused with fewer than 5 trials; Benjamini-Hochberg
-at 5 %); runs of significant points are the phases where the gap is real, each with its Cohen's
-d_z (of the trials' mean gaps over the phase).
+Across trials, the gap (simulated - measured, on stance normalised to 101 points) is tested
+point by point against zero (one-sample t-test, ``analysis.stats.pointwise_one_sample_t``:
+refused with fewer than 5 trials; Benjamini-Hochberg at 5 %); runs of significant points are the
+phases where the gap is real, each with its Cohen's d_z (of the trials' mean gaps over the phase).
 """
 from __future__ import annotations
 
