@@ -8,7 +8,7 @@ meet is flagged loudly, on the terminal and in the report.
 import numpy as np
 import pytest
 
-from mcmc_coord.analysis.rad_table import rank_biserial
+from mcmc_coord.analysis.stats import rank_biserial_paired as rank_biserial
 from mcmc_coord.emg_processing import EnvelopeSpec, envelope, normalise, processed_table
 from mcmc_coord.emg_scale import CalibrationFrames, ScaleSettings, fit_scales
 from mcmc_coord.feasibility import leg_reserve_max, resolve_threshold, threshold_problem, verdict
