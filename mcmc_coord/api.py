@@ -71,13 +71,13 @@ def run(config: RunConfig | str | Path, out: str | Path | None = None, *, execut
     overrides: dotted configuration keys, e.g. ``{"run.samples": 500, "run.condition": "emg_constrained"}``.
     log: a callable for progress lines (``print``); verbose: also log each OpenSim step of prepare.
     """
-    from .datasets import ensure_data
+    from .datasets import dataset_dir
     from .pipeline import run_config
 
     cfg = _config(config, overrides)
     out = Path(out) if out is not None else Path("runs") / cfg.name
     log = log or (lambda msg: None)
-    ensure_data([cfg.trial.dataset], log=log)
+    dataset_dir(cfg.trial.dataset)  # missing data: one error naming `mcmc-coord data fetch`; never a download
     with _executor(executor, log) as ex:
         log(f"executor: {ex.description}")
         summary = run_config(cfg, out, ex, cache=cache, log=log, progress=progress, verbose=verbose)

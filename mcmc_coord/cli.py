@@ -308,9 +308,34 @@ def cmd_data(args) -> int:
 
     if args.action == "where":
         root = data_root(required=False)
-        print(root if root else "no data root (run `make data`)")
-        return 0 if root else 1
+        if root is None:
+            from .datasets import how_to_get
+
+            _error(f"no data root: {how_to_get()}")
+            return 1
+        print(root)
+        return 0
     fetch(args.names or None, root=args.root, log=_log)
+    return 0
+
+
+def cmd_configs(args) -> int:
+    """``mcmc-coord configs list|copy``: the shipped configurations, or a copy of one to edit."""
+    from .shipped import config_dir, copy_config, list_configs
+
+    if args.action == "list":
+        if args.names:
+            raise ConfigError("configs list takes no names")
+        _log(f"shipped configurations in {config_dir()} (copy one with `mcmc-coord configs copy NAME .`):")
+        for name in list_configs():
+            print(name)
+        return 0
+    if len(args.names) != 2:
+        raise ConfigError("usage: mcmc-coord configs copy NAME DEST (DEST: a folder or a .toml file)")
+    target = copy_config(args.names[0], Path(args.names[1]), force=args.force)
+    verb = "cohort" if args.names[0].startswith("cohorts/") else "run"
+    _log(f"copied {args.names[0]} to {target}; run it with `mcmc-coord {verb} {target}`")
+    print(target)
     return 0
 
 
@@ -331,6 +356,7 @@ EXAMPLES = {
     "diagnose": ("mcmc-coord diagnose --dataset bicer2022_gc5 --trial all "
                  "--measured eTibia_data.mat --json gap.json --report gap.html"),
     "data": "mcmc-coord data where\n  mcmc-coord data fetch uhlrich2022_sub1",
+    "configs": "mcmc-coord configs list\n  mcmc-coord configs copy uhlrich2022_sub1 .",
 }
 
 
@@ -486,6 +512,12 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("names", nargs="*", help="datasets to fetch (default: all in mcmc_coord/datasets.toml)")
     pd.add_argument("--root", type=Path,
                     help="fetch into this folder (default: the checkout's data/, or ~/.local/share/mcmc_coord/data)")
+    pf = _subcommand(sub, "configs", "list the shipped configurations, or copy one to edit and run", cmd_configs)
+    pf.add_argument("action", choices=["list", "copy"], help="list: print their names; copy NAME DEST: copy one")
+    pf.add_argument("names", nargs="*", metavar="NAME DEST",
+                    help="for copy: a name from `configs list` (e.g. uhlrich2022_sub1, cohorts/kainz_td_vs_pa) "
+                         "and a folder or .toml file to copy it to")
+    pf.add_argument("--force", action="store_true", help="replace an existing file at DEST")
     for sp in sub.choices.values():  # -q after the command too; SUPPRESS keeps a -q given before it
         sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
                         help="print warnings and errors only (no progress)")

@@ -370,7 +370,8 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Ru
     ``emg.tolerance``) to values that replace the file's before validation."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"configuration file not found: {path}")
+        raise ConfigError(f"configuration file not found: {path} (the shipped ones: `mcmc-coord configs list`, "
+                          "then `mcmc-coord configs copy NAME .`)")
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:

@@ -1,9 +1,11 @@
 """Where the data lives, and how users get it.
 
 Resolution order for the data root: ``$MCMC_COORD_DATA``; else ``../shared/data`` beside the
-project checkout when it exists; else the project's own ``data/`` folder, which ``make data``
-(``mcmc-coord data fetch``) fills from the public GitHub sources listed in
-``mcmc_coord/datasets.toml`` (package data). No data file is ever part of the repository.
+project checkout when it exists; else the fetch folder, which ``mcmc-coord data fetch NAME``
+(``make data`` in a checkout) fills from the public GitHub sources listed in
+``mcmc_coord/datasets.toml`` (package data): the checkout's ``data/``, or for a plain install the
+platform's per-user data folder (platformdirs). Nothing is downloaded unless asked: a missing
+dataset is an error that names the fetch command. No data file is ever part of the repository.
 
 Path containment lives here too (``ensure_inside``, ``data_path``): every name or relative path
 that comes from a configuration or a data file and becomes a path is joined through them, so
@@ -22,20 +24,32 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from .errors import ConfigError, DataMissingError
+from .shipped import config_dir
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-CONFIG_DIR = PROJECT_ROOT / "configs"
+CONFIG_DIR = config_dir()  # the shipped configurations: package data, or the checkout's configs/
 DATASETS_FILE = Path(__file__).resolve().with_name("datasets.toml")
 
 
 def default_fetch_root() -> Path:
     """Where ``data fetch`` puts data: the checkout's ``data/`` (the README's workflow), or, for a
-    package installed from a wheel (no checkout around it), a per-user folder rather than
-    site-packages."""
+    package installed from a wheel (no checkout around it), the platform's per-user data folder
+    (``~/.local/share/mcmc_coord/data`` on Linux, honouring ``$XDG_DATA_HOME``) rather than
+    site-packages. With ``$MCMC_COORD_DATA`` set, there: the fetched data is where it is looked for."""
+    if os.environ.get("MCMC_COORD_DATA"):
+        return Path(os.environ["MCMC_COORD_DATA"]).expanduser()
     if (PROJECT_ROOT / "pyproject.toml").is_file():
         return PROJECT_ROOT / "data"
-    base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
-    return Path(base) / "mcmc_coord" / "data"
+    from platformdirs import user_data_path
+
+    return user_data_path("mcmc_coord", appauthor=False) / "data"
+
+
+def how_to_get(names: list[str] | None = None) -> str:
+    """The sentence every data-missing message ends with: what a pip user (or a checkout) runs."""
+    what = " ".join(names) if names else "NAME"
+    return (f"run `mcmc-coord data fetch {what}` (downloads into {default_fetch_root()}), or set "
+            f"MCMC_COORD_DATA to a folder that holds {'/, '.join(names) + '/' if names else 'the datasets'}")
 
 
 
@@ -70,14 +84,16 @@ def load_sources(path: Path = DATASETS_FILE) -> dict[str, DatasetSource]:
 
 
 def candidate_roots() -> list[Path]:
-    """The data roots looked at, in order: ``$MCMC_COORD_DATA``, ``../shared/data``, the fetch folder."""
+    """The data roots looked at, in order: ``$MCMC_COORD_DATA``, ``../shared/data`` (beside a
+    checkout), the fetch folder."""
     roots = []
     env = os.environ.get("MCMC_COORD_DATA")
     if env:
         roots.append(Path(env).expanduser())
-    roots.append(PROJECT_ROOT.parent / "shared" / "data")
+    if (PROJECT_ROOT / "pyproject.toml").is_file():  # a checkout beside the shared data folder
+        roots.append(PROJECT_ROOT.parent / "shared" / "data")
     roots.append(default_fetch_root())
-    return roots
+    return list(dict.fromkeys(roots))
 
 
 def data_root(required: bool = True) -> Path | None:
@@ -94,7 +110,7 @@ def data_root(required: bool = True) -> Path | None:
     if required:
         raise DataMissingError(
             "no data found (looked in: " + ", ".join(str(p) for p in candidate_roots())
-            + "). Run `make data` (or `mcmc-coord data fetch`) to download the public datasets."
+            + f"): {how_to_get()}"
         )
     return None
 
@@ -121,14 +137,16 @@ def data_path(base: Path, relative: str, what: str = "") -> Path:
 
 
 def dataset_dir(name: str) -> Path:
-    """The folder of dataset ``name`` under the data root (``DataMissingError`` naming ``make data``)."""
-    root = data_root()
+    """The folder of dataset ``name`` under the data root (a ``DataMissingError`` naming the fetch command)."""
+    root = data_root(required=False)
+    if root is None:
+        raise DataMissingError(f"dataset '{name}' not found (looked in: "
+                               + ", ".join(str(p) for p in candidate_roots()) + f"): {how_to_get([name])}")
     path = ensure_inside(root, root / name, "trial.dataset")
     if not path.is_dir():
         known = ", ".join(sorted(load_sources())) if DATASETS_FILE.exists() else "?"
         raise DataMissingError(
-            f"dataset '{name}' is not in {root} (known datasets: {known}). "
-            f"Run `make data` (or `mcmc-coord data fetch {name}`) to download it."
+            f"dataset '{name}' is not in {root} (known datasets: {known}): {how_to_get([name])}"
         )
     return path
 
@@ -204,23 +222,6 @@ def fetch(names: list[str] | None = None, root: Path | None = None, log=print, d
         log(f"{name}: {len(src.files)} files from github.com/{src.repo}@{src.ref} (license {src.license})")
         fetch_dataset(src, root / name, download=download, log=log)
     return root
-
-
-def ensure_data(names: list[str] | None = None, log=print) -> Path:
-    """The data root, fetching the datasets first when no root holds them."""
-    root = data_root(required=False)
-    if root is not None and all((root / n).is_dir() for n in (names or [])):
-        return root
-    sources = load_sources()
-    unknown = [n for n in names or [] if n not in sources]
-    if unknown:  # no data root can help: say so whichever root is in use
-        raise DataMissingError(f"unknown dataset(s): {', '.join(unknown)} (known: {', '.join(sorted(sources))})")
-    if os.environ.get("MCMC_COORD_DATA"):
-        missing = [n for n in names or [] if root is None or not (root / n).is_dir()]
-        raise DataMissingError(f"$MCMC_COORD_DATA={os.environ['MCMC_COORD_DATA']} lacks {', '.join(missing)}; "
-                               "point it at a folder holding them, or unset it and run `make data`")
-    log("data not found locally; fetching the public sources (see mcmc_coord/datasets.toml)")
-    return fetch(names, log=log)
 
 
 # --- a configuration's files ------------------------------------------------------------

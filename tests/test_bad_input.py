@@ -136,7 +136,7 @@ def test_unknown_muscle_in_weight_file(capsys, tmp_path, data_dir, monkeypatch):
 def test_missing_dataset_names_the_fetch_command(tmp_path, monkeypatch):
     monkeypatch.setenv("MCMC_COORD_DATA", str(tmp_path / "empty"))
     (tmp_path / "empty").mkdir()
-    with pytest.raises(McmcCoordError, match="make data"):
+    with pytest.raises(McmcCoordError, match="mcmc-coord data fetch uhlrich2022_sub1"):
         prepare(config_from_dict(base_raw(), "x"), cache=tmp_path / "cache")
 
 

@@ -83,7 +83,7 @@ def test_data_root_order(tmp_path, monkeypatch):
     with pytest.raises(DataMissingError, match="not a folder"):
         datasets.data_root()
     monkeypatch.setenv("MCMC_COORD_DATA", str(tmp_path))
-    with pytest.raises(DataMissingError, match="make data"):
+    with pytest.raises(DataMissingError, match="mcmc-coord data fetch uhlrich2022_sub1"):
         datasets.dataset_dir("uhlrich2022_sub1")
 
 

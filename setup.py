@@ -1,0 +1,10 @@
+"""Only what pyproject.toml cannot say: the wheel maps the checkout's top-level ``configs/`` (the
+one copy, the source of truth) to the package data ``mcmc_coord/configs``, so an installed
+package finds its shipped configurations through importlib.resources (``mcmc_coord.shipped``).
+"""
+from setuptools import find_packages, setup
+
+setup(
+    packages=find_packages(include=["mcmc_coord*", "workers*"]) + ["mcmc_coord.configs", "mcmc_coord.configs.cohorts"],
+    package_dir={"mcmc_coord.configs": "configs"},
+)
