@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import RunConfig, load_config
-from .errors import ConfigError
+from .errors import ConfigError, MainGuardError
 from .run_folder import Run, open_run
 
 __all__ = ["Diagnosis", "calibrate", "cohort", "diagnose", "load_config", "modes", "open_run", "prepare", "run"]
@@ -40,6 +40,48 @@ def prepare(config: RunConfig | str | Path, cache: Path | None = None, force: bo
     return prepare_trial(_config(config), cache=cache, force=force, log=log)[0]
 
 
+def _unguarded_script() -> str | None:
+    """The running script's path when this call comes from its top level outside
+    ``if __name__ == "__main__":``, else None (a notebook, ``python -c``, a guarded call).
+
+    Local dask workers start by spawning, which re-imports the main script in every worker: an
+    unguarded ``mc.run`` there would start a cluster inside each worker (dask then fails with
+    hundreds of lines ending "Nanny failed to start")."""
+    import ast
+    import sys
+
+    frame = sys._getframe(1)
+    while frame is not None and not (frame.f_code.co_name == "<module>"
+                                     and frame.f_globals.get("__name__") in ("__main__", "__mp_main__")):
+        frame = frame.f_back
+    script = frame.f_globals.get("__file__") if frame is not None else None
+    if not script or not Path(script).is_file():
+        return None
+    try:
+        tree = ast.parse(Path(script).read_text())
+    except (SyntaxError, UnicodeDecodeError, OSError):
+        return None
+
+    def is_guard(node) -> bool:
+        if not isinstance(node, ast.If) or not isinstance(node.test, ast.Compare) or len(node.test.comparators) != 1:
+            return False
+        sides = [node.test.left, node.test.comparators[0]]
+        return (any(isinstance(s, ast.Name) and s.id == "__name__" for s in sides)
+                and any(isinstance(s, ast.Constant) and s.value == "__main__" for s in sides))
+
+    line = frame.f_lineno
+    guarded = any(is_guard(n) and n.lineno <= line <= n.end_lineno for n in tree.body)
+    return None if guarded else script
+
+
+def _local_processes(spec) -> bool:
+    """Whether a ClusterSpec starts worker processes on this machine by spawning them."""
+    import dask
+
+    method = dask.config.get("distributed.worker.multiprocessing-method", "spawn")
+    return spec.scheduler is None and spec.cluster in ("local", "jobqueue-local") and method != "fork"
+
+
 @contextlib.contextmanager
 def _executor(executor, log):
     """An open executor from ``"inline"``, ``"local"``, a scheduler address, a
@@ -55,6 +97,9 @@ def _executor(executor, log):
         spec = ClusterSpec()
     else:
         spec = ClusterSpec(scheduler=str(executor))
+    if _local_processes(spec) and (script := _unguarded_script()):
+        raise MainGuardError(f'executor="local" starts worker processes that re-run {script}: put the code that '
+                             'calls mcmc_coord under `if __name__ == "__main__":` (or use executor="inline")')
     with open_executor(spec, log=log or (lambda msg: None)) as ex:
         yield ex
 

@@ -39,3 +39,14 @@ class SamplerError(McmcCoordError, ValueError):
 
 class RunError(McmcCoordError, ValueError):
     """A run cannot start or continue as asked; nothing has been changed."""
+
+
+class MainGuardError(RunError, SystemExit):
+    """``executor="local"`` called from a script's top level without the main guard: its worker
+    processes would re-run the script. Also a SystemExit, so that, uncaught at a script's top
+    level, it ends the script with its one line instead of a traceback (still caught by
+    ``except McmcCoordError``)."""
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.code = message

@@ -1,0 +1,58 @@
+"""docs/getting-started.md's API example, run as a plain script (``python example.py``), as a
+user who copied it would run it: with the main guard it runs on local dask workers; without it,
+``executor="local"`` stops in one line saying what to add.
+
+Planted bugs this catches: the guard check removed from ``api._executor`` (the unguarded script
+then prints hundreds of lines ending "Nanny failed to start"); a guard check that also refuses a
+guarded script; an example in the page that no longer runs against the API.
+"""
+import os
+import re
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from conftest import CONFIGS, ROOT
+
+PAGE = ROOT / "docs" / "getting-started.md"
+
+
+def api_example() -> str:
+    text = PAGE.read_text()
+    match = re.search(r"<!-- api-example.*?-->\s*```python\n(.*?)```", text, re.S)
+    assert match, "docs/getting-started.md lost its api-example block"
+    return match.group(1)
+
+
+def unguarded(code: str) -> str:
+    """The example as a careless script: the guarded block at top level."""
+    head, _, body = code.partition('if __name__ == "__main__":\n')
+    assert body, "the example has no main guard"
+    return head + textwrap.dedent(body)
+
+
+def _script(tmp_path, code: str, cache_dir, data_dir):
+    (tmp_path / "example.py").write_text(code)
+    (tmp_path / "uhlrich2022_sub1.toml").write_bytes((CONFIGS / "uhlrich2022_sub1.toml").read_bytes())
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MCMC_COORD_CACHE": str(cache_dir), "MCMC_COORD_DATA": str(data_dir)}
+    return subprocess.run([sys.executable, "example.py"], capture_output=True, text=True, cwd=tmp_path, env=env,
+                          timeout=900)
+
+
+def test_unguarded_local_run_fails_in_one_line(tmp_path, cache_dir, data_dir):
+    proc = _script(tmp_path, unguarded(api_example()), cache_dir, data_dir)
+    assert proc.returncode == 1
+    (line,) = proc.stderr.strip().splitlines()
+    assert 'if __name__ == "__main__":' in line and "example.py" in line
+    assert not (tmp_path / "runs").exists()  # nothing started
+
+
+@pytest.mark.slow
+def test_api_example_runs_as_a_plain_script(tmp_path, cache_dir, data_dir, uhlrich):
+    proc = _script(tmp_path, api_example(), cache_dir, data_dir)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Nanny" not in proc.stderr
+    assert re.search(r"^200 samples; knee peak \d+\.\d\d to \d+\.\d\d BW$", proc.stdout, re.M), proc.stdout[-2000:]
+    assert (tmp_path / "runs" / "api-example" / "report.html").is_file()
