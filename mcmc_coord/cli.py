@@ -48,10 +48,14 @@ def _headless() -> None:
 _QUIET = False
 
 
+_BAR = None  # the live progress bar, which log lines go above
+
+
 def _log(msg: str) -> None:
     """Progress and information on stderr; ``--quiet`` keeps only warnings."""
     if not _QUIET or msg.startswith("warning"):
-        print(msg, file=sys.stderr, flush=True)
+        if _BAR is None or not _BAR.write(msg):
+            print(msg, file=sys.stderr, flush=True)
 
 
 def _error(msg: str) -> None:
@@ -60,39 +64,74 @@ def _error(msg: str) -> None:
 
 
 class Progress:
-    """A one-line terminal progress bar with ETA (a line per tenth when stderr is not a terminal;
-    nothing with ``--quiet``). Before the first chunk of this session finishes there is no rate,
-    so no ETA is shown rather than a made-up one."""
+    """The run's progress bar (tqdm): samples solved, elapsed, time left and rate.
 
-    def __init__(self, label: str, unit: str = "samples"):
-        self.label, self.unit = label, unit
-        self.t0 = time.perf_counter()
-        self.start_units: int | None = None
-        self.tty = sys.stderr.isatty()
+    The runner's first call comes after the cluster started and the trial was prepared: the clock
+    starts there, and chunks verified from an earlier run are the bar's starting point, not speed,
+    so rate and ETA come from the chunks solved in this session (none yet: '?'). Off a terminal it
+    prints the same line at every tenth instead of redrawing one; nothing with ``--quiet``.
+    ``seconds`` is the bar's final elapsed time, which the "done" line repeats."""
 
-    def line(self, done: int, total: int, units: int) -> str:
-        if self.start_units is None:
-            self.start_units = units  # chunks verified from an earlier run are not this run's rate
-        elapsed = time.perf_counter() - self.t0
-        width = 28
-        bar = "#" * int(width * done / max(total, 1))
-        head = f"{self.label} [{bar:<{width}}] {done}/{total} chunks, {units} {self.unit}"
-        if done >= total:
-            return f"{head} in {elapsed:.1f} s"
-        rate = (units - self.start_units) / elapsed if elapsed > 0 else 0.0
-        if rate <= 0:
-            return f"{head}, starting"
-        left = (total - done) * units / max(done, 1)
-        return f"{head}, {rate:,.0f} {self.unit}/s, ETA {left / rate:.0f} s"
+    FORMAT = "{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt}{unit} [{elapsed}<{remaining}, {rate_fmt}]"
+
+    def __init__(self, label: str, total: int, unit: str = " samples", file=None):
+        self.label, self.total, self.unit = label, int(total), unit
+        self.file = file if file is not None else sys.stderr
+        self.bar = None  # the live tqdm bar, on a terminal
+        self.t0: float | None = None
+        self.initial = self.n = 0
+        self.seconds: float | None = None
+        self._printed = -1  # off a terminal: the last tenth printed
+
+    def _start(self, units: int) -> None:
+        self.t0, self.initial, self.n = time.perf_counter(), units, units
+        if self.file.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=max(self.total, units), initial=units, desc=self.label, unit=self.unit,
+                            file=self.file, leave=True, dynamic_ncols=True, bar_format=self.FORMAT)
+
+    def line(self) -> str:
+        """The bar as one line of text (what a log file gets): tqdm's own formatting."""
+        from tqdm import tqdm
+
+        elapsed = time.perf_counter() - self.t0 if self.seconds is None else self.seconds
+        return tqdm.format_meter(self.n, max(self.total, self.n), elapsed, ncols=100, prefix=self.label,
+                                 unit=self.unit, bar_format=self.FORMAT, initial=self.initial)
 
     def __call__(self, done: int, total: int, units: int) -> None:
         if _QUIET:
             return
-        line = self.line(done, total, units)
-        if self.tty:
-            print("\r" + line, end="" if done < total else "\n", file=sys.stderr, flush=True)
-        elif done == total or done % max(total // 10, 1) == 0:
-            print(line, file=sys.stderr, flush=True)
+        if self.t0 is None:
+            self._start(units)
+        final = done >= total
+        if final:
+            self.total = units  # the run's own count (a tempered run's steps may differ from --samples)
+        self.n = units
+        if final:
+            self.seconds = time.perf_counter() - self.t0
+        if self.bar is not None:
+            if final:
+                self.bar.total = units
+            self.bar.update(units - self.bar.n)
+            if final:
+                self.close()
+        elif (tenth := 10 * done // max(total, 1)) > self._printed:
+            self._printed = tenth
+            print(self.line(), file=self.file, flush=True)
+
+    def close(self) -> None:
+        """End the bar's line (a finished bar keeps it; an interrupted one too, above the message)."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def write(self, msg: str) -> bool:
+        """A log line above a live bar (True), so the bar is redrawn below it rather than broken."""
+        if self.bar is None:
+            return False
+        self.bar.write(msg, file=self.file)
+        return True
 
 
 def _config(args) -> RunConfig:
@@ -163,19 +202,34 @@ def cmd_run(args) -> int:
 
     from . import api
 
+    global _BAR
     cfg = _apply_overrides(_apply_contact(_config(args), args), args)
     out = Path(args.out or Path("runs") / cfg.name)
-    run = api.run(cfg, out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log, verbose=args.verbose,
-                  progress=Progress(f"{cfg.trial.name}/{cfg.run.condition}"))
+    _BAR = progress = Progress(f"{cfg.trial.name}/{cfg.run.condition}", cfg.run.samples)
+    try:
+        run = api.run(cfg, out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log,
+                      verbose=args.verbose, progress=progress)
+    finally:
+        _BAR = None
+        progress.close()
     summary, diag = run.summary, run.summary.diagnostics
-    _log(f"done in {summary.seconds:.1f} s: {summary.samples} samples, {summary.chunks} chunks; knee peak "
-         f"ESS {diag['knee_peak']['ess']:.0f}, R-hat {diag['knee_peak']['rhat']:.3f}")
+    solving = "" if progress.seconds is None else f"solved in {_clock(progress.seconds)} (as the bar), "
+    _log(f"done: {summary.samples} samples, {summary.chunks} chunks; {solving}{summary.seconds:.1f} s in all with "
+         f"prepare; knee peak ESS {diag['knee_peak']['ess']:.0f}, R-hat {diag['knee_peak']['rhat']:.3f}")
     carried = diag["reserves"]["frames_carried"]
     if carried:
         _log(f"warning: in {len(carried)} frame(s) the analysed leg's reserves carry more than "
              f"{diag['reserves']['threshold']} (max {diag['reserves']['max']:.1f}); see {run.path}/diagnostics/")
-    print(run.path.resolve() / "results")
+    _log(f"next: mcmc-coord report {run.path}   (or: mcmc-coord export {run.path} --sample min-knee --out DIR)")
+    print(run.path.resolve())  # the folder report, export and open_run take
     return 0
+
+
+def _clock(seconds: float) -> str:
+    """Elapsed time as the bar shows it (tqdm's mm:ss)."""
+    from tqdm import tqdm
+
+    return tqdm.format_interval(seconds)
 
 
 def cmd_report(args) -> int:

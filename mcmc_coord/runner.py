@@ -179,6 +179,15 @@ def plan_differences(old: dict, new: dict) -> list[str]:
     return keys + sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
+def grows(old: dict, new: dict, weights: np.ndarray) -> bool:
+    """Whether plan ``new`` only adds samples to ``old`` (``--samples`` raised, nothing else
+    changed): every other key equal, and ``old``'s weights the first rows of ``new``'s, i.e. the
+    sampler's seeded stream continued. The added samples then extend the run in its folder."""
+    return (set(plan_differences(old, new)) <= {"samples", "weights_sha256", "run.samples"}
+            and new["samples"] > old["samples"]
+            and weights_digest(weights[:old["samples"]]) == old["weights_sha256"])
+
+
 def chunk_specs(run: Path, weights: np.ndarray, condition: str, chunk_size: int, conditions: SolverConditions,
                 first_index: int = 0, first_sample: int = 0) -> list[ChunkSpec]:
     """``weights`` cut into chunks of ``chunk_size``, numbered from ``first_index``, their samples
@@ -204,7 +213,7 @@ def pending_chunks(run: Path, manifest: dict | None, specs: list[ChunkSpec], tri
     for spec in specs:
         rec = done.get((trial_name, spec.condition, spec.index))
         key = spec.key(trial_name)
-        if rec and verify_chunk(key.results_path(run), rec["results"]["rows"], rec["results"]["sha256"]) \
+        if rec and rec["samples"] == spec.samples.size and verify_chunk(key.results_path(run), rec["results"]["rows"], rec["results"]["sha256"]) \
                 and verify_chunk(key.weights_path(run), rec["weights"]["rows"], rec["weights"]["sha256"]):
             continue
         todo.append(spec)
@@ -272,7 +281,9 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     if plan_key in runs and runs[plan_key] != this_plan:
         chunks_of_plan = [r for r in manifest.get("chunks", {}).values()
                           if (r["trial"], r["condition"]) == (trial.name, condition)]
-        if chunks_of_plan:  # results exist: never mix two settings in one folder
+        if chunks_of_plan and grows(runs[plan_key], this_plan, weights):
+            manifest.setdefault("complete", {}).pop(plan_key, None)  # a grown run's last chunk may be redone
+        elif chunks_of_plan:  # results exist: never mix two settings in one folder
             diff = plan_differences(runs[plan_key], this_plan)
             raise RunError(f"{run} already holds a different {plan_key} run (differs in: {', '.join(diff)}); "
                            "use another --out folder, or remove that one")

@@ -7,7 +7,7 @@ import argparse
 import pytest
 
 from mcmc_coord import cli
-from mcmc_coord.cli import Progress, build_parser, main
+from mcmc_coord.cli import build_parser, main
 
 from conftest import CONFIGS
 
@@ -40,16 +40,65 @@ def test_condition_has_choices():
     assert set(condition.choices) == {"unconstrained", "emg_constrained"}
 
 
-@pytest.mark.parametrize("done,total,units", [(0, 10, 0), (3, 10, 1500), (10, 10, 5000)])
-def test_progress_never_prints_nan(done, total, units):
+class _Clock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self):
+        return self.now
+
+
+def _progress(monkeypatch, total=5000):
+    """A Progress writing to a string (off a terminal: one line per tenth), on a clock the test moves."""
+    import io
+
+    clock = _Clock()
+    monkeypatch.setattr(cli.time, "perf_counter", clock)
+    out = io.StringIO()
+    return cli.Progress("t", total, file=out), out, clock
+
+
+def test_progress_never_prints_nan(monkeypatch):
     """Planted bug: an ETA computed before any rate exists ('ETA nan s')."""
-    line = Progress("t").line(done, total, units)
-    assert "nan" not in line.lower() and "inf" not in line.lower()
+    p, out, clock = _progress(monkeypatch)
+    for done, units in [(0, 0), (3, 1500), (10, 5000)]:
+        p(done, 10, units)
+        clock.now += 2.0
+    assert "nan" not in out.getvalue().lower() and "inf" not in out.getvalue().lower()
+    assert "?" in out.getvalue().splitlines()[0]  # no rate yet: no made-up ETA
 
 
-def test_progress_after_resume_does_not_count_verified_chunks_as_speed():
-    p = Progress("t")
-    assert "starting" in p.line(5, 10, 2500)  # five chunks verified from an earlier run: no rate yet
+def test_progress_clock_starts_at_the_first_chunk_and_skips_verified_ones(monkeypatch):
+    """Planted bugs: the clock started when the bar is made (before the cluster and the OpenSim
+    prepare: a 100 s prepare then shows as solving time); chunks verified from an earlier run
+    counted as this run's speed (rate 3000/2 s instead of 500/2 s)."""
+    p, out, clock = _progress(monkeypatch)
+    clock.now += 100.0  # cluster start and prepare
+    p(5, 10, 2500)  # five chunks verified from an earlier run
+    clock.now += 2.0
+    p(6, 10, 3000)
+    last = out.getvalue().splitlines()[-1]
+    assert "3000/5000 samples" in last and "[00:02<00:08, 250.00 samples/s]" in last, last
+
+
+def test_progress_final_line_and_seconds_agree(monkeypatch):
+    """The final line shows the run's own count and the elapsed time the "done" line repeats."""
+    p, out, clock = _progress(monkeypatch, total=5000)
+    p(0, 4, 0)
+    for k in range(1, 5):
+        clock.now += 1.5
+        p(k, 4, min(4 * 1300, 1300 * k) if k < 4 else 4990)  # a tempered run's count may differ
+    last = out.getvalue().splitlines()[-1]
+    assert "100%" in last and "4990/4990 samples" in last and "[00:06<00:00" in last, last
+    assert p.seconds == pytest.approx(6.0) and cli._clock(p.seconds) == "00:06"
+
+
+def test_progress_quiet_prints_nothing(monkeypatch):
+    p, out, clock = _progress(monkeypatch)
+    monkeypatch.setattr(cli, "_QUIET", True)
+    p(0, 2, 0)
+    p(2, 2, 10)
+    assert out.getvalue() == ""
 
 
 def test_set_overrides_reach_the_validated_config():

@@ -201,7 +201,7 @@ def test_external_cluster_started_after_submission_in_other_directories(tmp_path
     assert cli.poll() is None and chunks_done(run) < total, "the run finished before a worker could be killed"
 
     assert cli.wait(timeout=300) == 0, procs.err(cli)
-    assert Path(procs.out(cli).strip()) == run.resolve() / "results"
+    assert Path(procs.out(cli).strip()) == run.resolve()  # the folder report/export take
     assert_same_results(run, inline_run(CONFIG, samples, chunk), samples, uhlrich.n_frames)
     assert len(json.loads((run / "manifest.json").read_text())["chunks"]) == total
     for cwd in (cwd1, cwd2):

@@ -84,8 +84,42 @@ def test_a_different_plan_in_the_same_folder_is_refused(tmp_path):
     run(trial, tmp_path, n=10)
     before = (tmp_path / "manifest.json").read_text()
     with pytest.raises(RunError, match="differs in: samples, weights_sha256"):
-        run(trial, tmp_path, n=12)
+        run(trial, tmp_path, n=8)  # fewer samples: not a continuation
+    cfg = config_from_dict(RAW, "synthetic")
+    with pytest.raises(RunError, match="differs in: samples, weights_sha256"):  # more, of another stream
+        execute(cfg, trial, weights_for(trial, 12, seed=1), tmp_path, condition="unconstrained",
+                sampler_info={"name": "iid"})
     assert (tmp_path / "manifest.json").read_text() == before
+
+
+def test_a_run_grown_by_samples_equals_a_fresh_run_bit_for_bit(tmp_path):
+    """``--samples 30`` on a finished 20-sample run: the same seeded stream continues, the
+    partial last chunk (4 of 8 samples) is redone whole, and the folder then holds what a fresh
+    30-sample run holds. Planted bugs: a partial chunk kept as verified (samples 20-23 missing);
+    growth refused as a different plan; growth allowed from another seed's stream (above)."""
+    trial = synthetic_trial()
+    calls = []
+
+    def counting_map(task, specs):
+        for spec in specs:
+            calls.append(spec.index)
+            yield task(spec, trial)
+
+    def go(out, n, **kw):
+        cfg = config_from_dict({**RAW, "run": {"chunk_size": 8, "samples": n}}, "synthetic")  # as --samples sets it
+        return execute(cfg, trial, weights_for(trial, n), out, condition="unconstrained",
+                       sampler_info={"name": "iid"}, **kw)
+
+    go(tmp_path / "grown", 20)
+    manifest = go(tmp_path / "grown", 30, map_fn=counting_map)
+    assert calls == [2, 3]  # the old 4-sample chunk 2 again, then the new chunk 3
+    assert manifest["plans"]["synthetic/unconstrained"]["samples"] == 30
+    go(tmp_path / "fresh", 30)
+    order = [("sample", "ascending"), ("frame", "ascending")]
+    grown, fresh = read_results(tmp_path / "grown").sort_by(order), read_results(tmp_path / "fresh").sort_by(order)
+    assert grown.num_rows == 30 * trial.n_frames
+    assert grown.equals(fresh)
+    assert read_weights(tmp_path / "grown").sort_by("sample").equals(read_weights(tmp_path / "fresh").sort_by("sample"))
 
 
 def test_same_seed_same_bytes(tmp_path):
