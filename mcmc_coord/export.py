@@ -3,10 +3,14 @@
 ``export_strategy(run, sample, fmt, out)`` picks one sample of one (trial, condition) of a run
 folder and writes four tables, read straight from the run's Parquet files:
 
-- ``activation``: muscle activations (0-1), labelled ``/forceset/<muscle>/activation`` as
-  OpenSim's state names (Moco, StaticOptimization), ``inDegrees=no``;
-- ``force``: muscle tendon forces (N), then reserve actuations (N.m, N for translations)
-  labelled ``<coordinate>_reserve``, the columns of StaticOptimization's ``_force.sto``;
+- ``activation``: a states file the OpenSim GUI plays: every model coordinate's value
+  (``/jointset/<joint>/<coordinate>/value``, rad or m, the filtered kinematics the run solved;
+  ``inDegrees=no``), then the muscle activations (0-1), ``/forceset/<muscle>/activation``, as
+  OpenSim's state names (Moco, StaticOptimization);
+- ``force``: muscle tendon forces (N), then reserve actuations (N.m, N for translations), the
+  columns of StaticOptimization's ``_force.sto``: a reserve is named as the configured actuator
+  file (``reserves.actuators``, the dataset's ForceSet) names its CoordinateActuator, else
+  ``<coordinate>_reserve`` as the model mcmc_coord builds names it;
 - ``reaction``: joint contact forces (N) in JointReaction's ReactionLoads naming,
   ``<joint>_on_<body>_in_<frame>_fx|fy|fz``, plus ``..._resultant`` (the run's resultant, on
   which the knee selection is made). The run stores no reaction moments or application points,
@@ -223,6 +227,65 @@ def model_path(config: dict) -> Path | None:
     return data_path(base, trial["model"], "trial.model")
 
 
+def model_coordinate_joints(model_path: Path) -> dict[str, str]:
+    """coordinate -> its joint, from an ``.osim`` file (OpenSim 4 and 3.3 formats)."""
+    root = ET.parse(model_path).getroot()
+    out = {}
+    for joint in root.findall(".//JointSet/objects/*"):  # 4.x
+        for coord in joint.findall("coordinates/Coordinate"):
+            out[coord.get("name")] = joint.get("name")
+    for joint in root.findall(".//BodySet/objects/Body/Joint/*"):  # 3.3: CoordinateSet inside the joint
+        for coord in joint.findall("CoordinateSet/objects/Coordinate"):
+            out.setdefault(coord.get("name"), joint.get("name"))
+    return out
+
+
+def coordinate_labels(coordinates: list[str], config: dict) -> tuple[list[str], list[str]]:
+    """``/jointset/<joint>/<coordinate>/value`` state names of the coordinates, and notes. Without
+    the model the bare coordinate names are written (OpenSim's pre-4.0 column naming) with a note."""
+    joints, notes, path = {}, [], None
+    try:
+        path = model_path(config)
+        joints = model_coordinate_joints(path) if path is not None else {}
+    except (OSError, ET.ParseError, ConfigError) as exc:
+        notes.append(f"model {path} could not be read ({exc.__class__.__name__})")
+    missing = [c for c in coordinates if c not in joints]
+    if missing:
+        notes.append(f"joints of coordinate(s) {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''} not "
+                     f"found (model: {path or 'no data root'}); their state columns carry the bare coordinate name")
+    return [f"/jointset/{joints[c]}/{c}/value" if c in joints else c for c in coordinates], notes
+
+
+def reserve_labels(coordinates: list[str], config: dict) -> tuple[list[str], list[str]]:
+    """The reserves' column names: the actuator file's CoordinateActuator of each coordinate (the
+    dataset's own ForceSet names), else ``<coordinate>_reserve`` (the model mcmc_coord builds);
+    and notes on the file's actuators that are no coordinate's reserve."""
+    from .datasets import data_path, data_root, ensure_inside
+
+    rel = config.get("reserves", {}).get("actuators")
+    trial = config.get("trial", {})
+    root = data_root(required=False)
+    names, others, notes = {}, [], []
+    if rel and root is not None and trial.get("dataset"):
+        path = data_path(ensure_inside(Path(root), Path(root) / trial["dataset"], "trial.dataset"), rel,
+                         "reserves.actuators")
+        try:
+            for node in ET.parse(path).getroot().iter():
+                if node.tag == "CoordinateActuator" and (node.findtext("coordinate") or "").strip():
+                    names[node.findtext("coordinate").strip()] = node.get("name")
+                elif node.tag in ("PointActuator", "TorqueActuator") and node.get("name"):
+                    others.append(node.get("name"))
+        except (OSError, ET.ParseError) as exc:
+            notes.append(f"actuator file {path} could not be read ({exc.__class__.__name__}); reserves are "
+                         "named <coordinate>_reserve")
+    labels = [names.get(c, f"{c}_reserve") for c in coordinates]
+    if others:
+        own = [lab for c, lab in zip(coordinates, labels) if c not in names]
+        notes.append(f"{rel} also holds {', '.join(others)} (Point/TorqueActuators, not a coordinate's reserve): "
+                     f"the run solved CoordinateActuators in their place, exported as {', '.join(own)}")
+    return labels, notes
+
+
 def reaction_prefixes(joints: list[str], config: dict) -> tuple[dict[str, str], list[str]]:
     """joint -> ``<joint>_on_<body>_in_<frame>`` as JointReaction names its columns, and notes.
 
@@ -260,19 +323,26 @@ def _columns(rows: pa.Table, names: list[str]) -> np.ndarray:
 
 
 def strategy_tables(rows: pa.Table, info: dict, prefixes: dict[str, str],
-                    weights: tuple[tuple[str, ...], np.ndarray]) -> list[ExportTable]:
-    """activation, force (muscles then reserves), reaction and weights tables of one sample."""
+                    weights: tuple[tuple[str, ...], np.ndarray], reserves: list[str] | None = None,
+                    states: tuple[list[str], np.ndarray] | None = None) -> list[ExportTable]:
+    """activation (coordinates ``states``, then activations), force (muscles then reserves, named
+    ``reserves``), reaction and weights tables of one sample."""
     muscles, coords, joints = info["muscles"], info["coordinates"], info["joints"]
+    reserves = reserves or [f"{c}_reserve" for c in coords]
     time = rows["time"].to_numpy()
+    act_labels = [f"/forceset/{m}/activation" for m in muscles]
+    act = _columns(rows, [f"act_{m}" for m in muscles])
+    if states is not None:  # float64 coordinates before the float32 activations: each keeps its digits
+        act_labels = states[0] + act_labels
+        act = np.column_stack([np.asarray(states[1], dtype=np.float64), act.astype(np.float64)])
     reaction_labels, reaction_cols = [], []
     for j in joints:
         for axis, suffix in (("x", "fx"), ("y", "fy"), ("z", "fz"), ("res", "resultant")):
             reaction_labels.append(f"{prefixes[j]}_{suffix}")
             reaction_cols.append(f"jcf_{j}_{axis}")
     return [
-        ExportTable("activation", tuple(f"/forceset/{m}/activation" for m in muscles),
-                    _columns(rows, [f"act_{m}" for m in muscles]), time),
-        ExportTable("force", tuple(muscles) + tuple(f"{c}_reserve" for c in coords),
+        ExportTable("activation", tuple(act_labels), act, time),
+        ExportTable("force", tuple(muscles) + tuple(reserves),
                     _columns(rows, [f"force_{m}" for m in muscles] + [f"reserve_{c}" for c in coords]), time),
         ExportTable("reaction", tuple(reaction_labels), _columns(rows, reaction_cols), time),
         ExportTable("weights", weights[0], weights[1]),
@@ -363,7 +433,16 @@ def export_strategy(run: str | Path, sample: str | int = "ref", fmt: str = "sto"
     config = (read_manifest(run) or {}).get("config", {})
     prefixes, notes = reaction_prefixes(info["joints"], config)
     notes.append("reaction moments (_mx, _my, _mz) and points (_px, _py, _pz) are not stored in the run")
-    tables = strategy_tables(rows, info, prefixes, sample_weights(run, trial, number))
+    reserves, reserve_notes = reserve_labels(info["coordinates"], config)
+    notes += reserve_notes
+    states = None
+    if "q" in info:
+        labels, state_notes = coordinate_labels(info["all_coordinates"], config)
+        states, notes = (labels, np.asarray(info["q"], dtype=float)), notes + state_notes
+    else:
+        notes.append("this run folder predates stored coordinates: the states file holds activations only "
+                     "(run the same command again to add them)")
+    tables = strategy_tables(rows, info, prefixes, sample_weights(run, trial, number), reserves, states)
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"{trial}_{condition}_sample{number}"
     result = ExportResult(run, trial, condition, number, str(wanted), criterion, knee,

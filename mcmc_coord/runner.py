@@ -250,6 +250,8 @@ def write_trial_info(run: Path, trial: PreparedTrial) -> Path:
     info = {"name": trial.name, "leg": trial.leg, "body_weight_n": trial.body_weight_n, "time": trial.time.tolist(),
             "grf_vertical": trial.grf_vertical.tolist(), "muscles": list(trial.muscles),
             "coordinates": list(trial.coordinates), "joints": list(trial.joints), "tendon": trial.tendon,
+            # every model coordinate's value per frame (rad, m): an exported states file plays in the GUI
+            "all_coordinates": list(trial.all_coordinates), "q": np.asarray(trial.q, dtype=float).tolist(),
             "max_isometric_force": trial.max_isometric_force.tolist(), "effects": trial.effects,
             "cache_key": trial.cache_key}
     return write_json_atomic(RunLayout(run).trial_info(trial.name), info)

@@ -47,6 +47,7 @@ def six_joint_trial():
     A = t.n_muscles + len(t.coordinates)
     return dataclasses.replace(
         t, muscles=tuple(f"{m}_{s}" for s in "lr" for m in MUSCLES), joints=JOINTS,
+        q=np.random.default_rng(11).uniform(-1, 1, (FRAMES, len(t.all_coordinates))),
         reaction_base=rng.normal(0, 300, (FRAMES, len(JOINTS), 6)),
         reaction_map=rng.normal(0, 0.8, (FRAMES, len(JOINTS), 6, A)))
 
@@ -67,10 +68,14 @@ def write_model(path):
             child_socket = f"{child}_offset"
         frames += (f"<PhysicalOffsetFrame name='{parent}_offset'><socket_parent>../../bodyset/{parent}"
                    "</socket_parent></PhysicalOffsetFrame>")
+        coord = {"hip": "hip_flexion", "walker_knee": "knee_angle", "ankle": "ankle_angle"}[kind] + f"_{leg}"
         joints.append(f"<CustomJoint name='{name}'><socket_parent_frame>{parent}_offset</socket_parent_frame>"
-                      f"<socket_child_frame>{child_socket}</socket_child_frame><frames>{frames}</frames></CustomJoint>")
+                      f"<socket_child_frame>{child_socket}</socket_child_frame><frames>{frames}</frames>"
+                      f"<coordinates><Coordinate name='{coord}'/></coordinates></CustomJoint>")
+    pelvis = ("<CustomJoint name='ground_pelvis'><coordinates><Coordinate name='pelvis_tilt'/>"
+              "<Coordinate name='pelvis_ty'/></coordinates></CustomJoint>")
     path.write_text("<?xml version='1.0'?><OpenSimDocument Version='40000'><Model name='m'><JointSet><objects>"
-                    + "".join(joints) + "</objects></JointSet></Model></OpenSimDocument>")
+                    + pelvis + "".join(joints) + "</objects></JointSet></Model></OpenSimDocument>")
 
 
 def rewrite_chunk(run, path, table):
@@ -161,9 +166,15 @@ def test_sto_files_read_by_opensim_hold_the_parquet_values(run, tmp_path):
     coords = six_joint_trial().coordinates
 
     labels, time, data = opensim_table(res.files["activation"])
-    assert labels == [f"/forceset/{m}/activation" for m in muscles]
+    trial = six_joint_trial()
+    joint = {"pelvis": "ground_pelvis", "hip": "hip", "knee": "walker_knee", "ankle": "ankle"}
+    states = [f"/jointset/{joint[c.split('_')[0]]}_{c[-1]}/{c}/value" if not c.startswith("pelvis")
+              else f"/jointset/ground_pelvis/{c}/value" for c in trial.all_coordinates]
+    assert labels == states + [f"/forceset/{m}/activation" for m in muscles]  # the GUI plays a states file
     np.testing.assert_array_equal(time, rows["time"].to_numpy())
-    np.testing.assert_array_equal(as_stored(data), np.column_stack([rows[f"act_{m}"].to_numpy() for m in muscles]))
+    np.testing.assert_array_equal(data[:, :len(states)], trial.q)  # the coordinates, exactly
+    np.testing.assert_array_equal(as_stored(data[:, len(states):]),
+                                  np.column_stack([rows[f"act_{m}"].to_numpy() for m in muscles]))
     assert "inDegrees=no" in res.files["activation"].read_text().split("endheader")[0]
 
     labels, _, data = opensim_table(res.files["force"])
@@ -226,9 +237,10 @@ def test_csv_and_mat_round_trip(run, tmp_path):
     mat = loadmat(mat_res.files["mat"])
     act = mat["activation"][0, 0]
     names = [str(c[0]) for c in act["colheaders"][0]]
-    assert names[0] == "/forceset/vaslat_l/activation" and act["data"].shape == (FRAMES, len(names))
+    k = names.index("/forceset/vaslat_l/activation")  # after the coordinates' states
+    assert names[0] == "/jointset/ground_pelvis/pelvis_tilt/value" and act["data"].shape == (FRAMES, len(names))
     np.testing.assert_array_equal(act["time"][:, 0], rows["time"].to_numpy())
-    np.testing.assert_array_equal(as_stored(act["data"][:, 0]), rows["act_vaslat_l"].to_numpy())
+    np.testing.assert_array_equal(as_stored(act["data"][:, k]), rows["act_vaslat_l"].to_numpy())
     wt = read_weights(run)
     wt = wt.filter(pc.equal(wt["sample"], 7))
     w = mat["weights"][0, 0]
@@ -285,6 +297,27 @@ def test_body_names_of_the_real_models(data_dir):
         bodies = model_joint_bodies(data_dir / rel)
         assert bodies["walker_knee_l"] == ("femur_l", "tibia_l")
         assert bodies["patellofemoral_r"] == ("femur_r", "patella_r") and bodies["ankle_r"] == ("tibia_r", "talus_r")
+
+
+def test_reserves_take_the_actuator_files_names(run, tmp_path, data_root):
+    """Reserves are named as the configured actuator file (the dataset's ForceSet) names its
+    CoordinateActuators; coordinates it lacks keep ``<coordinate>_reserve``, and its pelvis
+    residuals (Point/TorqueActuators, which the run does not solve) are named in a note.
+    Catches: reserve columns named <coordinate>_reserve whatever the model's force set says."""
+    folder = tmp_path / "run"
+    shutil.copytree(run, folder)
+    manifest = read_manifest(folder)
+    manifest["config"].setdefault("reserves", {})["actuators"] = "ForceSet.xml"
+    write_manifest(folder, manifest)
+    (data_root / "synth" / "ForceSet.xml").write_text(
+        "<OpenSimDocument><ForceSet><objects><PointActuator name='FX_residual'><body>pelvis</body></PointActuator>"
+        "<CoordinateActuator name='HFL_l'><coordinate>hip_flexion_l</coordinate><optimal_force>2.5</optimal_force>"
+        "</CoordinateActuator></objects></ForceSet></OpenSimDocument>")
+    res = export_strategy(folder, "ref", "csv", tmp_path / "out")
+    header = res.files["force"].read_text().splitlines()[0].split(",")
+    coords = six_joint_trial().coordinates
+    assert header[-len(coords):] == ["HFL_l" if c == "hip_flexion_l" else f"{c}_reserve" for c in coords]
+    assert any("FX_residual" in n and "pelvis_tilt_reserve" in n for n in res.notes)
 
 
 def test_missing_model_falls_back_with_a_note(run, tmp_path, monkeypatch):
