@@ -1,9 +1,15 @@
 """Figures in the style of the Monte Carlo paper (matplotlib). Each returns a Figure.
 
+Conventions (tests/test_figures.py checks them on every figure the reports draw): every line is
+in a legend, and legends sit outside the data (beside or below the axes); every numeric axis says
+its unit in parentheses ("(-)" for ratios and weights); percentage changes, which span -100 % to
+thousands of per cent, go on a symmetric-log axis, so a +3000 % bar does not flatten a -18 % one.
+
 The backend is left to the caller: notebooks keep their inline one; the command line, which
 only writes files, selects Agg (``cli``)."""
 from __future__ import annotations
 
+import matplotlib.patheffects as path_effects
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -18,10 +24,10 @@ def band_axes(ax, pct, curves, peaks, colour="#303030", label=None, reference=0)
     ax.fill_between(pct, b["min"], b["max"], color=colour, alpha=0.18, lw=0, label=f"{label or ''} all solutions".strip())
     ax.fill_between(pct, b["p10"], b["p90"], color=colour, alpha=0.45, lw=0, label="10th-90th percentile")
     ax.plot(pct, b["median"], "--", color=colour, lw=1.2, label="median")
-    ax.plot(pct, b["reference"], color="white", lw=1.6)
-    ax.plot(pct, b["reference"], color=colour, lw=0.6, label="reference (all weights 1)")
-    for p in peaks:
-        ax.axvline(pct[p], color="#c0392b", lw=0.8)
+    halo = [path_effects.Stroke(linewidth=1.8, foreground="white"), path_effects.Normal()]  # visible on the band
+    ax.plot(pct, b["reference"], color=colour, lw=0.6, label="reference (all weights 1)", path_effects=halo)
+    for k, p in enumerate(peaks):
+        ax.axvline(pct[p], color="#c0392b", lw=0.8, label="vertical GRF peaks" if k == 0 else "_peak")
     ax.set_xlim(0, 100)
     ax.set_xlabel("stance (%)")
     return b
@@ -36,10 +42,21 @@ def band_figure(bands: Bands, kinds=("hip", "knee", "ankle"), title: str | None 
                   reference=bands.reference)
         ax.set_title(f"{kind} ({bands.joints[kind]})")
         ax.set_ylabel("contact force (BW)")
-    axes[0].legend(fontsize=7, loc="upper left")
     fig.suptitle(title or f"{bands.trial}: {bands.samples.size} solutions, {bands.condition}", fontsize=10)
-    fig.tight_layout()
+    legend_below(fig, axes[0])
     return fig
+
+
+def legend_below(fig, ax, ncol: int = 5):
+    """One legend for the figure, under the axes (never over the bands)."""
+    handles, labels = ax.get_legend_handles_labels()
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=min(ncol, len(labels)), fontsize=7, frameon=False)
+
+
+def legend_beside(ax, **kw):
+    """The axes' legend to the right of its data."""
+    return ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kw)
 
 
 def comparison_figure(unconstrained: Bands, constrained: Bands, kind: str = "knee"):
@@ -50,7 +67,8 @@ def comparison_figure(unconstrained: Bands, constrained: Bands, kind: str = "kne
                   reference=b.reference)
     ax.set_ylabel(f"{kind} contact force (BW)")
     ax.set_title(f"{unconstrained.trial}: {kind}")
-    ax.legend(fontsize=7)
+    fig.set_size_inches(7.8, 3.6)
+    legend_beside(ax)
     fig.tight_layout()
     return fig
 
@@ -67,11 +85,13 @@ def radar_figure(ratios: dict[str, float], title: str = "band width ratio EMG / 
     ax.set_xticks(angles)
     ax.set_xticklabels(names, fontsize=8)
     ax.set_ylim(0, max(1.0, max(values) * 1.1))
+    ax.set_ylabel("ratio (-)", labelpad=18, fontsize=8)
     ax.set_title(title, fontsize=9)
     return fig
 
 
-def boxplot_figure(groups: dict[str, dict[str, list[float]]], ylabel: str, title: str):
+def boxplot_figure(groups: dict[str, dict[str, list[float]]], ylabel: str, title: str, symlog: bool = False,
+                   xlabel: str = "muscle"):
     """groups: series name -> {category -> values}; side by side boxes per category."""
     cats = sorted({c for g in groups.values() for c in g})
     fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(cats)), 3.6))
@@ -83,25 +103,33 @@ def boxplot_figure(groups: dict[str, dict[str, list[float]]], ylabel: str, title
         bp = ax.boxplot(values, positions=pos, widths=width * 0.9, patch_artist=True, showfliers=False)
         for patch in bp["boxes"]:
             patch.set(facecolor=colours[k % len(colours)], alpha=0.5)
+        for artist in (a for part in bp.values() for a in part):
+            artist.set_gid("boxplot")  # parts of a box: the series' legend entry stands for them
         ax.plot([], [], color=colours[k % len(colours)], lw=6, alpha=0.5, label=name)
-    return _categorical(fig, ax, cats, ylabel, title)
+    return _categorical(fig, ax, cats, ylabel, title, symlog, xlabel)
 
 
 COLOURS_SERIES = ["#1f5fbf", "#c0392b", "#27ae60", "#8e44ad"]
 
 
-def _categorical(fig, ax, cats, ylabel, title):
-    ax.axhline(0, color="k", lw=0.6)
+def _categorical(fig, ax, cats, ylabel, title, symlog: bool = False, xlabel: str = "muscle"):
+    ax.axhline(0, color="k", lw=0.6, label="reference (0)")
+    if symlog:  # -100 % ... thousands of %: linear within +-10 %, logarithmic beyond
+        ax.set_yscale("symlog", linthresh=10.0)
+        ax.yaxis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v:,.0f}"))
     ax.set_xticks(np.arange(len(cats)))
     ax.set_xticklabels(cats, rotation=45, ha="right", fontsize=8)
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7)
+    fig.set_size_inches(fig.get_size_inches()[0] + 1.8, fig.get_size_inches()[1])
+    legend_beside(ax)
     fig.tight_layout()
     return fig
 
 
-def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str):
+def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str, symlog: bool = False,
+               xlabel: str = "muscle"):
     """Grouped bars: series name -> {category -> value} (one subject)."""
     cats = list(next(iter(series.values())))
     fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(cats)), 3.4))
@@ -110,10 +138,10 @@ def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str):
     for k, (name, data) in enumerate(series.items()):
         pos = np.arange(len(cats)) + (k - (len(series) - 1) / 2) * width
         ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colours[k % len(colours)], alpha=0.7, label=name)
-    return _categorical(fig, ax, cats, ylabel, title)
+    return _categorical(fig, ax, cats, ylabel, title, symlog, xlabel)
 
 
-def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str):
+def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str, ylabel: str = "strategy"):
     """Weights (levels 1, 10, 100) of extreme strategies: one row per subject."""
     names = list(rows)
     data = np.log10(np.array([rows[n] for n in names], dtype=float))
@@ -125,6 +153,9 @@ def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str)
     ax.set_xticklabels([c.rsplit("_", 1)[0] for c in columns], rotation=90, fontsize=7)
     cbar = fig.colorbar(im, ax=ax, ticks=[0, 1, 2])
     cbar.ax.set_yticklabels(["1", "10", "100"])
+    cbar.set_label("weight (-)")
+    ax.set_xlabel("muscle")
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
@@ -174,8 +205,10 @@ def subject_radar_figure(ratios: dict[str, float], joint: str = "knee",
         ax.axhline(1.0, color="#303030", ls="--", lw=0.8, label="unconstrained (reference)")
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels(names, fontsize=7, rotation=20)
-        ax.set_ylabel(f"{joint} band width ratio")
-        ax.legend(fontsize=7)
+        ax.set_ylabel(f"{joint} band width ratio (-)")
+        ax.set_xlabel("unit")
+        fig.set_size_inches(fig.get_size_inches()[0] + 2.0, 3.2)
+        legend_beside(ax)
         ax.set_title(title or f"{joint} band width ratio EMG / unconstrained", fontsize=9)
         fig.tight_layout()
         return fig
@@ -188,7 +221,8 @@ def subject_radar_figure(ratios: dict[str, float], joint: str = "knee",
     ax.set_xticks(angles)
     ax.set_xticklabels(names, fontsize=7)
     ax.set_ylim(0, max(1.1, max(values) * 1.1))
-    ax.legend(fontsize=7, loc="lower right", bbox_to_anchor=(1.15, -0.1))
+    ax.set_ylabel("ratio (-)", labelpad=18, fontsize=8)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.05, 1.1))
     ax.set_title(title or f"{joint} band width ratio EMG / unconstrained, per unit", fontsize=9)
     return fig
 
@@ -199,16 +233,19 @@ def trace_figure(trace: np.ndarray, adapt_steps: int, ladder_history: np.ndarray
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.5, 3.2), gridspec_kw={"width_ratios": [3, 1.2]})
     steps = np.arange(trace.shape[1])
     for c in range(trace.shape[0]):
-        ax.plot(steps, trace[c], lw=0.6, alpha=0.8)
+        ax.plot(steps, trace[c], lw=0.6, alpha=0.8, label=f"chain {c}")
     ax.axvspan(0, adapt_steps, color="#cccccc", alpha=0.5, lw=0, label="ladder adapting (not in diagnostics)")
-    ax.set_xlabel("step")
+    ax.set_xlabel("step (-)")
     ax.set_ylabel(label)
     ax.set_title("cold chain, one line per chain", fontsize=9)
-    ax.legend(fontsize=7, loc="best")
-    bx.plot(np.asarray(ladder_history), lw=1.0)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=min(6, trace.shape[0] + 1), frameon=False)
+    history = np.asarray(ladder_history)
+    for r, line in enumerate(history.T if history.ndim == 2 else [history]):
+        bx.plot(line, lw=1.0, label=f"rung {r}")
     bx.set_yscale("log")
-    bx.set_xlabel("swap round while adapting")
-    bx.set_ylabel("inverse temperature")
+    bx.set_xlabel("swap round while adapting (-)")
+    bx.set_ylabel("inverse temperature (-)")
+    bx.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     bx.set_title("ladder", fontsize=9)
     fig.tight_layout()
     return fig

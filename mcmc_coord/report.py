@@ -73,10 +73,10 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
         parts.append(f"<h3>{html.escape(trial)} / {html.escape(condition)}: {s['samples']} solutions</h3>")
         parts.append(figure_html(figures.band_figure(b), files, f"{trial}_{condition}_bands"))
         parts.append("<p>Knee band at the two peaks of the vertical GRF (BW; Table 2 of the Monte Carlo paper):</p>")
-        parts.append(html_table(["", "band width", "min", "max", "10-90 width"],
+        parts.append(html_table(["GRF peak", "band width (BW)", "min (BW)", "max (BW)", "10-90 width (BW)"],
                             [[k, v["bandwidth"], v["min"], v["max"], v["bandwidth_10_90"]] for k, v in t2.items()]))
         parts.append("<p>Band width over stance, mean &plusmn; SD (BW; Table 3):</p>")
-        parts.append(html_table(["joint", "all solutions", "10-90 percentile"],
+        parts.append(html_table(["joint", "all solutions (BW)", "10-90 percentile (BW)"],
                             [[k, f"{v['mean']:.2f} ± {v['sd']:.2f}", f"{v['mean_10_90']:.2f} ± {v['sd_10_90']:.2f}"]
                              for k, v in t3.items()]))
         f6, f5 = s["fig6_peak_differences_bw"], s["fig5_cross_joint_pct"]
@@ -94,13 +94,13 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                          f"some stance point of the analysed leg (max {dep['max_reserve_nm']:.2f} N.m"
                          f"{'; the reference is one of them' if dep['reference_flagged'] else ''}). Mean band width "
                          "with and without them (BW):</p>")
-            parts.append(html_table(["joint", "all", "without flagged", "share from flagged (%)"],
+            parts.append(html_table(["joint", "all (BW)", "without flagged (BW)", "share from flagged (%)"],
                                 [[k, v["all"], v["without_flagged"], v["share_from_flagged_pct"]]
                                  for k, v in dep["bandwidth_mean_bw"].items()]))
         muscles = s["fig78_knee_muscle_impulse_pct"]
         parts.append(figure_html(figures.bar_figure(
             {f"{k.replace('_', ' ')} impulse": d for k, d in muscles.items()},
-            "impulse change vs reference (%)", "knee muscles of the extreme strategies (Figs. 7-8)"),
+            "impulse change vs reference (%)", "knee muscles of the extreme strategies (Figs. 7-8)", symlog=True),
             files, f"{trial}_{condition}_knee_muscles"))
         w = s["fig9_weights"]
         parts.append(figure_html(figures.heatmap_figure({"min knee": w["min_knee"], "max knee": w["max_knee"]},
@@ -116,7 +116,7 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
         parts.append(figure_html(figures.comparison_figure(u, c), files, f"{trial}_knee_comparison"))
         parts.append(figure_html(figures.radar_figure(comp["bandwidth_ratio"]), files, f"{trial}_bandwidth_ratio"))
         rad = comp["rad_knee_pct"]
-        parts.append(html_table(["", "hip", "knee", "ankle"],
+        parts.append(html_table(["EMG / unconstrained (-)", "hip", "knee", "ankle"],
                             [["band width ratio, stance", *[comp["bandwidth_ratio"][k] for k in ("hip", "knee", "ankle")]],
                              ["band width ratio, between peaks",
                               *[comp["bandwidth_ratio_between_peaks"][k] for k in ("hip", "knee", "ankle")]]]))
@@ -159,7 +159,7 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     cfg = manifest.get("config", {})
     body.append('<p class="note">Contact forces are resultants on the child body, in body weights; '
                 "stance is normalised to 101 points (vertical GRF of the analysed foot above 20 N); impulses are "
-                "areas under the normalised curves. Reference = sample 0, all weights 1.</p>")
+                "areas under the normalised curves (BW x % stance). Reference = sample 0, all weights 1.</p>")
     changed = sorted({k.split("/", 1)[0] for k, plan in manifest.get("plans", {}).items() if plan.get("effects")})
     if changed:  # from what the run applied, not from the trial's name
         body.append(f'<p class="note"><b>{html.escape(", ".join(changed))}: the model carries simulated changes '
@@ -175,8 +175,12 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
             if diag.is_file():
                 d = json.loads(diag.read_text())
                 body.append(f"<h4>sampler diagnostics ({html.escape(condition)})</h4>")
-                rows = [[k, d[k]["ess"], d[k]["rhat"], d[k]["min"], d[k]["max"]] for k in ("knee_peak", "knee_impulse")]
-                body.append(html_table(["statistic", "ESS", "split R-hat", "min", "max"], rows))
+                # ESS and R-hat only for the impulse: its range, over the window in BW s, is in
+                # diagnostics.json; this page's impulses are over normalised stance (BW x % stance)
+                rows = [["knee peak", d["knee_peak"]["ess"], d["knee_peak"]["rhat"], d["knee_peak"]["min"],
+                         d["knee_peak"]["max"]], ["knee impulse", d["knee_impulse"]["ess"], d["knee_impulse"]["rhat"],
+                                                  "-", "-"]]
+                body.append(html_table(["statistic", "ESS (samples)", "split R-hat (-)", "min (BW)", "max (BW)"], rows))
                 curve = d["bandwidth_vs_samples_bw"]
                 body.append(html_table(["samples"] + list(curve), [["knee band width (BW)"] + list(curve.values())]))
                 if "acceptance" in d:
@@ -185,7 +189,9 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     for key, plan in plans.items():
         body.append(f"<p><b>{html.escape(key)}</b>: {plan['samples']} samples, sampler "
                     f"{html.escape(json.dumps({k: v for k, v in plan['sampler'].items() if k != 'sampled_muscles'}))}</p>")
-    body.append(f"<pre>{html.escape(json.dumps({'config': cfg, 'versions': manifest.get('versions', {})}, indent=1))}</pre>")
+    config_json = json.dumps({"config": cfg, "versions": manifest.get("versions", {})}, indent=1)
+    body.append(f"<details><summary>configuration and versions (JSON)</summary><pre>{html.escape(config_json)}</pre>"
+                "</details>")
     page = f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(run.name)}</title>" \
            f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>"
     out.write_text(page)
@@ -227,11 +233,15 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
     for g, names in cohort.groups.items():
         fig6[g] = {k: [subjects[n][k] for n in names] for k in ("fig6_max_minus_ref_peak1", "fig6_max_minus_ref_peak2",
                                                                   "fig6_min_minus_ref_peak1", "fig6_min_minus_ref_peak2")}
-    body.append(figure_html(figures.boxplot_figure(fig6, "BW", "extreme knee strategies minus reference at the peaks (Fig. 6)")))
+    body.append(figure_html(figures.boxplot_figure(fig6, "difference from reference (BW)",
+                                                   "extreme knee strategies minus reference at the peaks (Fig. 6)",
+                                                   xlabel="strategy and GRF peak")))
     fig5 = {g: {k: [subjects[n][k] for n in names] for k in ("fig5_hip_min_knee_pct", "fig5_ankle_min_knee_pct",
                                                               "fig5_hip_max_knee_pct", "fig5_ankle_max_knee_pct")}
             for g, names in cohort.groups.items()}
-    body.append(figure_html(figures.boxplot_figure(fig5, "%", "hip and ankle impulse of the extreme knee strategies (Fig. 5)")))
+    body.append(figure_html(figures.boxplot_figure(fig5, "impulse vs band extreme (%)",
+                                                   "hip and ankle impulse of the extreme knee strategies (Fig. 5)",
+                                                   symlog=True, xlabel="joint and strategy")))
     for which in ("min_knee", "max_knee"):
         data = {}
         for g, names in cohort.groups.items():
@@ -241,14 +251,16 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
                     vals.setdefault(m.rsplit("_", 1)[0], []).append(v)
             data[g] = vals
         body.append(figure_html(figures.boxplot_figure(data, "impulse change vs reference (%)",
-                                                f"knee muscles, {which.replace('_', ' ')} strategy (Figs. 7-8)")))
+                                                f"knee muscles, {which.replace('_', ' ')} strategy (Figs. 7-8)",
+                                                symlog=True)))
         rows, columns = {}, None
         for g, names in cohort.groups.items():
             for n in names:
                 w = summaries[n]["fig9_weights"]
                 columns = [c.rsplit("_", 1)[0] for c in w["names"]]
                 rows[f"{n} ({g})"] = w[which]
-        body.append(figure_html(figures.heatmap_figure(rows, columns, f"weights of the {which.replace('_', ' ')} strategy (Fig. 9)")))
+        body.append(figure_html(figures.heatmap_figure(rows, columns, f"weights of the {which.replace('_', ' ')} strategy (Fig. 9)",
+                                                         ylabel="subject (group)")))
     md = markdown_tables(tables)
     files = FigureFiles(out_dir / "figures")
     if emg is not None:
