@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 CONFIG ?= configs/uhlrich2022_sub1.toml
 ARGS   ?=
 
-.PHONY: setup data run test test-fast lint bench clean print-python
+.PHONY: setup data run test test-fast lint bench notebooks clean print-python
 
 setup: $(VENV)/.installed
 
@@ -42,6 +42,10 @@ lint: setup
 bench: setup
 	$(BIN)/python bench/run.py $(ARGS)
 	$(BIN)/python bench/cluster.py
+
+# every notebook executed headless, after making the small runs they read (notebooks/run_all.py)
+notebooks: setup
+	$(BIN)/python notebooks/run_all.py $(ARGS)
 
 print-python:
 	@echo $(PYTHON)

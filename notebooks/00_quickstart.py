@@ -12,9 +12,10 @@ import tempfile
 from pathlib import Path
 
 import mcmc_coord as mc
+from mcmc_coord.shipped import config_dir  # the shipped configs, from any folder
 from mcmc_coord import figures
 
-CONFIG = Path(os.environ.get("MCMC_COORD_CONFIGS", "../configs")) / "uhlrich2022_sub1.toml"
+CONFIG = Path(os.environ.get("MCMC_COORD_CONFIGS", config_dir())) / "uhlrich2022_sub1.toml"
 OUT = Path(tempfile.mkdtemp(prefix="mcmc-coord-quickstart-")) / "run"
 cfg = mc.load_config(CONFIG, overrides={"run.samples": 200, "run.chunk_size": 100})
 run = mc.run(cfg, OUT, executor="inline", log=print)

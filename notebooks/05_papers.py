@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import mcmc_coord as mc
+from mcmc_coord.shipped import config_dir  # the shipped configs, from any folder
 from mcmc_coord import figures
 from mcmc_coord.analysis.bands import reserve_dependence
 from mcmc_coord.analysis.compare import compare_conditions
@@ -27,7 +28,7 @@ from mcmc_coord.analysis.metrics import r2_correlation, r2_determination
 from mcmc_coord.solve import ContactTerm, SOProblem, Ties, simulate
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))
-CONFIGS = Path(os.environ.get("MCMC_COORD_CONFIGS", "../configs"))
+CONFIGS = Path(os.environ.get("MCMC_COORD_CONFIGS", config_dir()))
 run = mc.open_run(RUN)
 unc = run.bands(condition="unconstrained")
 emg = run.bands(condition="emg_constrained")
