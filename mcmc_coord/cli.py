@@ -214,7 +214,7 @@ def cmd_run(args) -> int:
         progress.close()
     summary, diag = run.summary, run.summary.diagnostics
     solving = "" if progress.seconds is None else f"solved in {_clock(progress.seconds)} (as the bar), "
-    _log(f"done: {summary.samples} samples, {summary.chunks} chunks; {solving}{summary.seconds:.1f} s in all with "
+    _log(f"done: {summary.samples} samples, {summary.chunks} chunk{'s' * (summary.chunks != 1)}; {solving}{summary.seconds:.1f} s in all with "
          f"prepare; knee peak ESS {diag['knee_peak']['ess']:.0f}, R-hat {diag['knee_peak']['rhat']:.3f}")
     carried = diag["reserves"]["frames_carried"]
     if carried:

@@ -1,5 +1,6 @@
 """The notebooks run top to bottom, and the cohort command makes its tables, on small runs."""
 import json
+import sys
 
 
 import pytest
@@ -57,9 +58,11 @@ def test_report_of_a_run_with_both_conditions(small_runs, tmp_path):
 
 
 @pytest.mark.parametrize("notebook", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(notebook, small_runs, monkeypatch, cache_dir):
-    import jupytext
-    from nbclient import NotebookClient
+def test_notebook_runs(notebook, small_runs, monkeypatch, cache_dir, tmp_path):
+    import nbformat
+
+    sys.path.insert(0, str(ROOT / "notebooks"))
+    import run_all
 
     runs, cohort = small_runs
     monkeypatch.setenv("MCMC_COORD_RUN", str(runs / "uhlrich2022_sub1"))
@@ -68,9 +71,9 @@ def test_notebook_runs(notebook, small_runs, monkeypatch, cache_dir):
     monkeypatch.setenv("MCMC_COORD_CONFIGS", str(CONFIGS))
     monkeypatch.setenv("MCMC_COORD_CACHE", str(cache_dir))  # 00_quickstart prepares through the API
     monkeypatch.delenv("MPLBACKEND", raising=False)
-    nb = jupytext.read(notebook)
-    # execute() raises on the first failing cell; what is left to check is that figures show
-    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(notebook.parent)}}).execute()
+    # make notebooks' own runner (notebooks/run_all.py): it raises on the first failing cell; what
+    # is left to check is that figures show
+    nb = nbformat.read(run_all.execute(notebook, tmp_path, timeout=600), as_version=4)
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if "image/png" in o.get("data", {})]
     if "plt." in notebook.read_text() or "figures." in notebook.read_text():
