@@ -565,7 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("action", choices=["where", "fetch"], help="where: print the data root; fetch: download")
     pd.add_argument("names", nargs="*", help="datasets to fetch (default: all in mcmc_coord/datasets.toml)")
     pd.add_argument("--root", type=Path,
-                    help="fetch into this folder (default: the checkout's data/, or ~/.local/share/mcmc_coord/data)")
+                    help="fetch into this folder (default: $MCMC_COORD_DATA if set, else the checkout's data/, else "
+                         "the per-user data folder, ~/.local/share/mcmc_coord/data on Linux)")
     pf = _subcommand(sub, "configs", "list the shipped configurations, or copy one to edit and run", cmd_configs)
     pf.add_argument("action", choices=["list", "copy"], help="list: print their names; copy NAME DEST: copy one")
     pf.add_argument("names", nargs="*", metavar="NAME DEST",
