@@ -236,7 +236,7 @@ def trace_figure(trace: np.ndarray, adapt_steps: int, ladder_history: np.ndarray
         ax.plot(steps, trace[c], lw=0.6, alpha=0.8, label=f"chain {c}")
     ax.axvspan(0, adapt_steps, color="#cccccc", alpha=0.5, lw=0, label="ladder adapting (not in diagnostics)")
     ax.set_xlabel("step (-)")
-    ax.set_ylabel(label)
+    ax.set_ylabel(label, fontsize=8)
     ax.set_title("cold chain, one line per chain", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=min(6, trace.shape[0] + 1), frameon=False)
     history = np.asarray(ladder_history)

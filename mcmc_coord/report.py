@@ -312,6 +312,10 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
     tempered = sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
     target = sampler.get("target", "uniform") if tempered else "knee_impulse_high"
     name = sampler.get("target_name", target if isinstance(target, str) else json.dumps(target))
+    from .targets import parse_target
+
+    unit = parse_target(target).unit if target != "uniform" else "-"
+    over = f"{unit}, over the window" if unit == "BW s" else unit  # not the page's BW x % stance
     weights, names = run_weights(run, trial)
     values = run_statistic(run, trial, condition, target)
     edges = {"statistic": name, "sampler": sampler.get("name"), **edge_map(values, weights, names)}
@@ -334,7 +338,7 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
         target_rung = rex.get("target_rung", 0)
         trace = cold_chain_trace(run, trial, target_rung)
         hist = np.array([rex["ladder_beta_initial"], rex["ladder_beta"]])
-        parts.append(figure_html(figures.trace_figure(trace, rex["adapt_steps"], hist, name), files, f"{trial}_{condition}_trace"))
+        parts.append(figure_html(figures.trace_figure(trace, rex["adapt_steps"], hist, f"{name} ({unit})"), files, f"{trial}_{condition}_trace"))
         parts.append(html_table(["cold chain after adaptation", "rank R-hat", "bulk ESS", "tail ESS", "draws"],
                             [[k, v["rhat"], v["ess_bulk"], v["ess_tail"], v["draws"]] for k, v in rex["cold_chain"].items()]))
         betas, acc = rex["ladder_beta"], rex["acceptance_per_rung"]
@@ -343,7 +347,8 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
                             [[r, roles[r], betas[r], acc[r], rex["swap_rate"][r] if r < len(betas) - 1 else ""]
                              for r in range(len(betas))]))
         edges["chain"] = rex
-    parts.append(html_table(["", f"{name}", "sample", f"top {edges['top_count']} threshold", "muscles fixed in the top 1 %"],
+    parts.append(html_table(["edge", f"{name} ({over})", "sample", f"top {edges['top_count']} threshold ({over})",
+                             "muscles fixed in the top 1 %"],
                         [[d, edges[d]["value"], edges[d]["sample"], edges[d]["threshold"],
                           ", ".join(f"{m} {w:g}" for m, w in edges[d]["required"].items()) or "none"]
                          for d in ("low", "high")]))

@@ -59,6 +59,11 @@ class TargetSpec:
         return 1.0 if self.direction == "high" else -1.0
 
     @property
+    def unit(self) -> str:
+        """The statistic's unit: a peak in body weights, an impulse (over the window) in BW s."""
+        return "BW" if self.statistic == "peak" else "BW s"
+
+    @property
     def name(self) -> str:
         """A readable name (the string form where one exists)."""
         tail = f"{self.statistic}_{self.direction}"

@@ -22,7 +22,7 @@ from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles  # noqa:
 
 from test_export import RAW, six_joint_trial, write_model  # noqa: E402
 
-UNIT = re.compile(r"\((?:BW|N|N\.m|%|-|s|samples|rad|m|BW x % stance)\)")
+UNIT = re.compile(r"\((?:BW|N|N\.m|%|-|s|samples|rad|m|BW x % stance|BW s|BW s, over the window)\)")
 
 
 @pytest.fixture(scope="module")
@@ -122,4 +122,7 @@ def test_configuration_is_collapsed_at_the_end(drawn):
     key = "&quot;config&quot;"  # the JSON, HTML-escaped
     assert details > 0 and page.find(key) > details  # inside the last <details>, nowhere before it
     assert page.rstrip().endswith("</details></body></html>")
-    assert "BW s" not in page and "BW·s" not in page  # one impulse unit per page: BW x % stance
+    # impulses over normalised stance are BW x % stance; the only BW s on the page is the edge
+    # statistic's, and it says it is over the window (another statistic, not a unit mix-up)
+    assert "BW x % stance" in page
+    assert page.count("BW s") == page.count("BW s, over the window") and "BW·s" not in page
