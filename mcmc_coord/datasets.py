@@ -20,7 +20,6 @@ import shutil
 import sys
 import tempfile
 import tomllib
-import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from .errors import ConfigError, DataMissingError
@@ -163,40 +162,51 @@ def file_sha256(path: Path) -> str:
 # --- fetch for users -------------------------------------------------------------------------
 
 
-def _download(url: str) -> bytes:
-    req = urllib.request.Request(url, headers={"User-Agent": "mcmc_coord-fetch"})
-    with urllib.request.urlopen(req, timeout=120) as resp:
-        return resp.read()
+def _downloader(download):
+    """pooch's own HTTP downloader, or one from ``download(url) -> bytes`` (tests, mirrors)."""
+    if download is None:
+        return None
+
+    def fetch_into(url, output_file, _pooch):
+        data = download(url)
+        if hasattr(output_file, "write"):
+            output_file.write(data)
+        else:
+            Path(output_file).write_bytes(data)
+
+    return fetch_into
 
 
-def fetch_dataset(source: DatasetSource, target: Path, download=_download, log=print) -> list[Path]:
-    """Download every file of ``source`` into ``target``, checking hashes.
+def fetch_dataset(source: DatasetSource, target: Path, download=None, log=print) -> list[Path]:
+    """Download every file of ``source`` into ``target`` with pooch, which checks each against its
+    SHA-256 in the registry (``datasets.toml``).
 
     Files go to a temporary folder that replaces ``target`` only when all of them arrived and
     verified, so an interrupted or failed fetch leaves nothing half-written.
     """
+    import pooch
+
+    pooch.get_logger().setLevel("WARNING")  # not a line per file, nor the hash of unhashed licence texts
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{source.name}-", dir=target.parent))
     try:
         written = []
         for f in source.files:
             url = source.url(f)
-            try:
-                blob = download(url)
-            except OSError as exc:
-                raise DataMissingError(f"{source.name}: download of {url} failed ({exc}); check the network, "
-                                       "or set $MCMC_COORD_DATA to a local copy") from None
-            digest = hashlib.sha256(blob).hexdigest()
-            if f.sha256 and digest != f.sha256:
-                raise DataMissingError(f"{source.name}: {url} has SHA-256 {digest[:12]}..., expected "
-                                       f"{f.sha256[:12]}... (the upstream file changed; see mcmc_coord/datasets.toml)")
             out = (tmp / f.dst).resolve()
             if not str(out).startswith(str(tmp.resolve()) + os.sep):
                 raise DataMissingError(f"{source.name}: refusing to write outside the dataset folder: {f.dst}")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_bytes(blob)
+            try:
+                pooch.retrieve(url, known_hash=f"sha256:{f.sha256}" if f.sha256 else None, fname=out.name,
+                               path=out.parent, downloader=_downloader(download), progressbar=False)
+            except ValueError as exc:  # pooch: the downloaded file's hash is not the registry's
+                raise DataMissingError(f"{source.name}: {url} does not match its SHA-256 in mcmc_coord/datasets.toml "
+                                       f"(the upstream file changed?): {exc}") from None
+            except OSError as exc:  # requests' errors are OSErrors too
+                raise DataMissingError(f"{source.name}: download of {url} failed ({exc}); check the network, "
+                                       "or set $MCMC_COORD_DATA to a local copy") from None
             written.append(target / f.dst)
-            log(f"  {f.dst} ({len(blob) / 1e6:.2f} MB)")
+            log(f"  {f.dst} ({out.stat().st_size / 1e6:.2f} MB)")
         if target.exists():
             shutil.rmtree(target)
         tmp.rename(target)
@@ -206,7 +216,7 @@ def fetch_dataset(source: DatasetSource, target: Path, download=_download, log=p
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def fetch(names: list[str] | None = None, root: Path | None = None, log=print, download=_download) -> Path:
+def fetch(names: list[str] | None = None, root: Path | None = None, log=print, download=None) -> Path:
     """Download the named datasets (all by default) into ``root`` (default: the project's ``data/``)."""
     sources = load_sources()
     names = names or sorted(sources)
