@@ -34,6 +34,8 @@ def threshold_nm(threshold, loaded: dict) -> float:
 def reserve_figure(per_solution: dict[str, np.ndarray], threshold: float | None):
     import matplotlib.pyplot as plt
 
+    from .figures import legend_beside
+
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
     top = max(float(v.max()) for v in per_solution.values())
     bins = np.linspace(0.0, max(top, threshold or 0.0) * 1.05 + 1e-9, 41)
@@ -42,9 +44,9 @@ def reserve_figure(per_solution: dict[str, np.ndarray], threshold: float | None)
     if threshold is not None:
         ax.axvline(threshold, color="#d62728", ls="--", lw=1.2, label=f"threshold {threshold:.2f} N.m")
     ax.set_xlabel("largest analysed-leg reserve over stance per solution (N.m)")
-    ax.set_ylabel("solutions")
-    ax.legend(fontsize=8)
+    ax.set_ylabel("solutions (samples)")
     fig.tight_layout()
+    legend_beside(ax)
     return fig
 
 
