@@ -115,8 +115,10 @@ def calibrated_strength(cfg: RunConfig, trial):
 def check_inputs(cfg: RunConfig, data_root=None, log=print) -> None:
     """The run's input checks that need no OpenSim; ``run_config`` calls it before prepare, so bad
     EMG or a missing weight file fails in a second, not after the trial is prepared."""
+    from .input_checks import check_trial_files
     from .samplers import read_weight_file
 
+    check_trial_files(cfg, data_root)
     if cfg.run.condition == "emg_constrained":
         check_emg_inputs(cfg, data_root, log=lambda msg: None)  # the run logs the warnings again
     if cfg.run.sampler == "replay":

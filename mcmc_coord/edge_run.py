@@ -27,7 +27,7 @@ from .errors import RunError
 from .runner import (ChunkSpec, chunk_specs, pending_chunks, plan, plan_differences, relative_record,
                      remove_stale_temporaries, write_chunk, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
-from .store import RunLayout, read_manifest, write_atomic, write_manifest
+from .store import RunLayout, claim_run_folder, record_file, write_atomic, write_manifest
 from .targets import TargetStatistic, parse_target, resolve
 from .tempering import LinearTarget, ReplicaExchange, TemperingDraws
 
@@ -134,7 +134,7 @@ def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverCo
     """The manifest with this run's plan, as ``runner.execute`` keeps it: a folder holding
     chunks of a different plan is refused. The weight vectors are the chain's (seed, settings,
     trial), not known before the run: the plan records that instead of their hash."""
-    manifest = read_manifest(run) or {}
+    manifest = claim_run_folder(run) or {}
     this_plan = plan(cfg, trial, np.zeros((cfg.run.samples, 0)), cfg.run.condition, info, conditions)
     this_plan["weights_sha256"] = "replica exchange: determined by seed, settings and trial"
     key = f"{trial.name}/{cfg.run.condition}"
@@ -179,7 +179,8 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     conditions = conditions or SolverConditions(run.report, cfg.reserves.weight)
     manifest = open_plan(cfg, trial, out, tempering_info(cfg, sampled), conditions)
     manifest.update(extra_manifest or {})
-    write_trial_info(out, trial)
+    write_manifest(out, manifest)  # first: from here on the folder is a run folder
+    write_trial_info(out, trial, manifest)
     write_manifest(out, manifest)
     remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
@@ -192,8 +193,8 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     draws = sampler.run(steps)
     if evaluate.read_back:
         log(f"resumed: {evaluate.read_back} chunks read back from the folder, {evaluate.solved} solved")
-    write_draws(out, trial.name, draws)
-    write_states(out, trial.name, draws)
+    write_draws(out, trial.name, draws, manifest)
+    record_file(out, manifest, write_states(out, trial.name, draws))
     manifest["complete"] = {**manifest.get("complete", {}), f"{trial.name}/{run.condition}": True}
     write_manifest(out, manifest)
     diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name)

@@ -31,13 +31,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from .analysis.bands import trial_info
+from .atomic import atomic_output
 from .analysis.curves import joint_for, peak
 from .errors import ConfigError, DataFileError
 from .formats import exact_text, write_storage
-from .store import pick_pair, read_manifest, read_results, read_weights, result_files, write_json_atomic
+from .store import (check_run, chunk_records, pick_pair, read_chunk_file, read_manifest, read_results, read_weights,
+                    write_json_atomic)
 
 SAMPLE_NAMES = ("ref", "min-knee", "max-knee")
 FORMATS = ("sto", "csv", "mat")
@@ -89,9 +90,8 @@ class ExportResult:
 
 
 def run_pairs(run: Path) -> list[tuple[str, str]]:
-    """(trial, condition) pairs that have result chunks, from the folder names."""
-    pairs = {(f.parent.parent.name.split("=", 1)[1], f.parent.name.split("=", 1)[1]) for f in result_files(run)}
-    return sorted(pairs)
+    """(trial, condition) pairs that have result chunks in the manifest."""
+    return sorted({(r["trial"], r["condition"]) for r in chunk_records(run)})
 
 
 def choose_pair(run: Path, trial: str | None, condition: str | None) -> tuple[str, str]:
@@ -159,9 +159,11 @@ def choose_sample(samples: np.ndarray, peaks: np.ndarray, wanted: str | int, whe
 
 def sample_rows(run: Path, trial: str, condition: str, sample: int, frames: int) -> pa.Table:
     """The result rows of one sample, in frame order."""
-    # pyarrow skips row groups whose statistics rule the sample out
-    parts = [pq.read_table(path, filters=[("sample", "=", sample)]) for path in result_files(run, trial, condition)]
-    parts = [p for p in parts if p.num_rows]
+    # only the chunk(s) whose recorded sample range holds it are read, each verified
+    recs = [r for r in chunk_records(run, trial, condition)
+            if "first_sample" not in r or r["first_sample"] <= sample < r["first_sample"] + r["samples"]]
+    parts = [t.filter(pc.equal(t["sample"], sample)) for t in (read_chunk_file(run, r, "results") for r in recs)]
+    parts = [p.drop_columns([c for c in ("trial", "condition") if c in p.column_names]) for p in parts if p.num_rows]
     rows = pa.concat_tables(parts).sort_by("frame") if parts else None
     if rows is None or rows.num_rows != frames:
         raise DataFileError(f"{run}: sample {sample} of {trial}/{condition} has "
@@ -291,7 +293,7 @@ def _rows(table: ExportTable, lead: np.ndarray) -> list[list[str]]:
 
 def write_csv(path: Path, table: ExportTable, first: tuple[str, np.ndarray]) -> Path:
     """CSV with a header row; ``first`` is the leading column (``time`` in s, or ``sample``)."""
-    with path.open("w", newline="") as fh:
+    with atomic_output(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow([first[0], *table.labels])
         writer.writerows(_rows(table, first[1]))
@@ -334,7 +336,8 @@ def write_mat(tables: list[ExportTable], stem: Path, info: dict) -> dict[str, Pa
         content[t.name] = struct
     content["info"] = info
     path = stem.with_name(f"{stem.name}.mat")
-    savemat(path, content, oned_as="column")
+    with atomic_output(path) as tmp, open(tmp, "wb") as fh:
+        savemat(fh, content, oned_as="column")
     return {"mat": path}
 
 
@@ -355,6 +358,7 @@ def export_strategy(run: str | Path, sample: str | int = "ref", fmt: str = "sto"
     if fmt not in FORMATS:
         raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, not {fmt!r}")
     wanted = parse_sample(sample)
+    check_run(run)  # every chunk against its hash, as report does: nothing damaged is exported
     trial, condition = choose_pair(run, trial, condition)
     info = trial_info(run, trial)
     knee, samples, peaks = knee_peaks(run, trial, condition, info)

@@ -141,13 +141,17 @@ def to_files(fig, stem, formats=tuple(VECTOR_FORMATS)) -> list:
     The figure stays open (``to_png`` closes it)."""
     from pathlib import Path
 
+    from .atomic import atomic_output
+
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     paths = []
     for fmt in formats:
         path = stem.with_name(f"{stem.name}.{fmt}")
-        with plt.rc_context({"svg.hashsalt": "mcmc_coord"}):  # fixed SVG element ids, not random ones
-            fig.savefig(path, format=fmt, metadata=VECTOR_FORMATS.get(fmt))
+        # fixed SVG element ids, not random ones; written whole or not at all (a full disk
+        # leaves the previous figure, not a truncated one)
+        with plt.rc_context({"svg.hashsalt": "mcmc_coord"}), atomic_output(path) as tmp:
+            fig.savefig(tmp, format=fmt, metadata=VECTOR_FORMATS.get(fmt))
         paths.append(path)
     return paths
 

@@ -48,12 +48,44 @@ class Table:
         return float(1.0 / np.median(dt)) if dt.size else math.nan
 
 
+def check_time(time: np.ndarray, source: str, lines: list[int] | None = None, what: str = "time") -> None:
+    """A time axis every reader accepts: finite and strictly increasing. Interpolating on a
+    reversed or repeated stretch reads values from the wrong rows without a word, so the error
+    names the file, the first bad row (its line in the file when known) and the problem."""
+    time = np.asarray(time, dtype=float)
+
+    def where(i: int) -> str:
+        return f"data row {i + 1}" + (f" (line {lines[i]})" if lines is not None and i < len(lines) else "")
+
+    bad = np.flatnonzero(~np.isfinite(time))
+    if bad.size:
+        raise DataFileError(f"{source}: {what} is not a finite number at {where(int(bad[0]))} ({time[bad[0]]})")
+    step = np.diff(time)
+    back = np.flatnonzero(step <= 0)
+    if back.size:
+        i = int(back[0]) + 1
+        problem = "repeats the row before" if step[i - 1] == 0 else "goes backwards"
+        raise DataFileError(f"{source}: {what} {problem} at {where(i)}: {time[i]!r} after {time[i - 1]!r} "
+                            f"(a {what} axis must be strictly increasing)")
+
+
+def covers(table: Table, start: float, end: float, what: str = "", slack: float = 0.0) -> None:
+    """``table``'s time spans the window [start, end] (s) to within ``slack`` s, or a
+    ``DataFileError`` naming the file, its span and the window."""
+    slack += 1e-9
+    if table.time.size < 2 or table.time[0] > start + slack or table.time[-1] < end - slack:
+        span = f"{table.time[0]:.4f}-{table.time[-1]:.4f} s" if table.time.size else "no rows"
+        raise DataFileError(f"{table.source}: {what + ' ' if what else ''}data ({span}) does not cover the analysed "
+                            f"window {start}-{end} s")
+
+
 def read_storage(path: str | Path) -> Table:
-    """Read an OpenSim ``.sto``/``.mot`` file (versions 1 and 3, tab or space separated)."""
+    """Read an OpenSim ``.sto``/``.mot`` file (versions 1 and 3, tab or space separated); its time
+    column is checked (``check_time``)."""
     path = Path(path)
     if not path.is_file():
         raise DataFileError(f"file not found: {path}")
-    text = path.read_text(errors="replace")
+    text = _read_text(path)
     lines = text.splitlines()
     header: dict[str, str] = {}
     try:
@@ -71,7 +103,8 @@ def read_storage(path: str | Path) -> Table:
         raise DataFileError(f"{path}: no column labels after 'endheader'")
     sep = "\t" if "\t" in lines[label_idx] else None
     labels = [lab.strip() for lab in lines[label_idx].split(sep) if lab.strip()]
-    body = "\n".join(line for line in lines[label_idx + 1 :] if line.strip())
+    numbers = [i + 1 for i in range(label_idx + 1, len(lines)) if lines[i].strip()]  # file line of each row
+    body = "\n".join(lines[n - 1] for n in numbers)
     try:
         values = np.loadtxt(io.StringIO(body), ndmin=2, delimiter=sep) if body else np.zeros((0, len(labels)))
     except ValueError as exc:
@@ -80,6 +113,7 @@ def read_storage(path: str | Path) -> Table:
         raise DataFileError(f"{path}: {len(labels)} column labels but {values.shape[1]} data columns")
     if labels[0].lower() != "time":
         raise DataFileError(f"{path}: first column is '{labels[0]}', expected 'time'")
+    check_time(values[:, 0], str(path), numbers)
     in_degrees = header.get("inDegrees", "no").strip().lower() == "yes"
     return Table(values[:, 0].copy(), tuple(labels[1:]), values[:, 1:].copy(), in_degrees, str(path), header)
 
@@ -89,20 +123,35 @@ def read_csv_table(path: str | Path, time_column: str = "time") -> Table:
     path = Path(path)
     if not path.is_file():
         raise DataFileError(f"file not found: {path}")
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh))
+    rows = list(csv.reader(io.StringIO(_read_text(path))))
     if len(rows) < 2:
         raise DataFileError(f"{path}: needs a header row and at least one data row")
     labels = [r.strip() for r in rows[0]]
     if time_column not in labels:
         raise DataFileError(f"{path}: no '{time_column}' column (columns: {', '.join(labels)})")
-    try:
-        values = np.array([[float(v) for v in row] for row in rows[1:] if row], dtype=float)
-    except ValueError as exc:
-        raise DataFileError(f"{path}: non-numeric value ({exc})") from None
+    numbers = [i + 1 for i, row in enumerate(rows) if i > 0 and row]
+    values = np.zeros((len(numbers), len(labels)))
+    for r, n in enumerate(numbers):
+        row = rows[n - 1]
+        if len(row) != len(labels):
+            raise DataFileError(f"{path}: line {n} has {len(row)} cells, the header {len(labels)}")
+        for j, cell in enumerate(row):
+            try:
+                values[r, j] = float(cell)
+            except ValueError:
+                raise DataFileError(f"{path}: line {n}, column '{labels[j]}': {cell!r} is not a number") from None
     t = labels.index(time_column)
+    check_time(values[:, t], str(path), numbers, time_column)
     keep = [j for j in range(len(labels)) if j != t]
     return Table(values[:, t].copy(), tuple(labels[j] for j in keep), values[:, keep].copy(), False, str(path))
+
+
+def _read_text(path: Path) -> str:
+    """A text file's content; a file that is not UTF-8 (or plain ASCII) is refused, not guessed at."""
+    try:
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataFileError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
 
 
 def read_table(path: str | Path, time_column: str = "time") -> Table:
@@ -141,8 +190,9 @@ def write_storage(path: str | Path, time: np.ndarray, labels, data: np.ndarray, 
     out.write("\t".join(["time", *labels]) + "\n")
     for t, row in zip(exact_text(time), data):
         out.write("\t".join([t, *exact_text(row)]) + "\n")
-    Path(path).write_text(out.getvalue())
-    return Path(path)
+    from .atomic import write_text_atomic
+
+    return write_text_atomic(path, out.getvalue())
 
 
 def read_mat(path: str | Path) -> dict:

@@ -17,6 +17,7 @@ from .effects import apply_effects
 from .conditions import SolverConditions, check_inputs, solver_conditions
 from .lock import RunLock
 from .runner import TrialRef, execute, write_draws
+from .store import claim_run_folder, write_manifest
 from .samplers import MetropolisSampler, expand_weights
 
 
@@ -79,7 +80,8 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     # are given is absolute (lexically; symlinks are kept, they may be how nodes share a disk)
     out = Path(os.path.abspath(out))
     cache = Path(os.path.abspath(cache)) if cache is not None else None
-    check_inputs(cfg, log=log)  # EMG, weight file: fail before OpenSim, not after it
+    claim_run_folder(out)  # another tool's folder, links, stale chunks: refused before any work
+    check_inputs(cfg, log=log)  # EMG, weight file, time series, model file: fail before OpenSim, not after it
     trial, folder = prepare(cfg, cache=cache, log=log if verbose else None)
     trial = apply_effects(trial, cfg.effects)
     # a worker without the scattered trial reads it from the cache and applies the same effects
@@ -109,7 +111,8 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
                            sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
                            extra_manifest=extra, conditions=conditions)
         if draws is not None:
-            write_draws(out, trial.name, draws)
+            write_draws(out, trial.name, draws, manifest)
+            write_manifest(out, manifest)
         diag = run_diagnostics(out, trial, cfg.run.condition, draws)
     chunks = sum(1 for r in manifest["chunks"].values()
                  if r["trial"] == trial.name and r["condition"] == cfg.run.condition)

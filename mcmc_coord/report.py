@@ -14,7 +14,7 @@ import numpy as np
 from . import figures
 from .analysis.bands import load_bands, reserve_dependence, run_trials, summarise
 from .analysis.compare import compare_conditions
-from .store import RunLayout, check_run, read_manifest, write_text_atomic
+from .store import RunLayout, check_run, read_manifest, read_sampler_file, write_text_atomic
 
 #: reserves above this (N.m, analysed leg) flag a solution in the report (as the run diagnostics' 1 N.m)
 REPORT_RESERVE_NM = 1.0
@@ -188,7 +188,7 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     body.append(f"<pre>{html.escape(json.dumps({'config': cfg, 'versions': manifest.get('versions', {})}, indent=1))}</pre>")
     page = f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(run.name)}</title>" \
            f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>"
-    out.write_text(page)
+    write_text_atomic(out, page)
     listed = {"figures": [str(p.relative_to(run)) for p in files.written]}  # relative: the run folder may move
     write_text_atomic(out.with_suffix(".json"), json.dumps({**summaries, **listed}, indent=1, default=_json_default))
     return out
@@ -268,9 +268,9 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(cohort.name)}</title>"
             f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>")
     out = out_dir / "cohort.html"
-    out.write_text(page)
-    (out_dir / "cohort.md").write_text(md + "\n")
-    (out_dir / "cohort.json").write_text(json.dumps({**tables, "figures": [str(p.relative_to(out_dir)) for p in files.written]},
+    write_text_atomic(out, page)
+    write_text_atomic(out_dir / "cohort.md", md + "\n")
+    write_text_atomic(out_dir / "cohort.json", json.dumps({**tables, "figures": [str(p.relative_to(out_dir)) for p in files.written]},
                                                    indent=1, default=_json_default))
     return out
 
@@ -278,13 +278,11 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
 def cold_chain_trace(run: Path, trial: str, target_rung: int) -> np.ndarray:
     """(chains, steps + 1) statistic of the state each chain's target rung (inverse temperature 1,
     after any edge rungs) held after each step, from the run's sampler files."""
-    import pyarrow.parquet as pq
-
     layout = RunLayout(run)
-    draws = pq.read_table(layout.draws(trial), columns=["sample", "value"])
+    draws = read_sampler_file(run, layout.draws(trial)).select(["sample", "value"])
     value = np.empty(draws.num_rows)
     value[draws["sample"].to_numpy()] = draws["value"].to_numpy()
-    states = pq.read_table(layout.states(trial))  # rows (step, chain, rung)
+    states = read_sampler_file(run, layout.states(trial))  # rows (step, chain, rung)
     rung, sample, chain = (states[c].to_numpy() for c in ("rung", "sample", "chain"))
     return value[sample[rung == target_rung].reshape(-1, int(chain.max()) + 1).T]
 

@@ -17,11 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from .errors import ConfigError, RunError
-from .store import (RunLayout, RunStatus, check_run, pick_pair, read_manifest, read_results, read_weights,
-                    verify_run)
+from .store import (RunLayout, RunStatus, check_run, pick_pair, read_manifest, read_results, read_sampler_file,
+                    read_trial_info, read_weights, verify_run)
 
 
 @dataclass
@@ -83,13 +82,11 @@ class Run:
 
     def trial_info(self, trial: str | None = None) -> dict:
         """Time (s), vertical GRF per foot (N), body weight (N), muscle/coordinate/joint names."""
-        t = trial or self._only_trial()
-        return json.loads(self.layout.trial_info(t).read_text())
+        return read_trial_info(self.path, trial or self._only_trial())
 
     def draws(self, trial: str | None = None) -> pa.Table | None:
         """Markov-chain provenance of every sample (chain, step, log target), or None for iid/replay."""
-        path = self.layout.draws(trial or self._only_trial())
-        return pq.read_table(path) if path.is_file() else None
+        return read_sampler_file(self.path, self.layout.draws(trial or self._only_trial()))
 
     def diagnostics(self, trial: str | None = None, condition: str | None = None) -> dict:
         """ESS and R-hat of the knee statistics, reserve load per frame, band width vs samples."""

@@ -24,8 +24,8 @@ from .config import RunConfig
 from .datasets import ensure_inside
 from .errors import PreparedTrialError, RunError
 from .solve import require_optimal, simulate
-from .store import (ChunkKey, RunLayout, read_manifest, result_table, verify_chunk, weights_table, write_atomic, write_json_atomic,
-                    write_manifest)
+from .store import (ChunkKey, RunLayout, claim_run_folder, record_file, result_table, verify_chunk, weights_table,
+                    write_atomic, write_json_atomic, write_manifest)
 from .trial import PreparedTrial
 
 
@@ -223,7 +223,7 @@ def relative_record(run: Path, record: dict) -> dict:
     return record
 
 
-def write_draws(run: Path, trial_name: str, draws) -> Path:
+def write_draws(run: Path, trial_name: str, draws, manifest: dict | None = None) -> Path:
     """Chain provenance of every sample, for the diagnostics: chain, step, log target; a
     replica-exchange run adds rung, inverse temperature, temperature, accepted and the statistic
     (``draws.provenance()``)."""
@@ -231,19 +231,24 @@ def write_draws(run: Path, trial_name: str, draws) -> Path:
 
     table = pa.table({"sample": np.arange(draws.chain.size, dtype=np.int32),
                       **{k: np.asarray(v) for k, v in draws.provenance().items()}})
-    path = Path(run) / "sampler" / f"trial={trial_name}" / "draws.parquet"
+    path = RunLayout(run).draws(trial_name)
     write_atomic(table, path)
+    if manifest is not None:  # recorded, so readers verify it
+        record_file(run, manifest, path)
     return path
 
 
-def write_trial_info(run: Path, trial: PreparedTrial) -> Path:
-    """What analysis needs of the trial besides the results (time, GRF, body weight, names)."""
+def write_trial_info(run: Path, trial: PreparedTrial, manifest: dict) -> Path:
+    """What analysis needs of the trial besides the results (time, GRF, body weight, names),
+    recorded with its SHA-256 in ``manifest`` (readers verify it like a chunk)."""
     info = {"name": trial.name, "leg": trial.leg, "body_weight_n": trial.body_weight_n, "time": trial.time.tolist(),
             "grf_vertical": trial.grf_vertical.tolist(), "muscles": list(trial.muscles),
             "coordinates": list(trial.coordinates), "joints": list(trial.joints), "tendon": trial.tendon,
             "max_isometric_force": trial.max_isometric_force.tolist(), "effects": trial.effects,
             "cache_key": trial.cache_key}
-    return write_json_atomic(RunLayout(run).trial_info(trial.name), info)
+    path = write_json_atomic(RunLayout(run).trial_info(trial.name), info)
+    record_file(run, manifest, path)
+    return path
 
 
 def remove_stale_temporaries(run: Path) -> None:
@@ -266,7 +271,7 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
     conditions = conditions or SolverConditions(cfg.run.report, cfg.reserves.weight)
     this_plan = plan(cfg, trial, weights, condition, sampler_info, conditions)
-    manifest = read_manifest(run) or {}
+    manifest = claim_run_folder(run) or {}  # never another tool's folder, nor one with links or stale chunks
     runs = manifest.setdefault("plans", {})
     plan_key = f"{trial.name}/{condition}"
     if plan_key in runs and runs[plan_key] != this_plan:
@@ -281,7 +286,8 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     manifest.setdefault("chunks", {})
     manifest.update(extra_manifest or {})
     manifest["config"] = cfg.to_dict()
-    write_trial_info(run, trial)
+    write_manifest(run, manifest)  # first: from here on the folder is a run folder
+    write_trial_info(run, trial, manifest)
     specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, conditions)
     todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)

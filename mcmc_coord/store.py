@@ -28,7 +28,9 @@ corrupted files, so a resumed run recomputes them.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -40,6 +42,7 @@ import pyarrow.parquet as pq
 
 from typing import TYPE_CHECKING
 
+from .atomic import atomic_output, write_text_atomic  # noqa: F401  (write_text_atomic: re-exported)
 from .datasets import file_sha256
 from .errors import RunError
 
@@ -157,13 +160,10 @@ def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray
 
 def write_atomic(table: pa.Table, path: Path) -> dict:
     """Write ``table`` to ``path`` via a temporary file + rename; return its record."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    pq.write_table(table, tmp, compression=COMPRESSION)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    digest = file_sha256(tmp)
-    tmp.replace(path)
+    path = Path(path)
+    with atomic_output(path) as tmp:
+        pq.write_table(table, tmp, compression=COMPRESSION)
+        digest = file_sha256(tmp)
     return {"path": str(path), "rows": table.num_rows, "sha256": digest, "bytes": path.stat().st_size}
 
 
@@ -181,17 +181,86 @@ def verify_chunk(path: Path, rows: int | None = None, sha256: str | None = None)
 # --- manifest ---------------------------------------------------------------------------------
 
 
+#: what makes a folder a run folder: its manifest carries this marker. Any other manifest.json
+#: (another tool's, or one written before the marker existed) is refused and left as it is
+FORMAT_NAME = "mcmc_coord run folder"
+FORMAT_VERSION = 1
+FORMAT = {"name": FORMAT_NAME, "version": FORMAT_VERSION}
+#: what a folder without a manifest may hold and still become a run folder: the lock a run
+#: takes before its first manifest is written
+FRESH_ENTRIES = {".lock"}
+
+
+def _looks_like_ours(manifest: dict) -> bool:
+    """A manifest written before the format marker: plans and chunk records of this layout."""
+    chunks = manifest.get("chunks")
+    return isinstance(manifest.get("plans"), dict) and isinstance(chunks, dict) and all(
+        isinstance(r, dict) and "results" in r and "weights" in r for r in chunks.values())
+
+
 def read_manifest(run: Path) -> dict | None:
+    """The run folder's manifest; None when there is none. A manifest without this package's
+    format marker, of a newer format version, damaged, or a symbolic link is a ``RunError``."""
     path = Path(run) / MANIFEST
+    if path.is_symlink():
+        raise RunError(f"{path} is a symbolic link; a run folder's files are never followed elsewhere")
     if not path.is_file():
         return None
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(path.read_bytes().decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError):
         manifest = None
     if not isinstance(manifest, dict):
         raise RunError(f"{path} is damaged (not a JSON object); the chunk files are untouched: move the run "
                        "folder aside and run again into a new --out, or restore the manifest")
+    fmt = manifest.get("format")
+    if not (isinstance(fmt, dict) and fmt.get("name") == FORMAT_NAME):
+        hint = (f"it was written before run folders carried a format marker: add \"format\": {json.dumps(FORMAT)} "
+                "to it to use it" if fmt is None and _looks_like_ours(manifest) else
+                "it belongs to something else; give another --out")
+        raise RunError(f"{run} is not an mcmc_coord run folder ({MANIFEST} has no \"format\": {json.dumps(FORMAT)} "
+                       f"marker); nothing in it was read or changed: {hint}")
+    version = fmt.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= FORMAT_VERSION:
+        raise RunError(f"{run}: run folder format version {version!r}; this mcmc_coord reads version "
+                       f"{FORMAT_VERSION} (a newer release wrote it?)")
+    return manifest
+
+
+def refuse_links(run: Path) -> None:
+    """A run folder holds no symbolic links: writing through one (the lock, a results folder)
+    would write or truncate a file elsewhere, so a folder with one is refused."""
+    run = Path(run)
+    if run.is_symlink():
+        return  # the folder itself may be a link (a scratch disk); what lies inside may not
+    for top, dirs, files in os.walk(run):  # os.walk does not descend into linked folders
+        for name in dirs + files:
+            path = Path(top) / name
+            if path.is_symlink():
+                raise RunError(f"{path} is a symbolic link; a run folder's files are never followed "
+                               "elsewhere: remove the link (or give another --out)")
+
+
+def claim_run_folder(run: Path) -> dict | None:
+    """Before anything is written into ``run``: it is absent, empty (but for the run's lock), or
+    a run folder (its manifest, returned); never another folder, nor one holding symbolic links.
+    A folder with files but no manifest (e.g. a deleted one) is refused: its stale chunks would
+    otherwise sit beside the new run's."""
+    run = Path(run)
+    if str(run) in ("", "."):
+        pass  # the current directory is checked like any other folder below
+    if run.exists() and not run.is_dir():
+        raise RunError(f"{run} is not a folder; give a run folder (--out)")
+    if not run.exists():
+        return None
+    manifest = read_manifest(run)
+    refuse_links(run)
+    if manifest is None:
+        extra = sorted(p.name for p in run.iterdir() if p.name not in FRESH_ENTRIES)
+        if extra:
+            raise RunError(f"{run} holds files ({', '.join(extra[:4])}{', ...' if len(extra) > 4 else ''}) but no "
+                           f"run {MANIFEST}: it is not a run folder, or its manifest was removed; nothing was "
+                           "changed. Give an empty or new --out folder")
     return manifest
 
 
@@ -208,29 +277,80 @@ def pick_pair(pairs, trial: str | None, condition: str | None, where, spell=None
     raise ConfigError(f"{where}: {what}; choices: {', '.join(spell(t, c) for t, c in pairs) or 'none'}")
 
 
-def write_text_atomic(path: Path, text: str) -> Path:
-    """Write a text file through a temporary file, fsync and rename: a reader sees the old or the
-    new file, never half of one (a kill or a full disk mid-write leaves the old one)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
 def write_json_atomic(path: Path, obj) -> Path:
     return write_text_atomic(path, json.dumps(obj, indent=1, default=str))
 
 
 def write_manifest(run: Path, manifest: dict) -> None:
-    write_json_atomic(Path(run) / MANIFEST, {**manifest, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    write_json_atomic(Path(run) / MANIFEST, {"format": FORMAT, **manifest,
+                                             "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+
+def record_file(run: Path, manifest: dict, path: Path) -> None:
+    """Enter a run file besides the chunks (trial information, sampler draws) with its SHA-256
+    into ``manifest["files"]``, so readers verify it like a chunk."""
+    rel = Path(path).resolve().relative_to(Path(run).resolve()).as_posix()
+    manifest.setdefault("files", {})[rel] = {"sha256": file_sha256(path), "bytes": Path(path).stat().st_size}
+
+
+def read_verified(run: Path, path: Path, sha256: str | None, what: str = "") -> bytes:
+    """The bytes of a run file whose SHA-256 is ``sha256`` (read once, then checked: what is
+    parsed is what was checked), else a ``RunError`` naming it."""
+    run, path = Path(run), Path(path)
+    rel = path.relative_to(run) if path.is_relative_to(run) else path
+    if sha256 is None:
+        raise RunError(f"{run}: {rel} is not recorded in the manifest ({what or 'file'} of unknown origin); run the "
+                       "same `mcmc-coord run` command on this folder to record it")
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except FileNotFoundError:
+        raise RunError(f"{run}: {rel} is missing; run the same `mcmc-coord run` command on this folder to "
+                       "recompute it") from None
+    except OSError as exc:
+        raise RunError(f"{run}: cannot read {rel} ({exc.strerror}; a symbolic link?)") from None
+    with os.fdopen(fd, "rb") as fh:
+        data = fh.read()
+    if hashlib.sha256(data).hexdigest() != sha256:
+        raise RunError(f"{run}: {rel} fails its check against the manifest (SHA-256 differs: changed or damaged); "
+                       "run the same `mcmc-coord run` command on this folder to recompute it")
+    return data
+
+
+def read_trial_info(run: Path, trial: str, manifest: dict | None = None) -> dict:
+    """``RUN/trials/<trial>.json``, verified against the manifest and checked to be usable (a
+    body weight of 0 would make every BW-normalised number inf or NaN)."""
+    manifest = manifest if manifest is not None else _manifest_of(run)
+    path = RunLayout(run).trial_info(trial)
+    rel = path.relative_to(Path(run)).as_posix()
+    rec = manifest.get("files", {}).get(rel)
+    data = read_verified(run, path, rec.get("sha256") if isinstance(rec, dict) else None, "trial information")
+    try:
+        info = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunError(f"{run}: {rel} is not valid JSON ({exc})") from None
+    bw = info.get("body_weight_n") if isinstance(info, dict) else None
+    if not isinstance(bw, (int, float)) or isinstance(bw, bool) or not math.isfinite(bw) or bw <= 0:
+        raise RunError(f"{run}: {rel} holds body weight {bw!r} N; expected a positive number")
+    return info
+
+
+def read_sampler_file(run: Path, path: Path, manifest: dict | None = None) -> pa.Table | None:
+    """A sampler file (``draws.parquet``, ``states.parquet``) verified against the manifest;
+    None when the run has none (iid and replay runs)."""
+    manifest = manifest if manifest is not None else _manifest_of(run)
+    rel = Path(path).relative_to(Path(run)).as_posix()
+    rec = manifest.get("files", {}).get(rel)
+    if rec is None and not Path(path).exists() and not Path(path).is_symlink():
+        return None
+    data = read_verified(run, path, rec.get("sha256") if isinstance(rec, dict) else None, "sampler file")
+    return pq.read_table(pa.BufferReader(data))
+
+
+def _manifest_of(run: Path) -> dict:
+    manifest = read_manifest(run)
+    if manifest is None:
+        raise RunError(f"{run} is not a run folder (no {MANIFEST}); give the folder `mcmc-coord run` wrote")
+    return manifest
 
 
 @dataclass(frozen=True)
@@ -254,9 +374,7 @@ def verify_run(run: Path) -> RunStatus:
     """Check every recorded chunk of a run folder against its SHA-256 (at the folder's own layout
     paths, so a copied folder is checked against its own files)."""
     run = Path(run)
-    manifest = read_manifest(run)
-    if manifest is None:
-        raise RunError(f"{run} is not a run folder (no {MANIFEST})")
+    manifest = _manifest_of(run)
     corrupt, missing, plans = [], [], {}
     for key, plan in manifest.get("plans", {}).items():
         expected = -(-int(plan["samples"]) // int(plan["chunk_size"]))
@@ -264,7 +382,9 @@ def verify_run(run: Path) -> RunStatus:
     for rec in manifest.get("chunks", {}).values():
         ck = ChunkKey(rec["trial"], rec["condition"], int(rec["index"]))
         for part, path in (("results", ck.results_path(run)), ("weights", ck.weights_path(run))):
-            if not path.is_file():
+            if path.is_symlink():
+                corrupt.append(str(path.relative_to(run)))
+            elif not path.is_file():
                 missing.append(str(path.relative_to(run)))
             elif not verify_chunk(path, rec[part]["rows"], rec[part]["sha256"]):
                 corrupt.append(str(path.relative_to(run)))
@@ -296,47 +416,77 @@ def check_run(run: Path, log=None) -> RunStatus:
 # --- reading back -----------------------------------------------------------------------------
 
 
+def chunk_records(run: Path, trial: str | None = None, condition: str | None = None,
+                  manifest: dict | None = None) -> list[dict]:
+    """The manifest's chunk records (of ``trial`` / ``condition`` when named), in file order.
+    Readers take chunks from here only: a file the manifest does not list (copied in from
+    another run, left over from an old one) is never read."""
+    manifest = manifest if manifest is not None else _manifest_of(run)
+    recs = [r for r in manifest.get("chunks", {}).values()
+            if trial in (None, r["trial"]) and condition in (None, r["condition"])]
+    return sorted(recs, key=lambda r: (r["trial"], r["condition"], int(r["index"])))
+
+
 def result_files(run: Path, trial: str | None = None, condition: str | None = None) -> list[Path]:
-    base = Path(run) / "results"
-    pattern = f"trial={trial or '*'}/condition={condition or '*'}/chunk-*.parquet"
-    return sorted(base.glob(pattern))
+    """The result chunk files the manifest lists (not every file the folders hold)."""
+    return [ChunkKey(r["trial"], r["condition"], int(r["index"])).results_path(Path(run))
+            for r in chunk_records(run, trial, condition)]
 
 
 PARTITIONS = ("trial", "condition")
 
 
-def _partition_values(path: Path) -> dict[str, str]:
-    """``trial=<t>/condition=<c>`` folder names of a chunk file."""
-    return dict(part.split("=", 1) for part in path.parent.parts[-2:] if "=" in part)
+def read_chunk_file(run: Path, rec: dict, part: str) -> pa.Table:
+    """One listed chunk (``part`` "results" or "weights"), verified: its bytes' SHA-256 and row
+    count are the manifest's, else a ``RunError`` naming the file."""
+    key = ChunkKey(rec["trial"], rec["condition"], int(rec["index"]))
+    path = key.results_path(Path(run)) if part == "results" else key.weights_path(Path(run))
+    data = read_verified(run, path, rec[part].get("sha256"), f"{part} chunk")
+    try:
+        table = pq.read_table(pa.BufferReader(data))
+    except pa.ArrowException as exc:
+        raise RunError(f"{run}: {path.relative_to(Path(run))} is not a readable Parquet file ({exc})") from None
+    if table.num_rows != rec[part].get("rows"):
+        raise RunError(f"{run}: {path.relative_to(Path(run))} holds {table.num_rows} rows, the manifest "
+                       f"{rec[part].get('rows')}")
+    return table
 
 
-def _read_chunk(path: Path, columns: list[str] | None) -> pa.Table:
-    """One chunk with its partition columns first (from the path, as hive readers do)."""
-    wanted = None if columns is None else [c for c in columns if c not in PARTITIONS]
-    table = pq.read_table(path, columns=wanted)
+def _with_partitions(table: pa.Table, rec: dict, columns: list[str] | None) -> pa.Table:
+    """A chunk with its partition columns first (from the record, as hive readers take them
+    from the path)."""
     # run folders written before the partitions moved out of the files still carry the columns
     table = table.drop_columns([c for c in PARTITIONS if c in table.column_names])
-    values = _partition_values(path)
     for i, name in enumerate(p for p in PARTITIONS if columns is None or p in columns):
-        table = table.add_column(i, name, pa.array([values[name]] * table.num_rows, pa.string()))
+        table = table.add_column(i, name, pa.array([rec[name]] * table.num_rows, pa.string()))
     if columns is not None:
+        missing = [c for c in columns if c not in table.column_names]
+        if missing:
+            raise RunError(f"result chunk {rec['trial']}/{rec['condition']}/{int(rec['index']):05d} has no "
+                           f"column(s) {', '.join(missing)}")
         table = table.select(columns)
     return table
 
 
 def read_results(run: Path, columns: list[str] | None = None, trial: str | None = None,
                  condition: str | None = None) -> pa.Table:
-    """Concatenate the chunk files (only the requested columns are read from disk).
+    """Concatenate the manifest's result chunks, each verified (``read_chunk_file``).
 
-    ``trial`` and ``condition`` come from the partition folders, as string columns."""
-    files = result_files(run, trial, condition)
-    if not files:
+    ``trial`` and ``condition`` come from the partitions, as string columns."""
+    recs = chunk_records(run, trial, condition)
+    if not recs:
         raise FileNotFoundError(f"no result chunks under {Path(run) / 'results'} for trial={trial} condition={condition}")
-    return pa.concat_tables([_read_chunk(f, columns) for f in files])
+    return pa.concat_tables([_with_partitions(read_chunk_file(run, r, "results"), r, columns) for r in recs])
 
 
 def read_weights(run: Path, trial: str | None = None) -> pa.Table:
-    files = sorted((Path(run) / "weights").glob(f"trial={trial or '*'}/chunk-*.parquet"))
-    if not files:
+    """The weight chunks of ``trial`` the manifest lists, verified; each chunk once (a trial run
+    under two conditions holds the same weights twice)."""
+    recs, seen = [], set()
+    for r in chunk_records(run, trial):
+        if (r["trial"], int(r["index"])) not in seen:
+            seen.add((r["trial"], int(r["index"])))
+            recs.append(r)
+    if not recs:
         raise FileNotFoundError(f"no weight chunks under {Path(run) / 'weights'}")
-    return pa.concat_tables([pq.read_table(f) for f in files])
+    return pa.concat_tables([read_chunk_file(run, r, "weights") for r in recs])

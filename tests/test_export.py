@@ -248,6 +248,11 @@ def test_choices_are_config_errors(run, tmp_path):
     shutil.copytree(run, two)
     base = two / "results" / "trial=synthetic"
     shutil.copytree(base / "condition=unconstrained", base / "condition=emg_constrained")
+    manifest = read_manifest(two)  # a second condition is one the manifest lists (readers use no other chunks)
+    for key, rec in list(manifest["chunks"].items()):
+        manifest["chunks"][key.replace("unconstrained", "emg_constrained")] = {**rec, "condition": "emg_constrained"}
+    manifest["plans"]["synthetic/emg_constrained"] = manifest["plans"]["synthetic/unconstrained"]
+    write_manifest(two, manifest)
     with pytest.raises(ConfigError, match="emg_constrained.*unconstrained|unconstrained.*emg_constrained"):
         export_strategy(two, "ref", "sto", tmp_path / "x")
     assert export_strategy(two, "ref", "sto", tmp_path / "x", condition="emg_constrained").condition == "emg_constrained"

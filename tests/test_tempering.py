@@ -379,7 +379,7 @@ def test_tempered_and_markov_target_solves_apply_the_runs_solver_conditions(tmp_
     from mcmc_coord.targets import resolve, parse_target
 
     stat = resolve(parse_target("knee_impulse_high"), trial)
-    from_files = stat.from_table(read_results(tmp_path / "chunk").sort_by([("sample", "ascending"), ("frame", "ascending")]))
+    from_files = stat.from_table(pq.read_table(record["results"]["path"]).sort_by([("sample", "ascending"), ("frame", "ascending")]))
     np.testing.assert_array_equal(target.values(leg_w, trial), from_files)
 
 

@@ -19,7 +19,6 @@ Units: contact forces in body weights (BW); impulses are areas under the time-no
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -188,18 +187,18 @@ def _pct_change(value: float, reference: float) -> float:
 
 
 def trial_info(run: Path, trial: str) -> dict:
-    """What a run recorded of a trial besides the results (``RUN/trials/<trial>.json``)."""
-    from ..store import RunLayout
+    """What a run recorded of a trial besides the results (``RUN/trials/<trial>.json``), verified
+    against the manifest (``store.read_trial_info``)."""
+    from ..store import read_trial_info
 
-    path = RunLayout(run).trial_info(trial)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: was {run} written by `mcmc-coord run`?")
-    return json.loads(path.read_text())
+    return read_trial_info(run, trial)
 
 
 def run_trials(run: Path) -> list[str]:
-    """The trials a run folder holds."""
-    return sorted(p.stem for p in (Path(run) / "trials").glob("*.json"))
+    """The trials a run folder holds (its manifest's plans)."""
+    from ..store import read_manifest
+
+    return sorted({key.split("/", 1)[0] for key in (read_manifest(run) or {}).get("plans", {})})
 
 
 def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrained") -> Bands:

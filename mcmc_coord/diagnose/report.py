@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_text_atomic
 from ..report import STYLE, figure_html, html_table
 
 
@@ -79,5 +80,5 @@ def build_diagnosis(result: dict, out: Path) -> Path:
                        [[w["trial"], w["joint"], w["metric"], w["value"], json.dumps(w["phase_pct"])] for w in result["where"]]))
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>diagnosis</title><style>{STYLE}</style></head>"
             f"<body>{''.join(body)}</body></html>")
-    Path(out).write_text(page)
+    write_text_atomic(out, page)
     return Path(out)
