@@ -74,6 +74,8 @@ def run(config: RunConfig | str | Path, out: str | Path | None = None, *, execut
     from .datasets import ensure_data
     from .pipeline import run_config
 
+    if out is not None and not str(out).strip():
+        raise ConfigError("the run folder (out) must not be empty (an unset variable?); give a path")
     cfg = _config(config, overrides)
     out = Path(out) if out is not None else Path("runs") / cfg.name
     log = log or (lambda msg: None)

@@ -28,6 +28,21 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _path(text: str) -> Path:
+    """A path option's value; an empty one (an unset shell variable, ``--out "$OUT"``) is refused
+    rather than taken as the current directory."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must not be empty (an unset shell variable?); give a path")
+    return Path(text)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line, like every other input error (exit status 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _length_grid(text: str) -> tuple[int, int]:
     try:
         n_fibre, n_tendon = (int(n) for n in text.lower().split("x"))
@@ -163,6 +178,7 @@ def cmd_run(args) -> int:
 
     from . import api
 
+    _check_workers(args)
     cfg = _apply_overrides(_apply_contact(_config(args), args), args)
     out = Path(args.out or Path("runs") / cfg.name)
     run = api.run(cfg, out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log, verbose=args.verbose,
@@ -176,6 +192,13 @@ def cmd_run(args) -> int:
              f"{diag['reserves']['threshold']} (max {diag['reserves']['max']:.1f}); see {run.path}/diagnostics/")
     print(run.path.resolve() / "results")
     return 0
+
+
+def _check_workers(args) -> None:
+    """``--workers 0`` is a mistake, not "the default" (the cluster options treat 0 as unset)."""
+    workers = getattr(args, "workers", None)
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be at least 1, not {workers}")
 
 
 def cmd_report(args) -> int:
@@ -196,6 +219,7 @@ def cmd_cohort(args) -> int:
 
     from . import api
 
+    _check_workers(args)
     page = api.cohort(args.cohort, args.out, configs=args.configs, run_missing=args.run_missing, samples=args.samples,
                       executor=ClusterSpec.from_args(args), cache=args.cache, log=_log,
                       reserve_threshold=args.reserve_threshold)
@@ -350,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``mcmc-coord`` argument parser (every option with its unit, default and an example)."""
     from workers.cluster import add_cluster_arguments
 
-    p = argparse.ArgumentParser(prog="mcmc-coord", description=__doc__.replace("``", ""), formatter_class=_Formatter,
+    p = _Parser(prog="mcmc-coord", description=__doc__.replace("``", ""), formatter_class=_Formatter,
                                 epilog="'mcmc-coord COMMAND --help' describes each command.")
     p.add_argument("--version", action="version", version=f"mcmc-coord {__version__}")
     p.add_argument("-q", "--quiet", action="store_true", help="print warnings and errors only (no progress)")
@@ -359,7 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp = _subcommand(sub, "prepare", "run OpenSim once on a trial and cache the arrays", cmd_prepare)
     pp.add_argument("config", help=CONFIG_HELP)
     pp.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
-    pp.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pp.add_argument("--cache", type=_path, help=CACHE_HELP)
     pp.add_argument("--force", action="store_true", help="prepare again even when a valid cache entry exists")
     pp.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step")
 
@@ -386,22 +410,22 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     _contact_arguments(pr)
     add_cluster_arguments(pr)  # --scheduler, --workers, --cluster slurm|pbs, --jobs, ... (workers/cluster.py)
-    pr.add_argument("--out", type=Path, help="run folder; the same folder again resumes (default: runs/<config name>)")
-    pr.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pr.add_argument("--out", type=_path, help="run folder; the same folder again resumes (default: runs/<config name>)")
+    pr.add_argument("--cache", type=_path, help=CACHE_HELP)
     pr.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step of prepare")
 
     pp2 = _subcommand(sub, "report", "one HTML page with the bands, tables and diagnostics of a run", cmd_report)
-    pp2.add_argument("run", type=Path, help="run folder (the one `mcmc-coord run` wrote, e.g. runs/uhlrich2022_sub1)")
-    pp2.add_argument("--out", type=Path, help="HTML file; its numbers go beside it as .json (default: RUN/report.html)")
+    pp2.add_argument("run", type=_path, help="run folder (the one `mcmc-coord run` wrote, e.g. runs/uhlrich2022_sub1)")
+    pp2.add_argument("--out", type=_path, help="HTML file; its numbers go beside it as .json (default: RUN/report.html)")
 
     pc = _subcommand(sub, "cohort", "tables and figures comparing groups of runs", cmd_cohort)
-    pc.add_argument("cohort", type=Path, help="cohort file, e.g. configs/cohorts/kainz_td_vs_pa.toml")
+    pc.add_argument("cohort", type=_path, help="cohort file, e.g. configs/cohorts/kainz_td_vs_pa.toml")
     pc.add_argument("--run-missing", action="store_true", help="run members without a complete run first")
     pc.add_argument("--samples", type=_positive_int, help="samples per member (default: each configuration's run.samples)")
-    pc.add_argument("--configs", type=Path, help="folder of the member configurations (default: configs/)")
+    pc.add_argument("--configs", type=_path, help="folder of the member configurations (default: configs/)")
     add_cluster_arguments(pc)
-    pc.add_argument("--cache", type=Path, help=CACHE_HELP)
-    pc.add_argument("--out", type=Path, help="cohort report folder (default: runs/cohort-<name>)")
+    pc.add_argument("--cache", type=_path, help=CACHE_HELP)
+    pc.add_argument("--out", type=_path, help="cohort report folder (default: runs/cohort-<name>)")
     pc.add_argument("--reserve-threshold", type=float, dest="reserve_threshold", metavar="NM",
                     help="EMG cohorts: also report band-width ratios without the solutions whose analysed-leg "
                          "reserves exceed NM N.m (default: the cohort file's reserve_threshold, none)")
@@ -409,8 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     pm = _subcommand(sub, "modes", "EMG-driven, -hybrid, -assisted and SO on one trial, with R2/RMSE", cmd_modes)
     pm.add_argument("config", help=CONFIG_HELP + " (with [emg] channels)")
     pm.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
-    pm.add_argument("--json", type=Path, help="also write the metrics table as JSON to this file")
-    pm.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pm.add_argument("--json", type=_path, help="also write the metrics table as JSON to this file")
+    pm.add_argument("--cache", type=_path, help=CACHE_HELP)
     _contact_arguments(pm)
 
     pk = _subcommand(sub, "calibrate", "calibrate strengths (activation dynamics, lengths) on strides of a trial",
@@ -426,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--jcf-joint", choices=["hip", "knee"], default="knee", dest="jcf_joint",
                     help="joint whose peak contact force of stance minJCF adds (the EMG-informed HJCF paper's minHJCF: "
                          "hip), and whose peaks 1/2 the held-out statistics report (default: knee)")
-    pk.add_argument("--write-config", type=Path, dest="write_config", metavar="OUT.toml",
+    pk.add_argument("--write-config", type=_path, dest="write_config", metavar="OUT.toml",
                     help="write the configuration with the calibrated strengths ([calibrated] strength, per muscle) "
                          "and dynamics ([emg]) for run, modes and diagnose (default: not written)")
     pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid",
@@ -439,8 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--maxiter", type=_positive_int, default=40,
                     help="differential-evolution generations (default: 40)")
     pk.add_argument("--seed", type=int, default=0, help="seed of the global search (default: 0)")
-    pk.add_argument("--json", type=Path, help="also write calibration and held-out metrics as JSON to this file")
-    pk.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pk.add_argument("--json", type=_path, help="also write calibration and held-out metrics as JSON to this file")
+    pk.add_argument("--cache", type=_path, help=CACHE_HELP)
 
     pg = _subcommand(sub, "diagnose", "where the simulation leaves a measurement, and which effect explains it",
                      cmd_diagnose)
@@ -453,10 +477,10 @@ def build_parser() -> argparse.ArgumentParser:
     pg.add_argument("--strides", type=_positive_int, help="split one trial into this many consecutive stances")
     pg.add_argument("--mc-samples", type=_positive_int, default=200, dest="mc_samples",
                     help="Monte Carlo weight vectors for the band and the coordination effect (default: 200)")
-    pg.add_argument("--json", type=Path, help="write the result as JSON to this file (else it is printed)")
-    pg.add_argument("--report", type=Path, help="also write an HTML page of the gap and the ranking")
-    pg.add_argument("--configs", type=Path, help="folder of the trial configurations (default: configs/)")
-    pg.add_argument("--cache", type=Path, help=CACHE_HELP)
+    pg.add_argument("--json", type=_path, help="write the result as JSON to this file (else it is printed)")
+    pg.add_argument("--report", type=_path, help="also write an HTML page of the gap and the ranking")
+    pg.add_argument("--configs", type=_path, help="folder of the trial configurations (default: configs/)")
+    pg.add_argument("--cache", type=_path, help=CACHE_HELP)
 
     pe = sub.add_parser(
         "export", help="write one strategy (sample) of a run as OpenSim .sto, CSV or MATLAB .mat files",
@@ -468,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  mcmc-coord export runs/uhlrich2022_sub1 --sample 42 --format mat --condition unconstrained "
                "--out exports",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    pe.add_argument("run", type=Path, help="run folder written by `mcmc-coord run`")
+    pe.add_argument("run", type=_path, help="run folder written by `mcmc-coord run`")
     pe.add_argument("--sample", required=True, metavar="ref|min-knee|max-knee|N",
                     help="ref (sample 0, all weights 1); min-knee / max-knee (lowest / highest peak resultant "
                          "contact force of the analysed knee over the window's frames); or a sample number N")
@@ -478,13 +502,13 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--trial", help="trial to export (needed when the run holds several)")
     pe.add_argument("--condition", help="condition, e.g. unconstrained or emg_constrained (needed when the run "
                                         "holds several)")
-    pe.add_argument("--out", type=Path, required=True, help="folder for the files (created if missing)")
+    pe.add_argument("--out", type=_path, required=True, help="folder for the files (created if missing)")
     pe.set_defaults(func=cmd_export)
 
     pd = _subcommand(sub, "data", "where the data is, or fetch it", cmd_data)
     pd.add_argument("action", choices=["where", "fetch"], help="where: print the data root; fetch: download")
     pd.add_argument("names", nargs="*", help="datasets to fetch (default: all in mcmc_coord/datasets.toml)")
-    pd.add_argument("--root", type=Path,
+    pd.add_argument("--root", type=_path,
                     help="fetch into this folder (default: the checkout's data/, or ~/.local/share/mcmc_coord/data)")
     for sp in sub.choices.values():  # -q after the command too; SUPPRESS keeps a -q given before it
         sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
@@ -505,6 +529,10 @@ def main(argv=None) -> int:
     except OSError as exc:  # unreadable input, read-only or full output folder: the user's to fix
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         _error(f"mcmc-coord {args.command}: error: {exc.strerror or exc}{where}")
+        return 2
+    except MemoryError:
+        _error(f"mcmc-coord {args.command}: error: not enough memory for what was asked (fewer samples, or a "
+               "smaller --chunk-size)")
         return 2
     except KeyboardInterrupt:
         _log("interrupted; finished chunks are kept, run the same command again to resume")

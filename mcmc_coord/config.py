@@ -371,13 +371,22 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Ru
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"configuration file not found: {path}")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML ({exc})") from None
+    raw = read_toml(path)
     for key, value in (overrides or {}).items():
         _set_dotted(raw, key, value)
     return config_from_dict(raw, str(path))
+
+
+def read_toml(path: Path, what: str = "configuration") -> dict:
+    """A TOML file's table; a file that is not UTF-8 or not TOML is one ``ConfigError`` line."""
+    try:
+        return tomllib.loads(Path(path).read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text {what} file (byte {exc.start} is not UTF-8)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML ({exc})") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the {what} file ({exc.strerror})") from None
 
 
 def _set_dotted(raw: dict, key: str, value: Any) -> None:
@@ -396,6 +405,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise ConfigError(f"--set expects key=value (e.g. run.samples=500), got {text!r}")
+    if any(not part.strip() for part in key.split(".")):
+        raise ConfigError(f"--set {text!r}: the key {key.strip()!r} has an empty part; give a dotted key such as "
+                          "run.samples")
     try:
         parsed = tomllib.loads(f"v = {value.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -505,6 +517,22 @@ def _positive(v) -> bool:
     return v > 0
 
 
+#: the span of weights, strengths and factors the float64 solver takes: a weight of 1e-300 or a
+#: strength of 1e308 passes "positive" but overflows or makes the problem singular (NaN, a solver
+#: failure after the prepare). Six decades either side of 1 hold every published setting.
+SOLVER_SPAN = (1e-6, 1e6)
+#: the most weight vectors one run holds: its weights (samples x muscles x 8 bytes) stay in
+#: memory while the chunks are made (1e7 x 80 muscles: 6.4 GB)
+MAX_SAMPLES = 10_000_000
+
+
+def _in_span(v) -> bool:
+    return SOLVER_SPAN[0] <= v <= SOLVER_SPAN[1]
+
+
+_SPAN = f"between {SOLVER_SPAN[0]:g} and {SOLVER_SPAN[1]:g}"
+
+
 def _at_least(n):
     return lambda v: v >= n
 
@@ -530,20 +558,20 @@ RULES: tuple[Rule, ...] = (
     Rule("trial.frame_stride", _at_least(1), "at least 1"),
     Rule("model.initial_activation", lambda v: 0 < v <= 1, "an activation in (0, 1]"),
     Rule("model.activation_grid", _at_least(8), "at least 8 grid points"),
-    Rule("reserves.ipsilateral_strength", _positive, "a positive strength (N.m per unit control)"),
-    Rule("reserves.contralateral_strength", _positive, "a positive strength (N.m per unit control)"),
-    Rule("reserves.residual_strength", _positive, "a positive strength (N.m per unit control)"),
-    Rule("reserves.weight", _positive, "a positive weight"),
-    Rule("run.samples", _at_least(1), "at least 1"),
+    Rule("reserves.ipsilateral_strength", _in_span, f"a positive strength (N.m per unit control) {_SPAN}"),
+    Rule("reserves.contralateral_strength", _in_span, f"a positive strength (N.m per unit control) {_SPAN}"),
+    Rule("reserves.residual_strength", _in_span, f"a positive strength (N.m per unit control) {_SPAN}"),
+    Rule("reserves.weight", _in_span, f"a positive weight {_SPAN}"),
+    Rule("run.samples", lambda v: 1 <= v <= MAX_SAMPLES, f"between 1 and {MAX_SAMPLES:,} (split larger runs by seed)"),
     Rule("run.seed", _at_least(0), "at least 0"),
     Rule("run.levels", bool, "a non-empty list of positive weights"),
-    Rule("run.levels", _positive, "a positive weight", each=True),
-    Rule("run.chunk_size", _at_least(1), "at least 1"),
+    Rule("run.levels", _in_span, f"a positive weight {_SPAN}", each=True),
+    Rule("run.chunk_size", lambda v: 1 <= v <= 100_000, "at least 1 and at most 100,000 samples per chunk"),
     Rule("run.chains", _at_least(1), "at least 1"),
     Rule("run.burn_in", _at_least(0), "at least 0"),
     Rule("run.thin", _at_least(1), "at least 1"),
     Rule("run.proposal_size", _at_least(1), "at least 1"),
-    Rule("run.beta", _positive, "a positive inverse temperature"),
+    Rule("run.beta", _in_span, f"a positive inverse temperature {_SPAN}"),
     Rule("run.target", lambda v: _target_problem(v) is None, "one of " + _TARGET_FORMS),
     Rule("run.rungs", _at_least(1), "at least 1"),
     Rule("run.edge_rungs", _at_least(0), "at least 0"),
@@ -563,15 +591,17 @@ RULES: tuple[Rule, ...] = (
     Rule("emg.assisted_alpha", _positive, "a positive weight"),
     Rule("emg.assisted_beta", _positive, "a positive weight"),
     Rule("emg.assisted_gamma", _at_least(0), "a weight >= 0"),
-    Rule("effects.strength", _positive, "a positive factor on the maximum isometric force", each=True),
+    Rule("effects.strength", lambda v: 1e-3 <= v <= 1e3, "a positive factor on the maximum isometric force, between 0.001 and 1000",
+         each=True),
     Rule("emg.ratio_threshold", _at_least(0), "an EMG sum >= 0"),
     Rule("emg.ratio_pairs", lambda v: len(v) == 3 and all(isinstance(m, str) for m in v[:2])
          and (v[2] == "emg" or (not isinstance(v[2], (str, bool)) and v[2] > 0)),
          "[muscle, muscle, ratio] with a positive ratio or \"emg\"", each=True),
     Rule("emg.equal_pairs", lambda v: len(v) == 2 and all(isinstance(m, str) for m in v),
          "[muscle, muscle]", each=True),
-    Rule("objective.contact.alpha", _at_least(0), "a weight >= 0 (0: no contact-force term)"),
-    Rule("calibrated.strength", _positive, "a positive factor on the maximum isometric force", each=True),
+    Rule("objective.contact.alpha", lambda v: 0 <= v <= SOLVER_SPAN[1], f"a weight from 0 to {SOLVER_SPAN[1]:g} (0: no contact-force term)"),
+    Rule("calibrated.strength", lambda v: 1e-3 <= v <= 1e3,
+         "a positive factor on the maximum isometric force, between 0.001 and 1000", each=True),
 )
 
 
@@ -666,9 +696,28 @@ def check_relations(cfg: RunConfig) -> list[str]:
     if unmapped:
         problems.append(f"emg.scale names channel(s) not in emg.channels: {', '.join(unmapped)}")
     problems += _pair_relations(e)
+    problems += _reaction_relations(cfg.reactions, t.leg)
     if cfg.effects.active and not cfg.effects.label:
         problems.append("[effects] needs a label (it names the changed trial in the results)")
     return problems
+
+
+def _reaction_relations(r: ReactionSpec, leg: str) -> list[str]:
+    """A joint listed once, and one knee of the analysed leg among them: the run's diagnostics,
+    bands and exports read that knee (found as ``analysis.curves.joint_for`` finds it)."""
+    if not r.joints:
+        return []  # the model's hip, knee, patellofemoral and ankle joints
+    from .analysis.curves import joint_for
+
+    twice = sorted({j for j in r.joints if r.joints.count(j) > 1})
+    if twice:
+        return [f"reactions.joints lists {', '.join(twice)} more than once"]
+    try:
+        joint_for(r.joints, "knee", leg)
+    except ValueError:
+        return [f"reactions.joints must name one knee joint of the analysed leg {leg!r} (e.g. walker_knee_{leg} "
+                f"or knee_{leg}); it lists {', '.join(r.joints)}"]
+    return []
 
 
 def _pair_relations(e: EMGSpec) -> list[str]:

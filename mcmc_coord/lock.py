@@ -59,7 +59,16 @@ class RunLock:
 
     def __enter__(self) -> RunLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        if self.path.is_symlink():  # where O_NOFOLLOW is missing (Windows) this check stands alone
+            raise RunError(f"{self.path} is a symbolic link; a run folder's files are never followed elsewhere: "
+                           "remove the link (or give another --out)")
+        try:  # never through a link: truncating the lock would truncate the file it points to
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
+        except OSError as exc:
+            if not self.path.is_symlink():
+                raise
+            raise RunError(f"{self.path} is a symbolic link; a run folder's files are never followed elsewhere: "
+                           "remove the link (or give another --out)") from exc
         if not _try_lock(fd):
             try:
                 owner = os.read(fd, 200).decode(errors="replace").strip() or "another process"

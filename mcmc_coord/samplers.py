@@ -87,6 +87,47 @@ class ReplaySampler:
         return out
 
 
+def _csv_weights(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:
+    """A CSV of weights: a header of muscle names (``w_`` prefixes and a ``sample`` column allowed)."""
+    import csv
+    import io
+
+    try:
+        table = list(csv.reader(io.StringIO(path.read_bytes().decode("utf-8"))))
+    except UnicodeDecodeError as exc:
+        raise DataFileError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
+    if not table:
+        raise DataFileError(f"{path}: empty weight file (expected a header row of muscle names, then rows)")
+    header = [h.strip() for h in table[0]]
+    rows = [(n + 1, r) for n, r in enumerate(table) if n > 0 and r]
+    body = np.zeros((len(rows), len(header)))
+    for i, (line, r) in enumerate(rows):
+        if len(r) != len(header):
+            raise DataFileError(f"{path}: line {line} has {len(r)} cells, the header {len(header)}")
+        for j, cell in enumerate(r):
+            try:
+                body[i, j] = float(cell)
+            except ValueError:
+                raise DataFileError(f"{path}: line {line}, column '{header[j]}': {cell!r} is not a number") from None
+    if header and header[0] == "sample":
+        header, body = header[1:], body[:, 1:]
+    return body, tuple(h[2:] if h.startswith("w_") else h for h in header)
+
+
+def _checked_weights(path: Path, rows: np.ndarray, names: tuple[str, ...]) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Weights a run can use: at least one row and column, every weight finite and positive."""
+    if not names:
+        raise DataFileError(f"{path}: no weight columns (expected one column per muscle)")
+    if rows.shape[0] == 0:
+        raise DataFileError(f"{path}: no weight rows (only a header)")
+    bad = ~np.isfinite(rows) | (rows <= 0)
+    if bad.any():
+        i, j = (int(k[0]) for k in np.nonzero(bad))
+        raise DataFileError(f"{path}: row {i + 1}, column '{names[j]}': weight {rows[i, j]!r} is not a positive "
+                            "finite number")
+    return rows, names
+
+
 def read_weight_file(path: str | Path, names_file: str | Path | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
     """Weights and column names from ``.mat`` (``W_set`` + a names file), CSV or Parquet."""
     path = Path(path)
@@ -98,31 +139,36 @@ def read_weight_file(path: str | Path, names_file: str | Path | None = None) -> 
         keys = [k for k in data if not k.startswith("__")]
         if len(keys) != 1:
             raise DataFileError(f"{path}: expected one matrix, found {keys}")
-        rows = np.asarray(data[keys[0]], dtype=float)
+        try:
+            rows = np.asarray(data[keys[0]], dtype=float)
+        except (TypeError, ValueError):
+            raise DataFileError(f"{path}: matrix '{keys[0]}' holds values that are not numbers") from None
         names_path = Path(names_file) if names_file else path.with_name("muscle_names_left.mat")
         if not names_path.is_file():
             raise DataFileError(f"{path}: the muscle names of its columns are needed ({names_path} not found)")
         names_data = read_mat(names_path)
         nkeys = [k for k in names_data if not k.startswith("__")]
         names = tuple(str(n) for n in np.atleast_1d(names_data[nkeys[0]]))
-        return rows, names
+        if rows.ndim != 2 or rows.shape[1] != len(names):
+            raise DataFileError(f"{path}: a {rows.shape} matrix for {len(names)} muscle names in {names_path}")
+        return _checked_weights(path, rows, names)
     if suffix == ".csv":
-        import csv
-
-        with path.open(newline="") as fh:
-            table = list(csv.reader(fh))
-        header = [h.strip() for h in table[0]]
-        body = np.array([[float(v) for v in r] for r in table[1:] if r])
-        if header and header[0] == "sample":
-            header, body = header[1:], body[:, 1:]
-        return body, tuple(h[2:] if h.startswith("w_") else h for h in header)
+        return _checked_weights(path, *_csv_weights(path))
     if suffix == ".parquet":
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table = pq.read_table(path)
+        try:
+            table = pq.read_table(path)
+        except (pa.ArrowException, OSError) as exc:
+            raise DataFileError(f"{path}: not a readable Parquet file ({exc})") from None
         names = [n for n in table.column_names if n != "sample"]
-        rows = np.column_stack([table[n].to_numpy() for n in names])
-        return rows, tuple(n[2:] if n.startswith("w_") else n for n in names)
+        for n in names:
+            if not (pa.types.is_integer(table.schema.field(n).type) or pa.types.is_floating(table.schema.field(n).type)):
+                raise DataFileError(f"{path}: column '{n}' holds {table.schema.field(n).type} values, not numbers")
+        rows = np.column_stack([table[n].to_numpy(zero_copy_only=False).astype(float) for n in names]) \
+            if names and table.num_rows else np.zeros((table.num_rows, len(names)))
+        return _checked_weights(path, rows, tuple(n[2:] if n.startswith("w_") else n for n in names))
     raise DataFileError(f"{path}: unsupported weight file format (use .mat, .csv or .parquet)")
 
 

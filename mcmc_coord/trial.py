@@ -9,6 +9,8 @@ points, J joints, A = M + C actuators (muscles first, then reserves).
 """
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import zipfile
 from dataclasses import dataclass, field, fields
@@ -17,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from .errors import PreparedTrialError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: trial.json carries the SHA-256 of itself and of arrays.npz
 
 ARRAY_FIELDS = (
     "time", "q", "qdot", "id_moments", "moment_arms", "activation_grid", "active_capacity",
@@ -151,9 +153,12 @@ class PreparedTrial:
         info = {
             "format_version": FORMAT_VERSION,
             **{f.name: getattr(self, f.name) for f in fields(self) if f.name not in ARRAY_FIELDS},
+            "arrays_sha256": _sha256(tmp_npz.read_bytes()),
         }
+        info = json.loads(json.dumps(info, default=_jsonable))
+        info["content_sha256"] = _content_digest(info)  # the whole entry is covered: a changed byte is caught
         tmp_json = folder / "trial.tmp.json"
-        tmp_json.write_text(json.dumps(info, indent=1, default=_jsonable))
+        tmp_json.write_text(json.dumps(info, indent=1))
         tmp_npz.replace(folder / "arrays.npz")
         tmp_json.replace(folder / "trial.json")
         return folder
@@ -165,19 +170,38 @@ class PreparedTrial:
         if not meta_path.is_file() or not npz_path.is_file():
             raise PreparedTrialError(f"no prepared trial in {folder} (run `mcmc-coord prepare CONFIG`)")
         try:
-            info = json.loads(meta_path.read_text())
-            with np.load(npz_path, allow_pickle=False) as npz:
+            info = json.loads(meta_path.read_bytes().decode("utf-8"))
+            if not isinstance(info, dict):
+                raise ValueError("trial.json is not a JSON object")
+            if info.get("format_version") != FORMAT_VERSION:
+                raise PreparedTrialError(f"{folder}: prepared with another format version; prepare again")
+            if info.pop("content_sha256", None) != _content_digest(info):
+                raise ValueError("trial.json differs from what was written (its SHA-256 does not match)")
+            npz_bytes = npz_path.read_bytes()
+            if _sha256(npz_bytes) != info.pop("arrays_sha256", None):
+                raise ValueError("arrays.npz differs from what was written (its SHA-256 does not match)")
+            with np.load(io.BytesIO(npz_bytes), allow_pickle=False) as npz:
                 arrays = {k: npz[k] for k in ARRAY_FIELDS}
+        except PreparedTrialError:
+            raise
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-            # a truncated or bit-flipped npz fails its zip CRC here: prepare rebuilds the entry
+            # a truncated or changed entry fails its hash here: prepare rebuilds the entry
             raise PreparedTrialError(f"damaged prepared trial in {folder}: {exc}") from None
-        if info.pop("format_version", None) != FORMAT_VERSION:
-            raise PreparedTrialError(f"{folder}: prepared with another format version; prepare again")
+        info.pop("format_version")
         for key in ("muscles", "coordinates", "all_coordinates", "joints"):
             info[key] = tuple(info[key])
         trial = cls(**info, **arrays)
         trial.check()
         return trial
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _content_digest(info: dict) -> str:
+    """SHA-256 of trial.json's content without its own digest (key order and layout do not matter)."""
+    return _sha256(json.dumps({k: v for k, v in info.items() if k != "content_sha256"}, sort_keys=True).encode())
 
 
 def _jsonable(obj):

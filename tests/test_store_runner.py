@@ -11,7 +11,7 @@ from mcmc_coord.runner import execute
 from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
 from mcmc_coord.solve import solve_window
 from mcmc_coord.store import read_results, read_weights, verify_chunk
-from mcmc_coord.trial import PreparedTrial
+from mcmc_coord.trial import FORMAT_VERSION, PreparedTrial
 
 from synthetic import synthetic_trial
 
@@ -104,7 +104,7 @@ def test_prepared_trial_roundtrip_without_pickle(tmp_path):
     np.testing.assert_array_equal(back.reaction_map, trial.reaction_map)
     assert back.muscles == trial.muscles
     info = json.loads((tmp_path / "t" / "trial.json").read_text())
-    assert info["format_version"] == 1
+    assert info["format_version"] == FORMAT_VERSION
     with np.load(tmp_path / "t" / "arrays.npz", allow_pickle=False) as npz:
         assert all(npz[k].dtype != object for k in npz.files)
 

@@ -32,14 +32,13 @@ reserves exceed it.
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import mannwhitneyu, wilcoxon
 
-from ..config import RunConfig
+from ..config import RunConfig, read_toml
 
 from ..errors import ConfigError
 
@@ -83,18 +82,43 @@ class Cohort:
         return Path(runs or self.runs) / config_name
 
 
+def _groups(table, path: Path) -> dict[str, tuple[str, ...]]:
+    """[groups]: each a list of member names, each a safe file name (it names ``<configs>/<member>.toml``
+    and the run folder ``<runs>/<member>``), no member in two groups (the groups would share data)."""
+    from ..config import safe_name_problem
+
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [groups] must be a table of group = [member, ...]")
+    groups, seen = {}, {}
+    for group, members in table.items():
+        if not isinstance(members, list) or not all(isinstance(m, str) for m in members):
+            raise ConfigError(f"{path}: groups.{group} must be a list of configuration names, not {members!r}")
+        problems = [p for m in members if (p := safe_name_problem(m, f"groups.{group} member"))]
+        if problem := safe_name_problem(group, "group name"):
+            problems.insert(0, problem)
+        if problems:
+            raise ConfigError(f"{path}: {problems[0]}")
+        for m in members:
+            if m in seen:
+                where = f"groups {seen[m]} and {group}" if seen[m] != group else f"group {group} twice"
+                raise ConfigError(f"{path}: member {m!r} is in {where}; a member belongs to one group once")
+            seen[m] = group
+        groups[group] = tuple(members)
+    return groups
+
+
 def load_cohort(path: str | Path) -> Cohort:
     """Read and check a cohort file."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"cohort file not found: {path}")
-    raw = tomllib.loads(path.read_text())
+    raw = read_toml(path, "cohort file")
     allowed = {"name", "groups", "runs", "paired", "simulated", "description", "conditions", "strides",
                "compare_groups", "reserve_threshold"}
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)}")
-    groups = {g: tuple(v) for g, v in raw.get("groups", {}).items()}
+    groups = _groups(raw.get("groups", {}), path)
     conditions = tuple(raw.get("conditions", ("unconstrained",)))
     from ..config import CONDITIONS
 

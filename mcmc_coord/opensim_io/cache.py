@@ -21,6 +21,7 @@ import opensim as osim
 from .. import __version__
 from ..config import RunConfig, stable_hash
 from ..datasets import ensure_inside
+from ..errors import ConfigError
 from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
 from .inputs import TrialFiles
 
@@ -49,8 +50,18 @@ def code_digest() -> str:
 
 
 def cache_root() -> Path:
-    """``$MCMC_COORD_CACHE``, else ``./cache``."""
-    return Path(os.environ.get("MCMC_COORD_CACHE", Path.cwd() / "cache"))
+    """``$MCMC_COORD_CACHE``, else ``./cache``; set but empty is an error, not the current folder."""
+    return cache_setting() or Path.cwd() / "cache"
+
+
+def cache_setting() -> Path | None:
+    """The folder ``$MCMC_COORD_CACHE`` names (None when unset)."""
+    env = os.environ.get("MCMC_COORD_CACHE")
+    if env is None:
+        return None
+    if not env.strip():
+        raise ConfigError("MCMC_COORD_CACHE is set but empty; unset it (the cache is then ./cache) or name a folder")
+    return Path(env)
 
 
 def cache_key(cfg: RunConfig, files: TrialFiles) -> str:
