@@ -519,7 +519,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     """Run one command; input errors exit 2 with one line, an interrupt 130 (the run resumes)."""
     global _QUIET
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, --version (0) and usage errors (2, one line): a status, not an exit
+        return exc.code if isinstance(exc.code, int) else 2
     _QUIET = bool(getattr(args, "quiet", False))
     try:
         return args.func(args)

@@ -147,11 +147,9 @@ def read_csv_table(path: str | Path, time_column: str = "time") -> Table:
 
 
 def _read_text(path: Path) -> str:
-    """A text file's content; a file that is not UTF-8 (or plain ASCII) is refused, not guessed at."""
-    try:
-        return path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise DataFileError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
+    """A text file's content. Bytes that are not UTF-8 become U+FFFD: harmless in a header
+    comment (a Latin-1 degree sign), and a number cell holding one fails to parse, named."""
+    return path.read_bytes().decode("utf-8", errors="replace")
 
 
 def read_table(path: str | Path, time_column: str = "time") -> Table:
