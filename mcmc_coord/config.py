@@ -703,21 +703,10 @@ def check_relations(cfg: RunConfig) -> list[str]:
 
 
 def _reaction_relations(r: ReactionSpec, leg: str) -> list[str]:
-    """A joint listed once, and one knee of the analysed leg among them: the run's diagnostics,
-    bands and exports read that knee (found as ``analysis.curves.joint_for`` finds it)."""
-    if not r.joints:
-        return []  # the model's hip, knee, patellofemoral and ankle joints
-    from .analysis.curves import joint_for
-
+    """Each joint listed once (twice, its result columns would clash after prepare). That the
+    joints exist and include the analysed knee needs the model: ``input_checks``, before prepare."""
     twice = sorted({j for j in r.joints if r.joints.count(j) > 1})
-    if twice:
-        return [f"reactions.joints lists {', '.join(twice)} more than once"]
-    try:
-        joint_for(r.joints, "knee", leg)
-    except ValueError:
-        return [f"reactions.joints must name one knee joint of the analysed leg {leg!r} (e.g. walker_knee_{leg} "
-                f"or knee_{leg}); it lists {', '.join(r.joints)}"]
-    return []
+    return [f"reactions.joints lists {', '.join(twice)} more than once"] if twice else []
 
 
 def _pair_relations(e: EMGSpec) -> list[str]:

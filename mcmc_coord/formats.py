@@ -75,8 +75,8 @@ def covers(table: Table, start: float, end: float, what: str = "", slack: float 
     slack += 1e-9
     if table.time.size < 2 or table.time[0] > start + slack or table.time[-1] < end - slack:
         span = f"{table.time[0]:.4f}-{table.time[-1]:.4f} s" if table.time.size else "no rows"
-        raise DataFileError(f"{table.source}: {what + ' ' if what else ''}data ({span}) does not cover the analysed "
-                            f"window {start}-{end} s")
+        raise DataFileError(f"window {start}-{end} s lies outside the data of {table.source} "
+                            f"({what + ': ' if what else ''}{span})")
 
 
 def read_storage(path: str | Path) -> Table:

@@ -37,9 +37,10 @@ def coordinate_name(label: str) -> str:
     return parts[-2] if len(parts) > 2 and parts[-1] == "value" else parts[-1]
 
 
-def check_model_file(path: Path) -> None:
+def check_model_file(path: Path) -> set[str]:
     """``path`` parses as XML with an OpenSimDocument holding a Model (a truncated or garbage
-    .osim otherwise fails inside OpenSim with a C++ message, or crashes it)."""
+    .osim otherwise fails inside OpenSim with a C++ message, or crashes it); returns the names of
+    its joints (any ``*Joint`` element with a name, OpenSim 3 and 4 layouts alike)."""
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:
@@ -49,6 +50,27 @@ def check_model_file(path: Path) -> None:
     if root.tag != "OpenSimDocument" or root.find("Model") is None:
         raise DataFileError(f"{path}: not an OpenSim model file (root element <{root.tag}>, expected "
                             "<OpenSimDocument> with a <Model>)")
+    return {e.get("name") for e in root.iter() if e.tag.endswith("Joint") and e.get("name")}
+
+
+def check_reaction_joints(joints: tuple[str, ...], leg: str, model_joints: set[str], model: Path) -> None:
+    """``reactions.joints`` (when given) name joints of the model, among them one knee of the
+    analysed leg: the run's diagnostics, bands and exports read that knee, and found missing after
+    prepare the run would fail with half a folder written."""
+    from .analysis.curves import joint_for
+    from .errors import ConfigError
+
+    if not joints:
+        return
+    unknown = [j for j in joints if j not in model_joints]
+    if unknown and model_joints:
+        raise ConfigError(f"reactions.joints names unknown joint(s): {', '.join(unknown)} "
+                          f"(model joints: {', '.join(sorted(model_joints))}; {model})")
+    try:
+        joint_for(joints, "knee", leg)
+    except ValueError:
+        raise ConfigError(f"reactions.joints must name one knee joint of the analysed leg {leg!r} (e.g. "
+                          f"walker_knee_{leg} or knee_{leg}); it lists {', '.join(joints)}") from None
 
 
 def check_coordinates_plausible(table: Table) -> None:
@@ -58,9 +80,7 @@ def check_coordinates_plausible(table: Table) -> None:
         if not ANGLES.fullmatch(coordinate_name(label)):
             continue
         values = table.data[:, j]
-        if not np.all(np.isfinite(values)):
-            row = int(np.flatnonzero(~np.isfinite(values))[0])
-            raise DataFileError(f"{table.source}: column '{label}' is not a finite number at data row {row + 1}")
+        values = values[np.isfinite(values)]  # NaN frames are prepare's to name (with their time)
         peak = float(np.max(np.abs(values))) if values.size else 0.0
         if peak > limit:
             unit = "degrees" if table.in_degrees else "radians"
@@ -90,7 +110,7 @@ def check_trial_files(cfg: RunConfig, data_root=None) -> None:
 
     model = file(t.model, "trial.model")
     if model is not None:
-        check_model_file(model)
+        check_reaction_joints(cfg.reactions.joints, t.leg, check_model_file(model), model)
     coordinates = file(t.coordinates, "trial.coordinates")
     slack = 0.0
     if coordinates is not None:

@@ -153,8 +153,9 @@ def test_csv_text_cell_or_ragged_row_names_the_line(cells, where, tmp_path):
 # --- inputs checked before prepare: coverage, plausibility, model file (conditions.check_inputs) -------
 
 
-MODEL = ("<?xml version='1.0'?><OpenSimDocument Version='40000'><Model name='m'><JointSet><objects/></JointSet>"
-         "</Model></OpenSimDocument>")
+MODEL = ("<?xml version='1.0'?><OpenSimDocument Version='40000'><Model name='m'><JointSet><objects>"
+         + "".join(f"<CustomJoint name='{j}_{s}'/>" for s in "lr" for j in ("hip", "walker_knee", "ankle"))
+         + "</objects></JointSet></Model></OpenSimDocument>")
 
 
 def dataset(root: Path, *, ik=None, id_=None, grf=None, model=MODEL, in_degrees=False) -> Path:
@@ -203,9 +204,9 @@ INPUT_DEFECTS = {
                                    "ik.sto", "inDegrees=no"),
     "ik-degrees-in-opensim-4-labels": ({"ik": storage_text(good_times(), ("/jointset/walker_knee_l/knee_angle_l/value",),
                                                            values=[[65.0]] * 30)}, {}, "ik.sto", "inDegrees=no"),
-    "id-ends-before-window": ({"id_": storage_text(good_times(12))}, {}, "id.sto", "does not cover"),
+    "id-ends-before-window": ({"id_": storage_text(good_times(12))}, {}, "id.sto", "lies outside the data"),
     "grf-starts-after-window": ({"grf": storage_text(good_times(25, t0=10.9), ("l_vx", "l_vy", "l_vz"),
-                                                     values=[[1, 600, 2]] * 25)}, {}, "grf.mot", "does not cover"),
+                                                     values=[[1, 600, 2]] * 25)}, {}, "grf.mot", "lies outside the data"),
     "model-truncated": ({"model": MODEL[:70]}, {}, "model.osim", "not a valid OpenSim model"),
     "model-garbage": ({"model": "\x00\x01garbage\xff"}, {}, "model.osim", "not a valid OpenSim model"),
     "model-other-xml": ({"model": "<html><body>model</body></html>"}, {}, "model.osim", "<html>"),
@@ -221,6 +222,22 @@ def test_inputs_are_checked_before_prepare(defect, tmp_path):
     with pytest.raises(DataFileError) as err:
         check(root, trial_raw(**trial))
     assert name in str(err.value) and words in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("joints, words", [
+    (["hip_l", "ankle_l"], "one knee joint of the analysed leg 'l'"),
+    (["hip_l", "walker_knee_r"], "one knee joint of the analysed leg 'l'"),
+    (["hip_l", "walker_kne_l"], "unknown joint(s): walker_kne_l"),
+])
+def test_reaction_joints_are_checked_against_the_model_before_prepare(joints, words, tmp_path):
+    """Planted: reactions.joints naming no knee of the analysed leg (or a misspelt one): accepted,
+    then failing after a 35-86 s prepare with half a run folder written."""
+    root = dataset(tmp_path)
+    raw = trial_raw()
+    raw["reactions"] = {"joints": joints}
+    with pytest.raises(ConfigError) as err:
+        check(root, raw)
+    assert words in str(err.value)
 
 
 def test_grf_named_by_an_external_loads_file_is_checked(tmp_path):
@@ -251,8 +268,6 @@ def synthetic_raw(**sections) -> dict:
 
 BAD_VALUES = {
     "joints-listed-twice": ({"reactions": {"joints": ["hip_l", "walker_knee_l", "walker_knee_l"]}}, "more than once"),
-    "joints-without-knee": ({"reactions": {"joints": ["hip_l", "ankle_l"]}}, "one knee joint"),
-    "joints-knee-of-other-leg": ({"reactions": {"joints": ["hip_l", "walker_knee_r"]}}, "one knee joint"),
     "levels-1e-300": ({"run": {"levels": [1.0, 1e-300]}}, "run.levels[1]"),
     "levels-1e300": ({"run": {"levels": [1.0, 1e300]}}, "run.levels[1]"),
     "reserve-strength-1e308": ({"reserves": {"ipsilateral_strength": 1e308}}, "reserves.ipsilateral_strength"),
