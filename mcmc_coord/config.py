@@ -562,7 +562,9 @@ RULES: tuple[Rule, ...] = (
     Rule("reserves.contralateral_strength", _in_span, f"a positive strength (N.m per unit control) {_SPAN}"),
     Rule("reserves.residual_strength", _in_span, f"a positive strength (N.m per unit control) {_SPAN}"),
     Rule("reserves.weight", _in_span, f"a positive weight {_SPAN}"),
-    Rule("run.samples", lambda v: 1 <= v <= MAX_SAMPLES, f"between 1 and {MAX_SAMPLES:,} (split larger runs by seed)"),
+    Rule("run.samples", _at_least(1), "at least 1"),
+    Rule("run.samples", lambda v: v <= MAX_SAMPLES, f"at most {MAX_SAMPLES:,} (their weights stay in memory; split "
+         "larger runs by seed)"),
     Rule("run.seed", _at_least(0), "at least 0"),
     Rule("run.levels", bool, "a non-empty list of positive weights"),
     Rule("run.levels", _in_span, f"a positive weight {_SPAN}", each=True),
