@@ -421,9 +421,16 @@ def chunk_records(run: Path, trial: str | None = None, condition: str | None = N
     """The manifest's chunk records (of ``trial`` / ``condition`` when named), in file order.
     Readers take chunks from here only: a file the manifest does not list (copied in from
     another run, left over from an old one) is never read."""
+    from .config import safe_name_problem  # the rule trial names were written under
+
     manifest = manifest if manifest is not None else _manifest_of(run)
     recs = [r for r in manifest.get("chunks", {}).values()
             if trial in (None, r["trial"]) and condition in (None, r["condition"])]
+    for r in recs:  # record names become paths (and export file names): never outside the folder
+        problem = next((p for k in ("trial", "condition")
+                        if (p := safe_name_problem(str(r.get(k, "")), f"chunk record {k}"))), None)
+        if problem:
+            raise RunError(f"{run}: {MANIFEST}: {problem}")
     return sorted(recs, key=lambda r: (r["trial"], r["condition"], int(r["index"])))
 
 

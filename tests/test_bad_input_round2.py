@@ -584,6 +584,18 @@ def test_a_sample_of_a_foreign_chunk_is_not_exported(run_copy, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.parametrize("field, value", [("trial", "../../evil"), ("condition", "../x")])
+def test_manifest_names_that_would_leave_the_folder_are_refused(field, value, run_copy, tmp_path):
+    """Planted: a chunk record whose trial or condition climbs out of the run folder (its chunk
+    path and the export's file names are built from it)."""
+    manifest = json.loads((run_copy / "manifest.json").read_text())
+    for rec in manifest["chunks"].values():
+        rec[field] = value
+    (run_copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(RunError, match="chunk record"):
+        read_results(run_copy)
+
+
 def flip(path: Path, at: int | None = None) -> None:
     data = bytearray(path.read_bytes())
     for k in range(4):  # four bytes, as the probe did

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import RunError
 from .curves import joint_for
 
 STANCE_THRESHOLD_N = 20.0
@@ -209,7 +210,7 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     if trial is None:
         trials = run_trials(run)
         if len(trials) != 1:
-            raise ValueError(f"{run} holds trials {trials}; name one")
+            raise RunError(f"{run} holds trials {trials}; name one")
         trial = trials[0]
     info = trial_info(run, trial)
     leg, joints_all = info["leg"], info["joints"]
@@ -223,7 +224,7 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     samples, row = np.unique(samples_col, return_inverse=True)
     F = len(info["time"])
     if table.num_rows != samples.size * F:
-        raise ValueError(f"{run}: {table.num_rows} rows for {samples.size} samples x {F} frames; is the run complete?")
+        raise RunError(f"{run}: {table.num_rows} rows for {samples.size} samples x {F} frames; is the run complete?")
 
     def grid(name):
         out = np.zeros((samples.size, F))
@@ -244,7 +245,7 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     sampled = [f"w_{m}" for m in info["muscles"] if m.endswith("_" + leg)]
     order = np.searchsorted(w_samples, samples) if np.all(np.diff(w_samples) > 0) else None
     if order is None or not np.array_equal(w_samples[order], samples):
-        raise ValueError(f"{run}: weights and results of {trial} do not hold the same samples")
+        raise RunError(f"{run}: weights and results of {trial} do not hold the same samples")
     weights = np.column_stack([wt[c].to_numpy()[order] for c in sampled])
     return Bands(trial, condition, leg, bw, window, joints, samples, curves,
                  normalise(time, grf_leg / bw, window), weights, tuple(c[2:] for c in sampled), impulses, reserve)
