@@ -25,6 +25,13 @@ the path. A reader of single files (MATLAB's ``parquetread``) takes them from th
 A chunk file is complete or absent: it is written to a temporary name, its row count and
 SHA-256 are recorded, and it is renamed into place. ``verify_chunk`` rejects truncated or
 corrupted files, so a resumed run recomputes them.
+
+The manifest carries a format marker (``FORMAT``): any other ``manifest.json`` is refused and left
+alone, and ``claim_run_folder`` writes only into an absent, empty or marked folder without links.
+This package's readers take only the chunks the manifest lists and verify each one's bytes
+against its SHA-256 (``read_chunk_file``); trial information and sampler files are recorded and
+verified the same way (``record_file``, ``read_verified``). Reading the folders directly with
+pandas, polars or duckdb bypasses those checks.
 """
 from __future__ import annotations
 
@@ -247,8 +254,6 @@ def claim_run_folder(run: Path) -> dict | None:
     A folder with files but no manifest (e.g. a deleted one) is refused: its stale chunks would
     otherwise sit beside the new run's."""
     run = Path(run)
-    if str(run) in ("", "."):
-        pass  # the current directory is checked like any other folder below
     if run.exists() and not run.is_dir():
         raise RunError(f"{run} is not a folder; give a run folder (--out)")
     if not run.exists():
