@@ -168,8 +168,8 @@ def dataset(root: Path, *, ik=None, id_=None, grf=None, model=MODEL, in_degrees=
     (d / "ik.sto").write_text(ik if ik is not None else storage_text(t, ("knee_angle_l", "pelvis_tx"), in_degrees,
                                                                     angles))
     (d / "id.sto").write_text(id_ if id_ is not None else storage_text(t, ("knee_angle_l_moment", "hip_moment")))
-    (d / "grf.mot").write_text(grf if grf is not None else storage_text(t, ("l_vx", "l_vy", "l_vz"),
-                                                                         values=[[1, 600, 2]] * len(t)))
+    (d / "grf.mot").write_text(grf if grf is not None else storage_text(
+        t, ("l_vx", "l_vy", "l_vz", "l_px", "l_py", "l_pz"), values=[[1, 600, 2, 0.1, 0, 0.2]] * len(t)))
     return root
 
 
@@ -781,3 +781,21 @@ def test_a_failed_csv_export_leaves_no_partial_file(tmp_path, monkeypatch):
         write_csv(tmp_path / "t.csv", table, ("time", np.arange(3.0)))
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv"]
+
+
+@pytest.mark.parametrize("model", ["truncated", "garbage"])
+def test_prepare_names_a_bad_model_file_before_opensim_reads_it(model, tmp_path, capsys, monkeypatch):
+    """Planted: a truncated or garbage .osim given to `mcmc-coord prepare` (before: OpenSim's own
+    exception as a traceback, after the inputs were hashed)."""
+    pytest.importorskip("opensim")
+    text = MODEL[:70] if model == "truncated" else "\x00\x01garbage"
+    root = dataset(tmp_path / "data", model=text)
+    monkeypatch.setenv("MCMC_COORD_DATA", str(root))
+    cfg = tmp_path / "synth.toml"
+    cfg.write_text('name = "synth"\n[trial]\ndataset = "synth"\nname = "synth"\nmodel = "model.osim"\n'
+                   'coordinates = "ik.sto"\ninverse_dynamics = "id.sto"\ngrf = "grf.mot"\nstart = 10.85\n'
+                   'end = 11.0\nleg = "l"\n[[trial.external_forces]]\nname = "left"\napplied_to_body = "calcn_l"\n'
+                   'force_identifier = "l_v"\npoint_identifier = "l_p"\n')
+    err = one_line_exit_2(capsys, ["prepare", str(cfg), "--cache", str(tmp_path / "cache")])
+    assert "model.osim: not a valid OpenSim model file" in err
+    assert not list((tmp_path / "cache").rglob("*.npz"))

@@ -27,6 +27,7 @@ import opensim as osim
 from ..config import RunConfig
 from ..errors import PrepareError
 from ..formats import read_storage
+from ..input_checks import check_trial_files
 from ..trial import PreparedTrial
 from . import cache as trial_cache
 from . import coupled
@@ -142,6 +143,7 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
     trial = None if force else trial_cache.load(folder, log)
     if trial is not None:
         return trial, folder
+    check_trial_files(cfg, data_root)  # a bad model, time axis or window is named before OpenSim reads it
     trial = extract(cfg, files, log)
     trial.meta["cache_key"] = key
     trial_cache.store(trial, cfg, folder)
