@@ -19,12 +19,12 @@ Units: contact forces in body weights (BW); impulses are areas under the time-no
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..errors import RunError
 from .curves import grf_peaks, joint_for
 
 STANCE_THRESHOLD_N = 20.0
@@ -182,18 +182,18 @@ def _pct_change(value: float, reference: float) -> float:
 
 
 def trial_info(run: Path, trial: str) -> dict:
-    """What a run recorded of a trial besides the results (``RUN/trials/<trial>.json``)."""
-    from ..store import RunLayout
+    """What a run recorded of a trial besides the results (``RUN/trials/<trial>.json``), verified
+    against the manifest (``store.read_trial_info``)."""
+    from ..store import read_trial_info
 
-    path = RunLayout(run).trial_info(trial)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: was {run} written by `mcmc-coord run`?")
-    return json.loads(path.read_text())
+    return read_trial_info(run, trial)
 
 
 def run_trials(run: Path) -> list[str]:
-    """The trials a run folder holds."""
-    return sorted(p.stem for p in (Path(run) / "trials").glob("*.json"))
+    """The trials a run folder holds (its manifest's plans)."""
+    from ..store import read_manifest
+
+    return sorted({key.split("/", 1)[0] for key in (read_manifest(run) or {}).get("plans", {})})
 
 
 def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrained") -> Bands:
@@ -204,7 +204,7 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     if trial is None:
         trials = run_trials(run)
         if len(trials) != 1:
-            raise ValueError(f"{run} holds trials {trials}; name one")
+            raise RunError(f"{run} holds trials {trials}; name one")
         trial = trials[0]
     info = trial_info(run, trial)
     leg, joints_all = info["leg"], info["joints"]
@@ -220,7 +220,7 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     samples, row = np.unique(samples_col, return_inverse=True)
     F = len(info["time"])
     if table.num_rows != samples.size * F:
-        raise ValueError(f"{run}: {table.num_rows} rows for {samples.size} samples x {F} frames; is the run complete?")
+        raise RunError(f"{run}: {table.num_rows} rows for {samples.size} samples x {F} frames; is the run complete?")
 
     def grid(name):
         out = np.zeros((samples.size, F))
@@ -241,7 +241,7 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     sampled = [f"w_{m}" for m in info["muscles"] if m.endswith("_" + leg)]
     order = np.searchsorted(w_samples, samples) if np.all(np.diff(w_samples) > 0) else None
     if order is None or not np.array_equal(w_samples[order], samples):
-        raise ValueError(f"{run}: weights and results of {trial} do not hold the same samples")
+        raise RunError(f"{run}: weights and results of {trial} do not hold the same samples")
     weights = np.column_stack([wt[c].to_numpy()[order] for c in sampled])
     return Bands(trial, condition, leg, bw, window, joints, samples, curves,
                  normalise(time, grf_leg / bw, window), weights, tuple(c[2:] for c in sampled), impulses, reserve)
