@@ -159,11 +159,13 @@ def _contact_arguments(sp) -> None:
 
 def cmd_run(args) -> int:
     """``mcmc-coord run``: ``api.run`` with the command line's overrides and cluster; prints the results folder."""
-    from workers.cluster import ClusterSpec
+    from workers.cluster import ClusterSpec, print_job_script_if_dry_run
 
     from . import api
 
     cfg = _apply_overrides(_apply_contact(_config(args), args), args)
+    if print_job_script_if_dry_run(args):  # --dry-run: the job script, nothing prepared or submitted
+        return 0
     out = Path(args.out or Path("runs") / cfg.name)
     run = api.run(cfg, out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log, verbose=args.verbose,
                   progress=Progress(f"{cfg.trial.name}/{cfg.run.condition}"))
@@ -192,10 +194,12 @@ def cmd_report(args) -> int:
 def cmd_cohort(args) -> int:
     """``mcmc-coord cohort``: ``api.cohort``; prints the cohort page."""
     _headless()
-    from workers.cluster import ClusterSpec
+    from workers.cluster import ClusterSpec, print_job_script_if_dry_run
 
     from . import api
 
+    if print_job_script_if_dry_run(args):  # --dry-run: the job script, nothing run or submitted
+        return 0
     page = api.cohort(args.cohort, args.out, configs=args.configs, run_missing=args.run_missing, samples=args.samples,
                       executor=ClusterSpec.from_args(args), cache=args.cache, log=_log,
                       reserve_threshold=args.reserve_threshold)

@@ -301,11 +301,13 @@ def test_trial_reference_loads_once_checks_its_key_and_applies_the_effects(uhlri
 # --- c: dask-jobqueue clusters built in this process ------------------------------------------
 
 
-def test_slurm_and_pbs_job_scripts_carry_the_requested_resources():
+def test_slurm_and_pbs_job_scripts_carry_the_requested_resources(tmp_path, monkeypatch):
     """Planted bugs: threads instead of one process per core; the prologue dropped; an option
-    not passed through (account, queue, walltime, memory, local directory)."""
+    not passed through (account, queue, walltime, memory, local directory); TLS not on by
+    default (a tcp:// scheduler, no certificates for the workers)."""
     pytest.importorskip("dask_jobqueue")
-    from workers.cluster import ClusterSpec, jobqueue_cluster
+    monkeypatch.chdir(tmp_path)  # the workers' certificate files are written here, then removed
+    from workers.cluster import ClusterSpec, _close_cluster, jobqueue_cluster
 
     common = dict(cores=4, memory="6GB", walltime="02:30:00", account="proj42", queue="short", interface="lo",
                   local_directory="/scratch/mc")
@@ -318,10 +320,12 @@ def test_slurm_and_pbs_job_scripts_carry_the_requested_resources():
         cluster = jobqueue_cluster(ClusterSpec(cluster=kind, **common))
         try:
             script = cluster.job_script()
-            assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")  # interface lo
+            assert cluster.scheduler_address.startswith("tls://127.0.0.1:")  # interface lo, TLS by default
             assert "127.0.0.1" in cluster.dashboard_link
+            assert {p.stat().st_mode & 0o777 for p in tmp_path.glob(".dask-jobqueue.worker.*")} == {0o600}
         finally:
-            cluster.close()
+            _close_cluster(cluster)
+        assert not list(tmp_path.glob(".dask-jobqueue.worker.*"))  # removed with the cluster
         for line in lines:
             assert line in script, (kind, line, script)
         assert ("export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 "
@@ -329,7 +333,7 @@ def test_slurm_and_pbs_job_scripts_carry_the_requested_resources():
         worker = next(line for line in script.splitlines() if "distributed.cli.dask_worker" in line)
         assert worker.startswith(sys.executable)
         for part in ("--nthreads 1", "--nworkers 4", "--local-directory /scratch/mc", "--interface lo",
-                     cluster.scheduler_address):
+                     "--protocol tls://", f"--tls-key {tmp_path}/.dask-jobqueue.worker.key.", cluster.scheduler_address):
             assert part in worker, (kind, part, worker)
 
 
@@ -369,14 +373,14 @@ def test_a_run_through_dask_jobqueue_local_jobs(tmp_path, procs, uhlrich, cache_
     wired (no workers: the wait times out); jobs not cancelled on exit (processes left over)."""
     samples, chunk = 200, 50
     cli = start_cli(procs, "run", ["run", CONFIG, "--cluster", "jobqueue-local", "--jobs", "2", "--cores", "1",
-                                   "--memory", "2GB", "--interface", "lo", "--wait-timeout", "120", "--out", "run",
+                                   "--memory", "2GB", "--wait-timeout", "120", "--out", "run",
                                    "--samples", str(samples), "--chunk-size", str(chunk), "--cache", str(cache_dir)],
                     tmp_path / "client")
     assert cli.wait(timeout=300) == 0, procs.err(cli)
     err = procs.err(cli)
-    assert "executor: jobqueue-local cluster (2 jobs x 1 workers requested), scheduler tcp://127.0.0.1:" in err
+    assert "executor: jobqueue-local cluster (2 jobs x 1 workers requested), scheduler tls://127.0.0.1:" in err
     assert_same_results(tmp_path / "client" / "run", inline_run(CONFIG, samples, chunk), samples, uhlrich.n_frames)
-    address = err.split("scheduler tcp://")[1].split(",")[0]
+    address = err.split("scheduler tls://")[1].split(",")[0]
     time.sleep(1)
     leftovers = subprocess.run(["pgrep", "-f", address], capture_output=True, text=True).stdout.split()
     assert not leftovers, f"job processes left running: {leftovers}"

@@ -10,8 +10,15 @@ Where the workers come from (``ClusterSpec``, the ``--cluster`` / ``--scheduler`
   system starts them;
 - ``jobqueue-local``: dask-jobqueue's own local backend (jobs are plain processes on this
   machine): the job machinery without a batch system, for trying it out and for tests;
-- ``--scheduler ADDRESS`` joins a scheduler someone else started (``dask scheduler`` plus
+- ``--scheduler ADDRESS`` (or ``--scheduler-file FILE``, the file ``dask scheduler
+  --scheduler-file`` writes) joins a scheduler someone else started (``dask scheduler`` plus
   ``dask worker`` processes); ``--scheduler inline`` runs everything here without dask.
+
+Local modes (``local``, ``jobqueue-local``) listen on 127.0.0.1 only: scheduler, workers, nannies
+and dashboards. Batch clusters talk TLS with temporary certificates by default (``--tls``):
+their scheduler listens on the login node's network, and dask's comms take pickled tasks from
+whoever connects. A site's dask-jobqueue configuration (``jobqueue.yaml``: prologue, walltime,
+cores, memory, account, queue, ...) is used for whatever the command line does not give.
 
 A bound executor is ``map_fn(task, items)``: it yields ``task(item, trial)`` for every item, in
 completion order. Workers may still be queued when a run starts, so binding waits for the first
@@ -28,13 +35,19 @@ opened, so building the command line stays cheap.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
+import json
 import os
 import shutil
+import socket
 import sys
+import threading
+import time
 from concurrent.futures import CancelledError
 from dataclasses import dataclass, fields
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 from mcmc_coord.errors import RunError
 
@@ -54,9 +67,16 @@ JOBQUEUE_KINDS = ("slurm", "pbs", "jobqueue-local")
 #: are up before the run starts, so waiting long there would only hide a failure.
 WAIT_EXTERNAL_S = 300.0
 WAIT_LOCAL_S = 60.0
-#: Seconds to keep trying to reach a scheduler given by address (capped by --wait-timeout).
-CONNECT_S = 15.0
+#: Seconds to keep trying to reach a scheduler given by address or file (capped by
+#: --wait-timeout); with Python's start-up the command fails within 15 s.
+CONNECT_S = 8.0
+#: Seconds sbatch/qsub may take to accept or refuse the jobs (it retries an unreachable controller).
+SUBMIT_S = 120.0
 MEMORY_PER_CORE_GB = 2
+#: Job defaults where neither the command line nor the site's jobqueue.yaml says otherwise.
+DEFAULT_CORES = 8
+DEFAULT_WALLTIME = "01:00:00"
+LOOPBACK = "127.0.0.1"
 
 
 def default_workers() -> int:
@@ -71,25 +91,38 @@ def _stderr(msg: str) -> None:
 class ClusterSpec:
     """Where a run's workers come from (the ``--cluster`` options; see the module docstring)."""
 
-    scheduler: str | None = None  # address of a running scheduler, "inline", or None: start one here
+    scheduler: str | None = None  # address of a running scheduler (or its scheduler file), "inline", or None
+    scheduler_file: str | None = None  # the JSON file `dask scheduler --scheduler-file` writes
     workers: int | None = None  # local: worker processes (None: one per core)
     cluster: str = "local"  # one of CLUSTER_KINDS
     jobs: int = 2  # batch jobs to submit
-    cores: int = 8  # per job; one single-threaded worker process per core
-    memory: str | None = None  # per job, e.g. "16GB" (None: 2 GB per core)
-    walltime: str = "01:00:00"
-    interface: str | None = None  # network interface of scheduler and workers, e.g. ib0
+    # The job options below left None come from the site's jobqueue.yaml, else the defaults above.
+    cores: int | None = None  # per job; one single-threaded worker process per core
+    memory: str | None = None  # per job, e.g. "16GB" (else 2 GB per core)
+    walltime: str | None = None
+    interface: str | None = None  # slurm/pbs: network interface of scheduler and workers, e.g. ib0
     local_directory: str | None = None  # workers' scratch folder (dask spills there)
     account: str | None = None
     queue: str | None = None
     wait_timeout: float | None = None  # s for the first worker (None: WAIT_EXTERNAL_S / WAIT_LOCAL_S)
+    tls: bool | None = None  # temporary TLS certificates (None: on for the dask-jobqueue kinds)
 
     def __post_init__(self):
         if self.cluster not in CLUSTER_KINDS:
             raise RunError(f"unknown --cluster {self.cluster!r} (one of {', '.join(CLUSTER_KINDS)})")
-        if self.scheduler and self.cluster != "local":
-            raise RunError(f"--scheduler joins a running cluster and --cluster {self.cluster} starts one: give one of them")
-        if min(self.jobs, self.cores, self.workers or 1) < 1 or (self.wait_timeout is not None and self.wait_timeout <= 0):
+        if self.scheduler and self.scheduler_file:
+            raise RunError("--scheduler and --scheduler-file both name a running scheduler: give one of them")
+        joins = "--scheduler" if self.scheduler else "--scheduler-file" if self.scheduler_file else None
+        if joins and self.cluster != "local":
+            raise RunError(f"{joins} joins a running cluster and --cluster {self.cluster} starts one: give one of them")
+        if joins and self.tls and self.scheduler != "inline":
+            raise RunError(f"--tls makes certificates for a cluster started here; {joins} joins one whose "
+                           "TLS settings are in its dask configuration (distributed.comm.tls)")
+        if self.interface and self.cluster not in ("slurm", "pbs"):
+            raise RunError(f"--interface is for --cluster slurm/pbs; --cluster {self.cluster} listens on "
+                           f"{LOOPBACK} only")
+        if (min(self.jobs, self.cores or 1, self.workers or 1) < 1
+                or (self.wait_timeout is not None and self.wait_timeout <= 0)):
             raise RunError("--jobs, --cores, --workers and --wait-timeout must be positive")
 
     @classmethod
@@ -101,7 +134,11 @@ class ClusterSpec:
     @property
     def external(self) -> bool:
         """Workers started by someone else (a batch system, or whoever runs ``dask worker``)."""
-        return bool(self.scheduler) or self.cluster in JOBQUEUE_KINDS
+        return bool(self.scheduler or self.scheduler_file) or self.cluster in JOBQUEUE_KINDS
+
+    @property
+    def use_tls(self) -> bool:
+        return self.tls if self.tls is not None else self.cluster in JOBQUEUE_KINDS
 
     @property
     def timeout(self) -> float:
@@ -111,16 +148,20 @@ class ClusterSpec:
 
     @property
     def job_memory(self) -> str:
-        return self.memory or f"{MEMORY_PER_CORE_GB * self.cores}GB"
+        return self.memory or f"{MEMORY_PER_CORE_GB * (self.cores or DEFAULT_CORES)}GB"
 
 
 def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that say where a run's workers come from (``ClusterSpec.from_args`` reads them)."""
     g = parser.add_argument_group("cluster", "where the workers come from (default: a local cluster, one worker per core)")
-    g.add_argument("--scheduler", metavar="ADDRESS|inline",
-                   help="join the running dask scheduler at ADDRESS (tcp://host:port; its workers must see the run "
-                        "folder and the cache at the same absolute paths), or 'inline': no dask, everything in this "
-                        "process (default: start a cluster here, see --cluster)")
+    g.add_argument("--scheduler", metavar="ADDRESS|FILE|inline",
+                   help="join the running dask scheduler at ADDRESS (tcp://host:port, or the JSON file "
+                        "`dask scheduler --scheduler-file` wrote; its workers must see the run folder and the cache "
+                        "at the same absolute paths), or 'inline': no dask, everything in this process "
+                        "(default: start a cluster here, see --cluster)")
+    g.add_argument("--scheduler-file", dest="scheduler_file", metavar="FILE",
+                   help="join the dask scheduler whose `dask scheduler --scheduler-file FILE` wrote FILE; a file not "
+                        f"written yet is waited for (at most {CONNECT_S:g} s) (default: none)")
     g.add_argument("--workers", type=int, metavar="N",
                    help=f"--cluster local: worker processes (default: one per core, here {default_workers()})")
     g.add_argument("--cluster", choices=CLUSTER_KINDS,
@@ -129,25 +170,46 @@ def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
                         "(dask-jobqueue's jobs as local processes, for trying it out)")
     g.add_argument("--jobs", type=int, metavar="N",
                    help=f"slurm/pbs/jobqueue-local: batch jobs to submit (default {ClusterSpec.jobs})")
+    site = "the site's jobqueue.yaml, else"
     g.add_argument("--cores", type=int, metavar="N",
                    help=f"slurm/pbs/jobqueue-local: cores per job, one single-threaded worker process each "
-                        f"(default {ClusterSpec.cores})")
+                        f"(default: {site} {DEFAULT_CORES})")
     g.add_argument("--memory", metavar="SIZE",
-                   help=f"slurm/pbs/jobqueue-local: memory per job, e.g. 16GB (default {MEMORY_PER_CORE_GB} GB per core)")
+                   help=f"slurm/pbs/jobqueue-local: memory per job, e.g. 16GB (default: {site} "
+                        f"{MEMORY_PER_CORE_GB} GB per core)")
     g.add_argument("--walltime", metavar="HH:MM:SS",
-                   help=f"slurm/pbs: wall time per job (default {ClusterSpec.walltime})")
+                   help=f"slurm/pbs: wall time per job (default: {site} {DEFAULT_WALLTIME})")
     g.add_argument("--interface", metavar="NAME",
-                   help="slurm/pbs/jobqueue-local: network interface the scheduler and workers listen on, e.g. ib0 "
-                        "(default: the scheduler listens on every interface, workers on their host's)")
+                   help="slurm/pbs: network interface the scheduler and workers listen on, e.g. ib0 (default: "
+                        f"{site} the scheduler on every interface, workers on their host's; local modes always "
+                        f"use {LOOPBACK})")
     g.add_argument("--local-directory", dest="local_directory", metavar="DIR",
-                   help="local/slurm/pbs/jobqueue-local: the workers' scratch folder, e.g. node-local $TMPDIR (default: dask's, "
-                        "under the system temporary folder)")
-    g.add_argument("--account", help="slurm/pbs: account charged for the jobs (default: none given, the site's default)")
-    g.add_argument("--queue", help="slurm/pbs: partition or queue (default: none given, the site's default)")
+                   help="local/slurm/pbs/jobqueue-local: the workers' scratch folder, e.g. node-local $TMPDIR (default: "
+                        f"{site} dask's, under the system temporary folder)")
+    g.add_argument("--account", help=f"slurm/pbs: account charged for the jobs (default: {site} none given)")
+    g.add_argument("--queue", help=f"slurm/pbs: partition or queue (default: {site} none given)")
+    g.add_argument("--tls", action=argparse.BooleanOptionalAction,
+                   help="scheduler, workers and this client talk TLS with temporary certificates made for this run "
+                        "(dask's Security.temporary(); about 1.5 s to make), so only this run's workers can connect; "
+                        "slurm/pbs write the workers' certificate files (mode 0600) into the site's "
+                        "shared-temp-directory, else the current folder, and remove them at the end "
+                        "(default: on for slurm/pbs/jobqueue-local, off for local)")
     g.add_argument("--wait-timeout", type=float, dest="wait_timeout", metavar="SECONDS",
                    help=f"seconds to wait for the first worker (and, at most {CONNECT_S:g} s of it, for a --scheduler "
                         f"to answer) before giving up (default {WAIT_EXTERNAL_S:g} s for --scheduler and batch jobs, "
                         f"{WAIT_LOCAL_S:g} s for a local cluster)")
+    g.add_argument("--dry-run", action="store_true", dest="dry_run",
+                   help="slurm/pbs/jobqueue-local: print the job script that would be submitted (with the site's "
+                        "jobqueue.yaml applied) and exit; nothing is prepared or submitted (default: run)")
+
+
+def print_job_script_if_dry_run(args: argparse.Namespace) -> bool:
+    """``--dry-run``: print the job script of the options in ``args``; True if it did (the
+    command then stops)."""
+    if not getattr(args, "dry_run", False):
+        return False
+    print(job_script(ClusterSpec.from_args(args)))
+    return True
 
 
 class Executor:
@@ -173,7 +235,19 @@ class Executor:
                     f"scheduler {self.address}")
         else:
             kind = "local cluster" if self.cluster is not None else f"cluster {self.address}"
-        return f"{kind}, {self.n_workers} workers, dashboard {self.client.dashboard_link}"
+        return f"{kind}, {self.n_workers} workers, dashboard {self.dashboard_link}"
+
+    @property
+    def dashboard_link(self) -> str:
+        """The dashboard's address as it listens (dask's own link names the scheduler's host,
+        which for a batch cluster is the login node's network address, not where it listens)."""
+        server = getattr(getattr(self.cluster, "scheduler", None), "http_server", None)
+        for sock in getattr(server, "_sockets", {}).values():  # tornado's listening sockets
+            host, port = sock.getsockname()[:2]
+            if host in ("0.0.0.0", "::"):  # every interface: this host's name reaches it
+                host = socket.gethostname()
+            return f"http://{f'[{host}]' if ':' in host else host}:{port}/status"
+        return self.client.dashboard_link if self.client is not None else ""
 
     def wait_for_workers(self) -> None:
         """Return once a worker is connected; a RunError after ``spec.timeout`` seconds."""
@@ -280,20 +354,88 @@ def _import_jobqueue():
     return dask_jobqueue
 
 
+def _security(spec: ClusterSpec):
+    """Temporary certificates for a cluster started here (``--tls``), or None."""
+    if not spec.use_tls:
+        return None
+    try:
+        from distributed.security import Security
+
+        return Security.temporary()
+    except ImportError:
+        raise RunError("--tls needs the cryptography package: pip install 'mcmc_coord[cluster]' "
+                       "(or --no-tls)") from None
+
+
+def _site_value(config_name: str, key: str):
+    """``jobqueue.<config_name>.<key>`` where the site's configuration sets it (None where the
+    value is still the one dask-jobqueue ships): flags given override it, our defaults yield to it."""
+    import dask
+    import yaml
+
+    import dask_jobqueue
+
+    shipped = Path(dask_jobqueue.__file__).with_name("jobqueue.yaml")
+    default = yaml.safe_load(shipped.read_text())["jobqueue"].get(config_name, {}).get(key)
+    value = dask.config.get(f"jobqueue.{config_name}.{key}", None)
+    return None if value == default else value
+
+
+def jobqueue_options(spec: ClusterSpec, config_name: str) -> dict:
+    """The dask-jobqueue keywords of ``spec``: flags given, else the site's jobqueue.yaml, else
+    our defaults. Options left out here (account, queue, interface, local directory, job
+    directives, ...) dask-jobqueue reads from the site's configuration itself."""
+    cores = spec.cores or _site_value(config_name, "cores") or DEFAULT_CORES
+    memory = spec.memory or _site_value(config_name, "memory") or f"{MEMORY_PER_CORE_GB * cores}GB"
+    # the solver is single-threaded: one worker process per core, whatever `processes` a site sets
+    options = dict(cores=cores, processes=cores, memory=memory, interface=spec.interface,
+                   local_directory=spec.local_directory)
+    worker_args = list(_site_value(config_name, "worker-extra-args") or [])
+    scheduler = {"dashboard_address": f"{LOOPBACK}:0"}  # no authentication: loopback (reach it with ssh -L)
+    scheduler.update(_site_value(config_name, "scheduler-options") or {})
+    if config_name == "local":
+        # a local mode: every socket on loopback (the nanny and the workers' HTTP servers too)
+        scheduler.update(host=LOOPBACK, dashboard_address=f"{LOOPBACK}:0")
+        options.update(worker_extra_args=[*worker_args, "--host", LOOPBACK, "--dashboard-address", f"{LOOPBACK}:0"],
+                       scheduler_options=scheduler)
+        return options  # its jobs are a command line run without a shell: no prologue possible
+    prologue = _site_value(config_name, "job-script-prologue") or _site_value(config_name, "env-extra") or []
+    options.update(worker_extra_args=worker_args, scheduler_options=scheduler,
+                   walltime=spec.walltime or _site_value(config_name, "walltime") or DEFAULT_WALLTIME,
+                   account=spec.account, queue=spec.queue,
+                   job_script_prologue=[*prologue, *JOB_PROLOGUE])  # the site's module loads first
+    return options
+
+
 def jobqueue_cluster(spec: ClusterSpec):
     """The dask-jobqueue cluster of ``spec``, its scheduler running in this process; no job is
     submitted yet (``cluster.scale(jobs=N)`` does that; ``cluster.job_script()`` shows a job)."""
+    import warnings
+
     jq = _import_jobqueue()
-    common = dict(cores=spec.cores, processes=spec.cores, memory=spec.job_memory, interface=spec.interface,
-                  local_directory=spec.local_directory,
-                  # the dashboard has no authentication: loopback only (reach it with ssh -L)
-                  scheduler_options={"dashboard_address": "127.0.0.1:0"})
-    if spec.cluster == "jobqueue-local":
-        # its jobs are a command line run without a shell: no prologue (export) possible
-        return jq.local.LocalCluster(**common)
-    cls = jq.SLURMCluster if spec.cluster == "slurm" else jq.PBSCluster
-    return cls(**common, walltime=spec.walltime, account=spec.account, queue=spec.queue,
-               job_script_prologue=JOB_PROLOGUE)
+    cls = {"slurm": jq.SLURMCluster, "pbs": jq.PBSCluster, "jobqueue-local": jq.local.LocalCluster}[spec.cluster]
+    config_name = cls.job_cls.config_name
+    options = jobqueue_options(spec, config_name)
+    security = _security(spec)
+    if security is not None:
+        # the workers' certificate files (0600, removed when the cluster closes) go where the
+        # jobs can read them: the site's shared-temp-directory, else the current folder
+        options.update(security=security,
+                       shared_temp_directory=_site_value(config_name, "shared-temp-directory") or os.getcwd())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # a site's deprecated keys (env-extra) still work
+        return cls(**options)
+
+
+def job_script(spec: ClusterSpec) -> str:
+    """The job script ``spec`` would submit (``--dry-run``); nothing is submitted."""
+    if spec.cluster not in JOBQUEUE_KINDS:
+        raise RunError("--dry-run prints the job script of --cluster slurm/pbs/jobqueue-local")
+    cluster = jobqueue_cluster(spec)
+    try:
+        return cluster.job_script()
+    finally:
+        _close_cluster(cluster)
 
 
 def _local_cluster(spec: ClusterSpec):
@@ -302,36 +444,180 @@ def _local_cluster(spec: ClusterSpec):
 
     with dask.config.set(WORKER_ENVIRONMENT):
         return LocalCluster(n_workers=spec.workers or default_workers(), threads_per_worker=1, processes=True,
-                            host="127.0.0.1", dashboard_address="127.0.0.1:0", silence_logs=40,
-                            local_directory=spec.local_directory)
+                            host=LOOPBACK, dashboard_address=f"{LOOPBACK}:0", worker_dashboard_address=f"{LOOPBACK}:0",
+                            silence_logs=40, local_directory=spec.local_directory, security=_security(spec))
+
+
+def _close_cluster(cluster) -> None:
+    cluster.close()
+    for key in ("key", "cert", "ca_file"):  # dask-jobqueue's copies of the workers' certificates
+        handle = getattr(cluster, f"_job_{key}", None)
+        if handle is not None:
+            handle.close()  # a NamedTemporaryFile: closing removes it
+
+
+# --- a scheduler given by address or file -------------------------------------------------------
+
+
+def _read_scheduler_file(path: str, timeout: float) -> str:
+    """The address in a ``dask scheduler --scheduler-file`` file, waiting ``timeout`` s for it."""
+    file = Path(path).expanduser()
+    deadline = time.monotonic() + timeout
+    while not file.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    try:
+        address = json.loads(file.read_text())["address"]
+    except FileNotFoundError:
+        raise RunError(f"scheduler file {path} not found within {timeout:g} s; start `dask scheduler "
+                       f"--scheduler-file {path}`, or give --scheduler ADDRESS") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        raise RunError(f"{path} is not a dask scheduler file (JSON with an 'address', as `dask scheduler "
+                       "--scheduler-file` writes)") from None
+    if not isinstance(address, str) or "://" not in address:
+        raise RunError(f"{path}: the scheduler file's address {address!r} is not a dask address")
+    return address
+
+
+def scheduler_address(spec: ClusterSpec, timeout: float) -> str:
+    """The address to join: ``--scheduler`` (an address, or a scheduler file given there) or
+    ``--scheduler-file``."""
+    if spec.scheduler_file:
+        return _read_scheduler_file(spec.scheduler_file, timeout)
+    text = spec.scheduler
+    if "://" not in text and (text.endswith(".json") or os.path.isfile(text)):
+        return _read_scheduler_file(text, timeout)
+    return text
+
+
+def _identify(address: str, timeout: float, connection_args: dict) -> dict:
+    """The reply of whatever listens at ``address`` to dask's ``identity`` call, within
+    ``timeout`` s whatever it does: dask's own connect waits forever for a handshake from a
+    service that accepts and stays silent. Run in a thread with its own event loop (a caller
+    may have one running, e.g. Jupyter); a thread still blocked at the deadline is abandoned."""
+    from distributed.comm import connect
+
+    async def identity():
+        comm = await connect(address, timeout=timeout, **connection_args)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    result: dict = {}
+
+    def target():
+        try:
+            result["reply"] = asyncio.run(asyncio.wait_for(identity(), timeout))
+        except BaseException as exc:  # noqa: BLE001 - reported by the caller
+            result["error"] = exc
+
+    thread = threading.Thread(target=target, name="mcmc-coord-identify", daemon=True)
+    thread.start()
+    thread.join(timeout + 2)
+    if "reply" in result:
+        return result["reply"]
+    raise result.get("error") or TimeoutError()
+
+
+def _join(spec: ClusterSpec):
+    """A client of the running scheduler of ``spec`` (address or file), or a one-line RunError
+    within ``min(CONNECT_S, spec.timeout)`` seconds."""
+    from dask.distributed import Client
+    from distributed.comm.core import CommClosedError
+    from distributed.security import Security
+
+    timeout = min(CONNECT_S, spec.timeout)
+    start = time.monotonic()
+    address = scheduler_address(spec, timeout)
+    security = Security()  # the user's dask configuration (distributed.comm.tls), as dask's own Client
+    left = max(timeout - (time.monotonic() - start), 1.0)
+    hint = "start it, or leave --scheduler out for a local cluster"
+    try:
+        reply = _identify(address, left, security.get_connection_args("client"))
+    except TimeoutError:
+        raise RunError(f"cannot reach the dask scheduler at {address!r} within {timeout:g} s (no dask reply); "
+                       f"{hint}") from None
+    except (OSError, CommClosedError) as exc:
+        raise RunError(f"cannot reach the dask scheduler at {address!r} within {timeout:g} s ({exc}); {hint}") from None
+    except Exception as exc:  # garbage decoded as dask frames: MemoryError, ValueError, msgpack errors, ...
+        raise RunError(f"cannot reach the dask scheduler at {address!r} within {timeout:g} s: what answers there "
+                       f"does not speak dask's protocol ({type(exc).__name__}); {hint}") from None
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        kind = reply.get("type") if isinstance(reply, dict) else type(reply).__name__
+        raise RunError(f"{address} is not a dask scheduler (it answers as {kind!r}); give the scheduler's address")
+    left = max(timeout - (time.monotonic() - start), 1.0)
+    try:
+        return Client(address, timeout=f"{left}s", security=security)
+    except (OSError, TimeoutError) as exc:
+        raise RunError(f"cannot reach the dask scheduler at {address!r} within {timeout:g} s ({exc}); {hint}") from None
+
+
+# --- starting a cluster here ---------------------------------------------------------------------
+
+
+def _submission_error(exc: BaseException, submit: str) -> str:
+    """sbatch/qsub's own words from dask-jobqueue's error (its stderr, else the whole message)."""
+    text = str(exc)
+    said = text.split("stderr:", 1)[1].strip() if "stderr:" in text else text.strip()
+    return " ".join(said.split()) or type(exc).__name__
+
+
+def _submit_jobs(cluster, spec: ClusterSpec) -> None:
+    """Submit ``spec.jobs`` jobs and wait until the batch system accepted or refused them (the
+    refusal is otherwise only logged in the background while the run waits for workers)."""
+    submit = getattr(cluster.job_cls, "submit_command", None) or "the job launcher"
+
+    async def submit_all():
+        # what cluster.scale(jobs=N) does, but awaited: scale submits in a background task whose
+        # error is only logged (a traceback) while the run waits for workers that never come
+        while len(cluster.worker_spec) < spec.jobs:
+            cluster.worker_spec.update(cluster.new_worker_spec())
+        try:
+            await cluster._correct_state()
+        except BaseException:
+            from distributed.core import Status
+
+            for name, job in list(cluster.workers.items()):
+                if getattr(job, "job_id", None) is None:  # refused: nothing to cancel (close() asserts
+                    job.status = Status.failed            # that every job it made has ended)
+                    del cluster.workers[name]
+                    cluster.worker_spec.pop(name, None)
+            raise
+
+    try:
+        cluster.sync(submit_all, callback_timeout=min(SUBMIT_S, spec.timeout))
+    except TimeoutError:
+        raise RunError(f"{submit} did not accept the {spec.jobs} jobs within {min(SUBMIT_S, spec.timeout):g} s") from None
+    except Exception as exc:
+        raise RunError(f"{submit} refused the job: {_submission_error(exc, submit)}") from None
+
+
+def _start(spec: ClusterSpec):
+    """(client, cluster) of a cluster started here."""
+    from dask.distributed import Client
+
+    if spec.cluster not in JOBQUEUE_KINDS:
+        cluster = _local_cluster(spec)
+        return Client(cluster), cluster
+    cluster = jobqueue_cluster(spec)
+    try:
+        submit = getattr(cluster.job_cls, "submit_command", None)
+        if submit and shutil.which(submit.split()[0]) is None:  # else the jobs fail in the background, unseen
+            raise RunError(f"--cluster {spec.cluster} submits jobs with {submit}, which is not on PATH here; "
+                           "run on the cluster's login node")
+        _submit_jobs(cluster, spec)
+        return Client(cluster), cluster
+    except BaseException:
+        _close_cluster(cluster)
+        raise
 
 
 def _connect(spec: ClusterSpec):
     """(client, cluster started here or None)."""
-    from dask.distributed import Client
-
-    if spec.scheduler:
-        timeout = min(CONNECT_S, spec.timeout)
-        try:
-            return Client(spec.scheduler, timeout=f"{timeout}s"), None
-        except (OSError, TimeoutError) as exc:
-            raise RunError(f"cannot reach the dask scheduler at {spec.scheduler!r} within {timeout:g} s ({exc}); "
-                           "start it, or leave --scheduler out for a local cluster") from None
-    if spec.cluster in JOBQUEUE_KINDS:
-        cluster = jobqueue_cluster(spec)
-        submit = getattr(cluster.job_cls, "submit_command", None)
-        if submit and shutil.which(submit) is None:  # else the jobs fail in the background, unseen
-            cluster.close()
-            raise RunError(f"--cluster {spec.cluster} submits jobs with {submit}, which is not on PATH here; "
-                           "run on the cluster's login node")
-        try:
-            cluster.scale(jobs=spec.jobs)
-            return Client(cluster), cluster
-        except BaseException:
-            cluster.close()
-            raise
-    cluster = _local_cluster(spec)
-    return Client(cluster), cluster
+    if spec.scheduler or spec.scheduler_file:
+        return _join(spec), None
+    return _start(spec)
 
 
 @contextlib.contextmanager
@@ -350,4 +636,4 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
     finally:
         client.close()
         if cluster is not None:
-            cluster.close()
+            _close_cluster(cluster)
