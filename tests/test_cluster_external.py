@@ -351,7 +351,9 @@ def test_cluster_options_parse_into_a_spec_and_conflicts_are_refused(monkeypatch
                                queue="q", interface="ib0", local_directory="/tmp/x")
     assert spec.timeout == WAIT_EXTERNAL_S and ClusterSpec().timeout == WAIT_LOCAL_S
     assert ClusterSpec(scheduler="tcp://127.0.0.1:1", wait_timeout=2).timeout == 2
-    assert ClusterSpec(cores=3).job_memory == "6GB"
+    from workers.cluster import jobqueue_options
+
+    assert jobqueue_options(ClusterSpec(cluster="slurm", cores=3), "slurm")["memory"] == "6GB"  # 2 GB per core
     for action in p._action_groups[-1]._group_actions:
         assert "default" in action.help, action.dest  # every option states its default
     with pytest.raises(RunError, match="give one of them"):

@@ -146,10 +146,6 @@ class ClusterSpec:
             return float(self.wait_timeout)
         return WAIT_EXTERNAL_S if self.external else WAIT_LOCAL_S
 
-    @property
-    def job_memory(self) -> str:
-        return self.memory or f"{MEMORY_PER_CORE_GB * (self.cores or DEFAULT_CORES)}GB"
-
 
 def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that say where a run's workers come from (``ClusterSpec.from_args`` reads them)."""
@@ -396,7 +392,8 @@ def jobqueue_options(spec: ClusterSpec, config_name: str) -> dict:
     if config_name == "local":
         # a local mode: every socket on loopback (the nanny and the workers' HTTP servers too)
         scheduler.update(host=LOOPBACK, dashboard_address=f"{LOOPBACK}:0")
-        options.update(worker_extra_args=[*worker_args, "--host", LOOPBACK, "--dashboard-address", f"{LOOPBACK}:0"],
+        options.update(interface="",  # not None: dask-jobqueue would take a site's interface instead
+                       worker_extra_args=[*worker_args, "--host", LOOPBACK, "--dashboard-address", f"{LOOPBACK}:0"],
                        scheduler_options=scheduler)
         return options  # its jobs are a command line run without a shell: no prologue possible
     prologue = _site_value(config_name, "job-script-prologue") or _site_value(config_name, "env-extra") or []
@@ -409,7 +406,7 @@ def jobqueue_options(spec: ClusterSpec, config_name: str) -> dict:
 
 def jobqueue_cluster(spec: ClusterSpec):
     """The dask-jobqueue cluster of ``spec``, its scheduler running in this process; no job is
-    submitted yet (``cluster.scale(jobs=N)`` does that; ``cluster.job_script()`` shows a job)."""
+    submitted yet (``_submit_jobs`` does that; ``cluster.job_script()`` shows a job)."""
     import warnings
 
     jq = _import_jobqueue()
