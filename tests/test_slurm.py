@@ -61,6 +61,28 @@ def test_a_refused_submission_is_sbatchs_own_error_within_seconds(tmp_path, cach
     assert "Traceback" not in proc.stderr and seconds < 20, (seconds, proc.stderr)
 
 
+def test_jobs_that_end_before_a_worker_joins_are_an_error_without_the_long_wait(tmp_path, cache_dir):
+    """The job is accepted but its script fails on the node (a site's jobqueue.yaml names a
+    Python that is not there). Planted bug: waiting only for workers (the full --wait-timeout,
+    then 'no dask worker joined')."""
+    slurm_or_skip()
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "jobqueue.yaml").write_text("jobqueue:\n  slurm:\n    python: /nonexistent/python3\n")
+    cwd = tmp_path / "client"
+    cwd.mkdir()
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "mcmc_coord.cli", "run", CONFIG, "--cluster", "slurm", "--interface",
+                           "lo", "--jobs", "1", "--cores", "1", "--wait-timeout", "120", "--samples", "10", "--out",
+                           "run", "--cache", str(cache_dir)], cwd=cwd, env={**ENV, "DASK_CONFIG": str(site)},
+                          capture_output=True, text=True, timeout=300)
+    seconds = time.monotonic() - t0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode == 2 and "ended before a dask worker joined" in last, proc.stderr
+    assert last.endswith("/nonexistent/python3: No such file or directory"), last
+    assert seconds < 60, seconds
+
+
 def test_a_small_slurm_run_is_bit_identical_to_inline(tmp_path, cache_dir, uhlrich):
     """Every sample exactly once and bit for bit the inline run's numbers, in every column.
     Planted bugs it catches: a chunk lost or run twice on the workers; worker-side numbers that

@@ -41,6 +41,7 @@ import json
 import os
 import shutil
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -70,6 +71,8 @@ WAIT_LOCAL_S = 60.0
 #: Seconds to keep trying to reach a scheduler given by address or file (capped by
 #: --wait-timeout); with Python's start-up the command fails within 15 s.
 CONNECT_S = 8.0
+#: Seconds between checks, while waiting for the first worker, that the batch jobs still exist.
+JOB_POLL_S = 5.0
 #: Seconds sbatch/qsub may take to accept or refuse the jobs (it retries an unreachable controller).
 SUBMIT_S = 120.0
 MEMORY_PER_CORE_GB = 2
@@ -251,11 +254,39 @@ class Executor:
             return
         timeout = self.spec.timeout
         self.log(f"waiting up to {timeout:g} s for a dask worker to join the scheduler at {self.address}")
+        deadline = time.monotonic() + timeout
+        while True:
+            try:  # in slices, to notice batch jobs that ended without a worker ever joining
+                self.client.wait_for_workers(1, timeout=max(min(JOB_POLL_S, deadline - time.monotonic()), 0.1))
+                return
+            except TimeoutError:
+                pass
+            ended = self._ended_jobs()
+            if ended:
+                raise RunError(ended)
+            if time.monotonic() >= deadline:
+                raise RunError(f"no dask worker joined the scheduler at {self.address} within {timeout:g} s "
+                               "(--wait-timeout); start workers, or wait longer")
+
+    def _ended_jobs(self) -> str | None:
+        """Why no worker will come, if every SLURM job submitted here has ended (e.g. its script
+        failed on the node); None while any is queued or running, and for other kinds."""
+        ids = [job.job_id for job in getattr(self.cluster, "workers", {}).values() if getattr(job, "job_id", None)]
+        if self.spec.cluster != "slurm" or not ids or shutil.which("squeue") is None:
+            return None
         try:
-            self.client.wait_for_workers(1, timeout=timeout)
-        except TimeoutError:
-            raise RunError(f"no dask worker joined the scheduler at {self.address} within {timeout:g} s "
-                           "(--wait-timeout); start workers, or wait longer") from None
+            out = subprocess.run(["squeue", "-h", "-j", ",".join(ids), "-o", "%i"], capture_output=True, text=True,
+                                 timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        # finished jobs leave squeue's list (an "Invalid job id" error once SLURM forgot them)
+        if out.stdout.split() or (out.returncode != 0 and "invalid job id" not in out.stderr.lower()):
+            return None
+        log = Path(f"slurm-{ids[0]}.out")  # sbatch's default output file, in the folder it ran in
+        said = [line for line in log.read_text(errors="replace").splitlines() if line.strip()] if log.exists() else []
+        tail = f"; its output ends: {said[-1].strip()}" if said else ""
+        return (f"the SLURM job(s) {', '.join(ids)} ended before a dask worker joined the scheduler at "
+                f"{self.address}{tail}")
 
     def bind(self, trial, ref=None) -> Callable:
         """``map_fn(task, items)`` running ``task(item, trial)``; ``ref`` (a ``TrialRef``) lets a
