@@ -1,20 +1,29 @@
 """A replica-exchange run (``run.sampler = "tempering"``): the chain's solves are the run's chunks.
 
 Every step of ``tempering.ReplicaExchange`` evaluates every replica's proposal in one batch. Here
-that batch is cut into ``run.pieces`` chunks, each one task on the executor (``PieceTask``:
-``runner.write_chunk`` solves it under the run's ``SolverConditions`` and writes its Parquet
-results and weights; the target's statistic is taken from the float32 table it wrote). So every solved proposal, accepted or not, is a
-result of the run, flagged in ``RUN/sampler/trial=<t>/draws.parquet`` by step, chain, rung,
-temperature, acceptance and log target; nothing is solved twice.
+that batch is cut into ``run.pieces`` chunks (``runner.write_chunk`` solves each under the run's
+``SolverConditions`` and writes its Parquet results and weights; the target's statistic is taken
+from the float32 table it wrote). So every solved proposal, accepted or not, is a result of the
+run, flagged in ``RUN/sampler/trial=<t>/draws.parquet`` by step, chain, rung, temperature,
+acceptance and log target; nothing is solved twice.
 
-Resume: the sampler is deterministic given the seed and the statistics. On a rerun a step whose
-chunks verify against the manifest (row count, SHA-256) is read back from Parquet instead of
-solved: the same float32 columns give the same statistic bit for bit, so the chain retraces
-its path and continues where the killed run stopped. The stored weights are compared with the
-chain's proposals, so a folder that does not match the chain is an error, never mixed in.
+The chain runs in blocks of ``BLOCK_STEPS`` steps inside the executor's tasks
+(``tempering.Blocks``): no round trip per step. While the ladder adapts a block holds every chain
+(one task); after that ``gcd(chains, pieces)`` tasks of whole chains run side by side, each
+solving its own chunks of every step. The chunks are the same as a step-by-step run's (one
+``write_chunk`` per piece), so the chain and every stored value are too, whatever the executor.
+The manifest is written once per block, from this process.
+
+Resume: the sampler is deterministic given the seed and the statistics. On a rerun a chunk that
+verifies against the manifest (row count, SHA-256) is read back from Parquet instead of solved:
+the same float32 columns give the same statistic bit for bit, so the chain retraces its path
+and continues where the killed run stopped (a killed run's last, unfinished block is solved
+again). The stored weights are compared with the chain's proposals, so a folder that does not
+match the chain is an error, never mixed in.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +38,11 @@ from .runner import (ChunkSpec, chunk_specs, pending_chunks, plan, plan_differen
 from .samplers import expand_weights, leg_muscles
 from .store import RunLayout, read_manifest, write_atomic, write_manifest
 from .targets import TargetStatistic, parse_target, resolve
-from .tempering import LinearTarget, ReplicaExchange, TemperingDraws
+from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
+
+#: steps per block task: a killed run redoes at most this many steps; each block is one round
+#: trip (its state, about N x 60 bytes, travels both ways)
+BLOCK_STEPS = 20
 
 
 def piece_values(stat: TargetStatistic, path: Path) -> np.ndarray:
@@ -39,83 +52,112 @@ def piece_values(stat: TargetStatistic, path: Path) -> np.ndarray:
     return stat.from_table(pq.read_table(path, columns=list(stat.columns)))
 
 
-@dataclass(frozen=True)
-class PieceTask:
-    """``task(spec, trial)``: solve and write one chunk, return its record and statistic."""
-
-    statistic: TargetStatistic
-
-    def __call__(self, spec: ChunkSpec, trial) -> dict:
-        record, table = write_chunk(spec, trial)
-        return {"record": record, "values": self.statistic.from_table(table)}  # the file's columns, not re-read
-
-
-def make_replica_exchange(cfg: RunConfig, n_muscles: int, evaluate) -> ReplicaExchange:
-    """The configured sampler (``run.*``), its evaluator given."""
+def make_replica_exchange(cfg: RunConfig, n_muscles: int, evaluate, blocks: Blocks | None = None) -> ReplicaExchange:
+    """The configured sampler (``run.*``), its evaluator (and blocks, if any) given."""
     run = cfg.run
     spec = parse_target(run.target)
     sampler = ReplicaExchange(n_muscles, evaluate, target=LinearTarget(spec.sign, run.beta), levels=run.levels,
                               seed=run.seed, chains=run.chains, rungs=run.rungs, edge_rungs=run.edge_rungs,
                               beta_max=run.beta_max, k=run.proposal_size,
                               swap_every=run.swap_every, beta_min=run.beta_min, ladder=run.ladder,
-                              proposal=run.proposal, proposal_tilt=run.proposal_tilt)
+                              proposal=run.proposal, proposal_tilt=run.proposal_tilt, blocks=blocks)
     sampler.adapt_steps = int(round(run.adapt_fraction * sampler.steps_for(run.samples)))  # raises if not whole steps
     return sampler
 
 
+def chunk_key(trial_name: str, condition: str, index: int) -> str:
+    return f"{trial_name}/{condition}/{index:05d}"
+
+
 @dataclass
-class ChunkEvaluator:
-    """The sampler's ``evaluate(step, weights)``: a step's batch as ``pieces`` chunks of the run,
-    read back when they verify, else solved through ``map_fn`` (results in any order)."""
+class PieceSolver:
+    """A block task's evaluator (``tempering.BlockPart``), called there with the trial: the
+    chunks of the given batch rows of a step, read back when they verify against ``records``
+    (the manifest's, sent along), else solved and written; new records are kept for the caller."""
+
+    run: str
+    condition: str
+    statistic: TargetStatistic
+    sampled: tuple[str, ...]
+    batch: int
+    pieces: int
+    conditions: SolverConditions
+    records: dict  # manifest key -> record, of this block's chunks
+    new: list = field(default_factory=list)
+    solved: int = 0
+    read_back: int = 0
+
+    def __call__(self, step: int, first_row: int, leg_weights: np.ndarray, trial) -> np.ndarray:
+        size = self.batch // self.pieces
+        weights = expand_weights(trial.muscles, self.sampled, leg_weights)
+        specs = chunk_specs(Path(self.run), weights, self.condition, size, self.conditions,
+                            first_index=step * self.pieces + first_row // size, first_sample=step * self.batch + first_row)
+        todo = {s.index for s in pending_chunks(Path(self.run), {"chunks": self.records}, specs, trial.name)}
+        values = []
+        for spec in specs:
+            if spec.index not in todo:
+                values.append(self._read_back(spec, trial))
+                self.read_back += 1
+                continue
+            record, table = write_chunk(spec, trial)
+            self.new.append(relative_record(Path(self.run), record))
+            values.append(self.statistic.from_table(table))  # the file's columns, not re-read
+            self.solved += 1
+        return np.concatenate(values)
+
+    def _read_back(self, spec: ChunkSpec, trial) -> np.ndarray:
+        import pyarrow.parquet as pq
+
+        run = Path(self.run)
+        key = spec.key(trial.name)
+        stored = pq.read_table(key.weights_path(run))
+        names = [f"w_{m}" for m in trial.muscles]
+        held = np.column_stack([stored[n].to_numpy() for n in names])
+        if not np.array_equal(stored["sample"].to_numpy(), spec.samples) or not np.array_equal(held, spec.weights):
+            raise RunError(f"{key.weights_path(run)} holds other weight vectors than the chain proposes at this "
+                           "step (the folder was changed, or the run is not the same); use another --out folder")
+        return piece_values(self.statistic, key.results_path(run))
+
+
+@dataclass
+class ChunkBlocks:
+    """The sampler's ``BlockEvaluator``: a ``PieceSolver`` per block task, with the manifest's
+    records of its chunks; the new records go into the manifest once per block."""
 
     run: Path
-    trial: object
+    trial_name: str
     condition: str
     statistic: TargetStatistic
     sampled: tuple[str, ...]
     manifest: dict
+    batch: int
     pieces: int
-    map_fn: Callable
     conditions: SolverConditions = SolverConditions()
     total_steps: int = 0
     progress: Callable | None = None
-    solved: int = field(default=0)  # chunks solved by this process (the rest were read back)
+    solved: int = field(default=0)  # chunks solved (the rest were read back)
     read_back: int = field(default=0)
 
-    def specs(self, step: int, weights: np.ndarray) -> list[ChunkSpec]:
-        B = weights.shape[0]
-        return chunk_specs(self.run, weights, self.condition, B // self.pieces, self.conditions,
-                           first_index=step * self.pieces, first_sample=step * B)
+    def part(self, first: int, last: int, rows: np.ndarray) -> PieceSolver:
+        size = self.batch // self.pieces
+        if rows[0] % size or rows.size % size:
+            raise RunError(f"a block's rows {rows[0]}..{rows[-1]} are not whole chunks of {size}")
+        chunks = {chunk_key(self.trial_name, self.condition, t * self.pieces + p)
+                  for t in range(first, last + 1) for p in range(rows[0] // size, (rows[-1] + 1) // size)}
+        records = {k: r for k, r in self.manifest["chunks"].items() if k in chunks}
+        return PieceSolver(str(self.run), self.condition, self.statistic, self.sampled, self.batch, self.pieces,
+                           self.conditions, records)
 
-    def __call__(self, step: int, leg_weights: np.ndarray) -> np.ndarray:
-        weights = expand_weights(self.trial.muscles, self.sampled, leg_weights)
-        specs = self.specs(step, weights)
-        todo = pending_chunks(self.run, self.manifest, specs, self.trial.name)
-        pending = {s.index for s in todo}
-        values = {s.index: self._read_back(s) for s in specs if s.index not in pending}
-        for out in self.map_fn(PieceTask(self.statistic), todo):
-            record = relative_record(self.run, out["record"])
-            self.manifest["chunks"][f"{record['trial']}/{record['condition']}/{record['index']:05d}"] = record
-            values[record["index"]] = np.asarray(out["values"], dtype=float)
-        if todo:
-            write_manifest(self.run, self.manifest)  # once per step: the step's chunks are one unit of work
-        self.solved += len(todo)
-        self.read_back += len(specs) - len(todo)
+    def finished(self, last: int, parts: list) -> None:
+        for part in parts:
+            for record in part.new:
+                self.manifest["chunks"][chunk_key(record["trial"], record["condition"], record["index"])] = record
+            self.solved += part.solved
+            self.read_back += part.read_back
+        if any(part.new for part in parts):
+            write_manifest(self.run, self.manifest)  # once per block: its chunks are one unit of work
         if self.progress:
-            self.progress((step + 1) * self.pieces, (self.total_steps + 1) * self.pieces, (step + 1) * weights.shape[0])
-        return np.concatenate([values[s.index] for s in specs])  # by chunk index, not completion order
-
-    def _read_back(self, spec: ChunkSpec) -> np.ndarray:
-        import pyarrow.parquet as pq
-
-        key = spec.key(self.trial.name)
-        stored = pq.read_table(key.weights_path(self.run))
-        names = [f"w_{m}" for m in self.trial.muscles]
-        held = np.column_stack([stored[n].to_numpy() for n in names])
-        if not np.array_equal(stored["sample"].to_numpy(), spec.samples) or not np.array_equal(held, spec.weights):
-            raise RunError(f"{key.weights_path(self.run)} holds other weight vectors than the chain proposes at this "
-                           "step (the folder was changed, or the run is not the same); use another --out folder")
-        return piece_values(self.statistic, key.results_path(self.run))
+            self.progress((last + 1) * self.pieces, (self.total_steps + 1) * self.pieces, (last + 1) * self.batch)
 
 
 def tempering_info(cfg: RunConfig, sampled) -> dict:
@@ -164,10 +206,12 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
 
 
 def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
-                  progress=None, extra_manifest: dict | None = None) -> tuple[TemperingDraws, dict, dict]:
+                  progress=None, extra_manifest: dict | None = None,
+                  block_steps: int = BLOCK_STEPS) -> tuple[TemperingDraws, dict, dict]:
     """Run (or resume) a replica-exchange run into ``out``: (draws, manifest, diagnostics).
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
-    The caller holds the run folder's lock."""
+    ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
+    ``block_steps`` steps inside its tasks. The caller holds the run folder's lock."""
     from .diagnostics import tempering_diagnostics
 
     run = cfg.run
@@ -183,9 +227,11 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     write_manifest(out, manifest)
     remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
-    evaluate = ChunkEvaluator(out, trial, run.condition, stat, sampled, manifest, run.pieces, map_fn, conditions,
-                              steps, progress)
-    sampler = make_replica_exchange(cfg, len(sampled), evaluate)
+    evaluate = ChunkBlocks(out, trial.name, run.condition, stat, sampled, manifest, batch, run.pieces, conditions,
+                           steps, progress)
+    # after adaptation: tasks of whole chains that hold whole chunks
+    blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces))
+    sampler = make_replica_exchange(cfg, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "
         f"after the initial one ({run.samples} solves in chunks of {batch // run.pieces}) -> {out}")

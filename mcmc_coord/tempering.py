@@ -33,6 +33,16 @@ The sampler knows nothing of solvers, files or schedulers: ``evaluate`` may be a
 function (tests), a map over a cluster (``MapEvaluator``) or the run's chunk writer
 (``edge_run``). It is deterministic given the seed and the values ``evaluate`` returns.
 
+Blocks (``blocks=Blocks(map_fn, steps, groups)``): instead of one evaluation per step from this
+process, whole blocks of steps run inside tasks of any ``map_fn(task, items)`` (the builtin
+``map``, a cluster's), their state shipped only at block boundaries. While the ladder and the
+proposal adapt (steps 0 .. ``adapt_steps``) every chain takes part in them, so a block holds all
+chains; after that the chains are independent and run as ``groups`` parallel tasks of whole
+chains. The random numbers a step draws never depend on the values (their count and order are
+fixed), so each task draws the whole ensemble's numbers and uses its own chains' rows: the chain
+is the same, bit for bit, whatever ``groups``, ``steps`` and ``map_fn`` are, and the same as
+without blocks when the evaluator returns the same values (``test_tempering``).
+
 Sample numbering: step t's batch is samples t*B .. t*B + B - 1 (B = chains x (edge_rungs + rungs)),
 ordered by chain then rung (rung 0 the coldest: the first edge rung, else the target); step 0
 evaluates the initial states, and sample 0 (chain 0, rung 0) starts at all ones, the classic static
@@ -41,7 +51,8 @@ optimisation.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+import copy
+from dataclasses import dataclass, field, replace
 from typing import Literal, Protocol
 
 import numpy as np
@@ -53,6 +64,54 @@ class Evaluator(Protocol):
     """``(step, leg weights (B, m)) -> statistic (B,)``: one batched evaluation per step."""
 
     def __call__(self, step: int, weights: np.ndarray) -> np.ndarray: ...
+
+
+class BlockPart(Protocol):
+    """What a block task evaluates with: ``(step, first_row, leg weights (n, m), *context) ->
+    statistic (n,)`` for batch rows ``first_row .. first_row + n - 1`` of the step; ``context`` is
+    what the map passes its tasks (a run's: the trial). Picklable; it comes back after the block."""
+
+    def __call__(self, step: int, first_row: int, weights: np.ndarray, *context) -> np.ndarray: ...
+
+
+class BlockEvaluator(Protocol):
+    """The evaluator of a blocked run, on the caller's side: ``part(first, last, rows)`` is what
+    goes into the task running steps first..last for batch rows ``rows``; ``finished(last, parts)``
+    receives the parts back (in group order) once every task of the block is done."""
+
+    def part(self, first: int, last: int, rows: np.ndarray) -> BlockPart: ...
+
+    def finished(self, last: int, parts: list) -> None: ...
+
+
+@dataclass(frozen=True)
+class Blocks:
+    """Run the chain in blocks of ``steps`` steps inside tasks of ``map_fn(task, items)`` (any map,
+    results in any order), after adaptation as ``groups`` parallel tasks of whole chains."""
+
+    map_fn: Callable
+    steps: int = 20
+    groups: int = 1
+
+    def __post_init__(self):
+        if self.steps < 1 or self.groups < 1:
+            raise SamplerError(f"blocks need steps >= 1 and groups >= 1 (got {self.steps}, {self.groups})")
+
+
+@dataclass(frozen=True)
+class StatisticBlocks:
+    """A ``BlockEvaluator`` of a plain ``statistic(step, weights) -> (n,)`` (no side effects)."""
+
+    statistic: Callable
+
+    def part(self, first: int, last: int, rows: np.ndarray) -> StatisticBlocks:
+        return self
+
+    def finished(self, last: int, parts: list) -> None:
+        pass
+
+    def __call__(self, step: int, first_row: int, weights: np.ndarray, *context) -> np.ndarray:
+        return self.statistic(step, weights)
 
 
 @dataclass(frozen=True)
@@ -151,6 +210,9 @@ class ReplicaExchange:
     #: proposals reach past the rung's own target (every one is solved and kept, and the
     #: Hastings term keeps the chain exact), while the cold chain's beta stays low enough to mix
     proposal_tilt: float = 1.0
+    #: None: one ``evaluate(step, weights)`` per step from this process; else the chain runs in
+    #: blocks of steps inside ``blocks.map_fn``'s tasks and ``evaluate`` is a ``BlockEvaluator``
+    blocks: Blocks | None = None
 
     def __post_init__(self):
         if not 1 <= self.k <= self.n_muscles:
@@ -183,13 +245,76 @@ class ReplicaExchange:
         """The initial states (step 0) and ``steps`` steps: (steps + 1) x batch solves."""
         rng = np.random.default_rng(self.seed)
         run = _Run(self, steps)
-        run.initialise(rng)
-        for t in range(1, steps + 1):
-            run.move(t, rng)
-            if t % self.swap_every == 0 and self.ladder_size > 1:
-                run.swap(t, rng)
-            run.state[t] = run.current
+        if self.blocks is not None:
+            return _run_in_blocks(self, run, rng, steps)
+        run.evaluator = lambda t, first_row, weights: self.evaluate(t, weights)
+        run.advance(0, steps, rng)
         return run.draws()
+
+
+@dataclass(frozen=True)
+class _BlockTask:
+    """``task((run, rng, first, last, group, chains, part), *context)``: steps first..last of
+    ``chains`` on copies of the state (an in-process map hands every group the same objects)."""
+
+    def __call__(self, item, *context):
+        run, rng, first, last, group, chains, part = item
+        run, rng = copy.deepcopy(run), copy.deepcopy(rng)
+        run.own(chains)
+        run.evaluator = lambda t, first_row, weights: part(t, first_row, weights, *context)
+        run.advance(first, last, rng)
+        run.evaluator = None
+        return group, run, rng, part
+
+
+def _run_in_blocks(s: ReplicaExchange, run: _Run, rng: np.random.Generator, steps: int) -> TemperingDraws:
+    """``ReplicaExchange.run`` in blocks of steps inside ``s.blocks.map_fn``'s tasks."""
+    blocks, C, R = s.blocks, s.chains, s.ladder_size
+    run.s = replace(s, evaluate=None, blocks=None)  # the settings travel, the executor stays here
+    groups = np.array_split(np.arange(C), min(blocks.groups, C))
+    t = 0
+    while t <= steps:
+        coupled = t <= s.adapt_steps  # the ladder and the proposal learn from every chain
+        last = min(steps, t + blocks.steps - 1, s.adapt_steps if coupled else steps)
+        parts = [np.arange(C)] if coupled else groups
+        items = [(run, rng, t, last, g, chains, s.evaluate.part(t, last, _rows(chains, R)))
+                 for g, chains in enumerate(parts)]
+        done = sorted(blocks.map_fn(_BlockTask(), items), key=lambda out: out[0])
+        if len(done) != len(items):
+            raise SamplerError(f"steps {t}-{last}: the map returned {len(done)} of {len(items)} blocks")
+        run, rng = _merge(run, [(chains, out[1], out[2]) for chains, out in zip(parts, done)], t, last)
+        s.evaluate.finished(last, [out[3] for out in done])
+        t = last + 1
+    run.s = s
+    return run.draws()
+
+
+def _rows(chains: np.ndarray, R: int) -> np.ndarray:
+    """Batch rows of ``chains`` (chain-major)."""
+    return (chains[:, None] * R + np.arange(R)).reshape(-1)
+
+
+def _merge(before: _Run, results: list, first: int, last: int) -> tuple[_Run, np.random.Generator]:
+    """The state after a block from its groups' states: each group's own chains' rows of steps
+    first..last, their counts added (every group drew the same random numbers: one generator)."""
+    if len(results) == 1:
+        _, run, rng = results[0]
+        return run, rng
+    states = [rng.bit_generator.state for _, _, rng in results]
+    if any(st != states[0] for st in states[1:]):
+        raise SamplerError(f"steps {first}-{last}: the groups' random streams diverged")
+    merged = copy.deepcopy(before)
+    B, R = before.s.batch, before.s.ladder_size
+    for chains, run, _ in results:
+        samples = (np.arange(first, last + 1)[:, None] * B + _rows(chains, R)).reshape(-1)
+        for name in ("idx", "value", "logp", "beta_of", "accepted"):
+            getattr(merged, name)[samples] = getattr(run, name)[samples]
+        merged.state[first:last + 1, chains] = run.state[first:last + 1, chains]
+        merged.current[chains] = run.current[chains]
+        for name in ("swap_attempts", "swap_accepts", "move_attempts", "move_accepts"):
+            setattr(merged, name, getattr(merged, name) + getattr(run, name) - getattr(before, name))
+    merged.rounds = results[0][1].rounds
+    return merged, results[0][2]
 
 
 def geometric_ladder(rungs: int, beta_min: float) -> np.ndarray:
@@ -256,20 +381,41 @@ class _Run:
         self.reference = np.nan
         self.level_counts = np.zeros((R, m, len(s.levels)))  # states seen per rung while adapting
         self.q = np.full((R, m, len(s.levels)), 1.0 / len(s.levels))  # the marginal proposal
+        self.evaluator: Callable | None = None  # (step, first_row, weights) -> values
+        self.own(np.arange(C))
+
+    def own(self, chains: np.ndarray) -> None:
+        """Advance only ``chains`` (contiguous; a block task's group), drawing every chain's random
+        numbers all the same, so that the stream stays the ensemble's."""
+        self.chains = np.asarray(chains)
+        self.rows = _rows(self.chains, self.s.ladder_size)
+
+    def advance(self, first: int, last: int, rng: np.random.Generator) -> None:
+        """Steps first..last (step 0: the initial states)."""
+        for t in range(first, last + 1):
+            if t == 0:
+                self.initialise(rng)
+                continue
+            self.move(t, rng)
+            if t % self.s.swap_every == 0 and self.s.ladder_size > 1:
+                self.swap(t, rng)
+            self.state[t] = self.current
 
     def _evaluate(self, t: int, idx: np.ndarray) -> np.ndarray:
-        B = self.s.batch
+        B, rows = self.s.batch, self.rows
         weights = np.asarray(self.s.levels, dtype=float)[idx]
-        values = np.asarray(self.s.evaluate(t, weights), dtype=float)
-        if values.shape != (B,):
-            raise SamplerError(f"step {t}: the evaluator returned shape {values.shape}, expected ({B},)")
-        rows = slice(t * B, (t + 1) * B)
-        self.idx[rows], self.value[rows] = idx, values
-        self.beta_of[rows] = np.tile(self.betas, self.s.chains)
+        values = np.asarray(self.evaluator(t, int(rows[0]), weights), dtype=float)
+        if values.shape != (rows.size,):
+            raise SamplerError(f"step {t}: the evaluator returned shape {values.shape}, expected ({rows.size},)")
+        samples = t * B + rows
+        self.idx[samples], self.value[samples] = idx, values
+        self.beta_of[samples] = np.tile(self.betas, self.s.chains)[rows]
         return values
 
     def initialise(self, rng: np.random.Generator) -> None:
         s = self.s
+        if self.rows.size != s.batch:
+            raise SamplerError("the initial step evaluates every chain (sample 0 is the reference)")
         idx = rng.integers(0, len(s.levels), size=(s.batch, s.n_muscles)).astype(np.int8)
         idx[0] = 0  # sample 0: all weights at the lowest level (1: the classic static optimisation)
         values = self._evaluate(0, idx)
@@ -280,35 +426,42 @@ class _Run:
         self.state[0] = self.current
 
     def move(self, t: int, rng: np.random.Generator) -> None:
+        # every random array is drawn for the whole ensemble and indexed by this run's rows, so
+        # that a group of chains sees the numbers (and the stream position) of the full run
         s = self.s
         C, R, m, L = s.chains, s.ladder_size, s.n_muscles, len(s.levels)
-        flat = self.current.reshape(-1)
+        rows = self.rows
+        flat = self.current.reshape(-1)[rows]
         proposal = self.idx[flat].copy()
-        which = np.argsort(rng.random((C * R, m)), axis=1)[:, : s.k]
-        rows = np.arange(C * R)[:, None]
-        old = proposal[rows, which].astype(np.int64)
+        which = np.argsort(rng.random((C * R, m))[rows], axis=1)[:, : s.k]
+        local = np.arange(rows.size)[:, None]
+        old = proposal[local, which].astype(np.int64)
         if s.proposal == "uniform":
             # shift by 1 .. L-1 (mod L): every other level equally likely, and the reverse move
             # (shift by L - that) just as likely, so the proposal is symmetric
-            new_levels = (old + rng.integers(1, L, size=(C * R, s.k))) % L
-            log_hastings = np.zeros(C * R)
+            new_levels = (old + rng.integers(1, L, size=(C * R, s.k))[rows]) % L
+            log_hastings = np.zeros(rows.size)
         else:
-            q = self.q[np.tile(np.arange(R), C)[:, None], which]  # (B, k, L)
-            new_levels = (rng.random((C * R, s.k, 1)) > np.cumsum(q, axis=-1)).sum(axis=-1).clip(0, L - 1)
+            q = self.q[np.tile(np.arange(R), C)[rows][:, None], which]  # (n, k, L)
+            new_levels = (rng.random((C * R, s.k, 1))[rows] > np.cumsum(q, axis=-1)).sum(axis=-1).clip(0, L - 1)
             # q(w' -> w) / q(w -> w'): the muscles are chosen alike both ways, only the levels differ
             pick = lambda lv: np.take_along_axis(q, lv[..., None], axis=-1)[..., 0]  # noqa: E731
             log_hastings = (np.log(pick(old)) - np.log(pick(new_levels))).sum(axis=1)
-        proposal[rows, which] = new_levels
+        proposal[local, which] = new_levels
         values = self._evaluate(t, proposal)
-        new = np.arange(t * C * R, (t + 1) * C * R)
+        new = t * C * R + rows
         self.logp[new] = s.target.log_density(values, self.reference)
-        betas = np.tile(self.betas, C)
-        accept = np.log(rng.random(C * R)) < betas * (self.logp[new] - self.logp[flat]) + log_hastings
+        betas = np.tile(self.betas, C)[rows]
+        accept = np.log(rng.random(C * R))[rows] < betas * (self.logp[new] - self.logp[flat]) + log_hastings
         self.accepted[new] = accept
-        self.current = np.where(accept, new, flat).reshape(C, R)
+        current = self.current.reshape(-1).copy()
+        current[rows] = np.where(accept, new, flat)
+        self.current = current.reshape(C, R)
         if t > s.adapt_steps:
-            self.move_attempts += C
-            self.move_accepts += accept.reshape(C, R).sum(axis=0)
+            self.move_attempts += self.chains.size
+            self.move_accepts += accept.reshape(-1, R).sum(axis=0)
+        elif self.rows.size != s.batch:
+            raise SamplerError(f"step {t}: a group of chains cannot adapt (steps 0-{s.adapt_steps} hold every chain)")
         elif s.proposal == "marginal":
             self._learn_marginals()
         elif s.proposal == "surrogate":
@@ -339,18 +492,20 @@ class _Run:
         s = self.s
         pairs = np.arange(self.rounds % 2, s.ladder_size - 1, 2)  # even pairs, then odd pairs, alternating
         self.rounds += 1
-        u = np.log(rng.random((s.chains, pairs.size)))
+        u = np.log(rng.random((s.chains, pairs.size)))[self.chains]
         if not pairs.size:
             return
-        lo, hi = self.current[:, pairs], self.current[:, pairs + 1]
+        own = self.current[self.chains]
+        lo, hi = own[:, pairs], own[:, pairs + 1]
         log_alpha = (self.betas[pairs] - self.betas[pairs + 1]) * (self.logp[hi] - self.logp[lo])
         accept = u < log_alpha
-        self.current[:, pairs] = np.where(accept, hi, lo)
-        self.current[:, pairs + 1] = np.where(accept, lo, hi)
+        own[:, pairs] = np.where(accept, hi, lo)
+        own[:, pairs + 1] = np.where(accept, lo, hi)
+        self.current[self.chains] = own
         if t <= s.adapt_steps:
             self._adapt(pairs, np.minimum(1.0, np.exp(np.minimum(log_alpha, 0.0))).mean(axis=0))
         else:
-            self.swap_attempts[pairs] += s.chains
+            self.swap_attempts[pairs] += self.chains.size
             self.swap_accepts[pairs] += accept.sum(axis=0)
 
     def _adapt(self, pairs: np.ndarray, alpha: np.ndarray) -> None:

@@ -18,7 +18,11 @@ Planted bugs each test catches (checked by planting them):
 - diagnostics: R-hat without the folded (tail) part; ranks not normalised (raw values);
 - report trace: the states of rung 0 (the edge rung of a run with one) instead of the target rung;
 - resume: the statistic computed from the float64 solution instead of the stored float32 columns
-  (the read-back path then differs and the chain takes another path); steps re-solved on resume.
+  (the read-back path then differs and the chain takes another path); steps re-solved on resume;
+- blocks: a group of chains drawing only its own rows' random numbers (``rng.random((n, m))``
+  instead of the ensemble's, indexed), the groups' move counts not added up, a block's groups
+  merged in the order the map yields them, and (executors) a block task mutating the shared state
+  instead of a copy (an in-process map then hands the second group the first group's result).
 """
 from __future__ import annotations
 
@@ -32,8 +36,8 @@ from scipy.stats import chisquare
 from mcmc_coord.config import config_from_dict
 from mcmc_coord.diagnostics import chain_warnings, ess_bulk, ess_tail, rank_rhat, split_rhat
 from mcmc_coord.errors import ConfigError
-from mcmc_coord.tempering import (LinearTarget, MapEvaluator, ReplicaExchange, additive_surrogate,
-                                  geometric_ladder)
+from mcmc_coord.tempering import (Blocks, LinearTarget, MapEvaluator, ReplicaExchange, StatisticBlocks,
+                                  additive_surrogate, geometric_ladder)
 from mcmc_coord.targets import TargetError, parse_target
 
 from synthetic import synthetic_trial
@@ -164,6 +168,30 @@ def test_the_same_whatever_order_a_map_yields_in():
     b = ReplicaExchange(8, MapEvaluator(statistic, reversed_map, pieces=3), **kw).run(30)
     np.testing.assert_array_equal(a.weights, b.weights)
     np.testing.assert_array_equal(a.value, b.value)
+
+
+def row_statistic(step, w):
+    """Not additive (a pair term), so that the proposals' surrogate fit has something to miss."""
+    level = np.log10(w).round()
+    return level.sum(axis=1) + 0.3 * level[:, 0] * level[:, 1]
+
+
+@pytest.mark.parametrize("proposal", ["uniform", "marginal", "surrogate"])
+def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
+    """Blocks of any length, any number of groups after adaptation, any map order: the same chain
+    as one evaluation per step from the driver."""
+    def reversed_map(task, items):
+        return list(reversed([task(i) for i in items]))
+
+    kw = dict(target=LinearTarget(1.0, 0.7, relative=False), chains=4, rungs=3, edge_rungs=1, k=2, adapt_steps=7,
+              seed=3, proposal=proposal)
+    plain = ReplicaExchange(10, row_statistic, **kw).run(40)
+    assert plain.move_attempts.sum() > 0 and plain.swap_attempts.sum() > 0
+    for steps, groups, map_fn in ((5, 1, map), (3, 2, reversed_map), (1, 3, map), (40, 4, reversed_map)):
+        blocked = ReplicaExchange(10, StatisticBlocks(row_statistic), blocks=Blocks(map_fn, steps, groups), **kw).run(40)
+        for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "ladder_history",
+                     "swap_attempts", "swap_accepts", "move_attempts", "move_accepts"):
+            np.testing.assert_array_equal(getattr(blocked, name), getattr(plain, name), err_msg=f"{name} {steps} {groups}")
 
 
 def test_adaptive_ladder_equalises_swap_rates():
@@ -312,20 +340,54 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
                                   whole.value)
     assert read_results(tmp_path / "whole", columns=["sample"]).num_rows == 240 * trial.n_frames
 
-    killed = CountingMap(trial, fail_after=23)
+    # the chain runs in block tasks of 2 steps (two tasks of two chains each after adaptation);
+    # the map is killed at its 4th task, so the manifest holds the blocks finished before it
+    killed = CountingMap(trial, fail_after=3)
     with pytest.raises(KeyboardInterrupt):
-        run_tempering(cfg, trial, tmp_path / "resumed", killed, log=lambda m: None)
-    again = CountingMap(trial)
-    resumed, _, _ = run_tempering(cfg, trial, tmp_path / "resumed", again, log=lambda m: None)
-    # only the steps the killed run had not finished are solved (its manifest is written per step:
-    # the half-done step 11 is solved again, steps 0-10 are read back)
-    assert again.solved == 2 * 240 // cfg.run.tempering_batch - 22
+        run_tempering(cfg, trial, tmp_path / "resumed", killed, log=lambda m: None, block_steps=2)
+    import json
+
+    recorded = len(json.loads((tmp_path / "resumed" / "manifest.json").read_text())["chunks"])
+    total = 2 * 240 // cfg.run.tempering_batch
+    assert 0 < recorded < total
+    messages = []
+    resumed, _, _ = run_tempering(cfg, trial, tmp_path / "resumed", CountingMap(trial), log=messages.append,
+                                  block_steps=2)
+    # only the chunks the killed run had not recorded are solved (a block's tasks that finished
+    # before the kill wrote files but no record: solved again); the rest are read back
+    assert f"resumed: {recorded} chunks read back from the folder, {total - recorded} solved" in messages
     for name in ("weights", "value", "state", "accepted", "ladder"):
         np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
     a = read_results(tmp_path / "whole").sort_by("sample")
     b = read_results(tmp_path / "resumed").sort_by("sample")
     assert a.equals(b)
     assert verify_run(tmp_path / "resumed").ok
+
+
+@pytest.mark.slow
+def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
+    """One seed, the same chain and the same stored results whether the block tasks run in this
+    process or on a local dask cluster of two worker processes (results in completion order, the
+    trial scattered, every value pickled both ways). Planted bugs: groups merged in completion
+    order; the trial's statistic taken from the float64 solve on one path only."""
+    from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.store import read_results
+    from workers.cluster import ClusterSpec, open_executor
+
+    cfg = config_from_dict({**RAW, "run": {**RAW["run"], "samples": 320, "edge_rungs": 1, "proposal": "surrogate"}},
+                           "synthetic")
+    trial = synthetic_trial()
+    inline, _, _ = run_tempering(cfg, trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None, block_steps=3)
+    with open_executor(ClusterSpec(workers=2), log=lambda m: None) as executor:
+        cluster, _, _ = run_tempering(cfg, trial, tmp_path / "cluster", executor.bind(trial), log=lambda m: None,
+                                      block_steps=3)
+    assert inline.adapt_steps > 0 and inline.state.shape[0] == 20
+    for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "swap_accepts",
+                 "move_accepts"):
+        np.testing.assert_array_equal(getattr(cluster, name), getattr(inline, name), err_msg=name)
+    a = read_results(tmp_path / "inline").sort_by([("sample", "ascending"), ("frame", "ascending")])
+    b = read_results(tmp_path / "cluster").sort_by([("sample", "ascending"), ("frame", "ascending")])
+    assert a.equals(b)
 
 
 def test_edge_map_names_the_muscles_that_make_the_edge():
