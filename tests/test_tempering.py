@@ -368,8 +368,9 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
 def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
     """One seed, the same chain and the same stored results whether the block tasks run in this
     process or on a local dask cluster of two worker processes (results in completion order, the
-    trial scattered, every value pickled both ways). Planted bugs: groups merged in completion
-    order; the trial's statistic taken from the float64 solve on one path only."""
+    trial scattered, every value pickled both ways). Planted bug: a block task advancing the state
+    it was handed instead of a copy (in this process the second group then starts from the first
+    group's result; on the cluster each gets its own copy)."""
     from mcmc_coord.edge_run import run_tempering
     from mcmc_coord.store import read_results
     from workers.cluster import ClusterSpec, open_executor
