@@ -147,3 +147,52 @@ def test_line_search_finds_the_root_of_the_directional_derivative(rng):
     assert np.all((alpha > 0) & (alpha <= 1))
     scale = np.abs(slope0) + np.abs(slope1)
     assert np.max(np.abs(derivative(alpha)[inside]) / scale[inside]) < 1e-10
+
+
+@pytest.mark.parametrize("B", [1, 7, 40])
+def test_fast_path_agrees_with_the_reference_implementation(rng, B):
+    """``solve_block`` (fewer numpy calls) against ``solve_block_reference`` (the plain numpy
+    version it replaced): the same operations in the same order, so activations, reserves,
+    multipliers and iteration counts agree bit for bit (the documented bound is 1e-12), on problems
+    with active bounds, per-row bounds, a linear term, per-row reserve weights, a warm start, and
+    rows that converge at different iterations. Planted bugs: the reserve curvature as s / hr
+    (not s^2 / hr); the multipliers of a gathered subset not written back; converged rows still
+    counted as iterating."""
+    from mcmc_coord.solve.newton import solve_block_reference
+
+    MA, cap, b, ha, hr, s = random_block(rng, B=B, n=30, m=6)
+    lb = np.clip(rng.uniform(-0.2, 0.2, cap.shape), 0, None)
+    ub = np.clip(lb + rng.uniform(0.05, 1.0, cap.shape), None, 1)
+    qa = rng.normal(0, 0.5, cap.shape)
+    hr_rows = rng.uniform(1.0, 4.0, (B, 6))
+    s = rng.uniform(0.5, 2.0, 6)
+    b[::3] *= 30.0  # some rows saturate and take longer
+    cold = solve_block_reference(MA, cap, b, ha, hr_rows, s, lb, ub, qa=qa)
+    cases = [dict(), dict(lam0=cold.lam * 0.9), dict(max_iter=2)]
+    for kw in cases:
+        fast = newton.solve_block(MA, cap, b, ha, hr_rows, s, lb, ub, qa=qa, **kw)
+        ref = solve_block_reference(MA, cap, b, ha, hr_rows, s, lb, ub, qa=qa, **kw)
+        for name in ("a", "r", "lam", "residual", "iterations", "converged"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=f"{name} {kw}")
+        assert np.abs(fast.a - ref.a).max() <= 1e-12
+    if B > 1:
+        assert np.ptp(cold.iterations) > 0  # rows do leave the iteration at different times
+
+
+def test_solve_window_fast_path_matches_the_reference_on_a_trial(monkeypatch):
+    """The whole window (41-frame-like synthetic trial, compliant tendons, warm starts across
+    frames): activations and moment residuals of the fast path agree with the reference's to 1e-12
+    (in fact exactly)."""
+    from mcmc_coord.solve import SOProblem, solve
+
+    from synthetic import synthetic_trial
+
+    trial = synthetic_trial()
+    w = 10.0 ** np.random.default_rng(5).integers(0, 3, (12, trial.n_muscles))
+    fast = solve(trial, SOProblem(w))
+    monkeypatch.setattr(newton, "solve_block", newton.solve_block_reference)
+    ref = solve(trial, SOProblem(w))
+    assert fast.iterations.max() >= 2
+    np.testing.assert_array_equal(fast.activations, ref.activations)
+    np.testing.assert_array_equal(fast.moment_residual, ref.moment_residual)
+    assert np.abs(fast.activations - ref.activations).max() <= 1e-12

@@ -40,6 +40,47 @@ class BlockSolution:
 
 
 def _line_search(t, g, h, l, u, lam, step, q_r, b, slope0) -> np.ndarray:
+    """``_line_search_reference`` with fewer numpy calls (the same operations)."""
+    alpha = np.ones(t.shape[0])
+    a = np.minimum(np.maximum((t + g) / h, l), u)
+    slope1 = (g * a).sum(axis=1) + ((q_r * (lam + step) - b) * step).sum(axis=1)
+    p = np.nonzero(slope1 > 1e-12 * np.abs(slope0))[0]
+    if p.size:
+        whole = p.size == t.shape[0]
+        pick = (lambda x: x) if whole else (lambda x: x[p])  # noqa: E731
+        alpha[p] = _derivative_root(pick(t), pick(g), pick(h), pick(l), pick(u),
+                                    (pick(q_r) * pick(step) ** 2).sum(axis=1), pick(slope0))
+    return alpha
+
+
+def _derivative_root(t, g, h, l, u, k_reserve, slope0) -> np.ndarray:
+    """``_derivative_root_reference`` with direct indexing for ``take_along_axis``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        at_l, at_u = (h * l - t) / g, (h * u - t) / g
+    moving = g != 0
+    enter = np.where(moving, np.maximum(np.minimum(at_l, at_u), 0.0), np.inf)
+    leave = np.where(moving, np.maximum(at_l, at_u), np.inf)
+    k = np.where(moving & (leave > 0.0), g * g / h, 0.0)
+    events = np.concatenate([enter, leave], axis=1)
+    change = np.concatenate([k, -k], axis=1)
+    events = np.where(change != 0.0, np.minimum(events, 2.0), 2.0)  # only [0, 1] matters
+    order = np.argsort(events, axis=1)
+    rows = np.arange(at_l.shape[0])
+    at = events[rows[:, None], order]
+    after = k_reserve[:, None] + np.cumsum(change[rows[:, None], order], axis=1)
+    before = np.empty_like(after)
+    before[:, 0], before[:, 1:] = k_reserve, after[:, :-1]
+    start = np.empty_like(at)
+    start[:, 0], start[:, 1:] = 0.0, at[:, :-1]
+    slope_at = slope0[:, None] + np.cumsum(before * (at - start), axis=1)  # derivative at each event
+    first = np.argmax(slope_at >= 0.0, axis=1)
+    x0, kk = start[rows, first], before[rows, first]
+    d0 = np.where(first > 0, slope_at[rows, first - 1], slope0)
+    root = x0 - d0 / np.where(kk > 0.0, kk, np.inf)
+    return np.minimum(np.maximum(root, 0.0), 1.0)
+
+
+def _line_search_reference(t, g, h, l, u, lam, step, q_r, b, slope0) -> np.ndarray:
     """Step length minimising the dual along ``step`` (per row): 1 when the minimum lies at or
     beyond the full Newton step, else the exact root of the dual's directional derivative.
 
@@ -55,11 +96,11 @@ def _line_search(t, g, h, l, u, lam, step, q_r, b, slope0) -> np.ndarray:
     slope1 = (g * a).sum(axis=1) + ((q_r * (lam + step) - b) * step).sum(axis=1)
     p = np.nonzero(slope1 > 1e-12 * np.abs(slope0))[0]
     if p.size:
-        alpha[p] = _derivative_root(t[p], g[p], h[p], l[p], u[p], (q_r[p] * step[p] ** 2).sum(axis=1), slope0[p])
+        alpha[p] = _derivative_root_reference(t[p], g[p], h[p], l[p], u[p], (q_r[p] * step[p] ** 2).sum(axis=1), slope0[p])
     return alpha
 
 
-def _derivative_root(t, g, h, l, u, k_reserve, slope0) -> np.ndarray:
+def _derivative_root_reference(t, g, h, l, u, k_reserve, slope0) -> np.ndarray:
     """Root in [0, 1] of the piecewise-linear derivative (rows where it is negative at 0 and
     positive at 1)."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -91,6 +132,81 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
                 max_iter: int = 200, qa=None, A: np.ndarray | None = None) -> BlockSolution:
     """Solve B problems that share the moment-arm matrix ``MA`` (n muscles x m coordinates).
+
+    cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).
+    ``qa`` (broadcastable to (B, n)) adds a linear term ``qa . a`` to the cost (EMG tracking).
+    ``lam0`` warm-starts the multipliers (the previous frame's are a good guess).
+    ``A`` (B, n, m), optional: a per-problem constraint matrix used instead of ``cap * MA`` (then
+    ``cap`` and ``MA`` are ignored); merged pair columns (``a_i = rho a_j``) need it, because a
+    merged column ``cap_j MA_j + rho cap_i MA_i`` is not a shared row scaled per problem.
+
+    The same floating-point operations as ``solve_block_reference``, in the same order, with less
+    numpy call overhead (it dominates at the small batches of a tempered run: 10-20 samples):
+    rows are only gathered once some have converged, the reserve terms ``s^2 / hr`` are formed
+    once, clipping is ``minimum(maximum())``, and the line search indexes directly.
+    """
+    if A is not None:
+        return _solve_block_general(A, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
+    B, n = cap.shape
+    m = MA.shape[1]
+    lb = np.broadcast_to(lb, (B, n))
+    ub = np.broadcast_to(ub, (B, n))
+    qa = np.broadcast_to(0.0 if qa is None else qa, (B, n))
+    hr = np.broadcast_to(hr, (B, m))
+    s = np.broadcast_to(s, (B, m))
+    s2 = s * s
+    q_r_all = s2 / hr  # (s s) / hr, as the reference forms it every iteration
+    lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=float, copy=True)
+    MAT = MA.T
+    outer = (MA[:, :, None] * MA[:, None, :]).reshape(n, m * m)
+    diag = np.arange(m)
+    iterations = np.zeros(B, dtype=np.int32)
+    residual = np.full(B, np.inf)
+    idx = None  # None: every row still iterating (no gather needed)
+    c, l, u, h, q, s2i, hh, bb, q_r = cap, lb, ub, ha, qa, s2, hr, b, q_r_all
+    lm = lam
+    for it in range(max_iter + 1):
+        t = c * (lm @ MAT) - q
+        a = np.minimum(np.maximum(t / h, l), u)
+        F = (c * a) @ MA + s2i * lm / hh - bb
+        res = np.abs(F).max(axis=1)
+        if idx is None:
+            residual[:] = res
+        else:
+            residual[idx] = res
+        todo = res > tol
+        if it == max_iter or not todo.any():
+            break
+        if not todo.all():
+            keep = np.nonzero(todo)[0]
+            idx = keep if idx is None else idx[keep]
+            c, l, u, h, q, s2i, hh, bb, q_r, t, F = (
+                x[keep] for x in (c, l, u, h, q, s2i, hh, bb, q_r, t, F))
+            lm = lam[idx]
+        iterations[slice(None) if idx is None else idx] += 1
+        x = t / h
+        free = (x > l) & (x < u)
+        weights = np.where(free, c * c / h, 0.0)
+        J = (weights @ outer).reshape(-1, m, m)
+        J[:, diag, diag] += q_r
+        step = -np.linalg.solve(J, F[:, :, None])[:, :, 0]
+        alpha = _line_search(t, c * (step @ MAT), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
+        lm = lm + alpha[:, None] * step
+        if idx is None:
+            lam = lm
+        else:
+            lam[idx] = lm
+            lm = lam[idx]
+    a = np.clip((cap * (lam @ MA.T) - qa) / ha, lb, ub)
+    r = s * lam / hr
+    return BlockSolution(a, r, lam, residual, iterations, residual <= tol)
+
+
+def solve_block_reference(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
+                s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
+                max_iter: int = 200, qa=None, A: np.ndarray | None = None) -> BlockSolution:
+    """The reference implementation of ``solve_block`` (the first, plainest numpy version; the
+    fast path must agree with it to round-off: ``tests/test_newton.py``).
 
     cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).
     ``qa`` (broadcastable to (B, n)) adds a linear term ``qa . a`` to the cost (EMG tracking).
@@ -135,7 +251,7 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
         J[:, diag, diag] += ss * ss / hh
         step = -np.linalg.solve(J, F[:, :, None])[:, :, 0]
         q_r = ss * ss / hh
-        alpha = _line_search(t, c * (step @ MA.T), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
+        alpha = _line_search_reference(t, c * (step @ MA.T), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
         lam[idx] = lm + alpha[:, None] * step
     a = np.clip((cap * (lam @ MA.T) - qa) / ha, lb, ub)
     r = s * lam / hr
