@@ -47,11 +47,13 @@ $(VENV)/.docs-installed: $(VENV)/.installed pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[docs]'
 	@touch $@
 
-# solver, validation, run, analysis, diagnose (bench/run.py) and the separate-process cluster;
+# solver, validation, run, analysis, diagnose (bench/run.py), the separate-process cluster and
+# the machine-relative ratios (bench/perf.py: dense GFLOP/s, solver, iid and tempering end to end);
 # the long ones run on their own: bench/mcmc.py, bench/preset_fidelity.py, bench/withheld.py
 bench: setup
 	$(BIN)/python bench/run.py $(ARGS)
 	$(BIN)/python bench/cluster.py
+	$(BIN)/python bench/perf.py
 
 print-python:
 	@echo $(PYTHON)

@@ -1,0 +1,153 @@
+"""Performance against the machine's own yardstick: `python bench/perf.py` -> bench/results/perf.json.
+
+Everything in one run, so that the ratios compare like with like on a machine whose load changes
+(the absolute times do not travel; the ratios do, roughly):
+
+- ``dense_matmul``: numpy float64 matmul of two n x n matrices (n = 2048: BLAS at full speed),
+  best of three, with one BLAS thread and with one per core (a separate process each, since the
+  thread count is fixed when numpy loads). The second is the machine's dense GFLOP/s.
+- ``solver``: 10,000 iid weight vectors x the Uhlrich window on a pool of one worker process per
+  core, in chunks of 500 (as ``bench/run.py``'s solver benchmark), and its achieved GFLOP/s on the
+  flop estimate below, as a fraction of the dense rate.
+- ``iid``: ``mcmc-coord run`` of the default configuration, 10,000 samples, end to end (CLI
+  start, local cluster start, solves, Parquet, diagnostics), against the solver alone.
+- ``tempering``: the same command with ``--sampler tempering`` and ``bench/mcmc.py``'s settings
+  (4 chains x (1 edge + 4) rungs: 20 solves a step, 20 muscles per proposal, beta 7, surrogate
+  proposal), 10,000 solves, against iid's wall.
+
+Flop estimate of the Newton solver, per (sample, frame), for its coordinate block of n muscles
+and m coordinates (here n = 80, m = 18) and k Newton iterations (the solver's own count, averaged
+over the run): each iteration builds the m x m Jacobian (2 n m^2: ``weights @ outer``), solves it
+(2/3 m^3 + 2 m^2), evaluates the step's muscle terms and the line search (6 n m); each of the k + 1
+evaluations of the moments costs 4 n m. Elementwise O(n) work, the line search's sort, the
+tendon tables and the contact forces are left out, so the estimate is a lower bound on the work.
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one thread per worker process; set before numpy loads
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+sys.path.insert(0, str(ROOT))
+
+CONFIG = ROOT / "configs" / "uhlrich2022_sub1.toml"
+MATMUL_N = 2048
+#: bench/mcmc.py's defaults (the README's replica-exchange table)
+TEMPERING = {"run.chains": 4, "run.rungs": 4, "run.edge_rungs": 1, "run.beta_max": 3.0, "run.beta": 7.0,
+             "run.beta_min": 0.1, "run.proposal_size": 20, "run.pieces": 2, "run.adapt_fraction": 0.2,
+             "run.proposal": "surrogate", "run.proposal_tilt": 1.0}
+
+_MATMUL = """
+import time, numpy as np
+n = {n}
+a, b = np.random.default_rng(0).random((n, n)), np.random.default_rng(1).random((n, n))
+a @ b
+best = min((lambda t: (a @ b, time.perf_counter() - t)[1])(time.perf_counter()) for _ in range(3))
+print(2 * n ** 3 / best / 1e9)
+"""
+
+
+def dense_gflops(threads: int, n: int = MATMUL_N) -> float:
+    env = {**os.environ, **{v: str(threads) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
+    out = subprocess.run([sys.executable, "-c", _MATMUL.format(n=n)], env=env, capture_output=True, text=True,
+                         check=True)
+    return round(float(out.stdout.strip()), 2)
+
+
+def flops_per_sample_frame(iterations: float, n: int, m: int) -> float:
+    """The module docstring's estimate for ``iterations`` Newton iterations."""
+    return iterations * (2 * n * m * m + 2 * m ** 3 / 3 + 2 * m * m + 6 * n * m) + (iterations + 1) * 4 * n * m
+
+
+def bench_solver(samples: int, workers: int, chunk: int) -> dict:
+    from bench.run import _load_with_bounds, _solve
+    from mcmc_coord.config import load_config
+    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
+    from mcmc_coord.solve.structure import coordinate_blocks
+
+    trial, folder = prepare(load_config(CONFIG))
+    sampled = leg_muscles(trial.muscles, trial.leg)
+    weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
+    chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), None)) as pool:
+        parts = list(pool.map(_solve, chunks))
+    wall = time.perf_counter() - t0
+    block = max(coordinate_blocks(trial.moment_arms), key=lambda b: b.muscles.size)
+    n, m = int(block.muscles.size), int(block.coordinates.size)
+    iterations = float(np.average([p["iterations_mean"] for p in parts], weights=[len(c) for c in chunks]))
+    flops = flops_per_sample_frame(iterations, n, m) * samples * trial.n_frames
+    return {"samples": samples, "frames": trial.n_frames, "workers": workers, "chunk_size": chunk,
+            "wall_s": round(wall, 2), "block_muscles": n, "block_coordinates": m,
+            "newton_iterations_mean": round(iterations, 3),
+            "flops_per_sample_frame": round(flops_per_sample_frame(iterations, n, m)),
+            "flops_estimate": float(f"{flops:.4g}"), "gflops": round(flops / wall / 1e9, 3),
+            "all_converged": all(p["converged"] for p in parts)}
+
+
+def timed_cli(out: Path, samples: int, workers: int, extra: list[str]) -> float:
+    cmd = [sys.executable, "-m", "mcmc_coord.cli", "run", str(CONFIG), "--samples", str(samples),
+           "--workers", str(workers), "--out", str(out), *extra]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
+    return round(wall, 2)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--samples", type=int, default=10000)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--chunk", type=int, default=500)
+    p.add_argument("--out", default=str(RESULTS / "perf.json"))
+    args = p.parse_args(argv)
+
+    from bench.run import machine
+
+    t_all = time.perf_counter()
+    dense = {"n": MATMUL_N, "threads": args.workers, "gflops": dense_gflops(args.workers),
+             "gflops_1_thread": dense_gflops(1)}
+    solver = bench_solver(args.samples, args.workers, args.chunk)
+    tempering_args = ["--sampler", "tempering", "--target", "knee_impulse_low"]
+    for key, value in TEMPERING.items():
+        tempering_args += ["--set", f"{key}={json.dumps(value)}"]
+    with tempfile.TemporaryDirectory(prefix="mcmc_coord_bench_perf_") as tmp:
+        iid_wall = timed_cli(Path(tmp) / "iid", args.samples, args.workers, [])
+        tempering_wall = timed_cli(Path(tmp) / "tempering", args.samples, args.workers, tempering_args)
+    dense["gflops_after"] = dense_gflops(args.workers)  # the load may have changed meanwhile
+    result = {
+        "benchmark": "perf", "config": "configs/uhlrich2022_sub1.toml",
+        "note": "one run on a shared machine: absolute times are noisy, the ratios are taken within this run",
+        "dense_matmul": dense,
+        "solver": {**solver, "fraction_of_dense": round(solver["gflops"] / dense["gflops"], 4)},
+        "iid": {"samples": args.samples, "wall_s": iid_wall, "ratio_to_solver": round(iid_wall / solver["wall_s"], 2)},
+        "tempering": {"solves": args.samples, "settings": TEMPERING, "target": "knee_impulse_low",
+                      "wall_s": tempering_wall, "ratio_to_iid": round(tempering_wall / iid_wall, 2)},
+        "targets": {"tempering_ratio_to_iid": 1.5, "iid_ratio_to_solver": 1.3, "solver_fraction_of_dense": 0.25},
+        "wall_s_total": round(time.perf_counter() - t_all, 1), "machine": machine(),
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
