@@ -75,7 +75,9 @@ nav:
       - Command line: reference/cli.md
       - Python API: reference/api.md
   - Validation: validation.md
-  - Performance: performance.md
+  - Performance:
+      - Benchmarks: performance.md
+      - Replica exchange and small batches: performance-notes.md
   - Reliability: reliability.md
   - Architecture: architecture.md
   - Limitations: limitations.md
