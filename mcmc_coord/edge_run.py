@@ -186,6 +186,13 @@ def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverCo
             (r["trial"], r["condition"]) == (trial.name, cfg.run.condition) for r in manifest.get("chunks", {}).values()):
         raise RunError(f"{run} already holds a different {key} run (differs in: "
                        f"{', '.join(plan_differences(old, this_plan))}); use another --out folder, or remove that one")
+    other = next((r["condition"] for r in manifest.get("chunks", {}).values()
+                  if r["trial"] == trial.name and r["condition"] != cfg.run.condition), None)
+    if other is not None:  # the chain follows this condition's solutions: its weights, chunks and
+        # sampler files (one per trial) would replace the other condition's
+        raise RunError(f"{run} holds {trial.name} under condition {other}: a replica-exchange run of another "
+                       f"condition draws other weight vectors than the ones the trial's conditions share; "
+                       "give it another --out")
     plans[key] = this_plan
     manifest.setdefault("chunks", {})
     manifest["config"] = cfg.to_dict()

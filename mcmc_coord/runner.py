@@ -24,8 +24,8 @@ from .config import RunConfig
 from .datasets import ensure_inside
 from .errors import PreparedTrialError, RunError
 from .solve import require_optimal, simulate
-from .store import (ChunkKey, RunLayout, claim_run_folder, record_file, result_table, verify_chunk, weights_table,
-                    write_atomic, write_json_atomic, write_manifest)
+from .store import (ChunkKey, RunLayout, claim_run_folder, read_chunk_file, record_file, result_table,
+                    verify_chunk, weights_table, write_atomic, write_json_atomic, write_manifest)
 from .trial import PreparedTrial
 
 
@@ -222,6 +222,41 @@ def pending_chunks(run: Path, manifest: dict | None, specs: list[ChunkSpec], tri
     return todo
 
 
+#: plan entries that decide a trial's weight vectors and how they are cut into chunk files
+WEIGHT_KEYS = ("samples", "chunk_size", "weights_sha256", "sampler")
+
+
+def refuse_other_weights(run: Path, manifest: dict, todo: list[ChunkSpec], trial_name: str, condition: str,
+                         this_plan: dict) -> None:
+    """A weights chunk is one file per (trial, index), shared by the trial's conditions, and the
+    readers pair two conditions sample by sample (``analysis.compare``): a pending chunk whose
+    weights differ from the ones another condition recorded at that index is a ``RunError``,
+    raised before anything is written. Rewriting it would break the other condition's SHA-256
+    check and pair results of different weight vectors."""
+    others = {}
+    for rec in manifest.get("chunks", {}).values():
+        if rec["trial"] == trial_name and rec["condition"] != condition:
+            others.setdefault(int(rec["index"]), rec)
+    for spec in todo:
+        rec = others.get(spec.index)
+        if rec is None:
+            continue
+        try:
+            table = read_chunk_file(run, rec, "weights")
+        except RunError:
+            continue  # already damaged: that condition recomputes it on its own rerun
+        stored = np.column_stack([table[c].to_numpy() for c in table.column_names if c.startswith("w_")])
+        if np.array_equal(table["sample"].to_numpy(), spec.samples) and stored.shape == spec.weights.shape \
+                and np.array_equal(stored, spec.weights):
+            continue
+        old = manifest.get("plans", {}).get(f"{trial_name}/{rec['condition']}", {})
+        diff = [k for k in plan_differences(old, this_plan)
+                if k in WEIGHT_KEYS or (k.startswith("run.") and k != "run.condition")]
+        raise RunError(f"{run} holds {trial_name} under condition {rec['condition']} with other weight vectors "
+                       f"(differs in: {', '.join(diff) or 'weights'}); a trial's conditions share theirs, sample by "
+                       f"sample: run {condition} with the same seed, samples and chunk size, or into another --out")
+
+
 def relative_record(run: Path, record: dict) -> dict:
     """A chunk record with its file paths relative to the run folder (the folder can move)."""
     record = dict(record)
@@ -318,14 +353,15 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
             raise RunError(f"{run} already holds a different {plan_key} run (differs in: {', '.join(diff)}); "
                            "use another --out folder, or remove that one")
         # a plan that failed before its first chunk holds nothing: the corrected run replaces it
+    specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, conditions)
+    todo = pending_chunks(run, manifest, specs, trial.name)
+    refuse_other_weights(run, manifest, todo, trial.name, condition, this_plan)  # before anything is written
     runs[plan_key] = this_plan
     manifest.setdefault("chunks", {})
     manifest.update(extra_manifest or {})
     manifest["config"] = cfg.to_dict()
     write_manifest(run, manifest)  # first: from here on the folder is a run folder
     write_trial_info(run, trial, manifest, emg_info, condition)
-    specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, conditions)
-    todo = pending_chunks(run, manifest, specs, trial.name)
     write_manifest(run, manifest)
     map_fn = map_fn or inline_map(trial)
     remove_stale_temporaries(run)

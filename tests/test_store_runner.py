@@ -148,3 +148,47 @@ def test_rigid_and_compliant_synthetic_trials_solve(tmp_path):
         trial = synthetic_trial(tendon=tendon)
         sol = solve_window(trial, weights_for(trial, 5))
         assert sol.is_optimal()
+
+
+def test_a_second_condition_with_other_weights_is_refused_and_the_first_stays_readable(tmp_path):
+    """A trial's conditions share one weights file per chunk index and are paired sample by
+    sample. A second condition of another seed, or of more samples (its chunk 2 has 4 rows where
+    the first's has 2), is refused before anything is written; the first still reads back
+    verified. The same weights, or a prefix of them in whole chunks, are accepted. Planted bug:
+    no check (the second run overwrites the weights chunks; the first's hash check then fails)."""
+    from mcmc_coord.store import check_run
+
+    trial = synthetic_trial()
+    cfg = config_from_dict(RAW, "synthetic")
+    run(trial, tmp_path, n=10)
+    files = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    for weights in (weights_for(trial, 10, seed=1), weights_for(trial, 12)):
+        with pytest.raises(RunError, match="under condition unconstrained with other weight vectors") as err:
+            execute(cfg, trial, weights, tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+        assert "\n" not in str(err.value)
+        assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == files  # nothing written
+    check_run(tmp_path)
+    first = read_weights(tmp_path)
+    execute(cfg, trial, weights_for(trial, 8), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+    execute(cfg, trial, weights_for(trial, 10), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+    check_run(tmp_path)
+    assert read_weights(tmp_path).equals(first)
+    assert read_results(tmp_path, columns=["sample"], condition="emg_constrained").num_rows == 10 * trial.n_frames
+
+
+def test_a_replica_exchange_run_beside_another_condition_is_refused(tmp_path):
+    """A tempered chain follows its condition's solutions, so its weight vectors (and its
+    per-trial sampler files) cannot be the ones another condition of the trial holds: refused
+    before anything is written. Planted bug: no check in ``edge_run.open_plan``."""
+    from mcmc_coord.conditions import SolverConditions
+    from mcmc_coord.edge_run import open_plan
+
+    trial = synthetic_trial()
+    cfg = config_from_dict(RAW, "synthetic")
+    execute(cfg, trial, weights_for(trial, 10), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+    before = (tmp_path / "manifest.json").read_bytes()
+    tempered = config_from_dict({**RAW, "run": {"chunk_size": 4, "sampler": "tempering",
+                                                "target": "knee_impulse_high"}}, "synthetic")
+    with pytest.raises(RunError, match="holds synthetic under condition emg_constrained"):
+        open_plan(tempered, trial, tmp_path, {"name": "tempering"}, SolverConditions())
+    assert (tmp_path / "manifest.json").read_bytes() == before
