@@ -30,13 +30,26 @@ CONFIG_DIR = config_dir()  # the shipped configurations: package data, or the ch
 DATASETS_FILE = Path(__file__).resolve().with_name("datasets.toml")
 
 
+def data_setting() -> Path | None:
+    """The folder ``$MCMC_COORD_DATA`` names (None when unset): the one place it is read. Set
+    but empty (an unset shell variable exported) is an error, as for ``$MCMC_COORD_CACHE``."""
+    env = os.environ.get("MCMC_COORD_DATA")
+    if env is None:
+        return None
+    if not env.strip():
+        raise ConfigError("MCMC_COORD_DATA is set but empty; unset it (data is then looked for in ../shared/data, "
+                          "data/ or the fetch folder) or name a folder")
+    return Path(env).expanduser()
+
+
 def default_fetch_root() -> Path:
     """Where ``data fetch`` puts data: the checkout's ``data/`` (the README's workflow), or, for a
     package installed from a wheel (no checkout around it), the platform's per-user data folder
     (``~/.local/share/mcmc_coord/data`` on Linux, honouring ``$XDG_DATA_HOME``) rather than
     site-packages. With ``$MCMC_COORD_DATA`` set, there: the fetched data is where it is looked for."""
-    if os.environ.get("MCMC_COORD_DATA"):
-        return Path(os.environ["MCMC_COORD_DATA"]).expanduser()
+    env = data_setting()
+    if env is not None:
+        return env
     if (PROJECT_ROOT / "pyproject.toml").is_file():
         return PROJECT_ROOT / "data"
     from platformdirs import user_data_path
@@ -86,9 +99,9 @@ def candidate_roots() -> list[Path]:
     """The data roots looked at, in order: ``$MCMC_COORD_DATA``, ``../shared/data`` (beside a
     checkout), the fetch folder."""
     roots = []
-    env = os.environ.get("MCMC_COORD_DATA")
-    if env:
-        roots.append(Path(env).expanduser())
+    env = data_setting()
+    if env is not None:
+        roots.append(env)
     if (PROJECT_ROOT / "pyproject.toml").is_file():  # a checkout beside the shared data folder
         roots.append(PROJECT_ROOT.parent / "shared" / "data")
     roots.append(default_fetch_root())
@@ -97,9 +110,8 @@ def candidate_roots() -> list[Path]:
 
 def data_root(required: bool = True) -> Path | None:
     """The first existing data root, in the documented order."""
-    env = os.environ.get("MCMC_COORD_DATA")
-    if env:
-        root = Path(env).expanduser()
+    root = data_setting()
+    if root is not None:
         if not root.is_dir() and required:
             raise DataMissingError(f"$MCMC_COORD_DATA points to {root}, which is not a folder")
         return root

@@ -444,6 +444,22 @@ def test_empty_cache_variable_is_refused(monkeypatch, tmp_path):
         cache_root()
 
 
+@pytest.mark.parametrize("value", ["", "  "])
+def test_empty_data_variable_is_refused_like_the_cache_one(monkeypatch, tmp_path, capsys, value):
+    """``MCMC_COORD_DATA`` set but empty is one line, exit 2, in every place that reads it (data
+    root, roots looked at, fetch folder). Planted bug: an empty value silently ignored (data was
+    then looked for, and fetched, elsewhere), or one of the three readers still reading it itself."""
+    from mcmc_coord import datasets
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MCMC_COORD_DATA", value)
+    for read in (datasets.data_root, datasets.candidate_roots, datasets.default_fetch_root):
+        with pytest.raises(ConfigError, match="MCMC_COORD_DATA is set but empty"):
+            read()
+    assert "MCMC_COORD_DATA is set but empty" in one_line_exit_2(capsys, ["data", "where"])
+    assert not any(tmp_path.iterdir())
+
+
 # --- run folders: the format marker, only the manifest's chunks, verified ------------------------------
 
 
