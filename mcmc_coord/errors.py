@@ -43,10 +43,18 @@ class RunError(McmcCoordError, ValueError):
 
 class MainGuardError(RunError, SystemExit):
     """``executor="local"`` called from a script's top level without the main guard: its worker
-    processes would re-run the script. Also a SystemExit, so that, uncaught at a script's top
-    level, it ends the script with its one line instead of a traceback (still caught by
-    ``except McmcCoordError``)."""
+    processes would re-run the script. A usage error, so exit status 2: also a SystemExit whose
+    code is 2, so that, uncaught at a script's top level, it ends the script with status 2 and
+    no traceback (still caught by ``except McmcCoordError``). Python prints nothing for an
+    integer code, so the line is written to stderr where it is raised (``report``)."""
 
     def __init__(self, message: str):
         super().__init__(message)
-        self.code = message
+        self.code = 2
+
+    def report(self) -> "MainGuardError":
+        """Write the one line to stderr; returns the error, to raise it."""
+        import sys
+
+        print(self.args[0], file=sys.stderr)
+        return self

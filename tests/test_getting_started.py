@@ -42,8 +42,10 @@ def _script(tmp_path, code: str, cache_dir, data_dir):
 
 
 def test_unguarded_local_run_fails_in_one_line(tmp_path, cache_dir, data_dir):
+    """A usage error: one line, exit status 2, nothing started. Planted bug: the SystemExit's
+    code the message (Python prints it and exits 1), or 2 without the line printed."""
     proc = _script(tmp_path, unguarded(api_example()), cache_dir, data_dir)
-    assert proc.returncode == 1
+    assert proc.returncode == 2, proc.stderr
     (line,) = proc.stderr.strip().splitlines()
     assert 'if __name__ == "__main__":' in line and "example.py" in line
     assert not (tmp_path / "runs").exists()  # nothing started
