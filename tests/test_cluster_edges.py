@@ -182,6 +182,21 @@ def test_conflicting_cluster_options_are_refused():
     assert not ClusterSpec().use_tls and not ClusterSpec(cluster="pbs", tls=False).use_tls
 
 
+
+def test_zero_workers_are_refused_by_the_python_api_too():
+    """``ClusterSpec(workers=0)`` (the API's way, which no CLI check sees) is a one-line
+    ``ConfigError``, and so are 0 cores; None keeps its default. Planted bug: the positivity
+    check's ``self.workers or 1`` taking 0 for the default (the cluster then started the
+    default worker count)."""
+    from mcmc_coord.errors import ConfigError
+    from workers.cluster import ClusterSpec
+
+    for kw in (dict(workers=0), dict(workers=-1), dict(cores=0, cluster="slurm"), dict(workers=True)):
+        with pytest.raises(ConfigError, match="must be a whole number of at least 1") as err:
+            ClusterSpec(**kw)
+        assert "\n" not in str(err.value)
+    assert ClusterSpec(workers=1).workers == 1 and ClusterSpec().workers is None
+
 # --- local modes listen on loopback only ---------------------------------------------------------
 
 

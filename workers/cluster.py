@@ -50,7 +50,7 @@ from dataclasses import dataclass, fields
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from mcmc_coord.errors import RunError
+from mcmc_coord.errors import ConfigError, RunError
 
 #: dask's nanny sets MALLOC_TRIM_THRESHOLD_, which also pins glibc's mmap threshold at 128 kB:
 #: every solver temporary is then mmapped and page-faulted afresh (measured: 1.17 -> 1.72 s per
@@ -124,6 +124,10 @@ class ClusterSpec:
         if self.interface and self.cluster not in ("slurm", "pbs"):
             raise RunError(f"--interface is for --cluster slurm/pbs; --cluster {self.cluster} listens on "
                            f"{LOOPBACK} only")
+        for name in ("workers", "cores"):  # None: the default; 0 is not (``or 1`` below would take it for one)
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ConfigError(f"ClusterSpec {name} (--{name}) must be a whole number of at least 1, not {value!r}")
         if (min(self.jobs, self.cores or 1, self.workers or 1) < 1
                 or (self.wait_timeout is not None and self.wait_timeout <= 0)):
             raise RunError("--jobs, --cores, --workers and --wait-timeout must be positive")
