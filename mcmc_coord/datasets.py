@@ -155,7 +155,10 @@ def dataset_dir(name: str) -> Path:
                                + ", ".join(str(p) for p in candidate_roots()) + f"): {how_to_get([name])}")
     path = ensure_inside(root, root / name, "trial.dataset")
     if not path.is_dir():
-        known = ", ".join(sorted(load_sources())) if DATASETS_FILE.exists() else "?"
+        sources = load_sources() if DATASETS_FILE.exists() else {}
+        known = ", ".join(sorted(sources)) or "?"
+        if sources and name not in sources:  # a typo: fetching it cannot help
+            raise DataMissingError(f"unknown dataset(s): {name} (known: {known})")
         raise DataMissingError(
             f"dataset '{name}' is not in {root} (known datasets: {known}): {how_to_get([name])}"
         )

@@ -308,19 +308,25 @@ def fit_config_scales(cfg, trial, cache=None, data_root=None, log=print) -> dict
     return record
 
 
+def scales_path(run_folder, trial_name: str):
+    """Where a run folder keeps a trial's fitted scales."""
+    from pathlib import Path
+
+    return Path(run_folder) / "emg" / f"{trial_name}-scales.json"
+
+
 def resolve_scales(cfg, trial, run_folder=None, cache=None, data_root=None, log=print):
     """(configuration with fixed scales, record) for a run: ``"fit"`` is fitted once and kept in
     ``RUN/emg/<trial>-scales.json`` (a resume reads it back, so the scales never change within a
     run folder); a table or ``"none"`` is used as given."""
     import dataclasses
     import json
-    from pathlib import Path
 
     e = cfg.emg
     if e.scale != "fit":
         scales = dict(e.scale) if isinstance(e.scale, dict) else {}
         return cfg, {"source": "configured" if scales else "none", "scales": scales}
-    path = None if run_folder is None else Path(run_folder) / "emg" / f"{trial.name}-scales.json"
+    path = None if run_folder is None else scales_path(run_folder, trial.name)
     key = {"trial_cache_key": trial.cache_key, "channels": {c: list(m) for c, m in e.channels.items()},
            "bounds": list(e.scale_bounds), "strides": e.calibration_strides,
            "calibration": e.scale_calibration, "tolerance": e.tolerance,

@@ -17,7 +17,7 @@ from .effects import apply_effects
 from .conditions import SolverConditions, check_inputs, solver_conditions
 from .lock import RunLock
 from .runner import TrialRef, execute, write_draws
-from .store import claim_run_folder, write_manifest
+from .store import claim_run_folder, mark_run_folder, record_files, write_manifest
 from .samplers import MetropolisSampler, expand_weights
 
 
@@ -93,9 +93,14 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     emg_info = None
     if cfg.run.condition == "emg_constrained":  # fixed scales for the whole run, fitted once if asked
         from .emg import emg_route
-        from .emg_scale import resolve_scales
+        from .emg_scale import resolve_scales, scales_path
 
+        fitted = cfg.emg.scale == "fit"  # the fit is kept in the run folder: a marked one, recorded in it
+        if fitted:
+            mark_run_folder(out)
         cfg, emg_info = resolve_scales(cfg, trial, out, cache, log=log)
+        if fitted:
+            record_files(out, scales_path(out, trial.name))
         emg_info = {"scales": emg_info, "processing": emg_route(cfg)}
     conditions = solver_conditions(cfg, trial, log=log)  # every solve below, the samplers' too
     if cfg.run.sampler == "tempering":  # its solves are the run's chunks, made as the chain runs

@@ -278,6 +278,27 @@ def claim_run_folder(run: Path) -> dict | None:
     return manifest
 
 
+def mark_run_folder(run: Path) -> dict:
+    """``claim_run_folder``; a folder that was absent or empty becomes a marked run folder (an
+    empty manifest), so the files a run writes before its first chunk (the fitted EMG scales) sit
+    in a run folder, and a later run accepts them."""
+    manifest = claim_run_folder(run)
+    if manifest is None:
+        Path(run).mkdir(parents=True, exist_ok=True)
+        manifest = {}
+        write_manifest(run, manifest)
+    return manifest
+
+
+def record_files(run: Path, *paths: Path) -> None:
+    """Enter existing run files into the folder's manifest (``record_file``) and write it."""
+    manifest = read_manifest(run) or {}
+    for path in paths:
+        if Path(path).is_file():
+            record_file(run, manifest, path)
+    write_manifest(run, manifest)
+
+
 def pick_pair(pairs, trial: str | None, condition: str | None, where, spell=None) -> tuple[str, str]:
     """The one (trial, condition) of ``pairs`` the arguments leave (None matches any), else a
     ``ConfigError`` listing the choices, each written by ``spell(trial, condition)``."""
