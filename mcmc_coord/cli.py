@@ -237,7 +237,8 @@ def cmd_run(args) -> int:
     carried = diag["reserves"]["frames_carried"]
     if carried:
         _log(f"warning: in {len(carried)} frame(s) the analysed leg's reserves carry more than "
-             f"{diag['reserves']['threshold']} (max {diag['reserves']['max']:.1f}); see {run.path}/diagnostics/")
+             f"{diag['reserves']['threshold']} (the run's reserve_threshold: {diag['reserves']['threshold_how']}; "
+             f"max {diag['reserves']['max']:.2f} N.m); see {run.path}/diagnostics/")
     _log(f"next: mcmc-coord report {run.path}   (or: mcmc-coord export {run.path} --sample min-knee --out DIR)")
     print(run.path.resolve())  # the folder report, export and open_run take
     return 0

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .feasibility import Threshold, resolve_threshold
+
 
 def _autocov(x: np.ndarray) -> np.ndarray:
     n = x.shape[-1]
@@ -158,9 +160,6 @@ def bandwidth_curve(curves: np.ndarray, counts=None) -> dict:
     return {int(n): float((running_max[n - 1] - running_min[n - 1]).mean()) for n in counts}
 
 
-RESERVE_THRESHOLD = 1.0  # N.m (N for translations): above this a reserve carries real load
-
-
 def reserve_columns(trial) -> list[str]:
     return [f"reserve_{c}" for c in trial.coordinates if c.endswith("_" + trial.leg)]
 
@@ -180,19 +179,56 @@ def diagnostic_table(run, trial, condition: str):
                         trial=trial.name, condition=condition)
 
 
-def reserve_load(trial, table) -> dict:
-    """Frames where the analysed leg's reserves carry load (constraints the muscles cannot meet)."""
+def leg_reserve_per_solution(run, trial, condition: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per solution of ``condition``: the analysed leg's largest |reserve| over the window (N.m)
+    and the same in % of that coordinate's ID peak (zeros for chunks written before that column)."""
+    from .feasibility import leg_coordinates
+    from .store import read_results
+
+    try:
+        t = read_results(run, columns=["sample", "leg_reserve_max_nm", "leg_reserve_max_pct"], trial=trial.name,
+                         condition=condition)
+    except Exception:  # chunks written before the per-solution columns: from the reserve columns
+        cols = [f"reserve_{trial.coordinates[i]}" for i in leg_coordinates(trial.coordinates, trial.leg)]
+        t = read_results(run, columns=["sample", *cols], trial=trial.name, condition=condition)
+        samples = t["sample"].to_numpy()
+        values = np.abs(np.column_stack([t[c].to_numpy() for c in cols])).max(axis=1)
+        nm = np.zeros(samples.max() + 1)
+        np.maximum.at(nm, samples, values)
+        return nm[np.unique(samples)], np.zeros(np.unique(samples).size)
+    s, first = np.unique(t["sample"].to_numpy(), return_index=True)
+    return t["leg_reserve_max_nm"].to_numpy()[first], t["leg_reserve_max_pct"].to_numpy()[first]
+
+
+def run_threshold(run, trial, condition: str, setting) -> tuple[Threshold, float | None]:
+    """The run's reserve threshold (``feasibility.resolve_threshold`` of ``[run] reserve_threshold``)
+    and the unconstrained run's largest analysed-leg reserve it was derived from (None if the folder
+    holds no finished unconstrained run of the trial, or this is that run)."""
+    from .store import RunLayout
+
+    unconstrained = None
+    if condition != "unconstrained" and RunLayout(run).diagnostics(trial.name, "unconstrained").is_file():
+        unconstrained = float(leg_reserve_per_solution(run, trial, "unconstrained")[0].max())
+    return resolve_threshold(setting, unconstrained), unconstrained
+
+
+def reserve_load(trial, table, threshold: Threshold) -> dict:
+    """Frames where the analysed leg's reserves exceed the run's threshold (constraints the
+    muscles cannot meet)."""
     cols = reserve_columns(trial)
     frames = table["frame"].to_numpy()
     values = np.abs(np.column_stack([table[c].to_numpy() for c in cols]))
     load = values.max(axis=1)
+    peak = np.abs(trial.id_moments[:, [trial.coordinates.index(c[8:]) for c in cols]]).max(axis=0)
+    load_pct = (values / np.maximum(peak, 1e-12) * 100.0).max(axis=1)
+    over = threshold.exceeded(load, load_pct)
     carried = {}
-    for f in np.unique(frames[load > RESERVE_THRESHOLD]):
+    for f in np.unique(frames[over]):
         sel = frames == f
         per_coord = values[sel].max(axis=0)
-        carried[int(f)] = {"time": float(trial.time[f]), "samples": int((load[sel] > RESERVE_THRESHOLD).sum()),
+        carried[int(f)] = {"time": float(trial.time[f]), "samples": int(over[sel].sum()),
                            "max": float(load[sel].max()), "coordinate": cols[int(per_coord.argmax())][8:]}
-    return {"threshold": RESERVE_THRESHOLD, "coordinates": [c[8:] for c in cols],
+    return {"threshold": threshold.describe(), "threshold_how": threshold.how, "coordinates": [c[8:] for c in cols],
             "max": float(load.max()) if load.size else 0.0, "frames_carried": carried}
 
 
@@ -206,7 +242,7 @@ def knee_statistics(trial, table) -> tuple[dict[str, np.ndarray], np.ndarray]:
     return {"knee_peak": curves.max(axis=1), "knee_impulse": impulse(trial.time, curves)}, curves
 
 
-def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
+def run_diagnostics(run, trial, condition: str, threshold: Threshold, draws=None) -> dict:
     """Diagnostics of a finished run, written to ``RUN/diagnostics/<trial>-<condition>.json``.
 
     Per sample: the analysed knee's peak contact force (BW) and impulse (BW s). Rank-normalised
@@ -214,18 +250,19 @@ def run_diagnostics(run, trial, condition: str, draws=None) -> dict:
     Markov-chain runs (draws in chain order), else over the samples in order as one chain;
     ``warnings`` lists a Markov-chain run's statistics with R-hat > 1.01 or bulk ESS < 100. The
     band width (mean over frames of max - min) is given against the number of samples used, to
-    show whether the band has converged.
+    show whether the band has converged. ``reserves``: the frames where the analysed leg's reserves
+    exceed ``threshold`` (``run_threshold``, the one the run's feasibility verdict uses).
     """
     from .store import RunLayout, write_json_atomic
 
     table = diagnostic_table(run, trial, condition)
     stats, curves = knee_statistics(trial, table)
-    out = _summary(trial, condition, stats, curves, table, draws)
+    out = _summary(trial, condition, stats, curves, table, threshold, draws)
     write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)
     return out
 
 
-def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, draws=None) -> dict:
+def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, threshold: Threshold, draws=None) -> dict:
     """``run_diagnostics``' content from the run's knee statistics, curves and ``diagnostic_table``."""
     from .analysis.curves import joint_for
 
@@ -243,13 +280,13 @@ def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, draw
         if draws is not None:
             out["warnings"] += chain_warnings(name, summary)
     out["bandwidth_vs_samples_bw"] = bandwidth_curve(curves)
-    out["reserves"] = reserve_load(trial, table)
+    out["reserves"] = reserve_load(trial, table, threshold)
     if draws is not None:
         out["acceptance"] = [float(a) for a in draws.acceptance]
     return out
 
 
-def tempering_diagnostics(run, trial, condition: str, draws, target_name: str) -> dict:
+def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, threshold: Threshold) -> dict:
     """A replica-exchange run's diagnostics, written where ``run_diagnostics`` writes: its content
     over all solves, with the knee's ESS and R-hat replaced by those of the cold chain after adaptation, and a
     ``tempering`` block: the target statistic's cold-chain R-hat, bulk and tail ESS, the frozen
@@ -260,7 +297,7 @@ def tempering_diagnostics(run, trial, condition: str, draws, target_name: str) -
 
     table = diagnostic_table(run, trial, condition)  # the results are read once
     knee, curves = knee_statistics(trial, table)
-    base = _summary(trial, condition, knee, curves, table)
+    base = _summary(trial, condition, knee, curves, table, threshold)
     stats = {"target": draws.value, **knee}
     cold = {name: chain_summary(draws.cold_trace(values)) for name, values in stats.items()}
     out = dict(base)

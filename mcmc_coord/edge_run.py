@@ -212,7 +212,7 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
     ``block_steps`` steps inside its tasks. The caller holds the run folder's lock."""
-    from .diagnostics import tempering_diagnostics
+    from .diagnostics import run_threshold, tempering_diagnostics
 
     run = cfg.run
     out = Path(out)
@@ -243,7 +243,8 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     record_file(out, manifest, write_states(out, trial.name, draws))
     manifest["complete"] = {**manifest.get("complete", {}), f"{trial.name}/{run.condition}": True}
     write_manifest(out, manifest)
-    diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name)
+    diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name,
+                                 run_threshold(out, trial, run.condition, run.reserve_threshold)[0])
     for w in diag["warnings"]:
         log(f"warning: {w}")
     return draws, manifest, diag

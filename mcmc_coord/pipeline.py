@@ -12,7 +12,7 @@ from pathlib import Path
 
 from . import datasets
 from .config import RunConfig
-from .diagnostics import run_diagnostics
+from .diagnostics import leg_reserve_per_solution, run_diagnostics, run_threshold
 from .effects import apply_effects
 from .conditions import SolverConditions, check_inputs, solver_conditions
 from .lock import RunLock
@@ -120,7 +120,8 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
         if draws is not None:
             write_draws(out, trial.name, draws, manifest)
             write_manifest(out, manifest)
-        diag = run_diagnostics(out, trial, cfg.run.condition, draws)
+        diag = run_diagnostics(out, trial, cfg.run.condition,
+                               run_threshold(out, trial, cfg.run.condition, cfg.run.reserve_threshold)[0], draws)
     diag["feasibility"] = run_feasibility(cfg, out, trial, log)
     chunks = sum(1 for r in manifest["chunks"].values()
                  if r["trial"] == trial.name and r["condition"] == cfg.run.condition)
@@ -131,34 +132,13 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
 def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
     """The run's reserve verdict (``feasibility.verdict``) against ``[run] reserve_threshold``,
     written to ``RUN/diagnostics/<trial>-<condition>-feasibility.json``; said loudly when flagged."""
-    import numpy as np
+    from .feasibility import verdict
+    from .store import RunLayout, write_json_atomic
 
-    from .feasibility import resolve_threshold, verdict
-    from .store import RunLayout, read_results, write_json_atomic
-
-    def leg_max(condition):
-        try:
-            t = read_results(out, columns=["sample", "leg_reserve_max_nm", "leg_reserve_max_pct"], trial=trial.name,
-                             condition=condition)
-        except Exception:  # chunks written before the per-solution columns: from the reserve columns
-            from .feasibility import leg_coordinates
-
-            cols = [f"reserve_{trial.coordinates[i]}" for i in leg_coordinates(trial.coordinates, trial.leg)]
-            t = read_results(out, columns=["sample", *cols], trial=trial.name, condition=condition)
-            samples = t["sample"].to_numpy()
-            values = np.abs(np.column_stack([t[c].to_numpy() for c in cols])).max(axis=1)
-            nm = np.zeros(samples.max() + 1)
-            np.maximum.at(nm, samples, values)
-            return nm[np.unique(samples)], np.zeros(np.unique(samples).size)
-        s, first = np.unique(t["sample"].to_numpy(), return_index=True)
-        return t["leg_reserve_max_nm"].to_numpy()[first], t["leg_reserve_max_pct"].to_numpy()[first]
-
-    unconstrained = None
+    threshold, unconstrained = run_threshold(out, trial, cfg.run.condition, cfg.run.reserve_threshold)
+    nm, pct = leg_reserve_per_solution(out, trial, cfg.run.condition)
     layout = RunLayout(out)
-    if cfg.run.condition != "unconstrained" and layout.diagnostics(trial.name, "unconstrained").is_file():
-        unconstrained = float(leg_max("unconstrained")[0].max())
-    nm, pct = leg_max(cfg.run.condition)
-    result = verdict(nm, pct, resolve_threshold(cfg.run.reserve_threshold, unconstrained))
+    result = verdict(nm, pct, threshold)
     result["unconstrained_max_nm"] = unconstrained
     path = layout.diagnostics(trial.name, cfg.run.condition)
     write_json_atomic(path.with_name(path.stem + "-feasibility.json"), result)

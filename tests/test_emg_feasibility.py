@@ -149,12 +149,15 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     from mcmc_coord.pipeline import run_feasibility
     from mcmc_coord.report import build
 
+    from mcmc_coord.diagnostics import run_threshold
+
     cfg, trial = _infeasible_run(tmp_path)
     lines = []
     for condition in ("unconstrained", "emg_constrained"):
         c = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition=condition))
-        run_diagnostics(tmp_path, trial, condition)
+        diag = run_diagnostics(tmp_path, trial, condition, run_threshold(tmp_path, trial, condition, "auto")[0])
         result = run_feasibility(c, tmp_path, trial, log=lines.append)
+        assert diag["reserves"]["threshold"] == result["threshold"]  # one threshold: the verdict's
     assert result["flagged"] and result["share_above"] == 1.0
     assert result["unconstrained_max_nm"] is not None
     assert any("INFEASIBLE CONSTRAINT" in line for line in lines)
@@ -165,6 +168,30 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     report = json.loads((tmp_path / "report.json").read_text())[trial.name]["feasibility"]
     assert report["emg_constrained"]["flagged"] and not report["unconstrained"]["flagged"]
     assert "table1" in report  # both conditions: the seed's Table 1 is there
+
+
+def test_per_frame_reserve_note_uses_the_runs_threshold():
+    """The diagnostics' per-frame reserve note and the feasibility verdict share one threshold
+    (``resolve_threshold`` of ``[run] reserve_threshold``, with its unit). Planted bug caught: the
+    old fixed 1 N.m (frame 2, at 1.5 N.m, is carried under "auto" = 2 N.m)."""
+    import pyarrow as pa
+
+    from mcmc_coord.diagnostics import reserve_columns, reserve_load
+
+    trial = synthetic_trial(frames=8, per_leg=5, seed=1)
+    cols = reserve_columns(trial)
+    values = {c: np.zeros(2 * trial.n_frames) for c in cols}
+    frames = np.tile(np.arange(trial.n_frames), 2)
+    values["reserve_knee_angle_l"][2] = 1.5  # sample 0, frame 2: below 2 N.m, above 1
+    values["reserve_hip_flexion_l"][trial.n_frames + 5] = -3.0  # sample 1, frame 5
+    table = pa.table({"frame": frames, **values})
+    auto = reserve_load(trial, table, resolve_threshold("auto", None))
+    assert sorted(auto["frames_carried"]) == [5] and auto["threshold"] == "2.00 N.m"
+    assert auto["frames_carried"][5]["coordinate"] == "hip_flexion_l" and auto["max"] == 3.0
+    assert sorted(reserve_load(trial, table, resolve_threshold(1.2, None))["frames_carried"]) == [2, 5]
+    knee_peak = np.abs(trial.id_moments[:, trial.coordinates.index("knee_angle_l")]).max()
+    pct = 1.5 / knee_peak * 100.0
+    assert sorted(reserve_load(trial, table, resolve_threshold(f"{pct * 0.99}%", None))["frames_carried"]) == [2, 5]
 
 
 def test_feasible_run_is_not_flagged():
