@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .feasibility import Threshold, resolve_threshold
+from .feasibility import Threshold, leg_coordinates, resolve_threshold
 
 
 def _autocov(x: np.ndarray) -> np.ndarray:
@@ -161,7 +161,8 @@ def bandwidth_curve(curves: np.ndarray, counts=None) -> dict:
 
 
 def reserve_columns(trial) -> list[str]:
-    return [f"reserve_{c}" for c in trial.coordinates if c.endswith("_" + trial.leg)]
+    """The analysed leg's reserve result columns (``feasibility.leg_coordinates``: its joints, not its arm)."""
+    return [f"reserve_{trial.coordinates[i]}" for i in leg_coordinates(trial.coordinates, trial.leg)]
 
 
 def knee_column(trial) -> str:
@@ -182,14 +183,13 @@ def diagnostic_table(run, trial, condition: str):
 def leg_reserve_per_solution(run, trial, condition: str) -> tuple[np.ndarray, np.ndarray]:
     """Per solution of ``condition``: the analysed leg's largest |reserve| over the window (N.m)
     and the same in % of that coordinate's ID peak (zeros for chunks written before that column)."""
-    from .feasibility import leg_coordinates
     from .store import read_results
 
     try:
         t = read_results(run, columns=["sample", "leg_reserve_max_nm", "leg_reserve_max_pct"], trial=trial.name,
                          condition=condition)
     except Exception:  # chunks written before the per-solution columns: from the reserve columns
-        cols = [f"reserve_{trial.coordinates[i]}" for i in leg_coordinates(trial.coordinates, trial.leg)]
+        cols = reserve_columns(trial)
         t = read_results(run, columns=["sample", *cols], trial=trial.name, condition=condition)
         samples = t["sample"].to_numpy()
         values = np.abs(np.column_stack([t[c].to_numpy() for c in cols])).max(axis=1)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .contact import joint_loads
+from .feasibility import leg_coordinates
 from .solve import solve_window
 from .solve.structure import frame_capacity
 from .trial import PreparedTrial
@@ -98,7 +99,7 @@ def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta
     mapped_any = mapped if emg.ndim == 2 else mapped[0]
     weights = np.broadcast_to(beta + gamma * mapped_any.any(axis=0), (S, trial.n_muscles))
     linear = np.where(mapped, -2.0 * gamma * target, 0.0)
-    analysed = np.array([c.endswith("_" + trial.leg) for c in trial.coordinates])
+    analysed = np.isin(np.arange(len(trial.coordinates)), leg_coordinates(trial.coordinates, trial.leg))
     reserve_weights = np.where(analysed & (trial.reserve_strength == 1.0), alpha, 1.0)
     sol = solve_window(trial, weights, linear=linear, reserve_weights=reserve_weights, strength=strength,
                        variants=variants)
@@ -140,7 +141,7 @@ def r_squared(measured: np.ndarray, predicted: np.ndarray, axis=0) -> np.ndarray
 def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | None, sample: int = 0) -> dict:
     """Moment R^2 and RMSE (N.m/kg) of the analysed leg, EMG R^2/RMSE, peak contact forces (BW), max reserve (N.m)."""
     mass = trial.body_weight_n / 9.80665
-    coords = [k for k, c in enumerate(trial.coordinates) if c.endswith("_" + trial.leg) and trial.reserve_strength[k] == 1.0]
+    coords = [k for k in leg_coordinates(trial.coordinates, trial.leg) if trial.reserve_strength[k] == 1.0]
     measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]
     from .analysis.curves import PEAK_WINDOW, stance_frames, stance_peaks
     from .analysis.metrics import r2_correlation

@@ -253,3 +253,26 @@ def test_the_run_info_states_the_route(tmp_path):
     inside = (table.time > 10.5) & (table.time < 12.0)
     assert table.data[inside].max() == pytest.approx(0.5, rel=0.02)  # normalised to the stronger trial
     check_inputs(cfg, log=lambda m: None)  # the envelopes pass the window checks
+
+
+def test_one_definition_of_the_analysed_legs_coordinates():
+    """An arm coordinate with the leg's side suffix (arm_flex_l) is no part of the analysed leg:
+    not in the diagnostics' reserve columns nor in the modes' moment metrics and largest reserve.
+    Planted bug caught: either place back on ``endswith("_" + leg)``."""
+    import dataclasses
+
+    from mcmc_coord.diagnostics import reserve_columns
+    from mcmc_coord.feasibility import leg_coordinates
+    from mcmc_coord.modes import mode_metrics, static_optimisation
+
+    trial = synthetic_trial(frames=8, per_leg=5, seed=1)
+    trial = dataclasses.replace(trial, coordinates=("arm_flex_l", *trial.coordinates[1:]),
+                                reserve_strength=np.ones_like(trial.reserve_strength))  # the arm as a leg-strength reserve
+    leg = [trial.coordinates[i] for i in leg_coordinates(trial.coordinates, trial.leg)]
+    assert leg == ["hip_flexion_l", "knee_angle_l", "ankle_angle_l"]
+    assert reserve_columns(trial) == [f"reserve_{c}" for c in leg]
+    result = static_optimisation(trial)
+    metrics = mode_metrics(trial, result, None)
+    assert list(metrics["moments"]) == leg
+    cols = [trial.coordinates.index(c) for c in metrics["moments"]]
+    assert metrics["max_reserve_nm"] == float(np.abs(result.reserve_actuation[0][:, cols]).max())
