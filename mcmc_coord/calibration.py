@@ -277,6 +277,16 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
         prepared.append(prepare(c, cache=cache))
     trials = [t for t, _ in prepared]
     cal, held = trials[:calibrate_on], trials[calibrate_on:]
+    if cfg.emg.scale == "fit":  # fitted once, on the first calibration stride: never on a stride evaluated
+        import dataclasses
+
+        from .emg_scale import resolve_scales
+
+        first = dataclasses.replace(configs[0], emg=dataclasses.replace(configs[0].emg, scale_calibration="analysed"))
+        scaled, record = resolve_scales(first, cal[0], cache=cache, log=log)
+        log("EMG scales fitted on calibration stride 1: " + ", ".join(f"{c} {v:.3f}" for c, v in record["scales"].items()))
+        cfg = dataclasses.replace(cfg, emg=scaled.emg)
+        table, mapping = emg_for(cfg)
     muscles = tuple(m for ms in mapping.channels.values() for m in ms)
     tables = [None] * len(cal)
     if lengths:

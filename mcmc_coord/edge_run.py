@@ -34,7 +34,7 @@ from .conditions import SolverConditions
 from .config import RunConfig
 from .errors import RunError
 from .runner import (ChunkSpec, chunk_specs, pending_chunks, plan, plan_differences, relative_record,
-                     remove_stale_temporaries, write_chunk, write_draws, write_trial_info)
+                     emg_record, remove_stale_temporaries, write_chunk, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
 from .store import RunLayout, claim_run_folder, record_file, write_atomic, write_manifest
 from .targets import TargetStatistic, parse_target, resolve
@@ -172,13 +172,17 @@ def tempering_info(cfg: RunConfig, sampled) -> dict:
             "proposal": run.proposal, "proposal_tilt": run.proposal_tilt}
 
 
-def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverConditions) -> dict:
+def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverConditions,
+              emg_info: dict | None = None) -> dict:
     """The manifest with this run's plan, as ``runner.execute`` keeps it: a folder holding
     chunks of a different plan is refused. The weight vectors are the chain's (seed, settings,
-    trial), not known before the run: the plan records that instead of their hash."""
+    trial), not known before the run: the plan records that instead of their hash. ``emg_info``:
+    an EMG-constrained run's EMG record (route, scales), in the plan as ``execute`` keeps it."""
     manifest = claim_run_folder(run) or {}
     this_plan = plan(cfg, trial, np.zeros((cfg.run.samples, 0)), cfg.run.condition, info, conditions)
     this_plan["weights_sha256"] = "replica exchange: determined by seed, settings and trial"
+    if emg_info is not None:
+        this_plan["emg"] = emg_info
     key = f"{trial.name}/{cfg.run.condition}"
     plans = manifest.setdefault("plans", {})
     old = plans.get(key)
@@ -207,9 +211,10 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
 
 def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
                   progress=None, extra_manifest: dict | None = None,
-                  block_steps: int = BLOCK_STEPS) -> tuple[TemperingDraws, dict, dict]:
+                  block_steps: int = BLOCK_STEPS, emg_info: dict | None = None) -> tuple[TemperingDraws, dict, dict]:
     """Run (or resume) a replica-exchange run into ``out``: (draws, manifest, diagnostics).
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
+    ``emg_info``: an EMG-constrained run's EMG record (route, scales) for its plan and trial info.
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
     ``block_steps`` steps inside its tasks. The caller holds the run folder's lock."""
     from .diagnostics import run_threshold, tempering_diagnostics
@@ -221,10 +226,11 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
     sampled = leg_muscles(trial.muscles, trial.leg)
     stat = resolve(parse_target(run.target), trial)
     conditions = conditions or SolverConditions(run.report, cfg.reserves.weight)
-    manifest = open_plan(cfg, trial, out, tempering_info(cfg, sampled), conditions)
+    emg_info = emg_record(emg_info)
+    manifest = open_plan(cfg, trial, out, tempering_info(cfg, sampled), conditions, emg_info)
     manifest.update(extra_manifest or {})
     write_manifest(out, manifest)  # first: from here on the folder is a run folder
-    write_trial_info(out, trial, manifest)
+    write_trial_info(out, trial, manifest, emg_info, run.condition)
     write_manifest(out, manifest)
     remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step

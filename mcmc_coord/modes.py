@@ -198,8 +198,9 @@ class ModesReport:
 
 
 def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
-    """Prepare the configured trial (OpenSim, unless cached), map its EMG, run every mode with
-    the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
+    """Prepare the configured trial (OpenSim, unless cached), map its EMG (scaled as a run would:
+    ``[emg] scale = "fit"`` fits the channel scales once, as ``emg_scale.resolve_scales``), run every
+    mode with the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
     from .emg import emg_for, emg_targets_for
     from .opensim_io.prepare import prepare
 
@@ -211,6 +212,11 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     log(f"preparing {cfg.trial.name} (OpenSim, unless cached)")
     trial, _ = prepare(cfg, cache=cache)
     trial = apply_effects(trial, cfg.effects)
+    if cfg.emg.scale == "fit":  # the scales a run of this configuration fits (emg_scale), fitted once here
+        from .emg_scale import resolve_scales
+
+        cfg, record = resolve_scales(cfg, trial, cache=cache, log=log)
+        log("EMG scales (fitted): " + ", ".join(f"{c} {v:.3f}" for c, v in record["scales"].items()))
     targets = emg_targets_for(cfg, trial).values
     e = cfg.emg
     strength = calibrated_strength(cfg, trial)

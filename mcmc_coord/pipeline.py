@@ -103,7 +103,8 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
 
         with RunLock(out):
             draws, manifest, diag = run_tempering(cfg, trial, out, map_fn, conditions, log,
-                                                  progress, {"versions": trial.versions, "input_sha256": trial.input_sha256})
+                                                  progress, {"versions": trial.versions, "input_sha256": trial.input_sha256},
+                                                  emg_info=emg_info)
         chunks = sum((r["trial"], r["condition"]) == (trial.name, cfg.run.condition) for r in manifest["chunks"].values())
         return RunSummary(Path(out), trial.name, cfg.run.condition, int(draws.value.size), chunks,
                           time.perf_counter() - t0, diag)

@@ -279,6 +279,14 @@ def write_trial_info(run: Path, trial: PreparedTrial, manifest: dict, emg: dict 
     return path
 
 
+def emg_record(emg_info: dict | None) -> dict | None:
+    """The EMG record (route, scales) of an EMG-constrained run as plain JSON values, as the plan
+    and the trial info keep it (None for other runs)."""
+    import json
+
+    return None if emg_info is None else json.loads(json.dumps(emg_info, default=str))
+
+
 def remove_stale_temporaries(run: Path) -> None:
     """Temporary files of a killed run (never valid results: they were not renamed)."""
     for tmp in list(run.glob("results/**/.chunk-*.tmp")) + list(run.glob("weights/**/.chunk-*.tmp")):
@@ -300,10 +308,8 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
     conditions = conditions or SolverConditions(cfg.run.report, cfg.reserves.weight)
     this_plan = plan(cfg, trial, weights, condition, sampler_info, conditions)
+    emg_info = emg_record(emg_info)
     if emg_info is not None:  # the scales and EMG route of this (trial, condition), in its plan
-        import json
-
-        emg_info = json.loads(json.dumps(emg_info, default=str))
         this_plan["emg"] = emg_info
     manifest = claim_run_folder(run) or {}  # never another tool's folder, nor one with links or stale chunks
     runs = manifest.setdefault("plans", {})

@@ -364,6 +364,25 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
     assert verify_run(tmp_path / "resumed").ok
 
 
+def test_tempered_run_records_its_emg_in_the_trial_info(tmp_path):
+    """A tempered EMG-constrained run keeps its EMG record (route, fitted scales) in the trial info
+    and its plan, as ``execute`` does: the report reads it there. Planted bug caught: the record
+    not passed on to ``write_trial_info`` (the report then shows no route or scales)."""
+    import json
+
+    from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.report_feasibility import _trial_emg
+
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    record = {"scales": {"source": "fit", "scales": {"c0": 1.5}, "held_out": True},
+              "processing": {"route": "processed"}}
+    run_tempering(cfg, trial, tmp_path, CountingMap(trial), log=lambda m: None, emg_info=record)
+    assert _trial_emg(tmp_path, "synthetic") == {cfg.run.condition: record}
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["plans"][f"synthetic/{cfg.run.condition}"]["emg"] == record
+
+
 @pytest.mark.slow
 def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
     """One seed, the same chain and the same stored results whether the block tasks run in this
