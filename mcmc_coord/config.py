@@ -746,11 +746,15 @@ def check_relations(cfg: RunConfig) -> list[str]:
     if twice:
         problems.append(f"emg.channels drive muscle(s) from two channels: {', '.join(twice)}")
     factors = e.scale if isinstance(e.scale, dict) else {}
+    bounded = len(e.scale_bounds) == 2 and all(isinstance(b, (int, float)) for b in e.scale_bounds)
+    lo, hi = e.scale_bounds if bounded else (None, None)
     for k, v in factors.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             problems.append(f"emg.scale.{k} must be a finite number, not {_show(v)}")
         elif v <= 0:
             problems.append(f"emg.scale.{k} must be a positive amplitude factor, not {_show(v)}")
+        elif bounded and not lo <= v <= hi:  # the same range a fitted scale keeps to
+            problems.append(f"emg.scale.{k} = {_show(v)} is outside emg.scale_bounds [{_show(lo)}, {_show(hi)}]")
     unmapped = sorted(set(factors) - set(e.channels))
     if unmapped:
         problems.append(f"emg.scale names channel(s) not in emg.channels: {', '.join(unmapped)}")

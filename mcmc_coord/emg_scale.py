@@ -299,7 +299,9 @@ def fit_config_scales(cfg, trial, cache=None, data_root=None, log=print) -> dict
     record = {"source": "fit", "scales": fit.as_dict(), "bounds": [lo, hi],
               "upper_used": {c: float(u) for c, u in zip(fit.channels, fit.upper)}, "at_bound": list(fit.at_bound),
               "calibration_windows": [list(w) for w in windows], "held_out": held_out, "frames": fit.frames,
-              "calibration": e.scale_calibration,
+              # what was done ("analysed" when held-out stances were asked for but the recording holds
+              # none) beside what the configuration asked
+              "calibration": "held_out" if held_out else "analysed", "calibration_configured": e.scale_calibration,
               "reserve_weight": e.scale_reserve_weight, "gamma": e.scale_gamma, "tolerance": e.tolerance,
               "unmapped_weight": unmapped, "reference_leg_reserve_nm": {"unscaled": before, "scaled": after}}
     log(f"EMG scales fitted on {len(windows)} {'held-out stance(s)' if held_out else 'analysed stance (in-sample: no other stance)'} "

@@ -210,7 +210,8 @@ def test_rank_biserial_by_hand():
 
 
 @pytest.mark.parametrize("value, ok", [("fit", True), ("none", True), ({"soleus_l_activation": 1.5}, True),
-                                       ("fitted", False)])
+                                       ("fitted", False), ({"soleus_l_activation": 8.0}, False),
+                                       ({"soleus_l_activation": 0.1}, False)])
 def test_scale_setting(value, ok):
     from mcmc_coord.config import load_config
     from mcmc_coord.datasets import CONFIG_DIR
@@ -220,8 +221,9 @@ def test_scale_setting(value, ok):
     if ok:
         assert load_config(path, overrides={"emg.scale": value}).emg.scale == value
     else:
-        with pytest.raises(ConfigError, match="emg.scale"):
+        with pytest.raises(ConfigError, match="emg.scale") as info:  # outside [0.2, 5] too: one line
             load_config(path, overrides={"emg.scale": value})
+        assert "\n" not in str(info.value)
     with pytest.raises(ConfigError, match="reserve_threshold"):
         load_config(path, overrides={"run.reserve_threshold": "lots"})
 
