@@ -41,19 +41,20 @@ def test_fitted_scales_recover_known_factors(unmapped_weight):
     frames = CalibrationFrames(trial, emg, tuple(np.array([m]) for m in CHANNEL_MUSCLES))
     fit = fit_scales(("c0", "c1", "c2", "c3"), [frames],
                      ScaleSettings(reserve_weight=1.0, tolerance=0.02, unmapped_weight=unmapped_weight))
-    np.testing.assert_allclose(fit.scales, FACTORS, rtol=0.05)  # the issue's bar
-    np.testing.assert_allclose(fit.scales, FACTORS, rtol=1e-3)  # what the QP actually reaches
+    np.testing.assert_allclose(fit.scales, FACTORS, rtol=1e-3)  # what the QP reaches (the issue's bar: 5 %)
     assert fit.at_bound == ()
 
 
 def test_scales_stop_at_their_bounds():
-    """A factor outside [lower, upper] is clipped to the bound and reported there."""
+    """A factor outside [lower, upper] is clipped to the bound and reported there. Planted bug
+    caught: the configured upper bound not applied (the scale goes on to 8)."""
     trial = synthetic_trial(frames=12, per_leg=6, seed=3)
     factors = np.array([0.5, 8.0, 1.3, 0.8])  # 8 > upper = 5
     _, emg = _scaled_emg(trial, np.ones((1, trial.n_muscles)), factors)
     frames = CalibrationFrames(trial, emg, tuple(np.array([m]) for m in CHANNEL_MUSCLES))
     fit = fit_scales(("c0", "c1", "c2", "c3"), [frames], ScaleSettings(reserve_weight=1.0))
-    assert fit.scales[1] == pytest.approx(min(5.0, fit.upper[1]))
+    assert fit.upper[1] == 5.0  # the data-derived cap (1 + tol) / max EMG lies above 5: the bound of 5 is the one met
+    assert fit.scales[1] == pytest.approx(5.0)
     assert "c1" in fit.at_bound
     assert np.all(fit.scales * emg.max(axis=0) - 0.02 <= 1.0 + 1e-9)  # every band meets [0, 1]
 
