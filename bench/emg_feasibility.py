@@ -6,7 +6,9 @@
     python bench/emg_feasibility.py all
 
 ``uhlrich`` runs the shipped configuration twice into one folder (unconstrained, then
-EMG-constrained with the fitted scales; same seed, so the weight vectors pair), then reads: the
+EMG-constrained with the fitted scales; same seed, so the weight vectors pair), and once more
+EMG-constrained with ``emg.scale = "none"`` into ``<out>-unscaled`` (``before_unscaled``: the same
+numbers before scaling, against the same unconstrained run and limit), then reads: the
 fitted scales, the reference solution's left-leg reserve before and after scaling, the
 per-solution largest left-leg reserve in both conditions against max(2 N.m, 1.1 x the
 unconstrained run's largest), the knee band-width ratio, and the seed's Table 1 (RAD increases
@@ -80,48 +82,78 @@ def moco() -> dict:
     return out
 
 
+def _leg_max(folder: Path, trial_name: str, condition: str):
+    """Per solution (in sample order) the largest analysed-leg reserve over the window (N.m)."""
+    import numpy as np
+
+    from mcmc_coord.store import read_results
+
+    t = read_results(folder, columns=["sample", "leg_reserve_max_nm"], trial=trial_name, condition=condition)
+    s, first = np.unique(t["sample"].to_numpy(), return_index=True)
+    return t["leg_reserve_max_nm"].to_numpy()[first].astype(float)
+
+
+def _condition_numbers(bu, bc, u, c, limit: float) -> dict:
+    """One EMG-constrained run against the unconstrained one (the same weight vectors): reserves,
+    share within the limit, knee band-width ratio and the seed's Table 1."""
+    import numpy as np
+
+    from mcmc_coord.analysis.rad_table import table1
+
+    assert np.array_equal(bu.samples, bc.samples), "the two runs do not pair by weight vector"
+    t1 = table1(bu, bc)
+    return {"leg_reserve_max_nm": {"max": float(c.max()), "median": float(np.median(c)), "p95": float(np.percentile(c, 95))},
+            "share_within_limit": float((c <= limit).mean()),
+            "knee_bandwidth_ratio": t1["bandwidth_ratio"]["knee"],
+            "knee_bandwidth_ratio_between_peaks": t1["bandwidth_ratio_between_peaks"]["knee"], "table1": t1}
+
+
 def uhlrich(samples: int, out_dir: Path) -> dict:
+    """The shipped configuration unconstrained and EMG-constrained with the fitted scales (one
+    folder), and EMG-constrained with ``emg.scale = "none"`` (the numbers before scaling; folder
+    ``<out>-unscaled``), all on the same seed's weight vectors."""
     import numpy as np
 
     import mcmc_coord as mc
     from mcmc_coord.analysis.bands import load_bands
-    from mcmc_coord.analysis.rad_table import table1
-    from mcmc_coord.store import read_results
 
     config = ROOT / "configs" / "uhlrich2022_sub1.toml"
+    unscaled_dir = out_dir.with_name(out_dir.name + "-unscaled")
     timing = {}
-    for condition in ("unconstrained", "emg_constrained"):
+    for label, folder, over in (("unconstrained", out_dir, {"run.condition": "unconstrained"}),
+                                ("emg_constrained", out_dir, {"run.condition": "emg_constrained"}),
+                                ("emg_constrained_unscaled", unscaled_dir,
+                                 {"run.condition": "emg_constrained", "emg.scale": "none"})):
         t0 = time.perf_counter()
-        mc.run(config, out_dir, executor="inline", cache=_cache(), log=print,
-               overrides={"run.samples": samples, "run.condition": condition})
-        timing[condition] = round(time.perf_counter() - t0, 1)
+        mc.run(config, folder, executor="inline", cache=_cache(), log=print, overrides={"run.samples": samples, **over})
+        timing[label] = round(time.perf_counter() - t0, 1)
     trial_name = "walking_baseline1"
-
-    def leg_max(condition):
-        t = read_results(out_dir, columns=["sample", "leg_reserve_max_nm"], trial=trial_name, condition=condition)
-        _, first = np.unique(t["sample"].to_numpy(), return_index=True)
-        return t["leg_reserve_max_nm"].to_numpy()[first].astype(float)
-
-    u, c = leg_max("unconstrained"), leg_max("emg_constrained")
-    limit = max(2.0, 1.1 * float(u.max()))
+    u = _leg_max(out_dir, trial_name, "unconstrained")
+    limit = max(2.0, 1.1 * float(u.max()))  # feasibility's "auto" threshold
     scales = json.loads((out_dir / "emg" / f"{trial_name}-scales.json").read_text())
     bu = load_bands(out_dir, trial_name, "unconstrained")
-    bc = load_bands(out_dir, trial_name, "emg_constrained")
-    t1 = table1(bu, bc)
+    fitted = _condition_numbers(bu, load_bands(out_dir, trial_name, "emg_constrained"),
+                                u, _leg_max(out_dir, trial_name, "emg_constrained"), limit)
+    before = _condition_numbers(bu, load_bands(unscaled_dir, trial_name, "emg_constrained"),
+                                u, _leg_max(unscaled_dir, trial_name, "emg_constrained"), limit)
     feas = json.loads((out_dir / "diagnostics" / f"{trial_name}-emg_constrained-feasibility.json").read_text())
-    share = float((c <= limit).mean())
     return {
         "config": "configs/uhlrich2022_sub1.toml", "samples": samples, "seconds": timing, "out": str(out_dir),
-        "scales": {k: scales[k] for k in ("scales", "bounds", "at_bound", "calibration_windows", "held_out", "frames",
-                                           "unmapped_weight", "reference_leg_reserve_nm")},
+        "out_unscaled": str(unscaled_dir),
+        "scales": {k: scales[k] for k in ("scales", "bounds", "at_bound", "calibration_windows", "held_out", "calibration",
+                                           "frames", "unmapped_weight", "reference_leg_reserve_nm")},
         "leg_reserve_max_nm": {
             "unconstrained": {"max": float(u.max()), "median": float(np.median(u)), "p95": float(np.percentile(u, 95))},
-            "emg_constrained": {"max": float(c.max()), "median": float(np.median(c)), "p95": float(np.percentile(c, 95))}},
-        "limit_nm": limit, "share_within_limit": share, "run_feasibility": feas,
-        "knee_bandwidth_ratio": t1["bandwidth_ratio"]["knee"],
-        "knee_bandwidth_ratio_between_peaks": t1["bandwidth_ratio_between_peaks"]["knee"],
-        "table1": t1,
-        "done_when": {"95pct_within_limit": share >= 0.95, "knee_band_narrows": t1["bandwidth_ratio"]["knee"] < 1.0},
+            "emg_constrained": fitted["leg_reserve_max_nm"],
+            "emg_constrained_unscaled": before["leg_reserve_max_nm"]},
+        "limit_nm": limit, "share_within_limit": fitted["share_within_limit"], "run_feasibility": feas,
+        "knee_bandwidth_ratio": fitted["knee_bandwidth_ratio"],
+        "knee_bandwidth_ratio_between_peaks": fitted["knee_bandwidth_ratio_between_peaks"],
+        "table1": fitted["table1"],
+        # the same weight vectors EMG-constrained with emg.scale = "none": the numbers before scaling
+        "before_unscaled": before,
+        "done_when": {"95pct_within_limit": fitted["share_within_limit"] >= 0.95,
+                      "knee_band_narrows": fitted["knee_bandwidth_ratio"] < 1.0},
     }
 
 
@@ -181,7 +213,8 @@ def main(argv=None) -> int:
         _write("uhlrich", r)
         print(json.dumps({k: r[k] for k in ("leg_reserve_max_nm", "limit_nm", "share_within_limit",
                                              "knee_bandwidth_ratio", "done_when")}, indent=1))
-        print(json.dumps(r["table1"]["rad_knee_pct"], indent=1))
+        print(json.dumps({"fitted": r["table1"]["rad_knee_pct"], "before_unscaled": r["before_unscaled"]["table1"]["rad_knee_pct"],
+                          "before_knee_bandwidth_ratio": r["before_unscaled"]["knee_bandwidth_ratio"]}, indent=1))
     if a.part in ("pushoff", "all"):
         r = pushoff()
         _write("pushoff", r)

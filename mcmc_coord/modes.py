@@ -215,8 +215,7 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     if cfg.emg.scale == "fit":  # the scales a run of this configuration fits (emg_scale), fitted once here
         from .emg_scale import resolve_scales
 
-        cfg, record = resolve_scales(cfg, trial, cache=cache, log=log)
-        log("EMG scales (fitted): " + ", ".join(f"{c} {v:.3f}" for c, v in record["scales"].items()))
+        cfg, _ = resolve_scales(cfg, trial, cache=cache, log=log)  # it logs the scales
     targets = emg_targets_for(cfg, trial).values
     e = cfg.emg
     strength = calibrated_strength(cfg, trial)
