@@ -3,7 +3,9 @@
 #
 # - **Reserves inside the bands** (the Monte Carlo knee paper): how much of the band and of the
 #   EMG-constrained / unconstrained band-width ratio rests on solutions whose analysed-leg reserves
-#   exceed 1 N.m. The run folder (`MCMC_COORD_RUN`) needs both conditions.
+#   exceed the run's `[run] reserve_threshold` (by default "auto": max(2 N.m, 1.1 x the
+#   unconstrained run's largest), as the report resolves it). The run folder (`MCMC_COORD_RUN`)
+#   needs both conditions.
 # - **EMG ratio and equal-activation pairs** (the published MATLAB implementation): `a_i = rho a_j`
 #   merged into one column, solved by the fast path.
 # - **The FreeBody objective** (Amiri and Bull 2022, eq. 1): `sum w a^2 + alpha |F_hip| / BW`.
@@ -25,6 +27,7 @@ from mcmc_coord import figures
 from mcmc_coord.analysis.bands import reserve_dependence
 from mcmc_coord.analysis.compare import compare_conditions
 from mcmc_coord.analysis.metrics import r2_correlation, r2_determination
+from mcmc_coord.report_feasibility import report_threshold, threshold_nm
 from mcmc_coord.solve import ContactTerm, SOProblem, Ties, simulate
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))
@@ -37,7 +40,10 @@ emg = run.bands(condition="emg_constrained")
 # ## Reserves inside the bands
 
 # %%
-THRESHOLD_NM = 1.0
+loaded = {"unconstrained": unc, "emg_constrained": emg}
+threshold = report_threshold(run.manifest["config"]["run"].get("reserve_threshold", "auto"), loaded)
+THRESHOLD_NM = threshold_nm(threshold, loaded)  # the run's threshold, in N.m (the band columns hold N.m)
+print(f"reserve threshold: {threshold.how}")
 comparison = compare_conditions(unc, emg, reserve_threshold=THRESHOLD_NM)
 filt = comparison["reserve_filter"]
 print(f"knee band width ratio, all {comparison['samples']} weight vectors: {comparison['bandwidth_ratio']['knee']:.3f}")

@@ -169,6 +169,16 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     report = json.loads((tmp_path / "report.json").read_text())[trial.name]["feasibility"]
     assert report["emg_constrained"]["flagged"] and not report["unconstrained"]["flagged"]
     assert "table1" in report  # both conditions: the seed's Table 1 is there
+    # a cohort with reserve_threshold = "run" filters each unit at its run's threshold, not at 1 N.m
+    from mcmc_coord.analysis.bands import load_bands
+    from mcmc_coord.analysis.cohorts import load_cohort, unit_threshold
+    from mcmc_coord.datasets import CONFIG_DIR
+
+    per = {c: load_bands(tmp_path, trial.name, c) for c in ("unconstrained", "emg_constrained")}
+    expected = max(2.0, 1.1 * float(per["unconstrained"].reserve.max()))
+    assert unit_threshold("run", cfg, per) == pytest.approx(expected)
+    assert unit_threshold(1.5, cfg, per) == 1.5
+    assert load_cohort(CONFIG_DIR / "cohorts" / "emg_strides.toml").reserve_threshold == "run"
 
 
 def test_per_frame_reserve_note_uses_the_runs_threshold():

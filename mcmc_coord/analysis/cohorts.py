@@ -28,8 +28,9 @@ of one person are repeated measures of that person: the across-unit test then sa
 constraint narrows the band consistently across that person's strides, not across people; every
 output says how many units and how many distinct subjects it rests on. ``compare_groups = false``
 skips the between-group tests (groups that are data sources, not populations);
-``reserve_threshold`` (N.m) adds the same numbers without the solutions whose analysed-leg
-reserves exceed it.
+``reserve_threshold`` adds the same numbers without the solutions whose analysed-leg
+reserves exceed it: ``"run"`` (each unit's own ``[run] reserve_threshold`` as its feasibility
+verdict resolves it, ``report_feasibility.report_threshold``, in N.m) or a number of N.m.
 """
 from __future__ import annotations
 
@@ -72,7 +73,7 @@ class Cohort:
     conditions: tuple[str, ...] = field(default=("unconstrained",))
     strides: dict[str, int] = field(default_factory=dict)  # member config -> consecutive stances as units
     compare_groups: bool = True
-    reserve_threshold: float | None = None
+    reserve_threshold: float | str | None = None  # N.m, or "run": each unit's run threshold
 
     @property
     def emg(self) -> bool:
@@ -108,6 +109,16 @@ def _groups(table, path: Path) -> dict[str, tuple[str, ...]]:
     return groups
 
 
+def unit_threshold(setting, cfg, per: dict) -> float | None:
+    """The reserve threshold (N.m) of one unit: the cohort's number, or for ``"run"`` the unit's
+    ``[run] reserve_threshold`` resolved as its report does (condition -> Bands in ``per``)."""
+    if setting != "run":
+        return setting
+    from ..report_feasibility import report_threshold, threshold_nm
+
+    return threshold_nm(report_threshold(cfg.run.reserve_threshold, per), per)
+
+
 def load_cohort(path: str | Path) -> Cohort:
     """Read and check a cohort file."""
     path = Path(path)
@@ -134,8 +145,10 @@ def load_cohort(path: str | Path) -> Cohort:
     if bad:
         raise ConfigError(f"{path}: [strides] needs member names with a whole number >= 2 of stances: {', '.join(bad)}")
     threshold = raw.get("reserve_threshold")
-    if threshold is not None and not (isinstance(threshold, (int, float)) and not isinstance(threshold, bool) and threshold > 0):
-        raise ConfigError(f"{path}: reserve_threshold must be a positive number of N.m")
+    if threshold is not None and threshold != "run" and not (
+            isinstance(threshold, (int, float)) and not isinstance(threshold, bool) and threshold > 0):
+        raise ConfigError(f"{path}: reserve_threshold must be \"run\" (each unit's [run] reserve_threshold) "
+                          f"or a positive number of N.m, not {threshold!r}")
     paired = bool(raw.get("paired", False))
     if paired and len({len(v) for v in groups.values()}) != 1:
         raise ConfigError(f"{path}: paired groups must have the same number of subjects")
@@ -144,7 +157,7 @@ def load_cohort(path: str | Path) -> Cohort:
         raise ConfigError(f"{path}: simulated names unknown group(s) {sorted(set(simulated) - set(groups))}")
     return Cohort(raw.get("name", path.stem), groups, raw.get("runs", "runs"), paired, simulated,
                   raw.get("description", ""), str(path), conditions, strides,
-                  bool(raw.get("compare_groups", True)), None if threshold is None else float(threshold))
+                  bool(raw.get("compare_groups", True)), threshold if threshold in (None, "run") else float(threshold))
 
 
 def group_stats(values: list[float]) -> dict:
@@ -384,7 +397,7 @@ def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missi
             summaries[name] = by_condition[name]["unconstrained"]
             if cohort.emg:
                 comparisons[name] = compare_conditions(per["unconstrained"], per["emg_constrained"],
-                                                       cohort.reserve_threshold)
+                                                       unit_threshold(cohort.reserve_threshold, base, per))
     expanded = dataclasses.replace(cohort, groups={g: tuple(n for n, _ in us) for g, us in units.items()})
     tables = cohort_tables(expanded, summaries)
     emg = None
