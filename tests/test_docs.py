@@ -146,3 +146,31 @@ def test_architecture_names_modules_that_exist():
     for name in names:
         stem = name.rstrip("/")
         assert any(f == stem or f.endswith("/" + stem) for f in files), name
+
+
+def test_emg_headline_numbers_come_from_the_json():
+    """docs/emg.md's headline numbers, fitted and before scaling, are bench/results/emg_feasibility.json's
+    (rounded as printed): scales per channel, reserves median/p95/max, the knee band ratio, the RAD
+    increases and decreases, the Wilcoxon p and effect size. Planted bug caught: the page's
+    numbers left from the JSON before the re-run (p = 0.19, r = +0.05, 176 of 200 decreases)."""
+    import json
+
+    page = (DOCS / "emg.md").read_text()
+    u = json.loads((ROOT / "bench" / "results" / "emg_feasibility.json").read_text())["uhlrich"]
+    expected = [f"| {c.removesuffix('_activation')} | {s:.3f} |" for c, s in u["scales"]["scales"].items()]
+    labels = {"unconstrained": "unconstrained", "emg_constrained": "EMG-constrained, fitted scales",
+              "emg_constrained_unscaled": "EMG-constrained, unscaled (before)"}
+    for key, label in labels.items():
+        r = u["leg_reserve_max_nm"][key]
+        expected.append(f"| {label} | {r['median']:.2f} N·m | {r['p95']:.2f} N·m | {r['max']:.2f} N·m |")
+    expected += [f"**{u['knee_bandwidth_ratio']:.3f}** with the fitted scales",
+                 f"{u['before_unscaled']['knee_bandwidth_ratio']:.3f} unscaled"]
+    for label, t in (("fitted scales", u["table1"]), ("unscaled", u["before_unscaled"]["table1"])):
+        for direction in ("increase", "decrease"):
+            r = t["rad_knee_pct"][direction]
+            expected.append(f"| {label} | {direction} | {r['n']} | {r['mean']:.1f} % | {r['sd']:.1f} % |")
+    fitted, before = u["table1"]["wilcoxon_knee_area"], u["before_unscaled"]["table1"]["wilcoxon_knee_area"]
+    expected += [f"p = {fitted['p']:.3f}, rank-biserial r = {fitted['effect_size']:+.3f}",
+                 f"p = {before['p']:.1e}, r = " + f"{before['effect_size']:+.3f}".replace("-", "−")]  # the page's minus
+    missing = [e for e in expected if e not in page]
+    assert not missing, missing
