@@ -283,8 +283,8 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
         from .emg_scale import resolve_scales
 
         first = dataclasses.replace(configs[0], emg=dataclasses.replace(configs[0].emg, scale_calibration="analysed"))
-        scaled, record = resolve_scales(first, cal[0], cache=cache, log=log)
-        log("EMG scales fitted on calibration stride 1: " + ", ".join(f"{c} {v:.3f}" for c, v in record["scales"].items()))
+        scaled, _ = resolve_scales(first, cal[0], cache=cache, log=log)  # it logs the scales
+        log("EMG scales: those fitted on calibration stride 1 (no evaluated stride takes part in the fit)")
         cfg = dataclasses.replace(cfg, emg=scaled.emg)
         table, mapping = emg_for(cfg)
     muscles = tuple(m for ms in mapping.channels.values() for m in ms)

@@ -304,7 +304,9 @@ def fit_config_scales(cfg, trial, cache=None, data_root=None, log=print) -> dict
               "calibration": "held_out" if held_out else "analysed", "calibration_configured": e.scale_calibration,
               "reserve_weight": e.scale_reserve_weight, "gamma": e.scale_gamma, "tolerance": e.tolerance,
               "unmapped_weight": unmapped, "reference_leg_reserve_nm": {"unscaled": before, "scaled": after}}
-    log(f"EMG scales fitted on {len(windows)} {'held-out stance(s)' if held_out else 'analysed stance (in-sample: no other stance)'} "
+    where = ("held-out stance(s)" if held_out else "analysed stance (in-sample, as configured)"
+             if e.scale_calibration == "analysed" else "analysed stance (in-sample: no other stance)")
+    log(f"EMG scales fitted on {len(windows)} {where} "
         f"({fit.frames} frames): " + ", ".join(f"{c} {s:.3f}" for c, s in fit.as_dict().items())
         + f"; reference solution's largest {trial.leg}-leg reserve {before:.2f} -> {after:.2f} N.m")
     return record
