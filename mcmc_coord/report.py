@@ -74,7 +74,7 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
             continue
         b = loaded[condition] = loaded.get(condition) or load_bands(run, trial, condition)
         if reserve_nm is None:
-            reserve_nm = threshold_nm(report_threshold(reserve_setting, loaded), loaded)
+            reserve_nm = threshold_nm(report_threshold(reserve_setting, loaded, run, trial), loaded, run, trial)
         s = summarise(b)
         summaries[condition] = {**s, "edges": edges}
         t2, t3 = s["table2_knee_peaks"], s["table3_stance"]
@@ -118,7 +118,8 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
     if {"unconstrained", "emg_constrained"} <= set(conditions):
         # read once above, unless a condition was tempered (no bands drawn for it)
         u, c = (loaded.get(k) or load_bands(run, trial, k) for k in ("unconstrained", "emg_constrained"))
-        comp = compare_conditions(u, c, (reserve_nm or threshold_nm(report_threshold(reserve_setting, loaded), loaded))
+        comp = compare_conditions(u, c, (reserve_nm or threshold_nm(report_threshold(reserve_setting, loaded, run, trial),
+                                                                    loaded, run, trial))
                                   if u.reserve is not None else None)
         summaries["comparison"] = comp
         parts.append("<h3>unconstrained vs EMG-constrained (same weight vectors)</h3>")

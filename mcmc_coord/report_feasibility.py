@@ -17,18 +17,34 @@ import numpy as np
 from .feasibility import FLAGGED_SHARE, resolve_threshold, verdict
 
 
-def report_threshold(setting, loaded: dict):
-    """The threshold (``feasibility.Threshold``) for the bands in ``loaded`` (condition -> Bands)."""
+def report_threshold(setting, loaded: dict, run: Path | None = None, trial: str | None = None):
+    """The threshold (``feasibility.Threshold``) for the bands in ``loaded`` (condition -> Bands).
+    With ``run`` and ``trial``: "auto" derives from the unconstrained run's largest analysed-leg
+    reserve over the whole window, the number the run's own verdict used (its results'
+    ``leg_reserve_max_nm``); else (or for runs without that column) from its bands (over stance)."""
+    largest = None if run is None else _unconstrained_window_max(run, trial)
     u = loaded.get("unconstrained")
-    return resolve_threshold(setting, float(u.reserve.max()) if u is not None and u.reserve is not None else None)
+    if largest is None and u is not None and u.reserve is not None:
+        largest = float(u.reserve.max())
+    return resolve_threshold(setting, largest)
 
 
-def threshold_nm(threshold, loaded: dict) -> float:
+def _unconstrained_window_max(run: Path, trial: str) -> float | None:
+    from .store import read_results
+
+    try:
+        t = read_results(run, columns=["leg_reserve_max_nm"], trial=trial, condition="unconstrained")
+    except Exception:  # no unconstrained run, or chunks written before the column
+        return None
+    return float(t["leg_reserve_max_nm"].to_numpy().max()) if t.num_rows else None
+
+
+def threshold_nm(threshold, loaded: dict, run: Path | None = None, trial: str | None = None) -> float:
     """An N.m value for the band filters: the threshold's own, or for a relative threshold the
     auto one (the band columns hold N.m only)."""
     if threshold.value_nm is not None:
         return threshold.value_nm
-    return report_threshold("auto", loaded).value_nm
+    return report_threshold("auto", loaded, run, trial).value_nm
 
 
 def reserve_figure(per_solution: dict[str, np.ndarray], threshold: float | None):
@@ -57,7 +73,7 @@ def feasibility_section(run: Path, trial: str, loaded: dict, setting="auto", fil
     with_reserves = {c: b for c, b in loaded.items() if b.reserve is not None}
     if not with_reserves:
         return "", "", {}
-    threshold = report_threshold(setting, loaded)
+    threshold = report_threshold(setting, loaded, run, trial)
     out, banner, parts = {"threshold": threshold.describe(), "threshold_how": threshold.how}, [], []
     per_solution = {}
     for condition, b in with_reserves.items():

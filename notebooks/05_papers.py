@@ -41,8 +41,8 @@ emg = run.bands(condition="emg_constrained")
 
 # %%
 loaded = {"unconstrained": unc, "emg_constrained": emg}
-threshold = report_threshold(run.manifest["config"]["run"].get("reserve_threshold", "auto"), loaded)
-THRESHOLD_NM = threshold_nm(threshold, loaded)  # the run's threshold, in N.m (the band columns hold N.m)
+threshold = report_threshold(run.manifest["config"]["run"].get("reserve_threshold", "auto"), loaded, RUN, unc.trial)
+THRESHOLD_NM = threshold_nm(threshold, loaded, RUN, unc.trial)  # the run's threshold, in N.m (the band columns hold N.m)
 print(f"reserve threshold: {threshold.how}")
 comparison = compare_conditions(unc, emg, reserve_threshold=THRESHOLD_NM)
 filt = comparison["reserve_filter"]

@@ -141,7 +141,9 @@ def _infeasible_run(tmp_path):
 
 def test_infeasible_band_is_reported_not_silent(tmp_path):
     """The terminal gets a banner, the diagnostics a flagged verdict, the report a banner and the
-    reserve section. Planted bugs caught: the terminal line dropped (log only when not flagged),
+    reserve section, all at one threshold (the run verdict's, also for a cohort unit). Planted bugs caught:
+    the terminal line dropped (log only when not flagged), the report's "auto" threshold from its
+    stance bands instead of the run's window,
     the report banner dropped, the verdict read from the unconstrained results."""
     import dataclasses
     import json
@@ -168,15 +170,23 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     assert "INFEASIBLE CONSTRAINT" in page and "reserves and EMG constraint" in page
     report = json.loads((tmp_path / "report.json").read_text())[trial.name]["feasibility"]
     assert report["emg_constrained"]["flagged"] and not report["unconstrained"]["flagged"]
+    assert report["threshold"] == result["threshold"]  # the report's threshold is the run verdict's
     assert "table1" in report  # both conditions: the seed's Table 1 is there
     # a cohort with reserve_threshold = "run" filters each unit at its run's threshold, not at 1 N.m
     from mcmc_coord.analysis.bands import load_bands
     from mcmc_coord.analysis.cohorts import load_cohort, unit_threshold
     from mcmc_coord.datasets import CONFIG_DIR
 
+    from mcmc_coord.report_feasibility import report_threshold
+
     per = {c: load_bands(tmp_path, trial.name, c) for c in ("unconstrained", "emg_constrained")}
-    expected = max(2.0, 1.1 * float(per["unconstrained"].reserve.max()))
-    assert unit_threshold("run", cfg, per) == pytest.approx(expected)
+    # bands whose stance reserves differ from the window's: the threshold still is the run's
+    per["unconstrained"] = dataclasses.replace(per["unconstrained"], reserve=10.0 * per["unconstrained"].reserve)
+    runs = run_threshold(tmp_path, trial, "emg_constrained", "auto")[0].value_nm
+    assert report_threshold("auto", per, tmp_path, trial.name).value_nm == pytest.approx(runs)
+    assert report_threshold("auto", per).value_nm != pytest.approx(runs)  # (the bands alone would differ)
+    unit = dataclasses.replace(cfg, trial=dataclasses.replace(cfg.trial, name=trial.name))
+    assert unit_threshold("run", unit, per, tmp_path) == pytest.approx(runs)
     assert unit_threshold(1.5, cfg, per) == 1.5
     assert load_cohort(CONFIG_DIR / "cohorts" / "emg_strides.toml").reserve_threshold == "run"
 

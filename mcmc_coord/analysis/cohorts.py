@@ -109,14 +109,17 @@ def _groups(table, path: Path) -> dict[str, tuple[str, ...]]:
     return groups
 
 
-def unit_threshold(setting, cfg, per: dict) -> float | None:
+def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float | None:
     """The reserve threshold (N.m) of one unit: the cohort's number, or for ``"run"`` the unit's
-    ``[run] reserve_threshold`` resolved as its report does (condition -> Bands in ``per``)."""
+    ``[run] reserve_threshold`` resolved as its report does (condition -> Bands in ``per``; the
+    unit's run folder ``folder``)."""
     if setting != "run":
         return setting
+    from ..pipeline import trial_label
     from ..report_feasibility import report_threshold, threshold_nm
 
-    return threshold_nm(report_threshold(cfg.run.reserve_threshold, per), per)
+    trial = trial_label(cfg)
+    return threshold_nm(report_threshold(cfg.run.reserve_threshold, per, folder, trial), per, folder, trial)
 
 
 def load_cohort(path: str | Path) -> Cohort:
@@ -397,7 +400,7 @@ def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missi
             summaries[name] = by_condition[name]["unconstrained"]
             if cohort.emg:
                 comparisons[name] = compare_conditions(per["unconstrained"], per["emg_constrained"],
-                                                       unit_threshold(cohort.reserve_threshold, base, per))
+                                                       unit_threshold(cohort.reserve_threshold, base, per, folder))
     expanded = dataclasses.replace(cohort, groups={g: tuple(n for n, _ in us) for g, us in units.items()})
     tables = cohort_tables(expanded, summaries)
     emg = None
