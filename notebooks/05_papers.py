@@ -47,7 +47,7 @@ print(f"reserve threshold: {threshold.how}")
 comparison = compare_conditions(unc, emg, reserve_threshold=THRESHOLD_NM)
 filt = comparison["reserve_filter"]
 print(f"knee band width ratio, all {comparison['samples']} weight vectors: {comparison['bandwidth_ratio']['knee']:.3f}")
-print(f"without the {filt['excluded_pairs']} whose reserves exceed {THRESHOLD_NM} N.m in either condition: "
+print(f"without the {filt['excluded_pairs']} whose reserves exceed {THRESHOLD_NM:.2f} N.m in either condition: "
       f"{filt.get('bandwidth_ratio', {}).get('knee', float('nan')):.3f}")
 print(f"over the {filt['clean_points']} stance points where no solution needs more: "
       f"{filt['bandwidth_ratio_clean_points']['knee']:.3f}")
@@ -60,7 +60,7 @@ for b in (unc, emg):
     ax.plot(b.pct, (b.reserve > THRESHOLD_NM).mean(axis=0) * 100, label=b.condition,
             color=figures.COLOURS[b.condition])
 ax.set_xlabel("stance (%)")
-ax.set_ylabel(f"solutions with reserve > {THRESHOLD_NM:g} N.m (%)")
+ax.set_ylabel(f"solutions with reserve > {THRESHOLD_NM:.2f} N.m (%)")
 ax.legend(fontsize=8)
 
 # %% [markdown]
