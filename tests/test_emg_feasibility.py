@@ -41,19 +41,20 @@ def test_fitted_scales_recover_known_factors(unmapped_weight):
     frames = CalibrationFrames(trial, emg, tuple(np.array([m]) for m in CHANNEL_MUSCLES))
     fit = fit_scales(("c0", "c1", "c2", "c3"), [frames],
                      ScaleSettings(reserve_weight=1.0, tolerance=0.02, unmapped_weight=unmapped_weight))
-    np.testing.assert_allclose(fit.scales, FACTORS, rtol=0.05)  # the issue's bar
-    np.testing.assert_allclose(fit.scales, FACTORS, rtol=1e-3)  # what the QP actually reaches
+    np.testing.assert_allclose(fit.scales, FACTORS, rtol=1e-3)  # what the QP reaches (the issue's bar: 5 %)
     assert fit.at_bound == ()
 
 
 def test_scales_stop_at_their_bounds():
-    """A factor outside [lower, upper] is clipped to the bound and reported there."""
+    """A factor outside [lower, upper] is clipped to the bound and reported there. Planted bug
+    caught: the configured upper bound not applied (the scale goes on to 8)."""
     trial = synthetic_trial(frames=12, per_leg=6, seed=3)
     factors = np.array([0.5, 8.0, 1.3, 0.8])  # 8 > upper = 5
     _, emg = _scaled_emg(trial, np.ones((1, trial.n_muscles)), factors)
     frames = CalibrationFrames(trial, emg, tuple(np.array([m]) for m in CHANNEL_MUSCLES))
     fit = fit_scales(("c0", "c1", "c2", "c3"), [frames], ScaleSettings(reserve_weight=1.0))
-    assert fit.scales[1] == pytest.approx(min(5.0, fit.upper[1]))
+    assert fit.upper[1] == 5.0  # the data-derived cap (1 + tol) / max EMG lies above 5: the bound of 5 is the one met
+    assert fit.scales[1] == pytest.approx(5.0)
     assert "c1" in fit.at_bound
     assert np.all(fit.scales * emg.max(axis=0) - 0.02 <= 1.0 + 1e-9)  # every band meets [0, 1]
 
@@ -140,7 +141,9 @@ def _infeasible_run(tmp_path):
 
 def test_infeasible_band_is_reported_not_silent(tmp_path):
     """The terminal gets a banner, the diagnostics a flagged verdict, the report a banner and the
-    reserve section. Planted bugs caught: the terminal line dropped (log only when not flagged),
+    reserve section, all at one threshold (the run verdict's, also for a cohort unit). Planted bugs caught:
+    the terminal line dropped (log only when not flagged), the report's "auto" threshold from its
+    stance bands instead of the run's window,
     the report banner dropped, the verdict read from the unconstrained results."""
     import dataclasses
     import json
@@ -149,12 +152,15 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     from mcmc_coord.pipeline import run_feasibility
     from mcmc_coord.report import build
 
+    from mcmc_coord.diagnostics import run_threshold
+
     cfg, trial = _infeasible_run(tmp_path)
     lines = []
     for condition in ("unconstrained", "emg_constrained"):
         c = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition=condition))
-        run_diagnostics(tmp_path, trial, condition)
+        diag = run_diagnostics(tmp_path, trial, condition, run_threshold(tmp_path, trial, condition, "auto")[0])
         result = run_feasibility(c, tmp_path, trial, log=lines.append)
+        assert diag["reserves"]["threshold"] == result["threshold"]  # one threshold: the verdict's
     assert result["flagged"] and result["share_above"] == 1.0
     assert result["unconstrained_max_nm"] is not None
     assert any("INFEASIBLE CONSTRAINT" in line for line in lines)
@@ -164,7 +170,49 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     assert "INFEASIBLE CONSTRAINT" in page and "reserves and EMG constraint" in page
     report = json.loads((tmp_path / "report.json").read_text())[trial.name]["feasibility"]
     assert report["emg_constrained"]["flagged"] and not report["unconstrained"]["flagged"]
+    assert report["threshold"] == result["threshold"]  # the report's threshold is the run verdict's
     assert "table1" in report  # both conditions: the seed's Table 1 is there
+    # a cohort with reserve_threshold = "run" filters each unit at its run's threshold, not at 1 N.m
+    from mcmc_coord.analysis.bands import load_bands
+    from mcmc_coord.analysis.cohorts import load_cohort, unit_threshold
+    from mcmc_coord.datasets import CONFIG_DIR
+
+    from mcmc_coord.report_feasibility import report_threshold
+
+    per = {c: load_bands(tmp_path, trial.name, c) for c in ("unconstrained", "emg_constrained")}
+    # bands whose stance reserves differ from the window's: the threshold still is the run's
+    per["unconstrained"] = dataclasses.replace(per["unconstrained"], reserve=10.0 * per["unconstrained"].reserve)
+    runs = run_threshold(tmp_path, trial, "emg_constrained", "auto")[0].value_nm
+    assert report_threshold("auto", per, tmp_path, trial.name).value_nm == pytest.approx(runs)
+    assert report_threshold("auto", per).value_nm != pytest.approx(runs)  # (the bands alone would differ)
+    unit = dataclasses.replace(cfg, trial=dataclasses.replace(cfg.trial, name=trial.name))
+    assert unit_threshold("run", unit, per, tmp_path) == pytest.approx(runs)
+    assert unit_threshold(1.5, cfg, per) == 1.5
+    assert load_cohort(CONFIG_DIR / "cohorts" / "emg_strides.toml").reserve_threshold == "run"
+
+
+def test_per_frame_reserve_note_uses_the_runs_threshold():
+    """The diagnostics' per-frame reserve note and the feasibility verdict share one threshold
+    (``resolve_threshold`` of ``[run] reserve_threshold``, with its unit). Planted bug caught: the
+    old fixed 1 N.m (frame 2, at 1.5 N.m, is carried under "auto" = 2 N.m)."""
+    import pyarrow as pa
+
+    from mcmc_coord.diagnostics import reserve_columns, reserve_load
+
+    trial = synthetic_trial(frames=8, per_leg=5, seed=1)
+    cols = reserve_columns(trial)
+    values = {c: np.zeros(2 * trial.n_frames) for c in cols}
+    frames = np.tile(np.arange(trial.n_frames), 2)
+    values["reserve_knee_angle_l"][2] = 1.5  # sample 0, frame 2: below 2 N.m, above 1
+    values["reserve_hip_flexion_l"][trial.n_frames + 5] = -3.0  # sample 1, frame 5
+    table = pa.table({"frame": frames, **values})
+    auto = reserve_load(trial, table, resolve_threshold("auto", None))
+    assert sorted(auto["frames_carried"]) == [5] and auto["threshold"] == "2.00 N.m"
+    assert auto["frames_carried"][5]["coordinate"] == "hip_flexion_l" and auto["max"] == 3.0
+    assert sorted(reserve_load(trial, table, resolve_threshold(1.2, None))["frames_carried"]) == [2, 5]
+    knee_peak = np.abs(trial.id_moments[:, trial.coordinates.index("knee_angle_l")]).max()
+    pct = 1.5 / knee_peak * 100.0
+    assert sorted(reserve_load(trial, table, resolve_threshold(f"{pct * 0.99}%", None))["frames_carried"]) == [2, 5]
 
 
 def test_feasible_run_is_not_flagged():
@@ -183,7 +231,8 @@ def test_rank_biserial_by_hand():
 
 
 @pytest.mark.parametrize("value, ok", [("fit", True), ("none", True), ({"soleus_l_activation": 1.5}, True),
-                                       ("fitted", False)])
+                                       ("fitted", False), ({"soleus_l_activation": 8.0}, False),
+                                       ({"soleus_l_activation": 0.1}, False)])
 def test_scale_setting(value, ok):
     from mcmc_coord.config import load_config
     from mcmc_coord.datasets import CONFIG_DIR
@@ -193,8 +242,9 @@ def test_scale_setting(value, ok):
     if ok:
         assert load_config(path, overrides={"emg.scale": value}).emg.scale == value
     else:
-        with pytest.raises(ConfigError, match="emg.scale"):
+        with pytest.raises(ConfigError, match="emg.scale") as info:  # outside [0.2, 5] too: one line
             load_config(path, overrides={"emg.scale": value})
+        assert "\n" not in str(info.value)
     with pytest.raises(ConfigError, match="reserve_threshold"):
         load_config(path, overrides={"run.reserve_threshold": "lots"})
 
@@ -226,3 +276,26 @@ def test_the_run_info_states_the_route(tmp_path):
     inside = (table.time > 10.5) & (table.time < 12.0)
     assert table.data[inside].max() == pytest.approx(0.5, rel=0.02)  # normalised to the stronger trial
     check_inputs(cfg, log=lambda m: None)  # the envelopes pass the window checks
+
+
+def test_one_definition_of_the_analysed_legs_coordinates():
+    """An arm coordinate with the leg's side suffix (arm_flex_l) is no part of the analysed leg:
+    not in the diagnostics' reserve columns nor in the modes' moment metrics and largest reserve.
+    Planted bug caught: either place back on ``endswith("_" + leg)``."""
+    import dataclasses
+
+    from mcmc_coord.diagnostics import reserve_columns
+    from mcmc_coord.feasibility import leg_coordinates
+    from mcmc_coord.modes import mode_metrics, static_optimisation
+
+    trial = synthetic_trial(frames=8, per_leg=5, seed=1)
+    trial = dataclasses.replace(trial, coordinates=("arm_flex_l", *trial.coordinates[1:]),
+                                reserve_strength=np.ones_like(trial.reserve_strength))  # the arm as a leg-strength reserve
+    leg = [trial.coordinates[i] for i in leg_coordinates(trial.coordinates, trial.leg)]
+    assert leg == ["hip_flexion_l", "knee_angle_l", "ankle_angle_l"]
+    assert reserve_columns(trial) == [f"reserve_{c}" for c in leg]
+    result = static_optimisation(trial)
+    metrics = mode_metrics(trial, result, None)
+    assert list(metrics["moments"]) == leg
+    cols = [trial.coordinates.index(c) for c in metrics["moments"]]
+    assert metrics["max_reserve_nm"] == float(np.abs(result.reserve_actuation[0][:, cols]).max())
