@@ -65,8 +65,19 @@ def test_readme_command_list_is_the_cli():
 
 
 def test_readme_links_exist():
-    for target in re.findall(r"\]\(((?:docs|notebooks)/[^)#]*)", README):
+    targets = re.findall(r"\]\(((?:docs|notebooks)/[^)#]*)", README)
+    for target in targets:
         assert (ROOT / target).exists(), target
+    for page in ("reliability", "emg", "statistics", "cluster", "getting-started", "performance-notes"):
+        assert f"docs/{page}.md" in targets, page  # the Documentation list reaches every top-level page
+
+
+def test_readme_reliability_section_says_what_is_and_is_not_checked():
+    start = re.search(r"^## Reliability\s*$", README, re.M)
+    assert start, "no Reliability section"
+    section = README[start.end():].split("\n## ")[0]
+    assert "(docs/reliability.md)" in section and "Not checked" in section
+    assert 3 <= len(section.strip().splitlines()) <= 6
 
 
 def _nav_paths(node) -> list[str]:
