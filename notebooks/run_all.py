@@ -22,6 +22,8 @@ HERE = Path(__file__).resolve().parent
 #: the cohort notebook's members: two per group keep it to four small runs (the shipped cohort has ten)
 COHORT_MEMBERS = {"TD": ["kainz2024_TD01", "kainz2024_TD03"], "PA": ["kainz2024_PA01", "kainz2024_PA02"]}
 DEFAULT_SUBJECT = "uhlrich2022_sub1"
+#: samples of each small run; tests/test_notebooks_cohorts.py makes its runs with make_runs(SAMPLES)
+SAMPLES = 200
 
 
 def make_runs(runs: Path, samples: int, cache: Path | None, log=print) -> dict[str, str]:
@@ -76,7 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("names", nargs="*", help="notebooks to run, e.g. 01_bands (default: all)")
     p.add_argument("--out", type=Path, default=Path("build/notebooks"),
                    help="folder for the runs and the executed notebooks (default: build/notebooks)")
-    p.add_argument("--samples", type=int, default=200, help="samples of each small run (default: 200)")
+    p.add_argument("--samples", type=int, default=SAMPLES, help=f"samples of each small run (default: {SAMPLES})")
     p.add_argument("--cache", type=Path, default=None, help="prepared-trial cache (default: $MCMC_COORD_CACHE, else ./cache)")
     args = p.parse_args(argv)
     out = args.out.resolve()

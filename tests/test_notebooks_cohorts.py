@@ -1,39 +1,34 @@
 """The notebooks run top to bottom, and the cohort command makes its tables, on small runs."""
 import json
 import sys
-
+from pathlib import Path
 
 import pytest
 
 from mcmc_coord.cli import main
 
-from conftest import CONFIGS, ROOT
+from conftest import ROOT
 
 pytestmark = pytest.mark.slow
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9]*.py"))
-MEMBERS = {"TD": ["kainz2024_TD01", "kainz2024_TD03"], "PA": ["kainz2024_PA01", "kainz2024_PA02"]}
+sys.path.insert(0, str(ROOT / "notebooks"))
+import run_all  # noqa: E402  `make notebooks`' own runner: the same runs, the same executor
+
+MEMBERS = run_all.COHORT_MEMBERS
 
 
 @pytest.fixture(scope="module")
 def small_runs(tmp_path_factory, cache_dir):
+    """The runs `make notebooks` makes (run_all.make_runs, its default sample count), and the
+    environment it gives the notebooks."""
     runs = tmp_path_factory.mktemp("runs")
-    common = ["--cache", str(cache_dir), "--scheduler", "inline"]
-    uhlrich = str(CONFIGS / "uhlrich2022_sub1.toml")
-    for condition in ("unconstrained", "emg_constrained"):
-        assert main(["run", uhlrich, "--samples", "500", "--condition", condition, "--out",
-                     str(runs / "uhlrich2022_sub1"), *common]) == 0
-    for names in MEMBERS.values():
-        for name in names:
-            assert main(["run", str(CONFIGS / f"{name}.toml"), "--samples", "200", "--out", str(runs / name), *common]) == 0
-    cohort = runs / "cohort.toml"
-    groups = "\n".join(f'{g} = [{", ".join(repr(n).replace(chr(39), chr(34)) for n in ns)}]' for g, ns in MEMBERS.items())
-    cohort.write_text(f'name = "small"\nruns = "{runs}"\n[groups]\n{groups}\n')
-    return runs, cohort
+    env = run_all.make_runs(runs, run_all.SAMPLES, cache_dir, log=lambda message: None)
+    return runs, Path(env["MCMC_COORD_COHORT"]), env
 
 
 def test_cohort_command(small_runs, tmp_path, capsys):
-    runs, cohort = small_runs
-    assert main(["cohort", str(cohort), "--samples", "200", "--out", str(tmp_path / "out")]) == 0
+    runs, cohort, _ = small_runs
+    assert main(["cohort", str(cohort), "--samples", str(run_all.SAMPLES), "--out", str(tmp_path / "out")]) == 0
     tables = json.loads((tmp_path / "out" / "cohort.json").read_text())
     assert set(tables["subjects"]) == {n for ns in MEMBERS.values() for n in ns}
     assert tables["tests"]["TD vs PA"]["knee_stance_bw"]["test"] == "Mann-Whitney U"
@@ -43,13 +38,13 @@ def test_cohort_command(small_runs, tmp_path, capsys):
 
 
 def test_cohort_without_runs_names_the_command(small_runs, tmp_path, capsys):
-    runs, cohort = small_runs
-    assert main(["cohort", str(cohort), "--samples", "300", "--out", str(tmp_path / "x")]) == 2
+    runs, cohort, _ = small_runs
+    assert main(["cohort", str(cohort), "--samples", str(run_all.SAMPLES + 100), "--out", str(tmp_path / "x")]) == 2
     assert "--run-missing" in capsys.readouterr().err
 
 
 def test_report_of_a_run_with_both_conditions(small_runs, tmp_path):
-    runs, _ = small_runs
+    runs, _, _ = small_runs
     assert main(["report", str(runs / "uhlrich2022_sub1"), "--out", str(tmp_path / "r.html")]) == 0
     page = (tmp_path / "r.html").read_text()
     assert page.count("data:image/png;base64") >= 8 and "Wilcoxon" in page
@@ -58,18 +53,12 @@ def test_report_of_a_run_with_both_conditions(small_runs, tmp_path):
 
 
 @pytest.mark.parametrize("notebook", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(notebook, small_runs, monkeypatch, cache_dir, tmp_path):
+def test_notebook_runs(notebook, small_runs, monkeypatch, tmp_path):
     import nbformat
 
-    sys.path.insert(0, str(ROOT / "notebooks"))
-    import run_all
-
-    runs, cohort = small_runs
-    monkeypatch.setenv("MCMC_COORD_RUN", str(runs / "uhlrich2022_sub1"))
-    monkeypatch.setenv("MCMC_COORD_COHORT", str(cohort))
-    monkeypatch.setenv("MCMC_COORD_RUNS", str(runs))
-    monkeypatch.setenv("MCMC_COORD_CONFIGS", str(CONFIGS))
-    monkeypatch.setenv("MCMC_COORD_CACHE", str(cache_dir))  # 00_quickstart prepares through the API
+    _, _, env = small_runs
+    for name, value in env.items():  # exactly what run_all.main puts in the kernels' environment
+        monkeypatch.setenv(name, value)
     monkeypatch.delenv("MPLBACKEND", raising=False)
     # make notebooks' own runner (notebooks/run_all.py): it raises on the first failing cell; what
     # is left to check is that figures show
@@ -86,7 +75,7 @@ def test_reading_and_reporting_a_run_never_imports_opensim(small_runs, tmp_path)
     import subprocess
     import sys
 
-    runs, _ = small_runs
+    runs, _, _ = small_runs
     code = ("import sys; sys.modules['opensim'] = None\n"  # any import of opensim now raises ImportError
             "from mcmc_coord.cli import main\n"
             f"sys.exit(main(['report', {str(runs / 'uhlrich2022_sub1')!r}, '--out', {str(tmp_path / 'r.html')!r}]))")
