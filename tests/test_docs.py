@@ -103,7 +103,8 @@ def test_every_nav_page_exists():
 def test_every_marker_renders():
     marked = pages.pages_with_markers()
     assert {p.relative_to(DOCS).as_posix() for p in marked} >= {
-        "reference/configuration.md", "reference/cli.md", "reference/run-folder.md", "validation.md", "performance.md"}
+        "reference/configuration.md", "reference/cli.md", "reference/run-folder.md", "validation.md", "performance.md",
+        "statistics.md"}
     for path in marked:
         out = pages.render_page(path.read_text())
         assert "<!-- gen:" not in out, path
@@ -144,6 +145,31 @@ def test_rendered_numbers_come_from_the_json(name):
              "validation": lambda: f"max difference {d['reference_max_activation_diff']}",
              "mcmc": lambda: f"**{d['targets']['knee_impulse_high'][-1]['extreme']:.3f}**"}[name]()
     assert value in page
+
+
+def test_statistics_peaks_come_from_peaks_json():
+    """docs/statistics.md's peak-1 table is bench/peaks.py's output (planted: a number typed back in)."""
+    d = pages._json("peaks")
+    last = d["strides"][-1]
+    text = (DOCS / "statistics.md").read_text()
+    page = pages.render_page(text)
+    for rule in ("half_of_stance", "stance_peaks"):
+        assert f"| {last['knee'][rule]['bw']:.2f} BW | {last['knee'][rule]['t_s']:.2f} s" in page
+    assert "BW at" not in text.split("<!-- gen:statistics_peaks -->")[0].split("## Peak 1 and peak 2")[1]
+
+
+# pages another branch (fix-emg) rewrites this round; drop them from here once merged clean
+NOT_YET_CHECKED = {"emg.md", "guide/analysis.md", "guide/emg-modes.md", "limitations.md"}
+
+
+def test_no_number_is_measured_by_hand():
+    """Issue 23: every number comes from a JSON in bench/results or a test, so no page may label a
+    number "measured by hand" or "run once each" (planted: the cluster timings typed back in)."""
+    for path in DOCS.rglob("*.md"):
+        rel = path.relative_to(DOCS).as_posix()
+        if rel not in NOT_YET_CHECKED:
+            text = path.read_text().lower()
+            assert "measured by hand" not in text and "run once each" not in text, rel
 
 
 def test_architecture_names_modules_that_exist():

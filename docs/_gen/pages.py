@@ -590,6 +590,41 @@ def notebook_gallery() -> str:
     return _table(["notebook", "source"], rows) + "\n"
 
 
+# --- statistics: where peak 1 lands (bench/peaks.py) -------------------------------------------------
+
+
+def statistics_peaks() -> str:
+    """The before/after table of peak 1 on the last stride, and the per-stride summary."""
+    d = _json("peaks")
+    strides = d["strides"]
+    last = strides[-1]
+
+    def cell(rec: dict, rule: str, kind: str) -> list[str]:
+        v = rec[kind][rule]
+        return [f"{v['bw']:.2f} BW", f"{v['t_s']:.2f} s (+{v['t_s'] - rec['contact_s']:.2f} s after contact)"]
+
+    rows = [["before (maxima of each half of stance)", *cell(last, "half_of_stance", "knee"),
+             *cell(last, "half_of_stance", "hip")],
+            ["now (`stance_peaks`)", *cell(last, "stance_peaks", "knee"), *cell(last, "stance_peaks", "hip")]]
+    table = _table(["", "knee peak 1", "at", "hip peak 1", "at"], rows)
+    after = lambda rec, key: rec["knee"][key]["t_s"] - rec["contact_s"]  # noqa: E731
+    moved = [r["stride"] for r in strides if r["knee"]["half_of_stance"]["t_s"] != r["knee"]["stance_peaks"]["t_s"]]
+    new = [after(r, "stance_peaks") for r in strides]
+    grf = [r["knee"]["grf_peak1_s"] - r["contact_s"] for r in strides]
+    first, k2 = strides[0], last["knee"]["peak2"]
+    return (f"On the stride {last['start_s']:.2f}-{last['end_s']:.2f} s (foot contact at {last['contact_s']:.2f} s, "
+            f"GRF peak 1 at {last['knee']['grf_peak1_s']:.2f} s), EMG-hybrid mode:\n\n{table}\n\n"
+            f"Peak 2: knee {k2['bw']:.2f} BW at {k2['t_s']:.2f} s. On the {len(strides)} consecutive strides that "
+            f"`calibrate --strides {len(strides)}` cuts, the old rule put the knee peak 1 elsewhere than "
+            f"`stance_peaks` in strides {', '.join(map(str, moved)) or 'none'} "
+            f"(as early as +{min(after(r, 'half_of_stance') for r in strides if r['stride'] in moved):.2f} s after contact: "
+            f"the transient); `stance_peaks` puts it at +{min(new):.2f} to +{max(new):.2f} s on every stride, "
+            f"GRF peak 1 being at +{min(grf):.2f} to +{max(grf):.2f} s. The configured stride "
+            f"({first['start_s']:.2f}-{first['end_s']:.2f} s) is stride 1 (knee "
+            f"{first['knee']['stance_peaks']['bw']:.2f} BW at {first['knee']['stance_peaks']['t_s']:.2f} s by both "
+            f"rules). From {_src('peaks')} (`{d['command']}`).\n")
+
+
 # --- assembly --------------------------------------------------------------------------------------
 
 PARTS: dict[str, Callable[[], str]] = {
@@ -599,7 +634,7 @@ PARTS: dict[str, Callable[[], str]] = {
     "validation_invivo": validation_invivo, "validation_mcmc": validation_mcmc,
     "performance_solver": performance_solver, "performance_run": performance_run,
     "performance_cluster": performance_cluster, "performance_other": performance_other,
-    "notebook_gallery": notebook_gallery, "modules": modules,
+    "notebook_gallery": notebook_gallery, "modules": modules, "statistics_peaks": statistics_peaks,
 }
 
 
