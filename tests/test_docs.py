@@ -158,6 +158,19 @@ def test_statistics_peaks_come_from_peaks_json():
     assert "BW at" not in text.split("<!-- gen:statistics_peaks -->")[0].split("## Peak 1 and peak 2")[1]
 
 
+def test_data_page_agrees_with_the_code_and_getting_started():
+    """docs/guide/data.md says what a missing dataset's error says (datasets.how_to_get) and links
+    the getting-started Data section (planted: how_to_get naming `make data` again)."""
+    from mcmc_coord.datasets import how_to_get
+
+    text = (DOCS / "guide" / "data.md").read_text()
+    assert "(../getting-started.md#data)" in text
+    said = re.search(r"run (`mcmc-coord data fetch [A-Z]+`)", how_to_get())
+    assert said and said.group(1) in text and "MCMC_COORD_DATA" in how_to_get()
+    assert "`make data`" not in how_to_get() and "names `make data`" not in text and "file by file" not in text
+    assert "pooch" in text and "pooch" in (ROOT / "mcmc_coord" / "datasets.py").read_text()
+
+
 # pages another branch (fix-emg) rewrites this round; drop them from here once merged clean
 NOT_YET_CHECKED = {"emg.md", "guide/analysis.md", "guide/emg-modes.md", "limitations.md"}
 
