@@ -196,3 +196,16 @@ def test_architecture_names_modules_that_exist():
     for name in names:
         stem = name.rstrip("/")
         assert any(f == stem or f.endswith("/" + stem) for f in files), name
+
+
+def test_architecture_lists_every_module():
+    """Every module of the package and of workers/ is named (by file, not only by its folder) in the
+    "which module to touch" table, so the table cannot drift behind the code (planted: a new module)."""
+    text = (DOCS / "architecture.md").read_text()
+    table = text.split("## Which module to touch for what")[1].split("\n## ")[0]
+    names = set(re.findall(r"`([\w/]+\.py)`", table))
+    modules = [p.relative_to(ROOT / "mcmc_coord").as_posix() for p in (ROOT / "mcmc_coord").rglob("*.py")] + [
+        p.relative_to(ROOT).as_posix() for p in (ROOT / "workers").rglob("*.py")]
+    missing = [m for m in modules if not m.endswith("__init__.py")
+               and not any(m == n or m.endswith("/" + n) for n in names)]
+    assert not missing, f"add to docs/architecture.md's table: {missing}"
