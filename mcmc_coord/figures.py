@@ -2,7 +2,8 @@
 
 Conventions (tests/test_figures.py checks them on every figure the reports draw): every line is
 in a legend, and legends sit outside the data (beside or below the axes); every numeric axis says
-its unit in parentheses ("(-)" for ratios and weights); percentage changes, which span -100 % to
+its unit in parentheses ("(dimensionless)" for ratios and weights, "(count)" for steps); when
+two bands share an axes, each entry names its condition, so no legend lists one name twice; percentage changes, which span -100 % to
 thousands of per cent, go on a symmetric-log axis, so a +3000 % bar does not flatten a -18 % one.
 
 The backend is left to the caller: notebooks keep their inline one; the command line, which
@@ -21,13 +22,15 @@ COLOURS = {"unconstrained": "#303030", "emg_constrained": "#1f5fbf"}
 def band_axes(ax, pct, curves, peaks, colour="#303030", label=None, reference=0):
     """Light full band, darker 10-90 band, dashed median, reference line, lines at the GRF peaks."""
     b = band(curves, reference)
-    ax.fill_between(pct, b["min"], b["max"], color=colour, alpha=0.18, lw=0, label=f"{label or ''} all solutions".strip())
-    ax.fill_between(pct, b["p10"], b["p90"], color=colour, alpha=0.45, lw=0, label="10th-90th percentile")
-    ax.plot(pct, b["median"], "--", color=colour, lw=1.2, label="median")
+    who = f"{label} " if label else ""  # two bands on one axes: every entry says whose it is
+    ax.fill_between(pct, b["min"], b["max"], color=colour, alpha=0.18, lw=0, label=f"{who}all solutions")
+    ax.fill_between(pct, b["p10"], b["p90"], color=colour, alpha=0.45, lw=0, label=f"{who}10th-90th percentile")
+    ax.plot(pct, b["median"], "--", color=colour, lw=1.2, label=f"{who}median")
     halo = [path_effects.Stroke(linewidth=1.8, foreground="white"), path_effects.Normal()]  # visible on the band
-    ax.plot(pct, b["reference"], color=colour, lw=0.6, label="reference (all weights 1)", path_effects=halo)
+    ax.plot(pct, b["reference"], color=colour, lw=0.6, label=f"{who}reference (all weights 1)", path_effects=halo)
+    named = any(line.get_label() == "vertical GRF peaks" for line in ax.get_lines())  # the same peaks: one entry
     for k, p in enumerate(peaks):
-        ax.axvline(pct[p], color="#c0392b", lw=0.8, label="vertical GRF peaks" if k == 0 else "_peak")
+        ax.axvline(pct[p], color="#c0392b", lw=0.8, label="vertical GRF peaks" if k == 0 and not named else "_peak")
     ax.set_xlim(0, 100)
     ax.set_xlabel("stance (%)")
     return b
@@ -78,14 +81,16 @@ def radar_figure(ratios: dict[str, float], title: str = "band width ratio EMG / 
     names = list(ratios)
     values = [ratios[n] for n in names]
     angles = np.linspace(0, 2 * np.pi, len(names), endpoint=False).tolist()
-    fig = plt.figure(figsize=(4.2, 4.2))
+    fig = plt.figure(figsize=(5.6, 4.2))
     ax = fig.add_subplot(111, polar=True)
-    ax.plot(angles + angles[:1], values + values[:1], color="#1f5fbf")
+    ax.plot(angles + angles[:1], [1.0] * (len(names) + 1), "--", color="#303030", lw=0.8, label="unconstrained (1)")
+    ax.plot(angles + angles[:1], values + values[:1], color="#1f5fbf", label="EMG-constrained")
     ax.fill(angles + angles[:1], values + values[:1], color="#1f5fbf", alpha=0.25)
     ax.set_xticks(angles)
     ax.set_xticklabels(names, fontsize=8)
-    ax.set_ylim(0, max(1.0, max(values) * 1.1))
-    ax.set_ylabel("ratio (-)", labelpad=18, fontsize=8)
+    ax.set_ylim(0, max(1.1, max(values) * 1.1))
+    ax.set_ylabel("ratio (dimensionless)", labelpad=18, fontsize=8)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.05, 1.1))
     ax.set_title(title, fontsize=9)
     return fig
 
@@ -153,7 +158,7 @@ def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str,
     ax.set_xticklabels([c.rsplit("_", 1)[0] for c in columns], rotation=90, fontsize=7)
     cbar = fig.colorbar(im, ax=ax, ticks=[0, 1, 2])
     cbar.ax.set_yticklabels(["1", "10", "100"])
-    cbar.set_label("weight (-)")
+    cbar.set_label("weight (dimensionless)")
     ax.set_xlabel("muscle")
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
@@ -209,7 +214,7 @@ def subject_radar_figure(ratios: dict[str, float], joint: str = "knee",
         ax.axhline(1.0, color="#303030", ls="--", lw=0.8, label="unconstrained (reference)")
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels(names, fontsize=7, rotation=20)
-        ax.set_ylabel(f"{joint} band width ratio (-)")
+        ax.set_ylabel(f"{joint} band width ratio (dimensionless)")
         ax.set_xlabel("unit")
         fig.set_size_inches(fig.get_size_inches()[0] + 2.0, 3.2)
         legend_beside(ax)
@@ -225,7 +230,7 @@ def subject_radar_figure(ratios: dict[str, float], joint: str = "knee",
     ax.set_xticks(angles)
     ax.set_xticklabels(names, fontsize=7)
     ax.set_ylim(0, max(1.1, max(values) * 1.1))
-    ax.set_ylabel("ratio (-)", labelpad=18, fontsize=8)
+    ax.set_ylabel("ratio (dimensionless)", labelpad=18, fontsize=8)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.05, 1.1))
     ax.set_title(title or f"{joint} band width ratio EMG / unconstrained, per unit", fontsize=9)
     return fig
@@ -239,7 +244,7 @@ def trace_figure(trace: np.ndarray, adapt_steps: int, ladder_history: np.ndarray
     for c in range(trace.shape[0]):
         ax.plot(steps, trace[c], lw=0.6, alpha=0.8, label=f"chain {c}")
     ax.axvspan(0, adapt_steps, color="#cccccc", alpha=0.5, lw=0, label="ladder adapting (not in diagnostics)")
-    ax.set_xlabel("step (-)")
+    ax.set_xlabel("step (count)")
     ax.set_ylabel(label, fontsize=8)
     ax.set_title("cold chain, one line per chain", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=min(6, trace.shape[0] + 1), frameon=False)
@@ -247,8 +252,8 @@ def trace_figure(trace: np.ndarray, adapt_steps: int, ladder_history: np.ndarray
     for r, line in enumerate(history.T if history.ndim == 2 else [history]):
         bx.plot(line, lw=1.0, label=f"rung {r}")
     bx.set_yscale("log")
-    bx.set_xlabel("swap round while adapting (-)")
-    bx.set_ylabel("inverse temperature (-)")
+    bx.set_xlabel("swap round while adapting (count)")
+    bx.set_ylabel("inverse temperature (dimensionless)")
     bx.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     bx.set_title("ladder", fontsize=9)
     fig.tight_layout()

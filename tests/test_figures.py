@@ -2,27 +2,35 @@
 line has a legend entry, legends sit outside the data, numeric axes carry units, percentage
 changes are on a symmetric-log axis; the configuration is collapsed at the end of the page.
 
-The figures come from a real report of a small synthetic run (no OpenSim): ``figure_html`` is
-wrapped to keep each figure before it is rendered. Planted bugs this catches: the GRF-peak lines
-without a label (the issue's "GRF-peak lines are in no legend"), a legend placed inside the axes
-(``loc="upper left"`` over the hip band), the knee-muscle bars on a linear axis, an axis label
-without a unit, the configuration JSON written open as the page's bulk.
+The figures come from a real report of a small synthetic run (no OpenSim) in both conditions
+(EMG-constrained: the same weights with two muscles held low), so the two-condition figures (the
+reserve histograms, the knee comparison, the band-width radar) and the Table 1 section are drawn
+too: ``figure_html`` is wrapped to keep each figure before it is rendered. Lines, bars, histogram
+patches and fills are all checked against the legends. Planted bugs this catches: the GRF-peak
+lines without a label (the issue's "GRF-peak lines are in no legend"), a legend placed inside the
+axes (``loc="upper left"`` over the hip band), the knee-muscle bars on a linear axis, an axis label
+without a unit (or with "(-)", which says none), a reserve histogram without its legend, the knee
+comparison listing "10th-90th percentile" once per condition without saying whose, the
+configuration JSON written open as the page's bulk.
 """
+import dataclasses
 import re
 
 import matplotlib
+import numpy as np
 import pytest
 
 matplotlib.use("Agg")
 
 from mcmc_coord import report  # noqa: E402
+from mcmc_coord.conditions import SolverConditions  # noqa: E402
 from mcmc_coord.config import config_from_dict  # noqa: E402
 from mcmc_coord.runner import execute  # noqa: E402
 from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles  # noqa: E402
 
 from test_export import RAW, six_joint_trial, write_model  # noqa: E402
 
-UNIT = re.compile(r"\((?:BW|N|N\.m|%|-|s|samples|rad|m|BW x % stance|BW s|BW s, over the window)\)")
+UNIT = re.compile(r"\((?:BW|N|N\.m|%|dimensionless|count|s|samples|rad|m|BW x % stance|BW s|BW s, over the window)\)")
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +45,15 @@ def drawn(tmp_path_factory):
     sampled = leg_muscles(trial.muscles, "l")
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=2).draw(40))
     out = tmp_path_factory.mktemp("run")
-    execute(config_from_dict(RAW, "synthetic"), trial, weights, out, condition="unconstrained",
-            sampler_info={"name": "iid"})
+    cfg = config_from_dict(RAW, "synthetic")
+    execute(cfg, trial, weights, out, condition="unconstrained", sampler_info={"name": "iid"})
+    # the same weights under EMG-like bounds (two muscles of the analysed leg held low), so the
+    # two-condition figures are drawn: reserve histograms, the knee comparison, Table 1's section
+    lb = np.zeros((trial.n_frames, trial.n_muscles))
+    ub = np.ones_like(lb)
+    ub[:, [trial.muscles.index(m) for m in sampled[:2]]] = 0.05
+    execute(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition="emg_constrained")), trial, weights,
+            out, condition="emg_constrained", sampler_info={"name": "iid"}, conditions=SolverConditions(bounds=(lb, ub)))
     kept = []
     original = report.figure_html
 
@@ -67,6 +82,10 @@ def _axes_facts(ax) -> dict:
         "colorbar": ax.get_label() == "<colorbar>",
         "polar": ax.name == "polar",
         "lines": [ln.get_label() for ln in ax.get_lines() if ln.get_gid() != "boxplot" and ln.get_visible()],
+        # bars (their container carries the label), histograms (the first patch does), fills
+        "artists": [a.get_label() for a in [*ax.containers, *ax.patches, *ax.collections]
+                    if a.get_label() and not a.get_label().startswith("_")],
+        "fills": [type(a).__name__ + ":" + a.get_label() for a in ax.collections],
         "legend": [t.get_text() for t in legend.get_texts()] if legend else [],
         "legend_box": legend.get_window_extent() if legend else None,
         "box": ax.get_window_extent(),
@@ -84,7 +103,8 @@ def test_every_line_has_a_legend_entry_outside_the_data(drawn):
             if facts["colorbar"]:
                 continue
             entries = set(facts["legend"]) | set(figure_texts)
-            unlisted = [lab for lab in facts["lines"] if not lab.startswith("_") and lab not in entries]
+            unlisted = [lab for lab in facts["lines"] + facts["artists"] if not lab.startswith("_") and lab not in entries]
+            assert len(facts["legend"]) == len(set(facts["legend"])), (name, facts["title"], "an entry twice", facts["legend"])
             hidden = [lab for lab in facts["lines"] if lab.startswith("_") and lab != "_peak"]
             assert not unlisted and not hidden, (name, facts["title"], unlisted, hidden)
             if facts["legend_box"] is not None and not facts["polar"]:
@@ -126,3 +146,11 @@ def test_configuration_is_collapsed_at_the_end(drawn):
     # statistic's, and it says it is over the window (another statistic, not a unit mix-up)
     assert "BW x % stance" in page
     assert page.count("BW s") == page.count("BW s, over the window") and "BW·s" not in page
+
+
+def test_both_conditions_are_drawn(drawn):
+    kept, page = drawn
+    names = {name for name, *_ in kept}
+    assert {"synthetic_reserves", "synthetic_knee_comparison", "synthetic_bandwidth_ratio"} <= names, names
+    assert {"synthetic_unconstrained_bands", "synthetic_emg_constrained_bands"} <= names, names
+    assert "Table 1" in page  # the seed's Table 1 section, which needs both conditions
