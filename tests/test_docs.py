@@ -65,8 +65,19 @@ def test_readme_command_list_is_the_cli():
 
 
 def test_readme_links_exist():
-    for target in re.findall(r"\]\(((?:docs|notebooks)/[^)#]*)", README):
+    targets = re.findall(r"\]\(((?:docs|notebooks)/[^)#]*)", README)
+    for target in targets:
         assert (ROOT / target).exists(), target
+    for page in ("reliability", "emg", "statistics", "cluster", "getting-started", "performance-notes"):
+        assert f"docs/{page}.md" in targets, page  # the Documentation list reaches every top-level page
+
+
+def test_readme_reliability_section_says_what_is_and_is_not_checked():
+    start = re.search(r"^## Reliability\s*$", README, re.M)
+    assert start, "no Reliability section"
+    section = README[start.end():].split("\n## ")[0]
+    assert "(docs/reliability.md)" in section and "Not checked" in section
+    assert 3 <= len(section.strip().splitlines()) <= 6
 
 
 def _nav_paths(node) -> list[str]:
@@ -92,7 +103,8 @@ def test_every_nav_page_exists():
 def test_every_marker_renders():
     marked = pages.pages_with_markers()
     assert {p.relative_to(DOCS).as_posix() for p in marked} >= {
-        "reference/configuration.md", "reference/cli.md", "reference/run-folder.md", "validation.md", "performance.md"}
+        "reference/configuration.md", "reference/cli.md", "reference/run-folder.md", "validation.md", "performance.md",
+        "statistics.md"}
     for path in marked:
         out = pages.render_page(path.read_text())
         assert "<!-- gen:" not in out, path
@@ -135,6 +147,44 @@ def test_rendered_numbers_come_from_the_json(name):
     assert value in page
 
 
+def test_statistics_peaks_come_from_peaks_json():
+    """docs/statistics.md's peak-1 table is bench/peaks.py's output (planted: a number typed back in)."""
+    d = pages._json("peaks")
+    last = d["strides"][-1]
+    text = (DOCS / "statistics.md").read_text()
+    page = pages.render_page(text)
+    for rule in ("half_of_stance", "stance_peaks"):
+        assert f"| {last['knee'][rule]['bw']:.2f} BW | {last['knee'][rule]['t_s']:.2f} s" in page
+    assert "BW at" not in text.split("<!-- gen:statistics_peaks -->")[0].split("## Peak 1 and peak 2")[1]
+
+
+def test_data_page_agrees_with_the_code_and_getting_started():
+    """docs/guide/data.md says what a missing dataset's error says (datasets.how_to_get) and links
+    the getting-started Data section (planted: how_to_get naming `make data` again)."""
+    from mcmc_coord.datasets import how_to_get
+
+    text = (DOCS / "guide" / "data.md").read_text()
+    assert "(../getting-started.md#data)" in text
+    said = re.search(r"run (`mcmc-coord data fetch [A-Z]+`)", how_to_get())
+    assert said and said.group(1) in text and "MCMC_COORD_DATA" in how_to_get()
+    assert "`make data`" not in how_to_get() and "names `make data`" not in text and "file by file" not in text
+    assert "pooch" in text and "pooch" in (ROOT / "mcmc_coord" / "datasets.py").read_text()
+
+
+# pages another branch (fix-emg) rewrites this round; drop them from here once merged clean
+NOT_YET_CHECKED: set[str] = set()  # pages still allowed to quote a hand-measured number: none
+
+
+def test_no_number_is_measured_by_hand():
+    """Issue 23: every number comes from a JSON in bench/results or a test, so no page may label a
+    number "measured by hand" or "run once each" (planted: the cluster timings typed back in)."""
+    for path in DOCS.rglob("*.md"):
+        rel = path.relative_to(DOCS).as_posix()
+        if rel not in NOT_YET_CHECKED:
+            text = path.read_text().lower()
+            assert "measured by hand" not in text and "run once each" not in text, rel
+
+
 def test_architecture_names_modules_that_exist():
     """The hand-written "which module to touch" table names only files and folders the code has."""
     text = (DOCS / "architecture.md").read_text()
@@ -174,3 +224,16 @@ def test_emg_headline_numbers_come_from_the_json():
                  f"p = {before['p']:.1e}, r = " + f"{before['effect_size']:+.3f}".replace("-", "−")]  # the page's minus
     missing = [e for e in expected if e not in page]
     assert not missing, missing
+
+
+def test_architecture_lists_every_module():
+    """Every module of the package and of workers/ is named (by file, not only by its folder) in the
+    "which module to touch" table, so the table cannot drift behind the code (planted: a new module)."""
+    text = (DOCS / "architecture.md").read_text()
+    table = text.split("## Which module to touch for what")[1].split("\n## ")[0]
+    names = set(re.findall(r"`([\w/]+\.py)`", table))
+    modules = [p.relative_to(ROOT / "mcmc_coord").as_posix() for p in (ROOT / "mcmc_coord").rglob("*.py")] + [
+        p.relative_to(ROOT).as_posix() for p in (ROOT / "workers").rglob("*.py")]
+    missing = [m for m in modules if not m.endswith("__init__.py")
+               and not any(m == n or m.endswith("/" + n) for n in names)]
+    assert not missing, f"add to docs/architecture.md's table: {missing}"
