@@ -63,7 +63,9 @@ def main(argv=None) -> None:
         print("; ".join(cells))
         strides.append(record)
     args.out.write_text(json.dumps({"command": "python bench/peaks.py", "config": Path(args.config).name,
-                                    "mode": "emg_hybrid", "peak_window": PEAK_WINDOW, "strides": strides},
+                                    "mode": "emg_hybrid",
+                                    "emg": "the file's EMG, unscaled (the peak windows are the point, not the loads)",
+                                    "peak_window": PEAK_WINDOW, "strides": strides},
                                    indent=1) + "\n")
     print(f"wrote {args.out}")
 
