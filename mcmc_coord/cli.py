@@ -8,6 +8,7 @@ when the same command is given again.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -621,6 +622,9 @@ def main(argv=None) -> int:
     except McmcCoordError as exc:
         _error(f"mcmc-coord {args.command}: error: {exc}")
         return 2
+    except BrokenPipeError:  # `mcmc-coord configs list | head`: the reader left, nothing is wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+        return 141
     except OSError as exc:  # unreadable input, read-only or full output folder: the user's to fix
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         _error(f"mcmc-coord {args.command}: error: {exc.strerror or exc}{where}")

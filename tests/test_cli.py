@@ -154,3 +154,21 @@ def test_api_functions_survive_imports_of_same_named_submodules():
     assert callable(mc.diagnose) and mc.diagnose.__module__ == "mcmc_coord.api"
     assert callable(mc.modes) and mc.modes.__module__ == "mcmc_coord.api"
     assert set(mc.__all__) >= {"load_config", "prepare", "run", "open_run", "diagnose", "calibrate", "modes"}
+
+
+def test_a_reader_that_leaves_early_is_no_error(capsys, monkeypatch):
+    """`mcmc-coord configs list | head -1`: the pipe closes under the writer; that is the reader's
+    choice, not an error line (planted bug caught: BrokenPipeError reported as an OSError)."""
+    import io
+    import os
+
+    class Closed(io.StringIO):
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def fileno(self):  # the handler points the descriptor at /dev/null
+            return os.open(os.devnull, os.O_WRONLY)
+
+    monkeypatch.setattr("sys.stdout", Closed())
+    assert main(["configs", "list"]) == 141
+    assert "error" not in capsys.readouterr().err
