@@ -118,17 +118,9 @@ def read_storage(path: str | Path) -> Table:
     return Table(values[:, 0].copy(), tuple(labels[1:]), values[:, 1:].copy(), in_degrees, str(path), header)
 
 
-def read_csv_table(path: str | Path, time_column: str = "time") -> Table:
-    """Read a CSV with a header row and a time (or percent-of-cycle) column."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataFileError(f"file not found: {path}")
-    rows = list(csv.reader(io.StringIO(_read_text(path))))
-    if len(rows) < 2:
-        raise DataFileError(f"{path}: needs a header row and at least one data row")
-    labels = [r.strip() for r in rows[0]]
-    if time_column not in labels:
-        raise DataFileError(f"{path}: no '{time_column}' column (columns: {', '.join(labels)})")
+def csv_numbers(path, rows: list[list[str]], labels: list[str]) -> tuple[list[int], np.ndarray]:
+    """The non-empty data rows of a CSV (``rows[0]`` is the header ``labels``): their line numbers
+    and values; a ragged row or a text cell is a ``DataFileError`` naming the line and column."""
     numbers = [i + 1 for i, row in enumerate(rows) if i > 0 and row]
     values = np.zeros((len(numbers), len(labels)))
     for r, n in enumerate(numbers):
@@ -140,6 +132,21 @@ def read_csv_table(path: str | Path, time_column: str = "time") -> Table:
                 values[r, j] = float(cell)
             except ValueError:
                 raise DataFileError(f"{path}: line {n}, column '{labels[j]}': {cell!r} is not a number") from None
+    return numbers, values
+
+
+def read_csv_table(path: str | Path, time_column: str = "time") -> Table:
+    """Read a CSV with a header row and a time (or percent-of-cycle) column."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataFileError(f"file not found: {path}")
+    rows = list(csv.reader(io.StringIO(_read_text(path))))
+    if len(rows) < 2:
+        raise DataFileError(f"{path}: needs a header row and at least one data row")
+    labels = [r.strip() for r in rows[0]]
+    if time_column not in labels:
+        raise DataFileError(f"{path}: no '{time_column}' column (columns: {', '.join(labels)})")
+    numbers, values = csv_numbers(path, rows, labels)
     t = labels.index(time_column)
     check_time(values[:, t], str(path), numbers, time_column)
     keep = [j for j in range(len(labels)) if j != t]

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SamplerError
-from .formats import DataFileError, read_mat
+from .formats import DataFileError, csv_numbers, read_mat
 from .trial import leg_muscles  # noqa: F401  (the samplers' muscles: one leg)
 
 
@@ -99,16 +99,7 @@ def _csv_weights(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:
     if not table:
         raise DataFileError(f"{path}: empty weight file (expected a header row of muscle names, then rows)")
     header = [h.strip() for h in table[0]]
-    rows = [(n + 1, r) for n, r in enumerate(table) if n > 0 and r]
-    body = np.zeros((len(rows), len(header)))
-    for i, (line, r) in enumerate(rows):
-        if len(r) != len(header):
-            raise DataFileError(f"{path}: line {line} has {len(r)} cells, the header {len(header)}")
-        for j, cell in enumerate(r):
-            try:
-                body[i, j] = float(cell)
-            except ValueError:
-                raise DataFileError(f"{path}: line {line}, column '{header[j]}': {cell!r} is not a number") from None
+    _, body = csv_numbers(path, table, header)
     if header and header[0] == "sample":
         header, body = header[1:], body[:, 1:]
     return body, tuple(h[2:] if h.startswith("w_") else h for h in header)
