@@ -12,10 +12,11 @@ A run is flagged when R-hat > ``RHAT_MAX`` or bulk ESS < ``ESS_MIN`` (``chain_wa
 """
 from __future__ import annotations
 
+import dataclasses
 
 import numpy as np
 
-from .feasibility import Threshold, leg_coordinates, resolve_threshold
+from .feasibility import FLOOR_NM, Threshold, leg_coordinates, resolve_threshold
 
 
 def _autocov(x: np.ndarray) -> np.ndarray:
@@ -209,7 +210,11 @@ def run_threshold(run, trial, condition: str, setting) -> tuple[Threshold, float
     unconstrained = None
     if condition != "unconstrained" and RunLayout(run).diagnostics(trial.name, "unconstrained").is_file():
         unconstrained = float(leg_reserve_per_solution(run, trial, "unconstrained")[0].max())
-    return resolve_threshold(setting, unconstrained), unconstrained
+    threshold = resolve_threshold(setting, unconstrained)
+    if setting == "auto" and condition == "unconstrained":  # the run "auto" derives from: its floor
+        threshold = dataclasses.replace(threshold, how=f"{FLOOR_NM:g} N.m (auto: the floor, as this is the "
+                                        "unconstrained run the other conditions' threshold comes from)")
+    return threshold, unconstrained
 
 
 def reserve_load(trial, table, threshold: Threshold) -> dict:
