@@ -68,7 +68,7 @@ def reserve_figure(per_solution: dict[str, np.ndarray], threshold: float | None)
 
 def feasibility_section(run: Path, trial: str, loaded: dict, setting="auto", files=None) -> tuple[str, str, dict]:
     """(banner HTML, section HTML, numbers) of ``trial``'s conditions in ``loaded`` (condition -> Bands)."""
-    from .report import figure_html, html_table
+    from .report_html import figure_html, html_table
 
     with_reserves = {c: b for c, b in loaded.items() if b.reserve is not None}
     if not with_reserves:

@@ -22,7 +22,7 @@ import pytest
 
 matplotlib.use("Agg")
 
-from mcmc_coord import report  # noqa: E402
+from mcmc_coord import report, report_html  # noqa: E402
 from mcmc_coord.conditions import SolverConditions  # noqa: E402
 from mcmc_coord.config import config_from_dict  # noqa: E402
 from mcmc_coord.runner import execute  # noqa: E402
@@ -63,6 +63,7 @@ def drawn(tmp_path_factory):
         return original(fig, files, name)
 
     mp.setattr(report, "figure_html", keep)
+    mp.setattr(report_html, "figure_html", keep)  # the reserve section takes it from there
     try:
         page = report.build(out).read_text()
     finally:
