@@ -242,15 +242,21 @@ def model_coordinate_joints(model_path: Path) -> dict[str, str]:
     return out
 
 
+def read_model_facts(config: dict, read) -> tuple[dict, Path | None, list[str]]:
+    """``read(model path)`` of the run's model, the path, and a note when the model cannot be
+    read (the export then falls back to generic labels rather than failing)."""
+    path = None
+    try:
+        path = model_path(config)
+        return (read(path) if path is not None else {}), path, []
+    except (OSError, ET.ParseError, ConfigError) as exc:
+        return {}, path, [f"model {path} could not be read ({exc.__class__.__name__})"]
+
+
 def coordinate_labels(coordinates: list[str], config: dict) -> tuple[list[str], list[str]]:
     """``/jointset/<joint>/<coordinate>/value`` state names of the coordinates, and notes. Without
     the model the bare coordinate names are written (OpenSim's pre-4.0 column naming) with a note."""
-    joints, notes, path = {}, [], None
-    try:
-        path = model_path(config)
-        joints = model_coordinate_joints(path) if path is not None else {}
-    except (OSError, ET.ParseError, ConfigError) as exc:
-        notes.append(f"model {path} could not be read ({exc.__class__.__name__})")
+    joints, path, notes = read_model_facts(config, model_coordinate_joints)
     missing = [c for c in coordinates if c not in joints]
     if missing:
         notes.append(f"joints of coordinate(s) {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''} not "
@@ -296,12 +302,7 @@ def reaction_prefixes(joints: list[str], config: dict) -> tuple[dict[str, str], 
     """
     reactions = config.get("reactions", {})
     on, expressed = reactions.get("on", "child"), reactions.get("expressed_in", "child")
-    bodies, notes, path = {}, [], None
-    try:
-        path = model_path(config)
-        bodies = model_joint_bodies(path) if path is not None else {}
-    except (OSError, ET.ParseError, ConfigError) as exc:
-        notes.append(f"model {path} could not be read ({exc.__class__.__name__})")
+    bodies, path, notes = read_model_facts(config, model_joint_bodies)
     missing = [j for j in joints if j not in bodies]
     if missing:
         notes.append(f"body names of {', '.join(missing)} not found (model: {path or 'no data root'}); "
