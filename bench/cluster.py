@@ -36,7 +36,7 @@ RESULTS = ROOT / "bench" / "results"
 sys.path.insert(0, str(ROOT))
 
 TARGET_RATIO = 1.8
-#: as in the batch-job prologue (workers/cluster.py): the nanny's malloc settings slow the solver
+#: as in the batch-job prologue (mcmc_coord/cluster.py): the nanny's malloc settings slow the solver
 WORKER_ENV = {"MALLOC_MMAP_THRESHOLD_": str(16 * 2**20)}
 
 
@@ -99,8 +99,8 @@ class ChunkClock:
 
 
 def measure(cfg, n: int, cache: Path | None, work: Path) -> dict:
-    from mcmc_coord.pipeline import run_config
-    from workers.cluster import ClusterSpec, open_executor
+    from mcmc_coord.workflows.run import run_config
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     folder = Path(tempfile.mkdtemp(prefix=f"cluster-{n}-", dir=work))
     try:

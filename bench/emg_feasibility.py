@@ -42,7 +42,7 @@ def moco() -> dict:
     import numpy as np
 
     import mcmc_coord as mc
-    from mcmc_coord.analysis.curves import joint_for
+    from mcmc_coord.curves import joint_for
     from mcmc_coord.conditions import solver_conditions
     from mcmc_coord.emg_scale import resolve_scales
     from mcmc_coord.solve import simulate

@@ -49,7 +49,7 @@ def tempering_settings(args) -> dict:
 
 
 def run_one(cfg, out: Path, executor) -> tuple[dict, float]:
-    from mcmc_coord.pipeline import run_config
+    from mcmc_coord.workflows.run import run_config
 
     t0 = time.perf_counter()
     summary = run_config(cfg, out, executor, cache=_cache(), log=lambda m: None)
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
 
     from bench.run import machine
     from mcmc_coord.config import load_config
-    from workers.cluster import ClusterSpec, open_executor
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     base = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")
     t_all = time.perf_counter()

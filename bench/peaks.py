@@ -1,6 +1,6 @@
 """Where peak 1 lands: `python bench/peaks.py [--strides 6]` -> bench/results/peaks.json; prints, per stride of the Uhlrich
 recording, the EMG-hybrid knee and hip peak 1 by the former rule (maximum of the first half of
-stance) and by ``analysis.curves.stance_peaks`` (maximum within +-10 % of stance around the first
+stance) and by ``curves.stance_peaks`` (maximum within +-10 % of stance around the first
 vertical-GRF peak), as seconds after foot contact.
 
 The strides are the ones ``mcmc-coord calibrate --strides N`` cuts (``strides.stride_configs``);
@@ -22,11 +22,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> None:
-    from mcmc_coord.analysis.curves import PEAK_WINDOW, joint_for, stance_frames, stance_peaks
+    from mcmc_coord.curves import PEAK_WINDOW, joint_for, stance_frames, stance_peaks
     from mcmc_coord.config import load_config
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.emg import emg_targets_for
-    from mcmc_coord.modes import run_mode
+    from mcmc_coord.emg_modes import run_mode
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.strides import stride_configs
 

@@ -276,7 +276,7 @@ def bench_withheld() -> dict:
 def bench_diagnose() -> dict:
     """diagnose on one trial (GC5 ss1, in-vivo knee force) with the full effect library."""
     from mcmc_coord.datasets import CONFIG_DIR
-    from mcmc_coord.diagnose.workflow import find_configs, run_diagnosis
+    from mcmc_coord.workflows.diagnose import find_configs, run_diagnosis
 
     cfgs = find_configs("bicer2022_gc5", "GC5_ss1", CONFIG_DIR)
     run_diagnosis(cfgs, "eTibia_data.mat", mc_samples=10, log=lambda m: None)  # prepare the trial (and rigid variant)
@@ -312,7 +312,7 @@ def invivo_summary(res: dict, wall_s: float | None = None) -> dict:
 def bench_invivo() -> dict:
     """``diagnose`` on the five GC5 trials against the in-vivo knee force (leave-one-trial-out)."""
     from mcmc_coord.datasets import CONFIG_DIR
-    from mcmc_coord.diagnose.workflow import find_configs, run_diagnosis
+    from mcmc_coord.workflows.diagnose import find_configs, run_diagnosis
 
     cfgs = find_configs("bicer2022_gc5", "all", CONFIG_DIR)
     t0 = time.perf_counter()

@@ -33,8 +33,8 @@ TARGETS = {"family_right_pct": 90.0, "strength_magnitude_error": 0.1, "exponent_
 
 
 def run_case(case, cfg, trial, out_dir: Path, mc_samples: int, cache: Path, penalty: bool = True) -> dict:
-    from mcmc_coord.diagnose.effects import common_groups, library
-    from mcmc_coord.diagnose.workflow import run_diagnosis
+    from mcmc_coord.diagnosis.effects import common_groups, library
+    from mcmc_coord.workflows.diagnose import run_diagnosis
     from mcmc_coord.opensim_io.withheld import generate
 
     t0 = time.perf_counter()

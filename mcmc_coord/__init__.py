@@ -17,16 +17,35 @@ The public API (``help(mcmc_coord.run)`` and so on)::
 Importing the package imports neither OpenSim nor dask; the workflows load them when they need
 them (prepare: OpenSim; run with a cluster: dask).
 """
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: F401  (re-exported, listed in __all__)
 
-# The subpackage ``diagnose`` and the module ``modes`` share their names with API functions.
-# Import them first: the import system binds a submodule to its parent's attribute only on its
-# first import, so the functions bound below stay what ``mcmc_coord.diagnose`` / ``.modes`` mean
-# however the submodules are imported later (planted bug: ``mc.diagnose`` turning into a module).
-from . import diagnose as _diagnose_package, modes as _modes_module  # noqa: E402, F401
-from .api import Diagnosis, calibrate, cohort, diagnose, load_config, modes, prepare, run  # noqa: E402
-from .run_folder import Run, open_run  # noqa: E402
-from .solve import SOProblem, SOSolution, simulate, solve  # noqa: E402
+# ``solve`` names both the subpackage and its function. The import system binds a subpackage to
+# its parent's attribute on the subpackage's first import only, so importing it here, once, and
+# binding the function after keeps ``mcmc_coord.solve`` the function however ``mcmc_coord.solve.*``
+# is imported later. The subpackage loads numpy only (its QP backend loads when a QP is solved).
+from .solve import SOProblem, SOSolution, simulate, solve  # noqa: F401  (re-exported)
 
-__all__ = ["Diagnosis", "Run", "SOProblem", "SOSolution", "__version__", "calibrate", "cohort", "diagnose",
-           "load_config", "modes", "open_run", "prepare", "run", "simulate", "solve"]
+#: the public names and the module each comes from; loaded on first use (PEP 562), so that
+#: ``import mcmc_coord`` stays cheap: no scipy, pyarrow, osqp, dask or OpenSim until a function
+#: that needs them runs.
+_PUBLIC = {
+    "Diagnosis": "api", "calibrate": "api", "cohort": "api", "diagnose": "api", "load_config": "api",
+    "modes": "api", "prepare": "api", "run": "api",
+    "Run": "run_folder", "open_run": "run_folder",
+}
+
+__all__ = sorted([*_PUBLIC, "SOProblem", "SOSolution", "__version__", "simulate", "solve"])
+
+
+def __getattr__(name: str):
+    if name not in _PUBLIC:
+        raise AttributeError(f"module 'mcmc_coord' has no attribute {name!r}")
+    from importlib import import_module
+
+    value = getattr(import_module(f".{_PUBLIC[name]}", __name__), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__():
+    return __all__

@@ -85,11 +85,11 @@ def _local_processes(spec) -> bool:
 @contextlib.contextmanager
 def _executor(executor, log):
     """An open executor from ``"inline"``, ``"local"``, a scheduler address, a
-    ``workers.cluster.ClusterSpec``, or an executor already open (anything with ``bind``)."""
+    ``mcmc_coord.cluster.ClusterSpec``, or an executor already open (anything with ``bind``)."""
     if hasattr(executor, "bind"):
         yield executor
         return
-    from workers.cluster import ClusterSpec, open_executor
+    from .cluster import ClusterSpec, open_executor
 
     if isinstance(executor, ClusterSpec):
         spec = executor
@@ -119,7 +119,7 @@ def run(config: RunConfig | str | Path, out: str | Path | None = None, *, execut
     log: a callable for progress lines (``print``); verbose: also log each OpenSim step of prepare.
     """
     from .datasets import dataset_dir
-    from .pipeline import run_config
+    from .workflows.run import run_config
 
     if out is not None and not str(out).strip():
         raise ConfigError("the run folder (out) must not be empty (an unset variable?); give a path")
@@ -155,7 +155,7 @@ class Diagnosis:
         return self.result["where"]
 
     def report(self, out: str | Path) -> Path:
-        from .diagnose.report import build_diagnosis
+        from .report.diagnosis import build_diagnosis
 
         return build_diagnosis(self.result, Path(out))
 
@@ -168,7 +168,7 @@ def diagnosis_configs(dataset: str, trials: str | list[str] = "all", strides: in
     """The shipped configurations of a dataset's trials (``"all"``: every one), or one trial cut
     into ``strides`` consecutive stances."""
     from .datasets import CONFIG_DIR
-    from .diagnose.workflow import find_configs
+    from .workflows.diagnose import find_configs
     from .strides import stride_configs
 
     cfgs = []
@@ -190,7 +190,7 @@ def diagnose(dataset: str, trials: str | list[str] = "all", measured: str | list
     measured: one file for all trials (``{trial}`` is replaced by each trial's name), one per
     trial, or ``"emg"`` (the configuration's EMG). Files are recognised by content: eTibia
     ``.mat``, an OpenSim JointReaction storage, or a curve (``FILE:knee=COLUMN``)."""
-    from .diagnose.workflow import run_diagnosis
+    from .workflows.diagnose import run_diagnosis
 
     cfgs = diagnosis_configs(dataset, trials, strides, configs)
     if isinstance(measured, list) and len(measured) == 1:
@@ -217,7 +217,7 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
 def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None):
     """EMG-driven, -hybrid, -assisted and static optimisation on one trial, with moment and EMG
     R^2/RMSE: a ``modes.ModesReport``."""
-    from .modes import modes_for_config
+    from .emg_modes import modes_for_config
 
     return modes_for_config(_config(config), cache=cache, log=log)
 

@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from .analysis.curves import joint_for, stance_peaks
+from .curves import joint_for, stance_peaks
 from .contact import joint_loads
 from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
-from .modes import emg_assisted, emg_driven, emg_hybrid
+from .emg_modes import emg_assisted, emg_driven, emg_hybrid
 from .solve.variants import LengthTables
 from .trial import PreparedTrial
 
@@ -339,7 +339,7 @@ def _held_out_metrics(before: list[PreparedTrial], after: list[PreparedTrial], t
                       result: CalibrationResult, before_dyn: ActivationDynamics | None = None,
                       configured: ActivationDynamics | None = None, kw: dict | None = None) -> dict:
     """Every mode on each held-out stride, with the initial and the calibrated parameters."""
-    from .modes import MODES, mode_metrics, run_mode
+    from .emg_modes import MODES, mode_metrics, run_mode
 
     kw = kw or {}
     factors = np.ones(before[0].n_muscles)
@@ -362,10 +362,10 @@ def held_out_statistics(held_out: dict, jcf_joint: str, leg: str) -> dict:
     calibration (before / after) a one-way RM-ANOVA across the modes, and per mode across the
     calibrations, of the hip flexion moment R^2 (1 - SS_res/SS_tot) and the contact-force peaks 1
     and 2 (BW) of the analysed ``jcf_joint``; Bonferroni post-hoc tests where p < 0.05. The units
-    are strides of one person: the tests are about that person's strides, and ``analysis.stats``
+    are strides of one person: the tests are about that person's strides, and ``stats``
     refuses them below 5 strides and flags differences within the numerical noise."""
-    from .analysis.stats import MIN_UNITS, rm_anova_with_posthoc
-    from .modes import MODES
+    from .stats import MIN_UNITS, rm_anova_with_posthoc
+    from .emg_modes import MODES
 
     strides = list(held_out)
     first = held_out[strides[0]][MODES[0]]["before"]

@@ -214,7 +214,7 @@ def _contact_arguments(sp) -> None:
 
 def cmd_run(args) -> int:
     """``mcmc-coord run``: ``api.run`` with the command line's overrides and cluster; prints the results folder."""
-    from workers.cluster import ClusterSpec, print_job_script_if_dry_run
+    from .cluster import ClusterSpec, print_job_script_if_dry_run
 
     from . import api
 
@@ -262,7 +262,7 @@ def _check_workers(args) -> None:
 def cmd_report(args) -> int:
     """``mcmc-coord report``: ``report.build`` of a run folder; prints the HTML path."""
     _headless()
-    from .report import build
+    from .report.run import build
 
     out = build(args.run, args.out, log=_log)  # a damaged chunk is an error, an unfinished run a warning
     _log(f"report written: {out} (numbers in {out.with_suffix('.json')})")
@@ -273,7 +273,7 @@ def cmd_report(args) -> int:
 def cmd_cohort(args) -> int:
     """``mcmc-coord cohort``: ``api.cohort``; prints the cohort page."""
     _headless()
-    from workers.cluster import ClusterSpec, print_job_script_if_dry_run
+    from .cluster import ClusterSpec, print_job_script_if_dry_run
 
     from . import api
 
@@ -336,7 +336,7 @@ def cmd_diagnose(args) -> int:
     import json
 
     from .datasets import CONFIG_DIR
-    from .diagnose.workflow import find_configs, run_diagnosis
+    from .workflows.diagnose import find_configs, run_diagnosis
     from .strides import stride_configs
 
     cfgs = []
@@ -363,7 +363,7 @@ def cmd_diagnose(args) -> int:
     if args.json:
         write_text_atomic(args.json, text)
     if args.report:
-        from .diagnose.report import build_diagnosis
+        from .report.diagnosis import build_diagnosis
 
         build_diagnosis(result, Path(args.report))
         _log(f"report: {args.report}")
@@ -458,7 +458,7 @@ def _subcommand(sub, name: str, help: str, func) -> argparse.ArgumentParser:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``mcmc-coord`` argument parser (every option with its unit, default and an example)."""
-    from workers.cluster import add_cluster_arguments
+    from .cluster import add_cluster_arguments
 
     p = _Parser(prog="mcmc-coord", description=__doc__.replace("``", ""), formatter_class=_Formatter,
                                 epilog="'mcmc-coord COMMAND --help' describes each command.")
@@ -495,7 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="samples per task and per Parquet file (default: run.chunk_size, 500)")
     pr.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     _contact_arguments(pr)
-    add_cluster_arguments(pr)  # --scheduler, --workers, --cluster slurm|pbs, --jobs, ... (workers/cluster.py)
+    add_cluster_arguments(pr)  # --scheduler, --workers, --cluster slurm|pbs, --jobs, ... (mcmc_coord/cluster.py)
     pr.add_argument("--out", type=_path, help="run folder; the same folder again resumes (default: runs/<config name>)")
     pr.add_argument("--cache", type=_path, help=CACHE_HELP)
     pr.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step of prepare")

@@ -89,7 +89,7 @@ def objective_contact(cfg: RunConfig, trial):
     c = cfg.objective.contact
     if not c.alpha > 0:
         return None
-    from .analysis.curves import joint_for
+    from .curves import joint_for
     from .solve import ContactTerm
 
     return ContactTerm(joint_for(trial.joints, c.joint, trial.leg), c.form, c.alpha)

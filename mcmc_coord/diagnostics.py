@@ -167,7 +167,7 @@ def reserve_columns(trial) -> list[str]:
 
 
 def knee_column(trial) -> str:
-    from .analysis.curves import joint_for
+    from .curves import joint_for
 
     return f"jcf_{joint_for(trial.joints, 'knee', trial.leg)}_res"
 
@@ -239,7 +239,7 @@ def reserve_load(trial, table, threshold: Threshold) -> dict:
 
 def knee_statistics(trial, table) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per sample the analysed knee's peak (BW) and impulse (BW s), and its (S, F) curves in BW."""
-    from .analysis.curves import impulse
+    from .curves import impulse
 
     samples, frames = table["sample"].to_numpy(), table["frame"].to_numpy()
     curves = np.zeros((samples.max() + 1, frames.max() + 1))
@@ -269,7 +269,7 @@ def run_diagnostics(run, trial, condition: str, threshold: Threshold, draws=None
 
 def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, threshold: Threshold, draws=None) -> dict:
     """``run_diagnostics``' content from the run's knee statistics, curves and ``diagnostic_table``."""
-    from .analysis.curves import joint_for
+    from .curves import joint_for
 
     out = {"trial": trial.name, "condition": condition, "samples": int(curves.shape[0]),
            "joint": joint_for(trial.joints, "knee", trial.leg), "warnings": []}

@@ -38,7 +38,7 @@ import pyarrow.compute as pc
 
 from .analysis.bands import trial_info
 from .atomic import atomic_output
-from .analysis.curves import joint_for, peak
+from .curves import joint_for, peak
 from .errors import ConfigError, DataFileError
 from .formats import exact_text, write_storage
 from .store import (check_run, chunk_records, pick_pair, read_chunk_file, read_manifest, read_results, read_weights,
@@ -111,7 +111,7 @@ def knee_peaks(run: Path, trial: str, condition: str, info: dict) -> tuple[str, 
     """(knee joint, sample numbers (S,), peak resultant knee force over the window frames (S,) in BW).
 
     The statistic is the diagnostics' and the tempered targets' ``knee_peak`` (the analysed leg's
-    knee, ``analysis.curves.peak`` over every frame of the window), not the report's "extreme
+    knee, ``curves.peak`` over every frame of the window), not the report's "extreme
     strategies", which rank by impulse over the normalised stance.
     """
     knee = joint_for(info["joints"], "knee", info["leg"])

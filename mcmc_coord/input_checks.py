@@ -57,7 +57,7 @@ def check_reaction_joints(joints: tuple[str, ...], leg: str, model_joints: set[s
     """``reactions.joints`` (when given) name joints of the model, among them one knee of the
     analysed leg: the run's diagnostics, bands and exports read that knee, and found missing after
     prepare the run would fail with half a folder written."""
-    from .analysis.curves import joint_for
+    from .curves import joint_for
     from .errors import ConfigError
 
     if not joints:

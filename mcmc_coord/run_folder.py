@@ -111,7 +111,7 @@ class Run:
 
     def report(self, out: Path | None = None, log=None) -> Path:
         """Write the HTML report (default ``RUN/report.html``) and its figures; returns its path."""
-        from .report import build
+        from .report.run import build
 
         return build(self.path, out, log=log)
 

@@ -154,7 +154,7 @@ class TargetStatistic:
 
     def from_curves(self, curves: dict[str, np.ndarray]) -> np.ndarray:
         """(S,) statistic from {column: (S, F) N}."""
-        from .analysis.curves import impulse, peak
+        from .curves import impulse, peak
 
         time = np.asarray(self.time)
         stat = peak if self.spec.statistic == "peak" else (lambda c: impulse(time, c))
@@ -172,7 +172,7 @@ class TargetStatistic:
 def resolve(spec: TargetSpec, trial) -> TargetStatistic:
     """The result columns of ``spec`` on ``trial`` (analysed leg); ``TargetError`` if a muscle
     name matches none."""
-    from .analysis.curves import joint_for
+    from .curves import joint_for
 
     if spec.muscles:
         leg = trial.leg_muscles

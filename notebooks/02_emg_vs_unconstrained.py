@@ -18,7 +18,7 @@ import mcmc_coord as mc
 from mcmc_coord import figures
 from mcmc_coord.analysis.bands import relative_area_difference
 from mcmc_coord.analysis.compare import compare_conditions
-from mcmc_coord.analysis.stats import describe
+from mcmc_coord.stats import describe
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))
 run = mc.open_run(RUN)

@@ -12,7 +12,7 @@ from pathlib import Path
 import mcmc_coord as mc
 from mcmc_coord.shipped import config_dir  # the shipped configs, from any folder
 from mcmc_coord.analysis.cohorts import cohort_tables, load_cohort, markdown_tables
-from mcmc_coord.pipeline import trial_label
+from mcmc_coord.workflows.run import trial_label
 
 COHORT = Path(os.environ.get("MCMC_COORD_COHORT", config_dir() / "cohorts" / "kainz_td_vs_pa.toml"))
 CONFIGS = Path(os.environ.get("MCMC_COORD_CONFIGS", config_dir()))

@@ -26,8 +26,8 @@ from mcmc_coord.shipped import config_dir  # the shipped configs, from any folde
 from mcmc_coord import figures
 from mcmc_coord.analysis.bands import reserve_dependence
 from mcmc_coord.analysis.compare import compare_conditions
-from mcmc_coord.analysis.metrics import r2_correlation, r2_determination
-from mcmc_coord.report_feasibility import report_threshold, threshold_nm
+from mcmc_coord.metrics import r2_correlation, r2_determination
+from mcmc_coord.report.feasibility import report_threshold, threshold_nm
 from mcmc_coord.solve import ContactTerm, SOProblem, Ties, simulate
 
 RUN = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))

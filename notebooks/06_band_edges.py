@@ -20,7 +20,7 @@ import mcmc_coord as mc
 from mcmc_coord.shipped import config_dir  # the shipped configs, from any folder
 from mcmc_coord import figures
 from mcmc_coord.analysis.edges import edge_map, run_statistic, run_weights
-from mcmc_coord.report import cold_chain_trace
+from mcmc_coord.report.run import cold_chain_trace
 
 CONFIG = Path(os.environ.get("MCMC_COORD_CONFIGS", config_dir())) / "uhlrich2022_sub1.toml"
 IID = Path(os.environ.get("MCMC_COORD_RUN", "../runs/uhlrich2022_sub1"))

@@ -6,7 +6,7 @@ import pytest
 
 from mcmc_coord.cli import main
 from mcmc_coord.config import load_config
-from mcmc_coord.pipeline import trial_label
+from mcmc_coord.workflows.run import trial_label
 from mcmc_coord.store import read_results, read_weights
 
 from conftest import CONFIGS, trial_configs

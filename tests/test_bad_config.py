@@ -31,7 +31,7 @@ from mcmc_coord import emg as emg_mod
 from mcmc_coord.cli import main
 from mcmc_coord.config import config_from_dict
 from mcmc_coord.datasets import data_path, ensure_inside
-from mcmc_coord.diagnose.measured import MeasuredSpec, read_measured
+from mcmc_coord.diagnosis.measured import MeasuredSpec, read_measured
 from mcmc_coord.errors import ConfigError, DataFileError
 from mcmc_coord.formats import read_storage, write_storage
 

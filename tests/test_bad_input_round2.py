@@ -521,7 +521,7 @@ def test_readers_refuse_a_foreign_manifest(reader, tmp_path):
 
             mcmc_coord.open_run(tmp_path)
         elif reader == "report":
-            from mcmc_coord.report import build
+            from mcmc_coord.report.run import build
 
             build(tmp_path)
         elif reader == "export":

@@ -142,18 +142,37 @@ def test_quiet_still_prints_errors(capsys, tmp_path):
 
 
 def test_api_functions_survive_imports_of_same_named_submodules():
-    """Planted bug: ``mcmc_coord.diagnose`` / ``.modes`` rebound to the subpackage/module once some
-    code imports ``mcmc_coord.diagnose.engine`` (the function is then not callable)."""
+    """``mcmc_coord.solve`` names the subpackage and its function (the only such pair left: the
+    diagnosis engine and the modes live in ``diagnosis`` and ``emg_modes``). Planted bug: the
+    face binding ``solve`` lazily, so a later ``import mcmc_coord.solve.window`` turns
+    ``mc.solve`` into the subpackage."""
     import importlib
 
     import mcmc_coord as mc
 
-    importlib.import_module("mcmc_coord.diagnose.engine")
-    importlib.import_module("mcmc_coord.diagnose.workflow")
-    importlib.import_module("mcmc_coord.modes")
+    for name in ("mcmc_coord.solve.window", "mcmc_coord.diagnosis.engine", "mcmc_coord.workflows.diagnose",
+                 "mcmc_coord.emg_modes"):
+        importlib.import_module(name)
+    assert callable(mc.solve) and mc.solve.__module__ == "mcmc_coord.solve.problem"
     assert callable(mc.diagnose) and mc.diagnose.__module__ == "mcmc_coord.api"
     assert callable(mc.modes) and mc.modes.__module__ == "mcmc_coord.api"
     assert set(mc.__all__) >= {"load_config", "prepare", "run", "open_run", "diagnose", "calibrate", "modes"}
+
+
+def test_import_is_cheap_and_loads_no_heavy_dependency():
+    """``import mcmc_coord`` in a fresh interpreter loads none of scipy, pyarrow, osqp, qpsolvers,
+    dask, opensim (planted bug: an eager ``from .api import ...`` in ``__init__``, or a top-level
+    ``import qpsolvers`` in ``solve/``), and names every public function without importing it.
+    The time budget (0.2 s) is measured by ``bench/perf.py``, not asserted here."""
+    import subprocess
+    import sys
+
+    code = ("import sys, mcmc_coord; "
+            "heavy = [m for m in ('scipy', 'pyarrow', 'osqp', 'qpsolvers', 'dask', 'distributed', 'opensim', 'pandas')"
+            " if m in sys.modules]; print(heavy); assert not heavy, heavy; "
+            "assert 'mcmc_coord.api' not in sys.modules")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
 
 
 def test_a_reader_that_leaves_early_is_no_error(capsys, monkeypatch):

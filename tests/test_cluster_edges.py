@@ -99,7 +99,7 @@ def test_a_silent_tcp_service_as_scheduler_fails_within_15_s_with_one_line(tmp_p
 def test_services_that_answer_but_are_not_dask_are_refused_in_one_line(service, mode):
     """Planted bug: the garbage decoded as dask frames escaping as MemoryError (an 'EiB'
     allocation) or CommClosedError instead of a RunError."""
-    from workers.cluster import ClusterSpec, open_executor
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     other = service(mode)
     t0 = time.monotonic()
@@ -139,7 +139,7 @@ def test_scheduler_file_by_either_option_joins_that_scheduler(scheduler, tmp_pat
     """Issue 23: --scheduler given the file crashed with a traceback, and there was no
     --scheduler-file. Planted bugs: the file's path used as an address; a file written after the
     command started not waited for."""
-    from workers.cluster import ClusterSpec, open_executor
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     address, file = scheduler
     for spec in (ClusterSpec(scheduler=str(file)), ClusterSpec(scheduler_file=str(file))):
@@ -169,7 +169,7 @@ def test_bad_scheduler_files_are_one_line_errors(tmp_path):
 
 def test_conflicting_cluster_options_are_refused():
     """Planted bug: --interface taken by a local mode (it must stay on 127.0.0.1)."""
-    from workers.cluster import ClusterSpec
+    from mcmc_coord.cluster import ClusterSpec
 
     for kw, match in [(dict(cluster="jobqueue-local", interface="eth0"), "listens on 127.0.0.1 only"),
                       (dict(interface="eth0"), "listens on 127.0.0.1 only"),
@@ -189,7 +189,7 @@ def test_zero_workers_are_refused_by_the_python_api_too():
     check's ``self.workers or 1`` taking 0 for the default (the cluster then started the
     default worker count)."""
     from mcmc_coord.errors import ConfigError
-    from workers.cluster import ClusterSpec
+    from mcmc_coord.cluster import ClusterSpec
 
     for kw in (dict(workers=0), dict(workers=-1), dict(cores=0, cluster="slurm"), dict(workers=True)):
         with pytest.raises(ConfigError, match="must be a whole number of at least 1") as err:
@@ -220,7 +220,7 @@ def test_every_socket_of_a_local_mode_listens_on_loopback_only(kind, tmp_path, m
     workers; the workers' HTTP server on dask's default ':0'; the dashboard link not the address
     the dashboard listens on."""
     pytest.importorskip("dask_jobqueue")
-    from workers.cluster import ClusterSpec, open_executor
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     monkeypatch.chdir(tmp_path)
     spec = {"local": ClusterSpec(workers=2), "local-tls": ClusterSpec(workers=1, tls=True),
@@ -254,7 +254,7 @@ def test_the_dashboard_link_is_where_the_dashboard_listens_not_the_scheduler_int
     """Issue 23: with --interface the link named the interface's address, while the dashboard
     listens on 127.0.0.1. Planted bug: dask's dashboard_link printed."""
     pytest.importorskip("dask_jobqueue")
-    from workers.cluster import ClusterSpec, Executor, _close_cluster, jobqueue_cluster
+    from mcmc_coord.cluster import ClusterSpec, Executor, _close_cluster, jobqueue_cluster
 
     external = next(((name, a.address) for name, addrs in psutil.net_if_addrs().items() for a in addrs
                      if a.family == socket.AF_INET and not a.address.startswith("127.")), None)
@@ -360,7 +360,7 @@ def test_without_a_site_configuration_the_job_gets_our_defaults(monkeypatch, tmp
     pytest.importorskip("dask_jobqueue")
     import dask
 
-    from workers.cluster import DEFAULT_CORES, DEFAULT_WALLTIME, ClusterSpec, job_script
+    from mcmc_coord.cluster import DEFAULT_CORES, DEFAULT_WALLTIME, ClusterSpec, job_script
 
     monkeypatch.chdir(tmp_path)
     with dask.config.set({"jobqueue.slurm.walltime": "00:30:00", "jobqueue.slurm.cores": None}):  # as shipped

@@ -244,10 +244,10 @@ def test_without_a_cache_reference_a_lost_trial_is_scattered_again(tmp_path, uhl
     a new one, and the trial is sent again. Planted bug: recovery only through the cache (a
     RunError / FutureCancelledError here)."""
     from mcmc_coord.config import load_config
-    from mcmc_coord.pipeline import make_sampler
+    from mcmc_coord.workflows.run import make_sampler
     from mcmc_coord.runner import execute
     from mcmc_coord.samplers import expand_weights
-    from workers.cluster import ClusterSpec, open_executor
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     samples, chunk = 400, 50
     cfg = load_config(CONFIG).with_run(samples=samples, chunk_size=chunk)
@@ -307,7 +307,7 @@ def test_slurm_and_pbs_job_scripts_carry_the_requested_resources(tmp_path, monke
     default (a tcp:// scheduler, no certificates for the workers)."""
     pytest.importorskip("dask_jobqueue")
     monkeypatch.chdir(tmp_path)  # the workers' certificate files are written here, then removed
-    from workers.cluster import ClusterSpec, _close_cluster, jobqueue_cluster
+    from mcmc_coord.cluster import ClusterSpec, _close_cluster, jobqueue_cluster
 
     common = dict(cores=4, memory="6GB", walltime="02:30:00", account="proj42", queue="short", interface="lo",
                   local_directory="/scratch/mc")
@@ -340,7 +340,7 @@ def test_slurm_and_pbs_job_scripts_carry_the_requested_resources(tmp_path, monke
 def test_cluster_options_parse_into_a_spec_and_conflicts_are_refused(monkeypatch):
     import argparse
 
-    from workers.cluster import WAIT_EXTERNAL_S, WAIT_LOCAL_S, ClusterSpec, add_cluster_arguments, open_executor
+    from mcmc_coord.cluster import WAIT_EXTERNAL_S, WAIT_LOCAL_S, ClusterSpec, add_cluster_arguments, open_executor
 
     p = argparse.ArgumentParser()
     add_cluster_arguments(p)
@@ -351,7 +351,7 @@ def test_cluster_options_parse_into_a_spec_and_conflicts_are_refused(monkeypatch
                                queue="q", interface="ib0", local_directory="/tmp/x")
     assert spec.timeout == WAIT_EXTERNAL_S and ClusterSpec().timeout == WAIT_LOCAL_S
     assert ClusterSpec(scheduler="tcp://127.0.0.1:1", wait_timeout=2).timeout == 2
-    from workers.cluster import jobqueue_options
+    from mcmc_coord.cluster import jobqueue_options
 
     assert jobqueue_options(ClusterSpec(cluster="slurm", cores=3), "slurm")["memory"] == "6GB"  # 2 GB per core
     for action in p._action_groups[-1]._group_actions:

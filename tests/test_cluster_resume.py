@@ -68,7 +68,7 @@ def test_a_worker_killed_mid_run_still_gives_a_complete_result(tmp_path, uhlrich
     from mcmc_coord.config import load_config
     from mcmc_coord.runner import execute
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
-    from workers.cluster import open_executor
+    from mcmc_coord.cluster import open_executor
 
     cfg = load_config(CONFIG).with_run(chunk_size=100)
     sampled = leg_muscles(uhlrich.muscles, uhlrich.leg)

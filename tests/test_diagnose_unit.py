@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from mcmc_coord.diagnose.effects import Strength, TrialContext, library
-from mcmc_coord.diagnose.engine import TrialTarget, diagnose
-from mcmc_coord.diagnose.gap import band_containment, gap_metrics, significant_phases
-from mcmc_coord.diagnose.measured import MeasuredLoads, read_etibia
+from mcmc_coord.diagnosis.effects import Strength, TrialContext, library
+from mcmc_coord.diagnosis.engine import TrialTarget, diagnose
+from mcmc_coord.diagnosis.gap import band_containment, gap_metrics, significant_phases
+from mcmc_coord.diagnosis.measured import MeasuredLoads, read_etibia
 from mcmc_coord.errors import DataFileError
 
 from synthetic import synthetic_trial
@@ -150,7 +150,7 @@ class _Bowl(Strength):
     lies at alpha = 300, beyond the initial range 0-50."""
 
     def simulate(self, ctx, values):
-        from mcmc_coord.diagnose.effects import Simulation
+        from mcmc_coord.diagnosis.effects import Simulation
 
         base = KNEE.simulate(ctx, np.array([1.0]))
         bump = ((np.asarray(values, float) - 300.0) / 300.0) ** 2

@@ -54,7 +54,7 @@ def test_unknown_group_is_an_error(uhlrich):
 def test_contact_force_penalty_matches_moments_and_lowers_the_knee_load(uhlrich):
     """The jcf_penalty effect: alpha 0 is plain SO; a strong penalty still matches the moments
     and lowers the knee's peak. Planted bugs: the penalty on another joint; alpha ignored."""
-    from mcmc_coord.diagnose.effects import JcfPenalty, TrialContext, simulate_weights
+    from mcmc_coord.diagnosis.effects import JcfPenalty, TrialContext, simulate_weights
     from mcmc_coord.solve import ContactTerm, SOProblem, simulate
 
     ctx = TrialContext(uhlrich)

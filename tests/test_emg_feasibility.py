@@ -8,7 +8,7 @@ meet is flagged loudly, on the terminal and in the report.
 import numpy as np
 import pytest
 
-from mcmc_coord.analysis.stats import rank_biserial_paired as rank_biserial
+from mcmc_coord.stats import rank_biserial_paired as rank_biserial
 from mcmc_coord.emg_processing import EnvelopeSpec, envelope, normalise, processed_table
 from mcmc_coord.emg_scale import CalibrationFrames, ScaleSettings, fit_scales
 from mcmc_coord.feasibility import leg_reserve_max, resolve_threshold, threshold_problem, verdict
@@ -149,8 +149,8 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     import json
 
     from mcmc_coord.diagnostics import run_diagnostics
-    from mcmc_coord.pipeline import run_feasibility
-    from mcmc_coord.report import build
+    from mcmc_coord.workflows.run import run_feasibility
+    from mcmc_coord.report.run import build
 
     from mcmc_coord.diagnostics import run_threshold
 
@@ -177,7 +177,7 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     from mcmc_coord.analysis.cohorts import load_cohort, unit_threshold
     from mcmc_coord.datasets import CONFIG_DIR
 
-    from mcmc_coord.report_feasibility import report_threshold
+    from mcmc_coord.report.feasibility import report_threshold
 
     per = {c: load_bands(tmp_path, trial.name, c) for c in ("unconstrained", "emg_constrained")}
     # bands whose stance reserves differ from the window's: the threshold still is the run's
@@ -286,7 +286,7 @@ def test_one_definition_of_the_analysed_legs_coordinates():
 
     from mcmc_coord.diagnostics import reserve_columns
     from mcmc_coord.feasibility import leg_coordinates
-    from mcmc_coord.modes import mode_metrics, static_optimisation
+    from mcmc_coord.emg_modes import mode_metrics, static_optimisation
 
     trial = synthetic_trial(frames=8, per_leg=5, seed=1)
     trial = dataclasses.replace(trial, coordinates=("arm_flex_l", *trial.coordinates[1:]),

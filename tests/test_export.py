@@ -340,7 +340,7 @@ def test_report_writes_svg_and_pdf_figures(run):
     import matplotlib
 
     matplotlib.use("Agg")
-    from mcmc_coord.report import build
+    from mcmc_coord.report.run import build
 
     out = build(run)
     listed = json.loads(out.with_suffix(".json").read_text())["figures"]

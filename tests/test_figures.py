@@ -22,7 +22,7 @@ import pytest
 
 matplotlib.use("Agg")
 
-from mcmc_coord import report, report_html  # noqa: E402
+from mcmc_coord.report import run as report, html as report_html  # noqa: E402
 from mcmc_coord.conditions import SolverConditions  # noqa: E402
 from mcmc_coord.config import config_from_dict  # noqa: E402
 from mcmc_coord.runner import execute  # noqa: E402

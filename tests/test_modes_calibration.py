@@ -4,7 +4,7 @@ import pytest
 
 from mcmc_coord.calibration import CalibrationTrial, calibrate, moment_error
 from mcmc_coord.effects import scale_strength
-from mcmc_coord.modes import emg_assisted, emg_driven, emg_hybrid, mode_metrics, static_optimisation
+from mcmc_coord.emg_modes import emg_assisted, emg_driven, emg_hybrid, mode_metrics, static_optimisation
 from mcmc_coord.solve import solve_window
 
 pytestmark = pytest.mark.slow

@@ -1,12 +1,10 @@
-"""The one peak finder (``analysis.curves.stance_peaks``) and the honest statistics
-(``analysis.stats``) on inputs whose answers are known by construction or by hand."""
+"""The one peak finder (``curves.stance_peaks``) and the honest statistics
+(``stats``) on inputs whose answers are known by construction or by hand."""
 import numpy as np
 import pytest
 
-from mcmc_coord.analysis.curves import grf_peaks, stance_peaks
-from mcmc_coord.analysis.stats import (bonferroni_posthoc, cohens_dz, describe, paired_test, pointwise_one_sample_t,
-                                       rank_biserial_paired, rm_anova, rm_anova_with_posthoc, significant,
-                                       unpaired_test)
+from mcmc_coord.curves import grf_peaks, stance_peaks
+from mcmc_coord.stats import bonferroni_posthoc, cohens_dz, describe, paired_test, pointwise_one_sample_t, rank_biserial_paired, rm_anova, rm_anova_with_posthoc, significant, unpaired_test
 
 # a 0.8 s window at 100 Hz; the analysed foot is on the ground on frames 10-69 (60 frames)
 FRAMES = np.arange(81)
@@ -55,8 +53,8 @@ def test_the_peak_finder_picks_the_true_peaks_not_the_heel_strike_transient():
 def test_modes_and_diagnosis_peaks_come_from_the_same_finder():
     """The diagnosis' gap metrics and the curve metrics find the same frames as ``stance_peaks``
     on the synthetic stance (a copy with its own halves would pick the spike)."""
-    from mcmc_coord.analysis.metrics import peak_errors
-    from mcmc_coord.diagnose.gap import gap_metrics
+    from mcmc_coord.metrics import peak_errors
+    from mcmc_coord.diagnosis.gap import gap_metrics
 
     grf, jcf = synthetic_stance()
     on = slice(ON, OFF + 1)
@@ -73,7 +71,7 @@ def test_a_two_stride_test_is_refused_and_never_starred():
     says why. 4 pairs are refused, 5 are tested. Planted bug: the minimum at 2 units (the old
     rule) makes these tests, with p = 0.0 for the hand-made difference."""
     from mcmc_coord.calibration import held_out_statistics
-    from mcmc_coord.modes import MODES
+    from mcmc_coord.emg_modes import MODES
 
     def metrics(r2, p1, p2):
         return {"moments": {"hip_flexion_l": {"r2": r2}}, "contact_peaks_bw": {"walker_knee_l": {"peak1": p1, "peak2": p2}}}
@@ -190,7 +188,7 @@ def test_calibration_minjcf_peak_is_the_finders_not_the_heel_strike_spike():
     obj = Objective([CalibrationTrial(t, fixed_emg=emg)], ("m0_l",), mode="emg_driven", objective="minJCF")
     x = np.array([[1.0, 1.3]])
     _, peak = obj.parts(x)
-    from mcmc_coord.modes import emg_driven
+    from mcmc_coord.emg_modes import emg_driven
 
     strength = np.ones((2, t.n_muscles))
     strength[:, 0] = x[0]
@@ -205,7 +203,7 @@ def test_diagnosis_phases_are_refused_below_five_trials_and_carry_their_effect_s
     """A planted gap of 1 BW on 30-50 % of stance (noise SD 0.1): with 8 or 5 trials the phase is
     found, with its d_z = mean / SD of the trials' mean gaps over the phase (by hand); with 4
     trials no phase is reported. Planted bug: the old minimum of 3 trials (4 trials find it)."""
-    from mcmc_coord.diagnose.gap import significant_phases
+    from mcmc_coord.diagnosis.gap import significant_phases
 
     rng = np.random.default_rng(0)
     gaps = rng.normal(0, 0.1, (8, 101))

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from mcmc_coord.analysis.bands import Bands, filter_reserves, reserve_dependence
-from mcmc_coord.analysis.curves import stance_peaks
-from mcmc_coord.analysis.metrics import peak_errors, r2_correlation, r2_determination, rmse
-from mcmc_coord.analysis.stats import bonferroni_posthoc, rm_anova
+from mcmc_coord.curves import stance_peaks
+from mcmc_coord.metrics import peak_errors, r2_correlation, r2_determination, rmse
+from mcmc_coord.stats import bonferroni_posthoc, rm_anova
 from mcmc_coord.config import load_config
 from mcmc_coord.emg import pair_ties
 from mcmc_coord.errors import ConfigError
@@ -201,7 +201,7 @@ def test_hip_contact_peaks_are_found_in_stance():
 
 
 def test_mode_metrics_hip_peaks_lie_in_stance(uhlrich):
-    from mcmc_coord.modes import mode_metrics, static_optimisation
+    from mcmc_coord.emg_modes import mode_metrics, static_optimisation
 
     m = mode_metrics(uhlrich, static_optimisation(uhlrich), None)
     grf = uhlrich.grf_vertical[:, 0]
@@ -219,7 +219,7 @@ def test_calibrated_configuration_runs_with_its_strengths(uhlrich, tmp_path, cac
     the chunks; the factor applied to capacity but not to passive force."""
     from mcmc_coord import api
     from mcmc_coord.calibration import CalibrationReport, CalibrationResult, calibrated_config_text
-    from mcmc_coord.modes import emg_driven
+    from mcmc_coord.emg_modes import emg_driven
     from mcmc_coord.store import read_results
 
     cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml")
@@ -303,7 +303,7 @@ def test_diagnosis_starts_from_the_calibrated_model_and_refuses_an_objective_ter
     model); an ``[objective]`` contact term, which the diagnosis fits itself, is refused before
     any OpenSim work. Planted bugs: the calibrated factors not applied; passive force not scaled."""
     from mcmc_coord.config import config_from_dict
-    from mcmc_coord.diagnose.workflow import calibrated_trial, diagnosis_targets
+    from mcmc_coord.workflows.diagnose import calibrated_trial, diagnosis_targets
 
     from synthetic import synthetic_trial
 

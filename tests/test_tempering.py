@@ -321,7 +321,7 @@ class CountingMap:
 def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra):
     from mcmc_coord.analysis.edges import run_statistic
     from mcmc_coord.edge_run import run_tempering
-    from mcmc_coord.report import cold_chain_trace
+    from mcmc_coord.report.run import cold_chain_trace
     from mcmc_coord.store import read_results, verify_run
 
     cfg = config_from_dict({**RAW, "run": {**RAW["run"], **extra}}, "synthetic")
@@ -371,7 +371,7 @@ def test_tempered_run_records_its_emg_in_the_trial_info(tmp_path):
     import json
 
     from mcmc_coord.edge_run import run_tempering
-    from mcmc_coord.report_feasibility import _trial_emg
+    from mcmc_coord.report.feasibility import _trial_emg
 
     cfg = config_from_dict(RAW, "synthetic")
     trial = synthetic_trial()
@@ -392,7 +392,7 @@ def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
     group's result; on the cluster each gets its own copy)."""
     from mcmc_coord.edge_run import run_tempering
     from mcmc_coord.store import read_results
-    from workers.cluster import ClusterSpec, open_executor
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     cfg = config_from_dict({**RAW, "run": {**RAW["run"], "samples": 320, "edge_rungs": 1, "proposal": "surrogate"}},
                            "synthetic")

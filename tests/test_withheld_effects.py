@@ -15,7 +15,7 @@ import pytest
 from mcmc_coord.config import apply_preset, load_config
 from mcmc_coord.contact import joint_loads
 from mcmc_coord.formats import read_storage
-from mcmc_coord.diagnose.workflow import run_diagnosis
+from mcmc_coord.workflows.diagnose import run_diagnosis
 from mcmc_coord.conditions import condition_bounds
 from mcmc_coord.solve import solve_window
 

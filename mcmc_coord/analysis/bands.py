@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RunError
-from .curves import grf_peaks, joint_for
+from ..curves import grf_peaks, joint_for
 
 STANCE_THRESHOLD_N = 20.0
 POINTS = 101

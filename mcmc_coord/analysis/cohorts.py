@@ -30,7 +30,7 @@ output says how many units and how many distinct subjects it rests on. ``compare
 skips the between-group tests (groups that are data sources, not populations);
 ``reserve_threshold`` adds the same numbers without the solutions whose analysed-leg
 reserves exceed it: ``"run"`` (each unit's own ``[run] reserve_threshold`` as its feasibility
-verdict resolves it, ``report_feasibility.report_threshold``, in N.m) or a number of N.m.
+verdict resolves it, ``report.feasibility.report_threshold``, in N.m) or a number of N.m.
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import RunConfig, read_toml
-from .stats import MIN_UNITS, describe, paired_test, significant, unpaired_test
+from ..stats import MIN_UNITS, describe, paired_test, significant, unpaired_test
 
 from ..errors import ConfigError
 
@@ -115,8 +115,8 @@ def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float
     unit's run folder ``folder``)."""
     if setting != "run":
         return setting
-    from ..pipeline import trial_label
-    from ..report_feasibility import report_threshold, threshold_nm
+    from ..workflows.run import trial_label
+    from ..report.feasibility import report_threshold, threshold_nm
 
     trial = trial_label(cfg)
     return threshold_nm(report_threshold(cfg.run.reserve_threshold, per, folder, trial), per, folder, trial)
@@ -254,7 +254,7 @@ def markdown_tables(tables: dict) -> str:
 
 def run_complete(out: Path, cfg: RunConfig) -> bool:
     """Whether ``out`` holds the complete run of ``cfg`` with its configured sample count."""
-    from ..pipeline import trial_label
+    from ..workflows.run import trial_label
     from ..store import read_manifest
 
     manifest = read_manifest(out) or {}
@@ -372,11 +372,11 @@ def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missi
     """Tables and figures of a cohort; runs the missing members (every condition) first when asked."""
     import dataclasses
 
-    from ..pipeline import run_config, trial_label
+    from ..workflows.run import run_config, trial_label
     from .bands import load_bands, summarise
     from .compare import compare_conditions
     from ..errors import RunError
-    from ..report import build_cohort
+    from ..report.run import build_cohort
 
     units = expand_members(cohort, config_dir, samples)
     bands, summaries, by_condition, comparisons = {}, {}, {}, {}

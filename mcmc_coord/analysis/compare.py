@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .bands import Bands, area, bandwidth, relative_area_difference
-from .stats import paired_test
+from ..stats import paired_test
 
 
 def compare_conditions(unconstrained: Bands, constrained: Bands, reserve_threshold: float | None = None) -> dict:
@@ -74,7 +74,7 @@ def _compare(unconstrained: Bands, constrained: Bands) -> dict:
         "mean": float(rad.mean())}
     a_u = area(unconstrained.curves["knee"], between=(i1, i2))
     a_c = area(constrained.curves["knee"], between=(i1, i2))
-    # the units are the run's weight vectors, each solved in both conditions (analysis.stats' rules)
+    # the units are the run's weight vectors, each solved in both conditions (stats' rules)
     test = paired_test(a_c, a_u, units="weight vectors (paired solutions of one trial)")
     out["wilcoxon_knee_area"] = {**test, "median_difference": float(np.median(a_c - a_u)),
                                  "median_difference_unit": "BW x % stance (area between the GRF peaks)",

@@ -4,7 +4,7 @@ The seed's Table 1 gives, per subject, the relative area difference (RAD) of the
 force between each weight vector's EMG-constrained and unconstrained solution, between the two
 vertical-GRF peaks: the mean (SD) and count of the increases and of the decreases, and a
 Wilcoxon signed-rank test of the paired areas. Those numbers are ``compare.compare_conditions``'
-(one computation, tested by ``analysis.stats``' rules: effect size beside p, refused below 5
+(one computation, tested by ``stats``' rules: effect size beside p, refused below 5
 pairs); ``table1`` adds the unit of the test, the median RAD and the knee muscles' impulses that
 move the area, so that a direction unlike the seed's is explained with numbers.
 """
@@ -42,7 +42,7 @@ def table1(unconstrained: Bands, constrained: Bands) -> dict:
 
 def table1_text(t: dict) -> str:
     """One line per row of the seed's Table 1, and the test (``stats.describe``: p with its effect size)."""
-    from .stats import describe
+    from ..stats import describe
 
     r = t["rad_knee_pct"]
     return (f"RAD between the GRF peaks: increase {r['increase']['mean']:.1f} ({r['increase']['sd']:.1f}) % in "

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import figures
-from .analysis.bands import load_bands, reserve_dependence, run_trials, summarise
-from .analysis.compare import compare_conditions
-from .analysis.stats import describe
-from .report_html import STYLE, FigureFiles, figure_html, html_table
-from .store import RunLayout, check_run, read_manifest, read_sampler_file, write_text_atomic
+from .. import figures
+from ..analysis.bands import load_bands, reserve_dependence, run_trials, summarise
+from ..analysis.compare import compare_conditions
+from ..stats import describe
+from .html import STYLE, FigureFiles, figure_html, html_table
+from ..store import RunLayout, check_run, read_manifest, read_sampler_file, write_text_atomic
 
 
 
@@ -21,7 +21,7 @@ def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFil
                   reserve_setting="auto") -> tuple[str, dict]:
     """HTML of one trial's conditions (bands, tables, strategies, diagnostics) and its numbers.
     ``reserve_setting``: the run's ``[run] reserve_threshold`` (``feasibility``)."""
-    from .report_feasibility import feasibility_section, report_threshold, threshold_nm
+    from .feasibility import feasibility_section, report_threshold, threshold_nm
 
     parts, summaries, loaded = [], {}, {}
     if "unconstrained" in conditions and not _tempered(run, trial, "unconstrained"):
@@ -187,7 +187,7 @@ def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out
     """Cohort page: per-group knee bands, Fig. 5-9 across subjects, Tables 2-3 with tests; for an
     EMG cohort (``emg``: ``cohorts.emg_cohort_tables``) also Table 1, the radar of the knee band-width
     ratio across units and the across-unit Wilcoxon tests, with what the cohort can and cannot show."""
-    from .analysis.cohorts import emg_markdown, markdown_tables
+    from ..analysis.cohorts import emg_markdown, markdown_tables
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -287,13 +287,13 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
     its chain: warnings, cold-chain R-hat and ESS, trace figure, swap and acceptance per rung.
     Returns (HTML, numbers, whether the solutions are a tempered, biased sample)."""
 
-    from .analysis.edges import edge_map, run_statistic, run_weights
+    from ..analysis.edges import edge_map, run_statistic, run_weights
 
     sampler = read_manifest(run)["plans"][f"{trial}/{condition}"]["sampler"]
     tempered = sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
     target = sampler.get("target", "uniform") if tempered else "knee_impulse_high"
     name = sampler.get("target_name", target if isinstance(target, str) else json.dumps(target))
-    from .targets import parse_target
+    from ..targets import parse_target
 
     unit = parse_target(target).unit if target != "uniform" else "-"
     over = f"{unit}, over the window" if unit == "BW s" else unit  # not the page's BW x % stance

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import write_text_atomic
-from ..report_html import STYLE, figure_html, html_table
+from .html import STYLE, figure_html, html_table
 
 
 def gap_figure(result: dict):

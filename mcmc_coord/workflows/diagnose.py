@@ -54,7 +54,7 @@ def measured_spec(source: str, cfg: RunConfig):
     import dataclasses
 
     from ..datasets import data_path, dataset_dir
-    from .measured import MeasuredSpec
+    from ..diagnosis.measured import MeasuredSpec
 
     spec = MeasuredSpec.parse(source.replace("{trial}", cfg.trial.name))
     if spec.path.is_absolute() or spec.path.exists():
@@ -71,9 +71,9 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
 
     from ..analysis.bands import stance_window
     from ..config import apply_preset
-    from .effects import TrialContext
-    from .engine import TrialTarget
-    from .measured import check_measured, read_measured
+    from ..diagnosis.effects import TrialContext
+    from ..diagnosis.engine import TrialTarget
+    from ..diagnosis.measured import check_measured, read_measured
     from ..opensim_io.prepare import prepare
     from ..conditions import condition_bounds
     from ..samplers import IIDSampler, expand_weights, leg_muscles
@@ -116,7 +116,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
         path = spec.path
         loads = read_measured(spec, trial.name, ctx.joints).at_frames(trial.time, tuple(span))
         targets.append(TrialTarget(ctx, loads=loads, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
-        from .effects import Coordination
+        from ..diagnosis.effects import Coordination
 
         sim = Coordination("coordination", "sample", 0, mc_samples - 1, 0).simulate(ctx, np.arange(mc_samples))
         bands.append({kind: (sim.loads[kind].min(axis=0), sim.loads[kind].max(axis=0)) for kind in sim.loads})
@@ -128,8 +128,8 @@ def run_diagnosis(cfgs: list[RunConfig], measured, preset: str | None = None, mc
                   effects=None, cache: Path | None = None, log=print, sparse: bool = True) -> dict:
     """``effects``: the library to rank (default: every effect, strength groups of both kinds present
     in all trials); ``sparse``: also the greedy per-muscle strength fit (load measurements only)."""
-    from .effects import common_groups, library
-    from .engine import diagnose
+    from ..diagnosis.effects import common_groups, library
+    from ..diagnosis.engine import diagnose
 
     targets, bands = diagnosis_targets(cfgs, measured, preset, mc_samples, cache=cache, log=log)
     if effects is None:

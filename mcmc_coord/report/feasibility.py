@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .feasibility import FLAGGED_SHARE, resolve_threshold, verdict
+from ..feasibility import FLAGGED_SHARE, resolve_threshold, verdict
 
 
 def report_threshold(setting, loaded: dict, run: Path | None = None, trial: str | None = None):
@@ -30,7 +30,7 @@ def report_threshold(setting, loaded: dict, run: Path | None = None, trial: str 
 
 
 def _unconstrained_window_max(run: Path, trial: str) -> float | None:
-    from .store import read_results
+    from ..store import read_results
 
     try:
         t = read_results(run, columns=["leg_reserve_max_nm"], trial=trial, condition="unconstrained")
@@ -50,7 +50,7 @@ def threshold_nm(threshold, loaded: dict, run: Path | None = None, trial: str | 
 def reserve_figure(per_solution: dict[str, np.ndarray], threshold: float | None):
     import matplotlib.pyplot as plt
 
-    from .figures import legend_beside
+    from ..figures import legend_beside
 
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
     top = max(float(v.max()) for v in per_solution.values())
@@ -68,7 +68,7 @@ def reserve_figure(per_solution: dict[str, np.ndarray], threshold: float | None)
 
 def feasibility_section(run: Path, trial: str, loaded: dict, setting="auto", files=None) -> tuple[str, str, dict]:
     """(banner HTML, section HTML, numbers) of ``trial``'s conditions in ``loaded`` (condition -> Bands)."""
-    from .report_html import figure_html, html_table
+    from .html import figure_html, html_table
 
     with_reserves = {c: b for c, b in loaded.items() if b.reserve is not None}
     if not with_reserves:
@@ -111,7 +111,7 @@ def feasibility_section(run: Path, trial: str, loaded: dict, setting="auto", fil
                 parts.append(html_table(["channel", "scale", "at a bound"],
                                         [[c, s, "yes" if c in at else ""] for c, s in sc["scales"].items()]))
     if {"unconstrained", "emg_constrained"} <= set(loaded):
-        from .analysis.rad_table import table1, table1_text
+        from ..analysis.rad_table import table1, table1_text
 
         t = table1(loaded["unconstrained"], loaded["emg_constrained"])
         out["table1"] = t
@@ -127,7 +127,7 @@ def feasibility_section(run: Path, trial: str, loaded: dict, setting="auto", fil
 
 
 def _trial_emg(run: Path, trial: str) -> dict:
-    from .store import RunLayout
+    from ..store import RunLayout
 
     path = RunLayout(run).trial_info(trial)
     try:
@@ -138,7 +138,7 @@ def _trial_emg(run: Path, trial: str) -> dict:
 
 def _pct(run: Path, trial: str, condition: str, b) -> np.ndarray:
     """Per solution of ``b``: the result column ``leg_reserve_max_pct`` (0 where a run lacks it)."""
-    from .store import read_results
+    from ..store import read_results
 
     try:
         t = read_results(run, columns=["sample", "leg_reserve_max_pct"], trial=trial, condition=condition)

@@ -10,15 +10,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import datasets
-from .config import RunConfig
-from .diagnostics import leg_reserve_per_solution, run_diagnostics, run_threshold
-from .effects import apply_effects
-from .conditions import SolverConditions, check_inputs, solver_conditions
-from .lock import RunLock
-from .runner import TrialRef, execute, write_draws
-from .store import claim_run_folder, mark_run_folder, record_files, write_manifest
-from .samplers import MetropolisSampler, expand_weights
+from .. import datasets
+from ..config import RunConfig
+from ..diagnostics import leg_reserve_per_solution, run_diagnostics, run_threshold
+from ..effects import apply_effects
+from ..conditions import SolverConditions, check_inputs, solver_conditions
+from ..lock import RunLock
+from ..runner import TrialRef, execute, write_draws
+from ..store import claim_run_folder, mark_run_folder, record_files, write_manifest
+from ..samplers import MetropolisSampler, expand_weights
 
 
 @dataclass
@@ -42,8 +42,8 @@ class RunSummary:
 def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None, conditions: SolverConditions | None = None):
     """The configured sampler over the analysed leg's muscles, and those muscles' names. A
     Markov chain's target solves under ``conditions`` (the run's), like its results."""
-    from .samplers import IIDSampler, ReplaySampler, leg_muscles, read_weight_file
-    from .targets import make_target
+    from ..samplers import IIDSampler, ReplaySampler, leg_muscles, read_weight_file
+    from ..targets import make_target
 
     sampled = leg_muscles(trial.muscles, trial.leg)
     run = cfg.run
@@ -73,7 +73,7 @@ def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
 def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, log=print, progress=None,
                verbose: bool = False) -> RunSummary:
     """Run (or resume) one configured (trial, condition) into the run folder ``out``."""
-    from .opensim_io.prepare import prepare
+    from ..opensim_io.prepare import prepare
 
     t0 = time.perf_counter()
     # workers may run in other working directories (PBS starts jobs in $HOME): every path they
@@ -92,8 +92,8 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     map_fn = executor.bind(trial, ref)
     emg_info = None
     if cfg.run.condition == "emg_constrained":  # fixed scales for the whole run, fitted once if asked
-        from .emg import emg_route
-        from .emg_scale import resolve_scales, scales_path
+        from ..emg import emg_route
+        from ..emg_scale import resolve_scales, scales_path
 
         fitted = cfg.emg.scale == "fit"  # the fit is kept in the run folder: a marked one, recorded in it
         if fitted:
@@ -104,7 +104,7 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
         emg_info = {"scales": emg_info, "processing": emg_route(cfg)}
     conditions = solver_conditions(cfg, trial, log=log)  # every solve below, the samplers' too
     if cfg.run.sampler == "tempering":  # its solves are the run's chunks, made as the chain runs
-        from .edge_run import run_tempering
+        from ..edge_run import run_tempering
 
         with RunLock(out):
             draws, manifest, diag = run_tempering(cfg, trial, out, map_fn, conditions, log,
@@ -138,8 +138,8 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
 def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
     """The run's reserve verdict (``feasibility.verdict``) against ``[run] reserve_threshold``,
     written to ``RUN/diagnostics/<trial>-<condition>-feasibility.json``; said loudly when flagged."""
-    from .feasibility import verdict
-    from .store import RunLayout, write_json_atomic
+    from ..feasibility import verdict
+    from ..store import RunLayout, write_json_atomic
 
     threshold, unconstrained = run_threshold(out, trial, cfg.run.condition, cfg.run.reserve_threshold)
     nm, pct = leg_reserve_per_solution(out, trial, cfg.run.condition)

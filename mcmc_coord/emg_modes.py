@@ -13,12 +13,12 @@ activation) and the same reserves; they differ in how activations are chosen:
 - ``static_optimisation``: the weighted SO of the rest of the engine.
 
 Metrics (the EMG-informed HJCF paper, Tables 2-3 style): ``r2`` (coefficient of determination,
-1 - SS_res/SS_tot), ``r2_corr`` (squared Pearson correlation, ``analysis.metrics``) and RMSE in
+1 - SS_res/SS_tot), ``r2_corr`` (squared Pearson correlation, ``metrics``) and RMSE in
 N.m/kg over the whole window (``rmse_nm_per_kg``) and over stance (``rmse_stance_nm_per_kg``) of
 every analysed-leg joint moment produced by the muscles against inverse dynamics, the same of the
 activations against the EMG of the mapped muscles, and the contact-force peaks of stance
 (``contact_peaks_bw``: peak 1 / peak 2 = maxima around the two vertical-GRF peaks of the analysed
-foot's stance, ``analysis.curves.stance_peaks``, clear of the heel-strike transient;
+foot's stance, ``curves.stance_peaks``, clear of the heel-strike transient;
 ``peak_contact_bw`` is the maximum over the whole window, swing padding and transient included).
 In these static modes an excitation equals its activation.
 """
@@ -143,8 +143,8 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
     mass = trial.body_weight_n / 9.80665
     coords = [k for k in leg_coordinates(trial.coordinates, trial.leg) if trial.reserve_strength[k] == 1.0]
     measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]
-    from .analysis.curves import PEAK_WINDOW, stance_frames, stance_peaks
-    from .analysis.metrics import r2_correlation
+    from .curves import PEAK_WINDOW, stance_frames, stance_peaks
+    from .metrics import r2_correlation
 
     grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
     stance = stance_frames(grf)
@@ -152,7 +152,7 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
         "r2": "1 - SS_res/SS_tot over the window", "r2_corr": "squared Pearson correlation over the window",
         "rmse_nm_per_kg": "over every frame of the window", "rmse_stance_nm_per_kg": "over the stance frames",
         "contact_peaks_bw": f"maxima within +-{PEAK_WINDOW:.0%} of stance around the two vertical-GRF peaks (stance: GRF > 20 N; "
-                            "analysis.curves.stance_peaks), BW",
+                            "curves.stance_peaks), BW",
         "peak_contact_bw": "maximum over the whole window (swing padding included), BW"}}
     r2 = r_squared(measured, predicted)
     r2c = r2_correlation(measured, predicted, axis=0)

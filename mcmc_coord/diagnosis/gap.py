@@ -2,11 +2,11 @@
 
 Metrics of one curve pair over the scored window (the analysed foot's stance): RMSE in % body
 weight, R^2 (coefficient of determination of the measured curve), and for each of the two peaks
-of the measured curve (``analysis.curves.stance_peaks``: maxima around the two vertical-GRF peaks,
+of the measured curve (``curves.stance_peaks``: maxima around the two vertical-GRF peaks,
 clear of the heel-strike transient) the magnitude error in % of the measured peak and the timing
 error in % of the gait cycle (the simulated peak is the simulated maximum in the same window).
 Across trials, the gap (simulated - measured, on stance normalised to 101 points) is tested
-point by point against zero (one-sample t-test, ``analysis.stats.pointwise_one_sample_t``:
+point by point against zero (one-sample t-test, ``stats.pointwise_one_sample_t``:
 refused with fewer than 5 trials; Benjamini-Hochberg at 5 %); runs of significant points are the
 phases where the gap is real, each with its Cohen's d_z (of the trials' mean gaps over the phase).
 """
@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..analysis.curves import stance_peaks
-from ..analysis.stats import cohens_dz, pointwise_one_sample_t
+from ..curves import stance_peaks
+from ..stats import cohens_dz, pointwise_one_sample_t
 
 PHASES = {"loading response": (0, 20), "mid-stance": (20, 50), "terminal stance": (50, 80), "pre-swing": (80, 100)}
 
@@ -26,7 +26,7 @@ def rmse(sim: np.ndarray, meas: np.ndarray) -> float:
 
 
 def r_squared(sim: np.ndarray, meas: np.ndarray) -> float:
-    from ..modes import r_squared as r2
+    from ..emg_modes import r_squared as r2
 
     ok = ~np.isnan(meas)
     return float(r2(meas[ok], sim[ok]))

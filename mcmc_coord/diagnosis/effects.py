@@ -30,7 +30,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..analysis.curves import joint_for
+from ..curves import joint_for
 from ..effects import ANATOMICAL, GROUPS, all_groups
 from ..solve import ContactTerm, SOProblem
 from ..solve import simulate as simulate_problem

@@ -50,7 +50,7 @@ from dataclasses import dataclass, fields
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from mcmc_coord.errors import ConfigError, RunError
+from .errors import ConfigError, RunError
 
 #: dask's nanny sets MALLOC_TRIM_THRESHOLD_, which also pins glibc's mmap threshold at 128 kB:
 #: every solver temporary is then mmapped and page-faulted afresh (measured: 1.17 -> 1.72 s per
@@ -295,7 +295,7 @@ class Executor:
     def bind(self, trial, ref=None) -> Callable:
         """``map_fn(task, items)`` running ``task(item, trial)``; ``ref`` (a ``TrialRef``) lets a
         worker load the trial itself when the scattered copy is gone."""
-        from mcmc_coord.runner import inline_map
+        from .runner import inline_map
 
         if self.client is None:
             return inline_map(trial)
@@ -343,7 +343,7 @@ class DaskMap:
         self.trial_future = self._scatter()
 
     def _submit(self, task, items: list) -> list:
-        from mcmc_coord.runner import with_trial
+        from .runner import with_trial
 
         return self.client.map(with_trial, items, task=task, trial=self.trial_future, ref=self.ref, pure=False)
 
