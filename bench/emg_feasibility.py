@@ -43,8 +43,8 @@ def moco() -> dict:
 
     import mcmc_coord as mc
     from mcmc_coord.curves import joint_for
-    from mcmc_coord.conditions import solver_conditions
-    from mcmc_coord.emg_scale import resolve_scales
+    from mcmc_coord.workflows.inputs import solver_conditions
+    from mcmc_coord.workflows.emg_scales import resolve_scales
     from mcmc_coord.solve import simulate
 
     cfg = mc.load_config(ROOT / "configs" / "rajagopal2016_moco.toml", overrides={"run.condition": "emg_constrained"})
@@ -164,7 +164,7 @@ def pushoff() -> dict:
     import numpy as np
 
     import mcmc_coord as mc
-    from mcmc_coord.conditions import solver_conditions
+    from mcmc_coord.workflows.inputs import solver_conditions
     from mcmc_coord.solve import simulate
 
     config = ROOT / "configs" / "uhlrich2022_sub1.toml"

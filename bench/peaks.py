@@ -25,10 +25,10 @@ def main(argv=None) -> None:
     from mcmc_coord.curves import PEAK_WINDOW, joint_for, stance_frames, stance_peaks
     from mcmc_coord.config import load_config
     from mcmc_coord.contact import joint_loads
-    from mcmc_coord.emg import emg_targets_for
+    from mcmc_coord.workflows.inputs import emg_targets_for
     from mcmc_coord.emg_modes import run_mode
     from mcmc_coord.opensim_io.prepare import prepare
-    from mcmc_coord.strides import stride_configs
+    from mcmc_coord.workflows.inputs import stride_configs
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "uhlrich2022_sub1.toml"))

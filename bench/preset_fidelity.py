@@ -58,7 +58,7 @@ def preset_loads(cfg, cache: Path):
     from mcmc_coord.config import apply_preset
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.opensim_io.prepare import prepare
-    from mcmc_coord.conditions import condition_bounds
+    from mcmc_coord.workflows.inputs import condition_bounds
     from mcmc_coord.solve import solve_window
 
     cfg = apply_preset(cfg, "opensim-so")

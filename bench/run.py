@@ -78,7 +78,7 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
     chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
 
-    from mcmc_coord.conditions import condition_bounds
+    from mcmc_coord.workflows.inputs import condition_bounds
 
     bounds = condition_bounds(cfg.with_run(condition="emg_constrained"), trial, log=lambda m: None)
     walls: dict[str, list[float]] = {"unconstrained": [], "emg_constrained": []}
@@ -236,7 +236,7 @@ def bench_analysis() -> dict:
     from mcmc_coord.analysis.bands import load_bands, summarise
     from mcmc_coord.analysis.compare import compare_conditions
     from mcmc_coord.config import load_config
-    from mcmc_coord.analysis.cohorts import run_complete
+    from mcmc_coord.workflows.cohort import run_complete
 
     run = ROOT / "runs" / "uhlrich2022_sub1"
     cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")

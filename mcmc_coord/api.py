@@ -169,7 +169,7 @@ def diagnosis_configs(dataset: str, trials: str | list[str] = "all", strides: in
     into ``strides`` consecutive stances."""
     from .datasets import CONFIG_DIR
     from .workflows.diagnose import find_configs
-    from .strides import stride_configs
+    from .workflows.inputs import stride_configs
 
     cfgs = []
     for trial in [trials] if isinstance(trials, str) else trials:
@@ -209,7 +209,7 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
     tendon slack lengths) of the EMG-mapped muscles on the first strides and evaluate every mode on
     the rest: a ``calibration.CalibrationReport``. Options: ``objective`` ("minMoments" | "minJCF"),
     ``mode`` ("emg_driven" | "emg_hybrid" | "emg_assisted"), ``length_grid``, ``maxiter``, ``seed``."""
-    from .calibration import calibrate_config
+    from .workflows.calibrate import calibrate_config
 
     return calibrate_config(_config(config), strides, calibrate_on, cache=cache, log=log, **options)
 
@@ -217,7 +217,7 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
 def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None):
     """EMG-driven, -hybrid, -assisted and static optimisation on one trial, with moment and EMG
     R^2/RMSE: a ``modes.ModesReport``."""
-    from .emg_modes import modes_for_config
+    from .workflows.modes import modes_for_config
 
     return modes_for_config(_config(config), cache=cache, log=log)
 
@@ -227,7 +227,8 @@ def cohort(cohort_file: str | Path, out: str | Path | None = None, *, configs: P
            log=None, reserve_threshold: float | None = None) -> Path:
     """Tables and figures comparing groups of runs (``configs/cohorts/*.toml``); with
     ``run_missing`` the members without a complete run are run first. Returns the HTML page."""
-    from .analysis.cohorts import load_cohort, run_cohort
+    from .analysis.cohorts import load_cohort
+    from .workflows.cohort import run_cohort
     from .datasets import CONFIG_DIR
 
     c = load_cohort(cohort_file)

@@ -337,7 +337,7 @@ def cmd_diagnose(args) -> int:
 
     from .datasets import CONFIG_DIR
     from .workflows.diagnose import find_configs, run_diagnosis
-    from .strides import stride_configs
+    from .workflows.inputs import stride_configs
 
     cfgs = []
     for trial in args.trial:

@@ -31,7 +31,7 @@ from .errors import ConfigError, DataFileError
 from .formats import Table, read_table
 
 if TYPE_CHECKING:
-    from .config import RunConfig
+    pass
 
 
 @dataclass(frozen=True)
@@ -227,84 +227,16 @@ def tracking_bounds(targets: EMGTargets, tolerance: float = 0.02) -> tuple[np.nd
 # --- a configuration's EMG (the files it names, before and after prepare) --------------------
 
 
-def emg_for(cfg: RunConfig, data_root=None) -> tuple[Table, EMGMapping]:
-    """The configuration's EMG table and channel mapping."""
-    from . import datasets
-
-    e = cfg.emg
-    if not e.channels:
-        raise ConfigError(f"{cfg.name}: no [emg.channels] in the configuration")
-    if not (e.file or cfg.trial.emg):
-        raise ConfigError(f"{cfg.name}: no EMG file in the configuration (trial.emg or emg.file)")
-    key = "emg.file" if e.file else "trial.emg"
-    path = datasets.path(cfg, e.file or cfg.trial.emg, key, data_root)
-    table = read_emg(path)
-    if e.processing == "raw":
-        from .emg_processing import EnvelopeSpec, processed_table
-
-        others = [read_emg(datasets.path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
-        spec = EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s)
-        table = processed_table(table, list(e.channels), others, spec)[0]
-    scale = dict(e.scale) if isinstance(e.scale, dict) else {}
-    return table, EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, scale)
 
 
-def emg_route(cfg: RunConfig, data_root=None) -> dict:
-    """Which processing route the configuration's EMG takes, for the run's info: ``processed``
-    (the file's envelopes as they are) or ``raw`` (the seed's chain, with its settings)."""
-    e = cfg.emg
-    if e.processing != "raw":
-        return {"route": "processed", "note": "the file's normalised envelopes are used as they are"}
-    from . import datasets
-    from .emg_processing import EnvelopeSpec, processed_table
-
-    table = read_emg(datasets.path(cfg, e.file or cfg.trial.emg, "emg.file" if e.file else "trial.emg", data_root))
-    others = [read_emg(datasets.path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
-    return processed_table(table, list(e.channels), others,
-                           EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s))[1]
 
 
-def emg_dynamics(cfg: RunConfig):
-    """The configured activation dynamics, or None."""
-    e = cfg.emg
-    return ActivationDynamics(e.c1, e.c2, e.shape, e.delay_s) if e.activation_dynamics else None
 
 
-def window_frame_times(cfg: RunConfig, data_root=None):
-    """The frame times prepare will analyse, from the coordinates file alone (``strides.window_rows``);
-    None when the window is not in the file (prepare reports that)."""
-    from . import datasets
-    from .errors import PrepareError
-    from .formats import read_storage
-    from .strides import window_rows
-
-    t = cfg.trial
-    time = read_storage(datasets.path(cfg, t.coordinates, "trial.coordinates", data_root)).time
-    if time.size < 2:
-        return None
-    try:
-        return time[window_rows(time, t.start, t.end, "", t.frame_stride)]
-    except PrepareError:
-        return None
 
 
-def check_emg_inputs(cfg: RunConfig, data_root=None, log=print) -> None:
-    """Every EMG check that needs no model, before OpenSim: channels in the file, EMG covering the
-    window, no NaN in it (nor, with activation dynamics, too close before it), no channel zero
-    throughout. Mapped muscle names are checked after prepare (they need the model)."""
-    table, mapping = emg_for(cfg, data_root)
-    frames = window_frame_times(cfg, data_root)
-    if frames is None:
-        return
-    for w in channel_targets(table, mapping, frames, emg_dynamics(cfg))[1]:
-        log(f"warning: {w}")
 
 
-def emg_targets_for(cfg: RunConfig, trial, data_root=None):
-    """The configuration's EMG on the trial's frames and muscles, with its activation dynamics
-    when configured (``emg.EMGTargets``)."""
-    table, mapping = emg_for(cfg, data_root)
-    return emg_targets(table, mapping, trial.muscles, trial.time, emg_dynamics(cfg))
 
 
 # --- pair constraints (the published MATLAB implementation's emgRatioPairs / equalMuscles) ----
@@ -351,17 +283,3 @@ def pair_ties(ratio_pairs, equal_pairs, muscles: tuple[str, ...], emg_values: np
     return Ties(first, second, ratio, tuple(f"{p[0]}={p[2]}*{p[1]}" for p in pairs))
 
 
-def ties_for(cfg: RunConfig, trial, data_root=None):
-    """The configuration's pair constraints on the trial's frames (None without pairs)."""
-    e = cfg.emg
-    if not (e.ratio_pairs or e.equal_pairs):
-        return None
-    values = None
-    if any(p[2] == "emg" for p in e.ratio_pairs):
-        values = emg_targets_for(cfg, trial, data_root).values
-    ties = pair_ties(e.ratio_pairs, e.equal_pairs, trial.muscles, values, e.ratio_threshold)
-    if ties.ratio.shape[0] != trial.n_frames:  # fixed ratios only: one row for every frame
-        from dataclasses import replace
-
-        ties = replace(ties, ratio=np.broadcast_to(ties.ratio[:1], (trial.n_frames, ties.ratio.shape[1])).copy())
-    return ties

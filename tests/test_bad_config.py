@@ -326,7 +326,7 @@ def test_other_emg_problems_before_opensim(emg_copy, sandbox, capsys, changes, e
     path = emg_copy(changes, end=end)
     raw_path = path
     if needle is None:  # harmless: the check passes (the run would go on to prepare)
-        from mcmc_coord.conditions import check_inputs
+        from mcmc_coord.workflows.inputs import check_inputs
 
         check_inputs(config_from_dict(modified({"emg.file": str(raw_path), "run.condition": "emg_constrained"}),
                                       "x.toml"), log=lambda m: None)

@@ -183,7 +183,7 @@ def trial_raw(**trial) -> dict:
 
 
 def check(root: Path, raw=None):
-    from mcmc_coord.conditions import check_inputs
+    from mcmc_coord.workflows.inputs import check_inputs
 
     cfg = config_from_dict(raw or trial_raw(), "synth.toml")
     check_inputs(cfg, data_root=root, log=lambda msg: None)

@@ -174,7 +174,8 @@ def test_infeasible_band_is_reported_not_silent(tmp_path):
     assert "table1" in report  # both conditions: the seed's Table 1 is there
     # a cohort with reserve_threshold = "run" filters each unit at its run's threshold, not at 1 N.m
     from mcmc_coord.analysis.bands import load_bands
-    from mcmc_coord.analysis.cohorts import load_cohort, unit_threshold
+    from mcmc_coord.analysis.cohorts import load_cohort
+    from mcmc_coord.workflows.cohort import unit_threshold
     from mcmc_coord.datasets import CONFIG_DIR
 
     from mcmc_coord.report.feasibility import report_threshold
@@ -252,10 +253,10 @@ def test_scale_setting(value, ok):
 def test_the_run_info_states_the_route(tmp_path):
     """``emg_route``: "processed" for the shipped envelopes; "raw" with its settings and the
     trials it normalised over for a raw file, whose envelopes then reach the EMG checks."""
-    from mcmc_coord.conditions import check_inputs
+    from mcmc_coord.workflows.inputs import check_inputs
     from mcmc_coord.config import load_config
     from mcmc_coord.datasets import CONFIG_DIR
-    from mcmc_coord.emg import emg_for, emg_route
+    from mcmc_coord.workflows.inputs import emg_for, emg_route
     from mcmc_coord.formats import write_storage
 
     path = CONFIG_DIR / "uhlrich2022_sub1.toml"

@@ -92,7 +92,7 @@ def test_preset_matches_opensim_static_optimization(name, cache_dir, tmp_path):
     from mcmc_coord.formats import read_storage
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.opensim_io.reference_tools import run_opensim_so
-    from mcmc_coord.conditions import condition_bounds
+    from mcmc_coord.workflows.inputs import condition_bounds
     from mcmc_coord.solve import solve_window
 
     cfg = _window(name)

@@ -218,7 +218,8 @@ def test_calibrated_configuration_runs_with_its_strengths(uhlrich, tmp_path, cac
     the EMG-driven forces scale by exactly 1.5. Planted bugs: [calibrated] read but not passed to
     the chunks; the factor applied to capacity but not to passive force."""
     from mcmc_coord import api
-    from mcmc_coord.calibration import CalibrationReport, CalibrationResult, calibrated_config_text
+    from mcmc_coord.calibration import CalibrationReport, CalibrationResult
+    from mcmc_coord.workflows.calibrate import calibrated_config_text
     from mcmc_coord.emg_modes import emg_driven
     from mcmc_coord.store import read_results
 
@@ -278,7 +279,8 @@ def test_emg_cohort_tables_star_and_test_across_units():
 
 
 def test_shipped_emg_cohort_expands_uhlrich_strides(data_dir):
-    from mcmc_coord.analysis.cohorts import expand_members, load_cohort
+    from mcmc_coord.workflows.cohort import expand_members
+    from mcmc_coord.analysis.cohorts import load_cohort
 
     c = load_cohort(CONFIGS / "cohorts" / "emg_strides.toml")
     assert c.emg and c.strides == {"uhlrich2022_sub1": 6} and not c.compare_groups

@@ -16,7 +16,7 @@ from mcmc_coord.config import apply_preset, load_config
 from mcmc_coord.contact import joint_loads
 from mcmc_coord.formats import read_storage
 from mcmc_coord.workflows.diagnose import run_diagnosis
-from mcmc_coord.conditions import condition_bounds
+from mcmc_coord.workflows.inputs import condition_bounds
 from mcmc_coord.solve import solve_window
 
 from conftest import CONFIGS

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import RunConfig, read_toml
+from ..config import read_toml
 from ..stats import MIN_UNITS, describe, paired_test, significant, unpaired_test
 
 from ..errors import ConfigError
@@ -109,17 +109,6 @@ def _groups(table, path: Path) -> dict[str, tuple[str, ...]]:
     return groups
 
 
-def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float | None:
-    """The reserve threshold (N.m) of one unit: the cohort's number, or for ``"run"`` the unit's
-    ``[run] reserve_threshold`` resolved as its report does (condition -> Bands in ``per``; the
-    unit's run folder ``folder``)."""
-    if setting != "run":
-        return setting
-    from ..workflows.run import trial_label
-    from ..report.feasibility import report_threshold, threshold_nm
-
-    trial = trial_label(cfg)
-    return threshold_nm(report_threshold(cfg.run.reserve_threshold, per, folder, trial), per, folder, trial)
 
 
 def load_cohort(path: str | Path) -> Cohort:
@@ -252,44 +241,10 @@ def markdown_tables(tables: dict) -> str:
 # --- the cohort workflow: run the missing members, then tables and figures ---------------------
 
 
-def run_complete(out: Path, cfg: RunConfig) -> bool:
-    """Whether ``out`` holds the complete run of ``cfg`` with its configured sample count."""
-    from ..workflows.run import trial_label
-    from ..store import read_manifest
-
-    manifest = read_manifest(out) or {}
-    key = f"{trial_label(cfg)}/{cfg.run.condition}"
-    return bool(manifest.get("complete", {}).get(key)) and manifest["plans"][key]["samples"] == cfg.run.samples
 
 
-def expand_members(cohort: Cohort, config_dir: Path, samples: int | None = None) -> dict[str, list[tuple[str, RunConfig]]]:
-    """group -> [(unit name, configuration)]: each member, or its ``[strides]`` stances as units
-    named ``<config>@<start>`` (every unit a configuration of its own, run into ``<runs>/<unit>``)."""
-    import dataclasses
-
-    from ..config import load_config
-    from ..strides import stride_configs
-
-    out = {}
-    for group, names in cohort.groups.items():
-        units = []
-        for name in names:
-            cfg = load_config(Path(config_dir) / f"{name}.toml")
-            if samples:
-                cfg = cfg.with_run(samples=samples)
-            if name in cohort.strides:
-                for c in stride_configs(cfg, cohort.strides[name]):
-                    unit = f"{name}@{c.trial.start:.2f}"
-                    units.append((unit, dataclasses.replace(c, name=unit)))
-            else:
-                units.append((name, cfg))
-        out[group] = units
-    return out
 
 
-def subjects_of(units: dict[str, list[tuple[str, RunConfig]]]) -> dict[str, str]:
-    """unit -> the subject (dataset/trial) it comes from, to count distinct people."""
-    return {u: f"{c.trial.dataset}/{c.trial.name.split('@')[0]}" for us in units.values() for u, c in us}
 
 
 def emg_cohort_tables(cohort: Cohort, comparisons: dict[str, dict], summaries: dict[str, dict[str, dict]],
@@ -367,45 +322,3 @@ def emg_markdown(emg: dict) -> str:
     return "\n".join(lines)
 
 
-def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
-               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
-    """Tables and figures of a cohort; runs the missing members (every condition) first when asked."""
-    import dataclasses
-
-    from ..workflows.run import run_config, trial_label
-    from .bands import load_bands, summarise
-    from .compare import compare_conditions
-    from ..errors import RunError
-    from ..report.run import build_cohort
-
-    units = expand_members(cohort, config_dir, samples)
-    bands, summaries, by_condition, comparisons = {}, {}, {}, {}
-    for group_units in units.values():
-        for name, base in group_units:
-            folder = cohort.run_folder(name)
-            per = {}
-            for condition in cohort.conditions:
-                cfg = base.with_run(condition=condition)
-                if not run_complete(folder, cfg):
-                    if not run_missing or executor is None:
-                        src = name.split("@")[0]
-                        raise RunError(f"{folder} holds no complete {cfg.run.samples}-sample {condition} run of {name}; "
-                                       f"run `mcmc-coord run configs/{src}.toml --condition {condition} --out {folder}`"
-                                       f"{' (with the stride window)' if '@' in name else ''} or pass --run-missing")
-                    log(f"cohort {cohort.name}: running {name} ({condition})")
-                    run_config(cfg, folder, executor, cache=cache, log=log)
-                per[condition] = load_bands(folder, trial_label(cfg), condition)
-            bands[name] = per["unconstrained"]
-            by_condition[name] = {c: summarise(b) for c, b in per.items()}
-            summaries[name] = by_condition[name]["unconstrained"]
-            if cohort.emg:
-                comparisons[name] = compare_conditions(per["unconstrained"], per["emg_constrained"],
-                                                       unit_threshold(cohort.reserve_threshold, base, per, folder))
-    expanded = dataclasses.replace(cohort, groups={g: tuple(n for n, _ in us) for g, us in units.items()})
-    tables = cohort_tables(expanded, summaries)
-    emg = None
-    if cohort.emg:
-        emg = emg_cohort_tables(cohort, comparisons, by_condition, subjects_of(units),
-                                {g: [n for n, _ in us] for g, us in units.items()})
-        tables["emg"] = emg
-    return build_cohort(expanded, bands, summaries, tables, out_dir, emg=emg)

@@ -46,3 +46,12 @@ STYLE = """body{font-family:sans-serif;max-width:1150px;margin:2em auto;color:#2
 table{border-collapse:collapse;margin:.6em 0 1.2em}td,th{border:1px solid #bbb;padding:3px 7px;font-size:13px}
 th{background:#eee}img{max-width:100%}h2{border-bottom:1px solid #ccc}.note{color:#555;font-size:13px}
 pre{background:#f6f6f6;padding:.6em;font-size:12px;overflow-x:auto}"""
+
+
+def json_default(o):
+    """numpy scalars as Python numbers in a page's JSON beside it."""
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o))

@@ -8,8 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..config import RunConfig
-from ..emg import check_emg_inputs, emg_targets_for
 from ..errors import ConfigError
+from .inputs import check_emg_inputs, emg_targets_for
 
 
 def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
@@ -22,8 +22,8 @@ def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
 def calibrated_trial(cfg: RunConfig, trial):
     """The trial with the configuration's ``[calibrated] strength`` applied (exact: a Millard
     muscle's tables scale with its max isometric force): the diagnosis starts from that model."""
-    from ..conditions import calibrated_strength
     from ..effects import scale_strength
+    from .inputs import calibrated_strength
 
     factors = calibrated_strength(cfg, trial)
     return trial if factors is None else scale_strength(trial, factors)
@@ -75,8 +75,8 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     from ..diagnosis.engine import TrialTarget
     from ..diagnosis.measured import check_measured, read_measured
     from ..opensim_io.prepare import prepare
-    from ..conditions import condition_bounds
     from ..samplers import IIDSampler, expand_weights, leg_muscles
+    from .inputs import condition_bounds
 
     cfgs = [apply_preset(cfg, preset) for cfg in cfgs]
     sources = [measured[k] if isinstance(measured, list) else measured for k in range(len(cfgs))]

@@ -11,14 +11,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import datasets
+from ..conditions import SolverConditions
 from ..config import RunConfig
 from ..diagnostics import leg_reserve_per_solution, run_diagnostics, run_threshold
 from ..effects import apply_effects
-from ..conditions import SolverConditions, check_inputs, solver_conditions
 from ..lock import RunLock
 from ..runner import TrialRef, execute, write_draws
-from ..store import claim_run_folder, mark_run_folder, record_files, write_manifest
 from ..samplers import MetropolisSampler, expand_weights
+from ..store import claim_run_folder, mark_run_folder, record_files, write_manifest
+from .inputs import check_inputs, solver_conditions
 
 
 @dataclass
@@ -92,8 +93,8 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     map_fn = executor.bind(trial, ref)
     emg_info = None
     if cfg.run.condition == "emg_constrained":  # fixed scales for the whole run, fitted once if asked
-        from ..emg import emg_route
-        from ..emg_scale import resolve_scales, scales_path
+        from .emg_scales import resolve_scales, scales_path
+        from .inputs import emg_route
 
         fitted = cfg.emg.scale == "fit"  # the fit is kept in the run folder: a marked one, recorded in it
         if fitted:

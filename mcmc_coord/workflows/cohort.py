@@ -1,0 +1,104 @@
+"""A cohort (``analysis.cohorts``) run: its members expanded into units (a configuration each, or
+its ``[strides]`` stances), the missing runs made when asked, then the tables and the page.
+"""
+from __future__ import annotations
+from pathlib import Path
+from ..config import RunConfig
+from ..analysis.cohorts import Cohort, cohort_tables, emg_cohort_tables
+
+
+def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float | None:
+    """The reserve threshold (N.m) of one unit: the cohort's number, or for ``"run"`` the unit's
+    ``[run] reserve_threshold`` resolved as its report does (condition -> Bands in ``per``; the
+    unit's run folder ``folder``)."""
+    if setting != "run":
+        return setting
+    from .run import trial_label
+    from ..report.feasibility import report_threshold, threshold_nm
+
+    trial = trial_label(cfg)
+    return threshold_nm(report_threshold(cfg.run.reserve_threshold, per, folder, trial), per, folder, trial)
+
+
+def run_complete(out: Path, cfg: RunConfig) -> bool:
+    """Whether ``out`` holds the complete run of ``cfg`` with its configured sample count."""
+    from .run import trial_label
+    from ..store import read_manifest
+
+    manifest = read_manifest(out) or {}
+    key = f"{trial_label(cfg)}/{cfg.run.condition}"
+    return bool(manifest.get("complete", {}).get(key)) and manifest["plans"][key]["samples"] == cfg.run.samples
+
+
+def expand_members(cohort: Cohort, config_dir: Path, samples: int | None = None) -> dict[str, list[tuple[str, RunConfig]]]:
+    """group -> [(unit name, configuration)]: each member, or its ``[strides]`` stances as units
+    named ``<config>@<start>`` (every unit a configuration of its own, run into ``<runs>/<unit>``)."""
+    import dataclasses
+
+    from ..config import load_config
+    from .inputs import stride_configs
+
+    out = {}
+    for group, names in cohort.groups.items():
+        units = []
+        for name in names:
+            cfg = load_config(Path(config_dir) / f"{name}.toml")
+            if samples:
+                cfg = cfg.with_run(samples=samples)
+            if name in cohort.strides:
+                for c in stride_configs(cfg, cohort.strides[name]):
+                    unit = f"{name}@{c.trial.start:.2f}"
+                    units.append((unit, dataclasses.replace(c, name=unit)))
+            else:
+                units.append((name, cfg))
+        out[group] = units
+    return out
+
+
+def subjects_of(units: dict[str, list[tuple[str, RunConfig]]]) -> dict[str, str]:
+    """unit -> the subject (dataset/trial) it comes from, to count distinct people."""
+    return {u: f"{c.trial.dataset}/{c.trial.name.split('@')[0]}" for us in units.values() for u, c in us}
+
+
+def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
+               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
+    """Tables and figures of a cohort; runs the missing members (every condition) first when asked."""
+    import dataclasses
+
+    from .run import run_config, trial_label
+    from ..analysis.bands import load_bands, summarise
+    from ..analysis.compare import compare_conditions
+    from ..errors import RunError
+    from ..report.cohort import build_cohort
+
+    units = expand_members(cohort, config_dir, samples)
+    bands, summaries, by_condition, comparisons = {}, {}, {}, {}
+    for group_units in units.values():
+        for name, base in group_units:
+            folder = cohort.run_folder(name)
+            per = {}
+            for condition in cohort.conditions:
+                cfg = base.with_run(condition=condition)
+                if not run_complete(folder, cfg):
+                    if not run_missing or executor is None:
+                        src = name.split("@")[0]
+                        raise RunError(f"{folder} holds no complete {cfg.run.samples}-sample {condition} run of {name}; "
+                                       f"run `mcmc-coord run configs/{src}.toml --condition {condition} --out {folder}`"
+                                       f"{' (with the stride window)' if '@' in name else ''} or pass --run-missing")
+                    log(f"cohort {cohort.name}: running {name} ({condition})")
+                    run_config(cfg, folder, executor, cache=cache, log=log)
+                per[condition] = load_bands(folder, trial_label(cfg), condition)
+            bands[name] = per["unconstrained"]
+            by_condition[name] = {c: summarise(b) for c, b in per.items()}
+            summaries[name] = by_condition[name]["unconstrained"]
+            if cohort.emg:
+                comparisons[name] = compare_conditions(per["unconstrained"], per["emg_constrained"],
+                                                       unit_threshold(cohort.reserve_threshold, base, per, folder))
+    expanded = dataclasses.replace(cohort, groups={g: tuple(n for n, _ in us) for g, us in units.items()})
+    tables = cohort_tables(expanded, summaries)
+    emg = None
+    if cohort.emg:
+        emg = emg_cohort_tables(cohort, comparisons, by_condition, subjects_of(units),
+                                {g: [n for n, _ in us] for g, us in units.items()})
+        tables["emg"] = emg
+    return build_cohort(expanded, bands, summaries, tables, out_dir, emg=emg)
