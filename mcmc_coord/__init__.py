@@ -17,7 +17,7 @@ The public API (``help(mcmc_coord.run)`` and so on)::
 Importing the package imports neither OpenSim nor dask; the workflows load them when they need
 them (prepare: OpenSim; run with a cluster: dask).
 """
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: F401 - the one version, re-exported
 
 # The subpackage ``diagnose`` and the module ``modes`` share their names with API functions.
 # Import them first: the import system binds a submodule to its parent's attribute only on its

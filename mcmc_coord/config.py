@@ -23,8 +23,6 @@ Every message names the key path (``run.samples``), the value and what is expect
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import re
 import tomllib
@@ -839,8 +837,3 @@ def apply_preset(cfg: RunConfig, preset: str | None) -> RunConfig:
     validate(out)
     return out
 
-
-def stable_hash(obj: Any) -> str:
-    """Hash of a JSON-able object, independent of key order."""
-    blob = json.dumps(obj, sort_keys=True, default=str).encode()
-    return hashlib.sha256(blob).hexdigest()

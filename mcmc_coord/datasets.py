@@ -14,7 +14,6 @@ or cache.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import sys
@@ -163,15 +162,6 @@ def dataset_dir(name: str) -> Path:
             f"dataset '{name}' is not in {root} (known datasets: {known}): {how_to_get([name])}"
         )
     return path
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 of a file, read in 1 MiB blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # --- fetch for users -------------------------------------------------------------------------

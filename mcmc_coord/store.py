@@ -52,7 +52,7 @@ import pyarrow.parquet as pq
 from typing import TYPE_CHECKING
 
 from .atomic import atomic_output, write_text_atomic  # noqa: F401  (write_text_atomic: re-exported)
-from .datasets import file_sha256
+from .digests import file_sha256
 from .errors import RunError
 
 if TYPE_CHECKING:  # readers of a run folder need none of the solver's imports

@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from mcmc_coord.config import config_from_dict
-from mcmc_coord.datasets import file_sha256
+from mcmc_coord.digests import file_sha256
 from mcmc_coord.errors import ConfigError
 from mcmc_coord.export import export_strategy, model_joint_bodies
 from mcmc_coord.runner import execute

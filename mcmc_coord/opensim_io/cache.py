@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
-from .. import __version__
-from ..config import RunConfig, stable_hash
+from .._version import __version__
+from ..config import RunConfig
+from ..digests import stable_hash
 from ..datasets import ensure_inside
 from ..errors import ConfigError
 from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError

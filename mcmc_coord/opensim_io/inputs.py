@@ -15,7 +15,7 @@ import opensim as osim
 
 from ..config import RunConfig
 from .. import datasets
-from ..datasets import file_sha256
+from ..digests import file_sha256
 from ..errors import PrepareError
 from ..formats import Table
 from .model import external_force, read_external_loads

@@ -17,7 +17,8 @@ import numpy as np
 import opensim as osim
 
 from ..calibration import LENGTH_BOUNDS
-from ..config import RunConfig, stable_hash
+from ..config import RunConfig
+from ..digests import stable_hash
 from ..errors import PrepareError
 from ..solve.variants import TABLES, LengthTables
 from ..trial import PreparedTrial
