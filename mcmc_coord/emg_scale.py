@@ -270,7 +270,7 @@ def fit_config_scales(cfg, trial, cache=None, data_root=None, log=print) -> dict
     from .conditions import solver_conditions
     from .effects import apply_effects
     from .emg import channel_targets, emg_dynamics, emg_for
-    from .opensim_io.prepare import prepare
+    from .workflows.prepare import prepare
     from .solve import solve
 
     e = cfg.emg
@@ -331,7 +331,16 @@ def resolve_scales(cfg, trial, run_folder=None, cache=None, data_root=None, log=
         scales = dict(e.scale) if isinstance(e.scale, dict) else {}
         return cfg, {"source": "configured" if scales else "none", "scales": scales}
     path = None if run_folder is None else scales_path(run_folder, trial.name)
-    key = {"trial_cache_key": trial.cache_key, "channels": {c: list(m) for c, m in e.channels.items()},
+    from . import datasets
+    from .digests import file_sha256
+
+    # the trial's cache key covers only what OpenSim extraction reads: the EMG files and the solve
+    # settings the fit depends on are keyed here
+    emg_files = [datasets.path(cfg, f, "emg.file", data_root) for f in (e.file or cfg.trial.emg, *e.normalise_over) if f]
+    key = {"trial_cache_key": trial.cache_key,
+           "emg_sha256": [file_sha256(f) if f.is_file() else None for f in emg_files],  # a missing one: emg_for says so
+           "run_reserve_weight": cfg.reserves.weight, "activation_floor": cfg.model.activation_floor,
+           "channels": {c: list(m) for c, m in e.channels.items()},
            "bounds": list(e.scale_bounds), "strides": e.calibration_strides,
            "calibration": e.scale_calibration, "tolerance": e.tolerance,
            "reserve_weight": e.scale_reserve_weight, "gamma": e.scale_gamma, "processing": e.processing,
