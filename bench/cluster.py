@@ -123,7 +123,7 @@ def best(runs: list[dict], n: int) -> dict:
 
 def main(argv=None) -> int:
     from mcmc_coord.config import load_config
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, default=ROOT / "configs" / "uhlrich2022_sub1.toml")

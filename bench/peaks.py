@@ -27,7 +27,7 @@ def main(argv=None) -> None:
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.emg import emg_targets_for
     from mcmc_coord.modes import run_mode
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.strides import stride_configs
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -76,7 +76,7 @@ def flops_per_sample_frame(iterations: float, n: int, m: int) -> float:
 def bench_solver(samples: int, workers: int, chunk: int) -> dict:
     from bench.run import _load_with_bounds, _solve
     from mcmc_coord.config import load_config
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
     from mcmc_coord.solve.structure import coordinate_blocks
 

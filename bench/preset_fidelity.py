@@ -57,7 +57,7 @@ def preset_loads(cfg, cache: Path):
     """The floored preset's baseline: (trial, (F, 3) resultants in N of hip, knee, ankle, solution)."""
     from mcmc_coord.config import apply_preset
     from mcmc_coord.contact import joint_loads
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.conditions import condition_bounds
     from mcmc_coord.solve import solve_window
 
@@ -131,12 +131,13 @@ def compare(trial, ours: np.ndarray, sol, tool) -> Comparison:
 def run_trial(label: str, cache: Path, out_root: Path, clean: bool = True) -> dict:
     from mcmc_coord.config import load_config
     from mcmc_coord.opensim_io.reference_tools import run_opensim_so
+    from mcmc_coord.workflows.prepare import prepare_spec, trial_files
 
     t0 = time.perf_counter()
     cfg, trial, ours, sol = preset_loads(load_config(CONFIGS / TRIALS[label]), cache)
     t_preset = time.perf_counter() - t0
     folder = out_root / ("original" if not clean else "clean") / label
-    tool = run_opensim_so(cfg, folder, joints=trial.joints, convergence=1e-8, max_iterations=1000, name="fid",
+    tool = run_opensim_so(prepare_spec(cfg), trial_files(cfg), folder, joints=trial.joints, convergence=1e-8, max_iterations=1000, name="fid",
                           clean_coordinates=clean)
     cmp = compare(trial, ours, sol, tool)
     worst = max(cmp.rmse_bw.values())

@@ -68,7 +68,7 @@ def machine() -> dict:
 
 def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repeats: int = 3) -> dict:
     from mcmc_coord.config import load_config
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
     from mcmc_coord.solve import solve_window
 
@@ -133,7 +133,7 @@ def bench_validation() -> dict:
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.datasets import dataset_dir
     from mcmc_coord.formats import read_storage
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare, prepare_spec, trial_files
     from mcmc_coord.opensim_io.reference_tools import TrialModel
     from mcmc_coord.solve import moment_residual, solve_window
 
@@ -160,7 +160,8 @@ def bench_validation() -> dict:
                                                             / trial.body_weight_n * 100), 3)
     ref_u = np.concatenate([F, ref_f.columns([f"{c}_reserve" for c in trial.coordinates])], axis=1)
     # OpenSim's JointReaction analysis on three Monte Carlo solutions
-    model = TrialModel(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"))
+    model_cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")
+    model = TrialModel(prepare_spec(model_cfg), trial_files(model_cfg))
     rng = np.random.default_rng(7)
     mc = solve_window(trial, rng.choice([1.0, 10.0, 100.0], (3, trial.n_muscles)))
     forces = mc.actuator_forces()
@@ -207,7 +208,7 @@ def bench_run() -> dict:
     import tempfile
 
     from mcmc_coord.config import load_config
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
 
     prepare(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"))
     series = []

@@ -34,7 +34,7 @@ def main(argv=None) -> int:
 
     from mcmc_coord.conditions import SolverConditions
     from mcmc_coord.config import load_config
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.solve import newton, simulate
 
     cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")

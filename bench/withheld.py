@@ -36,9 +36,10 @@ def run_case(case, cfg, trial, out_dir: Path, mc_samples: int, cache: Path, pena
     from mcmc_coord.diagnose.effects import common_groups, library
     from mcmc_coord.diagnose.workflow import run_diagnosis
     from mcmc_coord.opensim_io.withheld import generate
+    from mcmc_coord.workflows.prepare import prepare_spec, trial_files
 
     t0 = time.perf_counter()
-    reaction = generate(case, cfg, trial, out_dir)
+    reaction = generate(case, prepare_spec(cfg), trial_files(cfg), trial, out_dir)
     t_gen = time.perf_counter() - t0
     # the preset's muscles are rigid-tendon already: no tendon effect
     effects = library(mc_samples, with_penalty=penalty, with_tendon=False, groups=common_groups([trial]))
@@ -85,7 +86,7 @@ def summarise(rows: list[dict]) -> dict:
 
 def main(argv=None) -> int:
     from mcmc_coord.config import apply_preset, load_config
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.opensim_io.withheld import CASES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

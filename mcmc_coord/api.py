@@ -35,7 +35,7 @@ def _config(config: RunConfig | str | Path, overrides: dict | None = None) -> Ru
 def prepare(config: RunConfig | str | Path, cache: Path | None = None, force: bool = False, log=None):
     """The prepared trial of a configuration (OpenSim once, then the cache): a
     ``trial.PreparedTrial`` of plain arrays (moment arms, muscle tables, ID moments, contact maps)."""
-    from .opensim_io.prepare import prepare as prepare_trial
+    from .workflows.prepare import prepare as prepare_trial
 
     return prepare_trial(_config(config), cache=cache, force=force, log=log)[0]
 

@@ -35,13 +35,13 @@ from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
 from .modes import emg_assisted, emg_driven, emg_hybrid
 from .solve.variants import LengthTables
+from .specs import LENGTH_BOUNDS
 from .trial import PreparedTrial
 
 DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
 STRENGTH_BOUNDS = (0.5, 2.5)
 SHAPE_BOUNDS = (-3.0, 0.0)
 C_BOUNDS = (-0.95, -0.05)
-LENGTH_BOUNDS = (0.85, 1.15)  # optimal fibre and tendon slack length factors (the EMG-informed HJCF paper, Table 1)
 
 
 @dataclass
@@ -262,7 +262,7 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     on the first ``calibrate_on``, and evaluate every mode before and after on the rest."""
     from .emg import emg_for
     from .errors import ConfigError
-    from .opensim_io.prepare import prepare
+    from .workflows.prepare import prepare
     from .strides import stride_configs
 
     log = log or (lambda msg: None)
@@ -291,8 +291,9 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     tables = [None] * len(cal)
     if lengths:
         from .opensim_io.lengths import length_tables
+        from .workflows.prepare import prepare_spec, trial_files
 
-        tables = [length_tables(c, t, muscles, points=length_grid, log=log, cache=folder)
+        tables = [length_tables(prepare_spec(c), trial_files(c), t, muscles, points=length_grid, log=log, cache=folder)
                   for c, (t, folder) in zip(configs[:calibrate_on], prepared[:calibrate_on])]
     what = ["strengths"] + (["activation dynamics"] if dynamics else []) + (["lengths"] if lengths else [])
     log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({objective}, {mode}); "
@@ -309,9 +310,11 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
                        maxiter=maxiter, seed=seed, calibrate_lengths=lengths, log=log, assisted=assisted)
     if result.lengths:  # the search read the tables off a grid: re-tabulate the result with OpenSim
         from .opensim_io.lengths import with_lengths
+        from .workflows.prepare import prepare_spec, trial_files
 
-        cal = [with_lengths(c, t, result.lengths) for c, t in zip(configs, cal)]
-        held = [with_lengths(c, t, result.lengths) for c, t in zip(configs[calibrate_on:], held)]
+        cal = [with_lengths(prepare_spec(c), trial_files(c), t, result.lengths) for c, t in zip(configs, cal)]
+        held = [with_lengths(prepare_spec(c), trial_files(c), t, result.lengths)
+                for c, t in zip(configs[calibrate_on:], held)]
         result.objective_after_exact = objective_at([CalibrationTrial(t, table, mapping, dynamics=configured) for t in cal],
                                                     result, mode=mode, objective=objective, jcf_joint=jcf_joint,
                                                     assisted=assisted)

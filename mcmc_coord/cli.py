@@ -160,7 +160,7 @@ def _config(args) -> RunConfig:
 
 def cmd_prepare(args) -> int:
     """``mcmc-coord prepare``: prepare (or find cached) a configured trial; prints the cache folder."""
-    from .opensim_io.prepare import prepare
+    from .workflows.prepare import prepare
 
     trial, folder = prepare(_config(args), cache=args.cache, force=args.force, log=_log if args.verbose else None)
     _log(f"prepared {trial.name}: {trial.n_frames} frames, {trial.n_muscles} muscles, "

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
+from .specs import ExternalForceSpec
 
 Condition = Literal["unconstrained", "emg_constrained"]
 Sampler = Literal["iid", "mcmc", "replay", "tempering"]
@@ -41,19 +42,6 @@ CONDITIONS = get_args(Condition)
 #: (``targets.parse_target``)
 TARGETS = ("uniform",) + tuple(f"{j}_{s}_{d}" for j in ("knee", "hip", "ankle", "patellofemoral")
                               for s in ("impulse", "peak") for d in ("high", "low"))
-
-
-@dataclass(frozen=True)
-class ExternalForceSpec:
-    """One OpenSim ExternalForce: columns ``<force_identifier>x/y/z`` etc. of the GRF file."""
-
-    name: str
-    applied_to_body: str
-    force_identifier: str
-    point_identifier: str
-    torque_identifier: str = ""
-    force_expressed_in_body: str = "ground"
-    point_expressed_in_body: str = "ground"
 
 
 @dataclass(frozen=True)
@@ -309,15 +297,6 @@ class RunConfig:
     objective: ObjectiveSpec = field(default_factory=ObjectiveSpec)
     calibrated: CalibratedSpec = field(default_factory=CalibratedSpec)
     source: str = ""
-
-    def prepare_key(self) -> dict[str, Any]:
-        """Everything that changes what ``prepare`` extracts (not how the run samples)."""
-        return {
-            "trial": dataclasses.asdict(self.trial),
-            "model": dataclasses.asdict(self.model),
-            "reserves": dataclasses.asdict(self.reserves),
-            "reactions": dataclasses.asdict(self.reactions),
-        }
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

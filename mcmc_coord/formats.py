@@ -9,11 +9,13 @@ from __future__ import annotations
 import csv
 import io
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from .errors import DataFileError
+from .specs import ExternalForceSpec
 
 
 
@@ -211,3 +213,29 @@ def read_mat(path: str | Path) -> dict:
         return loadmat(str(path), squeeze_me=True, simplify_cells=True)
     except (NotImplementedError, ValueError) as exc:
         raise DataFileError(f"{path}: cannot read MATLAB file ({exc})") from None
+
+
+def read_external_loads(xml_path: Path) -> tuple[tuple[ExternalForceSpec, ...], str]:
+    """The ExternalForce entries of an OpenSim ExternalLoads XML, and its data file name."""
+    try:
+        root = ET.parse(xml_path).getroot()
+    except (ET.ParseError, OSError) as exc:
+        raise DataFileError(f"{xml_path}: cannot read ExternalLoads XML ({exc})") from None
+    specs = []
+    for node in root.iter("ExternalForce"):
+        def text(tag, default=""):
+            el = node.find(tag)
+            return (el.text or "").strip() if el is not None and el.text else default
+        specs.append(ExternalForceSpec(
+            name=node.get("name", f"force{len(specs)}"),
+            applied_to_body=text("applied_to_body"),
+            force_identifier=text("force_identifier"),
+            point_identifier=text("point_identifier"),
+            torque_identifier=text("torque_identifier"),
+            force_expressed_in_body=text("force_expressed_in_body", "ground"),
+            point_expressed_in_body=text("point_expressed_in_body", "ground"),
+        ))
+    datafile = root.findtext(".//datafile", default="").strip()
+    if not specs:
+        raise DataFileError(f"{xml_path}: no ExternalForce entries")
+    return tuple(specs), datafile

@@ -202,7 +202,7 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     ``[emg] scale = "fit"`` fits the channel scales once, as ``emg_scale.resolve_scales``), run every
     mode with the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
     from .emg import emg_for, emg_targets_for
-    from .opensim_io.prepare import prepare
+    from .workflows.prepare import prepare
 
     from .effects import apply_effects
     from .conditions import calibrated_strength, objective_contact

@@ -73,7 +73,7 @@ def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
 def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, log=print, progress=None,
                verbose: bool = False) -> RunSummary:
     """Run (or resume) one configured (trial, condition) into the run folder ``out``."""
-    from .opensim_io.prepare import prepare
+    from .workflows.prepare import prepare
 
     t0 = time.perf_counter()
     # workers may run in other working directories (PBS starts jobs in $HOME): every path they

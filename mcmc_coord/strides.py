@@ -38,7 +38,7 @@ def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre:
     like the reference run (20 ms before heel strike, 100 ms after toe-off), kept inside the
     coordinates' time range."""
     from .formats import read_storage
-    from .opensim_io.model import read_external_loads
+    from .formats import read_external_loads
 
     t = cfg.trial
     specs = t.external_forces or read_external_loads(datasets.path(cfg, t.external_loads, "trial.external_loads",

@@ -38,7 +38,7 @@ def cache_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def prepared(cache_dir, data_dir):
     """prepared(config_name) -> PreparedTrial, cached across tests."""
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
 
     done = {}
 

@@ -43,10 +43,11 @@ def test_computed_inverse_dynamics_agrees_with_opensim_id_files(data_dir):
     from mcmc_coord.formats import read_storage
     from mcmc_coord.opensim_io.inverse_dynamics import compute_inverse_dynamics, id_moments
     from mcmc_coord.opensim_io.positioned import PositionedModel
+    from mcmc_coord.workflows.prepare import prepare_spec, trial_files
 
     for subject in ("PA02", "TD05"):
         cfg = load_config(CONFIGS / f"kainz2024_{subject}.toml")
-        pm = PositionedModel(cfg)  # 6 Hz Butterworth kinematics, as the configs say
+        pm = PositionedModel(prepare_spec(cfg), trial_files(cfg))  # 6 Hz Butterworth kinematics, as the configs say
         assert cfg.trial.ik_lowpass_hz == 6.0 and cfg.model.kinematics != "opensim"
         built = pm.built
         ours = compute_inverse_dynamics(built, pm.kin, pm.rows)

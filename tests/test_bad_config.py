@@ -252,7 +252,7 @@ def test_prepare_refuses_a_cache_folder_outside_the_cache(tmp_path):
     writing (and rmtree-ing) there. Validation stops such a name; prepare checks again."""
     import dataclasses
 
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
 
     cfg = config_from_dict(tomllib.loads(BASE.read_text()), str(BASE))
     bad = dataclasses.replace(cfg, trial=dataclasses.replace(cfg.trial, name="x/../../../../escaped_trial"))

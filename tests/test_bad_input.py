@@ -7,7 +7,7 @@ import pytest
 from mcmc_coord.cli import main
 from mcmc_coord.config import config_from_dict
 from mcmc_coord.errors import ConfigError, McmcCoordError
-from mcmc_coord.opensim_io.prepare import prepare
+from mcmc_coord.workflows.prepare import prepare
 
 from conftest import CONFIGS
 

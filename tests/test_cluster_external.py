@@ -280,7 +280,7 @@ def test_trial_reference_loads_once_checks_its_key_and_applies_the_effects(uhlri
     from mcmc_coord import runner
     from mcmc_coord.config import load_config
     from mcmc_coord.effects import apply_effects
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
 
     cfg = load_config(AGEING)
     base, folder = prepare(cfg, cache=cache_dir)

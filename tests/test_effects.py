@@ -27,11 +27,13 @@ def test_groups_come_from_moment_arms(uhlrich):
 def test_strength_scaling_equals_opensim_with_the_changed_model(uhlrich, rng):
     """Scale max isometric forces in OpenSim, re-equilibrate, compare with the scaled tables."""
     from mcmc_coord.opensim_io.reference_tools import TrialModel
+    from mcmc_coord.workflows.prepare import prepare_spec, trial_files
 
     factors = strength_factors(uhlrich, SIMULATED_AGEING)
     assert (factors < 1).sum() > 20
     scaled = scale_strength(uhlrich, factors, "aged")
-    model = TrialModel(load_config(CONFIGS / "uhlrich2022_sub1.toml"))
+    cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml")
+    model = TrialModel(prepare_spec(cfg), trial_files(cfg))
     for mu, f in zip(model.built.muscles, factors):
         mu.setMaxIsometricForce(mu.getMaxIsometricForce() * f)
     model.built.state = model.built.model.initSystem()

@@ -6,6 +6,7 @@ from mcmc_coord.calibration import CalibrationTrial, calibrate, moment_error
 from mcmc_coord.effects import scale_strength
 from mcmc_coord.modes import emg_assisted, emg_driven, emg_hybrid, mode_metrics, static_optimisation
 from mcmc_coord.solve import solve_window
+from mcmc_coord.workflows.prepare import prepare_spec, trial_files
 
 pytestmark = pytest.mark.slow
 
@@ -68,11 +69,11 @@ def length_grid(uhlrich, uhlrich_cfg, tmp_path_factory):
     from mcmc_coord.opensim_io.lengths import length_tables
 
     folder = tmp_path_factory.mktemp("lengths")
-    made = length_tables(uhlrich_cfg, uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08),
+    made = length_tables(prepare_spec(uhlrich_cfg), trial_files(uhlrich_cfg), uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08),
                          cache=folder)
     # the second call reads the cache: same tables, and no OpenSim (the model would need data)
     (entry,) = (folder / "lengths").glob("*.npz")
-    again = length_tables(None, uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08), cache=folder)
+    again = length_tables(None, None, uhlrich, tuple(PLANTED_LENGTHS), points=(5, 9), bounds=(0.92, 1.08), cache=folder)
     assert again.muscles == made.muscles
     for name in ("fibre_factors", "tendon_factors", "active_capacity", "passive_force", "tendon_force"):
         assert np.array_equal(getattr(again, name), getattr(made, name))
@@ -86,7 +87,7 @@ def test_length_variants_on_grid_nodes_solve_like_opensim_tables(uhlrich, uhlric
     # grid node (fibre 1.04, tendon 0.96) for soleus and (0.96, 1.06) for vasmed: the surrogate is
     # OpenSim's own table there, so the solve must equal the one on the re-tabulated trial
     nodes = {"soleus_l": (1.04, 0.96), "vasmed_l": (0.96, 1.06)}
-    exact = with_lengths(uhlrich_cfg, uhlrich, nodes)
+    exact = with_lengths(prepare_spec(uhlrich_cfg), trial_files(uhlrich_cfg), uhlrich, nodes)
     fibre = np.array([[nodes[m][0] for m in length_grid.muscles]])
     tendon = np.array([[nodes[m][1] for m in length_grid.muscles]])
     variants = length_grid.variants(uhlrich.muscles, fibre, tendon)
@@ -104,7 +105,7 @@ def test_length_surrogate_between_nodes_is_close_to_opensim(uhlrich, uhlrich_cfg
     from mcmc_coord.opensim_io.lengths import LengthTabulator
     from mcmc_coord.solve.variants import TABLES
 
-    tab = LengthTabulator(uhlrich_cfg, uhlrich, length_grid.muscles)
+    tab = LengthTabulator(prepare_spec(uhlrich_cfg), trial_files(uhlrich_cfg), uhlrich, length_grid.muscles)
     mid_f = 0.5 * (length_grid.fibre_factors[1:] + length_grid.fibre_factors[:-1])  # cell centres: worst case
     mid_t = 0.5 * (length_grid.tendon_factors[1:] + length_grid.tendon_factors[:-1])
     fmax = uhlrich.max_isometric_force[[uhlrich.muscles.index(m) for m in length_grid.muscles]]
@@ -126,7 +127,7 @@ def test_calibration_recovers_planted_lengths(uhlrich, uhlrich_cfg, length_grid)
     from mcmc_coord.calibration import objective_at
     from mcmc_coord.opensim_io.lengths import with_lengths
 
-    truth = with_lengths(uhlrich_cfg, uhlrich, PLANTED_LENGTHS)
+    truth = with_lengths(prepare_spec(uhlrich_cfg), trial_files(uhlrich_cfg), uhlrich, PLANTED_LENGTHS)
     emg = solve_window(truth, np.ones((1, uhlrich.n_muscles))).activations[0]  # "measured" EMG of every muscle
     result = calibrate([CalibrationTrial(uhlrich, fixed_emg=emg, lengths=length_grid)], tuple(PLANTED_LENGTHS),
                        mode="emg_driven", maxiter=60, popsize=8, seed=1, calibrate_lengths=True)
@@ -134,7 +135,7 @@ def test_calibration_recovers_planted_lengths(uhlrich, uhlrich_cfg, length_grid)
         assert abs(result.lengths[m][0] - fibre) < 0.01 and abs(result.lengths[m][1] - tendon) < 0.01, result.lengths
         assert abs(result.strength[m] - 1.0) < 0.05
     assert result.objective_after < 1e-4 * result.objective_before
-    calibrated = with_lengths(uhlrich_cfg, uhlrich, result.lengths)  # exact tables at the calibrated lengths
+    calibrated = with_lengths(prepare_spec(uhlrich_cfg), trial_files(uhlrich_cfg), uhlrich, result.lengths)  # exact tables at the calibrated lengths
     exact = objective_at([CalibrationTrial(calibrated, fixed_emg=emg)], result, mode="emg_driven")
     assert exact < 1e-4 * result.objective_before
 

@@ -15,8 +15,10 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def model(data_dir):
     from mcmc_coord.opensim_io.reference_tools import TrialModel
+    from mcmc_coord.workflows.prepare import prepare_spec, trial_files
 
-    return TrialModel(load_config(CONFIGS / "uhlrich2022_sub1.toml"))
+    cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml")
+    return TrialModel(prepare_spec(cfg), trial_files(cfg))
 
 
 def test_shapes_names_and_reserves(uhlrich):
@@ -95,7 +97,7 @@ def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir, 
     import shutil
 
     from mcmc_coord.config import config_from_dict
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
 
     root = tmp_path / "data"
     shutil.copytree(data_dir / "uhlrich2022_sub1", root / "uhlrich2022_sub1")
@@ -110,7 +112,7 @@ def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir, 
     def no_opensim(*args, **kwargs):  # a cache hit must not extract again
         raise AssertionError("cache miss: prepare ran OpenSim for an unchanged trial")
 
-    monkeypatch.setattr(prepare_module, "extract", no_opensim)
+    monkeypatch.setattr(prepare_module, "extract_trial", no_opensim)
     again, folder2 = prepare(cfg, cache=tmp_path / "cache", data_root=root)
     monkeypatch.undo()
     assert folder1 == folder2

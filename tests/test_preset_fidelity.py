@@ -60,6 +60,7 @@ def test_coupled_columns_in_degrees_are_found_and_cleaned(data_dir, tmp_path):
 def test_reserve_strengths_from_the_actuator_file(data_dir):
     from mcmc_coord.errors import ModelSetupError
     from mcmc_coord.opensim_io.model import read_actuator_file, reserve_strengths
+    from mcmc_coord.workflows.prepare import prepare_spec
 
     fs = read_actuator_file(data_dir / "bicer2022_gc5/0_xml/ForceSet.xml")
     assert fs["hip_flexion_l"] == 2.5 and fs["hip_rotation_l"] == 10 and fs["knee_angle_r"] == 1
@@ -67,13 +68,13 @@ def test_reserve_strengths_from_the_actuator_file(data_dir):
     assert cfg.reserves.actuators == "0_xml/ForceSet.xml"
     coords = ("pelvis_tx", "hip_flexion_l", "knee_angle_l", "lumbar_extension", "subtalar_angle_l")
     crossing = np.array([[False, True, True, False, True]])
-    s = reserve_strengths(cfg, coords, crossing, fs)
+    s = reserve_strengths(prepare_spec(cfg), coords, crossing, fs)
     # file where it has the coordinate; residual_strength for pelvis/lumbar; the configured
     # ipsilateral strength for a muscle-crossed coordinate the file lacks
     np.testing.assert_array_equal(s, [100.0, 2.5, 2.5, 100.0, 1.0])
     strict = dataclasses.replace(cfg, reserves=dataclasses.replace(cfg.reserves, actuators_missing="error"))
     with pytest.raises(ModelSetupError, match="subtalar_angle_l"):
-        reserve_strengths(strict, coords, crossing, fs)
+        reserve_strengths(prepare_spec(strict), coords, crossing, fs)
 
 
 def _window(name):
@@ -90,7 +91,7 @@ def test_preset_matches_opensim_static_optimization(name, cache_dir, tmp_path):
     every frame (``TOLERANCE`` for the Moco window; the README's criterion is 0.05 BW)."""
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.formats import read_storage
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare, prepare_spec, trial_files
     from mcmc_coord.opensim_io.reference_tools import run_opensim_so
     from mcmc_coord.conditions import condition_bounds
     from mcmc_coord.solve import solve_window
@@ -99,7 +100,7 @@ def test_preset_matches_opensim_static_optimization(name, cache_dir, tmp_path):
     trial, _ = prepare(cfg, cache=cache_dir)
     sol = solve_window(trial, np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial))
     ours = joint_loads(trial, sol.actuator_forces()).resultant[0]
-    tool = run_opensim_so(cfg, tmp_path, joints=trial.joints, convergence=1e-8, max_iterations=1000, name="w")
+    tool = run_opensim_so(prepare_spec(cfg), trial_files(cfg), tmp_path, joints=trial.joints, convergence=1e-8, max_iterations=1000, name="w")
     rx = read_storage(tool.reaction)
     rows = [(f, int(np.argmin(np.abs(rx.time - t)))) for f, t in enumerate(trial.time)]
     rows = [(f, k) for f, k in rows if abs(rx.time[k] - trial.time[f]) < 1e-4]

@@ -33,7 +33,7 @@ def strides(data_dir):
 
 @pytest.fixture(scope="module")
 def generated(strides, tmp_path_factory, cache_dir):
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare, prepare_spec, trial_files
     from mcmc_coord.opensim_io.withheld import CASES as ALL, generate
 
     out = tmp_path_factory.mktemp("withheld")
@@ -43,13 +43,13 @@ def generated(strides, tmp_path_factory, cache_dir):
         for cfg in strides:
             cfg = apply_preset(cfg, "opensim-so")
             trial, _ = prepare(cfg, cache=cache_dir)
-            files[case.name].append(str(generate(case, cfg, trial, out / case.name / cfg.trial.name)))
+            files[case.name].append(str(generate(case, prepare_spec(cfg), trial_files(cfg), trial, out / case.name / cfg.trial.name)))
     return files
 
 
 def test_preset_reproduces_opensim_static_optimization(strides, generated, cache_dir):
     """Activations within 0.02 and contact forces within 2 % BW of OpenSim's tool (control case)."""
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
 
     cfg = apply_preset(strides[0], "opensim-so")
     trial, _ = prepare(cfg, cache=cache_dir)

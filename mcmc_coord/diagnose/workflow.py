@@ -13,7 +13,7 @@ from ..errors import ConfigError
 
 
 def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
-    from ..opensim_io.prepare import prepare
+    from ..workflows.prepare import prepare
 
     log(f"preparing {cfg.trial.name}{f' ({what})' if what else ''}: OpenSim, unless cached")
     return calibrated_trial(cfg, prepare(cfg, cache=cache)[0])
@@ -74,7 +74,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     from .effects import TrialContext
     from .engine import TrialTarget
     from .measured import check_measured, read_measured
-    from ..opensim_io.prepare import prepare
+    from ..workflows.prepare import prepare
     from ..conditions import condition_bounds
     from ..samplers import IIDSampler, expand_weights, leg_muscles
 

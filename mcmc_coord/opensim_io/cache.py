@@ -1,9 +1,10 @@
-"""The prepared-trial cache: one folder per (configuration, input files, code and library versions).
+"""The prepared-trial cache: one folder per (extraction settings, input files, code and library versions).
 
-A folder's name carries the first 16 hex digits of a hash over the prepare-relevant configuration
-(``RunConfig.prepare_key``), the SHA-256 of every input file and ``versions()``, which includes a
-digest of the extraction code itself, so any change to inputs, OpenSim, numpy/scipy or this
-package's extraction leads to a new folder instead of a stale hit. Entries are written to a
+A folder's name carries the first 16 hex digits of a hash over the settings the extraction reads
+(``PrepareSpec.key``), the SHA-256 of every file it reads (``TrialFiles.digests``) and
+``versions()``, which includes a digest of the extraction code itself, so any change to inputs,
+OpenSim, numpy/scipy or this package's extraction leads to a new folder instead of a stale hit,
+and a change the extraction never reads (reserve weight, EMG, sampler) reuses the folder. Entries are written to a
 ``.partial`` folder and renamed, so a killed prepare never leaves a half-written entry.
 """
 from __future__ import annotations
@@ -19,12 +20,11 @@ import numpy as np
 import opensim as osim
 
 from .._version import __version__
-from ..config import RunConfig
-from ..digests import stable_hash
 from ..datasets import ensure_inside
+from ..digests import stable_hash
 from ..errors import ConfigError
+from ..specs import PrepareSpec, TrialFiles
 from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
-from .inputs import TrialFiles
 
 #: the modules whose code decides the prepared arrays; the yardstick and withheld-data modules
 #: (reference_tools.py, withheld.py) do not extract, so editing them keeps every cache entry valid
@@ -65,14 +65,14 @@ def cache_setting() -> Path | None:
     return Path(env)
 
 
-def cache_key(cfg: RunConfig, files: TrialFiles) -> str:
-    return stable_hash({"config": cfg.prepare_key(), "inputs": files.hashes(), "versions": versions()})
+def cache_key(spec: PrepareSpec, files: TrialFiles) -> str:
+    return stable_hash({"spec": spec.key(), "inputs": files.digests(), "versions": versions()})
 
 
-def entry(cfg: RunConfig, key: str, cache: Path | None = None) -> Path:
+def entry(spec: PrepareSpec, key: str, cache: Path | None = None) -> Path:
     """The cache folder of a trial with this key (checked to lie inside the cache: it may be replaced)."""
     base = Path(cache or cache_root()) / "prepared"
-    folder = base / f"{cfg.trial.dataset}-{cfg.trial.name}-{key[:16]}"
+    folder = base / f"{spec.dataset}-{spec.trial}-{key[:16]}"
     ensure_inside(base, folder, "trial name")
     return folder
 
@@ -91,10 +91,12 @@ def load(folder: Path, log) -> PreparedTrial | None:
     return trial
 
 
-def store(trial: PreparedTrial, cfg: RunConfig, folder: Path) -> None:
+def store(trial: PreparedTrial, spec: PrepareSpec, files: TrialFiles, folder: Path) -> None:
     tmp = folder.with_name(folder.name + ".partial")
     trial.save(tmp)
-    (tmp / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
+    # what the entry was extracted from, for a reader (the key is made from the same values)
+    (tmp / "spec.json").write_text(json.dumps({"spec": spec.to_dict(), "files": files.to_dict()}, indent=1,
+                                              default=str))
     if folder.exists():
         shutil.rmtree(folder)
     tmp.rename(folder)

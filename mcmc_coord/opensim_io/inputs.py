@@ -1,72 +1,28 @@
-"""The trial's input files and external loads, as the configuration names them.
+"""The trial's external loads and ground reactions, from its resolved files.
 
-``resolve_files`` turns the configuration's dataset-relative paths into checked absolute paths
-(inside the data root); the external-force specs come from the dataset's ExternalLoads XML when
-there is one, else from ``[[trial.external_forces]]``. Vertical GRF per foot is read at the frame
-times for stance detection and reports.
+The external-force specs come from the dataset's ExternalLoads XML when there is one, else from
+``[[trial.external_forces]]``. Vertical GRF per foot is read at the frame times for stance
+detection and reports. (The configuration's paths become ``TrialFiles`` in
+``workflows.prepare.trial_files``.)
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import opensim as osim
 
-from ..config import RunConfig
-from .. import datasets
-from ..digests import file_sha256
 from ..errors import PrepareError
-from ..formats import Table
-from .model import external_force, read_external_loads
+from ..formats import Table, read_external_loads
+from ..specs import ExternalForceSpec, PrepareSpec, TrialFiles
+from .model import external_force
 
 
-@dataclass
-class TrialFiles:
-    model: Path
-    coordinates: Path
-    grf: Path
-    external_loads: Path | None
-    inverse_dynamics: Path | None
-    emg: Path | None
-    actuators: Path | None = None  # reserves.actuators (an OpenSim ForceSet XML)
-
-    def hashes(self) -> dict[str, str]:
-        return {k: file_sha256(v) for k, v in vars(self).items() if v is not None}
-
-
-def resolve_files(cfg: RunConfig, root: Path | None = None) -> TrialFiles:
-    """Every input file of the configuration, checked to exist inside its dataset folder (under
-    ``root`` when given, else the data root)."""
-    t = cfg.trial
-
-    def need(rel: str, key: str, what: str) -> Path:
-        path = datasets.path(cfg, rel, key, root)
-        if not path.is_file():
-            raise PrepareError(f"{what} file not found: {path} ({key} = {rel!r})")
-        return path
-
-    ext = need(t.external_loads, "trial.external_loads", "external_loads") if t.external_loads else None
-    grf_rel = t.grf
-    if not grf_rel and ext is not None:
-        grf_rel = str(Path(t.external_loads).parent / read_external_loads(ext)[1])
-    actuators = cfg.reserves.actuators
-    return TrialFiles(
-        model=need(t.model, "trial.model", "model"),
-        coordinates=need(t.coordinates, "trial.coordinates", "coordinates"),
-        grf=need(grf_rel, "trial.grf", "grf"),
-        external_loads=ext,
-        inverse_dynamics=(None if t.inverse_dynamics == "compute"
-                          else need(t.inverse_dynamics, "trial.inverse_dynamics", "inverse_dynamics")),
-        emg=need(t.emg, "trial.emg", "emg") if t.emg else None,
-        actuators=need(actuators, "reserves.actuators", "actuator") if actuators else None,
-    )
-
-
-def external_force_specs(cfg: RunConfig, files: TrialFiles):
+def external_force_specs(spec: PrepareSpec, files: TrialFiles) -> tuple[ExternalForceSpec, ...]:
+    """The dataset's ExternalLoads XML's forces when there is one, else ``[[trial.external_forces]]``."""
     if files.external_loads is not None:
         return read_external_loads(files.external_loads)[0]
-    return cfg.trial.external_forces
+    return spec.external_forces
 
 
 def check_external_forces(table: Table, specs) -> None:

@@ -15,11 +15,10 @@ import numpy as np
 import opensim as osim
 from scipy.signal import butter, filtfilt
 
-from ..config import RunConfig
 from ..errors import PrepareError
 from ..formats import Table, read_storage
+from ..specs import PrepareSpec, TrialFiles
 from ..strides import window_rows
-from .inputs import TrialFiles
 from .model import coupled_coordinates
 
 
@@ -174,12 +173,12 @@ def opensim_kinematics(model: osim.Model, path: Path, table: Table, lowpass_hz: 
     return Kinematics(table.time.copy(), names, q, qdot, qddot)
 
 
-def window_kinematics(cfg: RunConfig, files: TrialFiles, model: osim.Model):
+def window_kinematics(spec: PrepareSpec, files: TrialFiles, model: osim.Model):
     """The coordinates table, the filtered kinematics and the rows of the analysis window."""
     kin_table = read_storage(files.coordinates)
-    if cfg.model.kinematics == "opensim":
-        kin = opensim_kinematics(model, files.coordinates, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
+    if spec.kinematics == "opensim":
+        kin = opensim_kinematics(model, files.coordinates, kin_table, spec.ik_lowpass_hz, spec.skip_coordinates)
     else:
-        kin = load_kinematics(model, kin_table, cfg.trial.ik_lowpass_hz, cfg.model.skip_coordinates)
-    rows = window_rows(kin.time, cfg.trial.start, cfg.trial.end, str(files.coordinates), cfg.trial.frame_stride)
+        kin = load_kinematics(model, kin_table, spec.ik_lowpass_hz, spec.skip_coordinates)
+    rows = window_rows(kin.time, spec.start, spec.end, str(files.coordinates), spec.frame_stride)
     return kin_table, kin, rows

@@ -16,11 +16,10 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
-from ..calibration import LENGTH_BOUNDS
-from ..config import RunConfig
 from ..digests import stable_hash
 from ..errors import PrepareError
 from ..solve.variants import TABLES, LengthTables
+from ..specs import LENGTH_BOUNDS, PrepareSpec, TrialFiles
 from ..trial import PreparedTrial
 from .muscle_tables import equilibrium_tables
 from .positioned import PositionedModel
@@ -29,10 +28,10 @@ from .positioned import PositionedModel
 class LengthTabulator(PositionedModel):
     """The trial's model, positioned frame by frame, with settable lengths of ``muscles``."""
 
-    def __init__(self, cfg: RunConfig, trial: PreparedTrial, muscles, data_root: Path | None = None):
-        if cfg.model.muscle_model != "equilibrium":
+    def __init__(self, spec: PrepareSpec, files: TrialFiles, trial: PreparedTrial, muscles):
+        if spec.muscle_model != "equilibrium":
             raise PrepareError("length calibration needs muscle_model = \"equilibrium\" (the prepared muscle tables)")
-        super().__init__(cfg, data_root)
+        super().__init__(spec, files)
         frame_time = self.frame_time
         if frame_time.shape != trial.time.shape or not np.allclose(frame_time, trial.time, atol=1e-9):
             raise PrepareError(f"{trial.name}: the configuration's frames are not the prepared trial's")
@@ -67,14 +66,15 @@ class LengthTabulator(PositionedModel):
         return out
 
 
-def length_tables(cfg: RunConfig, trial: PreparedTrial, muscles, points=(7, 25), bounds=LENGTH_BOUNDS,
-                  data_root: Path | None = None, log=None, cache: Path | None = None) -> LengthTables:
+def length_tables(spec: PrepareSpec | None, files: TrialFiles | None, trial: PreparedTrial, muscles, points=(7, 25),
+                  bounds=LENGTH_BOUNDS, log=None, cache: Path | None = None) -> LengthTables:
     """Tables of ``muscles`` on a grid of (fibre, tendon) factors within ``bounds``, ``points``
     per axis. The tendon axis needs more: for long-tendon muscles (gastrocnemii, soleus) a few
     per cent of tendon slack length move the fibre across much of its force-length curve.
 
     ``cache``: the prepared trial's folder. Its name already changes with the trial's inputs and
-    with this package's OpenSim code, so tables kept under it are never stale.
+    with this package's OpenSim code, so tables kept under it are never stale (``spec`` and
+    ``files`` are only read when the tables are not there yet).
     """
     path = None
     if cache is not None:
@@ -82,7 +82,7 @@ def length_tables(cfg: RunConfig, trial: PreparedTrial, muscles, points=(7, 25),
         path = Path(cache) / "lengths" / f"{key[:16]}.npz"
         if path.is_file():
             return _load(path)
-    tables = _tabulate(cfg, trial, muscles, points, bounds, data_root, log)
+    tables = _tabulate(spec, files, trial, muscles, points, bounds, log)
     if path is not None:
         _save(tables, path)
     return tables
@@ -102,9 +102,9 @@ def _load(path: Path) -> LengthTables:
                             *(z[name] for name in TABLES))
 
 
-def _tabulate(cfg, trial, muscles, points, bounds, data_root, log) -> LengthTables:
+def _tabulate(spec, files, trial, muscles, points, bounds, log) -> LengthTables:
     t0 = time.perf_counter()
-    tab = LengthTabulator(cfg, trial, muscles, data_root)
+    tab = LengthTabulator(spec, files, trial, muscles)
     n_fibre, n_tendon = (points, points) if np.isscalar(points) else points
     fibre, tendon = np.linspace(*bounds, n_fibre), np.linspace(*bounds, n_tendon)
     k = len(tab.muscles)
@@ -118,11 +118,11 @@ def _tabulate(cfg, trial, muscles, points, bounds, data_root, log) -> LengthTabl
     return LengthTables(tab.muscles, fibre, tendon, out[0], out[1], out[2])
 
 
-def with_lengths(cfg: RunConfig, trial: PreparedTrial, lengths: dict[str, tuple[float, float]],
-                 data_root: Path | None = None) -> PreparedTrial:
+def with_lengths(spec: PrepareSpec, files: TrialFiles, trial: PreparedTrial,
+                 lengths: dict[str, tuple[float, float]]) -> PreparedTrial:
     """The prepared trial with the named muscles' tables made by OpenSim at (fibre, tendon) factors."""
     names = tuple(lengths)
-    tab = LengthTabulator(cfg, trial, names, data_root)
+    tab = LengthTabulator(spec, files, trial, names)
     fibre, tendon = (np.array([lengths[m][i] for m in names]) for i in (0, 1))
     cap, passive, tendon_force = tab.tables(fibre, tendon)
     index = [trial.muscles.index(m) for m in names]

@@ -1,4 +1,4 @@
-"""Build the OpenSim model a static-optimisation run needs, from a configured trial.
+"""Build the OpenSim model a static-optimisation run needs, from a trial's files and settings.
 
 What changes relative to the model file, and why:
 - every non-muscle actuator of the file is removed (the reference implementation deletes the
@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
-from ..config import ExternalForceSpec, RunConfig
 from ..errors import ModelSetupError
 from ..formats import DataFileError
+from ..specs import ExternalForceSpec, PrepareSpec, TrialFiles
 
 osim.Logger.setLevelString("error")
 
@@ -49,32 +49,6 @@ class BuiltModel:
     crossing: np.ndarray  # (muscles, coordinates) bool: muscle can have a moment arm
     external_forces: tuple[ExternalForceSpec, ...]
     grf_source: osim.Storage  # the external forces hold a reference to it: keep it alive
-
-
-def read_external_loads(xml_path: Path) -> tuple[tuple[ExternalForceSpec, ...], str]:
-    """The ExternalForce entries of an OpenSim ExternalLoads XML, and its data file name."""
-    try:
-        root = ET.parse(xml_path).getroot()
-    except (ET.ParseError, OSError) as exc:
-        raise DataFileError(f"{xml_path}: cannot read ExternalLoads XML ({exc})") from None
-    specs = []
-    for node in root.iter("ExternalForce"):
-        def text(tag, default=""):
-            el = node.find(tag)
-            return (el.text or "").strip() if el is not None and el.text else default
-        specs.append(ExternalForceSpec(
-            name=node.get("name", f"force{len(specs)}"),
-            applied_to_body=text("applied_to_body"),
-            force_identifier=text("force_identifier"),
-            point_identifier=text("point_identifier"),
-            torque_identifier=text("torque_identifier"),
-            force_expressed_in_body=text("force_expressed_in_body", "ground"),
-            point_expressed_in_body=text("point_expressed_in_body", "ground"),
-        ))
-    datafile = root.findtext(".//datafile", default="").strip()
-    if not specs:
-        raise DataFileError(f"{xml_path}: no ExternalForce entries")
-    return tuple(specs), datafile
 
 
 def read_actuator_file(path: Path) -> dict[str, float]:
@@ -103,11 +77,11 @@ def read_actuator_file(path: Path) -> dict[str, float]:
     return out
 
 
-def reserve_strengths(cfg: RunConfig, coordinates: tuple[str, ...], crossing: np.ndarray,
-                      from_file: dict[str, float] | None) -> np.ndarray:
-    """Optimal force of each coordinate's reserve: the actuator file's where it has one, else the
-    configured strength (see the module docstring for coordinates the file lacks)."""
-    contra = cfg.trial.contralateral_leg
+def reserve_strengths(spec: PrepareSpec, coordinates: tuple[str, ...], crossing: np.ndarray,
+                      from_file: dict[str, float] | None, source: Path | None = None) -> np.ndarray:
+    """Optimal force of each coordinate's reserve: the actuator file's (``source``) where it has
+    one, else the configured strength (see the module docstring for coordinates the file lacks)."""
+    contra = spec.contralateral_leg
     out, missing = [], []
     for k, name in enumerate(coordinates):
         residual = name.startswith(RESIDUAL_PREFIXES) or not crossing[:, k].any()
@@ -117,12 +91,13 @@ def reserve_strengths(cfg: RunConfig, coordinates: tuple[str, ...], crossing: np
         if from_file is not None and not residual:
             missing.append(name)
         if residual:
-            contralateral = name.endswith("_" + contra) and cfg.model.contralateral == "actuators"
-            out.append(cfg.reserves.contralateral_strength if contralateral else cfg.reserves.residual_strength)
+            contralateral = name.endswith("_" + contra) and spec.contralateral == "actuators"
+            out.append(spec.contralateral_strength if contralateral else spec.residual_strength)
         else:
-            out.append(cfg.reserves.ipsilateral_strength)
-    if missing and cfg.reserves.actuators_missing == "error":
-        raise ModelSetupError(f"reserves.actuators ({cfg.reserves.actuators}) has no CoordinateActuator for "
+            out.append(spec.ipsilateral_strength)
+    if missing and spec.actuators_missing == "error":
+        named = f" ({source})" if source is not None else ""
+        raise ModelSetupError(f"reserves.actuators{named} has no CoordinateActuator for "
                               f"muscle-crossed coordinate(s) {', '.join(missing)} (reserves.actuators_missing = "
                               "'error'; 'default' gives them the configured strength)")
     return np.asarray(out, dtype=float)
@@ -242,17 +217,17 @@ def external_force(spec: ExternalForceSpec) -> osim.ExternalForce:
     return ef
 
 
-def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_forces,
-                strength: dict[str, float] | None = None, with_external: bool = True,
-                actuators: Path | None = None) -> BuiltModel:
-    """``strength``: factors on named muscles' max isometric force (a model carrying an effect);
-    ``with_external=False`` leaves the ground reactions to a tool that applies its own;
-    ``actuators``: the resolved ``reserves.actuators`` file (default: resolved from the dataset)."""
+def build_model(spec: PrepareSpec, files: TrialFiles, external_forces=(),
+                strength: dict[str, float] | None = None) -> BuiltModel:
+    """The model of ``files.model`` with the reserves (optimal forces from ``files.actuators`` when
+    given) and ``external_forces`` attached (none: a tool that applies its own ground reactions);
+    ``strength``: factors on named muscles' max isometric force (a model carrying an effect)."""
+    model_path, grf_path, actuators = files.model, files.grf, files.actuators
     if not model_path.is_file():
         raise DataFileError(f"model file not found: {model_path}")
     model = osim.Model(str(model_path))
     model.finalizeConnections()
-    contra = cfg.trial.contralateral_leg
+    contra = spec.contralateral_leg
     forces = model.updForceSet()
 
     to_remove = []
@@ -260,7 +235,7 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
         f = forces.get(i)
         is_muscle = osim.Muscle.safeDownCast(f) is not None
         if is_muscle:
-            if cfg.model.contralateral == "actuators" and f.getName().endswith("_" + contra):
+            if spec.contralateral == "actuators" and f.getName().endswith("_" + contra):
                 to_remove.append(f.getName())
         elif osim.Actuator.safeDownCast(f) is not None:
             to_remove.append(f.getName())
@@ -277,17 +252,14 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
         mu.setMaxIsometricForce(mu.getMaxIsometricForce() * float(factor))
     if not muscles:
         raise ModelSetupError(f"{model_path.name}: no muscles left in the model")
-    if cfg.model.tendon == "rigid":
+    if spec.tendon == "rigid":
         for mu in muscles:
             mu.set_ignore_tendon_compliance(True)
 
-    coordinates = matched_coordinates(model, cfg.model.skip_coordinates)
+    coordinates = matched_coordinates(model, spec.skip_coordinates)
     crossing = crossing_matrix(model, muscles, coordinates)
-    if actuators is None and cfg.reserves.actuators:
-        from ..datasets import data_path, dataset_dir
-
-        actuators = data_path(dataset_dir(cfg.trial.dataset), cfg.reserves.actuators, "reserves.actuators")
-    strength = reserve_strengths(cfg, coordinates, crossing, read_actuator_file(actuators) if actuators else None)
+    strength = reserve_strengths(spec, coordinates, crossing, read_actuator_file(actuators) if actuators else None,
+                                 actuators)
     reserves = []
     for name, s in zip(coordinates, strength):
         act = osim.CoordinateActuator(name)
@@ -300,11 +272,11 @@ def build_model(cfg: RunConfig, model_path: Path, grf_path: Path, external_force
 
     source = osim.Storage(str(grf_path))
     bodies = {model.getBodySet().get(i).getName() for i in range(model.getBodySet().getSize())} | {"ground"}
-    for spec in external_forces if with_external else ():
-        for body in (spec.applied_to_body, spec.force_expressed_in_body, spec.point_expressed_in_body):
+    for force in external_forces:
+        for body in (force.applied_to_body, force.force_expressed_in_body, force.point_expressed_in_body):
             if body not in bodies:
-                raise ModelSetupError(f"external force '{spec.name}' names unknown body '{body}'")
-        ef = external_force(spec)
+                raise ModelSetupError(f"external force '{force.name}' names unknown body '{body}'")
+        ef = external_force(force)
         ef.setDataSource(source)
         model.addForce(ef)
 

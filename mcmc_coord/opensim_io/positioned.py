@@ -9,14 +9,12 @@ solver's arrays from it, length calibration re-tabulates muscles on it, and the 
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from ..config import RunConfig
 from ..errors import PrepareError
 from ..formats import DataFileError, read_storage
-from .inputs import TrialFiles, check_external_forces, external_force_specs, resolve_files
+from ..specs import PrepareSpec, TrialFiles
+from .inputs import check_external_forces, external_force_specs
 from .kinematics import Kinematics, window_kinematics
 from .model import BuiltModel, ModelSetupError, build_model
 
@@ -36,25 +34,25 @@ def set_kinematics(built: BuiltModel, kin: Kinematics, row: int) -> None:
 
 
 class PositionedModel:
-    """The configuration's model and kinematics; ``set_frame(f)`` positions it at window frame ``f``.
+    """The trial's model and kinematics; ``set_frame(f)`` positions it at window frame ``f``.
 
-    Attributes: ``files`` (checked input paths), ``specs`` (external forces), ``grf_table`` (the
+    Attributes: ``spec`` (the settings), ``files`` (the input paths), ``specs`` (external forces), ``grf_table`` (the
     force-plate storage), ``built`` (model, state, muscles, reserves, matched coordinates),
     ``kin_table`` (the coordinates file as read), ``kin`` (filtered kinematics over every row) and
     ``rows`` (the window's rows of that file).
     """
 
-    def __init__(self, cfg: RunConfig, data_root: Path | None = None, files: TrialFiles | None = None):
-        self.cfg = cfg
-        self.files = files or resolve_files(cfg, data_root)
-        self.specs = external_force_specs(cfg, self.files)
+    def __init__(self, spec: PrepareSpec, files: TrialFiles):
+        self.spec = spec
+        self.files = files
+        self.specs = external_force_specs(spec, files)
         self.grf_table = read_storage(self.files.grf)
         check_external_forces(self.grf_table, self.specs)
         try:
-            self.built = build_model(cfg, self.files.model, self.files.grf, self.specs, actuators=self.files.actuators)
+            self.built = build_model(spec, files, self.specs)
         except (ModelSetupError, DataFileError) as exc:
             raise PrepareError(str(exc)) from None
-        self.kin_table, self.kin, self.rows = window_kinematics(cfg, self.files, self.built.model)
+        self.kin_table, self.kin, self.rows = window_kinematics(spec, files, self.built.model)
 
     @property
     def frame_time(self) -> np.ndarray:

@@ -1,4 +1,7 @@
-"""``prepare``: run OpenSim once per trial and keep what the solver needs as plain arrays.
+"""``extract``: run OpenSim once per trial and keep what the solver needs as plain arrays.
+
+It takes the extraction's settings (``specs.PrepareSpec``) and resolved files
+(``specs.TrialFiles``) only; ``workflows.prepare.prepare`` makes both from a configuration.
 
 Per frame of the analysis window it extracts
 - the moment arms of every muscle about every matched coordinate it can cross
@@ -14,7 +17,7 @@ Per frame of the analysis window it extracts
   one unit. For fixed kinematics the reaction is exactly affine in those forces.
 
 The model and kinematics come from ``positioned.PositionedModel``; results are kept in the
-prepared-trial cache (``cache``).
+prepared-trial cache (``cache``), keyed by the settings and the files' contents only.
 """
 from __future__ import annotations
 
@@ -24,14 +27,13 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
-from ..config import RunConfig
 from ..errors import PrepareError
 from ..formats import read_storage
-from ..input_checks import check_trial_files
+from ..specs import PrepareSpec, TrialFiles
 from ..trial import PreparedTrial
 from . import cache as trial_cache
 from . import coupled
-from .inputs import TrialFiles, grf_vertical, resolve_files
+from .inputs import grf_vertical
 from .inverse_dynamics import compute_inverse_dynamics, id_moments, project_coupled
 from .model import coupled_coordinates
 from .muscle_tables import activation_grid, equilibrium_tables, moment_arms, opensim_so_tables
@@ -39,30 +41,30 @@ from .positioned import PositionedModel
 from .reactions import ReactionProbe, reaction_joints
 
 
-def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
+def extract_trial(spec: PrepareSpec, files: TrialFiles, log=None) -> PreparedTrial:
     """Run OpenSim over the trial window. Pure extraction: nothing is written."""
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
-    pm = PositionedModel(cfg, files=files)
+    pm = PositionedModel(spec, files)
     built, kin, rows = pm.built, pm.kin, pm.rows
     model = built.model
     warnings = [p.message(files.coordinates.name) for p in coupled.check(model, pm.kin_table)]
     for w in warnings:
         log(f"warning: {w}")
     frame_time = pm.frame_time
-    moments = _matched_moments(cfg, pm)
+    moments = _matched_moments(spec, pm)
     grf_table = pm.grf_table
     if frame_time[0] < grf_table.time[0] - 1e-9 or frame_time[-1] > grf_table.time[-1] + 1e-9:
         raise PrepareError(f"GRF data in {files.grf} does not cover the window")
     grf = grf_vertical(grf_table, pm.specs, frame_time)
 
-    joints = reaction_joints(model, cfg)
-    probe = ReactionProbe(built, joints, cfg.reactions.on, cfg.reactions.expressed_in)
+    joints = reaction_joints(model, spec.reaction_joints)
+    probe = ReactionProbe(built, joints, spec.reactions_on, spec.reactions_expressed_in)
     min_act = np.array([osim.Millard2012EquilibriumMuscle.safeDownCast(mu).get_minimum_activation()
                         if osim.Millard2012EquilibriumMuscle.safeDownCast(mu) else 0.0 for mu in built.muscles])
     low = float(max(min_act.min(), 1e-3))
-    so_model = cfg.model.muscle_model == "opensim_so"
-    grid = (activation_grid(cfg.model.activation_grid, low) if cfg.model.tendon == "compliant" and not so_model
+    so_model = spec.muscle_model == "opensim_so"
+    grid = (activation_grid(spec.activation_grid, low) if spec.tendon == "compliant" and not so_model
             else np.array([low, 1.0]))
     F, M, C, J = rows.size, len(built.muscles), len(built.coordinates), len(joints)
     arrays = {
@@ -72,7 +74,7 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
     }
     for f in range(F):
         pm.set_frame(f)
-        arrays["moment_arms"][f] = moment_arms(built, cfg.model.moment_arms)
+        arrays["moment_arms"][f] = moment_arms(built, spec.moment_arms)
         try:
             cap, passive, tendon = opensim_so_tables(built, grid) if so_model else equilibrium_tables(built, grid)
         except RuntimeError as exc:
@@ -81,12 +83,12 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         probe.override(True)
         arrays["reaction_base"][f], arrays["reaction_map"][f] = probe.affine_map()
         probe.override(False)
-        log(f"prepare {cfg.trial.name}: frame {f + 1}/{F}")
+        log(f"prepare {spec.trial}: frame {f + 1}/{F}")
     gravity = np.linalg.norm(model.getGravity().to_numpy())
-    mass = cfg.trial.body_mass_kg or model.getTotalMass(built.state)
+    mass = spec.body_mass_kg or model.getTotalMass(built.state)
     meta = {
-        "config": cfg.prepare_key(),
-        "input_sha256": files.hashes(),
+        "spec": spec.to_dict(),
+        "input_sha256": files.digests(),
         "versions": trial_cache.versions(),
         "external_forces": [vars(s) for s in pm.specs],
         "frame_rows": [int(rows[0]), int(rows[-1])],
@@ -101,21 +103,21 @@ def extract(cfg: RunConfig, files: TrialFiles, log=None) -> PreparedTrial:
         "warnings": warnings,
     }
     return PreparedTrial(
-        name=cfg.trial.name, muscles=built.muscle_names, coordinates=built.coordinates,
-        all_coordinates=kin.names, joints=joints, leg=cfg.trial.leg, body_weight_n=float(mass * gravity),
-        tendon="rigid" if so_model else cfg.model.tendon, initial_activation=cfg.model.initial_activation,
+        name=spec.trial, muscles=built.muscle_names, coordinates=built.coordinates,
+        all_coordinates=kin.names, joints=joints, leg=spec.leg, body_weight_n=float(mass * gravity),
+        tendon="rigid" if so_model else spec.tendon, initial_activation=spec.initial_activation,
         time=frame_time, q=kin.q[rows], qdot=kin.qdot[rows], id_moments=moments,
         activation_grid=grid, max_isometric_force=np.array([mu.getMaxIsometricForce() for mu in built.muscles]),
         min_activation=min_act, reserve_strength=built.reserve_strength, grf_vertical=grf, meta=meta, **arrays,
     )
 
 
-def _matched_moments(cfg: RunConfig, pm: PositionedModel) -> np.ndarray:
+def _matched_moments(spec: PrepareSpec, pm: PositionedModel) -> np.ndarray:
     """(F, C) generalised forces of the matched coordinates, coupled (patella) coordinates'
     projected onto their independent ones when ``model.coupled = "project"``."""
     built, kin, rows = pm.built, pm.kin, pm.rows
     couplers = coupled_coordinates(built.model)
-    dependent = tuple(couplers) if cfg.model.coupled == "project" else ()
+    dependent = tuple(couplers) if spec.coupled == "project" else ()
     if pm.files.inverse_dynamics is None:
         everything = compute_inverse_dynamics(built, kin, rows, dependent)
     else:
@@ -128,23 +130,23 @@ def _matched_moments(cfg: RunConfig, pm: PositionedModel) -> np.ndarray:
     return moments
 
 
-def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=None,
-            data_root: Path | None = None) -> tuple[PreparedTrial, Path]:
-    """The prepared trial for ``cfg`` and its cache folder: from the cache when the inputs are
-    unchanged, else extracted by OpenSim (``force`` extracts anyway).
+def extract(spec: PrepareSpec, files: TrialFiles, cache: Path | None = None, force: bool = False, log=None,
+            before_extraction=None) -> tuple[PreparedTrial, Path]:
+    """The prepared trial and its cache folder: from the cache when the settings and the files'
+    contents are unchanged, else extracted by OpenSim (``force`` extracts anyway).
 
-    The cache key covers the prepare-relevant configuration, the SHA-256 of every input file and
-    the versions of OpenSim and of this package, so any change triggers a new extraction.
+    ``before_extraction()``: called on a miss before OpenSim reads anything (the workflow's input
+    checks, which name a bad file faster and better than OpenSim would).
     """
     log = log or (lambda msg: None)
-    files = resolve_files(cfg, data_root)
-    key = trial_cache.cache_key(cfg, files)
-    folder = trial_cache.entry(cfg, key, cache)
+    key = trial_cache.cache_key(spec, files)
+    folder = trial_cache.entry(spec, key, cache)
     trial = None if force else trial_cache.load(folder, log)
     if trial is not None:
         return trial, folder
-    check_trial_files(cfg, data_root)  # a bad model, time axis or window is named before OpenSim reads it
-    trial = extract(cfg, files, log)
+    if before_extraction is not None:
+        before_extraction()
+    trial = extract_trial(spec, files, log)
     trial.meta["cache_key"] = key
-    trial_cache.store(trial, cfg, folder)
+    trial_cache.store(trial, spec, files, folder)
     return trial, folder

@@ -10,21 +10,21 @@ from __future__ import annotations
 import numpy as np
 import opensim as osim
 
-from ..config import RunConfig
 from ..errors import PrepareError
 from .model import BuiltModel
 
 DEFAULT_JOINTS = ("hip", "walker_knee", "knee", "patellofemoral", "ankle")
 
 
-def reaction_joints(model: osim.Model, cfg: RunConfig) -> tuple[str, ...]:
+def reaction_joints(model: osim.Model, wanted: tuple[str, ...]) -> tuple[str, ...]:
+    """``wanted`` (``reactions.joints``), checked against the model; empty: the default joints of both legs."""
     names = [j.getName() for j in model.getJointSet()]
-    if cfg.reactions.joints:
-        unknown = [j for j in cfg.reactions.joints if j not in names]
+    if wanted:
+        unknown = [j for j in wanted if j not in names]
         if unknown:
             raise PrepareError(f"reactions.joints names unknown joint(s): {', '.join(unknown)} "
                                f"(model joints: {', '.join(names)})")
-        return tuple(cfg.reactions.joints)
+        return tuple(wanted)
     return tuple(f"{base}_{side}" for side in ("l", "r") for base in DEFAULT_JOINTS if f"{base}_{side}" in names)
 
 

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
-from ..config import RunConfig
 from ..formats import Table, read_storage, write_storage
+from ..specs import PrepareSpec, TrialFiles
 from . import coupled
-from .inputs import external_force_specs, resolve_files, write_loads_xml
+from .inputs import external_force_specs, write_loads_xml
 from .model import build_model
 from .muscle_tables import muscle_forces
 from .positioned import PositionedModel
@@ -57,8 +57,8 @@ class TrialModel(PositionedModel):
                 names.append(j)
             jr.setJointNames(names)
             on, frame = osim.ArrayStr(), osim.ArrayStr()
-            on.append(self.cfg.reactions.on)
-            frame.append(self.cfg.reactions.expressed_in)
+            on.append(self.spec.reactions_on)
+            frame.append(self.spec.reactions_expressed_in)
             jr.setOnBody(on)
             jr.setInFrame(frame)
             jr.setForcesFileName(str(forces_file))
@@ -92,7 +92,7 @@ class ToolRun:
 FAILED = re.compile(r"could not find a solution at time = ([-+\d.eE]+)")
 
 
-def tool_coordinates(cfg: RunConfig, files, out_dir: Path, model: osim.Model, clean: bool = True) -> Path:
+def tool_coordinates(files: TrialFiles, out_dir: Path, model: osim.Model, clean: bool = True) -> Path:
     """The coordinates file to give OpenSim's tools: a cleaned copy (``coupled.write_clean``:
     rotational and coupler-dependent columns in radians, dependent columns from their coupler)
     unless ``clean=False`` (the file as it is, e.g. to show what OpenSim does with it)."""
@@ -101,7 +101,7 @@ def tool_coordinates(cfg: RunConfig, files, out_dir: Path, model: osim.Model, cl
     return coupled.write_clean(model, read_storage(files.coordinates), Path(out_dir) / "coordinates_clean.sto")
 
 
-def _external_loads_file(cfg: RunConfig, files, out_dir: Path) -> Path:
+def _external_loads_file(spec: PrepareSpec, files: TrialFiles, out_dir: Path) -> Path:
     """The dataset's ExternalLoads XML with its data file made absolute, else one written from the
     configured [[trial.external_forces]]."""
     path = Path(out_dir) / "external_loads.xml"
@@ -111,12 +111,12 @@ def _external_loads_file(cfg: RunConfig, files, out_dir: Path) -> Path:
         node.text = str(files.grf)
         root.write(path)
     else:
-        write_loads_xml(external_force_specs(cfg, files), files.grf, path)
+        write_loads_xml(external_force_specs(spec, files), files.grf, path)
     return path
 
 
-def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strength: dict[str, float] | None = None,
-                   joints=None, data_root: Path | None = None, name: str = "so",
+def run_opensim_so(spec: PrepareSpec, files: TrialFiles, out_dir: Path, exponent: float = 2.0,
+                   strength: dict[str, float] | None = None, joints=None, name: str = "so",
                    convergence: float = 1e-4, max_iterations: int = 100, clean_coordinates: bool = True) -> ToolRun:
     """OpenSim's own StaticOptimization, then its JointReaction on the SO forces (two AnalyzeTool
     passes: JointReaction reads its forces file when the run starts), set up as a user would.
@@ -135,29 +135,27 @@ def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strengt
     from the tool's log (``failed_times``).
     """
     t0 = time.perf_counter()
-    files = resolve_files(cfg, data_root)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     name = name.replace(".", "p")  # OpenSim takes anything after a dot for the file extension
-    loads_xml = _external_loads_file(cfg, files, out_dir)
+    loads_xml = _external_loads_file(spec, files, out_dir)
     joints = tuple(joints or ())
-    probe = build_model(cfg, files.model, files.grf, (), with_external=False, actuators=files.actuators)
-    coords = tool_coordinates(cfg, files, out_dir, probe.model, clean_coordinates)
+    probe = build_model(spec, files)  # no external forces: the tool applies its own (loads_xml)
+    coords = tool_coordinates(files, out_dir, probe.model, clean_coordinates)
     log_file = out_dir / f"{name}_opensim.log"
 
     def analyze(analysis, tool_name):
-        built = build_model(cfg, files.model, files.grf, (), strength=strength, with_external=False,
-                            actuators=files.actuators)
+        built = build_model(spec, files, strength=strength)
         tool = osim.AnalyzeTool()
         tool.setName(tool_name)
         tool.getAnalysisSet().cloneAndAppend(analysis)  # before setModel, which copies them in
         tool.setModel(built.model)
         tool.setResultsDir(str(out_dir))
         tool.setCoordinatesFileName(str(coords))
-        tool.setLowpassCutoffFrequency(cfg.trial.ik_lowpass_hz if cfg.trial.ik_lowpass_hz > 0 else -1)
+        tool.setLowpassCutoffFrequency(spec.ik_lowpass_hz if spec.ik_lowpass_hz > 0 else -1)
         tool.setExternalLoadsFileName(str(loads_xml))
-        tool.setInitialTime(cfg.trial.start)
-        tool.setFinalTime(cfg.trial.end)
+        tool.setInitialTime(spec.start)
+        tool.setFinalTime(spec.end)
         tool.setSolveForEquilibrium(False)
         tool.setLoadModelAndInput(True)
         if not tool.run():
@@ -165,9 +163,9 @@ def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strengt
 
     so = osim.StaticOptimization()
     so.setName("StaticOptimization")
-    so.setStartTime(cfg.trial.start)
-    so.setEndTime(cfg.trial.end)
-    so.setStepInterval(int(cfg.trial.frame_stride))
+    so.setStartTime(spec.start)
+    so.setEndTime(spec.end)
+    so.setStepInterval(int(spec.frame_stride))
     so.setUseModelForceSet(True)
     so.setActivationExponent(float(exponent))
     so.setUseMusclePhysiology(True)
@@ -185,15 +183,15 @@ def run_opensim_so(cfg: RunConfig, out_dir: Path, exponent: float = 2.0, strengt
     force = out_dir / f"{name}_StaticOptimization_force.sto"
     jr = osim.JointReaction()
     jr.setName("JointReaction")
-    jr.setStartTime(cfg.trial.start)
-    jr.setEndTime(cfg.trial.end)
-    jr.setStepInterval(int(cfg.trial.frame_stride))
+    jr.setStartTime(spec.start)
+    jr.setEndTime(spec.end)
+    jr.setStepInterval(int(spec.frame_stride))
     jr.setForcesFileName(str(force))
     names, on, frame = osim.ArrayStr(), osim.ArrayStr(), osim.ArrayStr()
     for j in joints or ("all",):
         names.append(j)
-    on.append(cfg.reactions.on)
-    frame.append(cfg.reactions.expressed_in)
+    on.append(spec.reactions_on)
+    frame.append(spec.reactions_expressed_in)
     jr.setJointNames(names)
     jr.setOnBody(on)
     jr.setInFrame(frame)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import RunConfig
+from ..specs import PrepareSpec, TrialFiles
 from ..trial import PreparedTrial
 from .reference_tools import run_opensim_so
 
@@ -38,7 +38,7 @@ CASES = (
 )
 
 
-def generate(case: WithheldCase, cfg: RunConfig, trial: PreparedTrial, out_dir: Path) -> Path:
+def generate(case: WithheldCase, spec: PrepareSpec, files: TrialFiles, trial: PreparedTrial, out_dir: Path) -> Path:
     """OpenSim SO + JR on the trial's model carrying the case's effect; returns the reaction storage
     (made again only when it is missing from ``out_dir``)."""
     from ..effects import all_groups
@@ -52,6 +52,6 @@ def generate(case: WithheldCase, cfg: RunConfig, trial: PreparedTrial, out_dir: 
     done = Path(out_dir) / f"{case.name.replace('.', 'p')}_jr_JointReaction_ReactionLoads.sto"
     if done.is_file():
         return done
-    out = run_opensim_so(cfg, out_dir, exponent=exponent, strength=strength, joints=trial.joints,
+    out = run_opensim_so(spec, files, out_dir, exponent=exponent, strength=strength, joints=trial.joints,
                          convergence=1e-7, max_iterations=1000, name=f"{case.name}")
     return out.reaction

@@ -1,0 +1,76 @@
+"""Prepare a configured trial: the configuration's files and settings become the adapter's values.
+
+``trial_files`` resolves the dataset-relative paths of the files the OpenSim extraction reads into
+checked absolute paths (inside the dataset folder, under ``data_root`` when given);
+``prepare_spec`` copies the settings it reads; ``prepare`` hands both to
+``opensim_io.prepare.extract``, whose cache key is made from them alone. So settings only a solve
+reads (reserve weight, EMG, sampler, objective, effects) never cause a new extraction.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .. import datasets
+from ..config import RunConfig
+from ..errors import PrepareError
+from ..formats import read_external_loads
+from ..specs import PrepareSpec, TrialFiles
+
+
+def _need(cfg: RunConfig, rel: str, key: str, what: str, data_root: Path | None) -> Path:
+    path = datasets.path(cfg, rel, key, data_root)
+    if not path.is_file():
+        raise PrepareError(f"{what} file not found: {path} ({key} = {rel!r})")
+    return path
+
+
+def trial_files(cfg: RunConfig, data_root: Path | None = None) -> TrialFiles:
+    """Every file the extraction reads, checked to exist inside the dataset folder (under
+    ``data_root`` when given, else the data root). The GRF file defaults to the ExternalLoads
+    XML's data file."""
+    t = cfg.trial
+    ext = _need(cfg, t.external_loads, "trial.external_loads", "external_loads", data_root) if t.external_loads else None
+    grf_rel = t.grf
+    if not grf_rel and ext is not None:
+        grf_rel = str(Path(t.external_loads).parent / read_external_loads(ext)[1])
+    actuators = cfg.reserves.actuators
+    return TrialFiles(
+        model=_need(cfg, t.model, "trial.model", "model", data_root),
+        coordinates=_need(cfg, t.coordinates, "trial.coordinates", "coordinates", data_root),
+        grf=_need(cfg, grf_rel, "trial.grf", "grf", data_root),
+        external_loads=ext,
+        inverse_dynamics=(None if t.inverse_dynamics == "compute"
+                          else _need(cfg, t.inverse_dynamics, "trial.inverse_dynamics", "inverse_dynamics", data_root)),
+        actuators=_need(cfg, actuators, "reserves.actuators", "actuator", data_root) if actuators else None,
+    )
+
+
+def prepare_spec(cfg: RunConfig) -> PrepareSpec:
+    """The settings of ``cfg`` the extraction reads (and nothing a solve reads only)."""
+    t, m, r, x = cfg.trial, cfg.model, cfg.reserves, cfg.reactions
+    return PrepareSpec(
+        dataset=t.dataset, trial=t.name, leg=t.leg, start=t.start, end=t.end, frame_stride=t.frame_stride,
+        ik_lowpass_hz=t.ik_lowpass_hz, body_mass_kg=t.body_mass_kg, external_forces=tuple(t.external_forces),
+        tendon=m.tendon, contralateral=m.contralateral, skip_coordinates=tuple(m.skip_coordinates),
+        initial_activation=m.initial_activation, activation_grid=m.activation_grid, moment_arms=m.moment_arms,
+        muscle_model=m.muscle_model, kinematics=m.kinematics, coupled=m.coupled,
+        ipsilateral_strength=r.ipsilateral_strength, contralateral_strength=r.contralateral_strength,
+        residual_strength=r.residual_strength, actuators_missing=r.actuators_missing,
+        reaction_joints=tuple(x.joints), reactions_on=x.on, reactions_expressed_in=x.expressed_in,
+    )
+
+
+def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=None,
+            data_root: Path | None = None):
+    """The prepared trial for ``cfg`` and its cache folder: from the cache when the extraction's
+    settings and the contents of the files it reads are unchanged, else extracted by OpenSim
+    (``force`` extracts anyway). Returns ``(PreparedTrial, Path)``."""
+    from ..input_checks import check_trial_files
+    from ..opensim_io.prepare import extract
+
+    files = trial_files(cfg, data_root)
+    if cfg.trial.emg:  # not read here, but a run would fail on it after the minute of extraction
+        _need(cfg, cfg.trial.emg, "trial.emg", "emg", data_root)
+    # on a miss, a bad model, time axis or window is named before OpenSim reads it
+    return extract(prepare_spec(cfg), files, cache=cache, force=force, log=log,
+                   before_extraction=lambda: check_trial_files(cfg, data_root))
