@@ -1,0 +1,104 @@
+"""The prepared-trial cache key depends on what the OpenSim extraction reads, and on nothing else.
+
+Settings only a solve reads (``reserves.weight``, the EMG file and ``[emg]`` settings) must reuse
+the cached extraction; a changed model file or extraction setting must make one new extraction.
+OpenSim itself is replaced by a counting stand-in (the real extraction is covered against OpenSim
+in test_prepare_opensim.py), so the real key, cache folders and storage are exercised in seconds.
+"""
+import dataclasses
+import shutil
+import tomllib
+
+import pytest
+
+from mcmc_coord.config import config_from_dict
+
+from conftest import CONFIGS
+from synthetic import synthetic_trial
+
+FILES = ("Rajagopal_scaled_Sub1_gasAvoid.osim", "results_ik.sto", "results_id.sto", "walking_baseline1_forces.mot",
+         "EMG_allMuscles.sto")
+
+
+@pytest.fixture
+def world(tmp_path, data_dir, monkeypatch):
+    """A writable copy of the Uhlrich trial's files, its configuration, and a counter of extractions."""
+    import mcmc_coord.opensim_io.prepare as adapter
+
+    root = tmp_path / "data"
+    (root / "uhlrich2022_sub1").mkdir(parents=True)
+    for name in FILES:  # copyfile: the shared data is read-only, the copies must not be
+        shutil.copyfile(data_dir / "uhlrich2022_sub1" / name, root / "uhlrich2022_sub1" / name)
+    raw = tomllib.loads((CONFIGS / "uhlrich2022_sub1.toml").read_text())
+    calls = []
+
+    def counting_extraction(spec, files, log=None):
+        calls.append(spec)
+        return synthetic_trial()
+
+    monkeypatch.setattr(adapter, "extract_trial", counting_extraction)
+    return root, raw, calls
+
+
+def _prepare(raw, root, cache):
+    from mcmc_coord.workflows.prepare import prepare
+
+    return prepare(config_from_dict(raw, "cache-key-test"), cache=cache, data_root=root)
+
+
+def _entries(cache):
+    return sorted(p.name for p in (cache / "prepared").iterdir())
+
+
+def test_solve_settings_and_emg_reuse_the_extraction_and_the_model_does_not(world, tmp_path):
+    root, raw, calls = world
+    cache = tmp_path / "cache"
+    _, first = _prepare(raw, root, cache)
+    assert len(calls) == 1 and _entries(cache) == [first.name]
+
+    raw["reserves"]["weight"] = 7.5  # solve-time only
+    assert _prepare(raw, root, cache)[1] == first
+    emg = root / "uhlrich2022_sub1" / "EMG_allMuscles.sto"
+    emg.write_text(emg.read_text().replace("0.030772", "0.530772"))  # the measured EMG changed
+    assert _prepare(raw, root, cache)[1] == first
+    shutil.copyfile(emg, emg.with_name("EMG_other.sto"))
+    raw["trial"]["emg"] = "EMG_other.sto"  # another EMG file
+    raw["emg"]["tolerance"], raw["emg"]["lowpass_hz"] = 0.05, 4.0  # and [emg] settings
+    raw["run"]["samples"], raw["run"]["sampler"] = 100, "mcmc"
+    assert _prepare(raw, root, cache)[1] == first
+    assert len(calls) == 1 and _entries(cache) == [first.name]
+
+    model = root / "uhlrich2022_sub1" / "Rajagopal_scaled_Sub1_gasAvoid.osim"
+    text = model.read_text()
+    i = text.index("<max_isometric_force>") + len("<max_isometric_force>")
+    j = text.index("<", i)
+    model.write_text(text[:i] + str(float(text[i:j]) * 0.9) + text[j:])  # one muscle 10 % weaker
+    _, second = _prepare(raw, root, cache)
+    assert len(calls) == 2 and second != first and _entries(cache) == sorted([first.name, second.name])
+    assert _prepare(raw, root, cache)[1] == second and len(calls) == 2  # and that one is cached in turn
+
+
+@pytest.mark.parametrize("section, key, value", [("model", "activation_grid", 24), ("reserves", "ipsilateral_strength", 2.0),
+                                                 ("reactions", "expressed_in", "ground"), ("trial", "ik_lowpass_hz", 8.0)])
+def test_every_extraction_setting_is_in_the_key(world, tmp_path, section, key, value):
+    root, raw, calls = world
+    cache = tmp_path / "cache"
+    _, first = _prepare(raw, root, cache)
+    raw.setdefault(section, {})[key] = value
+    _, second = _prepare(raw, root, cache)
+    assert second != first and len(calls) == 2
+
+
+def test_prepare_spec_holds_no_solve_setting():
+    """The spec's fields, each a setting extraction reads; the solve-only ones are absent."""
+    from mcmc_coord.config import load_config
+    from mcmc_coord.specs import PrepareSpec
+    from mcmc_coord.workflows.prepare import prepare_spec
+
+    names = {f.name for f in dataclasses.fields(PrepareSpec)}
+    assert not names & {"weight", "emg", "activation_floor", "samples", "sampler", "tolerance", "condition"}
+    cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml")
+    spec = prepare_spec(cfg)
+    heavier = dataclasses.replace(cfg, reserves=dataclasses.replace(cfg.reserves, weight=3.0),
+                                  model=dataclasses.replace(cfg.model, activation_floor="min_activation"))
+    assert prepare_spec(heavier) == spec and prepare_spec(heavier).key() == spec.key()
