@@ -102,3 +102,26 @@ def test_prepare_spec_holds_no_solve_setting():
     heavier = dataclasses.replace(cfg, reserves=dataclasses.replace(cfg.reserves, weight=3.0),
                                   model=dataclasses.replace(cfg.model, activation_floor="min_activation"))
     assert prepare_spec(heavier) == spec and prepare_spec(heavier).key() == spec.key()
+
+
+def test_fitted_emg_scales_are_refitted_when_the_emg_or_the_reserve_weight_changes(world, tmp_path, monkeypatch):
+    """The trial's cache key no longer covers the EMG file or solve settings, so the run folder's
+    fitted-scale record must key them itself (planted: "emg_sha256" left out of that key)."""
+    import mcmc_coord.emg_scale as emg_scale
+
+    root, raw, _ = world
+    fits = []
+    monkeypatch.setattr(emg_scale, "fit_config_scales",
+                        lambda cfg, trial, cache, data_root, log: fits.append(1) or {"source": "fit", "scales": {}})
+
+    def scales():
+        emg_scale.resolve_scales(config_from_dict(raw, "scales"), synthetic_trial(), run_folder=tmp_path / "run",
+                                 data_root=root, log=lambda msg: None)
+        return len(fits)
+
+    assert raw["emg"]["scale"] == "fit" and scales() == 1 and scales() == 1  # kept in the run folder
+    emg = root / "uhlrich2022_sub1" / "EMG_allMuscles.sto"
+    emg.write_text(emg.read_text().replace("0.030772", "0.530772"))
+    assert scales() == 2
+    raw["reserves"]["weight"] = 7.5
+    assert scales() == 3 and scales() == 3
