@@ -27,7 +27,7 @@ def main(argv=None) -> None:
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.workflows.inputs import emg_targets_for
     from mcmc_coord.emg_modes import run_mode
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.workflows.inputs import stride_configs
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -35,13 +35,13 @@ from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
 from .emg_modes import emg_assisted, emg_driven, emg_hybrid
 from .solve.variants import LengthTables
+from .specs import LENGTH_BOUNDS
 from .trial import PreparedTrial
 
 DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
 STRENGTH_BOUNDS = (0.5, 2.5)
 SHAPE_BOUNDS = (-3.0, 0.0)
 C_BOUNDS = (-0.95, -0.05)
-LENGTH_BOUNDS = (0.85, 1.15)  # optimal fibre and tendon slack length factors (the EMG-informed HJCF paper, Table 1)
 
 
 @dataclass

@@ -23,7 +23,7 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     (and, if asked, activation dynamics and fibre/tendon slack lengths) of the EMG-mapped muscles
     on the first ``calibrate_on``, and evaluate every mode before and after on the rest."""
     from ..errors import ConfigError
-    from ..opensim_io.prepare import prepare
+    from .prepare import prepare
     from .inputs import emg_for, stride_configs
 
     log = log or (lambda msg: None)
@@ -53,7 +53,9 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     if lengths:
         from ..opensim_io.lengths import length_tables
 
-        tables = [length_tables(c, t, muscles, points=length_grid, log=log, cache=folder)
+        from .prepare import prepare_spec, trial_files
+
+        tables = [length_tables(prepare_spec(c), trial_files(c), t, muscles, points=length_grid, log=log, cache=folder)
                   for c, (t, folder) in zip(configs[:calibrate_on], prepared[:calibrate_on])]
     what = ["strengths"] + (["activation dynamics"] if dynamics else []) + (["lengths"] if lengths else [])
     log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({objective}, {mode}); "
@@ -71,8 +73,11 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     if result.lengths:  # the search read the tables off a grid: re-tabulate the result with OpenSim
         from ..opensim_io.lengths import with_lengths
 
-        cal = [with_lengths(c, t, result.lengths) for c, t in zip(configs, cal)]
-        held = [with_lengths(c, t, result.lengths) for c, t in zip(configs[calibrate_on:], held)]
+        from .prepare import prepare_spec, trial_files
+
+        cal = [with_lengths(prepare_spec(c), trial_files(c), t, result.lengths) for c, t in zip(configs, cal)]
+        held = [with_lengths(prepare_spec(c), trial_files(c), t, result.lengths)
+                for c, t in zip(configs[calibrate_on:], held)]
         result.objective_after_exact = objective_at([CalibrationTrial(t, table, mapping, dynamics=configured) for t in cal],
                                                     result, mode=mode, objective=objective, jcf_joint=jcf_joint,
                                                     assisted=assisted)

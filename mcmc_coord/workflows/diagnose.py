@@ -13,7 +13,7 @@ from .inputs import check_emg_inputs, emg_targets_for
 
 
 def _prepare_logged(cfg: RunConfig, cache, log, what: str = ""):
-    from ..opensim_io.prepare import prepare
+    from ..workflows.prepare import prepare
 
     log(f"preparing {cfg.trial.name}{f' ({what})' if what else ''}: OpenSim, unless cached")
     return calibrated_trial(cfg, prepare(cfg, cache=cache)[0])
@@ -74,7 +74,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     from ..diagnosis.effects import TrialContext
     from ..diagnosis.engine import TrialTarget
     from ..diagnosis.measured import check_measured, read_measured
-    from ..opensim_io.prepare import prepare
+    from .prepare import prepare
     from ..samplers import IIDSampler, expand_weights, leg_muscles
     from .inputs import condition_bounds
 

@@ -120,7 +120,7 @@ def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre:
     like the reference run (20 ms before heel strike, 100 ms after toe-off), kept inside the
     coordinates' time range."""
     from ..formats import read_storage
-    from ..opensim_io.model import read_external_loads
+    from ..formats import read_external_loads
 
     t = cfg.trial
     specs = t.external_forces or read_external_loads(datasets.path(cfg, t.external_loads, "trial.external_loads",
@@ -189,8 +189,6 @@ def condition_ties(cfg: RunConfig, trial, data_root=None):
     ratio_pairs``, ``equal_pairs``) as ``solve.Ties``; None otherwise."""
     if cfg.run.condition != "emg_constrained":
         return None
-    from ..emg import ties_for
-
     return ties_for(cfg, trial, data_root)
 
 

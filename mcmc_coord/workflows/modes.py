@@ -9,7 +9,7 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     ``[emg] scale = "fit"`` fits the channel scales once, as ``emg_scale.resolve_scales``), run every
     mode with the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
     from ..effects import apply_effects
-    from ..opensim_io.prepare import prepare
+    from .prepare import prepare
     from .inputs import calibrated_strength, emg_for, emg_targets_for, objective_contact
 
     log = log or (lambda msg: None)
