@@ -36,6 +36,7 @@ test-fast: setup
 
 lint: setup
 	$(BIN)/ruff check mcmc_coord workers tests bench notebooks docs/_gen
+	$(BIN)/lint-imports
 
 # the docs site (mkdocs.yml) into site/, warnings as errors; its tools are the `docs` extra.
 # The NO_/DISABLE_ variables silence banners that mkdocs-material and a plugin print about

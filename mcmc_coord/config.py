@@ -553,7 +553,7 @@ def _threshold_problem(value):
 
 
 def _target_problem(value) -> str | None:
-    from .targets import TargetError, parse_target  # light: no solver imports
+    from .target_spec import TargetError, parse_target  # light: no solver imports
 
     try:
         parse_target(value)

@@ -242,17 +242,8 @@ def fetch(names: list[str] | None = None, root: Path | None = None, log=print, d
 # --- a configuration's files ------------------------------------------------------------
 
 
-def dataset_base(cfg, data_root=None) -> Path:
-    """The configuration's dataset folder (under ``data_root`` when given)."""
-    if data_root is None:
-        return dataset_dir(cfg.trial.dataset)
-    return ensure_inside(Path(data_root), Path(data_root) / cfg.trial.dataset, "trial.dataset")
 
 
-def path(cfg, rel: str, key: str, data_root=None) -> Path:
-    """The one way a configured data path becomes a file path: ``rel`` inside the configuration's
-    dataset folder (absolute paths as given), never outside it; ``key`` names the setting in errors."""
-    return data_path(dataset_base(cfg, data_root), rel, key)
 
 
 if __name__ == "__main__":  # pragma: no cover - `python -m mcmc_coord.datasets`

@@ -31,13 +31,14 @@ from pathlib import Path
 import numpy as np
 
 from .conditions import SolverConditions
-from .config import RunConfig
+from .config import RunSpec
 from .errors import RunError
-from .runner import (ChunkSpec, chunk_specs, pending_chunks, plan, plan_differences, relative_record,
+from .runner import (ChunkSpec, RunSettings, chunk_specs, pending_chunks, plan, plan_differences, relative_record,
                      emg_record, remove_stale_temporaries, write_chunk, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
 from .store import RunLayout, claim_run_folder, record_file, write_atomic, write_manifest
-from .targets import TargetStatistic, parse_target, resolve
+from .targets import TargetStatistic, resolve
+from .target_spec import parse_target
 from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
 
 #: steps per block task: a killed run redoes at most this many steps; each block is one round
@@ -52,9 +53,8 @@ def piece_values(stat: TargetStatistic, path: Path) -> np.ndarray:
     return stat.from_table(pq.read_table(path, columns=list(stat.columns)))
 
 
-def make_replica_exchange(cfg: RunConfig, n_muscles: int, evaluate, blocks: Blocks | None = None) -> ReplicaExchange:
-    """The configured sampler (``run.*``), its evaluator (and blocks, if any) given."""
-    run = cfg.run
+def make_replica_exchange(run: RunSpec, n_muscles: int, evaluate, blocks: Blocks | None = None) -> ReplicaExchange:
+    """The configured sampler (``[run]``), its evaluator (and blocks, if any) given."""
     spec = parse_target(run.target)
     sampler = ReplicaExchange(n_muscles, evaluate, target=LinearTarget(spec.sign, run.beta), levels=run.levels,
                               seed=run.seed, chains=run.chains, rungs=run.rungs, edge_rungs=run.edge_rungs,
@@ -160,9 +160,8 @@ class ChunkBlocks:
             self.progress((last + 1) * self.pieces, (self.total_steps + 1) * self.pieces, (last + 1) * self.batch)
 
 
-def tempering_info(cfg: RunConfig, sampled) -> dict:
+def tempering_info(run: RunSpec, sampled) -> dict:
     """The plan's sampler entry (settings only: the plan must be the same before and after)."""
-    run = cfg.run
     spec = parse_target(run.target)
     return {"name": "tempering", "seed": run.seed, "levels": list(run.levels), "sampled_muscles": list(sampled),
             "target": run.target, "target_name": spec.name, "beta": run.beta, "chains": run.chains,
@@ -172,26 +171,27 @@ def tempering_info(cfg: RunConfig, sampled) -> dict:
             "proposal": run.proposal, "proposal_tilt": run.proposal_tilt}
 
 
-def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverConditions,
+def open_plan(settings: RunSettings, sampler: RunSpec, trial, run: Path, info: dict, conditions: SolverConditions,
               emg_info: dict | None = None) -> dict:
     """The manifest with this run's plan, as ``runner.execute`` keeps it: a folder holding
     chunks of a different plan is refused. The weight vectors are the chain's (seed, settings,
     trial), not known before the run: the plan records that instead of their hash. ``emg_info``:
     an EMG-constrained run's EMG record (route, scales), in the plan as ``execute`` keeps it."""
     manifest = claim_run_folder(run) or {}
-    this_plan = plan(cfg, trial, np.zeros((cfg.run.samples, 0)), cfg.run.condition, info, conditions)
+    condition = sampler.condition
+    this_plan = plan(settings, trial, np.zeros((sampler.samples, 0)), condition, info, conditions)
     this_plan["weights_sha256"] = "replica exchange: determined by seed, settings and trial"
     if emg_info is not None:
         this_plan["emg"] = emg_info
-    key = f"{trial.name}/{cfg.run.condition}"
+    key = f"{trial.name}/{condition}"
     plans = manifest.setdefault("plans", {})
     old = plans.get(key)
     if old is not None and old != this_plan and any(
-            (r["trial"], r["condition"]) == (trial.name, cfg.run.condition) for r in manifest.get("chunks", {}).values()):
+            (r["trial"], r["condition"]) == (trial.name, condition) for r in manifest.get("chunks", {}).values()):
         raise RunError(f"{run} already holds a different {key} run (differs in: "
                        f"{', '.join(plan_differences(old, this_plan))}); use another --out folder, or remove that one")
     other = next((r["condition"] for r in manifest.get("chunks", {}).values()
-                  if r["trial"] == trial.name and r["condition"] != cfg.run.condition), None)
+                  if r["trial"] == trial.name and r["condition"] != condition), None)
     if other is not None:  # the chain follows this condition's solutions: its weights, chunks and
         # sampler files (one per trial) would replace the other condition's
         raise RunError(f"{run} holds {trial.name} under condition {other}: a replica-exchange run of another "
@@ -199,7 +199,7 @@ def open_plan(cfg: RunConfig, trial, run: Path, info: dict, conditions: SolverCo
                        "give it another --out")
     plans[key] = this_plan
     manifest.setdefault("chunks", {})
-    manifest["config"] = cfg.to_dict()
+    manifest["config"] = settings.config
     return manifest
 
 
@@ -216,25 +216,28 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
     return path
 
 
-def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
+def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
                   progress=None, extra_manifest: dict | None = None,
                   block_steps: int = BLOCK_STEPS, emg_info: dict | None = None) -> tuple[TemperingDraws, dict, dict]:
     """Run (or resume) a replica-exchange run into ``out``: (draws, manifest, diagnostics).
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
     ``emg_info``: an EMG-constrained run's EMG record (route, scales) for its plan and trial info.
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
-    ``block_steps`` steps inside its tasks. The caller holds the run folder's lock."""
+    ``block_steps`` steps inside its tasks. ``settings``: the run's, with a chunk size of one
+    piece of a step's batch (``run.tempering_batch // run.pieces``); ``run``: the sampler's
+    settings. The caller holds the run folder's lock."""
     from .diagnostics import run_threshold, tempering_diagnostics
 
-    run = cfg.run
     out = Path(out)
     batch = run.tempering_batch
-    cfg = cfg.with_run(chunk_size=batch // run.pieces)  # a chunk is one piece of one step's batch
+    if settings.chunk_size != batch // run.pieces:
+        raise RunError(f"a tempered run's chunk is one piece of a step's batch ({batch // run.pieces}), "
+                       f"not {settings.chunk_size}")
     sampled = leg_muscles(trial.muscles, trial.leg)
     stat = resolve(parse_target(run.target), trial)
-    conditions = conditions or SolverConditions(run.report, cfg.reserves.weight)
+    conditions = conditions or SolverConditions(run.report, settings.reserve_weight)
     emg_info = emg_record(emg_info)
-    manifest = open_plan(cfg, trial, out, tempering_info(cfg, sampled), conditions, emg_info)
+    manifest = open_plan(settings, run, trial, out, tempering_info(run, sampled), conditions, emg_info)
     manifest.update(extra_manifest or {})
     write_manifest(out, manifest)  # first: from here on the folder is a run folder
     write_trial_info(out, trial, manifest, emg_info, run.condition)
@@ -245,7 +248,7 @@ def run_tempering(cfg: RunConfig, trial, out: Path, map_fn, conditions: SolverCo
                            steps, progress)
     # after adaptation: tasks of whole chains that hold whole chunks
     blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces))
-    sampler = make_replica_exchange(cfg, len(sampled), evaluate, blocks)
+    sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "
         f"after the initial one ({run.samples} solves in chunks of {batch // run.pieces}) -> {out}")

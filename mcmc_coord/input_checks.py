@@ -16,10 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import datasets
-from .config import RunConfig
 from .errors import DataFileError
-from .formats import Table, covers, read_storage
+from .formats import Table
 
 #: the gait models' independent rotational coordinates (OpenSim's names in the gait2392,
 #: Rajagopal and Lai models); coupled ones (``knee_angle_r_beta``) are computed from these by the
@@ -98,31 +96,3 @@ def external_loads_datafile(path: Path) -> str | None:
     return node.text.strip() if node is not None and node.text and node.text.strip() else None
 
 
-def check_trial_files(cfg: RunConfig, data_root=None) -> None:
-    """The model, coordinates, inverse dynamics and GRF files of ``cfg``: each exists, parses,
-    has an increasing time axis and covers the window (missing files are left to prepare's
-    message, which names the setting)."""
-    t = cfg.trial
-
-    def file(rel: str, key: str) -> Path | None:
-        path = datasets.path(cfg, rel, key, data_root)
-        return path if path.is_file() else None
-
-    model = file(t.model, "trial.model")
-    if model is not None:
-        check_reaction_joints(cfg.reactions.joints, t.leg, check_model_file(model), model)
-    coordinates = file(t.coordinates, "trial.coordinates")
-    slack = 0.0
-    if coordinates is not None:
-        kin = read_storage(coordinates)
-        check_coordinates_plausible(kin)
-        slack = 0.5 * float(np.median(np.diff(kin.time))) if kin.time.size > 1 else 0.0
-        covers(kin, t.start, t.end, "coordinates", slack)
-    if t.inverse_dynamics != "compute" and (moments := file(t.inverse_dynamics, "trial.inverse_dynamics")):
-        covers(read_storage(moments), t.start, t.end, "inverse dynamics", slack)
-    grf_rel = t.grf
-    if not grf_rel and t.external_loads and (xml := file(t.external_loads, "trial.external_loads")):
-        name = external_loads_datafile(xml)
-        grf_rel = str(Path(t.external_loads).parent / name) if name and not Path(name).is_absolute() else name
-    if grf_rel and (grf := file(grf_rel, "trial.grf")):
-        covers(read_storage(grf), t.start, t.end, "ground reaction", slack)

@@ -13,14 +13,13 @@ from __future__ import annotations
 import hashlib
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable, Iterable
 
 import numpy as np
 
 from .conditions import SolverConditions
-from .config import RunConfig
 from .datasets import ensure_inside
 from .errors import PreparedTrialError, RunError
 from .solve import require_optimal, simulate
@@ -140,20 +139,37 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def plan_settings(cfg: RunConfig) -> dict:
-    """Every configuration value that can change a result, as dotted keys (``emg.tolerance``).
-    Only the configuration's name and file location are left out: a renamed or moved copy of the
-    same settings resumes."""
+@dataclass(frozen=True)
+class RunSettings:
+    """What a run folder records of its configuration: the plan's values (dataset, chunk size,
+    report mode, reserve weight, every setting that can change a result) and the configuration
+    itself for the manifest. ``workflows.run.run_settings`` makes it from a ``RunConfig``."""
+
+    dataset: str
+    chunk_size: int
+    report: str
+    reserve_weight: float
+    config: dict = field(default_factory=dict)  # the configuration as a table (``RunConfig.to_dict``)
+
+    @property
+    def settings(self) -> dict:
+        return plan_settings(self.config)
+
+
+def plan_settings(config: dict) -> dict:
+    """Every configuration value that can change a result, as dotted keys (``emg.tolerance``),
+    from the configuration's table. Only its name and file location are left out: a renamed or
+    moved copy of the same settings resumes."""
     import json
 
-    raw = {k: v for k, v in cfg.to_dict().items() if k not in ("name", "source")}
+    raw = {k: v for k, v in config.items() if k not in ("name", "source")}
     # JSON round trip: tuples become lists, as they read back from the manifest
     flat = json.loads(json.dumps(_flatten(raw), default=str))
     flat.pop("run.reserve_threshold", None)  # flags solutions, changes none
     return flat
 
 
-def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: str, sampler_info: dict,
+def plan(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray, condition: str, sampler_info: dict,
          conditions: SolverConditions | None = None) -> dict:
     """What a run folder's (trial, condition) holds. A resume must match it exactly: the weights,
     the activation bounds (EMG file content and tolerance, floors), the EMG ties, the prepared
@@ -165,12 +181,12 @@ def plan(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, condition: s
     if ties is not None:  # EMG-derived ratios depend on the EMG file's content, like the bounds
         extra["ties_sha256"] = hashlib.sha256(np.ascontiguousarray(ties.ratio, dtype=np.float64).tobytes()).hexdigest()
     return {**extra,
-        "trial": trial.name, "dataset": cfg.trial.dataset, "condition": condition,
-        "samples": int(weights.shape[0]), "chunk_size": cfg.run.chunk_size, "report": cfg.run.report,
-        "reserve_weight": cfg.reserves.weight, "weights_sha256": weights_digest(weights),
+        "trial": trial.name, "dataset": run_settings.dataset, "condition": condition,
+        "samples": int(weights.shape[0]), "chunk_size": run_settings.chunk_size, "report": run_settings.report,
+        "reserve_weight": run_settings.reserve_weight, "weights_sha256": weights_digest(weights),
         "bounds_sha256": bounds_digest,
         "trial_cache_key": trial.cache_key, "sampler": sampler_info,
-        "effects": trial.effects, "settings": plan_settings(cfg),
+        "effects": trial.effects, "settings": run_settings.settings,
     }
 
 
@@ -328,12 +344,12 @@ def remove_stale_temporaries(run: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
+def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
             conditions: SolverConditions | None = None, progress=None, extra_manifest: dict | None = None,
             emg_info: dict | None = None) -> dict:
     """Run (or resume) every chunk; returns the final manifest. ``conditions``: the solver
-    conditions (``conditions.solver_conditions``); default the configuration's report mode and
+    conditions (``workflows.inputs.solver_conditions``); default the settings' report mode and
     reserve weight with nothing else.
 
     ``map_fn(task, specs)`` yields ``task(spec, trial)`` records as chunks finish, in any order
@@ -341,8 +357,8 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
     """
     run = Path(run)
     ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
-    conditions = conditions or SolverConditions(cfg.run.report, cfg.reserves.weight)
-    this_plan = plan(cfg, trial, weights, condition, sampler_info, conditions)
+    conditions = conditions or SolverConditions(run_settings.report, run_settings.reserve_weight)
+    this_plan = plan(run_settings, trial, weights, condition, sampler_info, conditions)
     emg_info = emg_record(emg_info)
     if emg_info is not None:  # the scales and EMG route of this (trial, condition), in its plan
         this_plan["emg"] = emg_info
@@ -359,13 +375,13 @@ def execute(cfg: RunConfig, trial: PreparedTrial, weights: np.ndarray, run: Path
             raise RunError(f"{run} already holds a different {plan_key} run (differs in: {', '.join(diff)}); "
                            "use another --out folder, or remove that one")
         # a plan that failed before its first chunk holds nothing: the corrected run replaces it
-    specs = chunk_specs(run, weights, condition, cfg.run.chunk_size, conditions)
+    specs = chunk_specs(run, weights, condition, run_settings.chunk_size, conditions)
     todo = pending_chunks(run, manifest, specs, trial.name)
     refuse_other_weights(run, manifest, todo, trial.name, condition, this_plan)  # before anything is written
     runs[plan_key] = this_plan
     manifest.setdefault("chunks", {})
     manifest.update(extra_manifest or {})
-    manifest["config"] = cfg.to_dict()
+    manifest["config"] = run_settings.config
     write_manifest(run, manifest)  # first: from here on the folder is a run folder
     write_trial_info(run, trial, manifest, emg_info, condition)
     write_manifest(run, manifest)

@@ -36,6 +36,7 @@ from mcmc_coord.errors import ConfigError, DataFileError
 from mcmc_coord.formats import read_storage, write_storage
 
 from conftest import CONFIGS
+from mcmc_coord.workflows.run import run_settings
 
 BASE = CONFIGS / "uhlrich2022_sub1.toml"
 DELETE = object()
@@ -272,7 +273,7 @@ def test_runner_refuses_a_trial_name_that_leaves_the_run_folder(tmp_path):
                                       "inverse_dynamics": "i", "grf": "g", "start": 0.0, "end": 1.0, "leg": "l",
                                       "external_loads": "x.xml"}}, "synthetic")
     with pytest.raises(ConfigError, match="outside"):
-        execute(cfg, trial, np.ones((2, trial.n_muscles)), tmp_path / "a" / "run", condition="unconstrained",
+        execute(run_settings(cfg), trial, np.ones((2, trial.n_muscles)), tmp_path / "a" / "run", condition="unconstrained",
                 sampler_info={"name": "iid"})
     assert not any(tmp_path.rglob("*"))  # not even the run folder
 

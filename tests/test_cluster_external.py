@@ -21,6 +21,7 @@ from mcmc_coord.errors import PreparedTrialError, RunError
 from mcmc_coord.store import read_results
 
 from conftest import CONFIGS
+from mcmc_coord.workflows.run import run_settings
 
 CONFIG = str(CONFIGS / "uhlrich2022_sub1.toml")
 AGEING = str(CONFIGS / "uhlrich2022_sub1_simulated_ageing.toml")  # effects applied after prepare
@@ -266,7 +267,7 @@ def test_without_a_cache_reference_a_lost_trial_is_scattered_again(tmp_path, uhl
                     os.kill(pid, signal.SIGKILL)  # the worker process; its nanny starts another
                 yield record
 
-        execute(cfg, uhlrich, weights, tmp_path / "run", condition="unconstrained", sampler_info={},
+        execute(run_settings(cfg), uhlrich, weights, tmp_path / "run", condition="unconstrained", sampler_info={},
                 map_fn=killing_map)
     assert any("sending it again" in m for m in logs), logs
     assert_same_results(tmp_path / "run", inline_run(CONFIG, samples, chunk), samples, uhlrich.n_frames)

@@ -13,6 +13,7 @@ from mcmc_coord.cli import main
 from mcmc_coord.store import read_results
 
 from conftest import CONFIGS
+from mcmc_coord.workflows.run import run_settings
 
 pytestmark = pytest.mark.slow
 CONFIG = str(CONFIGS / "uhlrich2022_sub1.toml")
@@ -88,9 +89,9 @@ def test_a_worker_killed_mid_run_still_gives_a_complete_result(tmp_path, uhlrich
                     killed.append(victim)
                 yield record
 
-        execute(cfg, uhlrich, weights, tmp_path / "dask", condition="unconstrained", sampler_info={}, map_fn=killing_map)
+        execute(run_settings(cfg), uhlrich, weights, tmp_path / "dask", condition="unconstrained", sampler_info={}, map_fn=killing_map)
     assert killed
-    execute(cfg, uhlrich, weights, tmp_path / "inline", condition="unconstrained", sampler_info={})
+    execute(run_settings(cfg), uhlrich, weights, tmp_path / "inline", condition="unconstrained", sampler_info={})
     got, want = sorted_results(tmp_path / "dask"), sorted_results(tmp_path / "inline")
     assert got.num_rows == 1200 * uhlrich.n_frames
     assert np.array_equal(got["sample"].to_numpy(), want["sample"].to_numpy())

@@ -29,6 +29,7 @@ from mcmc_coord.runner import execute  # noqa: E402
 from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles  # noqa: E402
 
 from test_export import RAW, six_joint_trial, write_model  # noqa: E402
+from mcmc_coord.workflows.run import run_settings
 
 UNIT = re.compile(r"\((?:BW|N|N\.m|%|dimensionless|count|s|samples|rad|m|BW x % stance|BW s|BW s, over the window)\)")
 
@@ -46,7 +47,7 @@ def drawn(tmp_path_factory):
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=2).draw(40))
     out = tmp_path_factory.mktemp("run")
     cfg = config_from_dict(RAW, "synthetic")
-    execute(cfg, trial, weights, out, condition="unconstrained", sampler_info={"name": "iid"})
+    execute(run_settings(cfg), trial, weights, out, condition="unconstrained", sampler_info={"name": "iid"})
     # the same weights under EMG-like bounds (two muscles of the analysed leg held low), so the
     # two-condition figures are drawn: reserve histograms, the knee comparison, Table 1's section
     lb = np.zeros((trial.n_frames, trial.n_muscles))

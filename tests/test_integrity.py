@@ -19,6 +19,7 @@ from mcmc_coord.store import check_run, read_results, read_weights, verify_run
 from mcmc_coord.trial import PreparedTrial
 
 from synthetic import synthetic_trial
+from mcmc_coord.workflows.run import run_settings
 
 N = 10
 
@@ -40,7 +41,7 @@ def weights(trial, seed=0):
 
 def run(trial, out, raw=None, **kw):
     cfg = config_from_dict(raw or raw_config(), "synthetic")
-    return execute(cfg, trial, weights(trial, cfg.run.seed), out, condition="unconstrained",
+    return execute(run_settings(cfg), trial, weights(trial, cfg.run.seed), out, condition="unconstrained",
                    sampler_info={"name": "iid", "seed": cfg.run.seed}, **kw)
 
 

@@ -14,6 +14,7 @@ from mcmc_coord.store import read_results, read_weights, verify_chunk
 from mcmc_coord.trial import FORMAT_VERSION, PreparedTrial
 
 from synthetic import synthetic_trial
+from mcmc_coord.workflows.run import run_settings, tempering_settings
 
 RAW = {"name": "synthetic", "trial": {"dataset": "none", "name": "synthetic", "model": "m", "coordinates": "c",
                                       "inverse_dynamics": "i", "grf": "g", "start": 0.0, "end": 1.0, "leg": "l",
@@ -28,7 +29,7 @@ def weights_for(trial, n, seed=0):
 
 def run(trial, out, n=10, **kw):
     cfg = config_from_dict(RAW, "synthetic")
-    return execute(cfg, trial, weights_for(trial, n), out, condition="unconstrained", sampler_info={"name": "iid"}, **kw)
+    return execute(run_settings(cfg), trial, weights_for(trial, n), out, condition="unconstrained", sampler_info={"name": "iid"}, **kw)
 
 
 def test_schema_and_values(tmp_path):
@@ -87,7 +88,7 @@ def test_a_different_plan_in_the_same_folder_is_refused(tmp_path):
         run(trial, tmp_path, n=8)  # fewer samples: not a continuation
     cfg = config_from_dict(RAW, "synthetic")
     with pytest.raises(RunError, match="differs in: samples, weights_sha256"):  # more, of another stream
-        execute(cfg, trial, weights_for(trial, 12, seed=1), tmp_path, condition="unconstrained",
+        execute(run_settings(cfg), trial, weights_for(trial, 12, seed=1), tmp_path, condition="unconstrained",
                 sampler_info={"name": "iid"})
     assert (tmp_path / "manifest.json").read_text() == before
 
@@ -107,7 +108,7 @@ def test_a_run_grown_by_samples_equals_a_fresh_run_bit_for_bit(tmp_path):
 
     def go(out, n, **kw):
         cfg = config_from_dict({**RAW, "run": {"chunk_size": 8, "samples": n}}, "synthetic")  # as --samples sets it
-        return execute(cfg, trial, weights_for(trial, n), out, condition="unconstrained",
+        return execute(run_settings(cfg), trial, weights_for(trial, n), out, condition="unconstrained",
                        sampler_info={"name": "iid"}, **kw)
 
     go(tmp_path / "grown", 20)
@@ -164,13 +165,13 @@ def test_a_second_condition_with_other_weights_is_refused_and_the_first_stays_re
     files = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
     for weights in (weights_for(trial, 10, seed=1), weights_for(trial, 12)):
         with pytest.raises(RunError, match="under condition unconstrained with other weight vectors") as err:
-            execute(cfg, trial, weights, tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+            execute(run_settings(cfg), trial, weights, tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
         assert "\n" not in str(err.value)
         assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == files  # nothing written
     check_run(tmp_path)
     first = read_weights(tmp_path)
-    execute(cfg, trial, weights_for(trial, 8), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
-    execute(cfg, trial, weights_for(trial, 10), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+    execute(run_settings(cfg), trial, weights_for(trial, 8), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+    execute(run_settings(cfg), trial, weights_for(trial, 10), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
     check_run(tmp_path)
     assert read_weights(tmp_path).equals(first)
     assert read_results(tmp_path, columns=["sample"], condition="emg_constrained").num_rows == 10 * trial.n_frames
@@ -185,10 +186,10 @@ def test_a_replica_exchange_run_beside_another_condition_is_refused(tmp_path):
 
     trial = synthetic_trial()
     cfg = config_from_dict(RAW, "synthetic")
-    execute(cfg, trial, weights_for(trial, 10), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
+    execute(run_settings(cfg), trial, weights_for(trial, 10), tmp_path, condition="emg_constrained", sampler_info={"name": "iid"})
     before = (tmp_path / "manifest.json").read_bytes()
     tempered = config_from_dict({**RAW, "run": {"chunk_size": 4, "sampler": "tempering",
                                                 "target": "knee_impulse_high"}}, "synthetic")
     with pytest.raises(RunError, match="holds synthetic under condition emg_constrained"):
-        open_plan(tempered, trial, tmp_path, {"name": "tempering"}, SolverConditions())
+        open_plan(*tempering_settings(tempered), trial, tmp_path, {"name": "tempering"}, SolverConditions())
     assert (tmp_path / "manifest.json").read_bytes() == before

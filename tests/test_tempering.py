@@ -38,9 +38,10 @@ from mcmc_coord.diagnostics import chain_warnings, ess_bulk, ess_tail, rank_rhat
 from mcmc_coord.errors import ConfigError
 from mcmc_coord.tempering import (Blocks, LinearTarget, MapEvaluator, ReplicaExchange, StatisticBlocks,
                                   additive_surrogate, geometric_ladder)
-from mcmc_coord.targets import TargetError, parse_target
+from mcmc_coord.target_spec import TargetError, parse_target
 
 from synthetic import synthetic_trial
+from mcmc_coord.workflows.run import tempering_settings
 
 M, LAMBDA = 12, 1.0
 
@@ -326,7 +327,7 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
 
     cfg = config_from_dict({**RAW, "run": {**RAW["run"], **extra}}, "synthetic")
     trial = synthetic_trial()
-    whole, _, diag = run_tempering(cfg, trial, tmp_path / "whole", CountingMap(trial), log=lambda m: None)
+    whole, _, diag = run_tempering(*tempering_settings(cfg), trial, tmp_path / "whole", CountingMap(trial), log=lambda m: None)
     assert diag["tempering"]["target"] == "knee_impulse_high" and "warnings" in diag
     rung = diag["tempering"]["target_rung"]
     assert rung == cfg.run.edge_rungs and diag["tempering"]["ladder_beta"][rung] == 1.0
@@ -344,14 +345,14 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
     # the map is killed at its 4th task, so the manifest holds the blocks finished before it
     killed = CountingMap(trial, fail_after=3)
     with pytest.raises(KeyboardInterrupt):
-        run_tempering(cfg, trial, tmp_path / "resumed", killed, log=lambda m: None, block_steps=2)
+        run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", killed, log=lambda m: None, block_steps=2)
     import json
 
     recorded = len(json.loads((tmp_path / "resumed" / "manifest.json").read_text())["chunks"])
     total = 2 * 240 // cfg.run.tempering_batch
     assert 0 < recorded < total
     messages = []
-    resumed, _, _ = run_tempering(cfg, trial, tmp_path / "resumed", CountingMap(trial), log=messages.append,
+    resumed, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", CountingMap(trial), log=messages.append,
                                   block_steps=2)
     # only the chunks the killed run had not recorded are solved (a block's tasks that finished
     # before the kill wrote files but no record: solved again); the rest are read back
@@ -377,7 +378,7 @@ def test_tempered_run_records_its_emg_in_the_trial_info(tmp_path):
     trial = synthetic_trial()
     record = {"scales": {"source": "fit", "scales": {"c0": 1.5}, "held_out": True},
               "processing": {"route": "processed"}}
-    run_tempering(cfg, trial, tmp_path, CountingMap(trial), log=lambda m: None, emg_info=record)
+    run_tempering(*tempering_settings(cfg), trial, tmp_path, CountingMap(trial), log=lambda m: None, emg_info=record)
     assert _trial_emg(tmp_path, "synthetic") == {cfg.run.condition: record}
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["plans"][f"synthetic/{cfg.run.condition}"]["emg"] == record
@@ -397,9 +398,9 @@ def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
     cfg = config_from_dict({**RAW, "run": {**RAW["run"], "samples": 320, "edge_rungs": 1, "proposal": "surrogate"}},
                            "synthetic")
     trial = synthetic_trial()
-    inline, _, _ = run_tempering(cfg, trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None, block_steps=3)
+    inline, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None, block_steps=3)
     with open_executor(ClusterSpec(workers=2), log=lambda m: None) as executor:
-        cluster, _, _ = run_tempering(cfg, trial, tmp_path / "cluster", executor.bind(trial), log=lambda m: None,
+        cluster, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "cluster", executor.bind(trial), log=lambda m: None,
                                       block_steps=3)
     assert inline.adapt_steps > 0 and inline.state.shape[0] == 20
     for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "swap_accepts",
@@ -441,7 +442,7 @@ def test_tempered_and_markov_target_solves_apply_the_runs_solver_conditions(tmp_
     lb = np.full((trial.n_frames, trial.n_muscles), 0.02)
     conditions = SolverConditions(strength=factors, contact=ContactTerm("knee_l", "squared", 0.5),
                                   bounds=(lb, np.ones_like(lb)))
-    draws, _, _ = run_tempering(cfg, trial, tmp_path / "run", CountingMap(trial), conditions, log=lambda m: None)
+    draws, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "run", CountingMap(trial), conditions, log=lambda m: None)
     weights = read_weights(tmp_path / "run").sort_by("sample")
     w = np.column_stack([weights[f"w_{m}"].to_numpy() for m in trial.muscles])
     direct = simulate(trial, conditions.problem(w))
@@ -458,7 +459,8 @@ def test_tempered_and_markov_target_solves_apply_the_runs_solver_conditions(tmp_
     leg_w = w[:6][:, [trial.muscles.index(m) for m in sampled]]
     record = compute_chunk(ChunkSpec(str(tmp_path / "chunk"), "unconstrained", 0, np.arange(6), w[:6], conditions), trial)
     assert record["samples"] == 6
-    from mcmc_coord.targets import resolve, parse_target
+    from mcmc_coord.targets import resolve
+    from mcmc_coord.target_spec import parse_target
 
     stat = resolve(parse_target("knee_impulse_high"), trial)
     from_files = stat.from_table(pq.read_table(record["results"]["path"]).sort_by([("sample", "ascending"), ("frame", "ascending")]))

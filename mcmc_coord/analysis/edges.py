@@ -21,7 +21,8 @@ import numpy as np
 def run_statistic(run: Path, trial: str, condition: str, target) -> np.ndarray:
     """(S,) the target's statistic per sample (sample order) from a run folder's results."""
     from ..store import read_results
-    from ..targets import parse_target, resolve
+    from ..target_spec import parse_target
+    from ..targets import resolve
     from .bands import trial_info
 
     info = trial_info(run, trial)

@@ -1,13 +1,14 @@
 """The cohort page: the Monte Carlo paper's Tables 2 and 3 (and Table 1 for EMG cohorts) with the
 bands of every unit."""
 from __future__ import annotations
+
 import html
 import json
 from pathlib import Path
+
 from .. import figures
-from .html import STYLE, FigureFiles, figure_html
 from ..store import write_text_atomic
-from .html import json_default
+from .html import STYLE, FigureFiles, figure_html, json_default
 
 
 def build_cohort(cohort, bands_by_name: dict, summaries: dict, tables: dict, out_dir: Path, emg: dict | None = None) -> Path:

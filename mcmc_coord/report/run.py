@@ -210,7 +210,7 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
     tempered = sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
     target = sampler.get("target", "uniform") if tempered else "knee_impulse_high"
     name = sampler.get("target_name", target if isinstance(target, str) else json.dumps(target))
-    from ..targets import parse_target
+    from ..target_spec import parse_target
 
     unit = parse_target(target).unit if target != "uniform" else "-"
     over = f"{unit}, over the window" if unit == "BW s" else unit  # not the page's BW x % stance

@@ -7,8 +7,8 @@ from __future__ import annotations
 from ..calibration import (
     CalibrationReport,
     CalibrationTrial,
-    held_out_metrics,
     calibrate,
+    held_out_metrics,
     held_out_statistics,
     objective_at,
 )
@@ -23,8 +23,8 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     (and, if asked, activation dynamics and fibre/tendon slack lengths) of the EMG-mapped muscles
     on the first ``calibrate_on``, and evaluate every mode before and after on the rest."""
     from ..errors import ConfigError
-    from .prepare import prepare
     from .inputs import emg_for, stride_configs
+    from .prepare import prepare
 
     log = log or (lambda msg: None)
     if not 0 < calibrate_on < strides:
@@ -52,7 +52,6 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     tables = [None] * len(cal)
     if lengths:
         from ..opensim_io.lengths import length_tables
-
         from .prepare import prepare_spec, trial_files
 
         tables = [length_tables(prepare_spec(c), trial_files(c), t, muscles, points=length_grid, log=log, cache=folder)
@@ -72,7 +71,6 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
                        maxiter=maxiter, seed=seed, calibrate_lengths=lengths, log=log, assisted=assisted)
     if result.lengths:  # the search read the tables off a grid: re-tabulate the result with OpenSim
         from ..opensim_io.lengths import with_lengths
-
         from .prepare import prepare_spec, trial_files
 
         cal = [with_lengths(prepare_spec(c), trial_files(c), t, result.lengths) for c, t in zip(configs, cal)]

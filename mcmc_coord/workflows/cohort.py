@@ -2,9 +2,11 @@
 its ``[strides]`` stances), the missing runs made when asked, then the tables and the page.
 """
 from __future__ import annotations
+
 from pathlib import Path
-from ..config import RunConfig
+
 from ..analysis.cohorts import Cohort, cohort_tables, emg_cohort_tables
+from ..config import RunConfig
 
 
 def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float | None:
@@ -13,8 +15,8 @@ def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float
     unit's run folder ``folder``)."""
     if setting != "run":
         return setting
-    from .run import trial_label
     from ..report.feasibility import report_threshold, threshold_nm
+    from .run import trial_label
 
     trial = trial_label(cfg)
     return threshold_nm(report_threshold(cfg.run.reserve_threshold, per, folder, trial), per, folder, trial)
@@ -22,8 +24,8 @@ def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float
 
 def run_complete(out: Path, cfg: RunConfig) -> bool:
     """Whether ``out`` holds the complete run of ``cfg`` with its configured sample count."""
-    from .run import trial_label
     from ..store import read_manifest
+    from .run import trial_label
 
     manifest = read_manifest(out) or {}
     key = f"{trial_label(cfg)}/{cfg.run.condition}"
@@ -65,11 +67,11 @@ def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missi
     """Tables and figures of a cohort; runs the missing members (every condition) first when asked."""
     import dataclasses
 
-    from .run import run_config, trial_label
     from ..analysis.bands import load_bands, summarise
     from ..analysis.compare import compare_conditions
     from ..errors import RunError
     from ..report.cohort import build_cohort
+    from .run import run_config, trial_label
 
     units = expand_members(cohort, config_dir, samples)
     bands, summaries, by_condition, comparisons = {}, {}, {}, {}

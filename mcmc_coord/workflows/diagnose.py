@@ -74,9 +74,9 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
     from ..diagnosis.effects import TrialContext
     from ..diagnosis.engine import TrialTarget
     from ..diagnosis.measured import check_measured, read_measured
-    from .prepare import prepare
     from ..samplers import IIDSampler, expand_weights, leg_muscles
     from .inputs import condition_bounds
+    from .prepare import prepare
 
     cfgs = [apply_preset(cfg, preset) for cfg in cfgs]
     sources = [measured[k] if isinstance(measured, list) else measured for k in range(len(cfgs))]

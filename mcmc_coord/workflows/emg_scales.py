@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..emg_scale import CalibrationFrames, ScaleSettings, fit_scales, leg_reserve_max
+from .paths import config_path
 
 
 def calibration_windows(cfg, data_root=None, n: int = 2) -> tuple[list[tuple[float, float]], bool]:
@@ -64,9 +65,9 @@ def fit_config_scales(cfg, trial, cache=None, data_root=None, log=print) -> dict
 
     from ..effects import apply_effects
     from ..emg import channel_targets
-    from .prepare import prepare
     from ..solve import solve
     from .inputs import emg_dynamics, emg_for, solver_conditions
+    from .prepare import prepare
 
     e = cfg.emg
     if e.scale_calibration == "analysed":
@@ -126,12 +127,11 @@ def resolve_scales(cfg, trial, run_folder=None, cache=None, data_root=None, log=
         scales = dict(e.scale) if isinstance(e.scale, dict) else {}
         return cfg, {"source": "configured" if scales else "none", "scales": scales}
     path = None if run_folder is None else scales_path(run_folder, trial.name)
-    from .. import datasets
     from ..digests import file_sha256
 
     # the trial's cache key covers only what OpenSim extraction reads: the EMG files and the solve
     # settings the fit depends on are keyed here
-    emg_files = [datasets.path(cfg, f, "emg.file", data_root) for f in (e.file or cfg.trial.emg, *e.normalise_over) if f]
+    emg_files = [config_path(cfg, f, "emg.file", data_root) for f in (e.file or cfg.trial.emg, *e.normalise_over) if f]
     key = {"trial_cache_key": trial.cache_key,
            "emg_sha256": [file_sha256(f) if f.is_file() else None for f in emg_files],  # a missing one: emg_for says so
            "run_reserve_weight": cfg.reserves.weight, "activation_floor": cfg.model.activation_floor,

@@ -10,17 +10,16 @@ import dataclasses
 
 import numpy as np
 
-from .. import datasets
 from ..conditions import SolverConditions
 from ..config import RunConfig
 from ..emg import ActivationDynamics, EMGMapping, channel_targets, emg_targets, pair_ties, read_emg
 from ..errors import ConfigError
 from ..formats import Table
+from .paths import config_path
 
 
 def emg_for(cfg: RunConfig, data_root=None) -> tuple[Table, EMGMapping]:
     """The configuration's EMG table and channel mapping."""
-    from .. import datasets
 
     e = cfg.emg
     if not e.channels:
@@ -28,12 +27,12 @@ def emg_for(cfg: RunConfig, data_root=None) -> tuple[Table, EMGMapping]:
     if not (e.file or cfg.trial.emg):
         raise ConfigError(f"{cfg.name}: no EMG file in the configuration (trial.emg or emg.file)")
     key = "emg.file" if e.file else "trial.emg"
-    path = datasets.path(cfg, e.file or cfg.trial.emg, key, data_root)
+    path = config_path(cfg, e.file or cfg.trial.emg, key, data_root)
     table = read_emg(path)
     if e.processing == "raw":
         from ..emg_processing import EnvelopeSpec, processed_table
 
-        others = [read_emg(datasets.path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
+        others = [read_emg(config_path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
         spec = EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s)
         table = processed_table(table, list(e.channels), others, spec)[0]
     scale = dict(e.scale) if isinstance(e.scale, dict) else {}
@@ -46,11 +45,10 @@ def emg_route(cfg: RunConfig, data_root=None) -> dict:
     e = cfg.emg
     if e.processing != "raw":
         return {"route": "processed", "note": "the file's normalised envelopes are used as they are"}
-    from .. import datasets
     from ..emg_processing import EnvelopeSpec, processed_table
 
-    table = read_emg(datasets.path(cfg, e.file or cfg.trial.emg, "emg.file" if e.file else "trial.emg", data_root))
-    others = [read_emg(datasets.path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
+    table = read_emg(config_path(cfg, e.file or cfg.trial.emg, "emg.file" if e.file else "trial.emg", data_root))
+    others = [read_emg(config_path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
     return processed_table(table, list(e.channels), others,
                            EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s))[1]
 
@@ -64,13 +62,12 @@ def emg_dynamics(cfg: RunConfig):
 def window_frame_times(cfg: RunConfig, data_root=None):
     """The frame times prepare will analyse, from the coordinates file alone (``strides.window_rows``);
     None when the window is not in the file (prepare reports that)."""
-    from .. import datasets
     from ..errors import PrepareError
     from ..formats import read_storage
     from ..strides import window_rows
 
     t = cfg.trial
-    time = read_storage(datasets.path(cfg, t.coordinates, "trial.coordinates", data_root)).time
+    time = read_storage(config_path(cfg, t.coordinates, "trial.coordinates", data_root)).time
     if time.size < 2:
         return None
     try:
@@ -119,14 +116,13 @@ def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre:
     """Every complete stance of the analysed foot in the recording, as (start, end) windows padded
     like the reference run (20 ms before heel strike, 100 ms after toe-off), kept inside the
     coordinates' time range."""
-    from ..formats import read_storage
-    from ..formats import read_external_loads
+    from ..formats import read_external_loads, read_storage
 
     t = cfg.trial
-    specs = t.external_forces or read_external_loads(datasets.path(cfg, t.external_loads, "trial.external_loads",
+    specs = t.external_forces or read_external_loads(config_path(cfg, t.external_loads, "trial.external_loads",
                                                                    data_root))[0]
-    grf = read_storage(datasets.path(cfg, t.grf, "trial.grf", data_root))
-    kin = read_storage(datasets.path(cfg, t.coordinates, "trial.coordinates", data_root))
+    grf = read_storage(config_path(cfg, t.grf, "trial.grf", data_root))
+    kin = read_storage(config_path(cfg, t.coordinates, "trial.coordinates", data_root))
     fy = sum(grf.column(s.force_identifier + "y") for s in specs if s.applied_to_body.endswith("_" + cfg.trial.leg))
     contact = np.asarray(fy) > threshold
     edges = np.diff(contact.astype(int))
@@ -223,11 +219,11 @@ def calibrated_strength(cfg: RunConfig, trial):
 def check_inputs(cfg: RunConfig, data_root=None, log=print) -> None:
     """The run's input checks that need no OpenSim; ``run_config`` calls it before prepare, so bad
     EMG or a missing weight file fails in a second, not after the trial is prepared."""
-    from ..input_checks import check_trial_files
     from ..samplers import read_weight_file
+    from .paths import check_trial_files
 
     check_trial_files(cfg, data_root)
     if cfg.run.condition == "emg_constrained":
         check_emg_inputs(cfg, data_root, log=lambda msg: None)  # the run logs the warnings again
     if cfg.run.sampler == "replay":
-        read_weight_file(datasets.path(cfg, cfg.run.weight_file, "run.weight_file", data_root))
+        read_weight_file(config_path(cfg, cfg.run.weight_file, "run.weight_file", data_root))

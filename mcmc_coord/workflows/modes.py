@@ -9,8 +9,8 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     ``[emg] scale = "fit"`` fits the channel scales once, as ``emg_scale.resolve_scales``), run every
     mode with the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
     from ..effects import apply_effects
-    from .prepare import prepare
     from .inputs import calibrated_strength, emg_for, emg_targets_for, objective_contact
+    from .prepare import prepare
 
     log = log or (lambda msg: None)
     emg_for(cfg)  # before OpenSim: a configuration without EMG fails at once

@@ -10,15 +10,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .. import datasets
 from ..config import RunConfig
 from ..errors import PrepareError
 from ..formats import read_external_loads
 from ..specs import PrepareSpec, TrialFiles
+from .paths import config_path
 
 
 def _need(cfg: RunConfig, rel: str, key: str, what: str, data_root: Path | None) -> Path:
-    path = datasets.path(cfg, rel, key, data_root)
+    path = config_path(cfg, rel, key, data_root)
     if not path.is_file():
         raise PrepareError(f"{what} file not found: {path} ({key} = {rel!r})")
     return path
@@ -65,8 +65,8 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
     """The prepared trial for ``cfg`` and its cache folder: from the cache when the extraction's
     settings and the contents of the files it reads are unchanged, else extracted by OpenSim
     (``force`` extracts anyway). Returns ``(PreparedTrial, Path)``."""
-    from ..input_checks import check_trial_files
     from ..opensim_io.prepare import extract
+    from .paths import check_trial_files
 
     files = trial_files(cfg, data_root)
     if cfg.trial.emg:  # not read here, but a run would fail on it after the minute of extraction

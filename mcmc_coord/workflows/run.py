@@ -10,16 +10,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .. import datasets
 from ..conditions import SolverConditions
-from ..config import RunConfig
+from ..config import RunConfig, RunSpec
 from ..diagnostics import leg_reserve_per_solution, run_diagnostics, run_threshold
 from ..effects import apply_effects
 from ..lock import RunLock
-from ..runner import TrialRef, execute, write_draws
+from ..runner import RunSettings, TrialRef, execute, write_draws
 from ..samplers import MetropolisSampler, expand_weights
 from ..store import claim_run_folder, mark_run_folder, record_files, write_manifest
 from .inputs import check_inputs, solver_conditions
+from .paths import config_path
 
 
 @dataclass
@@ -51,11 +51,22 @@ def make_sampler(cfg: RunConfig, trial, map_fn=None, data_root=None, conditions:
     if run.sampler == "iid":
         return IIDSampler(len(sampled), run.levels, run.seed), sampled
     if run.sampler == "replay":
-        rows, names = read_weight_file(datasets.path(cfg, cfg.run.weight_file, "run.weight_file", data_root))
+        rows, names = read_weight_file(config_path(cfg, cfg.run.weight_file, "run.weight_file", data_root))
         return ReplaySampler(rows, names, sampled, run.levels), sampled
     target = make_target(run.target, run.beta, trial, sampled, conditions)
     return MetropolisSampler(len(sampled), run.levels, run.seed, run.chains, run.burn_in, run.thin,
                              run.proposal_size, target, map_fn, batches=2), sampled
+
+
+def run_settings(cfg: RunConfig) -> RunSettings:
+    """What the run folder records of ``cfg`` (its plan's values and the configuration)."""
+    return RunSettings(cfg.trial.dataset, cfg.run.chunk_size, cfg.run.report, cfg.reserves.weight, cfg.to_dict())
+
+
+def tempering_settings(cfg: RunConfig) -> tuple[RunSettings, RunSpec]:
+    """A tempered run's settings (a chunk is one piece of a step's batch) and its sampler's."""
+    piece = cfg.with_run(chunk_size=cfg.run.tempering_batch // cfg.run.pieces)
+    return run_settings(piece), cfg.run
 
 
 def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
@@ -108,7 +119,7 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
         from ..edge_run import run_tempering
 
         with RunLock(out):
-            draws, manifest, diag = run_tempering(cfg, trial, out, map_fn, conditions, log,
+            draws, manifest, diag = run_tempering(*tempering_settings(cfg), trial, out, map_fn, conditions, log,
                                                   progress, {"versions": trial.versions, "input_sha256": trial.input_sha256},
                                                   emg_info=emg_info)
         chunks = sum((r["trial"], r["condition"]) == (trial.name, cfg.run.condition) for r in manifest["chunks"].values())
@@ -121,7 +132,7 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     with RunLock(out):
         log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
         extra = {"versions": trial.versions, "input_sha256": trial.input_sha256}
-        manifest = execute(cfg, trial, weights, out, condition=cfg.run.condition,
+        manifest = execute(run_settings(cfg), trial, weights, out, condition=cfg.run.condition,
                            sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
                            extra_manifest=extra, conditions=conditions, emg_info=emg_info)
         if draws is not None:
