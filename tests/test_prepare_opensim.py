@@ -122,3 +122,21 @@ def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir, 
     changed, folder3 = prepare(cfg, cache=tmp_path / "cache", data_root=root)
     assert folder3 != folder1
     np.testing.assert_allclose(changed.id_moments, first.id_moments)
+
+
+def test_importing_the_adapter_leaves_opensims_log_level_alone():
+    """A library sets no global state on import: OpenSim's log level is the caller's until an
+    extraction runs, and comes back after it (planted bug: ``osim.Logger.setLevelString("error")``
+    at the top of ``opensim_io/model.py``, or a context that does not restore)."""
+    import subprocess
+    import sys
+
+    code = ("import opensim as o; o.Logger.setLevelString('debug'); "
+            "import mcmc_coord.opensim_io.prepare, mcmc_coord.opensim_io.reference_tools, mcmc_coord.opensim_io.lengths; "
+            "from mcmc_coord.opensim_io.model import opensim_log_level; "
+            "assert o.Logger.getLevelString() == 'Debug', o.Logger.getLevelString(); "
+            "ctx = opensim_log_level('error'); ctx.__enter__(); inner = o.Logger.getLevelString(); ctx.__exit__(None, None, None); "
+            "assert inner == 'Error' and o.Logger.getLevelString() == 'Debug', (inner, o.Logger.getLevelString())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+

@@ -21,6 +21,7 @@ determined pelvis degrees of freedom, so they cannot change any muscle force).
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,7 +32,19 @@ from ..errors import ModelSetupError
 from ..formats import DataFileError
 from ..specs import ExternalForceSpec, PrepareSpec, TrialFiles
 
-osim.Logger.setLevelString("error")
+
+
+@contextmanager
+def opensim_log_level(level: str = "error"):
+    """OpenSim's log level for the duration of a block, restored after. A library sets no global
+    state on import: the extraction runs at ``"error"`` because OpenSim prints every step of
+    loading and posing a model at its default level, and the caller's own level comes back."""
+    old = osim.Logger.getLevelString()
+    osim.Logger.setLevelString(level)
+    try:
+        yield
+    finally:
+        osim.Logger.setLevelString(old)
 
 RESIDUAL_PREFIXES = ("pelvis_", "lumbar_")
 
@@ -225,8 +238,9 @@ def build_model(spec: PrepareSpec, files: TrialFiles, external_forces=(),
     model_path, grf_path, actuators = files.model, files.grf, files.actuators
     if not model_path.is_file():
         raise DataFileError(f"model file not found: {model_path}")
-    model = osim.Model(str(model_path))
-    model.finalizeConnections()
+    with opensim_log_level("error"):  # loading prints the file's version upgrade and every geometry file
+        model = osim.Model(str(model_path))
+        model.finalizeConnections()
     contra = spec.contralateral_leg
     forces = model.updForceSet()
 
