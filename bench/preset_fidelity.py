@@ -59,11 +59,11 @@ def preset_loads(cfg, cache: Path):
     from mcmc_coord.contact import joint_loads
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.conditions import condition_bounds
-    from mcmc_coord.solve import solve_window
+    from mcmc_coord.solve import SOProblem, solve
 
     cfg = apply_preset(cfg, "opensim-so")
     trial, _ = prepare(cfg, cache=cache, log=print)
-    sol = solve_window(trial, np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial, log=print))
+    sol = solve(trial, SOProblem(np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial, log=print)))
     loads = joint_loads(trial, sol.actuator_forces())
     idx = [trial.joints.index(f"{k}_{trial.leg}") for k in BODIES]
     return cfg, trial, loads.resultant[0][:, idx], sol

@@ -52,10 +52,10 @@ def _load_with_bounds(folder: str, bounds) -> None:
 
 def _solve(weights: np.ndarray) -> dict:
     from mcmc_coord.contact import joint_loads
-    from mcmc_coord.solve import solve_window
+    from mcmc_coord.solve import SOProblem, solve
 
     t0 = time.perf_counter()
-    sol = solve_window(_TRIAL, weights, bounds=_BOUNDS)
+    sol = solve(_TRIAL, SOProblem(weights, bounds=_BOUNDS))
     loads = joint_loads(_TRIAL, sol.actuator_forces())
     return {"seconds": time.perf_counter() - t0, "max_residual": float(sol.moment_residual.max()),
             "converged": bool(sol.converged.all()), "fallbacks": sol.info["qp_fallbacks"],
@@ -70,7 +70,7 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
     from mcmc_coord.config import load_config
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
-    from mcmc_coord.solve import solve_window
+    from mcmc_coord.solve import SOProblem, solve
 
     cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1.toml")
     trial, folder = prepare(cfg)
@@ -96,9 +96,9 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
 
     t1 = time.perf_counter()
     subset = weights[:osqp_samples]
-    qp = solve_window(trial, subset, backend="qp", qp_solver="osqp")
+    qp = solve(trial, SOProblem(subset, backend="qp", qp_solver="osqp"))
     osqp_s = (time.perf_counter() - t1) / osqp_samples
-    fast = solve_window(trial, subset)
+    fast = solve(trial, SOProblem(subset))
     rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     return {
@@ -135,11 +135,11 @@ def bench_validation() -> dict:
     from mcmc_coord.formats import read_storage
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.opensim_io.reference_tools import TrialModel
-    from mcmc_coord.solve import moment_residual, solve_window
+    from mcmc_coord.solve import SOProblem, moment_residual, solve
 
     cfg = load_config(ROOT / "configs" / "uhlrich2022_sub1_reference.toml")
     trial, _ = prepare(cfg)
-    sol = solve_window(trial, np.ones((1, trial.n_muscles)), report="reference")
+    sol = solve(trial, SOProblem(np.ones((1, trial.n_muscles)), report="reference"))
     base = dataset_dir("uhlrich2022_sub1") / "reference_so"
     ref_f = read_storage(base / "results_forces.sto")
     ref_a = read_storage(base / "results_states.sto").columns([f"/forceset/{m}/activation" for m in trial.muscles])
@@ -162,7 +162,7 @@ def bench_validation() -> dict:
     # OpenSim's JointReaction analysis on three Monte Carlo solutions
     model = TrialModel(load_config(ROOT / "configs" / "uhlrich2022_sub1.toml"))
     rng = np.random.default_rng(7)
-    mc = solve_window(trial, rng.choice([1.0, 10.0, 100.0], (3, trial.n_muscles)))
+    mc = solve(trial, SOProblem(rng.choice([1.0, 10.0, 100.0], (3, trial.n_muscles))))
     forces = mc.actuator_forces()
     ours = joint_loads(trial, forces)
     worst = 0.0

@@ -30,7 +30,7 @@ import numpy as np
 
 from .contact import joint_loads
 from .feasibility import leg_coordinates
-from .solve import solve_window
+from .solve import SOProblem, solve
 from .solve.structure import frame_capacity
 from .trial import PreparedTrial
 
@@ -85,8 +85,8 @@ def emg_hybrid(trial: PreparedTrial, emg: np.ndarray, weights: np.ndarray | None
     lb = np.where(mapped, fixed, 0.0)
     ub = np.where(mapped, fixed, 1.0)
     weights = np.ones((1 if emg.ndim == 2 else emg.shape[0], trial.n_muscles)) if weights is None else weights
-    return _from_solution("emg_hybrid", trial, solve_window(trial, weights, bounds=(lb, ub), strength=strength,
-                                                          variants=variants))
+    return _from_solution("emg_hybrid", trial, solve(trial, SOProblem(weights, bounds=(lb, ub), strength=strength,
+                                                          variants=variants)))
 
 
 def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta: float = 1.0, gamma: float = 100.0,
@@ -101,8 +101,8 @@ def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta
     linear = np.where(mapped, -2.0 * gamma * target, 0.0)
     analysed = np.isin(np.arange(len(trial.coordinates)), leg_coordinates(trial.coordinates, trial.leg))
     reserve_weights = np.where(analysed & (trial.reserve_strength == 1.0), alpha, 1.0)
-    sol = solve_window(trial, weights, linear=linear, reserve_weights=reserve_weights, strength=strength,
-                       variants=variants)
+    sol = solve(trial, SOProblem(weights, linear=linear, reserve_weights=reserve_weights, strength=strength,
+                       variants=variants))
     return _from_solution("emg_assisted", trial, sol)
 
 
@@ -111,8 +111,8 @@ def static_optimisation(trial: PreparedTrial, weights: np.ndarray | None = None,
     """Weighted static optimisation (all weights 1 by default); ``contact``: a ``solve.ContactTerm``
     (the FreeBody objective of Amiri and Bull 2022)."""
     weights = np.ones((1, trial.n_muscles)) if weights is None else weights
-    return _from_solution("static_optimisation", trial, solve_window(trial, weights, strength=strength,
-                                                                     variants=variants, contact=contact))
+    return _from_solution("static_optimisation", trial, solve(trial, SOProblem(weights, strength=strength,
+                                                                     variants=variants, contact=contact)))
 
 
 def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> ModeResult:

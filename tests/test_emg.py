@@ -5,7 +5,7 @@ import pytest
 from mcmc_coord.emg import ActivationDynamics, EMGMapping, emg_targets, tracking_bounds
 from mcmc_coord.errors import ConfigError, DataFileError
 from mcmc_coord.formats import Table
-from mcmc_coord.solve import solve_window
+from mcmc_coord.solve import SOProblem, solve
 
 from synthetic import synthetic_trial
 
@@ -70,8 +70,8 @@ def test_emg_constrained_fast_path_equals_osqp():
     emg = rng.uniform(0.05, 0.4, (trial.n_frames, len(tracked)))
     lb[:, tracked], ub[:, tracked] = np.clip(emg - 0.02, 0, 1), emg + 0.02
     weights = rng.choice([1.0, 10.0, 100.0], (12, trial.n_muscles))
-    fast = solve_window(trial, weights, bounds=(lb, ub))
-    slow = solve_window(trial, weights, bounds=(lb, ub), backend="qp")
+    fast = solve(trial, SOProblem(weights, bounds=(lb, ub)))
+    slow = solve(trial, SOProblem(weights, bounds=(lb, ub), backend="qp"))
     assert fast.is_optimal() and np.abs(fast.activations - slow.activations).max() < 1e-6
     assert np.all(fast.activations[:, :, tracked] >= lb[None, :, tracked] - 1e-12)
     assert np.all(fast.activations[:, :, tracked] <= ub[None, :, tracked] + 1e-12)

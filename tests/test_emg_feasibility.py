@@ -13,7 +13,7 @@ from mcmc_coord.emg_processing import EnvelopeSpec, envelope, normalise, process
 from mcmc_coord.emg_scale import CalibrationFrames, ScaleSettings, fit_scales
 from mcmc_coord.feasibility import leg_reserve_max, resolve_threshold, threshold_problem, verdict
 from mcmc_coord.formats import Table
-from mcmc_coord.solve import solve_window
+from mcmc_coord.solve import SOProblem, solve
 
 from synthetic import synthetic_trial
 
@@ -22,7 +22,7 @@ CHANNEL_MUSCLES = (0, 1, 5, 7)  # m0_l, m1_l, m5_r, m7_r: one muscle per channel
 
 
 def _scaled_emg(trial, weights, factors):
-    a = solve_window(trial, weights).activations[0]
+    a = solve(trial, SOProblem(weights)).activations[0]
     emg = np.column_stack([a[:, m] / k for m, k in zip(CHANNEL_MUSCLES, factors)])
     return a, emg
 

@@ -5,13 +5,13 @@ import pytest
 from mcmc_coord.calibration import CalibrationTrial, calibrate, moment_error
 from mcmc_coord.effects import scale_strength
 from mcmc_coord.modes import emg_assisted, emg_driven, emg_hybrid, mode_metrics, static_optimisation
-from mcmc_coord.solve import solve_window
+from mcmc_coord.solve import SOProblem, solve
 
 pytestmark = pytest.mark.slow
 
 
 def test_emg_driven_with_emg_from_a_known_solution_reproduces_its_moments(uhlrich):
-    sol = solve_window(uhlrich, np.ones((1, uhlrich.n_muscles)))
+    sol = solve(uhlrich, SOProblem(np.ones((1, uhlrich.n_muscles))))
     driven = emg_driven(uhlrich, sol.activations[0])
     np.testing.assert_allclose(driven.forces[0], sol.forces[0], atol=1e-9)
     muscle_part = uhlrich.id_moments - sol.reserve_actuation[0]
@@ -40,7 +40,7 @@ def test_calibration_recovers_planted_strength(uhlrich):
     for m, f in planted.items():
         factors[uhlrich.muscles.index(m)] = f
     truth = scale_strength(uhlrich, factors)
-    emg = solve_window(truth, np.ones((1, uhlrich.n_muscles))).activations[0]  # "measured" EMG of every muscle
+    emg = solve(truth, SOProblem(np.ones((1, uhlrich.n_muscles)))).activations[0]  # "measured" EMG of every muscle
     result = calibrate([CalibrationTrial(uhlrich, fixed_emg=emg)], tuple(planted), mode="emg_driven",
                        maxiter=40, popsize=8, seed=1)
     for m, f in planted.items():
@@ -91,12 +91,12 @@ def test_length_variants_on_grid_nodes_solve_like_opensim_tables(uhlrich, uhlric
     tendon = np.array([[nodes[m][1] for m in length_grid.muscles]])
     variants = length_grid.variants(uhlrich.muscles, fibre, tendon)
     weights = np.ones((1, uhlrich.n_muscles))
-    a = solve_window(uhlrich, weights, variants=variants, report="reference")
-    b = solve_window(exact, weights, report="reference")
+    a = solve(uhlrich, SOProblem(weights, variants=variants, report="reference"))
+    b = solve(exact, SOProblem(weights, report="reference"))
     assert np.abs(a.forces - b.forces).max() < 1e-6 * uhlrich.max_isometric_force.max()
     assert np.abs(a.reported_forces - b.reported_forces).max() < 1e-6 * uhlrich.max_isometric_force.max()
     # and the lengths matter: the plain trial differs
-    plain = solve_window(uhlrich, weights)
+    plain = solve(uhlrich, SOProblem(weights))
     assert np.abs(plain.forces - b.forces).max() > 10.0
 
 
@@ -127,7 +127,7 @@ def test_calibration_recovers_planted_lengths(uhlrich, uhlrich_cfg, length_grid)
     from mcmc_coord.opensim_io.lengths import with_lengths
 
     truth = with_lengths(uhlrich_cfg, uhlrich, PLANTED_LENGTHS)
-    emg = solve_window(truth, np.ones((1, uhlrich.n_muscles))).activations[0]  # "measured" EMG of every muscle
+    emg = solve(truth, SOProblem(np.ones((1, uhlrich.n_muscles)))).activations[0]  # "measured" EMG of every muscle
     result = calibrate([CalibrationTrial(uhlrich, fixed_emg=emg, lengths=length_grid)], tuple(PLANTED_LENGTHS),
                        mode="emg_driven", maxiter=60, popsize=8, seed=1, calibrate_lengths=True)
     for m, (fibre, tendon) in PLANTED_LENGTHS.items():

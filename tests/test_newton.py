@@ -96,13 +96,13 @@ def test_cost_exponent_matches_a_general_nlp_solver(p):
     path) vs scipy's SLSQP on the same problem: same cost to 0.1 %, activations to 0.01."""
     from scipy.optimize import minimize
 
-    from mcmc_coord.solve import solve_window
+    from mcmc_coord.solve import SOProblem, solve
 
     from synthetic import synthetic_trial
 
     trial = synthetic_trial(frames=1, per_leg=6, seed=7, tendon="rigid")
     weights = np.random.default_rng(1).choice([1.0, 10.0], (2, trial.n_muscles))
-    sol = solve_window(trial, weights, exponent=p)
+    sol = solve(trial, SOProblem(weights, exponent=p))
     assert sol.converged.all() and sol.moment_residual.max() < 1e-8
     MA, cap, pas = trial.moment_arms[0], trial.active_capacity[0, 0], trial.passive_force[0, 0]
     M, C = MA.shape

@@ -4,7 +4,7 @@ import pytest
 
 from mcmc_coord.config import load_config
 from mcmc_coord.contact import joint_loads
-from mcmc_coord.solve import solve_window
+from mcmc_coord.solve import SOProblem, solve
 from mcmc_coord.solve.structure import interpolate_table, interpolation_weights
 
 from conftest import CONFIGS
@@ -60,7 +60,7 @@ def test_equilibrium_tables_reproduce_opensim(uhlrich, model, rng):
 def test_affine_contact_forces_match_opensim_joint_reaction(uhlrich, model, rng):
     """Our map applied to solved forces vs OpenSim's JointReaction analysis on the same forces."""
     weights = rng.choice([1.0, 10.0, 100.0], (3, uhlrich.n_muscles))
-    sol = solve_window(uhlrich, weights)
+    sol = solve(uhlrich, SOProblem(weights))
     forces = sol.actuator_forces()
     ours = joint_loads(uhlrich, forces)
     bodies = {"hip": "femur", "walker_knee": "tibia", "patellofemoral": "patella", "ankle": "talus"}

@@ -93,11 +93,11 @@ def test_preset_matches_opensim_static_optimization(name, cache_dir, tmp_path):
     from mcmc_coord.opensim_io.prepare import prepare
     from mcmc_coord.opensim_io.reference_tools import run_opensim_so
     from mcmc_coord.conditions import condition_bounds
-    from mcmc_coord.solve import solve_window
+    from mcmc_coord.solve import SOProblem, solve
 
     cfg = _window(name)
     trial, _ = prepare(cfg, cache=cache_dir)
-    sol = solve_window(trial, np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial))
+    sol = solve(trial, SOProblem(np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial)))
     ours = joint_loads(trial, sol.actuator_forces()).resultant[0]
     tool = run_opensim_so(cfg, tmp_path, joints=trial.joints, convergence=1e-8, max_iterations=1000, name="w")
     rx = read_storage(tool.reaction)

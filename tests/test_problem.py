@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mcmc_coord.contact import joint_loads
-from mcmc_coord.solve import SOProblem, SolveError, require_optimal, simulate, solve, solve_window
+from mcmc_coord.solve import SOProblem, SolveError, require_optimal, simulate, solve
 
 from synthetic import synthetic_trial
 
@@ -19,7 +19,7 @@ def trial():
 def test_simulate_is_solve_then_contact_forces(trial, rng):
     w = rng.choice([1.0, 10.0, 100.0], (4, trial.n_muscles))
     sim = simulate(trial, SOProblem(w))
-    direct = solve_window(trial, w)
+    direct = solve(trial, SOProblem(w))
     np.testing.assert_array_equal(sim.solution.activations, direct.activations)
     np.testing.assert_array_equal(sim.loads.forces, joint_loads(trial, direct.actuator_forces()).forces)
     assert sim.is_optimal() and sim.solution.info["problem"].weights is w

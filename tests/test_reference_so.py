@@ -5,7 +5,7 @@ import pytest
 
 from mcmc_coord.contact import joint_loads
 from mcmc_coord.formats import read_storage
-from mcmc_coord.solve import moment_residual, solve_window
+from mcmc_coord.solve import SOProblem, moment_residual, solve
 
 pytestmark = pytest.mark.slow
 
@@ -25,7 +25,7 @@ def reference(data_dir):
 @pytest.fixture(scope="module")
 def reference_solution(prepared):
     trial = prepared("uhlrich2022_sub1_reference")
-    return trial, solve_window(trial, np.ones((1, trial.n_muscles)), report="reference")
+    return trial, solve(trial, SOProblem(np.ones((1, trial.n_muscles)), report="reference"))
 
 
 def test_same_frames_as_the_reference(reference_solution, reference):
@@ -76,8 +76,8 @@ def test_consistent_forces_match_the_moments_the_reference_report_misses(referen
 def test_fast_path_equals_osqp_on_200_weight_vectors(uhlrich):
     rng = np.random.default_rng(2024)
     weights = rng.choice([1.0, 10.0, 100.0], (200, uhlrich.n_muscles))
-    fast = solve_window(uhlrich, weights)
-    slow = solve_window(uhlrich, weights, backend="qp")
+    fast = solve(uhlrich, SOProblem(weights))
+    slow = solve(uhlrich, SOProblem(weights, backend="qp"))
     assert fast.converged.all() and fast.info["qp_fallbacks"] == 0
     assert np.abs(fast.activations - slow.activations).max() <= 1e-5
     assert fast.moment_residual.max() <= 1e-6 and slow.moment_residual.max() <= 1e-6

@@ -9,7 +9,7 @@ from mcmc_coord.config import config_from_dict
 from mcmc_coord.errors import RunError
 from mcmc_coord.runner import execute
 from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
-from mcmc_coord.solve import solve_window
+from mcmc_coord.solve import SOProblem, solve
 from mcmc_coord.store import read_results, read_weights, verify_chunk
 from mcmc_coord.trial import FORMAT_VERSION, PreparedTrial
 
@@ -44,7 +44,7 @@ def test_schema_and_values(tmp_path):
         assert f"reserve_{c}" in names
     for j in trial.joints:
         assert all(f"jcf_{j}_{a}" in names for a in ("x", "y", "z", "res"))
-    sol = solve_window(trial, weights_for(trial, 10))
+    sol = solve(trial, SOProblem(weights_for(trial, 10)))
     acts = np.column_stack([table[f"act_{m}"].to_numpy() for m in trial.muscles]).reshape(10, trial.n_frames, -1)
     np.testing.assert_allclose(acts, sol.activations, atol=1e-6)
     res = table["jcf_knee_l_res"].to_numpy()
@@ -146,7 +146,7 @@ def test_prepared_trial_roundtrip_without_pickle(tmp_path):
 def test_rigid_and_compliant_synthetic_trials_solve(tmp_path):
     for tendon in ("rigid", "compliant"):
         trial = synthetic_trial(tendon=tendon)
-        sol = solve_window(trial, weights_for(trial, 5))
+        sol = solve(trial, SOProblem(weights_for(trial, 5)))
         assert sol.is_optimal()
 
 

@@ -17,7 +17,7 @@ from mcmc_coord.contact import joint_loads
 from mcmc_coord.formats import read_storage
 from mcmc_coord.diagnose.workflow import run_diagnosis
 from mcmc_coord.conditions import condition_bounds
-from mcmc_coord.solve import solve_window
+from mcmc_coord.solve import SOProblem, solve
 
 from conftest import CONFIGS
 
@@ -53,7 +53,7 @@ def test_preset_reproduces_opensim_static_optimization(strides, generated, cache
 
     cfg = apply_preset(strides[0], "opensim-so")
     trial, _ = prepare(cfg, cache=cache_dir)
-    sol = solve_window(trial, np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial))
+    sol = solve(trial, SOProblem(np.ones((1, trial.n_muscles)), bounds=condition_bounds(cfg, trial)))
     loads = joint_loads(trial, sol.actuator_forces())
     reaction = generated["control"][0]
     act = read_storage(reaction.replace("_jr_JointReaction_ReactionLoads", "_StaticOptimization_activation"))
