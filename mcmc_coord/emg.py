@@ -321,7 +321,7 @@ def pair_ties(ratio_pairs, equal_pairs, muscles: tuple[str, ...], emg_values: np
     MATLAB allows +-0.02 around the fraction; here the pair holds exactly (a linear equality, so
     the merged-column fast path solves it). ``emg_values``: (F, M) as ``EMGTargets.values``.
     None when no pairs are given."""
-    from .solve.extended import Ties
+    from .solve.terms import Ties
 
     pairs = [tuple(p) for p in ratio_pairs] + [(p[0], p[1], 1.0) for p in equal_pairs]
     if not pairs:

@@ -104,7 +104,7 @@ def test_contact_term_fast_path_equals_qpsolvers(uhlrich, form):
     assert fast.is_optimal()
     assert np.abs(fast.solution.activations - slow.solution.activations).max() < 1e-5
     if form == "linear":  # frame 0's problem depends on nothing earlier: compare the exact objective
-        from mcmc_coord.solve.extended import ContactTerm as CT
+        from mcmc_coord.solve.terms import ContactTerm as CT
         from mcmc_coord.solve.structure import frame_capacity
 
         geff, c0 = CT("hip_l").maps(uhlrich)

@@ -16,12 +16,10 @@ import numpy as np
 
 from ..contact import JointLoads, joint_loads
 from ..trial import PreparedTrial
-from .window import SOSolution, SolveError, check_problem_arrays, solve_window
-
-#: solutions used for results must match the moments to this (N.m) and satisfy stationarity to
-#: this (scaled) tolerance; the fast path reaches ~1e-12
-OPTIMAL_MOMENT_NM = 1e-6
-OPTIMAL_DUAL = 1e-6
+from .kkt import OPTIMAL_DUAL, OPTIMAL_MOMENT_NM
+from .structure import idle_muscles
+from .terms import ContactTerm, Ties
+from .window import SOSolution, SolveError, WindowProblem, _solve_window, check_problem_arrays
 
 
 @dataclass(frozen=True)
@@ -38,9 +36,9 @@ class SOProblem:
     report: ``"consistent"`` (forces that match the moments) or ``"reference"`` (the reference
         implementation's post-hoc report).
     backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers per problem, ``qp_solver``).
-    ties: optional ``extended.Ties``: pair constraints ``a_i = rho a_j`` (EMG ratio and
+    ties: optional ``terms.Ties``: pair constraints ``a_i = rho a_j`` (EMG ratio and
         equal-activation pairs), exact, fast path.
-    contact: optional ``extended.ContactTerm``: ``alpha |F_joint| / BW`` (linear, by iterative
+    contact: optional ``terms.ContactTerm``: ``alpha |F_joint| / BW`` (linear, by iterative
         linearisation) or ``alpha |F_joint|^2 / BW^2`` (squared, exact) in the objective.
     """
 
@@ -56,8 +54,8 @@ class SOProblem:
     backend: str = "newton"
     qp_solver: str = "osqp"
     tol: float = 1e-9
-    ties: Any = None
-    contact: Any = None
+    ties: Ties | None = None
+    contact: ContactTerm | None = None
 
     @property
     def n_samples(self) -> int:
@@ -75,6 +73,44 @@ class SOProblem:
         if not np.isfinite(self.reserve_weight) or self.reserve_weight <= 0:
             raise SolveError("the reserve weight must be positive and finite")
         return self
+
+    def resolved(self, trial: PreparedTrial) -> WindowProblem:
+        """Check the problem against ``trial`` and resolve it into the arrays the solver reads."""
+        self.check(trial)
+        weights, lb, ub, strength = check_problem_arrays(trial, self.weights, self.bounds, self.strength)
+        S, F, M, C = weights.shape[0], trial.n_frames, trial.n_muscles, len(trial.coordinates)
+        contact = None if self.contact is None or self.contact.alpha == 0 else self.contact  # alpha = 0 is plain SO
+        if self.variants is not None and self.variants.n_samples != S:
+            raise SolveError(f"{self.variants.n_samples} length variants for {S} weight vectors")
+        p = self._exponent(S)
+        if self.ties is not None or contact is not None:
+            if p is not None:
+                raise SolveError("pair constraints and contact terms need the cost exponent 2")
+            if self.ties is not None:
+                self.ties.check(trial)
+                if np.isin(np.concatenate([self.ties.first, self.ties.second]), idle_muscles(trial.moment_arms)).any():
+                    raise SolveError("a pair constraint names a muscle that crosses no matched coordinate")
+            if contact is not None:
+                contact.check(trial)
+        wr = (np.full(C, float(self.reserve_weight)) if self.reserve_weights is None
+              else np.asarray(self.reserve_weights, float))
+        linear = np.zeros((1, F, M)) if self.linear is None else np.asarray(self.linear, float)
+        linear = linear[None] if linear.ndim == 2 else linear
+        return WindowProblem(weights, lb, ub, linear, wr, strength, p, self.variants, self.ties, contact,
+                             self.report, self.backend, self.qp_solver, self.tol)
+
+    def _exponent(self, S: int) -> np.ndarray | None:
+        """The cost exponent per weight vector (S,), or None where it is 2 for all."""
+        if self.exponent is None:
+            return None
+        p = np.broadcast_to(np.asarray(self.exponent, dtype=float), (S,))
+        if np.all(p == 2.0):
+            return None
+        if np.any(p <= 1.0):
+            raise SolveError("cost exponent must be > 1")
+        if self.backend == "qp" or self.linear is not None:
+            raise SolveError("a cost exponent other than 2 is solved by the Newton path without linear terms only")
+        return p
 
 
 @dataclass
@@ -100,12 +136,7 @@ class Simulation:
 
 def solve(trial: PreparedTrial, problem: SOProblem) -> SOSolution:
     """Solve ``problem`` on every frame of ``trial`` (the solution keeps its problem in ``info``)."""
-    problem.check(trial)
-    sol = solve_window(trial, problem.weights, bounds=problem.bounds, linear=problem.linear,
-                       reserve_weight=problem.reserve_weight, reserve_weights=problem.reserve_weights,
-                       strength=problem.strength, exponent=problem.exponent, variants=problem.variants,
-                       report=problem.report, backend=problem.backend, qp_solver=problem.qp_solver, tol=problem.tol,
-                       ties=problem.ties, contact=problem.contact)
+    sol = _solve_window(trial, problem.resolved(trial))
     sol.info["problem"] = problem
     return sol
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SolveError
+from .structure import interpolation_weights
 
 TABLES = ("active_capacity", "passive_force", "tendon_force")
 
@@ -70,8 +71,6 @@ class LengthVariants:
 
     def value(self, name: str, frame: int, grid: np.ndarray, activation: np.ndarray) -> np.ndarray:
         """(S, k) table ``name`` at ``frame`` and each sample's activation of the k muscles."""
-        from .structure import interpolation_weights
-
         table = getattr(self.tables, name)[:, :, frame]  # (nL, nT, G, k)
         cell, frac = interpolation_weights(grid, activation)
         cols = np.arange(self.index.size)[None, :]

@@ -13,14 +13,16 @@ import numpy as np
 
 from ..errors import SolveError
 from ..trial import PreparedTrial
-from . import newton, qp
+from .frame import Frame, FrameResult, newton_frame, newton_frame_exponent, qp_frame
+from .kkt import moment_residual
 from .structure import coordinate_blocks, frame_capacity, idle_muscles, reported_tendon_force
+from .terms import ContactTerm, FrameContact, Ties
 
 
 
 @dataclass
 class SOSolution:
-    """Result of ``solve_window``; S weight vectors x F frames.
+    """Result of ``solve(trial, SOProblem)``; S weight vectors x F frames.
 
     activations (S,F,M), reserves (S,F,C) reserve controls, forces (S,F,M) tendon forces that
     balance the moments (``cap * a + passive``), reserve_actuation (S,F,C) in N.m or N.
@@ -59,15 +61,6 @@ class SOSolution:
         return np.concatenate([self.reported(report)[1], self.reserve_actuation], axis=2)
 
 
-def moment_residual(trial: PreparedTrial, forces: np.ndarray, reserve_actuation: np.ndarray) -> np.ndarray:
-    """Max |sum_i F_i r_ic + reserve_c - M_ID,c| per (sample, frame), from forces alone."""
-    out = np.empty(forces.shape[:2])
-    for f in range(forces.shape[1]):
-        moments = forces[:, f] @ trial.moment_arms[f] + reserve_actuation[:, f]
-        out[:, f] = np.abs(moments - trial.id_moments[f]).max(axis=1)
-    return out
-
-
 def check_problem_arrays(trial: PreparedTrial, weights: np.ndarray, bounds, strength):
     """Weights (S, M) positive and finite, bounds (F, M) or (S, F, M) within [0, 1], strengths
     positive; returns them as arrays (bounds broadcast to (1 or S, F, M))."""
@@ -97,198 +90,129 @@ def check_problem_arrays(trial: PreparedTrial, weights: np.ndarray, bounds, stre
     return weights, lb, ub, strength
 
 
-def solve_window(trial: PreparedTrial, weights: np.ndarray, *, reserve_weight: float = 1.0,
-                 bounds=None, backend: str = "newton", qp_solver: str = "osqp", report: str = "consistent",
-                 tol: float = 1e-9, linear: np.ndarray | None = None,
-                 reserve_weights: np.ndarray | None = None, strength: np.ndarray | None = None,
-                 exponent=None, variants=None, ties=None, contact=None) -> SOSolution:
-    """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``.
+@dataclass(frozen=True)
+class WindowProblem:
+    """An ``SOProblem`` resolved against its trial (``SOProblem.resolved``): arrays of fixed
+    shape, defaults filled in, what the frame loop reads.
 
-    weights: (S, M) per-muscle weights; bounds: optional (lb, ub) of shape (F, M), or (S, F, M)
-    per weight vector (e.g. EMG tolerance bands); linear: optional (F, M) or (S, F, M) linear cost
-    on activations (EMG tracking); strength: optional (S, M) factors on the maximum isometric
-    force per weight vector (exact for Millard muscles, see ``effects``); exponent: the muscles'
-    cost ``w a^p`` (scalar or (S,), default 2; fast path only for p != 2);
-    reserve_weights: optional (C,) per-reserve weights (default: ``reserve_weight`` for all);
-    variants: optional ``variants.LengthVariants`` (one per weight vector): muscles whose optimal
-    fibre / tendon slack lengths differ per weight vector;
-    backend: ``"newton"`` (batched, fast) or ``"qp"`` (qpsolvers, per problem);
-    ties: optional ``extended.Ties`` (pair constraints ``a_i = rho a_j``); contact: optional
-    ``extended.ContactTerm`` (``alpha |F_joint| / BW`` or its square in the objective); both keep
-    the fast path (``solve/extended.py``).
+    weights (S, M); lb, ub, linear (1 or S, F, M); strength (S, M) or None; exponent (S,) or None
+    (p = 2); reserve_weights (C,); contact None when absent or alpha = 0.
     """
-    weights, lb_all, ub_all, strength = check_problem_arrays(trial, weights, bounds, strength)
-    if contact is not None and contact.alpha == 0:
-        contact = None  # alpha = 0 is plain SO
-    extended = ties is not None or contact is not None
-    if variants is not None and variants.n_samples != weights.shape[0]:
-        raise SolveError(f"{variants.n_samples} length variants for {weights.shape[0]} weight vectors")
-    if backend not in ("newton", "qp"):
-        raise SolveError(f"unknown backend {backend!r} (newton or qp)")
-    p_all = None if exponent is None else np.broadcast_to(np.asarray(exponent, dtype=float), (weights.shape[0],))
-    if p_all is not None and np.all(p_all == 2.0):
-        p_all = None
-    if p_all is not None:
-        if np.any(p_all <= 1.0):
-            raise SolveError("cost exponent must be > 1")
-        if backend == "qp" or linear is not None:
-            raise SolveError("a cost exponent other than 2 is solved by the Newton path without linear terms only")
-    S, F, M, C = weights.shape[0], trial.n_frames, trial.n_muscles, len(trial.coordinates)
-    blocks = coordinate_blocks(trial.moment_arms)
+
+    weights: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    linear: np.ndarray
+    reserve_weights: np.ndarray
+    strength: np.ndarray | None = None
+    exponent: np.ndarray | None = None
+    variants: object = None
+    ties: Ties | None = None
+    contact: ContactTerm | None = None
+    report: str = "consistent"
+    backend: str = "newton"
+    qp_solver: str = "osqp"
+    tol: float = 1e-9
+
+    @property
+    def extended(self) -> bool:
+        return self.ties is not None or self.contact is not None
+
+
+@dataclass
+class _Window:
+    """The outputs being filled frame by frame."""
+
+    activations: np.ndarray
+    forces: np.ndarray
+    reserves: np.ndarray
+    dual: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    reported_activations: np.ndarray | None
+    reported_forces: np.ndarray | None
+    fallbacks: int = 0
+    conflicts: int = 0
+
+    @classmethod
+    def empty(cls, S: int, F: int, M: int, C: int, reference: bool) -> _Window:
+        return cls(np.zeros((S, F, M)), np.zeros((S, F, M)), np.zeros((S, F, C)), np.zeros((S, F)),
+                   np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool),
+                   np.zeros((S, F, M)) if reference else None, np.zeros((S, F, M)) if reference else None)
+
+
+def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
+    """Solve ``min sum_i w_i a_i^2 + w_r sum_c r_c^2`` s.t. moments matched, ``lb <= a <= ub``
+    (and the problem's other terms) frame by frame. Frames are solved in order because compliant
+    tendons carry state: frame k's capacities are equilibrated at frame k-1's activations."""
+    S, M = problem.weights.shape
+    F, C = trial.n_frames, len(trial.coordinates)
+    blocks = tuple(coordinate_blocks(trial.moment_arms))
     idle = idle_muscles(trial.moment_arms)
-    if extended:
-        from . import extended as ext
-
-        if p_all is not None:
-            raise SolveError("pair constraints and contact terms need the cost exponent 2")
-        if ties is not None:
-            ties.check(trial)
-            if np.isin(np.concatenate([ties.first, ties.second]), idle).any():
-                raise SolveError("a pair constraint names a muscle that crosses no matched coordinate")
-        if contact is not None:
-            contact.check(trial)
-            geff, c0 = contact.maps(trial)
-        conflicts = 0
-    s = trial.reserve_strength
-    ha = 2.0 * weights
-    wr = np.full(C, float(reserve_weight)) if reserve_weights is None else np.asarray(reserve_weights, float)
-    hr = 2.0 * wr
-    lin = np.zeros((1, F, M)) if linear is None else np.asarray(linear, float)
-    lin = lin[None] if lin.ndim == 2 else lin
-    out = {k: np.zeros((S, F, M)) for k in ("activations", "forces")}
-    reserves = np.zeros((S, F, C))
-    mres, dres = np.zeros((S, F)), np.zeros((S, F))
-    iters, conv = np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool)
-    rep_a = np.zeros((S, F, M)) if report == "reference" else None
-    rep_f = np.zeros((S, F, M)) if report == "reference" else None
+    maps = None if problem.contact is None else problem.contact.maps(trial)
+    out = _Window.empty(S, F, M, C, problem.report == "reference")
     a_prev = np.full((S, M), trial.initial_activation)
-    lam_prev: dict[int, np.ndarray] = {}
-    fallback = 0
+    warm: dict = {}
     for f in range(F):
-        cap, passive = frame_capacity(trial, f, a_prev, variants)
-        if strength is not None:
-            cap, passive = cap * strength, passive * strength
-        lb, ub = np.broadcast_to(lb_all[:, f], (S, M)), np.broadcast_to(ub_all[:, f], (S, M))
-        q = np.broadcast_to(lin[:, f], (S, M))
-        a = np.zeros((S, M)) if f == 0 or p_all is None else out["activations"][:, f - 1].copy()
+        frame = _frame(trial, f, problem, a_prev, blocks, maps)
+        a = np.zeros((S, M)) if f == 0 or problem.exponent is None else out.activations[:, f - 1].copy()
+        a[:, idle] = np.clip(-frame.q[:, idle] / frame.ha[:, idle], frame.lb[:, idle], frame.ub[:, idle])
         r = np.empty((S, C))
-        a[:, idle] = np.clip(-q[:, idle] / ha[:, idle], lb[:, idle], ub[:, idle])
-        stationarity = np.zeros(S)
-        if extended:
-            pairs = ties.at(f) if ties is not None else []
-            fc = None if contact is None else ext.FrameContact(geff[f], c0[f], contact.form, contact.alpha,
-                                                               trial.body_weight_n)
-            if backend == "newton":
-                st, it, cv, nc = ext.newton_frame(trial, f, blocks, cap, passive, a, r, q, ha, hr, s, lb, ub,
-                                                  lam_prev, tol, pairs, fc)
-                stationarity, iters[:, f], conv[:, f] = st, it, cv
-                conflicts += nc
-                stuck = np.nonzero(~cv)[0]
-            else:
-                stuck = np.arange(S)
-            if stuck.size:
-                a[stuck], r[stuck], stationarity[stuck] = ext.qp_frame(
-                    trial, f, blocks, cap[stuck], passive[stuck], q[stuck], ha[stuck], hr, s, lb[stuck], ub[stuck],
-                    pairs, fc, qp_solver)
-                conv[stuck, f] = True
-                if backend == "newton":
-                    fallback += stuck.size
-            stuck = np.arange(0)
-        elif backend == "newton":
-            h_eff = ha if p_all is None else _irls_weights(weights, a_prev, p_all)
-            for sweep in range(1 if p_all is None else IRLS_MAX):
-                a_old = a.copy()
-                stationarity = np.zeros(S)
-                for k, blk in enumerate(blocks):
-                    cs, ms = blk.coordinates, blk.muscles
-                    if ms.size == 0:  # reserve only: r = M_ID / strength
-                        r[:, cs] = trial.id_moments[f, cs] / s[cs]
-                        continue
-                    MA = trial.moment_arms[f][np.ix_(ms, cs)]
-                    b = trial.id_moments[f, cs][None, :] - passive[:, ms] @ MA
-                    sol = newton.solve_block(MA, cap[:, ms], b, h_eff[:, ms], hr[cs], s[cs], lb[:, ms], ub[:, ms],
-                                             lam0=lam_prev.get(k), tol=tol, qa=q[:, ms])
-                    lam_prev[k] = sol.lam
-                    a[:, ms], r[:, cs] = sol.a, sol.r
-                    iters[:, f] = np.maximum(iters[:, f], sol.iterations)
-                    conv[:, f] &= sol.converged
-                    t_lam = cap[:, ms] * (sol.lam @ MA.T) - q[:, ms]
-                    stationarity = np.maximum(stationarity, stationarity_residual(
-                        sol.a, h_eff[:, ms] if p_all is None else ha[:, ms], t_lam, lb[:, ms], ub[:, ms], p_all))
-                if p_all is None:
-                    break
-                change = np.abs(a - a_old).max() if sweep else np.inf
-                if change < IRLS_TOL:
-                    break
-                # damp the weights geometrically for p > 2 (they grow with the activation, and an
-                # undamped update can flip a muscle between 0 and 1 forever)
-                h_new = _irls_weights(weights, a, p_all)
-                h_eff = np.where(p_all[:, None] > 2.0, np.sqrt(h_eff * h_new), h_new)
-            else:
-                conv[:, f] = False
-            stuck = np.nonzero(~conv[:, f])[0]
-            if stuck.size and p_all is not None:
-                raise SolveError(f"frame {f}: {stuck.size} cost-exponent problems did not converge")
-        else:
-            stuck = np.arange(S)
-        if stuck.size and not extended:  # the general path: every problem (backend "qp"), or the rare Newton failure
-            res = qp.solve_frame(trial.moment_arms[f], cap[stuck], passive[stuck], trial.id_moments[f], ha[stuck],
-                                 hr, s, lb[stuck], ub[stuck], solver=qp_solver, qa=q[stuck])
-            a[stuck], r[stuck] = res.a, res.r
-            stationarity[stuck] = np.maximum(
-                stationarity_residual(res.a, ha[stuck], cap[stuck] * (res.lam @ trial.moment_arms[f].T) - q[stuck],
-                              lb[stuck], ub[stuck]),
-                np.abs(hr * res.r - s * res.lam).max(axis=1))
-            conv[stuck, f] = True
-            if backend == "newton":
-                fallback += stuck.size
-        force = cap * a + passive
-        out["activations"][:, f], out["forces"][:, f], reserves[:, f] = a, force, r
-        dres[:, f] = stationarity
-        if report == "reference":
-            rep_a[:, f] = np.clip(a, trial.min_activation, 1.0)
-            rep_f[:, f] = reported_tendon_force(trial, f, a, variants) * (1.0 if strength is None else strength)
+        res = _solve_frame(frame, problem, a_prev, a, r, warm, out)
+        _store(trial, problem, out, f, frame, a, r, res)
         a_prev = a
-    actuation = reserves * s
-    mres[:] = moment_residual(trial, out["forces"], actuation)
-    info = {"blocks": [b.coordinates.tolist() for b in blocks], "qp_fallbacks": fallback}
-    if extended:
-        info["pair_bound_conflicts"] = int(conflicts)
-    return SOSolution(out["activations"], reserves, out["forces"], actuation, mres, dres, iters, conv,
-                      rep_a, rep_f, info)
+    actuation = out.reserves * trial.reserve_strength
+    info = {"blocks": [b.coordinates.tolist() for b in blocks], "qp_fallbacks": out.fallbacks}
+    if problem.extended:
+        info["pair_bound_conflicts"] = int(out.conflicts)
+    return SOSolution(out.activations, out.reserves, out.forces, actuation,
+                      moment_residual(trial, out.forces, actuation), out.dual, out.iterations, out.converged,
+                      out.reported_activations, out.reported_forces, info)
 
 
-#: cost exponents other than 2 are solved by iteratively reweighted QPs (w a^p ~ c a^2 with
-#: c = p/2 w a^(p-2) at the current activation; a fixed point satisfies the KKT conditions of the
-#: original problem), each QP by the Newton path, until activations change by less than IRLS_TOL
-IRLS_TOL = 1e-9
-IRLS_MAX = 400
-#: activation below which the weight is held (1e-4 for p < 2 keeps it finite; 0.01 for p > 2
-#: keeps near-zero muscles from becoming free, which stalls the Newton solves). Muscles below it
-#: carry negligible force; the KKT check uses the same floored weights.
-IRLS_FLOOR = {False: 1e-4, True: 1e-2}
+def _frame(trial: PreparedTrial, f: int, problem: WindowProblem, a_prev: np.ndarray, blocks, maps) -> Frame:
+    """Frame ``f``'s QP data, with capacities equilibrated at the previous activations ``a_prev``."""
+    S, M = problem.weights.shape
+    cap, passive = frame_capacity(trial, f, a_prev, problem.variants)
+    if problem.strength is not None:
+        cap, passive = cap * problem.strength, passive * problem.strength
+    contact = None
+    if problem.contact is not None:
+        contact = FrameContact(maps[0][f], maps[1][f], problem.contact.form, problem.contact.alpha,
+                               trial.body_weight_n)
+    return Frame(f, trial.moment_arms[f], trial.id_moments[f], trial.reserve_strength, blocks, cap, passive,
+                 2.0 * problem.weights, 2.0 * problem.reserve_weights, np.broadcast_to(problem.linear[:, f], (S, M)),
+                 np.broadcast_to(problem.lb[:, f], (S, M)), np.broadcast_to(problem.ub[:, f], (S, M)),
+                 None if problem.ties is None else problem.ties.at(f), contact)
 
 
-def _floor(p: np.ndarray) -> np.ndarray:
-    return np.where(p > 2.0, IRLS_FLOOR[True], IRLS_FLOOR[False])[:, None]
+def _solve_frame(frame: Frame, problem: WindowProblem, a_prev, a, r, warm: dict, out: _Window) -> FrameResult:
+    """The Newton path for every problem, then qpsolvers for those it left (backend "qp": all)."""
+    S = a.shape[0]
+    if problem.backend == "newton":
+        if problem.exponent is None:
+            res = newton_frame(frame, a, r, warm, problem.tol)
+        else:
+            res = newton_frame_exponent(frame, problem.weights, problem.exponent, a_prev, a, r, warm, problem.tol)
+        stuck = np.nonzero(~res.converged)[0]
+        if stuck.size and problem.exponent is not None:
+            raise SolveError(f"frame {frame.index}: {stuck.size} cost-exponent problems did not converge")
+        out.fallbacks += stuck.size
+    else:
+        res = FrameResult(np.zeros(S), np.zeros(S, dtype=np.int32), np.ones(S, dtype=bool))
+        stuck = np.arange(S)
+    out.conflicts += res.conflicts
+    if stuck.size:
+        a[stuck], r[stuck], res.stationarity[stuck] = qp_frame(frame.rows(stuck), problem.qp_solver)
+        res.converged[stuck] = True
+    return res
 
 
-def _irls_weights(weights: np.ndarray, a: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Hessian 2 c of the quadratic model of w a^p at ``a`` (floored, so zero activations stay finite)."""
-    return p[:, None] * weights * np.maximum(a, _floor(p)) ** (p[:, None] - 2.0)
-
-
-def stationarity_residual(a, ha, t, lb, ub, p=None) -> np.ndarray:
-    """KKT check of the muscle variables: gradient ``ha a - A^T lam`` (``p w a^(p-1) - A^T lam``
-    for a cost exponent p) must vanish where a bound is inactive, be >= 0 at the lower and <= 0 at
-    the upper bound. Scaled by the gradient size."""
-    if p is None:
-        g = ha * a - t
-    else:  # gradient of w a^p, with the IRLS floor as in the weights
-        g = p[:, None] * 0.5 * ha * np.maximum(a, _floor(p)) ** (p[:, None] - 2.0) * a - t
-    at_lb = a <= lb + 1e-12
-    at_ub = a >= ub - 1e-12
-    viol = np.where(at_lb & at_ub, 0.0, np.where(at_lb, np.maximum(-g, 0.0),
-                    np.where(at_ub, np.maximum(g, 0.0), np.abs(g))))
-    scale = 1.0 + np.abs(t).max(axis=1)
-    return viol.max(axis=1) / scale
+def _store(trial: PreparedTrial, problem: WindowProblem, out: _Window, f: int, frame: Frame, a, r,
+           res: FrameResult):
+    out.activations[:, f], out.forces[:, f], out.reserves[:, f] = a, frame.cap * a + frame.passive, r
+    out.dual[:, f], out.iterations[:, f], out.converged[:, f] = res.stationarity, res.iterations, res.converged
+    if out.reported_forces is not None:
+        out.reported_activations[:, f] = np.clip(a, trial.min_activation, 1.0)
+        force = reported_tendon_force(trial, f, a, problem.variants)
+        out.reported_forces[:, f] = force * (1.0 if problem.strength is None else problem.strength)

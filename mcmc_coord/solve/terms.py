@@ -1,4 +1,4 @@
-"""Objective and constraint extensions of the weighted SO that keep the batched fast path.
+"""The problem's extra terms, which keep the batched fast path: pair constraints and a contact-force term.
 
 **Pair constraints** (the published MATLAB implementation's ``emgRatioPairs`` / ``equalMuscles``):
 ``a_i = rho a_j`` (rho = 1: equal activations). Substituting ``a_i = rho a_j`` merges two columns:
@@ -26,8 +26,9 @@ muscles leave of the ID moments), so
   contact forces never vanish in these problems), and the solution's dual residual is computed
   with the final ``u``, so ``is_optimal`` certifies the original problem.
 
-Both are checked against the qpsolvers path (``backend="qp"``: explicit equality rows, a dense
-per-problem Hessian term, the same linearisation) in ``tests/test_science.py``.
+The frame loops that use them are in ``frame.py``; both are checked against the qpsolvers path
+(``backend="qp"``: explicit equality rows, a dense per-problem Hessian term, the same
+linearisation) in ``tests/test_science.py``.
 """
 from __future__ import annotations
 
@@ -38,6 +39,8 @@ import numpy as np
 from ..errors import SolveError
 from ..trial import PreparedTrial
 
+#: the linear contact term's linearisation stops when the force direction u changes by less than
+#: this (Newton path; the qpsolvers path, solved to ~1e-10, uses 1e-9), or after LINEAR_MAX rounds
 LINEAR_TOL = 1e-11
 LINEAR_MAX = 100
 
@@ -184,146 +187,3 @@ class FrameContact:
     def force(self, cap, passive, a) -> np.ndarray:
         """(S, 3) reaction force of the joint for activations a (S, M)."""
         return self.c0[None] + (cap * a + passive) @ self.geff.T
-
-
-def stationarity_residual(a, ha, t, lb, ub):
-    from .window import stationarity_residual as st
-
-    return st(a, ha, t, lb, ub)
-
-
-def newton_frame(trial, f, blocks, cap, passive, a, r, q, h, hr, s, lb, ub, lam_prev, tol,
-                 pairs, contact: FrameContact | None):
-    """One frame with pair constraints and/or a contact term by the batched Newton path.
-    ``a`` (idle muscles set) and ``r`` are filled in place; returns stationarity, iterations,
-    converged (S,) and the number of pair bound conflicts."""
-    S, M = cap.shape
-    stationarity = np.zeros(S)
-    iters = np.zeros(S, dtype=np.int32)
-    conv = np.ones(S, dtype=bool)
-    conflicts = 0
-    for k, blk in enumerate(blocks):
-        cs, ms = blk.coordinates, blk.muscles
-        if ms.size == 0:
-            r[:, cs] = trial.id_moments[f, cs] / s[cs]
-            continue
-        MA = trial.moment_arms[f][np.ix_(ms, cs)]
-        b = trial.id_moments[f, cs][None, :] - passive[:, ms] @ MA
-        m = cs.size
-        hr_b, s_b, MA_ext = hr[cs], s[cs], MA
-        use = contact is not None and contact.alpha > 0 and np.abs(contact.geff[:, ms]).max() > 0
-        if use:
-            g = contact.geff[:, ms]
-            others = np.setdiff1d(np.arange(M), ms)
-            c_fixed = contact.c0[None] + (cap[:, others] * a[:, others] + passive[:, others]) @ contact.geff[:, others].T \
-                + passive[:, ms] @ g.T
-            if contact.form == "squared":
-                MA_ext = np.hstack([MA, g.T])
-                b = np.hstack([b, -c_fixed])
-                hr_b = np.concatenate([hr_b, np.full(3, 2.0 * contact.alpha / contact.bw ** 2)])
-                s_b = np.concatenate([s_b, np.ones(3)])
-        merged = merge_block(MA_ext, cap[:, ms], h[:, ms], lb[:, ms], ub[:, ms], pairs, ms)
-        conflicts += merged.conflicts
-        key = (k, MA_ext.shape[1])
-
-        def solve(q_blk):
-            q_red = merged.merge_vector(q_blk)
-            sol = newton_solve(MA_ext[merged.keep], merged.cap, b, merged.h, hr_b, s_b, merged.lb, merged.ub,
-                               lam0=lam_prev.get(key), tol=tol, qa=q_red, A=merged.A)
-            lam_prev[key] = sol.lam
-            return sol, q_red
-
-        q_blk = np.array(q[:, ms])
-        if use and contact.form == "linear":
-            coef = contact.alpha / contact.bw
-            u = None
-            q_used = q_blk
-            done = np.zeros(S, dtype=bool)
-            for _ in range(LINEAR_MAX):
-                sol, q_red = solve(q_used)
-                force = c_fixed + (merged.expand(sol.a, ms.size) * cap[:, ms]) @ g.T
-                u_new = force / np.maximum(np.linalg.norm(force, axis=1, keepdims=True), 1e-12)
-                if u is not None:
-                    done = np.abs(u_new - u).max(axis=1) < LINEAR_TOL
-                    if done.all():
-                        break
-                u = u_new
-                q_used = q_blk + coef * cap[:, ms] * (u @ g)
-            conv &= done
-        else:
-            sol, q_red = solve(q_blk)
-        a[:, ms] = merged.expand(sol.a, ms.size)
-        r[:, cs] = sol.r[:, :m]
-        iters = np.maximum(iters, sol.iterations)
-        conv &= sol.converged
-        t = merged.products(sol.lam) - q_red
-        stationarity = np.maximum(stationarity, stationarity_residual(sol.a, merged.h, t, merged.lb, merged.ub))
-    return stationarity, iters, conv, conflicts
-
-
-def newton_solve(*args, **kw):
-    from .newton import solve_block
-
-    return solve_block(*args, **kw)
-
-
-def qp_frame(trial, f, blocks, cap, passive, q, h, hr, s, lb, ub, pairs, contact: FrameContact | None,
-             solver: str = "osqp"):
-    """The same frame through qpsolvers: pairs as explicit equality rows ``a_i - rho a_j = 0``, the
-    squared contact term as a dense per-problem Hessian term, the linear one by the same
-    linearisation. Returns a (S, M), r (S, C), stationarity (S,) (in the merged variables, with
-    the contact multipliers recovered from the force, so it checks the same KKT conditions)."""
-    from .qp import solve_frame
-
-    S, M = cap.shape
-    C = len(trial.coordinates)
-    MA = trial.moment_arms[f]
-    equality = None
-    if pairs:
-        E = np.zeros((len(pairs), M + C))
-        for k, (i, j, rho) in enumerate(pairs):
-            E[k, i], E[k, j] = 1.0, -rho
-        equality = (E, np.zeros(len(pairs)))
-    use = contact is not None and contact.alpha > 0
-    extra = None
-    qa = np.array(q)
-    if use and contact.form == "squared":
-        scale = 2.0 * contact.alpha / contact.bw ** 2
-        Gx = np.zeros((S, 3, M + C))
-        Gx[:, :, :M] = contact.geff[None] * cap[:, None, :]
-        fixed = contact.c0[None] + passive @ contact.geff.T  # (S, 3)
-        extra = (scale * np.einsum("bkx,bky->bxy", Gx, Gx), scale * np.einsum("bkx,bk->bx", Gx, fixed))
-        res = solve_frame(MA, cap, passive, trial.id_moments[f], h, hr, s, lb, ub, solver=solver, qa=qa,
-                          extra=extra, equality=equality)
-    elif use:
-        coef = contact.alpha / contact.bw
-        u = None
-        for _ in range(LINEAR_MAX):
-            res = solve_frame(MA, cap, passive, trial.id_moments[f], h, hr, s, lb, ub, solver=solver, qa=qa,
-                              equality=equality)
-            force = contact.force(cap, passive, res.a)
-            u_new = force / np.linalg.norm(force, axis=1, keepdims=True)
-            if u is not None and np.abs(u_new - u).max() < 1e-9:
-                break
-            u = u_new
-            qa = q + coef * cap * (u @ contact.geff)
-    else:
-        res = solve_frame(MA, cap, passive, trial.id_moments[f], h, hr, s, lb, ub, solver=solver, qa=qa,
-                          equality=equality)
-    a = np.array(res.a)
-    for i, j, rho in pairs:  # the solver meets the equality to its tolerance; make it exact
-        a[:, i] = rho * a[:, j]
-    stationarity = np.zeros(S)
-    for blk in blocks:
-        cs, ms = blk.coordinates, blk.muscles
-        if ms.size == 0:
-            continue
-        lam = res.lam[:, cs]
-        MA_ext = MA[np.ix_(ms, cs)]
-        if use and contact.form == "squared" and np.abs(contact.geff[:, ms]).max() > 0:
-            MA_ext = np.hstack([MA_ext, contact.geff[:, ms].T])
-            lam = np.hstack([lam, -(2.0 * contact.alpha / contact.bw ** 2) * contact.force(cap, passive, a)])
-        merged = merge_block(MA_ext, cap[:, ms], h[:, ms], lb[:, ms], ub[:, ms], pairs, ms)
-        t = merged.products(lam) - merged.merge_vector(qa[:, ms])
-        stationarity = np.maximum(stationarity, stationarity_residual(a[:, ms][:, merged.keep], merged.h, t, merged.lb, merged.ub))
-    return a, res.r, stationarity
