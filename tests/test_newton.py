@@ -196,3 +196,32 @@ def test_solve_window_fast_path_matches_the_reference_on_a_trial(monkeypatch):
     np.testing.assert_array_equal(fast.activations, ref.activations)
     np.testing.assert_array_equal(fast.moment_residual, ref.moment_residual)
     assert np.abs(fast.activations - ref.activations).max() <= 1e-12
+
+
+def test_the_one_frame_loop_gives_the_plain_arrays_through_its_other_paths():
+    """The pair-constraint path with every tie inactive (NaN ratios) and the p = 2 rows of a
+    mixed cost-exponent batch (the reweighted sweeps) run the same Newton frame loop as the plain
+    problem, so they give its arrays bit for bit. Planted bugs (each checked): the pair path
+    without the warm start across frames (iterations differ); the reweighted Hessian off by a
+    factor (``p/2 w a^(p-2)``: the p = 2 rows differ)."""
+    from mcmc_coord.solve import SOProblem, Ties, solve
+    from mcmc_coord.solve.structure import coordinate_blocks
+
+    from synthetic import synthetic_trial
+
+    trial = synthetic_trial(frames=8, per_leg=6, seed=1)
+    w = 10.0 ** np.random.default_rng(2).integers(0, 3, (6, trial.n_muscles))
+    plain = solve(trial, SOProblem(w))
+    ms = max(coordinate_blocks(trial.moment_arms), key=lambda b: b.muscles.size).muscles
+    idle_ties = Ties(ms[:1], ms[1:2], np.full((trial.n_frames, 1), np.nan))
+    tied = solve(trial, SOProblem(w, ties=idle_ties))
+    p = np.array([2.0, 3.0, 2.0, 1.5, 2.0, 2.5])
+    mixed = solve(trial, SOProblem(w, exponent=p))
+    assert plain.iterations.max() >= 2 and mixed.converged.all() and not np.allclose(mixed.activations[1], plain.activations[1])
+    names = ("activations", "forces", "reserves", "dual_residual", "moment_residual")
+    for name in names + ("iterations", "converged"):
+        np.testing.assert_array_equal(getattr(tied, name), getattr(plain, name), err_msg=f"ties: {name}")
+    rows = p == 2.0
+    for name in names:
+        np.testing.assert_array_equal(getattr(mixed, name)[rows], getattr(plain, name)[rows], err_msg=f"p = 2: {name}")
+    assert tied.info["pair_bound_conflicts"] == 0 and "pair_bound_conflicts" not in plain.info
