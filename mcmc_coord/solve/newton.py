@@ -128,6 +128,54 @@ def _derivative_root_reference(t, g, h, l, u, k_reserve, slope0) -> np.ndarray:
     return np.clip(root, 0.0, 1.0)
 
 
+class SharedMatrix:
+    """The constraint matrix ``cap * MA`` of B problems that share the moment arms MA (n, m)."""
+
+    def __init__(self, MA: np.ndarray, cap: np.ndarray, outer: np.ndarray | None = None):
+        self.MA, self.MAT, self.cap = MA, MA.T, cap
+        n, m = MA.shape
+        self.shape = (cap.shape[0], n, m)
+        self.outer = (MA[:, :, None] * MA[:, None, :]).reshape(n, m * m) if outer is None else outer
+
+    def take(self, rows: np.ndarray) -> SharedMatrix:
+        return SharedMatrix(self.MA, self.cap[rows], self.outer)
+
+    def times(self, lam: np.ndarray) -> np.ndarray:
+        """(B, n): the matrix times multipliers (B, m)."""
+        return self.cap * (lam @ self.MAT)
+
+    def transpose_times(self, a: np.ndarray) -> np.ndarray:
+        """(B, m): its transpose times activations (B, n), i.e. the muscles' moments."""
+        return (self.cap * a) @ self.MA
+
+    def curvature(self, free: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """(B, m, m): the muscles' part of the dual Hessian, ``A^T diag(free / h) A``."""
+        weights = np.where(free, self.cap * self.cap / h, 0.0)
+        m = self.MA.shape[1]
+        return (weights @ self.outer).reshape(-1, m, m)
+
+
+class PerProblemMatrix:
+    """A constraint matrix per problem, A (B, n, m): merged pair columns ``cap_j MA_j + rho cap_i
+    MA_i`` are not a shared row scaled per problem."""
+
+    def __init__(self, A: np.ndarray):
+        self.A = A
+        self.shape = A.shape
+
+    def take(self, rows: np.ndarray) -> PerProblemMatrix:
+        return PerProblemMatrix(self.A[rows])
+
+    def times(self, lam: np.ndarray) -> np.ndarray:
+        return np.einsum("bnm,bm->bn", self.A, lam)
+
+    def transpose_times(self, a: np.ndarray) -> np.ndarray:
+        return np.einsum("bn,bnm->bm", a, self.A)
+
+    def curvature(self, free: np.ndarray, h: np.ndarray) -> np.ndarray:
+        return np.einsum("bn,bnm,bnk->bmk", np.where(free, 1.0 / h, 0.0), self.A, self.A)
+
+
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
                 max_iter: int = 200, qa=None, A: np.ndarray | None = None) -> BlockSolution:
@@ -145,10 +193,15 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
     rows are only gathered once some have converged, the reserve terms ``s^2 / hr`` are formed
     once, clipping is ``minimum(maximum())``, and the line search indexes directly.
     """
-    if A is not None:
-        return _solve_block_general(A, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
-    B, n = cap.shape
-    m = MA.shape[1]
+    matrix = SharedMatrix(MA, cap) if A is None else PerProblemMatrix(A)
+    return dual_newton(matrix, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
+
+
+def dual_newton(matrix: SharedMatrix | PerProblemMatrix, b, ha, hr, s, lb, ub, lam0=None, tol: float = 1e-9,
+                max_iter: int = 200, qa=None) -> BlockSolution:
+    """The dual Newton iteration with the exact line search, for either constraint matrix (the
+    one Newton loop of the solver)."""
+    B, n, m = matrix.shape
     lb = np.broadcast_to(lb, (B, n))
     ub = np.broadcast_to(ub, (B, n))
     qa = np.broadcast_to(0.0 if qa is None else qa, (B, n))
@@ -157,18 +210,16 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
     s2 = s * s
     q_r_all = s2 / hr  # (s s) / hr, as the reference forms it every iteration
     lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=float, copy=True)
-    MAT = MA.T
-    outer = (MA[:, :, None] * MA[:, None, :]).reshape(n, m * m)
     diag = np.arange(m)
     iterations = np.zeros(B, dtype=np.int32)
     residual = np.full(B, np.inf)
     idx = None  # None: every row still iterating (no gather needed)
-    c, l, u, h, q, s2i, hh, bb, q_r = cap, lb, ub, ha, qa, s2, hr, b, q_r_all
+    A, l, u, h, q, s2i, hh, bb, q_r = matrix, lb, ub, ha, qa, s2, hr, b, q_r_all
     lm = lam
     for it in range(max_iter + 1):
-        t = c * (lm @ MAT) - q
+        t = A.times(lm) - q
         a = np.minimum(np.maximum(t / h, l), u)
-        F = (c * a) @ MA + s2i * lm / hh - bb
+        F = A.transpose_times(a) + s2i * lm / hh - bb
         res = np.abs(F).max(axis=1)
         if idx is None:
             residual[:] = res
@@ -180,24 +231,23 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
         if not todo.all():
             keep = np.nonzero(todo)[0]
             idx = keep if idx is None else idx[keep]
-            c, l, u, h, q, s2i, hh, bb, q_r, t, F = (
-                x[keep] for x in (c, l, u, h, q, s2i, hh, bb, q_r, t, F))
+            A = A.take(keep)
+            l, u, h, q, s2i, hh, bb, q_r, t, F = (x[keep] for x in (l, u, h, q, s2i, hh, bb, q_r, t, F))
             lm = lam[idx]
         iterations[slice(None) if idx is None else idx] += 1
         x = t / h
         free = (x > l) & (x < u)
-        weights = np.where(free, c * c / h, 0.0)
-        J = (weights @ outer).reshape(-1, m, m)
+        J = A.curvature(free, h)
         J[:, diag, diag] += q_r
         step = -np.linalg.solve(J, F[:, :, None])[:, :, 0]
-        alpha = _line_search(t, c * (step @ MAT), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
+        alpha = _line_search(t, A.times(step), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
         lm = lm + alpha[:, None] * step
         if idx is None:
             lam = lm
         else:
             lam[idx] = lm
             lm = lam[idx]
-    a = np.clip((cap * (lam @ MA.T) - qa) / ha, lb, ub)
+    a = np.clip((matrix.times(lam) - qa) / ha, lb, ub)
     r = s * lam / hr
     return BlockSolution(a, r, lam, residual, iterations, residual <= tol)
 
@@ -216,7 +266,7 @@ def solve_block_reference(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np
     merged column ``cap_j MA_j + rho cap_i MA_i`` is not a shared row scaled per problem.
     """
     if A is not None:
-        return _solve_block_general(A, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
+        return dual_newton(PerProblemMatrix(A), b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
     B, n = cap.shape
     m = MA.shape[1]
     lb = np.broadcast_to(lb, (B, n))
@@ -254,44 +304,5 @@ def solve_block_reference(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np
         alpha = _line_search_reference(t, c * (step @ MA.T), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
         lam[idx] = lm + alpha[:, None] * step
     a = np.clip((cap * (lam @ MA.T) - qa) / ha, lb, ub)
-    r = s * lam / hr
-    return BlockSolution(a, r, lam, residual, iterations, residual <= tol)
-
-
-def _solve_block_general(A, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa) -> BlockSolution:
-    """``solve_block`` with a per-problem matrix A (B, n, m): the same dual Newton method and
-    exact line search, with ``A @ lam`` in place of ``cap * (MA @ lam)``."""
-    B, n, m = A.shape
-    lb, ub = np.broadcast_to(lb, (B, n)), np.broadcast_to(ub, (B, n))
-    qa = np.broadcast_to(0.0 if qa is None else qa, (B, n))
-    hr, s = np.broadcast_to(hr, (B, m)), np.broadcast_to(s, (B, m))
-    lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=float, copy=True)
-    diag = np.arange(m)
-    iterations = np.zeros(B, dtype=np.int32)
-    residual = np.full(B, np.inf)
-    idx = np.arange(B)
-    for it in range(max_iter + 1):
-        Ai, l, u, h, q = A[idx], lb[idx], ub[idx], ha[idx], qa[idx]
-        ss, hh, bb, lm = s[idx], hr[idx], b[idx], lam[idx]
-        t = np.einsum("bnm,bm->bn", Ai, lm) - q
-        a = np.clip(t / h, l, u)
-        F = np.einsum("bn,bnm->bm", a, Ai) + ss * ss * lm / hh - bb
-        res = np.abs(F).max(axis=1)
-        residual[idx] = res
-        todo = res > tol
-        if not todo.any() or it == max_iter:
-            break
-        idx, Ai, l, u, h, q, ss, hh, bb, lm, t, F = (
-            x[todo] for x in (idx, Ai, l, u, h, q, ss, hh, bb, lm, t, F))
-        iterations[idx] += 1
-        x = t / h
-        free = (x > l) & (x < u)
-        J = np.einsum("bn,bnm,bnk->bmk", np.where(free, 1.0 / h, 0.0), Ai, Ai)
-        J[:, diag, diag] += ss * ss / hh
-        step = -np.linalg.solve(J, F[:, :, None])[:, :, 0]
-        q_r = ss * ss / hh
-        alpha = _line_search(t, np.einsum("bnm,bm->bn", Ai, step), h, l, u, lm, step, q_r, bb, (F * step).sum(axis=1))
-        lam[idx] = lm + alpha[:, None] * step
-    a = np.clip((np.einsum("bnm,bm->bn", A, lam) - qa) / ha, lb, ub)
     r = s * lam / hr
     return BlockSolution(a, r, lam, residual, iterations, residual <= tol)
