@@ -12,10 +12,11 @@ constraints, contact term), ``structure`` (blocks, capacities), ``variants`` (le
 loop over blocks, the qpsolvers path), ``window`` (frame by frame), ``problem`` (``SOProblem``,
 ``solve``, ``simulate``).
 """
+from ..errors import SolveError
 from .kkt import moment_residual
 from .problem import Simulation, SOProblem, require_optimal, simulate, solve
 from .terms import ContactTerm, Ties
-from .window import SOSolution, SolveError
+from .window import SOSolution
 
 __all__ = ["ContactTerm", "SOProblem", "Ties", "SOSolution", "Simulation", "SolveError", "moment_residual", "require_optimal",
            "simulate", "solve"]

@@ -15,11 +15,12 @@ from typing import Any
 import numpy as np
 
 from ..contact import JointLoads, joint_loads
+from ..errors import SolveError
 from ..trial import PreparedTrial
 from .kkt import OPTIMAL_DUAL, OPTIMAL_MOMENT_NM
 from .structure import idle_muscles
 from .terms import ContactTerm, Ties
-from .window import SOSolution, SolveError, WindowProblem, _solve_window, check_problem_arrays
+from .window import SOSolution, WindowProblem, _solve_window, check_problem_arrays
 
 
 @dataclass(frozen=True)
