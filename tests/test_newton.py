@@ -179,7 +179,7 @@ def test_fast_path_agrees_with_the_reference_implementation(rng, B):
         assert np.ptp(cold.iterations) > 0  # rows do leave the iteration at different times
 
 
-def test_solve_window_fast_path_matches_the_reference_on_a_trial(monkeypatch):
+def test_window_fast_path_matches_the_reference_on_a_trial(monkeypatch):
     """The whole window (41-frame-like synthetic trial, compliant tendons, warm starts across
     frames): activations and moment residuals of the fast path agree with the reference's to 1e-12
     (in fact exactly)."""

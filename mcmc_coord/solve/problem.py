@@ -20,6 +20,7 @@ from ..trial import PreparedTrial
 from .kkt import OPTIMAL_DUAL, OPTIMAL_MOMENT_NM
 from .structure import idle_muscles
 from .terms import ContactTerm, Ties
+from .variants import LengthVariants
 from .window import SOSolution, WindowProblem, _solve_window, check_problem_arrays
 
 
@@ -50,7 +51,7 @@ class SOProblem:
     reserve_weights: np.ndarray | None = None
     strength: np.ndarray | None = None
     exponent: Any = None
-    variants: Any = None
+    variants: LengthVariants | None = None
     report: str = "consistent"
     backend: str = "newton"
     qp_solver: str = "osqp"

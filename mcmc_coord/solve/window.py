@@ -17,6 +17,7 @@ from .frame import Frame, FrameResult, newton_frame, newton_frame_exponent, qp_f
 from .kkt import moment_residual
 from .structure import coordinate_blocks, frame_capacity, idle_muscles, reported_tendon_force
 from .terms import ContactTerm, FrameContact, Ties
+from .variants import LengthVariants
 
 
 
@@ -106,7 +107,7 @@ class WindowProblem:
     reserve_weights: np.ndarray
     strength: np.ndarray | None = None
     exponent: np.ndarray | None = None
-    variants: object = None
+    variants: LengthVariants | None = None
     ties: Ties | None = None
     contact: ContactTerm | None = None
     report: str = "consistent"
