@@ -94,20 +94,15 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
     """One block of ``newton_frame``: merge its pairs, add the squared contact rows or iterate the
     linear contact term's linearisation, solve, write ``a``, ``r`` and the block's checks."""
     cs, ms = blk.coordinates, blk.muscles
-    cap, passive, contact = frame.cap, frame.passive, frame.contact
-    S, M = cap.shape
+    cap, contact = frame.cap, frame.contact
     MA = frame.moment_arms[np.ix_(ms, cs)]
-    b = frame.id_moments[cs][None, :] - passive[:, ms] @ MA
-    m = cs.size
+    b = frame.id_moments[cs][None, :] - frame.passive[:, ms] @ MA
     hr_b, s_b, MA_ext = frame.hr[cs], frame.s[cs], MA
     use = contact is not None and contact.alpha > 0 and np.abs(contact.geff[:, ms]).max() > 0
     if use:
-        g = contact.geff[:, ms]
-        others = np.setdiff1d(np.arange(M), ms)
-        c_fixed = contact.c0[None] + (cap[:, others] * a[:, others] + passive[:, others]) @ contact.geff[:, others].T \
-            + passive[:, ms] @ g.T
-        if contact.form == "squared":
-            MA_ext = np.hstack([MA, g.T])
+        c_fixed = _contact_fixed(frame, ms, a)
+        if contact.form == "squared":  # three more rows, with a "reserve" of weight alpha / BW^2
+            MA_ext = np.hstack([MA, contact.geff[:, ms].T])
             b = np.hstack([b, -c_fixed])
             hr_b = np.concatenate([hr_b, np.full(3, 2.0 * contact.alpha / contact.bw ** 2)])
             s_b = np.concatenate([s_b, np.ones(3)])
@@ -124,25 +119,12 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
 
     q_blk = np.array(frame.q[:, ms])
     if use and contact.form == "linear":
-        coef = contact.alpha / contact.bw
-        u = None
-        q_used = q_blk
-        done = np.zeros(S, dtype=bool)
-        for _ in range(LINEAR_MAX):
-            sol, q_red = solve(q_used)
-            force = c_fixed + (merged.expand(sol.a, ms.size) * cap[:, ms]) @ g.T
-            u_new = force / np.maximum(np.linalg.norm(force, axis=1, keepdims=True), 1e-12)
-            if u is not None:
-                done = np.abs(u_new - u).max(axis=1) < LINEAR_TOL
-                if done.all():
-                    break
-            u = u_new
-            q_used = q_blk + coef * cap[:, ms] * (u @ g)
+        sol, q_red, done = _linearised_contact(solve, merged, contact, cap[:, ms], ms, c_fixed, q_blk)
         out.converged &= done
     else:
         sol, q_red = solve(q_blk)
     a[:, ms] = merged.expand(sol.a, ms.size)
-    r[:, cs] = sol.r[:, :m]
+    r[:, cs] = sol.r[:, :cs.size]
     out.iterations = np.maximum(out.iterations, sol.iterations)
     out.converged &= sol.converged
     t = merged.products(sol.lam) - q_red
@@ -151,6 +133,39 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
     else:  # no pairs with p != 2, so the merged variables are the block's muscles
         kkt = stationarity_residual(sol.a, frame.ha[:, ms], t, merged.lb, merged.ub, p)
     out.stationarity = np.maximum(out.stationarity, kkt)
+
+
+def _contact_fixed(frame: Frame, ms: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(S, 3): the joint force that does not move with the block's activations: ``c0``, the other
+    muscles' forces at their current activations ``a``, the block's passive forces."""
+    contact, cap, passive = frame.contact, frame.cap, frame.passive
+    others = np.setdiff1d(np.arange(cap.shape[1]), ms)
+    return contact.c0[None] + (cap[:, others] * a[:, others] + passive[:, others]) @ contact.geff[:, others].T \
+        + passive[:, ms] @ contact.geff[:, ms].T
+
+
+def _linearised_contact(solve, merged, contact: FrameContact, cap_b: np.ndarray, ms: np.ndarray,
+                        c_fixed: np.ndarray, q_blk: np.ndarray):
+    """The linear contact term by iterative linearisation: solve with the term's gradient
+    ``alpha / BW u . F`` as a linear cost, ``u = F / |F|`` at the last solution, until ``u``
+    changes by less than ``LINEAR_TOL``. Returns the last solution, its merged linear cost and
+    which problems converged (S,)."""
+    g = contact.geff[:, ms]
+    coef = contact.alpha / contact.bw
+    u = None
+    q_used = q_blk
+    done = np.zeros(q_blk.shape[0], dtype=bool)
+    for _ in range(LINEAR_MAX):
+        sol, q_red = solve(q_used)
+        force = c_fixed + (merged.expand(sol.a, ms.size) * cap_b) @ g.T
+        u_new = force / np.maximum(np.linalg.norm(force, axis=1, keepdims=True), 1e-12)
+        if u is not None:
+            done = np.abs(u_new - u).max(axis=1) < LINEAR_TOL
+            if done.all():
+                break
+        u = u_new
+        q_used = q_blk + coef * cap_b * (u @ g)
+    return sol, q_red, done
 
 
 def irls_weights(weights: np.ndarray, a: np.ndarray, p: np.ndarray) -> np.ndarray:
