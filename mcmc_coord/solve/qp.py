@@ -10,8 +10,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import qpsolvers
-import scipy.sparse as sp
 
 #: tight settings: the cross-check asks for 1e-5 in activation and 1e-6 N.m in moments
 SOLVER_SETTINGS = {
@@ -32,6 +30,8 @@ class FrameQP:
 
 
 def available_solvers() -> list[str]:
+    import qpsolvers  # loaded with the first QP: the batched Newton path and `import mcmc_coord` need neither it nor scipy
+
     return list(qpsolvers.available_solvers)
 
 
@@ -48,6 +48,9 @@ def solve_frame(MA: np.ndarray, cap: np.ndarray, passive: np.ndarray, moments: n
     rows ``E x = e`` (E (k, M + C), e (k,)), e.g. pair constraints ``a_i - rho a_j = 0``; ``lam``
     keeps the multipliers of the moment rows only.
     """
+    import qpsolvers
+    import scipy.sparse as sp
+
     if solver not in qpsolvers.available_solvers:
         raise QPSolverError(f"QP solver '{solver}' is not installed (available: {', '.join(available_solvers())})")
     B, M = cap.shape
