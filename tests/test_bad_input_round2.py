@@ -32,6 +32,7 @@ from mcmc_coord.trial import PreparedTrial
 
 from synthetic import synthetic_trial
 from test_export import six_joint_trial
+from mcmc_coord.workflows.run import run_settings
 
 matplotlib.use("Agg")
 
@@ -471,7 +472,7 @@ def weights_for(trial, n=N, seed=0):
 def make_run(out: Path, trial=None, seed=0, n=N):
     trial = trial or synthetic_trial()
     raw = synthetic_raw(run={"seed": seed})
-    return execute(config_from_dict(raw, "synthetic"), trial, weights_for(trial, n, seed), out,
+    return execute(run_settings(config_from_dict(raw, "synthetic")), trial, weights_for(trial, n, seed), out,
                    condition="unconstrained", sampler_info={"name": "iid", "seed": seed})
 
 
@@ -479,7 +480,7 @@ def run_six(out: Path):
     """A complete 20-sample run of a trial with hip, knee and ankle joints (bands and exports
     work); the same call on the same folder resumes it."""
     trial = six_joint_trial()
-    return execute(config_from_dict(synthetic_raw(), "synthetic"), trial, weights_for(trial), out,
+    return execute(run_settings(config_from_dict(synthetic_raw(), "synthetic")), trial, weights_for(trial), out,
                    condition="unconstrained", sampler_info={"name": "iid"})
 
 
@@ -564,7 +565,7 @@ def foreign_chunk(run: Path, tmp_path: Path) -> Path:
     """A valid chunk of another run (other seed, 24 samples) copied in as chunk-00005."""
     other = tmp_path / "other"
     trial = six_joint_trial()
-    execute(config_from_dict(synthetic_raw(run={"seed": 7, "chunk_size": 24}), "synthetic"), trial,
+    execute(run_settings(config_from_dict(synthetic_raw(run={"seed": 7, "chunk_size": 24}), "synthetic")), trial,
             weights_for(trial, 24, seed=7), other, condition="unconstrained", sampler_info={"name": "iid"})
     src = next((other / "results").rglob("chunk-00000.parquet"))
     dst = next((run / "results").rglob("chunk-00000.parquet")).with_name("chunk-00005.parquet")

@@ -16,6 +16,7 @@ from mcmc_coord.formats import Table
 from mcmc_coord.solve import SOProblem, solve
 
 from synthetic import synthetic_trial
+from mcmc_coord.workflows.run import run_settings
 
 FACTORS = np.array([0.5, 2.0, 1.3, 0.8])
 CHANNEL_MUSCLES = (0, 1, 5, 7)  # m0_l, m1_l, m5_r, m7_r: one muscle per channel
@@ -134,7 +135,7 @@ def _infeasible_run(tmp_path):
     ub[:, :5] = 0.0  # m0_l..m4_l cannot act
     for condition, bounds in (("unconstrained", None), ("emg_constrained", (lb, ub))):
         c = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition=condition, samples=40, chunk_size=20))
-        execute(c, trial, weights, tmp_path, condition=condition, sampler_info={"name": "iid"},
+        execute(run_settings(c), trial, weights, tmp_path, condition=condition, sampler_info={"name": "iid"},
                 conditions=SolverConditions(bounds=bounds))
     return cfg, trial
 

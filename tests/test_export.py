@@ -26,6 +26,7 @@ from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
 from mcmc_coord.store import read_manifest, read_results, read_weights, result_files, write_manifest
 
 from synthetic import synthetic_trial
+from mcmc_coord.workflows.run import run_settings
 
 SAMPLES, CHUNK, FRAMES = 24, 8, 8
 MUSCLES = ("vaslat", "recfem", "bflh", "semiten", "gasmed")  # knee muscles, so the report has Figs. 7-8
@@ -130,7 +131,7 @@ def run(tmp_path_factory):
     sampled = leg_muscles(trial.muscles, "l")
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=1).draw(SAMPLES))
     out = tmp_path_factory.mktemp("run")
-    execute(config_from_dict(RAW, "synthetic"), trial, weights, out, condition="unconstrained",
+    execute(run_settings(config_from_dict(RAW, "synthetic")), trial, weights, out, condition="unconstrained",
             sampler_info={"name": "iid"})
     plant(out)
     return out

@@ -53,7 +53,7 @@ def drawn(tmp_path_factory):
     lb = np.zeros((trial.n_frames, trial.n_muscles))
     ub = np.ones_like(lb)
     ub[:, [trial.muscles.index(m) for m in sampled[:2]]] = 0.05
-    execute(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition="emg_constrained")), trial, weights,
+    execute(run_settings(dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, condition="emg_constrained"))), trial, weights,
             out, condition="emg_constrained", sampler_info={"name": "iid"}, conditions=SolverConditions(bounds=(lb, ub)))
     kept = []
     original = report.figure_html

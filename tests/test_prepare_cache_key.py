@@ -107,7 +107,7 @@ def test_prepare_spec_holds_no_solve_setting():
 def test_fitted_emg_scales_are_refitted_when_the_emg_or_the_reserve_weight_changes(world, tmp_path, monkeypatch):
     """The trial's cache key no longer covers the EMG file or solve settings, so the run folder's
     fitted-scale record must key them itself (planted: "emg_sha256" left out of that key)."""
-    import mcmc_coord.emg_scale as emg_scale
+    import mcmc_coord.workflows.emg_scales as emg_scale
 
     root, raw, _ = world
     fits = []

@@ -17,6 +17,7 @@ from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
 from mcmc_coord.store import read_results
 
 from synthetic import synthetic_trial
+from mcmc_coord.workflows.run import run_settings
 
 TRIALS = ("walk1", "walk1+strength-knee_0.7")
 CONDITIONS = ("unconstrained", "emg_constrained")
@@ -30,7 +31,7 @@ def _run(trial, out, condition):
            "run": {"chunk_size": 3}}
     sampled = leg_muscles(trial.muscles, "l")
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=1).draw(SAMPLES))
-    execute(config_from_dict(raw, "readers"), trial, weights, out, condition=condition, sampler_info={"name": "iid"})
+    execute(run_settings(config_from_dict(raw, "readers")), trial, weights, out, condition=condition, sampler_info={"name": "iid"})
 
 
 @pytest.fixture(scope="module")
