@@ -35,7 +35,7 @@ test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow" $(ARGS)
 
 lint: setup
-	$(BIN)/ruff check mcmc_coord workers tests bench notebooks docs/_gen
+	$(BIN)/ruff check mcmc_coord tests bench notebooks docs/_gen
 	$(BIN)/lint-imports
 
 # the docs site (mkdocs.yml) into site/, warnings as errors; its tools are the `docs` extra.

@@ -669,3 +669,10 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
         client.close()
         if cluster is not None:
             _close_cluster(cluster)
+
+
+if __name__ == "__main__":  # `python -m mcmc_coord.cluster prologue`: for workers/start-workers.sh
+    if sys.argv[1:] != ["prologue"]:
+        sys.exit("usage: python -m mcmc_coord.cluster prologue")
+    print("\n".join(JOB_PROLOGUE))
+

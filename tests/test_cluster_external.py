@@ -23,9 +23,11 @@ from mcmc_coord.store import read_results
 from conftest import CONFIGS
 from mcmc_coord.workflows.run import run_settings
 
+ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(CONFIGS / "uhlrich2022_sub1.toml")
 AGEING = str(CONFIGS / "uhlrich2022_sub1_simulated_ageing.toml")  # effects applied after prepare
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+       "PYTHON": sys.executable}
 
 
 # --- processes --------------------------------------------------------------------------------
@@ -88,10 +90,11 @@ def start_scheduler(procs: Processes, tmp: Path) -> str:
 
 
 def start_worker(procs: Processes, name: str, address: str, cwd: Path) -> subprocess.Popen:
-    """One ``dask worker`` (nanny + one single-threaded worker process) started in ``cwd``."""
-    return procs.start(name, [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
-                              "--nworkers", "1", "--host", "127.0.0.1", "--no-dashboard", "--death-timeout", "60",
-                              "--local-directory", str(cwd / "scratch")], cwd)
+    """One ``dask worker`` (nanny + one single-threaded worker process) started in ``cwd`` by the
+    site script ``workers/start-workers.sh``, as a user of ``--scheduler`` would start it."""
+    return procs.start(name, ["sh", str(ROOT / "workers" / "start-workers.sh"), address, "1", "--host", "127.0.0.1",
+                              "--no-dashboard", "--death-timeout", "60", "--local-directory", str(cwd / "scratch")],
+                       cwd)
 
 
 def start_cli(procs: Processes, name: str, args: list[str], cwd: Path) -> subprocess.Popen:
@@ -173,6 +176,24 @@ def workers_never_imported_opensim(address: str) -> dict:
 
     with Client(address, timeout="10s") as client:
         return client.run(lambda: "opensim" in sys.modules)
+
+
+def test_the_site_worker_script_joins_by_file_with_the_batch_jobs_environment(tmp_path, procs):
+    """``workers/start-workers.sh`` joins a scheduler through its scheduler file and gives every
+    worker process the batch jobs' prologue (``mcmc_coord.cluster.JOB_PROLOGUE``: the mmap
+    threshold is set nowhere else here). Planted bugs: the script not reading the prologue, or
+    passing a file as an address."""
+    from dask.distributed import Client
+
+    start_scheduler(procs, tmp_path)
+    procs.start("worker", ["sh", str(ROOT / "workers" / "start-workers.sh"), str(tmp_path / "scheduler.json"), "2",
+                           "--host", "127.0.0.1", "--no-dashboard", "--local-directory", str(tmp_path / "scratch")],
+                tmp_path / "w")
+    with Client(scheduler_file=str(tmp_path / "scheduler.json"), timeout="30s") as client:
+        client.wait_for_workers(2, timeout=120)
+        env = client.run(lambda: (os.environ.get("MALLOC_MMAP_THRESHOLD_"), os.environ.get("MKL_NUM_THREADS")))
+        threads = {w["nthreads"] for w in client.scheduler_info()["workers"].values()}
+    assert len(env) == 2 and set(env.values()) == {("16777216", "1")} and threads == {1}
 
 
 # --- a: scheduler and workers started separately, in other directories ---------------------------

@@ -30,7 +30,8 @@ def wheel(tmp_path_factory):
 def test_wheel_carries_the_dataset_registry(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     assert "mcmc_coord/datasets.toml" in names
-    assert any(n.startswith("workers/") for n in names)
+    # the dask side is inside the package; no generic top-level "workers" package in site-packages
+    assert "mcmc_coord/cluster.py" in names and not any(n.startswith("workers/") for n in names)
 
 
 def test_wheel_carries_every_shipped_configuration(wheel):
