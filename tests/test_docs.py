@@ -237,3 +237,21 @@ def test_architecture_lists_every_module():
     missing = [m for m in modules if not m.endswith("__init__.py")
                and not any(m == n or m.endswith("/" + n) for n in names)]
     assert not missing, f"add to docs/architecture.md's table: {missing}"
+
+
+def test_the_layers_table_is_the_import_contract():
+    """docs/architecture.md's layer table lists, row by row, the layers of the import-linter
+    contract that ``make lint`` checks (planted: a module moved to another layer in one of them)."""
+    import tomllib
+
+    contract = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"][0]
+    layers = [sorted(m.strip().removeprefix("mcmc_coord.") for m in re.split(r"[:|]", layer))
+              for layer in contract["layers"]]
+    text = (DOCS / "architecture.md").read_text()
+    table = text.split("## Layers")[1].split("\n## ")[0]
+    rows = [line.split("|")[2] for line in table.splitlines() if line.startswith("| L")]
+    documented = [sorted(re.findall(r"`([\w.]+)`", cell)) for cell in rows]
+    assert documented == layers
+    package = {p.stem if p.suffix else p.name for p in (ROOT / "mcmc_coord").iterdir()
+               if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").is_file()}
+    assert package == {m for layer in layers for m in layer}, "every module of the package is in one layer"
