@@ -225,3 +225,25 @@ def test_the_one_frame_loop_gives_the_plain_arrays_through_its_other_paths():
     for name in names:
         np.testing.assert_array_equal(getattr(mixed, name)[rows], getattr(plain, name)[rows], err_msg=f"p = 2: {name}")
     assert tied.info["pair_bound_conflicts"] == 0 and "pair_bound_conflicts" not in plain.info
+
+
+@pytest.mark.parametrize("form", ["squared", "linear"])
+def test_a_contact_term_over_several_blocks_is_solved_as_one_system(form):
+    """The synthetic trial's knee force depends on both legs' muscles, which are separate
+    coordinate blocks: the term couples them, so the Newton path must solve those blocks as one
+    system and reach the QP's optimum. Planted bug (the old behaviour): each block solved alone
+    with the others' current activations; activations then differed from the QP's by 0.14
+    (squared form) while the squared form still reported itself optimal."""
+    from synthetic import synthetic_trial
+
+    from mcmc_coord.solve import ContactTerm, SOProblem, simulate
+
+    trial = synthetic_trial()
+    w = np.random.default_rng(1).choice([1.0, 10.0, 100.0], size=(3, trial.n_muscles))
+    term = ContactTerm("knee_l", form, 2.0)
+    fast = simulate(trial, SOProblem(w, contact=term))
+    slow = simulate(trial, SOProblem(w, contact=term, backend="qp"))
+    assert np.abs(fast.solution.activations - slow.solution.activations).max() < 1e-8
+    assert len(fast.solution.info["blocks"]) < len(simulate(trial, SOProblem(w)).solution.info["blocks"])
+    if form == "squared":
+        assert fast.is_optimal()

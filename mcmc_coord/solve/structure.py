@@ -44,6 +44,21 @@ def coordinate_blocks(moment_arms: np.ndarray) -> list[Block]:
     return sorted(blocks, key=lambda b: int(b.coordinates[0]))
 
 
+def merged_blocks(blocks: list[Block], coupled: np.ndarray) -> list[Block]:
+    """``blocks`` with every block that holds one of the ``coupled`` muscles merged into one. A
+    term over muscles of several blocks (a joint's contact force) couples their activations: the
+    blocks' Newton systems are then one system, and solving them one by one, each with the
+    others' current activations, is not the optimum (nor does a per-block residual notice)."""
+    coupled = set(np.asarray(coupled).tolist())
+    joined = [b for b in blocks if coupled & set(b.muscles.tolist())]
+    if len(joined) < 2:
+        return blocks
+    merged = Block(np.sort(np.concatenate([b.coordinates for b in joined])),
+                   np.sort(np.concatenate([b.muscles for b in joined])))
+    rest = [b for b in blocks if all(b is not j for j in joined)]
+    return sorted([*rest, merged], key=lambda b: int(b.coordinates[0]))
+
+
 def idle_muscles(moment_arms: np.ndarray) -> np.ndarray:
     """Muscles with no moment arm about any matched coordinate (their optimum is the lower bound)."""
     return np.nonzero(~np.any(moment_arms != 0.0, axis=(0, 2)))[0]

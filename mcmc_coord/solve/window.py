@@ -15,7 +15,7 @@ from ..errors import SolveError
 from ..trial import PreparedTrial
 from .frame import Frame, FrameResult, newton_frame, newton_frame_exponent, qp_frame
 from .kkt import moment_residual
-from .structure import coordinate_blocks, frame_capacity, idle_muscles, reported_tendon_force
+from .structure import coordinate_blocks, frame_capacity, idle_muscles, merged_blocks, reported_tendon_force
 from .terms import ContactTerm, FrameContact, Ties
 from .variants import LengthVariants
 
@@ -148,9 +148,12 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
     tendons carry state: frame k's capacities are equilibrated at frame k-1's activations."""
     S, M = problem.weights.shape
     F, C = trial.n_frames, len(trial.coordinates)
-    blocks = tuple(coordinate_blocks(trial.moment_arms))
+    blocks = coordinate_blocks(trial.moment_arms)
     idle = idle_muscles(trial.moment_arms)
     maps = None if problem.contact is None else problem.contact.maps(trial)
+    if maps is not None:  # the joint's force couples the muscles it depends on, whatever block they are in
+        blocks = merged_blocks(blocks, np.nonzero(np.any(maps[0] != 0.0, axis=(0, 1)))[0])
+    blocks = tuple(blocks)
     out = _Window.empty(S, F, M, C, problem.report == "reference")
     a_prev = np.full((S, M), trial.initial_activation)
     warm: dict = {}
