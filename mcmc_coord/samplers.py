@@ -28,6 +28,18 @@ def expand_weights(muscles: tuple[str, ...], sampled: tuple[str, ...], leg_weigh
 
 
 @dataclass
+class Draws:
+    """What every sampler's ``sample(n)`` returns: (n, m) weight vectors in sample order. A
+    Markov chain's draws (``ChainDraws``) also say where each one came from (``provenance``)."""
+
+    weights: np.ndarray
+
+    def provenance(self) -> dict[str, np.ndarray] | None:
+        """Columns of ``RUN/sampler/trial=<t>/draws.parquet``; None: independent draws, nothing to record."""
+        return None
+
+
+@dataclass
 class IIDSampler:
     """Independent uniform levels per muscle, seeded."""
 
@@ -40,6 +52,9 @@ class IIDSampler:
         out = rng.choice(np.asarray(self.levels, dtype=float), size=(n, self.n_muscles))
         out[0] = 1.0
         return out
+
+    def sample(self, n: int) -> Draws:
+        return Draws(self.draw(n))
 
 
 @dataclass
@@ -85,6 +100,9 @@ class ReplaySampler:
         out = np.ones((n, len(self.sampled)))
         out[1:] = self.rows[: n - 1][:, self._order]
         return out
+
+    def sample(self, n: int) -> Draws:
+        return Draws(self.draw(n))
 
 
 def _csv_weights(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -164,10 +182,9 @@ def read_weight_file(path: str | Path, names_file: str | Path | None = None) -> 
 
 
 @dataclass
-class ChainDraws:
+class ChainDraws(Draws):
     """What a Markov chain run produced: weights (N, m) in sample order, with provenance."""
 
-    weights: np.ndarray
     chain: np.ndarray  # (N,) chain of each sample (-1 for the all-ones reference, sample 0)
     step: np.ndarray  # (N,) step of that chain at which the draw was kept
     acceptance: np.ndarray  # (chains,) accepted proposals / proposals, burn-in included
@@ -254,3 +271,6 @@ class MetropolisSampler:
 
     def draw(self, n: int) -> np.ndarray:
         return self.run(n).weights
+
+    def sample(self, n: int) -> ChainDraws:
+        return self.run(n)

@@ -121,3 +121,21 @@ def test_bandwidth_curve_by_construction():
     curves[10] = 2.0  # the band reaches 2 BW only from the 11th sample on
     bw = bandwidth_curve(curves, counts=[10, 11, 100])
     assert bw == {10: 0.0, 11: 2.0, 100: 2.0}
+
+
+def test_every_sampler_answers_sample_with_draws():
+    """One protocol, ``sample(n) -> Draws``: independent samplers record no provenance, a Markov
+    chain records its chain and step of every draw; the weights are what ``draw`` gives (planted:
+    the replay sampler without ``sample``, caught by the run tests; ``Draws.provenance`` of
+    independent draws returning a table, which would write an empty chain record)."""
+    import numpy as np
+
+    from mcmc_coord.samplers import Draws, MetropolisSampler
+
+    iid = IIDSampler(6, seed=2)
+    d = iid.sample(9)
+    assert isinstance(d, Draws) and d.provenance() is None and np.array_equal(d.weights, iid.draw(9))
+    chain = MetropolisSampler(6, (1.0, 10.0, 100.0), seed=1, chains=2, burn_in=2, thin=1)
+    c = chain.sample(9)
+    assert isinstance(c, Draws) and set(c.provenance()) == {"chain", "step", "log_target"}
+    assert np.array_equal(c.weights, chain.draw(9)) and c.weights.shape == (9, 6)

@@ -126,9 +126,9 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
         return RunSummary(Path(out), trial.name, cfg.run.condition, int(draws.value.size), chunks,
                           time.perf_counter() - t0, diag)
     sampler, sampled = make_sampler(cfg, trial, map_fn, conditions=conditions)
-    draws = sampler.run(cfg.run.samples) if isinstance(sampler, MetropolisSampler) else None
-    leg = draws.weights if draws is not None else sampler.draw(cfg.run.samples)
-    weights = expand_weights(trial.muscles, sampled, leg)
+    sampled_draws = sampler.sample(cfg.run.samples)  # every sampler: sample(n) -> Draws
+    draws = sampled_draws if sampled_draws.provenance() is not None else None  # a chain's record
+    weights = expand_weights(trial.muscles, sampled, sampled_draws.weights)
     with RunLock(out):
         log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
         extra = {"versions": trial.versions, "input_sha256": trial.input_sha256}
