@@ -3,7 +3,7 @@ recording, the EMG-hybrid knee and hip peak 1 by the former rule (maximum of the
 stance) and by ``curves.stance_peaks`` (maximum within +-10 % of stance around the first
 vertical-GRF peak), as seconds after foot contact.
 
-The strides are the ones ``mcmc-coord calibrate --strides N`` cuts (``strides.stride_configs``);
+The strides are the ones ``mcmc-coord calibrate --strides N`` cuts (``workflows.inputs.stride_configs``);
 their prepared trials come from the cache (``--cache``, default ``$MCMC_COORD_TEST_CACHE``), so
 OpenSim runs only for strides not prepared yet (seconds per prepared stride). Not part of
 ``make bench``: a check of a definition, not a timing. docs/statistics.md renders its peak numbers

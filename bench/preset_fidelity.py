@@ -5,7 +5,7 @@ For each trial, OpenSim's StaticOptimization + JointReaction run through the Ana
 from the dataset's actuator file where there is one, use_model_force_set, activation exponent 2,
 the dataset's ExternalLoads, 6 Hz low-pass, the analysed stance, IPOPT tolerance 1e-8 and 1000
 iterations, a coordinates copy whose coupler-dependent columns are in radians). The preset is
-solved with its activation floor (``conditions.condition_bounds``) and its hip / knee / ankle
+solved with its activation floor (``workflows.inputs.condition_bounds``) and its hip / knee / ankle
 resultant contact forces of the analysed leg are compared with OpenSim's over the stance frames
 both have. Frames where IPOPT reported no solution are OpenSim's failures: they are counted,
 the RMSE is given with and without them, and at each the two costs are compared at matched

@@ -216,7 +216,7 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
 
 def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None):
     """EMG-driven, -hybrid, -assisted and static optimisation on one trial, with moment and EMG
-    R^2/RMSE: a ``modes.ModesReport``."""
+    R^2/RMSE: an ``emg_modes.ModesReport``."""
     from .workflows.modes import modes_for_config
 
     return modes_for_config(_config(config), cache=cache, log=log)

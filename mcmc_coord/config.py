@@ -786,7 +786,7 @@ def _tempering_relations(run: RunSpec) -> list[str]:
 
 def validate(cfg: RunConfig) -> None:
     """Checks that need no data files (data-dependent checks happen in ``prepare`` and in
-    ``conditions.check_inputs``). Ranges and relations are only checked on well-typed values."""
+    ``workflows.inputs.check_inputs``). Ranges and relations are only checked on well-typed values."""
     problems = check_types(cfg)
     if not problems:
         problems = check_ranges(cfg) + check_names(cfg) + check_paths(cfg) + check_relations(cfg)

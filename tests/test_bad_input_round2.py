@@ -3,7 +3,7 @@ refused with a message naming the file (and row, column or setting), that nothin
 folder or the cache is written, and that the CLI answers with one line and exit status 2.
 
 No OpenSim work anywhere: time series, configurations and cohort files are checked on read or by
-``conditions.check_inputs`` (before prepare); run folders come from a synthetic prepared trial.
+``workflows.inputs.check_inputs`` (before prepare); run folders come from a synthetic prepared trial.
 Each test's docstring (or the parameter's name) says which planted defect it catches.
 """
 from __future__ import annotations

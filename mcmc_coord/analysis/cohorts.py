@@ -23,7 +23,7 @@ the within-unit Wilcoxon says the EMG-constrained areas are larger, p < 0.05), t
 knee band-width ratio across units (axes = units, not joints: Fig. 1 right) and a Wilcoxon
 signed-rank test across units of the mean band width, unconstrained vs EMG-constrained. Where
 too few subjects have EMG, a member can stand for its strides: ``[strides] <config> = n`` makes
-n consecutive stances of that recording units of their own (``strides.stride_configs``). Strides
+n consecutive stances of that recording units of their own (``workflows.inputs.stride_configs``). Strides
 of one person are repeated measures of that person: the across-unit test then says whether the
 constraint narrows the band consistently across that person's strides, not across people; every
 output says how many units and how many distinct subjects it rests on. ``compare_groups = false``

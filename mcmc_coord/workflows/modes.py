@@ -6,7 +6,7 @@ from ..emg_modes import MODES, ModesReport, mode_metrics, run_mode
 
 def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     """Prepare the configured trial (OpenSim, unless cached), map its EMG (scaled as a run would:
-    ``[emg] scale = "fit"`` fits the channel scales once, as ``emg_scale.resolve_scales``), run every
+    ``[emg] scale = "fit"`` fits the channel scales once, as ``workflows.emg_scales.resolve_scales``), run every
     mode with the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
     from ..effects import apply_effects
     from .inputs import calibrated_strength, emg_for, emg_targets_for, objective_contact
