@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
+from .tempering import DEFAULTS as TEMPERING
 
 Condition = Literal["unconstrained", "emg_constrained"]
 Sampler = Literal["iid", "mcmc", "replay", "tempering"]
@@ -161,15 +162,15 @@ class RunSpec:
     # `swap_every` steps; inverse temperatures run from 1 (the target) to beta_min, spaced
     # geometrically or adapted toward equal swap rates during the first adapt_fraction of the steps
     # (then frozen; those steps are left out of the chain diagnostics, their solutions are kept)
-    rungs: int = 4
+    rungs: int = TEMPERING.rungs
     # replicas colder than the target (inverse temperatures geometric from beta_max down to 1,
     # fixed): they sample the target tilted further toward the edge and reach past it, while the
     # rung at 1 (the cold chain of the diagnostics) still samples the target exactly
-    edge_rungs: int = 1
-    beta_max: float = 3.0
-    swap_every: int = 1
-    ladder: Literal["adaptive", "geometric"] = "adaptive"
-    beta_min: float = 0.1
+    edge_rungs: int = TEMPERING.edge_rungs
+    beta_max: float = TEMPERING.beta_max
+    swap_every: int = TEMPERING.swap_every
+    ladder: Literal["adaptive", "geometric"] = TEMPERING.ladder
+    beta_min: float = TEMPERING.beta_min
     adapt_fraction: float = 0.2
     pieces: int = 2
     # "marginal": changed muscles draw levels from the rung's learned level frequencies
@@ -177,8 +178,8 @@ class RunSpec:
     # additive fit of the target to every proposal solved while adapting, raised to
     # proposal_tilt x the rung's beta (tilt > 1 proposes past the target; the chain stays exact);
     # "uniform": symmetric
-    proposal: Literal["marginal", "surrogate", "uniform"] = "surrogate"
-    proposal_tilt: float = 1.0
+    proposal: Literal["marginal", "surrogate", "uniform"] = TEMPERING.proposal
+    proposal_tilt: float = TEMPERING.proposal_tilt
 
     @property
     def tempering_batch(self) -> int:

@@ -175,6 +175,26 @@ class TemperingDraws:
                 "accepted": self.accepted, "log_target": self.log_target, "value": self.value}
 
 
+@dataclass(frozen=True)
+class TemperingSettings:
+    """The ladder and proposal of a replica-exchange run when nothing says otherwise: the one
+    source of these defaults, read by ``ReplicaExchange`` and by the configuration's ``[run]``
+    section (``config.RunSpec``), so a sampler built in code and a configured run agree."""
+
+    rungs: int = 4
+    #: replicas colder than the target, at inverse temperatures geometric from beta_max down to 1
+    edge_rungs: int = 1
+    beta_max: float = 3.0
+    beta_min: float = 0.1
+    swap_every: int = 1
+    ladder: Literal["adaptive", "geometric"] = "adaptive"
+    proposal: Literal["uniform", "marginal", "surrogate"] = "surrogate"
+    proposal_tilt: float = 1.0
+
+
+DEFAULTS = TemperingSettings()
+
+
 @dataclass
 class ReplicaExchange:
     """Replica exchange on {levels}^m; see the module docstring."""
@@ -185,14 +205,13 @@ class ReplicaExchange:
     levels: tuple[float, ...] = (1.0, 10.0, 100.0)
     seed: int = 0
     chains: int = 8
-    rungs: int = 5
-    #: replicas colder than the target, at inverse temperatures geometric from beta_max down to 1
-    edge_rungs: int = 0
-    beta_max: float = 2.0
+    rungs: int = DEFAULTS.rungs
+    edge_rungs: int = DEFAULTS.edge_rungs  # colder than the target (see TemperingSettings)
+    beta_max: float = DEFAULTS.beta_max
     k: int = 3
-    swap_every: int = 1
-    beta_min: float = 0.05
-    ladder: Literal["adaptive", "geometric"] = "adaptive"
+    swap_every: int = DEFAULTS.swap_every
+    beta_min: float = DEFAULTS.beta_min
+    ladder: Literal["adaptive", "geometric"] = DEFAULTS.ladder
     adapt_steps: int = 50
     #: Robbins-Monro gain kappa_n = adapt_gain / (1 + n / adapt_decay) over swap rounds n
     adapt_gain: float = 1.0
@@ -204,12 +223,12 @@ class ReplicaExchange:
     #: "surrogate": the same move, its level probabilities from ``additive_surrogate`` fitted to
     #: every solved proposal (not only the states: at high beta the states stay put while
     #: adapting, so their frequencies say little).
-    proposal: Literal["uniform", "marginal", "surrogate"] = "uniform"
+    proposal: Literal["uniform", "marginal", "surrogate"] = DEFAULTS.proposal
     floor: float = 0.2
     #: "surrogate" only: the learned level probabilities are pi~^{tilt * b_r}, so with tilt > 1 the
     #: proposals reach past the rung's own target (every one is solved and kept, and the
     #: Hastings term keeps the chain exact), while the cold chain's beta stays low enough to mix
-    proposal_tilt: float = 1.0
+    proposal_tilt: float = DEFAULTS.proposal_tilt
     #: None: one ``evaluate(step, weights)`` per step from this process; else the chain runs in
     #: blocks of steps inside ``blocks.map_fn``'s tasks and ``evaluate`` is a ``BlockEvaluator``
     blocks: Blocks | None = None

@@ -64,7 +64,8 @@ def exact_pmf(m=M, lam=LAMBDA) -> np.ndarray:
                                             ("surrogate", 2.0)])
 def test_cold_chain_reproduces_a_known_distribution(proposal, tilt):
     sampler = ReplicaExchange(M, log_levels, LinearTarget(1.0, LAMBDA, relative=False), seed=1, chains=8, rungs=4,
-                              k=2, beta_min=0.05, adapt_steps=100, proposal=proposal, proposal_tilt=tilt)
+                              edge_rungs=0, k=2, beta_min=0.05, adapt_steps=100, proposal=proposal,
+                              proposal_tilt=tilt)
     draws = sampler.run(2500)
     values = draws.cold_trace()[:, ::5].reshape(-1).astype(int)  # thinned: near-independent draws
     expected = exact_pmf() * values.size
@@ -97,7 +98,8 @@ def test_edge_rungs_sample_the_sharper_target_and_leave_the_target_rung_exact():
 
 
 def test_adaptive_ladder_keeps_the_edge_rungs_and_the_target_fixed():
-    kw = dict(target=LinearTarget(1.0, 2.0, relative=False), chains=8, rungs=5, k=2, beta_min=0.01, seed=3)
+    kw = dict(target=LinearTarget(1.0, 2.0, relative=False), chains=8, rungs=5, k=2, beta_min=0.01, seed=3,
+              proposal="uniform")
     ada = ReplicaExchange(30, log_levels, edge_rungs=2, beta_max=4.0, adapt_steps=300, **kw).run(400)
     np.testing.assert_allclose(ada.ladder[:3], [4.0, 2.0, 1.0])
     assert np.isclose(ada.ladder[-1], 0.01) and (np.diff(ada.ladder) < 0).all()
@@ -124,8 +126,8 @@ def heterogeneous(step, w):
 
 def test_surrogate_proposal_mixes_where_learned_frequencies_do_not():
     # every muscle changes at every step: only a proposal that knows the target's shape gets accepted
-    kw = dict(target=LinearTarget(1.0, 1.5, relative=False), seed=2, chains=6, rungs=3, k=20, beta_min=0.2,
-              adapt_steps=30)
+    kw = dict(target=LinearTarget(1.0, 1.5, relative=False), seed=2, chains=6, rungs=3, edge_rungs=0, k=20,
+              beta_min=0.2, adapt_steps=30)
     ess = {}
     for proposal in ("marginal", "surrogate"):
         draws = ReplicaExchange(20, heterogeneous, proposal=proposal, **kw).run(300)
@@ -146,7 +148,7 @@ def needle_value(step, w):
 def test_finds_a_planted_needle_that_iid_misses():
     solves = 8000
     sampler = ReplicaExchange(40, needle_value, LinearTarget(1.0, 6.0, relative=False), seed=0, chains=8, rungs=5,
-                              k=3, beta_min=0.05, adapt_steps=40)
+                              edge_rungs=0, k=3, beta_min=0.05, adapt_steps=40, proposal="uniform")
     draws = sampler.run(sampler.steps_for(solves))
     assert draws.value.size == solves
     best = int(np.argmax(draws.value))
@@ -163,7 +165,8 @@ def test_the_same_whatever_order_a_map_yields_in():
     def statistic(w):
         return np.log(w).sum(axis=1) * np.arange(1, w.shape[0] + 1) / w.shape[0]  # depends on the row order
 
-    kw = dict(target=LinearTarget(-1.0, 0.3, relative=False), chains=3, rungs=3, k=2, adapt_steps=5)
+    kw = dict(target=LinearTarget(-1.0, 0.3, relative=False), chains=3, rungs=3, edge_rungs=0, k=2, adapt_steps=5,
+              beta_min=0.05, proposal="uniform")
     a = ReplicaExchange(8, MapEvaluator(statistic, map, pieces=3), **kw).run(30)
     b = ReplicaExchange(8, MapEvaluator(statistic, reversed_map, pieces=3), **kw).run(30)
     np.testing.assert_array_equal(a.weights, b.weights)
@@ -184,7 +187,7 @@ def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
         return list(reversed([task(i) for i in items]))
 
     kw = dict(target=LinearTarget(1.0, 0.7, relative=False), chains=4, rungs=3, edge_rungs=1, k=2, adapt_steps=7,
-              seed=3, proposal=proposal)
+              seed=3, proposal=proposal, beta_max=2.0, beta_min=0.05)
     plain = ReplicaExchange(10, row_statistic, **kw).run(40)
     assert plain.move_attempts.sum() > 0 and plain.swap_attempts.sum() > 0
     for steps, groups, map_fn in ((5, 1, map), (3, 2, reversed_map), (1, 3, map), (40, 4, reversed_map)):
@@ -196,7 +199,8 @@ def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
 
 def test_adaptive_ladder_equalises_swap_rates():
     # a wide ladder on 30 muscles: geometric spacing swaps easily at the hot end, rarely at the cold
-    kw = dict(target=LinearTarget(1.0, 2.0, relative=False), chains=8, rungs=6, k=2, beta_min=0.01, seed=3)
+    kw = dict(target=LinearTarget(1.0, 2.0, relative=False), chains=8, rungs=6, edge_rungs=0, k=2, beta_min=0.01,
+              seed=3, proposal="uniform")
     geo = ReplicaExchange(30, log_levels, ladder="geometric", adapt_steps=300, **kw).run(900)
     ada = ReplicaExchange(30, log_levels, ladder="adaptive", adapt_steps=300, **kw).run(900)
     np.testing.assert_allclose(geo.ladder, geometric_ladder(6, 0.01))
@@ -205,8 +209,8 @@ def test_adaptive_ladder_equalises_swap_rates():
 
 
 def test_every_solve_is_kept_with_its_provenance():
-    sampler = ReplicaExchange(6, log_levels, LinearTarget(1.0, 0.5, relative=False), chains=2, rungs=3, k=1,
-                              adapt_steps=2)
+    sampler = ReplicaExchange(6, log_levels, LinearTarget(1.0, 0.5, relative=False), chains=2, rungs=3, edge_rungs=0, k=1,
+                              beta_min=0.05, adapt_steps=2, proposal="uniform")
     d = sampler.run(10)
     assert d.value.size == 11 * 6 and (d.weights[0] == 1).all() and d.rung[0] == 0 and d.chain[0] == 0
     np.testing.assert_array_equal(d.value, log_levels(0, d.weights))  # every solve, in sample order
@@ -286,10 +290,33 @@ RAW = {"name": "synthetic", "trial": {"dataset": "none", "name": "synthetic", "m
                "pieces": 2, "proposal_size": 2}}
 
 
+def test_configured_defaults_are_the_samplers():
+    """A run whose configuration names no ladder or proposal gets the sampler built in code with
+    no arguments: every TemperingSettings field, the config's default and ReplicaExchange's default
+    (the configured sampler from ``edge_run`` compared field by field). Planted bug: one default
+    changed on one side (config's rungs = 5, or ReplicaExchange's proposal = "uniform")."""
+    import dataclasses
+
+    from mcmc_coord.config import RunSpec
+    from mcmc_coord.edge_run import make_replica_exchange
+    from mcmc_coord.tempering import DEFAULTS, TemperingSettings
+
+    names = [f.name for f in dataclasses.fields(TemperingSettings)]
+    assert {n: getattr(RunSpec(), n) for n in names} == dataclasses.asdict(DEFAULTS)
+    bare = {k: v for k, v in RAW["run"].items() if k not in ("chains", "rungs", "proposal_size")}
+    cfg = config_from_dict({**RAW, "run": {**bare, "samples": 400}}, "x")
+    configured = make_replica_exchange(cfg, M, log_levels)
+    in_code = ReplicaExchange(M, log_levels)
+    same = [f.name for f in dataclasses.fields(ReplicaExchange)
+            if f.name not in ("evaluate", "target", "seed", "adapt_steps", "blocks", "levels")]
+    assert set(names) <= set(same)
+    assert {n: getattr(configured, n) for n in same} == {n: getattr(in_code, n) for n in same}
+
+
 def test_config_checks_tempering_settings():
     run = config_from_dict(RAW, "x").run
-    assert (run.proposal, run.edge_rungs, run.beta_max, run.tempering_batch) == ("surrogate", 1, 3.0, 16)
-    assert config_from_dict({**RAW, "run": {**RAW["run"], "edge_rungs": 0}}, "x").run.tempering_batch == 12
+    assert run.tempering_batch == run.chains * (run.edge_rungs + run.rungs) == 4 * (run.edge_rungs + 3)
+    assert config_from_dict({**RAW, "run": {**RAW["run"], "edge_rungs": 0}}, "x").run.tempering_batch == 4 * 3
     for change, needle in (({"samples": 250}, "multiple of run.chains x (run.edge_rungs + run.rungs) = 16"),
                            ({"edge_rungs": 5}, "multiple of run.chains x (run.edge_rungs + run.rungs) = 32"),
                            ({"edge_rungs": 1, "beta_max": 1.0}, "run.beta_max must be"),
