@@ -52,7 +52,36 @@ def test_schema_and_values(tmp_path):
     np.testing.assert_allclose(res, np.linalg.norm(xyz, axis=1), rtol=1e-5)
     w = read_weights(tmp_path)
     assert w["sample"].to_numpy().tolist() == list(range(10))
-    assert len(manifest["chunks"]) == 3
+    assert_chunks_cover_every_sample_once(tmp_path, manifest, 10, RAW["run"]["chunk_size"], trial.n_frames)
+
+
+def assert_chunks_cover_every_sample_once(folder, manifest, n, chunk_size, frames):
+    """The manifest's chunks, and the files they name, hold samples 0 .. n-1 each exactly once, in
+    chunks of at most ``chunk_size``, all of them full but the last."""
+    records = sorted(manifest["chunks"].values(), key=lambda r: r["first_sample"])
+    assert [r["index"] for r in records] == list(range(len(records)))
+    seen = []
+    for r in records:
+        in_results = pq.read_table(folder / r["results"]["path"], columns=["sample"])["sample"].to_numpy()
+        in_weights = pq.read_table(folder / r["weights"]["path"], columns=["sample"])["sample"].to_numpy()
+        expected = np.arange(r["first_sample"], r["first_sample"] + r["samples"])
+        np.testing.assert_array_equal(np.unique(in_results), expected)
+        np.testing.assert_array_equal(in_weights, expected)
+        assert r["results"]["rows"] == r["samples"] * frames and r["weights"]["rows"] == r["samples"]
+        seen.extend(expected.tolist())
+    assert sorted(seen) == seen == list(range(n))  # every sample once, no gap, no overlap
+    assert all(r["samples"] == chunk_size for r in records[:-1]) and 0 < records[-1]["samples"] <= chunk_size
+
+
+@pytest.mark.parametrize("n, chunk_size", [(8, 4), (9, 4), (1, 4), (7, 3)])
+def test_the_chunk_plan_covers_every_sample_exactly_once(tmp_path, n, chunk_size):
+    """Planted bugs: the last partial chunk dropped (``range(0, n - chunk_size + 1, ...)``), chunks
+    overlapping by one (``start + chunk_size + 1``)."""
+    trial = synthetic_trial()
+    cfg = config_from_dict({**RAW, "run": {"chunk_size": chunk_size}}, "synthetic")
+    manifest = execute(cfg, trial, weights_for(trial, n), tmp_path, condition="unconstrained",
+                       sampler_info={"name": "iid"})
+    assert_chunks_cover_every_sample_once(tmp_path, manifest, n, chunk_size, trial.n_frames)
 
 
 def test_rerun_skips_verified_chunks_and_redoes_damaged_ones(tmp_path):
