@@ -49,16 +49,70 @@ def test_run_object_names_its_choices(small_run, tmp_path):
         mc.open_run(tmp_path)
 
 
-def test_run_resumes_through_the_api(small_run, cache_dir):
+def test_run_resumes_through_the_api(small_run, cache_dir, tmp_path):
+    """On a copy of the run with its middle chunk gone (files and record, as a run killed there
+    leaves it), the API solves that chunk, to the same bytes, and leaves the finished ones as they
+    were: same files (inode and mtime) and records. Planted bugs: every chunk recomputed on
+    resume (``pending_chunks`` returning all specs); the missing chunk not redone."""
+    import json
+    import shutil
+
     cfg, run = small_run
-    again = mc.run(cfg, run.path, executor="inline", cache=cache_dir)
+    folder = tmp_path / "run"
+    shutil.copytree(run.path, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    records = {key: rec for key, rec in manifest["chunks"].items()}
+    (gone,) = [key for key, rec in records.items() if rec["index"] == 1]
+    files = {key: [folder / rec[part]["path"] for part in ("results", "weights")] for key, rec in records.items()}
+    for path in files[gone]:
+        path.unlink()
+    del manifest["chunks"][gone]
+    manifest["complete"] = {}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    kept = {path: (path.stat().st_ino, path.stat().st_mtime_ns) for key in records if key != gone for path in files[key]}
+
+    again = mc.run(cfg, folder, executor="inline", cache=cache_dir)
     assert again.summary.samples == 60 and again.status().ok
+    assert {path: (path.stat().st_ino, path.stat().st_mtime_ns) for path in kept} == kept  # not rewritten
+    after = json.loads((folder / "manifest.json").read_text())["chunks"]
+    for key, rec in records.items():
+        if key != gone:
+            assert after[key] == rec  # the same record: not solved again
+    for part in ("results", "weights"):  # redone, to the bytes the first run wrote
+        assert after[gone][part]["sha256"] == records[gone][part]["sha256"]
+    assert all(path.is_file() for path in files[gone])
 
 
-def test_diagnose_through_the_api(cache_dir, data_dir):
-    gap = mc.diagnose("uhlrich2022_sub1", "walking_baseline1", "emg", mc_samples=20, cache=cache_dir)
-    assert isinstance(gap, mc.Diagnosis)
-    names = {r["effect"] for r in gap.ranking}
-    assert gap.verdict == "none" or gap.verdict in names  # a named effect of the library, or none
-    assert gap.to_dict() is gap.result
+def planted_curve(path, cache, value):
+    """GC5_ss1's hip, knee and ankle contact forces with the knee-crossing muscles at ``value`` x
+    their strength (1.0: the model itself), made by the diagnosis' own effect on the trial the
+    diagnosis prepares, written as a measured curve (time, hip, knee, ankle)."""
+    from mcmc_coord.conditions import condition_bounds
+    from mcmc_coord.diagnose.effects import Strength, TrialContext
+    from mcmc_coord.diagnose.workflow import calibrated_trial
+    from mcmc_coord.opensim_io.prepare import prepare
+
+    cfg = mc.load_config(CONFIGS / "bicer2022_gc5_ss1.toml")
+    trial = calibrated_trial(cfg, prepare(cfg, cache=cache)[0])
+    effect = Strength("strength:knee_crossing", "scale", 0.3, 2.0, 1.0, group="knee_crossing")
+    loads = effect.simulate(TrialContext(trial, condition_bounds(cfg, trial)), np.array([value])).loads
+    columns = [trial.time] + [loads[kind][0] for kind in ("hip", "knee", "ankle")]
+    rows = ["time,hip,knee,ankle"] + [",".join(repr(float(c[k])) for c in columns) for k in range(trial.time.size)]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("value, verdict", [(1.0, "none"), (0.65, "strength:knee_crossing")])
+def test_diagnose_through_the_api_names_a_planted_effect(value, verdict, cache_dir, data_dir, tmp_path):
+    """A measurement made by the model itself (control) is explained by nothing; one made with the
+    knee-crossing muscles at 0.65 x strength is named, and the fit finds 0.65. Planted bugs: a
+    verdict that ignores the gap's shrink (the top-ranked effect whatever it is), a strength fit
+    off its grid (a Strength effect that scales every muscle)."""
+    measured = planted_curve(tmp_path / "measured.csv", cache_dir, value)
+    gap = mc.diagnose("bicer2022_gc5", "GC5_ss1", str(measured), mc_samples=20, cache=cache_dir)
+    assert isinstance(gap, mc.Diagnosis) and gap.to_dict() is gap.result
     assert gap.ranking and {"effect", "params", "shrink_pct"} <= set(gap.ranking[0])
+    assert gap.verdict == verdict, gap.ranking[:3]
+    if value != 1.0:
+        (fitted,) = gap.result["verdict_params"].values()
+        assert abs(fitted - value) <= 0.02, fitted  # the same solver made it: only the grid's step is left

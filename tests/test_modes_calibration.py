@@ -157,6 +157,7 @@ def test_calibrate_command_with_lengths_reports_the_exact_objective(tmp_path, ca
 
     from conftest import CONFIGS
     from mcmc_coord.cli import main
+    from mcmc_coord.config import load_config
 
     out = tmp_path / "calibration.json"
     code = main(["calibrate", str(CONFIGS / "uhlrich2022_sub1.toml"), "--strides", "2", "--calibrate-on", "1",
@@ -164,14 +165,24 @@ def test_calibrate_command_with_lengths_reports_the_exact_objective(tmp_path, ca
     assert code == 0
     res = json.loads(out.read_text())
     cal = res["calibration"]
-    assert len(cal["lengths"]) == len(cal["muscles"]) == 7
-    assert all(0.85 <= f <= 1.15 and 0.85 <= t <= 1.15 for f, t in cal["lengths"].values())
+    cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml")
+    mapped = [m for muscles in cfg.emg.channels.values() for m in muscles]  # the EMG-mapped muscles
+    assert sorted(cal["muscles"]) == sorted(mapped) and set(cal["lengths"]) == set(mapped)
     # strict, and away from the start: differential_evolution seeds its population with x0, so
     # "<=" holds even for a search that found nothing (planted bug: returning x0, or ignoring res.x)
     assert cal["objective_after"] < 0.99 * cal["objective_before"]
     assert any(abs(f - 1.0) > 1e-6 for f in cal["strength"].values()) or \
         any(abs(f - 1.0) > 1e-6 or abs(t - 1.0) > 1e-6 for f, t in cal["lengths"].values())
-    assert np.isfinite(cal["objective_after_exact"])
+    # the gain holds with OpenSim's own tables at the calibrated lengths, not only on the grid's
+    # surrogate (planted bug: the exact objective evaluated at the initial lengths)
+    assert cal["objective_after_exact"] < 0.99 * cal["objective_before"]
     (held,) = res["held_out"].values()
     assert set(held) == {"static_optimisation", "emg_driven", "emg_hybrid", "emg_assisted"}
+    for mode, metrics in held.items():
+        # static optimisation matches the moments with either model; every mode's held-out
+        # solution changes with the calibrated model (planted bug: "after" solved on the
+        # uncalibrated trial, without the fitted strengths and lengths)
+        if mode == "static_optimisation":
+            assert all(v["r2"] > 0.9999 for m in metrics.values() for v in m["moments"].values())
+        assert metrics["after"]["peak_contact_bw"] != metrics["before"]["peak_contact_bw"], mode
     assert res["calibration_trials"][0] not in res["held_out"]
