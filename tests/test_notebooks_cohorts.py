@@ -1,5 +1,7 @@
-"""The notebooks run top to bottom, and the cohort command makes its tables, on small runs."""
+"""The notebooks run top to bottom and print what the library computes on the same runs, and the
+cohort command makes its tables, on small runs."""
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -67,6 +69,84 @@ def test_notebook_runs(notebook, small_runs, monkeypatch, tmp_path):
               if "image/png" in o.get("data", {})]
     if "plt." in notebook.read_text() or "figures." in notebook.read_text():
         assert images, f"{notebook.name} drew no figure"
+    check = PRINTED_CHECKS.get(notebook.stem)
+    if check is not None:
+        check(printed(nb), Path(env["MCMC_COORD_RUN"]))
+
+
+def printed(nb) -> str:
+    """Everything the notebook's cells printed (stdout), in order."""
+    return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+                   if o.get("output_type") == "stream" and o.get("name") == "stdout")
+
+
+def json_blocks(text: str) -> list:
+    """The JSON objects printed with ``json.dumps(..., indent=1)`` (each starts a line with '{')."""
+    decoder, out = json.JSONDecoder(), []
+    for match in re.finditer(r"^\{", text, flags=re.M):
+        try:
+            out.append(decoder.raw_decode(text[match.start():])[0])
+        except json.JSONDecodeError:
+            pass
+    return out
+
+
+def same_json(value):
+    return json.loads(json.dumps(value))
+
+
+def check_quickstart(text, subject):
+    """00 makes its own 200-sample run of the default subject (another folder, chunks of 100): the
+    same rows and the same peak knee force as the test's run of that subject, read from its files."""
+    from mcmc_coord.store import read_results
+
+    table = read_results(subject, columns=["frame", "jcf_walker_knee_l_res"], condition="unconstrained")
+    frames = int(table["frame"].to_numpy().max()) + 1
+    peak = round(float(table["jcf_walker_knee_l_res"].to_numpy().max()), 1)
+    assert f"{run_all.SAMPLES * frames} rows; peak knee resultant {peak} N" in text, text[-2000:]
+
+
+def check_bands(text, subject):
+    """01's Table 2 and 3 numbers are the library's summary of the unconstrained bands."""
+    import mcmc_coord as mc
+    from mcmc_coord.analysis.bands import summarise
+
+    bands = mc.open_run(subject).bands(condition="unconstrained")
+    assert f"{bands.trial} {run_all.SAMPLES} solutions" in text
+    summary = summarise(bands)
+    assert json_blocks(text)[:2] == [same_json(summary["table2_knee_peaks"]), same_json(summary["table3_stance"])]
+
+
+def check_comparison(text, subject):
+    """02's band width ratios are ``compare_conditions`` on the run's two conditions, and EMG
+    tracking narrows the knee band (ratio below 1)."""
+    import mcmc_coord as mc
+    from mcmc_coord.analysis.compare import compare_conditions
+
+    run = mc.open_run(subject)
+    comparison = compare_conditions(run.bands(condition="unconstrained"), run.bands(condition="emg_constrained"))
+    keys = ("bandwidth_ratio", "bandwidth_ratio_between_peaks", "rad_knee_pct")
+    assert json_blocks(text)[0] == same_json({k: comparison[k] for k in keys})
+    assert 0 < comparison["bandwidth_ratio"]["knee"] < 1
+
+
+def check_papers(text, subject):
+    """05's all-sample knee band width ratio is 02's (``compare_conditions`` without a reserve
+    filter): the reserve threshold it passes changes only the filtered numbers."""
+    import mcmc_coord as mc
+    from mcmc_coord.analysis.compare import compare_conditions
+
+    run = mc.open_run(subject)
+    ratio = compare_conditions(run.bands(condition="unconstrained"),
+                               run.bands(condition="emg_constrained"))["bandwidth_ratio"]["knee"]
+    assert f"knee band width ratio, all {run_all.SAMPLES} weight vectors: {ratio:.3f}" in text, text[:2000]
+
+
+#: what each notebook prints, checked against the library on the same run (planted bugs: a
+#: notebook reading the EMG-constrained bands where it says unconstrained, 05's ratio computed on
+#: the reserve-filtered pairs, 00's run seeded differently from the one it says it repeats)
+PRINTED_CHECKS = {"00_quickstart": check_quickstart, "01_bands": check_bands,
+                  "02_emg_vs_unconstrained": check_comparison, "05_papers": check_papers}
 
 
 def test_reading_and_reporting_a_run_never_imports_opensim(small_runs, tmp_path):
