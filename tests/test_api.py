@@ -105,9 +105,10 @@ def planted_curve(path, cache, value):
 @pytest.mark.parametrize("value, verdict", [(1.0, "none"), (0.65, "strength:knee_crossing")])
 def test_diagnose_through_the_api_names_a_planted_effect(value, verdict, cache_dir, data_dir, tmp_path):
     """A measurement made by the model itself (control) is explained by nothing; one made with the
-    knee-crossing muscles at 0.65 x strength is named, and the fit finds 0.65. Planted bugs: a
-    verdict that ignores the gap's shrink (the top-ranked effect whatever it is), a strength fit
-    off its grid (a Strength effect that scales every muscle)."""
+    knee-crossing muscles at 0.65 x strength is named, and the fit finds 0.65. Planted bugs: the
+    verdict the top-ranked effect whatever its shrink (``engine.decide`` without its credibility
+    and noise-floor checks: the control fails), the verdict's parameters read from another row
+    of the ranking (0.65 fails)."""
     measured = planted_curve(tmp_path / "measured.csv", cache_dir, value)
     gap = mc.diagnose("bicer2022_gc5", "GC5_ss1", str(measured), mc_samples=20, cache=cache_dir)
     assert isinstance(gap, mc.Diagnosis) and gap.to_dict() is gap.result

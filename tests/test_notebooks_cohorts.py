@@ -142,9 +142,9 @@ def check_papers(text, subject):
     assert f"knee band width ratio, all {run_all.SAMPLES} weight vectors: {ratio:.3f}" in text, text[:2000]
 
 
-#: what each notebook prints, checked against the library on the same run (planted bugs: a
-#: notebook reading the EMG-constrained bands where it says unconstrained, 05's ratio computed on
-#: the reserve-filtered pairs, 00's run seeded differently from the one it says it repeats)
+#: what each notebook prints, checked against the library on the same run (planted bugs, each
+#: caught: 01 and 02 reading the EMG-constrained bands where they say unconstrained, 05 comparing
+#: the conditions the other way round, 00's run seeded differently from the one it repeats)
 PRINTED_CHECKS = {"00_quickstart": check_quickstart, "01_bands": check_bands,
                   "02_emg_vs_unconstrained": check_comparison, "05_papers": check_papers}
 
