@@ -28,7 +28,7 @@ def test_prepare_and_run(config, cache_dir, tmp_path, capsys):
     assert sorted(set(table["sample"].to_numpy())) == list(range(6))
     # docs/guide/optimisation.md: the final Newton step is exact, "so moments are matched to ~1e-12
     # N.m" (the gate, solve.problem.OPTIMAL_MOMENT_NM, is 1e-6); measured with this test's 6 samples:
-    # 5.7e-14 .. 4e-13 N.m on the shipped trials, 1.0e-12 and 1.9e-12 on the Uhlrich ageing and
+    # 5.7e-14 .. 4.9e-13 N.m on the 23 other trials, 1.0e-12 and 1.9e-12 on the Uhlrich ageing and
     # scaled-strength variants. Float32 storage keeps such values (relative precision, not absolute).
     # Planted bug caught: forces off by one part in 1e9 (1.5e-7 N.m: inside the gate and the old 1e-4).
     residual = float(table["so_moment_residual"].to_numpy().max())
