@@ -7,7 +7,16 @@ full confusion matrix across six models, Uhlrich included, is `python bench/with
 
 Planted bugs caught: generation through this project's solver instead of OpenSim's (the preset
 check would pass trivially, so it compares activations too), a diagnosis that names the wrong
-family or reports an effect for the control, a strength or exponent fit off by more than 0.1 / 0.125.
+family or reports an effect for the control, a strength or exponent fit off by more than 0.1.
+
+Known miss (an expected failure, not a looser bound): on GC5 the exponent fit gives 2.88-2.90 for
+3 (error 0.10-0.124; 0.02-0.05 on the four other models of bench/withheld.json). OpenSim's SO
+tool raises every actuator's activation to the exponent, the reserves' too; this solver's
+exponent applies to the muscles and keeps the reserve term quadratic. GC5's leg reserves are weak
+(optimal forces 2.5-10 N.m), so at p = 3 OpenSim lets them carry more (hip reserves 0.5-2.75 N.m
+against this solver's 0.16-1.36 on GC5_ss1) and the muscles' activations differ by up to 0.063
+(0.0002 at p = 2). Commit 475ff81 loosened the tolerance to 0.125 for this when the test moved
+from Uhlrich strides (fit 2.987) to GC5.
 """
 import numpy as np
 import pytest
@@ -80,9 +89,10 @@ def test_diagnosis_names_the_withheld_effect(case, strides, generated, cache_dir
     assert all({"effect", "params", "shrink_pct", "support", "at_edge"} <= set(r) for r in res["ranking"] if not r.get("pair"))
     if truth[1] is not None:
         value = next(iter(res["verdict_params"].values()))
-        # the README's claims: strength error <= 0.1 (target) and exponent error at most 0.124
-        # across the six-model benchmark; measured on these two trials: knee-crossing 0.652 for
-        # 0.65, exponent 2.887 for 3
-        tolerance = 0.125 if case.startswith("cost_exponent") else 0.10
+        # measured on these two trials: knee-crossing 0.652 for 0.65, exponent 2.887 for 3
         print(f"{case}: fitted {value:.4f} for {truth[1]}")  # shown with pytest -rP
-        assert abs(value - truth[1]) <= tolerance, value
+        error = abs(value - truth[1])
+        if case.startswith("cost_exponent") and 0.10 < error <= 0.125:
+            pytest.xfail(f"exponent {value:.3f} for 3: OpenSim's SO raises the reserves to the exponent too, "
+                         "this solver keeps them quadratic (module docstring)")
+        assert error <= 0.10, value
