@@ -5,6 +5,9 @@ setting it reads, and nothing a run reads only when it solves (reserve weight, E
 objective, effects): so the prepared-trial cache key, ``PrepareSpec.key()`` with the content
 digests of ``TrialFiles`` and the code and library versions, changes exactly when the extraction's
 output can. ``mcmc_coord.workflows.prepare`` builds both from a ``RunConfig``.
+
+``TemperingSettings`` (with ``TEMPERING_DEFAULTS``) is the one source of the replica-exchange
+defaults: ``config.RunSpec`` and ``tempering.ReplicaExchange`` both read them.
 """
 from __future__ import annotations
 
@@ -101,3 +104,23 @@ class PrepareSpec:
     def key(self) -> str:
         """Digest of every setting (with the file digests and versions: the cache key)."""
         return stable_hash(self.to_dict())
+
+
+@dataclass(frozen=True)
+class TemperingSettings:
+    """The ladder and proposal of a replica-exchange run when nothing says otherwise: the one
+    source of these defaults, read by ``ReplicaExchange`` and by the configuration's ``[run]``
+    section (``config.RunSpec``), so a sampler built in code and a configured run agree."""
+
+    rungs: int = 4
+    #: replicas colder than the target, at inverse temperatures geometric from beta_max down to 1
+    edge_rungs: int = 1
+    beta_max: float = 3.0
+    beta_min: float = 0.1
+    swap_every: int = 1
+    ladder: Literal["adaptive", "geometric"] = "adaptive"
+    proposal: Literal["uniform", "marginal", "surrogate"] = "surrogate"
+    proposal_tilt: float = 1.0
+
+
+TEMPERING_DEFAULTS = TemperingSettings()
