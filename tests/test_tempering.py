@@ -306,7 +306,7 @@ def test_configured_defaults_are_the_samplers():
     assert {n: getattr(RunSpec(), n) for n in names} == dataclasses.asdict(DEFAULTS)
     bare = {k: v for k, v in RAW["run"].items() if k not in ("chains", "rungs", "proposal_size")}
     cfg = config_from_dict({**RAW, "run": {**bare, "samples": 400}}, "x")
-    configured = make_replica_exchange(cfg, M, log_levels)
+    configured = make_replica_exchange(cfg.run, M, log_levels)
     in_code = ReplicaExchange(M, log_levels)
     same = [f.name for f in dataclasses.fields(ReplicaExchange)
             if f.name not in ("evaluate", "target", "seed", "adapt_steps", "blocks", "levels")]
