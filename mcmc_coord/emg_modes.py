@@ -131,20 +131,13 @@ def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> M
     raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
 
 
-def r_squared(measured: np.ndarray, predicted: np.ndarray, axis=0) -> np.ndarray:
-    """Coefficient of determination 1 - SS_res / SS_tot of ``predicted`` against ``measured`` along ``axis``."""
-    ss_res = ((measured - predicted) ** 2).sum(axis=axis)
-    ss_tot = ((measured - measured.mean(axis=axis, keepdims=True)) ** 2).sum(axis=axis)
-    return 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, np.nan)
-
-
 def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | None, sample: int = 0) -> dict:
     """Moment R^2 and RMSE (N.m/kg) of the analysed leg, EMG R^2/RMSE, peak contact forces (BW), max reserve (N.m)."""
     mass = trial.body_weight_n / 9.80665
     coords = [k for k in leg_coordinates(trial.coordinates, trial.leg) if trial.reserve_strength[k] == 1.0]
     measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]
     from .curves import PEAK_WINDOW, stance_frames, stance_peaks
-    from .metrics import r2_correlation
+    from .metrics import r2_correlation, r2_determination
 
     grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
     stance = stance_frames(grf)
@@ -154,7 +147,7 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
         "contact_peaks_bw": f"maxima within +-{PEAK_WINDOW:.0%} of stance around the two vertical-GRF peaks (stance: GRF > 20 N; "
                             "curves.stance_peaks), BW",
         "peak_contact_bw": "maximum over the whole window (swing padding included), BW"}}
-    r2 = r_squared(measured, predicted)
+    r2 = r2_determination(measured, predicted, axis=0)
     r2c = r2_correlation(measured, predicted, axis=0)
     rmse = np.sqrt(((measured - predicted) ** 2).mean(axis=0)) / mass
     rmse_st = np.sqrt(((measured[stance] - predicted[stance]) ** 2).mean(axis=0)) / mass
@@ -167,7 +160,7 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
         mapped = np.nonzero(~np.isnan(e[0]))[0]
         act = result.activations[sample][:, mapped]
         target = e[:, mapped]
-        r2e = r_squared(target, act)
+        r2e = r2_determination(target, act, axis=0)
         r2ec = r2_correlation(target, act, axis=0)
         rmsee = np.sqrt(((target - act) ** 2).mean(axis=0))
         out["excitations"] = {trial.muscles[m]: {"r2": float(r2e[j]), "r2_corr": float(r2ec[j]), "rmse": float(rmsee[j])}

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..curves import stance_peaks
+from ..metrics import r2_determination
 from ..stats import cohens_dz, pointwise_one_sample_t
 
 PHASES = {"loading response": (0, 20), "mid-stance": (20, 50), "terminal stance": (50, 80), "pre-swing": (80, 100)}
@@ -23,13 +24,6 @@ PHASES = {"loading response": (0, 20), "mid-stance": (20, 50), "terminal stance"
 def rmse(sim: np.ndarray, meas: np.ndarray) -> float:
     ok = ~np.isnan(meas)
     return float(np.sqrt(np.mean((sim[ok] - meas[ok]) ** 2)))
-
-
-def r_squared(sim: np.ndarray, meas: np.ndarray) -> float:
-    from ..emg_modes import r_squared as r2
-
-    ok = ~np.isnan(meas)
-    return float(r2(meas[ok], sim[ok]))
 
 
 def peaks(sim: np.ndarray, meas: np.ndarray, pct_cycle: np.ndarray, grf: np.ndarray) -> list[dict]:
@@ -48,8 +42,9 @@ def peaks(sim: np.ndarray, meas: np.ndarray, pct_cycle: np.ndarray, grf: np.ndar
 def gap_metrics(sim: np.ndarray, meas: np.ndarray, bw: float, pct_cycle: np.ndarray, grf: np.ndarray) -> dict:
     """sim, meas in newtons over the scored frames; grf: the analysed foot's vertical GRF (N) on
     the same frames (it places the peak windows)."""
+    ok = ~np.isnan(meas)
     return {"rmse_bw": rmse(sim, meas) / bw, "rmse_pct_bw": rmse(sim, meas) / bw * 100.0,
-            "r2": r_squared(sim, meas), "peaks": peaks(sim, meas, pct_cycle, grf)}
+            "r2": float(r2_determination(meas[ok], sim[ok])), "peaks": peaks(sim, meas, pct_cycle, grf)}
 
 
 def significant_phases(gaps: np.ndarray, alpha: float = 0.05, min_points: int = 3) -> list[dict]:
