@@ -81,7 +81,7 @@ def opensim_resultants(reaction: Path, leg: str) -> tuple[np.ndarray, np.ndarray
 
 
 def stance_mask(trial) -> np.ndarray:
-    from mcmc_coord.analysis.bands import stance_window
+    from mcmc_coord.curves import stance_window
 
     on, off = stance_window(trial.time, trial.grf_vertical[:, 0 if trial.leg == "l" else 1])
     return (trial.time >= on - 1e-9) & (trial.time <= off + 1e-9)

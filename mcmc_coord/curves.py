@@ -24,15 +24,32 @@ def joint_for(joints, kind: str, leg: str) -> str:
     return names[0]
 
 
-def stance_frames(grf: np.ndarray, threshold: float = 20.0) -> np.ndarray:
+#: vertical GRF (N) above which a foot is in contact: stance, for every stance detection
+STANCE_THRESHOLD_N = 20.0
+
+
+def contact_blocks(grf: np.ndarray, threshold: float = STANCE_THRESHOLD_N) -> list[tuple[int, int]]:
+    """``(first, stop)`` frame ranges of every contiguous block of frames with vertical GRF above
+    ``threshold`` (N), in order; a block touching the first or the last frame is cut by the window."""
+    contact = (np.asarray(grf) > threshold).astype(int)
+    edges = np.diff(np.concatenate(([0], contact, [0])))
+    return list(zip(np.nonzero(edges == 1)[0].tolist(), np.nonzero(edges == -1)[0].tolist()))
+
+
+def stance_frames(grf: np.ndarray, threshold: float = STANCE_THRESHOLD_N) -> np.ndarray:
     """Indices of the first contiguous block of frames with vertical GRF above ``threshold`` (N)."""
-    contact = np.asarray(grf) > threshold
-    if not contact.any():
+    blocks = contact_blocks(grf, threshold)
+    if not blocks:
         raise ValueError(f"no frame has a vertical GRF above {threshold} N: no stance")
-    first = int(np.argmax(contact))
-    rest = np.nonzero(~contact[first:])[0]
-    last = first + (int(rest[0]) if rest.size else contact.size - first)
-    return np.arange(first, last)
+    return np.arange(*blocks[0])
+
+
+def stance_window(time: np.ndarray, grf: np.ndarray, threshold: float = STANCE_THRESHOLD_N) -> tuple[float, float]:
+    """(first, last) time of ``stance_frames``: the stance the bands are normalised over."""
+    frames = stance_frames(grf, threshold)
+    if frames.size < 2:
+        raise ValueError("the stance phase in this window is a single frame")
+    return float(time[frames[0]]), float(time[frames[-1]])
 
 
 #: half-width of the window searched around each vertical-GRF peak, as a fraction of stance.
@@ -69,7 +86,7 @@ def peak_windows(frames: np.ndarray, grf_frames: tuple[int, int], half_width: fl
     return w1, w2
 
 
-def stance_peaks(curves: np.ndarray, grf: np.ndarray, threshold: float = 20.0,
+def stance_peaks(curves: np.ndarray, grf: np.ndarray, threshold: float = STANCE_THRESHOLD_N,
                  half_width: float = PEAK_WINDOW) -> dict:
     """Peak 1 and peak 2 of stance of (..., F) curves (contact forces): the curve's maxima in
     windows around the two vertical-GRF peaks (``grf_peaks``, ``peak_windows``), as the Monte

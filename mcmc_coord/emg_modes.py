@@ -136,7 +136,7 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
     mass = trial.body_weight_n / 9.80665
     coords = [k for k in leg_coordinates(trial.coordinates, trial.leg) if trial.reserve_strength[k] == 1.0]
     measured, predicted = trial.id_moments[:, coords], result.muscle_moments[sample][:, coords]
-    from .curves import PEAK_WINDOW, stance_frames, stance_peaks
+    from .curves import PEAK_WINDOW, STANCE_THRESHOLD_N, stance_frames, stance_peaks
     from .metrics import r2_correlation, r2_determination
 
     grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
@@ -144,7 +144,7 @@ def mode_metrics(trial: PreparedTrial, result: ModeResult, emg: np.ndarray | Non
     out = {"mode": result.mode, "moments": {}, "definitions": {
         "r2": "1 - SS_res/SS_tot over the window", "r2_corr": "squared Pearson correlation over the window",
         "rmse_nm_per_kg": "over every frame of the window", "rmse_stance_nm_per_kg": "over the stance frames",
-        "contact_peaks_bw": f"maxima within +-{PEAK_WINDOW:.0%} of stance around the two vertical-GRF peaks (stance: GRF > 20 N; "
+        "contact_peaks_bw": f"maxima within +-{PEAK_WINDOW:.0%} of stance around the two vertical-GRF peaks (stance: GRF > {STANCE_THRESHOLD_N:g} N; "
                             "curves.stance_peaks), BW",
         "peak_contact_bw": "maximum over the whole window (swing padding included), BW"}}
     r2 = r2_determination(measured, predicted, axis=0)

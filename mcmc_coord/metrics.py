@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .curves import stance_peaks
+from .curves import STANCE_THRESHOLD_N, stance_peaks
 
 
 def r2_determination(measured, predicted, axis=-1) -> np.ndarray:
@@ -49,7 +49,7 @@ def rmse(measured, predicted, mask=None, axis=-1) -> np.ndarray:
     return np.sqrt(np.where(m, d2, 0.0).sum(axis=axis) / m.sum(axis=axis))
 
 
-def peak_errors(measured, predicted, grf, threshold: float = 20.0) -> dict:
+def peak_errors(measured, predicted, grf, threshold: float = STANCE_THRESHOLD_N) -> dict:
     """Peak 1 and 2 of each curve (``curves.stance_peaks`` with the vertical GRF ``grf`` on the
     same points): absolute magnitude error (curve unit), relative error (% of the measured peak)
     and timing error (points)."""

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from mcmc_coord.analysis.bands import (Bands, area, band, bandwidth, extremes, grf_peaks, normalise,
-                                       relative_area_difference, stance_window, summarise)
+                                       relative_area_difference, summarise)
+from mcmc_coord.curves import stance_window
 
 PCT = np.linspace(0, 100, 101)
 

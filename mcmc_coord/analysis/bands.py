@@ -25,9 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RunError
-from ..curves import grf_peaks, joint_for
+from ..curves import STANCE_THRESHOLD_N, grf_peaks, joint_for, stance_window
 
-STANCE_THRESHOLD_N = 20.0
 POINTS = 101
 #: the ten primary knee muscles of the Monte Carlo knee paper (VL, VM, RF, BFL, SART, TFL, SM, ST, LG, MG)
 KNEE_MUSCLES = ("vaslat", "vasmed", "recfem", "bflh", "sart", "tfl", "semimem", "semiten", "gaslat", "gasmed")
@@ -72,19 +71,6 @@ class Bands:
 
 
 # --- pure functions --------------------------------------------------------------------------
-
-
-def stance_window(time: np.ndarray, grf: np.ndarray, threshold: float = STANCE_THRESHOLD_N) -> tuple[float, float]:
-    """First contiguous block of frames with vertical GRF above the threshold."""
-    contact = grf > threshold
-    if not contact.any():
-        raise ValueError(f"no frame of the window has a vertical GRF above {threshold} N: no stance to analyse")
-    first = int(np.argmax(contact))
-    rest = np.nonzero(~contact[first:])[0]
-    last = first + (int(rest[0]) - 1 if rest.size else contact.size - 1 - first)
-    if last <= first:
-        raise ValueError("the stance phase in this window is a single frame")
-    return float(time[first]), float(time[last])
 
 
 def normalise(time: np.ndarray, curves: np.ndarray, window: tuple[float, float], points: int = POINTS) -> np.ndarray:
@@ -252,7 +238,7 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
 #: what every number of ``summarise`` / ``compare_conditions`` is, for the JSON outputs
 DEFINITIONS = {
     "curves": "resultant joint contact force on the child body / body weight (BW), stance (vertical GRF of the "
-              "analysed foot > 20 N) normalised to 101 points",
+              f"analysed foot > {STANCE_THRESHOLD_N:g} N) normalised to 101 points",
     "bandwidth": "max - min over the solutions at each stance point (BW); 'mean'/'sd' are over the 101 points",
     "bandwidth_10_90": "90th - 10th percentile over the solutions at each stance point (BW)",
     "impulse_bw_pct_stance": "area under the normalised curve, BW x % stance (diagnostics.json's knee_impulse is "

@@ -69,7 +69,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
 
     import numpy as np
 
-    from ..analysis.bands import stance_window
+    from ..curves import stance_window
     from ..config import apply_preset
     from ..diagnosis.effects import TrialContext
     from ..diagnosis.engine import TrialTarget

@@ -11,6 +11,7 @@ import dataclasses
 import numpy as np
 
 from ..conditions import SolverConditions
+from ..curves import STANCE_THRESHOLD_N, contact_blocks
 from ..config import RunConfig
 from ..emg import ActivationDynamics, EMGMapping, channel_targets, emg_targets, pair_ties, read_emg
 from ..errors import ConfigError
@@ -111,7 +112,7 @@ def ties_for(cfg: RunConfig, trial, data_root=None):
     return ties
 
 
-def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre: float = 0.02,
+def stance_windows(cfg: RunConfig, data_root=None, threshold: float = STANCE_THRESHOLD_N, pre: float = 0.02,
                    post: float = 0.10) -> list[tuple[float, float]]:
     """Every complete stance of the analysed foot in the recording, as (start, end) windows padded
     like the reference run (20 ms before heel strike, 100 ms after toe-off), kept inside the
@@ -124,15 +125,11 @@ def stance_windows(cfg: RunConfig, data_root=None, threshold: float = 20.0, pre:
     grf = read_storage(config_path(cfg, t.grf, "trial.grf", data_root))
     kin = read_storage(config_path(cfg, t.coordinates, "trial.coordinates", data_root))
     fy = sum(grf.column(s.force_identifier + "y") for s in specs if s.applied_to_body.endswith("_" + cfg.trial.leg))
-    contact = np.asarray(fy) > threshold
-    edges = np.diff(contact.astype(int))
-    on, off = np.nonzero(edges == 1)[0] + 1, np.nonzero(edges == -1)[0] + 1
     windows = []
-    for s in on:
-        later = off[off > s]
-        if not later.size:
-            break
-        start, end = grf.time[s] - pre, grf.time[later[0] - 1] + post
+    for first, stop in contact_blocks(np.asarray(fy), threshold):
+        if first == 0 or stop == len(grf.time):  # cut by the recording: no heel strike or no toe-off
+            continue
+        start, end = grf.time[first] - pre, grf.time[stop - 1] + post
         if start >= kin.time[0] and end <= kin.time[-1]:
             windows.append((round(float(start), 4), round(float(end), 4)))
     return windows
