@@ -35,13 +35,13 @@ from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
 from .emg_modes import emg_assisted, emg_driven, emg_hybrid
 from .solve.variants import LengthTables
-from .specs import LENGTH_BOUNDS
+from .specs import ACTIVATION_C_SEARCH, ACTIVATION_SHAPE_RANGE, LENGTH_BOUNDS
 from .trial import PreparedTrial
 
 DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
 STRENGTH_BOUNDS = (0.5, 2.5)
-SHAPE_BOUNDS = (-3.0, 0.0)
-C_BOUNDS = (-0.95, -0.05)
+SHAPE_BOUNDS = ACTIVATION_SHAPE_RANGE
+C_BOUNDS = ACTIVATION_C_SEARCH
 
 
 @dataclass

@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
-from .specs import ExternalForceSpec
+from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, ExternalForceSpec,
+                    activation_c_ok, activation_shape_ok)
 
 Condition = Literal["unconstrained", "emg_constrained"]
 Sampler = Literal["iid", "mcmc", "replay", "tempering"]
@@ -205,10 +206,10 @@ class EMGSpec:
     electromechanical_delay_s: float = 0.0  # raw route: the envelope at t drives the muscle at t + delay
     tolerance: float = 0.02  # |a - emg| <= tolerance in the emg_constrained condition
     activation_dynamics: bool = False  # the EMG-informed HJCF paper, eqs. 1-2 on the EMG before synchronisation
-    c1: float = -0.5
-    c2: float = -0.5
-    shape: float = -0.1
-    delay_s: float = 0.0
+    c1: float = ACTIVATION_C1  # activation dynamics' parameters: emg.ActivationDynamics, defaults in specs
+    c2: float = ACTIVATION_C2
+    shape: float = ACTIVATION_SHAPE
+    delay_s: float = ACTIVATION_DELAY_S
     # EMG-assisted mode (the EMG-informed HJCF paper, eq. 5): weights of the moment error (per N.m^2), of the squared
     # activations and of the squared EMG deviation
     assisted_alpha: float = 1.0
@@ -614,9 +615,9 @@ RULES: tuple[Rule, ...] = (
          "\"auto\", a positive number of N.m or \"P%\" of the coordinate's ID peak"),
     Rule("emg.electromechanical_delay_s", _at_least(0), "a delay >= 0 s"),
     Rule("emg.channels", bool, "a non-empty list of muscle names", each=True),
-    Rule("emg.c1", lambda v: -1 < v < 1, "a coefficient in (-1, 1) (stable filter)"),
-    Rule("emg.c2", lambda v: -1 < v < 1, "a coefficient in (-1, 1) (stable filter)"),
-    Rule("emg.shape", lambda v: -3 <= v <= 0, "a shape factor A in [-3, 0]"),
+    Rule("emg.c1", activation_c_ok, "a coefficient in (-1, 1) (stable filter)"),
+    Rule("emg.c2", activation_c_ok, "a coefficient in (-1, 1) (stable filter)"),
+    Rule("emg.shape", activation_shape_ok, "a shape factor A in [-3, 0]"),
     Rule("emg.delay_s", _at_least(0), "a delay >= 0 s"),
     Rule("emg.assisted_alpha", _positive, "a positive weight"),
     Rule("emg.assisted_beta", _positive, "a positive weight"),

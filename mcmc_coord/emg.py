@@ -29,6 +29,8 @@ import numpy as np
 
 from .errors import ConfigError, DataFileError
 from .formats import Table, read_table
+from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, activation_c_ok,
+                    activation_shape_ok)
 
 if TYPE_CHECKING:
     pass
@@ -44,15 +46,15 @@ class ActivationDynamics:
     with alpha = (1 + C1)(1 + C2) (unit gain at steady state), C1, C2 in (-0.95, -0.05) and the
     shape factor A in (-3, 0) (A -> 0: linear)."""
 
-    c1: float = -0.5
-    c2: float = -0.5
-    shape: float = -0.1
-    delay_s: float = 0.0
+    c1: float = ACTIVATION_C1
+    c2: float = ACTIVATION_C2
+    shape: float = ACTIVATION_SHAPE
+    delay_s: float = ACTIVATION_DELAY_S
 
     def check(self) -> None:
-        if not (-1 < self.c1 < 1 and -1 < self.c2 < 1):
+        if not (activation_c_ok(self.c1) and activation_c_ok(self.c2)):
             raise ConfigError("activation dynamics need |C1| < 1 and |C2| < 1 (stable filter)")
-        if not (-3.0 <= self.shape <= 0.0):
+        if not activation_shape_ok(self.shape):
             raise ConfigError("activation shape factor A must be in [-3, 0]")
         if self.delay_s < 0:
             raise ConfigError("electromechanical delay must be >= 0")

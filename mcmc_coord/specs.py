@@ -19,6 +19,29 @@ from .digests import file_sha256, stable_hash
 #: tabulates (the EMG-informed HJCF paper, Table 1)
 LENGTH_BOUNDS = (0.85, 1.15)
 
+#: activation dynamics (the EMG-informed HJCF paper, eqs. 1-2): the defaults of
+#: ``emg.ActivationDynamics`` and of the configuration's [emg] c1, c2, shape, delay_s. Here, below
+#: both, so the configuration (L1) need not import the EMG core (L2) to share them.
+ACTIVATION_C1 = -0.5
+ACTIVATION_C2 = -0.5
+ACTIVATION_SHAPE = -0.1
+ACTIVATION_DELAY_S = 0.0
+#: valid C1, C2: the open interval of a stable recursive filter; valid A: the closed interval
+ACTIVATION_C_RANGE = (-1.0, 1.0)
+ACTIVATION_SHAPE_RANGE = (-3.0, 0.0)
+#: the C1, C2 box calibration searches (Lloyd and Besier 2003), inside ``ACTIVATION_C_RANGE``
+ACTIVATION_C_SEARCH = (-0.95, -0.05)
+
+
+def activation_c_ok(c: float) -> bool:
+    """C1 or C2 gives a stable filter."""
+    return ACTIVATION_C_RANGE[0] < c < ACTIVATION_C_RANGE[1]
+
+
+def activation_shape_ok(shape: float) -> bool:
+    """A valid non-linear shape factor A."""
+    return ACTIVATION_SHAPE_RANGE[0] <= shape <= ACTIVATION_SHAPE_RANGE[1]
+
 
 @dataclass(frozen=True)
 class ExternalForceSpec:

@@ -30,6 +30,34 @@ def test_activation_dynamics_by_hand():
     assert np.allclose(ActivationDynamics(shape=0.0).activation(u), u)
 
 
+def test_the_configuration_s_activation_dynamics_are_the_emg_core_s():
+    """One source of the activation-dynamics defaults and ranges: [emg] c1, c2, shape, delay_s
+    default to ``ActivationDynamics()``'s, the configuration refuses exactly the values
+    ``ActivationDynamics.check`` refuses, and calibration searches only valid filters.
+    Planted: EMGSpec.shape = -0.2 (first assert); the config's C rule as -1 <= v < 1 (second)."""
+    from mcmc_coord.calibration import C_BOUNDS, SHAPE_BOUNDS
+    from mcmc_coord.config import RULES, EMGSpec
+
+    spec, dyn = EMGSpec(), ActivationDynamics()
+    assert (spec.c1, spec.c2, spec.shape, spec.delay_s) == (dyn.c1, dyn.c2, dyn.shape, dyn.delay_s)
+    rule = {r.key: r.ok for r in RULES}
+
+    def valid(**kw) -> bool:
+        try:
+            ActivationDynamics(**kw).check()
+        except ConfigError:
+            return False
+        return True
+
+    for v in (-1.0, -0.999, 0.0, 0.999, 1.0, -3.0001, -3.0, -0.1, 1e-9):
+        assert rule["emg.c1"](v) == valid(c1=v) and rule["emg.c2"](v) == valid(c2=v), v
+        assert rule["emg.shape"](v) == valid(shape=v), v
+    for v in (-1e-9, 0.0, 0.04):
+        assert rule["emg.delay_s"](v) == valid(delay_s=v), v
+    corners = [dict(c1=c1, c2=c2, shape=a) for c1 in C_BOUNDS for c2 in C_BOUNDS for a in SHAPE_BOUNDS]
+    assert all(valid(**kw) for kw in corners)
+
+
 def test_targets_sync_clip_map_and_bounds():
     t = np.linspace(0, 1, 11)
     tab = table(t, vas=np.linspace(-0.1, 0.9, 11), sol=np.full(11, 0.3))
