@@ -16,7 +16,7 @@ from pathlib import Path
 from . import __version__
 from .config import CONDITIONS, TARGETS, RunConfig, load_config
 from .errors import ConfigError, McmcCoordError
-from .store import write_text_atomic
+from .store import plan_key, write_text_atomic
 
 
 def _positive_int(text: str) -> int:
@@ -224,7 +224,7 @@ def cmd_run(args) -> int:
     if print_job_script_if_dry_run(args):  # --dry-run: the job script, nothing prepared or submitted
         return 0
     out = Path(args.out or Path("runs") / cfg.name)
-    _BAR = progress = Progress(f"{cfg.trial.name}/{cfg.run.condition}", cfg.run.samples)
+    _BAR = progress = Progress(plan_key(cfg.trial.name, cfg.run.condition), cfg.run.samples)
     try:
         run = api.run(cfg, out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log,
                       verbose=args.verbose, progress=progress)

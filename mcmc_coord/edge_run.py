@@ -33,10 +33,10 @@ import numpy as np
 from .conditions import SolverConditions
 from .config import RunSpec
 from .errors import RunError
-from .runner import (ChunkSpec, RunSettings, chunk_specs, pending_chunks, plan, plan_differences, relative_record,
+from .runner import (ChunkSpec, RunSettings, chunk_specs, open_run_plan, pending_chunks, plan, relative_record,
                      emg_record, remove_stale_temporaries, write_chunk, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
-from .store import RunLayout, claim_run_folder, record_file, write_atomic, write_manifest
+from .store import ChunkKey, RunLayout, plan_key, record_file, write_atomic, write_manifest
 from .targets import TargetStatistic, resolve
 from .target_spec import parse_target
 from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
@@ -63,10 +63,6 @@ def make_replica_exchange(run: RunSpec, n_muscles: int, evaluate, blocks: Blocks
                               proposal=run.proposal, proposal_tilt=run.proposal_tilt, blocks=blocks)
     sampler.adapt_steps = int(round(run.adapt_fraction * sampler.steps_for(run.samples)))  # raises if not whole steps
     return sampler
-
-
-def chunk_key(trial_name: str, condition: str, index: int) -> str:
-    return f"{trial_name}/{condition}/{index:05d}"
 
 
 @dataclass
@@ -142,7 +138,7 @@ class ChunkBlocks:
         size = self.batch // self.pieces
         if rows[0] % size or rows.size % size:
             raise RunError(f"a block's rows {rows[0]}..{rows[-1]} are not whole chunks of {size}")
-        chunks = {chunk_key(self.trial_name, self.condition, t * self.pieces + p)
+        chunks = {ChunkKey(self.trial_name, self.condition, t * self.pieces + p).manifest_key
                   for t in range(first, last + 1) for p in range(rows[0] // size, (rows[-1] + 1) // size)}
         records = {k: r for k, r in self.manifest["chunks"].items() if k in chunks}
         return PieceSolver(str(self.run), self.condition, self.statistic, self.sampled, self.batch, self.pieces,
@@ -151,7 +147,7 @@ class ChunkBlocks:
     def finished(self, last: int, parts: list) -> None:
         for part in parts:
             for record in part.new:
-                self.manifest["chunks"][chunk_key(record["trial"], record["condition"], record["index"])] = record
+                self.manifest["chunks"][ChunkKey(record["trial"], record["condition"], record["index"]).manifest_key] = record
             self.solved += part.solved
             self.read_back += part.read_back
         if any(part.new for part in parts):
@@ -177,19 +173,12 @@ def open_plan(settings: RunSettings, sampler: RunSpec, trial, run: Path, info: d
     chunks of a different plan is refused. The weight vectors are the chain's (seed, settings,
     trial), not known before the run: the plan records that instead of their hash. ``emg_info``:
     an EMG-constrained run's EMG record (route, scales), in the plan as ``execute`` keeps it."""
-    manifest = claim_run_folder(run) or {}
     condition = sampler.condition
     this_plan = plan(settings, trial, np.zeros((sampler.samples, 0)), condition, info, conditions)
     this_plan["weights_sha256"] = "replica exchange: determined by seed, settings and trial"
     if emg_info is not None:
         this_plan["emg"] = emg_info
-    key = f"{trial.name}/{condition}"
-    plans = manifest.setdefault("plans", {})
-    old = plans.get(key)
-    if old is not None and old != this_plan and any(
-            (r["trial"], r["condition"]) == (trial.name, condition) for r in manifest.get("chunks", {}).values()):
-        raise RunError(f"{run} already holds a different {key} run (differs in: "
-                       f"{', '.join(plan_differences(old, this_plan))}); use another --out folder, or remove that one")
+    manifest = open_run_plan(run, trial.name, condition, this_plan, settings.config)
     other = next((r["condition"] for r in manifest.get("chunks", {}).values()
                   if r["trial"] == trial.name and r["condition"] != condition), None)
     if other is not None:  # the chain follows this condition's solutions: its weights, chunks and
@@ -197,9 +186,6 @@ def open_plan(settings: RunSettings, sampler: RunSpec, trial, run: Path, info: d
         raise RunError(f"{run} holds {trial.name} under condition {other}: a replica-exchange run of another "
                        f"condition draws other weight vectors than the ones the trial's conditions share; "
                        "give it another --out")
-    plans[key] = this_plan
-    manifest.setdefault("chunks", {})
-    manifest["config"] = settings.config
     return manifest
 
 
@@ -257,7 +243,7 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
         log(f"resumed: {evaluate.read_back} chunks read back from the folder, {evaluate.solved} solved")
     write_draws(out, trial.name, draws, manifest)
     record_file(out, manifest, write_states(out, trial.name, draws))
-    manifest["complete"] = {**manifest.get("complete", {}), f"{trial.name}/{run.condition}": True}
+    manifest["complete"] = {**manifest.get("complete", {}), plan_key(trial.name, run.condition): True}
     write_manifest(out, manifest)
     diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name,
                                  run_threshold(out, trial, run.condition, run.reserve_threshold)[0])

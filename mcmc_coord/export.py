@@ -41,7 +41,7 @@ from .atomic import atomic_output
 from .curves import joint_for, peak
 from .errors import ConfigError, DataFileError
 from .formats import exact_text, write_storage
-from .store import (check_run, chunk_records, pick_pair, read_chunk_file, read_manifest, read_results, read_weights,
+from .store import (check_run, chunk_records, pick_pair, plan_key, read_chunk_file, read_manifest, read_results, read_weights,
                     write_json_atomic)
 
 SAMPLE_NAMES = ("ref", "min-knee", "max-knee")
@@ -121,7 +121,7 @@ def knee_peaks(run: Path, trial: str, condition: str, info: dict) -> tuple[str, 
     frames = len(info["time"])
     if table.num_rows != samples.size * frames:
         raise DataFileError(f"{run}: {table.num_rows} rows for {samples.size} samples x {frames} frames of "
-                            f"{trial}/{condition}; is the run complete?")
+                            f"{plan_key(trial, condition)}; is the run complete?")
     curves = np.full((samples.size, frames), np.nan)
     curves[row, table["frame"].to_numpy()] = table[column].to_numpy()
     return knee, samples, peak(curves / info["body_weight_n"])
@@ -170,7 +170,7 @@ def sample_rows(run: Path, trial: str, condition: str, sample: int, frames: int)
     parts = [p.drop_columns([c for c in ("trial", "condition") if c in p.column_names]) for p in parts if p.num_rows]
     rows = pa.concat_tables(parts).sort_by("frame") if parts else None
     if rows is None or rows.num_rows != frames:
-        raise DataFileError(f"{run}: sample {sample} of {trial}/{condition} has "
+        raise DataFileError(f"{run}: sample {sample} of {plan_key(trial, condition)} has "
                             f"{0 if rows is None else rows.num_rows} rows, expected {frames} frames")
     return rows
 
@@ -433,7 +433,7 @@ def export_strategy(run: str | Path, sample: str | int = "ref", fmt: str = "sto"
     trial, condition = choose_pair(run, trial, condition)
     info = trial_info(run, trial)
     knee, samples, peaks = knee_peaks(run, trial, condition, info)
-    number, criterion = choose_sample(samples, peaks, wanted, f"{trial}/{condition}")
+    number, criterion = choose_sample(samples, peaks, wanted, plan_key(trial, condition))
     rows = sample_rows(run, trial, condition, number, len(info["time"]))
     config = (read_manifest(run) or {}).get("config", {})
     prefixes, notes = reaction_prefixes(info["joints"], config)

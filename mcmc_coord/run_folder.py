@@ -19,8 +19,8 @@ from pathlib import Path
 import pyarrow as pa
 
 from .errors import ConfigError, RunError
-from .store import (RunLayout, RunStatus, check_run, pick_pair, read_manifest, read_results, read_sampler_file,
-                    read_trial_info, read_weights, verify_run)
+from .store import (RunLayout, RunStatus, check_run, pick_pair, plan_key, read_manifest, read_results, read_sampler_file,
+                    read_trial_info, read_weights, split_plan_key, verify_run)
 
 
 @dataclass
@@ -52,7 +52,7 @@ class Run:
     @property
     def plans(self) -> list[tuple[str, str]]:
         """(trial, condition) pairs the folder holds."""
-        return sorted(tuple(k.split("/", 1)) for k in self.manifest.get("plans", {}))
+        return sorted(split_plan_key(k) for k in self.manifest.get("plans", {}))
 
     @property
     def trials(self) -> list[str]:
@@ -93,7 +93,7 @@ class Run:
         t, c = self._pick(trial, condition)
         path = self.layout.diagnostics(t, c)
         if not path.is_file():
-            raise RunError(f"{path} is missing: the run of {t}/{c} did not finish; run the same command again")
+            raise RunError(f"{path} is missing: the run of {plan_key(t, c)} did not finish; run the same command again")
         return json.loads(path.read_text())
 
     def bands(self, trial: str | None = None, condition: str | None = None):
@@ -129,7 +129,7 @@ class Run:
 
     def to_dict(self) -> dict:
         status = self.status()
-        return {"path": str(self.path), "plans": [f"{t}/{c}" for t, c in self.plans],
+        return {"path": str(self.path), "plans": [plan_key(t, c) for t, c in self.plans],
                 "incomplete": list(status.incomplete), "corrupt": list(status.corrupt),
                 "summary": self.summary.to_dict() if hasattr(self.summary, "to_dict") else None}
 

@@ -23,7 +23,7 @@ from .conditions import SolverConditions
 from .datasets import ensure_inside
 from .errors import PreparedTrialError, RunError
 from .solve import require_optimal, simulate
-from .store import (ChunkKey, RunLayout, claim_run_folder, read_chunk_file, record_file, result_table,
+from .store import (ChunkKey, RunLayout, claim_run_folder, plan_key, read_chunk_file, record_file, result_table,
                     verify_chunk, weights_table, write_atomic, write_json_atomic, write_manifest)
 from .trial import PreparedTrial
 
@@ -265,7 +265,7 @@ def refuse_other_weights(run: Path, manifest: dict, todo: list[ChunkSpec], trial
         if np.array_equal(table["sample"].to_numpy(), spec.samples) and stored.shape == spec.weights.shape \
                 and np.array_equal(stored, spec.weights):
             continue
-        old = manifest.get("plans", {}).get(f"{trial_name}/{rec['condition']}", {})
+        old = manifest.get("plans", {}).get(plan_key(trial_name, rec["condition"]), {})
         diff = [k for k in plan_differences(old, this_plan)
                 if k in WEIGHT_KEYS or (k.startswith("run.") and k != "run.condition")]
         raise RunError(f"{run} holds {trial_name} under condition {rec['condition']} with other weight vectors "
@@ -344,6 +344,30 @@ def remove_stale_temporaries(run: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def open_run_plan(run: Path, trial_name: str, condition: str, this_plan: dict, config: dict,
+                  grown: Callable[[dict], bool] = lambda old: False) -> dict:
+    """The manifest of the claimed run folder ``run`` (never another tool's folder, nor one with
+    links or stale chunks) with ``this_plan`` as the (trial, condition)'s plan and ``config`` as
+    the run's configuration table, in memory: the caller writes it. A different stored plan with
+    chunks is a ``RunError`` (never two settings in one folder), unless ``grown(old)`` says the new
+    plan only continues it (``grows``: its completion mark is dropped, its last chunk may be
+    redone). A plan that failed before its first chunk holds nothing: the new one replaces it."""
+    manifest = claim_run_folder(run) or {}
+    plans = manifest.setdefault("plans", {})
+    key = plan_key(trial_name, condition)
+    old = plans.get(key)
+    if old is not None and old != this_plan and any(
+            (r["trial"], r["condition"]) == (trial_name, condition) for r in manifest.get("chunks", {}).values()):
+        if not grown(old):
+            raise RunError(f"{run} already holds a different {key} run (differs in: "
+                           f"{', '.join(plan_differences(old, this_plan))}); use another --out folder, or remove that one")
+        manifest.setdefault("complete", {}).pop(key, None)
+    plans[key] = this_plan
+    manifest.setdefault("chunks", {})
+    manifest["config"] = config
+    return manifest
+
+
 def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
             conditions: SolverConditions | None = None, progress=None, extra_manifest: dict | None = None,
@@ -362,26 +386,12 @@ def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray
     emg_info = emg_record(emg_info)
     if emg_info is not None:  # the scales and EMG route of this (trial, condition), in its plan
         this_plan["emg"] = emg_info
-    manifest = claim_run_folder(run) or {}  # never another tool's folder, nor one with links or stale chunks
-    runs = manifest.setdefault("plans", {})
-    plan_key = f"{trial.name}/{condition}"
-    if plan_key in runs and runs[plan_key] != this_plan:
-        chunks_of_plan = [r for r in manifest.get("chunks", {}).values()
-                          if (r["trial"], r["condition"]) == (trial.name, condition)]
-        if chunks_of_plan and grows(runs[plan_key], this_plan, weights):
-            manifest.setdefault("complete", {}).pop(plan_key, None)  # a grown run's last chunk may be redone
-        elif chunks_of_plan:  # results exist: never mix two settings in one folder
-            diff = plan_differences(runs[plan_key], this_plan)
-            raise RunError(f"{run} already holds a different {plan_key} run (differs in: {', '.join(diff)}); "
-                           "use another --out folder, or remove that one")
-        # a plan that failed before its first chunk holds nothing: the corrected run replaces it
+    manifest = open_run_plan(run, trial.name, condition, this_plan, run_settings.config,
+                             grown=lambda old: grows(old, this_plan, weights))
     specs = chunk_specs(run, weights, condition, run_settings.chunk_size, conditions)
     todo = pending_chunks(run, manifest, specs, trial.name)
     refuse_other_weights(run, manifest, todo, trial.name, condition, this_plan)  # before anything is written
-    runs[plan_key] = this_plan
-    manifest.setdefault("chunks", {})
     manifest.update(extra_manifest or {})
-    manifest["config"] = run_settings.config
     write_manifest(run, manifest)  # first: from here on the folder is a run folder
     write_trial_info(run, trial, manifest, emg_info, condition)
     write_manifest(run, manifest)
@@ -392,12 +402,12 @@ def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray
         progress(finished, len(specs), weights.shape[0] * finished // max(len(specs), 1))
     for record in map_fn(compute_chunk, todo):
         record = relative_record(run, record)
-        manifest["chunks"][f"{record['trial']}/{record['condition']}/{record['index']:05d}"] = record
+        manifest["chunks"][ChunkKey(record["trial"], record["condition"], record["index"]).manifest_key] = record
         write_manifest(run, manifest)
         finished += 1
         if progress:
             progress(finished, len(specs), sum(r["samples"] for r in manifest["chunks"].values()
                                                if r["trial"] == trial.name and r["condition"] == condition))
-    manifest["complete"] = {**manifest.get("complete", {}), plan_key: True}
+    manifest["complete"] = {**manifest.get("complete", {}), plan_key(trial.name, condition): True}
     write_manifest(run, manifest)
     return manifest

@@ -102,11 +102,27 @@ class RunLayout:
         return Path(self.root) / "report.html"
 
 
+def plan_key(trial: str, condition: str) -> str:
+    """The manifest's key of one (trial, condition) run: of its plan and its completion mark."""
+    return f"{trial}/{condition}"
+
+
+def split_plan_key(key: str) -> tuple[str, str]:
+    """(trial, condition) of a ``plan_key`` (a condition has no "/", a trial name may)."""
+    trial, condition = key.split("/", 1)
+    return trial, condition
+
+
 @dataclass(frozen=True)
 class ChunkKey:
     trial: str
     condition: str
     index: int
+
+    @property
+    def manifest_key(self) -> str:
+        """The key of the chunk's record in the manifest's ``chunks``."""
+        return f"{plan_key(self.trial, self.condition)}/{self.index:05d}"
 
     def results_path(self, run: Path) -> Path:
         return RunLayout(run).results(self.trial, self.condition, self.index)
@@ -423,7 +439,7 @@ def verify_run(run: Path) -> RunStatus:
                 missing.append(str(path.relative_to(run)))
             elif not verify_chunk(path, rec[part]["rows"], rec[part]["sha256"]):
                 corrupt.append(str(path.relative_to(run)))
-        plan = plans.get(f"{rec['trial']}/{rec['condition']}")
+        plan = plans.get(plan_key(rec["trial"], rec["condition"]))
         if plan is not None:
             plan["verified"] += 1
     for plan in plans.values():
@@ -504,7 +520,7 @@ def _with_partitions(table: pa.Table, rec: dict, columns: list[str] | None) -> p
     if columns is not None:
         missing = [c for c in columns if c not in table.column_names]
         if missing:
-            raise RunError(f"result chunk {rec['trial']}/{rec['condition']}/{int(rec['index']):05d} has no "
+            raise RunError(f"result chunk {ChunkKey(rec['trial'], rec['condition'], int(rec['index'])).manifest_key} has no "
                            f"column(s) {', '.join(missing)}")
         table = table.select(columns)
     return table

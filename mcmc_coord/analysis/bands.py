@@ -177,9 +177,9 @@ def trial_info(run: Path, trial: str) -> dict:
 
 def run_trials(run: Path) -> list[str]:
     """The trials a run folder holds (its manifest's plans)."""
-    from ..store import read_manifest
+    from ..store import read_manifest, split_plan_key
 
-    return sorted({key.split("/", 1)[0] for key in (read_manifest(run) or {}).get("plans", {})})
+    return sorted({split_plan_key(key)[0] for key in (read_manifest(run) or {}).get("plans", {})})
 
 
 def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrained") -> Bands:

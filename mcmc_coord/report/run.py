@@ -13,7 +13,7 @@ from ..analysis.bands import load_bands, reserve_dependence, run_trials, summari
 from ..analysis.compare import compare_conditions
 from ..stats import describe
 from .html import STYLE, FigureFiles, figure_html, html_table, json_default
-from ..store import RunLayout, check_run, read_manifest, read_sampler_file, write_text_atomic
+from ..store import RunLayout, check_run, plan_key, read_manifest, read_sampler_file, split_plan_key, write_text_atomic
 
 
 
@@ -124,7 +124,7 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     plans = manifest.get("plans", {})
     by_trial: dict[str, list[str]] = {}
     for key in plans:
-        trial, condition = key.split("/", 1)
+        trial, condition = split_plan_key(key)
         if manifest.get("complete", {}).get(key):
             by_trial.setdefault(trial, []).append(condition)
     body = [f"<h1>mcmc_coord report: {html.escape(run.name)}</h1>"]
@@ -136,7 +136,7 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     body.append('<p class="note">Contact forces are resultants on the child body, in body weights; '
                 "stance is normalised to 101 points (vertical GRF of the analysed foot above 20 N); impulses are "
                 "areas under the normalised curves (BW x % stance). Reference = sample 0, all weights 1.</p>")
-    changed = sorted({k.split("/", 1)[0] for k, plan in manifest.get("plans", {}).items() if plan.get("effects")})
+    changed = sorted({split_plan_key(k)[0] for k, plan in manifest.get("plans", {}).items() if plan.get("effects")})
     if changed:  # from what the run applied, not from the trial's name
         body.append(f'<p class="note"><b>{html.escape(", ".join(changed))}: the model carries simulated changes '
                     "(e.g. literature strength losses); these are not measured subjects.</b></p>")
@@ -195,7 +195,7 @@ def cold_chain_trace(run: Path, trial: str, target_rung: int) -> np.ndarray:
 
 def _tempered(run: Path, trial: str, condition: str) -> bool:
     """Whether a (trial, condition)'s solutions are a tempered, biased sample (as ``sampler_section`` says)."""
-    sampler = read_manifest(run)["plans"][f"{trial}/{condition}"]["sampler"]
+    sampler = read_manifest(run)["plans"][plan_key(trial, condition)]["sampler"]
     return sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
 
 
@@ -206,7 +206,7 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
 
     from ..analysis.edges import edge_map, run_statistic, run_weights
 
-    sampler = read_manifest(run)["plans"][f"{trial}/{condition}"]["sampler"]
+    sampler = read_manifest(run)["plans"][plan_key(trial, condition)]["sampler"]
     tempered = sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
     target = sampler.get("target", "uniform") if tempered else "knee_impulse_high"
     name = sampler.get("target_name", target if isinstance(target, str) else json.dumps(target))

@@ -24,11 +24,11 @@ def unit_threshold(setting, cfg, per: dict, folder: Path | None = None) -> float
 
 def run_complete(out: Path, cfg: RunConfig) -> bool:
     """Whether ``out`` holds the complete run of ``cfg`` with its configured sample count."""
-    from ..store import read_manifest
+    from ..store import plan_key, read_manifest
     from .run import trial_label
 
     manifest = read_manifest(out) or {}
-    key = f"{trial_label(cfg)}/{cfg.run.condition}"
+    key = plan_key(trial_label(cfg), cfg.run.condition)
     return bool(manifest.get("complete", {}).get(key)) and manifest["plans"][key]["samples"] == cfg.run.samples
 
 
