@@ -130,7 +130,9 @@ def uhlrich(samples: int, out_dir: Path) -> dict:
     trial_name = "walking_baseline1"
     u = _leg_max(out_dir, trial_name, "unconstrained")
     limit = max(2.0, 1.1 * float(u.max()))  # feasibility's "auto" threshold
-    scales = json.loads((out_dir / "emg" / f"{trial_name}-scales.json").read_text())
+    from mcmc_coord.store import RunLayout
+
+    scales = json.loads(RunLayout(out_dir).emg_scales(trial_name).read_text())
     bu = load_bands(out_dir, trial_name, "unconstrained")
     fitted = _condition_numbers(bu, load_bands(out_dir, trial_name, "emg_constrained"),
                                 u, _leg_max(out_dir, trial_name, "emg_constrained"), limit)

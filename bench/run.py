@@ -195,7 +195,9 @@ def _timed_run(samples: int, workers: int, out: Path) -> dict:
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr)
-    manifest = json.loads((out / "manifest.json").read_text())
+    from mcmc_coord.store import RunLayout
+
+    manifest = json.loads(RunLayout(out).manifest.read_text())
     size = sum(p.stat().st_size for p in out.rglob("*.parquet"))
     return {"samples": samples, "workers": workers, "wall_s": round(wall, 2), "chunks": len(manifest["chunks"]),
             "samples_per_s": round(samples / wall, 1), "parquet_mib": round(size / 2**20, 1)}

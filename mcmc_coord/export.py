@@ -41,7 +41,7 @@ from .atomic import atomic_output
 from .curves import joint_for, peak
 from .errors import ConfigError, DataFileError
 from .formats import exact_text, write_storage
-from .store import (check_run, chunk_records, pick_pair, plan_key, read_chunk_file, read_manifest, read_results, read_weights,
+from .store import (RunLayout, check_run, chunk_records, pick_pair, plan_key, read_chunk_file, read_manifest, read_results, read_weights,
                     write_json_atomic)
 
 SAMPLE_NAMES = ("ref", "min-knee", "max-knee")
@@ -102,7 +102,7 @@ def choose_pair(run: Path, trial: str | None, condition: str | None) -> tuple[st
     """The one (trial, condition) the arguments leave; ConfigError listing the choices otherwise."""
     pairs = run_pairs(run)
     if not pairs:
-        raise ConfigError(f"{run} holds no results (no {Path(run) / 'results'}/trial=*/condition=*/chunk-*.parquet); "
+        raise ConfigError(f"{run} holds no results (no {RunLayout(run).chunk_folders[0]}/trial=*/condition=*/chunk-*.parquet); "
                           "is it a run folder?")
     return pick_pair(pairs, trial, condition, run, lambda t, c: f"--trial {t} --condition {c}")
 

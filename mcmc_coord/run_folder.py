@@ -120,7 +120,7 @@ class Run:
         """One strategy as OpenSim/CSV/MATLAB files (``export.export_strategy``)."""
         from .export import export_strategy
 
-        return export_strategy(self.path, sample, fmt, out or self.path / "exports", trial, condition)
+        return export_strategy(self.path, sample, fmt, out or self.layout.exports, trial, condition)
 
     def _only_trial(self) -> str:
         if len(self.trials) != 1:

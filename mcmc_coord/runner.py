@@ -340,7 +340,7 @@ def emg_record(emg_info: dict | None) -> dict | None:
 
 def remove_stale_temporaries(run: Path) -> None:
     """Temporary files of a killed run (never valid results: they were not renamed)."""
-    for tmp in list(run.glob("results/**/.chunk-*.tmp")) + list(run.glob("weights/**/.chunk-*.tmp")):
+    for tmp in [t for folder in RunLayout(run).chunk_folders for t in folder.glob("**/.chunk-*.tmp")]:
         tmp.unlink(missing_ok=True)
 
 
@@ -380,7 +380,8 @@ def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray
     (default: in this process); a distributed executor finds the trial already on its workers.
     """
     run = Path(run)
-    ensure_inside(run / "trials", run / "trials" / trial.name / condition, "trial/condition name")  # all paths below
+    trials = RunLayout(run).trials
+    ensure_inside(trials, trials / trial.name / condition, "trial/condition name")  # all paths below
     conditions = conditions or SolverConditions(run_settings.report, run_settings.reserve_weight)
     this_plan = plan(run_settings, trial, weights, condition, sampler_info, conditions)
     emg_info = emg_record(emg_info)

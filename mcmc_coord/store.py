@@ -7,6 +7,7 @@ Layout of a run folder ``RUN`` (``RunLayout``, the one place these paths are bui
     RUN/weights/trial=<trial>/chunk-00000.parquet                    one row per sample
     RUN/trials/<trial>.json                                          time, GRF, body weight, names
     RUN/sampler/trial=<trial>/draws.parquet                          Markov-chain provenance
+    RUN/emg/<trial>-scales.json                                      fitted EMG scales (EMG-constrained runs)
     RUN/diagnostics/<trial>-<cond>.json                              ESS, R-hat, reserves, band width
     RUN/report.html, RUN/report.json, RUN/figures/                   written by ``report.build``
 
@@ -74,14 +75,28 @@ class RunLayout:
     def manifest(self) -> Path:
         return Path(self.root) / MANIFEST
 
+    @property
+    def chunk_folders(self) -> tuple[Path, Path]:
+        """The folders of the result and of the weight chunks."""
+        return Path(self.root) / "results", Path(self.root) / "weights"
+
     def results(self, trial: str, condition: str, index: int) -> Path:
-        return Path(self.root) / "results" / f"trial={trial}" / f"condition={condition}" / f"chunk-{index:05d}.parquet"
+        return self.chunk_folders[0] / f"trial={trial}" / f"condition={condition}" / f"chunk-{index:05d}.parquet"
 
     def weights(self, trial: str, index: int) -> Path:
-        return Path(self.root) / "weights" / f"trial={trial}" / f"chunk-{index:05d}.parquet"
+        return self.chunk_folders[1] / f"trial={trial}" / f"chunk-{index:05d}.parquet"
+
+    @property
+    def trials(self) -> Path:
+        """The folder of the trials' information files."""
+        return Path(self.root) / "trials"
 
     def trial_info(self, trial: str) -> Path:
-        return Path(self.root) / "trials" / f"{trial}.json"
+        return self.trials / f"{trial}.json"
+
+    def emg_scales(self, trial: str) -> Path:
+        """A trial's fitted EMG amplitude scales (``workflows.emg_scales``)."""
+        return Path(self.root) / "emg" / f"{trial}-scales.json"
 
     def draws(self, trial: str) -> Path:
         return Path(self.root) / "sampler" / f"trial={trial}" / "draws.parquet"
@@ -100,6 +115,11 @@ class RunLayout:
     @property
     def report(self) -> Path:
         return Path(self.root) / "report.html"
+
+    @property
+    def exports(self) -> Path:
+        """Where ``Run.export`` writes by default."""
+        return Path(self.root) / "exports"
 
 
 def plan_key(trial: str, condition: str) -> str:
@@ -233,7 +253,7 @@ def _looks_like_ours(manifest: dict) -> bool:
 def read_manifest(run: Path) -> dict | None:
     """The run folder's manifest; None when there is none. A manifest without this package's
     format marker, of a newer format version, damaged, or a symbolic link is a ``RunError``."""
-    path = Path(run) / MANIFEST
+    path = RunLayout(run).manifest
     if path.is_symlink():
         raise RunError(f"{path} is a symbolic link; a run folder's files are never followed elsewhere")
     if not path.is_file():
@@ -333,7 +353,7 @@ def write_json_atomic(path: Path, obj) -> Path:
 
 
 def write_manifest(run: Path, manifest: dict) -> None:
-    write_json_atomic(Path(run) / MANIFEST, {"format": FORMAT, **manifest,
+    write_json_atomic(RunLayout(run).manifest, {"format": FORMAT, **manifest,
                                              "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
 
 
@@ -533,7 +553,7 @@ def read_results(run: Path, columns: list[str] | None = None, trial: str | None 
     ``trial`` and ``condition`` come from the partitions, as string columns."""
     recs = chunk_records(run, trial, condition)
     if not recs:
-        raise FileNotFoundError(f"no result chunks under {Path(run) / 'results'} for trial={trial} condition={condition}")
+        raise FileNotFoundError(f"no result chunks under {RunLayout(run).chunk_folders[0]} for trial={trial} condition={condition}")
     return pa.concat_tables([_with_partitions(read_chunk_file(run, r, "results"), r, columns) for r in recs])
 
 
@@ -546,5 +566,5 @@ def read_weights(run: Path, trial: str | None = None) -> pa.Table:
             seen.add((r["trial"], int(r["index"])))
             recs.append(r)
     if not recs:
-        raise FileNotFoundError(f"no weight chunks under {Path(run) / 'weights'}")
+        raise FileNotFoundError(f"no weight chunks under {RunLayout(run).chunk_folders[1]}")
     return pa.concat_tables([read_chunk_file(run, r, "weights") for r in recs])

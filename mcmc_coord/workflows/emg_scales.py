@@ -110,9 +110,9 @@ def fit_config_scales(cfg, trial, cache=None, data_root=None, log=print) -> dict
 
 def scales_path(run_folder, trial_name: str):
     """Where a run folder keeps a trial's fitted scales."""
-    from pathlib import Path
+    from ..store import RunLayout
 
-    return Path(run_folder) / "emg" / f"{trial_name}-scales.json"
+    return RunLayout(run_folder).emg_scales(trial_name)
 
 
 def resolve_scales(cfg, trial, run_folder=None, cache=None, data_root=None, log=print):
