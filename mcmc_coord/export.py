@@ -102,7 +102,7 @@ def choose_pair(run: Path, trial: str | None, condition: str | None) -> tuple[st
     """The one (trial, condition) the arguments leave; ConfigError listing the choices otherwise."""
     pairs = run_pairs(run)
     if not pairs:
-        raise ConfigError(f"{run} holds no results (no {RunLayout(run).chunk_folders[0]}/trial=*/condition=*/chunk-*.parquet); "
+        raise ConfigError(f"{run} holds no results (no {RunLayout(run).results_folder}/trial=*/condition=*/chunk-*.parquet); "
                           "is it a run folder?")
     return pick_pair(pairs, trial, condition, run, lambda t, c: f"--trial {t} --condition {c}")
 

@@ -340,7 +340,8 @@ def emg_record(emg_info: dict | None) -> dict | None:
 
 def remove_stale_temporaries(run: Path) -> None:
     """Temporary files of a killed run (never valid results: they were not renamed)."""
-    for tmp in [t for folder in RunLayout(run).chunk_folders for t in folder.glob("**/.chunk-*.tmp")]:
+    layout = RunLayout(run)
+    for tmp in list(layout.results_folder.glob("**/.chunk-*.tmp")) + list(layout.weights_folder.glob("**/.chunk-*.tmp")):
         tmp.unlink(missing_ok=True)
 
 

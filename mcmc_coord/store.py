@@ -76,15 +76,18 @@ class RunLayout:
         return Path(self.root) / MANIFEST
 
     @property
-    def chunk_folders(self) -> tuple[Path, Path]:
-        """The folders of the result and of the weight chunks."""
-        return Path(self.root) / "results", Path(self.root) / "weights"
+    def results_folder(self) -> Path:
+        return Path(self.root) / "results"
+
+    @property
+    def weights_folder(self) -> Path:
+        return Path(self.root) / "weights"
 
     def results(self, trial: str, condition: str, index: int) -> Path:
-        return self.chunk_folders[0] / f"trial={trial}" / f"condition={condition}" / f"chunk-{index:05d}.parquet"
+        return self.results_folder / f"trial={trial}" / f"condition={condition}" / f"chunk-{index:05d}.parquet"
 
     def weights(self, trial: str, index: int) -> Path:
-        return self.chunk_folders[1] / f"trial={trial}" / f"chunk-{index:05d}.parquet"
+        return self.weights_folder / f"trial={trial}" / f"chunk-{index:05d}.parquet"
 
     @property
     def trials(self) -> Path:
@@ -553,7 +556,7 @@ def read_results(run: Path, columns: list[str] | None = None, trial: str | None 
     ``trial`` and ``condition`` come from the partitions, as string columns."""
     recs = chunk_records(run, trial, condition)
     if not recs:
-        raise FileNotFoundError(f"no result chunks under {RunLayout(run).chunk_folders[0]} for trial={trial} condition={condition}")
+        raise FileNotFoundError(f"no result chunks under {RunLayout(run).results_folder} for trial={trial} condition={condition}")
     return pa.concat_tables([_with_partitions(read_chunk_file(run, r, "results"), r, columns) for r in recs])
 
 
@@ -566,5 +569,5 @@ def read_weights(run: Path, trial: str | None = None) -> pa.Table:
             seen.add((r["trial"], int(r["index"])))
             recs.append(r)
     if not recs:
-        raise FileNotFoundError(f"no weight chunks under {RunLayout(run).chunk_folders[1]}")
+        raise FileNotFoundError(f"no weight chunks under {RunLayout(run).weights_folder}")
     return pa.concat_tables([read_chunk_file(run, r, "weights") for r in recs])
