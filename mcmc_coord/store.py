@@ -7,6 +7,7 @@ Layout of a run folder ``RUN`` (``RunLayout``, the one place these paths are bui
     RUN/weights/trial=<trial>/chunk-00000.parquet                    one row per sample
     RUN/trials/<trial>.json                                          time, GRF, body weight, names
     RUN/sampler/trial=<trial>/draws.parquet                          Markov-chain provenance
+    RUN/emg/<trial>-scales.json                                      fitted EMG scales (EMG-constrained runs)
     RUN/diagnostics/<trial>-<cond>.json                              ESS, R-hat, reserves, band width
     RUN/report.html, RUN/report.json, RUN/figures/                   written by ``report.build``
 
@@ -74,14 +75,31 @@ class RunLayout:
     def manifest(self) -> Path:
         return Path(self.root) / MANIFEST
 
+    @property
+    def results_folder(self) -> Path:
+        return Path(self.root) / "results"
+
+    @property
+    def weights_folder(self) -> Path:
+        return Path(self.root) / "weights"
+
     def results(self, trial: str, condition: str, index: int) -> Path:
-        return Path(self.root) / "results" / f"trial={trial}" / f"condition={condition}" / f"chunk-{index:05d}.parquet"
+        return self.results_folder / f"trial={trial}" / f"condition={condition}" / f"chunk-{index:05d}.parquet"
 
     def weights(self, trial: str, index: int) -> Path:
-        return Path(self.root) / "weights" / f"trial={trial}" / f"chunk-{index:05d}.parquet"
+        return self.weights_folder / f"trial={trial}" / f"chunk-{index:05d}.parquet"
+
+    @property
+    def trials(self) -> Path:
+        """The folder of the trials' information files."""
+        return Path(self.root) / "trials"
 
     def trial_info(self, trial: str) -> Path:
-        return Path(self.root) / "trials" / f"{trial}.json"
+        return self.trials / f"{trial}.json"
+
+    def emg_scales(self, trial: str) -> Path:
+        """A trial's fitted EMG amplitude scales (``workflows.emg_scales``)."""
+        return Path(self.root) / "emg" / f"{trial}-scales.json"
 
     def draws(self, trial: str) -> Path:
         return Path(self.root) / "sampler" / f"trial={trial}" / "draws.parquet"
@@ -101,12 +119,33 @@ class RunLayout:
     def report(self) -> Path:
         return Path(self.root) / "report.html"
 
+    @property
+    def exports(self) -> Path:
+        """Where ``Run.export`` writes by default."""
+        return Path(self.root) / "exports"
+
+
+def plan_key(trial: str, condition: str) -> str:
+    """The manifest's key of one (trial, condition) run: of its plan and its completion mark."""
+    return f"{trial}/{condition}"
+
+
+def split_plan_key(key: str) -> tuple[str, str]:
+    """(trial, condition) of a ``plan_key`` (a condition has no "/", a trial name may)."""
+    trial, condition = key.split("/", 1)
+    return trial, condition
+
 
 @dataclass(frozen=True)
 class ChunkKey:
     trial: str
     condition: str
     index: int
+
+    @property
+    def manifest_key(self) -> str:
+        """The key of the chunk's record in the manifest's ``chunks``."""
+        return f"{plan_key(self.trial, self.condition)}/{self.index:05d}"
 
     def results_path(self, run: Path) -> Path:
         return RunLayout(run).results(self.trial, self.condition, self.index)
@@ -217,7 +256,7 @@ def _looks_like_ours(manifest: dict) -> bool:
 def read_manifest(run: Path) -> dict | None:
     """The run folder's manifest; None when there is none. A manifest without this package's
     format marker, of a newer format version, damaged, or a symbolic link is a ``RunError``."""
-    path = Path(run) / MANIFEST
+    path = RunLayout(run).manifest
     if path.is_symlink():
         raise RunError(f"{path} is a symbolic link; a run folder's files are never followed elsewhere")
     if not path.is_file():
@@ -317,7 +356,7 @@ def write_json_atomic(path: Path, obj) -> Path:
 
 
 def write_manifest(run: Path, manifest: dict) -> None:
-    write_json_atomic(Path(run) / MANIFEST, {"format": FORMAT, **manifest,
+    write_json_atomic(RunLayout(run).manifest, {"format": FORMAT, **manifest,
                                              "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
 
 
@@ -423,7 +462,7 @@ def verify_run(run: Path) -> RunStatus:
                 missing.append(str(path.relative_to(run)))
             elif not verify_chunk(path, rec[part]["rows"], rec[part]["sha256"]):
                 corrupt.append(str(path.relative_to(run)))
-        plan = plans.get(f"{rec['trial']}/{rec['condition']}")
+        plan = plans.get(plan_key(rec["trial"], rec["condition"]))
         if plan is not None:
             plan["verified"] += 1
     for plan in plans.values():
@@ -504,7 +543,7 @@ def _with_partitions(table: pa.Table, rec: dict, columns: list[str] | None) -> p
     if columns is not None:
         missing = [c for c in columns if c not in table.column_names]
         if missing:
-            raise RunError(f"result chunk {rec['trial']}/{rec['condition']}/{int(rec['index']):05d} has no "
+            raise RunError(f"result chunk {ChunkKey(rec['trial'], rec['condition'], int(rec['index'])).manifest_key} has no "
                            f"column(s) {', '.join(missing)}")
         table = table.select(columns)
     return table
@@ -517,7 +556,7 @@ def read_results(run: Path, columns: list[str] | None = None, trial: str | None 
     ``trial`` and ``condition`` come from the partitions, as string columns."""
     recs = chunk_records(run, trial, condition)
     if not recs:
-        raise FileNotFoundError(f"no result chunks under {Path(run) / 'results'} for trial={trial} condition={condition}")
+        raise FileNotFoundError(f"no result chunks under {RunLayout(run).results_folder} for trial={trial} condition={condition}")
     return pa.concat_tables([_with_partitions(read_chunk_file(run, r, "results"), r, columns) for r in recs])
 
 
@@ -530,5 +569,5 @@ def read_weights(run: Path, trial: str | None = None) -> pa.Table:
             seen.add((r["trial"], int(r["index"])))
             recs.append(r)
     if not recs:
-        raise FileNotFoundError(f"no weight chunks under {Path(run) / 'weights'}")
+        raise FileNotFoundError(f"no weight chunks under {RunLayout(run).weights_folder}")
     return pa.concat_tables([read_chunk_file(run, r, "weights") for r in recs])
