@@ -816,3 +816,25 @@ def test_prepare_names_a_bad_model_file_before_opensim_reads_it(model, tmp_path,
     err = one_line_exit_2(capsys, ["prepare", str(cfg), "--cache", str(tmp_path / "cache")])
     assert "model.osim: not a valid OpenSim model file" in err
     assert not list((tmp_path / "cache").rglob("*.npz"))
+
+
+def test_a_report_of_conditions_with_different_sample_counts_is_written(tmp_path):
+    """A folder holding 24 unconstrained and 16 EMG-constrained solutions of one trial (the
+    second condition run with fewer samples: they share the first 16 weight vectors) gets its
+    report, and each condition's edges come from its own samples. Planted bug (the old code): the
+    trial's 24 weight vectors matched against the 16 values, an IndexError traceback."""
+    import json
+
+    from mcmc_coord.report.run import build
+
+    trial = six_joint_trial()
+    settings = run_settings(config_from_dict(synthetic_raw(), "synthetic"))
+    execute(settings, trial, weights_for(trial, 3 * CHUNK), tmp_path, condition="unconstrained",
+            sampler_info={"name": "iid"})
+    execute(settings, trial, weights_for(trial, 2 * CHUNK), tmp_path, condition="emg_constrained",
+            sampler_info={"name": "iid"})
+    page = build(tmp_path)
+    numbers = json.loads(page.with_suffix(".json").read_text())
+    edges = {c: numbers[trial.name][c]["edges"] for c in ("unconstrained", "emg_constrained")}
+    assert (edges["unconstrained"]["distinct_vectors"], edges["emg_constrained"]["distinct_vectors"]) == (3 * CHUNK,
+                                                                                                      2 * CHUNK)

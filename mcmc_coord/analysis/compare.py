@@ -18,8 +18,14 @@ def compare_conditions(unconstrained: Bands, constrained: Bands, reserve_thresho
     """Unconstrained vs EMG-constrained bands of the same weight vectors: band width ratios, RAD between the GRF peaks, Wilcoxon signed-rank.
 
     ``reserve_threshold`` (N.m): also report the ratios without the weight vectors whose
-    analysed-leg reserves exceed it in either condition (``reserve_filter``; pairs stay paired)."""
+    analysed-leg reserves exceed it in either condition (``reserve_filter``; pairs stay paired).
+    Conditions run with different sample counts are compared on the weight vectors both solved
+    (a trial's conditions share them sample by sample); the output says how many each holds."""
+    held = {"unconstrained": int(unconstrained.samples.size), "emg_constrained": int(constrained.samples.size)}
+    unconstrained, constrained = paired_bands(unconstrained, constrained)
     out = _compare(unconstrained, constrained)
+    if len(set(held.values())) > 1:
+        out["samples_held"] = held
     if reserve_threshold is not None:
         from .bands import reserve_flags
 
@@ -51,6 +57,18 @@ def _subset(b: Bands, keep: np.ndarray) -> Bands:
     return dataclasses.replace(b, samples=b.samples[keep], curves={k: v[keep] for k, v in b.curves.items()},
                                weights=b.weights[keep], muscle_impulse={k: v[keep] for k, v in b.muscle_impulse.items()},
                                reserve=None if b.reserve is None else b.reserve[keep])
+
+
+def paired_bands(unconstrained: Bands, constrained: Bands) -> tuple[Bands, Bands]:
+    """The two conditions' solutions of the weight vectors both hold, in sample order."""
+    if np.array_equal(unconstrained.samples, constrained.samples):
+        return unconstrained, constrained
+    common = np.intersect1d(unconstrained.samples, constrained.samples)
+    u = _subset(unconstrained, np.isin(unconstrained.samples, common))
+    c = _subset(constrained, np.isin(constrained.samples, common))
+    if common.size < 2 or not np.array_equal(u.weights, c.weights):
+        raise ValueError("the two conditions hold different samples; run both with the same seed and sampler")
+    return u, c
 
 
 def _compare(unconstrained: Bands, constrained: Bands) -> dict:

@@ -53,7 +53,10 @@ def run_weights(run: Path, trial: str) -> tuple[np.ndarray, tuple[str, ...]]:
 
 def edge_map(values: np.ndarray, weights: np.ndarray, names: tuple[str, ...], levels=(1.0, 10.0, 100.0),
              top: float = 0.01) -> dict:
-    """Extremes and the level shares of each muscle among the best ``top`` of distinct vectors."""
+    """Extremes and the level shares of each muscle among the best ``top`` of distinct vectors;
+    ``values`` (S,) and ``weights`` (S, m) in the same sample order."""
+    if values.shape[0] != weights.shape[0]:
+        raise ValueError(f"{values.shape[0]} values for {weights.shape[0]} weight vectors")
     unique, first = np.unique(weights, axis=0, return_index=True)  # a vector solved twice counts once
     vals = values[first]
     n_top = max(1, int(round(top * vals.size)))

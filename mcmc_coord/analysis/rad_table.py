@@ -13,12 +13,13 @@ from __future__ import annotations
 import numpy as np
 
 from .bands import KNEE_MUSCLES, Bands, relative_area_difference
-from .compare import compare_conditions
+from .compare import compare_conditions, paired_bands
 
 
 def table1(unconstrained: Bands, constrained: Bands) -> dict:
     """Table 1 of the seed on one subject's two conditions (rows: the same weight vectors)."""
     out = compare_conditions(unconstrained, constrained)
+    unconstrained, constrained = paired_bands(unconstrained, constrained)
     i1, i2 = unconstrained.peaks
     rad = relative_area_difference(unconstrained.curves["knee"], constrained.curves["knee"], (i1, i2))
     out["rad_knee_pct"]["median"] = float(np.median(rad))

@@ -216,6 +216,9 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
     over = f"{unit}, over the window" if unit == "BW s" else unit  # not the page's BW x % stance
     weights, names = run_weights(run, trial)
     values = run_statistic(run, trial, condition, target)
+    # a trial's conditions share their weight vectors sample by sample; one run with fewer
+    # samples than another solved the first of them
+    weights = weights[: values.size]
     edges = {"statistic": name, "sampler": sampler.get("name"), **edge_map(values, weights, names)}
     parts = []
     if tempered:
