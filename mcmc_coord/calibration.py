@@ -253,8 +253,6 @@ class CalibrationReport:
                 "jcf_joint": self.jcf_joint, "baseline": self.baseline, "statistics": self.statistics}
 
 
-
-
 def held_out_metrics(before: list[PreparedTrial], after: list[PreparedTrial], table, mapping,
                       result: CalibrationResult, before_dyn: ActivationDynamics | None = None,
                       configured: ActivationDynamics | None = None, kw: dict | None = None) -> dict:
@@ -308,11 +306,3 @@ def held_out_statistics(held_out: dict, jcf_joint: str, leg: str) -> dict:
             [[get(held_out[s][m][cal]) for cal in ("before", "after")] for s in strides], ("uncalibrated", "calibrated"),
             units=units) for m in MODES}
     return out
-
-
-
-
-
-
-
-

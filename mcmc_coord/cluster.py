@@ -675,4 +675,3 @@ if __name__ == "__main__":  # `python -m mcmc_coord.cluster prologue`: for worke
     if sys.argv[1:] != ["prologue"]:
         sys.exit("usage: python -m mcmc_coord.cluster prologue")
     print("\n".join(JOB_PROLOGUE))
-

@@ -33,15 +33,3 @@ class SolverConditions:
         strength = None if self.strength is None else np.broadcast_to(self.strength, np.shape(weights))
         return SOProblem(weights, bounds=self.bounds, reserve_weight=self.reserve_weight, report=self.report,
                          ties=self.ties, contact=self.contact, strength=strength)
-
-
-
-
-
-
-
-
-
-
-
-

@@ -817,4 +817,3 @@ def apply_preset(cfg: RunConfig, preset: str | None) -> RunConfig:
                               trial=dataclasses.replace(cfg.trial, **changes.get("trial", {})))
     validate(out)
     return out
-

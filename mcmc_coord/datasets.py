@@ -63,7 +63,6 @@ def how_to_get(names: list[str] | None = None) -> str:
             f"MCMC_COORD_DATA to a folder that holds {'/, '.join(names) + '/' if names else 'the datasets'}")
 
 
-
 @dataclass(frozen=True)
 class SourceFile:
     """One file of a dataset: its path upstream, its path in the dataset folder, its SHA-256."""
@@ -240,10 +239,6 @@ def fetch(names: list[str] | None = None, root: Path | None = None, log=print, d
 
 
 # --- a configuration's files ------------------------------------------------------------
-
-
-
-
 
 
 if __name__ == "__main__":  # pragma: no cover - `python -m mcmc_coord.datasets`

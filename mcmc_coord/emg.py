@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,8 +31,6 @@ from .formats import Table, read_table
 from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, activation_c_ok,
                     activation_shape_ok)
 
-if TYPE_CHECKING:
-    pass
 
 
 @dataclass(frozen=True)
@@ -226,21 +223,6 @@ def tracking_bounds(targets: EMGTargets, tolerance: float = 0.02) -> tuple[np.nd
     return lb, ub
 
 
-# --- a configuration's EMG (the files it names, before and after prepare) --------------------
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 # --- pair constraints (the published MATLAB implementation's emgRatioPairs / equalMuscles) ----
 
 
@@ -283,5 +265,3 @@ def pair_ties(ratio_pairs, equal_pairs, muscles: tuple[str, ...], emg_values: np
     first = np.array([index[p[0]] for p in pairs])
     second = np.array([index[p[1]] for p in pairs])
     return Ties(first, second, ratio, tuple(f"{p[0]}={p[2]}*{p[1]}" for p in pairs))
-
-

@@ -188,5 +188,3 @@ class ModesReport:
 
     def to_dict(self) -> dict:
         return {"trial": self.trial, "modes": self.metrics}
-
-

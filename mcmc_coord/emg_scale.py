@@ -206,23 +206,9 @@ def fit_scales(channels: tuple[str, ...], windows: list[CalibrationFrames], sett
 # --- a configuration's scales (the edge: prepare, EMG files, the run folder) --------------------
 
 
-
-
-
-
-
-
 def leg_reserve_max(trial, sol) -> float:
     """The analysed leg's largest |reserve actuation| (N.m) over every frame and sample of ``sol``."""
     from .feasibility import leg_coordinates
 
     leg = leg_coordinates(trial.coordinates, trial.leg)
     return float(np.abs(sol.reserve_actuation[..., leg]).max()) if leg else 0.0
-
-
-
-
-
-
-
-

@@ -18,7 +18,6 @@ from .errors import DataFileError
 from .specs import ExternalForceSpec
 
 
-
 @dataclass(frozen=True)
 class Table:
     """A time series table: ``data[:, j]`` is column ``labels[j]`` sampled at ``time``."""

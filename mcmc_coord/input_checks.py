@@ -94,5 +94,3 @@ def external_loads_datafile(path: Path) -> str | None:
     except (ET.ParseError, UnicodeDecodeError) as exc:
         raise DataFileError(f"{path}: not a valid ExternalLoads XML file ({exc})") from None
     return node.text.strip() if node is not None and node.text and node.text.strip() else None
-
-

@@ -28,7 +28,6 @@ from .store import (ChunkKey, RunLayout, claim_run_folder, plan_key, read_chunk_
 from .trial import PreparedTrial
 
 
-
 @dataclass(frozen=True)
 class ChunkSpec:
     """One chunk of a run: its samples and weights, and the run's solver conditions (report mode,

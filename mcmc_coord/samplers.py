@@ -16,15 +16,12 @@ from .formats import DataFileError, csv_numbers, read_mat
 from .trial import leg_muscles  # noqa: F401  (the samplers' muscles: one leg)
 
 
-
 def expand_weights(muscles: tuple[str, ...], sampled: tuple[str, ...], leg_weights: np.ndarray) -> np.ndarray:
     """(S, len(sampled)) weights of the sampled muscles -> (S, M) for every model muscle (1 elsewhere)."""
     index = {m: i for i, m in enumerate(muscles)}
     out = np.ones((leg_weights.shape[0], len(muscles)))
     out[:, [index[m] for m in sampled]] = leg_weights
     return out
-
-
 
 
 @dataclass

@@ -21,7 +21,3 @@ def window_rows(time: np.ndarray, start: float, end: float, source: str, stride:
     if last - first < 1:
         raise PrepareError(f"window {start}-{end} s holds fewer than 2 frames of {source}")
     return np.arange(first, last + 1, stride)
-
-
-
-

@@ -177,8 +177,6 @@ class TemperingDraws:
                 "accepted": self.accepted, "log_target": self.log_target, "value": self.value}
 
 
-
-
 @dataclass
 class ReplicaExchange:
     """Replica exchange on {levels}^m; see the module docstring."""

@@ -28,7 +28,6 @@ ARRAY_FIELDS = (
 )
 
 
-
 def leg_muscles(muscles: tuple[str, ...], leg: str) -> tuple[str, ...]:
     """The muscles of one leg (Rajagopal naming: suffix ``_l`` or ``_r``)."""
     return tuple(m for m in muscles if m.endswith("_" + leg))

@@ -109,8 +109,6 @@ def _groups(table, path: Path) -> dict[str, tuple[str, ...]]:
     return groups
 
 
-
-
 def load_cohort(path: str | Path) -> Cohort:
     """Read and check a cohort file."""
     path = Path(path)
@@ -241,12 +239,6 @@ def markdown_tables(tables: dict) -> str:
 # --- the cohort workflow: run the missing members, then tables and figures ---------------------
 
 
-
-
-
-
-
-
 def emg_cohort_tables(cohort: Cohort, comparisons: dict[str, dict], summaries: dict[str, dict[str, dict]],
                       subjects: dict[str, str], groups: dict[str, list[str]]) -> dict:
     """Table 1 over the cohort, the knee band-width ratio per unit (the radar), and the
@@ -320,5 +312,3 @@ def emg_markdown(emg: dict) -> str:
             lines.append(f"| {u} | {f['threshold_nm']:g} | {f['excluded_pairs']} | "
                          f"{emg['bandwidth_ratio'][u]['knee']:.3f} | {shown} |")
     return "\n".join(lines)
-
-

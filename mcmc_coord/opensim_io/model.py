@@ -33,7 +33,6 @@ from ..formats import DataFileError
 from ..specs import ExternalForceSpec, PrepareSpec, TrialFiles
 
 
-
 @contextmanager
 def opensim_log_level(level: str = "error"):
     """OpenSim's log level for the duration of a block, restored after. A library sets no global
@@ -47,7 +46,6 @@ def opensim_log_level(level: str = "error"):
         osim.Logger.setLevelString(old)
 
 RESIDUAL_PREFIXES = ("pelvis_", "lumbar_")
-
 
 
 @dataclass

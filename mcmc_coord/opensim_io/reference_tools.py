@@ -213,4 +213,3 @@ def _run_opensim_so(spec: PrepareSpec, files: TrialFiles, out_dir: Path, exponen
     if missing:
         raise RuntimeError(f"OpenSim did not write {', '.join(missing)}")
     return out
-

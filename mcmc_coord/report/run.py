@@ -16,7 +16,6 @@ from .html import STYLE, FigureFiles, figure_html, html_table, json_default
 from ..store import RunLayout, check_run, plan_key, read_manifest, read_sampler_file, split_plan_key, write_text_atomic
 
 
-
 def trial_section(run: Path, trial: str, conditions: list[str], files: FigureFiles | None = None,
                   reserve_setting="auto") -> tuple[str, dict]:
     """HTML of one trial's conditions (bands, tables, strategies, diagnostics) and its numbers.
@@ -177,10 +176,6 @@ def build(run: Path, out: Path | None = None, log=None) -> Path:
     return out
 
 
-
-
-
-
 def cold_chain_trace(run: Path, trial: str, target_rung: int) -> np.ndarray:
     """(chains, steps + 1) statistic of the state each chain's target rung (inverse temperature 1,
     after any edge rungs) held after each step, from the run's sampler files."""
@@ -260,4 +255,3 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
                                              "geometric mean weight among the top 1 %"), files,
                       f"{trial}_{condition}_edge_weights"))
     return "\n".join(parts), edges, tempered
-

@@ -20,7 +20,6 @@ from .terms import ContactTerm, FrameContact, Ties
 from .variants import LengthVariants
 
 
-
 @dataclass
 class SOSolution:
     """Result of ``solve(trial, SOProblem)``; S weight vectors x F frames.

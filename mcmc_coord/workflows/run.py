@@ -173,5 +173,3 @@ def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
 def trial_label(cfg: RunConfig) -> str:
     """The trial name a configuration's results carry (with its effects label)."""
     return f"{cfg.trial.name}+{cfg.effects.label}" if cfg.effects.active else cfg.trial.name
-
-
