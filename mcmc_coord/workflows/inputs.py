@@ -19,23 +19,28 @@ from ..formats import Table
 from .paths import config_path
 
 
+def _emg_table(cfg: RunConfig, data_root=None) -> tuple[Table, dict]:
+    """The configuration's EMG as the solver reads it, and the route it took: the file's
+    envelopes as they are (``processed``), or the seed's chain over the raw signal (``raw``)."""
+    e = cfg.emg
+    if not (e.file or cfg.trial.emg):
+        raise ConfigError(f"{cfg.name}: no EMG file in the configuration (trial.emg or emg.file)")
+    table = read_emg(config_path(cfg, e.file or cfg.trial.emg, "emg.file" if e.file else "trial.emg", data_root))
+    if e.processing != "raw":
+        return table, {"route": "processed", "note": "the file's normalised envelopes are used as they are"}
+    from ..emg_processing import EnvelopeSpec, processed_table
+
+    others = [read_emg(config_path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
+    spec = EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s)
+    return processed_table(table, list(e.channels), others, spec)
+
+
 def emg_for(cfg: RunConfig, data_root=None) -> tuple[Table, EMGMapping]:
     """The configuration's EMG table and channel mapping."""
-
     e = cfg.emg
     if not e.channels:
         raise ConfigError(f"{cfg.name}: no [emg.channels] in the configuration")
-    if not (e.file or cfg.trial.emg):
-        raise ConfigError(f"{cfg.name}: no EMG file in the configuration (trial.emg or emg.file)")
-    key = "emg.file" if e.file else "trial.emg"
-    path = config_path(cfg, e.file or cfg.trial.emg, key, data_root)
-    table = read_emg(path)
-    if e.processing == "raw":
-        from ..emg_processing import EnvelopeSpec, processed_table
-
-        others = [read_emg(config_path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
-        spec = EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s)
-        table = processed_table(table, list(e.channels), others, spec)[0]
+    table = _emg_table(cfg, data_root)[0]
     scale = dict(e.scale) if isinstance(e.scale, dict) else {}
     return table, EMGMapping({c: tuple(ms) for c, ms in e.channels.items()}, scale)
 
@@ -43,15 +48,7 @@ def emg_for(cfg: RunConfig, data_root=None) -> tuple[Table, EMGMapping]:
 def emg_route(cfg: RunConfig, data_root=None) -> dict:
     """Which processing route the configuration's EMG takes, for the run's info: ``processed``
     (the file's envelopes as they are) or ``raw`` (the seed's chain, with its settings)."""
-    e = cfg.emg
-    if e.processing != "raw":
-        return {"route": "processed", "note": "the file's normalised envelopes are used as they are"}
-    from ..emg_processing import EnvelopeSpec, processed_table
-
-    table = read_emg(config_path(cfg, e.file or cfg.trial.emg, "emg.file" if e.file else "trial.emg", data_root))
-    others = [read_emg(config_path(cfg, f, "emg.normalise_over", data_root)) for f in e.normalise_over]
-    return processed_table(table, list(e.channels), others,
-                           EnvelopeSpec(tuple(e.bandpass_hz), e.lowpass_hz, 2, e.electromechanical_delay_s))[1]
+    return _emg_table(cfg, data_root)[1]
 
 
 def emg_dynamics(cfg: RunConfig):
