@@ -24,6 +24,14 @@ from .run_folder import Run, open_run
 __all__ = ["Diagnosis", "calibrate", "cohort", "diagnose", "load_config", "modes", "open_run", "prepare", "run"]
 
 
+def _quiet_opensim() -> None:
+    """These functions are entry points: OpenSim's log goes to "error" unless its user chose a
+    level (``opensim_io.model.quiet_opensim``); the package sets nothing on import."""
+    from .opensim_io.model import quiet_opensim
+
+    quiet_opensim()
+
+
 def _config(config: RunConfig | str | Path, overrides: dict | None = None) -> RunConfig:
     if isinstance(config, RunConfig):
         if overrides:
@@ -35,6 +43,7 @@ def _config(config: RunConfig | str | Path, overrides: dict | None = None) -> Ru
 def prepare(config: RunConfig | str | Path, cache: Path | None = None, force: bool = False, log=None):
     """The prepared trial of a configuration (OpenSim once, then the cache): a
     ``trial.PreparedTrial`` of plain arrays (moment arms, muscle tables, ID moments, contact maps)."""
+    _quiet_opensim()
     from .workflows.prepare import prepare as prepare_trial
 
     return prepare_trial(_config(config), cache=cache, force=force, log=log)[0]
@@ -118,6 +127,7 @@ def run(config: RunConfig | str | Path, out: str | Path | None = None, *, execut
     overrides: dotted configuration keys, e.g. ``{"run.samples": 500, "run.condition": "emg_constrained"}``.
     log: a callable for progress lines (``print``); verbose: also log each OpenSim step of prepare.
     """
+    _quiet_opensim()
     from .datasets import dataset_dir
     from .workflows.run import run_config
 
@@ -190,6 +200,7 @@ def diagnose(dataset: str, trials: str | list[str] = "all", measured: str | list
     measured: one file for all trials (``{trial}`` is replaced by each trial's name), one per
     trial, or ``"emg"`` (the configuration's EMG). Files are recognised by content: eTibia
     ``.mat``, an OpenSim JointReaction storage, or a curve (``FILE:knee=COLUMN``)."""
+    _quiet_opensim()
     from .workflows.diagnose import run_diagnosis
 
     cfgs = diagnosis_configs(dataset, trials, strides, configs)
@@ -209,6 +220,7 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
     tendon slack lengths) of the EMG-mapped muscles on the first strides and evaluate every mode on
     the rest: a ``calibration.CalibrationReport``. Options: ``objective`` ("minMoments" | "minJCF"),
     ``mode`` ("emg_driven" | "emg_hybrid" | "emg_assisted"), ``length_grid``, ``maxiter``, ``seed``."""
+    _quiet_opensim()
     from .workflows.calibrate import calibrate_config
 
     return calibrate_config(_config(config), strides, calibrate_on, cache=cache, log=log, **options)
@@ -217,6 +229,7 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
 def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None):
     """EMG-driven, -hybrid, -assisted and static optimisation on one trial, with moment and EMG
     R^2/RMSE: an ``emg_modes.ModesReport``."""
+    _quiet_opensim()
     from .workflows.modes import modes_for_config
 
     return modes_for_config(_config(config), cache=cache, log=log)
@@ -238,6 +251,8 @@ def cohort(cohort_file: str | Path, out: str | Path | None = None, *, configs: P
         c = dataclasses.replace(c, reserve_threshold=float(reserve_threshold))
     out = Path(out) if out is not None else Path("runs") / f"cohort-{c.name}"
     log = log or (lambda msg: None)
+    if run_missing:
+        _quiet_opensim()
     ctx = _executor(executor, log) if run_missing else contextlib.nullcontext(None)
     with ctx as ex:
         return run_cohort(c, configs or CONFIG_DIR, out, ex, run_missing, samples, cache, log=log)

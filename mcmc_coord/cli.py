@@ -609,6 +609,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _uses_opensim(args) -> bool:
+    """Whether the command may prepare a trial (and so load OpenSim)."""
+    return args.command in ("prepare", "run", "calibrate", "modes", "diagnose") or (
+        args.command == "cohort" and getattr(args, "run_missing", False))
+
+
 def main(argv=None) -> int:
     """Run one command; input errors exit 2 with one line, an interrupt 130 (the run resumes)."""
     global _QUIET
@@ -618,6 +624,10 @@ def main(argv=None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     _QUIET = bool(getattr(args, "quiet", False))
     try:
+        if _uses_opensim(args):
+            from .opensim_io.model import quiet_opensim
+
+            quiet_opensim()  # an entry point: OpenSim's own log stays at "error" (-v logs our steps)
         return args.func(args)
     except McmcCoordError as exc:
         _error(f"mcmc-coord {args.command}: error: {exc}")

@@ -125,18 +125,19 @@ def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir, 
 
 
 def test_importing_the_adapter_leaves_opensims_log_level_alone():
-    """A library sets no global state on import: OpenSim's log level is the caller's until an
-    extraction runs, and comes back after it (planted bug: ``osim.Logger.setLevelString("error")``
-    at the top of ``opensim_io/model.py``, or a context that does not restore)."""
+    """A library sets no global state on import: OpenSim's log level is the caller's after the
+    adapter is imported; ``quiet_opensim`` (what the entry points call) lowers OpenSim's default
+    "info" to "error" and leaves a level its user chose. Planted bugs:
+    ``osim.Logger.setLevelString("error")`` back at the top of ``opensim_io/model.py``;
+    ``quiet_opensim`` overriding a chosen level."""
     import subprocess
     import sys
 
     code = ("import opensim as o; o.Logger.setLevelString('debug'); "
             "import mcmc_coord.opensim_io.prepare, mcmc_coord.opensim_io.reference_tools, mcmc_coord.opensim_io.lengths; "
-            "from mcmc_coord.opensim_io.model import opensim_log_level; "
+            "from mcmc_coord.opensim_io.model import quiet_opensim; "
             "assert o.Logger.getLevelString() == 'Debug', o.Logger.getLevelString(); "
-            "ctx = opensim_log_level('error'); ctx.__enter__(); inner = o.Logger.getLevelString(); ctx.__exit__(None, None, None); "
-            "assert inner == 'Error' and o.Logger.getLevelString() == 'Debug', (inner, o.Logger.getLevelString())")
+            "quiet_opensim(); assert o.Logger.getLevelString() == 'Debug', 'a chosen level is kept'; "
+            "o.Logger.setLevelString('info'); quiet_opensim(); assert o.Logger.getLevelString() == 'Error'")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-

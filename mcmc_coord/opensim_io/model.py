@@ -21,7 +21,6 @@ determined pelvis degrees of freedom, so they cannot change any muscle force).
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,17 +32,13 @@ from ..formats import DataFileError
 from ..specs import ExternalForceSpec, PrepareSpec, TrialFiles
 
 
-@contextmanager
-def opensim_log_level(level: str = "error"):
-    """OpenSim's log level for the duration of a block, restored after. A library sets no global
-    state on import: the extraction runs at ``"error"`` because OpenSim prints every step of
-    loading and posing a model at its default level, and the caller's own level comes back."""
-    old = osim.Logger.getLevelString()
-    osim.Logger.setLevelString(level)
-    try:
-        yield
-    finally:
-        osim.Logger.setLevelString(old)
+def quiet_opensim() -> None:
+    """OpenSim's log at "error" unless its user chose another level than OpenSim's default
+    ("info", which prints every step of loading and posing a model). The entry points call it
+    (the command line without ``-v``, the API's functions that prepare); importing the package
+    sets nothing. (A level set and later restored would print OpenSim's "Set log level" line.)"""
+    if osim.Logger.getLevelString() == "Info":
+        osim.Logger.setLevelString("error")
 
 RESIDUAL_PREFIXES = ("pelvis_", "lumbar_")
 
@@ -236,9 +231,8 @@ def build_model(spec: PrepareSpec, files: TrialFiles, external_forces=(),
     model_path, grf_path, actuators = files.model, files.grf, files.actuators
     if not model_path.is_file():
         raise DataFileError(f"model file not found: {model_path}")
-    with opensim_log_level("error"):  # loading prints the file's version upgrade and every geometry file
-        model = osim.Model(str(model_path))
-        model.finalizeConnections()
+    model = osim.Model(str(model_path))
+    model.finalizeConnections()
     contra = spec.contralateral_leg
     forces = model.updForceSet()
 

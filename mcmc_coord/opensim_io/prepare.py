@@ -35,20 +35,14 @@ from . import cache as trial_cache
 from . import coupled
 from .inputs import grf_vertical
 from .inverse_dynamics import compute_inverse_dynamics, id_moments, project_coupled
-from .model import coupled_coordinates, opensim_log_level
+from .model import coupled_coordinates
 from .muscle_tables import activation_grid, equilibrium_tables, moment_arms, opensim_so_tables
 from .positioned import PositionedModel
 from .reactions import ReactionProbe, reaction_joints
 
 
 def extract_trial(spec: PrepareSpec, files: TrialFiles, log=None) -> PreparedTrial:
-    """Run OpenSim over the trial window. Pure extraction: nothing is written. OpenSim's log is
-    at "error" meanwhile (``model.opensim_log_level``): ``log`` receives this extraction's steps."""
-    with opensim_log_level("error"):
-        return _extract_trial(spec, files, log)
-
-
-def _extract_trial(spec: PrepareSpec, files: TrialFiles, log=None) -> PreparedTrial:
+    """Run OpenSim over the trial window. Pure extraction: nothing is written."""
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     pm = PositionedModel(spec, files)

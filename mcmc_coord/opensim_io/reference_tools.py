@@ -18,7 +18,7 @@ from ..formats import Table, read_storage, write_storage
 from ..specs import PrepareSpec, TrialFiles
 from . import coupled
 from .inputs import external_force_specs, write_loads_xml
-from .model import build_model, opensim_log_level
+from .model import build_model
 from .muscle_tables import muscle_forces
 from .positioned import PositionedModel
 
@@ -134,15 +134,6 @@ def run_opensim_so(spec: PrepareSpec, files: TrialFiles, out_dir: Path, exponent
     away from the optimum in early stance). Frames where IPOPT reports no solution are counted
     from the tool's log (``failed_times``).
     """
-    with opensim_log_level("error"):  # the tools print every frame at OpenSim's default level
-        return _run_opensim_so(spec, files, out_dir, exponent=exponent, strength=strength, joints=joints, name=name,
-                               convergence=convergence, max_iterations=max_iterations,
-                               clean_coordinates=clean_coordinates)
-
-
-def _run_opensim_so(spec: PrepareSpec, files: TrialFiles, out_dir: Path, exponent: float = 2.0,
-                   strength: dict[str, float] | None = None, joints=None, name: str = "so",
-                   convergence: float = 1e-4, max_iterations: int = 100, clean_coordinates: bool = True) -> ToolRun:
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
