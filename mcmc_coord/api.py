@@ -226,13 +226,18 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
     return calibrate_config(_config(config), strides, calibrate_on, cache=cache, log=log, **options)
 
 
-def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None):
-    """EMG-driven, -hybrid, -assisted and static optimisation on one trial, with moment and EMG
-    R^2/RMSE: an ``emg_modes.ModesReport``."""
+def modes(config: RunConfig | str | Path, cache: Path | None = None, log=None, *, strides: int | None = None,
+          compare=()):
+    """EMG-driven, -hybrid, -assisted and static optimisation on one trial (``strides`` N: on the
+    recording's first N stances), with moment and EMG R^2/RMSE and contact peaks; ``compare``: more
+    configurations (e.g. calibrated ones) side by side. A ``workflows.modes.ModesStudy``: ``.metrics``
+    (the first trial's), ``.runs`` (label -> one ``emg_modes.ModesReport`` per stride), ``.report(out)``
+    (the page with figures and mean +- SD tables)."""
     _quiet_opensim()
-    from .workflows.modes import modes_for_config
+    from .workflows.modes import config_labels, modes_study
 
-    return modes_for_config(_config(config), cache=cache, log=log)
+    configs = config_labels([_config(config)] + [_config(c) for c in compare])
+    return modes_study(configs, strides=strides, cache=cache, log=log)
 
 
 def cohort(cohort_file: str | Path, out: str | Path | None = None, *, configs: Path | None = None,

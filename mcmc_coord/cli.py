@@ -294,10 +294,24 @@ def cmd_modes(args) -> int:
 
     from . import api
 
-    report = api.modes(_apply_contact(_config(args), args), cache=args.cache, log=_log)
-    _print_modes(report.metrics)
+    from .config import parse_override
+
+    overrides = dict(parse_override(text) for text in args.set or [])  # the same --set on every configuration
+    compare = [_apply_contact(load_config(c, overrides), args) for c in args.compare or []]
+    study = api.modes(_apply_contact(_config(args), args), cache=args.cache, log=_log, strides=args.strides,
+                      compare=compare)
+    for label, reports in study.runs.items():
+        for r in reports:
+            if len(study.runs) > 1 or len(reports) > 1:
+                print(f"{label}: {r.trial}")
+            _print_modes(r.metrics)
     if args.json:
-        write_text_atomic(args.json, json.dumps(report.to_dict()["modes"], indent=1))
+        out = study.to_dict()  # one trial: its metrics table, as before; more: every configuration's strides
+        single = len(study.runs) == 1 and len(next(iter(study.runs.values()))) == 1
+        write_text_atomic(args.json, json.dumps(out["modes"] if single else out["configurations"], indent=1))
+    if args.report:
+        page = study.report(args.report)
+        _log(f"modes report: {page} (numbers: {page.with_suffix('.json')}, figures: {page.parent / 'figures'})")
     return 0
 
 
@@ -521,6 +535,13 @@ def build_parser() -> argparse.ArgumentParser:
     pm.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     pm.add_argument("--json", type=_path, help="also write the metrics table as JSON to this file")
     pm.add_argument("--cache", type=_path, help=CACHE_HELP)
+    pm.add_argument("--strides", type=_positive_int,
+                    help="run the modes on the recording's first N stances from the configured start (default: the "
+                         "configured trial only)")
+    pm.add_argument("--compare", type=_path, action="append", metavar="CONFIG",
+                    help="another configuration (e.g. one calibrate --write-config wrote), side by side (repeatable)")
+    pm.add_argument("--report", type=_path, metavar="OUT",
+                    help="write the page OUT/modes.html with figures (OUT/figures/*.svg|pdf) and mean +- SD tables")
     _contact_arguments(pm)
 
     pk = _subcommand(sub, "calibrate", "calibrate strengths (activation dynamics, lengths) on strides of a trial",

@@ -185,6 +185,19 @@ class ModesReport:
 
     trial: str
     metrics: dict[str, dict]  # mode -> mode_metrics(...)
+    #: the curves behind the excitation metrics (``excitation_curves``), for figures; not in ``to_dict``
+    curves: dict | None = None
 
     def to_dict(self) -> dict:
         return {"trial": self.trial, "modes": self.metrics}
+
+
+def excitation_curves(trial: PreparedTrial, results: dict[str, ModeResult], emg: np.ndarray, sample: int = 0) -> dict:
+    """Measured EMG and every mode's activation of the EMG-mapped muscles over the window:
+    ``time_s`` (F,), ``muscles`` (k names), ``emg`` (F, k) and ``activation`` {mode: (F, k)}
+    (dimensionless), the arrays ``mode_metrics``' excitation R^2/RMSE are computed from."""
+    e = emg if emg.ndim == 2 else emg[sample]
+    mapped = np.nonzero(~np.isnan(e[0]))[0]
+    return {"time_s": np.asarray(trial.time, float).copy(), "muscles": [trial.muscles[m] for m in mapped],
+            "emg": e[:, mapped].copy(), "activation": {mode: r.activations[sample][:, mapped].copy()
+                                                       for mode, r in results.items()}}

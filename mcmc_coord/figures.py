@@ -134,16 +134,55 @@ def _categorical(fig, ax, cats, ylabel, title, symlog: bool = False, xlabel: str
 
 
 def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str, symlog: bool = False,
-               xlabel: str = "muscle"):
-    """Grouped bars: series name -> {category -> value} (one subject)."""
+               xlabel: str = "muscle", errors: dict[str, dict[str, float]] | None = None,
+               error_label: str = "+-1 SD"):
+    """Grouped bars: series name -> {category -> value} (one subject); ``errors`` (same shape):
+    error bars, one legend entry ``error_label`` for all of them."""
     cats = list(next(iter(series.values())))
     fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(cats)), 3.4))
     width = 0.8 / max(len(series), 1)
     colours = COLOURS_SERIES
     for k, (name, data) in enumerate(series.items()):
         pos = np.arange(len(cats)) + (k - (len(series) - 1) / 2) * width
-        ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colours[k % len(colours)], alpha=0.7, label=name)
+        yerr = None if errors is None else [errors[name][c] for c in cats]
+        bars = ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colours[k % len(colours)], alpha=0.7,
+                      label=name, yerr=yerr, error_kw={"capsize": 0, "elinewidth": 0.9, "ecolor": "#202020"})
+        if bars.errorbar is not None:  # whiskers without caps: one collection per series, one entry for all
+            bars.errorbar.lines[2][0].set_label(error_label if k == 0 else "_sd")
     return _categorical(fig, ax, cats, ylabel, title, symlog, xlabel)
+
+
+#: colour and line style of each neural-solution mode (``emg_modes.MODES``) in the modes report
+MODE_STYLE = {"static_optimisation": ("#303030", "-"), "emg_driven": ("#c0392b", "-"),
+              "emg_hybrid": ("#27ae60", "-"), "emg_assisted": ("#1f5fbf", "-")}
+
+
+def excitation_figure(pct: np.ndarray, muscles: list[str], measured: np.ndarray, estimated: dict[str, np.ndarray],
+                      title: str, xlabel: str = "analysed window (%)"):
+    """Measured EMG (dashed black) and each mode's activation of every EMG-mapped muscle, one panel
+    per muscle: ``measured`` (P, k), ``estimated`` {mode: (P, k)}, over ``pct`` (P,) of the window."""
+    n = len(muscles)
+    cols = min(4, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.3 * rows + 0.6), sharex=True, squeeze=False)
+    for j, (ax, m) in enumerate(zip(axes.ravel(), muscles)):
+        for k, (mode, a) in enumerate(estimated.items()):
+            colour, ls = MODE_STYLE.get(mode, (COLOURS_SERIES[k % len(COLOURS_SERIES)], ":"))
+            ax.plot(pct, a[:, j], ls, color=colour, lw=1.0, label=f"{mode} activation")
+        ax.plot(pct, measured[:, j], "--", color="k", lw=1.3, label="measured EMG (processed, scaled)")
+        ax.set_title(m, fontsize=8)
+        ax.set_xlim(0, 100)
+        ax.set_xlabel(xlabel, fontsize=7)
+        ax.set_ylabel("activation (dimensionless)", fontsize=7)
+        ax.tick_params(labelsize=7)
+    for ax in axes.ravel()[n:]:
+        ax.remove()
+    fig.suptitle(title, fontsize=10)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    bottom = 0.1 + 0.1 / rows
+    fig.tight_layout(rect=(0, bottom, 1, 0.97))
+    fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)), fontsize=7, frameon=False)
+    return fig
 
 
 def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str, ylabel: str = "strategy"):
