@@ -153,23 +153,25 @@ def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str, sym
 
 
 #: colour and line style of each neural-solution mode (``emg_modes.MODES``) in the modes report
-MODE_STYLE = {"static_optimisation": ("#303030", "-"), "emg_driven": ("#c0392b", "-"),
-              "emg_hybrid": ("#27ae60", "-"), "emg_assisted": ("#1f5fbf", "-")}
+MODE_STYLE = {"static_optimisation": ("#303030", "-"), "emg_driven": ("#c0392b", "--"),
+              "emg_hybrid": ("#27ae60", ":"), "emg_assisted": ("#1f5fbf", "-")}
 
 
 def excitation_figure(pct: np.ndarray, muscles: list[str], measured: np.ndarray, estimated: dict[str, np.ndarray],
                       title: str, xlabel: str = "analysed window (%)"):
-    """Measured EMG (dashed black) and each mode's activation of every EMG-mapped muscle, one panel
-    per muscle: ``measured`` (P, k), ``estimated`` {mode: (P, k)}, over ``pct`` (P,) of the window."""
+    """Measured EMG (wide grey, underneath) and each mode's activation of every EMG-mapped muscle,
+    one panel per muscle: ``measured`` (P, k), ``estimated`` {mode: (P, k)}, over ``pct`` (P,) of
+    the window. EMG-driven and EMG-hybrid hold the mapped muscles at their EMG: dashed and dotted
+    on the grey line."""
     n = len(muscles)
     cols = min(4, n)
     rows = -(-n // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.3 * rows + 0.6), sharex=True, squeeze=False)
     for j, (ax, m) in enumerate(zip(axes.ravel(), muscles)):
+        ax.plot(pct, measured[:, j], "-", color="#b0b0b0", lw=3.2, label="measured EMG (processed, scaled)")
         for k, (mode, a) in enumerate(estimated.items()):
-            colour, ls = MODE_STYLE.get(mode, (COLOURS_SERIES[k % len(COLOURS_SERIES)], ":"))
-            ax.plot(pct, a[:, j], ls, color=colour, lw=1.0, label=f"{mode} activation")
-        ax.plot(pct, measured[:, j], "--", color="k", lw=1.3, label="measured EMG (processed, scaled)")
+            colour, ls = MODE_STYLE.get(mode, (COLOURS_SERIES[k % len(COLOURS_SERIES)], "-."))
+            ax.plot(pct, a[:, j], ls, color=colour, lw=1.1, label=f"{mode} activation")
         ax.set_title(m, fontsize=8)
         ax.set_xlim(0, 100)
         ax.set_xlabel(xlabel, fontsize=7)
@@ -179,7 +181,7 @@ def excitation_figure(pct: np.ndarray, muscles: list[str], measured: np.ndarray,
         ax.remove()
     fig.suptitle(title, fontsize=10)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    bottom = 0.1 + 0.1 / rows
+    bottom = 0.55 / fig.get_size_inches()[1]  # two legend rows under the panels
     fig.tight_layout(rect=(0, bottom, 1, 0.97))
     fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)), fontsize=7, frameon=False)
     return fig

@@ -31,7 +31,7 @@ from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles  # noqa:
 from test_export import RAW, six_joint_trial, write_model  # noqa: E402
 from mcmc_coord.workflows.run import run_settings
 
-UNIT = re.compile(r"\((?:BW|N|N\.m|%|dimensionless|count|s|samples|rad|m|BW x % stance|BW s|BW s, over the window)\)")
+UNIT = re.compile(r"\((?:BW|N|N\.m|N\.m/kg|%|dimensionless|count|s|samples|rad|m|BW x % stance|BW s|BW s, over the window)\)")
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +59,7 @@ def drawn(tmp_path_factory):
     original = report.figure_html
 
     def keep(fig, files=None, name=""):
-        fig.canvas.draw()  # legends and ticks placed as in the file
-        kept.append((name, fig, [_axes_facts(ax) for ax in fig.axes], [lg.get_window_extent() for lg in fig.legends]))
+        kept_figure(kept, fig, name)
         return original(fig, files, name)
 
     mp.setattr(report, "figure_html", keep)
@@ -97,8 +96,9 @@ def _axes_facts(ax) -> dict:
     }
 
 
-def test_every_line_has_a_legend_entry_outside_the_data(drawn):
-    kept, _ = drawn
+def assert_legends_outside(kept):
+    """Every line, bar, histogram and fill of every kept figure has a legend entry, none listed
+    twice, and no legend over any axes' data (``kept``: (name, fig, axes facts, figure legend boxes))."""
     for name, fig, axes, fig_legends in kept:
         figure_texts = [t.get_text() for lg in fig.legends for t in lg.get_texts()]
         for facts in axes:
@@ -115,8 +115,8 @@ def test_every_line_has_a_legend_entry_outside_the_data(drawn):
                 assert not box.overlaps(facts["box"]), (name, facts["title"], "figure legend over the data")
 
 
-def test_every_numeric_axis_has_a_unit(drawn):
-    kept, _ = drawn
+def assert_units(kept):
+    """Every axis of every kept figure is labelled, and every numeric one says its unit."""
     for name, _, axes, _ in kept:
         for facts in axes:
             if facts["polar"]:
@@ -129,6 +129,20 @@ def test_every_numeric_axis_has_a_unit(drawn):
                 assert label, (name, facts["title"], f"no {axis} label")
                 if facts[f"{axis}_numeric"]:
                     assert UNIT.search(label), (name, facts["title"], label)
+
+
+def kept_figure(kept: list, fig, name: str) -> None:
+    """Keep a figure's facts as drawn (legends and ticks placed as in the file), for the checks above."""
+    fig.canvas.draw()
+    kept.append((name, fig, [_axes_facts(ax) for ax in fig.axes], [lg.get_window_extent() for lg in fig.legends]))
+
+
+def test_every_line_has_a_legend_entry_outside_the_data(drawn):
+    assert_legends_outside(drawn[0])
+
+
+def test_every_numeric_axis_has_a_unit(drawn):
+    assert_units(drawn[0])
 
 
 def test_percentage_changes_are_on_a_symmetric_log_axis(drawn):
