@@ -135,9 +135,10 @@ def _categorical(fig, ax, cats, ylabel, title, symlog: bool = False, xlabel: str
 
 def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str, symlog: bool = False,
                xlabel: str = "muscle", errors: dict[str, dict[str, float]] | None = None,
-               error_label: str = "+-1 SD"):
+               error_label: str = "+-1 SD", styles: dict[str, tuple[str, str]] | None = None):
     """Grouped bars: series name -> {category -> value} (one subject); ``errors`` (same shape):
-    error bars, one legend entry ``error_label`` for all of them."""
+    error bars, one legend entry ``error_label`` for all of them; ``styles``: series name ->
+    (colour, hatch), e.g. one colour per configuration and a hatch per peak."""
     cats = list(next(iter(series.values())))
     fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(cats)), 3.4))
     width = 0.8 / max(len(series), 1)
@@ -145,8 +146,10 @@ def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str, sym
     for k, (name, data) in enumerate(series.items()):
         pos = np.arange(len(cats)) + (k - (len(series) - 1) / 2) * width
         yerr = None if errors is None else [errors[name][c] for c in cats]
-        bars = ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colours[k % len(colours)], alpha=0.7,
-                      label=name, yerr=yerr, error_kw={"capsize": 0, "elinewidth": 0.9, "ecolor": "#202020"})
+        colour, hatch = (styles or {}).get(name, (colours[k % len(colours)], None))
+        bars = ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colour, alpha=0.7, hatch=hatch,
+                      edgecolor="white" if hatch else None, label=name, yerr=yerr,
+                      error_kw={"capsize": 0, "elinewidth": 0.9, "ecolor": "#202020"})
         if bars.errorbar is not None:  # whiskers without caps: one collection per series, one entry for all
             bars.errorbar.lines[2][0].set_label(error_label if k == 0 else "_sd")
     return _categorical(fig, ax, cats, ylabel, title, symlog, xlabel)

@@ -8,7 +8,8 @@ strides of clearly different modes are tested and starred (so the refusal is the
 page that never tests). Planted bugs these catch: the SD over strides with ddof 0 (or the mean of
 stride 1 only), peak 1 and peak 2 swapped in the summary, the RMSE axis labelled without its unit,
 the SD whiskers left out of the legend, a test made on 2 strides (``min_units`` bypassed), a
-figure not written to disk.
+figure not written to disk; in the three-way comparison, a compared configuration's calibrated
+strengths not applied.
 """
 import html
 import json
@@ -82,7 +83,7 @@ def test_every_figure_has_units_and_legends_outside_the_data(written):
 def _direct(study, label, cache):
     """mode -> list over strides of ``mode_metrics``, computed here from the strides' configurations."""
     from mcmc_coord.effects import apply_effects
-    from mcmc_coord.workflows.inputs import emg_targets_for
+    from mcmc_coord.workflows.inputs import calibrated_strength, emg_targets_for
     from mcmc_coord.workflows.prepare import prepare
 
     out = {m: [] for m in MODES}
@@ -90,8 +91,10 @@ def _direct(study, label, cache):
         trial = apply_effects(prepare(c, cache=cache)[0], c.effects)
         targets = emg_targets_for(c, trial).values
         e = c.emg
+        strength = calibrated_strength(c, trial)
         for m in MODES:
-            res = run_mode(m, trial, targets, alpha=e.assisted_alpha, beta=e.assisted_beta, gamma=e.assisted_gamma)
+            res = run_mode(m, trial, targets, alpha=e.assisted_alpha, beta=e.assisted_beta, gamma=e.assisted_gamma,
+                           strength=None if strength is None else strength[None])
             out[m].append(mode_metrics(trial, res, targets))
     return out
 
@@ -116,7 +119,7 @@ def test_tables_are_mean_and_sd_of_mode_metrics_over_the_strides(written, cache_
                 got = s["moments"][mode][coord][key]
                 assert got["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12)
                 assert got["sd"] == pytest.approx(v.std(ddof=1), rel=1e-9, abs=1e-12)
-                cells.append(f"{v.mean():.3f} \u00b1 {v.std(ddof=1):.3f}" + ("" if unit == "dimensionless" else f" {unit}"))
+                cells.append(page_module.mean_sd({"mean": v.mean(), "sd": v.std(ddof=1)}, unit))
             assert _row(mode, coord, *cells) in page, (mode, coord, cells)
             checked += 1
         for joint in per_stride[0]["contact_peaks_bw"]:
@@ -124,7 +127,7 @@ def test_tables_are_mean_and_sd_of_mode_metrics_over_the_strides(written, cache_
             for p in ("peak1", "peak2"):
                 v = np.array([m["contact_peaks_bw"][joint][p] for m in per_stride])
                 assert s["contact_peaks_bw"][mode][joint][p]["values"] == pytest.approx(v.tolist(), rel=1e-9)
-                cells.append(f"{v.mean():.3f} \u00b1 {v.std(ddof=1):.3f} BW")
+                cells.append(page_module.mean_sd({"mean": v.mean(), "sd": v.std(ddof=1)}, "BW"))
             assert _row(mode, joint, *cells) in page, (mode, joint, cells)
         for muscle in per_stride[0]["excitations"]:
             v = np.array([m["excitations"][muscle]["r2"] for m in per_stride])
@@ -152,3 +155,38 @@ def test_six_strides_of_different_modes_are_tested_and_starred():
     assert len(tests) == 4 and all(t["verdict"] == "tested" and t["p"] < 1e-6 for t in tests)
     assert all(np.isfinite(t["effect_size"]) for t in tests)
     assert all(re.search(r"p = [^,]+ \*, partial eta\^2", page_module._test_line(t)) for t in tests)
+
+
+@pytest.fixture(scope="module")
+def three_way(cache_dir, data_dir, tmp_path_factory):
+    """The page of the configuration beside a copy with calibrated vasti (x1.5) and one with a
+    calibrated soleus (x1.4), 2 strides each (the same prepared strides: strengths scale tables)."""
+    folder = tmp_path_factory.mktemp("configs")
+    base = (CONFIGS / "uhlrich2022_sub1.toml").read_text()
+    paths = []
+    for name, strength in (("minMoments", "soleus_l = 1.4"), ("minHJCF", "vasmed_l = 1.5, vaslat_l = 1.5")):
+        p = folder / f"calibrated_{name}.toml"
+        p.write_text(base + f'\n[calibrated]\nstrength = {{ {strength} }}\nsource = "planted for the test"\n')
+        paths.append(p)
+    cfgs = [load_config(CONFIGS / "uhlrich2022_sub1.toml")] + [load_config(p) for p in paths]
+    study = modes_study(config_labels(cfgs), strides=2, cache=cache_dir)
+    out = tmp_path_factory.mktemp("modes3")
+    return study, study.report(out).read_text(), json.loads((out / "modes.json").read_text())
+
+
+def test_three_way_comparison_side_by_side(three_way):
+    study, page, numbers = three_way
+    labels = list(study.runs)
+    assert labels == ["uhlrich2022_sub1", "calibrated_minMoments", "calibrated_minHJCF"]
+    s = numbers["configurations"]
+    for label in labels:
+        assert f"<h2>{label}</h2>" in page and s[label]["n"] == 2
+    knee = "walker_knee_l"
+    row = ["emg_hybrid", f"{knee} peak 1"] + [page_module.mean_sd(s[k]["contact_peaks_bw"]["emg_hybrid"][knee]["peak1"], "BW")
+                                             for k in labels]
+    assert _row(*row) in page
+    # the calibrated strengths are applied: stronger vasti carry the knee differently in SO
+    so = {k: s[k]["contact_peaks_bw"]["static_optimisation"][knee]["peak1"]["mean"] for k in labels}
+    assert abs(so["calibrated_minHJCF"] - so["uhlrich2022_sub1"]) > 0.01, so
+    across = [t for t in numbers["tests"] if t["across"] == "configurations"]
+    assert len(across) == 4 * 4 and all(t["verdict"].startswith("refused: 2 strides") for t in across)

@@ -36,12 +36,17 @@ def stat(values) -> dict:
             "n": int(v.size), "values": v.tolist()}
 
 
+def _num(x: float) -> str:
+    """Three decimals; small non-zero values (an SO moment RMSE of 2e-5 N.m/kg) in exponent form."""
+    return f"{x:.2e}" if x != 0 and abs(x) < 5e-3 else f"{x:.3f}"
+
+
 def mean_sd(s: dict, unit: str) -> str:
     """A table cell: ``0.953 +- 0.012 N.m/kg`` (the SD left out for one stride)."""
     u = "" if unit == "dimensionless" else f" {unit}"
     if not np.isfinite(s["sd"]):
-        return f"{s['mean']:.3f}{u} (n = 1)"
-    return f"{s['mean']:.3f} \u00b1 {s['sd']:.3f}{u}"
+        return f"{_num(s['mean'])}{u} (n = 1)"
+    return f"{_num(s['mean'])} \u00b1 {_num(s['sd'])}{u}"
 
 
 def summarise(reports: list) -> dict:
@@ -105,7 +110,7 @@ def peak_tests(summaries: dict[str, dict]) -> list[dict]:
 
 def _test_line(t: dict) -> str:
     if t["verdict"] != "tested":
-        return f"not tested: {t['verdict']}"
+        return t["verdict"]
     star = " *" if significant(t) else ""
     line = (f"F({t['df'][0]}, {t['df'][1]}) = {t['F']:.3g}, p = {t['p']:.3g}{star}, partial eta^2 = "
             f"{t['effect_size']:.3g} ({t['n']} {t['units']}); largest difference of means {t['difference']:.3g} BW")
@@ -184,16 +189,18 @@ def peaks_figures(summaries: dict[str, dict], files: FigureFiles) -> list[str]:
     parts = []
     for kind, j in joints.items():
         modes = [m for m in first["contact_peaks_bw"] if all(m in s["contact_peaks_bw"] for s in summaries.values())]
-        series, sd = {}, {}
-        for label, s in summaries.items():
+        series, sd, styles = {}, {}, {}
+        for c, (label, s) in enumerate(summaries.items()):
             for p, pname in PEAKS.items():
                 name = pname if len(summaries) == 1 else f"{label}, {pname}"
                 series[name] = {m: s["contact_peaks_bw"][m][j][p]["mean"] for m in modes}
                 sd[name] = {m: s["contact_peaks_bw"][m][j][p]["sd"] for m in modes}
+                # one colour per configuration, peak 2 hatched
+                styles[name] = (figures.COLOURS_SERIES[c % len(figures.COLOURS_SERIES)], "//" if p == "peak2" else None)
         err = "\u00b11 SD over strides" if n > 1 else None
         fig = figures.bar_figure(series, f"{kind} contact force (BW)",
                                  f"{kind} ({j}) contact-force peaks of stance, {_stride_note(n)}", xlabel="mode",
-                                 errors=sd if err else None, error_label=err or "")
+                                 errors=sd if err else None, error_label=err or "", styles=styles)
         parts.append(figure_html(fig, files, f"{kind}_contact_peaks"))
     return parts
 
