@@ -80,7 +80,7 @@ def test_the_chunk_plan_covers_every_sample_exactly_once(tmp_path, n, chunk_size
     overlapping by one (``start + chunk_size + 1``)."""
     trial = synthetic_trial()
     cfg = config_from_dict({**RAW, "run": {"chunk_size": chunk_size}}, "synthetic")
-    manifest = execute(cfg, trial, weights_for(trial, n), tmp_path, condition="unconstrained",
+    manifest = execute(run_settings(cfg), trial, weights_for(trial, n), tmp_path, condition="unconstrained",
                        sampler_info={"name": "iid"})
     assert_chunks_cover_every_sample_once(tmp_path, manifest, n, chunk_size, trial.n_frames)
 
