@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
-from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, ExternalForceSpec,
-                    activation_c_ok, activation_shape_ok)
+from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, LENGTH_BOUNDS,
+                    ExternalForceSpec, activation_c_ok, activation_shape_ok)
 from .specs import TEMPERING_DEFAULTS as TEMPERING
 
 Condition = Literal["unconstrained", "emg_constrained"]
@@ -262,15 +262,26 @@ class ObjectiveSpec:
 class CalibratedSpec:
     """Per-muscle results of ``mcmc-coord calibrate --write-config`` (the EMG-informed HJCF paper):
     factors on the maximum isometric force of named muscles, applied by every solve of runs (the
-    Markov samplers' target solves too), modes and diagnose (exact for Millard muscles). ``source``
-    says what produced them."""
+    Markov samplers' target solves too), modes and diagnose (exact for Millard muscles); factors on
+    the optimal fibre and tendon slack lengths, applied by ``workflows.prepare.prepare`` (OpenSim
+    re-tabulates those muscles' tables), so every workflow gets them. ``source`` says what
+    produced them."""
 
     strength: dict[str, float] = field(default_factory=dict)  # muscle -> factor on max isometric force
+    fibre_length: dict[str, float] = field(default_factory=dict)  # muscle -> factor on optimal fibre length
+    tendon_slack_length: dict[str, float] = field(default_factory=dict)  # muscle -> factor on tendon slack length
     source: str = ""
 
     @property
     def active(self) -> bool:
-        return bool(self.strength)
+        return bool(self.strength or self.lengths)
+
+    @property
+    def lengths(self) -> dict[str, tuple[float, float]]:
+        """muscle -> (fibre, tendon slack) factors of every muscle either names (1 for the other)."""
+        names = sorted(set(self.fibre_length) | set(self.tendon_slack_length))
+        return {m: (float(self.fibre_length.get(m, 1.0)), float(self.tendon_slack_length.get(m, 1.0)))
+                for m in names}
 
 
 @dataclass(frozen=True)
@@ -634,6 +645,11 @@ RULES: tuple[Rule, ...] = (
     Rule("objective.contact.alpha", lambda v: 0 <= v <= SOLVER_SPAN[1], f"a weight from 0 to {SOLVER_SPAN[1]:g} (0: no contact-force term)"),
     Rule("calibrated.strength", lambda v: 1e-3 <= v <= 1e3,
          "a positive factor on the maximum isometric force, between 0.001 and 1000", each=True),
+    # the span calibration searches and OpenSim's tables were checked on (specs.LENGTH_BOUNDS)
+    Rule("calibrated.fibre_length", lambda v: LENGTH_BOUNDS[0] <= v <= LENGTH_BOUNDS[1],
+         f"a factor on the optimal fibre length, between {LENGTH_BOUNDS[0]} and {LENGTH_BOUNDS[1]}", each=True),
+    Rule("calibrated.tendon_slack_length", lambda v: LENGTH_BOUNDS[0] <= v <= LENGTH_BOUNDS[1],
+         f"a factor on the tendon slack length, between {LENGTH_BOUNDS[0]} and {LENGTH_BOUNDS[1]}", each=True),
 )
 
 
@@ -741,6 +757,9 @@ def check_relations(cfg: RunConfig) -> list[str]:
     problems += _reaction_relations(cfg.reactions, t.leg)
     if cfg.effects.active and not cfg.effects.label:
         problems.append("[effects] needs a label (it names the changed trial in the results)")
+    if (cfg.calibrated.fibre_length or cfg.calibrated.tendon_slack_length) and cfg.model.muscle_model != "equilibrium":
+        problems.append("[calibrated] fibre_length / tendon_slack_length need model.muscle_model = \"equilibrium\" "
+                        "(they re-tabulate its muscle tables)")
     return problems
 
 

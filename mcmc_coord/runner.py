@@ -179,6 +179,8 @@ def plan(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray, c
     extra = {}
     if ties is not None:  # EMG-derived ratios depend on the EMG file's content, like the bounds
         extra["ties_sha256"] = hashlib.sha256(np.ascontiguousarray(ties.ratio, dtype=np.float64).tobytes()).hexdigest()
+    if trial.meta.get("calibrated"):  # the calibrated configuration's file and SHA-256 (workflows.prepare)
+        extra["calibrated"] = trial.meta["calibrated"]
     return {**extra,
         "trial": trial.name, "dataset": run_settings.dataset, "condition": condition,
         "samples": int(weights.shape[0]), "chunk_size": run_settings.chunk_size, "report": run_settings.report,
@@ -324,6 +326,8 @@ def write_trial_info(run: Path, trial: PreparedTrial, manifest: dict, emg: dict 
             "cache_key": trial.cache_key}
     if kept:
         info["emg"] = kept
+    if trial.meta.get("calibrated"):  # a calibrated configuration's (uncalibrated trial infos are unchanged)
+        info["calibrated"] = trial.meta["calibrated"]
     path = write_json_atomic(path, info)
     record_file(run, manifest, path)
     return path

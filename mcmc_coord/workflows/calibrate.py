@@ -30,6 +30,13 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     if not 0 < calibrate_on < strides:
         raise ConfigError(f"calibrate_on must be between 1 and strides - 1 ({strides - 1}) so that strides are "
                           "left to evaluate on")
+    import dataclasses
+
+    from ..config import CalibratedSpec
+
+    # calibration starts from the model: a calibrated configuration's [calibrated] factors (its
+    # lengths, which prepare would apply) are not the baseline, they are what is calibrated again
+    cfg = dataclasses.replace(cfg, calibrated=CalibratedSpec())
     configs = stride_configs(cfg, strides)
     table, mapping = emg_for(cfg)
     prepared = []
@@ -39,8 +46,6 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     trials = [t for t, _ in prepared]
     cal, held = trials[:calibrate_on], trials[calibrate_on:]
     if cfg.emg.scale == "fit":  # fitted once, on the first calibration stride: never on a stride evaluated
-        import dataclasses
-
         from .emg_scales import resolve_scales
 
         first = dataclasses.replace(configs[0], emg=dataclasses.replace(configs[0].emg, scale_calibration="analysed"))
@@ -138,7 +143,8 @@ def toml_text(raw: dict) -> str:
 
 
 def calibrated_config_text(cfg, report: CalibrationReport) -> str:
-    """The configuration with the calibration's results: ``[calibrated] strength`` per muscle and,
+    """The configuration with the calibration's results: ``[calibrated] strength`` per muscle,
+    ``fibre_length`` and ``tendon_slack_length`` per muscle when lengths were calibrated, and,
     when calibrated, the activation dynamics in ``[emg]``; ``run``, ``modes`` and ``diagnose``
     read it like any configuration (``mcmc-coord calibrate --write-config``)."""
     import tomllib
@@ -151,12 +157,16 @@ def calibrated_config_text(cfg, report: CalibrationReport) -> str:
     if r.dynamics:
         raw.setdefault("emg", {}).update({"activation_dynamics": True, "shape": r.dynamics["shape"],
                                           "c1": r.dynamics["c1"], "c2": r.dynamics["c2"]})
-    raw["calibrated"] = {"strength": {m: round(float(f), 6) for m, f in r.strength.items()},
-                         "source": (f"mcmc-coord calibrate: {report.objective} ({report.mode}, {report.jcf_joint}) on "
-                                    f"{', '.join(report.calibration_trials)}; objective {r.objective_before:.4g} -> "
-                                    f"{r.objective_after:.4g}")}
-    if r.lengths:
-        raw["calibrated"]["source"] += " (fibre/tendon lengths were calibrated too and are NOT in this file)"
+    calibrated = {"strength": {m: round(float(f), 6) for m, f in r.strength.items()}}
+    if r.lengths:  # muscle -> (fibre, tendon slack) factors, as with_lengths took them
+        calibrated["fibre_length"] = {m: round(float(f), 6) for m, (f, _) in r.lengths.items()}
+        calibrated["tendon_slack_length"] = {m: round(float(t), 6) for m, (_, t) in r.lengths.items()}
+    exact = "" if r.objective_after_exact is None else f" ({r.objective_after_exact:.4g} with OpenSim's tables)"
+    calibrated["source"] = (f"mcmc-coord calibrate: {report.objective} ({report.mode}, {report.jcf_joint}) on "
+                            f"{', '.join(report.calibration_trials)}; objective {r.objective_before:.4g} -> "
+                            f"{r.objective_after:.4g}{exact}")
+    raw["calibrated"] = calibrated
     head = (f"# Calibrated by `mcmc-coord calibrate` from {cfg.source or cfg.name} (the EMG-informed HJCF paper, eqs. 3-4):\n"
-            "# [calibrated] strength = per-muscle factors on the maximum isometric force; [emg] dynamics when calibrated.\n")
+            "# [calibrated] strength = per-muscle factors on the maximum isometric force; fibre_length and\n"
+            "# tendon_slack_length = per-muscle factors on those lengths (when calibrated); [emg] dynamics when calibrated.\n")
     return head + toml_text(raw)

@@ -195,7 +195,7 @@ def objective_contact(cfg: RunConfig, trial):
 
 def calibrated_strength(cfg: RunConfig, trial):
     """(M,) factors of ``[calibrated] strength`` (muscle -> factor), or None."""
-    if not cfg.calibrated.active:
+    if not cfg.calibrated.strength:  # the lengths are prepare's (workflows.prepare.prepare)
         return None
     import numpy as np
 

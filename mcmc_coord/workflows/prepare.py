@@ -64,13 +64,49 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
             data_root: Path | None = None):
     """The prepared trial for ``cfg`` and its cache folder: from the cache when the extraction's
     settings and the contents of the files it reads are unchanged, else extracted by OpenSim
-    (``force`` extracts anyway). Returns ``(PreparedTrial, Path)``."""
+    (``force`` extracts anyway). With ``[calibrated]`` fibre or tendon slack lengths, the trial
+    with those muscles' tables re-tabulated by OpenSim at them (a cache entry of its own, see
+    ``opensim_io.lengths.prepared_with_lengths``); a calibrated configuration's trial records
+    the calibration (``calibration_record``). Returns ``(PreparedTrial, Path)``."""
     from ..opensim_io.prepare import extract
     from .paths import check_trial_files
 
     files = trial_files(cfg, data_root)
     if cfg.trial.emg:  # not read here, but a run would fail on it after the minute of extraction
         _need(cfg, cfg.trial.emg, "trial.emg", "emg", data_root)
+    spec = prepare_spec(cfg)
     # on a miss, a bad model, time axis or window is named before OpenSim reads it
-    return extract(prepare_spec(cfg), files, cache=cache, force=force, log=log,
-                   before_extraction=lambda: check_trial_files(cfg, data_root))
+    trial, folder = extract(spec, files, cache=cache, force=force, log=log,
+                            before_extraction=lambda: check_trial_files(cfg, data_root))
+    lengths = cfg.calibrated.lengths
+    if lengths:
+        from ..opensim_io.lengths import prepared_with_lengths
+
+        _check_muscles(cfg, trial)
+        trial, folder = prepared_with_lengths(spec, files, trial, folder, lengths, log=log)
+    if cfg.calibrated.active:
+        trial.meta["calibrated"] = calibration_record(cfg)
+    return trial, folder
+
+
+def _check_muscles(cfg: RunConfig, trial) -> None:
+    from ..errors import ConfigError
+
+    c = cfg.calibrated
+    for key, names in (("fibre_length", c.fibre_length), ("tendon_slack_length", c.tendon_slack_length)):
+        unknown = sorted(set(names) - set(trial.muscles))
+        if unknown:
+            raise ConfigError(f"calibrated.{key} names muscle(s) not in the model: {', '.join(unknown)}")
+
+
+def calibration_record(cfg: RunConfig) -> dict:
+    """What a calibrated run's trial info and plan say of the calibration: the configuration file
+    that holds it and its SHA-256 (empty when the configuration is not a file), what produced it,
+    and the calibrated muscles."""
+    from ..digests import file_sha256
+
+    c = cfg.calibrated
+    path = Path(cfg.source) if cfg.source else None
+    is_file = path is not None and path.is_file()
+    return {"file": str(path.resolve()) if is_file else "", "sha256": file_sha256(path) if is_file else "",
+            "source": c.source, "strength": sorted(c.strength), "lengths": sorted(c.lengths)}
