@@ -176,3 +176,40 @@ def test_a_calibrated_run_records_its_calibration_and_an_uncalibrated_one_does_n
     assert info["cache_key"] != infos["plain"][0]["cache_key"]
     assert "calibrated" not in infos["plain"][0]
     assert all("calibrated" not in p for p in infos["plain"][1].get("plans", {}).values())
+
+
+def test_modes_and_diagnose_use_the_calibrated_lengths(cache_dir):
+    """``modes`` and ``diagnose`` prepare through ``workflows.prepare``: their trial is the one
+    re-tabulated at the configuration's lengths (with its strengths on top). Planted bug: a
+    workflow preparing the base trial (e.g. calling ``opensim_io.prepare.extract`` itself)."""
+    from mcmc_coord.emg_modes import mode_metrics, run_mode
+    from mcmc_coord.opensim_io.lengths import with_lengths
+    from mcmc_coord.workflows.diagnose import _prepare_logged
+    from mcmc_coord.workflows.inputs import emg_targets_for
+    from mcmc_coord.workflows.modes import modes_for_config
+    from mcmc_coord.workflows.prepare import prepare, prepare_spec, trial_files
+
+    path = CONFIGS / "uhlrich2022_sub1.toml"
+    fixed = {**WINDOW, "emg.scale": "none"}  # not fitted: the fit prepares two more stances
+    plain_cfg = load_config(path, fixed)
+    cal_cfg = load_config(path, {**fixed, **_calibrated_raw(PLANTED), "calibrated.strength": {"soleus_l": 1.2}})
+    plain, _ = prepare(plain_cfg, cache=cache_dir)
+    expected = with_lengths(prepare_spec(plain_cfg), trial_files(plain_cfg), plain, PLANTED)
+    k = plain.muscles.index("soleus_l")
+    diagnosed = _prepare_logged(cal_cfg, cache_dir, lambda msg: None)
+    assert np.allclose(diagnosed.tendon_force[:, :, k], 1.2 * expected.tendon_force[:, :, k], rtol=1e-12, atol=0)
+    k = plain.muscles.index("vasmed_l")
+    assert np.array_equal(diagnosed.active_capacity[:, :, k], expected.active_capacity[:, :, k])
+    report = modes_for_config(cal_cfg, cache=cache_dir)
+    strength = np.ones(plain.n_muscles)
+    strength[plain.muscles.index("soleus_l")] = 1.2
+    targets = emg_targets_for(cal_cfg, expected).values
+    e = cal_cfg.emg
+    so = run_mode("static_optimisation", expected, targets, alpha=e.assisted_alpha, beta=e.assisted_beta,
+                  gamma=e.assisted_gamma, strength=strength[None])
+    def same(a, b):  # NaN metrics (a channel without variance) compare equal as JSON
+        return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+    assert same(report.metrics["static_optimisation"], mode_metrics(expected, so, targets))
+    assert not same(modes_for_config(plain_cfg, cache=cache_dir).metrics["static_optimisation"],
+                    report.metrics["static_optimisation"])
