@@ -5,7 +5,7 @@ OpenSim at the changed lengths, cached; ``calibrated_config_text`` writes them; 
 records its calibration file and SHA-256.
 
 The reference is independent of ``opensim_io.lengths``: the model file itself is edited (the
-lengths multiplied in its XML) and extracted by the ordinary prepare. A short window (ten frames)
+lengths multiplied in its XML) and extracted by the ordinary prepare. A short window (six frames)
 keeps both extractions to seconds.
 """
 import json

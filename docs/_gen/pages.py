@@ -123,6 +123,8 @@ MEANINGS = {
     "emg.delay_s": "electromechanical delay (s)",
     "objective.contact.form": "`linear` (the paper's) or `squared`",
     "objective.contact.alpha": "weight of the contact-force term",
+    "calibrated.fibre_length": "per-muscle factors on the optimal fibre length (applied by prepare)",
+    "calibrated.tendon_slack_length": "per-muscle factors on the tendon slack length (applied by prepare)",
     "calibrated.source": "what produced the factors",
 }
 
