@@ -89,7 +89,7 @@ def test_prepared_trial_of_calibrated_lengths_holds_opensims_tables_at_them(worl
     stored = PreparedTrial.load(folder)
     assert stored.cache_key == cal.cache_key and np.array_equal(stored.tendon_force, cal.tendon_force)
     # a second prepare reads the entry: no OpenSim
-    import mcmc_coord.opensim_io.lengths as lengths
+    import mcmc_coord.opensim_io.length_entries as lengths
 
     def no_opensim(*a, **k):
         raise AssertionError("OpenSim called again for cached calibrated lengths")

@@ -133,32 +133,3 @@ def with_lengths(spec: PrepareSpec, files: TrialFiles, trial: PreparedTrial,
         arrays[name] = table
     meta = dict(trial.meta, lengths={m: {"fibre": float(f), "tendon": float(t)} for m, (f, t) in lengths.items()})
     return dataclasses.replace(trial, meta=meta, **arrays)
-
-
-def lengths_key(base_key: str, lengths: dict[str, tuple[float, float]]) -> str:
-    """The cache key of a prepared trial re-tabulated at ``lengths``: the base extraction's key
-    (inputs, settings, code and library versions) with the factors."""
-    return stable_hash({"base": base_key, "lengths": {m: [float(f), float(t)] for m, (f, t) in sorted(lengths.items())}})
-
-
-def prepared_with_lengths(spec: PrepareSpec, files: TrialFiles, trial: PreparedTrial, folder: Path,
-                          lengths: dict[str, tuple[float, float]], log=None) -> tuple[PreparedTrial, Path]:
-    """``with_lengths`` of the prepared ``trial`` (cached in ``folder``), kept as a cache entry of
-    its own beside it: a second use reads it instead of calling OpenSim, and a worker that loads
-    the run's trial from the cache (``runner.TrialRef``) loads these tables, not the base ones.
-    Its key is the base key with the factors, so it is never stale when the base entry is not."""
-    from . import cache as trial_cache
-
-    log = log or (lambda msg: None)
-    key = lengths_key(trial.cache_key, lengths)
-    entry = trial_cache.entry(spec, key, Path(folder).parent.parent)
-    cached = trial_cache.load(entry, log)
-    if cached is not None and cached.cache_key == key:
-        return cached, entry
-    t0 = time.perf_counter()
-    out = with_lengths(spec, files, trial, lengths)
-    out.meta.update(cache_key=key, base_cache_key=trial.cache_key)
-    trial_cache.store(out, spec, files, entry)
-    log(f"prepare {spec.trial}: {len(lengths)} muscle(s) re-tabulated by OpenSim at the calibrated lengths "
-        f"({time.perf_counter() - t0:.1f} s)")
-    return out, entry

@@ -66,7 +66,7 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
     settings and the contents of the files it reads are unchanged, else extracted by OpenSim
     (``force`` extracts anyway). With ``[calibrated]`` fibre or tendon slack lengths, the trial
     with those muscles' tables re-tabulated by OpenSim at them (a cache entry of its own, see
-    ``opensim_io.lengths.prepared_with_lengths``); a calibrated configuration's trial records
+    ``opensim_io.length_entries``); a calibrated configuration's trial records
     the calibration (``calibration_record``). Returns ``(PreparedTrial, Path)``."""
     from ..opensim_io.prepare import extract
     from .paths import check_trial_files
@@ -80,7 +80,7 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
                             before_extraction=lambda: check_trial_files(cfg, data_root))
     lengths = cfg.calibrated.lengths
     if lengths:
-        from ..opensim_io.lengths import prepared_with_lengths
+        from ..opensim_io.length_entries import prepared_with_lengths
 
         _check_muscles(cfg, trial)
         trial, folder = prepared_with_lengths(spec, files, trial, folder, lengths, log=log)
