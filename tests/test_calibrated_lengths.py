@@ -97,10 +97,10 @@ def test_prepared_trial_of_calibrated_lengths_holds_opensims_tables_at_them(worl
     monkeypatch.setattr(lengths, "with_lengths", no_opensim)
     again, again_folder = prepare(cal_cfg, cache=cache_dir, data_root=world)
     assert again_folder == folder and np.array_equal(again.active_capacity, cal.active_capacity)
-    # other lengths: another entry (the factors are part of its key), so OpenSim again
+    # the same muscles at other lengths: another entry (the factors are part of its key), so OpenSim again
     with pytest.raises(AssertionError, match="OpenSim called again"):
-        prepare(load_config(path, {**WINDOW, **_calibrated_raw({"soleus_l": (1.0, 0.97)})}), cache=cache_dir,
-                data_root=world)
+        prepare(load_config(path, {**WINDOW, **_calibrated_raw({**PLANTED, "soleus_l": (1.0, 0.97)})}),
+                cache=cache_dir, data_root=world)
 
 
 def test_calibrated_config_text_round_trip_carries_strengths_dynamics_and_lengths(world, cache_dir, tmp_path):
