@@ -312,7 +312,13 @@ class RunConfig:
     source: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(self)
+        # the [calibrated] lengths only when set: an uncalibrated configuration's dict (a run's
+        # recorded settings and plan, which a resume must match) is what it was before they existed
+        for key in ("fibre_length", "tendon_slack_length"):
+            if not out["calibrated"][key]:
+                del out["calibrated"][key]
+        return out
 
     def with_run(self, **changes) -> RunConfig:
         return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes))

@@ -89,7 +89,7 @@ def test_prepared_trial_of_calibrated_lengths_holds_opensims_tables_at_them(worl
     stored = PreparedTrial.load(folder)
     assert stored.cache_key == cal.cache_key and np.array_equal(stored.tendon_force, cal.tendon_force)
     # a second prepare reads the entry: no OpenSim
-    import mcmc_coord.opensim_io.length_entries as lengths
+    import mcmc_coord.opensim_io.lengths as lengths
 
     def no_opensim(*a, **k):
         raise AssertionError("OpenSim called again for cached calibrated lengths")
@@ -213,3 +213,13 @@ def test_modes_and_diagnose_use_the_calibrated_lengths(cache_dir):
     assert same(report.metrics["static_optimisation"], mode_metrics(expected, so, targets))
     assert not same(modes_for_config(plain_cfg, cache=cache_dir).metrics["static_optimisation"],
                     report.metrics["static_optimisation"])
+
+
+def test_uncalibrated_settings_are_those_before_calibrated_lengths_existed():
+    """A run records ``cfg.to_dict()`` in its plan, and a resume must match it: the new keys
+    appear only when set, so a run folder made before them resumes. Planted bug: the empty
+    length tables kept in ``to_dict``."""
+    path = CONFIGS / "uhlrich2022_sub1.toml"
+    assert load_config(path).to_dict()["calibrated"] == {"strength": {}, "source": ""}
+    cal = load_config(path, {"calibrated.fibre_length": {"soleus_l": 1.01}}).to_dict()["calibrated"]
+    assert cal["fibre_length"] == {"soleus_l": 1.01} and "tendon_slack_length" not in cal

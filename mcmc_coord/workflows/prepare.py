@@ -66,7 +66,7 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
     settings and the contents of the files it reads are unchanged, else extracted by OpenSim
     (``force`` extracts anyway). With ``[calibrated]`` fibre or tendon slack lengths, the trial
     with those muscles' tables re-tabulated by OpenSim at them (a cache entry of its own, see
-    ``opensim_io.length_entries``); a calibrated configuration's trial records
+    ``prepared_with_lengths``); a calibrated configuration's trial records
     the calibration (``calibration_record``). Returns ``(PreparedTrial, Path)``."""
     from ..opensim_io.prepare import extract
     from .paths import check_trial_files
@@ -80,13 +80,49 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
                             before_extraction=lambda: check_trial_files(cfg, data_root))
     lengths = cfg.calibrated.lengths
     if lengths:
-        from ..opensim_io.length_entries import prepared_with_lengths
-
         _check_muscles(cfg, trial)
         trial, folder = prepared_with_lengths(spec, files, trial, folder, lengths, log=log)
     if cfg.calibrated.active:
         trial.meta["calibrated"] = calibration_record(cfg)
     return trial, folder
+
+
+def lengths_key(base_key: str, lengths: dict[str, tuple[float, float]]) -> str:
+    """The cache key of a prepared trial re-tabulated at ``lengths``: the base extraction's key
+    (inputs, settings, the extraction code with ``opensim_io.lengths``, library versions) and the
+    factors."""
+    from ..digests import stable_hash
+
+    return stable_hash({"base": base_key, "lengths": {m: [float(f), float(t)] for m, (f, t) in sorted(lengths.items())}})
+
+
+def prepared_with_lengths(spec: PrepareSpec, files: TrialFiles, trial, folder: Path,
+                          lengths: dict[str, tuple[float, float]], log=None):
+    """``opensim_io.lengths.with_lengths`` of the prepared ``trial`` (the base entry ``folder``):
+    the calibrated muscles' tables made by OpenSim at the factors, nothing else changed. Kept as a
+    cache entry of its own beside the base one (not a PrepareSpec setting: the base extraction
+    stays shared with uncalibrated runs, its key and their records unchanged, and only the
+    calibrated muscles are re-tabulated, seconds instead of a new extraction). So a second prepare
+    reads it instead of calling OpenSim, and a worker that loads the run's trial from the cache
+    (``runner.TrialRef``) loads these tables. Returns ``(trial, folder)``."""
+    import time
+
+    from ..opensim_io import cache as trial_cache
+    from ..opensim_io.lengths import with_lengths
+
+    log = log or (lambda msg: None)
+    key = lengths_key(trial.cache_key, lengths)
+    entry = trial_cache.entry(spec, key, Path(folder).parent.parent)
+    cached = trial_cache.load(entry, log)
+    if cached is not None and cached.cache_key == key:
+        return cached, entry
+    t0 = time.perf_counter()
+    out = with_lengths(spec, files, trial, lengths)
+    out.meta.update(cache_key=key, base_cache_key=trial.cache_key)
+    trial_cache.store(out, spec, files, entry)
+    log(f"prepare {spec.trial}: {len(lengths)} muscle(s) re-tabulated by OpenSim at the calibrated lengths "
+        f"({time.perf_counter() - t0:.1f} s)")
+    return out, entry
 
 
 def _check_muscles(cfg: RunConfig, trial) -> None:
