@@ -69,6 +69,8 @@ def test_prepared_trial_of_calibrated_lengths_holds_opensims_tables_at_them(worl
     plain, plain_folder = prepare(load_config(path, WINDOW), cache=cache_dir, data_root=world)
     edited, _ = prepare(load_config(path, {**WINDOW, "trial.model": "scaled.osim"}), cache=cache_dir, data_root=world)
     cal_cfg = load_config(path, {**WINDOW, **_calibrated_raw(PLANTED)})
+    _, folder = prepare(cal_cfg, cache=cache_dir, data_root=world)
+    shutil.rmtree(folder)  # made now, whatever the (shared) test cache held
     cal, folder = prepare(cal_cfg, cache=cache_dir, data_root=world)
     assert plain.n_frames >= 5 and cal.muscles == plain.muscles == edited.muscles
     fmax = plain.max_isometric_force.max()
