@@ -134,16 +134,60 @@ def _categorical(fig, ax, cats, ylabel, title, symlog: bool = False, xlabel: str
 
 
 def bar_figure(series: dict[str, dict[str, float]], ylabel: str, title: str, symlog: bool = False,
-               xlabel: str = "muscle"):
-    """Grouped bars: series name -> {category -> value} (one subject)."""
+               xlabel: str = "muscle", errors: dict[str, dict[str, float]] | None = None,
+               error_label: str = "+-1 SD", styles: dict[str, tuple[str, str]] | None = None):
+    """Grouped bars: series name -> {category -> value} (one subject); ``errors`` (same shape):
+    error bars, one legend entry ``error_label`` for all of them; ``styles``: series name ->
+    (colour, hatch), e.g. one colour per configuration and a hatch per peak."""
     cats = list(next(iter(series.values())))
     fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(cats)), 3.4))
     width = 0.8 / max(len(series), 1)
     colours = COLOURS_SERIES
     for k, (name, data) in enumerate(series.items()):
         pos = np.arange(len(cats)) + (k - (len(series) - 1) / 2) * width
-        ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colours[k % len(colours)], alpha=0.7, label=name)
+        yerr = None if errors is None else [errors[name][c] for c in cats]
+        colour, hatch = (styles or {}).get(name, (colours[k % len(colours)], None))
+        bars = ax.bar(pos, [data[c] for c in cats], width * 0.9, color=colour, alpha=0.7, hatch=hatch,
+                      edgecolor="white" if hatch else None, label=name, yerr=yerr,
+                      error_kw={"capsize": 0, "elinewidth": 0.9, "ecolor": "#202020"})
+        if bars.errorbar is not None:  # whiskers without caps: one collection per series, one entry for all
+            bars.errorbar.lines[2][0].set_label(error_label if k == 0 else "_sd")
     return _categorical(fig, ax, cats, ylabel, title, symlog, xlabel)
+
+
+#: colour and line style of each neural-solution mode (``emg_modes.MODES``) in the modes report
+MODE_STYLE = {"static_optimisation": ("#303030", "-"), "emg_driven": ("#c0392b", "--"),
+              "emg_hybrid": ("#27ae60", ":"), "emg_assisted": ("#1f5fbf", "-")}
+
+
+def excitation_figure(pct: np.ndarray, muscles: list[str], measured: np.ndarray, estimated: dict[str, np.ndarray],
+                      title: str, xlabel: str = "analysed window (%)"):
+    """Measured EMG (wide grey, underneath) and each mode's activation of every EMG-mapped muscle,
+    one panel per muscle: ``measured`` (P, k), ``estimated`` {mode: (P, k)}, over ``pct`` (P,) of
+    the window. EMG-driven and EMG-hybrid hold the mapped muscles at their EMG: dashed and dotted
+    on the grey line."""
+    n = len(muscles)
+    cols = min(4, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.3 * rows + 0.6), sharex=True, squeeze=False)
+    for j, (ax, m) in enumerate(zip(axes.ravel(), muscles)):
+        ax.plot(pct, measured[:, j], "-", color="#b0b0b0", lw=3.2, label="measured EMG (processed, scaled)")
+        for k, (mode, a) in enumerate(estimated.items()):
+            colour, ls = MODE_STYLE.get(mode, (COLOURS_SERIES[k % len(COLOURS_SERIES)], "-."))
+            ax.plot(pct, a[:, j], ls, color=colour, lw=1.1, label=f"{mode} activation")
+        ax.set_title(m, fontsize=8)
+        ax.set_xlim(0, 100)
+        ax.set_xlabel(xlabel, fontsize=7)
+        ax.set_ylabel("activation (dimensionless)", fontsize=7)
+        ax.tick_params(labelsize=7)
+    for ax in axes.ravel()[n:]:
+        ax.remove()
+    fig.suptitle(title, fontsize=10)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    bottom = 0.55 / fig.get_size_inches()[1]  # two legend rows under the panels
+    fig.tight_layout(rect=(0, bottom, 1, 0.97))
+    fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)), fontsize=7, frameon=False)
+    return fig
 
 
 def heatmap_figure(rows: dict[str, list[float]], columns: list[str], title: str, ylabel: str = "strategy"):
