@@ -87,10 +87,10 @@ def planted_curve(path, cache, value):
     """GC5_ss1's hip, knee and ankle contact forces with the knee-crossing muscles at ``value`` x
     their strength (1.0: the model itself), made by the diagnosis' own effect on the trial the
     diagnosis prepares, written as a measured curve (time, hip, knee, ankle)."""
-    from mcmc_coord.conditions import condition_bounds
-    from mcmc_coord.diagnose.effects import Strength, TrialContext
-    from mcmc_coord.diagnose.workflow import calibrated_trial
-    from mcmc_coord.opensim_io.prepare import prepare
+    from mcmc_coord.diagnosis.effects import Strength, TrialContext
+    from mcmc_coord.workflows.diagnose import calibrated_trial
+    from mcmc_coord.workflows.inputs import condition_bounds
+    from mcmc_coord.workflows.prepare import prepare
 
     cfg = mc.load_config(CONFIGS / "bicer2022_gc5_ss1.toml")
     trial = calibrated_trial(cfg, prepare(cfg, cache=cache)[0])
