@@ -1,0 +1,74 @@
+"""The EMG-assisted weight sweep (bench/assisted_weights.py): its picking rule, and that a grid
+point's numbers are those the product's ``modes`` computes at those weights."""
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("assisted_weights", ROOT / "bench" / "assisted_weights.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _point(beta, gamma, moment_rmse, emg_rmse):
+    return {"alpha": 1.0, "beta": beta, "gamma": gamma, "moment_rmse_nm_per_kg": moment_rmse, "emg_rmse": emg_rmse}
+
+
+def test_pick_takes_the_best_emg_tracking_within_the_moment_tolerance(bench):
+    so = {"moment_rmse_nm_per_kg": 0.10}
+    points = [_point(1, 1, 0.101, 0.080),   # moments like SO, EMG poor
+              _point(1, 100, 0.140, 0.030),  # within SO + 0.05: the documented choice
+              _point(1, 1e4, 0.151, 0.010),  # best EMG, but moments 0.051 worse than SO's
+              _point(10, 100, 0.149, 0.045)]
+    chosen = bench.pick(points, so, tolerance=0.05)
+    assert (chosen["beta"], chosen["gamma"]) == (1, 100)
+    assert chosen["limit_nm_per_kg"] == pytest.approx(0.15)
+    # a tie on EMG RMSE goes to the smaller moment RMSE
+    tie = bench.pick([_point(1, 1, 0.12, 0.02), _point(2, 2, 0.11, 0.02)], so, tolerance=0.05)
+    assert (tie["beta"], tie["gamma"]) == (2, 2)
+
+
+def test_pick_without_an_eligible_point_takes_the_smallest_moment_error(bench):
+    so = {"moment_rmse_nm_per_kg": 0.0}
+    chosen = bench.pick([_point(1, 1, 0.3, 0.01), _point(1, 10, 0.2, 0.05)], so, tolerance=0.05)
+    assert (chosen["beta"], chosen["gamma"]) == (1, 10)
+    assert "no point" in chosen["why"]
+
+
+@pytest.mark.slow
+def test_a_grid_point_measures_what_modes_computes(bench, uhlrich):
+    """The sweep at (alpha, beta, gamma) = the product's EMG-assisted metrics with those weights
+    in ``[emg]`` (``workflows.modes.modes_on_trial``), on one stride (the configured window)."""
+    from conftest import CONFIGS
+    from mcmc_coord.config import load_config
+    from mcmc_coord.workflows.inputs import emg_targets_for
+    from mcmc_coord.workflows.modes import modes_on_trial
+
+    cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml")
+    # the raw EMG (no scale fit, for speed): with it the weights trade moment error against EMG
+    alpha, beta, gamma = 1.0, 0.1, 1000.0
+    cfg = dataclasses.replace(cfg, emg=dataclasses.replace(cfg.emg, scale="none", assisted_alpha=alpha,
+                                                           assisted_beta=beta, assisted_gamma=gamma))
+    product = modes_on_trial(cfg, uhlrich).metrics["emg_assisted"]
+    point = bench.point_metrics(uhlrich, emg_targets_for(cfg, uhlrich).values, alpha, beta, gamma)
+    moments, exc = product["moments"].values(), product["excitations"].values()
+    hip = product["contact_peaks_bw"]["hip_l"]
+    expected = {"moment_r2": np.mean([m["r2"] for m in moments]),
+                "moment_rmse_nm_per_kg": np.mean([m["rmse_nm_per_kg"] for m in moments]),
+                "emg_r2": np.mean([e["r2"] for e in exc]), "emg_rmse": np.mean([e["rmse"] for e in exc]),
+                "max_reserve_nm": product["max_reserve_nm"],
+                "hip_peak_bw": max(hip["peak1"], hip["peak2"]),
+                "knee_window_max_bw": product["peak_contact_bw"]["walker_knee_l"]}
+    for key, value in expected.items():
+        assert point[key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
+    # the weights matter here: the default point differs, so a swapped or ignored weight is seen
+    default = bench.point_metrics(uhlrich, emg_targets_for(cfg, uhlrich).values, 1.0, 1.0, 100.0)
+    assert abs(default["emg_rmse"] - point["emg_rmse"]) > 1e-3
