@@ -72,3 +72,34 @@ def test_a_grid_point_measures_what_modes_computes(bench, uhlrich):
     # the weights matter here: the default point differs, so a swapped or ignored weight is seen
     default = bench.point_metrics(uhlrich, emg_targets_for(cfg, uhlrich).values, 1.0, 1.0, 100.0)
     assert abs(default["emg_rmse"] - point["emg_rmse"]) > 1e-3
+
+
+def test_the_docs_quote_the_sweep_json():
+    """docs/guide/emg-modes.md's assisted-weights numbers are bench/results/assisted_weights.json's
+    (planted: a number typed back in by hand, or a sweep rerun without the page)."""
+    import json
+
+    d = json.loads((ROOT / "bench" / "results" / "assisted_weights.json").read_text())
+    text = (ROOT / "docs" / "guide" / "emg-modes.md").read_text().split("### EMG-assisted weights")[1].split("\n## ")[0]
+    text = " ".join(text.split())
+    u, m, raw = d["uhlrich"], d["moco"], d["moco_unscaled"]
+    for part in (u, m):
+        c = part["chosen"]
+        assert c["at_grid_edge"] and f"alpha = {c['alpha']:g}, beta = {c['beta']:g}, gamma = {c['gamma']:g}" in text
+    ud, uc = u["default_metrics"], u["chosen_metrics"]
+    quoted = [f"from {ud['emg_rmse']:.4f} to {uc['emg_rmse']:.4f} (R^2 {ud['emg_r2']:.2f} to {uc['emg_r2']:.2f})",
+              f"from {ud['max_reserve_nm']:.2f} to {uc['max_reserve_nm']:.2f} N.m",
+              f"from {ud['hip_peak_bw']:.2f} to {uc['hip_peak_bw']:.2f} BW",
+              f"{len(u['strides'])} strides",
+              f"defaults give a {raw['default_metrics']['hip_peak_bw']:.2f} BW hip peak",
+              f"(1, {raw['chosen']['beta']:g}, {raw['chosen']['gamma']:g}) gives {raw['chosen_metrics']['hip_peak_bw']:.2f} BW, "
+              f"with a {raw['chosen_metrics']['max_reserve_nm']:.1f} N.m reserve",
+              f"defaults give {m['default_metrics']['hip_peak_bw']:.2f} BW (SO: {m['static_optimisation']['hip_peak_bw']:.2f} BW)"]
+    for q in quoted:
+        assert q in text, q
+    worst = max(p["moment_rmse_nm_per_kg"] for part in (u, m) for p in part["points"])
+    assert worst < 0.002 and "below 0.002 N.m/kg" in text
+    # "only the ratio gamma/beta moves the EMG tracking": equal ratios track within 3 % on the Uhlrich strides
+    by = {(p["beta"], p["gamma"]): p["emg_rmse"] for p in u["points"]}
+    same = [by[(0.1, 10.0)], by[(1.0, 100.0)], by[(10.0, 1000.0)]]
+    assert max(same) / min(same) < 1.03 and "beta 0.1 with gamma 10, 1 with 100 and 10 with 1000 track alike" in text
