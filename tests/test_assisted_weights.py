@@ -103,3 +103,27 @@ def test_the_docs_quote_the_sweep_json():
     by = {(p["beta"], p["gamma"]): p["emg_rmse"] for p in u["points"]}
     same = [by[(0.1, 10.0)], by[(1.0, 100.0)], by[(10.0, 1000.0)]]
     assert max(same) / min(same) < 1.03 and "beta 0.1 with gamma 10, 1 with 100 and 10 with 1000 track alike" in text
+
+
+@pytest.mark.slow
+def test_the_sweeps_strides_are_those_of_modes_strides(bench, cache_dir, monkeypatch):
+    """The sweep prepares and EMG-scales its strides as ``mcmc-coord modes --strides 2`` does (scales
+    fitted on stride 1, used for both): at the default weights its per-stride numbers are the
+    product's (planted: the scales fitted per stride, or not at all)."""
+    from conftest import CONFIGS
+    from mcmc_coord.config import load_config
+    from mcmc_coord.workflows.modes import modes_study
+
+    monkeypatch.setenv("MCMC_COORD_TEST_CACHE", str(cache_dir))
+    monkeypatch.setattr(bench, "GRID", {"alpha": (1.0,), "beta": (1.0,), "gamma": (100.0,)})
+    out = bench.sweep("configs/uhlrich2022_sub1.toml", 2, log=lambda m: None)
+    study = modes_study({"u": load_config(CONFIGS / "uhlrich2022_sub1.toml")}, strides=2, cache=cache_dir)
+    (point,) = out["points"]
+    assert out["strides"] == [r.trial for r in study.runs["u"]]
+    for row, report in zip(point["per_stride"], study.runs["u"]):
+        m = report.metrics["emg_assisted"]
+        assert row["emg_rmse"] == pytest.approx(np.mean([e["rmse"] for e in m["excitations"].values()]), rel=1e-12)
+        assert row["max_reserve_nm"] == pytest.approx(m["max_reserve_nm"], rel=1e-12)
+    so = report.metrics["static_optimisation"]
+    assert out["static_optimisation"]["per_stride"][-1]["moment_rmse_nm_per_kg"] == pytest.approx(
+        np.mean([v["rmse_nm_per_kg"] for v in so["moments"].values()]), rel=1e-12)
