@@ -50,13 +50,15 @@ $(VENV)/.docs-installed: $(VENV)/.installed pyproject.toml
 
 # solver, validation, run, analysis, diagnose (bench/run.py), the separate-process cluster and
 # the machine-relative ratios (bench/perf.py: dense GFLOP/s, solver, iid and tempering end to end),
-# the cost of `import mcmc_coord` (bench/import_time.py);
+# the cost of `import mcmc_coord` (bench/import_time.py), the EMG-assisted weights sweep;
 # the long ones run on their own: bench/mcmc.py, bench/preset_fidelity.py, bench/withheld.py
 bench: setup
 	$(BIN)/python bench/run.py $(ARGS)
 	$(BIN)/python bench/cluster.py
 	$(BIN)/python bench/perf.py
 	$(BIN)/python bench/import_time.py
+	$(BIN)/python bench/assisted_weights.py all
+	$(BIN)/python bench/assisted_weights.py all --unscaled
 
 # every notebook executed headless, after making the small runs they read (notebooks/run_all.py)
 notebooks: setup
