@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
-from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, LENGTH_BOUNDS,
-                    ExternalForceSpec, activation_c_ok, activation_shape_ok)
+from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, ASSISTED_WEIGHTS,
+                    LENGTH_BOUNDS, ExternalForceSpec, activation_c_ok, activation_shape_ok)
 from .specs import TEMPERING_DEFAULTS as TEMPERING
 
 Condition = Literal["unconstrained", "emg_constrained"]
@@ -213,9 +213,9 @@ class EMGSpec:
     delay_s: float = ACTIVATION_DELAY_S
     # EMG-assisted mode (the EMG-informed HJCF paper, eq. 5): weights of the moment error (per N.m^2), of the squared
     # activations and of the squared EMG deviation
-    assisted_alpha: float = 1.0
-    assisted_beta: float = 1.0
-    assisted_gamma: float = 100.0
+    assisted_alpha: float = ASSISTED_WEIGHTS[0]
+    assisted_beta: float = ASSISTED_WEIGHTS[1]
+    assisted_gamma: float = ASSISTED_WEIGHTS[2]
     # the published MATLAB implementation's optional pair constraints, applied in the emg_constrained
     # condition (``mcmc_coord.emg.pair_ties``): ratio_pairs = [[m1, m2, ratio], ...] holds
     # a_m1 = ratio * a_m2 exactly, ratio a positive number or "emg" (EMG_m1 / EMG_m2 per frame, the

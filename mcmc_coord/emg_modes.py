@@ -32,6 +32,7 @@ from .contact import joint_loads
 from .feasibility import leg_coordinates
 from .solve import SOProblem, solve
 from .solve.structure import frame_capacity
+from .specs import ASSISTED_WEIGHTS
 from .trial import PreparedTrial
 
 MODES = ("static_optimisation", "emg_driven", "emg_hybrid", "emg_assisted")
@@ -89,7 +90,8 @@ def emg_hybrid(trial: PreparedTrial, emg: np.ndarray, weights: np.ndarray | None
                                                           variants=variants)))
 
 
-def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = 1.0, beta: float = 1.0, gamma: float = 100.0,
+def emg_assisted(trial: PreparedTrial, emg: np.ndarray, alpha: float = ASSISTED_WEIGHTS[0],
+                 beta: float = ASSISTED_WEIGHTS[1], gamma: float = ASSISTED_WEIGHTS[2],
                  strength: np.ndarray | None = None, variants=None) -> ModeResult:
     """alpha x moment error + beta x squared activations + gamma x squared EMG deviation (the EMG-informed HJCF paper, eq. 5)."""
     emg = np.asarray(emg, dtype=float)
@@ -126,7 +128,8 @@ def run_mode(mode: str, trial: PreparedTrial, emg: np.ndarray | None, **kw) -> M
     if mode == "emg_hybrid":
         return emg_hybrid(trial, emg, kw.get("weights"), kw.get("strength"), kw.get("variants"))
     if mode == "emg_assisted":
-        return emg_assisted(trial, emg, kw.get("alpha", 1.0), kw.get("beta", 1.0), kw.get("gamma", 100.0), kw.get("strength"),
+        alpha, beta, gamma = (kw.get(k, d) for k, d in zip(("alpha", "beta", "gamma"), ASSISTED_WEIGHTS))
+        return emg_assisted(trial, emg, alpha, beta, gamma, kw.get("strength"),
                             kw.get("variants"))
     raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
 

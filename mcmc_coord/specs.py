@@ -35,6 +35,11 @@ ACTIVATION_SHAPE_RANGE = (-3.0, 0.0)
 #: the C1, C2 box calibration searches (Lloyd and Besier 2003), inside ``ACTIVATION_C_RANGE``
 ACTIVATION_C_SEARCH = (-0.95, -0.05)
 
+#: the EMG-assisted mode's (alpha, beta, gamma): moment error, squared activations, squared EMG
+#: deviation (the EMG-informed HJCF paper, eq. 5). The defaults of ``emg_modes.emg_assisted``, the
+#: calibration and the configuration's [emg] assisted_*; ``bench/assisted_weights.py`` sweeps them.
+ASSISTED_WEIGHTS = (1.0, 1.0, 100.0)
+
 
 def activation_c_ok(c: float) -> bool:
     """C1 or C2 gives a stable filter."""
