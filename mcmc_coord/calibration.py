@@ -18,6 +18,12 @@ interpolation error about 0.2 % of the maximum isometric force at the 95th perce
 default 7 x 25 grid); the caller then tabulates the calibrated lengths exactly with OpenSim and
 reports the objective again (``objective_at``): the numbers reported are exact.
 
+Muscles without EMG (``groups="anatomical"``, ``strength_groups``): the anatomical groups of
+``effects.ANATOMICAL`` taken as a partition (in that order, a group overlapping one already taken
+is left out). A group with EMG-mapped muscles ties its muscles without EMG to the factor of its
+first EMG-mapped muscle (the paper groups muscles without EMG with those it has EMG for); a group
+without any EMG-mapped muscle gets one strength factor of its own (same bounds, 50-250 %).
+
 The optimiser is scipy's ``differential_evolution`` (global, population based) with a
 vectorised objective: a whole population is one batched solve.
 """
@@ -31,6 +37,7 @@ from scipy.optimize import differential_evolution
 
 from .curves import joint_for, stance_peaks
 from .contact import joint_loads
+from .effects import ANATOMICAL, anatomical_groups
 from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
 from .emg_modes import emg_assisted, emg_driven, emg_hybrid
@@ -42,6 +49,43 @@ DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
 STRENGTH_BOUNDS = (0.5, 2.5)
 SHAPE_BOUNDS = ACTIVATION_SHAPE_RANGE
 C_BOUNDS = ACTIVATION_C_SEARCH
+
+
+@dataclass(frozen=True)
+class StrengthGroups:
+    """How muscles without EMG are calibrated: ``tied`` (EMG-mapped muscle -> muscles without EMG that
+    take its factor) and ``free`` (anatomical group -> muscles without EMG sharing one factor of their own)."""
+    tied: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    free: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def members(self, muscle: str) -> tuple[str, ...]:
+        """The EMG-mapped ``muscle`` and the muscles tied to it."""
+        return (muscle, *self.tied.get(muscle, ()))
+
+
+def strength_groups(trial: PreparedTrial, emg_muscles: tuple[str, ...], leg: str | None = None) -> StrengthGroups:
+    """The anatomical groups (``effects.ANATOMICAL``) of the analysed leg as a partition, in their
+    order (a group sharing a muscle with one taken before is left out: glmax_hamstrings after
+    gluteus_maximus, vasti after quadriceps, ...); per group, muscles without EMG are tied to the
+    group's first EMG-mapped muscle, or, in a group without EMG, share one factor of their own."""
+    present = anatomical_groups(trial, leg)
+    taken: set[str] = set()
+    tied: dict[str, list[str]] = {}
+    free: dict[str, tuple[str, ...]] = {}
+    for group in ANATOMICAL:
+        members = present.get(group, ())
+        if not members or taken.intersection(members):
+            continue
+        taken.update(members)
+        with_emg = [m for m in emg_muscles if m in members]
+        without = tuple(m for m in members if m not in emg_muscles)
+        if not without:
+            continue
+        if with_emg:
+            tied.setdefault(with_emg[0], []).extend(without)
+        else:
+            free[group] = without
+    return StrengthGroups({m: tuple(v) for m, v in tied.items()}, free)
 
 
 @dataclass
@@ -69,11 +113,18 @@ class CalibrationResult:
     lengths: dict[str, tuple[float, float]] | None = None  # muscle -> (fibre, tendon) factors
     jcf_weight: float | None = None
     objective_after_exact: float | None = None  # with OpenSim's tables at the calibrated lengths
+    groups: StrengthGroups | None = None  # muscles without EMG calibrated through groups
+    group_strength: dict[str, float] = field(default_factory=dict)  # free anatomical group -> its factor
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("muscles", "strength", "dynamics", "lengths", "objective_before",
+        out = {k: getattr(self, k) for k in ("muscles", "strength", "dynamics", "lengths", "objective_before",
                                              "objective_after", "objective_after_exact", "evaluations",
                                              "seconds")}
+        if self.groups is not None:
+            out["groups"] = {"tied": {m: list(v) for m, v in self.groups.tied.items()},
+                             "free": {g: list(v) for g, v in self.groups.free.items()},
+                             "group_strength": self.group_strength}
+        return out
 
 
 def _activations(ct: CalibrationTrial, dyn: list[ActivationDynamics] | None) -> np.ndarray:
@@ -99,7 +150,7 @@ class Objective:
     def __init__(self, trials: list[CalibrationTrial], muscles: tuple[str, ...], mode: str = "emg_hybrid",
                  calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
                  jcf_weight: float | None = None, calibrate_lengths: bool = False,
-                 assisted: tuple[float, float, float] = (1.0, 1.0, 100.0)):
+                 assisted: tuple[float, float, float] = (1.0, 1.0, 100.0), groups: StrengthGroups | None = None):
         if calibrate_lengths and any(ct.lengths is None or ct.lengths.muscles != tuple(muscles) for ct in trials):
             raise ValueError("length calibration needs every trial's LengthTables of exactly the calibrated muscles")
         self.trials, self.muscles, self.mode = trials, muscles, mode
@@ -108,11 +159,22 @@ class Objective:
         self.jcf_weight = jcf_weight
         self.assisted = assisted
         self.index = [trials[0].trial.muscles.index(m) for m in muscles]
+        self.groups = groups
+        names = trials[0].trial.muscles
+        # every strength parameter's muscle columns: the EMG-mapped muscles (with those tied to
+        # them), then one per free anatomical group
+        self.columns = None if groups is None else (
+            [[names.index(x) for x in groups.members(m)] for m in muscles]
+            + [[names.index(x) for x in ms] for ms in groups.free.values()])
         self.evaluations = 0
 
     @property
+    def n_strength(self) -> int:
+        return len(self.muscles) + (len(self.groups.free) if self.groups is not None else 0)
+
+    @property
     def bounds(self) -> list[tuple[float, float]]:
-        b = [STRENGTH_BOUNDS] * len(self.muscles)
+        b = [STRENGTH_BOUNDS] * self.n_strength
         if self.calibrate_dynamics:
             b += [SHAPE_BOUNDS, C_BOUNDS, C_BOUNDS]
         if self.calibrate_lengths:  # within the tables' grids too: the surrogate does not extrapolate
@@ -124,7 +186,7 @@ class Objective:
 
     def start(self) -> np.ndarray:
         """The uncalibrated model: factors 1, and the default activation dynamics."""
-        return np.array([1.0] * len(self.muscles) + ([-0.1, -0.5, -0.5] if self.calibrate_dynamics else [])
+        return np.array([1.0] * self.n_strength + ([-0.1, -0.5, -0.5] if self.calibrate_dynamics else [])
                         + [1.0] * (2 * len(self.muscles) if self.calibrate_lengths else 0))
 
     def unpack(self, x: np.ndarray):
@@ -134,14 +196,18 @@ class Objective:
         P = x.shape[1]
         M = self.trials[0].trial.n_muscles
         strength = np.ones((P, M))
-        strength[:, self.index] = x[: len(self.muscles)].T
-        k = len(self.muscles)
+        if self.columns is None:
+            strength[:, self.index] = x[: len(self.muscles)].T
+        else:
+            for j, cols in enumerate(self.columns):
+                strength[:, cols] = x[j][:, None]
+        k, s = len(self.muscles), self.n_strength
         dyn = lengths = None
         if self.calibrate_dynamics:
-            A, c1, c2 = x[k:k + 3]
+            A, c1, c2 = x[s:s + 3]
             dyn = [ActivationDynamics(c1=float(c1[p]), c2=float(c2[p]), shape=float(A[p])) for p in range(P)]
         if self.calibrate_lengths:
-            rest = x[k + (3 if self.calibrate_dynamics else 0):]
+            rest = x[s + (3 if self.calibrate_dynamics else 0):]
             lengths = (rest[:k].T, rest[k:].T)
         return strength, dyn, lengths
 
@@ -183,13 +249,15 @@ class Objective:
 def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode: str = "emg_hybrid",
               calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
               maxiter: int = 60, popsize: int = 10, seed: int = 0, calibrate_lengths: bool = False,
-              log=None, assisted: tuple[float, float, float] = (1.0, 1.0, 100.0)) -> CalibrationResult:
-    """Differential evolution over strength factors (and activation dynamics, lengths) of ``muscles`` on ``trials``."""
+              log=None, assisted: tuple[float, float, float] = (1.0, 1.0, 100.0),
+              groups: StrengthGroups | None = None) -> CalibrationResult:
+    """Differential evolution over strength factors (and activation dynamics, lengths) of ``muscles`` on ``trials``;
+    with ``groups``, muscles without EMG too (tied to an EMG-mapped muscle, or one factor per free group)."""
     if objective not in ("minMoments", "minJCF"):
         raise ValueError("objective must be minMoments or minJCF")
     t0 = time.perf_counter()
     obj = Objective(trials, muscles, mode, calibrate_dynamics, objective, jcf_joint,
-                    calibrate_lengths=calibrate_lengths, assisted=assisted)
+                    calibrate_lengths=calibrate_lengths, assisted=assisted, groups=groups)
     start = obj.start()[:, None]
     if objective == "minJCF":
         err0, peak0 = obj.parts(start)
@@ -212,9 +280,18 @@ def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode:
         dynamics = {"shape": d.shape, "c1": d.c1, "c2": d.c2}
     fitted = None if lengths is None else {m: (float(lengths[0][0, k]), float(lengths[1][0, k]))
                                            for k, m in enumerate(muscles)}
-    return CalibrationResult(tuple(muscles), {m: float(strength[0, obj.index[k]]) for k, m in enumerate(muscles)},
-                             dynamics, before, float(res.fun), obj.evaluations, time.perf_counter() - t0, history,
-                             fitted, obj.jcf_weight)
+    names = trials[0].trial.muscles
+    factors = {m: float(strength[0, obj.index[k]]) for k, m in enumerate(muscles)}
+    group_strength = {}
+    if groups is not None:  # every muscle the calibration changed is named
+        for m in muscles:
+            factors.update({x: factors[m] for x in groups.tied.get(m, ())})
+        for g, ms in groups.free.items():
+            group_strength[g] = float(strength[0, names.index(ms[0])])
+            factors.update({x: group_strength[g] for x in ms})
+    return CalibrationResult(tuple(muscles), factors, dynamics, before, float(res.fun), obj.evaluations,
+                             time.perf_counter() - t0, history, fitted, obj.jcf_weight, groups=groups,
+                             group_strength=group_strength)
 
 
 def objective_at(trials: list[CalibrationTrial], result: CalibrationResult, *, mode: str = "emg_hybrid",
@@ -223,8 +300,10 @@ def objective_at(trials: list[CalibrationTrial], result: CalibrationResult, *, m
     """The objective of a calibration result's strengths and dynamics on ``trials`` whose tables
     already hold the calibrated lengths (made by OpenSim): the exact value of the surrogate's optimum."""
     obj = Objective(trials, result.muscles, mode, result.dynamics is not None, objective, jcf_joint,
-                    jcf_weight=result.jcf_weight, assisted=assisted)
+                    jcf_weight=result.jcf_weight, assisted=assisted, groups=result.groups)
     x = [result.strength[m] for m in result.muscles]
+    if result.groups is not None:
+        x += [result.group_strength[g] for g in result.groups.free]
     if result.dynamics is not None:
         x += [result.dynamics["shape"], result.dynamics["c1"], result.dynamics["c2"]]
     return float(obj(np.array(x)[:, None])[0])

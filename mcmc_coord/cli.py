@@ -337,7 +337,7 @@ def cmd_calibrate(args) -> int:
     report = api.calibrate(_config(args), args.strides, args.calibrate_on, objective=args.objective, mode=args.mode,
                            dynamics=args.dynamics, lengths=args.lengths, length_grid=args.length_grid,
                            maxiter=args.maxiter, seed=args.seed, cache=args.cache, log=_log,
-                           jcf_joint=args.jcf_joint, write_config=args.write_config)
+                           jcf_joint=args.jcf_joint, write_config=args.write_config, groups=args.groups)
     out = report.to_dict()
     print(json.dumps(out["calibration"], indent=1))
     if args.json:
@@ -563,6 +563,10 @@ def build_parser() -> argparse.ArgumentParser:
     pk.add_argument("--mode", choices=["emg_driven", "emg_hybrid", "emg_assisted"], default="emg_hybrid",
                     help="neural-solution mode the calibration drives (default: emg_hybrid)")
     pk.add_argument("--dynamics", action="store_true", help="also calibrate the activation dynamics A, C1, C2")
+    pk.add_argument("--groups", choices=["none", "anatomical"], default="none",
+                    help="muscles without EMG: 'anatomical' ties them to an EMG-mapped muscle of their anatomical "
+                         "group, or gives a group without EMG one strength factor of its own (default: none, "
+                         "the EMG-mapped muscles only)")
     pk.add_argument("--lengths", action="store_true",
                     help="also calibrate optimal fibre and tendon slack lengths (OpenSim tabulates a grid first)")
     pk.add_argument("--length-grid", default=(7, 25), type=_length_grid, dest="length_grid",

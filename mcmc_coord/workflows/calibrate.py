@@ -9,6 +9,7 @@ from ..calibration import (
     CalibrationTrial,
     calibrate,
     held_out_metrics,
+    strength_groups,
     held_out_statistics,
     objective_at,
 )
@@ -18,15 +19,19 @@ from ..emg import ActivationDynamics
 def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective: str = "minMoments",
                      mode: str = "emg_hybrid", dynamics: bool = False, lengths: bool = False,
                      length_grid: tuple[int, int] = (7, 25), maxiter: int = 40, seed: int = 0, cache=None,
-                     log=None, jcf_joint: str = "knee", write_config=None) -> CalibrationReport:
+                     log=None, jcf_joint: str = "knee", write_config=None, groups: str = "none") -> CalibrationReport:
     """Cut ``strides`` consecutive stances from the configured recording, calibrate strengths
     (and, if asked, activation dynamics and fibre/tendon slack lengths) of the EMG-mapped muscles
-    on the first ``calibrate_on``, and evaluate every mode before and after on the rest."""
+    on the first ``calibrate_on``, and evaluate every mode before and after on the rest.
+    ``groups="anatomical"``: muscles without EMG too, through the anatomical groups
+    (``calibration.strength_groups``); "none": the EMG-mapped muscles only."""
     from ..errors import ConfigError
     from .inputs import emg_for, stride_configs
     from .prepare import prepare
 
     log = log or (lambda msg: None)
+    if groups not in ("none", "anatomical"):
+        raise ConfigError(f"groups must be 'none' or 'anatomical', not {groups!r}")
     if not 0 < calibrate_on < strides:
         raise ConfigError(f"calibrate_on must be between 1 and strides - 1 ({strides - 1}) so that strides are "
                           "left to evaluate on")
@@ -54,6 +59,11 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
         cfg = dataclasses.replace(cfg, emg=scaled.emg)
         table, mapping = emg_for(cfg)
     muscles = tuple(m for ms in mapping.channels.values() for m in ms)
+    grouped = strength_groups(cal[0], muscles, cfg.trial.leg) if groups == "anatomical" else None
+    if grouped is not None:
+        log("muscles without EMG: " + "; ".join(
+            [f"{', '.join(v)} tied to {m}" for m, v in grouped.tied.items()]
+            + [f"{g} ({', '.join(v)}) one factor" for g, v in grouped.free.items()]))
     tables = [None] * len(cal)
     if lengths:
         from ..opensim_io.lengths import length_tables
@@ -73,7 +83,8 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     configured = None if dynamics else emg_dynamics(cfg)
     result = calibrate([CalibrationTrial(t, table, mapping, lengths=lt, dynamics=configured) for t, lt in zip(cal, tables)],
                        muscles, mode=mode, calibrate_dynamics=dynamics, objective=objective, jcf_joint=jcf_joint,
-                       maxiter=maxiter, seed=seed, calibrate_lengths=lengths, log=log, assisted=assisted)
+                       maxiter=maxiter, seed=seed, calibrate_lengths=lengths, log=log, assisted=assisted,
+                       groups=grouped)
     if result.lengths:  # the search read the tables off a grid: re-tabulate the result with OpenSim
         from ..opensim_io.lengths import with_lengths
         from .prepare import prepare_spec, trial_files
@@ -162,9 +173,12 @@ def calibrated_config_text(cfg, report: CalibrationReport) -> str:
         calibrated["fibre_length"] = {m: round(float(f), 6) for m, (f, _) in r.lengths.items()}
         calibrated["tendon_slack_length"] = {m: round(float(t), 6) for m, (_, t) in r.lengths.items()}
     exact = "" if r.objective_after_exact is None else f" ({r.objective_after_exact:.4g} with OpenSim's tables)"
+    grouped = "" if r.groups is None else (
+        "; muscles without EMG through anatomical groups (tied: " + ", ".join(r.groups.tied) + "; one factor each: "
+        + ", ".join(r.groups.free) + ")")
     calibrated["source"] = (f"mcmc-coord calibrate: {report.objective} ({report.mode}, {report.jcf_joint}) on "
                             f"{', '.join(report.calibration_trials)}; objective {r.objective_before:.4g} -> "
-                            f"{r.objective_after:.4g}{exact}")
+                            f"{r.objective_after:.4g}{exact}{grouped}")
     raw["calibrated"] = calibrated
     head = (f"# Calibrated by `mcmc-coord calibrate` from {cfg.source or cfg.name} (the EMG-informed HJCF paper, eqs. 3-4):\n"
             "# [calibrated] strength = per-muscle factors on the maximum isometric force; fibre_length and\n"
