@@ -64,3 +64,22 @@ def test_empty_groups_give_the_ungrouped_calibration_bit_for_bit(uhlrich):
     off, empty = run(None), run(StrengthGroups())
     assert off.strength == empty.strength and off.objective_after == empty.objective_after
     assert off.history == empty.history and "groups" not in off.to_dict()
+
+
+def test_written_configuration_names_every_grouped_muscle(tmp_path):
+    """``calibrate --write-config`` after a grouped calibration: [calibrated] strength holds the tied
+    and the group muscles with their channel's / group's factor, and the source names the groups."""
+    from conftest import CONFIGS
+    from mcmc_coord.calibration import CalibrationReport, CalibrationResult
+    from mcmc_coord.config import load_config
+    from mcmc_coord.workflows.calibrate import calibrated_config_text
+
+    cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml")
+    groups = StrengthGroups({"soleus_l": ("gasmed_l",)}, {"gluteal_abductors": ("glmed1_l", "tfl_l")})
+    res = CalibrationResult(("soleus_l",), {"soleus_l": 1.5, "gasmed_l": 1.5, "glmed1_l": 0.7, "tfl_l": 0.7}, None,
+                            1.0, 0.5, 10, 1.0, groups=groups, group_strength={"gluteal_abductors": 0.7})
+    path = tmp_path / "cal.toml"
+    path.write_text(calibrated_config_text(cfg, CalibrationReport(res, ["s1"], {}, "minJCF", "emg_hybrid", "hip")))
+    cal = load_config(path)
+    assert cal.calibrated.strength == {"soleus_l": 1.5, "gasmed_l": 1.5, "glmed1_l": 0.7, "tfl_l": 0.7}
+    assert "gluteal_abductors" in cal.calibrated.source and "tied: soleus_l" in cal.calibrated.source

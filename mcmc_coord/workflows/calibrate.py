@@ -72,7 +72,10 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
         tables = [length_tables(prepare_spec(c), trial_files(c), t, muscles, points=length_grid, log=log, cache=folder)
                   for c, (t, folder) in zip(configs[:calibrate_on], prepared[:calibrate_on])]
     what = ["strengths"] + (["activation dynamics"] if dynamics else []) + (["lengths"] if lengths else [])
-    log(f"calibrating {', '.join(what)} of {len(muscles)} muscles on {len(cal)} stride(s) ({objective}, {mode}); "
+    extra = "" if grouped is None else (f" (+{sum(map(len, grouped.tied.values()))} tied, "
+                                        f"+{len(grouped.free)} group factors)")
+    log(f"calibrating {', '.join(what)} of {len(muscles)} EMG-mapped muscles{extra} on {len(cal)} stride(s) "
+        f"({objective}, {mode}); "
         f"evaluating on {len(held)}")
     from .inputs import emg_dynamics
 
