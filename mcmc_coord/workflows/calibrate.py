@@ -176,9 +176,9 @@ def calibrated_config_text(cfg, report: CalibrationReport) -> str:
         calibrated["fibre_length"] = {m: round(float(f), 6) for m, (f, _) in r.lengths.items()}
         calibrated["tendon_slack_length"] = {m: round(float(t), 6) for m, (_, t) in r.lengths.items()}
     exact = "" if r.objective_after_exact is None else f" ({r.objective_after_exact:.4g} with OpenSim's tables)"
-    grouped = "" if r.groups is None else (
-        "; muscles without EMG through anatomical groups (tied: " + ", ".join(r.groups.tied) + "; one factor each: "
-        + ", ".join(r.groups.free) + ")")
+    grouped = "" if r.groups is None else "; muscles without EMG through anatomical groups (" + "; ".join(
+        ([f"tied: {', '.join(r.groups.tied)}"] if r.groups.tied else [])
+        + ([f"one factor each: {', '.join(r.groups.free)}"] if r.groups.free else [])) + ")"
     calibrated["source"] = (f"mcmc-coord calibrate: {report.objective} ({report.mode}, {report.jcf_joint}) on "
                             f"{', '.join(report.calibration_trials)}; objective {r.objective_before:.4g} -> "
                             f"{r.objective_after:.4g}{exact}{grouped}")
