@@ -42,7 +42,7 @@ from .emg import ActivationDynamics, EMGMapping, emg_targets
 from .formats import Table
 from .emg_modes import emg_assisted, emg_driven, emg_hybrid
 from .solve.variants import LengthTables
-from .specs import ACTIVATION_C_SEARCH, ACTIVATION_SHAPE_RANGE, LENGTH_BOUNDS
+from .specs import ACTIVATION_C_SEARCH, ACTIVATION_SHAPE_RANGE, ASSISTED_WEIGHTS, LENGTH_BOUNDS
 from .trial import PreparedTrial
 
 DOFS = ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle")
@@ -150,7 +150,7 @@ class Objective:
     def __init__(self, trials: list[CalibrationTrial], muscles: tuple[str, ...], mode: str = "emg_hybrid",
                  calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
                  jcf_weight: float | None = None, calibrate_lengths: bool = False,
-                 assisted: tuple[float, float, float] = (1.0, 1.0, 100.0), groups: StrengthGroups | None = None):
+                 assisted: tuple[float, float, float] = ASSISTED_WEIGHTS, groups: StrengthGroups | None = None):
         if calibrate_lengths and any(ct.lengths is None or ct.lengths.muscles != tuple(muscles) for ct in trials):
             raise ValueError("length calibration needs every trial's LengthTables of exactly the calibrated muscles")
         self.trials, self.muscles, self.mode = trials, muscles, mode
@@ -249,7 +249,7 @@ class Objective:
 def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode: str = "emg_hybrid",
               calibrate_dynamics: bool = False, objective: str = "minMoments", jcf_joint: str = "knee",
               maxiter: int = 60, popsize: int = 10, seed: int = 0, calibrate_lengths: bool = False,
-              log=None, assisted: tuple[float, float, float] = (1.0, 1.0, 100.0),
+              log=None, assisted: tuple[float, float, float] = ASSISTED_WEIGHTS,
               groups: StrengthGroups | None = None) -> CalibrationResult:
     """Differential evolution over strength factors (and activation dynamics, lengths) of ``muscles`` on ``trials``;
     with ``groups``, muscles without EMG too (tied to an EMG-mapped muscle, or one factor per free group)."""
@@ -296,7 +296,7 @@ def calibrate(trials: list[CalibrationTrial], muscles: tuple[str, ...], *, mode:
 
 def objective_at(trials: list[CalibrationTrial], result: CalibrationResult, *, mode: str = "emg_hybrid",
                  objective: str = "minMoments", jcf_joint: str = "knee",
-                 assisted: tuple[float, float, float] = (1.0, 1.0, 100.0)) -> float:
+                 assisted: tuple[float, float, float] = ASSISTED_WEIGHTS) -> float:
     """The objective of a calibration result's strengths and dynamics on ``trials`` whose tables
     already hold the calibrated lengths (made by OpenSim): the exact value of the surrogate's optimum."""
     obj = Objective(trials, result.muscles, mode, result.dynamics is not None, objective, jcf_joint,

@@ -103,3 +103,17 @@ def test_emg_constrained_fast_path_equals_osqp():
     assert fast.is_optimal() and np.abs(fast.activations - slow.activations).max() < 1e-6
     assert np.all(fast.activations[:, :, tracked] >= lb[None, :, tracked] - 1e-12)
     assert np.all(fast.activations[:, :, tracked] <= ub[None, :, tracked] + 1e-12)
+
+
+def test_the_emg_assisted_weights_default_alike_everywhere():
+    """One default for the EMG-assisted weights (``specs.ASSISTED_WEIGHTS``): the mode, the
+    calibration and the configuration give the same (planted: gamma 100 in one, 10 in another)."""
+    import inspect
+
+    from mcmc_coord.calibration import calibrate
+    from mcmc_coord.config import EMGSpec
+    from mcmc_coord.emg_modes import emg_assisted
+
+    mode = tuple(inspect.signature(emg_assisted).parameters[k].default for k in ("alpha", "beta", "gamma"))
+    configured = (EMGSpec().assisted_alpha, EMGSpec().assisted_beta, EMGSpec().assisted_gamma)
+    assert mode == configured == inspect.signature(calibrate).parameters["assisted"].default == (1.0, 1.0, 100.0)
