@@ -219,7 +219,8 @@ def calibrate(config: RunConfig | str | Path, strides: int = 6, calibrate_on: in
     """Calibrate strengths (``dynamics=True``: activation dynamics; ``lengths=True``: fibre and
     tendon slack lengths) of the EMG-mapped muscles on the first strides and evaluate every mode on
     the rest: a ``calibration.CalibrationReport``. Options: ``objective`` ("minMoments" | "minJCF"),
-    ``mode`` ("emg_driven" | "emg_hybrid" | "emg_assisted"), ``length_grid``, ``maxiter``, ``seed``."""
+    ``mode`` ("emg_driven" | "emg_hybrid" | "emg_assisted"), ``length_grid``, ``maxiter``, ``seed``,
+    ``groups`` ("none" | "anatomical": muscles without EMG calibrated through their anatomical group)."""
     _quiet_opensim()
     from .workflows.calibrate import calibrate_config
 
