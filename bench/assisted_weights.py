@@ -101,25 +101,11 @@ def pick(points: list[dict], so: dict, tolerance: float = MOMENT_TOLERANCE_NM_PE
 
 
 def _prepared_windows(cfg, strides: int | None, log):
-    """(configuration, trial) per stride, EMG-scaled as ``modes --strides`` (``workflows.modes``)
-    does: ``scale = "fit"`` fitted once, on stride 1, and used for every stride."""
-    from mcmc_coord.effects import apply_effects
-    from mcmc_coord.workflows.emg_scales import resolve_scales
-    from mcmc_coord.workflows.inputs import stride_configs
-    from mcmc_coord.workflows.prepare import prepare
+    """(configuration, trial) per stride, prepared and EMG-scaled as ``modes --strides`` does
+    (``workflows.modes.stride_trials``)."""
+    from mcmc_coord.workflows.modes import stride_trials
 
-    windows = [cfg] if strides is None else stride_configs(cfg, strides)
-    prepared = []
-    for c in windows:
-        trial, _ = prepare(c, cache=_cache())
-        prepared.append((c, apply_effects(trial, c.effects)))
-    if cfg.emg.scale == "fit":
-        first_cfg, first = prepared[0]
-        if strides is not None:
-            first_cfg = dataclasses.replace(first_cfg, emg=dataclasses.replace(first_cfg.emg, scale_calibration="analysed"))
-        scaled, _ = resolve_scales(first_cfg, first, cache=_cache(), log=log)
-        prepared = [(dataclasses.replace(c, emg=scaled.emg), t) for c, t in prepared]
-    return prepared
+    return stride_trials(cfg, strides, _cache(), log)[0]
 
 
 def sweep(config: str, strides: int | None, unscaled: bool = False, log=print) -> dict:

@@ -51,12 +51,11 @@ def calibrate_config(cfg, strides: int = 6, calibrate_on: int = 4, *, objective:
     trials = [t for t, _ in prepared]
     cal, held = trials[:calibrate_on], trials[calibrate_on:]
     if cfg.emg.scale == "fit":  # fitted once, on the first calibration stride: never on a stride evaluated
-        from .emg_scales import resolve_scales
+        from .emg_scales import first_stride_scales
 
-        first = dataclasses.replace(configs[0], emg=dataclasses.replace(configs[0].emg, scale_calibration="analysed"))
-        scaled, _ = resolve_scales(first, cal[0], cache=cache, log=log)  # it logs the scales
+        scaled = first_stride_scales(configs[0], cal[0], cache=cache, log=log)  # it logs the scales
         log("EMG scales: those fitted on calibration stride 1 (no evaluated stride takes part in the fit)")
-        cfg = dataclasses.replace(cfg, emg=scaled.emg)
+        cfg = dataclasses.replace(cfg, emg=scaled)
         table, mapping = emg_for(cfg)
     muscles = tuple(m for ms in mapping.channels.values() for m in ms)
     grouped = strength_groups(cal[0], muscles, cfg.trial.leg) if groups == "anatomical" else None

@@ -155,3 +155,14 @@ def resolve_scales(cfg, trial, run_folder=None, cache=None, data_root=None, log=
             path.parent.mkdir(parents=True, exist_ok=True)
             write_json_atomic(path, record)
     return dataclasses.replace(cfg, emg=dataclasses.replace(e, scale=dict(record["scales"]))), record
+
+
+def first_stride_scales(first_cfg, first_trial, cache=None, log=print):
+    """The ``[emg]`` section with the scales fitted on one stride itself (in-sample), for work
+    over several strides of a recording (``calibrate``, ``modes --strides``): the first stride
+    stands for them all, so no held-out stance is left to fit on."""
+    import dataclasses
+
+    fit_on = dataclasses.replace(first_cfg, emg=dataclasses.replace(first_cfg.emg, scale_calibration="analysed"))
+    return resolve_scales(fit_on, first_trial, cache=cache, log=log)[0].emg
+

@@ -14,13 +14,29 @@ def modes_for_config(cfg, cache=None, log=None) -> ModesReport:
     """Prepare the configured trial (OpenSim, unless cached), map its EMG (scaled as a run would:
     ``[emg] scale = "fit"`` fits the channel scales once, as ``workflows.emg_scales.resolve_scales``), run every
     mode with the configuration's ``[emg]`` assisted weights and dynamics, and return their metrics."""
-    log = log or (lambda msg: None)
-    cfg, trial = _prepared(cfg, cache, log)
-    if cfg.emg.scale == "fit":  # the scales a run of this configuration fits (emg_scale), fitted once here
-        from .emg_scales import resolve_scales
-
-        cfg, _ = resolve_scales(cfg, trial, cache=cache, log=log)  # it logs the scales
+    (cfg, trial), = stride_trials(cfg, None, cache, log or (lambda msg: None))[0]
     return modes_on_trial(cfg, trial)
+
+
+def stride_trials(cfg, strides: int | None, cache=None, log=print) -> tuple[list[tuple], str | None]:
+    """([(configuration, prepared trial)], note): the configured trial, or with ``strides`` N the
+    recording's first N stances, each with its effects applied and the EMG scales fixed: for
+    ``[emg] scale = "fit"`` fitted once, as a run would for the configured trial, and on stride 1
+    (in-sample) for all strides. The note says so when stride 1 stands for them."""
+    from .emg_scales import first_stride_scales, resolve_scales
+    from .inputs import stride_configs
+
+    windows = [cfg] if strides is None else stride_configs(cfg, strides)
+    prepared = [_prepared(c, cache, log) for c in windows]
+    if cfg.emg.scale != "fit":
+        return prepared, None
+    first_cfg, first = prepared[0]
+    if strides is None:
+        return [(resolve_scales(first_cfg, first, cache=cache, log=log)[0], first)], None  # it logs the scales
+    scaled = first_stride_scales(first_cfg, first, cache=cache, log=log)
+    note = (f"EMG scales fitted once, on stride 1 ({first.name}; in-sample for that stride), and used for every "
+            "stride")
+    return [(dataclasses.replace(c, emg=scaled), t) for c, t in prepared], note
 
 
 def _prepared(cfg, cache, log):
@@ -105,19 +121,9 @@ def modes_study(configs, strides: int | None = None, cache=None, log=None) -> Mo
             runs[label] = [modes_for_config(cfg, cache=cache, log=log)]
             used[label] = [cfg]
             continue
-        from .inputs import stride_configs
-
-        windows = stride_configs(cfg, strides)
-        prepared = [_prepared(c, cache, log) for c in windows]
-        if cfg.emg.scale == "fit":
-            from .emg_scales import resolve_scales
-
-            first_cfg, first = prepared[0]
-            first_cfg = dataclasses.replace(first_cfg, emg=dataclasses.replace(first_cfg.emg, scale_calibration="analysed"))
-            scaled, _ = resolve_scales(first_cfg, first, cache=cache, log=log)  # it logs the scales
-            prepared = [(dataclasses.replace(c, emg=scaled.emg), t) for c, t in prepared]
-            notes.append(f"{label}: EMG scales fitted once, on stride 1 ({first.name}; in-sample for that stride), "
-                         "and used for every stride")
+        prepared, note = stride_trials(cfg, strides, cache, log)
+        if note:
+            notes.append(f"{label}: {note}")
         runs[label] = [modes_on_trial(c, t) for c, t in prepared]
         used[label] = [c for c, _ in prepared]
     return ModesStudy(runs, used, notes)
