@@ -19,7 +19,7 @@ import numpy as np
 import mcmc_coord as mc
 from mcmc_coord.shipped import config_dir  # the shipped configs, from any folder
 from mcmc_coord import figures
-from mcmc_coord.analysis.edges import edge_map, run_statistic, run_weights
+from mcmc_coord.analysis.edges import condition_draws, edge_map
 from mcmc_coord.report.run import cold_chain_trace
 
 CONFIG = Path(os.environ.get("MCMC_COORD_CONFIGS", config_dir())) / "uhlrich2022_sub1.toml"
@@ -57,8 +57,7 @@ fig = figures.trace_figure(trace, rex["adapt_steps"], np.array([rex["ladder_beta
 trial = diag["trial"]
 rows = {}
 for label, folder in (("replica exchange", OUT), ("iid", IID)):
-    values = run_statistic(folder, trial, "unconstrained", TARGET)
-    weights, names = run_weights(folder, trial)
+    values, weights, names = condition_draws(folder, trial, "unconstrained", TARGET)
     high = edge_map(values, weights, names)["high"]
     print(f"{label}: {values.size} solves, highest knee impulse {high['value']:.3f} BW s;",
           "fixed in the top 1 %:", high["required"] or "none")

@@ -51,6 +51,15 @@ def run_weights(run: Path, trial: str) -> tuple[np.ndarray, tuple[str, ...]]:
     return np.column_stack([table[f"w_{m}"].to_numpy()[order] for m in names]), names
 
 
+def condition_draws(run: Path, trial: str, condition: str, target) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """(values (S,), weights (S, m), names): the target's statistic of one condition's samples and
+    the weight vectors they were solved with. A trial's conditions share their weight vectors
+    sample by sample, and one run with fewer samples than another solved the first of them."""
+    values = run_statistic(run, trial, condition, target)
+    weights, names = run_weights(run, trial)
+    return values, weights[: values.size], names
+
+
 def edge_map(values: np.ndarray, weights: np.ndarray, names: tuple[str, ...], levels=(1.0, 10.0, 100.0),
              top: float = 0.01) -> dict:
     """Extremes and the level shares of each muscle among the best ``top`` of distinct vectors;

@@ -199,7 +199,7 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
     its chain: warnings, cold-chain R-hat and ESS, trace figure, swap and acceptance per rung.
     Returns (HTML, numbers, whether the solutions are a tempered, biased sample)."""
 
-    from ..analysis.edges import edge_map, run_statistic, run_weights
+    from ..analysis.edges import condition_draws, edge_map
 
     sampler = read_manifest(run)["plans"][plan_key(trial, condition)]["sampler"]
     tempered = sampler.get("name") == "tempering" or sampler.get("target", "uniform") != "uniform"
@@ -209,11 +209,7 @@ def sampler_section(run: Path, trial: str, condition: str, files: FigureFiles | 
 
     unit = parse_target(target).unit if target != "uniform" else "-"
     over = f"{unit}, over the window" if unit == "BW s" else unit  # not the page's BW x % stance
-    weights, names = run_weights(run, trial)
-    values = run_statistic(run, trial, condition, target)
-    # a trial's conditions share their weight vectors sample by sample; one run with fewer
-    # samples than another solved the first of them
-    weights = weights[: values.size]
+    values, weights, names = condition_draws(run, trial, condition, target)
     edges = {"statistic": name, "sampler": sampler.get("name"), **edge_map(values, weights, names)}
     parts = []
     if tempered:
