@@ -225,3 +225,34 @@ def test_uncalibrated_settings_are_those_before_calibrated_lengths_existed():
     assert load_config(path).to_dict()["calibrated"] == {"strength": {}, "source": ""}
     cal = load_config(path, {"calibrated.fibre_length": {"soleus_l": 1.01}}).to_dict()["calibrated"]
     assert cal["fibre_length"] == {"soleus_l": 1.01} and "tendon_slack_length" not in cal
+
+
+@pytest.fixture(scope="module")
+def gc5_world(tmp_path_factory, data_dir):
+    """A data root with the GC5 dataset and a copy of its model with PLANTED lengths (a second
+    shipped model: OpenSim 3.3 format, computed inverse dynamics, coupled knee columns)."""
+    root = tmp_path_factory.mktemp("gc5")
+    shutil.copytree(data_dir / "bicer2022_gc5", root / "bicer2022_gc5")
+    model = root / "bicer2022_gc5" / "1_data" / "Rajagopal2015-scaled.osim"
+    (model.parent / "scaled.osim").write_text(_scaled_model(model.read_text(), PLANTED))
+    return root
+
+
+def test_calibrated_lengths_hold_opensims_tables_on_a_second_model(gc5_world, cache_dir):
+    """The same agreement on GC5 (the lengths were built and checked on Uhlrich): the calibrated
+    prepare's tables equal the extraction of the model file with the lengths written into it.
+    Planted bugs: the lengths not applied; fibre and tendon factors swapped."""
+    from mcmc_coord.workflows.prepare import prepare
+
+    path = CONFIGS / "bicer2022_gc5_ss1.toml"
+    window = {"trial.start": 0.2, "trial.end": 0.3}
+    plain, _ = prepare(load_config(path, window), cache=cache_dir, data_root=gc5_world)
+    edited, _ = prepare(load_config(path, {**window, "trial.model": "1_data/scaled.osim"}), cache=cache_dir,
+                        data_root=gc5_world)
+    cal, _ = prepare(load_config(path, {**window, **_calibrated_raw(PLANTED)}), cache=cache_dir, data_root=gc5_world)
+    fmax = plain.max_isometric_force.max()
+    for name in TABLES:
+        assert np.abs(getattr(cal, name) - getattr(edited, name)).max() <= 1e-9 * fmax, name
+    for m in PLANTED:
+        k = plain.muscles.index(m)
+        assert np.abs(cal.tendon_force[:, :, k] - plain.tendon_force[:, :, k]).max() > 10.0, m
