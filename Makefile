@@ -49,7 +49,8 @@ $(VENV)/.docs-installed: $(VENV)/.installed pyproject.toml
 	@touch $@
 
 # solver, validation, run, analysis, diagnose (bench/run.py), the separate-process cluster and
-# the machine-relative ratios (bench/perf.py: dense GFLOP/s, solver, iid and tempering end to end),
+# the machine-relative ratios (bench/perf.py: dense GFLOP/s, solver, iid and tempering end to end,
+# one diagnosis, the five-trial in-vivo diagnosis, the ten-child cohort replay),
 # the cost of `import mcmc_coord` (bench/import_time.py), the EMG-assisted weights sweep;
 # the long ones run on their own: bench/mcmc.py, bench/preset_fidelity.py, bench/withheld.py
 bench: setup

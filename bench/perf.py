@@ -14,6 +14,13 @@ Everything in one run, so that the ratios compare like with like on a machine wh
 - ``tempering``: the same command with ``--sampler tempering`` and ``bench/mcmc.py``'s settings
   (4 chains x (1 edge + 4) rungs: 20 solves a step, 20 muscles per proposal, beta 7, surrogate
   proposal), 10,000 solves, against iid's wall.
+- ``diagnosis``: ``bench/run.py``'s one-trial diagnosis (GC5 ss1 against the in-vivo knee force,
+  the full effect library, 200 Monte Carlo samples; the trial prepared beforehand), target 20 s.
+- ``invivo``: the five GC5 trials diagnosed leave-one-trial-out (``bench/run.py invivo``),
+  target 150 s.
+- ``cohort``: the published 10,000-row weight set replayed on the ten Kainz children
+  (``mcmc-coord cohort configs/cohorts/kainz_td_vs_pa.toml --run-missing``, the children prepared
+  beforehand) end to end, against ten times one child's (TD01) solver time.
 
 Flop estimate of the Newton solver, per (sample, frame), for its coordinate block of n muscles
 and m coordinates (here n = 80, m = 18) and k Newton iterations (the solver's own count, averaged
@@ -73,14 +80,14 @@ def flops_per_sample_frame(iterations: float, n: int, m: int) -> float:
     return iterations * (2 * n * m * m + 2 * m ** 3 / 3 + 2 * m * m + 6 * n * m) + (iterations + 1) * 4 * n * m
 
 
-def bench_solver(samples: int, workers: int, chunk: int) -> dict:
+def bench_solver(samples: int, workers: int, chunk: int, config: Path = CONFIG) -> dict:
     from bench.run import _load_with_bounds, _solve
     from mcmc_coord.config import load_config
     from mcmc_coord.workflows.prepare import prepare
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
     from mcmc_coord.solve.structure import coordinate_blocks
 
-    trial, folder = prepare(load_config(CONFIG))
+    trial, folder = prepare(load_config(config))
     sampled = leg_muscles(trial.muscles, trial.leg)
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
     chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
@@ -92,7 +99,7 @@ def bench_solver(samples: int, workers: int, chunk: int) -> dict:
     n, m = int(block.muscles.size), int(block.coordinates.size)
     iterations = float(np.average([p["iterations_mean"] for p in parts], weights=[len(c) for c in chunks]))
     flops = flops_per_sample_frame(iterations, n, m) * samples * trial.n_frames
-    return {"samples": samples, "frames": trial.n_frames, "workers": workers, "chunk_size": chunk,
+    return {"config": str(Path(config).relative_to(ROOT)), "samples": samples, "frames": trial.n_frames, "workers": workers, "chunk_size": chunk,
             "wall_s": round(wall, 2), "block_muscles": n, "block_coordinates": m,
             "newton_iterations_mean": round(iterations, 3),
             "flops_per_sample_frame": round(flops_per_sample_frame(iterations, n, m)),
@@ -111,12 +118,64 @@ def timed_cli(out: Path, samples: int, workers: int, extra: list[str]) -> float:
     return round(wall, 2)
 
 
+COHORT = ROOT / "configs" / "cohorts" / "kainz_td_vs_pa.toml"
+CHILD = ROOT / "configs" / "kainz2024_TD01.toml"
+
+
+def bench_cohort(tmp: Path, workers: int, chunk: int) -> dict:
+    """The ten-child replay end to end, into a fresh runs folder, against 10 x one child's solver."""
+    from mcmc_coord.analysis.cohorts import load_cohort
+    from mcmc_coord.config import load_config
+    from mcmc_coord.workflows.prepare import prepare
+
+    cohort = load_cohort(COHORT)
+    members = [m for names in cohort.groups.values() for m in names]
+    for name in members:  # OpenSim's one-off extraction is not what this measures
+        prepare(load_config(ROOT / "configs" / f"{name}.toml"))
+    text = COHORT.read_text().replace('runs = "runs"', f'runs = "{tmp / "runs"}"')
+    cohort_file = tmp / COHORT.name
+    cohort_file.write_text(text)
+    cmd = [sys.executable, "-m", "mcmc_coord.cli", "cohort", str(cohort_file), "--run-missing",
+           "--configs", str(ROOT / "configs"), "--workers", str(workers), "--out", str(tmp / "cohort"), "-q"]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
+    child = bench_solver(10_000, workers, chunk, CHILD)
+    return {"members": len(members), "samples_per_member": 10_000, "wall_s": round(wall, 2),
+            "child_solver": child, "ratio_to_10_children_solver": round(wall / (10 * child["wall_s"]), 2)}
+
+
+def bench_diagnoses() -> dict:
+    from bench.run import bench_diagnose, bench_invivo
+
+    one = bench_diagnose()
+    five = bench_invivo()
+    return {"one_trial": {k: one[k] for k in ("trial", "effects", "mc_samples", "wall_s", "verdict")},
+            "invivo": {"trials": 5, "wall_s": five["wall_s"], "verdict": five["verdict"],
+                       "max_held_out_bw": five["held_out_best_physical"]["max_after_bw"]}}
+
+
+def meets(r: dict) -> dict:
+    """Each done-when target: met or not (None when its section was skipped)."""
+    t, d, c = r["targets"], r["diagnosis"], r["cohort"]
+    return {"tempering": r["tempering"]["ratio_to_iid"] <= t["tempering_ratio_to_iid"],
+            "iid": r["iid"]["ratio_to_solver"] <= t["iid_ratio_to_solver"],
+            "solver": r["solver"]["fraction_of_dense"] >= t["solver_fraction_of_dense"],
+            "diagnosis_one_trial": None if d is None else d["one_trial"]["wall_s"] <= t["diagnosis_one_trial_s"],
+            "invivo": None if d is None else d["invivo"]["wall_s"] <= t["invivo_five_trials_s"],
+            "cohort": None if c is None else c["ratio_to_10_children_solver"] <= t["cohort_ratio_to_10_children_solver"]}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--samples", type=int, default=10000)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--chunk", type=int, default=500)
     p.add_argument("--out", default=str(RESULTS / "perf.json"))
+    p.add_argument("--skip", nargs="*", default=[], choices=["diagnosis", "cohort"],
+                   help="leave out the long sections (for a quick look; make bench runs all)")
     args = p.parse_args(argv)
 
     from bench.run import machine
@@ -131,6 +190,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="mcmc_coord_bench_perf_") as tmp:
         iid_wall = timed_cli(Path(tmp) / "iid", args.samples, args.workers, [])
         tempering_wall = timed_cli(Path(tmp) / "tempering", args.samples, args.workers, tempering_args)
+        cohort = None if "cohort" in args.skip else bench_cohort(Path(tmp), args.workers, args.chunk)
+    diagnoses = None if "diagnosis" in args.skip else bench_diagnoses()
     dense["gflops_after"] = dense_gflops(args.workers)  # the load may have changed meanwhile
     result = {
         "benchmark": "perf", "config": "configs/uhlrich2022_sub1.toml",
@@ -140,9 +201,12 @@ def main(argv=None) -> int:
         "iid": {"samples": args.samples, "wall_s": iid_wall, "ratio_to_solver": round(iid_wall / solver["wall_s"], 2)},
         "tempering": {"solves": args.samples, "settings": TEMPERING, "target": "knee_impulse_low",
                       "wall_s": tempering_wall, "ratio_to_iid": round(tempering_wall / iid_wall, 2)},
-        "targets": {"tempering_ratio_to_iid": 1.5, "iid_ratio_to_solver": 1.3, "solver_fraction_of_dense": 0.25},
+        "diagnosis": diagnoses, "cohort": cohort,
+        "targets": {"tempering_ratio_to_iid": 1.5, "iid_ratio_to_solver": 1.3, "solver_fraction_of_dense": 0.25,
+                    "diagnosis_one_trial_s": 20, "invivo_five_trials_s": 150, "cohort_ratio_to_10_children_solver": 2.0},
         "wall_s_total": round(time.perf_counter() - t_all, 1), "machine": machine(),
     }
+    result["meets"] = meets(result)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))

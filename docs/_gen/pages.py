@@ -498,6 +498,40 @@ def performance_cluster() -> str:
             + f"\n\nSource: {_src('cluster')} (`python bench/cluster.py`).\n")
 
 
+def performance_perf() -> str:
+    """``perf.json``: issue 24's done-when list as ratios measured within one ``bench/perf.py`` run."""
+    r = _json("perf")
+    t, ok = r["targets"], r.get("meets", {})
+    s, d, c = r["solver"], r.get("diagnosis"), r.get("cohort")
+
+    def met(key):
+        return {True: "met", False: "**not met**", None: "not measured"}[ok.get(key)]
+
+    rows = [
+        ["dense matmul (the yardstick)", f"{r['dense_matmul']['gflops']} GFLOP/s on {r['dense_matmul']['threads']} "
+         f"threads (after the run: {r['dense_matmul']['gflops_after']})", "", ""],
+        [f"solver, {s['samples']:,} x {s['frames']} frames", f"{s['wall_s']} s, {s['gflops']} GFLOP/s on the estimate",
+         f"{s['fraction_of_dense']:.1%} of dense", f">= {t['solver_fraction_of_dense']:.0%}: {met('solver')}"],
+        [f"iid {r['iid']['samples']:,} end to end", f"{r['iid']['wall_s']} s", f"{r['iid']['ratio_to_solver']}x the solver",
+         f"<= {t['iid_ratio_to_solver']}x: {met('iid')}"],
+        [f"tempering {r['tempering']['solves']:,} solves", f"{r['tempering']['wall_s']} s",
+         f"{r['tempering']['ratio_to_iid']}x iid", f"<= {t['tempering_ratio_to_iid']}x: {met('tempering')}"],
+    ]
+    if d:
+        rows += [[f"diagnosis, one trial ({d['one_trial']['trial']}, {d['one_trial']['effects']} effects)",
+                  f"{d['one_trial']['wall_s']} s", "", f"<= {t['diagnosis_one_trial_s']} s: {met('diagnosis_one_trial')}"],
+                 ["in-vivo diagnosis, 5 GC5 trials", f"{d['invivo']['wall_s']} s", "",
+                  f"<= {t['invivo_five_trials_s']} s: {met('invivo')}"]]
+    if c:
+        rows.append([f"cohort replay, {c['members']} children x {c['samples_per_member']:,}", f"{c['wall_s']} s",
+                     f"{c['ratio_to_10_children_solver']}x (10 x one child's solver, {c['child_solver']['wall_s']} s)",
+                     f"<= {t['cohort_ratio_to_10_children_solver']}x: {met('cohort')}"])
+    m = r["machine"]
+    return (_table(["measure", "measured", "ratio", "target"], rows)
+            + f"\n\n{m['cpus']} CPUs, Python {m['python']}; {r['wall_s_total']} s in all. "
+            f"Source: {_src('perf')} (`python bench/perf.py`, the last step of `make bench`).\n")
+
+
 def performance_other() -> str:
     a, d, m = _json("analysis"), _json("diagnose"), _json("mcmc")
     p, w = _json("preset_fidelity"), _json("withheld")
@@ -636,6 +670,7 @@ PARTS: dict[str, Callable[[], str]] = {
     "validation_invivo": validation_invivo, "validation_mcmc": validation_mcmc,
     "performance_solver": performance_solver, "performance_run": performance_run,
     "performance_cluster": performance_cluster, "performance_other": performance_other,
+    "performance_perf": performance_perf,
     "notebook_gallery": notebook_gallery, "modules": modules, "statistics_peaks": statistics_peaks,
 }
 
