@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 from .errors import ConfigError
 from .specs import (ACTIVATION_C1, ACTIVATION_C2, ACTIVATION_DELAY_S, ACTIVATION_SHAPE, ASSISTED_WEIGHTS,
-                    LENGTH_BOUNDS, ExternalForceSpec, activation_c_ok, activation_shape_ok)
+                    DEFAULT_INTERCONDYLAR_M, INTERCONDYLAR_RANGE_M, LENGTH_BOUNDS, ExternalForceSpec, activation_c_ok, activation_shape_ok)
 from .specs import TEMPERING_DEFAULTS as TEMPERING
 
 Condition = Literal["unconstrained", "emg_constrained"]
@@ -116,6 +116,9 @@ class ReactionSpec:
     joints: tuple[str, ...] = ()  # empty: hip, knee, patellofemoral and ankle of both legs
     on: Literal["child", "parent"] = "child"
     expressed_in: Literal["child", "parent", "ground"] = "child"
+    # distance between the knee's medial and lateral contact points (m), centred on the joint
+    # centre: the medial/lateral split of the knee force (contact.compartment_forces)
+    knee_intercondylar_m: float = DEFAULT_INTERCONDYLAR_M
 
 
 @dataclass(frozen=True)
@@ -773,7 +776,15 @@ def _reaction_relations(r: ReactionSpec, leg: str) -> list[str]:
     """Each joint listed once (twice, its result columns would clash after prepare). That the
     joints exist and include the analysed knee needs the model: ``input_checks``, before prepare."""
     twice = sorted({j for j in r.joints if r.joints.count(j) > 1})
-    return [f"reactions.joints lists {', '.join(twice)} more than once"] if twice else []
+    out = [f"reactions.joints lists {', '.join(twice)} more than once"] if twice else []
+    lo, hi = INTERCONDYLAR_RANGE_M
+    if not lo <= r.knee_intercondylar_m <= hi:
+        out.append(f"reactions.knee_intercondylar_m = {r.knee_intercondylar_m:g} m, expected {lo:g}-{hi:g} m "
+                   "(the distance between the knee's medial and lateral contact points, in metres)")
+    if (r.on, r.expressed_in) != ("child", "child") and r.knee_intercondylar_m != DEFAULT_INTERCONDYLAR_M:
+        out.append("reactions.knee_intercondylar_m needs reactions on child in child frame (the medial/lateral "
+                   "split balances the reaction on the tibia in its own frame)")
+    return out
 
 
 def _pair_relations(e: EMGSpec) -> list[str]:

@@ -84,6 +84,7 @@ class TrialRef:
     cache_key: str
     name: str  # the trial's name after effects: a check that the same effects were applied
     effects: object = None  # config.EffectSpec, applied after loading; None: no effects
+    knee_intercondylar_m: float | None = None  # [reactions] knee_intercondylar_m when not the default
 
     def load(self) -> PreparedTrial:
         from .effects import apply_effects
@@ -97,6 +98,8 @@ class TrialRef:
             raise PreparedTrialError(f"{self.folder} holds another preparation of {trial.name} than the run's "
                                      f"(cache key {trial.cache_key[:16]} != {self.cache_key[:16]})")
         trial = apply_effects(trial, self.effects) if self.effects is not None else trial
+        if self.knee_intercondylar_m is not None:  # recorded by workflows.prepare, not in the cache entry
+            trial.meta["knee_intercondylar_m"] = self.knee_intercondylar_m
         if trial.name != self.name:
             raise PreparedTrialError(f"{self.folder}: loaded as {trial.name}, the run's trial is {self.name}")
         return trial

@@ -40,6 +40,14 @@ ACTIVATION_C_SEARCH = (-0.95, -0.05)
 #: calibration and the configuration's [emg] assisted_*; ``bench/assisted_weights.py`` sweeps them.
 ASSISTED_WEIGHTS = (1.0, 1.0, 100.0)
 
+#: distance between the knee's medial and lateral contact points (m), the default of
+#: ``[reactions] knee_intercondylar_m`` (``contact.compartment_forces``): 40 mm, the distance
+#: Winby et al. 2009 used; the shipped models have no contact geometry to read it from (GC5's has
+#: only skin markers on the femoral epicondyles, 14 cm apart)
+DEFAULT_INTERCONDYLAR_M = 0.040
+#: plausible adult and child intercondylar distances (m): outside, a typo (mm for m)
+INTERCONDYLAR_RANGE_M = (0.01, 0.15)
+
 
 def activation_c_ok(c: float) -> bool:
     """C1 or C2 gives a stable filter."""

@@ -13,7 +13,8 @@ Layout of a run folder ``RUN`` (``RunLayout``, the one place these paths are bui
 
 Result columns: ``sample, frame, time``, then ``act_<muscle>``,
 ``force_<muscle>`` (N), ``reserve_<coordinate>`` (N.m or N), ``jcf_<joint>_x|y|z|res`` (N, on
-child in child frame unless configured otherwise), per solution (repeated on its rows) the
+child in child frame unless configured otherwise), for each knee ``jcf_<knee>_medial|lateral`` (N,
+compressive, ``contact.compartments``; with reactions on child in child frame only), per solution (repeated on its rows) the
 analysed leg's largest reserve over the window ``leg_reserve_max_nm`` (N.m) and
 ``leg_reserve_max_pct`` (% of that coordinate's inverse-dynamics peak), and the solver's own
 checks ``so_moment_residual`` (N.m) and ``so_iterations``. Weight columns: ``sample, w_<muscle>``.
@@ -178,6 +179,9 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
         for k, axis in enumerate("xyz"):
             cols[f"jcf_{name}_{axis}"] = pa.array(jf[:, j, k])
         cols[f"jcf_{name}_res"] = pa.array(jr[:, j])
+    for name, (medial, lateral) in loads.compartments().items():  # the knees' two contact points
+        cols[f"jcf_{name}_medial"] = pa.array(flat(medial))
+        cols[f"jcf_{name}_lateral"] = pa.array(flat(lateral))
     # per solution, on each of its rows: the analysed leg's largest reserve over the window
     # (``feasibility.leg_reserve_max``), N.m and % of that coordinate's inverse-dynamics peak
     from .feasibility import leg_reserve_max

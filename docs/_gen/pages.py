@@ -108,6 +108,7 @@ MEANINGS = {
     "reserves.weight": "weight `w_r` of the squared reserve controls in the objective",
     "reactions.on": "the body the reaction acts on",
     "reactions.expressed_in": "the frame the reaction is expressed in",
+    "reactions.knee_intercondylar_m": "distance (m) between the knee's medial and lateral contact points, centred on the joint centre: the medial/lateral split of the knee force (Winby et al. 2009)",
     "run.samples": "weight vectors to solve, sample 0 = all ones",
     "run.sampler": "how weight vectors are drawn (see Samplers)",
     "run.seed": "seed of the sampler",

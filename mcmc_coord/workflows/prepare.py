@@ -13,7 +13,7 @@ from pathlib import Path
 from ..config import RunConfig
 from ..errors import PrepareError
 from ..formats import read_external_loads
-from ..specs import PrepareSpec, TrialFiles
+from ..specs import DEFAULT_INTERCONDYLAR_M, PrepareSpec, TrialFiles
 from .paths import config_path
 
 
@@ -84,6 +84,8 @@ def prepare(cfg: RunConfig, cache: Path | None = None, force: bool = False, log=
         trial, folder = prepared_with_lengths(spec, files, trial, folder, lengths, log=log)
     if cfg.calibrated.active:
         trial.meta["calibrated"] = calibration_record(cfg)
+    if cfg.reactions.knee_intercondylar_m != DEFAULT_INTERCONDYLAR_M:  # the default leaves meta as it was
+        trial.meta["knee_intercondylar_m"] = cfg.reactions.knee_intercondylar_m
     return trial, folder
 
 

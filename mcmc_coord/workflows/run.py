@@ -98,7 +98,7 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     trial = apply_effects(trial, cfg.effects)
     # a worker without the scattered trial reads it from the cache and applies the same effects
     ref = TrialRef(os.path.abspath(folder), trial.cache_key, trial.name,
-                   cfg.effects if cfg.effects.active else None)
+                   cfg.effects if cfg.effects.active else None, trial.meta.get("knee_intercondylar_m"))
     log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
         f"({time.perf_counter() - t0:.1f} s; cache {folder})")
     map_fn = executor.bind(trial, ref)

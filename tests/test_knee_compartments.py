@@ -1,0 +1,107 @@
+"""Medial and lateral knee contact forces: the two-point frontal-plane split (contact.compartment_forces),
+its result columns, its configuration, and agreement with OpenSim's JointReaction on the same forces."""
+import numpy as np
+import pytest
+
+from mcmc_coord.contact import compartment_forces, is_knee, joint_loads
+
+from synthetic import synthetic_trial
+
+
+def test_hand_computed_frontal_plane_case():
+    """Left knee, contact points 40 mm apart: the medial point is at z = +20 mm (z points to the
+    model's right). 2000 N axial compression (F_y = -2000 N on the tibia) with a frontal-plane
+    moment M_x = 8 N.m: F_m + F_l = 2000 and 0.02 F_m - 0.02 F_l = 8, so F_m = 1200, F_l = 800.
+    The right knee with the same loads has its medial point at -20 mm: the shares swap. Shear
+    forces and the other two moments (ligaments' loads in Winby's model) change nothing."""
+    moment = np.array([8.0, 3.0, -5.0])
+    force = np.array([150.0, -2000.0, -40.0])
+    medial, lateral = compartment_forces(moment, force, "l", 0.040)
+    assert medial == pytest.approx(1200.0, rel=1e-12) and lateral == pytest.approx(800.0, rel=1e-12)
+    medial, lateral = compartment_forces(moment, force, "r", 0.040)
+    assert medial == pytest.approx(800.0, rel=1e-12) and lateral == pytest.approx(1200.0, rel=1e-12)
+    # moment balance about the lateral point: F_m d = M_about_lateral (Winby et al. 2009, eq. 1)
+    medial, _ = compartment_forces(moment, force, "l", 0.050)
+    assert medial * 0.050 == pytest.approx(8.0 + 2000.0 * 0.025, rel=1e-12)
+
+
+def test_split_rejects_bad_geometry():
+    with pytest.raises(ValueError, match="side"):
+        compartment_forces(np.zeros(3), np.zeros(3), "x")
+    with pytest.raises(ValueError, match="positive"):
+        compartment_forces(np.zeros(3), np.zeros(3), "l", 0.0)
+
+
+def test_knee_joints_named():
+    assert [j for j in ("hip_l", "walker_knee_l", "patellofemoral_l", "knee_r", "ankle_r") if is_knee(j)] == \
+        ["walker_knee_l", "knee_r"]
+
+
+def test_result_columns_hold_the_split_of_the_stored_reaction():
+    """jcf_<knee>_medial + _lateral is the stored axial compression -jcf_<knee>_y, and the
+    stored moment balance (recomputed from the loads) gives them; the configured distance is used."""
+    from mcmc_coord.solve import SOProblem, simulate
+    from mcmc_coord.store import result_table
+
+    trial = synthetic_trial()
+    trial.meta["knee_intercondylar_m"] = 0.05
+    sim = simulate(trial, SOProblem(np.ones((3, trial.n_muscles))))
+    assert sim.loads.intercondylar_m == 0.05
+    table = result_table(trial, "x", np.arange(3), sim.solution, sim.loads).to_pandas()
+    for j, knee in enumerate(trial.joints):
+        medial, lateral = table[f"jcf_{knee}_medial"].to_numpy(), table[f"jcf_{knee}_lateral"].to_numpy()
+        np.testing.assert_allclose(medial + lateral, -table[f"jcf_{knee}_y"].to_numpy(), rtol=1e-5, atol=1e-2)
+        z_med = 0.025 if knee.endswith("_l") else -0.025
+        m_x = sim.loads.moments[:, :, j, 0].reshape(-1)
+        np.testing.assert_allclose(z_med * medial - z_med * lateral, m_x, rtol=1e-4, atol=1e-3)
+
+
+def test_no_split_for_reactions_not_in_the_tibia_frame():
+    trial = synthetic_trial()
+    trial.meta["spec"] = {"reactions_on": "child", "reactions_expressed_in": "ground"}
+    assert joint_loads(trial, np.zeros((1, trial.n_frames, trial.reaction_map.shape[-1]))).compartments() == {}
+
+
+def test_configured_distance_checked():
+    import tomllib
+
+    from mcmc_coord.config import config_from_dict
+    from mcmc_coord.errors import ConfigError
+
+    from conftest import CONFIGS
+
+    base = tomllib.loads((CONFIGS / "uhlrich2022_sub1.toml").read_text())
+    assert config_from_dict(base).reactions.knee_intercondylar_m == 0.040
+    assert config_from_dict({**base, "reactions": {"knee_intercondylar_m": 0.045}}).reactions.knee_intercondylar_m == 0.045
+    with pytest.raises(ConfigError, match="knee_intercondylar_m"):
+        config_from_dict({**base, "reactions": {"knee_intercondylar_m": 40}})  # millimetres
+
+
+@pytest.mark.slow
+def test_split_agrees_with_opensim_joint_reaction_on_the_same_forces(prepared):
+    """GC5 (instrumented left knee): our medial and lateral forces, put back at the two contact
+    points, give OpenSim's JointReaction axial force and frontal-plane moment on the same
+    actuator forces to 1e-6 relative (of the compression's and the moment's largest magnitude)."""
+    from mcmc_coord.config import load_config
+    from mcmc_coord.opensim_io.reference_tools import TrialModel
+    from mcmc_coord.solve import SOProblem, solve
+    from mcmc_coord.workflows.prepare import prepare_spec, trial_files
+
+    from conftest import CONFIGS
+
+    trial = prepared("bicer2022_gc5_ss1")
+    cfg = load_config(CONFIGS / "bicer2022_gc5_ss1.toml")
+    model = TrialModel(prepare_spec(cfg), trial_files(cfg))
+    rng = np.random.default_rng(3)
+    forces = solve(trial, SOProblem(rng.choice([1.0, 10.0, 100.0], (2, trial.n_muscles)))).actuator_forces()
+    split = joint_loads(trial, forces).compartments()
+    d = trial.knee_intercondylar_m
+    for knee, body in (("walker_knee_l", "tibia_l"), ("walker_knee_r", "tibia_r")):
+        z_med = 0.5 * d if knee.endswith("_l") else -0.5 * d
+        for s in range(2):
+            table = model.joint_reaction_analysis(forces[s], trial.joints)
+            fy = table.column(f"{knee}_on_{body}_in_{body}_fy")
+            mx = table.column(f"{knee}_on_{body}_in_{body}_mx")
+            medial, lateral = split[knee][0][s], split[knee][1][s]
+            assert np.abs(-(medial + lateral) - fy).max() <= 1e-6 * np.abs(fy).max()
+            assert np.abs(z_med * medial - z_med * lateral - mx).max() <= 1e-6 * np.abs(mx).max()
