@@ -293,15 +293,25 @@ def bench_diagnose() -> dict:
 
 def invivo_summary(res: dict, wall_s: float | None = None) -> dict:
     """The five-trial GC5 diagnosis as users read it: verdict, and per held-out trial the knee RMSE
-    (BW, over stance) of the plain model, the best physical effect and the best objective change."""
+    (BW, over stance) of the plain model, the best physical effect and the best objective change:
+    ``before_bw``/``after_bw`` of the total force (the target's), and ``compartments`` the total,
+    medial and lateral RMSE with the first peak's magnitude error (% of the measured peak)."""
     import numpy as np
 
-    def per_trial(rows):
-        return {r["trial"]: {"effect": r["effect"], "before_bw": round(r["before"]["knee"]["rmse_bw"], 3),
-                             "after_bw": round(r["after"]["knee"]["rmse_bw"], 3)} for r in rows}
+    def kinds(row, label):
+        return {kind: {"rmse_bw": round(m["rmse_bw"], 3),
+                       "peak1_error_pct": round(m["peaks"][0]["magnitude_error_pct"], 1)}
+                for kind, m in row[label].items()}
 
-    out = {"benchmark": "invivo", "data": "bicer2022_gc5 eTibia_data.mat (in-vivo total knee force), 5 trials, "
-           "leave-one-trial-out, 200 Monte Carlo samples, default preset", "target_held_out_rmse_bw": 0.25,
+    def per_trial(rows):
+        return {r["trial"]: {"effect": r["effect"], "params": [round(float(p), 4) for p in r["params"]],
+                             "before_bw": round(r["before"]["knee"]["rmse_bw"], 3),
+                             "after_bw": round(r["after"]["knee"]["rmse_bw"], 3),
+                             "compartments": {"before": kinds(r, "before"), "after": kinds(r, "after")}} for r in rows}
+
+    out = {"benchmark": "invivo", "data": "bicer2022_gc5 eTibia_data.mat (in-vivo knee force: total, medial and "
+           "lateral, fitted together), 5 trials, leave-one-trial-out, 200 Monte Carlo samples, default preset",
+           "target_held_out_rmse_bw": 0.25,
            "verdict": res["verdict"], "verdict_effects": res["verdict_effects"], "identifiable": res["identifiable"],
            "verdict_params": res["verdict_params"], "wall_s": wall_s}
     for key in ("held_out_best_physical", "held_out_best_objective"):

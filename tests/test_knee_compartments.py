@@ -105,3 +105,42 @@ def test_split_agrees_with_opensim_joint_reaction_on_the_same_forces(prepared):
             medial, lateral = split[knee][0][s], split[knee][1][s]
             assert np.abs(-(medial + lateral) - fy).max() <= 1e-6 * np.abs(fy).max()
             assert np.abs(z_med * medial - z_med * lateral - mx).max() <= 1e-6 * np.abs(mx).max()
+
+
+def test_etibia_reader_gives_total_medial_and_lateral(data_dir):
+    """GC5's instrumented knee carries about 70 % medially: each trial's medial peak is above its
+    lateral peak, and medial + lateral (axial components) stays within 10 % of the total peak of
+    the total force's magnitude."""
+    from mcmc_coord.diagnosis.measured import read_etibia
+
+    for trial in ("GC5_ss1", "GC5_ss3", "GC5_ss8", "GC5_ss9", "GC5_ss11"):
+        m = read_etibia(data_dir / "bicer2022_gc5" / "eTibia_data.mat", trial).joints
+        assert set(m) == {"knee", "knee_medial", "knee_lateral"}
+        assert m["knee_medial"].max() > 1.4 * m["knee_lateral"].max()
+        assert np.abs(m["knee_medial"] + m["knee_lateral"] - m["knee"]).max() < 0.1 * m["knee"].max()
+
+
+def test_phase_gaps_known_answer():
+    from mcmc_coord.diagnosis.gap import phase_gaps
+
+    pct = np.linspace(0, 100, 101)
+    meas = np.full(101, 1000.0)
+    sim = meas + np.where(pct < 20, 200.0, 0.0) - np.where(pct > 80, 100.0, 0.0)
+    g = phase_gaps(sim, meas, 1000.0, pct)
+    assert g["loading response"]["mean_gap_bw"] == pytest.approx(0.2 * 20 / 21)
+    assert g["mid-stance"] == {"mean_gap_bw": 0.0, "rmse_bw": 0.0}
+    assert g["pre-swing"]["rmse_bw"] == pytest.approx(0.1 * np.sqrt(20 / 21))
+
+
+def test_diagnosis_simulation_scores_the_analysed_knees_compartments():
+    from mcmc_coord.diagnosis.effects import simulate_weights
+    from mcmc_coord.solve import SOProblem, solve
+
+    trial = synthetic_trial(frames=5)
+    trial.joints = ("hip_l", "knee_l", "ankle_l")
+    trial.reaction_base, trial.reaction_map = trial.reaction_base[:, [0, 1, 0]], trial.reaction_map[:, [0, 1, 0]]
+    sim = simulate_weights(trial, np.ones((2, trial.n_muscles)), None)
+    loads = joint_loads(trial, solve(trial, SOProblem(np.ones((2, trial.n_muscles)))).actuator_forces())
+    medial, lateral = compartment_forces(loads.moments[:, :, 1], loads.forces[:, :, 1], "l")
+    np.testing.assert_allclose(sim.loads["knee_medial"], medial, rtol=1e-9)
+    np.testing.assert_allclose(sim.loads["knee_lateral"], lateral, rtol=1e-9)

@@ -74,8 +74,12 @@ def simulate_weights(trial: PreparedTrial, weights: np.ndarray, bounds, **kw) ->
     fields (strength, exponent, contact, ...). Loads per joint kind (S, F) N, activations (S, F, M)."""
     sim = simulate_problem(trial, SOProblem(weights, bounds=bounds, **kw))
     kinds = {k: joint_for(trial.joints, k, trial.leg) for k in KINDS}
-    return Simulation({k: sim.loads.resultant[:, :, trial.joints.index(j)] for k, j in kinds.items()},
-                      sim.solution.activations)
+    loads = {k: sim.loads.resultant[:, :, trial.joints.index(j)] for k, j in kinds.items()}
+    # [medial] the analysed knee's compartments (contact.compartments), scored where measured
+    split = sim.loads.compartments().get(kinds["knee"])
+    if split is not None:
+        loads["knee_medial"], loads["knee_lateral"] = split
+    return Simulation(loads, sim.solution.activations)
 
 
 @dataclass(frozen=True)

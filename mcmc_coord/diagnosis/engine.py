@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .effects import Effect, Simulation, TrialContext
-from .gap import band_containment, gap_metrics, significant_phases
+from .gap import band_containment, gap_metrics, phase_gaps, significant_phases
 
 MIN_SHRINK_PCT = 30.0
 NOISE_FLOOR_BW = 0.02
@@ -243,6 +243,9 @@ def where(targets: list[TrialTarget], base_sims: list[Simulation], bands: list[d
                             "value": pk["magnitude_error_pct"], "phase_pct": None})
                 out.append({"trial": name, "joint": kind, "metric": f"{pk['peak']}_timing_error_pct_cycle",
                             "value": pk["timing_error_pct_cycle"], "phase_pct": None})
+            # [medial] the gap per phase of stance, per measured kind (total knee and compartments)
+            for phase, g in phase_gaps(sim.loads[kind][0, ok], meas[ok], t.bw, t.pct_stance[ok]).items():
+                out.append({"trial": name, "joint": kind, "metric": "mean_gap_bw", "value": g["mean_gap_bw"], "phase_pct": phase})
             if bands:
                 contained = band_containment(meas[ok], bands[k][kind][0][ok], bands[k][kind][1][ok], t.pct_stance[ok])
                 for phase, frac in contained.items():

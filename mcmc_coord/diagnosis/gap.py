@@ -72,6 +72,20 @@ def significant_phases(gaps: np.ndarray, alpha: float = 0.05, min_points: int = 
     return phases
 
 
+def phase_gaps(sim: np.ndarray, meas: np.ndarray, bw: float, pct_stance: np.ndarray) -> dict[str, dict]:
+    """Per phase of stance (``PHASES``) the mean signed gap (simulated - measured) and the RMSE,
+    in body weights: where the gap lies (for each measured kind: the knee's total and, with GC5's
+    data, its medial and lateral compartments)."""
+    ok = ~np.isnan(meas)
+    out = {}
+    for phase, (a, b) in PHASES.items():
+        sel = ok & (pct_stance >= a) & (pct_stance <= b)
+        if sel.any():
+            d = (sim[sel] - meas[sel]) / bw
+            out[phase] = {"mean_gap_bw": float(d.mean()), "rmse_bw": float(np.sqrt(np.mean(d ** 2)))}
+    return out
+
+
 def band_containment(meas: np.ndarray, lo: np.ndarray, hi: np.ndarray, pct_stance: np.ndarray) -> dict:
     """Fraction of frames whose measurement lies inside the Monte Carlo band, overall and per phase.
 

@@ -3,7 +3,10 @@
 A measured file is recognised by its content, never by its name (``identify``):
 
 - the Grand Challenge in-vivo contact forces: a ``.mat`` holding the ``eTibia_data.GC5.ngait_og``
-  struct (101 points over the gait cycle, trials named ``..._ss1.c3d``);
+  struct (101 points over the gait cycle, trials named ``..._ss1.c3d``): the total force
+  (``F_total_magnitude``) as ``knee``, and the compartments ``F_medial`` and ``F_lateral`` as
+  ``knee_medial`` and ``knee_lateral`` (``COMPARTMENT_COLUMNS``; the simulation's are
+  ``contact.compartments``, the two-point split of the knee reaction);
 - an OpenSim JointReaction storage: a ``.sto`` whose columns are
   ``<joint>_on_<body>_in_<frame>_fx|fy|fz``; the resultant of fx, fy, fz per joint is used;
 - a curve: a CSV/``.sto``/``.mot`` with a ``time`` column (s) or a ``pct`` column (% of the
@@ -35,6 +38,9 @@ from ..errors import ConfigError, DataFileError
 from ..formats import Table, read_mat, read_storage, read_table
 
 KINDS = ("hip", "knee", "ankle")
+#: the knee's compartments as measured kinds, and their columns in the GC5 struct
+COMPARTMENT_KINDS = ("knee_medial", "knee_lateral")
+ETIBIA_COLUMNS = {"knee": "F_total_magnitude", "knee_medial": "F_medial", "knee_lateral": "F_lateral"}
 #: peak |F| of a plausible measured joint contact force in walking, N (a 20 kg child's ankle to
 #: 10 BW of a heavy adult); degrees, radians, N.m of small joints and BW fall below
 FORCE_RANGE_N = (100.0, 30_000.0)
@@ -46,8 +52,9 @@ ACCEPTED = ("accepted: eTibia_data.mat (the GC5 struct), an OpenSim JointReactio
 
 @dataclass
 class MeasuredLoads:
-    """Measured resultant contact force per joint kind ("knee", "hip", "ankle"), in newtons, for
-    one trial, on the source's own axis: ``basis`` "time" (s) or "pct" (% of the cycle)."""
+    """Measured resultant contact force per joint kind ("knee", "hip", "ankle"; the knee's
+    compartments "knee_medial", "knee_lateral"), in newtons, for one trial, on the source's own
+    axis: ``basis`` "time" (s) or "pct" (% of the cycle)."""
 
     source: str
     basis: str
@@ -110,8 +117,9 @@ def _etibia_block(data: dict):
         return None
 
 
-def read_etibia(path: str | Path, trial: str, column: str = "F_total_magnitude") -> MeasuredLoads:
-    """The GC5 in-vivo knee force of one trial (``trial`` like "GC5_ss1" or "ss1")."""
+def read_etibia(path: str | Path, trial: str, columns: dict[str, str] | None = None) -> MeasuredLoads:
+    """The GC5 in-vivo knee forces of one trial (``trial`` like "GC5_ss1" or "ss1"): kind -> column
+    of the struct (default ``ETIBIA_COLUMNS``: total, medial and lateral)."""
     data = read_mat(path)
     block = _etibia_block(data)
     if block is None:
@@ -122,10 +130,13 @@ def read_etibia(path: str | Path, trial: str, column: str = "F_total_magnitude")
     matches = [i for i, n in enumerate(names) if re.search(rf"_{re.escape(key)}\.c3d$", n)]
     if len(matches) != 1:
         raise DataFileError(f"{path}: no unique trial {trial!r} (trials: {', '.join(names)})")
-    if column not in headers:
-        raise DataFileError(f"{path}: no column {column!r} (columns: {', '.join(headers)})")
-    values = np.asarray(block["data"], dtype=float)[:, headers.index(column), matches[0]]
-    return MeasuredLoads(str(path), "pct", np.linspace(0.0, 100.0, values.size), {"knee": values})
+    data = np.asarray(block["data"], dtype=float)
+    out = {}
+    for kind, column in (columns or ETIBIA_COLUMNS).items():
+        if column not in headers:
+            raise DataFileError(f"{path}: no column {column!r} (columns: {', '.join(headers)})")
+        out[kind] = data[:, headers.index(column), matches[0]]
+    return MeasuredLoads(str(path), "pct", np.linspace(0.0, 100.0, data.shape[0]), out)
 
 
 def reaction_joints(labels) -> tuple[str, ...]:
