@@ -37,6 +37,17 @@ def is_knee(joint: str) -> bool:
     return base.endswith("knee") and "patello" not in base
 
 
+def knee_intercondylar_m(trial: PreparedTrial) -> float | None:
+    """The trial's distance between the knee's contact points (m): ``[reactions]
+    knee_intercondylar_m``, recorded in ``meta`` by ``workflows.prepare`` when not the default;
+    None when the reactions are not on the tibia in its frame (no split). Kept out of
+    ``PreparedTrial`` itself: trial.py is part of the prepare cache's code digest."""
+    spec = trial.meta.get("spec", {})
+    if (spec.get("reactions_on", "child"), spec.get("reactions_expressed_in", "child")) != ("child", "child"):
+        return None
+    return float(trial.meta.get("knee_intercondylar_m", DEFAULT_INTERCONDYLAR_M))
+
+
 def compartment_forces(moment: np.ndarray, force: np.ndarray, side: str,
                        intercondylar_m: float = DEFAULT_INTERCONDYLAR_M) -> tuple[np.ndarray, np.ndarray]:
     """(medial, lateral) compressive contact forces (N, ...) from the knee reaction on the tibia,
@@ -95,4 +106,4 @@ def joint_loads(trial: PreparedTrial, actuator_forces: np.ndarray) -> JointLoads
         mapping = trial.reaction_map[f].reshape(J * 6, A)
         out[:, f] = (actuator_forces[:, f] @ mapping.T).reshape(S, J, 6) + trial.reaction_base[f]
     return JointLoads(trial.joints, out[..., 3:], out[..., :3], trial.body_weight_n,
-                      trial.knee_intercondylar_m if trial.reactions_on_child_in_child else None)
+                      knee_intercondylar_m(trial))

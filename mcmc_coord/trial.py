@@ -116,20 +116,6 @@ class PreparedTrial:
         return float(span[0]), float(span[1])
 
     @property
-    def knee_intercondylar_m(self) -> float:
-        """Distance between the knee's medial and lateral contact points (m): the configuration's
-        ``[reactions] knee_intercondylar_m``, recorded by ``workflows.prepare`` when not the default."""
-        from .specs import DEFAULT_INTERCONDYLAR_M
-
-        return float(self.meta.get("knee_intercondylar_m", DEFAULT_INTERCONDYLAR_M))
-
-    @property
-    def reactions_on_child_in_child(self) -> bool:
-        """Reactions on the child body in its frame (the default; True for hand-made trials)."""
-        spec = self.meta.get("spec", {})
-        return (spec.get("reactions_on", "child"), spec.get("reactions_expressed_in", "child")) == ("child", "child")
-
-    @property
     def all_tendons_rigid(self) -> bool:
         """True when no muscle has a compliant tendon, whatever ``tendon`` says (a model's own
         ``ignore_tendon_compliance`` flags); False when prepare did not record them."""

@@ -3,7 +3,7 @@ its result columns, its configuration, and agreement with OpenSim's JointReactio
 import numpy as np
 import pytest
 
-from mcmc_coord.contact import compartment_forces, is_knee, joint_loads
+from mcmc_coord.contact import compartment_forces, is_knee, joint_loads, knee_intercondylar_m
 
 from synthetic import synthetic_trial
 
@@ -95,7 +95,7 @@ def test_split_agrees_with_opensim_joint_reaction_on_the_same_forces(prepared):
     rng = np.random.default_rng(3)
     forces = solve(trial, SOProblem(rng.choice([1.0, 10.0, 100.0], (2, trial.n_muscles)))).actuator_forces()
     split = joint_loads(trial, forces).compartments()
-    d = trial.knee_intercondylar_m
+    d = knee_intercondylar_m(trial)
     for knee, body in (("walker_knee_l", "tibia_l"), ("walker_knee_r", "tibia_r")):
         z_med = 0.5 * d if knee.endswith("_l") else -0.5 * d
         for s in range(2):
