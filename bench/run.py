@@ -330,7 +330,8 @@ def bench_invivo() -> dict:
     cfgs = find_configs("bicer2022_gc5", "all", CONFIG_DIR)
     t0 = time.perf_counter()
     res = run_diagnosis(cfgs, "eTibia_data.mat", mc_samples=200, log=lambda m: None)
-    return {**invivo_summary(res, round(time.perf_counter() - t0, 1)), "machine": machine()}
+    return {**invivo_summary(res, round(time.perf_counter() - t0, 1)), "machine": machine(),
+            "note": f"python bench/run.py invivo (run_diagnosis on the five trials), {time.strftime('%Y-%m-%d')}"}
 
 
 BENCHMARKS = {"solver": None, "validation": bench_validation, "run": bench_run, "analysis": bench_analysis,

@@ -379,18 +379,26 @@ def validation_invivo() -> str:
     v = _json("invivo")
     rows = []
     phys, obj = v["held_out_best_physical"], v["held_out_best_objective"]
+    split = all("compartments" in p for p in phys["per_trial"].values())  # medial/lateral, when the run has them
+
+    def compartments(p):
+        after = p["compartments"]["after"]
+        return [f"{after['knee_medial']['rmse_bw']} / {after['knee_lateral']['rmse_bw']}"]
+
     for trial, p in phys["per_trial"].items():
         o = obj["per_trial"][trial]
-        rows.append([trial, p["before_bw"], f"{p['after_bw']} (`{p['effect']}`)", f"{o['after_bw']} (`{o['effect']}`)"])
+        rows.append([trial, p["before_bw"], f"{p['after_bw']} (`{p['effect']}`)", f"{o['after_bw']} (`{o['effect']}`)"]
+                    + (compartments(p) if split else []))
     rows.append(["mean / max", "", f"{phys['mean_after_bw']} / {phys['max_after_bw']}",
-                 f"{obj['mean_after_bw']} / {obj['max_after_bw']}"])
+                 f"{obj['mean_after_bw']} / {obj['max_after_bw']}"] + ([""] if split else []))
     return (f"Data: {v['data']}. Verdict `{v['verdict']}` ({v['verdict_params']}); named as indistinguishable: "
             + ", ".join(f"`{e}`" for e in v["verdict_effects"])
             + f" (identifiable: {v['identifiable']}). Target: held-out knee RMSE <= {v['target_held_out_rmse_bw']} BW "
             f"(met with the best physical effect: **{phys['meets_target']}**, with the best objective change: "
             f"**{obj['meets_target']}**). Wall time {v['wall_s']:g} s.\n\n"
             + _table(["trial", "plain model (BW)", "held out, best physical effect (BW)",
-                      "held out, best objective change (BW)"], rows)
+                      "held out, best objective change (BW)"]
+                     + (["held out, best physical effect: medial / lateral (BW)"] if split else []), rows)
             + f"\n\nSource: {_src('invivo')} ({v['note']}).\n")
 
 
