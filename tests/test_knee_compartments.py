@@ -144,3 +144,31 @@ def test_diagnosis_simulation_scores_the_analysed_knees_compartments():
     medial, lateral = compartment_forces(loads.moments[:, :, 1], loads.forces[:, :, 1], "l")
     np.testing.assert_allclose(sim.loads["knee_medial"], medial, rtol=1e-9)
     np.testing.assert_allclose(sim.loads["knee_lateral"], lateral, rtol=1e-9)
+
+
+def test_invivo_summary_reports_total_medial_and_lateral_per_trial():
+    """bench/run.py's in-vivo summary: per held-out trial the RMSE of each measured kind, before
+    and after, from that kind's own metrics (a made-up diagnosis result with distinct values)."""
+    import importlib.util
+
+    from conftest import ROOT
+
+    spec = importlib.util.spec_from_file_location("bench_run", ROOT / "bench" / "run.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def metrics(rmse):
+        return {"rmse_bw": rmse, "peaks": [{"magnitude_error_pct": 100 * rmse}, {"magnitude_error_pct": 0.0}]}
+
+    rows = [{"trial": f"GC5_ss{k}", "effect": "e", "params": [0.5],
+             "before": {"knee": metrics(1.0 + k), "knee_medial": metrics(0.6 + k), "knee_lateral": metrics(0.4 + k)},
+             "after": {"knee": metrics(0.2 + k), "knee_medial": metrics(0.15 + k), "knee_lateral": metrics(0.1 + k)}}
+            for k in (1, 3)]
+    res = {"verdict": "e", "verdict_effects": ["e"], "identifiable": True, "verdict_params": {},
+           "held_out_best_physical": rows, "held_out_best_objective": rows}
+    out = bench.invivo_summary(res)["held_out_best_physical"]
+    ss3 = out["per_trial"]["GC5_ss3"]
+    assert (ss3["before_bw"], ss3["after_bw"]) == (4.0, 3.2)
+    assert ss3["compartments"]["after"]["knee_medial"]["rmse_bw"] == 3.15
+    assert ss3["compartments"]["before"]["knee_lateral"] == {"rmse_bw": 3.4, "peak1_error_pct": 340.0}
+    assert out["max_after_bw"] == 3.2 and not out["meets_target"]
