@@ -172,3 +172,14 @@ def test_invivo_summary_reports_total_medial_and_lateral_per_trial():
     assert ss3["compartments"]["after"]["knee_medial"]["rmse_bw"] == 3.15
     assert ss3["compartments"]["before"]["knee_lateral"] == {"rmse_bw": 3.4, "peak1_error_pct": 340.0}
     assert out["max_after_bw"] == 3.2 and not out["meets_target"]
+
+
+def test_a_worker_reloading_the_trial_keeps_the_configured_distance(tmp_path):
+    """runner.TrialRef (a worker without the scattered trial reads the cache entry): the
+    configured distance is not in the cache entry, so the reference carries it."""
+    from mcmc_coord.runner import TrialRef
+
+    trial = synthetic_trial()
+    trial.save(tmp_path / "t")
+    assert knee_intercondylar_m(TrialRef(str(tmp_path / "t"), trial.cache_key, trial.name).load()) == 0.040
+    assert knee_intercondylar_m(TrialRef(str(tmp_path / "t"), trial.cache_key, trial.name, None, 0.055).load()) == 0.055
