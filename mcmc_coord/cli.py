@@ -350,9 +350,12 @@ def cmd_diagnose(args) -> int:
     import json
 
     from .datasets import CONFIG_DIR
+    from .metrics import select_metrics as metric_names
+    from .report.diagnosis import select_metrics
     from .workflows.diagnose import find_configs, run_diagnosis
     from .workflows.inputs import stride_configs
 
+    names = metric_names(args.metrics)  # before any other work: an unknown name fails at once
     cfgs = []
     for trial in args.trial:
         cfgs += find_configs(args.dataset, trial, args.configs or CONFIG_DIR)
@@ -365,7 +368,8 @@ def cmd_diagnose(args) -> int:
         raise ConfigError(f"{len(measured)} --measured files for {len(cfgs)} trials")
     _log(f"diagnosing {len(cfgs)} trial(s): {', '.join(c.trial.name for c in cfgs)}"
          f"{' (leave-one-trial-out)' if len(cfgs) > 1 else ' (one trial: fits are in-sample)'}")
-    result = run_diagnosis(cfgs, measured, args.preset, args.mc_samples, cache=args.cache, log=_log)
+    result = select_metrics(run_diagnosis(cfgs, measured, args.preset, args.mc_samples, cache=args.cache, log=_log),
+                            names)
     _log(f"verdict: {result['verdict_text']} {result['verdict_params']} ({result['seconds']} s)")
     for label, rows in (("physical", result["ranking_physical"]), ("objective", result["ranking_objective"])):
         _log(f" {label} effects:")
@@ -590,6 +594,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Monte Carlo weight vectors for the band and the coordination effect (default: 200)")
     pg.add_argument("--json", type=_path, help="write the result as JSON to this file (else it is printed)")
     pg.add_argument("--report", type=_path, help="also write an HTML page of the gap and the ranking")
+    pg.add_argument("--metrics", metavar="NAME,...",
+                    help="validation metrics to report (Amiri and Bull 2022): names or sets, comma-separated, "
+                         "e.g. paper (its absolute errors and both R2), signed, all (default), rmse_pct_bw, "
+                         "r2_determination, r2_correlation, peak1_magnitude_abs_error_pct, "
+                         "peak2_timing_error_pct_cycle")
     pg.add_argument("--configs", type=_path, help="folder of the trial configurations (default: configs/)")
     pg.add_argument("--cache", type=_path, help=CACHE_HELP)
 

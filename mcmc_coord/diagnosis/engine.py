@@ -236,13 +236,10 @@ def where(targets: list[TrialTarget], base_sims: list[Simulation], bands: list[d
             ok = t.scored & ~np.isnan(meas)
             m = gap_metrics(sim.loads[kind][0, ok], meas[ok], t.bw, t.pct_cycle[ok], t.grf[ok])
             name = t.ctx.trial.name
-            out.append({"trial": name, "joint": kind, "metric": "rmse_pct_bw", "value": m["rmse_pct_bw"], "phase_pct": [0, 100]})
-            out.append({"trial": name, "joint": kind, "metric": "r2", "value": m["r2"], "phase_pct": [0, 100]})
-            for pk in m["peaks"]:
-                out.append({"trial": name, "joint": kind, "metric": f"{pk['peak']}_magnitude_error_pct",
-                            "value": pk["magnitude_error_pct"], "phase_pct": None})
-                out.append({"trial": name, "joint": kind, "metric": f"{pk['peak']}_timing_error_pct_cycle",
-                            "value": pk["timing_error_pct_cycle"], "phase_pct": None})
+            # every validation metric (metrics.VALIDATION_METRICS; helper "paper", issue 25)
+            for metric, value in m["validation"].items():
+                out.append({"trial": name, "joint": kind, "metric": metric, "value": value,
+                            "phase_pct": None if metric.startswith("peak") else [0, 100]})
             if bands:
                 contained = band_containment(meas[ok], bands[k][kind][0][ok], bands[k][kind][1][ok], t.pct_stance[ok])
                 for phase, frac in contained.items():

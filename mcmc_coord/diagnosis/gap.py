@@ -14,8 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..curves import stance_peaks
-from ..metrics import r2_determination
+from ..metrics import peak_errors, validation_metrics
 from ..stats import cohens_dz, pointwise_one_sample_t
 
 PHASES = {"loading response": (0, 20), "mid-stance": (20, 50), "terminal stance": (50, 80), "pre-swing": (80, 100)}
@@ -26,25 +25,25 @@ def rmse(sim: np.ndarray, meas: np.ndarray) -> float:
     return float(np.sqrt(np.mean((sim[ok] - meas[ok]) ** 2)))
 
 
+# --- validation metrics: one place, ``metrics.validation_metrics`` (helper "paper", issue 25) ---
 def peaks(sim: np.ndarray, meas: np.ndarray, pct_cycle: np.ndarray, grf: np.ndarray) -> list[dict]:
-    """Peak 1 and 2 of the measured and the simulated curve, found alike (``stance_peaks``)."""
+    """Peak 1 and 2 of the measured and the simulated curve, found alike (``metrics.peak_errors``)."""
     ok = np.nonzero(~np.isnan(meas))[0]
-    pm, ps = stance_peaks(meas[ok], grf[ok]), stance_peaks(sim[ok], grf[ok])
-    out = []
-    for k in (1, 2):
-        im, is_ = ok[int(pm[f"frame{k}"])], ok[int(ps[f"frame{k}"])]
-        out.append({"peak": f"peak{k}", "measured": float(meas[im]), "simulated": float(sim[is_]),
-                    "magnitude_error_pct": float((sim[is_] - meas[im]) / meas[im] * 100.0),
-                    "timing_error_pct_cycle": float(pct_cycle[is_] - pct_cycle[im])})
-    return out
+    found = peak_errors(meas[ok], sim[ok], grf[ok], pct_cycle=pct_cycle[ok])
+    return [{"peak": key, "measured": pk["measured"], "simulated": pk["predicted"],
+             "magnitude_error_pct": pk["rel_error_signed_pct"], "timing_error_pct_cycle": pk["timing_error_pct_cycle"]}
+            for key, pk in found.items()]
 
 
 def gap_metrics(sim: np.ndarray, meas: np.ndarray, bw: float, pct_cycle: np.ndarray, grf: np.ndarray) -> dict:
     """sim, meas in newtons over the scored frames; grf: the analysed foot's vertical GRF (N) on
-    the same frames (it places the peak windows)."""
+    the same frames (it places the peak windows). ``validation``: every metric of
+    ``metrics.VALIDATION_METRICS`` (``r2`` is its ``r2_determination``)."""
     ok = ~np.isnan(meas)
-    return {"rmse_bw": rmse(sim, meas) / bw, "rmse_pct_bw": rmse(sim, meas) / bw * 100.0,
-            "r2": float(r2_determination(meas[ok], sim[ok])), "peaks": peaks(sim, meas, pct_cycle, grf)}
+    valid = validation_metrics(meas[ok], sim[ok], bw, pct_cycle[ok], grf[ok])
+    return {"rmse_bw": valid["rmse_pct_bw"] / 100.0, "rmse_pct_bw": valid["rmse_pct_bw"],
+            "r2": valid["r2_determination"], "peaks": peaks(sim, meas, pct_cycle, grf), "validation": valid}
+# --- end validation metrics ---
 
 
 def significant_phases(gaps: np.ndarray, alpha: float = 0.05, min_points: int = 3) -> list[dict]:

@@ -1,5 +1,9 @@
 """The diagnosis page: verdict (with identifiability), where the gap is (a figure over % stance),
-physical and objective effects ranked apart with support and range-edge flags, held-out metrics."""
+physical and objective effects ranked apart with support and range-edge flags, held-out metrics.
+
+Validation metrics (``metrics.VALIDATION_METRICS``: the contact-force paper's peak magnitude and
+timing errors, absolute and signed, RMSE in % BW and both R^2) are chosen by ``select_metrics``
+(``diagnose --metrics``) and shown with their label and unit, in the JSON too (``result["metrics"]``)."""
 from __future__ import annotations
 
 import html
@@ -9,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import write_text_atomic
+from ..metrics import VALIDATION_METRICS
 from .html import STYLE, figure_html, html_table
 
 
@@ -46,6 +51,38 @@ def _rows(entries: list[dict]) -> list[list]:
     return out
 
 
+def select_metrics(result: dict, names: tuple[str, ...]) -> dict:
+    """The result with only the ``names`` validation metrics (``metrics.select_metrics``) in its
+    ``where`` list and held-out tables, and ``result["metrics"]``: name -> label and unit."""
+    out = dict(result)
+    drop = set(VALIDATION_METRICS) - set(names)
+    out["where"] = [w for w in result["where"] if w["metric"] not in drop]
+    for label in ("held_out_best_physical", "held_out_best_objective"):
+        out[label] = [{**h, **{side: {kind: {**m, "validation": {n: m["validation"][n] for n in names}}
+                                      for kind, m in h[side].items()} for side in ("before", "after")}}
+                      for h in result.get(label, [])]
+    out["metrics"] = {n: {"label": VALIDATION_METRICS[n][0], "unit": VALIDATION_METRICS[n][1]} for n in names}
+    return out
+
+
+def validation_rows(result: dict) -> list[list]:
+    """One row per trial, joint and validation metric of the base model: label, unit, value."""
+    names = result.get("metrics") or {n: {"label": lab, "unit": u} for n, (lab, u) in VALIDATION_METRICS.items()}
+    return [[w["trial"], w["joint"], names[w["metric"]]["label"], names[w["metric"]]["unit"], w["value"]]
+            for w in result["where"] if w["metric"] in names]
+
+
+def _held_out_rows(h: dict) -> list[list]:
+    rows = []
+    for kind, m in h["after"].items():
+        before = h["before"][kind]
+        rows.append([h["trial"], h["effect"], kind, "RMSE (BW)", before["rmse_bw"], m["rmse_bw"]])
+        for n, value in m.get("validation", {}).items():
+            label, unit = VALIDATION_METRICS[n]
+            rows.append([h["trial"], h["effect"], kind, f"{label} ({unit})", before["validation"][n], value])
+    return rows
+
+
 def build_diagnosis(result: dict, out: Path) -> Path:
     """Write the HTML page of one diagnosis result (``engine.diagnose`` / ``run_diagnosis``)."""
     head = ["effect", "params", "gap before (BW)", "gap after (BW)", "held-out shrink %", "bootstrap shrink 5-95 %",
@@ -68,14 +105,15 @@ def build_diagnosis(result: dict, out: Path) -> Path:
         body.append(f"<h2>which muscles must change (sparse strength fit, in-sample)</h2><p>"
                     f"{html.escape(json.dumps(sparse['muscles']))}: gap {sparse['gap_before']:.3f} -> "
                     f"{sparse['gap_after']:.3f} BW</p>")
+    valid = validation_rows(result)
+    if valid:
+        body += ["<h2>validation metrics of the base model (Amiri and Bull 2022, section 2.5)</h2>",
+                 html_table(["trial", "joint", "metric", "unit", "value"], valid)]
     for label in ("held_out_best_physical", "held_out_best_objective"):
-        rows = []
-        for h in result.get(label, []):
-            for kind, m in h["after"].items():
-                rows.append([h["trial"], h["effect"], kind, h["before"][kind]["rmse_bw"], m["rmse_bw"]])
+        rows = [r for h in result.get(label, []) for r in _held_out_rows(h)]
         if rows:
-            body += [f"<h3>{label.replace('_', ' ')}: held-out RMSE (BW)</h3>",
-                     html_table(["trial", "effect", "joint", "before", "after"], rows)]
+            body += [f"<h3>{label.replace('_', ' ')}: held-out metrics</h3>",
+                     html_table(["trial", "effect", "joint", "metric (unit)", "before", "after"], rows)]
     body.append(html_table(["trial", "joint", "metric", "value", "phase"],
                        [[w["trial"], w["joint"], w["metric"], w["value"], json.dumps(w["phase_pct"])] for w in result["where"]]))
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>diagnosis</title><style>{STYLE}</style></head>"
