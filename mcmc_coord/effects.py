@@ -18,6 +18,10 @@ leg suffix starts with one of the group's stems (``glmed`` matches glmed1-3). Th
 questions a clinician asks ("are the gluteal abductors weak?"), where the moment-arm groups also
 pull in every other muscle with an arm about the coordinate. A group with no member in a model is
 left out of that model's library.
+
+The contact-force paper's groups (``PAPER_GROUPS``, with its reductions ``AMIRI_BULL_2022``) are
+name groups too: its strength losses are reproduced on its own groups, where the moment-arm groups
+would also weaken the hip flexors (iliacus, psoas) and make rectus femoris and sartorius abductors.
 """
 from __future__ import annotations
 
@@ -67,6 +71,31 @@ SIMULATED_AGEING = {"ankle_crossing": 0.75, "knee_crossing": 0.75, "hip_abductor
                     "hip_adductors": 0.76, "hip_extensors": 0.74}
 
 
+#: Amiri and Bull 2022's own muscle groups (section 2.4, FreeBody; named by muscle, Rajagopal family as
+#: ``ANATOMICAL``). The paper: "ankle and knee muscles' maximum force potentials were reduced by 30 %,
+#: hip adductors and extensors' ... by 25 %, and the hip abductors' ... by 50 %", the abductors being
+#: the ones it names ("gluteus medius, gluteus minimus and tensor fasciae latae"). Knee muscles are
+#: the knee extensors and flexors of its source (Overend et al. 1992), so rectus femoris, sartorius,
+#: gracilis and the gastrocnemii are among them; the hip flexors (iliacus, psoas) and the external
+#: rotator piriformis are in none of its groups and keep their strength. Kept apart from
+#: ``ANATOMICAL`` (the calibration's partition and the diagnosis' library stay as they are); only
+#: ``[effects] strength`` names them.
+PAPER_GROUPS = {
+    "ankle_muscles": ("soleus", "gasmed", "gaslat", "tibant", "tibpost", "edl", "ehl", "fdl", "fhl", "perbrev",
+                      "perlong"),
+    "knee_muscles": ("vasint", "vaslat", "vasmed", "recfem", "bflh", "bfsh", "semimem", "semiten", "sart", "grac",
+                     "gasmed", "gaslat"),
+    "hip_adductor_muscles": ("addbrev", "addlong", "addmag", "grac"),
+    "hip_extensor_muscles": ("glmax", "bflh", "semimem", "semiten"),
+    "hip_abductor_muscles": ("glmed", "glmin", "tfl"),
+}
+
+#: the factors on the maximum isometric force that Amiri and Bull 2022 applied (section 2.4, the
+#: sentence quoted above) on ``PAPER_GROUPS``: configs/uhlrich2022_sub1_amiri_bull_2022_strength.toml
+AMIRI_BULL_2022 = {"ankle_muscles": 0.70, "knee_muscles": 0.70, "hip_adductor_muscles": 0.75,
+                   "hip_extensor_muscles": 0.75, "hip_abductor_muscles": 0.50}
+
+
 def muscle_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tuple[str, ...]]:
     """Every moment-arm group's muscles of one leg (default: the analysed leg)."""
     leg = leg or trial.leg
@@ -85,11 +114,13 @@ def muscle_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tup
     return out
 
 
-def anatomical_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tuple[str, ...]]:
-    """The anatomical groups with members in this model, for one leg (default: the analysed leg)."""
+def anatomical_groups(trial: PreparedTrial, leg: str | None = None, table: dict | None = None
+                      ) -> dict[str, tuple[str, ...]]:
+    """The anatomical groups (``table``: name -> stems, default ``ANATOMICAL``) with members in this
+    model, for one leg (default: the analysed leg)."""
     leg = leg or trial.leg
     out = {}
-    for group, stems in ANATOMICAL.items():
+    for group, stems in (ANATOMICAL if table is None else table).items():
         members = tuple(m for m in trial.muscles if m.endswith("_" + leg) and m[: -len(leg) - 1].startswith(stems))
         if members:
             out[group] = members
@@ -102,12 +133,13 @@ def all_groups(trial: PreparedTrial, leg: str | None = None) -> dict[str, tuple[
 
 
 def strength_factors(trial: PreparedTrial, groups: dict[str, float], leg: str | None = None) -> np.ndarray:
-    """Per-muscle factor; a muscle in several scaled groups takes the strongest change.
+    """Per-muscle factor; a muscle in several scaled groups takes the strongest change. Groups: the
+    moment-arm and anatomical groups (``all_groups``) and the paper's (``PAPER_GROUPS``).
     ``leg``: "l", "r", "both", or None for the analysed leg."""
     if leg == "both":
         left, right = strength_factors(trial, groups, "l"), strength_factors(trial, groups, "r")
         return np.where(np.abs(np.log(left)) >= np.abs(np.log(right)), left, right)
-    known = all_groups(trial, leg)
+    known = {**all_groups(trial, leg), **anatomical_groups(trial, leg, PAPER_GROUPS)}
     factors = np.ones(trial.n_muscles)
     index = {m: i for i, m in enumerate(trial.muscles)}
     for group, factor in groups.items():

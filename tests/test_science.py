@@ -293,8 +293,8 @@ def test_shipped_emg_cohort_expands_uhlrich_strides(data_dir):
 
 def test_amiri_bull_strength_config_is_labelled_as_the_papers_reductions():
     cfg = load_config(CONFIGS / "uhlrich2022_sub1_amiri_bull_2022_strength.toml")
-    assert cfg.effects.strength == {"ankle_crossing": 0.70, "knee_crossing": 0.70, "hip_adductors": 0.75,
-                                    "hip_extensors": 0.75, "hip_abductors": 0.50}
+    assert cfg.effects.strength == {"ankle_muscles": 0.70, "knee_muscles": 0.70, "hip_adductor_muscles": 0.75,
+                                    "hip_extensor_muscles": 0.75, "hip_abductor_muscles": 0.50}  # the paper's groups
     text = (CONFIGS / "uhlrich2022_sub1_simulated_ageing.toml").read_text()
     assert "NOT the reductions that paper applied" in text
 
