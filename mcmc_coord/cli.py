@@ -390,6 +390,21 @@ def cmd_diagnose(args) -> int:
     return 0
 
 
+# --- alpha-sweep (helper "paper", issue 25) ---
+def cmd_alpha_sweep(args) -> int:
+    """``mcmc-coord alpha-sweep``: ``workflows.alpha_sweep``; writes the table and the figure."""
+    _headless()
+    from .metrics import select_metrics
+    from .workflows.alpha_sweep import alpha_sweep, parse_alphas
+
+    alphas, names = parse_alphas(args.alphas), select_metrics(args.metrics)  # before OpenSim
+    sweep = alpha_sweep(_config(args), alphas, args.measured, args.joint, args.form, names, cache=args.cache, log=_log)
+    for path in sweep.write(args.out):
+        _log(f"wrote {path}")
+    return 0
+# --- end alpha-sweep ---
+
+
 def cmd_export(args) -> int:
     """``mcmc-coord export``: ``export.export_strategy``; prints the written files."""
     from .export import export_strategy
@@ -457,6 +472,8 @@ EXAMPLES = {
     "calibrate": "mcmc-coord calibrate configs/uhlrich2022_sub1.toml --strides 6 --calibrate-on 4 --dynamics",
     "diagnose": ("mcmc-coord diagnose --dataset bicer2022_gc5 --trial all "
                  "--measured eTibia_data.mat --json gap.json --report gap.html"),
+    "alpha-sweep": ("mcmc-coord alpha-sweep configs/bicer2022_gc5_ss1.toml --alphas 0,0.5,1,2,5 --joint knee "
+                    "--measured eTibia_data.mat --out sweeps/ss1"),
     "data": "mcmc-coord data where\n  mcmc-coord data fetch uhlrich2022_sub1",
     "configs": "mcmc-coord configs list\n  mcmc-coord configs copy uhlrich2022_sub1 .",
 }
@@ -602,6 +619,29 @@ def build_parser() -> argparse.ArgumentParser:
     pg.add_argument("--configs", type=_path, help="folder of the trial configurations (default: configs/)")
     pg.add_argument("--cache", type=_path, help=CACHE_HELP)
 
+    # --- alpha-sweep (helper "paper", issue 25) ---
+    pa = _subcommand(sub, "alpha-sweep", "the contact term's weight swept against a measured contact force: a table "
+                     "of validation metrics per alpha and a figure", cmd_alpha_sweep)
+    pa.add_argument("config", help=CONFIG_HELP)
+    pa.add_argument("--alphas", required=True, metavar="A,B,...",
+                    help="weights of the contact term, comma-separated, >= 0 (0 = plain SO), e.g. 0,0.5,1,2,5")
+    pa.add_argument("--measured", required=True,
+                    help="measured file, as diagnose takes it (eTibia_data.mat, a JointReaction storage, a curve); "
+                         "a relative path that does not exist here is taken inside the dataset folder")
+    pa.add_argument("--joint", choices=["hip", "knee"],
+                    help="the analysed leg's joint whose contact force the term penalises "
+                         "(default: objective.contact.joint, hip)")
+    pa.add_argument("--form", choices=["linear", "squared"],
+                    help="linear: alpha |F|/BW, as the paper; squared: alpha |F|^2/BW^2 "
+                         "(default: objective.contact.form, linear)")
+    pa.add_argument("--metrics", metavar="NAME,...",
+                    help="validation metrics (as diagnose --metrics; default: all)")
+    pa.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
+    pa.add_argument("--out", type=_path, required=True,
+                    help="folder for alpha_sweep.csv, alpha_sweep.json and figures/alpha_sweep.svg|pdf")
+    pa.add_argument("--cache", type=_path, help=CACHE_HELP)
+    # --- end alpha-sweep ---
+
     pe = sub.add_parser(
         "export", help="write one strategy (sample) of a run as OpenSim .sto, CSV or MATLAB .mat files",
         description="Write one sample of a run: activations (OpenSim states storage, /forceset/<muscle>/activation), "
@@ -645,7 +685,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _uses_opensim(args) -> bool:
     """Whether the command may prepare a trial (and so load OpenSim)."""
-    return args.command in ("prepare", "run", "calibrate", "modes", "diagnose") or (
+    return args.command in ("prepare", "run", "calibrate", "modes", "diagnose", "alpha-sweep") or (
         args.command == "cohort" and getattr(args, "run_missing", False))
 
 
