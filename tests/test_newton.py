@@ -151,7 +151,7 @@ def test_line_search_finds_the_root_of_the_directional_derivative(rng):
 
 @pytest.mark.parametrize("B", [1, 7, 40])
 def test_fast_path_agrees_with_the_reference_implementation(rng, B):
-    """``solve_block`` (fewer numpy calls) against ``solve_block_reference`` (the plain numpy
+    """``solve_block``'s numpy path (fewer numpy calls) against ``solve_block_reference`` (the plain numpy
     version it replaced): the same operations in the same order, so activations, reserves,
     multipliers and iteration counts agree bit for bit (the documented bound is 1e-12), on problems
     with active bounds, per-row bounds, a linear term, per-row reserve weights, a warm start, and
@@ -170,7 +170,7 @@ def test_fast_path_agrees_with_the_reference_implementation(rng, B):
     cold = solve_block_reference(MA, cap, b, ha, hr_rows, s, lb, ub, qa=qa)
     cases = [dict(), dict(lam0=cold.lam * 0.9), dict(max_iter=2)]
     for kw in cases:
-        fast = newton.solve_block(MA, cap, b, ha, hr_rows, s, lb, ub, qa=qa, **kw)
+        fast = newton.solve_block(MA, cap, b, ha, hr_rows, s, lb, ub, qa=qa, kernel="numpy", **kw)
         ref = solve_block_reference(MA, cap, b, ha, hr_rows, s, lb, ub, qa=qa, **kw)
         for name in ("a", "r", "lam", "residual", "iterations", "converged"):
             np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=f"{name} {kw}")
@@ -181,7 +181,7 @@ def test_fast_path_agrees_with_the_reference_implementation(rng, B):
 
 def test_window_fast_path_matches_the_reference_on_a_trial(monkeypatch):
     """The whole window (41-frame-like synthetic trial, compliant tendons, warm starts across
-    frames): activations and moment residuals of the fast path agree with the reference's to 1e-12
+    frames): activations and moment residuals of the numpy fast path agree with the reference's to 1e-12
     (in fact exactly)."""
     from mcmc_coord.solve import SOProblem, solve
 
@@ -189,6 +189,7 @@ def test_window_fast_path_matches_the_reference_on_a_trial(monkeypatch):
 
     trial = synthetic_trial()
     w = 10.0 ** np.random.default_rng(5).integers(0, 3, (12, trial.n_muscles))
+    monkeypatch.setenv("MCMC_COORD_KERNEL", "numpy")  # the numpy path (the compiled kernel: test_kernel.py)
     fast = solve(trial, SOProblem(w))
     monkeypatch.setattr(newton, "solve_block", newton.solve_block_reference)
     ref = solve(trial, SOProblem(w))

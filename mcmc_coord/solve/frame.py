@@ -127,7 +127,7 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
     r[:, cs] = sol.r[:, :cs.size]
     out.iterations = np.maximum(out.iterations, sol.iterations)
     out.converged &= sol.converged
-    t = merged.products(sol.lam) - q_red
+    t = merged.products(sol.lam) - q_red if sol.t is None else sol.t  # the compiled kernel keeps it
     if p is None:
         kkt = stationarity_residual(sol.a, merged.h, t, merged.lb, merged.ub)
     else:  # no pairs with p != 2, so the merged variables are the block's muscles

@@ -24,9 +24,34 @@ Pure numpy: arrays in, arrays out.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..errors import SolveError
+
+try:  # the compiled kernel (numba); without it, or with MCMC_COORD_KERNEL=numpy, the numpy path
+    from . import compiled
+except ImportError:  # numba not installed for this Python
+    compiled = None
+
+#: the implementations of the shared-matrix Newton loop: "numpy" (``dual_newton``, the reference)
+#: and "numba" (``compiled``: the same method, compiled; agrees to round-off, ``tests/test_kernel.py``)
+KERNELS = ("numba", "numpy")
+
+
+def default_kernel() -> str:
+    """The kernel ``solve_block`` uses: ``MCMC_COORD_KERNEL`` (numba or numpy) when set, else numba
+    when it is installed, else numpy. Read when a solve asks (so a bad value is a one-line error
+    of the run, not a failed import). Asking for numba without it is an error, not a silent
+    fallback (the run would be several times slower than its user expects)."""
+    choice = os.environ.get("MCMC_COORD_KERNEL", "").strip().lower() or ("numba" if compiled else "numpy")
+    if choice not in KERNELS:
+        raise SolveError(f"MCMC_COORD_KERNEL={choice!r}: expected one of {', '.join(KERNELS)}")
+    if choice == "numba" and compiled is None:
+        raise SolveError("MCMC_COORD_KERNEL=numba, but numba is not installed for this Python (pip install numba)")
+    return choice
 
 
 @dataclass
@@ -37,6 +62,7 @@ class BlockSolution:
     residual: np.ndarray  # (B,) max |moment error| (N.m)
     iterations: np.ndarray  # (B,) Newton iterations used
     converged: np.ndarray  # (B,) bool
+    t: np.ndarray | None = None  # (B, n) cap * (MA @ lam) - qa at the solution, when the kernel keeps it
 
 
 def _line_search(t, g, h, l, u, lam, step, q_r, b, slope0) -> np.ndarray:
@@ -178,7 +204,7 @@ class PerProblemMatrix:
 
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
-                max_iter: int = 200, qa=None, A: np.ndarray | None = None) -> BlockSolution:
+                max_iter: int = 200, qa=None, A: np.ndarray | None = None, kernel: str | None = None) -> BlockSolution:
     """Solve B problems that share the moment-arm matrix ``MA`` (n muscles x m coordinates).
 
     cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).
@@ -192,9 +218,32 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
     numpy call overhead (it dominates at the small batches of a tempered run: 10-20 samples):
     rows are only gathered once some have converged, the reserve terms ``s^2 / hr`` are formed
     once, clipping is ``minimum(maximum())``, and the line search indexes directly.
+
+    ``kernel`` ("numba" or "numpy"; default ``default_kernel()``): the shared-matrix problems go through the
+    compiled kernel (``compiled.dual_newton_shared``) unless it is "numpy"; per-problem matrices
+    always take the numpy path.
     """
+    if A is None and (kernel or default_kernel()) == "numba":
+        return _compiled_block(MA, cap, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
     matrix = SharedMatrix(MA, cap) if A is None else PerProblemMatrix(A)
     return dual_newton(matrix, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
+
+
+def _compiled_block(MA, cap, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa) -> BlockSolution:
+    """``solve_block`` by the compiled kernel (it takes contiguous (B, n) and (B, m) arrays)."""
+    if compiled is None:
+        raise SolveError("the numba kernel was asked for, but numba is not installed for this Python")
+    B, n = cap.shape
+    m = MA.shape[1]
+
+    def rows(x, width):
+        return np.ascontiguousarray(np.broadcast_to(x, (B, width)), dtype=np.float64)
+
+    lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=np.float64, order="C", copy=True)
+    a, r, residual, iterations, t = compiled.dual_newton_shared(
+        MA, rows(cap, n), rows(b, m), rows(ha, n), rows(hr, m), rows(s, m), rows(lb, n), rows(ub, n),
+        rows(0.0 if qa is None else qa, n), lam, tol, max_iter)
+    return BlockSolution(a, r, lam, residual, iterations, residual <= tol, t)
 
 
 def dual_newton(matrix: SharedMatrix | PerProblemMatrix, b, ha, hr, s, lb, ub, lam0=None, tol: float = 1e-9,

@@ -15,6 +15,7 @@ from ..errors import SolveError
 from ..trial import PreparedTrial
 from .frame import Frame, FrameResult, newton_frame, newton_frame_exponent, qp_frame
 from .kkt import moment_residual
+from .newton import default_kernel
 from .structure import coordinate_blocks, frame_capacity, idle_muscles, merged_blocks, reported_tendon_force
 from .terms import ContactTerm, FrameContact, Ties
 from .variants import LengthVariants
@@ -165,7 +166,8 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
         _store(trial, problem, out, f, frame, a, r, res)
         a_prev = a
     actuation = out.reserves * trial.reserve_strength
-    info = {"blocks": [b.coordinates.tolist() for b in blocks], "qp_fallbacks": out.fallbacks}
+    info = {"blocks": [b.coordinates.tolist() for b in blocks], "qp_fallbacks": out.fallbacks,
+            "kernel": default_kernel() if problem.backend == "newton" else None}
     if problem.extended:
         info["pair_bound_conflicts"] = int(out.conflicts)
     return SOSolution(out.activations, out.reserves, out.forces, actuation,

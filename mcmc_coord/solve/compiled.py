@@ -1,0 +1,310 @@
+"""The dual Newton iteration of ``newton.dual_newton`` compiled with numba, one problem at a time.
+
+The same method, step for step: the explicit minimiser for the multipliers, the moment residual
+as the stopping test, the generalised Jacobian ``MA^T diag(cap^2 free / ha) MA + diag(s^2 / hr)``,
+the Newton step, the exact line search on the piecewise-linear directional derivative. What
+differs is how the work is done, and so the last bits of the results:
+
+- one problem at a time in compiled loops, with no temporaries and no per-call overhead (the
+  numpy path spends most of its time in small-array calls: ``np.linalg.solve`` on a stack of
+  18 x 18 systems, the line search's sort of all 2n kinks, masks and gathers);
+- only the structural nonzeros of the moment arms (a muscle crosses about 7 of a leg block's 18
+  coordinates: the Jacobian then costs ~n k^2 rather than 2 n m^2 flops);
+- a Cholesky factorisation of the (symmetric positive definite) Jacobian instead of LU;
+- the line search sorts only the kinks inside (0, 1) (those at 0 add to the starting curvature,
+  those at or beyond 1 cannot hold the root, which lies in [0, 1]).
+
+Agreement with the numpy path (the reference) to 1e-12 on activations and moments is tested in
+``tests/test_kernel.py``. Pure numerical code: arrays in, arrays out; importing this module
+needs numba (``newton`` falls back to numpy without it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+#: numba options: compiled once per machine (cached beside the module, or in the user's cache when
+#: that is read-only); division by zero gives inf/nan as in numpy, not an exception; no fastmath,
+#: so the operations are IEEE ones (no reassociation)
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@dataclass(frozen=True)
+class Structure:
+    """What the kernel precomputes from the shared matrix ``MA`` (n, m), once per call.
+
+    ``order``: the coordinates in elimination order (greedy minimum degree on the graph of
+    coordinates that share a muscle: a leg's coordinates before the pelvis' that couple both legs,
+    so the Cholesky factor of the Jacobian has almost no fill). The kernel works in that order.
+    Row by row (padded to the longest row), in the order's columns: the nonzero columns and
+    values of ``MA``, and for the Jacobian the pairs ``c1 <= c2`` of each row as positions in the
+    row-major ``m x m`` matrix with the products ``MA[i,c1] MA[i,c2]``. ``factor_cols`` (m, w),
+    ``factor_count`` (m,): the nonzero columns right of the diagonal in each row of the Cholesky
+    factor. Indices are unsigned, so the compiled loops need no negative-index checks."""
+
+    order: np.ndarray
+    cols: np.ndarray
+    vals: np.ndarray
+    count: np.ndarray
+    pairs: np.ndarray
+    products: np.ndarray
+    pair_count: np.ndarray
+    factor_cols: np.ndarray
+    factor_count: np.ndarray
+
+    @classmethod
+    def of(cls, MA: np.ndarray) -> Structure:
+        nonzero = MA != 0.0
+        order = elimination_order(nonzero)
+        MA, nonzero = MA[:, order], nonzero[:, order]
+        count = nonzero.sum(axis=1)
+        width = max(int(count.max(initial=0)), 1)
+        cols = np.argsort(~nonzero, axis=1, kind="stable")[:, :width]
+        vals = np.where(np.arange(width)[None, :] < count[:, None], np.take_along_axis(MA, cols, axis=1), 0.0)
+        k1, k2 = np.triu_indices(width)
+        m = MA.shape[1]
+        pairs = cols[:, k1] * m + cols[:, k2]
+        products = vals[:, k1] * vals[:, k2]
+        inside = k2[None, :] < count[:, None]  # both columns inside the row's nonzeros (k1 <= k2)
+        first = np.argsort(~inside, axis=1, kind="stable")
+        pairs, products = np.take_along_axis(pairs, first, axis=1), np.take_along_axis(products, first, axis=1)
+        factor = symbolic_factor(nonzero)
+        f_count = factor.sum(axis=1)
+        f_cols = np.argsort(~factor, axis=1, kind="stable")[:, :max(int(f_count.max(initial=0)), 1)]
+        u32 = lambda x: np.ascontiguousarray(x, dtype=np.uint32)  # noqa: E731
+        return cls(order, u32(cols), np.ascontiguousarray(vals), u32(count), u32(pairs), np.ascontiguousarray(products),
+                   u32(inside.sum(axis=1)), u32(f_cols), u32(f_count))
+
+
+def coupling(nonzero: np.ndarray) -> np.ndarray:
+    """(m, m) bool: coordinates that share a muscle (the Jacobian's structural nonzeros)."""
+    nz = nonzero.astype(np.int64)
+    return (nz.T @ nz) > 0
+
+
+def elimination_order(nonzero: np.ndarray) -> np.ndarray:
+    """Greedy minimum-degree order of the coordinates (ties: the lower index), with fill."""
+    graph = coupling(nonzero)
+    np.fill_diagonal(graph, False)
+    left = list(range(graph.shape[0]))
+    order = []
+    while left:
+        c = min(left, key=lambda k: (int(graph[k, left].sum()), k))
+        nbrs = [k for k in left if graph[c, k]]
+        for i in nbrs:  # eliminating c joins its neighbours
+            graph[i, nbrs] = True
+            graph[i, i] = False
+        left.remove(c)
+        order.append(c)
+    return np.array(order, dtype=np.int64)
+
+
+def symbolic_factor(nonzero: np.ndarray) -> np.ndarray:
+    """(m, m) bool: the strictly upper nonzeros of the Cholesky factor U (J = U^T U) of a
+    Jacobian with coupling ``coupling(nonzero)``, in the given column order (fill included)."""
+    pattern = np.triu(coupling(nonzero), 1)
+    for j in range(pattern.shape[0]):
+        rows = np.nonzero(pattern[j])[0]
+        pattern[np.ix_(rows, rows)] |= np.triu(np.ones((rows.size, rows.size), dtype=bool), 1)
+    return pattern
+
+
+def dual_newton_shared(MA, cap, b, ha, hr, s, lb, ub, qa, lam, tol: float, max_iter: int):
+    """The kernel for B problems sharing ``MA`` (n, m); every other array is (B, n) or (B, m)
+    (``lam``: the starting multipliers, overwritten with the solution). Returns activations (B, n),
+    reserve controls (B, m), residuals (B,), iterations (B,) and ``cap * (MA @ lam) - qa`` (B, n)
+    at the solution (the stationarity check's products)."""
+    B, n = cap.shape
+    m = MA.shape[1]
+    st = Structure.of(np.asarray(MA, dtype=np.float64))
+    o = st.order
+    lam_o = np.ascontiguousarray(lam[:, o])
+    a, r_o, t = np.empty((B, n)), np.empty((B, m)), np.empty((B, n))
+    residual, iterations = np.full(B, np.inf), np.zeros(B, dtype=np.int32)
+    _rows(st.cols, st.vals, st.count, st.pairs, st.products, st.pair_count, st.factor_cols, st.factor_count, cap,
+          np.ascontiguousarray(b[:, o]), ha, np.ascontiguousarray(hr[:, o]), np.ascontiguousarray(s[:, o]), lb, ub,
+          qa, lam_o, float(tol), int(max_iter), a, r_o, t, residual, iterations)
+    lam[:, o] = lam_o
+    r = np.empty((B, m))
+    r[:, o] = r_o
+    return a, r, residual, iterations, t
+
+
+@njit(**_JIT)
+def _rows(cols, vals, count, pairs, products, pair_count, factor_cols, factor_count, cap, b, ha, hr, s, lb, ub, qa,
+          lam, tol, max_iter, a, r, t, residual, iterations):
+    B, n = cap.shape
+    m = b.shape[1]
+    g = np.empty(n)
+    F, step, q_r, s2 = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    J = np.empty((m, m))
+    at, change = np.empty(2 * n), np.empty(2 * n)
+    for row in range(B):
+        lm = lam[row]
+        for c in range(m):
+            s2[c] = s[row, c] * s[row, c]
+            q_r[c] = s2[c] / hr[row, c]
+        for it in range(max_iter + 1):
+            res = _evaluate(cols, vals, count, cap[row], b[row], ha[row], hr[row], s2, lb[row], ub[row], qa[row], lm,
+                            t[row], a[row], F)
+            residual[row] = res
+            if not res > tol or it == max_iter:
+                break
+            iterations[row] += 1
+            _jacobian(pairs, products, pair_count, cap[row], ha[row], lb[row], ub[row], q_r, t[row], J)
+            if not _cholesky_solve(J, factor_cols, factor_count, F, step):  # cannot fail with reserves
+                residual[row] = np.inf
+                break
+            alpha = _line_search(cols, vals, count, cap[row], ha[row], lb[row], ub[row], b[row], q_r, t[row], lm, F,
+                                 step, g, at, change)
+            for c in range(m):
+                lm[c] += alpha * step[c]
+        for c in range(m):
+            r[row, c] = s[row, c] * lm[c] / hr[row, c]
+
+
+@njit(**_JIT)
+def _evaluate(cols, vals, count, cap, b, h, hr, s2, l, u, q, lm, t, a, F):
+    """t = cap (MA lam) - q, a = clip(t / h), F = MA^T (cap a) + s^2 lam / hr - b; returns max |F|."""
+    n = cap.size
+    m = F.size
+    for c in range(m):
+        F[c] = 0.0
+    for i in range(n):
+        acc = 0.0
+        for k in range(count[i]):
+            acc += vals[i, k] * lm[cols[i, k]]
+        ti = cap[i] * acc - q[i]
+        t[i] = ti
+        ai = min(max(ti / h[i], l[i]), u[i])
+        a[i] = ai
+        force = cap[i] * ai
+        for k in range(count[i]):
+            F[cols[i, k]] += vals[i, k] * force
+    res = 0.0
+    for c in range(m):
+        F[c] = F[c] + s2[c] * lm[c] / hr[c] - b[c]
+        if not abs(F[c]) <= res:  # a NaN residual stays NaN (not converged), as in numpy's max
+            res = abs(F[c])
+    return res
+
+
+@njit(**_JIT)
+def _jacobian(pairs, products, pair_count, cap, h, l, u, q_r, t, J):
+    """The upper triangle of ``MA^T diag(cap^2 free / h) MA + diag(q_r)`` (m x m)."""
+    n = cap.size
+    m = q_r.size
+    Jf = J.reshape(m * m)
+    Jf[:] = 0.0
+    for c in range(m):
+        J[c, c] = q_r[c]
+    for i in range(n):
+        x = t[i] / h[i]
+        if not (x > l[i] and x < u[i]):
+            continue
+        w = cap[i] * cap[i] / h[i]
+        for p in range(pair_count[i]):
+            Jf[pairs[i, p]] += w * products[i, p]
+
+
+@njit(**_JIT)
+def _cholesky_solve(J, factor_cols, factor_count, F, step) -> bool:
+    """step = -J^-1 F by J = U^T U on the factor's structural nonzeros (U overwrites J's upper
+    triangle; right-looking); False if J is not positive definite."""
+    m = F.size
+    for j in range(m):
+        d = J[j, j]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        J[j, j] = d
+        cs = factor_cols[j]
+        for p in range(factor_count[j]):
+            J[j, cs[p]] /= d
+        for p in range(factor_count[j]):
+            i = cs[p]
+            v = J[j, i]
+            for q in range(p, factor_count[j]):
+                J[i, cs[q]] -= v * J[j, cs[q]]
+    for i in range(m):  # U^T y = -F, by rows of U
+        step[i] = -F[i]
+    for j in range(m):
+        y = step[j] / J[j, j]
+        step[j] = y
+        cs = factor_cols[j]
+        for p in range(factor_count[j]):
+            step[cs[p]] -= J[j, cs[p]] * y
+    for i in range(m - 1, -1, -1):  # U step = y
+        v = step[i]
+        cs = factor_cols[i]
+        for p in range(factor_count[i]):
+            v -= J[i, cs[p]] * step[cs[p]]
+        step[i] = v / J[i, i]
+    return True
+
+
+@njit(**_JIT)
+def _line_search(cols, vals, count, cap, h, l, u, b, q_r, t, lm, F, step, g, at, change):
+    """``newton._line_search`` for one problem: 1 when the dual still descends at the full step,
+    else the root in [0, 1] of its piecewise-linear directional derivative."""
+    n = cap.size
+    m = F.size
+    slope0 = 0.0
+    slope1 = 0.0
+    k0 = 0.0
+    for c in range(m):
+        slope0 += F[c] * step[c]
+        slope1 += (q_r[c] * (lm[c] + step[c]) - b[c]) * step[c]
+        k0 += q_r[c] * step[c] * step[c]
+    for i in range(n):
+        acc = 0.0
+        for k in range(count[i]):
+            acc += vals[i, k] * step[cols[i, k]]
+        g[i] = cap[i] * acc
+        slope1 += g[i] * min(max((t[i] + g[i]) / h[i], l[i]), u[i])
+    if not slope1 > 1e-12 * abs(slope0):
+        return 1.0
+    # the kinks: muscle i is strictly inside its bounds on one interval [enter, leave] of the step
+    # length, adding g_i^2 / h_i to the derivative's slope there
+    events = 0
+    for i in range(n):
+        gi = g[i]
+        if gi == 0.0:
+            continue
+        at_l = (h[i] * l[i] - t[i]) / gi
+        at_u = (h[i] * u[i] - t[i]) / gi
+        leave = max(at_l, at_u)
+        if not leave > 0.0:
+            continue
+        k = gi * gi / h[i]
+        if k == 0.0:
+            continue
+        enter = max(min(at_l, at_u), 0.0)
+        if enter == 0.0:
+            k0 += k
+        elif enter < 1.0:
+            at[events] = enter
+            change[events] = k
+            events += 1
+        if leave < 1.0:
+            at[events] = leave
+            change[events] = -k
+            events += 1
+    for j in range(1, events):  # insertion sort: few kinks lie inside (0, 1)
+        x, dk = at[j], change[j]
+        i = j - 1
+        while i >= 0 and at[i] > x:
+            at[i + 1], change[i + 1] = at[i], change[i]
+            i -= 1
+        at[i + 1], change[i + 1] = x, dk
+    start, slope, curvature = 0.0, slope0, k0
+    for j in range(events):
+        slope_at = slope + curvature * (at[j] - start)
+        if slope_at >= 0.0:
+            break
+        start, slope = at[j], slope_at
+        curvature += change[j]
+    root = start - slope / (curvature if curvature > 0.0 else np.inf)
+    return min(max(root, 0.0), 1.0)
