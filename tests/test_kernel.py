@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mcmc_coord.errors import SolveError
-from mcmc_coord.solve import newton
+from mcmc_coord.solve import kernels, newton
 
 pytest.importorskip("numba")
 from mcmc_coord.solve import compiled  # noqa: E402
@@ -146,19 +146,41 @@ def test_kernel_selection_and_fallback(monkeypatch):
     """MCMC_COORD_KERNEL picks the kernel; without it numba is used when installed and numpy
     otherwise; a bad value, or numba asked for where it is missing, is a one-line SolveError."""
     monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
-    assert newton.default_kernel() == "numba"
+    assert kernels.default_kernel() == "numba"
     monkeypatch.setenv("MCMC_COORD_KERNEL", "numpy")
-    assert newton.default_kernel() == "numpy"
+    assert kernels.default_kernel() == "numpy"
     monkeypatch.setenv("MCMC_COORD_KERNEL", "cuda")
     with pytest.raises(SolveError, match="expected one of numba, numpy"):
-        newton.default_kernel()
-    monkeypatch.setattr(newton, "compiled", None)
+        kernels.default_kernel()
+    monkeypatch.setattr(kernels, "compiled", None)
     monkeypatch.setenv("MCMC_COORD_KERNEL", "numba")
     with pytest.raises(SolveError, match="numba is not installed"):
-        newton.default_kernel()
+        kernels.default_kernel()
     monkeypatch.delenv("MCMC_COORD_KERNEL")
-    assert newton.default_kernel() == "numpy"
+    assert kernels.default_kernel() == "numpy"
     rng = np.random.default_rng(5)
     MA, cap, b, ha, hr, s, lb, ub, qa = two_legs(rng, B=4)
     sol = newton.solve_block(MA, cap, b, ha, hr, s, lb, ub, qa=qa)  # the numpy path, no kernel
     assert sol.converged.all() and sol.t is None
+
+
+def test_compiled_interpolation_gives_the_numpy_bits(monkeypatch):
+    """The capacities and passive forces at the previous activations (compliant tendons), compiled
+    and in numpy: the same operations, so the same bits, at grid points, between them, and beyond
+    the grid on both sides. Planted bug: the lower weight as ``(grid[hi] - x) / (grid[hi] -
+    grid[lo])`` (equal to ``1 - frac`` in exact arithmetic, not in the last bits)."""
+    from mcmc_coord.solve.structure import frame_capacity
+
+    from synthetic import synthetic_trial
+
+    trial = synthetic_trial(frames=3, per_leg=6, seed=2)
+    rng = np.random.default_rng(7)
+    a = rng.uniform(-0.1, 1.1, (40, trial.n_muscles))
+    a[:5] = trial.activation_grid[rng.integers(0, trial.activation_grid.size, (5, trial.n_muscles))]
+    for f in range(trial.n_frames):
+        monkeypatch.setenv("MCMC_COORD_KERNEL", "numba")
+        fast = frame_capacity(trial, f, a)
+        monkeypatch.setenv("MCMC_COORD_KERNEL", "numpy")
+        ref = frame_capacity(trial, f, a)
+        for x, y in zip(fast, ref):
+            np.testing.assert_array_equal(x, y)

@@ -1,4 +1,4 @@
-"""Batched weighted static optimisation (pure numpy; no OpenSim, no I/O).
+"""Batched weighted static optimisation (numpy, and numba kernels where installed; no OpenSim, no I/O).
 
 An ``SOProblem`` carries every input of the optimisation (weights, bounds, linear term, reserve
 weights, strengths, exponent, length variants, pair constraints, contact term, report mode) and
@@ -6,11 +6,12 @@ checks itself against a trial; ``solve(trial, problem)``, the one entry point, r
 self-checking ``SOSolution`` and ``simulate(trial, problem)`` the solution with its joint contact
 forces.
 
-Modules, each importing only those before it: ``kkt`` (optimality residuals), ``terms`` (pair
-constraints, contact term), ``structure`` (blocks, capacities), ``variants`` (length variants),
-``newton`` (the batched block solver), ``qp`` (qpsolvers), ``frame`` (one frame: the one Newton
-loop over blocks, the qpsolvers path), ``window`` (frame by frame), ``problem`` (``SOProblem``,
-``solve``, ``simulate``).
+Modules, each importing only those before it: ``compiled`` (the numba kernels: the Newton loop,
+the tables' interpolation), ``kernels`` (which implementation runs: numba, or the numpy reference;
+``MCMC_COORD_KERNEL``), ``kkt`` (optimality residuals), ``terms`` (pair constraints, contact
+term), ``structure`` (blocks, capacities), ``variants`` (length variants), ``newton`` (the batched
+block solver), ``qp`` (qpsolvers), ``frame`` (one frame: the one Newton loop over blocks, the
+qpsolvers path), ``window`` (frame by frame), ``problem`` (``SOProblem``, ``solve``, ``simulate``).
 """
 from ..errors import SolveError
 from .kkt import moment_residual

@@ -1,4 +1,5 @@
-"""The dual Newton iteration of ``newton.dual_newton`` compiled with numba, one problem at a time.
+"""The dual Newton iteration of ``newton.dual_newton`` compiled with numba, one problem at a time
+(and the capacity tables' interpolation of ``structure.frame_capacity``, with numpy's bits).
 
 The same method, step for step: the explicit minimiser for the multipliers, the moment residual
 as the stopping test, the generalised Jacobian ``MA^T diag(cap^2 free / ha) MA + diag(s^2 / hr)``,
@@ -57,7 +58,7 @@ class Structure:
     @classmethod
     def of(cls, MA: np.ndarray) -> Structure:
         nonzero = MA != 0.0
-        order = elimination_order(nonzero)
+        order, factor = _ordered_factor(nonzero)
         MA, nonzero = MA[:, order], nonzero[:, order]
         count = nonzero.sum(axis=1)
         width = max(int(count.max(initial=0)), 1)
@@ -70,12 +71,26 @@ class Structure:
         inside = k2[None, :] < count[:, None]  # both columns inside the row's nonzeros (k1 <= k2)
         first = np.argsort(~inside, axis=1, kind="stable")
         pairs, products = np.take_along_axis(pairs, first, axis=1), np.take_along_axis(products, first, axis=1)
-        factor = symbolic_factor(nonzero)
         f_count = factor.sum(axis=1)
         f_cols = np.argsort(~factor, axis=1, kind="stable")[:, :max(int(f_count.max(initial=0)), 1)]
         u32 = lambda x: np.ascontiguousarray(x, dtype=np.uint32)  # noqa: E731
         return cls(order, u32(cols), np.ascontiguousarray(vals), u32(count), u32(pairs), np.ascontiguousarray(products),
                    u32(inside.sum(axis=1)), u32(f_cols), u32(f_count))
+
+
+#: elimination order and symbolic factor by sparsity pattern: a trial's blocks keep theirs from
+#: frame to frame, and the order costs milliseconds of Python (as much as a small batch's solve)
+_FACTORS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _ordered_factor(nonzero: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    key = (nonzero.shape, np.packbits(nonzero).tobytes())
+    if key not in _FACTORS:
+        if len(_FACTORS) > 256:
+            _FACTORS.clear()
+        order = elimination_order(nonzero)
+        _FACTORS[key] = (order, symbolic_factor(nonzero[:, order]))
+    return _FACTORS[key]
 
 
 def coupling(nonzero: np.ndarray) -> np.ndarray:
@@ -308,3 +323,29 @@ def _line_search(cols, vals, count, cap, h, l, u, b, q_r, t, lm, F, step, g, at,
         curvature += change[j]
     root = start - slope / (curvature if curvature > 0.0 else np.inf)
     return min(max(root, 0.0), 1.0)
+
+
+@njit(**_JIT)
+def interpolate_tables(grid, first, second, activation, out_first, out_second):
+    """``structure.interpolate_table`` of two (G, M) tables at ``interpolation_weights(grid,
+    activation)`` (S, M), with the same floating-point operations (so the same bits): the
+    activation clamped to the grid, its cell by bisection (``searchsorted(side="right")``), the
+    linear weights ``t[lo] (1 - frac) + t[lo + 1] frac``."""
+    S, M = activation.shape
+    G = grid.size
+    g0, g1 = grid[0], grid[G - 1]
+    for s in range(S):
+        for j in range(M):
+            x = min(max(activation[s, j], g0), g1)
+            lo, hi = 0, G  # first index with grid[index] > x
+            while lo < hi:
+                mid = (lo + hi) >> 1
+                if grid[mid] <= x:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            hi = min(max(lo, 1), G - 1)
+            lo = hi - 1
+            frac = (x - grid[lo]) / (grid[hi] - grid[lo])
+            out_first[s, j] = first[lo, j] * (1.0 - frac) + first[hi, j] * frac
+            out_second[s, j] = second[lo, j] * (1.0 - frac) + second[hi, j] * frac
