@@ -61,7 +61,8 @@ def test_kernel_agrees_with_the_numpy_path_on_coupled_legs(seed):
     of iterations, and its moments (muscles and reserves) match the targets to round-off. Planted
     bugs (each checked): a sign flip of the reserves' term in the moment residual; the reserve
     curvature dropped from the Jacobian's diagonal; the Cholesky factor without its fill (the
-    symbolic factorisation's update of the coupled rows removed)."""
+    symbolic factorisation's update of the coupled rows removed); a muscle leaving the free set
+    added to the kept Jacobian instead of taken away."""
     rng = np.random.default_rng(seed)
     MA, cap, b, ha, hr, s, lb, ub, qa = two_legs(rng)
     ref = newton.solve_block(MA, cap, b, ha, hr, s, lb, ub, qa=qa, kernel="numpy")

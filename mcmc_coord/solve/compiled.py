@@ -11,6 +11,8 @@ differs is how the work is done, and so the last bits of the results:
   18 x 18 systems, the line search's sort of all 2n kinks, masks and gathers);
 - only the structural nonzeros of the moment arms (a muscle crosses about 7 of a leg block's 18
   coordinates: the Jacobian then costs ~n k^2 rather than 2 n m^2 flops);
+- the Jacobian updated from one iteration to the next by the muscles that entered or left the
+  free set only;
 - a Cholesky factorisation of the (symmetric positive definite) Jacobian instead of LU;
 - the line search sorts only the kinks inside (0, 1) (those at 0 add to the starting curvature,
   those at or beyond 1 cannot hold the root, which lies in [0, 1]).
@@ -154,7 +156,8 @@ def _rows(cols, vals, count, pairs, products, pair_count, factor_cols, factor_co
     m = b.shape[1]
     g = np.empty(n)
     F, step, q_r, s2 = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    J = np.empty((m, m))
+    J, base = np.empty((m, m)), np.empty((m, m))
+    free = np.zeros(n, dtype=np.bool_)
     at, change = np.empty(2 * n), np.empty(2 * n)
     for row in range(B):
         lm = lam[row]
@@ -168,7 +171,8 @@ def _rows(cols, vals, count, pairs, products, pair_count, factor_cols, factor_co
             if not res > tol or it == max_iter:
                 break
             iterations[row] += 1
-            _jacobian(pairs, products, pair_count, cap[row], ha[row], lb[row], ub[row], q_r, t[row], J)
+            _jacobian(pairs, products, pair_count, cap[row], ha[row], lb[row], ub[row], q_r, t[row], free, base, it == 0,
+                      J)
             if not _cholesky_solve(J, factor_cols, factor_count, F, step):  # cannot fail with reserves
                 residual[row] = np.inf
                 break
@@ -207,21 +211,36 @@ def _evaluate(cols, vals, count, cap, b, h, hr, s2, l, u, q, lm, t, a, F):
 
 
 @njit(**_JIT)
-def _jacobian(pairs, products, pair_count, cap, h, l, u, q_r, t, J):
-    """The upper triangle of ``MA^T diag(cap^2 free / h) MA + diag(q_r)`` (m x m)."""
+def _jacobian(pairs, products, pair_count, cap, h, l, u, q_r, t, free, base, fresh, J):
+    """The upper triangle of ``MA^T diag(cap^2 free / h) MA + diag(q_r)`` (m x m) into ``J``.
+
+    ``base`` keeps the sum between the iterations of one problem, and ``free`` the muscles in it:
+    from the second iteration on only the muscles that entered or left the free set are added or
+    taken away (within a frame the weights ``cap^2 / h`` do not change, and a Newton step moves few
+    muscles across a bound)."""
     n = cap.size
     m = q_r.size
-    Jf = J.reshape(m * m)
-    Jf[:] = 0.0
-    for c in range(m):
-        J[c, c] = q_r[c]
+    Bf = base.reshape(m * m)
+    if fresh:
+        Bf[:] = 0.0
+        for c in range(m):
+            base[c, c] = q_r[c]
     for i in range(n):
         x = t[i] / h[i]
-        if not (x > l[i] and x < u[i]):
+        now = x > l[i] and x < u[i]
+        if fresh:
+            free[i] = now
+            if not now:
+                continue
+            w = cap[i] * cap[i] / h[i]
+        elif now == free[i]:
             continue
-        w = cap[i] * cap[i] / h[i]
+        else:
+            free[i] = now
+            w = cap[i] * cap[i] / h[i] if now else -(cap[i] * cap[i] / h[i])
         for p in range(pair_count[i]):
-            Jf[pairs[i, p]] += w * products[i, p]
+            Bf[pairs[i, p]] += w * products[i, p]
+    J[:, :] = base
 
 
 @njit(**_JIT)
