@@ -2,7 +2,8 @@
 
 solver: 10,000 weight vectors x the whole Uhlrich window, compliant tendons, contact forces
 included, on a pool of worker processes (one per core), unconstrained and EMG-constrained in
-turn (``--repeats`` times, best wall time of each kept, every time recorded); beside it osqp
+turn, and unconstrained by the numpy reference kernel when the compiled one is in use
+(``--repeats`` times, best wall time of each kept, every time recorded); beside it osqp
 (through qpsolvers) on a subset of the same weights, in the same run, with the agreement of the two.
 """
 from __future__ import annotations
@@ -45,7 +46,9 @@ def _set_bounds(bounds) -> None:
     _BOUNDS = bounds
 
 
-def _load_with_bounds(folder: str, bounds) -> None:
+def _load_with_bounds(folder: str, bounds, kernel: str | None = None) -> None:
+    if kernel is not None:  # the solver's kernel in this worker (mcmc_coord.solve.kernels)
+        os.environ["MCMC_COORD_KERNEL"] = kernel
     _load(folder)
     _set_bounds(bounds)
 
@@ -81,14 +84,20 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
     from mcmc_coord.workflows.inputs import condition_bounds
 
     bounds = condition_bounds(cfg.with_run(condition="emg_constrained"), trial, log=lambda m: None)
-    walls: dict[str, list[float]] = {"unconstrained": [], "emg_constrained": []}
+    from mcmc_coord.solve.kernels import default_kernel
+
+    kernel = default_kernel()
+    runs = [("unconstrained", None, kernel), ("emg_constrained", bounds, kernel)]
+    if kernel != "numpy":  # the reference implementation beside the compiled kernel, in the same run
+        runs.append(("numpy_kernel", None, "numpy"))
+    walls: dict[str, list[float]] = {name: [] for name, _, _ in runs}
     results: dict[str, list[dict]] = {}
-    # the two conditions alternate, and each keeps its best wall time: on a shared machine a
-    # single sequential pair measured the neighbours as much as the solver
+    # the conditions alternate, and each keeps its best wall time: on a shared machine a single
+    # sequential pair measured the neighbours as much as the solver
     for _ in range(repeats):
-        for condition, bd in (("unconstrained", None), ("emg_constrained", bounds)):
+        for condition, bd, kern in runs:
             t0 = time.perf_counter()
-            with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), bd)) as pool:
+            with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), bd, kern)) as pool:
                 results[condition] = list(pool.map(_solve, chunks))
             walls[condition].append(round(time.perf_counter() - t0, 2))
     parts, emg_parts = results["unconstrained"], results["emg_constrained"]
@@ -99,6 +108,9 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
     qp = solve(trial, SOProblem(subset, backend="qp", qp_solver="osqp"))
     osqp_s = (time.perf_counter() - t1) / osqp_samples
     fast = solve(trial, SOProblem(subset))
+    os.environ["MCMC_COORD_KERNEL"] = "numpy"  # the same subset by the reference implementation
+    reference = solve(trial, SOProblem(subset))
+    os.environ["MCMC_COORD_KERNEL"] = kernel
     rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     return {
@@ -113,6 +125,12 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
         "max_activation_diff_vs_osqp": float(np.abs(fast.activations - qp.activations).max()),
         "max_moment_residual": max(p["max_residual"] for p in parts),
         "all_converged": all(p["converged"] for p in parts), "qp_fallbacks": sum(p["fallbacks"] for p in parts),
+        "kernel": kernel,
+        "kernel_vs_numpy": None if kernel == "numpy" else {
+            "numpy_wall_s": min(walls["numpy_kernel"]), "numpy_wall_s_all": walls["numpy_kernel"],
+            "speedup": round(min(walls["numpy_kernel"]) / wall, 2),
+            "max_activation_diff": float(np.abs(fast.activations - reference.activations).max()),
+            "max_force_diff_n": float(np.abs(fast.forces - reference.forces).max())},
         "newton_iterations_mean": round(float(np.mean([p["iterations_mean"] for p in parts])), 2),
         "peak_rss_mib": round(rss_self + rss_children * workers, 1),
         "peak_rss_parent_mib": round(rss_self, 1), "peak_rss_worker_mib": round(rss_children, 1),
