@@ -35,64 +35,87 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @dataclass(frozen=True)
-class Structure:
-    """What the kernel precomputes from the shared matrix ``MA`` (n, m), once per call.
+class Pattern:
+    """What the kernel derives from the sparsity pattern of the shared matrix ``MA`` (n, m): the
+    same for every frame of a block (its moment arms change, their zeros do not), so it is
+    computed once per pattern (``Pattern.of``, cached) and only the values per frame
+    (``Structure.of``).
 
     ``order``: the coordinates in elimination order (greedy minimum degree on the graph of
     coordinates that share a muscle: a leg's coordinates before the pelvis' that couple both legs,
-    so the Cholesky factor of the Jacobian has almost no fill). The kernel works in that order.
-    Row by row (padded to the longest row), in the order's columns: the nonzero columns and
-    values of ``MA``, and for the Jacobian the pairs ``c1 <= c2`` of each row as positions in the
-    row-major ``m x m`` matrix with the products ``MA[i,c1] MA[i,c2]``. ``factor_cols`` (m, w),
-    ``factor_count`` (m,): the nonzero columns right of the diagonal in each row of the Cholesky
-    factor. Indices are unsigned, so the compiled loops need no negative-index checks."""
+    so the Cholesky factor of the Jacobian has little fill). The kernel works in that order.
+    Row by row (padded to the longest row), in the order's columns: ``cols`` the nonzero columns
+    (``valid`` marks the real ones); for the Jacobian the pairs ``c1 <= c2`` of each row as
+    positions in the row-major ``m x m`` matrix (``pairs``, ``pair_count``) and as positions
+    ``first``, ``second`` in the row's nonzeros. ``factor_cols`` (m, w), ``factor_count`` (m,):
+    the nonzero columns right of the diagonal in each row of the Cholesky factor. Indices are
+    unsigned, so the compiled loops need no negative-index checks."""
 
     order: np.ndarray
     cols: np.ndarray
-    vals: np.ndarray
+    valid: np.ndarray
     count: np.ndarray
     pairs: np.ndarray
-    products: np.ndarray
+    first: np.ndarray
+    second: np.ndarray
     pair_count: np.ndarray
     factor_cols: np.ndarray
     factor_count: np.ndarray
 
     @classmethod
-    def of(cls, MA: np.ndarray) -> Structure:
-        nonzero = MA != 0.0
-        order, factor = _ordered_factor(nonzero)
-        MA, nonzero = MA[:, order], nonzero[:, order]
+    def of(cls, nonzero: np.ndarray) -> Pattern:
+        key = (nonzero.shape, np.packbits(nonzero).tobytes())
+        if key not in _PATTERNS:
+            if len(_PATTERNS) > 256:
+                _PATTERNS.clear()
+            _PATTERNS[key] = cls._derive(nonzero)
+        return _PATTERNS[key]
+
+    @classmethod
+    def _derive(cls, nonzero: np.ndarray) -> Pattern:
+        order = elimination_order(nonzero)
+        nonzero = nonzero[:, order]
+        factor = symbolic_factor(nonzero)
         count = nonzero.sum(axis=1)
         width = max(int(count.max(initial=0)), 1)
         cols = np.argsort(~nonzero, axis=1, kind="stable")[:, :width]
-        vals = np.where(np.arange(width)[None, :] < count[:, None], np.take_along_axis(MA, cols, axis=1), 0.0)
+        valid = np.arange(width)[None, :] < count[:, None]
         k1, k2 = np.triu_indices(width)
-        m = MA.shape[1]
-        pairs = cols[:, k1] * m + cols[:, k2]
-        products = vals[:, k1] * vals[:, k2]
+        m = nonzero.shape[1]
         inside = k2[None, :] < count[:, None]  # both columns inside the row's nonzeros (k1 <= k2)
-        first = np.argsort(~inside, axis=1, kind="stable")
-        pairs, products = np.take_along_axis(pairs, first, axis=1), np.take_along_axis(products, first, axis=1)
+        kept = np.argsort(~inside, axis=1, kind="stable")  # the row's real pairs first
+        first, second = k1[kept], k2[kept]
+        pairs = np.take_along_axis(cols, first, axis=1) * m + np.take_along_axis(cols, second, axis=1)
         f_count = factor.sum(axis=1)
         f_cols = np.argsort(~factor, axis=1, kind="stable")[:, :max(int(f_count.max(initial=0)), 1)]
         u32 = lambda x: np.ascontiguousarray(x, dtype=np.uint32)  # noqa: E731
-        return cls(order, u32(cols), np.ascontiguousarray(vals), u32(count), u32(pairs), np.ascontiguousarray(products),
-                   u32(inside.sum(axis=1)), u32(f_cols), u32(f_count))
+        return cls(order, u32(cols), valid, u32(count), u32(pairs), first, second, u32(inside.sum(axis=1)),
+                   u32(f_cols), u32(f_count))
 
 
-#: elimination order and symbolic factor by sparsity pattern: a trial's blocks keep theirs from
-#: frame to frame, and the order costs milliseconds of Python (as much as a small batch's solve)
-_FACTORS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+#: patterns seen in this process (a trial's blocks keep theirs from frame to frame; deriving one
+#: costs milliseconds of Python, as much as a small batch's solve)
+_PATTERNS: dict[tuple, Pattern] = {}
 
 
-def _ordered_factor(nonzero: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    key = (nonzero.shape, np.packbits(nonzero).tobytes())
-    if key not in _FACTORS:
-        if len(_FACTORS) > 256:
-            _FACTORS.clear()
-        order = elimination_order(nonzero)
-        _FACTORS[key] = (order, symbolic_factor(nonzero[:, order]))
-    return _FACTORS[key]
+@dataclass(frozen=True)
+class Structure:
+    """A ``Pattern`` with this frame's values: ``vals`` (n, w) the nonzeros of ``MA`` in the
+    pattern's order, ``products`` (n, P) the Jacobian's ``MA[i,c1] MA[i,c2]`` of its pairs."""
+
+    pattern: Pattern
+    vals: np.ndarray
+    products: np.ndarray
+
+    @classmethod
+    def of(cls, MA: np.ndarray) -> Structure:
+        pat = Pattern.of(MA != 0.0)
+        vals = np.where(pat.valid, np.take_along_axis(MA[:, pat.order], pat.cols.astype(np.intp), axis=1), 0.0)
+        products = np.take_along_axis(vals, pat.first, axis=1) * np.take_along_axis(vals, pat.second, axis=1)
+        return cls(pat, vals, products)
+
+    def __getattr__(self, name):  # the pattern's fields
+        return getattr(self.pattern, name)
 
 
 def coupling(nonzero: np.ndarray) -> np.ndarray:
