@@ -185,3 +185,17 @@ def test_compiled_interpolation_gives_the_numpy_bits(monkeypatch):
         ref = frame_capacity(trial, f, a)
         for x, y in zip(fast, ref):
             np.testing.assert_array_equal(x, y)
+
+
+def test_kernel_stationarity_is_the_kkt_check():
+    """The stationarity residual the kernel returns is ``kkt.stationarity_residual`` of its own
+    solution, bit for bit (the window's dual residual comes from it). Planted bug: the upper
+    bound's sign test flipped (``max(-g, 0)`` at the upper bound)."""
+    from mcmc_coord.solve.kkt import stationarity_residual
+
+    rng = np.random.default_rng(8)
+    MA, cap, b, ha, hr, s, lb, ub, qa = two_legs(rng, B=40)
+    sol = newton.solve_block(MA, cap, b, ha, hr, s, lb, ub, qa=qa, kernel="numba")
+    assert (sol.a >= ub - 1e-12).any() and (sol.a <= lb + 1e-12).any()
+    np.testing.assert_array_equal(sol.stationarity, stationarity_residual(sol.a, ha, sol.t, lb, ub))
+    assert sol.stationarity.max() < 1e-12

@@ -154,8 +154,8 @@ def symbolic_factor(nonzero: np.ndarray) -> np.ndarray:
 def dual_newton_shared(MA, cap, b, ha, hr, s, lb, ub, qa, lam, tol: float, max_iter: int):
     """The kernel for B problems sharing ``MA`` (n, m); every other array is (B, n) or (B, m)
     (``lam``: the starting multipliers, overwritten with the solution). Returns activations (B, n),
-    reserve controls (B, m), residuals (B,), iterations (B,) and ``cap * (MA @ lam) - qa`` (B, n)
-    at the solution (the stationarity check's products)."""
+    reserve controls (B, m), residuals (B,), iterations (B,), ``cap * (MA @ lam) - qa`` (B, n)
+    at the solution and its stationarity residual (B,) (``kkt.stationarity_residual``)."""
     B, n = cap.shape
     m = MA.shape[1]
     st = Structure.of(np.asarray(MA, dtype=np.float64))
@@ -169,7 +169,9 @@ def dual_newton_shared(MA, cap, b, ha, hr, s, lb, ub, qa, lam, tol: float, max_i
     lam[:, o] = lam_o
     r = np.empty((B, m))
     r[:, o] = r_o
-    return a, r, residual, iterations, t
+    stationarity = np.empty(B)
+    _stationarity(ha, t, a, lb, ub, stationarity)
+    return a, r, residual, iterations, t, stationarity
 
 
 @njit(**_JIT)
@@ -205,6 +207,31 @@ def _rows(cols, vals, count, pairs, products, pair_count, factor_cols, factor_co
                 lm[c] += alpha * step[c]
         for c in range(m):
             r[row, c] = s[row, c] * lm[c] / hr[row, c]
+
+
+@njit(**_JIT)
+def _stationarity(h, t, a, l, u, out):
+    """``kkt.stationarity_residual(a, h, t, l, u)`` row by row (the same operations)."""
+    B, n = a.shape
+    for row in range(B):
+        worst, scale = 0.0, 0.0
+        for i in range(n):
+            g = h[row, i] * a[row, i] - t[row, i]
+            at_lb = a[row, i] <= l[row, i] + 1e-12
+            at_ub = a[row, i] >= u[row, i] - 1e-12
+            if at_lb and at_ub:
+                v = 0.0
+            elif at_lb:
+                v = max(-g, 0.0)
+            elif at_ub:
+                v = max(g, 0.0)
+            else:
+                v = abs(g)
+            if not v <= worst:
+                worst = v
+            if not abs(t[row, i]) <= scale:
+                scale = abs(t[row, i])
+        out[row] = worst / (1.0 + scale)
 
 
 @njit(**_JIT)

@@ -127,11 +127,14 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
     r[:, cs] = sol.r[:, :cs.size]
     out.iterations = np.maximum(out.iterations, sol.iterations)
     out.converged &= sol.converged
-    t = merged.products(sol.lam) - q_red if sol.t is None else sol.t  # the compiled kernel keeps it
-    if p is None:
-        kkt = stationarity_residual(sol.a, merged.h, t, merged.lb, merged.ub)
-    else:  # no pairs with p != 2, so the merged variables are the block's muscles
-        kkt = stationarity_residual(sol.a, frame.ha[:, ms], t, merged.lb, merged.ub, p)
+    if p is None and sol.stationarity is not None:  # the compiled kernel checked it
+        kkt = sol.stationarity
+    else:
+        t = merged.products(sol.lam) - q_red if sol.t is None else sol.t
+        if p is None:
+            kkt = stationarity_residual(sol.a, merged.h, t, merged.lb, merged.ub)
+        else:  # no pairs with p != 2, so the merged variables are the block's muscles
+            kkt = stationarity_residual(sol.a, frame.ha[:, ms], t, merged.lb, merged.ub, p)
     out.stationarity = np.maximum(out.stationarity, kkt)
 
 

@@ -42,6 +42,7 @@ class BlockSolution:
     iterations: np.ndarray  # (B,) Newton iterations used
     converged: np.ndarray  # (B,) bool
     t: np.ndarray | None = None  # (B, n) cap * (MA @ lam) - qa at the solution, when the kernel keeps it
+    stationarity: np.ndarray | None = None  # (B,) kkt.stationarity_residual of the solution, likewise
 
 
 def _line_search(t, g, h, l, u, lam, step, q_r, b, slope0) -> np.ndarray:
@@ -220,10 +221,10 @@ def _compiled_block(MA, cap, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa) -> B
         return np.ascontiguousarray(np.broadcast_to(x, (B, width)), dtype=np.float64)
 
     lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=np.float64, order="C", copy=True)
-    a, r, residual, iterations, t = compiled.dual_newton_shared(
+    a, r, residual, iterations, t, stationarity = compiled.dual_newton_shared(
         MA, rows(cap, n), rows(b, m), rows(ha, n), rows(hr, m), rows(s, m), rows(lb, n), rows(ub, n),
         rows(0.0 if qa is None else qa, n), lam, tol, max_iter)
-    return BlockSolution(a, r, lam, residual, iterations, residual <= tol, t)
+    return BlockSolution(a, r, lam, residual, iterations, residual <= tol, t, stationarity)
 
 
 def dual_newton(matrix: SharedMatrix | PerProblemMatrix, b, ha, hr, s, lb, ub, lam0=None, tol: float = 1e-9,
