@@ -199,3 +199,13 @@ def test_kernel_stationarity_is_the_kkt_check():
     assert (sol.a >= ub - 1e-12).any() and (sol.a <= lb + 1e-12).any()
     np.testing.assert_array_equal(sol.stationarity, stationarity_residual(sol.a, ha, sol.t, lb, ub))
     assert sol.stationarity.max() < 1e-12
+
+
+def test_warm_up_compiles_the_kernels(monkeypatch):
+    """``kernels.warm_up`` (a run's parent calls it before starting workers) readies the numba
+    kernels, and does nothing but name the kernel on the numpy path."""
+    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
+    assert kernels.warm_up() == "numba"
+    assert compiled._rows.signatures and compiled.interpolate_tables.signatures
+    monkeypatch.setenv("MCMC_COORD_KERNEL", "numpy")
+    assert kernels.warm_up() == "numpy"

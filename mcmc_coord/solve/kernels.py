@@ -29,3 +29,22 @@ def default_kernel() -> str:
     if choice == "numba" and compiled is None:
         raise SolveError("MCMC_COORD_KERNEL=numba, but numba is not installed for this Python (pip install numba)")
     return choice
+
+
+def warm_up() -> str:
+    """Compile the numba kernels now, or load them from numba's cache (``__pycache__`` beside
+    ``compiled.py``; once per machine and Python, some seconds to a minute on a loaded machine).
+    A run calls it in the parent before starting worker processes, so the workers load the
+    cached code instead of each compiling it at once. Returns the kernel in use."""
+    import numpy as np
+
+    kernel = default_kernel()
+    if kernel == "numba":
+        MA = np.array([[0.05, 0.0], [0.02, 0.03]])
+        ones = np.ones((1, 2))
+        compiled.dual_newton_shared(MA, 1000.0 * ones, ones, 2.0 * ones, 2.0 * ones, ones, 0.0 * ones, ones,
+                                    0.0 * ones, np.zeros((1, 2)), 1e-9, 200)
+        grid = np.array([0.0, 1.0])
+        compiled.interpolate_tables(grid, np.ones((2, 2)), np.ones((2, 2)), 0.5 * ones, np.empty((1, 2)),
+                                    np.empty((1, 2)))
+    return kernel
