@@ -43,11 +43,11 @@ def main(argv=None) -> int:
     conditions = SolverConditions(cfg.run.report, cfg.reserves.weight)
     from functools import partial
 
-    from mcmc_coord.solve.kernels import compiled
+    from mcmc_coord.solve.kernels import _load as compiled_module
 
     original = newton.solve_block
     fast, reference = partial(original, kernel="numpy"), newton.solve_block_reference
-    kernel = partial(original, kernel="numba") if compiled is not None else None
+    kernel = partial(original, kernel="numba") if compiled_module() is not None else None
 
     def timed(kernel, weights):
         newton.solve_block = kernel

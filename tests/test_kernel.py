@@ -153,7 +153,7 @@ def test_kernel_selection_and_fallback(monkeypatch):
     monkeypatch.setenv("MCMC_COORD_KERNEL", "cuda")
     with pytest.raises(SolveError, match="expected one of numba, numpy"):
         kernels.default_kernel()
-    monkeypatch.setattr(kernels, "compiled", None)
+    monkeypatch.setattr(kernels, "_load", lambda: None)
     monkeypatch.setenv("MCMC_COORD_KERNEL", "numba")
     with pytest.raises(SolveError, match="numba is not installed"):
         kernels.default_kernel()
@@ -209,3 +209,18 @@ def test_warm_up_compiles_the_kernels(monkeypatch):
     assert compiled._rows.signatures and compiled.interpolate_tables.signatures
     monkeypatch.setenv("MCMC_COORD_KERNEL", "numpy")
     assert kernels.warm_up() == "numpy"
+
+
+def test_numba_is_imported_by_the_first_solve_not_by_the_package():
+    """``import mcmc_coord.solve`` stays numpy-only (numba takes about a second to import); the
+    first solve on the numba kernel imports it. Planted bug: ``from . import compiled`` at the top
+    of ``solve/kernels.py``."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, mcmc_coord, mcmc_coord.solve; assert 'numba' not in sys.modules; "
+            "from mcmc_coord.solve import newton; "
+            "newton.solve_block(np.ones((2, 1)), np.ones((1, 2)), np.ones((1, 1)), np.ones((1, 2)), np.ones(1), "
+            "np.ones(1), 0.0, 1.0, kernel='numba'); assert 'numba' in sys.modules")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr

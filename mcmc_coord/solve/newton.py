@@ -28,7 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import SolveError
 from . import kernels
 from .kernels import default_kernel
 
@@ -211,9 +210,7 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
 
 def _compiled_block(MA, cap, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa) -> BlockSolution:
     """``solve_block`` by the compiled kernel (it takes contiguous (B, n) and (B, m) arrays)."""
-    compiled = kernels.compiled
-    if compiled is None:
-        raise SolveError("the numba kernel was asked for, but numba is not installed for this Python")
+    compiled = kernels.compiled()
     B, n = cap.shape
     m = MA.shape[1]
 

@@ -96,8 +96,8 @@ def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.nda
         passive = np.broadcast_to(trial.passive_force[frame, 0], shape)
     elif default_kernel() == "numba":  # the same operations, compiled (the same bits: tests/test_kernel.py)
         cap, passive = np.empty(a.shape), np.empty(a.shape)
-        kernels.compiled.interpolate_tables(trial.activation_grid, trial.active_capacity[frame],
-                                            trial.passive_force[frame], np.ascontiguousarray(a), cap, passive)
+        kernels.compiled().interpolate_tables(trial.activation_grid, trial.active_capacity[frame],
+                                              trial.passive_force[frame], np.ascontiguousarray(a), cap, passive)
     else:
         cell, frac = interpolation_weights(trial.activation_grid, a)
         cap = interpolate_table(trial.active_capacity[frame], cell, frac)
