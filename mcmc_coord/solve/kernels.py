@@ -1,6 +1,6 @@
 """Which implementation runs the solver's hot loops: "numba" (``compiled``: the Newton kernel and
 the capacity tables' interpolation, compiled) or "numpy" (the reference implementation, and the
-fallback where numba is not installed). Pure selection logic; no numerical code.
+fallback where numba is not installed or cannot be imported).
 """
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import functools
 import os
 
 from ..errors import SolveError
+
 
 @functools.cache
 def _load():
