@@ -28,6 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
+from .kernels import default_kernel
+
 
 @dataclass
 class BlockSolution:
@@ -37,6 +40,8 @@ class BlockSolution:
     residual: np.ndarray  # (B,) max |moment error| (N.m)
     iterations: np.ndarray  # (B,) Newton iterations used
     converged: np.ndarray  # (B,) bool
+    t: np.ndarray | None = None  # (B, n) cap * (MA @ lam) - qa at the solution, when the kernel keeps it
+    stationarity: np.ndarray | None = None  # (B,) kkt.stationarity_residual of the solution, likewise
 
 
 def _line_search(t, g, h, l, u, lam, step, q_r, b, slope0) -> np.ndarray:
@@ -178,7 +183,7 @@ class PerProblemMatrix:
 
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
-                max_iter: int = 200, qa=None, A: np.ndarray | None = None) -> BlockSolution:
+                max_iter: int = 200, qa=None, A: np.ndarray | None = None, kernel: str | None = None) -> BlockSolution:
     """Solve B problems that share the moment-arm matrix ``MA`` (n muscles x m coordinates).
 
     cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).
@@ -192,9 +197,31 @@ def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, 
     numpy call overhead (it dominates at the small batches of a tempered run: 10-20 samples):
     rows are only gathered once some have converged, the reserve terms ``s^2 / hr`` are formed
     once, clipping is ``minimum(maximum())``, and the line search indexes directly.
+
+    ``kernel`` ("numba" or "numpy"; default ``default_kernel()``): the shared-matrix problems go through the
+    compiled kernel (``compiled.dual_newton_shared``) unless it is "numpy"; per-problem matrices
+    always take the numpy path.
     """
+    if A is None and (kernel or default_kernel()) == "numba":
+        return _compiled_block(MA, cap, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
     matrix = SharedMatrix(MA, cap) if A is None else PerProblemMatrix(A)
     return dual_newton(matrix, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa)
+
+
+def _compiled_block(MA, cap, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa) -> BlockSolution:
+    """``solve_block`` by the compiled kernel (it takes contiguous (B, n) and (B, m) arrays)."""
+    compiled = kernels.compiled()
+    B, n = cap.shape
+    m = MA.shape[1]
+
+    def rows(x, width):
+        return np.ascontiguousarray(np.broadcast_to(x, (B, width)), dtype=np.float64)
+
+    lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=np.float64, order="C", copy=True)
+    a, r, residual, iterations, t, stationarity = compiled.dual_newton_shared(
+        MA, rows(cap, n), rows(b, m), rows(ha, n), rows(hr, m), rows(s, m), rows(lb, n), rows(ub, n),
+        rows(0.0 if qa is None else qa, n), lam, tol, max_iter)
+    return BlockSolution(a, r, lam, residual, iterations, residual <= tol, t, stationarity)
 
 
 def dual_newton(matrix: SharedMatrix | PerProblemMatrix, b, ha, hr, s, lb, ub, lam0=None, tol: float = 1e-9,

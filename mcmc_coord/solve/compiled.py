@@ -1,0 +1,420 @@
+"""The dual Newton iteration of ``newton.dual_newton`` compiled with numba, one problem at a time
+(and the capacity tables' interpolation of ``structure.frame_capacity``, with numpy's bits).
+
+The same method, step for step: the explicit minimiser for the multipliers, the moment residual
+as the stopping test, the generalised Jacobian ``MA^T diag(cap^2 free / ha) MA + diag(s^2 / hr)``,
+the Newton step, the exact line search on the piecewise-linear directional derivative. What
+differs is how the work is done, and so the last bits of the results:
+
+- one problem at a time in compiled loops, with no temporaries and no per-call overhead (the
+  numpy path spends most of its time in small-array calls: ``np.linalg.solve`` on a stack of
+  18 x 18 systems, the line search's sort of all 2n kinks, masks and gathers);
+- only the structural nonzeros of the moment arms (a muscle crosses about 7 of a leg block's 18
+  coordinates: the Jacobian then costs ~n k^2 rather than 2 n m^2 flops);
+- the Jacobian updated from one iteration to the next by the muscles that entered or left the
+  free set only;
+- a Cholesky factorisation of the (symmetric positive definite) Jacobian instead of LU;
+- the line search sorts only the kinks inside (0, 1) (those at 0 add to the starting curvature,
+  those at or beyond 1 cannot hold the root, which lies in [0, 1]).
+
+Agreement with the numpy path (the reference) to 1e-12 on activations and moments is tested in
+``tests/test_kernel.py``. Pure numerical code: arrays in, arrays out; importing this module
+needs numba (``newton`` falls back to numpy without it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+#: numba options: compiled once per machine (cached beside the module, or in the user's cache when
+#: that is read-only); division by zero gives inf/nan as in numpy, not an exception; no fastmath,
+#: so the operations are IEEE ones (no reassociation)
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@dataclass(frozen=True)
+class Pattern:
+    """What the kernel derives from the sparsity pattern of the shared matrix ``MA`` (n, m): the
+    same for every frame of a block (its moment arms change, their zeros do not), so it is
+    computed once per pattern (``Pattern.of``, cached) and only the values per frame
+    (``Structure.of``).
+
+    ``order``: the coordinates in elimination order (greedy minimum degree on the graph of
+    coordinates that share a muscle: a leg's coordinates before the pelvis' that couple both legs,
+    so the Cholesky factor of the Jacobian has little fill). The kernel works in that order.
+    Row by row (padded to the longest row), in the order's columns: ``cols`` the nonzero columns
+    (``valid`` marks the real ones); for the Jacobian the pairs ``c1 <= c2`` of each row as
+    positions in the row-major ``m x m`` matrix (``pairs``, ``pair_count``) and as positions
+    ``first``, ``second`` in the row's nonzeros. ``factor_cols`` (m, w), ``factor_count`` (m,):
+    the nonzero columns right of the diagonal in each row of the Cholesky factor. Indices are
+    unsigned, so the compiled loops need no negative-index checks."""
+
+    order: np.ndarray
+    cols: np.ndarray
+    valid: np.ndarray
+    count: np.ndarray
+    pairs: np.ndarray
+    first: np.ndarray
+    second: np.ndarray
+    pair_count: np.ndarray
+    factor_cols: np.ndarray
+    factor_count: np.ndarray
+
+    @classmethod
+    def of(cls, nonzero: np.ndarray) -> Pattern:
+        key = (nonzero.shape, np.packbits(nonzero).tobytes())
+        if key not in _PATTERNS:
+            if len(_PATTERNS) > 256:
+                _PATTERNS.clear()
+            _PATTERNS[key] = cls._derive(nonzero)
+        return _PATTERNS[key]
+
+    @classmethod
+    def _derive(cls, nonzero: np.ndarray) -> Pattern:
+        order = elimination_order(nonzero)
+        nonzero = nonzero[:, order]
+        factor = symbolic_factor(nonzero)
+        count = nonzero.sum(axis=1)
+        width = max(int(count.max(initial=0)), 1)
+        cols = np.argsort(~nonzero, axis=1, kind="stable")[:, :width]
+        valid = np.arange(width)[None, :] < count[:, None]
+        k1, k2 = np.triu_indices(width)
+        m = nonzero.shape[1]
+        inside = k2[None, :] < count[:, None]  # both columns inside the row's nonzeros (k1 <= k2)
+        kept = np.argsort(~inside, axis=1, kind="stable")  # the row's real pairs first
+        first, second = k1[kept], k2[kept]
+        pairs = np.take_along_axis(cols, first, axis=1) * m + np.take_along_axis(cols, second, axis=1)
+        f_count = factor.sum(axis=1)
+        f_cols = np.argsort(~factor, axis=1, kind="stable")[:, :max(int(f_count.max(initial=0)), 1)]
+        u32 = lambda x: np.ascontiguousarray(x, dtype=np.uint32)  # noqa: E731
+        return cls(order, u32(cols), valid, u32(count), u32(pairs), first, second, u32(inside.sum(axis=1)),
+                   u32(f_cols), u32(f_count))
+
+
+#: patterns seen in this process (a trial's blocks keep theirs from frame to frame; deriving one
+#: costs milliseconds of Python, as much as a small batch's solve)
+_PATTERNS: dict[tuple, Pattern] = {}
+
+
+@dataclass(frozen=True)
+class Structure:
+    """A ``Pattern`` with this frame's values: ``vals`` (n, w) the nonzeros of ``MA`` in the
+    pattern's order, ``products`` (n, P) the Jacobian's ``MA[i,c1] MA[i,c2]`` of its pairs."""
+
+    pattern: Pattern
+    vals: np.ndarray
+    products: np.ndarray
+
+    @classmethod
+    def of(cls, MA: np.ndarray) -> Structure:
+        pat = Pattern.of(MA != 0.0)
+        vals = np.where(pat.valid, np.take_along_axis(MA[:, pat.order], pat.cols.astype(np.intp), axis=1), 0.0)
+        products = np.take_along_axis(vals, pat.first, axis=1) * np.take_along_axis(vals, pat.second, axis=1)
+        return cls(pat, vals, products)
+
+    def __getattr__(self, name):  # the pattern's fields
+        return getattr(self.pattern, name)
+
+
+def coupling(nonzero: np.ndarray) -> np.ndarray:
+    """(m, m) bool: coordinates that share a muscle (the Jacobian's structural nonzeros)."""
+    nz = nonzero.astype(np.int64)
+    return (nz.T @ nz) > 0
+
+
+def elimination_order(nonzero: np.ndarray) -> np.ndarray:
+    """Greedy minimum-degree order of the coordinates (ties: the lower index), with fill."""
+    graph = coupling(nonzero)
+    np.fill_diagonal(graph, False)
+    left = list(range(graph.shape[0]))
+    order = []
+    while left:
+        c = min(left, key=lambda k: (int(graph[k, left].sum()), k))
+        nbrs = [k for k in left if graph[c, k]]
+        for i in nbrs:  # eliminating c joins its neighbours
+            graph[i, nbrs] = True
+            graph[i, i] = False
+        left.remove(c)
+        order.append(c)
+    return np.array(order, dtype=np.int64)
+
+
+def symbolic_factor(nonzero: np.ndarray) -> np.ndarray:
+    """(m, m) bool: the strictly upper nonzeros of the Cholesky factor U (J = U^T U) of a
+    Jacobian with coupling ``coupling(nonzero)``, in the given column order (fill included)."""
+    pattern = np.triu(coupling(nonzero), 1)
+    for j in range(pattern.shape[0]):
+        rows = np.nonzero(pattern[j])[0]
+        pattern[np.ix_(rows, rows)] |= np.triu(np.ones((rows.size, rows.size), dtype=bool), 1)
+    return pattern
+
+
+def dual_newton_shared(MA, cap, b, ha, hr, s, lb, ub, qa, lam, tol: float, max_iter: int):
+    """The kernel for B problems sharing ``MA`` (n, m); every other array is (B, n) or (B, m)
+    (``lam``: the starting multipliers, overwritten with the solution). Returns activations (B, n),
+    reserve controls (B, m), residuals (B,), iterations (B,), ``cap * (MA @ lam) - qa`` (B, n)
+    at the solution and its stationarity residual (B,) (``kkt.stationarity_residual``)."""
+    B, n = cap.shape
+    m = MA.shape[1]
+    st = Structure.of(np.asarray(MA, dtype=np.float64))
+    o = st.order
+    lam_o = np.ascontiguousarray(lam[:, o])
+    a, r_o, t = np.empty((B, n)), np.empty((B, m)), np.empty((B, n))
+    residual, iterations = np.full(B, np.inf), np.zeros(B, dtype=np.int32)
+    _rows(st.cols, st.vals, st.count, st.pairs, st.products, st.pair_count, st.factor_cols, st.factor_count, cap,
+          np.ascontiguousarray(b[:, o]), ha, np.ascontiguousarray(hr[:, o]), np.ascontiguousarray(s[:, o]), lb, ub,
+          qa, lam_o, float(tol), int(max_iter), a, r_o, t, residual, iterations)
+    lam[:, o] = lam_o
+    r = np.empty((B, m))
+    r[:, o] = r_o
+    stationarity = np.empty(B)
+    _stationarity(ha, t, a, lb, ub, stationarity)
+    return a, r, residual, iterations, t, stationarity
+
+
+@njit(**_JIT)
+def _rows(cols, vals, count, pairs, products, pair_count, factor_cols, factor_count, cap, b, ha, hr, s, lb, ub, qa,
+          lam, tol, max_iter, a, r, t, residual, iterations):
+    B, n = cap.shape
+    m = b.shape[1]
+    g = np.empty(n)
+    F, step, q_r, s2 = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    J, base = np.empty((m, m)), np.empty((m, m))
+    free = np.zeros(n, dtype=np.bool_)
+    at, change = np.empty(2 * n), np.empty(2 * n)
+    for row in range(B):
+        lm = lam[row]
+        for c in range(m):
+            s2[c] = s[row, c] * s[row, c]
+            q_r[c] = s2[c] / hr[row, c]
+        for it in range(max_iter + 1):
+            res = _evaluate(cols, vals, count, cap[row], b[row], ha[row], hr[row], s2, lb[row], ub[row], qa[row], lm,
+                            t[row], a[row], F)
+            residual[row] = res
+            if not res > tol or it == max_iter:
+                break
+            iterations[row] += 1
+            _jacobian(pairs, products, pair_count, cap[row], ha[row], lb[row], ub[row], q_r, t[row], free, base, it == 0,
+                      J)
+            if not _cholesky_solve(J, factor_cols, factor_count, F, step):  # cannot fail with reserves
+                residual[row] = np.inf
+                break
+            alpha = _line_search(cols, vals, count, cap[row], ha[row], lb[row], ub[row], b[row], q_r, t[row], lm, F,
+                                 step, g, at, change)
+            for c in range(m):
+                lm[c] += alpha * step[c]
+        for c in range(m):
+            r[row, c] = s[row, c] * lm[c] / hr[row, c]
+
+
+@njit(**_JIT)
+def _stationarity(h, t, a, l, u, out):
+    """``kkt.stationarity_residual(a, h, t, l, u)`` row by row (the same operations)."""
+    B, n = a.shape
+    for row in range(B):
+        worst, scale = 0.0, 0.0
+        for i in range(n):
+            g = h[row, i] * a[row, i] - t[row, i]
+            at_lb = a[row, i] <= l[row, i] + 1e-12
+            at_ub = a[row, i] >= u[row, i] - 1e-12
+            if at_lb and at_ub:
+                v = 0.0
+            elif at_lb:
+                v = max(-g, 0.0)
+            elif at_ub:
+                v = max(g, 0.0)
+            else:
+                v = abs(g)
+            if not v <= worst:
+                worst = v
+            if not abs(t[row, i]) <= scale:
+                scale = abs(t[row, i])
+        out[row] = worst / (1.0 + scale)
+
+
+@njit(**_JIT)
+def _evaluate(cols, vals, count, cap, b, h, hr, s2, l, u, q, lm, t, a, F):
+    """t = cap (MA lam) - q, a = clip(t / h), F = MA^T (cap a) + s^2 lam / hr - b; returns max |F|."""
+    n = cap.size
+    m = F.size
+    for c in range(m):
+        F[c] = 0.0
+    for i in range(n):
+        acc = 0.0
+        for k in range(count[i]):
+            acc += vals[i, k] * lm[cols[i, k]]
+        ti = cap[i] * acc - q[i]
+        t[i] = ti
+        ai = min(max(ti / h[i], l[i]), u[i])
+        a[i] = ai
+        force = cap[i] * ai
+        for k in range(count[i]):
+            F[cols[i, k]] += vals[i, k] * force
+    res = 0.0
+    for c in range(m):
+        F[c] = F[c] + s2[c] * lm[c] / hr[c] - b[c]
+        if not abs(F[c]) <= res:  # a NaN residual stays NaN (not converged), as in numpy's max
+            res = abs(F[c])
+    return res
+
+
+@njit(**_JIT)
+def _jacobian(pairs, products, pair_count, cap, h, l, u, q_r, t, free, base, fresh, J):
+    """The upper triangle of ``MA^T diag(cap^2 free / h) MA + diag(q_r)`` (m x m) into ``J``.
+
+    ``base`` keeps the sum between the iterations of one problem, and ``free`` the muscles in it:
+    from the second iteration on only the muscles that entered or left the free set are added or
+    taken away (within a frame the weights ``cap^2 / h`` do not change, and a Newton step moves few
+    muscles across a bound)."""
+    n = cap.size
+    m = q_r.size
+    Bf = base.reshape(m * m)
+    if fresh:
+        Bf[:] = 0.0
+        for c in range(m):
+            base[c, c] = q_r[c]
+    for i in range(n):
+        x = t[i] / h[i]
+        now = x > l[i] and x < u[i]
+        if fresh:
+            free[i] = now
+            if not now:
+                continue
+            w = cap[i] * cap[i] / h[i]
+        elif now == free[i]:
+            continue
+        else:
+            free[i] = now
+            w = cap[i] * cap[i] / h[i] if now else -(cap[i] * cap[i] / h[i])
+        for p in range(pair_count[i]):
+            Bf[pairs[i, p]] += w * products[i, p]
+    J[:, :] = base
+
+
+@njit(**_JIT)
+def _cholesky_solve(J, factor_cols, factor_count, F, step) -> bool:
+    """step = -J^-1 F by J = U^T U on the factor's structural nonzeros (U overwrites J's upper
+    triangle; right-looking); False if J is not positive definite."""
+    m = F.size
+    for j in range(m):
+        d = J[j, j]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        J[j, j] = d
+        cs = factor_cols[j]
+        for p in range(factor_count[j]):
+            J[j, cs[p]] /= d
+        for p in range(factor_count[j]):
+            i = cs[p]
+            v = J[j, i]
+            for q in range(p, factor_count[j]):
+                J[i, cs[q]] -= v * J[j, cs[q]]
+    for i in range(m):  # U^T y = -F, by rows of U
+        step[i] = -F[i]
+    for j in range(m):
+        y = step[j] / J[j, j]
+        step[j] = y
+        cs = factor_cols[j]
+        for p in range(factor_count[j]):
+            step[cs[p]] -= J[j, cs[p]] * y
+    for i in range(m - 1, -1, -1):  # U step = y
+        v = step[i]
+        cs = factor_cols[i]
+        for p in range(factor_count[i]):
+            v -= J[i, cs[p]] * step[cs[p]]
+        step[i] = v / J[i, i]
+    return True
+
+
+@njit(**_JIT)
+def _line_search(cols, vals, count, cap, h, l, u, b, q_r, t, lm, F, step, g, at, change):
+    """``newton._line_search`` for one problem: 1 when the dual still descends at the full step,
+    else the root in [0, 1] of its piecewise-linear directional derivative."""
+    n = cap.size
+    m = F.size
+    slope0 = 0.0
+    slope1 = 0.0
+    k0 = 0.0
+    for c in range(m):
+        slope0 += F[c] * step[c]
+        slope1 += (q_r[c] * (lm[c] + step[c]) - b[c]) * step[c]
+        k0 += q_r[c] * step[c] * step[c]
+    for i in range(n):
+        acc = 0.0
+        for k in range(count[i]):
+            acc += vals[i, k] * step[cols[i, k]]
+        g[i] = cap[i] * acc
+        slope1 += g[i] * min(max((t[i] + g[i]) / h[i], l[i]), u[i])
+    if not slope1 > 1e-12 * abs(slope0):
+        return 1.0
+    # the kinks: muscle i is strictly inside its bounds on one interval [enter, leave] of the step
+    # length, adding g_i^2 / h_i to the derivative's slope there
+    events = 0
+    for i in range(n):
+        gi = g[i]
+        if gi == 0.0:
+            continue
+        at_l = (h[i] * l[i] - t[i]) / gi
+        at_u = (h[i] * u[i] - t[i]) / gi
+        leave = max(at_l, at_u)
+        if not leave > 0.0:
+            continue
+        k = gi * gi / h[i]
+        if k == 0.0:
+            continue
+        enter = max(min(at_l, at_u), 0.0)
+        if enter == 0.0:
+            k0 += k
+        elif enter < 1.0:
+            at[events] = enter
+            change[events] = k
+            events += 1
+        if leave < 1.0:
+            at[events] = leave
+            change[events] = -k
+            events += 1
+    for j in range(1, events):  # insertion sort: few kinks lie inside (0, 1)
+        x, dk = at[j], change[j]
+        i = j - 1
+        while i >= 0 and at[i] > x:
+            at[i + 1], change[i + 1] = at[i], change[i]
+            i -= 1
+        at[i + 1], change[i + 1] = x, dk
+    start, slope, curvature = 0.0, slope0, k0
+    for j in range(events):
+        slope_at = slope + curvature * (at[j] - start)
+        if slope_at >= 0.0:
+            break
+        start, slope = at[j], slope_at
+        curvature += change[j]
+    root = start - slope / (curvature if curvature > 0.0 else np.inf)
+    return min(max(root, 0.0), 1.0)
+
+
+@njit(**_JIT)
+def interpolate_tables(grid, first, second, activation, out_first, out_second):
+    """``structure.interpolate_table`` of two (G, M) tables at ``interpolation_weights(grid,
+    activation)`` (S, M), with the same floating-point operations (so the same bits): the
+    activation clamped to the grid, its cell by bisection (``searchsorted(side="right")``), the
+    linear weights ``t[lo] (1 - frac) + t[lo + 1] frac``."""
+    S, M = activation.shape
+    G = grid.size
+    g0, g1 = grid[0], grid[G - 1]
+    for s in range(S):
+        for j in range(M):
+            x = min(max(activation[s, j], g0), g1)
+            lo, hi = 0, G  # first index with grid[index] > x
+            while lo < hi:
+                mid = (lo + hi) >> 1
+                if grid[mid] <= x:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            hi = min(max(lo, 1), G - 1)
+            lo = hi - 1
+            frac = (x - grid[lo]) / (grid[hi] - grid[lo])
+            out_first[s, j] = first[lo, j] * (1.0 - frac) + first[hi, j] * frac
+            out_second[s, j] = second[lo, j] * (1.0 - frac) + second[hi, j] * frac
