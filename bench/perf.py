@@ -27,7 +27,10 @@ and m coordinates (here n = 80, m = 18) and k Newton iterations (the solver's ow
 over the run): each iteration builds the m x m Jacobian (2 n m^2: ``weights @ outer``), solves it
 (2/3 m^3 + 2 m^2), evaluates the step's muscle terms and the line search (6 n m); each of the k + 1
 evaluations of the moments costs 4 n m. Elementwise O(n) work, the line search's sort, the
-tendon tables and the contact forces are left out, so the estimate is a lower bound on the work.
+tendon tables and the contact forces are left out, so the estimate is a lower bound on the dense
+work. It is a dense-equivalent count: the compiled (numba) kernel, the default, touches only the
+571 structural nonzeros of the 1,440 moment arms and updates the Jacobian incrementally, and so
+executes about a tenth of it (docs/performance-notes.md).
 """
 from __future__ import annotations
 
@@ -75,6 +78,10 @@ def dense_gflops(threads: int, n: int = MATMUL_N) -> float:
     return round(float(out.stdout.strip()), 2)
 
 
+FLOPS_KIND = ("dense-equivalent: the numpy reference path's dense work; the numba kernel executes about "
+              "2.4e4 flops per (sample, frame), using only the moment arms' structural nonzeros")
+
+
 def flops_per_sample_frame(iterations: float, n: int, m: int) -> float:
     """The module docstring's estimate for ``iterations`` Newton iterations."""
     return iterations * (2 * n * m * m + 2 * m ** 3 / 3 + 2 * m * m + 6 * n * m) + (iterations + 1) * 4 * n * m
@@ -87,7 +94,10 @@ def bench_solver(samples: int, workers: int, chunk: int, config: Path = CONFIG) 
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
     from mcmc_coord.solve.structure import coordinate_blocks
 
+    from mcmc_coord.solve.kernels import warm_up
+
     trial, folder = prepare(load_config(config))
+    kernel = warm_up()  # numba compiles (or loads its cache) here, not in both workers at once
     sampled = leg_muscles(trial.muscles, trial.leg)
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
     chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
@@ -100,10 +110,10 @@ def bench_solver(samples: int, workers: int, chunk: int, config: Path = CONFIG) 
     iterations = float(np.average([p["iterations_mean"] for p in parts], weights=[len(c) for c in chunks]))
     flops = flops_per_sample_frame(iterations, n, m) * samples * trial.n_frames
     return {"config": str(Path(config).relative_to(ROOT)), "samples": samples, "frames": trial.n_frames, "workers": workers, "chunk_size": chunk,
-            "wall_s": round(wall, 2), "block_muscles": n, "block_coordinates": m,
+            "wall_s": round(wall, 2), "kernel": kernel, "block_muscles": n, "block_coordinates": m,
             "newton_iterations_mean": round(iterations, 3),
             "flops_per_sample_frame": round(flops_per_sample_frame(iterations, n, m)),
-            "flops_estimate": float(f"{flops:.4g}"), "gflops": round(flops / wall / 1e9, 3),
+            "flops_estimate": float(f"{flops:.4g}"), "flops_estimate_kind": FLOPS_KIND, "gflops": round(flops / wall / 1e9, 3),
             "all_converged": all(p["converged"] for p in parts)}
 
 
