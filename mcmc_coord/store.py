@@ -63,6 +63,11 @@ if TYPE_CHECKING:  # readers of a run folder need none of the solver's imports
 
 MANIFEST = "manifest.json"
 COMPRESSION = "zstd"
+#: Parquet's dictionary encoding is for repeated values; solver outputs (float32 forces,
+#: activations, loads) hardly repeat, so pyarrow's default of trying a dictionary per column
+#: first is wasted work: without it a 500-sample chunk writes 3x faster (0.20 -> 0.07 s CPU) and
+#: is a third smaller (8.6 -> 5.9 MB), with the same values.
+DICTIONARY = False
 
 
 @dataclass(frozen=True)
@@ -217,7 +222,7 @@ def write_atomic(table: pa.Table, path: Path) -> dict:
     """Write ``table`` to ``path`` via a temporary file + rename; return its record."""
     path = Path(path)
     with atomic_output(path) as tmp:
-        pq.write_table(table, tmp, compression=COMPRESSION)
+        pq.write_table(table, tmp, compression=COMPRESSION, use_dictionary=DICTIONARY)
         digest = file_sha256(tmp)
     return {"path": str(path), "rows": table.num_rows, "sha256": digest, "bytes": path.stat().st_size}
 
@@ -517,14 +522,17 @@ def result_files(run: Path, trial: str | None = None, condition: str | None = No
 PARTITIONS = ("trial", "condition")
 
 
-def read_chunk_file(run: Path, rec: dict, part: str) -> pa.Table:
+def read_chunk_file(run: Path, rec: dict, part: str, columns: list[str] | None = None) -> pa.Table:
     """One listed chunk (``part`` "results" or "weights"), verified: its bytes' SHA-256 and row
-    count are the manifest's, else a ``RunError`` naming the file."""
+    count are the manifest's, else a ``RunError`` naming the file. ``columns``: parse only those
+    of them the file holds (the file is verified whole all the same); None: every column."""
     key = ChunkKey(rec["trial"], rec["condition"], int(rec["index"]))
     path = key.results_path(Path(run)) if part == "results" else key.weights_path(Path(run))
     data = read_verified(run, path, rec[part].get("sha256"), f"{part} chunk")
     try:
-        table = pq.read_table(pa.BufferReader(data))
+        file = pq.ParquetFile(pa.BufferReader(data))
+        held = None if columns is None else [c for c in columns if c in file.schema_arrow.names]
+        table = file.read(columns=held)
     except pa.ArrowException as exc:
         raise RunError(f"{run}: {path.relative_to(Path(run))} is not a readable Parquet file ({exc})") from None
     if table.num_rows != rec[part].get("rows"):
@@ -557,7 +565,9 @@ def read_results(run: Path, columns: list[str] | None = None, trial: str | None 
     recs = chunk_records(run, trial, condition)
     if not recs:
         raise FileNotFoundError(f"no result chunks under {RunLayout(run).results_folder} for trial={trial} condition={condition}")
-    return pa.concat_tables([_with_partitions(read_chunk_file(run, r, "results"), r, columns) for r in recs])
+    # only the asked columns are parsed (a chunk holds some 400): the partitions come from the record
+    stored = None if columns is None else [c for c in columns if c not in PARTITIONS]
+    return pa.concat_tables([_with_partitions(read_chunk_file(run, r, "results", stored), r, columns) for r in recs])
 
 
 def read_weights(run: Path, trial: str | None = None) -> pa.Table:
