@@ -77,13 +77,28 @@ def _split(chains: np.ndarray) -> np.ndarray:
     return np.concatenate([chains[:, :half], chains[:, n - half:]], axis=0)
 
 
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of all of ``x`` pooled, ties given the mean of their ranks, in ``x``'s shape:
+    ``scipy.stats.rankdata(x, method="average", axis=None)`` to the bit (halves of whole numbers),
+    all NaN if any value is NaN as there. Here in numpy: importing scipy.stats costs a run more
+    than its diagnostics."""
+    flat = np.asarray(x, dtype=float).ravel()
+    if np.isnan(flat).any():
+        return np.full(x.shape, np.nan)
+    order = np.argsort(flat, kind="stable")
+    ordered = flat[order]
+    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])  # first position of each tie group
+    ends = np.r_[starts[1:], flat.size]  # one past its last
+    ranks = np.empty(flat.size)
+    ranks[order] = np.repeat((starts + ends + 1) * 0.5, ends - starts)
+    return ranks.reshape(x.shape)
+
+
 def rank_normalise(x: np.ndarray) -> np.ndarray:
     """Normal scores of the pooled ranks (average ranks for ties), Blom's offset 3/8."""
     from scipy.special import ndtri
-    from scipy.stats import rankdata
 
-    ranks = rankdata(x, method="average", axis=None).reshape(x.shape)
-    return ndtri((ranks - 0.375) / (x.size + 0.25))
+    return ndtri((average_ranks(x) - 0.375) / (x.size + 0.25))
 
 
 def _rhat(chains: np.ndarray) -> float:
@@ -172,13 +187,50 @@ def knee_column(trial) -> str:
     return f"jcf_{joint_for(trial.joints, 'knee', trial.leg)}_res"
 
 
+#: per solution, on each of its rows (``store.result_table``): what the feasibility verdict reads
+SOLUTION_RESERVE_COLUMNS = ["leg_reserve_max_nm", "leg_reserve_max_pct"]
+
+#: the last verified read of ``_read_once``: (key, table)
+_LAST_READ: list = []
+
+
+def _read_once(run, trial_name: str, condition: str, columns: list[str]):
+    """``store.read_results`` of these columns, or their selection from the previous call's table
+    when that one was read from the same chunks and has them all: the same SHA-256 in the manifest
+    (what it holds is what the listed files held when verified) and files of unchanged size and
+    modification time (a file replaced or removed since is read, and checked, again). A finished
+    run's diagnostics and its feasibility verdict read (and verify) the chunks once between them."""
+    from pathlib import Path
+
+    from .store import ChunkKey, chunk_records, read_results
+
+    def stamp(rec):
+        try:
+            st = ChunkKey(trial_name, condition, int(rec["index"])).results_path(Path(run)).stat()
+        except OSError:
+            return None
+        return st.st_size, st.st_mtime_ns, st.st_ino
+
+    chunks = tuple((int(r["index"]), r["results"]["sha256"], stamp(r)) for r in chunk_records(run, trial_name, condition))
+    key = (str(Path(run).resolve()), trial_name, condition, chunks)
+    if _LAST_READ and _LAST_READ[0][0] == key and set(columns) <= set(_LAST_READ[0][1].column_names):
+        return _LAST_READ[0][1].select(columns)
+    table = read_results(run, columns=columns, trial=trial_name, condition=condition)
+    _LAST_READ[:] = [(key, table)]
+    return table
+
+
 def diagnostic_table(run, trial, condition: str):
     """The result columns every run's diagnostics need (the analysed knee's contact force, the
-    analysed leg's reserves), in one read."""
-    from .store import read_results
+    analysed leg's reserves), in one read; that read also takes the per-solution reserve columns
+    where the chunks hold them, for ``leg_reserve_per_solution`` to reuse."""
+    from .errors import RunError
 
-    return read_results(run, columns=["sample", "frame", knee_column(trial), *reserve_columns(trial)],
-                        trial=trial.name, condition=condition)
+    columns = ["sample", "frame", knee_column(trial), *reserve_columns(trial)]
+    try:
+        return _read_once(run, trial.name, condition, columns + SOLUTION_RESERVE_COLUMNS).select(columns)
+    except RunError:  # chunks written before the per-solution columns
+        return _read_once(run, trial.name, condition, columns)
 
 
 def leg_reserve_per_solution(run, trial, condition: str) -> tuple[np.ndarray, np.ndarray]:
@@ -187,8 +239,7 @@ def leg_reserve_per_solution(run, trial, condition: str) -> tuple[np.ndarray, np
     from .store import read_results
 
     try:
-        t = read_results(run, columns=["sample", "leg_reserve_max_nm", "leg_reserve_max_pct"], trial=trial.name,
-                         condition=condition)
+        t = _read_once(run, trial.name, condition, ["sample", *SOLUTION_RESERVE_COLUMNS])
     except Exception:  # chunks written before the per-solution columns: from the reserve columns
         cols = reserve_columns(trial)
         t = read_results(run, columns=["sample", *cols], trial=trial.name, condition=condition)
