@@ -45,20 +45,28 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import CancelledError
+from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass, fields
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from .errors import ConfigError, RunError
 
-#: dask's nanny sets MALLOC_TRIM_THRESHOLD_, which also pins glibc's mmap threshold at 128 kB:
-#: every solver temporary is then mmapped and page-faulted afresh (measured: 1.17 -> 1.72 s per
-#: 500-sample chunk). A 16 MB mmap threshold restores the normal heap reuse.
-WORKER_ENVIRONMENT = {"distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": 16 * 2**20}
+#: dask's nanny sets MALLOC_TRIM_THRESHOLD_ (64 kB), which also pins glibc's mmap threshold at
+#: 128 kB: every solver temporary is then mmapped and page-faulted afresh (measured: 1.17 -> 1.72 s
+#: per 500-sample chunk). Any fixed threshold (16 MB helps) still leaves the larger temporaries
+#: mmapped (3e5 page faults per chunk); unset (None: dask's way to drop one of its variables),
+#: glibc adapts both thresholds to the solver's arrays as in a plain process (1e4 page faults,
+#: 10-15 % less CPU per chunk than 16 MB). Batch jobs set 16 MB in their prologue instead.
+WORKER_ENVIRONMENT = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
+#: What a local worker imports as it starts (while the run loads its trial), not at its first
+#: task: the chunk task's modules (solver, Parquet store).
+WORKER_PRELOAD = ("mcmc_coord.runner",)
 
 #: First lines of every batch job: one BLAS thread per worker process (a worker per core), and
-#: the mmap threshold above (the nanny's environment setting does not travel into a job).
+#: a 16 MB mmap threshold against the trim threshold the nanny sets there (the local cluster's
+#: setting above does not travel into a job).
 JOB_PROLOGUE = ["export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 MALLOC_MMAP_THRESHOLD_=16777216"]
 
 CLUSTER_KINDS = ("local", "slurm", "pbs", "jobqueue-local")
@@ -216,10 +224,52 @@ def print_job_script_if_dry_run(args: argparse.Namespace) -> bool:
 
 
 class Executor:
-    """A connection to workers (or none: inline) that binds the run's trial into a ``map_fn``."""
+    """A connection to workers (or none: inline) that binds the run's trial into a ``map_fn``.
 
-    def __init__(self, client=None, cluster=None, spec: ClusterSpec | None = None, log: Callable = _stderr):
-        self.client, self.cluster, self.spec, self.log = client, cluster, spec or ClusterSpec(), log
+    ``starting``: a ``concurrent.futures.Future`` of (client, cluster) being started in the
+    background (``open_executor`` of a local cluster); its first use waits for it."""
+
+    def __init__(self, client=None, cluster=None, spec: ClusterSpec | None = None, log: Callable = _stderr,
+                 starting: Future | None = None):
+        self._client, self._cluster, self.spec, self.log = client, cluster, spec or ClusterSpec(), log
+        self._starting = starting
+
+    def _started(self) -> None:
+        """Wait for a background start (its error, e.g. a worker that cannot start, is raised
+        here, at the executor's first use)."""
+        if self._starting is not None:
+            self._client, self._cluster = self._starting.result()  # a failed start raises at every use
+            self._starting = None
+            self.log(f"executor: {self.description}")  # what the line said while starting, now with the dashboard
+
+    @property
+    def client(self):
+        self._started()
+        return self._client
+
+    @property
+    def cluster(self):
+        self._started()
+        return self._cluster
+
+    @property
+    def starting(self) -> bool:
+        """Whether a background start is still under way (nothing waits for it)."""
+        return self._starting is not None and not self._starting.done()
+
+    def close(self) -> None:
+        """Close the client and the cluster started here (batch jobs cancelled). A background
+        start is waited for first; if it failed, nothing was used and its error is left unsaid
+        (the run's own outcome stands)."""
+        if self._starting is not None:
+            try:
+                self._started()
+            except BaseException:  # noqa: BLE001 - never used: the executor's first use would have raised it
+                return
+        if self._client is not None:
+            self._client.close()
+        if self._cluster is not None:
+            _close_cluster(self._cluster)
 
     @property
     def n_workers(self) -> int:
@@ -231,6 +281,8 @@ class Executor:
 
     @property
     def description(self) -> str:
+        if self.starting:
+            return f"local cluster of {self.spec.workers or default_workers()} workers (starting while the trial loads)"
         if self.client is None:
             return "in-process (no dask)"
         if self.spec.cluster in JOBQUEUE_KINDS:
@@ -477,7 +529,8 @@ def _local_cluster(spec: ClusterSpec):
     with dask.config.set(WORKER_ENVIRONMENT):
         return LocalCluster(n_workers=spec.workers or default_workers(), threads_per_worker=1, processes=True,
                             host=LOOPBACK, dashboard_address=f"{LOOPBACK}:0", worker_dashboard_address=f"{LOOPBACK}:0",
-                            silence_logs=40, local_directory=spec.local_directory, security=_security(spec))
+                            silence_logs=40, local_directory=spec.local_directory, security=_security(spec),
+                            preload=list(WORKER_PRELOAD))
 
 
 def _close_cluster(cluster) -> None:
@@ -662,13 +715,34 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
     if spec.scheduler == "inline":
         yield Executor(spec=spec, log=log)
         return
-    client, cluster = _connect(spec)
+    if starts_in_background(spec):
+        executor = Executor(spec=spec, log=log, starting=_in_background(_connect, spec))
+    else:  # joined schedulers and batch jobs fail fast, before anything is prepared
+        executor = Executor(*_connect(spec), spec, log)
     try:
-        yield Executor(client, cluster, spec, log)
+        yield executor
     finally:
-        client.close()
-        if cluster is not None:
-            _close_cluster(cluster)
+        executor.close()
+
+
+def starts_in_background(spec: ClusterSpec) -> bool:
+    """A local cluster starts while the caller goes on (a run loads its trial meanwhile): its
+    worker processes take seconds to start and import, on cores the caller leaves idle."""
+    return spec.cluster == "local" and not (spec.scheduler or spec.scheduler_file)
+
+
+def _in_background(fn: Callable, *args) -> Future:
+    """``fn(*args)`` in a daemon thread, as a future."""
+    future: Future = Future()
+
+    def target():
+        try:
+            future.set_result(fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed to whoever waits
+            future.set_exception(exc)
+
+    threading.Thread(target=target, name="mcmc-coord-cluster-start", daemon=True).start()
+    return future
 
 
 if __name__ == "__main__":  # `python -m mcmc_coord.cluster prologue`: for workers/start-workers.sh
