@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import opensim as osim
+from scipy.signal import butter, filtfilt
 
 from ..errors import PrepareError
 from ..formats import Table, read_storage
@@ -86,8 +87,6 @@ def load_kinematics(model: osim.Model, table: Table, lowpass_hz: float, held: tu
         fs = 1.0 / float(np.median(dt))
         if lowpass_hz >= fs / 2:
             raise PrepareError(f"ik_lowpass_hz={lowpass_hz} is not below the Nyquist frequency {fs / 2:.1f} Hz")
-        from scipy.signal import butter, filtfilt  # here: a second to import, which a cache hit never needs
-
         b, a = butter(2, lowpass_hz / (fs / 2))
         q[:, free] = filtfilt(b, a, q[:, free], axis=0)
     apply_couplers(couplers, names, q)
