@@ -1,31 +1,37 @@
 """A replica-exchange run (``run.sampler = "tempering"``): the chain's solves are the run's chunks.
 
-Every step of ``tempering.ReplicaExchange`` evaluates every replica's proposal in one batch. Here
-that batch is cut into ``run.pieces`` chunks (``runner.write_chunk`` solves each under the run's
-``SolverConditions`` and writes its Parquet results and weights; the target's statistic is taken
-from the float32 table it wrote). So every solved proposal, accepted or not, is a result of the
-run, flagged in ``RUN/sampler/trial=<t>/draws.parquet`` by step, chain, rung, temperature,
-acceptance and log target; nothing is solved twice.
+Every step of ``tempering.ReplicaExchange`` evaluates every replica's proposal in one batch, cut
+into ``run.pieces`` pieces: each piece is one batched solve under the run's ``SolverConditions``
+(the target's statistic is taken from the float32 result table it makes). So every solved
+proposal, accepted or not, is a result of the run, flagged in ``RUN/sampler/trial=<t>/draws.parquet``
+by step, chain, rung, temperature, acceptance and log target; nothing is solved twice.
 
 The chain runs in blocks of ``BLOCK_STEPS`` steps inside the executor's tasks
 (``tempering.Blocks``): no round trip per step. While the ladder adapts a block holds every chain
 (one task); after that ``gcd(chains, pieces)`` tasks of whole chains run side by side, each
-solving its own chunks of every step. The chunks are the same as a step-by-step run's (one
-``write_chunk`` per piece), so the chain and every stored value are too, whatever the executor.
-The manifest is written once per block, from this process.
+solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
+the chain and every stored value are too, whatever the executor.
+
+A chunk (one results and one weights Parquet file, one manifest record) is a block of
+``BLOCK_STEPS`` whole steps, every chain and rung: samples ``j * BLOCK_STEPS * batch`` onwards,
+contiguous like an iid run's chunk. The tasks send their pieces' result tables back with the
+block; this process writes a chunk once all of its steps are solved, and the manifest once per
+block. (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
+written with an fsync and read back by the diagnostics: a fifth of the run's time.)
 
 Resume: the sampler is deterministic given the seed and the statistics. On a rerun a chunk that
 verifies against the manifest (row count, SHA-256) is read back from Parquet instead of solved:
 the same float32 columns give the same statistic bit for bit, so the chain retraces its path
-and continues where the killed run stopped (a killed run's last, unfinished block is solved
-again). The stored weights are compared with the chain's proposals, so a folder that does not
-match the chain is an error, never mixed in.
+and continues where the killed run stopped (the steps of a chunk that was not finished are
+solved again). The stored weights are compared with the chain's proposals, so a folder that does
+not match the chain is an error, never mixed in.
 """
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,17 +39,24 @@ import numpy as np
 from .conditions import SolverConditions
 from .config import RunSpec
 from .errors import RunError
-from .runner import (ChunkSpec, RunSettings, chunk_specs, open_run_plan, pending_chunks, plan, relative_record,
-                     emg_record, remove_stale_temporaries, write_chunk, write_draws, write_trial_info)
+from .runner import (ChunkSpec, RunSettings, open_run_plan, pending_chunks, plan, relative_record, emg_record,
+                     remove_stale_temporaries, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
-from .store import ChunkKey, RunLayout, plan_key, record_file, write_atomic, write_manifest
+from .solve import require_optimal, simulate
+from .store import (RunLayout, plan_key, record_file, result_table, weights_table, write_atomic,
+                    write_manifest)
 from .targets import TargetStatistic, resolve
 from .target_spec import parse_target
 from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
 
-#: steps per block task: a killed run redoes at most this many steps; each block is one round
-#: trip (its state, about N x 60 bytes, travels both ways)
+#: steps per block task and per chunk: a killed run redoes at most this many steps; each block is
+#: one round trip (its state, about N x 60 bytes, and its result tables travel back)
 BLOCK_STEPS = 20
+
+
+def tempered_chunk_size(run: RunSpec, block_steps: int = BLOCK_STEPS) -> int:
+    """Samples per chunk of a tempered run: ``block_steps`` whole steps (the last may be shorter)."""
+    return run.tempering_batch * block_steps
 
 
 def piece_values(stat: TargetStatistic, path: Path) -> np.ndarray:
@@ -66,94 +79,149 @@ def make_replica_exchange(run: RunSpec, n_muscles: int, evaluate, blocks: Blocks
 
 
 @dataclass
-class PieceSolver:
-    """A block task's evaluator (``tempering.BlockPart``), called there with the trial: the
-    chunks of the given batch rows of a step, read back when they verify against ``records``
-    (the manifest's, sent along), else solved and written; new records are kept for the caller."""
+class SolvedPiece:
+    """One piece of one step, solved in a block task: its result table (as a chunk stores it),
+    its per-muscle weights and the solver's residuals (``Simulation.residuals``)."""
 
-    run: str
+    table: object  # pyarrow.Table
+    weights: np.ndarray
+    residuals: dict
+    seconds: float
+
+
+@dataclass
+class PieceSolver:
+    """A block task's evaluator (``tempering.BlockPart``), called there with the trial: each piece
+    of the given batch rows of a step solved as one batch, its result table kept for the caller
+    (``solved``); steps of chunks the folder already holds (``stored``: step -> (statistic (B,),
+    per-muscle weights (B, M)), verified by the caller) are read from there instead."""
+
     condition: str
     statistic: TargetStatistic
     sampled: tuple[str, ...]
     batch: int
     pieces: int
     conditions: SolverConditions
-    records: dict  # manifest key -> record, of this block's chunks
-    new: list = field(default_factory=list)
-    solved: int = 0
-    read_back: int = 0
+    stored: dict = field(default_factory=dict)
+    solved: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece
 
     def __call__(self, step: int, first_row: int, leg_weights: np.ndarray, trial) -> np.ndarray:
-        size = self.batch // self.pieces
         weights = expand_weights(trial.muscles, self.sampled, leg_weights)
-        specs = chunk_specs(Path(self.run), weights, self.condition, size, self.conditions,
-                            first_index=step * self.pieces + first_row // size, first_sample=step * self.batch + first_row)
-        todo = {s.index for s in pending_chunks(Path(self.run), {"chunks": self.records}, specs, trial.name)}
+        rows = slice(first_row, first_row + weights.shape[0])
+        if step in self.stored:
+            values, held = self.stored[step]
+            if not np.array_equal(held[rows], weights):
+                raise RunError(f"the folder's chunk of step {step} holds other weight vectors than the chain "
+                               "proposes there (the folder was changed, or the run is not the same); use another --out folder")
+            return values[rows]
+        size = self.batch // self.pieces
         values = []
-        for spec in specs:
-            if spec.index not in todo:
-                values.append(self._read_back(spec, trial))
-                self.read_back += 1
-                continue
-            record, table = write_chunk(spec, trial)
-            self.new.append(relative_record(Path(self.run), record))
-            values.append(self.statistic.from_table(table))  # the file's columns, not re-read
-            self.solved += 1
+        for start in range(0, weights.shape[0], size):
+            piece, w = (first_row + start) // size, weights[start:start + size]
+            t0 = time.perf_counter()
+            sim = require_optimal(simulate(trial, self.conditions.problem(w)), f"step {step}, piece {piece}")
+            samples = step * self.batch + piece * size + np.arange(size)
+            table = result_table(trial, self.condition, samples, sim.solution, sim.loads, self.conditions.report)
+            self.solved[(step, piece)] = SolvedPiece(table, w, sim.residuals(), time.perf_counter() - t0)
+            values.append(self.statistic.from_table(table))
         return np.concatenate(values)
-
-    def _read_back(self, spec: ChunkSpec, trial) -> np.ndarray:
-        import pyarrow.parquet as pq
-
-        run = Path(self.run)
-        key = spec.key(trial.name)
-        stored = pq.read_table(key.weights_path(run))
-        names = [f"w_{m}" for m in trial.muscles]
-        held = np.column_stack([stored[n].to_numpy() for n in names])
-        if not np.array_equal(stored["sample"].to_numpy(), spec.samples) or not np.array_equal(held, spec.weights):
-            raise RunError(f"{key.weights_path(run)} holds other weight vectors than the chain proposes at this "
-                           "step (the folder was changed, or the run is not the same); use another --out folder")
-        return piece_values(self.statistic, key.results_path(run))
 
 
 @dataclass
 class ChunkBlocks:
-    """The sampler's ``BlockEvaluator``: a ``PieceSolver`` per block task, with the manifest's
-    records of its chunks; the new records go into the manifest once per block."""
+    """The sampler's ``BlockEvaluator``, in this process: a ``PieceSolver`` per block task, with the
+    stored values of the steps of verified chunks; the solved pieces come back with the block and
+    each chunk is written once all its steps are in, the manifest once per block."""
 
     run: Path
-    trial_name: str
+    trial: object  # the PreparedTrial (names for the weight files; never sent to the tasks)
     condition: str
     statistic: TargetStatistic
     sampled: tuple[str, ...]
     manifest: dict
     batch: int
     pieces: int
+    block_steps: int
     conditions: SolverConditions = SolverConditions()
     total_steps: int = 0
     progress: Callable | None = None
-    solved: int = field(default=0)  # chunks solved (the rest were read back)
+    solved: int = field(default=0)  # chunks solved and written (the rest were read back)
     read_back: int = field(default=0)
+    pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
+    verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
+
+    def chunk_steps(self, index: int) -> range:
+        return range(index * self.block_steps, min((index + 1) * self.block_steps, self.total_steps + 1))
+
+    def _spec(self, index: int) -> ChunkSpec:
+        steps = self.chunk_steps(index)
+        samples = np.arange(steps.start * self.batch, steps.stop * self.batch)
+        return ChunkSpec(str(self.run), self.condition, index, samples, np.zeros((samples.size, 0)), self.conditions)
+
+    def _stored(self, index: int):
+        """(statistic, per-muscle weights) of chunk ``index`` when the folder holds it verified, else None."""
+        if index not in self.verified:
+            spec = self._spec(index)
+            held = None
+            if not pending_chunks(self.run, self.manifest, [spec], self.trial.name):
+                import pyarrow.parquet as pq
+
+                key = spec.key(self.trial.name)
+                stored = pq.read_table(key.weights_path(self.run))
+                if not np.array_equal(stored["sample"].to_numpy(), spec.samples):
+                    raise RunError(f"{key.weights_path(self.run)} holds other samples than the chain's chunk {index}; "
+                                   "use another --out folder")
+                weights = np.column_stack([stored[f"w_{m}"].to_numpy() for m in self.trial.muscles])
+                held = (piece_values(self.statistic, key.results_path(self.run)), weights)
+                self.read_back += 1
+            self.verified[index] = held
+        return self.verified[index]
 
     def part(self, first: int, last: int, rows: np.ndarray) -> PieceSolver:
         size = self.batch // self.pieces
         if rows[0] % size or rows.size % size:
-            raise RunError(f"a block's rows {rows[0]}..{rows[-1]} are not whole chunks of {size}")
-        chunks = {ChunkKey(self.trial_name, self.condition, t * self.pieces + p).manifest_key
-                  for t in range(first, last + 1) for p in range(rows[0] // size, (rows[-1] + 1) // size)}
-        records = {k: r for k, r in self.manifest["chunks"].items() if k in chunks}
-        return PieceSolver(str(self.run), self.condition, self.statistic, self.sampled, self.batch, self.pieces,
-                           self.conditions, records)
+            raise RunError(f"a block's rows {rows[0]}..{rows[-1]} are not whole pieces of {size}")
+        stored = {}
+        for index in range(first // self.block_steps, last // self.block_steps + 1):
+            held = self._stored(index)
+            if held is not None:
+                start = self.chunk_steps(index).start
+                for t in self.chunk_steps(index):
+                    if first <= t <= last:
+                        at = slice((t - start) * self.batch, (t - start + 1) * self.batch)
+                        stored[t] = (held[0][at], held[1][at])
+        return PieceSolver(self.condition, self.statistic, self.sampled, self.batch, self.pieces, self.conditions,
+                           stored)
 
     def finished(self, last: int, parts: list) -> None:
         for part in parts:
-            for record in part.new:
-                self.manifest["chunks"][ChunkKey(record["trial"], record["condition"], record["index"]).manifest_key] = record
-            self.solved += part.solved
-            self.read_back += part.read_back
-        if any(part.new for part in parts):
+            self.pending.update(part.solved)
+        written = [self._write(index) for index in sorted({t // self.block_steps for t, _ in self.pending})
+                   if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
+        if written:
             write_manifest(self.run, self.manifest)  # once per block: its chunks are one unit of work
         if self.progress:
-            self.progress((last + 1) * self.pieces, (self.total_steps + 1) * self.pieces, (last + 1) * self.batch)
+            self.progress(last + 1, self.total_steps + 1, (last + 1) * self.batch)
+
+    def _write(self, index: int) -> int:
+        """Chunk ``index`` from its solved pieces: results, weights, its manifest record."""
+        import pyarrow as pa
+
+        spec = self._spec(index)
+        done = [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)]
+        key = spec.key(self.trial.name)
+        res = write_atomic(pa.concat_tables([d.table for d in done]), key.results_path(self.run))
+        wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
+                           key.weights_path(self.run))
+        residuals = {name: max(d.residuals[name] for d in done)
+                     for name in ("max_moment_residual", "max_dual_residual", "max_iterations")}
+        record = {"index": index, "trial": self.trial.name, "condition": self.condition,
+                  "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
+                  "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
+                  "qp_fallbacks": sum(d.residuals["qp_fallbacks"] for d in done)}
+        self.manifest["chunks"][key.manifest_key] = relative_record(self.run, record)
+        self.solved += 1
+        return index
 
 
 def tempering_info(run: RunSpec, sampled) -> dict:
@@ -209,16 +277,16 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
     ``emg_info``: an EMG-constrained run's EMG record (route, scales) for its plan and trial info.
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
-    ``block_steps`` steps inside its tasks. ``settings``: the run's, with a chunk size of one
-    piece of a step's batch (``run.tempering_batch // run.pieces``); ``run``: the sampler's
-    settings. The caller holds the run folder's lock."""
+    ``block_steps`` steps inside its tasks, and a chunk is a block (``tempered_chunk_size``: the
+    plan records it, whatever ``settings.chunk_size`` says). ``settings``: the run's; ``run``: the
+    sampler's settings. The caller holds the run folder's lock."""
     from .diagnostics import run_threshold, tempering_diagnostics
 
     out = Path(out)
     batch = run.tempering_batch
-    if settings.chunk_size != batch // run.pieces:
-        raise RunError(f"a tempered run's chunk is one piece of a step's batch ({batch // run.pieces}), "
-                       f"not {settings.chunk_size}")
+    if block_steps < 1:
+        raise RunError(f"a tempered run's blocks need at least one step (got {block_steps})")
+    settings = replace(settings, chunk_size=tempered_chunk_size(run, block_steps))
     sampled = leg_muscles(trial.muscles, trial.leg)
     stat = resolve(parse_target(run.target), trial)
     conditions = conditions or SolverConditions(run.report, settings.reserve_weight)
@@ -230,14 +298,14 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     write_manifest(out, manifest)
     remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
-    evaluate = ChunkBlocks(out, trial.name, run.condition, stat, sampled, manifest, batch, run.pieces, conditions,
-                           steps, progress)
-    # after adaptation: tasks of whole chains that hold whole chunks
+    evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
+                           conditions, steps, progress)
+    # after adaptation: tasks of whole chains that hold whole pieces
     blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces))
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "
-        f"after the initial one ({run.samples} solves in chunks of {batch // run.pieces}) -> {out}")
+        f"after the initial one ({run.samples} solves in {run.pieces} pieces a step, chunks of {block_steps} steps) -> {out}")
     draws = sampler.run(steps)
     if evaluate.read_back:
         log(f"resumed: {evaluate.read_back} chunks read back from the folder, {evaluate.solved} solved")

@@ -89,7 +89,9 @@ class BlockEvaluator(Protocol):
 @dataclass(frozen=True)
 class Blocks:
     """Run the chain in blocks of ``steps`` steps inside tasks of ``map_fn(task, items)`` (any map,
-    results in any order), after adaptation as ``groups`` parallel tasks of whole chains."""
+    results in any order), after adaptation as ``groups`` parallel tasks of whole chains. Blocks
+    end at multiples of ``steps`` (steps 0..steps-1, steps..2 steps-1, ...; the last block while
+    adapting ends at ``adapt_steps``, the next one at the next multiple)."""
 
     map_fn: Callable
     steps: int = 20
@@ -276,7 +278,8 @@ def _run_in_blocks(s: ReplicaExchange, run: _Run, rng: np.random.Generator, step
     t = 0
     while t <= steps:
         coupled = t <= s.adapt_steps  # the ladder and the proposal learn from every chain
-        last = min(steps, t + blocks.steps - 1, s.adapt_steps if coupled else steps)
+        # blocks end at multiples of blocks.steps (a run's chunks), and the coupled ones at adapt_steps
+        last = min(steps, (t // blocks.steps + 1) * blocks.steps - 1, s.adapt_steps if coupled else steps)
         parts = [np.arange(C)] if coupled else groups
         items = [(run, rng, t, last, g, chains, s.evaluate.part(t, last, _rows(chains, R)))
                  for g, chains in enumerate(parts)]

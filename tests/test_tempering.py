@@ -375,14 +375,18 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
         run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", killed, log=lambda m: None, block_steps=2)
     import json
 
-    recorded = len(json.loads((tmp_path / "resumed" / "manifest.json").read_text())["chunks"])
-    total = 2 * 240 // cfg.run.tempering_batch
+    records = json.loads((tmp_path / "resumed" / "manifest.json").read_text())["chunks"].values()
+    recorded = len(records)
+    # a chunk is a block of 2 whole steps (every chain and rung): contiguous samples, as an iid chunk's
+    batch = cfg.run.tempering_batch
+    assert sorted((r["first_sample"], r["samples"]) for r in records) == [(2 * batch * j, 2 * batch) for j in range(recorded)]
+    total = -(-240 // (2 * batch))  # the last chunk may hold one step
     assert 0 < recorded < total
     messages = []
     resumed, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", CountingMap(trial), log=messages.append,
                                   block_steps=2)
-    # only the chunks the killed run had not recorded are solved (a block's tasks that finished
-    # before the kill wrote files but no record: solved again); the rest are read back
+    # only the chunks the killed run had not recorded are solved (the steps of the block that was
+    # running at the kill: solved again); the rest are read back
     assert f"resumed: {recorded} chunks read back from the folder, {total - recorded} solved" in messages
     for name in ("weights", "value", "state", "accepted", "ladder"):
         np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))

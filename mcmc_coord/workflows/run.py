@@ -64,9 +64,10 @@ def run_settings(cfg: RunConfig) -> RunSettings:
 
 
 def tempering_settings(cfg: RunConfig) -> tuple[RunSettings, RunSpec]:
-    """A tempered run's settings (a chunk is one piece of a step's batch) and its sampler's."""
-    piece = cfg.with_run(chunk_size=cfg.run.tempering_batch // cfg.run.pieces)
-    return run_settings(piece), cfg.run
+    """A tempered run's settings (a chunk is a block of steps: ``edge_run.tempered_chunk_size``) and its sampler's."""
+    from ..edge_run import tempered_chunk_size
+
+    return run_settings(cfg.with_run(chunk_size=tempered_chunk_size(cfg.run))), cfg.run
 
 
 def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
