@@ -52,6 +52,9 @@ from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
 #: steps per block task and per chunk: a killed run redoes at most this many steps; each block is
 #: one round trip (its state, about N x 60 bytes, and its result tables travel back)
 BLOCK_STEPS = 20
+#: while the ladder adapts, a round trip per step with the step's groups as parallel tasks
+#: (``tempering.Blocks.coupled_steps``), rather than one task solving every piece in turn
+COUPLED_STEPS = True
 
 
 def tempered_chunk_size(run: RunSpec, block_steps: int = BLOCK_STEPS) -> int:
@@ -272,7 +275,8 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
 
 def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
                   progress=None, extra_manifest: dict | None = None,
-                  block_steps: int = BLOCK_STEPS, emg_info: dict | None = None) -> tuple[TemperingDraws, dict, dict]:
+                  block_steps: int = BLOCK_STEPS, emg_info: dict | None = None,
+                  coupled_steps: bool = COUPLED_STEPS) -> tuple[TemperingDraws, dict, dict]:
     """Run (or resume) a replica-exchange run into ``out``: (draws, manifest, diagnostics).
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
     ``emg_info``: an EMG-constrained run's EMG record (route, scales) for its plan and trial info.
@@ -301,7 +305,7 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
                            conditions, steps, progress)
     # after adaptation: tasks of whole chains that hold whole pieces
-    blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces))
+    blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces), coupled_steps)
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "

@@ -96,6 +96,10 @@ class Blocks:
     map_fn: Callable
     steps: int = 20
     groups: int = 1
+    #: while adapting, step the chain here and evaluate each step's ``groups`` parts as parallel
+    #: tasks (a round trip per step, ``groups`` workers busy) instead of one task of every chain
+    #: (no round trip, one worker busy); the chain is the same either way
+    coupled_steps: bool = False
 
     def __post_init__(self):
         if self.steps < 1 or self.groups < 1:
@@ -278,6 +282,14 @@ def _run_in_blocks(s: ReplicaExchange, run: _Run, rng: np.random.Generator, step
     t = 0
     while t <= steps:
         coupled = t <= s.adapt_steps  # the ladder and the proposal learn from every chain
+        if coupled and blocks.coupled_steps and len(groups) > 1:
+            run.own(np.arange(C))
+            run.evaluator = _StepTasks(s.evaluate, blocks.map_fn, [_rows(chains, R) for chains in groups])
+            last = min(steps, s.adapt_steps)
+            run.advance(t, last, rng)
+            run.evaluator = None
+            t = last + 1
+            continue
         # blocks end at multiples of blocks.steps (a run's chunks), and the coupled ones at adapt_steps
         last = min(steps, (t // blocks.steps + 1) * blocks.steps - 1, s.adapt_steps if coupled else steps)
         parts = [np.arange(C)] if coupled else groups
@@ -291,6 +303,34 @@ def _run_in_blocks(s: ReplicaExchange, run: _Run, rng: np.random.Generator, step
         t = last + 1
     run.s = s
     return run.draws()
+
+
+@dataclass(frozen=True)
+class _StepTask:
+    """``task((group, part, step, first_row, weights), *context)``: one part of one step."""
+
+    def __call__(self, item, *context):
+        group, part, step, first_row, weights = item
+        return group, np.asarray(part(step, first_row, weights, *context), dtype=float), part
+
+
+@dataclass(frozen=True)
+class _StepTasks:
+    """An evaluator of every row of a step, from this process: the rows' ``parts`` (whole chains,
+    whole pieces) as parallel tasks of ``map_fn``, each a ``BlockEvaluator`` part of that step."""
+
+    evaluate: BlockEvaluator
+    map_fn: Callable
+    parts: list  # batch rows of each task
+
+    def __call__(self, t: int, first_row: int, weights: np.ndarray) -> np.ndarray:
+        items = [(g, self.evaluate.part(t, t, rows), t, int(rows[0]), weights[rows - first_row])
+                 for g, rows in enumerate(self.parts)]
+        done = sorted(self.map_fn(_StepTask(), items), key=lambda out: out[0])
+        if len(done) != len(items):
+            raise SamplerError(f"step {t}: the map returned {len(done)} of {len(items)} parts")
+        self.evaluate.finished(t, [out[2] for out in done])
+        return np.concatenate([out[1] for out in done])
 
 
 def _rows(chains: np.ndarray, R: int) -> np.ndarray:

@@ -182,8 +182,10 @@ def row_statistic(step, w):
 
 @pytest.mark.parametrize("proposal", ["uniform", "marginal", "surrogate"])
 def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
-    """Blocks of any length, any number of groups after adaptation, any map order: the same chain
-    as one evaluation per step from the driver."""
+    """Blocks of any length, any number of groups after adaptation, any map order, the adapting
+    steps in one task or as parallel per-step tasks (``coupled_steps``): the same chain as one
+    evaluation per step from the driver. Planted bugs: a block task advancing the state it was
+    handed, the per-step parts joined in the map's order instead of the rows'."""
     def reversed_map(task, items):
         return list(reversed([task(i) for i in items]))
 
@@ -191,11 +193,13 @@ def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
               seed=3, proposal=proposal, beta_max=2.0, beta_min=0.05)
     plain = ReplicaExchange(10, row_statistic, **kw).run(40)
     assert plain.move_attempts.sum() > 0 and plain.swap_attempts.sum() > 0
-    for steps, groups, map_fn in ((5, 1, map), (3, 2, reversed_map), (1, 3, map), (40, 4, reversed_map)):
-        blocked = ReplicaExchange(10, StatisticBlocks(row_statistic), blocks=Blocks(map_fn, steps, groups), **kw).run(40)
+    for steps, groups, map_fn, coupled in ((5, 1, map, False), (3, 2, reversed_map, False), (1, 3, map, False),
+                                           (40, 4, reversed_map, False), (3, 2, reversed_map, True), (6, 4, map, True)):
+        blocks = Blocks(map_fn, steps, groups, coupled_steps=coupled)
+        blocked = ReplicaExchange(10, StatisticBlocks(row_statistic), blocks=blocks, **kw).run(40)
         for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "ladder_history",
                      "swap_attempts", "swap_accepts", "move_attempts", "move_accepts"):
-            np.testing.assert_array_equal(getattr(blocked, name), getattr(plain, name), err_msg=f"{name} {steps} {groups}")
+            np.testing.assert_array_equal(getattr(blocked, name), getattr(plain, name), err_msg=f"{name} {steps} {groups} {coupled}")
 
 
 def test_adaptive_ladder_equalises_swap_rates():
@@ -368,9 +372,10 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
                                   whole.value)
     assert read_results(tmp_path / "whole", columns=["sample"]).num_rows == 240 * trial.n_frames
 
-    # the chain runs in block tasks of 2 steps (two tasks of two chains each after adaptation);
-    # the map is killed at its 4th task, so the manifest holds the blocks finished before it
-    killed = CountingMap(trial, fail_after=3)
+    # while adapting (steps 0-4, or 0-3 with the edge rung) each step is two tasks of two chains,
+    # after that the chain runs in block tasks of 2 steps (two of two chains each); the map is
+    # killed at its 15th task, so the manifest holds the chunks finished before it
+    killed = CountingMap(trial, fail_after=14)
     with pytest.raises(KeyboardInterrupt):
         run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", killed, log=lambda m: None, block_steps=2)
     import json
