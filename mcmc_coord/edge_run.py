@@ -53,8 +53,10 @@ from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
 #: one round trip (its state, about N x 60 bytes, and its result tables travel back)
 BLOCK_STEPS = 20
 #: while the ladder adapts, a round trip per step with the step's groups as parallel tasks
-#: (``tempering.Blocks.coupled_steps``), rather than one task solving every piece in turn
-COUPLED_STEPS = True
+#: (``tempering.Blocks.coupled_steps``), rather than one task solving every piece in turn. Off:
+#: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
+#: against 68 and 54 s for 600 solves that all adapt, load average 25-30); the chain is the same
+COUPLED_STEPS = False
 
 
 def tempered_chunk_size(run: RunSpec, block_steps: int = BLOCK_STEPS) -> int:

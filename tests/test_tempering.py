@@ -421,10 +421,12 @@ def test_tempered_run_records_its_emg_in_the_trial_info(tmp_path):
 
 
 @pytest.mark.slow
-def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
+@pytest.mark.parametrize("coupled_steps", [True, False])
+def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path, coupled_steps):
     """One seed, the same chain and the same stored results whether the block tasks run in this
     process or on a local dask cluster of two worker processes (results in completion order, the
-    trial scattered, every value pickled both ways). Planted bug: a block task advancing the state
+    trial scattered, every value pickled both ways), with the adapting steps as one task or as
+    per-step parallel tasks on the cluster (in this process: the default). Planted bug: a block task advancing the state
     it was handed instead of a copy (in this process the second group then starts from the first
     group's result; on the cluster each gets its own copy)."""
     from mcmc_coord.edge_run import run_tempering
@@ -434,10 +436,11 @@ def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
     cfg = config_from_dict({**RAW, "run": {**RAW["run"], "samples": 320, "edge_rungs": 1, "proposal": "surrogate"}},
                            "synthetic")
     trial = synthetic_trial()
-    inline, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None, block_steps=3)
+    inline, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None,
+                                 block_steps=3)
     with open_executor(ClusterSpec(workers=2), log=lambda m: None) as executor:
         cluster, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "cluster", executor.bind(trial), log=lambda m: None,
-                                      block_steps=3)
+                                      block_steps=3, coupled_steps=coupled_steps)
     assert inline.adapt_steps > 0 and inline.state.shape[0] == 20
     for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "swap_accepts",
                  "move_accepts"):
