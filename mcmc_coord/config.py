@@ -144,9 +144,10 @@ class RunSpec:
     target: str | dict[str, Any] = "uniform"
     beta: float = 10.0
     # replica exchange (sampler = "tempering", mcmc_coord.tempering): `chains` ensembles of `rungs`
-    # replicas; every step solves chains x (edge_rungs + rungs) proposals in `pieces` parallel chunks
-    # (so run.samples must be a multiple of that); neighbouring rungs try to swap every
-    # `swap_every` steps; inverse temperatures run from 1 (the target) to beta_min, spaced
+    # replicas; every step solves chains x (edge_rungs + rungs) proposals in `pieces` parallel batches
+    # (so run.samples must be a multiple of that; a chunk file is a block of steps, edge_run.BLOCK_STEPS);
+    # neighbouring rungs try to swap every `swap_every` steps; inverse temperatures run from 1 (the
+    # target) to beta_min, spaced
     # geometrically or adapted toward equal swap rates during the first adapt_fraction of the steps
     # (then frozen; those steps are left out of the chain diagnostics, their solutions are kept)
     rungs: int = TEMPERING.rungs
@@ -807,7 +808,7 @@ def _tempering_relations(run: RunSpec) -> list[str]:
         problems.append(f"run.samples = {run.samples} must be a multiple of run.chains x (run.edge_rungs + run.rungs) = {batch} "
                         "(the solves of one step), at least two steps")
     if batch % run.pieces:
-        problems.append(f"run.pieces = {run.pieces} must divide the {batch} solves of a step (equal chunks)")
+        problems.append(f"run.pieces = {run.pieces} must divide the {batch} solves of a step (equal pieces)")
     return problems
 
 
