@@ -182,8 +182,10 @@ def row_statistic(step, w):
 
 @pytest.mark.parametrize("proposal", ["uniform", "marginal", "surrogate"])
 def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
-    """Blocks of any length, any number of groups after adaptation, any map order: the same chain
-    as one evaluation per step from the driver."""
+    """Blocks of any length, any number of groups after adaptation, any map order, the adapting
+    steps in one task or as parallel per-step tasks (``coupled_steps``): the same chain as one
+    evaluation per step from the driver. Planted bugs: a block task advancing the state it was
+    handed, the per-step parts joined in the map's order instead of the rows'."""
     def reversed_map(task, items):
         return list(reversed([task(i) for i in items]))
 
@@ -191,11 +193,13 @@ def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
               seed=3, proposal=proposal, beta_max=2.0, beta_min=0.05)
     plain = ReplicaExchange(10, row_statistic, **kw).run(40)
     assert plain.move_attempts.sum() > 0 and plain.swap_attempts.sum() > 0
-    for steps, groups, map_fn in ((5, 1, map), (3, 2, reversed_map), (1, 3, map), (40, 4, reversed_map)):
-        blocked = ReplicaExchange(10, StatisticBlocks(row_statistic), blocks=Blocks(map_fn, steps, groups), **kw).run(40)
+    for steps, groups, map_fn, coupled in ((5, 1, map, False), (3, 2, reversed_map, False), (1, 3, map, False),
+                                           (40, 4, reversed_map, False), (3, 2, reversed_map, True), (6, 4, map, True)):
+        blocks = Blocks(map_fn, steps, groups, coupled_steps=coupled)
+        blocked = ReplicaExchange(10, StatisticBlocks(row_statistic), blocks=blocks, **kw).run(40)
         for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "ladder_history",
                      "swap_attempts", "swap_accepts", "move_attempts", "move_accepts"):
-            np.testing.assert_array_equal(getattr(blocked, name), getattr(plain, name), err_msg=f"{name} {steps} {groups}")
+            np.testing.assert_array_equal(getattr(blocked, name), getattr(plain, name), err_msg=f"{name} {steps} {groups} {coupled}")
 
 
 def test_adaptive_ladder_equalises_swap_rates():
@@ -368,21 +372,26 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
                                   whole.value)
     assert read_results(tmp_path / "whole", columns=["sample"]).num_rows == 240 * trial.n_frames
 
-    # the chain runs in block tasks of 2 steps (two tasks of two chains each after adaptation);
-    # the map is killed at its 4th task, so the manifest holds the blocks finished before it
-    killed = CountingMap(trial, fail_after=3)
+    # while adapting (steps 0-4, or 0-3 with the edge rung) each step is two tasks of two chains,
+    # after that the chain runs in block tasks of 2 steps (two of two chains each); the map is
+    # killed at its 15th task, so the manifest holds the chunks finished before it
+    killed = CountingMap(trial, fail_after=14)
     with pytest.raises(KeyboardInterrupt):
         run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", killed, log=lambda m: None, block_steps=2)
     import json
 
-    recorded = len(json.loads((tmp_path / "resumed" / "manifest.json").read_text())["chunks"])
-    total = 2 * 240 // cfg.run.tempering_batch
+    records = json.loads((tmp_path / "resumed" / "manifest.json").read_text())["chunks"].values()
+    recorded = len(records)
+    # a chunk is a block of 2 whole steps (every chain and rung): contiguous samples, as an iid chunk's
+    batch = cfg.run.tempering_batch
+    assert sorted((r["first_sample"], r["samples"]) for r in records) == [(2 * batch * j, 2 * batch) for j in range(recorded)]
+    total = -(-240 // (2 * batch))  # the last chunk may hold one step
     assert 0 < recorded < total
     messages = []
     resumed, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", CountingMap(trial), log=messages.append,
                                   block_steps=2)
-    # only the chunks the killed run had not recorded are solved (a block's tasks that finished
-    # before the kill wrote files but no record: solved again); the rest are read back
+    # only the chunks the killed run had not recorded are solved (the steps of the block that was
+    # running at the kill: solved again); the rest are read back
     assert f"resumed: {recorded} chunks read back from the folder, {total - recorded} solved" in messages
     for name in ("weights", "value", "state", "accepted", "ladder"):
         np.testing.assert_array_equal(getattr(resumed, name), getattr(whole, name))
@@ -412,10 +421,12 @@ def test_tempered_run_records_its_emg_in_the_trial_info(tmp_path):
 
 
 @pytest.mark.slow
-def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
+@pytest.mark.parametrize("coupled_steps", [True, False])
+def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path, coupled_steps):
     """One seed, the same chain and the same stored results whether the block tasks run in this
     process or on a local dask cluster of two worker processes (results in completion order, the
-    trial scattered, every value pickled both ways). Planted bug: a block task advancing the state
+    trial scattered, every value pickled both ways), with the adapting steps as one task or as
+    per-step parallel tasks on the cluster (in this process: the default). Planted bug: a block task advancing the state
     it was handed instead of a copy (in this process the second group then starts from the first
     group's result; on the cluster each gets its own copy)."""
     from mcmc_coord.edge_run import run_tempering
@@ -425,10 +436,11 @@ def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path):
     cfg = config_from_dict({**RAW, "run": {**RAW["run"], "samples": 320, "edge_rungs": 1, "proposal": "surrogate"}},
                            "synthetic")
     trial = synthetic_trial()
-    inline, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None, block_steps=3)
+    inline, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None,
+                                 block_steps=3)
     with open_executor(ClusterSpec(workers=2), log=lambda m: None) as executor:
         cluster, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "cluster", executor.bind(trial), log=lambda m: None,
-                                      block_steps=3)
+                                      block_steps=3, coupled_steps=coupled_steps)
     assert inline.adapt_steps > 0 and inline.state.shape[0] == 20
     for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "swap_accepts",
                  "move_accepts"):
