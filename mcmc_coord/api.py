@@ -145,6 +145,40 @@ def run(config: RunConfig | str | Path, out: str | Path | None = None, *, execut
     return result
 
 
+def run_many(configs: list, out: str | Path | None = None, *, executor="inline", overrides: dict | None = None,
+             cache: Path | None = None, log=None, verbose: bool = False) -> list[Run]:
+    """``run`` of several configurations on one executor (one cluster for all), each into
+    ``<out>/<config name>`` (default ``runs/``), every folder as ``run`` makes it alone. The missing
+    trials are prepared first (on the workers, side by side), then the runs' chunks stream through
+    the same workers (``workflows.run.run_configs``). Returns the folders, in the order given."""
+    _quiet_opensim()
+    from .datasets import dataset_dir
+    from .workflows.run import run_configs
+
+    if out is not None and not str(out).strip():
+        raise ConfigError("the runs folder (out) must not be empty (an unset variable?); give a path")
+    cfgs = [_config(c, overrides) for c in configs]
+    seen = {}
+    for c in cfgs:
+        if c.name in seen:
+            raise ConfigError(f"two configurations are named {c.name!r} ({seen[c.name]}, {c.source or 'given'}): "
+                              "their runs would share one folder; rename one")
+        seen[c.name] = c.source or "given"
+    parent = Path(out) if out is not None else Path("runs")
+    for c in cfgs:
+        dataset_dir(c.trial.dataset)  # missing data: one error naming `mcmc-coord data fetch`
+    log = log or (lambda msg: None)
+    with _executor(executor, log) as ex:
+        log(f"executor: {ex.description}")
+        summaries = run_configs([(c, parent / c.name) for c in cfgs], ex, cache=cache, log=log, verbose=verbose)
+    runs = []
+    for summary in summaries:
+        result = open_run(summary.out)
+        result.summary = summary
+        runs.append(result)
+    return runs
+
+
 @dataclass
 class Diagnosis:
     """The sim-to-real gap diagnosis: ``verdict``, the ``ranking`` of effects (each with

@@ -220,6 +220,9 @@ def cmd_run(args) -> int:
 
     global _BAR
     _check_workers(args)
+    if len(args.config) > 1:
+        return _run_many(args)
+    args.config = args.config[0]
     cfg = _apply_overrides(_apply_contact(_config(args), args), args)
     if print_job_script_if_dry_run(args):  # --dry-run: the job script, nothing prepared or submitted
         return 0
@@ -242,6 +245,29 @@ def cmd_run(args) -> int:
              f"max {diag['reserves']['max']:.2f} N.m); see {run.path}/diagnostics/")
     _log(f"next: mcmc-coord report {run.path}   (or: mcmc-coord export {run.path} --sample min-knee --out DIR)")
     print(run.path.resolve())  # the folder report, export and open_run take
+    return 0
+
+
+def _run_many(args) -> int:
+    """``mcmc-coord run A.toml B.toml ...``: ``api.run_many`` (one cluster for all, the chunks of every
+    run through the same workers), each into ``<--out>/<config name>``; prints the run folders."""
+    from .cluster import ClusterSpec, print_job_script_if_dry_run
+    from .config import parse_override
+
+    from . import api
+
+    overrides = dict(parse_override(text) for text in args.set or [])
+    cfgs = [_apply_overrides(_apply_contact(load_config(c, overrides), args), args) for c in args.config]
+    if print_job_script_if_dry_run(args):
+        return 0
+    runs = api.run_many(cfgs, args.out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log,
+                        verbose=args.verbose)
+    for run in runs:
+        s = run.summary
+        _log(f"done: {s.trial} ({s.condition}) {s.samples} samples, {s.chunks} chunk{'s' * (s.chunks != 1)}, "
+             f"{s.seconds:.1f} s with prepare -> {run.path}")
+    for run in runs:
+        print(run.path.resolve())
     return 0
 
 
@@ -488,7 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step")
 
     pr = _subcommand(sub, "run", "solve N weight vectors and write Parquet results", cmd_run)
-    pr.add_argument("config", help=CONFIG_HELP)
+    pr.add_argument("config", nargs="+",
+                    help=CONFIG_HELP + "; several: one cluster for all, their chunks through the same workers, each "
+                         "into <--out>/<config name> as a run of its own would write it")
     pr.add_argument("--samples", type=_positive_int,
                     help="weight vectors to solve, sample 0 = all ones (default: run.samples, 10000 in the shipped configs)")
     pr.add_argument("--sampler", choices=["iid", "mcmc", "replay", "tempering"],
@@ -510,7 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     _contact_arguments(pr)
     add_cluster_arguments(pr)  # --scheduler, --workers, --cluster slurm|pbs, --jobs, ... (mcmc_coord/cluster.py)
-    pr.add_argument("--out", type=_path, help="run folder; the same folder again resumes (default: runs/<config name>)")
+    pr.add_argument("--out", type=_path, help="run folder; the same folder again resumes; with several configurations "
+                                              "the folder of their run folders (default: runs/<config name>)")
     pr.add_argument("--cache", type=_path, help=CACHE_HELP)
     pr.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step of prepare")
 

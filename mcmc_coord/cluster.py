@@ -671,6 +671,28 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
             _close_cluster(cluster)
 
 
+# --- added by helper "cohort" (issue 24): a plain task on the workers, for prepares side by side --
+
+
+def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
+    """``task(item)`` for every item, yielded in the items' order: on the executor's workers, side
+    by side (no trial bound: e.g. OpenSim prepares, one per worker process), or in this process one
+    after another without a cluster. Tasks not finished when the caller stops are cancelled."""
+    items = list(items)
+    if executor.client is None:
+        yield from map(task, items)
+        return
+    executor.wait_for_workers()
+    futures = executor.client.map(task, items, pure=False)
+    try:
+        for future in futures:
+            yield future.result()
+    finally:
+        executor.client.cancel(futures)
+
+# --- end of helper "cohort"'s addition ------------------------------------------------------------
+
+
 if __name__ == "__main__":  # `python -m mcmc_coord.cluster prologue`: for workers/start-workers.sh
     if sys.argv[1:] != ["prologue"]:
         sys.exit("usage: python -m mcmc_coord.cluster prologue")

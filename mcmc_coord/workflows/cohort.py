@@ -62,40 +62,76 @@ def subjects_of(units: dict[str, list[tuple[str, RunConfig]]]) -> dict[str, str]
     return {u: f"{c.trial.dataset}/{c.trial.name.split('@')[0]}" for us in units.values() for u, c in us}
 
 
-def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
-               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
-    """Tables and figures of a cohort; runs the missing members (every condition) first when asked."""
-    import dataclasses
-
-    from ..analysis.bands import load_bands, summarise
-    from ..analysis.compare import compare_conditions
-    from ..errors import RunError
-    from ..report.cohort import build_cohort
-    from .run import run_config, trial_label
-
-    units = expand_members(cohort, config_dir, samples)
-    bands, summaries, by_condition, comparisons = {}, {}, {}, {}
+def missing_runs(cohort, units: dict[str, list[tuple[str, RunConfig]]]) -> list[tuple[str, RunConfig, Path]]:
+    """(unit, configuration of one condition, run folder) of every run the cohort lacks, in order."""
+    out = []
     for group_units in units.values():
         for name, base in group_units:
             folder = cohort.run_folder(name)
-            per = {}
             for condition in cohort.conditions:
                 cfg = base.with_run(condition=condition)
                 if not run_complete(folder, cfg):
-                    if not run_missing or executor is None:
-                        src = name.split("@")[0]
-                        raise RunError(f"{folder} holds no complete {cfg.run.samples}-sample {condition} run of {name}; "
-                                       f"run `mcmc-coord run configs/{src}.toml --condition {condition} --out {folder}`"
-                                       f"{' (with the stride window)' if '@' in name else ''} or pass --run-missing")
-                    log(f"cohort {cohort.name}: running {name} ({condition})")
-                    run_config(cfg, folder, executor, cache=cache, log=log)
-                per[condition] = load_bands(folder, trial_label(cfg), condition)
-            bands[name] = per["unconstrained"]
-            by_condition[name] = {c: summarise(b) for c, b in per.items()}
-            summaries[name] = by_condition[name]["unconstrained"]
-            if cohort.emg:
-                comparisons[name] = compare_conditions(per["unconstrained"], per["emg_constrained"],
-                                                       unit_threshold(cohort.reserve_threshold, base, per, folder))
+                    out.append((name, cfg, folder))
+    return out
+
+
+def missing_run_error(name: str, cfg: RunConfig, folder: Path):
+    from ..errors import RunError
+
+    src, condition = name.split("@")[0], cfg.run.condition
+    return RunError(f"{folder} holds no complete {cfg.run.samples}-sample {condition} run of {name}; "
+                    f"run `mcmc-coord run configs/{src}.toml --condition {condition} --out {folder}`"
+                    f"{' (with the stride window)' if '@' in name else ''} or pass --run-missing")
+
+
+def unit_results(cohort, name: str, base: RunConfig, todo: set, executor, cache: Path | None, log) -> dict:
+    """One unit's missing runs (its conditions one after another: they share its folder), then its
+    bands, their summaries and, for an EMG cohort, the comparison of its two conditions."""
+    from ..analysis.bands import load_bands, summarise
+    from ..analysis.compare import compare_conditions
+    from .run import run_config, trial_label
+
+    folder = cohort.run_folder(name)
+    per = {}
+    for condition in cohort.conditions:
+        cfg = base.with_run(condition=condition)
+        if (name, condition) in todo:
+            log(f"cohort {cohort.name}: running {name} ({condition})")
+            run_config(cfg, folder, executor, cache=cache, log=log)
+        per[condition] = load_bands(folder, trial_label(cfg), condition)
+    result = {"bands": per["unconstrained"], "by_condition": {c: summarise(b) for c, b in per.items()}}
+    if cohort.emg:
+        result["comparison"] = compare_conditions(per["unconstrained"], per["emg_constrained"],
+                                                  unit_threshold(cohort.reserve_threshold, base, per, folder))
+    return result
+
+
+def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
+               samples: int | None = None, cache: Path | None = None, log=print) -> Path:
+    """Tables and figures of a cohort; runs the missing members (every condition) first when asked.
+    On a cluster the missing trials are prepared first, side by side on the workers, and the units
+    run side by side (``workflows.run.side_by_side``): every member's chunks stream through the same
+    workers, each member's folder as a run of its own makes it."""
+    import dataclasses
+
+    from ..report.cohort import build_cohort
+    from .run import prepare_all, side_by_side
+
+    units = expand_members(cohort, config_dir, samples)
+    missing = missing_runs(cohort, units)
+    if missing and (not run_missing or executor is None):
+        raise missing_run_error(*missing[0])
+    if missing:
+        prepare_all([cfg for _, cfg, _ in missing], executor, cache, log=log)
+    todo = {(name, cfg.run.condition) for name, cfg, _ in missing}
+    flat = [(name, base) for group_units in units.values() for name, base in group_units]
+    results = dict(zip([n for n, _ in flat], side_by_side(
+        [lambda n=n, b=b: unit_results(cohort, n, b, todo, executor, cache, log) for n, b in flat],
+        executor if missing else None)))
+    bands = {n: r["bands"] for n, r in results.items()}
+    by_condition = {n: r["by_condition"] for n, r in results.items()}
+    summaries = {n: r["by_condition"]["unconstrained"] for n, r in results.items()}
+    comparisons = {n: r["comparison"] for n, r in results.items() if "comparison" in r}
     expanded = dataclasses.replace(cohort, groups={g: tuple(n for n, _ in us) for g, us in units.items()})
     tables = cohort_tables(expanded, summaries)
     emg = None

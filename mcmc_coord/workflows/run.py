@@ -173,3 +173,102 @@ def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
 def trial_label(cfg: RunConfig) -> str:
     """The trial name a configuration's results carry (with its effects label)."""
     return f"{cfg.trial.name}+{cfg.effects.label}" if cfg.effects.active else cfg.trial.name
+
+
+# --- several runs on one executor (cohorts, `run` with several configurations) -------------------
+
+#: Runs in flight at once on a cluster: one finishing (its diagnostics, on this process), one
+#: streaming chunks, one setting up (load, sample, scatter), so the workers never wait for this process.
+RUNS_IN_FLIGHT = 3
+
+
+def side_by_side(tasks: list, executor, in_flight: int = RUNS_IN_FLIGHT) -> list:
+    """The results of the callables ``tasks``, in their order. With a cluster, ``in_flight`` of
+    them run at once in threads of this process, so the chunks they submit share the workers (dask
+    takes submissions from any thread and runs the earlier ones first); inline, one after another.
+    The first error stops the tasks not started yet; the ones running finish (their folders stay
+    resumable) and the error is raised."""
+    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+
+    if getattr(executor, "client", None) is None or len(tasks) < 2:
+        return [task() for task in tasks]
+    pool = ThreadPoolExecutor(max_workers=min(in_flight, len(tasks)), thread_name_prefix="mcmc-coord-run")
+    try:
+        futures = [pool.submit(task) for task in tasks]
+        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+        failed = [f for f in futures if f in done and f.exception() is not None]
+        if failed:
+            for f in futures:
+                f.cancel()
+            wait(futures)
+            raise failed[0].exception()
+        return [f.result() for f in futures]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _prepare_on_worker(cfg: RunConfig, cache: Path | None, data_root: Path | None) -> str:
+    """A worker's task: prepare ``cfg``'s trial into the cache (OpenSim in the worker's process)."""
+    from ..opensim_io.model import quiet_opensim
+    from .prepare import prepare
+
+    quiet_opensim()
+    return str(prepare(cfg, cache=cache, data_root=data_root)[1])
+
+
+def cache_entry(cfg: RunConfig, cache: Path | None) -> Path:
+    """The prepare-cache folder of ``cfg``'s trial (its key made from the inputs' contents, as
+    ``prepare`` does; with calibrated lengths, the entry they are re-tabulated from)."""
+    from ..opensim_io import cache as trial_cache
+    from .prepare import prepare_spec, trial_files
+
+    spec = prepare_spec(cfg)
+    return trial_cache.entry(spec, trial_cache.cache_key(spec, trial_files(cfg)), cache)
+
+
+def prepare_all(cfgs: list[RunConfig], executor, cache: Path | None = None, log=print) -> int:
+    """Prepare the trials of ``cfgs`` missing from the cache before any run starts: on the cluster's
+    workers side by side (one OpenSim extraction per worker process), else here one after another.
+    Each trial once (cohort units of one trial, a unit's conditions). Returns how many were made."""
+    from ..cluster import map_on_workers
+    from ..datasets import data_root
+    from ..opensim_io.cache import cache_root
+    # workers may run elsewhere: the cache and the data as absolute paths, as the client resolves them
+    cache = Path(os.path.abspath(cache if cache is not None else cache_root()))
+    root = Path(os.path.abspath(data_root()))
+    missing = {}
+    for cfg in cfgs:
+        folder = cache_entry(cfg, cache)
+        # calibrated lengths: a second entry made from this one; its prepare is quick when both exist
+        if cfg.calibrated.lengths or not (folder / "trial.json").is_file():
+            missing.setdefault((folder, repr(cfg.calibrated.lengths)), cfg)
+    if missing:
+        names = ", ".join(cfg.trial.name for cfg in missing.values())
+        log(f"preparing {len(missing)} trial{'s' * (len(missing) != 1)} with OpenSim ({names}), "
+            f"{min(len(missing), executor.n_workers)} at a time")
+        from functools import partial
+
+        list(map_on_workers(executor, partial(_prepare_on_worker, cache=cache, data_root=root), list(missing.values())))
+    return len(missing)
+
+
+def run_configs(jobs: list[tuple[RunConfig, Path]], executor, cache: Path | None = None, log=print,
+                verbose: bool = False, in_flight: int = RUNS_IN_FLIGHT) -> list[RunSummary]:
+    """Several configured runs ``(configuration, run folder)`` on one executor, each folder as
+    ``run_config`` makes it alone: the missing trials prepared first (``prepare_all``), then the
+    runs side by side (``side_by_side``), their chunks streaming through the same workers. Runs
+    into one folder (a trial's conditions) follow each other. Summaries in the order of ``jobs``."""
+    if not jobs:
+        return []
+    prepare_all([cfg for cfg, _ in jobs], executor, cache, log=log)
+    by_folder: dict[str, list[int]] = {}
+    for k, (_, out) in enumerate(jobs):
+        by_folder.setdefault(os.path.abspath(out), []).append(k)
+
+    def folder_task(indices):
+        return lambda: [(k, run_config(jobs[k][0], jobs[k][1], executor, cache=cache, log=log, verbose=verbose))
+                        for k in indices]
+
+    done = dict(pair for pairs in side_by_side([folder_task(ix) for ix in by_folder.values()], executor, in_flight)
+                for pair in pairs)
+    return [done[k] for k in range(len(jobs))]
