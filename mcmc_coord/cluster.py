@@ -674,6 +674,13 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
 # --- added by helper "cohort" (issue 24): a plain task on the workers, for prepares side by side --
 
 
+def local_workers(executor: Executor) -> bool:
+    """Whether the executor's workers are processes of this machine that this process started
+    (``--cluster local``): they run this Python environment, so they have what it has (OpenSim, the
+    data). Workers of a batch system or of a joined scheduler need neither (docs/cluster.md)."""
+    return executor.client is not None and executor.cluster is not None and not executor.spec.external
+
+
 def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
     """``task(item)`` for every item, yielded in the items' order: on the executor's workers, side
     by side (no trial bound: e.g. OpenSim prepares, one per worker process), or in this process one

@@ -83,6 +83,31 @@ def test_map_on_workers_inline_keeps_order():
     assert list(map_on_workers(Executor(), lambda x: x * x, [3, 1, 2])) == [9, 1, 4]
 
 
+def test_prepare_all_prepares_each_missing_trial_once(tmp_path, monkeypatch, data_dir):
+    """Cohort units of one trial (a unit's two conditions) are one prepare; cached trials none;
+    the cache and data given as absolute paths (workers may run in another folder). In this process
+    without a local cluster (batch workers need no OpenSim). Planted: no de-duplication (two
+    workers extracting one cache entry at once), or a cached trial prepared again."""
+    import mcmc_coord.workflows.prepare as prep
+    from mcmc_coord.cluster import Executor, local_workers
+    from mcmc_coord.config import load_config
+    from mcmc_coord.workflows.run import cache_entry, prepare_all
+
+    calls = []
+    monkeypatch.setattr(prep, "prepare", lambda cfg, cache=None, data_root=None: calls.append(
+        (cfg.trial.name, cache, data_root)) or (None, cache_entry(cfg, cache)))
+    monkeypatch.chdir(tmp_path)
+    td, pa = (load_config(CONFIGS / f"{n}.toml") for n in MEMBERS.values())
+    cached = cache_entry(pa, tmp_path / "cache")
+    cached.mkdir(parents=True)
+    (cached / "trial.json").write_text("{}")
+    assert not local_workers(Executor())
+    cfgs = [td, td.with_run(condition="emg_constrained"), td.with_run(samples=7), pa]
+    assert prepare_all(cfgs, Executor(), Path("cache"), log=lambda m: None) == 1
+    assert [c[0] for c in calls] == [td.trial.name]
+    assert calls[0][1] == tmp_path / "cache" and calls[0][2].is_absolute()
+
+
 # --- members identical to separate runs (OpenSim prepares: cached in $MCMC_COORD_TEST_CACHE) ----
 
 

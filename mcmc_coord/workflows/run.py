@@ -193,18 +193,17 @@ def side_by_side(tasks: list, executor, in_flight: int = RUNS_IN_FLIGHT) -> list
     if getattr(executor, "client", None) is None or len(tasks) < 2:
         return [task() for task in tasks]
     pool = ThreadPoolExecutor(max_workers=min(in_flight, len(tasks)), thread_name_prefix="mcmc-coord-run")
+    futures = [pool.submit(task) for task in tasks]
     try:
-        futures = [pool.submit(task) for task in tasks]
         done, _ = wait(futures, return_when=FIRST_EXCEPTION)
-        failed = [f for f in futures if f in done and f.exception() is not None]
-        if failed:
-            for f in futures:
-                f.cancel()
-            wait(futures)
-            raise failed[0].exception()
-        return [f.result() for f in futures]
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    except BaseException:  # an interrupt: the running tasks end with the cluster; their chunks are kept
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    failed = [f for f in futures if f in done and f.exception() is not None]
+    pool.shutdown(wait=True, cancel_futures=True)  # after an error: the queued never start
+    if failed:
+        raise failed[0].exception()
+    return [f.result() for f in futures]
 
 
 def _prepare_on_worker(cfg: RunConfig, cache: Path | None, data_root: Path | None) -> str:
@@ -227,12 +226,14 @@ def cache_entry(cfg: RunConfig, cache: Path | None) -> Path:
 
 
 def prepare_all(cfgs: list[RunConfig], executor, cache: Path | None = None, log=print) -> int:
-    """Prepare the trials of ``cfgs`` missing from the cache before any run starts: on the cluster's
-    workers side by side (one OpenSim extraction per worker process), else here one after another.
-    Each trial once (cohort units of one trial, a unit's conditions). Returns how many were made."""
-    from ..cluster import map_on_workers
+    """Prepare the trials of ``cfgs`` missing from the cache before any run starts: side by side on
+    the workers of a local cluster (one OpenSim extraction per worker process; they run this
+    environment), else here one after another (batch and joined workers need no OpenSim). Each
+    trial once (cohort units of one trial, a unit's conditions). Returns how many were made."""
+    from ..cluster import Executor, local_workers, map_on_workers
     from ..datasets import data_root
     from ..opensim_io.cache import cache_root
+
     # workers may run elsewhere: the cache and the data as absolute paths, as the client resolves them
     cache = Path(os.path.abspath(cache if cache is not None else cache_root()))
     root = Path(os.path.abspath(data_root()))
@@ -243,12 +244,13 @@ def prepare_all(cfgs: list[RunConfig], executor, cache: Path | None = None, log=
         if cfg.calibrated.lengths or not (folder / "trial.json").is_file():
             missing.setdefault((folder, repr(cfg.calibrated.lengths)), cfg)
     if missing:
-        names = ", ".join(cfg.trial.name for cfg in missing.values())
-        log(f"preparing {len(missing)} trial{'s' * (len(missing) != 1)} with OpenSim ({names}), "
-            f"{min(len(missing), executor.n_workers)} at a time")
         from functools import partial
 
-        list(map_on_workers(executor, partial(_prepare_on_worker, cache=cache, data_root=root), list(missing.values())))
+        where = executor if local_workers(executor) else Executor()  # Executor(): in this process
+        names = ", ".join(cfg.trial.name for cfg in missing.values())
+        log(f"preparing {len(missing)} trial{'s' * (len(missing) != 1)} with OpenSim ({names}), "
+            f"{min(len(missing), where.n_workers)} at a time")
+        list(map_on_workers(where, partial(_prepare_on_worker, cache=cache, data_root=root), list(missing.values())))
     return len(missing)
 
 
