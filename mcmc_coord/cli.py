@@ -220,9 +220,8 @@ def cmd_run(args) -> int:
 
     global _BAR
     _check_workers(args)
-    if len(args.config) > 1:
+    if args.more_configs:
         return _run_many(args)
-    args.config = args.config[0]
     cfg = _apply_overrides(_apply_contact(_config(args), args), args)
     if print_job_script_if_dry_run(args):  # --dry-run: the job script, nothing prepared or submitted
         return 0
@@ -257,7 +256,8 @@ def _run_many(args) -> int:
     from . import api
 
     overrides = dict(parse_override(text) for text in args.set or [])
-    cfgs = [_apply_overrides(_apply_contact(load_config(c, overrides), args), args) for c in args.config]
+    cfgs = [_apply_overrides(_apply_contact(load_config(c, overrides), args), args)
+            for c in [args.config, *args.more_configs]]
     if print_job_script_if_dry_run(args):
         return 0
     runs = api.run_many(cfgs, args.out, executor=ClusterSpec.from_args(args), cache=args.cache, log=_log,
@@ -514,9 +514,10 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("-v", "--verbose", action="store_true", help="log each OpenSim extraction step")
 
     pr = _subcommand(sub, "run", "solve N weight vectors and write Parquet results", cmd_run)
-    pr.add_argument("config", nargs="+",
-                    help=CONFIG_HELP + "; several: one cluster for all, their chunks through the same workers, each "
-                         "into <--out>/<config name> as a run of its own would write it")
+    pr.add_argument("config", help=CONFIG_HELP)
+    pr.add_argument("more_configs", nargs="*", metavar="CONFIG",
+                    help="more configurations: one cluster for all, their chunks through the same workers, each into "
+                         "<--out>/<config name> as a run of its own would write it (default: none)")
     pr.add_argument("--samples", type=_positive_int,
                     help="weight vectors to solve, sample 0 = all ones (default: run.samples, 10000 in the shipped configs)")
     pr.add_argument("--sampler", choices=["iid", "mcmc", "replay", "tempering"],
