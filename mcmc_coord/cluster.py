@@ -697,6 +697,16 @@ def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
     finally:
         executor.client.cancel(futures)
 
+@contextlib.contextmanager
+def submission_priority(value: int) -> Iterator[None]:
+    """Tasks this thread submits inside the block run before queued tasks of a lower ``value``
+    (dask's user priority, default 0; dask keeps annotations in a context variable, so the block
+    holds for this thread only). Without it dask does not run earlier submissions first."""
+    import dask
+
+    with dask.annotate(priority=value):
+        yield
+
 # --- end of helper "cohort"'s addition ------------------------------------------------------------
 
 
