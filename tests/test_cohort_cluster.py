@@ -53,6 +53,19 @@ def test_side_by_side_runs_tasks_at_once_in_order():
     assert names == [threading.main_thread().name] * 2
 
 
+def test_side_by_side_tasks_submit_in_their_order_of_priority():
+    """Each task's dask submissions carry a priority falling with its rank, so the workers take an
+    earlier member's chunks first (dask alone let later members' chunks overtake). Planted: no
+    priority (every task submits at dask's default 0)."""
+    import dask
+
+    from mcmc_coord.workflows.run import side_by_side
+
+    tasks = [lambda: dask.get_annotations().get("priority") for _ in range(4)]
+    assert side_by_side(tasks, _Cluster(), in_flight=2) == [4, 3, 2, 1]
+    assert dask.get_annotations().get("priority") is None  # this thread's submissions untouched
+
+
 def test_side_by_side_error_stops_the_tasks_not_started():
     """The first error is raised once the running tasks finished; queued ones never start.
     Planted: an error swallowed, or every queued task still run."""
