@@ -13,7 +13,9 @@ Both in one run, so the ratio compares like with like on a machine whose load ch
   (CLI start, one local cluster, every member's run with its diagnostics, the tables, the page),
   the runs in a temporary folder, the prepared trials from ``--cache`` (warm it first with
   ``mcmc-coord prepare``: a cold prepare is OpenSim work of 35-90 s per child, not measured here).
-- ``ratio``: cohort wall / the summed solver time (issue 24's target: at most 2).
+- ``ratio``: cohort wall / the summed solver time (issue 24's target: at most 2). Beside it the
+  cohort wall against its own chunks' seconds per worker (solve, contact forces and Parquet as
+  the workers timed them), a ratio taken under the cohort's own load.
 
 The lead's timing command is the one under ``cohort.command`` in the JSON.
 """
@@ -97,6 +99,12 @@ def timed_cohort(runs: Path, samples: int | None, workers: int, cache: Path | No
     return round(wall, 2), cmd
 
 
+def chunk_seconds(runs: Path) -> float:
+    """The members' chunk seconds as their workers timed them (solve, contact forces, Parquet),
+    summed: the solver's share of the cohort measured under the cohort's own load."""
+    return sum(rec["seconds"] for m in runs.glob("*/manifest.json") for rec in json.loads(m.read_text())["chunks"].values())
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--samples", type=int, help="samples per child (default: the configurations', 10,001)")
@@ -117,6 +125,7 @@ def main(argv=None) -> int:
     solver = [child_solver(m, args.samples, args.workers, args.chunk, args.cache) for m in measured]
     with tempfile.TemporaryDirectory(prefix="mcmc_coord_bench_cohort_") as tmp:
         wall, cmd = timed_cohort(Path(tmp) / "runs", args.samples, args.workers, args.cache)
+        in_chunks = chunk_seconds(Path(tmp) / "runs")
     if len(measured) == 1:  # once more after the cohort (the load changes): the mean of the two
         solver.append(child_solver(measured[0], args.samples, args.workers, args.chunk, args.cache))
     ten = sum(s["wall_s"] for s in solver) / len(solver) * len(members)
@@ -126,7 +135,9 @@ def main(argv=None) -> int:
         "solver": {"measured": solver, "members_solver_s": round(ten, 2),
                    "how": "sum over the members" if len(measured) == len(members)
                    else f"{measured[0]} (mean of before and after the cohort) x {len(members)}"},
-        "cohort": {"command": " ".join(Path(c).name if c == sys.executable else c for c in cmd), "wall_s": wall},
+        "cohort": {"command": " ".join(Path(c).name if c == sys.executable else c for c in cmd), "wall_s": wall,
+                   "chunk_s_per_worker": round(in_chunks / args.workers, 2),
+                   "ratio_to_chunk_s_per_worker": round(wall / (in_chunks / args.workers), 3)},
         "ratio_to_members_solver": round(wall / ten, 3), "target": 2.0,
         "wall_s_total": round(time.perf_counter() - t_all, 1), "load_average": os.getloadavg(), "machine": machine(),
     }

@@ -168,7 +168,9 @@ def run_many(configs: list, out: str | Path | None = None, *, executor="inline",
     for c in cfgs:
         dataset_dir(c.trial.dataset)  # missing data: one error naming `mcmc-coord data fetch`
     log = log or (lambda msg: None)
-    with _executor(executor, log) as ex:
+    from .cluster import several_runs
+
+    with several_runs(), _executor(executor, log) as ex:
         log(f"executor: {ex.description}")
         summaries = run_configs([(c, parent / c.name) for c in cfgs], ex, cache=cache, log=log, verbose=verbose)
     runs = []
@@ -293,6 +295,8 @@ def cohort(cohort_file: str | Path, out: str | Path | None = None, *, configs: P
     log = log or (lambda msg: None)
     if run_missing:
         _quiet_opensim()
+    from .cluster import several_runs
+
     ctx = _executor(executor, log) if run_missing else contextlib.nullcontext(None)
-    with ctx as ex:
+    with several_runs() if run_missing else contextlib.nullcontext(), ctx as ex:
         return run_cohort(c, configs or CONFIG_DIR, out, ex, run_missing, samples, cache, log=log)

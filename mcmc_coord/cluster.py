@@ -707,6 +707,21 @@ def submission_priority(value: int) -> Iterator[None]:
     with dask.annotate(priority=value):
         yield
 
+@contextlib.contextmanager
+def several_runs() -> Iterator[None]:
+    """Around ``open_executor`` when several runs share the cluster: its scheduler (one started
+    here) assigns every task to a worker when it is submitted, and the workers run them in priority
+    order (``submission_priority``). With dask's default queue, tasks it deems "root-ish" (a big
+    group with few dependencies: the judgement flips as the runs' trials come and go) wait in the
+    scheduler for a free worker slot while the others go straight to the workers and keep them
+    full: a run whose chunks were queued starved until every later run was done (seen in the
+    cohort bench). A scheduler joined by address keeps its own setting."""
+    import dask
+    import distributed  # noqa: F401  its defaults first: leaving the block restores the configuration as it found it
+
+    with dask.config.set({"distributed.scheduler.worker-saturation": "inf"}):
+        yield
+
 # --- end of helper "cohort"'s addition ------------------------------------------------------------
 
 

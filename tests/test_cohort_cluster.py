@@ -90,6 +90,20 @@ def test_side_by_side_error_stops_the_tasks_not_started():
     assert len([s for s in started if s.startswith("later")]) <= 1  # at most the one taking the free thread
 
 
+def test_several_runs_scheduler_assigns_every_task_at_once():
+    """A scheduler started for several runs does not queue "root-ish" tasks (queued chunks of one
+    member starved behind the later members' eagerly assigned ones); other schedulers keep dask's
+    default. Planted: the setting given after the cluster started, or a misspelt key."""
+    import math
+
+    from mcmc_coord.cluster import ClusterSpec, open_executor, several_runs
+
+    with several_runs(), open_executor(ClusterSpec(workers=1)) as ex:
+        assert math.isinf(ex.cluster.scheduler.WORKER_SATURATION)
+    with open_executor(ClusterSpec(workers=1)) as ex:
+        assert not math.isinf(ex.cluster.scheduler.WORKER_SATURATION)
+
+
 def test_map_on_workers_inline_keeps_order():
     from mcmc_coord.cluster import Executor, map_on_workers
 
