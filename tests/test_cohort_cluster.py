@@ -93,7 +93,7 @@ def test_side_by_side_error_stops_the_tasks_not_started():
 def test_several_runs_scheduler_assigns_every_task_at_once():
     """A scheduler started for several runs does not queue "root-ish" tasks (queued chunks of one
     member starved behind the later members' eagerly assigned ones); other schedulers keep dask's
-    default. Planted: the setting given after the cluster started, or a misspelt key."""
+    default. Planted: the block setting nothing (dask's queue left on)."""
     import math
 
     from mcmc_coord.cluster import ClusterSpec, open_executor, several_runs
