@@ -745,6 +745,60 @@ def _in_background(fn: Callable, *args) -> Future:
     return future
 
 
+# --- added by helper "cohort" (issue 24): a plain task on the workers, for prepares side by side --
+
+
+def local_workers(executor: Executor) -> bool:
+    """Whether the executor's workers are processes of this machine that this process started
+    (``--cluster local``): they run this Python environment, so they have what it has (OpenSim, the
+    data). Workers of a batch system or of a joined scheduler need neither (docs/cluster.md)."""
+    return executor.client is not None and executor.cluster is not None and not executor.spec.external
+
+
+def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
+    """``task(item)`` for every item, yielded in the items' order: on the executor's workers, side
+    by side (no trial bound: e.g. OpenSim prepares, one per worker process), or in this process one
+    after another without a cluster. Tasks not finished when the caller stops are cancelled."""
+    items = list(items)
+    if executor.client is None:
+        yield from map(task, items)
+        return
+    executor.wait_for_workers()
+    futures = executor.client.map(task, items, pure=False)
+    try:
+        for future in futures:
+            yield future.result()
+    finally:
+        executor.client.cancel(futures)
+
+@contextlib.contextmanager
+def submission_priority(value: int) -> Iterator[None]:
+    """Tasks this thread submits inside the block run before queued tasks of a lower ``value``
+    (dask's user priority, default 0; dask keeps annotations in a context variable, so the block
+    holds for this thread only). Without it dask does not run earlier submissions first."""
+    import dask
+
+    with dask.annotate(priority=value):
+        yield
+
+@contextlib.contextmanager
+def several_runs() -> Iterator[None]:
+    """Around ``open_executor`` when several runs share the cluster: its scheduler (one started
+    here) assigns every task to a worker when it is submitted, and the workers run them in priority
+    order (``submission_priority``). With dask's default queue, tasks it deems "root-ish" (a big
+    group with few dependencies: the judgement flips as the runs' trials come and go) wait in the
+    scheduler for a free worker slot while the others go straight to the workers and keep them
+    full: a run whose chunks were queued starved until every later run was done (seen in the
+    cohort bench). A scheduler joined by address keeps its own setting."""
+    import dask
+    import distributed  # noqa: F401  its defaults first: leaving the block restores the configuration as it found it
+
+    with dask.config.set({"distributed.scheduler.worker-saturation": "inf"}):
+        yield
+
+# --- end of helper "cohort"'s addition ------------------------------------------------------------
+
+
 if __name__ == "__main__":  # `python -m mcmc_coord.cluster prologue`: for workers/start-workers.sh
     if sys.argv[1:] != ["prologue"]:
         sys.exit("usage: python -m mcmc_coord.cluster prologue")
