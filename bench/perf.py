@@ -19,8 +19,9 @@ Everything in one run, so that the ratios compare like with like on a machine wh
 - ``invivo``: the five GC5 trials diagnosed leave-one-trial-out (``bench/run.py invivo``),
   target 150 s.
 - ``cohort``: the published 10,000-row weight set replayed on the ten Kainz children
-  (``mcmc-coord cohort configs/cohorts/kainz_td_vs_pa.toml --run-missing``, the children prepared
-  beforehand) end to end, against ten times one child's (TD01) solver time.
+  (``mcmc-coord cohort configs/cohorts/kainz_td_vs_pa.toml --run-missing`` on one cluster, the
+  children prepared beforehand) end to end, against ten times one child's solver time (PA04,
+  before and after the cohort; ``bench/cohort.py`` has the same with every child measured).
 
 Flop estimate of the Newton solver, per (sample, frame), for its coordinate block of n muscles
 and m coordinates (here n = 80, m = 18) and k Newton iterations (the solver's own count, averaged
@@ -128,33 +129,29 @@ def timed_cli(out: Path, samples: int, workers: int, extra: list[str]) -> float:
     return round(wall, 2)
 
 
-COHORT = ROOT / "configs" / "cohorts" / "kainz_td_vs_pa.toml"
-CHILD = ROOT / "configs" / "kainz2024_TD01.toml"
+CHILD = "kainz2024_PA04"  # 76 frames, about the ten children's mean (76.6)
 
 
 def bench_cohort(tmp: Path, workers: int, chunk: int) -> dict:
-    """The ten-child replay end to end, into a fresh runs folder, against 10 x one child's solver."""
+    """The ten-child replay end to end (``bench/cohort.py``'s command, a fresh runs folder) against
+    10 x one child's solver time (its replayed rows on a process pool; before and after, averaged)."""
+    from bench.cohort import COHORT, chunk_seconds, child_solver, timed_cohort
     from mcmc_coord.analysis.cohorts import load_cohort
     from mcmc_coord.config import load_config
     from mcmc_coord.workflows.prepare import prepare
 
-    cohort = load_cohort(COHORT)
-    members = [m for names in cohort.groups.values() for m in names]
+    members = [m for names in load_cohort(COHORT).groups.values() for m in names]
     for name in members:  # OpenSim's one-off extraction is not what this measures
         prepare(load_config(ROOT / "configs" / f"{name}.toml"))
-    text = COHORT.read_text().replace('runs = "runs"', f'runs = "{tmp / "runs"}"')
-    cohort_file = tmp / COHORT.name
-    cohort_file.write_text(text)
-    cmd = [sys.executable, "-m", "mcmc_coord.cli", "cohort", str(cohort_file), "--run-missing",
-           "--configs", str(ROOT / "configs"), "--workers", str(workers), "--out", str(tmp / "cohort"), "-q"]
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
-    child = bench_solver(10_000, workers, chunk, CHILD)
-    return {"members": len(members), "samples_per_member": 10_000, "wall_s": round(wall, 2),
-            "child_solver": child, "ratio_to_10_children_solver": round(wall / (10 * child["wall_s"]), 2)}
+    before = child_solver(CHILD, None, workers, chunk, None)
+    wall, _ = timed_cohort(tmp / "runs", None, workers, None)
+    after = child_solver(CHILD, None, workers, chunk, None)
+    child_s = (before["wall_s"] + after["wall_s"]) / 2
+    return {"members": len(members), "samples_per_member": before["samples"], "wall_s": wall,
+            "chunk_s_per_worker": round(chunk_seconds(tmp / "runs") / workers, 2),
+            "child_solver": {"child": CHILD, "frames": before["frames"], "wall_s": round(child_s, 2),
+                             "before_and_after_s": [before["wall_s"], after["wall_s"]]},
+            "ratio_to_10_children_solver": round(wall / (len(members) * child_s), 2)}
 
 
 def bench_diagnoses() -> dict:
