@@ -102,6 +102,11 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
                    cfg.effects if cfg.effects.active else None, trial.meta.get("knee_intercondylar_m"))
     log(f"trial {trial.name}: {trial.n_frames} frames x {trial.n_muscles} muscles "
         f"({time.perf_counter() - t0:.1f} s; cache {folder})")
+    from ..solve.kernels import warm_up
+
+    # numba compiles (or loads its cache) here once, while a local cluster still starts, rather
+    # than in every worker at its first chunk; a bad MCMC_COORD_KERNEL stops the run before any work
+    warm_up()
     map_fn = executor.bind(trial, ref)
     emg_info = None
     if cfg.run.condition == "emg_constrained":  # fixed scales for the whole run, fitted once if asked
