@@ -372,10 +372,12 @@ def test_tempered_run_keeps_every_solve_and_resumes_bit_exactly(tmp_path, extra)
                                   whole.value)
     assert read_results(tmp_path / "whole", columns=["sample"]).num_rows == 240 * trial.n_frames
 
-    # while adapting (steps 0-4, or 0-3 with the edge rung) each step is two tasks of two chains,
-    # after that the chain runs in block tasks of 2 steps (two of two chains each); the map is
-    # killed at its 15th task, so the manifest holds the chunks finished before it
-    killed = CountingMap(trial, fail_after=14)
+    # in blocks of 2 steps the run is some tasks (how many depends on the adapting steps and the
+    # groups): the map is killed half-way through them, so the manifest holds the chunks finished
+    # before it
+    counted = CountingMap(trial)
+    run_tempering(*tempering_settings(cfg), trial, tmp_path / "counted", counted, log=lambda m: None, block_steps=2)
+    killed = CountingMap(trial, fail_after=counted.solved // 2)
     with pytest.raises(KeyboardInterrupt):
         run_tempering(*tempering_settings(cfg), trial, tmp_path / "resumed", killed, log=lambda m: None, block_steps=2)
     import json
