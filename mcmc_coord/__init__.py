@@ -30,7 +30,7 @@ from .solve import SOProblem, SOSolution, simulate, solve  # noqa: F401  (re-exp
 #: that needs them runs.
 _PUBLIC = {
     "Diagnosis": "api", "calibrate": "api", "cohort": "api", "diagnose": "api", "load_config": "api",
-    "modes": "api", "prepare": "api", "run": "api",
+    "modes": "api", "prepare": "api", "run": "api", "run_many": "api",
     "Run": "run_folder", "open_run": "run_folder",
 }
 

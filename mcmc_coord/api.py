@@ -21,7 +21,8 @@ from .config import RunConfig, load_config
 from .errors import ConfigError, MainGuardError
 from .run_folder import Run, open_run
 
-__all__ = ["Diagnosis", "calibrate", "cohort", "diagnose", "load_config", "modes", "open_run", "prepare", "run"]
+__all__ = ["Diagnosis", "calibrate", "cohort", "diagnose", "load_config", "modes", "open_run", "prepare", "run",
+           "run_many"]
 
 
 def _quiet_opensim() -> None:
