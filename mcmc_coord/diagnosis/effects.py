@@ -50,6 +50,7 @@ class TrialContext:
     mc_weights: np.ndarray | None = None
     emg: np.ndarray | None = None  # (F, M) EMG-derived activations (NaN unmapped), where the trial has EMG
     _cache: dict = field(default_factory=dict)
+    _sims: dict = field(default_factory=dict)
 
     @property
     def joints(self) -> dict[str, str]:
@@ -59,6 +60,16 @@ class TrialContext:
         if name not in self._cache:
             self._cache[name] = self.variants[name]()
         return self._cache[name]
+
+    def simulation(self, key: tuple, solve: Callable[[], Simulation]) -> Simulation:
+        """``solve()`` once per ``key`` (an effect's name and the exact batch of values it solves):
+        the same batch on the same trial gives the same numbers, so a repeat is looked up. Repeats:
+        the coordination set (the Monte Carlo band, then the effect), a fold's refit solved again
+        for its held-out metrics, the values a widened range shares with the range before. Only
+        the same batch: the solver's round-off depends on which rows share a batch."""
+        if key not in self._sims:
+            self._sims[key] = solve()
+        return self._sims[key]
 
 
 @dataclass
@@ -93,6 +104,8 @@ class Effect:
     batched: bool = True
     kind: str = "physical"
     max_high: float | None = None
+    #: simulate needs a second prepared trial (``TrialContext.variant``): solved in this process only
+    needs_variant = False
 
     def grid(self, n: int = 25) -> np.ndarray:
         return np.linspace(self.low, self.high, n)
@@ -112,35 +125,39 @@ class Strength(Effect):
 
     def simulate(self, ctx, values):
         t = ctx.trial
-        return simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, strength=self.factors(t, values))
+        return ctx.simulation(_key(self, values), lambda: simulate_weights(
+            t, np.ones((len(values), t.n_muscles)), ctx.bounds, strength=self.factors(t, values)))
 
 
 @dataclass(frozen=True)
 class CostExponent(Effect):
     def simulate(self, ctx, values):
         t = ctx.trial
-        return simulate_weights(t, np.ones((len(values), t.n_muscles)), ctx.bounds, exponent=np.asarray(values, float))
+        return ctx.simulation(_key(self, values), lambda: simulate_weights(
+            t, np.ones((len(values), t.n_muscles)), ctx.bounds, exponent=np.asarray(values, float)))
 
 
 @dataclass(frozen=True)
 class PassiveForce(Effect):
     def simulate(self, ctx, values):
-        parts = [simulate_weights(dataclasses.replace(ctx.trial, passive_force=ctx.trial.passive_force * v),
-                                   np.ones((1, ctx.trial.n_muscles)), ctx.bounds) for v in values]
-        return _stack(parts)
+        return _stack([ctx.simulation(_key(self, [v]), lambda v=v: simulate_weights(
+            dataclasses.replace(ctx.trial, passive_force=ctx.trial.passive_force * v),
+            np.ones((1, ctx.trial.n_muscles)), ctx.bounds)) for v in values])
 
 
 @dataclass(frozen=True)
 class TendonCompliance(Effect):
+    needs_variant = True
+
     def grid(self, n: int = 25) -> np.ndarray:
         return np.array([0.0, 1.0])
 
     def simulate(self, ctx, values):
-        parts = []
-        for v in values:
+        def solve(v):
             trial = ctx.variant("rigid") if v >= 0.5 else ctx.trial
-            parts.append(simulate_weights(trial, np.ones((1, trial.n_muscles)), ctx.bounds))
-        return _stack(parts)
+            return simulate_weights(trial, np.ones((1, trial.n_muscles)), ctx.bounds)
+
+        return _stack([ctx.simulation(_key(self, [v]), lambda v=v: solve(v)) for v in values])
 
 
 @dataclass(frozen=True)
@@ -151,8 +168,8 @@ class JcfPenalty(Effect):
     def simulate(self, ctx, values):
         t = ctx.trial
         ones = np.ones((1, t.n_muscles))
-        return _stack([simulate_weights(t, ones, ctx.bounds, contact=ContactTerm(ctx.joints["knee"], "squared", float(v)))
-                       for v in values])
+        return _stack([ctx.simulation(_key(self, [v]), lambda v=v: simulate_weights(
+            t, ones, ctx.bounds, contact=ContactTerm(ctx.joints["knee"], "squared", float(v)))) for v in values])
 
 
 @dataclass(frozen=True)
@@ -163,7 +180,7 @@ class Coordination(Effect):
     def simulate(self, ctx, values):
         t = ctx.trial
         idx = np.asarray(values, dtype=int)
-        return simulate_weights(t, ctx.mc_weights[idx], ctx.bounds)
+        return ctx.simulation(_key(self, idx), lambda: simulate_weights(t, ctx.mc_weights[idx], ctx.bounds))
 
 
 @dataclass(frozen=True)
@@ -172,7 +189,8 @@ class ElectromechanicalDelay(Effect):
     activation dynamics; only for EMG targets)."""
 
     def simulate(self, ctx, values):
-        base = simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), ctx.bounds)
+        base = ctx.simulation(("plain", b""), lambda: simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)),
+                                                                        ctx.bounds))
         t = ctx.trial.time
         acts = np.stack([np.stack([np.interp(t + d, t, base.activations[0][:, m]) for m in range(ctx.trial.n_muscles)], axis=1)
                          for d in values])
@@ -185,15 +203,20 @@ class EmgTracking(Effect):
     (only for trials with EMG)."""
 
     def simulate(self, ctx, values):
-        parts = []
-        for tol in values:
-            lb = np.where(np.isnan(ctx.emg), 0.0, np.clip(ctx.emg - tol, 0, 1))
-            ub = np.where(np.isnan(ctx.emg), 1.0, np.clip(ctx.emg + tol, 0, 1))
-            if ctx.bounds is not None:  # within the run's own bounds (floor, or its EMG band)
-                lb = np.maximum(lb, ctx.bounds[0])
-                ub = np.maximum(np.minimum(ub, ctx.bounds[1]), lb)
-            parts.append(simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), (lb, ub)))
-        return _stack(parts)
+        return _stack([ctx.simulation(_key(self, [tol]), lambda tol=tol: self._solve(ctx, tol)) for tol in values])
+
+    def _solve(self, ctx, tol: float) -> Simulation:
+        lb = np.where(np.isnan(ctx.emg), 0.0, np.clip(ctx.emg - tol, 0, 1))
+        ub = np.where(np.isnan(ctx.emg), 1.0, np.clip(ctx.emg + tol, 0, 1))
+        if ctx.bounds is not None:  # within the run's own bounds (floor, or its EMG band)
+            lb = np.maximum(lb, ctx.bounds[0])
+            ub = np.maximum(np.minimum(ub, ctx.bounds[1]), lb)
+        return simulate_weights(ctx.trial, np.ones((1, ctx.trial.n_muscles)), (lb, ub))
+
+
+def _key(effect: Effect, values) -> tuple:
+    """The memo key of one solve: the effect's name and its batch of values, as exact bytes."""
+    return effect.name, np.asarray(values, dtype=float).tobytes()
 
 
 def _stack(parts: list[Simulation]) -> Simulation:

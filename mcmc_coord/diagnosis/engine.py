@@ -40,6 +40,7 @@ import numpy as np
 
 from .effects import Effect, Simulation, TrialContext
 from .gap import band_containment, gap_metrics, significant_phases
+from .prefetch import Prefetch, default_workers
 
 MIN_SHRINK_PCT = 30.0
 NOISE_FLOOR_BW = 0.02
@@ -203,20 +204,37 @@ def _pair(a: Effect, b: Effect, targets: list[TrialTarget]) -> Candidate:
 
     def simulate(i, values, a=a, b=b):
         ctx = targets[i].ctx
-        t = ctx.trial
-        kw = {}
-        strength = np.ones((values.shape[0], t.n_muscles))
-        for eff, col in ((a, 0), (b, 1)):
-            if eff.parameter == "scale" and eff.name.startswith("strength:"):
-                strength *= eff.factors(t, values[:, col])
-            elif eff.name == "cost_exponent":
-                kw["exponent"] = values[:, col]
-        from .effects import simulate_weights
-
-        return simulate_weights(t, np.ones((values.shape[0], t.n_muscles)), ctx.bounds, strength=strength, **kw)
+        return ctx.simulation((f"{a.name} + {b.name}", np.asarray(values, float).tobytes()),
+                              lambda: _solve_pair(ctx, values, a, b))
 
     return Candidate(f"{a.name} + {b.name}", (f"{a.name}.{a.parameter}", f"{b.name}.{b.parameter}"), grid,
                      simulate, False, (a, b))
+
+
+def _solve_pair(ctx: TrialContext, values: np.ndarray, a: Effect, b: Effect) -> Simulation:
+    from .effects import simulate_weights
+
+    t = ctx.trial
+    kw = {}
+    strength = np.ones((values.shape[0], t.n_muscles))
+    for eff, col in ((a, 0), (b, 1)):
+        if eff.parameter == "scale" and eff.name.startswith("strength:"):
+            strength *= eff.factors(t, values[:, col])
+        elif eff.name == "cost_exponent":
+            kw["exponent"] = values[:, col]
+    return simulate_weights(t, np.ones((values.shape[0], t.n_muscles)), ctx.bounds, strength=strength, **kw)
+
+
+def _effect_grid(targets: list[TrialTarget], i: int, effect: Effect) -> None:
+    """The first grid ``widened`` solves for ``effect`` on trial ``i`` (a task run ahead)."""
+    cand = _single(effect, targets)
+    cand.simulate(i, cand.grid)
+
+
+def _pair_grid(targets: list[TrialTarget], i: int, a: Effect, b: Effect) -> None:
+    """A pair's grid on trial ``i`` (a task run ahead)."""
+    cand = _pair(a, b, targets)
+    cand.simulate(i, cand.grid)
 
 
 def where(targets: list[TrialTarget], base_sims: list[Simulation], bands: list[dict] | None) -> list[dict]:
@@ -300,11 +318,23 @@ def _replicates(widths: list[int], n: int, seed: int) -> list[list[tuple[int, np
 def bootstrap_gaps(errors: list[np.ndarray], reps) -> np.ndarray:
     """(B,) gap of one effect refitted on its grid in each replicate: min over the grid of the mean
     over drawn trials of the RMS error over drawn frames."""
-    out = np.empty(len(reps))
+    return bootstrap_gaps_many({"": errors}, reps)[""]
+
+
+def bootstrap_gaps_many(errors: dict[str, list[np.ndarray]], reps) -> dict[str, np.ndarray]:
+    """``bootstrap_gaps`` of every effect at once: per trial the grids of all effects stacked
+    ((sum G, F), one row per grid point), so each replicate draws its frames once for all of them.
+    Row by row the same reductions as one effect alone (a row's mean over its frames does not see
+    the other rows), so the gaps are the same numbers."""
+    names = list(errors)
+    sizes = [errors[n][0].shape[0] for n in names]
+    ends = np.cumsum(sizes)
+    stacked = [np.concatenate([errors[n][t] for n in names]) for t in range(len(errors[names[0]]))]
+    out = np.empty((len(names), len(reps)))
     for b, rep in enumerate(reps):
-        g = np.mean([np.sqrt(np.nanmean(errors[t][:, idx], axis=1)) for t, idx in rep], axis=0)  # (G,)
-        out[b] = np.nanmin(g)
-    return out
+        g = np.mean([np.sqrt(np.nanmean(stacked[t][:, idx], axis=1)) for t, idx in rep], axis=0)  # (sum G,)
+        out[:, b] = [np.nanmin(part) for part in np.split(g, ends[:-1])]
+    return dict(zip(names, out))
 
 
 def support(gaps: dict[str, np.ndarray], base: np.ndarray) -> dict[str, dict]:
@@ -422,16 +452,29 @@ def _compact(r: dict) -> dict:
 
 
 def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, bands: list[dict] | None = None,
-             log=None, sparse: bool = False, bootstrap: int = BOOTSTRAP, seed: int = 0) -> dict:
+             log=None, sparse: bool = False, bootstrap: int = BOOTSTRAP, seed: int = 0, workers: int | None = None) -> dict:
+    """``workers``: processes that run the solves ahead (``prefetch``; default one per core, 1: none);
+    the result is the same whatever their number."""
+    with Prefetch(targets, default_workers() if workers is None else workers) as ahead:
+        return _diagnose(targets, effects, pairs, bands, log, sparse, bootstrap, seed, ahead)
+
+
+def _diagnose(targets, effects, pairs, bands, log, sparse, bootstrap, seed, ahead: Prefetch) -> dict:
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     neutral = effects[0].neutral
     base_sims = [effects[0].simulate(t.ctx, np.array([neutral])) for t in targets]
     base = [float(t.loss(sim)[0]) for t, sim in zip(targets, base_sims)]
     log(f"base gap per trial: {', '.join(f'{b:.3f}' for b in base)}")
+    sparse = sparse and targets[0].emg is None
+    sparse_ahead = ahead.value(sparse_strength, base) if sparse else None  # the longest task: first
+    for eff in effects:
+        if not eff.needs_variant:  # a variant is prepared (OpenSim) once, in this process
+            ahead.solves(eff.name, _effect_grid, eff)
     ranking, used, errors = [], [], {}
     for eff in effects:
         t1 = time.perf_counter()
+        ahead.wait(eff.name)
         eff, cand, losses, errs = widened(eff, targets)
         res = fit_candidate(cand, targets, base, losses)
         res["kind"] = eff.kind
@@ -442,20 +485,23 @@ def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, 
     singles = sorted(ranking, key=lambda r: -r["shrink_pct"])
     reps = _replicates([e.shape[1] for e in errors[used[0].name]], bootstrap, seed)
     base_errors = [t.frame_errors(s) for t, s in zip(targets, base_sims)]
-    gaps = {name: bootstrap_gaps(errs, reps) for name, errs in errors.items()}
+    gaps = bootstrap_gaps_many(errors, reps)
     sup = support(gaps, bootstrap_gaps(base_errors, reps))
     full_gap = {r["effect"]: r["gap_after"] for r in ranking}
     for r in ranking:
         r.update(sup[r["effect"]])
     pair_effects = [e for r in singles for e in used if e.name == r["effect"] and e.batched and not e.discrete
                     and e.name != "coordination"][:pairs]
-    for i, a in enumerate(pair_effects):
-        for b in pair_effects[i + 1:]:
-            res = fit_candidate(_pair(a, b, targets), targets, base)
-            res["pair"] = True
-            res["kind"] = "physical" if a.kind == b.kind == "physical" else "objective"
-            ranking.append(res)
-            log(f"{res['effect']:28s} shrink {res['shrink_pct']:6.1f} %")
+    pair_list = [(a, b) for i, a in enumerate(pair_effects) for b in pair_effects[i + 1:]]
+    for a, b in pair_list:
+        ahead.solves(f"{a.name} + {b.name}", _pair_grid, a, b)
+    for a, b in pair_list:
+        ahead.wait(f"{a.name} + {b.name}")
+        res = fit_candidate(_pair(a, b, targets), targets, base)
+        res["pair"] = True
+        res["kind"] = "physical" if a.kind == b.kind == "physical" else "objective"
+        ranking.append(res)
+        log(f"{res['effect']:28s} shrink {res['shrink_pct']:6.1f} %")
     ranking.sort(key=lambda r: -r["shrink_pct"])
     best = ranking[0]
     single_best = singles[0]
@@ -487,8 +533,8 @@ def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, 
            "best_pair": next((r for r in ranking if r.get("pair")), None) if best.get("pair") else None,
            "noise_floor_bw": NOISE_FLOOR_BW, "min_shrink_pct": MIN_SHRINK_PCT,
            "decision_rule": {"tie_bw": TIE_BW, "tie_support": TIE_SUPPORT, "bootstrap": bootstrap, "seed": seed}}
-    if sparse and targets[0].emg is None:
-        out["sparse_strength"] = sparse_strength(targets, base)
+    if sparse:
+        out["sparse_strength"] = sparse_ahead.result() if sparse_ahead else sparse_strength(targets, base)
         log(f"sparse strength: {out['sparse_strength']['muscles']} shrink {out['sparse_strength']['shrink_pct']:.1f} %")
     out["seconds"] = round(time.perf_counter() - t0, 1)
     return out

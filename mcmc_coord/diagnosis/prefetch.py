@@ -1,0 +1,76 @@
+"""The diagnosis's solves run ahead in worker processes, the numbers unchanged.
+
+Each task is exactly a solve the engine's serial pass will ask for (one effect's grid on one
+trial, one pair's grid, the sparse strength fit), run by the same code on a forked copy of the
+trials. A solve's results go into that trial's memo (``TrialContext.simulation``), so the serial
+pass looks them up instead of solving; the sparse fit's result is returned whole. The numbers are
+the serial ones bit for bit because every batch is the batch the serial pass would solve: the
+solver's round-off depends on which rows share a batch (BLAS tiles rows; converged rows are
+gathered out), so batches are never merged or split here, only run at the same time.
+
+Workers are forked (they inherit the prepared trials without pickling them); where the platform
+cannot fork, or with one worker, nothing runs ahead and the serial pass solves everything.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
+
+_TARGETS: list | None = None  # the trials a forked worker reads (set before the pool forks)
+
+
+def default_workers() -> int:
+    """One worker per core this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _solves(fn: Callable, i: int, *args) -> dict:
+    """In a worker: ``fn(targets, i, *args)`` for its solves on trial ``i``; returns them (memo entries)."""
+    ctx = _TARGETS[i].ctx
+    ctx._sims = {}  # return every solve of this task, also those an earlier task left in this worker
+    fn(_TARGETS, i, *args)
+    return ctx._sims
+
+
+def _value(fn: Callable, *args):
+    """In a worker: ``fn(targets, *args)``."""
+    return fn(_TARGETS, *args)
+
+
+class Prefetch:
+    """Tasks ahead of the serial pass; ``wait(tag)`` puts a task's solves into the trials' memos."""
+
+    def __init__(self, targets: list, workers: int):
+        global _TARGETS
+        self.targets = targets
+        self.pending: dict[str, list[tuple[int, Future]]] = {}
+        self.pool = None
+        if workers > 1 and "fork" in mp.get_all_start_methods():
+            _TARGETS = targets
+            self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
+
+    def solves(self, tag: str, fn: Callable, *args) -> None:
+        """Run ``fn(targets, i, *args)`` ahead for every trial ``i`` (its solves under ``tag``)."""
+        if self.pool is not None:
+            self.pending[tag] = [(i, self.pool.submit(_solves, fn, i, *args)) for i in range(len(self.targets))]
+
+    def value(self, fn: Callable, *args) -> Future | None:
+        """``fn(targets, *args)`` ahead; None when nothing runs ahead (the caller computes it)."""
+        return None if self.pool is None else self.pool.submit(_value, fn, *args)
+
+    def wait(self, tag: str) -> None:
+        for i, fut in self.pending.pop(tag, []):
+            memo = self.targets[i].ctx._sims
+            for key, sim in fut.result().items():
+                memo.setdefault(key, sim)
+
+    def __enter__(self) -> Prefetch:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        global _TARGETS
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+        _TARGETS = None
