@@ -167,3 +167,74 @@ def test_the_penalty_range_widens_until_the_fit_turns():
     row = res["ranking"][0]
     assert row["range"]["alpha"][1] == 800.0 and abs(row["params"]["alpha"] - 300.0) < 20
     assert row["at_edge"] == {"alpha": None}
+
+
+# --- the batched machinery: memo, workers, bootstrap --------------------------------------------
+
+def _effects_of_every_structure():
+    from mcmc_coord.diagnosis.effects import CostExponent, JcfPenalty, PassiveForce
+
+    return [KNEE, ANKLE, CostExponent("cost_exponent", "p", 1.5, 4.0, 2.0, kind="objective"),
+            JcfPenalty("jcf_penalty", "alpha", 0.0, 50.0, 0.0, batched=False, kind="objective", max_high=3200.0),
+            PassiveForce("passive_force", "scale", 0.0, 3.0, 1.0, batched=False)]
+
+
+def test_a_grid_solved_as_one_batch_equals_its_points_solved_alone():
+    """Each effect's grid in one batch, then every point alone on the same trial (through its
+    memo), against every point on a fresh trial. Planted bugs caught: a grid point's scale shifted
+    in the batched path (``Strength.factors`` with its rows rolled by one); a memo key without the
+    values (a point alone would get the whole grid back)."""
+    from mcmc_coord.solve.frame import IRLS_TOL
+
+    trial = synthetic_trial(frames=8, per_leg=6, seed=4)
+    trial.joints = ("hip_l", "knee_l", "ankle_l")
+    trial.reaction_base = np.abs(trial.reaction_base[:, :1]).repeat(3, axis=1) + 500.0
+    trial.reaction_map = 20 * np.abs(trial.reaction_map[:, :1]).repeat(3, axis=1)
+    for eff in _effects_of_every_structure():
+        values = eff.grid(5)
+        ctx = TrialContext(trial)
+        grid = eff.simulate(ctx, values)
+        for g, v in enumerate(values):
+            alone_memo = eff.simulate(ctx, np.array([v]))
+            alone_fresh = eff.simulate(TrialContext(trial), np.array([v]))
+            # the same problem; round-off differs (BLAS tiles rows by batch), and the cost exponent's
+            # reweighting stops when the whole batch moves less than IRLS_TOL
+            tol = 1e3 * IRLS_TOL if eff.name == "cost_exponent" else 1e-10
+            for sim in (alone_memo, alone_fresh):
+                assert sim.activations.shape[0] == 1
+                np.testing.assert_allclose(grid.activations[g], sim.activations[0], rtol=0, atol=tol)
+                for k in grid.loads:
+                    np.testing.assert_allclose(grid.loads[k][g], sim.loads[k][0], rtol=tol)
+        assert eff.simulate(ctx, values) is grid or not eff.batched  # a repeat is looked up, not re-solved
+
+
+def _strip(res):
+    return {k: v for k, v in res.items() if k != "seconds"}
+
+
+def test_solves_run_ahead_in_workers_give_the_serial_result_exactly():
+    """Workers solve the grids, pairs and sparse fit ahead of the serial pass; every number must be
+    the serial one bit for bit. Planted bug caught: a worker's solves put into the memo of the wrong
+    trial (``Prefetch.wait`` merging into trial 0)."""
+    effects = _effects_of_every_structure()
+    serial = diagnose(_planted_targets(KNEE, 0.7), effects, pairs=2, bootstrap=20, sparse=True, workers=1)
+    ahead = diagnose(_planted_targets(KNEE, 0.7), effects, pairs=2, bootstrap=20, sparse=True, workers=2)
+    assert repr(_strip(serial)) == repr(_strip(ahead))
+    assert any(r.get("pair") for r in serial["ranking"]) and serial["sparse_strength"]["steps"]
+
+
+def test_bootstrap_of_all_effects_at_once_equals_each_effect_alone():
+    """Planted bugs caught: the stacked grids split at the wrong rows (an effect's minimum taken over
+    a neighbour's grid points); a one-point grid stacked with the others (numpy sums one row in
+    another order: 1 ulp)."""
+    from mcmc_coord.diagnosis.engine import _replicates, bootstrap_gaps_many
+
+    rng = np.random.default_rng(3)
+    errors = {name: [rng.random((G, F)) ** 2 for F in (30, 41)] for name, G in (("a", 5), ("b", 25), ("c", 1), ("d", 200))}
+    errors["b"][1][3, 7] = np.nan  # a missing frame
+    reps = _replicates([30, 41], 40, seed=1)
+    many = bootstrap_gaps_many(errors, reps)
+    for name, errs in errors.items():
+        alone = np.array([np.nanmin(np.mean([np.sqrt(np.nanmean(errs[t][:, idx], axis=1)) for t, idx in rep], axis=0))
+                          for rep in reps])
+        assert many[name].tobytes() == alone.tobytes()

@@ -324,8 +324,18 @@ def bootstrap_gaps(errors: list[np.ndarray], reps) -> np.ndarray:
 def bootstrap_gaps_many(errors: dict[str, list[np.ndarray]], reps) -> dict[str, np.ndarray]:
     """``bootstrap_gaps`` of every effect at once: per trial the grids of all effects stacked
     ((sum G, F), one row per grid point), so each replicate draws its frames once for all of them.
-    Row by row the same reductions as one effect alone (a row's mean over its frames does not see
-    the other rows), so the gaps are the same numbers."""
+    Row by row the same reductions as one effect alone, so the gaps are the same numbers; except
+    that numpy sums a single row in another order than rows of a block, so one-point grids are
+    done alone."""
+    alone = [n for n in errors if errors[n][0].shape[0] == 1]
+    out = {n: _bootstrap_block({n: errors[n]}, reps)[n] for n in alone}
+    out.update(_bootstrap_block({n: e for n, e in errors.items() if n not in alone}, reps))
+    return {n: out[n] for n in errors}
+
+
+def _bootstrap_block(errors: dict[str, list[np.ndarray]], reps) -> dict[str, np.ndarray]:
+    if not errors:
+        return {}
     names = list(errors)
     sizes = [errors[n][0].shape[0] for n in names]
     ends = np.cumsum(sizes)
