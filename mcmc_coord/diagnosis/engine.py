@@ -13,6 +13,15 @@ Ranges: strength 0.3-2, cost exponent 1.2-4.5 (the IRLS solver does not converge
 time (to 3200) while its fit sits at the top. A fitted value within half a grid step of a range
 end is flagged (``at_edge``: the true value may lie beyond it).
 
+Solving. Each effect's grid on a trial is one solve of its batch (one solve per value where the
+solver takes one value at a time: the contact-force penalty, passive force, tendons). Those solves,
+the pairs' grids and the sparse strength fit run ahead in worker processes (``prefetch``) and land
+in the trial's memo (``TrialContext.simulation``); a repeated solve (the Monte Carlo band's set,
+a fold's refit solved again for its held-out metrics) is looked up. Batches are never merged or
+split, because the solver's round-off depends on which rows share a batch: the result is the same
+bit for bit whatever the number of workers. The bootstrap refits read the solved grids' frame
+errors (no solve).
+
 Support (``support``, ``shrink_pct_ci``): a paired bootstrap over trials and, within each trial,
 over blocks of frames (block = a tenth of the scored frames, so neighbouring frames move
 together), ``BOOTSTRAP`` replicates with a fixed seed. In each replicate every effect is refitted
