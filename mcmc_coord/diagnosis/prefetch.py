@@ -8,13 +8,15 @@ the serial ones bit for bit because every batch is the batch the serial pass wou
 solver's round-off depends on which rows share a batch (BLAS tiles rows; converged rows are
 gathered out), so batches are never merged or split here, only run at the same time.
 
-Workers are forked (they inherit the prepared trials without pickling them); where the platform
-cannot fork, or with one worker, nothing runs ahead and the serial pass solves everything.
+Workers are forked (they inherit the prepared trials without pickling them), on Linux only (macOS's
+Accelerate BLAS is not fork-safe; Windows cannot fork); elsewhere, or with one worker, nothing runs
+ahead and the serial pass solves everything.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 
@@ -47,7 +49,7 @@ class Prefetch:
         self.targets = targets
         self.pending: dict[str, list[tuple[int, Future]]] = {}
         self.pool = None
-        if workers > 1 and "fork" in mp.get_all_start_methods():
+        if workers > 1 and sys.platform.startswith("linux"):  # fork is safe with numpy's BLAS there
             _TARGETS = targets
             self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
 
