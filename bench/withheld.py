@@ -7,11 +7,17 @@ one effect, then the blind diagnosis (``opensim-so`` preset, full effect library
 
 Cases (``opensim_io.withheld.CASES``): control; knee-crossing, hip-abductor, hip-extensor and
 plantarflexor weakness at 0.8, 0.65, 0.5 of the max isometric force; activation exponent 3.
+Two-effect cases (``PAIR_CASES``): two of those families at once at 0.6-0.8, and hip-abductor
+weakness with exponent 3.
 Scoring per case: ``family_right`` = the verdict is the planted effect, ``in_verdict_set`` = the
 planted effect is among the effects the verdict names (indistinguishable ones included),
-magnitude error = |fitted - planted| of the planted effect's fit. OpenSim outputs are cached in
-``cache/withheld/<model>/<case>`` (git-ignored); the JSON is rewritten after every case, so an
-interrupted run keeps what it finished.
+magnitude error = |fitted - planted| of the planted effect's fit. Two-effect cases (``pair`` rows):
+``pair_right`` = the verdict is the planted pair, ``both_named`` = both planted effects are among
+the effects the verdict names, magnitude errors of the planted pair's joint fit (when the search
+fitted it). OpenSim outputs are cached in ``cache/withheld/<model>/<case>`` (git-ignored); the JSON
+is rewritten after every case, so an interrupted run keeps what it finished. Rows are merged by
+(model, case) into an existing JSON: rows of cases not run are kept, re-run rows replace theirs
+and carry ``run`` (the ``--run`` label, by default the date and commit).
 """
 from __future__ import annotations
 
@@ -29,7 +35,8 @@ CONFIGS = ROOT / "configs"
 MODELS = {"GC5_ss1": "bicer2022_gc5_ss1.toml", "GC5_ss3": "bicer2022_gc5_ss3.toml",
           "PA02": "kainz2024_PA02.toml", "TD05": "kainz2024_TD05.toml",
           "moco": "rajagopal2016_moco.toml", "uhlrich": "uhlrich2022_sub1.toml"}
-TARGETS = {"family_right_pct": 90.0, "strength_magnitude_error": 0.1, "exponent_error": 0.5, "control_none_pct": 95.0}
+TARGETS = {"family_right_pct": 90.0, "strength_magnitude_error": 0.1, "exponent_error": 0.5, "control_none_pct": 95.0,
+           "pair_both_named_pct": 80.0}
 
 
 def run_case(case, cfg, trial, out_dir: Path, mc_samples: int, cache: Path, penalty: bool = True) -> dict:
@@ -45,6 +52,8 @@ def run_case(case, cfg, trial, out_dir: Path, mc_samples: int, cache: Path, pena
     effects = library(mc_samples, with_penalty=penalty, with_tendon=False, groups=common_groups([trial]))
     res = run_diagnosis([cfg], str(reaction), preset=None, mc_samples=mc_samples, cache=cache, log=lambda m: None,
                         sparse=False, effects=effects)
+    if case.also:
+        return _pair_row(case, res, t_gen)
     truth_row = next((r for r in res["ranking"] if r["effect"] == case.family and not r.get("pair")), None)
     fitted = next(iter(truth_row["params"].values())) if truth_row and case.value is not None else None
     return {"case": case.name, "truth": case.family, "truth_value": case.value, "verdict": res["verdict"],
@@ -59,9 +68,37 @@ def run_case(case, cfg, trial, out_dir: Path, mc_samples: int, cache: Path, pena
             "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
 
 
+def _pair_row(case, res: dict, t_gen: float) -> dict:
+    """Scores of a two-effect case: the verdict's pair, the named effects, the planted pair's fit."""
+    planted = case.planted
+    found = res.get("pair_search", {})
+    row = next((r for r in found.get("pairs", []) if set(r["effects"]) == set(planted)), None)
+    errors = None
+    if row is not None:
+        errors = {name: round(abs(row["params"][f"{name}.{p}"] - planted[name]), 4)
+                  for name in planted for p in ("scale", "p") if f"{name}.{p}" in row["params"]}
+    return {"case": case.name, "pair": True, "truth": " + ".join(planted), "truth_values": planted,
+            "verdict": res["verdict"], "verdict_effects": res["verdict_effects"],
+            "verdict_pairs": res.get("verdict_pairs", []), "identifiable": res["identifiable"],
+            "verdict_params": res["verdict_params"], "single_verdict": res.get("single_verdict", {}).get("verdict"),
+            "pair_right": set(res["verdict"].split(" + ")) == set(planted),
+            "both_named": set(planted) <= set(res["verdict_effects"]),
+            "planted_pair_searched": row is not None, "planted_pair_rank": None if row is None else
+            [r["effect"] for r in found["pairs"]].index(row["effect"]) + 1,
+            "magnitude_errors": errors, "magnitude_error": max(errors.values()) if errors else None,
+            "best_single": found.get("best_single"),
+            "gain_over_single_pct_of_gap": None if not found.get("pairs") else
+            round((found["best_single_gap"] - found["pairs"][0]["gap_after"]) / found["gap_before"] * 100, 1),
+            "top3": [[r["effect"], round(r["shrink_pct"], 1)] for r in found.get("pairs", [])[:3]],
+            "gap_before_bw": round(res["gap_before_per_trial"][0], 4),
+            "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
+
+
 def summarise(rows: list[dict]) -> dict:
     import numpy as np
 
+    pair_rows = [r for r in rows if r.get("pair")]
+    rows = [r for r in rows if not r.get("pair")]
     strength = [r for r in rows if r["truth"].startswith("strength:")]
     expo = [r for r in rows if r["truth"] == "cost_exponent"]
     ctrl = [r for r in rows if r["truth"] == "none"]
@@ -81,17 +118,22 @@ def summarise(rows: list[dict]) -> dict:
             "strength_magnitude_error_mean": round(float(np.mean(mags)), 4) if mags else None,
             "exponent_error_max": max((r["magnitude_error"] for r in expo if r["magnitude_error"] is not None), default=None),
             "confusion_matrix": matrix,
-            "seconds_per_case_mean": round(float(np.mean([r["seconds"]["opensim"] + r["seconds"]["diagnosis"] for r in rows])), 1) if rows else None}
+            "seconds_per_case_mean": round(float(np.mean([r["seconds"]["opensim"] + r["seconds"]["diagnosis"] for r in rows])), 1) if rows else None,
+            "pair_cases": len(pair_rows), "pair_right_pct": pct([r["pair_right"] for r in pair_rows]),
+            "pair_both_named_pct": pct([r["both_named"] for r in pair_rows]),
+            "pair_magnitude_error_max": max((r["magnitude_error"] for r in pair_rows if r["magnitude_error"] is not None), default=None)}
 
 
 def main(argv=None) -> int:
     from mcmc_coord.config import apply_preset, load_config
     from mcmc_coord.workflows.prepare import prepare
-    from mcmc_coord.opensim_io.withheld import CASES
+    from mcmc_coord.opensim_io.withheld import CASES, PAIR_CASES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default=",".join(MODELS))
-    ap.add_argument("--cases", default=",".join(c.name for c in CASES))
+    ap.add_argument("--cases", default=",".join(c.name for c in (*CASES, *PAIR_CASES)))
+    ap.add_argument("--generate-only", action="store_true", help="make the OpenSim outputs only (no diagnosis)")
+    ap.add_argument("--run", default=None, help="label of this run in the rows it writes (default: date and commit)")
     ap.add_argument("--mc-samples", type=int, default=50)
     ap.add_argument("--no-penalty", action="store_true",
                     help="leave the contact-force penalty (a QP per frame and value, the slowest effect) out")
@@ -99,31 +141,53 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "withheld.json")
     args = ap.parse_args(argv)
     wanted = args.cases.split(",")
+    run = args.run or _run_label()
     result = {"benchmark": "withheld", "targets": TARGETS, "penalty_in_library": not args.no_penalty, "generator": "OpenSim 4.6 AnalyzeTool StaticOptimization "
               "(IPOPT 1e-7, 1000 iterations, exponent 2 unless planted) + JointReaction, cleaned coordinates",
               "diagnosis": "opensim-so preset baseline, full library (moment-arm and anatomical strength groups, "
-              "passive force, cost exponent, contact-force penalty, coordination), one trial per case (in-sample)",
+              "passive force, cost exponent, contact-force penalty, coordination), one trial per case (in-sample); "
+              "pair search (diagnosis.pairs: forward selection, held out by blocks of frames, margin rule)",
               "passive_force_cases": "not generated: OpenSim's SO tool ignores passive fibre force", "models": {}}
-    if args.out.is_file():  # keep models finished by another invocation (e.g. a second process)
+    if args.out.is_file():  # merge: rows of other models and of cases not run now are kept
         old = json.loads(args.out.read_text())
         if old.get("benchmark") == "withheld" and "models" in old:
-            result["models"] = {k: v for k, v in old["models"].items() if k not in args.models.split(",")}
+            result["models"] = old["models"]
+            result["runs"] = old.get("runs", [])
+    result.setdefault("runs", []).append({"run": run, "models": args.models, "cases": args.cases,
+                                          "generate_only": args.generate_only})
     for label in args.models.split(","):
         cfg = apply_preset(load_config(CONFIGS / MODELS[label]), "opensim-so")
         trial, _ = prepare(cfg, cache=args.cache)
-        rows = []
-        for case in (c for c in CASES if c.name in wanted):
-            rows.append(run_case(case, cfg, trial, args.cache / "withheld" / label / case.name, args.mc_samples,
-                                 args.cache, penalty=not args.no_penalty))
-            r = rows[-1]
+        rows = {r["case"]: r for r in result["models"].get(label, {}).get("rows", [])}
+        for case in (c for c in (*CASES, *PAIR_CASES) if c.name in wanted):
+            out_dir = args.cache / "withheld" / label / case.name
+            if args.generate_only:
+                from mcmc_coord.opensim_io.withheld import generate
+                from mcmc_coord.workflows.prepare import prepare_spec, trial_files
+
+                print(label, case.name, generate(case, prepare_spec(cfg), trial_files(cfg), trial, out_dir), flush=True)
+                continue
+            r = run_case(case, cfg, trial, out_dir, args.mc_samples, args.cache, penalty=not args.no_penalty)
+            r["run"] = run
+            rows[case.name] = r
             print(f"{label:8s} {r['case']:28s} -> {r['verdict']:32s} set={r['verdict_effects']} "
                   f"err={r['magnitude_error']} ({r['seconds']})", flush=True)
-            result["models"][label] = {"config": MODELS[label], "rows": rows, "summary": summarise(rows)}
+            result["models"][label] = {"config": MODELS[label], "rows": list(rows.values()),
+                                       "summary": summarise(list(rows.values()))}
             all_rows = [x for m in result["models"].values() for x in m["rows"]]
             result["overall"] = summarise(all_rows)
             args.out.write_text(json.dumps(result, indent=1) + "\n")
+    if "overall" not in result:
+        return 0
     print(json.dumps(result["overall"], indent=1))
     return 0
+
+
+def _run_label() -> str:
+    import subprocess
+
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return f"{time.strftime('%Y-%m-%d', time.gmtime())} {commit or 'unknown'}"
 
 
 if __name__ == "__main__":

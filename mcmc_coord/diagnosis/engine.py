@@ -487,6 +487,17 @@ def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, 
            "best_pair": next((r for r in ranking if r.get("pair")), None) if best.get("pair") else None,
            "noise_floor_bw": NOISE_FLOOR_BW, "min_shrink_pct": MIN_SHRINK_PCT,
            "decision_rule": {"tie_bw": TIE_BW, "tie_support": TIE_SUPPORT, "bootstrap": bootstrap, "seed": seed}}
+    # --- pair hook (diagnosis.pairs): two effects at once by greedy forward selection, held-out; a
+    # pair that beats the best single effect by the stated margin replaces the single verdict
+    if pairs and len(used) > 1:
+        from .pairs import pair_verdict, search_pairs
+
+        out["pair_search"] = search_pairs(targets, used, errors, base_errors, seeds=pairs, log=log)
+        won = pair_verdict(out["pair_search"], noisy)
+        out["single_verdict"] = {k: out[k] for k in ("verdict", "verdict_effects", "identifiable", "verdict_text")}
+        if won:
+            out.update(won)
+    # --- end pair hook
     if sparse and targets[0].emg is None:
         out["sparse_strength"] = sparse_strength(targets, base)
         log(f"sparse strength: {out['sparse_strength']['muscles']} shrink {out['sparse_strength']['shrink_pct']:.1f} %")

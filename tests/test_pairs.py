@@ -1,0 +1,98 @@
+"""The pair search (diagnosis.pairs): two effects at once, found by greedy forward selection and
+scored held-out, with the complexity rule that a pair must beat the best single effect by a margin.
+
+Known answers on synthetic trials whose "measured" loads come from our own solver with two
+strength groups changed at once (mechanics only; the withheld benchmark uses OpenSim's tools).
+"""
+import numpy as np
+import pytest
+
+from mcmc_coord.diagnosis import pairs as pairs_mod
+from mcmc_coord.diagnosis.effects import Strength, TrialContext
+from mcmc_coord.diagnosis.engine import TrialTarget, diagnose
+from mcmc_coord.diagnosis.pairs import folds, simulate_joint
+
+from synthetic import synthetic_trial
+
+
+def _group(name):
+    return Strength(f"strength:{name}", "scale", 0.3, 2.0, 1.0, group=name)
+
+
+KNEE, ANKLE, HIP_EXT, HIP_FLEX = (_group(g) for g in ("knee_crossing", "ankle_crossing", "hip_extensors", "hip_flexors"))
+LIBRARY = [KNEE, ANKLE, HIP_EXT, HIP_FLEX]
+
+
+def _targets(planted, values, seeds=(1, 2, 3)):
+    out = []
+    for seed in seeds:
+        trial = synthetic_trial(frames=10, per_leg=6, seed=seed)
+        trial.joints = ("hip_l", "knee_l", "ankle_l")
+        trial.reaction_base = np.abs(trial.reaction_base[:, :1]).repeat(3, axis=1) + 500.0
+        trial.reaction_map = 20 * np.abs(trial.reaction_map[:, :1]).repeat(3, axis=1)  # loads of BW size
+        ctx = TrialContext(trial)
+        sim = simulate_joint(planted, ctx, np.array([values], float))
+        out.append(TrialTarget(ctx, loads={k: sim.loads[k][0] for k in ("hip", "knee", "ankle")},
+                               scored=np.ones(trial.n_frames, bool), pct_cycle=np.linspace(0, 60, trial.n_frames),
+                               pct_stance=np.linspace(0, 100, trial.n_frames)))
+    return out
+
+
+def test_joint_simulation_multiplies_strength_factors_of_shared_muscles():
+    """Planted bug caught: the second group's factors replacing the first's on shared muscles."""
+    t = _targets((KNEE,), [1.0], seeds=(1,))[0]
+    both = simulate_joint((KNEE, HIP_EXT), t.ctx, np.array([[0.7, 0.6]]))
+    tr = t.ctx.trial
+    strength = KNEE.factors(tr, np.array([0.7])) * HIP_EXT.factors(tr, np.array([0.6]))
+    assert np.any(np.isclose(strength, 0.42))  # the synthetic groups share a muscle
+    from mcmc_coord.diagnosis.effects import simulate_weights
+
+    ref = simulate_weights(tr, np.ones((1, tr.n_muscles)), None, strength=strength)
+    for k in ref.loads:
+        np.testing.assert_allclose(both.loads[k], ref.loads[k], rtol=1e-12)
+
+
+def test_folds_leave_one_trial_or_one_block_of_frames_out():
+    three = folds(_targets((KNEE,), [1.0]))
+    assert [[i for i, _ in held] for _, held in three] == [[0], [1], [2]]
+    assert all(h not in [i for i, _ in cal] for h, (cal, _) in enumerate(three))
+    one = folds(_targets((KNEE,), [1.0], seeds=(1,)))
+    held = np.concatenate([idx for _, part in one for _, idx in part])
+    assert sorted(held.tolist()) == list(range(10))  # every frame held out exactly once
+    assert all(np.intersect1d(cal[0][1], h[0][1]).size == 0 for cal, h in one)
+
+
+def test_a_planted_pair_is_found_and_recovered_within_0p05():
+    """Known answer: knee-crossing 0.7 and ankle-crossing 0.75 at once, three trials, leave one out.
+    Planted bugs caught: a forward selection that stops after one effect (the verdict would be the
+    single knee group), the margin rule inverted."""
+    res = diagnose(_targets((KNEE, ANKLE), [0.7, 0.75]), LIBRARY, pairs=2, bootstrap=20)
+    assert res["single_verdict"]["verdict"] != res["verdict"]
+    assert res["verdict"] == "strength:knee_crossing + strength:ankle_crossing"
+    assert res["verdict_effects"] == ["strength:knee_crossing", "strength:ankle_crossing"] and res["identifiable"]
+    p = res["verdict_params"]
+    assert abs(p["strength:knee_crossing.scale"] - 0.7) < 0.05 and abs(p["strength:ankle_crossing.scale"] - 0.75) < 0.05
+    found = res["pair_search"]
+    assert found["best_single_gap"] - found["pairs"][0]["gap_after"] >= pairs_mod.MARGIN_PCT / 100 * found["gap_before"]
+    assert "two effects together" in res["verdict_text"]
+
+
+def test_a_single_effect_keeps_its_single_verdict():
+    """Complexity rule: with one planted effect the best pair (the planted group plus anything) fits
+    at least as well in-sample but must not beat the single by the margin held out.
+    Planted bug caught: the margin rule inverted (or dropped): the pair would win."""
+    res = diagnose(_targets((KNEE,), [0.7]), LIBRARY, pairs=2, bootstrap=20)
+    assert res["verdict"] == "strength:knee_crossing" and res["verdict_effects"] == ["strength:knee_crossing"]
+    found = res["pair_search"]
+    assert found["pairs"] and found["pairs"][0]["shrink_pct"] > 90  # a pair explains it too, but adds nothing
+    assert res["verdict_params"] == pytest.approx({"scale": 0.7}, abs=0.02)
+
+
+def test_pairs_the_data_cannot_separate_are_named_together():
+    """The same muscles under a second name in the library: both pairs fit equally, the verdict says
+    so. Planted bug caught: ties dropped (an identifiable verdict that picks one name by order)."""
+    alias = Strength("strength:alias_of_ankle", "scale", 0.3, 2.0, 1.0, group="ankle_crossing")
+    res = diagnose(_targets((KNEE, ANKLE), [0.7, 0.75]), [*LIBRARY, alias], pairs=2, bootstrap=20)
+    assert res["identifiable"] is False and len(res["verdict_pairs"]) == 2
+    assert set(res["verdict_effects"]) == {"strength:knee_crossing", "strength:ankle_crossing", "strength:alias_of_ankle"}
+    assert "cannot separate" in res["verdict_text"]
