@@ -65,7 +65,18 @@ def run_case(case, cfg, trial, out_dir: Path, mc_samples: int, cache: Path, pena
             "truth_at_edge": truth_row["at_edge"] if truth_row else None,
             "top3": [[r["effect"], round(r["shrink_pct"], 1), round(r.get("support", 0) or 0, 2)] for r in res["ranking"][:3]],
             "gap_before_bw": round(res["gap_before_per_trial"][0], 4),
-            "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
+            "best_pair": _best_pair(res), "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
+
+
+def _best_pair(res: dict) -> list | None:
+    """The pair search's best pair and its held-out gain over the best single (% of the gap before):
+    the margin rule's distance from a wrong pair verdict on a single-effect case."""
+    found = res.get("pair_search", {})
+    if not found.get("pairs"):
+        return None
+    top = found["pairs"][0]
+    return [top["effect"], round((found["best_single_gap"] - top["gap_after"]) / found["gap_before"] * 100, 1)
+            if found["gap_before"] > 0 else None]
 
 
 def _pair_row(case, res: dict, t_gen: float) -> dict:
@@ -87,8 +98,7 @@ def _pair_row(case, res: dict, t_gen: float) -> dict:
             [r["effect"] for r in found["pairs"]].index(row["effect"]) + 1,
             "magnitude_errors": errors, "magnitude_error": max(errors.values()) if errors else None,
             "best_single": found.get("best_single"),
-            "gain_over_single_pct_of_gap": None if not found.get("pairs") else
-            round((found["best_single_gap"] - found["pairs"][0]["gap_after"]) / found["gap_before"] * 100, 1),
+            "best_pair": _best_pair(res),
             "top3": [[r["effect"], round(r["shrink_pct"], 1)] for r in found.get("pairs", [])[:3]],
             "gap_before_bw": round(res["gap_before_per_trial"][0], 4),
             "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
@@ -134,12 +144,16 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=",".join(c.name for c in (*CASES, *PAIR_CASES)))
     ap.add_argument("--generate-only", action="store_true", help="make the OpenSim outputs only (no diagnosis)")
     ap.add_argument("--run", default=None, help="label of this run in the rows it writes (default: date and commit)")
+    ap.add_argument("--merge", default="", help="comma-separated result files (of parallel runs) whose rows are merged "
+                    "into --out, then exit")
     ap.add_argument("--mc-samples", type=int, default=50)
     ap.add_argument("--no-penalty", action="store_true",
                     help="leave the contact-force penalty (a QP per frame and value, the slowest effect) out")
     ap.add_argument("--cache", type=Path, default=ROOT / "cache")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "withheld.json")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge([Path(p) for p in args.merge.split(",")], args.out)
     wanted = args.cases.split(",")
     run = args.run or _run_label()
     result = {"benchmark": "withheld", "targets": TARGETS, "penalty_in_library": not args.no_penalty, "generator": "OpenSim 4.6 AnalyzeTool StaticOptimization "
@@ -179,6 +193,23 @@ def main(argv=None) -> int:
             args.out.write_text(json.dumps(result, indent=1) + "\n")
     if "overall" not in result:
         return 0
+    print(json.dumps(result["overall"], indent=1))
+    return 0
+
+
+def merge(files: list[Path], out: Path) -> int:
+    """Rows of ``files`` merged by (model, case) into ``out`` (later files win), summaries recomputed."""
+    result = json.loads(out.read_text())
+    for f in files:
+        part = json.loads(f.read_text())
+        for label, model in part["models"].items():
+            rows = {r["case"]: r for r in result["models"].get(label, {}).get("rows", [])}
+            rows.update({r["case"]: r for r in model["rows"] if "run" in r})  # only rows run by that invocation
+            result["models"][label] = {"config": model["config"], "rows": list(rows.values()),
+                                       "summary": summarise(list(rows.values()))}
+        result.setdefault("runs", []).extend(r for r in part.get("runs", []) if r not in result["runs"])
+    result["overall"] = summarise([x for m in result["models"].values() for x in m["rows"]])
+    out.write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result["overall"], indent=1))
     return 0
 

@@ -324,7 +324,7 @@ def _withheld_table(w: dict) -> str:
     rows = []
     for name, m in w["models"].items():
         s = m["summary"]
-        effects = [r for r in m["rows"] if r["truth"] != "none"]
+        effects = [r for r in m["rows"] if r["truth"] != "none" and not r.get("pair")]
         right = sum(r["family_right"] for r in effects)
         controls = [r["verdict"] for r in m["rows"] if r["truth"] == "none"]
         secs = [r["seconds"] for r in m["rows"]]
@@ -336,7 +336,7 @@ def _withheld_table(w: dict) -> str:
                      f"{min(osim):g}-{max(osim):g}" if osim else "cached",
                      f"{min(diag):g}-{max(diag):g}" if diag else ""])
     o = w["overall"]
-    effects = [r for m in w["models"].values() for r in m["rows"] if r["truth"] != "none"]
+    effects = [r for m in w["models"].values() for r in m["rows"] if r["truth"] != "none" and not r.get("pair")]
     right = sum(r["family_right"] for r in effects)
     in_set = sum(r["in_verdict_set"] for r in effects)
     controls = [r for m in w["models"].values() for r in m["rows"] if r["truth"] == "none"]
@@ -351,12 +351,31 @@ def _withheld_table(w: dict) -> str:
                f"{t['strength_magnitude_error']}), the exponent within {o['exponent_error_max']} (target "
                f"{t['exponent_error']}); {at_edge} fits of the planted effect sit at a range edge.")
     misses = [(name, r) for name, m in w["models"].items() for r in m["rows"]
-              if r["truth"] != "none" and not r["family_right"]]
+              if r["truth"] != "none" and not r.get("pair") and not r["family_right"]]
     miss = "".join(f"\n\nMissed: {name} `{r['case']}`, verdict `{r['verdict']}` (verdict set: "
                    + ", ".join(f"`{e}`" for e in r["verdict_effects"]) + ")." for name, r in misses)
-    return (summary + miss + "\n\n"
+    return (summary + miss + _withheld_pairs(w) + "\n\n"
             + _table(["model", "configuration", "family right", "control", "strength error max",
                       "exponent error max", "OpenSim s / case", "diagnosis s / case"], rows) + "\n")
+
+
+def _withheld_pairs(w: dict) -> str:
+    """The two-effect cases (``pair`` rows), when the benchmark has them."""
+    pairs = [(name, r) for name, m in w["models"].items() for r in m["rows"] if r.get("pair")]
+    if not pairs:
+        return ""
+    o, t = w["overall"], w["targets"]
+    named = sum(r["both_named"] for _, r in pairs)
+    exact = sum(r["pair_right"] for _, r in pairs)
+    models = len({name for name, _ in pairs})
+    head = (f"\n\nTwo effects at once ({len(pairs)} cases on {models} models, `diagnosis.pairs`): both planted "
+            f"effects named in **{named} of {len(pairs)}** ({o['pair_both_named_pct']} %; target "
+            f"{t.get('pair_both_named_pct', 80.0)} %), the verdict is exactly the planted pair in {exact}; "
+            f"magnitudes of the planted pair's fit within {o['pair_magnitude_error_max']}.\n\n")
+    rows = [[name, f"`{r['case']}`", f"`{r['verdict']}`", "yes" if r["both_named"] else "no",
+             r["magnitude_error"], (r.get("best_pair") or [None, None])[1]] for name, r in pairs]
+    return head + _table(["model", "case", "verdict", "both named", "magnitude error max",
+                          "gain over best single (% of gap)"], rows)
 
 
 def validation_withheld() -> str:

@@ -490,9 +490,9 @@ def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, 
     # --- pair hook (diagnosis.pairs): two effects at once by greedy forward selection, held-out; a
     # pair that beats the best single effect by the stated margin replaces the single verdict
     if pairs and len(used) > 1:
-        from .pairs import pair_verdict, search_pairs
+        from .pairs import SEEDS, pair_verdict, search_pairs
 
-        out["pair_search"] = search_pairs(targets, used, errors, base_errors, seeds=pairs, log=log)
+        out["pair_search"] = search_pairs(targets, used, errors, base_errors, seeds=min(pairs, SEEDS), log=log)
         won = pair_verdict(out["pair_search"], noisy)
         out["single_verdict"] = {k: out[k] for k in ("verdict", "verdict_effects", "identifiable", "verdict_text")}
         if won:

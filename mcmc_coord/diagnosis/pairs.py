@@ -42,6 +42,7 @@ the engine's ``TIE_BW`` of the winner's is reported with it: the data cannot sep
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,12 +52,12 @@ from .effects import CostExponent, Effect, JcfPenalty, PassiveForce, Simulation,
 from .engine import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
-SEEDS = 3
-SWAPS = 2
+SEEDS = 2
+SWAPS = 1
 COARSE = 5
 ZOOM = 5
-REFINE = 3
-MIN_STEP = 0.01
+REFINE = 2
+MIN_STEP = 0.02
 FRAME_FOLDS = 5
 PAIRABLE = (Strength, PassiveForce, CostExponent, JcfPenalty)
 
@@ -200,6 +201,7 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
     """The forward selection of the module docstring. ``single_errors``: per effect name the engine's
     per-trial (G, F_scored) frame errors over its grid; ``base_errors``: the same for the plain model."""
     log = log or (lambda msg: None)
+    t0 = time.perf_counter()
     fl = folds(targets)
     base_folds = np.array([float(part_gap(base_errors, held)[0]) for _, held in fl])
     singles = {name: held_out(errs, fl)[1] for name, errs in single_errors.items()}
@@ -244,7 +246,7 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             "best_single_folds": singles[best_single].tolist(),
             "best_single_params": single_fits[best_single].params() if best_single in single_fits else None,
             "searched": len(fits), "pairable": len(pool), "library": len(effects),
-            "pairs": [_row(f, fl, base_folds) for f in ranked[:10]]}
+            "pairs": [_row(f, fl, base_folds) for f in ranked[:10]], "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def _row(f: Fit, fl, base_folds: np.ndarray) -> dict:
