@@ -208,6 +208,8 @@ def merge(files: list[Path], out: Path) -> int:
             result["models"][label] = {"config": model["config"], "rows": list(rows.values()),
                                        "summary": summarise(list(rows.values()))}
         result.setdefault("runs", []).extend(r for r in part.get("runs", []) if r not in result["runs"])
+    result["rows_without_run"] = ("made by an earlier invocation before runs were labelled (before the pair "
+                                  "search); not re-run")
     result["overall"] = summarise([x for m in result["models"].values() for x in m["rows"]])
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result["overall"], indent=1))

@@ -9,7 +9,7 @@ import pytest
 
 from mcmc_coord.diagnosis import pairs as pairs_mod
 from mcmc_coord.diagnosis.effects import Strength, TrialContext
-from mcmc_coord.diagnosis.engine import TrialTarget, diagnose
+from mcmc_coord.diagnosis.engine import MIN_SHRINK_PCT, TrialTarget, diagnose
 from mcmc_coord.diagnosis.pairs import folds, simulate_joint
 
 from synthetic import synthetic_trial
@@ -84,7 +84,9 @@ def test_a_single_effect_keeps_its_single_verdict():
     res = diagnose(_targets((KNEE,), [0.7]), LIBRARY, pairs=2, bootstrap=20)
     assert res["verdict"] == "strength:knee_crossing" and res["verdict_effects"] == ["strength:knee_crossing"]
     found = res["pair_search"]
-    assert found["pairs"] and found["pairs"][0]["shrink_pct"] > 90  # a pair explains it too, but adds nothing
+    # the best pair is credible on its own (so only the margin keeps it out), but adds too little
+    assert found["pairs"] and found["pairs"][0]["shrink_pct"] >= MIN_SHRINK_PCT and found["pairs"][0]["shrinks_in_every_fold"]
+    assert found["best_single_gap"] - found["pairs"][0]["gap_after"] < pairs_mod.MARGIN_PCT / 100 * found["gap_before"]
     assert res["verdict_params"] == pytest.approx({"scale": 0.7}, abs=0.02)
 
 
