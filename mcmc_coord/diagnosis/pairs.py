@@ -11,8 +11,9 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
 3. *Swap step.* With one member of the best pair kept, the other is replaced by every pairable
    effect (the best single need not be in the planted pair: a group overlapping both planted groups
    can beat each alone); repeated while the best pair changes, at most ``SWAPS`` times.
-4. *Zoom.* The ``REFINE`` best pairs are refitted on 5 x 5 grids around their best point, the step
-   halved each round until it is below ``MIN_STEP`` of the range.
+4. *Zoom.* Successive halving over ``SHORTLIST``: the 8 best pairs are refitted once on a 5 x 5
+   grid around their best point (step halved), the 4 best of them once more, and the ``REFINE``
+   best until the step is below ``MIN_STEP`` of the range.
 
 Held-out scoring. With several trials: leave one trial out. With one trial: leave one of
 ``FRAME_FOLDS`` contiguous blocks of its scored frames out. In each fold the grid point with the
@@ -57,6 +58,7 @@ SWAPS = 1
 COARSE = 5
 ZOOM = 5
 REFINE = 2
+SHORTLIST = (8, 4, REFINE)  # pairs zoomed one round, then the best of them again, then the best to the end
 MIN_STEP = 0.02
 FRAME_FOLDS = 5
 PAIRABLE = (Strength, PassiveForce, CostExponent, JcfPenalty)
@@ -137,6 +139,7 @@ class Fit:
     fold_gaps: np.ndarray | None = None
     picks: list[int] | None = None
     zoomed: bool = False
+    steps: list[float] | None = None  # the grid's current step per parameter (None: the coarse grid's)
 
     @property
     def name(self) -> str:
@@ -169,20 +172,22 @@ def fit_pair(a: Effect, b: Effect, targets: list[TrialTarget], fl) -> Fit:
     return Fit((a, b), grid, _simulate((a, b), targets, grid)).score(fl)
 
 
-def zoom(fit: Fit, targets: list[TrialTarget], fl) -> Fit:
-    """Refit around the best point, halving the grid's step each round until it is below MIN_STEP
-    of the range; the new points join the grid (the held-out fits choose from all of them). Singles
-    are zoomed too, so that a pair is never compared with a coarser single."""
+def zoom(fit: Fit, targets: list[TrialTarget], fl, rounds: int = 99) -> Fit:
+    """Refit around the best point, halving the grid's step each round (at most ``rounds``) until it
+    is below MIN_STEP of the range; the new points join the grid (the held-out fits choose from all
+    of them). Singles are zoomed too, so that a pair is never compared with a coarser single."""
     ranges = [(e.low, e.high) for e in fit.effects]
-    steps = [float(np.min(np.diff(np.unique(fit.grid[:, k])))) for k in range(len(ranges))]
-    while any(s / (hi - lo) >= MIN_STEP for s, (lo, hi) in zip(steps, ranges) if hi > lo):
+    if fit.steps is None:
+        fit.steps = [float(np.min(np.diff(np.unique(fit.grid[:, k])))) for k in range(len(ranges))]
+    while rounds > 0 and any(s / (hi - lo) >= MIN_STEP for s, (lo, hi) in zip(fit.steps, ranges) if hi > lo):
         centre = fit.grid[fit.best_point()]
-        axes = [np.unique(np.clip(np.linspace(c - s, c + s, ZOOM), lo, hi)) for c, s, (lo, hi) in zip(centre, steps, ranges)]
+        axes = [np.unique(np.clip(np.linspace(c - s, c + s, ZOOM), lo, hi)) for c, s, (lo, hi) in zip(centre, fit.steps, ranges)]
         grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(axes), -1).T
         errs = _simulate(fit.effects, targets, grid)
         fit.grid = np.concatenate([fit.grid, grid])
         fit.errors = [np.concatenate([old, new]) for old, new in zip(fit.errors, errs)]
-        steps = [2 * s / (ZOOM - 1) for s in steps]
+        fit.steps = [2 * s / (ZOOM - 1) for s in fit.steps]
+        rounds -= 1
     fit.zoomed = True
     return fit.score(fl)
 
@@ -235,8 +240,10 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
         if new is best:
             break
         best = new
-    for f in sorted(fits.values(), key=lambda f: f.gap)[:REFINE]:
-        zoom(f, targets, fl)
+    # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs there
+    for width in SHORTLIST:
+        for f in sorted(fits.values(), key=lambda f: f.gap)[:width]:
+            zoom(f, targets, fl, rounds=1 if width > REFINE else 99)
     ranked = sorted(fits.values(), key=lambda f: f.gap)
     log(f"pair search: {len(fits)} pairs of {len(pool)} pairable effects, best {ranked[0].name} "
         f"gap {ranked[0].gap:.4f} BW (best single {best_single} {singles[best_single].mean():.4f})")
