@@ -209,7 +209,12 @@ def test_a_grid_solved_as_one_batch_equals_its_points_solved_alone():
 
 
 def _strip(res):
-    return {k: v for k, v in res.items() if k != "seconds"}
+    """The result without its wall times (at any depth: the pair search keeps its own)."""
+    if isinstance(res, dict):
+        return {k: _strip(v) for k, v in res.items() if k != "seconds"}
+    if isinstance(res, list):
+        return [_strip(v) for v in res]
+    return res
 
 
 def test_solves_run_ahead_in_workers_give_the_serial_result_exactly():
