@@ -171,14 +171,16 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
         "frame": pa.array(np.tile(np.arange(F, dtype=np.int16), S)),
         "time": pa.array(np.tile(trial.time, S)),
     }
-    a, fm = flat(acts), flat(forces)
+    # speed (issue 24): the per-muscle columns from one transposed copy (contiguous rows), not
+    # from strided column views that pa.array gathers one by one; the same float32 values
+    a, fm = (np.ascontiguousarray(flat(x).T) for x in (acts, forces))
     for m, name in enumerate(trial.muscles):
-        cols[f"act_{name}"] = pa.array(a[:, m])
+        cols[f"act_{name}"] = pa.array(a[m])
     for m, name in enumerate(trial.muscles):
-        cols[f"force_{name}"] = pa.array(fm[:, m])
-    res = flat(sol.reserve_actuation)
+        cols[f"force_{name}"] = pa.array(fm[m])
+    res = np.ascontiguousarray(flat(sol.reserve_actuation).T)
     for c, name in enumerate(trial.coordinates):
-        cols[f"reserve_{name}"] = pa.array(res[:, c])
+        cols[f"reserve_{name}"] = pa.array(res[c])
     jf, jr = flat(loads.forces), flat(loads.resultant)
     for j, name in enumerate(loads.joints):
         for k, axis in enumerate("xyz"):

@@ -106,16 +106,39 @@ class Structure:
     pattern: Pattern
     vals: np.ndarray
     products: np.ndarray
+    kernel_args: tuple = ()  # the first arguments of ``_rows``, gathered once (not per call)
 
     @classmethod
     def of(cls, MA: np.ndarray) -> Structure:
+        """The structure of ``MA``, from ``_STRUCTURES`` when this process has seen these exact
+        values (keyed by their bytes, so a changed moment arm is a new entry): a window solves the
+        same (frame, block) matrices on every call, and deriving one costs about as much as a
+        10-sample frame's Newton iterations."""
+        MA = np.ascontiguousarray(MA, dtype=np.float64)
+        key = (MA.shape, MA.tobytes())
+        found = _STRUCTURES.get(key)
+        if found is None:
+            if len(_STRUCTURES) >= _STRUCTURES_MAX:
+                _STRUCTURES.clear()
+            found = _STRUCTURES[key] = cls._derive(MA)
+        return found
+
+    @classmethod
+    def _derive(cls, MA: np.ndarray) -> Structure:
         pat = Pattern.of(MA != 0.0)
         vals = np.where(pat.valid, np.take_along_axis(MA[:, pat.order], pat.cols.astype(np.intp), axis=1), 0.0)
         products = np.take_along_axis(vals, pat.first, axis=1) * np.take_along_axis(vals, pat.second, axis=1)
-        return cls(pat, vals, products)
+        return cls(pat, vals, products, (pat.cols, vals, pat.count, pat.pairs, products, pat.pair_count,
+                                         pat.factor_cols, pat.factor_count))
 
     def __getattr__(self, name):  # the pattern's fields
         return getattr(self.pattern, name)
+
+
+#: structures seen in this process, by their matrix's shape and bytes (a trial window's frames x
+#: blocks: 41 x 2 for the Uhlrich window; about 20 kB each); cleared when full
+_STRUCTURES: dict[tuple, Structure] = {}
+_STRUCTURES_MAX = 2048
 
 
 def coupling(nonzero: np.ndarray) -> np.ndarray:
@@ -163,9 +186,8 @@ def dual_newton_shared(MA, cap, b, ha, hr, s, lb, ub, qa, lam, tol: float, max_i
     lam_o = np.ascontiguousarray(lam[:, o])
     a, r_o, t = np.empty((B, n)), np.empty((B, m)), np.empty((B, n))
     residual, iterations = np.full(B, np.inf), np.zeros(B, dtype=np.int32)
-    _rows(st.cols, st.vals, st.count, st.pairs, st.products, st.pair_count, st.factor_cols, st.factor_count, cap,
-          np.ascontiguousarray(b[:, o]), ha, np.ascontiguousarray(hr[:, o]), np.ascontiguousarray(s[:, o]), lb, ub,
-          qa, lam_o, float(tol), int(max_iter), a, r_o, t, residual, iterations)
+    _rows(*st.kernel_args, cap, np.ascontiguousarray(b[:, o]), ha, np.ascontiguousarray(hr[:, o]),
+          np.ascontiguousarray(s[:, o]), lb, ub, qa, lam_o, float(tol), int(max_iter), a, r_o, t, residual, iterations)
     lam[:, o] = lam_o
     r = np.empty((B, m))
     r[:, o] = r_o

@@ -214,8 +214,12 @@ def _compiled_block(MA, cap, b, ha, hr, s, lb, ub, lam0, tol, max_iter, qa) -> B
     B, n = cap.shape
     m = MA.shape[1]
 
-    def rows(x, width):
-        return np.ascontiguousarray(np.broadcast_to(x, (B, width)), dtype=np.float64)
+    def rows(x, width):  # the values of np.broadcast_to(x, (B, width)), contiguous, without its call cost
+        if isinstance(x, np.ndarray) and x.shape == (B, width) and x.dtype == np.float64 and x.flags.c_contiguous:
+            return x
+        out = np.empty((B, width))
+        out[...] = x
+        return out
 
     lam = np.zeros((B, m)) if lam0 is None else np.array(lam0, dtype=np.float64, order="C", copy=True)
     a, r, residual, iterations, t, stationarity = compiled.dual_newton_shared(

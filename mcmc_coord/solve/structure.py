@@ -46,6 +46,25 @@ def coordinate_blocks(moment_arms: np.ndarray) -> list[Block]:
     return sorted(blocks, key=lambda b: int(b.coordinates[0]))
 
 
+def trial_blocks(moment_arms: np.ndarray) -> tuple[tuple[Block, ...], np.ndarray]:
+    """``(coordinate_blocks, idle_muscles)`` of a trial's moment arms (F, M, C), derived once per
+    process for each distinct array (keyed by its shape and bytes, so a changed arm is a new
+    entry; hashing them costs a tenth of a millisecond): every solve of a trial window needs
+    them, and deriving them costs a few milliseconds of Python, a tenth of a 10-sample solve.
+    Treat the result as read-only."""
+    arms = np.asarray(moment_arms)
+    key = (arms.shape, arms.dtype.str, arms.tobytes())
+    found = _TRIAL_BLOCKS.get(key)
+    if found is None:
+        if len(_TRIAL_BLOCKS) >= 16:  # a worker solves one or a few trials
+            _TRIAL_BLOCKS.clear()
+        found = _TRIAL_BLOCKS[key] = (tuple(coordinate_blocks(arms)), idle_muscles(arms))
+    return found
+
+
+_TRIAL_BLOCKS: dict[tuple, tuple[tuple[Block, ...], np.ndarray]] = {}
+
+
 def merged_blocks(blocks: list[Block], coupled: np.ndarray) -> list[Block]:
     """``blocks`` with every block that holds one of the ``coupled`` muscles merged into one. A
     term over muscles of several blocks (a joint's contact force) couples their activations: the

@@ -141,6 +141,8 @@ class Merged:
 def merge_block(MA_ext: np.ndarray, cap: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray,
                 pairs_global: list[tuple[int, int, float]], ms: np.ndarray) -> Merged:
     """Merge the pair columns of one block (muscles ``ms``); pairs must lie inside one block."""
+    if not pairs_global:  # the common case, every frame of every solve: nothing to merge
+        return Merged(np.arange(ms.size), [], None, MA_ext, cap, h, lb, ub)
     local = {int(m): k for k, m in enumerate(ms)}
     pairs = []
     for i, j, rho in pairs_global:

@@ -16,7 +16,7 @@ from ..trial import PreparedTrial
 from .frame import Frame, FrameResult, newton_frame, newton_frame_exponent, qp_frame
 from .kkt import moment_residual
 from .newton import default_kernel
-from .structure import coordinate_blocks, frame_capacity, idle_muscles, merged_blocks, reported_tendon_force
+from .structure import frame_capacity, merged_blocks, reported_tendon_force, trial_blocks
 from .terms import ContactTerm, FrameContact, Ties
 from .variants import LengthVariants
 
@@ -148,8 +148,7 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
     tendons carry state: frame k's capacities are equilibrated at frame k-1's activations."""
     S, M = problem.weights.shape
     F, C = trial.n_frames, len(trial.coordinates)
-    blocks = coordinate_blocks(trial.moment_arms)
-    idle = idle_muscles(trial.moment_arms)
+    blocks, idle = trial_blocks(trial.moment_arms)
     maps = None if problem.contact is None else problem.contact.maps(trial)
     if maps is not None:  # the joint's force couples the muscles it depends on, whatever block they are in
         blocks = merged_blocks(blocks, np.nonzero(np.any(maps[0] != 0.0, axis=(0, 1)))[0])
