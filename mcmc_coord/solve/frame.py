@@ -30,7 +30,9 @@ class Frame:
     trial at this frame. cap, passive (S, M): muscle capacity and passive force (equilibrated at
     the previous activation); ha (S, M) = 2 w and hr (C,) = 2 w_r: the Hessian; q (S, M): linear
     cost; lb, ub (S, M): activation bounds. pairs: the pair constraints active at this frame
-    (``None``: the problem has no ``Ties``); contact: the contact term at this frame, or ``None``.
+    (``None``: the problem has no ``Ties``); contact: the contact term at this frame, or ``None``;
+    block_arms: each block's moment arms ``moment_arms[np.ix_(muscles, coordinates)]``, when the
+    caller has them (``None``: gathered here).
     """
 
     index: int
@@ -47,6 +49,7 @@ class Frame:
     ub: np.ndarray
     pairs: list[tuple[int, int, float]] | None = None
     contact: FrameContact | None = None
+    block_arms: tuple[np.ndarray, ...] | None = None  # per block: moment_arms[ms][:, cs], formed once per solve
 
     @property
     def extended(self) -> bool:
@@ -95,7 +98,7 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
     linear contact term's linearisation, solve, write ``a``, ``r`` and the block's checks."""
     cs, ms = blk.coordinates, blk.muscles
     cap, contact = frame.cap, frame.contact
-    MA = frame.moment_arms[np.ix_(ms, cs)]
+    MA = frame.moment_arms[np.ix_(ms, cs)] if frame.block_arms is None else frame.block_arms[k]
     b = frame.id_moments[cs][None, :] - frame.passive[:, ms] @ MA
     hr_b, s_b, MA_ext = frame.hr[cs], frame.s[cs], MA
     use = contact is not None and contact.alpha > 0 and np.abs(contact.geff[:, ms]).max() > 0

@@ -153,11 +153,12 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
     if maps is not None:  # the joint's force couples the muscles it depends on, whatever block they are in
         blocks = merged_blocks(blocks, np.nonzero(np.any(maps[0] != 0.0, axis=(0, 1)))[0])
     blocks = tuple(blocks)
+    fixed = _FixedParts.of(trial, problem, blocks)
     out = _Window.empty(S, F, M, C, problem.report == "reference")
     a_prev = np.full((S, M), trial.initial_activation)
     warm: dict = {}
     for f in range(F):
-        frame = _frame(trial, f, problem, a_prev, blocks, maps)
+        frame = _frame(trial, f, problem, a_prev, blocks, maps, fixed)
         a = np.zeros((S, M)) if f == 0 or problem.exponent is None else out.activations[:, f - 1].copy()
         a[:, idle] = np.clip(-frame.q[:, idle] / frame.ha[:, idle], frame.lb[:, idle], frame.ub[:, idle])
         r = np.empty((S, C))
@@ -174,9 +175,32 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
                       out.reported_activations, out.reported_forces, info)
 
 
-def _frame(trial: PreparedTrial, f: int, problem: WindowProblem, a_prev: np.ndarray, blocks, maps) -> Frame:
+@dataclass(frozen=True)
+class _FixedParts:
+    """What every frame of one solve reads that does not change from frame to frame, formed once
+    per solve instead of once per frame (the per-call cost a small batch pays): the Hessian
+    ``2 w``, ``2 w_r``, the (S, F, M) views of the linear cost and bounds, and each block's moment
+    arms (F, n, c). The same values, so the same bits, as forming them frame by frame."""
+
+    ha: np.ndarray
+    hr: np.ndarray
+    linear: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    block_arms: tuple[np.ndarray, ...]
+
+    @classmethod
+    def of(cls, trial: PreparedTrial, problem: WindowProblem, blocks) -> _FixedParts:
+        S, M = problem.weights.shape
+        F = trial.n_frames
+        arms = tuple(np.ascontiguousarray(trial.moment_arms[:, b.muscles][:, :, b.coordinates]) for b in blocks)
+        return cls(2.0 * problem.weights, 2.0 * problem.reserve_weights,
+                   *(np.broadcast_to(x, (S, F, M)) for x in (problem.linear, problem.lb, problem.ub)), arms)
+
+
+def _frame(trial: PreparedTrial, f: int, problem: WindowProblem, a_prev: np.ndarray, blocks, maps,
+           fixed: _FixedParts) -> Frame:
     """Frame ``f``'s QP data, with capacities equilibrated at the previous activations ``a_prev``."""
-    S, M = problem.weights.shape
     cap, passive = frame_capacity(trial, f, a_prev, problem.variants)
     if problem.strength is not None:
         cap, passive = cap * problem.strength, passive * problem.strength
@@ -185,9 +209,9 @@ def _frame(trial: PreparedTrial, f: int, problem: WindowProblem, a_prev: np.ndar
         contact = FrameContact(maps[0][f], maps[1][f], problem.contact.form, problem.contact.alpha,
                                trial.body_weight_n)
     return Frame(f, trial.moment_arms[f], trial.id_moments[f], trial.reserve_strength, blocks, cap, passive,
-                 2.0 * problem.weights, 2.0 * problem.reserve_weights, np.broadcast_to(problem.linear[:, f], (S, M)),
-                 np.broadcast_to(problem.lb[:, f], (S, M)), np.broadcast_to(problem.ub[:, f], (S, M)),
-                 None if problem.ties is None else problem.ties.at(f), contact)
+                 fixed.ha, fixed.hr, fixed.linear[:, f], fixed.lb[:, f], fixed.ub[:, f],
+                 None if problem.ties is None else problem.ties.at(f), contact,
+                 tuple(x[f] for x in fixed.block_arms))
 
 
 def _solve_frame(frame: Frame, problem: WindowProblem, a_prev, a, r, warm: dict, out: _Window) -> FrameResult:
