@@ -115,7 +115,8 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
 
     def solve(q_blk):
         q_red = merged.merge_vector(q_blk)
-        sol = newton.solve_block(MA_ext[merged.keep], merged.cap, b, merged.h, hr_b, s_b, merged.lb, merged.ub,
+        arms = MA_ext if not merged.pairs else MA_ext[merged.keep]  # no pairs: keep is every row
+        sol = newton.solve_block(arms, merged.cap, b, merged.h, hr_b, s_b, merged.lb, merged.ub,
                                  lam0=warm.get(key), tol=tol, qa=q_red, A=merged.A)
         warm[key] = sol.lam
         return sol, q_red
@@ -126,7 +127,7 @@ def _newton_block(frame: Frame, k: int, blk: Block, a, r, warm: dict, tol: float
         out.converged &= done
     else:
         sol, q_red = solve(q_blk)
-    a[:, ms] = merged.expand(sol.a, ms.size)
+    a[:, ms] = sol.a if not merged.pairs else merged.expand(sol.a, ms.size)
     r[:, cs] = sol.r[:, :cs.size]
     out.iterations = np.maximum(out.iterations, sol.iterations)
     out.converged &= sol.converged

@@ -100,20 +100,22 @@ def interpolate_table(table: np.ndarray, cell: np.ndarray, frac: np.ndarray) -> 
     return table[cell, cols] * (1.0 - frac) + table[cell + 1, cols] * frac
 
 
-def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.ndarray, variants=None):
+def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.ndarray, variants=None,
+                   kernel: str | None = None):
     """Active capacity and passive force (B, M) of every muscle at ``frame``.
 
     Compliant tendons: the muscle is equilibrated at the previous frame's activation (the
     reference procedure), read off the frame's equilibrium tables. Rigid tendons: the tables are
     constant in activation. ``variants`` (``variants.LengthVariants``): per-sample tables of some
-    muscles with other fibre/tendon lengths.
+    muscles with other fibre/tendon lengths. ``kernel``: ``default_kernel()`` when None (a window
+    resolves it once per solve, not once per frame).
     """
     a = np.clip(previous_activation, trial.min_activation, 1.0)
     if trial.tendon == "rigid":
         shape = previous_activation.shape
         cap = np.broadcast_to(trial.active_capacity[frame, 0], shape)
         passive = np.broadcast_to(trial.passive_force[frame, 0], shape)
-    elif default_kernel() == "numba":  # the same operations, compiled (the same bits: tests/test_kernel.py)
+    elif (kernel or default_kernel()) == "numba":  # the same operations, compiled (the same bits: tests/test_kernel.py)
         cap, passive = np.empty(a.shape), np.empty(a.shape)
         kernels.compiled().interpolate_tables(trial.activation_grid, trial.active_capacity[frame],
                                               trial.passive_force[frame], np.ascontiguousarray(a), cap, passive)

@@ -160,7 +160,8 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
     for f in range(F):
         frame = _frame(trial, f, problem, a_prev, blocks, maps, fixed)
         a = np.zeros((S, M)) if f == 0 or problem.exponent is None else out.activations[:, f - 1].copy()
-        a[:, idle] = np.clip(-frame.q[:, idle] / frame.ha[:, idle], frame.lb[:, idle], frame.ub[:, idle])
+        if idle.size:
+            a[:, idle] = np.clip(-frame.q[:, idle] / frame.ha[:, idle], frame.lb[:, idle], frame.ub[:, idle])
         r = np.empty((S, C))
         res = _solve_frame(frame, problem, a_prev, a, r, warm, out)
         _store(trial, problem, out, f, frame, a, r, res)
@@ -188,6 +189,7 @@ class _FixedParts:
     lb: np.ndarray
     ub: np.ndarray
     block_arms: tuple[np.ndarray, ...]
+    kernel: str  # ``default_kernel()``, read once per solve
 
     @classmethod
     def of(cls, trial: PreparedTrial, problem: WindowProblem, blocks) -> _FixedParts:
@@ -195,13 +197,14 @@ class _FixedParts:
         F = trial.n_frames
         arms = tuple(np.ascontiguousarray(trial.moment_arms[:, b.muscles][:, :, b.coordinates]) for b in blocks)
         return cls(2.0 * problem.weights, 2.0 * problem.reserve_weights,
-                   *(np.broadcast_to(x, (S, F, M)) for x in (problem.linear, problem.lb, problem.ub)), arms)
+                   *(np.broadcast_to(x, (S, F, M)) for x in (problem.linear, problem.lb, problem.ub)), arms,
+                   default_kernel())
 
 
 def _frame(trial: PreparedTrial, f: int, problem: WindowProblem, a_prev: np.ndarray, blocks, maps,
            fixed: _FixedParts) -> Frame:
     """Frame ``f``'s QP data, with capacities equilibrated at the previous activations ``a_prev``."""
-    cap, passive = frame_capacity(trial, f, a_prev, problem.variants)
+    cap, passive = frame_capacity(trial, f, a_prev, problem.variants, fixed.kernel)
     if problem.strength is not None:
         cap, passive = cap * problem.strength, passive * problem.strength
     contact = None
