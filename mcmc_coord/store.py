@@ -160,6 +160,13 @@ class ChunkKey:
         return RunLayout(run).weights(self.trial, self.index)
 
 
+def _column_slices(rows: np.ndarray) -> list[pa.Array]:
+    """(K, N) values as K Arrow arrays of N: slices of one array (one conversion, not K)."""
+    K, N = rows.shape
+    whole = pa.array(np.ascontiguousarray(rows).reshape(-1))
+    return [whole.slice(k * N, N) for k in range(K)]
+
+
 def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol: SOSolution,
                  loads: JointLoads, report: str = "consistent") -> pa.Table:
     """Long table, sample-major: rows (s, f) for every sample s and frame f."""
@@ -171,21 +178,23 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
         "frame": pa.array(np.tile(np.arange(F, dtype=np.int16), S)),
         "time": pa.array(np.tile(trial.time, S)),
     }
-    # speed (issue 24): the per-muscle columns from one transposed copy (contiguous rows), not
-    # from strided column views that pa.array gathers one by one; the same float32 values
-    a, fm = (np.ascontiguousarray(flat(x).T) for x in (acts, forces))
-    for m, name in enumerate(trial.muscles):
-        cols[f"act_{name}"] = pa.array(a[m])
-    for m, name in enumerate(trial.muscles):
-        cols[f"force_{name}"] = pa.array(fm[m])
-    res = np.ascontiguousarray(flat(sol.reserve_actuation).T)
-    for c, name in enumerate(trial.coordinates):
-        cols[f"reserve_{name}"] = pa.array(res[c])
-    jf, jr = flat(loads.forces), flat(loads.resultant)
+    # speed (issue 24): each group of columns is one Arrow array of the transposed values, and
+    # each column a zero-copy slice of it (230 pa.array calls were 5 ms, most of a 10-sample
+    # chunk's table); the same float32 values in the same order
+    act_cols, force_cols = (_column_slices(flat(x).T) for x in (acts, forces))
+    for name, col in zip(trial.muscles, act_cols, strict=True):
+        cols[f"act_{name}"] = col
+    for name, col in zip(trial.muscles, force_cols, strict=True):
+        cols[f"force_{name}"] = col
+    for name, col in zip(trial.coordinates, _column_slices(flat(sol.reserve_actuation).T), strict=True):
+        cols[f"reserve_{name}"] = col
+    J = len(loads.joints)
+    jf = _column_slices(flat(loads.forces).reshape(S * F, J * 3).T)  # joint-major, then x, y, z
+    jr = _column_slices(flat(loads.resultant).T)
     for j, name in enumerate(loads.joints):
         for k, axis in enumerate("xyz"):
-            cols[f"jcf_{name}_{axis}"] = pa.array(jf[:, j, k])
-        cols[f"jcf_{name}_res"] = pa.array(jr[:, j])
+            cols[f"jcf_{name}_{axis}"] = jf[3 * j + k]
+        cols[f"jcf_{name}_res"] = jr[j]
     for name, (medial, lateral) in loads.compartments().items():  # the knees' two contact points
         cols[f"jcf_{name}_medial"] = pa.array(flat(medial))
         cols[f"jcf_{name}_lateral"] = pa.array(flat(lateral))

@@ -1,7 +1,8 @@
 """What the solver keeps between calls to cut its fixed cost per call (issue 24): the trial's
 coordinate blocks and the compiled kernel's per-matrix structure. Both are keyed by the values
 they are derived from, so a changed moment arm (even in place, in the same array) is derived
-afresh, and a repeated solve gives the same bits as the first."""
+afresh, and a repeated solve gives the same bits as the first. And the result table, now built
+from one Arrow array per group of columns, holds each column's own values."""
 import dataclasses
 
 import numpy as np
@@ -74,3 +75,28 @@ def test_repeated_solves_give_the_first_solves_bits(monkeypatch, kernel):
     cached, uncached = solve(other, SOProblem(weights)), fresh_solve(other)
     np.testing.assert_array_equal(cached.activations, uncached.activations)
     assert not np.array_equal(cached.activations, first.activations)
+
+
+def test_result_table_columns_are_the_solution_values():
+    """Every column of a chunk's table is its (sample, frame) values in sample-major order, as
+    float32: muscles, reserves, joint force components and resultants (the table builds them as
+    slices of one Arrow array per group; a slip of one in the offsets shifts a column)."""
+    from mcmc_coord.contact import joint_loads
+    from mcmc_coord.store import result_table
+
+    trial = synthetic_trial(frames=4)
+    weights = 10.0 ** np.random.default_rng(1).integers(0, 3, (5, trial.n_muscles))
+    sol = solve(trial, SOProblem(weights))
+    loads = joint_loads(trial, sol.actuator_forces())
+    table = result_table(trial, "x", np.arange(5), sol, loads)
+    column = lambda name: table.column(name).to_numpy()  # noqa: E731
+    f32 = lambda x: np.asarray(x, dtype=np.float32).reshape(-1)  # noqa: E731
+    for m, name in enumerate(trial.muscles):
+        np.testing.assert_array_equal(column(f"act_{name}"), f32(sol.activations[:, :, m]))
+        np.testing.assert_array_equal(column(f"force_{name}"), f32(sol.forces[:, :, m]))
+    for c, name in enumerate(trial.coordinates):
+        np.testing.assert_array_equal(column(f"reserve_{name}"), f32(sol.reserve_actuation[:, :, c]))
+    for j, name in enumerate(loads.joints):
+        for k, axis in enumerate("xyz"):
+            np.testing.assert_array_equal(column(f"jcf_{name}_{axis}"), f32(loads.forces[:, :, j, k]))
+        np.testing.assert_array_equal(column(f"jcf_{name}_res"), f32(loads.resultant[:, :, j]))
