@@ -179,8 +179,8 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
         "time": pa.array(np.tile(trial.time, S)),
     }
     # speed (issue 24): each group of columns is one Arrow array of the transposed values, and
-    # each column a zero-copy slice of it (230 pa.array calls were 5 ms, most of a 10-sample
-    # chunk's table); the same float32 values in the same order
+    # each column a zero-copy slice of it (one conversion per group instead of 230 pa.array
+    # calls, a quarter of a 10-sample chunk's table); the same float32 values in the same order
     act_cols, force_cols = (_column_slices(flat(x).T) for x in (acts, forces))
     for name, col in zip(trial.muscles, act_cols, strict=True):
         cols[f"act_{name}"] = col
