@@ -46,6 +46,25 @@ def coordinate_blocks(moment_arms: np.ndarray) -> list[Block]:
     return sorted(blocks, key=lambda b: int(b.coordinates[0]))
 
 
+def trial_blocks(moment_arms: np.ndarray) -> tuple[tuple[Block, ...], np.ndarray]:
+    """``(coordinate_blocks, idle_muscles)`` of a trial's moment arms (F, M, C), derived once per
+    process for each distinct array (keyed by its shape and bytes, so a changed arm is a new
+    entry; hashing them costs a tenth of a millisecond): every solve of a trial window needs
+    them, and deriving them costs a few milliseconds of Python, a tenth of a 10-sample solve.
+    Treat the result as read-only."""
+    arms = np.asarray(moment_arms)
+    key = (arms.shape, arms.dtype.str, arms.tobytes())
+    found = _TRIAL_BLOCKS.get(key)
+    if found is None:
+        if len(_TRIAL_BLOCKS) >= 16:  # a worker solves one or a few trials
+            _TRIAL_BLOCKS.clear()
+        found = _TRIAL_BLOCKS[key] = (tuple(coordinate_blocks(arms)), idle_muscles(arms))
+    return found
+
+
+_TRIAL_BLOCKS: dict[tuple, tuple[tuple[Block, ...], np.ndarray]] = {}
+
+
 def merged_blocks(blocks: list[Block], coupled: np.ndarray) -> list[Block]:
     """``blocks`` with every block that holds one of the ``coupled`` muscles merged into one. A
     term over muscles of several blocks (a joint's contact force) couples their activations: the
@@ -81,20 +100,22 @@ def interpolate_table(table: np.ndarray, cell: np.ndarray, frac: np.ndarray) -> 
     return table[cell, cols] * (1.0 - frac) + table[cell + 1, cols] * frac
 
 
-def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.ndarray, variants=None):
+def frame_capacity(trial: PreparedTrial, frame: int, previous_activation: np.ndarray, variants=None,
+                   kernel: str | None = None):
     """Active capacity and passive force (B, M) of every muscle at ``frame``.
 
     Compliant tendons: the muscle is equilibrated at the previous frame's activation (the
     reference procedure), read off the frame's equilibrium tables. Rigid tendons: the tables are
     constant in activation. ``variants`` (``variants.LengthVariants``): per-sample tables of some
-    muscles with other fibre/tendon lengths.
+    muscles with other fibre/tendon lengths. ``kernel``: ``default_kernel()`` when None (a window
+    resolves it once per solve, not once per frame).
     """
     a = np.clip(previous_activation, trial.min_activation, 1.0)
     if trial.tendon == "rigid":
         shape = previous_activation.shape
         cap = np.broadcast_to(trial.active_capacity[frame, 0], shape)
         passive = np.broadcast_to(trial.passive_force[frame, 0], shape)
-    elif default_kernel() == "numba":  # the same operations, compiled (the same bits: tests/test_kernel.py)
+    elif (kernel or default_kernel()) == "numba":  # the same operations, compiled (the same bits: tests/test_kernel.py)
         cap, passive = np.empty(a.shape), np.empty(a.shape)
         kernels.compiled().interpolate_tables(trial.activation_grid, trial.active_capacity[frame],
                                               trial.passive_force[frame], np.ascontiguousarray(a), cap, passive)

@@ -1,0 +1,102 @@
+"""What the solver keeps between calls to cut its fixed cost per call (issue 24): the trial's
+coordinate blocks and the compiled kernel's per-matrix structure. Both are keyed by the values
+they are derived from, so a changed moment arm (even in place, in the same array) is derived
+afresh, and a repeated solve gives the same bits as the first. And the result table, now built
+from one Arrow array per group of columns, holds each column's own values."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mcmc_coord.solve import SOProblem, solve
+from mcmc_coord.solve.structure import coordinate_blocks, idle_muscles, trial_blocks
+from synthetic import synthetic_trial
+
+
+def same_blocks(got, expected):
+    return len(got) == len(expected) and all(
+        np.array_equal(g.coordinates, e.coordinates) and np.array_equal(g.muscles, e.muscles)
+        for g, e in zip(got, expected))
+
+
+def test_trial_blocks_follow_the_moment_arms_even_when_changed_in_place():
+    arms = np.array(synthetic_trial().moment_arms)
+    blocks, idle = trial_blocks(arms)
+    assert same_blocks(blocks, coordinate_blocks(arms)) and np.array_equal(idle, idle_muscles(arms))
+    assert len(blocks) > 1
+    # a muscle of the first block now also crosses a coordinate of another: the blocks join
+    muscled = next(b for b in blocks if b.muscles.size)
+    m = int(muscled.muscles[0])
+    c = int(next(b for b in blocks if b is not muscled).coordinates[0])
+    arms[:, m, c] = 0.01
+    joined, _ = trial_blocks(arms)
+    assert same_blocks(joined, coordinate_blocks(arms)) and len(joined) < len(blocks)
+    arms[:, m, c] = 0.0  # and back
+    assert same_blocks(trial_blocks(arms)[0], blocks)
+
+
+def test_kernel_structure_follows_the_matrix_values():
+    compiled = pytest.importorskip("mcmc_coord.solve.compiled")
+    rng = np.random.default_rng(3)
+    MA = np.where(rng.uniform(size=(12, 5)) < 0.4, rng.normal(0, 0.05, (12, 5)), 0.0)
+    first = compiled.Structure.of(MA)
+    assert compiled.Structure.of(MA.copy()) is first  # the same values: the cached structure
+    MA[np.nonzero(MA)[0][0], np.nonzero(MA)[1][0]] *= 2.0  # same pattern, another value, in place
+    second = compiled.Structure.of(MA)
+    fresh = compiled.Structure._derive(MA)
+    np.testing.assert_array_equal(second.vals, fresh.vals)
+    np.testing.assert_array_equal(second.products, fresh.products)
+    assert not np.array_equal(second.vals, first.vals)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", "numba"])
+def test_repeated_solves_give_the_first_solves_bits(monkeypatch, kernel):
+    """A solve after the caches are filled equals one with empty caches, bit for bit, and a trial
+    with other moment arms (a new array of the same shape) gets its own blocks and structures."""
+    if kernel == "numba":
+        compiled = pytest.importorskip("mcmc_coord.solve.compiled")
+    monkeypatch.setenv("MCMC_COORD_KERNEL", kernel)
+    from mcmc_coord.solve import structure
+
+    trial = synthetic_trial(frames=4)
+    weights = 10.0 ** np.random.default_rng(0).integers(0, 3, (7, trial.n_muscles))
+
+    def fresh_solve(t):
+        structure._TRIAL_BLOCKS.clear()
+        if kernel == "numba":
+            compiled._STRUCTURES.clear()
+        return solve(t, SOProblem(weights))
+
+    first = fresh_solve(trial)
+    again = solve(trial, SOProblem(weights))
+    for name in ("activations", "forces", "reserves", "moment_residual", "dual_residual", "iterations"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(first, name))
+    other = dataclasses.replace(trial, moment_arms=1.1 * trial.moment_arms)
+    cached, uncached = solve(other, SOProblem(weights)), fresh_solve(other)
+    np.testing.assert_array_equal(cached.activations, uncached.activations)
+    assert not np.array_equal(cached.activations, first.activations)
+
+
+def test_result_table_columns_are_the_solution_values():
+    """Every column of a chunk's table is its (sample, frame) values in sample-major order, as
+    float32: muscles, reserves, joint force components and resultants (the table builds them as
+    slices of one Arrow array per group; a slip of one in the offsets shifts a column)."""
+    from mcmc_coord.contact import joint_loads
+    from mcmc_coord.store import result_table
+
+    trial = synthetic_trial(frames=4)
+    weights = 10.0 ** np.random.default_rng(1).integers(0, 3, (5, trial.n_muscles))
+    sol = solve(trial, SOProblem(weights))
+    loads = joint_loads(trial, sol.actuator_forces())
+    table = result_table(trial, "x", np.arange(5), sol, loads)
+    column = lambda name: table.column(name).to_numpy()  # noqa: E731
+    f32 = lambda x: np.asarray(x, dtype=np.float32).reshape(-1)  # noqa: E731
+    for m, name in enumerate(trial.muscles):
+        np.testing.assert_array_equal(column(f"act_{name}"), f32(sol.activations[:, :, m]))
+        np.testing.assert_array_equal(column(f"force_{name}"), f32(sol.forces[:, :, m]))
+    for c, name in enumerate(trial.coordinates):
+        np.testing.assert_array_equal(column(f"reserve_{name}"), f32(sol.reserve_actuation[:, :, c]))
+    for j, name in enumerate(loads.joints):
+        for k, axis in enumerate("xyz"):
+            np.testing.assert_array_equal(column(f"jcf_{name}_{axis}"), f32(loads.forces[:, :, j, k]))
+        np.testing.assert_array_equal(column(f"jcf_{name}_res"), f32(loads.resultant[:, :, j]))
