@@ -161,10 +161,11 @@ class ChunkKey:
 
 
 def _column_slices(rows: np.ndarray) -> list[pa.Array]:
-    """(K, N) values as K Arrow arrays of N: slices of one array (one conversion, not K)."""
-    K, N = rows.shape
-    whole = pa.array(np.ascontiguousarray(rows).reshape(-1))
-    return [whole.slice(k * N, N) for k in range(K)]
+    """(K, N) values as K Arrow arrays of N, each owning its own buffer. Not zero-copy slices of
+    one array: a pickled slice carries its parent's whole buffer, and a tempered run's tasks send
+    their tables back pickled (220 columns made a 29 MB block 450 MB, and the run three times
+    slower)."""
+    return [pa.array(r) for r in np.ascontiguousarray(rows)]
 
 
 def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol: SOSolution,
@@ -178,9 +179,8 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
         "frame": pa.array(np.tile(np.arange(F, dtype=np.int16), S)),
         "time": pa.array(np.tile(trial.time, S)),
     }
-    # speed (issue 24): each group of columns is one Arrow array of the transposed values, and
-    # each column a zero-copy slice of it (one conversion per group instead of 230 pa.array
-    # calls, a quarter of a 10-sample chunk's table); the same float32 values in the same order
+    # speed (issue 24): each group of columns from one transposed copy (contiguous rows), not
+    # from strided column views that pa.array gathers one by one; the same float32 values
     act_cols, force_cols = (_column_slices(flat(x).T) for x in (acts, forces))
     for name, col in zip(trial.muscles, act_cols, strict=True):
         cols[f"act_{name}"] = col

@@ -100,3 +100,19 @@ def test_result_table_columns_are_the_solution_values():
         for k, axis in enumerate("xyz"):
             np.testing.assert_array_equal(column(f"jcf_{name}_{axis}"), f32(loads.forces[:, :, j, k]))
         np.testing.assert_array_equal(column(f"jcf_{name}_res"), f32(loads.resultant[:, :, j]))
+
+
+def test_a_pickled_result_table_carries_only_its_own_values():
+    """A tempered run's tasks send their result tables back pickled: a table must pickle to about
+    its own size. Planted bug caught: columns as zero-copy slices of one array per group (each
+    pickled slice carries the whole group's buffer: a block's tables grew 15-fold, the run 3x slower)."""
+    import pickle
+
+    from mcmc_coord.contact import joint_loads
+    from mcmc_coord.store import result_table
+
+    trial = synthetic_trial(frames=4)
+    weights = 10.0 ** np.random.default_rng(2).integers(0, 3, (50, trial.n_muscles))
+    sol = solve(trial, SOProblem(weights))
+    table = result_table(trial, "x", np.arange(50), sol, joint_loads(trial, sol.actuator_forces()))
+    assert len(pickle.dumps(table)) < 1.5 * table.nbytes + 100_000
