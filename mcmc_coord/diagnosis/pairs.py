@@ -50,7 +50,7 @@ import numpy as np
 
 from ..solve import ContactTerm
 from .effects import CostExponent, Effect, JcfPenalty, PassiveForce, Simulation, Strength, TrialContext, simulate_weights
-from .engine import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
+from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
 SEEDS = 2
