@@ -97,8 +97,13 @@ def test_alpha_sweep_on_a_gc5_trial(tmp_path, cache_dir, data_dir):
                  "--measured", "eTibia_data.mat", "--out", str(tmp_path), "--cache", str(cache_dir), "-q"])
     assert code == 0
     doc = json.loads((tmp_path / "alpha_sweep.json").read_text())
-    plain, penalised = doc["rows"]
-    assert (plain["alpha"], penalised["alpha"]) == (0.0, 1.0) and plain["joint"] == "knee"
+    plain, penalised = (r for r in doc["rows"] if r["joint"] == "knee")
+    assert (plain["alpha"], penalised["alpha"]) == (0.0, 1.0)
+    # eTibia also holds the compartments: each scored against the analysed knee's two-point split
+    split = [r for r in doc["rows"] if r["joint"] in ("knee_medial", "knee_lateral")]
+    assert sorted((r["alpha"], r["joint"]) for r in split) == [(0.0, "knee_lateral"), (0.0, "knee_medial"),
+                                                               (1.0, "knee_lateral"), (1.0, "knee_medial")]
+    assert all(0 < r["rmse_pct_bw"] < plain["rmse_pct_bw"] for r in split if r["alpha"] == 0.0)
     assert penalised["contact_peak_bw"] < plain["contact_peak_bw"]
     assert penalised["rmse_pct_bw"] < plain["rmse_pct_bw"]
     assert plain["solver_optimal"] and penalised["solver_optimal"]

@@ -150,6 +150,19 @@ def alpha_sweep(cfg: RunConfig, alphas, measured: str, joint: str | None = None,
     return sweep
 
 
+def _predicted(sim, trial, kind: str) -> np.ndarray:
+    """(F,) simulated force of a measured kind: a joint's resultant, or for ``knee_medial`` /
+    ``knee_lateral`` the analysed knee's two-point split (``contact``), as the diagnosis scores it."""
+    from ..curves import joint_for
+
+    base, _, side = kind.partition("_")
+    joint = joint_for(trial.joints, base, trial.leg)
+    if side:
+        medial, lateral = sim.loads.compartments()[joint]
+        return np.asarray({"medial": medial, "lateral": lateral}[side])[0]
+    return sim.loads.resultant[0][:, trial.joints.index(joint)]
+
+
 def sweep_alphas(trial, conditions, loads: dict[str, np.ndarray], alphas, joint: str = "knee", form: str = "linear",
                  metrics=None, log=print) -> AlphaSweep:
     """The sweep on a prepared trial: ``conditions`` (``conditions.SolverConditions``) without a
@@ -166,8 +179,8 @@ def sweep_alphas(trial, conditions, loads: dict[str, np.ndarray], alphas, joint:
     ok = {kind: scored & ~np.isnan(meas) for kind, meas in loads.items()}
     if not any(m.any() for m in ok.values()):
         raise ConfigError(f"no measured value inside the stance of {trial.name}")
-    column = {k: trial.joints.index(joint_for(trial.joints, k, trial.leg)) for k in {*loads, joint}}
-    term_joint = trial.joints[column[joint]]
+    term_joint = joint_for(trial.joints, joint, trial.leg)
+    column = {joint: trial.joints.index(term_joint)}
     bw = trial.body_weight_n
     leg_cols = leg_coordinates(trial.coordinates, trial.leg)
     leg_muscles = [i for i, m in enumerate(trial.muscles) if m.endswith("_" + trial.leg)]
@@ -188,7 +201,7 @@ def sweep_alphas(trial, conditions, loads: dict[str, np.ndarray], alphas, joint:
                 f"{float(sim.solution.dual_residual.max()):.3g}); its row is flagged solver_optimal = false")
         for kind, meas in loads.items():
             sel = ok[kind]
-            pred = force[:, column[kind]]
+            pred = _predicted(sim, trial, kind)
             predicted[kind].append(pred[scored])
             values = validation_metrics(meas[sel], pred[sel], bw, pct_cycle[sel], grf[sel], names=metrics)
             rows.append({"alpha": alpha, "joint": kind, **values, **extra})
