@@ -84,13 +84,20 @@ def simulate_weights(trial: PreparedTrial, weights: np.ndarray, bounds, **kw) ->
     """The weighted SO of (S, M) ``weights`` under ``bounds``; ``kw``: further ``SOProblem``
     fields (strength, exponent, contact, ...). Loads per joint kind (S, F) N, activations (S, F, M)."""
     sim = simulate_problem(trial, SOProblem(weights, bounds=bounds, **kw))
-    kinds = {k: joint_for(trial.joints, k, trial.leg) for k in KINDS}
-    loads = {k: sim.loads.resultant[:, :, trial.joints.index(j)] for k, j in kinds.items()}
-    # [medial] the analysed knee's compartments (contact.compartments), scored where measured
-    split = sim.loads.compartments().get(kinds["knee"])
+    return Simulation(loads_by_kind(trial, sim.loads), sim.solution.activations)
+
+
+def loads_by_kind(trial: PreparedTrial, loads, kinds: tuple[str, ...] = KINDS) -> dict[str, np.ndarray]:
+    """(S, F) N per joint kind of the analysed leg (``contact.JointLoads`` resultants), and the
+    analysed knee's compartments (``knee_medial``, ``knee_lateral``: the two-point split) where
+    the run has them: what a measured kind is scored against, in the diagnosis and the alpha-sweep.
+    ``kinds``: the joint kinds to give (a trial may lack some)."""
+    joints = {k: joint_for(trial.joints, k, trial.leg) for k in kinds}
+    out = {k: loads.resultant[:, :, trial.joints.index(j)] for k, j in joints.items()}
+    split = loads.compartments().get(joints["knee"]) if "knee" in joints else None
     if split is not None:
-        loads["knee_medial"], loads["knee_lateral"] = split
-    return Simulation(loads, sim.solution.activations)
+        out["knee_medial"], out["knee_lateral"] = split
+    return out
 
 
 @dataclass(frozen=True)

@@ -94,18 +94,6 @@ class AlphaSweep:
         return write_alpha_sweep(self, Path(out))
 
 
-def _scored_frames(trial):
-    from ..curves import stance_window
-
-    grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
-    on, off = stance_window(trial.time, grf)
-    scored = (trial.time >= on) & (trial.time <= off)
-    span = trial.coordinates_span
-    pct_cycle = (trial.time - span[0]) / (span[1] - span[0]) * 100.0
-    pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
-    return grf, scored, pct_cycle, pct_stance
-
-
 def sweep_trial(cfg: RunConfig, cache=None, log=print):
     """(configuration with its EMG scales resolved, prepared trial with ``[effects]`` applied): the
     model every alpha is solved on, as a run solves it."""
@@ -150,32 +138,21 @@ def alpha_sweep(cfg: RunConfig, alphas, measured: str, joint: str | None = None,
     return sweep
 
 
-def _predicted(sim, trial, kind: str) -> np.ndarray:
-    """(F,) simulated force of a measured kind: a joint's resultant, or for ``knee_medial`` /
-    ``knee_lateral`` the analysed knee's two-point split (``contact``), as the diagnosis scores it."""
-    from ..curves import joint_for
-
-    base, _, side = kind.partition("_")
-    joint = joint_for(trial.joints, base, trial.leg)
-    if side:
-        medial, lateral = sim.loads.compartments()[joint]
-        return np.asarray({"medial": medial, "lateral": lateral}[side])[0]
-    return sim.loads.resultant[0][:, trial.joints.index(joint)]
-
-
 def sweep_alphas(trial, conditions, loads: dict[str, np.ndarray], alphas, joint: str = "knee", form: str = "linear",
                  metrics=None, log=print) -> AlphaSweep:
     """The sweep on a prepared trial: ``conditions`` (``conditions.SolverConditions``) without a
     contact term, ``loads`` kind -> (F,) measured contact force (N, NaN where not measured) on the
     trial's frames, ``joint`` the kind of the penalised joint (analysed leg)."""
     from ..curves import joint_for
+    from ..diagnosis.effects import loads_by_kind
     from ..feasibility import leg_coordinates
+    from .diagnose import scored_frames
     from ..metrics import VALIDATION_METRICS, validation_metrics
     from ..solve import ContactTerm, simulate
 
     alphas = tuple(sorted(float(a) for a in alphas))
     metrics = tuple(metrics or VALIDATION_METRICS)
-    grf, scored, pct_cycle, pct_stance = _scored_frames(trial)
+    grf, scored, pct_cycle, pct_stance = scored_frames(trial)
     ok = {kind: scored & ~np.isnan(meas) for kind, meas in loads.items()}
     if not any(m.any() for m in ok.values()):
         raise ConfigError(f"no measured value inside the stance of {trial.name}")
@@ -199,9 +176,10 @@ def sweep_alphas(trial, conditions, loads: dict[str, np.ndarray], alphas, joint:
         if not extra["solver_optimal"]:  # e.g. the linear form's linearisation not settled: say so, keep the row
             log(f"warning: alpha {alpha:g}: the solve is not certified optimal (largest dual residual "
                 f"{float(sim.solution.dual_residual.max()):.3g}); its row is flagged solver_optimal = false")
+        by_kind = loads_by_kind(trial, sim.loads, tuple({k.split('_')[0] for k in loads}))
         for kind, meas in loads.items():
             sel = ok[kind]
-            pred = _predicted(sim, trial, kind)
+            pred = np.asarray(by_kind[kind][0])
             predicted[kind].append(pred[scored])
             values = validation_metrics(meas[sel], pred[sel], bw, pct_cycle[sel], grf[sel], names=metrics)
             rows.append({"alpha": alpha, "joint": kind, **values, **extra})

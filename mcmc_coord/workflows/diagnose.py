@@ -69,7 +69,6 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
 
     import numpy as np
 
-    from ..curves import stance_window
     from ..config import apply_preset
     from ..diagnosis.effects import TrialContext
     from ..diagnosis.engine import TrialTarget
@@ -99,12 +98,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
         mc = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), cfg.run.levels, seed).draw(mc_samples))
         ctx = TrialContext(trial, condition_bounds(cfg, trial, log=log),
                            {"rigid": lambda rigid=rigid: _prepare_logged(rigid, cache, log, "rigid tendons")}, mc)
-        grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
-        on, off = stance_window(trial.time, grf)
-        scored = (trial.time >= on) & (trial.time <= off)
-        span = trial.coordinates_span
-        pct_cycle = (trial.time - span[0]) / (span[1] - span[0]) * 100.0
-        pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
+        grf, scored, pct_cycle, pct_stance = scored_frames(trial)
         source = sources[k]
         if cfg.emg.channels:
             ctx.emg = emg_targets_for(cfg, trial).values
@@ -114,7 +108,7 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
             continue
         spec = measured_spec(source, cfg)
         path = spec.path
-        loads = read_measured(spec, trial.name, ctx.joints).at_frames(trial.time, tuple(span))
+        loads = read_measured(spec, trial.name, ctx.joints).at_frames(trial.time, tuple(trial.coordinates_span))
         targets.append(TrialTarget(ctx, loads=loads, scored=scored, pct_cycle=pct_cycle, pct_stance=pct_stance))
         from ..diagnosis.effects import Coordination
 
@@ -122,6 +116,22 @@ def diagnosis_targets(cfgs: list[RunConfig], measured: list[str] | str, preset: 
         bands.append({kind: (sim.loads[kind].min(axis=0), sim.loads[kind].max(axis=0)) for kind in sim.loads})
         log(f"{trial.name}: measured {', '.join(loads)} from {path.name}; {int(scored.sum())} scored frames")
     return targets, (bands if all(b is not None for b in bands) else None)
+
+
+def scored_frames(trial):
+    """The analysed foot's vertical GRF, the frames inside its stance (scored), and every frame's
+    % of the cycle and (clipped) % of stance: where a measurement is compared with the model."""
+    import numpy as np
+
+    from ..curves import stance_window
+
+    grf = trial.grf_vertical[:, 0 if trial.leg == "l" else 1]
+    on, off = stance_window(trial.time, grf)
+    scored = (trial.time >= on) & (trial.time <= off)
+    span = trial.coordinates_span
+    pct_cycle = (trial.time - span[0]) / (span[1] - span[0]) * 100.0
+    pct_stance = np.clip((trial.time - on) / (off - on) * 100.0, 0, 100)
+    return grf, scored, pct_cycle, pct_stance
 
 
 def run_diagnosis(cfgs: list[RunConfig], measured, preset: str | None = None, mc_samples: int = 200,
