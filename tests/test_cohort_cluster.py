@@ -68,18 +68,22 @@ def test_side_by_side_tasks_submit_in_their_order_of_priority():
 
 def test_side_by_side_error_stops_the_tasks_not_started():
     """The first error is raised once the running tasks finished; queued ones never start.
-    Planted: an error swallowed, or every queued task still run."""
+    Planted: an error swallowed, or queued tasks still run by the pool's free threads."""
     from mcmc_coord.workflows.run import side_by_side
 
     started = []
     gate = threading.Event()
 
+    slow_running = threading.Event()
+
     def failing():
         started.append("bad")
+        slow_running.wait(5)  # fail while the other task runs
         raise RunError("member failed")
 
     def slow():
         started.append("slow")
+        slow_running.set()
         gate.wait(0.5)
         return 1
 
@@ -87,7 +91,9 @@ def test_side_by_side_error_stops_the_tasks_not_started():
     with pytest.raises(RunError, match="member failed"):
         side_by_side([failing, slow, *later], _Cluster(), in_flight=2)
     assert "bad" in started and "slow" in started
-    assert len([s for s in started if s.startswith("later")]) <= 1  # at most the one taking the free thread
+    # none: the failing task's thread starts nothing after it, whichever thread wakes first (CI
+    # once saw that thread take two queued tasks before the caller cancelled them)
+    assert [s for s in started if s.startswith("later")] == []
 
 
 def test_several_runs_scheduler_assigns_every_task_at_once():

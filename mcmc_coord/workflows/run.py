@@ -6,6 +6,7 @@ library with plain data, in the order of the data flow.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -201,9 +202,17 @@ def side_by_side(tasks: list, executor, in_flight: int = RUNS_IN_FLIGHT) -> list
         return [task() for task in tasks]
     from ..cluster import submission_priority
 
+    stopped = threading.Event()  # set by the failing thread itself: its pool thread starts nothing more
+
     def first_come_first_served(task, rank: int):
-        with submission_priority(len(tasks) - rank):
-            return task()
+        if stopped.is_set():
+            return None
+        try:
+            with submission_priority(len(tasks) - rank):
+                return task()
+        except BaseException:
+            stopped.set()
+            raise
 
     pool = ThreadPoolExecutor(max_workers=min(in_flight, len(tasks)), thread_name_prefix="mcmc-coord-run")
     futures = [pool.submit(first_come_first_served, task, k) for k, task in enumerate(tasks)]
