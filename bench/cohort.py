@@ -32,7 +32,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,45 +39,13 @@ RESULTS = ROOT / "bench" / "results"
 COHORT = ROOT / "configs" / "cohorts" / "kainz_td_vs_pa.toml"
 sys.path.insert(0, str(ROOT))
 
-_TRIAL = _CONDITIONS = None
-
-
-def _load(folder: str, conditions) -> None:
-    global _TRIAL, _CONDITIONS
-    from mcmc_coord.trial import PreparedTrial
-
-    _TRIAL, _CONDITIONS = PreparedTrial.load(folder), conditions
-
-
-def _solve(weights) -> bool:
-    from mcmc_coord.solve import simulate
-
-    sim = simulate(_TRIAL, _CONDITIONS.problem(weights))
-    return bool(sim.solution.converged.all())
-
-
 def child_solver(name: str, samples: int | None, workers: int, chunk: int, cache: Path | None) -> dict:
     """One child's replay solved on a process pool (the module docstring's ``solver``)."""
-    from mcmc_coord.config import load_config
-    from mcmc_coord.samplers import expand_weights
-    from mcmc_coord.workflows.inputs import solver_conditions
-    from mcmc_coord.workflows.prepare import prepare
-    from mcmc_coord.workflows.run import make_sampler
+    from bench.run import run_solver
 
-    cfg = load_config(ROOT / "configs" / f"{name}.toml")
-    samples = samples or cfg.run.samples
-    trial, folder = prepare(cfg, cache=cache)
-    sampler, sampled = make_sampler(cfg, trial)
-    weights = expand_weights(trial.muscles, sampled, sampler.sample(samples).weights)
-    conditions = solver_conditions(cfg, trial, log=lambda msg: None)
-    chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
-    with ProcessPoolExecutor(workers, initializer=_load, initargs=(str(folder), conditions)) as pool:
-        pool.submit(_solve, chunks[-1][:1]).result()  # workers started and the trial loaded: not timed
-        t0 = time.perf_counter()
-        converged = all(pool.map(_solve, chunks))
-        wall = time.perf_counter() - t0
-    return {"child": name, "samples": samples, "frames": trial.n_frames, "wall_s": round(wall, 2),
-            "all_converged": converged}
+    r = run_solver(ROOT / "configs" / f"{name}.toml", samples, workers, chunk, cache)
+    return {"child": name, "samples": r["samples"], "frames": r["frames"], "wall_s": r["wall_s"],
+            "all_converged": r["all_converged"]}
 
 
 def timed_cohort(runs: Path, samples: int | None, workers: int, cache: Path | None) -> tuple[float, list[str]]:

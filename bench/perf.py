@@ -46,10 +46,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -89,33 +87,20 @@ def flops_per_sample_frame(iterations: float, n: int, m: int) -> float:
 
 
 def bench_solver(samples: int, workers: int, chunk: int, config: Path = CONFIG) -> dict:
-    from bench.run import _load_with_bounds, _solve
-    from mcmc_coord.config import load_config
-    from mcmc_coord.workflows.prepare import prepare
-    from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
+    """``bench.run.run_solver`` on the iid run's own weights, with its flop estimate."""
+    from bench.run import run_solver
     from mcmc_coord.solve.structure import coordinate_blocks
 
-    from mcmc_coord.solve.kernels import warm_up
-
-    trial, folder = prepare(load_config(config))
-    kernel = warm_up()  # numba compiles (or loads its cache) here, not in both workers at once
-    sampled = leg_muscles(trial.muscles, trial.leg)
-    weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(samples))
-    chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
-    t0 = time.perf_counter()
-    with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), None)) as pool:
-        parts = list(pool.map(_solve, chunks))
-    wall = time.perf_counter() - t0
+    r = run_solver(config, samples, workers, chunk)
+    trial = r.pop("trial")
     block = max(coordinate_blocks(trial.moment_arms), key=lambda b: b.muscles.size)
     n, m = int(block.muscles.size), int(block.coordinates.size)
-    iterations = float(np.average([p["iterations_mean"] for p in parts], weights=[len(c) for c in chunks]))
+    iterations = r["newton_iterations_mean"]
     flops = flops_per_sample_frame(iterations, n, m) * samples * trial.n_frames
-    return {"config": str(Path(config).relative_to(ROOT)), "samples": samples, "frames": trial.n_frames, "workers": workers, "chunk_size": chunk,
-            "wall_s": round(wall, 2), "kernel": kernel, "block_muscles": n, "block_coordinates": m,
-            "newton_iterations_mean": round(iterations, 3),
+    return {**r, "newton_iterations_mean": round(iterations, 3), "block_muscles": n, "block_coordinates": m,
             "flops_per_sample_frame": round(flops_per_sample_frame(iterations, n, m)),
-            "flops_estimate": float(f"{flops:.4g}"), "flops_estimate_kind": FLOPS_KIND, "gflops": round(flops / wall / 1e9, 3),
-            "all_converged": all(p["converged"] for p in parts)}
+            "flops_estimate": float(f"{flops:.4g}"), "flops_estimate_kind": FLOPS_KIND,
+            "gflops": round(flops / r["wall_s"] / 1e9, 3)}
 
 
 def timed_cli(out: Path, samples: int, workers: int, extra: list[str]) -> float:

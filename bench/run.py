@@ -65,6 +65,55 @@ def _solve(weights: np.ndarray) -> dict:
             "max_knee_bw": float(loads.in_body_weights().max()), "iterations_mean": float(sol.iterations.mean())}
 
 
+_CONDITIONS = None
+
+
+def _load_run(folder: str, conditions) -> None:
+    global _TRIAL, _CONDITIONS
+    from mcmc_coord.trial import PreparedTrial
+
+    _TRIAL, _CONDITIONS = PreparedTrial.load(folder), conditions
+
+
+def _simulate(weights: np.ndarray) -> dict:
+    from mcmc_coord.solve import simulate
+
+    sim = simulate(_TRIAL, _CONDITIONS.problem(weights))
+    return {"converged": bool(sim.solution.converged.all()), "iterations_mean": float(sim.solution.iterations.mean())}
+
+
+def run_solver(config: Path, samples: int | None, workers: int, chunk: int, cache: Path | None = None) -> dict:
+    """The solver alone, the yardstick a run is compared with: ``config``'s own sampler and solver
+    conditions (the weights its run draws, reserves and bounds as the run solves them), the solve
+    and the contact forces of every chunk on a pool of ``workers`` processes, without Parquet,
+    cluster, diagnostics or report. The pool is started, the trial loaded and the kernel compiled
+    before the clock starts: those are the run's overhead, not the solver's."""
+    from mcmc_coord.config import load_config
+    from mcmc_coord.samplers import expand_weights
+    from mcmc_coord.solve.kernels import warm_up
+    from mcmc_coord.workflows.inputs import solver_conditions
+    from mcmc_coord.workflows.prepare import prepare
+    from mcmc_coord.workflows.run import make_sampler
+
+    cfg = load_config(config)
+    samples = samples or cfg.run.samples
+    trial, folder = prepare(cfg, cache=cache)
+    kernel = warm_up()  # numba compiles (or loads its cache) here, not in both workers at once
+    sampler, sampled = make_sampler(cfg, trial)
+    weights = expand_weights(trial.muscles, sampled, sampler.sample(samples).weights)
+    conditions = solver_conditions(cfg, trial, log=lambda msg: None)
+    chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
+    with ProcessPoolExecutor(workers, initializer=_load_run, initargs=(str(folder), conditions)) as pool:
+        list(pool.map(_simulate, [chunks[-1][:1]] * workers))  # every worker started and loaded: not timed
+        t0 = time.perf_counter()
+        parts = list(pool.map(_simulate, chunks))
+        wall = time.perf_counter() - t0
+    return {"config": str(Path(config).resolve().relative_to(ROOT)), "samples": samples, "frames": trial.n_frames,
+            "workers": workers, "chunk_size": chunk, "wall_s": round(wall, 2), "kernel": kernel,
+            "newton_iterations_mean": float(np.average([p["iterations_mean"] for p in parts], weights=[len(c) for c in chunks])),
+            "all_converged": all(p["converged"] for p in parts), "trial": trial}
+
+
 def machine() -> dict:
     return {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}
 
