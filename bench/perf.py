@@ -6,9 +6,10 @@ Everything in one run, so that the ratios compare like with like on a machine wh
 - ``dense_matmul``: numpy float64 matmul of two n x n matrices (n = 2048: BLAS at full speed),
   best of three, with one BLAS thread and with one per core (a separate process each, since the
   thread count is fixed when numpy loads). The second is the machine's dense GFLOP/s.
-- ``solver``: 10,000 iid weight vectors x the Uhlrich window on a pool of one worker process per
-  core, in chunks of 500 (as ``bench/run.py``'s solver benchmark), and its achieved GFLOP/s on the
-  flop estimate below, as a fraction of the dense rate.
+- ``solver``: the iid run's own 10,000 weight vectors x the Uhlrich window under its solver
+  conditions, on a pool of one worker process per core in chunks of 500, the pool started and the
+  trial loaded before the clock starts (``bench.run.run_solver``, also ``bench/cohort.py``'s
+  yardstick), and its achieved GFLOP/s on the flop estimate below, as a fraction of the dense rate.
 - ``iid``: ``mcmc-coord run`` of the default configuration, 10,000 samples, end to end (CLI
   start, local cluster start, solves, Parquet, diagnostics), against the solver alone.
 - ``tempering``: the same command with ``--sampler tempering`` and ``bench/mcmc.py``'s settings
