@@ -28,7 +28,7 @@ __all__ = ["Diagnosis", "calibrate", "cohort", "diagnose", "load_config", "modes
 def _quiet_opensim() -> None:
     """These functions are entry points: OpenSim's log goes to "error" unless its user chose a
     level (``opensim_io.model.quiet_opensim``); the package sets nothing on import."""
-    from .opensim_io.model import quiet_opensim
+    from .opensim_io import quiet_opensim
 
     quiet_opensim()
 

@@ -729,7 +729,7 @@ def main(argv=None) -> int:
     _QUIET = bool(getattr(args, "quiet", False))
     try:
         if _uses_opensim(args):
-            from .opensim_io.model import quiet_opensim
+            from .opensim_io import quiet_opensim
 
             quiet_opensim()  # an entry point: OpenSim's own log stays at "error" (-v logs our steps)
         return args.func(args)

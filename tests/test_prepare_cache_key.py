@@ -8,6 +8,7 @@ in test_prepare_opensim.py), so the real key, cache folders and storage are exer
 import dataclasses
 import shutil
 import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -23,7 +24,7 @@ FILES = ("Rajagopal_scaled_Sub1_gasAvoid.osim", "results_ik.sto", "results_id.st
 @pytest.fixture
 def world(tmp_path, data_dir, monkeypatch):
     """A writable copy of the Uhlrich trial's files, its configuration, and a counter of extractions."""
-    import mcmc_coord.opensim_io.prepare as adapter
+    import mcmc_coord.opensim_io.extraction as adapter
 
     root = tmp_path / "data"
     (root / "uhlrich2022_sub1").mkdir(parents=True)
@@ -125,3 +126,105 @@ def test_fitted_emg_scales_are_refitted_when_the_emg_or_the_reserve_weight_chang
     assert scales() == 2
     raw["reserves"]["weight"] = 7.5
     assert scales() == 3 and scales() == 3
+
+
+def test_a_cache_hit_imports_no_opensim(world, tmp_path):
+    """Importing OpenSim is about 2 s of a run's start; a trial read from the prepare cache needs
+    none of it, the entry point's quiet log included (``opensim_io.quiet_opensim`` defers it).
+    Planted bugs: ``import opensim`` back at the top of ``opensim_io/cache.py``; ``prepare.py``
+    importing ``extraction`` at its top; ``quiet_opensim`` importing ``opensim_io.model``."""
+    import json
+    import subprocess
+    import sys
+
+    root, raw, calls = world
+    cache = tmp_path / "cache"
+    _, folder = _prepare(raw, root, cache)  # the entry, made by the stand-in extraction
+    code = ("import json, sys\n"
+            "from mcmc_coord.config import config_from_dict\n"
+            "from mcmc_coord.opensim_io import quiet_opensim\n"
+            "from mcmc_coord.workflows.prepare import prepare\n"
+            "quiet_opensim()\n"
+            f"trial, folder = prepare(config_from_dict(json.loads({json.dumps(json.dumps(raw))}), 'hit'), "
+            f"cache={str(cache)!r}, data_root={str(root)!r})\n"
+            "print(folder)\n"
+            "assert 'opensim' not in sys.modules, 'a cache hit imported OpenSim'\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert out.stdout.strip() == str(folder) and len(calls) == 1  # a hit: the same entry, no extraction
+
+
+def test_the_key_follows_the_opensim_build(world, tmp_path, monkeypatch):
+    """The key reads OpenSim's version from its installed-file record, not from OpenSim: another
+    build (another record) of the same version is a new entry, the same record the same entry,
+    and without a record OpenSim's own ``GetVersion()`` is used. Planted bug:
+    ``opensim_version`` returning the package version alone (a rebuilt OpenSim 4.6 would then
+    reuse entries extracted by the old one)."""
+    import types
+    from importlib import metadata
+
+    import mcmc_coord.opensim_io.cache as trial_cache
+
+    root, raw, calls = world
+    cache = tmp_path / "cache"
+    real = metadata.distribution("opensim")
+    assert trial_cache.opensim_version().startswith(f"{real.version}+record.")
+
+    class Build:  # an installed OpenSim with a given file record
+        def __init__(self, record):
+            self.version, self.record = real.version, record
+
+        def read_text(self, name):
+            return self.record if name == "RECORD" else real.read_text(name)
+
+    def installed(record):
+        monkeypatch.setattr(metadata, "distribution", lambda name: Build(record) if name == "opensim" else real)
+
+    installed("opensim/libosimCommon.so,sha256=AAAA,100\n")
+    _, first = _prepare(raw, root, cache)
+    assert _prepare(raw, root, cache)[1] == first and len(calls) == 1
+    installed("opensim/libosimCommon.so,sha256=BBBB,100\n")  # rebuilt: same version, other library
+    _, second = _prepare(raw, root, cache)
+    assert second != first and len(calls) == 2
+
+    def not_installed(name):
+        raise metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(metadata, "distribution", not_installed)  # conda, a source build: no record
+    monkeypatch.setitem(__import__("sys").modules, "opensim", types.SimpleNamespace(GetVersion=lambda: "4.6-build-x"))
+    assert trial_cache.opensim_version() == "4.6-build-x"
+    _, third = _prepare(raw, root, cache)
+    assert third not in (first, second) and len(calls) == 3
+
+
+def test_the_record_is_of_the_opensim_that_is_imported():
+    """The key's OpenSim is the package Python imports: its version, and the digest of the record
+    that lists the imported ``opensim/__init__.py``; OpenSim's build string starts with that
+    version. Planted bug: reading another distribution's record (``distribution("numpy")``)."""
+    import hashlib
+    from importlib import metadata
+
+    import opensim
+
+    import mcmc_coord.opensim_io.cache as trial_cache
+
+    dist = metadata.distribution("opensim")
+    assert Path(dist.locate_file("opensim/__init__.py")).resolve() == Path(opensim.__file__).resolve()
+    assert "opensim/__init__.py" in {str(f) for f in dist.files}
+    digest = hashlib.sha256(dist.read_text("RECORD").encode()).hexdigest()[:16]
+    assert trial_cache.opensim_version() == f"{opensim.__version__}+record.{digest}"
+    assert opensim.GetVersion().startswith(opensim.__version__)
+
+
+def test_the_quiet_log_waits_for_opensim():
+    """``opensim_io.quiet_opensim`` (the entry points') imports no OpenSim, and OpenSim's log is
+    at "error" once a module that uses OpenSim is loaded; without the call it is left alone.
+    Planted bug: the deferred call removed from ``opensim_io/model.py``."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import mcmc_coord.opensim_io as io; io.quiet_opensim(); "
+            "assert 'opensim' not in sys.modules; import mcmc_coord.opensim_io.model; import opensim as o; "
+            "assert o.Logger.getLevelString() == 'Error', o.Logger.getLevelString()")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import opensim as osim
 
 from .._version import __version__
 from ..datasets import ensure_inside
@@ -28,17 +27,38 @@ from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
 
 #: the modules whose code decides the prepared arrays; the yardstick and withheld-data modules
 #: (reference_tools.py, withheld.py) do not extract, so editing them keeps every cache entry valid
-EXTRACTION_FILES = ("__init__.py", "cache.py", "coupled.py", "inputs.py", "inverse_dynamics.py", "kinematics.py",
-                    "lengths.py", "model.py", "muscle_tables.py", "positioned.py", "prepare.py", "reactions.py")
+EXTRACTION_FILES = ("__init__.py", "cache.py", "coupled.py", "extraction.py", "inputs.py", "inverse_dynamics.py",
+                    "kinematics.py", "lengths.py", "model.py", "muscle_tables.py", "positioned.py", "prepare.py",
+                    "reactions.py")
 SHARED_FILES = ("trial.py", "formats.py", "strides.py")
 
 
 def versions() -> dict[str, str]:
     import scipy
 
-    return {"mcmc_coord": __version__, "opensim": osim.GetVersion(), "numpy": np.__version__,
+    return {"mcmc_coord": __version__, "opensim": opensim_version(), "numpy": np.__version__,
             "scipy": scipy.__version__, "python": sys.version.split()[0], "trial_format": str(FORMAT_VERSION),
             "extraction_code": code_digest()}
+
+
+def opensim_version() -> str:
+    """The installed OpenSim, read without importing it (the import takes about 2 s, and a run
+    whose trial is in the cache needs nothing else of OpenSim): the package's version and a digest
+    of its installed-file record, which lists every file's SHA-256 (the libraries' too), so another
+    build of the same version is another key. Without such a record (a conda or source install),
+    OpenSim's own ``GetVersion()`` (build date and commit), importing it."""
+    from importlib import metadata
+
+    try:
+        dist = metadata.distribution("opensim")
+        record = dist.read_text("RECORD")
+    except metadata.PackageNotFoundError:
+        record = None
+    if record:
+        return f"{dist.version}+record.{hashlib.sha256(record.encode()).hexdigest()[:16]}"
+    import opensim
+
+    return opensim.GetVersion()
 
 
 def code_digest() -> str:

@@ -30,15 +30,21 @@ import opensim as osim
 from ..errors import ModelSetupError
 from ..formats import DataFileError
 from ..specs import ExternalForceSpec, PrepareSpec, TrialFiles
+from . import quiet_requested
 
 
 def quiet_opensim() -> None:
     """OpenSim's log at "error" unless its user chose another level than OpenSim's default
     ("info", which prints every step of loading and posing a model). The entry points call it
-    (the command line without ``-v``, the API's functions that prepare); importing the package
-    sets nothing. (A level set and later restored would print OpenSim's "Set log level" line.)"""
+    through ``opensim_io.quiet_opensim`` (the command line without ``-v``, the API's functions
+    that prepare), which defers it until OpenSim is loaded; importing the package sets nothing. (A level set and later restored would print OpenSim's "Set log level" line.)"""
     if osim.Logger.getLevelString() == "Info":
         osim.Logger.setLevelString("error")
+
+
+if quiet_requested():  # an entry point asked before OpenSim was loaded (opensim_io.quiet_opensim)
+    quiet_opensim()
+
 
 RESIDUAL_PREFIXES = ("pelvis_", "lumbar_")
 
