@@ -2,8 +2,11 @@
 
 Where the workers come from (``ClusterSpec``, the ``--cluster`` / ``--scheduler`` options):
 
-- ``local`` (default): dask's ``LocalCluster`` in this process, one single-threaded worker
-  process per core, scheduler and dashboard on loopback only;
+- ``local`` (default): dask's ``LocalCluster`` in this process, one single-threaded worker per
+  core, scheduler and dashboard on loopback only. With the compiled (numba) kernel, which releases
+  the GIL, the workers are threads of this process (``--local-workers``; ``LOCAL_WORKERS``): no
+  worker processes to start, no numba cache to load in each, no trial scattered or results
+  pickled. With the numpy kernel, or ``--local-workers processes``, one worker process per core;
 - ``slurm`` / ``pbs``: dask-jobqueue's ``SLURMCluster`` / ``PBSCluster``. The scheduler runs in
   this process (as dask-jobqueue's documentation does it); ``--jobs N`` batch jobs are submitted,
   each starting one single-threaded worker process per core. They join whenever the batch
@@ -70,6 +73,10 @@ WORKER_PRELOAD = ("mcmc_coord.runner",)
 JOB_PROLOGUE = ["export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 MALLOC_MMAP_THRESHOLD_=16777216"]
 
 CLUSTER_KINDS = ("local", "slurm", "pbs", "jobqueue-local")
+#: ``--local-workers``: "auto" is threads with the numba kernel (it runs without the GIL: measured
+#: a 10k run 1.44-1.62x the solver alone against 1.90-2.01x with processes, docs/performance.md), processes
+#: with the numpy one (numpy's many small calls hold the GIL)
+LOCAL_WORKERS = ("auto", "threads", "processes")
 JOBQUEUE_KINDS = ("slurm", "pbs", "jobqueue-local")
 
 #: Seconds to wait for the first worker: batch jobs may sit in a queue; a local cluster's workers
@@ -117,6 +124,7 @@ class ClusterSpec:
     queue: str | None = None
     wait_timeout: float | None = None  # s for the first worker (None: WAIT_EXTERNAL_S / WAIT_LOCAL_S)
     tls: bool | None = None  # temporary TLS certificates (None: on for the dask-jobqueue kinds)
+    local_workers: str = "auto"  # local: one of LOCAL_WORKERS
 
     def __post_init__(self):
         if self.cluster not in CLUSTER_KINDS:
@@ -129,6 +137,11 @@ class ClusterSpec:
         if joins and self.tls and self.scheduler != "inline":
             raise RunError(f"--tls makes certificates for a cluster started here; {joins} joins one whose "
                            "TLS settings are in its dask configuration (distributed.comm.tls)")
+        if self.local_workers not in LOCAL_WORKERS:
+            raise RunError(f"unknown --local-workers {self.local_workers!r} (one of {', '.join(LOCAL_WORKERS)})")
+        if self.local_workers == "threads" and self.tls:
+            raise RunError("--local-workers threads talk to the scheduler inside this process: there is no "
+                           "connection for --tls to protect; drop one of them")
         if self.interface and self.cluster not in ("slurm", "pbs"):
             raise RunError(f"--interface is for --cluster slurm/pbs; --cluster {self.cluster} listens on "
                            f"{LOOPBACK} only")
@@ -150,6 +163,20 @@ class ClusterSpec:
     def external(self) -> bool:
         """Workers started by someone else (a batch system, or whoever runs ``dask worker``)."""
         return bool(self.scheduler or self.scheduler_file) or self.cluster in JOBQUEUE_KINDS
+
+    def threaded(self) -> bool:
+        """Whether a local cluster's workers are threads of this process (``LOCAL_WORKERS``)."""
+        if self.external or self.cluster != "local" or self.local_workers == "processes" or self.use_tls:
+            return False
+        if self.local_workers == "threads":
+            return True
+        from .errors import SolveError
+        from .solve.kernels import default_kernel
+
+        try:
+            return default_kernel() == "numba"
+        except SolveError:  # a bad MCMC_COORD_KERNEL: the run stops on it before any work (kernels.warm_up)
+            return False
 
     @property
     def use_tls(self) -> bool:
@@ -174,7 +201,11 @@ def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
                    help="join the dask scheduler whose `dask scheduler --scheduler-file FILE` wrote FILE; a file not "
                         f"written yet is waited for (at most {CONNECT_S:g} s) (default: none)")
     g.add_argument("--workers", type=int, metavar="N",
-                   help=f"--cluster local: worker processes (default: one per core, here {default_workers()})")
+                   help=f"--cluster local: workers (default: one per core, here {default_workers()})")
+    g.add_argument("--local-workers", dest="local_workers", choices=LOCAL_WORKERS,
+                   help="--cluster local: the workers are threads of this process or worker processes; 'auto' is "
+                        "threads with the compiled (numba) kernel, which runs without Python's lock, processes with "
+                        "the numpy one (default: auto)")
     g.add_argument("--cluster", choices=CLUSTER_KINDS,
                    help="start the workers: 'local' (dask LocalCluster on this machine; default), 'slurm' or 'pbs' "
                         "(batch jobs through dask-jobqueue, scheduler in this process), 'jobqueue-local' "
@@ -289,7 +320,8 @@ class Executor:
             kind = (f"{self.spec.cluster} cluster ({self.spec.jobs} jobs x {self.spec.cores} workers requested), "
                     f"scheduler {self.address}")
         else:
-            kind = "local cluster" if self.cluster is not None else f"cluster {self.address}"
+            kind = (f"local cluster ({'threads of this process' if self.spec.threaded() else 'worker processes'})"
+                    if self.cluster is not None else f"cluster {self.address}")
         return f"{kind}, {self.n_workers} workers, dashboard {self.dashboard_link}"
 
     @property
@@ -526,11 +558,39 @@ def _local_cluster(spec: ClusterSpec):
     import dask
     from dask.distributed import LocalCluster
 
+    if spec.threaded():
+        return _thread_cluster(spec)
     with dask.config.set(WORKER_ENVIRONMENT):
         return LocalCluster(n_workers=spec.workers or default_workers(), threads_per_worker=1, processes=True,
                             host=LOOPBACK, dashboard_address=f"{LOOPBACK}:0", worker_dashboard_address=f"{LOOPBACK}:0",
                             silence_logs=40, local_directory=spec.local_directory, security=_security(spec),
                             preload=list(WORKER_PRELOAD))
+
+
+def _thread_cluster(spec: ClusterSpec):
+    """A ``LocalCluster`` of single-threaded workers in this process (no network: dask's in-process
+    transport; the dashboards on loopback). ``open_executor`` gives BLAS one thread meanwhile."""
+    from dask.distributed import LocalCluster
+
+    return LocalCluster(n_workers=spec.workers or default_workers(), threads_per_worker=1, processes=False,
+                        dashboard_address=f"{LOOPBACK}:0", worker_dashboard_address=f"{LOOPBACK}:0",
+                        silence_logs=40, local_directory=spec.local_directory)
+
+
+@contextlib.contextmanager
+def _one_blas_thread(on: bool) -> Iterator[None]:
+    """BLAS on one thread in the block (when ``on``), as dask's nanny gives worker processes
+    (``OMP_NUM_THREADS=1``): a thread cluster's workers share this process's BLAS, so no
+    oversubscribed cores, and the same bits as worker processes (a matmul's round-off changes
+    with BLAS's thread count). Set from the caller's thread: threadpoolctl lets one thread
+    control OpenBLAS, the first that sets it."""
+    if not on:
+        yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def _close_cluster(cluster) -> None:
@@ -715,14 +775,15 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
     if spec.scheduler == "inline":
         yield Executor(spec=spec, log=log)
         return
-    if starts_in_background(spec):
-        executor = Executor(spec=spec, log=log, starting=_in_background(_connect, spec))
-    else:  # joined schedulers and batch jobs fail fast, before anything is prepared
-        executor = Executor(*_connect(spec), spec, log)
-    try:
-        yield executor
-    finally:
-        executor.close()
+    with _one_blas_thread(spec.threaded()):
+        if starts_in_background(spec):
+            executor = Executor(spec=spec, log=log, starting=_in_background(_connect, spec))
+        else:  # joined schedulers and batch jobs fail fast, before anything is prepared
+            executor = Executor(*_connect(spec), spec, log)
+        try:
+            yield executor
+        finally:
+            executor.close()
 
 
 def starts_in_background(spec: ClusterSpec) -> bool:
@@ -758,10 +819,15 @@ def local_workers(executor: Executor) -> bool:
 def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
     """``task(item)`` for every item, yielded in the items' order: on the executor's workers, side
     by side (no trial bound: e.g. OpenSim prepares, one per worker process), or in this process one
-    after another without a cluster. Tasks not finished when the caller stops are cancelled."""
+    after another without a cluster. A local cluster of threads runs them in as many fresh
+    processes instead (OpenSim is not made for threads). Tasks not finished when the caller stops
+    are cancelled."""
     items = list(items)
     if executor.client is None:
         yield from map(task, items)
+        return
+    if executor.spec.threaded() and executor.cluster is not None:
+        yield from _in_processes(task, items, executor.n_workers)
         return
     executor.wait_for_workers()
     futures = executor.client.map(task, items, pure=False)
@@ -770,6 +836,21 @@ def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
             yield future.result()
     finally:
         executor.client.cancel(futures)
+
+def _in_processes(task: Callable, items: list, workers: int) -> Iterator:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawned, not forked: this process runs the cluster's threads
+    with ProcessPoolExecutor(min(workers, len(items)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(task, item) for item in items]
+        try:
+            for future in futures:
+                yield future.result()
+        finally:
+            for future in futures:
+                future.cancel()
+
 
 @contextlib.contextmanager
 def submission_priority(value: int) -> Iterator[None]:

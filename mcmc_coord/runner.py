@@ -111,10 +111,12 @@ _LOADED: dict[tuple, PreparedTrial] = {}
 def loaded_trial(ref: TrialRef) -> PreparedTrial:
     """The referenced trial, read once per process (a worker runs many chunks of one trial)."""
     key = (ref.folder, ref.cache_key, ref.name)
-    if key not in _LOADED:
+    found = _LOADED.get(key)  # one lookup: a local cluster's threads share the dictionary
+    if found is None:
+        found = ref.load()
         _LOADED.clear()  # runs (cohort members) follow each other: keep only the current trial
-        _LOADED[key] = ref.load()
-    return _LOADED[key]
+        _LOADED[key] = found
+    return found
 
 
 def with_trial(item, task: Callable, trial: PreparedTrial | None = None, ref: TrialRef | None = None):

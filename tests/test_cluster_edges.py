@@ -212,7 +212,7 @@ def listening(pids) -> set[tuple[int, str, int]]:
     return out
 
 
-@pytest.mark.parametrize("kind", ["local", "local-tls", "jobqueue-local"])
+@pytest.mark.parametrize("kind", ["local", "local-processes", "local-tls", "jobqueue-local"])
 def test_every_socket_of_a_local_mode_listens_on_loopback_only(kind, tmp_path, monkeypatch):
     """Issue 21 row 12: jobqueue-local's scheduler listened on 0.0.0.0 and [::], its workers on
     0.0.0.0 and the nanny on the external address. The sockets of this process and all its
@@ -223,7 +223,9 @@ def test_every_socket_of_a_local_mode_listens_on_loopback_only(kind, tmp_path, m
     from mcmc_coord.cluster import ClusterSpec, open_executor
 
     monkeypatch.chdir(tmp_path)
-    spec = {"local": ClusterSpec(workers=2), "local-tls": ClusterSpec(workers=1, tls=True),
+    spec = {"local": ClusterSpec(workers=2, local_workers="threads"),
+            "local-processes": ClusterSpec(workers=2, local_workers="processes"),
+            "local-tls": ClusterSpec(workers=1, tls=True),
             "jobqueue-local": ClusterSpec(cluster="jobqueue-local", jobs=1, cores=2, memory="2GB",
                                           wait_timeout=60)}[kind]
     trial = synthetic_trial()
@@ -241,12 +243,13 @@ def test_every_socket_of_a_local_mode_listens_on_loopback_only(kind, tmp_path, m
             results.append(result)
         assert sorted(results) == [(x * x, trial.n_frames) for x in range(6)]
         pids = {pid for pid, _, _ in seen}
-        assert len(pids) >= 2, seen  # this process (scheduler, dashboard) and the workers
+        threads = kind == "local"  # the workers are threads of this process: no network but the dashboard's
+        assert len(pids) >= 2 or threads, seen  # this process (scheduler, dashboard) and the workers
         assert {ip for _, ip, _ in seen} == {"127.0.0.1"}, seen
         link = ex.dashboard_link
         assert link.startswith("http://127.0.0.1:")
         assert int(link.split(":")[2].split("/")[0]) in {port for pid, _, port in seen if pid == os.getpid()}
-        assert ex.address.startswith("tls://" if spec.use_tls else "tcp://")
+        assert ex.address.startswith("inproc://" if threads else "tls://" if spec.use_tls else "tcp://")
     assert not list(tmp_path.glob(".dask-jobqueue.worker.*"))
 
 

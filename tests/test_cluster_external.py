@@ -278,7 +278,7 @@ def test_without_a_cache_reference_a_lost_trial_is_scattered_again(tmp_path, uhl
     logs = []
     # the nanny's new worker must import numpy, scipy and this package again: on a loaded machine
     # that took longer than the 60 s default wait
-    with open_executor(ClusterSpec(workers=1, wait_timeout=300), log=logs.append) as ex:
+    with open_executor(ClusterSpec(workers=1, wait_timeout=300, local_workers="processes"), log=logs.append) as ex:
         map_fn = ex.bind(uhlrich)
 
         def killing_map(task, items):

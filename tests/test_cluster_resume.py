@@ -69,13 +69,13 @@ def test_a_worker_killed_mid_run_still_gives_a_complete_result(tmp_path, uhlrich
     from mcmc_coord.config import load_config
     from mcmc_coord.runner import execute
     from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
-    from mcmc_coord.cluster import open_executor
+    from mcmc_coord.cluster import ClusterSpec, open_executor
 
     cfg = load_config(CONFIG).with_run(chunk_size=100)
     sampled = leg_muscles(uhlrich.muscles, uhlrich.leg)
     weights = expand_weights(uhlrich.muscles, sampled, IIDSampler(len(sampled), seed=5).draw(1200))
     killed = []
-    with open_executor(None, 2) as ex:
+    with open_executor(ClusterSpec(workers=2, local_workers="processes")) as ex:  # processes: one is killed
         assert ex.client.scheduler.address.startswith("tcp://127.0.0.1:")  # loopback only
         assert "127.0.0.1" in ex.client.dashboard_link
         map_fn = ex.bind(uhlrich)

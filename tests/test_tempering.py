@@ -440,7 +440,7 @@ def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path, co
     trial = synthetic_trial()
     inline, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None,
                                  block_steps=3)
-    with open_executor(ClusterSpec(workers=2), log=lambda m: None) as executor:
+    with open_executor(ClusterSpec(workers=2, local_workers="processes"), log=lambda m: None) as executor:
         cluster, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "cluster", executor.bind(trial), log=lambda m: None,
                                       block_steps=3, coupled_steps=coupled_steps)
     assert inline.adapt_steps > 0 and inline.state.shape[0] == 20

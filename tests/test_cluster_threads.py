@@ -1,0 +1,129 @@
+"""A local cluster of threads (``--local-workers``; the default with the numba kernel): the same bits
+as worker processes and as inline, BLAS on one thread while it runs, OpenSim prepares kept out of
+its threads, and the choice itself."""
+import os
+
+import numpy as np
+import pytest
+
+from mcmc_coord.cluster import ClusterSpec, map_on_workers, open_executor
+from mcmc_coord.config import config_from_dict
+from mcmc_coord.errors import RunError
+from mcmc_coord.runner import execute, inline_map
+from mcmc_coord.samplers import IIDSampler, expand_weights, leg_muscles
+from mcmc_coord.store import read_results
+from mcmc_coord.workflows.run import run_settings
+
+from synthetic import synthetic_trial
+
+RAW = {"name": "synthetic", "trial": {"dataset": "none", "name": "synthetic", "model": "m", "coordinates": "c",
+                                      "inverse_dynamics": "i", "grf": "g", "start": 0.0, "end": 1.0, "leg": "l",
+                                      "external_loads": "x.xml"},
+       "run": {"chunk_size": 8}}
+
+
+def test_the_workers_are_threads_with_the_numba_kernel_and_processes_with_numpy(monkeypatch):
+    """"auto" follows the kernel (numba runs without the GIL, numpy's small calls hold it);
+    "threads"/"processes" are kept; joined, inline, batch and TLS clusters are never threads.
+    Planted bugs: "auto" threads whatever the kernel; threads with --tls."""
+    pytest.importorskip("numba")
+    monkeypatch.setenv("MCMC_COORD_KERNEL", "numba")
+    assert ClusterSpec().threaded() and ClusterSpec(local_workers="threads").threaded()
+    assert not ClusterSpec(local_workers="processes").threaded()
+    for spec in (ClusterSpec(scheduler="inline"), ClusterSpec(scheduler="tcp://127.0.0.1:1"),
+                 ClusterSpec(cluster="jobqueue-local"), ClusterSpec(tls=True)):
+        assert not spec.threaded(), spec
+    monkeypatch.setenv("MCMC_COORD_KERNEL", "numpy")
+    assert not ClusterSpec().threaded() and ClusterSpec(local_workers="threads").threaded()
+    monkeypatch.setenv("MCMC_COORD_KERNEL", "fortran")  # the run stops on it at warm-up, not here
+    assert not ClusterSpec().threaded()
+    with pytest.raises(RunError, match="--local-workers"):
+        ClusterSpec(local_workers="fibres")
+    with pytest.raises(RunError, match="--tls"):
+        ClusterSpec(local_workers="threads", tls=True)
+
+
+def _blas_threads() -> int:
+    from threadpoolctl import threadpool_info
+
+    return max(p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas")
+
+
+def test_blas_runs_on_one_thread_while_a_thread_cluster_runs():
+    """Worker processes get one BLAS thread from dask's nanny; threads of this process share its
+    BLAS, so the cluster sets one thread for its life (the cores are the workers', and a
+    matmul's round-off depends on BLAS's threads) and gives the original back on closing.
+    Planted bugs: no limit (``_one_blas_thread`` yielding at once); the limit not restored."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=2, user_api="blas"):  # as a 2-core machine starts (OpenBLAS: one per core)
+        with open_executor(ClusterSpec(workers=2, local_workers="threads"), log=lambda msg: None) as ex:
+            inside = ex.bind(synthetic_trial())(lambda item, trial: _blas_threads(), range(4))
+            assert list(inside) == [1] * 4
+        assert _blas_threads() == 2
+
+
+def _weights(trial, n):
+    sampled = leg_muscles(trial.muscles, "l")
+    return expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=3).draw(n))
+
+
+def _run(out, map_fn, trial, n=40, cfg=None):
+    cfg = cfg or config_from_dict(RAW, "synthetic")
+    execute(run_settings(cfg), trial, _weights(trial, n), out,
+            condition="unconstrained", sampler_info={"name": "iid"}, map_fn=map_fn)
+    return read_results(out).sort_by("sample")
+
+
+def _assert_same_bits(a, b):
+    assert a.column_names == b.column_names
+    for name in a.column_names:
+        x, y = a[name].to_numpy(zero_copy_only=False), b[name].to_numpy(zero_copy_only=False)
+        same = x.tobytes() == y.tobytes() if x.dtype.kind in "biuf" else np.array_equal(x, y)
+        assert same, name
+
+
+@pytest.mark.parametrize("kind", ["threads", "processes"])
+def test_a_local_cluster_gives_the_bits_of_inline(tmp_path, kind):
+    """Chunks solved on threads of this process (no pickling of the trial or the results) and on
+    worker processes are stored bit for bit as inline. Planted bug: a chunk task scaling the
+    trial's ``id_moments`` in place (each executor then sees other chunks' writes in its own order)."""
+    trial = synthetic_trial()
+    inline = _run(tmp_path / "inline", inline_map(trial), trial)
+    with open_executor(ClusterSpec(workers=2, local_workers=kind), log=lambda msg: None) as ex:
+        assert ex.spec.threaded() == (kind == "threads")
+        _assert_same_bits(_run(tmp_path / kind, ex.bind(trial), trial), inline)
+
+
+def _pid(item):
+    return item, os.getpid()
+
+
+def test_plain_tasks_of_a_thread_cluster_run_in_processes_of_their_own():
+    """``map_on_workers`` (the cohort's OpenSim prepares, one per worker) runs a thread cluster's
+    tasks in as many spawned processes, not in this process's threads (OpenSim is not made for
+    threads), in the items' order. Planted bug: the tasks submitted to the thread cluster."""
+    with open_executor(ClusterSpec(workers=2, local_workers="threads"), log=lambda msg: None) as ex:
+        out = list(map_on_workers(ex, _pid, range(3)))
+    assert [item for item, _ in out] == [0, 1, 2]
+    assert os.getpid() not in {pid for _, pid in out} and len({pid for _, pid in out}) <= 2
+
+
+@pytest.mark.slow
+def test_a_thread_cluster_run_matches_worker_processes_on_the_real_trial(tmp_path, uhlrich):
+    """The Uhlrich window (80 muscles: matrices large enough for BLAS to thread) on both kinds of
+    local cluster, 1,000 samples: every stored column bit for bit. Planted bug: no BLAS limit in
+    ``open_executor`` (``so_moment_residual`` differs when BLAS runs on two threads)."""
+    from threadpoolctl import threadpool_limits
+
+    from mcmc_coord.config import load_config
+
+    from conftest import CONFIGS
+
+    cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml").with_run(chunk_size=500)
+    with threadpool_limits(limits=2, user_api="blas"):
+        runs = {}
+        for kind in ("threads", "processes"):
+            with open_executor(ClusterSpec(workers=2, local_workers=kind), log=lambda msg: None) as ex:
+                runs[kind] = _run(tmp_path / kind, ex.bind(uhlrich), uhlrich, n=1000, cfg=cfg)
+    _assert_same_bits(runs["threads"], runs["processes"])
