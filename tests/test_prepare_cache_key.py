@@ -24,7 +24,7 @@ FILES = ("Rajagopal_scaled_Sub1_gasAvoid.osim", "results_ik.sto", "results_id.st
 @pytest.fixture
 def world(tmp_path, data_dir, monkeypatch):
     """A writable copy of the Uhlrich trial's files, its configuration, and a counter of extractions."""
-    import mcmc_coord.opensim_io.extraction as adapter
+    import mcmc_coord.opensim_io.prepare as adapter
 
     root = tmp_path / "data"
     (root / "uhlrich2022_sub1").mkdir(parents=True)
@@ -132,7 +132,7 @@ def test_a_cache_hit_imports_no_opensim(world, tmp_path):
     """Importing OpenSim is about 2 s of a run's start; a trial read from the prepare cache needs
     none of it, the entry point's quiet log included (``opensim_io.quiet_opensim`` defers it).
     Planted bugs: ``import opensim`` back at the top of ``opensim_io/cache.py``; ``prepare.py``
-    importing ``extraction`` at its top; ``quiet_opensim`` importing ``opensim_io.model``."""
+    importing ``positioned`` (or OpenSim) at its top; ``quiet_opensim`` importing ``opensim_io.model``."""
     import json
     import subprocess
     import sys

@@ -107,7 +107,7 @@ def test_prepare_is_cached_and_invalidated_by_input_changes(tmp_path, data_dir, 
     raw["trial"]["start"], raw["trial"]["end"] = 11.0, 11.1
     cfg = config_from_dict(raw, "cache-test")
     first, folder1 = prepare(cfg, cache=tmp_path / "cache", data_root=root)
-    import mcmc_coord.opensim_io.extraction as prepare_module
+    import mcmc_coord.opensim_io.prepare as prepare_module
 
     def no_opensim(*args, **kwargs):  # a cache hit must not extract again
         raise AssertionError("cache miss: prepare ran OpenSim for an unchanged trial")

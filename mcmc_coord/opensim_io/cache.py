@@ -27,9 +27,8 @@ from ..trial import FORMAT_VERSION, PreparedTrial, PreparedTrialError
 
 #: the modules whose code decides the prepared arrays; the yardstick and withheld-data modules
 #: (reference_tools.py, withheld.py) do not extract, so editing them keeps every cache entry valid
-EXTRACTION_FILES = ("__init__.py", "cache.py", "coupled.py", "extraction.py", "inputs.py", "inverse_dynamics.py",
-                    "kinematics.py", "lengths.py", "model.py", "muscle_tables.py", "positioned.py", "prepare.py",
-                    "reactions.py")
+EXTRACTION_FILES = ("__init__.py", "cache.py", "coupled.py", "inputs.py", "inverse_dynamics.py", "kinematics.py",
+                    "lengths.py", "model.py", "muscle_tables.py", "positioned.py", "prepare.py", "reactions.py")
 SHARED_FILES = ("trial.py", "formats.py", "strides.py")
 
 
