@@ -17,32 +17,39 @@ Per frame of the analysis window it extracts
   one unit. For fixed kinematics the reaction is exactly affine in those forces.
 
 The model and kinematics come from ``positioned.PositionedModel``; results are kept in the
-prepared-trial cache (``cache``), keyed by the settings and the files' contents only.
+prepared-trial cache (``cache``), keyed by the settings and the files' contents only. A cache hit
+imports no OpenSim (about 2 s of a run's start): the key reads OpenSim's version from its package
+record (``cache.opensim_version``), and the modules that use OpenSim are imported by
+``extract_trial`` when it runs.
 """
 from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import opensim as osim
 
 from ..errors import PrepareError
 from ..formats import read_storage
 from ..specs import PrepareSpec, TrialFiles
 from ..trial import PreparedTrial
 from . import cache as trial_cache
-from . import coupled
-from .inputs import grf_vertical
-from .inverse_dynamics import compute_inverse_dynamics, id_moments, project_coupled
-from .model import coupled_coordinates
-from .muscle_tables import activation_grid, equilibrium_tables, moment_arms, opensim_so_tables
-from .positioned import PositionedModel
-from .reactions import ReactionProbe, reaction_joints
+
+if TYPE_CHECKING:
+    from .positioned import PositionedModel
 
 
 def extract_trial(spec: PrepareSpec, files: TrialFiles, log=None) -> PreparedTrial:
     """Run OpenSim over the trial window. Pure extraction: nothing is written."""
+    import opensim as osim  # here, not at the top: a cache hit never needs it
+
+    from . import coupled
+    from .inputs import grf_vertical
+    from .muscle_tables import activation_grid, equilibrium_tables, moment_arms, opensim_so_tables
+    from .positioned import PositionedModel
+    from .reactions import ReactionProbe, reaction_joints
+
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     pm = PositionedModel(spec, files)
@@ -89,7 +96,8 @@ def extract_trial(spec: PrepareSpec, files: TrialFiles, log=None) -> PreparedTri
     meta = {
         "spec": spec.to_dict(),
         "input_sha256": files.digests(),
-        "versions": trial_cache.versions(),
+        # the key's versions, and OpenSim's own build string for a reader
+        "versions": {**trial_cache.versions(), "opensim_build": osim.GetVersion()},
         "external_forces": [vars(s) for s in pm.specs],
         "frame_rows": [int(rows[0]), int(rows[-1])],
         "coordinates_span_s": [float(kin.time[0]), float(kin.time[-1])],
@@ -115,6 +123,9 @@ def extract_trial(spec: PrepareSpec, files: TrialFiles, log=None) -> PreparedTri
 def _matched_moments(spec: PrepareSpec, pm: PositionedModel) -> np.ndarray:
     """(F, C) generalised forces of the matched coordinates, coupled (patella) coordinates'
     projected onto their independent ones when ``model.coupled = "project"``."""
+    from .inverse_dynamics import compute_inverse_dynamics, id_moments, project_coupled
+    from .model import coupled_coordinates
+
     built, kin, rows = pm.built, pm.kin, pm.rows
     couplers = coupled_coordinates(built.model)
     dependent = tuple(couplers) if spec.coupled == "project" else ()
