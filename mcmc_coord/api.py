@@ -110,7 +110,7 @@ def _executor(executor, log):
     if _local_processes(spec) and (script := _unguarded_script()):
         # its line is printed here: an exit status of 2 (a usage error) is an integer SystemExit code,
         # which Python ends the script with silently
-        raise MainGuardError(f'executor="local" starts worker processes that re-run {script}: put the code that '
+        raise MainGuardError(f'executor="local" can start worker processes (workers with the numpy kernel, the prepares of several runs) that re-run {script}: put the code that '
                              'calls mcmc_coord under `if __name__ == "__main__":` (or use executor="inline")').report()
     with open_executor(spec, log=log or (lambda msg: None)) as ex:
         yield ex
