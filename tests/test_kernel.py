@@ -224,3 +224,69 @@ def test_numba_is_imported_by_the_first_solve_not_by_the_package():
             "np.ones(1), 0.0, 1.0, kernel='numba'); assert 'numba' in sys.modules")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def _per_frame(monkeypatch):
+    """Solve by the per-frame path only (the compiled window switched off)."""
+    from mcmc_coord.solve import window
+
+    monkeypatch.setattr(window._CompiledWindow, "of", classmethod(lambda cls, *args: None))
+
+
+SOLUTION_ARRAYS = ("activations", "reserves", "forces", "reserve_actuation", "moment_residual", "dual_residual",
+                   "iterations", "converged", "reported_activations", "reported_forces")
+
+
+@pytest.mark.parametrize("tendon", ["compliant", "rigid"])
+def test_compiled_window_gives_the_per_frame_paths_bits(monkeypatch, tendon):
+    """The whole window in one compiled call (``window._CompiledWindow``) against the per-frame
+    path (the one the numpy reference agrees with): every array of the solution the same bits, on
+    two leg blocks, reserve-only coordinates, an idle muscle, per-sample bounds, a linear cost,
+    strengths and the reference report. Planted bugs: the right-hand side summed in a loop instead
+    of numpy's BLAS (``np.dot``: other last bits), the strengths left off the passive forces."""
+    from mcmc_coord.solve import SOProblem, solve
+
+    from synthetic import synthetic_trial
+
+    trial = synthetic_trial(frames=7, per_leg=7, seed=4, tendon=tendon)
+    trial.moment_arms[:, 3] = 0.0  # an idle muscle: its activation is its bound or the linear term's
+    S, F, M = 12, trial.n_frames, trial.n_muscles
+    rng = np.random.default_rng(9)
+    w = 10.0 ** rng.integers(0, 3, (S, M))
+    lb = rng.uniform(0, 0.05, (S, F, M))
+    problem = SOProblem(w, bounds=(lb, np.minimum(1.0, lb + rng.uniform(0.3, 1.0, lb.shape))),
+                        linear=rng.normal(0, 0.3, (F, M)), strength=rng.uniform(0.8, 1.2, (S, M)), report="reference")
+    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
+    fast = solve(trial, problem)
+    _per_frame(monkeypatch)
+    ref = solve(trial, problem)
+    assert ref.is_optimal() and ref.iterations.max() >= 2 and not ref.info["qp_fallbacks"]
+    for name in SOLUTION_ARRAYS:
+        assert getattr(fast, name).tobytes() == getattr(ref, name).tobytes(), name
+
+
+def test_compiled_window_hands_over_to_the_per_frame_path_and_back(monkeypatch):
+    """A frame where a problem does not converge goes to the per-frame path (its qpsolvers
+    fallback), which hands its activations and multipliers back to the compiled window for the
+    next frame: at a tolerance only some (sample, frame) problems reach, the same bits as the
+    per-frame path throughout. Planted bug: the compiled window restarts from its own multipliers,
+    not the per-frame path's (``warm``)."""
+    from mcmc_coord.solve import SOProblem, solve, window
+
+    from synthetic import synthetic_trial
+
+    trial = synthetic_trial(frames=8, per_leg=6, seed=5)
+    w = 10.0 ** np.random.default_rng(2).integers(0, 3, (10, trial.n_muscles))
+    problem = SOProblem(w, tol=5e-15)
+    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
+    calls = []
+    run = window._CompiledWindow.run
+    monkeypatch.setattr(window._CompiledWindow, "run", lambda self, first, *a: calls.append(first) or run(self, first, *a))
+    fast = solve(trial, problem)
+    monkeypatch.undo()
+    _per_frame(monkeypatch)
+    ref = solve(trial, problem)
+    assert 0 < ref.info["qp_fallbacks"] < ref.converged.size // 2 and len(calls) > 2
+    assert fast.info["qp_fallbacks"] == ref.info["qp_fallbacks"]
+    for name in SOLUTION_ARRAYS[:8]:
+        assert getattr(fast, name).tobytes() == getattr(ref, name).tobytes(), name

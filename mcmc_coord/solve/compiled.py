@@ -440,3 +440,211 @@ def interpolate_tables(grid, first, second, activation, out_first, out_second):
             frac = (x - grid[lo]) / (grid[hi] - grid[lo])
             out_first[s, j] = first[lo, j] * (1.0 - frac) + first[hi, j] * frac
             out_second[s, j] = second[lo, j] * (1.0 - frac) + second[hi, j] * frac
+
+
+@dataclass(frozen=True)
+class WindowPlan:
+    """The structures of a window's muscle blocks at every frame, stacked for ``window``: per block
+    k and frame f the ``Structure`` of the block's moment arms (padded to the largest block, row
+    and width: the kernel's loops stop at each row's counts, so the padding is never read), its
+    moment arms (F, n, c) and its muscles and coordinates. Derived once per trial window
+    (``WindowPlan.of``, cached by the arms' bytes)."""
+
+    muscles: np.ndarray  # (K, n) int64, the first n_k real
+    n_muscles: np.ndarray  # (K,) int64
+    coordinates: np.ndarray  # (K, c) int64
+    n_coordinates: np.ndarray  # (K,) int64
+    arms: np.ndarray  # (K, F, n, c)
+    order: np.ndarray  # (K, F, c) int64
+    cols: np.ndarray  # (K, F, n, W) uint32, and so on: the ``Structure.kernel_args``, stacked
+    vals: np.ndarray
+    count: np.ndarray
+    pairs: np.ndarray
+    products: np.ndarray
+    pair_count: np.ndarray
+    factor_cols: np.ndarray
+    factor_count: np.ndarray
+
+    @classmethod
+    def of(cls, block_arms: tuple[np.ndarray, ...], muscles: tuple[np.ndarray, ...],
+           coordinates: tuple[np.ndarray, ...]) -> WindowPlan:
+        key = tuple((a.shape, a.tobytes(), m.tobytes(), c.tobytes()) for a, m, c in zip(block_arms, muscles, coordinates))
+        found = _PLANS.get(key)
+        if found is None:
+            if len(_PLANS) >= 16:
+                _PLANS.clear()
+            found = _PLANS[key] = cls._derive(block_arms, muscles, coordinates)
+        return found
+
+    @classmethod
+    def _derive(cls, block_arms, muscles, coordinates) -> WindowPlan:
+        K, F = len(block_arms), block_arms[0].shape[0]
+        structures = [[Structure.of(arms[f]) for f in range(F)] for arms in block_arms]
+        n = max(a.shape[1] for a in block_arms)
+        c = max(a.shape[2] for a in block_arms)
+        widths = [max(st.kernel_args[i].shape[1] for row in structures for st in row) for i in (0, 3, 6)]
+
+        def stacked(i, shape, dtype):  # kernel_args[i] of every (block, frame), zero-padded
+            out = np.zeros((K, F, *shape), dtype=dtype)
+            for k, row in enumerate(structures):
+                for f, st in enumerate(row):
+                    x = st.kernel_args[i]
+                    out[(k, f, *(slice(0, s) for s in x.shape))] = x
+            return out
+
+        arms = np.zeros((K, F, n, c))
+        order = np.zeros((K, F, c), dtype=np.int64)
+        for k, a in enumerate(block_arms):
+            arms[k, :, :a.shape[1], :a.shape[2]] = a
+            for f in range(F):
+                order[k, f, :a.shape[2]] = structures[k][f].order
+        pad = lambda xs, w: np.array([np.pad(x, (0, w - x.size)) for x in xs], dtype=np.int64)  # noqa: E731
+        return cls(pad(muscles, n), np.array([m.size for m in muscles], dtype=np.int64), pad(coordinates, c),
+                   np.array([x.size for x in coordinates], dtype=np.int64), arms, order,
+                   stacked(0, (n, widths[0]), np.uint32), stacked(1, (n, widths[0]), np.float64),
+                   stacked(2, (n,), np.uint32), stacked(3, (n, widths[1]), np.uint32),
+                   stacked(4, (n, widths[1]), np.float64), stacked(5, (n,), np.uint32),
+                   stacked(6, (c, widths[2]), np.uint32), stacked(7, (c,), np.uint32))
+
+    def kernel_args(self) -> tuple:
+        return (self.muscles, self.n_muscles, self.coordinates, self.n_coordinates, self.arms, self.order,
+                self.cols, self.vals, self.count, self.pairs, self.products, self.pair_count, self.factor_cols,
+                self.factor_count)
+
+
+def kernel_array(x, dtype=np.float64) -> np.ndarray:
+    """``x`` as the window kernel takes it: C-contiguous and writable (numba compiles, or loads
+    from its cache, one version per argument type, and a read-only view, such as a broadcast, is
+    another type than the writable arrays ``warm_window`` compiles for)."""
+    return np.require(x, dtype, ("C", "W"))
+
+
+def warm_window() -> None:
+    """Compile ``window`` (or load it from numba's cache) for the argument types a solve passes."""
+    MA = np.array([[[0.05, 0.0], [0.02, 0.03]]])  # one frame, two muscles, two coordinates
+    plan = WindowPlan._derive((MA,), (np.arange(2),), (np.arange(2),))
+    S, F, M, C = 1, 1, 2, 3
+    f64 = lambda *shape: np.ones(shape)  # noqa: E731
+    window(0, f64(S, M), np.zeros((1, S, 2)), *plan.kernel_args(), True, np.array([0.0, 1.0]), 1000.0 * f64(F, 2, M),
+           f64(F, 2, M), np.zeros(M), np.zeros((0, M)), f64(F, C), f64(C), np.array([2], dtype=np.int64),
+           np.zeros(0, dtype=np.int64), np.zeros((S, F, 0)), 2.0 * f64(S, M), 2.0 * f64(C), np.zeros((1, F, M)),
+           np.zeros((1, F, M)), f64(1, F, M), 1e-9, 200, np.zeros((S, F, M)), np.zeros((S, F, M)), np.zeros((S, F, C)),
+           np.zeros((S, F)), np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool))
+
+
+#: window plans seen in this process (a worker solves one or a few trials)
+_PLANS: dict[tuple, WindowPlan] = {}
+
+
+@njit(**_JIT)
+def _clip(x, lo, hi):
+    """numpy's ``clip`` of one float (``_NPY_CLIP``: max then min, the bound on a tie)."""
+    y = x if x > lo else lo
+    return y if y < hi else hi
+
+
+@njit(**_JIT)
+def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, arms, order, cols, vals, count, pairs,
+           products, pair_count, factor_cols, factor_count, compliant, grid, active_capacity, passive_force,
+           min_activation, strength, id_moments, reserve_strength, reserve_only, idle, idle_a, ha, hr, q, lb, ub,
+           tol, max_iter, activations, forces, reserves, dual, iterations, converged):
+    """Frames ``first`` .. F-1 of a plain window (``window._solve_window`` without pair
+    constraints, contact term, cost exponent or length variants), frame after frame as the
+    per-frame path does them, with the same operations (so the same bits): the capacities at the
+    previous activations ``a_prev`` (S, M; overwritten with the last frame's), each muscle block's
+    right-hand side by BLAS (``np.dot``, numpy's ``@``), its Newton solve by ``_rows`` warm-started
+    from ``lam`` (K, S, c; the multipliers of the frame before, updated), the reserve-only blocks,
+    the idle muscles' activations ``idle_a`` (S, F, n_idle, from numpy's clip), and the outputs
+    (S, F, ...) filled in. Returns the frame it stopped at: F, or the first frame where a problem
+    did not converge (not stored, ``a_prev`` and ``lam`` left at the frame before it) for the
+    caller's fallback. ``strength`` (S, M), or (0, M) for none; ``q``, ``lb``, ``ub`` (1 or S, F, M)."""
+    S, M = a_prev.shape
+    F = id_moments.shape[0]
+    K = n_muscles.size
+    cap, passive, clipped, a = np.empty((S, M)), np.empty((S, M)), np.empty((S, M)), np.empty((S, M))
+    C = id_moments.shape[1]
+    r = np.empty((S, C))
+    lam_new = lam.copy()
+    for f in range(first, F):
+        if compliant:
+            for s in range(S):
+                for j in range(M):
+                    clipped[s, j] = _clip(a_prev[s, j], min_activation[j], 1.0)
+            interpolate_tables(grid, active_capacity[f], passive_force[f], clipped, cap, passive)
+        else:
+            for s in range(S):
+                for j in range(M):
+                    cap[s, j] = active_capacity[f, 0, j]
+                    passive[s, j] = passive_force[f, 0, j]
+        if strength.shape[0]:
+            for s in range(S):
+                for j in range(M):
+                    cap[s, j] = cap[s, j] * strength[s, j]
+                    passive[s, j] = passive[s, j] * strength[s, j]
+        a[:, :] = 0.0
+        for s in range(S):
+            for i in range(idle.size):
+                a[s, idle[i]] = idle_a[s, f, i]
+            for c in reserve_only:
+                r[s, c] = id_moments[f, c] / reserve_strength[c]
+        stationarity = np.zeros(S)
+        iters = np.zeros(S, dtype=np.int32)
+        ok = True
+        for k in range(K):
+            n, m = n_muscles[k], n_coordinates[k]
+            ms, cs, o = muscles[k, :n], coordinates[k, :m], order[k, f, :m]
+            ls, us, qs = lb.shape[0] > 1, ub.shape[0] > 1, q.shape[0] > 1
+            MA = np.ascontiguousarray(arms[k, f, :n, :m])
+            P = np.empty((S, n))
+            cap_b, h_b, l_b, u_b, q_b = np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n))
+            for s in range(S):
+                for i in range(n):
+                    j = ms[i]
+                    P[s, i] = passive[s, j]
+                    cap_b[s, i] = cap[s, j]
+                    h_b[s, i] = ha[s, j]
+                    l_b[s, i] = lb[s if ls else 0, f, j]
+                    u_b[s, i] = ub[s if us else 0, f, j]
+                    q_b[s, i] = q[s if qs else 0, f, j]
+            PM = np.dot(P, MA)
+            b_o, hr_o, s_o, lam_o = np.empty((S, m)), np.empty((S, m)), np.empty((S, m)), np.empty((S, m))
+            for s in range(S):
+                for c in range(m):
+                    oc = o[c]
+                    b_o[s, c] = id_moments[f, cs[oc]] - PM[s, oc]
+                    hr_o[s, c] = hr[cs[oc]]
+                    s_o[s, c] = reserve_strength[cs[oc]]
+                    lam_o[s, c] = lam[k, s, oc]
+            a_b, r_o, t_b = np.empty((S, n)), np.empty((S, m)), np.empty((S, n))
+            residual, it_b = np.full(S, np.inf), np.zeros(S, dtype=np.int32)
+            _rows(cols[k, f], vals[k, f], count[k, f], pairs[k, f], products[k, f], pair_count[k, f],
+                  factor_cols[k, f], factor_count[k, f], cap_b, b_o, h_b, hr_o, s_o, l_b, u_b, q_b, lam_o, tol,
+                  max_iter, a_b, r_o, t_b, residual, it_b)
+            kkt = np.empty(S)
+            _stationarity(h_b, t_b, a_b, l_b, u_b, kkt)
+            for s in range(S):
+                if not residual[s] <= tol:
+                    ok = False
+                for c in range(m):
+                    lam_new[k, s, o[c]] = lam_o[s, c]
+                    r[s, cs[o[c]]] = r_o[s, c]
+                for i in range(n):
+                    a[s, ms[i]] = a_b[s, i]
+                if it_b[s] > iters[s]:
+                    iters[s] = it_b[s]
+                if kkt[s] > stationarity[s] or kkt[s] != kkt[s]:  # np.maximum: a NaN propagates
+                    stationarity[s] = kkt[s]
+        if not ok:
+            return f
+        lam[:, :, :] = lam_new
+        for s in range(S):
+            for j in range(M):
+                activations[s, f, j] = a[s, j]
+                forces[s, f, j] = cap[s, j] * a[s, j] + passive[s, j]
+                a_prev[s, j] = a[s, j]
+            for c in range(C):
+                reserves[s, f, c] = r[s, c]
+            dual[s, f] = stationarity[s]
+            iterations[s, f] = iters[s]
+            converged[s, f] = True
+    return F

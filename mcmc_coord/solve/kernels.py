@@ -64,4 +64,5 @@ def warm_up() -> str:
         grid = np.array([0.0, 1.0])
         compiled().interpolate_tables(grid, np.ones((2, 2)), np.ones((2, 2)), 0.5 * ones, np.empty((1, 2)),
                                     np.empty((1, 2)))
+        compiled().warm_window()
     return kernel

@@ -181,9 +181,13 @@ class PerProblemMatrix:
         return np.einsum("bn,bnm,bnk->bmk", np.where(free, 1.0 / h, 0.0), self.A, self.A)
 
 
+#: Newton iterations before a problem counts as not converged (it then goes to qpsolvers)
+MAX_ITER = 200
+
+
 def solve_block(MA: np.ndarray, cap: np.ndarray, b: np.ndarray, ha: np.ndarray, hr: np.ndarray,
                 s: np.ndarray, lb, ub, lam0: np.ndarray | None = None, tol: float = 1e-9,
-                max_iter: int = 200, qa=None, A: np.ndarray | None = None, kernel: str | None = None) -> BlockSolution:
+                max_iter: int = MAX_ITER, qa=None, A: np.ndarray | None = None, kernel: str | None = None) -> BlockSolution:
     """Solve B problems that share the moment-arm matrix ``MA`` (n muscles x m coordinates).
 
     cap, ha: (B, n); b: (B, m); hr, s: (m,) or (B, m); lb, ub: broadcastable to (B, n).

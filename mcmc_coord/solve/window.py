@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import SolveError
 from ..trial import PreparedTrial
+from . import newton
 from .frame import Frame, FrameResult, newton_frame, newton_frame_exponent, qp_frame
 from .kkt import moment_residual
 from .newton import default_kernel
@@ -157,7 +158,13 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
     out = _Window.empty(S, F, M, C, problem.report == "reference")
     a_prev = np.full((S, M), trial.initial_activation)
     warm: dict = {}
-    for f in range(F):
+    compiled = _CompiledWindow.of(trial, problem, blocks, idle, fixed)
+    f = 0
+    while f < F:
+        if compiled is not None:
+            f = compiled.run(f, a_prev, warm, out)
+            if f == F:
+                break
         frame = _frame(trial, f, problem, a_prev, blocks, maps, fixed)
         a = np.zeros((S, M)) if f == 0 or problem.exponent is None else out.activations[:, f - 1].copy()
         if idle.size:
@@ -166,6 +173,10 @@ def _solve_window(trial: PreparedTrial, problem: WindowProblem) -> SOSolution:
         res = _solve_frame(frame, problem, a_prev, a, r, warm, out)
         _store(trial, problem, out, f, frame, a, r, res)
         a_prev = a
+        f += 1
+    if compiled is not None and out.reported_forces is not None:
+        for f in range(F):  # the reference report, from the stored activations (as ``_store``)
+            _report(trial, problem, out, f, out.activations[:, f])
     actuation = out.reserves * trial.reserve_strength
     info = {"blocks": [b.coordinates.tolist() for b in blocks], "qp_fallbacks": out.fallbacks,
             "kernel": default_kernel() if problem.backend == "newton" else None}
@@ -244,6 +255,74 @@ def _store(trial: PreparedTrial, problem: WindowProblem, out: _Window, f: int, f
     out.activations[:, f], out.forces[:, f], out.reserves[:, f] = a, frame.cap * a + frame.passive, r
     out.dual[:, f], out.iterations[:, f], out.converged[:, f] = res.stationarity, res.iterations, res.converged
     if out.reported_forces is not None:
-        out.reported_activations[:, f] = np.clip(a, trial.min_activation, 1.0)
-        force = reported_tendon_force(trial, f, a, problem.variants)
-        out.reported_forces[:, f] = force * (1.0 if problem.strength is None else problem.strength)
+        _report(trial, problem, out, f, a)
+
+
+def _report(trial: PreparedTrial, problem: WindowProblem, out: _Window, f: int, a: np.ndarray):
+    """The reference implementation's report of frame ``f`` at the solved activations ``a``."""
+    out.reported_activations[:, f] = np.clip(a, trial.min_activation, 1.0)
+    force = reported_tendon_force(trial, f, a, problem.variants)
+    out.reported_forces[:, f] = force * (1.0 if problem.strength is None else problem.strength)
+
+
+@dataclass
+class _CompiledWindow:
+    """A plain window (Newton backend, numba kernel; no pair constraints, contact term, cost
+    exponent or length variants) solved frame after frame inside ``compiled.window``: one call
+    instead of 41 frames of Python (per frame and block: the capacities, the right-hand side, the
+    kernel's gathers, the stores; 12 ms of a 10-sample solve's 22). The same operations, so the
+    same bits, as the per-frame path (``tests/test_kernel.py``), which takes over at a frame where
+    a problem does not converge (its qpsolvers fallback) and hands back after it."""
+
+    keys: tuple  # the per-frame path's ``warm`` key of each muscle block: (its index, its coordinates)
+    args: tuple  # the plan's arrays
+    fixed_args: tuple  # the trial's and the problem's arrays, between the plan's and the outputs
+    lam: np.ndarray  # (K, S, c) each muscle block's multipliers at the last frame solved here
+
+    @classmethod
+    def of(cls, trial: PreparedTrial, problem: WindowProblem, blocks, idle, fixed: _FixedParts):
+        if (problem.backend != "newton" or problem.exponent is not None or problem.extended
+                or problem.variants is not None or fixed.kernel != "numba"):
+            return None
+        from . import kernels
+
+        compiled = kernels.compiled()
+        S, M = problem.weights.shape
+        F = trial.n_frames
+        muscled = [k for k, b in enumerate(blocks) if b.muscles.size]
+        if not muscled:
+            return None
+        plan = compiled.WindowPlan.of(tuple(fixed.block_arms[k] for k in muscled),
+                                      tuple(blocks[k].muscles for k in muscled),
+                                      tuple(blocks[k].coordinates for k in muscled))
+        reserve_only = np.array([c for b in blocks if not b.muscles.size for c in b.coordinates], dtype=np.int64)
+        idle_a = np.zeros((S, F, idle.size))
+        for f in range(F):  # numpy's clip, as the per-frame path (the bound's sign of zero on a tie)
+            idle_a[:, f] = np.clip(-fixed.linear[:, f][:, idle] / fixed.ha[:, idle], fixed.lb[:, f][:, idle],
+                                   fixed.ub[:, f][:, idle])
+        f64 = compiled.kernel_array
+        strength = np.zeros((0, M)) if problem.strength is None else f64(problem.strength)
+        fixed_args = (trial.tendon != "rigid",
+                      f64(trial.activation_grid), f64(trial.active_capacity), f64(trial.passive_force),
+                      f64(np.broadcast_to(trial.min_activation, (M,))), strength, f64(trial.id_moments),
+                      f64(trial.reserve_strength), reserve_only, compiled.kernel_array(idle, np.int64), idle_a,
+                      f64(fixed.ha), f64(fixed.hr), f64(problem.linear), f64(problem.lb), f64(problem.ub),
+                      float(problem.tol), newton.MAX_ITER)
+        lam = np.zeros((len(muscled), S, plan.coordinates.shape[1]))
+        return cls(tuple((k, blocks[k].coordinates.size) for k in muscled), plan.kernel_args(), fixed_args, lam)
+
+    def run(self, first: int, a_prev: np.ndarray, warm: dict, out: _Window) -> int:
+        """Frames ``first`` onwards, from the activations ``a_prev`` (updated in place) and the
+        multipliers in ``warm`` (the per-frame path's, when it solved the frame before); returns
+        the frame it stopped at (the number of frames, or one the per-frame path must solve, with
+        ``warm`` holding the multipliers it starts from)."""
+        from . import kernels
+
+        for i, key in enumerate(self.keys):
+            if key in warm:
+                self.lam[i, :, :key[1]] = warm[key]
+        stop = kernels.compiled().window(first, a_prev, self.lam, *self.args, *self.fixed_args, out.activations,
+                                         out.forces, out.reserves, out.dual, out.iterations, out.converged)
+        for i, key in enumerate(self.keys):
+            warm[key] = self.lam[i, :, :key[1]].copy()
+        return int(stop)
