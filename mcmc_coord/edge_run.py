@@ -8,14 +8,16 @@ by step, chain, rung, temperature, acceptance and log target; nothing is solved 
 
 The chain runs in blocks of ``BLOCK_STEPS`` steps inside the executor's tasks
 (``tempering.Blocks``): no round trip per step. While the ladder adapts a block holds every chain
-(one task); after that ``gcd(chains, pieces)`` tasks of whole chains run side by side, each
+(one task, its pieces solved side by side on threads, one per usable core: the compiled solver
+releases the GIL); after that ``gcd(chains, pieces)`` tasks of whole chains run side by side, each
 solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
 the chain and every stored value are too, whatever the executor.
 
 A chunk (one results and one weights Parquet file, one manifest record) is a block of
 ``BLOCK_STEPS`` whole steps, every chain and rung: samples ``j * BLOCK_STEPS * batch`` onwards,
-contiguous like an iid run's chunk. The tasks send their pieces' result tables back with the
-block; this process writes a chunk once all of its steps are solved, and the manifest once per
+contiguous like an iid run's chunk. Each task builds one result table of the pieces it solved
+once its steps are done (not one per piece and step: the statistic inside the block is taken from
+the solution's float32 values, what the table stores) and sends it back with the block; this process writes a chunk once all of its steps are solved, and the manifest once per
 block. (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
 written with an fsync and read back by the diagnostics: a fifth of the run's time.)
 
@@ -95,11 +97,52 @@ class SolvedPiece:
 
 
 @dataclass
+class _Solved:
+    """A piece solved in this task, its table not built yet (``PieceSolver.finish``)."""
+
+    samples: np.ndarray
+    sim: object  # solve.Simulation
+    weights: np.ndarray
+    seconds: float
+
+
+def _pool(threads: int):
+    """The worker's thread pool for the pieces of one call (made once per process)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="mcmc-coord-piece")
+    return _POOLS[threads]
+
+
+_POOLS: dict = {}
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity: a batch job's share of a node, not the node)."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@dataclass
 class PieceSolver:
     """A block task's evaluator (``tempering.BlockPart``), called there with the trial: each piece
-    of the given batch rows of a step solved as one batch, its result table kept for the caller
-    (``solved``); steps of chunks the folder already holds (``stored``: step -> (statistic (B,),
-    per-muscle weights (B, M)), verified by the caller) are read from there instead."""
+    of the given batch rows of a step solved as one batch; steps of chunks the folder already
+    holds (``stored``: step -> (statistic (B,), per-muscle weights (B, M)), verified by the
+    caller) are read from there instead.
+
+    The pieces of one call (while the ladder adapts a task holds every chain, so all the step's
+    pieces) are solved side by side on up to ``threads`` threads, at most one per usable core (the
+    compiled solver releases the GIL; while adapting, the block task is the only task of the run,
+    so the other workers' cores are idle). Each piece is the same batch whatever the threads, so
+    the values are too. The statistic is taken from the solution's stored (float32) values
+    (``targets.statistic_of_solution``, what the result table holds); the result table of every
+    piece is built once at the end of the block (``finish``: one table for the task, its pieces
+    rows of it), not once per piece and step."""
 
     condition: str
     statistic: TargetStatistic
@@ -108,7 +151,10 @@ class PieceSolver:
     pieces: int
     conditions: SolverConditions
     stored: dict = field(default_factory=dict)
-    solved: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece
+    threads: int = 1
+    solved: dict = field(default_factory=dict)  # (step, piece) -> (first row, rows, weights, residuals, seconds)
+    table: object = None  # the task's result table (pyarrow), after ``finish``
+    _pending: dict = field(default_factory=dict)  # (step, piece) -> _Solved
 
     def __call__(self, step: int, first_row: int, leg_weights: np.ndarray, trial) -> np.ndarray:
         weights = expand_weights(trial.muscles, self.sampled, leg_weights)
@@ -120,16 +166,65 @@ class PieceSolver:
                                "proposes there (the folder was changed, or the run is not the same); use another --out folder")
             return values[rows]
         size = self.batch // self.pieces
-        values = []
-        for start in range(0, weights.shape[0], size):
-            piece, w = (first_row + start) // size, weights[start:start + size]
-            t0 = time.perf_counter()
-            sim = require_optimal(simulate(trial, self.conditions.problem(w)), f"step {step}, piece {piece}")
-            samples = step * self.batch + piece * size + np.arange(size)
-            table = result_table(trial, self.condition, samples, sim.solution, sim.loads, self.conditions.report)
-            self.solved[(step, piece)] = SolvedPiece(table, w, sim.residuals(), time.perf_counter() - t0)
-            values.append(self.statistic.from_table(table))
+        starts = range(0, weights.shape[0], size)
+        solve = lambda start: self._piece(step, (first_row + start) // size, weights[start:start + size], trial)  # noqa: E731
+        threads = min(self.threads, len(starts), usable_cores())
+        values = list(_pool(threads).map(solve, starts)) if threads > 1 else [solve(start) for start in starts]
         return np.concatenate(values)
+
+    def _piece(self, step: int, piece: int, w: np.ndarray, trial) -> np.ndarray:
+        from .targets import statistic_of_solution
+
+        size = w.shape[0]
+        t0 = time.perf_counter()
+        sim = require_optimal(simulate(trial, self.conditions.problem(w)), f"step {step}, piece {piece}")
+        samples = step * self.batch + piece * size + np.arange(size)
+        self._pending[(step, piece)] = _Solved(samples, sim, w, time.perf_counter() - t0)
+        return statistic_of_solution(self.statistic, trial, sim)
+
+    def finish(self, trial) -> None:
+        """In the task, after its steps: the result table of every piece it solved (one table, in
+        (step, piece) order), and the pieces' residuals; the solutions are dropped, so that the
+        part travels back with its table only."""
+        if not self._pending:
+            return
+        keys = sorted(self._pending)
+        done = [self._pending.pop(key) for key in keys]
+        sim = _stacked([d.sim for d in done])
+        self.table = result_table(trial, self.condition, np.concatenate([d.samples for d in done]), sim.solution,
+                                  sim.loads, self.conditions.report)
+        F, at = trial.n_frames, 0
+        for key, d in zip(keys, done):
+            self.solved[key] = (at, d.samples.size * F, d.weights, d.sim.residuals(), d.seconds)
+            at += d.samples.size * F
+
+    def pieces_solved(self) -> dict:
+        """(step, piece) -> ``SolvedPiece`` of every piece this part solved (after ``finish``):
+        each table a zero-copy slice of the task's table, made here, after the part travelled
+        (a pickled slice would carry the whole table)."""
+        return {key: SolvedPiece(self.table.slice(at, rows), weights, residuals, seconds)
+                for key, (at, rows, weights, residuals, seconds) in self.solved.items()}
+
+
+def _stacked(sims: list):
+    """One ``Simulation`` of several (their samples one after the other): the arrays concatenated,
+    none computed again (a batch's BLAS products may differ in the last bits with its size)."""
+    from dataclasses import fields
+
+    from .contact import JointLoads
+    from .solve import Simulation, SOSolution
+
+    if len(sims) == 1:
+        return sims[0]
+    join = lambda objs, name: None if getattr(objs[0], name) is None else np.concatenate(  # noqa: E731
+        [getattr(o, name) for o in objs])
+    sols, loads = [s.solution for s in sims], [s.loads for s in sims]
+    solution = SOSolution(**{f.name: join(sols, f.name) for f in fields(SOSolution) if f.name != "info"},
+                          info=sols[0].info)
+    first = loads[0]
+    joint = JointLoads(first.joints, join(loads, "forces"), join(loads, "moments"), first.body_weight_n,
+                       first.intercondylar_m)
+    return Simulation(sims[0].problem, solution, joint)
 
 
 @dataclass
@@ -195,12 +290,15 @@ class ChunkBlocks:
                     if first <= t <= last:
                         at = slice((t - start) * self.batch, (t - start + 1) * self.batch)
                         stored[t] = (held[0][at], held[1][at])
+        # a task of every chain is the block's only task: its pieces side by side on the idle cores
+        threads = self.pieces if rows.size == self.batch else 1
         return PieceSolver(self.condition, self.statistic, self.sampled, self.batch, self.pieces, self.conditions,
-                           stored)
+                           stored, threads)
 
     def finished(self, last: int, parts: list) -> None:
         for part in parts:
-            self.pending.update(part.solved)
+            part.finish(self.trial)  # already done in the task, unless the map ran it here
+            self.pending.update(part.pieces_solved())
         written = [self._write(index) for index in sorted({t // self.block_steps for t, _ in self.pending})
                    if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
         if written:

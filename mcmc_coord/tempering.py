@@ -71,7 +71,8 @@ class Evaluator(Protocol):
 class BlockPart(Protocol):
     """What a block task evaluates with: ``(step, first_row, leg weights (n, m), *context) ->
     statistic (n,)`` for batch rows ``first_row .. first_row + n - 1`` of the step; ``context`` is
-    what the map passes its tasks (a run's: the trial). Picklable; it comes back after the block."""
+    what the map passes its tasks (a run's: the trial). Picklable; it comes back after the block,
+    after its optional ``finish(*context)`` is called in the task."""
 
     def __call__(self, step: int, first_row: int, weights: np.ndarray, *context) -> np.ndarray: ...
 
@@ -271,7 +272,15 @@ class _BlockTask:
         run.evaluator = lambda t, first_row, weights: part(t, first_row, weights, *context)
         run.advance(first, last, rng)
         run.evaluator = None
+        _finish(part, context)
         return group, run, rng, part
+
+
+def _finish(part, context: tuple) -> None:
+    """A part's optional ``finish(*context)``, in the task after its steps, before it travels back."""
+    finish = getattr(part, "finish", None)
+    if finish is not None:
+        finish(*context)
 
 
 def _run_in_blocks(s: ReplicaExchange, run: _Run, rng: np.random.Generator, steps: int) -> TemperingDraws:
@@ -311,7 +320,9 @@ class _StepTask:
 
     def __call__(self, item, *context):
         group, part, step, first_row, weights = item
-        return group, np.asarray(part(step, first_row, weights, *context), dtype=float), part
+        values = np.asarray(part(step, first_row, weights, *context), dtype=float)
+        _finish(part, context)
+        return group, values, part
 
 
 @dataclass(frozen=True)

@@ -522,3 +522,36 @@ def test_stored_curves_are_the_result_tables_columns():
         for name, values in stored_curves(trial, sim.solution, sim.loads, cols, report).items():
             assert values.dtype == np.float32
             np.testing.assert_array_equal(values, table[name].to_numpy().reshape(4, -1))
+
+
+def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_results(tmp_path, monkeypatch):
+    """While the ladder adapts, the block task holds every chain: its pieces are solved on threads
+    (one per usable core), and the chain and every stored value are the same as with one thread;
+    after adaptation (a task per group of chains, one piece each) no thread is used. Planted bug:
+    the pieces' values put together in the order the threads finish (reversed here), not in
+    piece order."""
+    import threading
+
+    from mcmc_coord import edge_run
+    from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.store import read_results
+
+    cfg = config_from_dict({**RAW, "run": {**RAW["run"], "adapt_fraction": 0.5}}, "synthetic")
+    trial = synthetic_trial()
+    runs, threads = {}, {}
+    piece = edge_run.PieceSolver._piece
+    for cores in (1, 2):
+        monkeypatch.setattr(edge_run, "usable_cores", lambda cores=cores: cores)
+        seen = threads[cores] = []
+        monkeypatch.setattr(edge_run.PieceSolver, "_piece", lambda self, step, *a, seen=seen: (
+            seen.append((step, threading.current_thread().name)), piece(self, step, *a))[1])
+        runs[cores], _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / str(cores), CountingMap(trial),
+                                          log=lambda m: None, block_steps=4)
+    adapt = runs[1].adapt_steps
+    assert adapt > 4
+    assert all(not name.startswith("mcmc-coord-piece") for _, name in threads[1])
+    assert {step <= adapt for step, name in threads[2] if name.startswith("mcmc-coord-piece")} == {True}
+    assert sum(name.startswith("mcmc-coord-piece") for _, name in threads[2]) == 2 * (adapt + 1)
+    for name in ("weights", "value", "state", "accepted", "ladder"):
+        np.testing.assert_array_equal(getattr(runs[2], name), getattr(runs[1], name), err_msg=name)
+    assert read_results(tmp_path / "1").sort_by("sample").equals(read_results(tmp_path / "2").sort_by("sample"))
