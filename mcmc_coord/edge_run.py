@@ -9,8 +9,8 @@ by step, chain, rung, temperature, acceptance and log target; nothing is solved 
 The chain runs in blocks of ``BLOCK_STEPS`` steps inside the executor's tasks
 (``tempering.Blocks``): no round trip per step. While the ladder adapts a block holds every chain
 (one task, its pieces solved side by side on threads, one per usable core: the compiled solver
-releases the GIL); after that ``gcd(chains, pieces)`` tasks of whole chains run side by side, each
-solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
+releases the GIL); after that too by default (``ONE_TASK``), or ``gcd(chains, pieces)`` tasks of
+whole chains side by side, each solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
 the chain and every stored value are too, whatever the executor.
 
 A chunk (one results and one weights Parquet file, one manifest record) is a block of
@@ -59,6 +59,13 @@ BLOCK_STEPS = 20
 #: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
 #: against 68 and 54 s for 600 solves that all adapt, load average 25-30); the chain is the same
 COUPLED_STEPS = False
+#: after adaptation too, a block is one task of every chain, its pieces solved on threads (one per
+#: usable core of its worker), rather than ``gcd(chains, pieces)`` tasks of whole chains: on the
+#: local cluster dask often queued a block's two group tasks on one worker, one after the other
+#: (the other idle; its first task also loads the compiled solver, 2-4 s), and 4,000 solves took
+#: 18.1 and 19.3 s against 20.6 and 20.5 (2 workers, load average 7). The chain is the same either
+#: way; False suits workers of one core each, many of them
+ONE_TASK = True
 
 
 def tempered_chunk_size(run: RunSpec, block_steps: int = BLOCK_STEPS) -> int:
@@ -249,6 +256,7 @@ class ChunkBlocks:
     read_back: int = field(default=0)
     pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
     verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
+    writing: object = None  # the chunk files being written (a Future of [(manifest key, record)])
 
     def chunk_steps(self, index: int) -> range:
         return range(index * self.block_steps, min((index + 1) * self.block_steps, self.total_steps + 1))
@@ -290,7 +298,7 @@ class ChunkBlocks:
                     if first <= t <= last:
                         at = slice((t - start) * self.batch, (t - start + 1) * self.batch)
                         stored[t] = (held[0][at], held[1][at])
-        # a task of every chain is the block's only task: its pieces side by side on the idle cores
+        # a task of every chain is the block's only task: its pieces side by side on the cores
         threads = self.pieces if rows.size == self.batch else 1
         return PieceSolver(self.condition, self.statistic, self.sampled, self.batch, self.pieces, self.conditions,
                            stored, threads)
@@ -299,19 +307,33 @@ class ChunkBlocks:
         for part in parts:
             part.finish(self.trial)  # already done in the task, unless the map ran it here
             self.pending.update(part.pieces_solved())
-        written = [self._write(index) for index in sorted({t // self.block_steps for t, _ in self.pending})
-                   if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
-        if written:
-            write_manifest(self.run, self.manifest)  # once per block: its chunks are one unit of work
+        jobs = [(index, [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)])
+                for index in sorted({t // self.block_steps for t, _ in self.pending})
+                if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
+        self.flush()  # the block before's chunks, in the manifest first
+        if jobs:  # written while the next block runs (the workers would wait for this process otherwise)
+            self.writing = _writer().submit(lambda: [self._write(index, done) for index, done in jobs])
         if self.progress:
             self.progress(last + 1, self.total_steps + 1, (last + 1) * self.batch)
 
-    def _write(self, index: int) -> int:
-        """Chunk ``index`` from its solved pieces: results, weights, its manifest record."""
+    def flush(self) -> None:
+        """Wait for the chunks being written, record them and write the manifest (once per block:
+        a block's chunks are one unit of work). The chunk files are written in a thread of this
+        process, the manifest only here, so a chunk is recorded once its files are complete."""
+        if self.writing is None:
+            return
+        writing, self.writing = self.writing, None
+        for key, record in writing.result():
+            self.manifest["chunks"][key] = record
+            self.solved += 1
+        write_manifest(self.run, self.manifest)
+
+    def _write(self, index: int, done: list) -> tuple[str, dict]:
+        """Chunk ``index`` from its solved pieces: results, weights; its manifest key and record.
+        In the writer thread: it reads nothing the sampler's thread changes."""
         import pyarrow as pa
 
         spec = self._spec(index)
-        done = [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)]
         key = spec.key(self.trial.name)
         res = write_atomic(pa.concat_tables([d.table for d in done]), key.results_path(self.run))
         wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
@@ -322,9 +344,20 @@ class ChunkBlocks:
                   "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
                   "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
                   "qp_fallbacks": sum(d.residuals["qp_fallbacks"] for d in done)}
-        self.manifest["chunks"][key.manifest_key] = relative_record(self.run, record)
-        self.solved += 1
-        return index
+        return key.manifest_key, relative_record(self.run, record)
+
+
+def _writer():
+    """The thread that writes a tempered run's chunk files (one per process, made once)."""
+    global _WRITER
+    if _WRITER is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _WRITER = ThreadPoolExecutor(1, thread_name_prefix="mcmc-coord-chunks")
+    return _WRITER
+
+
+_WRITER = None
 
 
 def tempering_info(run: RunSpec, sampled) -> dict:
@@ -376,14 +409,15 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
 def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
                   progress=None, extra_manifest: dict | None = None,
                   block_steps: int = BLOCK_STEPS, emg_info: dict | None = None,
-                  coupled_steps: bool = COUPLED_STEPS) -> tuple[TemperingDraws, dict, dict]:
+                  coupled_steps: bool = COUPLED_STEPS, one_task: bool = ONE_TASK) -> tuple[TemperingDraws, dict, dict]:
     """Run (or resume) a replica-exchange run into ``out``: (draws, manifest, diagnostics).
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
     ``emg_info``: an EMG-constrained run's EMG record (route, scales) for its plan and trial info.
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
     ``block_steps`` steps inside its tasks, and a chunk is a block (``tempered_chunk_size``: the
     plan records it, whatever ``settings.chunk_size`` says). ``settings``: the run's; ``run``: the
-    sampler's settings. The caller holds the run folder's lock."""
+    sampler's settings. ``one_task``: every block one task of every chain (``ONE_TASK``). The
+    caller holds the run folder's lock."""
     from .diagnostics import run_threshold, tempering_diagnostics
 
     out = Path(out)
@@ -405,12 +439,15 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
                            conditions, steps, progress)
     # after adaptation: tasks of whole chains that hold whole pieces
-    blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces), coupled_steps)
+    blocks = Blocks(map_fn, block_steps, 1 if one_task else math.gcd(run.chains, run.pieces), coupled_steps)
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "
         f"after the initial one ({run.samples} solves in {run.pieces} pieces a step, chunks of {block_steps} steps) -> {out}")
-    draws = sampler.run(steps)
+    try:
+        draws = sampler.run(steps)
+    finally:  # a killed run keeps (and records) the chunks finished before
+        evaluate.flush()
     if evaluate.read_back:
         log(f"resumed: {evaluate.read_back} chunks read back from the folder, {evaluate.solved} solved")
     write_draws(out, trial.name, draws, manifest)

@@ -423,12 +423,14 @@ def test_tempered_run_records_its_emg_in_the_trial_info(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("coupled_steps", [True, False])
-def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path, coupled_steps):
+@pytest.mark.parametrize("coupled_steps, one_task", [(True, False), (False, False), (False, True)])
+def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path, coupled_steps, one_task):
     """One seed, the same chain and the same stored results whether the block tasks run in this
     process or on a local dask cluster of two worker processes (results in completion order, the
     trial scattered, every value pickled both ways), with the adapting steps as one task or as
-    per-step parallel tasks on the cluster (in this process: the default). Planted bug: a block task advancing the state
+    per-step parallel tasks on the cluster (in this process: the default), and after adaptation
+    as tasks of groups of chains or one task of every chain (pieces on threads; inline: groups).
+    Planted bug: a block task advancing the state
     it was handed instead of a copy (in this process the second group then starts from the first
     group's result; on the cluster each gets its own copy)."""
     from mcmc_coord.edge_run import run_tempering
@@ -439,10 +441,10 @@ def test_tempered_chains_are_the_same_inline_and_on_a_local_cluster(tmp_path, co
                            "synthetic")
     trial = synthetic_trial()
     inline, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "inline", CountingMap(trial), log=lambda m: None,
-                                 block_steps=3)
+                                 block_steps=3, one_task=False)
     with open_executor(ClusterSpec(workers=2), log=lambda m: None) as executor:
         cluster, _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / "cluster", executor.bind(trial), log=lambda m: None,
-                                      block_steps=3, coupled_steps=coupled_steps)
+                                      block_steps=3, coupled_steps=coupled_steps, one_task=one_task)
     assert inline.adapt_steps > 0 and inline.state.shape[0] == 20
     for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "swap_accepts",
                  "move_accepts"):
@@ -525,11 +527,11 @@ def test_stored_curves_are_the_result_tables_columns():
 
 
 def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_results(tmp_path, monkeypatch):
-    """While the ladder adapts, the block task holds every chain: its pieces are solved on threads
-    (one per usable core), and the chain and every stored value are the same as with one thread;
-    after adaptation (a task per group of chains, one piece each) no thread is used. Planted bug:
-    the pieces' values put together in the order the threads finish (reversed here), not in
-    piece order."""
+    """A block task of every chain (while the ladder adapts, and after it with ``one_task``) solves
+    its pieces on threads, one per usable core; the chain and every stored value are the same as
+    with one thread, and as with tasks of groups of chains after adaptation (one piece each, no
+    thread). Planted bug: the pieces' values put together in the order the threads finish
+    (reversed here), not in piece order."""
     import threading
 
     from mcmc_coord import edge_run
@@ -538,20 +540,24 @@ def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_resu
 
     cfg = config_from_dict({**RAW, "run": {**RAW["run"], "adapt_fraction": 0.5}}, "synthetic")
     trial = synthetic_trial()
-    runs, threads = {}, {}
+    runs, threaded = {}, {}
     piece = edge_run.PieceSolver._piece
-    for cores in (1, 2):
+    for cores, one_task in ((1, True), (2, False), (2, True)):
         monkeypatch.setattr(edge_run, "usable_cores", lambda cores=cores: cores)
-        seen = threads[cores] = []
+        seen = threaded[cores, one_task] = []
         monkeypatch.setattr(edge_run.PieceSolver, "_piece", lambda self, step, *a, seen=seen: (
-            seen.append((step, threading.current_thread().name)), piece(self, step, *a))[1])
-        runs[cores], _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / str(cores), CountingMap(trial),
-                                          log=lambda m: None, block_steps=4)
-    adapt = runs[1].adapt_steps
-    assert adapt > 4
-    assert all(not name.startswith("mcmc-coord-piece") for _, name in threads[1])
-    assert {step <= adapt for step, name in threads[2] if name.startswith("mcmc-coord-piece")} == {True}
-    assert sum(name.startswith("mcmc-coord-piece") for _, name in threads[2]) == 2 * (adapt + 1)
-    for name in ("weights", "value", "state", "accepted", "ladder"):
-        np.testing.assert_array_equal(getattr(runs[2], name), getattr(runs[1], name), err_msg=name)
-    assert read_results(tmp_path / "1").sort_by("sample").equals(read_results(tmp_path / "2").sort_by("sample"))
+            seen.append((step, threading.current_thread().name.startswith("mcmc-coord-piece"))), piece(self, step, *a))[1])
+        runs[cores, one_task], _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / f"{cores}{one_task}",
+                                                    CountingMap(trial), log=lambda m: None, block_steps=4,
+                                                    one_task=one_task)
+    one = runs[1, True]
+    steps, adapt = one.state.shape[0] - 1, one.adapt_steps
+    assert 4 < adapt < steps
+    assert not any(on_thread for _, on_thread in threaded[1, True])
+    assert sorted(step for step, on_thread in threaded[2, False] if on_thread) == sorted(2 * list(range(adapt + 1)))
+    assert sorted(step for step, on_thread in threaded[2, True] if on_thread) == sorted(2 * list(range(steps + 1)))
+    for key in ((2, False), (2, True)):
+        for name in ("weights", "value", "state", "accepted", "ladder"):
+            np.testing.assert_array_equal(getattr(runs[key], name), getattr(one, name), err_msg=f"{key} {name}")
+        assert read_results(tmp_path / "1True").sort_by("sample").equals(
+            read_results(tmp_path / f"{key[0]}{key[1]}").sort_by("sample"))
