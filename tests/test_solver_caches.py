@@ -52,7 +52,9 @@ def test_kernel_structure_follows_the_matrix_values():
 @pytest.mark.parametrize("kernel", ["numpy", "numba"])
 def test_repeated_solves_give_the_first_solves_bits(monkeypatch, kernel):
     """A solve after the caches are filled equals one with empty caches, bit for bit, and a trial
-    with other moment arms (a new array of the same shape) gets its own blocks and structures."""
+    with other moment arms (a new array of the same shape, or the same array changed in place)
+    gets its own blocks, structures and compiled window plan. Planted bug: the window plan cached
+    by the trial's identity (``id(trial)``) instead of its blocks'."""
     if kernel == "numba":
         compiled = pytest.importorskip("mcmc_coord.solve.compiled")
     monkeypatch.setenv("MCMC_COORD_KERNEL", kernel)
@@ -65,6 +67,7 @@ def test_repeated_solves_give_the_first_solves_bits(monkeypatch, kernel):
         structure._TRIAL_BLOCKS.clear()
         if kernel == "numba":
             compiled._STRUCTURES.clear()
+            compiled._PLANS.clear()
         return solve(t, SOProblem(weights))
 
     first = fresh_solve(trial)
@@ -75,6 +78,12 @@ def test_repeated_solves_give_the_first_solves_bits(monkeypatch, kernel):
     cached, uncached = solve(other, SOProblem(weights)), fresh_solve(other)
     np.testing.assert_array_equal(cached.activations, uncached.activations)
     assert not np.array_equal(cached.activations, first.activations)
+    # the same array changed in place (another value, the same zeros): a new window plan too
+    arms = other.moment_arms
+    arms[:, 0] *= 1.5
+    cached, uncached = solve(other, SOProblem(weights)), fresh_solve(other)
+    np.testing.assert_array_equal(cached.activations, uncached.activations)
+    arms[:, 0] /= 1.5
 
 
 def test_result_table_columns_are_the_solution_values():

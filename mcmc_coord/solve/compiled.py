@@ -466,15 +466,19 @@ class WindowPlan:
     factor_count: np.ndarray
 
     @classmethod
-    def of(cls, block_arms: tuple[np.ndarray, ...], muscles: tuple[np.ndarray, ...],
-           coordinates: tuple[np.ndarray, ...]) -> WindowPlan:
-        key = tuple((a.shape, a.tobytes(), m.tobytes(), c.tobytes()) for a, m, c in zip(block_arms, muscles, coordinates))
-        found = _PLANS.get(key)
-        if found is None:
+    def of(cls, blocks: tuple, block_arms, muscles=None, coordinates=None) -> WindowPlan:
+        """The plan of the muscle blocks ``blocks`` (an object ``structure.trial_blocks`` keeps
+        for one array of moment arms, the same object for the same values): cached by its
+        identity, so a solve pays no hashing of the arms beyond ``trial_blocks``' own.
+        ``block_arms`` (F, n, c), ``muscles`` and ``coordinates`` per muscle block, or a callable
+        giving them (called on a miss only)."""
+        found = _PLANS.get(id(blocks))
+        if found is None or found[0] is not blocks:
             if len(_PLANS) >= 16:
                 _PLANS.clear()
-            found = _PLANS[key] = cls._derive(block_arms, muscles, coordinates)
-        return found
+            parts = (block_arms, muscles, coordinates) if not callable(block_arms) else block_arms()
+            found = _PLANS[id(blocks)] = (blocks, cls._derive(*parts))  # the blocks held: their id stays theirs
+        return found[1]
 
     @classmethod
     def _derive(cls, block_arms, muscles, coordinates) -> WindowPlan:
@@ -522,7 +526,7 @@ def kernel_array(x, dtype=np.float64) -> np.ndarray:
 def warm_window() -> None:
     """Compile ``window`` (or load it from numba's cache) for the argument types a solve passes."""
     MA = np.array([[[0.05, 0.0], [0.02, 0.03]]])  # one frame, two muscles, two coordinates
-    plan = WindowPlan._derive((MA,), (np.arange(2),), (np.arange(2),))
+    plan = WindowPlan._derive((MA,), (np.arange(2),), (np.arange(2),))  # not cached
     S, F, M, C = 1, 1, 2, 3
     f64 = lambda *shape: np.ones(shape)  # noqa: E731
     window(0, f64(S, M), np.zeros((1, S, 2)), *plan.kernel_args(), True, np.array([0.0, 1.0]), 1000.0 * f64(F, 2, M),
@@ -532,8 +536,8 @@ def warm_window() -> None:
            np.zeros((S, F)), np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool))
 
 
-#: window plans seen in this process (a worker solves one or a few trials)
-_PLANS: dict[tuple, WindowPlan] = {}
+#: window plans seen in this process, by the identity of their blocks (a worker solves one or a few trials)
+_PLANS: dict[int, tuple] = {}
 
 
 @njit(**_JIT)

@@ -292,9 +292,9 @@ class _CompiledWindow:
         muscled = [k for k, b in enumerate(blocks) if b.muscles.size]
         if not muscled:
             return None
-        plan = compiled.WindowPlan.of(tuple(fixed.block_arms[k] for k in muscled),
-                                      tuple(blocks[k].muscles for k in muscled),
-                                      tuple(blocks[k].coordinates for k in muscled))
+        plan = compiled.WindowPlan.of(blocks, lambda: (tuple(fixed.block_arms[k] for k in muscled),
+                                                       tuple(blocks[k].muscles for k in muscled),
+                                                       tuple(blocks[k].coordinates for k in muscled)))
         reserve_only = np.array([c for b in blocks if not b.muscles.size for c in b.coordinates], dtype=np.int64)
         idle_a = np.zeros((S, F, idle.size))
         for f in range(F):  # numpy's clip, as the per-frame path (the bound's sign of zero on a tie)
