@@ -1,10 +1,13 @@
-"""The adapting steps of a tempered run as one task or as per-step parallel tasks, timed:
+"""How a tempered run's blocks become tasks, timed:
 `python bench/tempering_coupled.py [--samples 600] [--adapt 1.0] [--workers 2] [--repeats 2]`.
 
 While the ladder adapts every chain takes part in every step, so a block of those steps is one
-task (one worker busy, no round trip); ``edge_run.run_tempering(coupled_steps=True)`` instead
-steps the chain in the driver and sends each step's groups as parallel tasks (every worker busy,
-a round trip per step). Which is faster depends on the machine's load and the scheduler's
+task (its pieces on threads, one per usable core of its worker; no round trip);
+``edge_run.run_tempering(coupled_steps=True, one_task=False)`` ("per_step") instead steps the
+chain in the driver and sends each step's groups as parallel tasks (every worker busy, a round
+trip per step). After adaptation a block is one task of every chain ("one_task", the default:
+``edge_run.ONE_TASK``) or ``gcd(chains, pieces)`` tasks of groups of chains ("groups"); use
+``--adapt 0.2`` (``bench/perf.py``'s) to see that part. Which is faster depends on the machine's load and the scheduler's
 latency: this runs both, alternating, on one local cluster (the settings of ``bench/perf.py``'s
 tempering run; ``--adapt 1.0``: every step adapts, the case where they differ) and prints the wall
 of each run and whether the chains agree (they must: same seed, same values). Nothing is written
@@ -49,14 +52,17 @@ def main(argv=None) -> int:
                                        target="knee_impulse_low", **{k: v for k, v in settings.items()
                                                                       if k != "adapt_fraction"})
     plain = edge_run.run_tempering
-    walls: dict[str, list[float]] = {"one_task": [], "per_step": []}
+    variants = {"per_step": {"coupled_steps": True, "one_task": False},
+                "groups": {"coupled_steps": False, "one_task": False},
+                "one_task": {"coupled_steps": False, "one_task": True}}
+    walls: dict[str, list[float]] = {name: [] for name in variants}
     chains = []
     with open_executor(None, n_workers=args.workers, log=lambda m: None) as executor, \
             tempfile.TemporaryDirectory(prefix="mcmc_coord_bench_coupled_") as tmp:
         for i in range(args.repeats):
-            for name, flag in (("per_step", True), ("one_task", False)):
-                # run_config imports run_tempering when it runs: this one, with the flag set
-                edge_run.run_tempering = lambda *a, _flag=flag, **k: plain(*a, **{**k, "coupled_steps": _flag})
+            for name, flags in variants.items():
+                # run_config imports run_tempering when it runs: this one, with the flags set
+                edge_run.run_tempering = lambda *a, _flags=flags, **k: plain(*a, **{**k, **_flags})
                 t0 = time.perf_counter()
                 run_config(cfg, Path(tmp) / f"{name}{i}", executor, cache=Path(args.cache), log=lambda m: None)
                 walls[name].append(round(time.perf_counter() - t0, 2))

@@ -55,8 +55,9 @@ from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
 #: one round trip (its state, about N x 60 bytes, and its result tables travel back)
 BLOCK_STEPS = 20
 #: while the ladder adapts, a round trip per step with the step's groups as parallel tasks
-#: (``tempering.Blocks.coupled_steps``), rather than one task solving every piece in turn. Off:
-#: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
+#: (``tempering.Blocks.coupled_steps``; with groups of chains, ``one_task=False``), rather than one
+#: task solving every piece (before the pieces went on threads it was one piece after another).
+#: Off: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
 #: against 68 and 54 s for 600 solves that all adapt, load average 25-30); the chain is the same
 COUPLED_STEPS = False
 #: after adaptation too, a block is one task of every chain, its pieces solved on threads (one per
