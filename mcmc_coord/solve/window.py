@@ -7,6 +7,7 @@ solution keeps its own optimality residuals so it can be asked whether it is opt
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -192,24 +193,29 @@ class _FixedParts:
     """What every frame of one solve reads that does not change from frame to frame, formed once
     per solve instead of once per frame (the per-call cost a small batch pays): the Hessian
     ``2 w``, ``2 w_r``, the (S, F, M) views of the linear cost and bounds, and each block's moment
-    arms (F, n, c). The same values, so the same bits, as forming them frame by frame."""
+    arms (F, n, c; formed when first read: the compiled window reads its own, cached, copy). The
+    same values, so the same bits, as forming them frame by frame."""
 
     ha: np.ndarray
     hr: np.ndarray
     linear: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
-    block_arms: tuple[np.ndarray, ...]
+    moment_arms: np.ndarray
+    blocks: tuple
     kernel: str  # ``default_kernel()``, read once per solve
 
     @classmethod
     def of(cls, trial: PreparedTrial, problem: WindowProblem, blocks) -> _FixedParts:
         S, M = problem.weights.shape
         F = trial.n_frames
-        arms = tuple(np.ascontiguousarray(trial.moment_arms[:, b.muscles][:, :, b.coordinates]) for b in blocks)
         return cls(2.0 * problem.weights, 2.0 * problem.reserve_weights,
-                   *(np.broadcast_to(x, (S, F, M)) for x in (problem.linear, problem.lb, problem.ub)), arms,
-                   default_kernel())
+                   *(np.broadcast_to(x, (S, F, M)) for x in (problem.linear, problem.lb, problem.ub)),
+                   trial.moment_arms, blocks, default_kernel())
+
+    @functools.cached_property
+    def block_arms(self) -> tuple[np.ndarray, ...]:
+        return tuple(np.ascontiguousarray(self.moment_arms[:, b.muscles][:, :, b.coordinates]) for b in self.blocks)
 
 
 def _frame(trial: PreparedTrial, f: int, problem: WindowProblem, a_prev: np.ndarray, blocks, maps,
@@ -297,7 +303,7 @@ class _CompiledWindow:
                                                        tuple(blocks[k].coordinates for k in muscled)))
         reserve_only = np.array([c for b in blocks if not b.muscles.size for c in b.coordinates], dtype=np.int64)
         idle_a = np.zeros((S, F, idle.size))
-        for f in range(F):  # numpy's clip, as the per-frame path (the bound's sign of zero on a tie)
+        for f in range(F if idle.size else 0):  # numpy's clip, as the per-frame path (the sign of zero on a tie)
             idle_a[:, f] = np.clip(-fixed.linear[:, f][:, idle] / fixed.ha[:, idle], fixed.lb[:, f][:, idle],
                                    fixed.ub[:, f][:, idle])
         f64 = compiled.kernel_array
