@@ -7,7 +7,7 @@ self-checking ``SOSolution`` and ``simulate(trial, problem)`` the solution with 
 forces.
 
 Modules, each importing only those before it: ``compiled`` (the numba kernels: the Newton loop,
-the tables' interpolation), ``kernels`` (which implementation runs: numba, or the numpy reference;
+the tables' interpolation, a plain window's frame loop), ``kernels`` (which implementation runs: numba, or the numpy reference;
 ``MCMC_COORD_KERNEL``), ``kkt`` (optimality residuals), ``terms`` (pair constraints, contact
 term), ``structure`` (blocks, capacities), ``variants`` (length variants), ``newton`` (the batched
 block solver), ``qp`` (qpsolvers), ``frame`` (one frame: the one Newton loop over blocks, the
