@@ -203,10 +203,10 @@ def test_kernel_stationarity_is_the_kkt_check():
 
 def test_warm_up_compiles_the_kernels(monkeypatch):
     """``kernels.warm_up`` (a run's parent calls it before starting workers) readies the numba
-    kernels, and does nothing but name the kernel on the numpy path."""
+    kernels (the compiled window too), and does nothing but name the kernel on the numpy path."""
     monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
     assert kernels.warm_up() == "numba"
-    assert compiled._rows.signatures and compiled.interpolate_tables.signatures
+    assert compiled._rows.signatures and compiled.interpolate_tables.signatures and compiled.window.signatures
     monkeypatch.setenv("MCMC_COORD_KERNEL", "numpy")
     assert kernels.warm_up() == "numpy"
 
