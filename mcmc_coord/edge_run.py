@@ -8,14 +8,16 @@ by step, chain, rung, temperature, acceptance and log target; nothing is solved 
 
 The chain runs in blocks of ``BLOCK_STEPS`` steps inside the executor's tasks
 (``tempering.Blocks``): no round trip per step. While the ladder adapts a block holds every chain
-(one task); after that ``gcd(chains, pieces)`` tasks of whole chains run side by side, each
-solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
+(one task, its pieces solved side by side on threads, one per usable core: the compiled solver
+releases the GIL); after that too by default (``ONE_TASK``), or ``gcd(chains, pieces)`` tasks of
+whole chains side by side, each solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
 the chain and every stored value are too, whatever the executor.
 
 A chunk (one results and one weights Parquet file, one manifest record) is a block of
 ``BLOCK_STEPS`` whole steps, every chain and rung: samples ``j * BLOCK_STEPS * batch`` onwards,
-contiguous like an iid run's chunk. The tasks send their pieces' result tables back with the
-block; this process writes a chunk once all of its steps are solved, and the manifest once per
+contiguous like an iid run's chunk. Each task builds one result table of the pieces it solved
+once its steps are done (not one per piece and step: the statistic inside the block is taken from
+the solution's float32 values, what the table stores) and sends it back with the block; this process writes a chunk once all of its steps are solved, and the manifest once per
 block. (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
 written with an fsync and read back by the diagnostics: a fifth of the run's time.)
 
@@ -53,10 +55,18 @@ from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
 #: one round trip (its state, about N x 60 bytes, and its result tables travel back)
 BLOCK_STEPS = 20
 #: while the ladder adapts, a round trip per step with the step's groups as parallel tasks
-#: (``tempering.Blocks.coupled_steps``), rather than one task solving every piece in turn. Off:
-#: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
+#: (``tempering.Blocks.coupled_steps``; with groups of chains, ``one_task=False``), rather than one
+#: task solving every piece (before the pieces went on threads it was one piece after another).
+#: Off: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
 #: against 68 and 54 s for 600 solves that all adapt, load average 25-30); the chain is the same
 COUPLED_STEPS = False
+#: after adaptation too, a block is one task of every chain, its pieces solved on threads (one per
+#: usable core of its worker), rather than ``gcd(chains, pieces)`` tasks of whole chains: on the
+#: local cluster dask often queued a block's two group tasks on one worker, one after the other
+#: (the other idle; its first task also loads the compiled solver, 2-4 s), and 4,000 solves took
+#: 18.1 and 19.3 s against 20.6 and 20.5 (2 workers, load average 7). The chain is the same either
+#: way; False suits workers of one core each, many of them
+ONE_TASK = True
 
 
 def tempered_chunk_size(run: RunSpec, block_steps: int = BLOCK_STEPS) -> int:
@@ -95,11 +105,52 @@ class SolvedPiece:
 
 
 @dataclass
+class _Solved:
+    """A piece solved in this task, its table not built yet (``PieceSolver.finish``)."""
+
+    samples: np.ndarray
+    sim: object  # solve.Simulation
+    weights: np.ndarray
+    seconds: float
+
+
+def _pool(threads: int):
+    """The worker's thread pool for the pieces of one call (made once per process)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="mcmc-coord-piece")
+    return _POOLS[threads]
+
+
+_POOLS: dict = {}
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity: a batch job's share of a node, not the node)."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@dataclass
 class PieceSolver:
     """A block task's evaluator (``tempering.BlockPart``), called there with the trial: each piece
-    of the given batch rows of a step solved as one batch, its result table kept for the caller
-    (``solved``); steps of chunks the folder already holds (``stored``: step -> (statistic (B,),
-    per-muscle weights (B, M)), verified by the caller) are read from there instead."""
+    of the given batch rows of a step solved as one batch; steps of chunks the folder already
+    holds (``stored``: step -> (statistic (B,), per-muscle weights (B, M)), verified by the
+    caller) are read from there instead.
+
+    The pieces of one call (while the ladder adapts a task holds every chain, so all the step's
+    pieces) are solved side by side on up to ``threads`` threads, at most one per usable core (the
+    compiled solver releases the GIL; while adapting, the block task is the only task of the run,
+    so the other workers' cores are idle). Each piece is the same batch whatever the threads, so
+    the values are too. The statistic is taken from the solution's stored (float32) values
+    (``targets.statistic_of_solution``, what the result table holds); the result table of every
+    piece is built once at the end of the block (``finish``: one table for the task, its pieces
+    rows of it), not once per piece and step."""
 
     condition: str
     statistic: TargetStatistic
@@ -108,7 +159,10 @@ class PieceSolver:
     pieces: int
     conditions: SolverConditions
     stored: dict = field(default_factory=dict)
-    solved: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece
+    threads: int = 1
+    solved: dict = field(default_factory=dict)  # (step, piece) -> (first row, rows, weights, residuals, seconds)
+    table: object = None  # the task's result table (pyarrow), after ``finish``
+    _pending: dict = field(default_factory=dict)  # (step, piece) -> _Solved
 
     def __call__(self, step: int, first_row: int, leg_weights: np.ndarray, trial) -> np.ndarray:
         weights = expand_weights(trial.muscles, self.sampled, leg_weights)
@@ -120,16 +174,65 @@ class PieceSolver:
                                "proposes there (the folder was changed, or the run is not the same); use another --out folder")
             return values[rows]
         size = self.batch // self.pieces
-        values = []
-        for start in range(0, weights.shape[0], size):
-            piece, w = (first_row + start) // size, weights[start:start + size]
-            t0 = time.perf_counter()
-            sim = require_optimal(simulate(trial, self.conditions.problem(w)), f"step {step}, piece {piece}")
-            samples = step * self.batch + piece * size + np.arange(size)
-            table = result_table(trial, self.condition, samples, sim.solution, sim.loads, self.conditions.report)
-            self.solved[(step, piece)] = SolvedPiece(table, w, sim.residuals(), time.perf_counter() - t0)
-            values.append(self.statistic.from_table(table))
+        starts = range(0, weights.shape[0], size)
+        solve = lambda start: self._piece(step, (first_row + start) // size, weights[start:start + size], trial)  # noqa: E731
+        threads = min(self.threads, len(starts), usable_cores())
+        values = list(_pool(threads).map(solve, starts)) if threads > 1 else [solve(start) for start in starts]
         return np.concatenate(values)
+
+    def _piece(self, step: int, piece: int, w: np.ndarray, trial) -> np.ndarray:
+        from .targets import statistic_of_solution
+
+        size = w.shape[0]
+        t0 = time.perf_counter()
+        sim = require_optimal(simulate(trial, self.conditions.problem(w)), f"step {step}, piece {piece}")
+        samples = step * self.batch + piece * size + np.arange(size)
+        self._pending[(step, piece)] = _Solved(samples, sim, w, time.perf_counter() - t0)
+        return statistic_of_solution(self.statistic, trial, sim)
+
+    def finish(self, trial) -> None:
+        """In the task, after its steps: the result table of every piece it solved (one table, in
+        (step, piece) order), and the pieces' residuals; the solutions are dropped, so that the
+        part travels back with its table only."""
+        if not self._pending:
+            return
+        keys = sorted(self._pending)
+        done = [self._pending.pop(key) for key in keys]
+        sim = _stacked([d.sim for d in done])
+        self.table = result_table(trial, self.condition, np.concatenate([d.samples for d in done]), sim.solution,
+                                  sim.loads, self.conditions.report)
+        F, at = trial.n_frames, 0
+        for key, d in zip(keys, done):
+            self.solved[key] = (at, d.samples.size * F, d.weights, d.sim.residuals(), d.seconds)
+            at += d.samples.size * F
+
+    def pieces_solved(self) -> dict:
+        """(step, piece) -> ``SolvedPiece`` of every piece this part solved (after ``finish``):
+        each table a zero-copy slice of the task's table, made here, after the part travelled
+        (a pickled slice would carry the whole table)."""
+        return {key: SolvedPiece(self.table.slice(at, rows), weights, residuals, seconds)
+                for key, (at, rows, weights, residuals, seconds) in self.solved.items()}
+
+
+def _stacked(sims: list):
+    """One ``Simulation`` of several (their samples one after the other): the arrays concatenated,
+    none computed again (a batch's BLAS products may differ in the last bits with its size)."""
+    from dataclasses import fields
+
+    from .contact import JointLoads
+    from .solve import Simulation, SOSolution
+
+    if len(sims) == 1:
+        return sims[0]
+    join = lambda objs, name: None if getattr(objs[0], name) is None else np.concatenate(  # noqa: E731
+        [getattr(o, name) for o in objs])
+    sols, loads = [s.solution for s in sims], [s.loads for s in sims]
+    solution = SOSolution(**{f.name: join(sols, f.name) for f in fields(SOSolution) if f.name != "info"},
+                          info=sols[0].info)
+    first = loads[0]
+    joint = JointLoads(first.joints, join(loads, "forces"), join(loads, "moments"), first.body_weight_n,
+                       first.intercondylar_m)
+    return Simulation(sims[0].problem, solution, joint)
 
 
 @dataclass
@@ -154,6 +257,7 @@ class ChunkBlocks:
     read_back: int = field(default=0)
     pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
     verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
+    writing: object = None  # the chunk files being written (a Future of [(manifest key, record)])
 
     def chunk_steps(self, index: int) -> range:
         return range(index * self.block_steps, min((index + 1) * self.block_steps, self.total_steps + 1))
@@ -195,25 +299,42 @@ class ChunkBlocks:
                     if first <= t <= last:
                         at = slice((t - start) * self.batch, (t - start + 1) * self.batch)
                         stored[t] = (held[0][at], held[1][at])
+        # a task of every chain is the block's only task: its pieces side by side on the cores
+        threads = self.pieces if rows.size == self.batch else 1
         return PieceSolver(self.condition, self.statistic, self.sampled, self.batch, self.pieces, self.conditions,
-                           stored)
+                           stored, threads)
 
     def finished(self, last: int, parts: list) -> None:
         for part in parts:
-            self.pending.update(part.solved)
-        written = [self._write(index) for index in sorted({t // self.block_steps for t, _ in self.pending})
-                   if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
-        if written:
-            write_manifest(self.run, self.manifest)  # once per block: its chunks are one unit of work
+            part.finish(self.trial)  # already done in the task, unless the map ran it here
+            self.pending.update(part.pieces_solved())
+        jobs = [(index, [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)])
+                for index in sorted({t // self.block_steps for t, _ in self.pending})
+                if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
+        self.flush()  # the block before's chunks, in the manifest first
+        if jobs:  # written while the next block runs (the workers would wait for this process otherwise)
+            self.writing = _writer().submit(lambda: [self._write(index, done) for index, done in jobs])
         if self.progress:
             self.progress(last + 1, self.total_steps + 1, (last + 1) * self.batch)
 
-    def _write(self, index: int) -> int:
-        """Chunk ``index`` from its solved pieces: results, weights, its manifest record."""
+    def flush(self) -> None:
+        """Wait for the chunks being written, record them and write the manifest (once per block:
+        a block's chunks are one unit of work). The chunk files are written in a thread of this
+        process, the manifest only here, so a chunk is recorded once its files are complete."""
+        if self.writing is None:
+            return
+        writing, self.writing = self.writing, None
+        for key, record in writing.result():
+            self.manifest["chunks"][key] = record
+            self.solved += 1
+        write_manifest(self.run, self.manifest)
+
+    def _write(self, index: int, done: list) -> tuple[str, dict]:
+        """Chunk ``index`` from its solved pieces: results, weights; its manifest key and record.
+        In the writer thread: it reads nothing the sampler's thread changes."""
         import pyarrow as pa
 
         spec = self._spec(index)
-        done = [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)]
         key = spec.key(self.trial.name)
         res = write_atomic(pa.concat_tables([d.table for d in done]), key.results_path(self.run))
         wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
@@ -224,9 +345,20 @@ class ChunkBlocks:
                   "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
                   "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
                   "qp_fallbacks": sum(d.residuals["qp_fallbacks"] for d in done)}
-        self.manifest["chunks"][key.manifest_key] = relative_record(self.run, record)
-        self.solved += 1
-        return index
+        return key.manifest_key, relative_record(self.run, record)
+
+
+def _writer():
+    """The thread that writes a tempered run's chunk files (one per process, made once)."""
+    global _WRITER
+    if _WRITER is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _WRITER = ThreadPoolExecutor(1, thread_name_prefix="mcmc-coord-chunks")
+    return _WRITER
+
+
+_WRITER = None
 
 
 def tempering_info(run: RunSpec, sampled) -> dict:
@@ -278,14 +410,15 @@ def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
 def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn, conditions: SolverConditions | None = None, log=print,
                   progress=None, extra_manifest: dict | None = None,
                   block_steps: int = BLOCK_STEPS, emg_info: dict | None = None,
-                  coupled_steps: bool = COUPLED_STEPS) -> tuple[TemperingDraws, dict, dict]:
+                  coupled_steps: bool = COUPLED_STEPS, one_task: bool = ONE_TASK) -> tuple[TemperingDraws, dict, dict]:
     """Run (or resume) a replica-exchange run into ``out``: (draws, manifest, diagnostics).
     ``conditions``: the run's solver conditions (default: report mode and reserve weight only).
     ``emg_info``: an EMG-constrained run's EMG record (route, scales) for its plan and trial info.
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
     ``block_steps`` steps inside its tasks, and a chunk is a block (``tempered_chunk_size``: the
     plan records it, whatever ``settings.chunk_size`` says). ``settings``: the run's; ``run``: the
-    sampler's settings. The caller holds the run folder's lock."""
+    sampler's settings. ``one_task``: every block one task of every chain (``ONE_TASK``). The
+    caller holds the run folder's lock."""
     from .diagnostics import run_threshold, tempering_diagnostics
 
     out = Path(out)
@@ -307,12 +440,15 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
                            conditions, steps, progress)
     # after adaptation: tasks of whole chains that hold whole pieces
-    blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces), coupled_steps)
+    blocks = Blocks(map_fn, block_steps, 1 if one_task else math.gcd(run.chains, run.pieces), coupled_steps)
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "
         f"after the initial one ({run.samples} solves in {run.pieces} pieces a step, chunks of {block_steps} steps) -> {out}")
-    draws = sampler.run(steps)
+    try:
+        draws = sampler.run(steps)
+    finally:  # a killed run keeps (and records) the chunks finished before
+        evaluate.flush()
     if evaluate.read_back:
         log(f"resumed: {evaluate.read_back} chunks read back from the folder, {evaluate.solved} solved")
     write_draws(out, trial.name, draws, manifest)
