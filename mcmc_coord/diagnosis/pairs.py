@@ -6,11 +6,15 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
 1. *Singles.* Every effect's held-out gap from the grid the engine fitted it on; the ``REFINE``
    best pairable ones zoomed like the pairs (step 4), so a pair never meets a coarser single.
 2. *Forward step.* Each of the ``SEEDS`` best pairable singles is joined with every other pairable
-   effect and the two are fitted jointly on a ``COARSE`` x ``COARSE`` grid (one batched solve per
-   trial where both effects batch).
+   effect and the two are fitted jointly on the product of their coarse axes: ``COARSE`` values over
+   each range plus its neutral value (one batched solve per trial where both effects batch). With
+   the neutral value a pair's grid holds each member alone, so on the coarse grid no pair loses to
+   a single it contains, and a pair whose members are the planted ones at 0.6-0.8 is not pushed
+   off its best point by a partner forced 15 % away from neutral.
 3. *Swap step.* With one member of the best pair kept, the other is replaced by every pairable
    effect (the best single need not be in the planted pair: a group overlapping both planted groups
-   can beat each alone); repeated while the best pair changes, at most ``SWAPS`` times.
+   can beat each alone); repeated while the best pair changes, at most ``SWAPS`` times (one pass
+   left GC5's knee-crossing + hip-extensor case at knee flexors + hip extensors).
 4. *Zoom.* Successive halving over ``SHORTLIST``: the 8 best pairs are refitted once on a 5 x 5
    grid around their best point (step halved), the 4 best of them once more, and the ``REFINE``
    best until the step is below ``MIN_STEP`` of the range.
@@ -54,7 +58,7 @@ from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
 SEEDS = 2
-SWAPS = 1
+SWAPS = 3  # swap passes at most (they stop when the best pair is unchanged)
 COARSE = 5
 ZOOM = 5
 REFINE = 2
@@ -166,10 +170,21 @@ def _simulate(effects, targets, grid) -> list[np.ndarray]:
     return [t.frame_errors(simulate_joint(effects, t.ctx, grid)) for t in targets]
 
 
+def coarse_axis(e: Effect) -> np.ndarray:
+    """COARSE values over the effect's range and its neutral value: with the neutral value in both
+    axes a pair's grid holds each member alone (the other one off), so a pair is never ranked
+    below a single it contains for want of a grid point, and a group that overlaps a planted one
+    can be switched off in favour of its partner."""
+    axis = np.linspace(e.low, e.high, COARSE)
+    return np.union1d(axis, [e.neutral]) if e.low <= e.neutral <= e.high else axis
+
+
 def fit_pair(a: Effect, b: Effect, targets: list[TrialTarget], fl) -> Fit:
-    """The pair on a COARSE x COARSE grid over both ranges, scored held-out."""
-    grid = np.array([(x, y) for x in np.linspace(a.low, a.high, COARSE) for y in np.linspace(b.low, b.high, COARSE)])
-    return Fit((a, b), grid, _simulate((a, b), targets, grid)).score(fl)
+    """The pair on the product of both coarse axes, scored held-out; zoom steps from the
+    COARSE spacing (the neutral value is an extra point, not a finer grid)."""
+    grid = np.array([(x, y) for x in coarse_axis(a) for y in coarse_axis(b)])
+    steps = [(e.high - e.low) / (COARSE - 1) for e in (a, b)]
+    return Fit((a, b), grid, _simulate((a, b), targets, grid), steps=steps).score(fl)
 
 
 def zoom(fit: Fit, targets: list[TrialTarget], fl, rounds: int = 99) -> Fit:
@@ -226,20 +241,9 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             fits[key] = fit_pair(a, b, targets, fl)
         return fits.get(key)
 
-    for a in pool[:seeds]:
-        for b in pool:
-            pair(a, b)
+    swaps = forward_swap(pool, pool[:seeds], pair, fits)
     if not fits:
         return {"searched": 0, "pairs": [], "gap_before": float(base_folds.mean())}
-    best = min(fits.values(), key=lambda f: f.gap)
-    for _ in range(SWAPS):
-        for keep in best.effects:
-            for c in pool:
-                pair(keep, c)
-        new = min(fits.values(), key=lambda f: f.gap)
-        if new is best:
-            break
-        best = new
     # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs there
     for width in SHORTLIST:
         for f in sorted(fits.values(), key=lambda f: f.gap)[:width]:
@@ -252,8 +256,33 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             "best_single": best_single, "best_single_gap": float(singles[best_single].mean()),
             "best_single_folds": singles[best_single].tolist(),
             "best_single_params": single_fits[best_single].params() if best_single in single_fits else None,
-            "searched": len(fits), "pairable": len(pool), "library": len(effects),
+            "searched": len(fits), "swap_passes": swaps, "pairable": len(pool), "library": len(effects),
             "pairs": [_row(f, fl, base_folds) for f in ranked[:10]], "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict) -> int:
+    """Steps 2 and 3 of the module docstring: every seed joined with every pool effect, then swap
+    passes (either member of the best pair kept, the other replaced by every pool effect) until the
+    best pair is unchanged, at most SWAPS passes. ``pair(a, b)`` fits a pair into ``fits`` (once).
+    One pass is not enough when the best single overlaps both planted groups: the first pass swaps
+    in one planted group, the next swaps out the overlapping one. Returns the passes made."""
+    for a in seeds:
+        for b in pool:
+            pair(a, b)
+    if not fits:
+        return 0
+    best = min(fits.values(), key=lambda f: f.gap)
+    passes = 0
+    while passes < SWAPS:
+        passes += 1
+        for keep in best.effects:
+            for c in pool:
+                pair(keep, c)
+        new = min(fits.values(), key=lambda f: f.gap)
+        if new is best:
+            break
+        best = new
+    return passes
 
 
 def _row(f: Fit, fl, base_folds: np.ndarray) -> dict:
