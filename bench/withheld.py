@@ -65,7 +65,8 @@ def run_case(case, cfg, trial, out_dir: Path, mc_samples: int, cache: Path, pena
             "truth_at_edge": truth_row["at_edge"] if truth_row else None,
             "top3": [[r["effect"], round(r["shrink_pct"], 1), round(r.get("support", 0) or 0, 2)] for r in res["ranking"][:3]],
             "gap_before_bw": round(res["gap_before_per_trial"][0], 4),
-            "best_pair": _best_pair(res), "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
+            "best_pair": _best_pair(res), "pairs_searched": res.get("pair_search", {}).get("searched"),
+            "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
 
 
 def _best_pair(res: dict) -> list | None:
@@ -100,6 +101,7 @@ def _pair_row(case, res: dict, t_gen: float) -> dict:
             "best_single": found.get("best_single"),
             "best_pair": _best_pair(res),
             "top3": [[r["effect"], round(r["shrink_pct"], 1)] for r in found.get("pairs", [])[:3]],
+            "pairs_searched": found.get("searched"), "swap_passes": found.get("swap_passes"),
             "gap_before_bw": round(res["gap_before_per_trial"][0], 4),
             "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
 
