@@ -98,3 +98,43 @@ def test_pairs_the_data_cannot_separate_are_named_together():
     assert res["identifiable"] is False and len(res["verdict_pairs"]) == 2
     assert set(res["verdict_effects"]) == {"strength:knee_crossing", "strength:ankle_crossing", "strength:alias_of_ankle"}
     assert "cannot separate" in res["verdict_text"]
+
+
+def test_the_coarse_pair_grid_holds_each_member_alone():
+    """The neutral value is on both coarse axes: with one group changed (at a coarse value) the
+    pair's grid reproduces it exactly with its partner off, so the coarse step never ranks the pair
+    below the single it contains. Planted bug caught: the neutral value left out of the axes (the
+    partner would be forced to 0.725 or 1.15 and the gap would stay well above zero)."""
+    on_axis = float(pairs_mod.coarse_axis(KNEE)[1])  # 0.725
+    targets = _targets((KNEE,), [on_axis])
+    fit = pairs_mod.fit_pair(KNEE, ANKLE, targets, folds(targets))
+    assert set(np.unique(fit.grid[:, 1])) >= {1.0}
+    assert fit.params() == pytest.approx({"strength:knee_crossing.scale": on_axis, "strength:ankle_crossing.scale": 1.0})
+    assert fit.gap < 1e-6
+    # the zoom refines from the COARSE spacing, not from the gap between a coarse value and the neutral one
+    assert fit.steps == pytest.approx([(KNEE.high - KNEE.low) / (pairs_mod.COARSE - 1)] * 2)
+
+
+class _Scored:
+    def __init__(self, a, b, gap):
+        self.effects, self.gap = (a, b), gap
+
+
+def test_swap_passes_continue_until_the_best_pair_is_unchanged():
+    """A best single that overlaps both planted groups: the forward step finds (A, C), the first
+    swap pass (C, D), the second (D, E), the third nothing better. Planted bug caught: a single
+    swap pass (the search would stop at (C, D))."""
+    A, B, C, D, E = (_group(g) for g in ("a", "b", "c", "d", "e"))
+    table = {frozenset(("a", "c")): 0.5, frozenset(("c", "d")): 0.3, frozenset(("d", "e")): 0.1}
+    fits, tried = {}, []
+
+    def pair(x, y):
+        key = frozenset((x.group, y.group))
+        if x is not y and key not in fits:
+            tried.append(key)
+            fits[key] = _Scored(x, y, table.get(key, 0.9))
+
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], pair, fits)
+    best = min(fits.values(), key=lambda f: f.gap)
+    assert {e.group for e in best.effects} == {"d", "e"} and passes == 3
+    assert len(tried) == len(set(tried)) == 10  # every pair fitted once; all ten of five effects here
