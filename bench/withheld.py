@@ -101,7 +101,8 @@ def _pair_row(case, res: dict, t_gen: float) -> dict:
             "best_single": found.get("best_single"),
             "best_pair": _best_pair(res),
             "top3": [[r["effect"], round(r["shrink_pct"], 1)] for r in found.get("pairs", [])[:3]],
-            "pairs_searched": found.get("searched"), "swap_passes": found.get("swap_passes"),
+            "pairs_searched": found.get("searched"), "seeds": found.get("seeds"),
+            "swap_passes": found.get("swap_passes"),
             "gap_before_bw": round(res["gap_before_per_trial"][0], 4),
             "seconds": {"opensim": round(t_gen, 1), "diagnosis": res["seconds"]}}
 

@@ -138,3 +138,17 @@ def test_swap_passes_continue_until_the_best_pair_is_unchanged():
     best = min(fits.values(), key=lambda f: f.gap)
     assert {e.group for e in best.effects} == {"d", "e"} and passes == 3
     assert len(tried) == len(set(tried)) == 10  # every pair fitted once; all ten of five effects here
+
+
+def test_seeds_skip_groups_nested_in_a_better_seed():
+    """A group whose muscles are a subset (or superset) of a better seed's is the same family at
+    another grain: the next distinct effect is seeded instead. Planted bug caught: the seeds the
+    top n singles whatever their muscles (the nested alias would take the second seed)."""
+    trial = _targets((KNEE,), [1.0], seeds=(1,))[0].ctx.trial
+    nested = Strength("strength:knee_again", "scale", 0.3, 2.0, 1.0, group="knee_crossing")
+    seeds = pairs_mod.distinct_seeds([KNEE, nested, ANKLE, HIP_EXT], 2, trial)
+    assert [e.name for e in seeds] == [KNEE.name, ANKLE.name]
+    # overlapping without nesting (the synthetic knee and hip-extensor groups share a muscle): both seeded
+    knee, hip = ({m for m, f in zip(trial.muscles, g.factors(trial, np.full(1, 0.5))[0]) if f != 1} for g in (KNEE, HIP_EXT))
+    assert knee & hip and not (knee <= hip or hip <= knee)
+    assert pairs_mod.distinct_seeds([KNEE, HIP_EXT, ANKLE], 2, trial) == [KNEE, HIP_EXT]

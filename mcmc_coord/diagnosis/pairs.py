@@ -5,7 +5,8 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
 
 1. *Singles.* Every effect's held-out gap from the grid the engine fitted it on; the ``REFINE``
    best pairable ones zoomed like the pairs (step 4), so a pair never meets a coarser single.
-2. *Forward step.* Each of the ``SEEDS`` best pairable singles is joined with every other pairable
+2. *Forward step.* Each of the ``SEEDS`` best pairable singles (a strength group nested in a better
+   seed skipped: ``distinct_seeds``) is joined with every other pairable
    effect and the two are fitted jointly on the product of their coarse axes: ``COARSE`` values over
    each range plus its neutral value (one batched solve per trial where both effects batch). With
    the neutral value a pair's grid holds each member alone, so on the coarse grid no pair loses to
@@ -57,7 +58,7 @@ from .effects import CostExponent, Effect, JcfPenalty, PassiveForce, Simulation,
 from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
-SEEDS = 2
+SEEDS = 3
 SWAPS = 3  # swap passes at most (they stop when the best pair is unchanged)
 COARSE = 5
 ZOOM = 5
@@ -241,7 +242,8 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             fits[key] = fit_pair(a, b, targets, fl)
         return fits.get(key)
 
-    swaps = forward_swap(pool, pool[:seeds], pair, fits)
+    seeded = distinct_seeds(pool, seeds, trial)
+    swaps = forward_swap(pool, seeded, pair, fits)
     if not fits:
         return {"searched": 0, "pairs": [], "gap_before": float(base_folds.mean())}
     # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs there
@@ -256,8 +258,26 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             "best_single": best_single, "best_single_gap": float(singles[best_single].mean()),
             "best_single_folds": singles[best_single].tolist(),
             "best_single_params": single_fits[best_single].params() if best_single in single_fits else None,
-            "searched": len(fits), "swap_passes": swaps, "pairable": len(pool), "library": len(effects),
+            "searched": len(fits), "seeds": [e.name for e in seeded], "swap_passes": swaps, "pairable": len(pool), "library": len(effects),
             "pairs": [_row(f, fl, base_folds) for f in ranked[:10]], "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def distinct_seeds(pool: list[Effect], n: int, trial) -> list[Effect]:
+    """The ``n`` best pool effects (``pool`` in single order), skipping a strength group nested in
+    an earlier seed (its muscles a subset or a superset of the seed's): a nested group is the same
+    family at another grain, and its forward pairs repeat the seed's (triceps surae and the
+    plantarflexors, hip flexors and iliopsoas)."""
+    one = np.full(1, 0.5)
+    members = {e.name: frozenset(np.flatnonzero(e.factors(trial, one)[0] != 1.0)) for e in pool if isinstance(e, Strength)}
+    out: list[Effect] = []
+    for e in pool:
+        if len(out) == n:
+            break
+        m = members.get(e.name)
+        if m is not None and any(s.name in members and (m <= members[s.name] or m >= members[s.name]) for s in out):
+            continue
+        out.append(e)
+    return out
 
 
 def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict) -> int:
