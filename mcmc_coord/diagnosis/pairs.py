@@ -16,9 +16,10 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
    effect (the best single need not be in the planted pair: a group overlapping both planted groups
    can beat each alone); repeated while the best pair changes, at most ``SWAPS`` times (one pass
    left GC5's knee-crossing + hip-extensor case at knee flexors + hip extensors).
-4. *Zoom.* Successive halving over ``SHORTLIST``: the 8 best pairs are refitted once on a 5 x 5
-   grid around their best point (step halved), the 4 best of them once more, and the ``REFINE``
-   best until the step is below ``MIN_STEP`` of the range.
+4. *Zoom.* Successive halving over ``SHORTLIST``: every searched pair is refitted once on a 5 x 5
+   grid around its best point (step halved; the coarse grid alone cannot rank pairs: a strength
+   factor 0.075 off moves the loads more than a wrong pair does), the 8 best once more, the 4 best
+   of them once more, and the ``REFINE`` best until the step is below ``MIN_STEP`` of the range.
 
 Held-out scoring. With several trials: leave one trial out. With one trial: leave one of
 ``FRAME_FOLDS`` contiguous blocks of its scored frames out. In each fold the grid point with the
@@ -63,7 +64,7 @@ SWAPS = 3  # swap passes at most (they stop when the best pair is unchanged)
 COARSE = 5
 ZOOM = 5
 REFINE = 2
-SHORTLIST = (8, 4, REFINE)  # pairs zoomed one round, then the best of them again, then the best to the end
+SHORTLIST = (0, 8, 4, REFINE)  # every pair (0) zoomed one round, then the best 8 again, 4 again, the best to the end
 MIN_STEP = 0.02
 FRAME_FOLDS = 5
 PAIRABLE = (Strength, PassiveForce, CostExponent, JcfPenalty)
@@ -247,9 +248,11 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
     if not fits:
         return {"searched": 0, "pairs": [], "gap_before": float(base_folds.mean())}
     # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs there
-    for width in SHORTLIST:
-        for f in sorted(fits.values(), key=lambda f: f.gap)[:width]:
-            zoom(f, targets, fl, rounds=1 if width > REFINE else 99)
+    # (GC5's knee-crossing 0.8 + hip-extensor 0.6: held out 0.132 BW at (0.725, 0.725), the best
+    # single 0.088; one zoom round 0.057, to the end 0.007), so every pair gets one round first
+    for k, width in enumerate(SHORTLIST):
+        for f in sorted(fits.values(), key=lambda f: f.gap)[:width or None]:
+            zoom(f, targets, fl, rounds=99 if k == len(SHORTLIST) - 1 else 1)
     ranked = sorted(fits.values(), key=lambda f: f.gap)
     log(f"pair search: {len(fits)} pairs of {len(pool)} pairable effects, best {ranked[0].name} "
         f"gap {ranked[0].gap:.4f} BW (best single {best_single} {singles[best_single].mean():.4f})")
