@@ -152,3 +152,16 @@ def test_seeds_skip_groups_nested_in_a_better_seed():
     knee, hip = ({m for m, f in zip(trial.muscles, g.factors(trial, np.full(1, 0.5))[0]) if f != 1} for g in (KNEE, HIP_EXT))
     assert knee & hip and not (knee <= hip or hip <= knee)
     assert pairs_mod.distinct_seeds([KNEE, HIP_EXT, ANKLE], 2, trial) == [KNEE, HIP_EXT]
+
+
+def test_every_searched_pair_is_zoomed_before_the_halving():
+    """The coarse grid alone cannot rank pairs (a strength factor 0.075 off the planted one moves the
+    loads more than a wrong pair does): each searched pair gets one zoom round before the shortlist.
+    Five distinct groups: more than 8 pairs searched, every one reported zoomed. Planted bug caught:
+    only the coarse grid's best 8 zoomed (the others' rows would be coarse)."""
+    hip_cross = _group("hip_crossing")
+    res = diagnose(_targets((KNEE, ANKLE), [0.7, 0.75]), [*LIBRARY, hip_cross], pairs=3, bootstrap=10)
+    found = res["pair_search"]
+    assert 8 < found["searched"] == len(found["pairs"])
+    assert all(r["zoomed"] for r in found["pairs"])
+    assert res["verdict"] == "strength:knee_crossing + strength:ankle_crossing"
