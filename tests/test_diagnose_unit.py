@@ -218,14 +218,14 @@ def _strip(res):
 
 
 def test_solves_run_ahead_in_workers_give_the_serial_result_exactly():
-    """Workers solve the grids, pairs and sparse fit ahead of the serial pass; every number must be
+    """Workers solve the grids and sparse fit ahead of the serial pass; every number must be
     the serial one bit for bit. Planted bug caught: a worker solving another trial than the one its
     results are filed under (``prefetch._solves`` on trial 0 for every trial)."""
     effects = _effects_of_every_structure()
     serial = diagnose(_planted_targets(KNEE, 0.7), effects, pairs=2, bootstrap=20, sparse=True, workers=1)
     ahead = diagnose(_planted_targets(KNEE, 0.7), effects, pairs=2, bootstrap=20, sparse=True, workers=2)
     assert repr(_strip(serial)) == repr(_strip(ahead))
-    assert any(r.get("pair") for r in serial["ranking"]) and serial["sparse_strength"]["steps"]
+    assert serial["pair_search"]["pairs"] and serial["sparse_strength"]["steps"]
 
 
 def test_bootstrap_of_all_effects_at_once_equals_each_effect_alone():

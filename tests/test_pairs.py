@@ -165,3 +165,10 @@ def test_every_searched_pair_is_zoomed_before_the_halving():
     assert 8 < found["searched"] == len(found["pairs"])
     assert all(r["zoomed"] for r in found["pairs"])
     assert res["verdict"] == "strength:knee_crossing + strength:ankle_crossing"
+
+
+def test_successive_halving_refits_half_of_the_pairs_each_round():
+    """Planted bug caught: a fixed shortlist (8, 4, 2) after the first round: on 93 pairs a planted
+    pair outside the best 8 after one round would never be refitted."""
+    assert pairs_mod.halving(93) == [93, 47, 24, 12, 6, 3, 2]
+    assert pairs_mod.halving(2) == [2] and pairs_mod.halving(1) == [1]

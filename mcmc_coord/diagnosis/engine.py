@@ -5,17 +5,17 @@ scored frames) is computed on a grid of parameter values for every trial, in one
 per trial where the effect allows it. With several trials the fit is leave-one-trial-out: for
 each held-out trial the parameter minimising the summed gap of the other trials is found (grid
 minimum refined by a parabola through its neighbours, then simulated exactly), and the gap of the
-held-out trial before and after is reported. Effects are ranked by the mean held-out shrink; the
-best pairs of the top effects are fitted on a joint grid. The diagnosis is never told which
-effect is present.
+held-out trial before and after is reported. Effects are ranked by the mean held-out shrink; two
+effects at once are the pair search's (``pairs``: forward selection, held out, a margin over the
+best single). The diagnosis is never told which effect is present.
 
 Ranges: strength 0.3-2, cost exponent 1.2-4.5 (the IRLS solver does not converge reliably above); the contact-force penalty's range is widened x4 at a
 time (to 3200) while its fit sits at the top. A fitted value within half a grid step of a range
 end is flagged (``at_edge``: the true value may lie beyond it).
 
 Solving. Each effect's grid on a trial is one solve of its batch (one solve per value where the
-solver takes one value at a time: the contact-force penalty, passive force, tendons). Those solves,
-the pairs' grids and the sparse strength fit run ahead in worker processes (``prefetch``) and land
+solver takes one value at a time: the contact-force penalty, passive force, tendons). Those solves
+and the sparse strength fit run ahead in worker processes (``prefetch``) and land
 in the trial's memo (``TrialContext.simulation``); a repeated solve (the Monte Carlo band's set,
 a fold's refit solved again for its held-out metrics) is looked up. Batches are never merged or
 split, because the solver's round-off depends on which rows share a batch: the result is the same
@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .effects import Effect, Simulation, TrialContext
+from .effects import Effect, Simulation
 from .gap import band_containment, gap_metrics, phase_gaps, significant_phases
 from .prefetch import Prefetch, default_workers
 from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TIE_SUPPORT, TrialTarget  # noqa: F401  (engine's names too)
@@ -160,42 +160,9 @@ def fit_candidate(cand: Candidate, targets: list[TrialTarget], base: list[float]
             "at_edge": edge_flags(cand, folds), "folds": folds}
 
 
-def _pair(a: Effect, b: Effect, targets: list[TrialTarget]) -> Candidate:
-    ga, gb = a.grid(7), b.grid(7)
-    grid = np.array([(x, y) for x in ga for y in gb])
-
-    def simulate(i, values, a=a, b=b):
-        ctx = targets[i].ctx
-        return ctx.simulation((f"{a.name} + {b.name}", np.asarray(values, float).tobytes()),
-                              lambda: _solve_pair(ctx, values, a, b))
-
-    return Candidate(f"{a.name} + {b.name}", (f"{a.name}.{a.parameter}", f"{b.name}.{b.parameter}"), grid,
-                     simulate, False, (a, b))
-
-
-def _solve_pair(ctx: TrialContext, values: np.ndarray, a: Effect, b: Effect) -> Simulation:
-    from .effects import simulate_weights
-
-    t = ctx.trial
-    kw = {}
-    strength = np.ones((values.shape[0], t.n_muscles))
-    for eff, col in ((a, 0), (b, 1)):
-        if eff.parameter == "scale" and eff.name.startswith("strength:"):
-            strength *= eff.factors(t, values[:, col])
-        elif eff.name == "cost_exponent":
-            kw["exponent"] = values[:, col]
-    return simulate_weights(t, np.ones((values.shape[0], t.n_muscles)), ctx.bounds, strength=strength, **kw)
-
-
 def _effect_grid(targets: list[TrialTarget], i: int, effect: Effect) -> None:
     """The first grid ``widened`` solves for ``effect`` on trial ``i`` (a task run ahead)."""
     cand = _single(effect, targets)
-    cand.simulate(i, cand.grid)
-
-
-def _pair_grid(targets: list[TrialTarget], i: int, a: Effect, b: Effect) -> None:
-    """A pair's grid on trial ``i`` (a task run ahead)."""
-    cand = _pair(a, b, targets)
     cand.simulate(i, cand.grid)
 
 
@@ -425,7 +392,8 @@ def _compact(r: dict) -> dict:
 
 def diagnose(targets: list[TrialTarget], effects: list[Effect], pairs: int = 3, bands: list[dict] | None = None,
              log=None, sparse: bool = False, bootstrap: int = BOOTSTRAP, seed: int = 0, workers: int | None = None) -> dict:
-    """``workers``: processes that run the solves ahead (``prefetch``; default one per core, 1: none);
+    """``pairs``: the pair search's seeds (at most ``pairs.SEEDS``; 0: no pair search);
+    ``workers``: processes that run the solves ahead (``prefetch``; default one per core, 1: none);
     the result is the same whatever their number."""
     with Prefetch(targets, default_workers() if workers is None else workers) as ahead:
         return _diagnose(targets, effects, pairs, bands, log, sparse, bootstrap, seed, ahead)
@@ -462,20 +430,7 @@ def _diagnose(targets, effects, pairs, bands, log, sparse, bootstrap, seed, ahea
     full_gap = {r["effect"]: r["gap_after"] for r in ranking}
     for r in ranking:
         r.update(sup[r["effect"]])
-    pair_effects = [e for r in singles for e in used if e.name == r["effect"] and e.batched and not e.discrete
-                    and e.name != "coordination"][:pairs]
-    pair_list = [(a, b) for i, a in enumerate(pair_effects) for b in pair_effects[i + 1:]]
-    for a, b in pair_list:
-        ahead.solves(f"{a.name} + {b.name}", _pair_grid, a, b)
-    for a, b in pair_list:
-        ahead.wait(f"{a.name} + {b.name}")
-        res = fit_candidate(_pair(a, b, targets), targets, base)
-        res["pair"] = True
-        res["kind"] = "physical" if a.kind == b.kind == "physical" else "objective"
-        ranking.append(res)
-        log(f"{res['effect']:28s} shrink {res['shrink_pct']:6.1f} %")
     ranking.sort(key=lambda r: -r["shrink_pct"])
-    best = ranking[0]
     single_best = singles[0]
     noisy = np.mean(base) < NOISE_FLOOR_BW and targets[0].emg is None
     d = decide(singles, noisy, full_gap, gaps)
@@ -502,7 +457,6 @@ def _diagnose(targets, effects, pairs, bands, log, sparse, bootstrap, seed, ahea
            "indistinguishable_support": d["ties"], "verdict_text": verdict_text(d, measured),
            "verdict_at_edge": verdict_row["at_edge"] if verdict_row else {},
            "ranking_physical": [_compact(r) for r in physical], "ranking_objective": [_compact(r) for r in objective],
-           "best_pair": next((r for r in ranking if r.get("pair")), None) if best.get("pair") else None,
            "noise_floor_bw": NOISE_FLOOR_BW, "min_shrink_pct": MIN_SHRINK_PCT,
            "decision_rule": {"tie_bw": TIE_BW, "tie_support": TIE_SUPPORT, "bootstrap": bootstrap, "seed": seed}}
     # --- pair hook (diagnosis.pairs): two effects at once by greedy forward selection, held-out; a

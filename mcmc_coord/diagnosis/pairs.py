@@ -12,14 +12,17 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
    the neutral value a pair's grid holds each member alone, so on the coarse grid no pair loses to
    a single it contains, and a pair whose members are the planted ones at 0.6-0.8 is not pushed
    off its best point by a partner forced 15 % away from neutral.
-3. *Swap step.* With one member of the best pair kept, the other is replaced by every pairable
-   effect (the best single need not be in the planted pair: a group overlapping both planted groups
-   can beat each alone); repeated while the best pair changes, at most ``SWAPS`` times (one pass
-   left GC5's knee-crossing + hip-extensor case at knee flexors + hip extensors).
-4. *Zoom.* Successive halving over ``SHORTLIST``: every searched pair is refitted once on a 5 x 5
+3. *Swap step.* After the zoom (step 4), with one member of the best pair kept, the other is
+   replaced by every pairable effect (the best single need not be in the planted pair: a group
+   overlapping both planted groups can beat each alone), and the new pairs are zoomed with the
+   rest; repeated while the best pair has a member no pass has kept yet, at most ``SWAPS`` times
+   (one pass left GC5's knee-crossing + hip-extensor case at knee flexors + hip extensors).
+4. *Zoom.* Successive halving (``halving``): every searched pair is refitted once on a 5 x 5
    grid around its best point (step halved; the coarse grid alone cannot rank pairs: a strength
-   factor 0.075 off moves the loads more than a wrong pair does), the 8 best once more, the 4 best
-   of them once more, and the ``REFINE`` best until the step is below ``MIN_STEP`` of the range.
+   factor 0.075 off moves the loads more than a wrong pair does), the better half of them once
+   more, half of those once more, and so on down to the ``REFINE`` best, refitted until the step
+   is below ``MIN_STEP`` of the range (TD05's planted knee-crossing 0.8 + hip-extensor 0.6 pair,
+   held out: 0.127 BW on the coarse grid, 0.062 after one round, 0.025 after two, 0.011 at the end).
 
 Held-out scoring. With several trials: leave one trial out. With one trial: leave one of
 ``FRAME_FOLDS`` contiguous blocks of its scored frames out. In each fold the grid point with the
@@ -60,11 +63,10 @@ from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
 SEEDS = 3
-SWAPS = 3  # swap passes at most (they stop when the best pair is unchanged)
+SWAPS = 4  # swap passes at most (they stop when every member of the best pair has been kept once)
 COARSE = 5
 ZOOM = 5
 REFINE = 2
-SHORTLIST = (0, 8, 4, REFINE)  # every pair (0) zoomed one round, then the best 8 again, 4 again, the best to the end
 MIN_STEP = 0.02
 FRAME_FOLDS = 5
 PAIRABLE = (Strength, PassiveForce, CostExponent, JcfPenalty)
@@ -239,20 +241,26 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
 
     def pair(a, b):
         key = frozenset((a.name, b.name))
-        if key not in fits and pairable(a, b, trial):
-            fits[key] = fit_pair(a, b, targets, fl)
+        if key not in fits and pairable(a, b, trial):  # ranked after one zoom round (halving's first)
+            fits[key] = zoom(fit_pair(a, b, targets, fl), targets, fl, rounds=1)
         return fits.get(key)
 
+    def halve():
+        # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs
+        # there (GC5's knee-crossing 0.8 + hip-extensor 0.6: held out 0.132 BW at (0.725, 0.725),
+        # the best single 0.088; one zoom round 0.057, to the end 0.007), so every pair had one
+        # round when fitted; a fit already fine enough is only rescored
+        widths = halving(len(fits))
+        for k, width in enumerate(widths):
+            if k == 0 and len(widths) > 1:
+                continue  # that first round
+            for f in sorted(fits.values(), key=lambda f: f.gap)[:width]:
+                zoom(f, targets, fl, rounds=99 if k == len(widths) - 1 else 1)
+
     seeded = distinct_seeds(pool, seeds, trial)
-    swaps = forward_swap(pool, seeded, pair, fits)
+    swaps = forward_swap(pool, seeded, pair, fits, halve)
     if not fits:
         return {"searched": 0, "pairs": [], "gap_before": float(base_folds.mean())}
-    # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs there
-    # (GC5's knee-crossing 0.8 + hip-extensor 0.6: held out 0.132 BW at (0.725, 0.725), the best
-    # single 0.088; one zoom round 0.057, to the end 0.007), so every pair gets one round first
-    for k, width in enumerate(SHORTLIST):
-        for f in sorted(fits.values(), key=lambda f: f.gap)[:width or None]:
-            zoom(f, targets, fl, rounds=99 if k == len(SHORTLIST) - 1 else 1)
     ranked = sorted(fits.values(), key=lambda f: f.gap)
     log(f"pair search: {len(fits)} pairs of {len(pool)} pairable effects, best {ranked[0].name} "
         f"gap {ranked[0].gap:.4f} BW (best single {best_single} {singles[best_single].mean():.4f})")
@@ -263,6 +271,15 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             "best_single_params": single_fits[best_single].params() if best_single in single_fits else None,
             "searched": len(fits), "seeds": [e.name for e in seeded], "swap_passes": swaps, "pairable": len(pool), "library": len(effects),
             "pairs": [_row(f, fl, base_folds) for f in ranked[:10]], "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def halving(n: int) -> list[int]:
+    """How many of ``n`` ranked pairs each zoom round refits: all, then half of them (rounded up)
+    round by round, and the last ``REFINE`` until the step is fine enough."""
+    widths = [n]
+    while widths[-1] > REFINE:
+        widths.append(max(REFINE, -(-widths[-1] // 2)))
+    return widths
 
 
 def distinct_seeds(pool: list[Effect], n: int, trial) -> list[Effect]:
@@ -283,28 +300,35 @@ def distinct_seeds(pool: list[Effect], n: int, trial) -> list[Effect]:
     return out
 
 
-def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict) -> int:
-    """Steps 2 and 3 of the module docstring: every seed joined with every pool effect, then swap
-    passes (either member of the best pair kept, the other replaced by every pool effect) until the
-    best pair is unchanged, at most SWAPS passes. ``pair(a, b)`` fits a pair into ``fits`` (once).
-    One pass is not enough when the best single overlaps both planted groups: the first pass swaps
-    in one planted group, the next swaps out the overlapping one. Returns the passes made."""
+def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict, halve=lambda: None) -> int:
+    """Steps 2-4 of the module docstring: every seed joined with every pool effect and the pairs
+    halved (``halve``: step 4); then, while the best pair has a member no pass has kept yet, a swap
+    pass (that member kept, the other replaced by every pool effect) and the halving again, at most
+    SWAPS passes. ``pair(a, b)`` fits a pair into ``fits`` (once). One pass is not enough when the
+    best single overlaps both planted groups (the first pass swaps in one planted group, the next
+    swaps out the overlapping one), and the best pair after the halving need not be the best
+    before it (on TD05 the halving's winner was knee flexors + hip extensors, whose hip extensors
+    no pass had kept: the planted knee-crossing + hip-extensor pair was never tried). Returns the
+    passes made."""
     for a in seeds:
         for b in pool:
             pair(a, b)
     if not fits:
         return 0
-    best = min(fits.values(), key=lambda f: f.gap)
+    halve()
+    kept = {e.name for e in seeds}
     passes = 0
     while passes < SWAPS:
+        best = min(fits.values(), key=lambda f: f.gap)
+        fresh = [e for e in best.effects if e.name not in kept]
+        if not fresh:
+            break
         passes += 1
-        for keep in best.effects:
+        for keep in fresh:
+            kept.add(keep.name)
             for c in pool:
                 pair(keep, c)
-        new = min(fits.values(), key=lambda f: f.gap)
-        if new is best:
-            break
-        best = new
+        halve()
     return passes
 
 
