@@ -172,3 +172,27 @@ def test_successive_halving_refits_half_of_the_pairs_each_round():
     pair outside the best 8 after one round would never be refitted."""
     assert pairs_mod.halving(93) == [93, 47, 24, 12, 6, 3, 2]
     assert pairs_mod.halving(2) == [2] and pairs_mod.halving(1) == [1]
+
+
+def test_swap_passes_start_from_the_best_pair_after_the_zoom():
+    """The zoom can change which pair is best (TD05: the coarse winner was not the zoomed one): the
+    swap pass keeps the members of the zoomed best pair. Here the coarse best is (A, C); zoomed,
+    (A, D) is better and (D, E) best of all, reached only by keeping D. Planted bug caught: the
+    swap pass around the coarse best pair (the halving after it), which never tries (D, E)."""
+    A, B, C, D, E = (_group(g) for g in ("a", "b", "c", "d", "e"))
+    coarse = {frozenset(("a", "c")): 0.5}
+    zoomed = {frozenset(("a", "d")): 0.4, frozenset(("d", "e")): 0.1}
+    fits = {}
+
+    def pair(x, y):
+        key = frozenset((x.group, y.group))
+        if x is not y and key not in fits:
+            fits[key] = _Scored(x, y, coarse.get(key, 0.9))
+
+    def halve():
+        for key, f in fits.items():
+            f.gap = zoomed.get(key, f.gap)
+
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], pair, fits, halve)
+    best = min(fits.values(), key=lambda f: f.gap)
+    assert {e.group for e in best.effects} == {"d", "e"} and passes == 2
