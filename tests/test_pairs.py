@@ -134,7 +134,7 @@ def test_swap_passes_continue_until_the_best_pair_is_unchanged():
             tried.append(key)
             fits[key] = _Scored(x, y, table.get(key, 0.9))
 
-    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], pair, fits)
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], pair, fits, top=1)
     best = min(fits.values(), key=lambda f: f.gap)
     assert {e.group for e in best.effects} == {"d", "e"} and passes == 3
     assert len(tried) == len(set(tried)) == 10  # every pair fitted once; all ten of five effects here
@@ -193,6 +193,24 @@ def test_swap_passes_start_from_the_best_pair_after_the_zoom():
         for key, f in fits.items():
             f.gap = zoomed.get(key, f.gap)
 
-    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], pair, fits, halve)
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], pair, fits, halve, top=1)
     best = min(fits.values(), key=lambda f: f.gap)
     assert {e.group for e in best.effects} == {"d", "e"} and passes == 2
+
+
+def test_swap_passes_keep_the_members_of_the_best_pairs_behind_the_best():
+    """GC5: the zoomed best pair's members (a seed and a group with no better partner) led nowhere,
+    while a member of the second best pair led to the planted one. Here (A, B) is best and has no
+    fresh member worth keeping; (A, C) is second, and keeping C reaches (C, D). Planted bug caught:
+    only the best pair's members kept (the search stops at (A, B))."""
+    A, B, C, D = (_group(g) for g in ("a", "b", "c", "d"))
+    table = {frozenset(("a", "b")): 0.3, frozenset(("a", "c")): 0.4, frozenset(("c", "d")): 0.1}
+    fits = {}
+
+    def pair(x, y):
+        key = frozenset((x.group, y.group))
+        if x is not y and key not in fits and key != frozenset(("b", "d")):  # (B, D): not pairable
+            fits[key] = _Scored(x, y, table.get(key, 0.9))
+
+    pairs_mod.forward_swap([A, B, C, D], [A], pair, fits, top=2)
+    assert {e.group for e in min(fits.values(), key=lambda f: f.gap).effects} == {"c", "d"}

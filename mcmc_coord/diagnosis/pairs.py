@@ -15,7 +15,8 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
 3. *Swap step.* After the zoom (step 4), with one member of the best pair kept, the other is
    replaced by every pairable effect (the best single need not be in the planted pair: a group
    overlapping both planted groups can beat each alone), and the new pairs are zoomed with the
-   rest; repeated while the best pair has a member no pass has kept yet, at most ``SWAPS`` times
+   rest; for every member of the ``KEEP_TOP`` best pairs, repeated while one of them has a member
+   no pass has kept yet, at most ``SWAPS`` times
    (one pass left GC5's knee-crossing + hip-extensor case at knee flexors + hip extensors).
 4. *Zoom.* Successive halving (``halving``): every searched pair is refitted once on a 5 x 5
    grid around its best point (step halved; the coarse grid alone cannot rank pairs: a strength
@@ -63,7 +64,8 @@ from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
 SEEDS = 3
-SWAPS = 4  # swap passes at most (they stop when every member of the best pair has been kept once)
+SWAPS = 4  # swap passes at most (they stop when every member of the KEEP_TOP best pairs has been kept once)
+KEEP_TOP = 3
 COARSE = 5
 ZOOM = 5
 REFINE = 2
@@ -300,16 +302,18 @@ def distinct_seeds(pool: list[Effect], n: int, trial) -> list[Effect]:
     return out
 
 
-def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict, halve=lambda: None) -> int:
+def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict, halve=lambda: None,
+                 top: int = KEEP_TOP) -> int:
     """Steps 2-4 of the module docstring: every seed joined with every pool effect and the pairs
-    halved (``halve``: step 4); then, while the best pair has a member no pass has kept yet, a swap
-    pass (that member kept, the other replaced by every pool effect) and the halving again, at most
-    SWAPS passes. ``pair(a, b)`` fits a pair into ``fits`` (once). One pass is not enough when the
+    halved (``halve``: step 4); then, while the ``top`` best pairs have a member no pass has kept
+    yet, a swap pass (those members kept, the other replaced by every pool effect) and the halving
+    again, at most SWAPS passes. ``pair(a, b)`` fits a pair into ``fits`` (once). One pass is not enough when the
     best single overlaps both planted groups (the first pass swaps in one planted group, the next
     swaps out the overlapping one), and the best pair after the halving need not be the best
     before it (on TD05 the halving's winner was knee flexors + hip extensors, whose hip extensors
-    no pass had kept: the planted knee-crossing + hip-extensor pair was never tried). Returns the
-    passes made."""
+    no pass had kept: the planted knee-crossing + hip-extensor pair was never tried), nor need
+    its members lead to the planted pair (on GC5 the zoomed best was iliopsoas + hip adductors,
+    with hip extensors in the pairs behind it). Returns the passes made."""
     for a in seeds:
         for b in pool:
             pair(a, b)
@@ -319,8 +323,8 @@ def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict, halv
     kept = {e.name for e in seeds}
     passes = 0
     while passes < SWAPS:
-        best = min(fits.values(), key=lambda f: f.gap)
-        fresh = [e for e in best.effects if e.name not in kept]
+        best = sorted(fits.values(), key=lambda f: f.gap)[:top]
+        fresh = list({e.name: e for f in best for e in f.effects if e.name not in kept}.values())
         if not fresh:
             break
         passes += 1
