@@ -58,6 +58,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SolveError
 from ..solve import ContactTerm
 from .effects import CostExponent, Effect, JcfPenalty, PassiveForce, Simulation, Strength, TrialContext, simulate_weights
 from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
@@ -128,8 +129,7 @@ def simulate_joint(effects: tuple[Effect, ...], ctx: TrialContext, values: np.nd
                 trial = dataclasses.replace(trial, passive_force=trial.passive_force * x)
             else:
                 kw["contact"] = ContactTerm(ctx.joints["knee"], "squared", float(x))
-        sim = simulate_weights(trial, np.ones((rows.size, t.n_muscles)), ctx.bounds, strength=strength[rows],
-                               exponent=None if exponent is None else exponent[rows], **kw)
+        sim = _solve_rows(trial, ctx.bounds, strength[rows], None if exponent is None else exponent[rows], kw)
         if loads is None:
             loads = {k: np.empty((G, v.shape[1])) for k, v in sim.loads.items()}
             acts = np.empty((G, *sim.activations.shape[1:]))
@@ -137,6 +137,28 @@ def simulate_joint(effects: tuple[Effect, ...], ctx: TrialContext, values: np.nd
             loads[k][rows] = v
         acts[rows] = sim.activations
     return Simulation(loads, acts)
+
+
+def _solve_rows(trial, bounds, strength: np.ndarray, exponent: np.ndarray | None, kw: dict) -> Simulation:
+    """One batched solve; when it fails (the cost exponent's IRLS not converging at a grid corner:
+    Uhlrich, strength with p near 4), each row alone, and a row that fails alone is NaN (a grid
+    point the fit cannot pick: ``part_gap`` is NaN there, ``nanargmin`` skips it)."""
+    ones = np.ones_like(strength)
+    try:
+        return simulate_weights(trial, ones, bounds, strength=strength, exponent=exponent, **kw)
+    except SolveError:
+        pass
+    parts: list[Simulation | None] = []
+    for r in range(strength.shape[0]):
+        try:
+            parts.append(simulate_weights(trial, ones[r:r + 1], bounds, strength=strength[r:r + 1],
+                                          exponent=None if exponent is None else exponent[r:r + 1], **kw))
+        except SolveError:
+            parts.append(None)
+    shape = next((p for p in parts if p is not None), None) or simulate_weights(trial, ones[:1], bounds, **kw)
+    nan = Simulation({k: np.full_like(v, np.nan) for k, v in shape.loads.items()}, np.full_like(shape.activations, np.nan))
+    return Simulation({k: np.concatenate([(p or nan).loads[k] for p in parts]) for k in shape.loads},
+                      np.concatenate([(p or nan).activations for p in parts]))
 
 
 @dataclass
