@@ -214,3 +214,28 @@ def test_swap_passes_keep_the_members_of_the_best_pairs_behind_the_best():
 
     pairs_mod.forward_swap([A, B, C, D], [A], pair, fits, top=2)
     assert {e.group for e in min(fits.values(), key=lambda f: f.gap).effects} == {"c", "d"}
+
+
+def test_a_failed_batch_is_solved_row_by_row_and_a_failing_row_is_nan(monkeypatch):
+    """A grid point whose solve fails (the IRLS of a high cost exponent) must not end the search:
+    the batch is solved row by row, the failing row is NaN, the others are their own solves.
+    Planted bug caught: the SolveError let through (Uhlrich's hip-abductor case crashed)."""
+    from mcmc_coord.diagnosis.effects import CostExponent, simulate_weights
+    from mcmc_coord.errors import SolveError
+
+    expo = CostExponent("cost_exponent", "p", 1.5, 4.0, 2.0, kind="objective")
+    t = _targets((KNEE,), [1.0], seeds=(1,))[0]
+
+    def flaky(trial, weights, bounds, **kw):
+        if kw.get("exponent") is not None and np.any(kw["exponent"] == 3.7):
+            raise SolveError("frame 0: 1 cost-exponent problems did not converge")
+        return simulate_weights(trial, weights, bounds, **kw)
+
+    monkeypatch.setattr(pairs_mod, "simulate_weights", flaky)
+    values = np.array([[0.7, 2.0], [0.7, 3.7], [1.0, 2.5]])
+    sim = simulate_joint((KNEE, expo), t.ctx, values)
+    assert np.all(np.isnan(sim.loads["knee"][1])) and np.all(np.isnan(sim.activations[1]))
+    for r in (0, 2):
+        alone = simulate_joint((KNEE, expo), t.ctx, values[r:r + 1])
+        np.testing.assert_array_equal(sim.loads["knee"][r], alone.loads["knee"][0])
+    assert np.all(np.isnan(t.frame_errors(sim)[1])) and not np.any(np.isnan(t.frame_errors(sim)[[0, 2]]))
