@@ -98,3 +98,144 @@ def test_pairs_the_data_cannot_separate_are_named_together():
     assert res["identifiable"] is False and len(res["verdict_pairs"]) == 2
     assert set(res["verdict_effects"]) == {"strength:knee_crossing", "strength:ankle_crossing", "strength:alias_of_ankle"}
     assert "cannot separate" in res["verdict_text"]
+
+
+def test_the_coarse_pair_grid_holds_each_member_alone():
+    """The neutral value is on both coarse axes: with one group changed (at a coarse value) the
+    pair's grid reproduces it exactly with its partner off, so the coarse step never ranks the pair
+    below the single it contains. Planted bug caught: the neutral value left out of the axes (the
+    partner would be forced to 0.725 or 1.15 and the gap would stay well above zero)."""
+    on_axis = float(pairs_mod.coarse_axis(KNEE)[1])  # 0.725
+    targets = _targets((KNEE,), [on_axis])
+    fit = pairs_mod.fit_pair(KNEE, ANKLE, targets, folds(targets))
+    assert set(np.unique(fit.grid[:, 1])) >= {1.0}
+    assert fit.params() == pytest.approx({"strength:knee_crossing.scale": on_axis, "strength:ankle_crossing.scale": 1.0})
+    assert fit.gap < 1e-6
+    # the zoom refines from the COARSE spacing, not from the gap between a coarse value and the neutral one
+    assert fit.steps == pytest.approx([(KNEE.high - KNEE.low) / (pairs_mod.COARSE - 1)] * 2)
+
+
+class _Scored:
+    def __init__(self, a, b, gap):
+        self.effects, self.gap = (a, b), gap
+
+
+def test_swap_passes_continue_until_the_best_pair_is_unchanged():
+    """A best single that overlaps both planted groups: the forward step finds (A, C), the first
+    swap pass (C, D), the second (D, E), the third nothing better. Planted bug caught: a single
+    swap pass (the search would stop at (C, D))."""
+    A, B, C, D, E = (_group(g) for g in ("a", "b", "c", "d", "e"))
+    table = {frozenset(("a", "c")): 0.5, frozenset(("c", "d")): 0.3, frozenset(("d", "e")): 0.1}
+    fits, tried = {}, []
+
+    def pair(x, y):
+        key = frozenset((x.group, y.group))
+        if x is not y and key not in fits:
+            tried.append(key)
+            fits[key] = _Scored(x, y, table.get(key, 0.9))
+
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], pair, fits, top=1)
+    best = min(fits.values(), key=lambda f: f.gap)
+    assert {e.group for e in best.effects} == {"d", "e"} and passes == 3
+    assert len(tried) == len(set(tried)) == 10  # every pair fitted once; all ten of five effects here
+
+
+def test_seeds_skip_groups_nested_in_a_better_seed():
+    """A group whose muscles are a subset (or superset) of a better seed's is the same family at
+    another grain: the next distinct effect is seeded instead. Planted bug caught: the seeds the
+    top n singles whatever their muscles (the nested alias would take the second seed)."""
+    trial = _targets((KNEE,), [1.0], seeds=(1,))[0].ctx.trial
+    nested = Strength("strength:knee_again", "scale", 0.3, 2.0, 1.0, group="knee_crossing")
+    seeds = pairs_mod.distinct_seeds([KNEE, nested, ANKLE, HIP_EXT], 2, trial)
+    assert [e.name for e in seeds] == [KNEE.name, ANKLE.name]
+    # overlapping without nesting (the synthetic knee and hip-extensor groups share a muscle): both seeded
+    knee, hip = ({m for m, f in zip(trial.muscles, g.factors(trial, np.full(1, 0.5))[0]) if f != 1} for g in (KNEE, HIP_EXT))
+    assert knee & hip and not (knee <= hip or hip <= knee)
+    assert pairs_mod.distinct_seeds([KNEE, HIP_EXT, ANKLE], 2, trial) == [KNEE, HIP_EXT]
+
+
+def test_every_searched_pair_is_zoomed_before_the_halving():
+    """The coarse grid alone cannot rank pairs (a strength factor 0.075 off the planted one moves the
+    loads more than a wrong pair does): each searched pair gets one zoom round before the shortlist.
+    Five distinct groups: more than 8 pairs searched, every one reported zoomed. Planted bug caught:
+    only the coarse grid's best 8 zoomed (the others' rows would be coarse)."""
+    hip_cross = _group("hip_crossing")
+    res = diagnose(_targets((KNEE, ANKLE), [0.7, 0.75]), [*LIBRARY, hip_cross], pairs=3, bootstrap=10)
+    found = res["pair_search"]
+    assert 8 < found["searched"] == len(found["pairs"])
+    assert all(r["zoomed"] for r in found["pairs"])
+    assert res["verdict"] == "strength:knee_crossing + strength:ankle_crossing"
+
+
+def test_successive_halving_refits_half_of_the_pairs_each_round():
+    """Planted bug caught: a fixed shortlist (8, 4, 2) after the first round: on 93 pairs a planted
+    pair outside the best 8 after one round would never be refitted."""
+    assert pairs_mod.halving(93) == [93, 47, 24, 12, 6, 3, 2]
+    assert pairs_mod.halving(2) == [2] and pairs_mod.halving(1) == [1]
+
+
+def test_swap_passes_start_from_the_best_pair_after_the_zoom():
+    """The zoom can change which pair is best (TD05: the coarse winner was not the zoomed one): the
+    swap pass keeps the members of the zoomed best pair. Here the coarse best is (A, C); zoomed,
+    (A, D) is better and (D, E) best of all, reached only by keeping D. Planted bug caught: the
+    swap pass around the coarse best pair (the halving after it), which never tries (D, E)."""
+    A, B, C, D, E = (_group(g) for g in ("a", "b", "c", "d", "e"))
+    coarse = {frozenset(("a", "c")): 0.5}
+    zoomed = {frozenset(("a", "d")): 0.4, frozenset(("d", "e")): 0.1}
+    fits = {}
+
+    def pair(x, y):
+        key = frozenset((x.group, y.group))
+        if x is not y and key not in fits:
+            fits[key] = _Scored(x, y, coarse.get(key, 0.9))
+
+    def halve():
+        for key, f in fits.items():
+            f.gap = zoomed.get(key, f.gap)
+
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], pair, fits, halve, top=1)
+    best = min(fits.values(), key=lambda f: f.gap)
+    assert {e.group for e in best.effects} == {"d", "e"} and passes == 2
+
+
+def test_swap_passes_keep_the_members_of_the_best_pairs_behind_the_best():
+    """GC5: the zoomed best pair's members (a seed and a group with no better partner) led nowhere,
+    while a member of the second best pair led to the planted one. Here (A, B) is best and has no
+    fresh member worth keeping; (A, C) is second, and keeping C reaches (C, D). Planted bug caught:
+    only the best pair's members kept (the search stops at (A, B))."""
+    A, B, C, D = (_group(g) for g in ("a", "b", "c", "d"))
+    table = {frozenset(("a", "b")): 0.3, frozenset(("a", "c")): 0.4, frozenset(("c", "d")): 0.1}
+    fits = {}
+
+    def pair(x, y):
+        key = frozenset((x.group, y.group))
+        if x is not y and key not in fits and key != frozenset(("b", "d")):  # (B, D): not pairable
+            fits[key] = _Scored(x, y, table.get(key, 0.9))
+
+    pairs_mod.forward_swap([A, B, C, D], [A], pair, fits, top=2)
+    assert {e.group for e in min(fits.values(), key=lambda f: f.gap).effects} == {"c", "d"}
+
+
+def test_a_failed_batch_is_solved_row_by_row_and_a_failing_row_is_nan(monkeypatch):
+    """A grid point whose solve fails (the IRLS of a high cost exponent) must not end the search:
+    the batch is solved row by row, the failing row is NaN, the others are their own solves.
+    Planted bug caught: the SolveError let through (Uhlrich's hip-abductor case crashed)."""
+    from mcmc_coord.diagnosis.effects import CostExponent, simulate_weights
+    from mcmc_coord.errors import SolveError
+
+    expo = CostExponent("cost_exponent", "p", 1.5, 4.0, 2.0, kind="objective")
+    t = _targets((KNEE,), [1.0], seeds=(1,))[0]
+
+    def flaky(trial, weights, bounds, **kw):
+        if kw.get("exponent") is not None and np.any(kw["exponent"] == 3.7):
+            raise SolveError("frame 0: 1 cost-exponent problems did not converge")
+        return simulate_weights(trial, weights, bounds, **kw)
+
+    monkeypatch.setattr(pairs_mod, "simulate_weights", flaky)
+    values = np.array([[0.7, 2.0], [0.7, 3.7], [1.0, 2.5]])
+    sim = simulate_joint((KNEE, expo), t.ctx, values)
+    assert np.all(np.isnan(sim.loads["knee"][1])) and np.all(np.isnan(sim.activations[1]))
+    for r in (0, 2):
+        alone = simulate_joint((KNEE, expo), t.ctx, values[r:r + 1])
+        np.testing.assert_array_equal(sim.loads["knee"][r], alone.loads["knee"][0])
+    assert np.all(np.isnan(t.frame_errors(sim)[1])) and not np.any(np.isnan(t.frame_errors(sim)[[0, 2]]))

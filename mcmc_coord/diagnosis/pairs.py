@@ -5,15 +5,25 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
 
 1. *Singles.* Every effect's held-out gap from the grid the engine fitted it on; the ``REFINE``
    best pairable ones zoomed like the pairs (step 4), so a pair never meets a coarser single.
-2. *Forward step.* Each of the ``SEEDS`` best pairable singles is joined with every other pairable
-   effect and the two are fitted jointly on a ``COARSE`` x ``COARSE`` grid (one batched solve per
-   trial where both effects batch).
-3. *Swap step.* With one member of the best pair kept, the other is replaced by every pairable
-   effect (the best single need not be in the planted pair: a group overlapping both planted groups
-   can beat each alone); repeated while the best pair changes, at most ``SWAPS`` times.
-4. *Zoom.* Successive halving over ``SHORTLIST``: the 8 best pairs are refitted once on a 5 x 5
-   grid around their best point (step halved), the 4 best of them once more, and the ``REFINE``
-   best until the step is below ``MIN_STEP`` of the range.
+2. *Forward step.* Each of the ``SEEDS`` best pairable singles (a strength group nested in a better
+   seed skipped: ``distinct_seeds``) is joined with every other pairable
+   effect and the two are fitted jointly on the product of their coarse axes: ``COARSE`` values over
+   each range plus its neutral value (one batched solve per trial where both effects batch). With
+   the neutral value a pair's grid holds each member alone, so on the coarse grid no pair loses to
+   a single it contains, and a pair whose members are the planted ones at 0.6-0.8 is not pushed
+   off its best point by a partner forced 15 % away from neutral.
+3. *Swap step.* After the zoom (step 4), with one member of the best pair kept, the other is
+   replaced by every pairable effect (the best single need not be in the planted pair: a group
+   overlapping both planted groups can beat each alone), and the new pairs are zoomed with the
+   rest; for every member of the ``KEEP_TOP`` best pairs, repeated while one of them has a member
+   no pass has kept yet, at most ``SWAPS`` times
+   (one pass left GC5's knee-crossing + hip-extensor case at knee flexors + hip extensors).
+4. *Zoom.* Successive halving (``halving``): every searched pair is refitted once on a 5 x 5
+   grid around its best point (step halved; the coarse grid alone cannot rank pairs: a strength
+   factor 0.075 off moves the loads more than a wrong pair does), the better half of them once
+   more, half of those once more, and so on down to the ``REFINE`` best, refitted until the step
+   is below ``MIN_STEP`` of the range (TD05's planted knee-crossing 0.8 + hip-extensor 0.6 pair,
+   held out: 0.127 BW on the coarse grid, 0.062 after one round, 0.025 after two, 0.011 at the end).
 
 Held-out scoring. With several trials: leave one trial out. With one trial: leave one of
 ``FRAME_FOLDS`` contiguous blocks of its scored frames out. In each fold the grid point with the
@@ -48,17 +58,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import SolveError
 from ..solve import ContactTerm
 from .effects import CostExponent, Effect, JcfPenalty, PassiveForce, Simulation, Strength, TrialContext, simulate_weights
 from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
-SEEDS = 2
-SWAPS = 1
+SEEDS = 3
+SWAPS = 4  # swap passes at most (they stop when every member of the KEEP_TOP best pairs has been kept once)
+KEEP_TOP = 3
 COARSE = 5
 ZOOM = 5
 REFINE = 2
-SHORTLIST = (8, 4, REFINE)  # pairs zoomed one round, then the best of them again, then the best to the end
 MIN_STEP = 0.02
 FRAME_FOLDS = 5
 PAIRABLE = (Strength, PassiveForce, CostExponent, JcfPenalty)
@@ -118,8 +129,7 @@ def simulate_joint(effects: tuple[Effect, ...], ctx: TrialContext, values: np.nd
                 trial = dataclasses.replace(trial, passive_force=trial.passive_force * x)
             else:
                 kw["contact"] = ContactTerm(ctx.joints["knee"], "squared", float(x))
-        sim = simulate_weights(trial, np.ones((rows.size, t.n_muscles)), ctx.bounds, strength=strength[rows],
-                               exponent=None if exponent is None else exponent[rows], **kw)
+        sim = _solve_rows(trial, ctx.bounds, strength[rows], None if exponent is None else exponent[rows], kw)
         if loads is None:
             loads = {k: np.empty((G, v.shape[1])) for k, v in sim.loads.items()}
             acts = np.empty((G, *sim.activations.shape[1:]))
@@ -127,6 +137,28 @@ def simulate_joint(effects: tuple[Effect, ...], ctx: TrialContext, values: np.nd
             loads[k][rows] = v
         acts[rows] = sim.activations
     return Simulation(loads, acts)
+
+
+def _solve_rows(trial, bounds, strength: np.ndarray, exponent: np.ndarray | None, kw: dict) -> Simulation:
+    """One batched solve; when it fails (the cost exponent's IRLS not converging at a grid corner:
+    Uhlrich, strength with p near 4), each row alone, and a row that fails alone is NaN (a grid
+    point the fit cannot pick: ``part_gap`` is NaN there, ``nanargmin`` skips it)."""
+    ones = np.ones_like(strength)
+    try:
+        return simulate_weights(trial, ones, bounds, strength=strength, exponent=exponent, **kw)
+    except SolveError:
+        pass
+    parts: list[Simulation | None] = []
+    for r in range(strength.shape[0]):
+        try:
+            parts.append(simulate_weights(trial, ones[r:r + 1], bounds, strength=strength[r:r + 1],
+                                          exponent=None if exponent is None else exponent[r:r + 1], **kw))
+        except SolveError:
+            parts.append(None)
+    shape = next((p for p in parts if p is not None), None) or simulate_weights(trial, ones[:1], bounds, **kw)
+    nan = Simulation({k: np.full_like(v, np.nan) for k, v in shape.loads.items()}, np.full_like(shape.activations, np.nan))
+    return Simulation({k: np.concatenate([(p or nan).loads[k] for p in parts]) for k in shape.loads},
+                      np.concatenate([(p or nan).activations for p in parts]))
 
 
 @dataclass
@@ -166,10 +198,21 @@ def _simulate(effects, targets, grid) -> list[np.ndarray]:
     return [t.frame_errors(simulate_joint(effects, t.ctx, grid)) for t in targets]
 
 
+def coarse_axis(e: Effect) -> np.ndarray:
+    """COARSE values over the effect's range and its neutral value: with the neutral value in both
+    axes a pair's grid holds each member alone (the other one off), so a pair is never ranked
+    below a single it contains for want of a grid point, and a group that overlaps a planted one
+    can be switched off in favour of its partner."""
+    axis = np.linspace(e.low, e.high, COARSE)
+    return np.union1d(axis, [e.neutral]) if e.low <= e.neutral <= e.high else axis
+
+
 def fit_pair(a: Effect, b: Effect, targets: list[TrialTarget], fl) -> Fit:
-    """The pair on a COARSE x COARSE grid over both ranges, scored held-out."""
-    grid = np.array([(x, y) for x in np.linspace(a.low, a.high, COARSE) for y in np.linspace(b.low, b.high, COARSE)])
-    return Fit((a, b), grid, _simulate((a, b), targets, grid)).score(fl)
+    """The pair on the product of both coarse axes, scored held-out; zoom steps from the
+    COARSE spacing (the neutral value is an extra point, not a finer grid)."""
+    grid = np.array([(x, y) for x in coarse_axis(a) for y in coarse_axis(b)])
+    steps = [(e.high - e.low) / (COARSE - 1) for e in (a, b)]
+    return Fit((a, b), grid, _simulate((a, b), targets, grid), steps=steps).score(fl)
 
 
 def zoom(fit: Fit, targets: list[TrialTarget], fl, rounds: int = 99) -> Fit:
@@ -222,28 +265,26 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
 
     def pair(a, b):
         key = frozenset((a.name, b.name))
-        if key not in fits and pairable(a, b, trial):
-            fits[key] = fit_pair(a, b, targets, fl)
+        if key not in fits and pairable(a, b, trial):  # ranked after one zoom round (halving's first)
+            fits[key] = zoom(fit_pair(a, b, targets, fl), targets, fl, rounds=1)
         return fits.get(key)
 
-    for a in pool[:seeds]:
-        for b in pool:
-            pair(a, b)
+    def halve():
+        # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs
+        # there (GC5's knee-crossing 0.8 + hip-extensor 0.6: held out 0.132 BW at (0.725, 0.725),
+        # the best single 0.088; one zoom round 0.057, to the end 0.007), so every pair had one
+        # round when fitted; a fit already fine enough is only rescored
+        widths = halving(len(fits))
+        for k, width in enumerate(widths):
+            if k == 0 and len(widths) > 1:
+                continue  # that first round
+            for f in sorted(fits.values(), key=lambda f: f.gap)[:width]:
+                zoom(f, targets, fl, rounds=99 if k == len(widths) - 1 else 1)
+
+    seeded = distinct_seeds(pool, seeds, trial)
+    swaps = forward_swap(pool, seeded, pair, fits, halve)
     if not fits:
         return {"searched": 0, "pairs": [], "gap_before": float(base_folds.mean())}
-    best = min(fits.values(), key=lambda f: f.gap)
-    for _ in range(SWAPS):
-        for keep in best.effects:
-            for c in pool:
-                pair(keep, c)
-        new = min(fits.values(), key=lambda f: f.gap)
-        if new is best:
-            break
-        best = new
-    # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs there
-    for width in SHORTLIST:
-        for f in sorted(fits.values(), key=lambda f: f.gap)[:width]:
-            zoom(f, targets, fl, rounds=1 if width > REFINE else 99)
     ranked = sorted(fits.values(), key=lambda f: f.gap)
     log(f"pair search: {len(fits)} pairs of {len(pool)} pairable effects, best {ranked[0].name} "
         f"gap {ranked[0].gap:.4f} BW (best single {best_single} {singles[best_single].mean():.4f})")
@@ -252,8 +293,69 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             "best_single": best_single, "best_single_gap": float(singles[best_single].mean()),
             "best_single_folds": singles[best_single].tolist(),
             "best_single_params": single_fits[best_single].params() if best_single in single_fits else None,
-            "searched": len(fits), "pairable": len(pool), "library": len(effects),
+            "searched": len(fits), "seeds": [e.name for e in seeded], "swap_passes": swaps, "pairable": len(pool), "library": len(effects),
             "pairs": [_row(f, fl, base_folds) for f in ranked[:10]], "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def halving(n: int) -> list[int]:
+    """How many of ``n`` ranked pairs each zoom round refits: all, then half of them (rounded up)
+    round by round, and the last ``REFINE`` until the step is fine enough."""
+    widths = [n]
+    while widths[-1] > REFINE:
+        widths.append(max(REFINE, -(-widths[-1] // 2)))
+    return widths
+
+
+def distinct_seeds(pool: list[Effect], n: int, trial) -> list[Effect]:
+    """The ``n`` best pool effects (``pool`` in single order), skipping a strength group nested in
+    an earlier seed (its muscles a subset or a superset of the seed's): a nested group is the same
+    family at another grain, and its forward pairs repeat the seed's (triceps surae and the
+    plantarflexors, hip flexors and iliopsoas)."""
+    one = np.full(1, 0.5)
+    members = {e.name: frozenset(np.flatnonzero(e.factors(trial, one)[0] != 1.0)) for e in pool if isinstance(e, Strength)}
+    out: list[Effect] = []
+    for e in pool:
+        if len(out) == n:
+            break
+        m = members.get(e.name)
+        if m is not None and any(s.name in members and (m <= members[s.name] or m >= members[s.name]) for s in out):
+            continue
+        out.append(e)
+    return out
+
+
+def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict, halve=lambda: None,
+                 top: int = KEEP_TOP) -> int:
+    """Steps 2-4 of the module docstring: every seed joined with every pool effect and the pairs
+    halved (``halve``: step 4); then, while the ``top`` best pairs have a member no pass has kept
+    yet, a swap pass (those members kept, the other replaced by every pool effect) and the halving
+    again, at most SWAPS passes. ``pair(a, b)`` fits a pair into ``fits`` (once). One pass is not enough when the
+    best single overlaps both planted groups (the first pass swaps in one planted group, the next
+    swaps out the overlapping one), and the best pair after the halving need not be the best
+    before it (on TD05 the halving's winner was knee flexors + hip extensors, whose hip extensors
+    no pass had kept: the planted knee-crossing + hip-extensor pair was never tried), nor need
+    its members lead to the planted pair (on GC5 the zoomed best was iliopsoas + hip adductors,
+    with hip extensors in the pairs behind it). Returns the passes made."""
+    for a in seeds:
+        for b in pool:
+            pair(a, b)
+    if not fits:
+        return 0
+    halve()
+    kept = {e.name for e in seeds}
+    passes = 0
+    while passes < SWAPS:
+        best = sorted(fits.values(), key=lambda f: f.gap)[:top]
+        fresh = list({e.name: e for f in best for e in f.effects if e.name not in kept}.values())
+        if not fresh:
+            break
+        passes += 1
+        for keep in fresh:
+            kept.add(keep.name)
+            for c in pool:
+                pair(keep, c)
+        halve()
+    return passes
 
 
 def _row(f: Fit, fl, base_folds: np.ndarray) -> dict:
