@@ -28,58 +28,31 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
 sys.path.insert(0, str(ROOT))
 
-_TRIAL = None
+_WORKER: dict = {}  # what a pool worker solves with: its trial and the problem it builds from the weights
 
 
-def _load(folder: str) -> None:
-    global _TRIAL
+def _load_worker(folder: str, conditions=None, bounds=None, kernel: str | None = None) -> None:
+    """Pool initialiser: load the trial; solve under the run's ``conditions`` (``run_solver``) or
+    with plain ``bounds`` (``bench_solver``), with ``kernel`` when given."""
     from mcmc_coord.trial import PreparedTrial
 
-    _TRIAL = PreparedTrial.load(folder)
-
-
-_BOUNDS = None
-
-
-def _set_bounds(bounds) -> None:
-    global _BOUNDS
-    _BOUNDS = bounds
-
-
-def _load_with_bounds(folder: str, bounds, kernel: str | None = None) -> None:
     if kernel is not None:  # the solver's kernel in this worker (mcmc_coord.solve.kernels)
         os.environ["MCMC_COORD_KERNEL"] = kernel
-    _load(folder)
-    _set_bounds(bounds)
+    _WORKER.update(trial=PreparedTrial.load(folder), conditions=conditions, bounds=bounds)
 
 
 def _solve(weights: np.ndarray) -> dict:
-    from mcmc_coord.contact import joint_loads
-    from mcmc_coord.solve import SOProblem, solve
+    """One chunk in a worker: the solve and its contact forces, with the solver's own checks."""
+    from mcmc_coord.solve import SOProblem, simulate
 
+    conditions = _WORKER["conditions"]
+    problem = SOProblem(weights, bounds=_WORKER["bounds"]) if conditions is None else conditions.problem(weights)
     t0 = time.perf_counter()
-    sol = solve(_TRIAL, SOProblem(weights, bounds=_BOUNDS))
-    loads = joint_loads(_TRIAL, sol.actuator_forces())
+    sim = simulate(_WORKER["trial"], problem)
+    sol = sim.solution
     return {"seconds": time.perf_counter() - t0, "max_residual": float(sol.moment_residual.max()),
             "converged": bool(sol.converged.all()), "fallbacks": sol.info["qp_fallbacks"],
-            "max_knee_bw": float(loads.in_body_weights().max()), "iterations_mean": float(sol.iterations.mean())}
-
-
-_CONDITIONS = None
-
-
-def _load_run(folder: str, conditions) -> None:
-    global _TRIAL, _CONDITIONS
-    from mcmc_coord.trial import PreparedTrial
-
-    _TRIAL, _CONDITIONS = PreparedTrial.load(folder), conditions
-
-
-def _simulate(weights: np.ndarray) -> dict:
-    from mcmc_coord.solve import simulate
-
-    sim = simulate(_TRIAL, _CONDITIONS.problem(weights))
-    return {"converged": bool(sim.solution.converged.all()), "iterations_mean": float(sim.solution.iterations.mean())}
+            "max_knee_bw": float(sim.loads.in_body_weights().max()), "iterations_mean": float(sol.iterations.mean())}
 
 
 def run_solver(config: Path, samples: int | None, workers: int, chunk: int, cache: Path | None = None) -> dict:
@@ -103,10 +76,10 @@ def run_solver(config: Path, samples: int | None, workers: int, chunk: int, cach
     weights = expand_weights(trial.muscles, sampled, sampler.sample(samples).weights)
     conditions = solver_conditions(cfg, trial, log=lambda msg: None)
     chunks = [weights[i:i + chunk] for i in range(0, samples, chunk)]
-    with ProcessPoolExecutor(workers, initializer=_load_run, initargs=(str(folder), conditions)) as pool:
-        list(pool.map(_simulate, [chunks[-1][:1]] * workers))  # every worker started and loaded: not timed
+    with ProcessPoolExecutor(workers, initializer=_load_worker, initargs=(str(folder), conditions)) as pool:
+        list(pool.map(_solve, [chunks[-1][:1]] * workers))  # every worker started and loaded: not timed
         t0 = time.perf_counter()
-        parts = list(pool.map(_simulate, chunks))
+        parts = list(pool.map(_solve, chunks))
         wall = time.perf_counter() - t0
     return {"config": str(Path(config).resolve().relative_to(ROOT)), "samples": samples, "frames": trial.n_frames,
             "workers": workers, "chunk_size": chunk, "wall_s": round(wall, 2), "kernel": kernel,
@@ -146,7 +119,7 @@ def bench_solver(samples: int, osqp_samples: int, workers: int, chunk: int, repe
     for _ in range(repeats):
         for condition, bd, kern in runs:
             t0 = time.perf_counter()
-            with ProcessPoolExecutor(workers, initializer=_load_with_bounds, initargs=(str(folder), bd, kern)) as pool:
+            with ProcessPoolExecutor(workers, initializer=_load_worker, initargs=(str(folder), None, bd, kern)) as pool:
                 results[condition] = list(pool.map(_solve, chunks))
             walls[condition].append(round(time.perf_counter() - t0, 2))
     parts, emg_parts = results["unconstrained"], results["emg_constrained"]
