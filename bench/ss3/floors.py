@@ -2,19 +2,19 @@
 held-out cannot beat it."""
 import json
 import sys
-import numpy as np
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[2]))
-from mcmc_coord.datasets import CONFIG_DIR
-from mcmc_coord.workflows.diagnose import find_configs, diagnosis_targets
-from mcmc_coord.diagnosis.effects import library, common_groups
-from mcmc_coord.diagnosis.gap import gap_metrics
 
-cfgs = [c for c in find_configs("bicer2022_gc5", "all", CONFIG_DIR) if c.trial.name == sys.argv[1]]
-targets, _ = diagnosis_targets(cfgs, "eTibia_data.mat", mc_samples=200, log=lambda m: None)
-t = targets[0]
+import numpy as np
+from common import metrics, trial_target
+
+from mcmc_coord.diagnosis.effects import common_groups, library
+
+t = trial_target(sys.argv[1], mc_samples=200)
+
+
 def rmse(sim, g, kind="knee"):
-    ok = t.scored & ~np.isnan(t.loads[kind])
-    return gap_metrics(sim.loads[kind][g, ok], t.loads[kind][ok], t.bw, t.pct_cycle[ok], t.grf[ok])
+    return metrics(t, sim, g, kind)
+
+
 out = {}
 for eff in library(200, with_tendon=False, groups=common_groups([t.ctx.trial])):
     if eff.name == "jcf_penalty":

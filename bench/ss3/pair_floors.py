@@ -9,27 +9,22 @@ import json
 import sys
 
 import numpy as np
+from common import trial_target
+from common import metrics as gap
 
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[2]))
-from mcmc_coord.datasets import CONFIG_DIR
 from mcmc_coord.diagnosis.effects import common_groups, library
-from mcmc_coord.diagnosis.gap import gap_metrics
 from mcmc_coord.diagnosis.pairs import pairable, simulate_joint
-from mcmc_coord.workflows.diagnose import diagnosis_targets, find_configs
 
 NAMES = ["strength:knee_flexors", "jcf_penalty", "strength:knee_crossing", "strength:gastrocnemii",
          "strength:knee_extensors", "strength:quadriceps", "strength:hamstrings", "strength:ankle_plantarflexors"]
-cfgs = [c for c in find_configs("bicer2022_gc5", "all", CONFIG_DIR) if c.trial.name == sys.argv[1]]
-targets, _ = diagnosis_targets(cfgs, "eTibia_data.mat", mc_samples=2, log=lambda m: None)
-t = targets[0]
+t = trial_target(sys.argv[1], mc_samples=2)
 effects = {e.name: e for e in library(0, with_tendon=False, groups=common_groups([t.ctx.trial])) if e.name in NAMES}
 
 
 def metrics(sim, g):
     out = {}
     for kind in ("knee", "knee_medial", "knee_lateral"):
-        ok = t.scored & ~np.isnan(t.loads[kind])
-        m = gap_metrics(sim.loads[kind][g, ok], t.loads[kind][ok], t.bw, t.pct_cycle[ok], t.grf[ok])
+        m = gap(t, sim, g, kind)
         out[kind] = {"rmse_bw": round(m["rmse_bw"], 3), "peak1_error_pct": round(m["peaks"][0]["magnitude_error_pct"], 1)}
     return out
 
@@ -41,9 +36,7 @@ for a, b in itertools.combinations(NAMES, 2):
         continue
     grid = np.array([(x, y) for x in np.linspace(ea.low, ea.high, 9) for y in np.linspace(eb.low, eb.high, 9)])
     sim = simulate_joint((ea, eb), t.ctx, grid)
-    ok = t.scored & ~np.isnan(t.loads["knee"])
-    r = [gap_metrics(sim.loads["knee"][g, ok], t.loads["knee"][ok], t.bw, t.pct_cycle[ok], t.grf[ok])["rmse_bw"]
-         for g in range(len(grid))]
+    r = [gap(t, sim, g)["rmse_bw"] for g in range(len(grid))]
     g = int(np.argmin(r))
     rows.append({"pair": f"{a} + {b}", "params": [float(grid[g, 0]), float(grid[g, 1])], **metrics(sim, g)})
     print(rows[-1], file=sys.stderr, flush=True)
