@@ -9,6 +9,7 @@ Shapes: S weight vectors, F frames, M muscles, C reserves (the trial's matched c
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,8 +18,8 @@ import numpy as np
 from ..contact import JointLoads, joint_loads
 from ..errors import SolveError
 from ..trial import PreparedTrial
-from .kkt import OPTIMAL_DUAL, OPTIMAL_MOMENT_NM
-from .structure import idle_muscles
+from .kkt import OPTIMAL_DUAL, OPTIMAL_MOMENT_NM, moment_residual
+from .structure import idle_muscles, trial_blocks
 from .terms import ContactTerm, Ties
 from .variants import LengthVariants
 from .window import SOSolution, WindowProblem, _solve_window, check_problem_arrays
@@ -138,9 +139,62 @@ class Simulation:
 
 def solve(trial: PreparedTrial, problem: SOProblem) -> SOSolution:
     """Solve ``problem`` on every frame of ``trial`` (the solution keeps its problem in ``info``)."""
-    sol = _solve_window(trial, problem.resolved(trial))
+    resolved = problem.resolved(trial)
+    rewritten = contact_as_coordinates(trial, resolved)
+    if rewritten is None:
+        sol = _solve_window(trial, resolved)
+    else:
+        sol = _real_coordinates(trial, _solve_window(*rewritten))
     sol.info["problem"] = problem
     return sol
+
+
+def contact_as_coordinates(trial: PreparedTrial, problem: WindowProblem) -> tuple[PreparedTrial, WindowProblem] | None:
+    """The squared contact term as three more coordinates of ``trial``, or None where that is not
+    the same problem (the per-frame contact path then solves it).
+
+    The Newton path adds the term to the block that carries the joint's force as three rows with
+    moment arms ``Geff^T``, right-hand side ``-(c0 + Geff (others' forces) + Geff passive)`` and a
+    reserve of weight ``alpha / BW^2`` and strength 1 (``frame._newton_block``). A coordinate's
+    row is ``M_ID - passive . MA`` with its own reserve. So when no muscle outside that block has a
+    nonzero ``Geff`` (no idle muscle carries the force: the window merges every block that does)
+    and the block carries it at every frame, the term is exactly three pseudo-coordinates with
+    moment arms ``Geff^T`` (F, M, 3), "inverse-dynamics moments" ``-c0``, reserve strength 1 and
+    reserve weight ``alpha / BW^2``: a problem without a contact term, which the compiled window
+    solves in one call (``window._CompiledWindow``) instead of frame by frame in Python.
+    ``_real_coordinates`` cuts the solution back to the trial's coordinates. Not rewritten: the
+    linear form (a linearisation, not a quadratic), the qpsolvers backend (its own extended path)
+    and length variants (untested with it).
+    """
+    term = problem.contact
+    if term is None or term.form != "squared" or problem.backend != "newton" or problem.variants is not None:
+        return None
+    geff, c0 = term.maps(trial)
+    carries = np.any(geff != 0.0, axis=(0, 1))  # (M,)
+    _, idle = trial_blocks(trial.moment_arms)
+    if carries[idle].any() or not np.all(np.abs(geff[:, :, carries]).max(axis=(1, 2), initial=0.0) > 0.0):
+        return None
+    extended = dataclasses.replace(
+        trial, coordinates=trial.coordinates + tuple(f"{term.joint}:force_{x}" for x in "xyz"),
+        moment_arms=np.concatenate([trial.moment_arms, geff.transpose(0, 2, 1)], axis=2),
+        id_moments=np.concatenate([trial.id_moments, -c0], axis=1),
+        reserve_strength=np.concatenate([trial.reserve_strength, np.ones(3)]))
+    weights = np.concatenate([problem.reserve_weights, np.full(3, term.alpha / trial.body_weight_n ** 2)])
+    return extended, dataclasses.replace(problem, contact=None, reserve_weights=weights)
+
+
+def _real_coordinates(trial: PreparedTrial, sol: SOSolution) -> SOSolution:
+    """A solution on ``contact_as_coordinates``' extended trial as the per-frame contact path
+    gives it on ``trial``: its reserves, their actuation and the moment residual of the real
+    coordinates, the blocks' real coordinates in ``info``. The reference report reads only muscle
+    tables, which the extended trial shares, so it stands as solved."""
+    C = len(trial.coordinates)
+    reserves = np.ascontiguousarray(sol.reserves[:, :, :C])
+    actuation = reserves * trial.reserve_strength
+    info = dict(sol.info, blocks=[[c for c in b if c < C] for b in sol.info["blocks"]],
+                pair_bound_conflicts=sol.info.get("pair_bound_conflicts", 0))
+    return dataclasses.replace(sol, reserves=reserves, reserve_actuation=actuation,
+                               moment_residual=moment_residual(trial, sol.forces, actuation), info=info)
 
 
 def simulate(trial: PreparedTrial, problem: SOProblem) -> Simulation:
