@@ -17,7 +17,9 @@ joint is affine in the muscle forces alone, ``F = c0 + Geff (cap a + p)`` with
 muscles leave of the ID moments), so
 
 - form ``"squared"``: ``alpha |F|^2 / BW^2`` is a rank-3 quadratic. It enters the dual Newton
-  method as three more rows with a "reserve" of weight ``alpha / BW^2``: exact, fast path.
+  method as three more rows with a "reserve" of weight ``alpha / BW^2``: exact, fast path. Where
+  no idle muscle carries the force, those rows are three more coordinates of the trial
+  (``problem.contact_as_coordinates``), so the compiled window solves the problem in one call.
 - form ``"linear"``: ``alpha |F| / BW`` (the paper's) is not a QP (it is a second-order cone).
   It is solved by iterative linearisation: with ``u = F / |F|`` at the current solution the term
   is replaced by its gradient ``alpha / BW u . F`` (a linear cost on activations, fast path), and
