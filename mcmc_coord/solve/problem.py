@@ -162,9 +162,10 @@ def contact_as_coordinates(trial: PreparedTrial, problem: WindowProblem) -> tupl
     moment arms ``Geff^T`` (F, M, 3), "inverse-dynamics moments" ``-c0``, reserve strength 1 and
     reserve weight ``alpha / BW^2``: a problem without a contact term, which the compiled window
     solves in one call (``window._CompiledWindow``) instead of frame by frame in Python.
-    ``_real_coordinates`` cuts the solution back to the trial's coordinates. Not rewritten: the
-    linear form (a linearisation, not a quadratic), the qpsolvers backend (its own extended path)
-    and length variants (untested with it).
+    The extended trial is for the window only (its reaction maps stay the trial's: the window
+    does not read them); ``_real_coordinates`` cuts the solution back to the trial's. Not
+    rewritten: the linear form (a linearisation, not a quadratic), the qpsolvers backend (its own
+    extended path) and length variants (untested with it).
     """
     term = problem.contact
     if term is None or term.form != "squared" or problem.backend != "newton" or problem.variants is not None:
@@ -172,10 +173,12 @@ def contact_as_coordinates(trial: PreparedTrial, problem: WindowProblem) -> tupl
     geff, c0 = term.maps(trial)
     carries = np.any(geff != 0.0, axis=(0, 1))  # (M,)
     _, idle = trial_blocks(trial.moment_arms)
+    # an idle muscle is held at its bound, its force fixed in the term; a frame where the block
+    # carries no force has no rows
     if carries[idle].any() or not np.all(np.abs(geff[:, :, carries]).max(axis=(1, 2), initial=0.0) > 0.0):
         return None
     extended = dataclasses.replace(
-        trial, coordinates=trial.coordinates + tuple(f"{term.joint}:force_{x}" for x in "xyz"),
+        trial, coordinates=tuple(trial.coordinates) + tuple(f"{term.joint}:force_{x}" for x in "xyz"),
         moment_arms=np.concatenate([trial.moment_arms, geff.transpose(0, 2, 1)], axis=2),
         id_moments=np.concatenate([trial.id_moments, -c0], axis=1),
         reserve_strength=np.concatenate([trial.reserve_strength, np.ones(3)]))
