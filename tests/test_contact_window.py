@@ -41,13 +41,18 @@ def _frames_in_python(monkeypatch, trial, problem):
 
 
 def _assert_same(trial, joint, new, old):
-    """Every array of the two solutions and the joint's force agree to 1e-12 of their scale (on
-    this machine they are the same bits; the bound leaves room for a BLAS that rounds the
-    extended block's right-hand side, one product instead of two, otherwise)."""
+    """Every array of the two solutions and the joint's force agree to 1e-12 of their scale (the
+    moment residual: of the moments'; the scaled dual residual: 1e-12 absolute). On this machine
+    they are the same bits at even batch sizes. At odd ones OpenBLAS rounds the extended block's
+    right-hand side, one product ``P @ [MA, Geff^T]`` where the per-frame path has two, in other
+    last bits, and activations differ by up to 3e-14 (the diagnosis' 367 contact solves: 296 the
+    same bits, the rest within 1.2e-13 in activation)."""
     for name in ARRAYS:
         a, b = getattr(new, name), getattr(old, name)
+        # the residuals are round-off themselves: the moment residual's scale is the moments'
+        scale = {"moment_residual": np.abs(trial.id_moments).max(), "dual_residual": 0.0}.get(name, np.abs(b).max())
         assert a.shape == b.shape, name
-        assert np.abs(a - b).max() <= 1e-12 * (1.0 + np.abs(b).max()), name
+        assert np.abs(a - b).max() <= 1e-12 * (1.0 + scale), name
     j = trial.joints.index(joint)
     knee_new, knee_old = (joint_loads(trial, s.actuator_forces("reference")).resultant[..., j] for s in (new, old))
     assert np.abs(knee_new - knee_old).max() <= 1e-12 * np.abs(knee_old).max()
@@ -57,21 +62,21 @@ def _assert_same(trial, joint, new, old):
 
 
 @pytest.mark.parametrize("kernel", ["numba", "numpy"])
-@pytest.mark.parametrize("alpha", [0.5, 5.0, 50.0])
-def test_squared_contact_term_as_coordinates_is_the_per_frame_contact_path(monkeypatch, kernel, alpha):
+@pytest.mark.parametrize("alpha,S", [(0.5, 8), (5.0, 5), (50.0, 8)])
+def test_squared_contact_term_as_coordinates_is_the_per_frame_contact_path(monkeypatch, kernel, alpha, S):
     """The synthetic trial's knee force depends on both legs (two blocks, merged), with reserve-only
     coordinates; with the numba kernel no frame goes through Python. Planted bugs: the
     pseudo-reserves' weight ``2 alpha / BW^2`` (the Hessian's, not the weight's), ``+c0`` as their
     "inverse-dynamics moment"; they move activations by 0.2 and by 0.09 to 0.4."""
     monkeypatch.setenv("MCMC_COORD_KERNEL", kernel)
     trial = synthetic_trial(frames=7, per_leg=7, seed=4)
-    problem = _problem(trial, "knee_l", alpha, seed=int(alpha * 10))
+    problem = _problem(trial, "knee_l", alpha, seed=int(alpha * 10), S=S)
     assert contact_as_coordinates(trial, problem.resolved(trial)) is not None
     new, python_frames = _frames_in_python(monkeypatch, trial, problem)
     old = _per_frame_contact(trial, problem)
     assert python_frames == (0 if kernel == "numba" else trial.n_frames)
     assert old.is_optimal() and new.is_optimal() and not old.info["qp_fallbacks"] and new.info["kernel"] == kernel
-    assert new.reserves.shape == (8, trial.n_frames, len(trial.coordinates))
+    assert new.reserves.shape == (S, trial.n_frames, len(trial.coordinates))
     _assert_same(trial, "knee_l", new, old)
     plain = solve(trial, SOProblem(problem.weights, bounds=problem.bounds, linear=problem.linear,
                                    strength=problem.strength))
@@ -117,7 +122,7 @@ def test_prepared_trial_knee_penalty_as_coordinates(prepared):
 
     trial = prepared("bicer2022_gc5_ss1")
     knee = TrialContext(trial).joints["knee"]
-    for alpha in (2.0, 40.0):
-        problem = _problem(trial, knee, alpha, seed=int(alpha), S=4)
+    for alpha, S in ((2.0, 1), (40.0, 4)):
+        problem = _problem(trial, knee, alpha, seed=int(alpha), S=S)
         assert contact_as_coordinates(trial, problem.resolved(trial)) is not None
         _assert_same(trial, knee, solve(trial, problem), _per_frame_contact(trial, problem))
