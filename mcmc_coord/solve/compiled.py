@@ -23,6 +23,8 @@ needs numba (``newton`` falls back to numpy without it).
 """
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -238,22 +240,71 @@ def _stationarity(h, t, a, l, u, out):
     for row in range(B):
         worst, scale = 0.0, 0.0
         for i in range(n):
-            g = h[row, i] * a[row, i] - t[row, i]
-            at_lb = a[row, i] <= l[row, i] + 1e-12
-            at_ub = a[row, i] >= u[row, i] - 1e-12
-            if at_lb and at_ub:
-                v = 0.0
-            elif at_lb:
-                v = max(-g, 0.0)
-            elif at_ub:
-                v = max(g, 0.0)
-            else:
-                v = abs(g)
+            v = _violation(h[row, i] * a[row, i] - t[row, i], a[row, i], l[row, i], u[row, i])
             if not v <= worst:
                 worst = v
             if not abs(t[row, i]) <= scale:
                 scale = abs(t[row, i])
         out[row] = worst / (1.0 + scale)
+
+
+@njit(**_JIT)
+def _stationarity_exponent(h, t, a, l, u, p, floor, fast, out):
+    """``kkt.stationarity_residual(a, h, t, l, u, p)`` row by row: the gradient of ``w a^p`` (``h``
+    = 2 w) as numpy forms it, ``p * 0.5 * h * maximum(a, floor) ** (p - 2) * a - t`` left to right,
+    its power as ``_npy_power`` (``fast``: numpy's fast path for this shape)."""
+    B, n = a.shape
+    for row in range(B):
+        worst, scale = 0.0, 0.0
+        half, e = p[row] * 0.5, p[row] - 2.0
+        for i in range(n):
+            g = half * h[row, i] * _npy_power(_npy_maximum(a[row, i], floor[row]), e, fast) * a[row, i] - t[row, i]
+            v = _violation(g, a[row, i], l[row, i], u[row, i])
+            if not v <= worst:
+                worst = v
+            if not abs(t[row, i]) <= scale:
+                scale = abs(t[row, i])
+        out[row] = worst / (1.0 + scale)
+
+
+@njit(**_JIT)
+def _violation(g, a, l, u):
+    """One muscle's term of the KKT check: ``g`` must vanish off the bounds, be >= 0 at the
+    lower and <= 0 at the upper one (``kkt.stationarity_residual``'s nested ``where``)."""
+    at_lb = a <= l + 1e-12
+    at_ub = a >= u - 1e-12
+    if at_lb and at_ub:
+        return 0.0
+    if at_lb:
+        return max(-g, 0.0)
+    if at_ub:
+        return max(g, 0.0)
+    return abs(g)
+
+
+@njit(**_JIT)
+def _npy_maximum(x, y):
+    """numpy's ``maximum`` of two floats (a NaN propagates)."""
+    return x if x >= y or x != x else y
+
+
+@njit(**_JIT)
+def _npy_power(x, y, fast):
+    """numpy's ``power`` of one float: libm's ``pow`` (numba's ``**``), except where numpy takes its
+    fast path for an exponent broadcast along the inner loop (``fast``, which depends on the
+    shapes: ``exponent_fast_path``), which gives these exponents' exact forms instead."""
+    if fast:
+        if y == -1.0:
+            return 1.0 / x
+        if y == 0.0:
+            return 1.0
+        if y == 0.5:
+            return np.sqrt(x)
+        if y == 1.0:
+            return x
+        if y == 2.0:
+            return x * x
+    return x ** y
 
 
 @njit(**_JIT)
@@ -532,8 +583,33 @@ def warm_window() -> None:
     window(0, f64(S, M), np.zeros((1, S, 2)), *plan.kernel_args(), True, np.array([0.0, 1.0]), 1000.0 * f64(F, 2, M),
            f64(F, 2, M), np.zeros(M), np.zeros((0, M)), f64(F, C), f64(C), np.array([2], dtype=np.int64),
            np.zeros(0, dtype=np.int64), np.zeros((S, F, 0)), 2.0 * f64(S, M), 2.0 * f64(C), np.zeros((1, F, M)),
-           np.zeros((1, F, M)), f64(1, F, M), 1e-9, 200, np.zeros((S, F, M)), np.zeros((S, F, M)), np.zeros((S, F, C)),
-           np.zeros((S, F)), np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool))
+           np.zeros((1, F, M)), f64(1, F, M), f64(S, M), np.zeros(0), np.zeros(0), False, np.zeros(1, dtype=bool),
+           1e-9, 400, 1e-9, 200, np.zeros((S, F, M)), np.zeros((S, F, M)), np.zeros((S, F, C)), np.zeros((S, F)),
+           np.zeros((S, F), dtype=np.int32), np.ones((S, F), dtype=bool))
+
+
+#: a float whose libm square ``pow(x, 2.0)`` is not ``x * x`` (one ulp apart), so a power of it
+#: tells numpy's fast path from its ``pow`` loop
+_PROBE = 0.2773776819219355
+
+
+@functools.cache
+def exponent_fast_path(S: int, n: int) -> bool | None:
+    """Whether numpy's ``maximum(a, floor) ** (p[:, None] - 2.0)`` for (S, n) activations takes
+    ``power``'s fast path (exact forms for the exponents -1, 0, 0.5, 1, 2: ``1 / x``, ``x * x``,
+    ...) or libm's ``pow``: numpy takes it when the exponent reaches its inner loop with stride 0,
+    which depends on how its iterator lays out (and buffers) the loop for these shapes (numpy 2.4:
+    for S = 1, not for S > 1). Asked of numpy itself, with the same shapes; None when the answer
+    is not one for the whole array (the compiled window is then not used)."""
+    base = np.full((S, n), _PROBE)
+    y = base ** (np.full(S, 4.0)[:, None] - 2.0)
+    if math.pow(_PROBE, 2.0) == _PROBE * _PROBE:  # pragma: no cover (another libm): no probe
+        return None
+    if (y == _PROBE * _PROBE).all():
+        return True
+    if (y == math.pow(_PROBE, 2.0)).all():
+        return False
+    return None
 
 
 #: window plans seen in this process, by the identity of their blocks (a worker solves one or a few trials)
@@ -551,17 +627,26 @@ def _clip(x, lo, hi):
 def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, arms, order, cols, vals, count, pairs,
            products, pair_count, factor_cols, factor_count, compliant, grid, active_capacity, passive_force,
            min_activation, strength, id_moments, reserve_strength, reserve_only, idle, idle_a, ha, hr, q, lb, ub,
-           tol, max_iter, activations, forces, reserves, dual, iterations, converged):
-    """Frames ``first`` .. F-1 of a plain window (``window._solve_window`` without pair
-    constraints, contact term, cost exponent or length variants), frame after frame as the
-    per-frame path does them, with the same operations (so the same bits): the capacities at the
-    previous activations ``a_prev`` (S, M; overwritten with the last frame's), each muscle block's
-    right-hand side by BLAS (``np.dot``, numpy's ``@``), its Newton solve by ``_rows`` warm-started
-    from ``lam`` (K, S, c; the multipliers of the frame before, updated), the reserve-only blocks,
-    the idle muscles' activations ``idle_a`` (S, F, n_idle, from numpy's clip), and the outputs
-    (S, F, ...) filled in. Returns the frame it stopped at: F, or the first frame where a problem
-    did not converge (not stored, ``a_prev`` and ``lam`` left at the frame before it) for the
-    caller's fallback. ``strength`` (S, M), or (0, M) for none; ``q``, ``lb``, ``ub`` (1 or S, F, M)."""
+           weights, exponent, floor, fast_full, fast_block, irls_tol, irls_max, tol, max_iter, activations, forces,
+           reserves, dual, iterations, converged):
+    """Frames ``first`` .. F-1 of a window without pair constraints, contact term or length
+    variants (``window._solve_window``), frame after frame as the per-frame path does them, with
+    the same operations (so the same bits): the capacities at the previous activations ``a_prev``
+    (S, M; overwritten with the last frame's), each muscle block's right-hand side by BLAS
+    (``np.dot``, numpy's ``@``), its Newton solve by ``_rows`` warm-started from ``lam`` (K, S, c;
+    the multipliers of the frame before, updated), the reserve-only blocks, the idle muscles'
+    activations ``idle_a`` (S, F, n_idle, from numpy's clip), and the outputs (S, F, ...) filled
+    in. Returns the frame it stopped at: F, or the first frame where a problem did not converge
+    (not stored, ``a_prev`` and ``lam`` left at the frame before it) for the caller's fallback.
+    ``strength`` (S, M), or (0, M) for none; ``q``, ``lb``, ``ub`` (1 or S, F, M).
+
+    A cost exponent ``exponent`` (S,; (0,) for none) as ``frame.newton_frame_exponent``: sweeps of
+    the block solves with the Hessian ``irls_weights(weights, a_prev, p)``, until the batch's
+    largest activation change is below ``irls_tol`` (at most ``irls_max`` sweeps, else the frame
+    is handed over), the weights damped geometrically for p > 2, each sweep warm-started from the
+    one before, the stationarity the last sweep's with the gradient of ``w a^p``. ``floor`` (S,):
+    ``kkt.exponent_floor``; ``fast_full`` and ``fast_block`` (K,): ``exponent_fast_path`` of the
+    (S, M) reweighting and of each block's (S, n) check."""
     S, M = a_prev.shape
     F = id_moments.shape[0]
     K = n_muscles.size
@@ -569,6 +654,10 @@ def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, a
     C = id_moments.shape[1]
     r = np.empty((S, C))
     lam_new = lam.copy()
+    irls = exponent.size > 0
+    h, a_old = ha.copy(), np.empty((S, M))
+    stationarity = np.zeros(S)
+    iters = np.zeros(S, dtype=np.int32)
     for f in range(first, F):
         if compliant:
             for s in range(S):
@@ -585,60 +674,43 @@ def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, a
                 for j in range(M):
                     cap[s, j] = cap[s, j] * strength[s, j]
                     passive[s, j] = passive[s, j] * strength[s, j]
-        a[:, :] = 0.0
+        if irls and f > 0:  # the per-frame path starts a sweep from the frame before's (it is overwritten)
+            a[:, :] = a_prev
+        else:
+            a[:, :] = 0.0
         for s in range(S):
             for i in range(idle.size):
                 a[s, idle[i]] = idle_a[s, f, i]
             for c in reserve_only:
                 r[s, c] = id_moments[f, c] / reserve_strength[c]
-        stationarity = np.zeros(S)
-        iters = np.zeros(S, dtype=np.int32)
-        ok = True
-        for k in range(K):
-            n, m = n_muscles[k], n_coordinates[k]
-            ms, cs, o = muscles[k, :n], coordinates[k, :m], order[k, f, :m]
-            ls, us, qs = lb.shape[0] > 1, ub.shape[0] > 1, q.shape[0] > 1
-            MA = np.ascontiguousarray(arms[k, f, :n, :m])
-            P = np.empty((S, n))
-            cap_b, h_b, l_b, u_b, q_b = np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n))
-            for s in range(S):
-                for i in range(n):
-                    j = ms[i]
-                    P[s, i] = passive[s, j]
-                    cap_b[s, i] = cap[s, j]
-                    h_b[s, i] = ha[s, j]
-                    l_b[s, i] = lb[s if ls else 0, f, j]
-                    u_b[s, i] = ub[s if us else 0, f, j]
-                    q_b[s, i] = q[s if qs else 0, f, j]
-            PM = np.dot(P, MA)
-            b_o, hr_o, s_o, lam_o = np.empty((S, m)), np.empty((S, m)), np.empty((S, m)), np.empty((S, m))
-            for s in range(S):
-                for c in range(m):
-                    oc = o[c]
-                    b_o[s, c] = id_moments[f, cs[oc]] - PM[s, oc]
-                    hr_o[s, c] = hr[cs[oc]]
-                    s_o[s, c] = reserve_strength[cs[oc]]
-                    lam_o[s, c] = lam[k, s, oc]
-            a_b, r_o, t_b = np.empty((S, n)), np.empty((S, m)), np.empty((S, n))
-            residual, it_b = np.full(S, np.inf), np.zeros(S, dtype=np.int32)
-            _rows(cols[k, f], vals[k, f], count[k, f], pairs[k, f], products[k, f], pair_count[k, f],
-                  factor_cols[k, f], factor_count[k, f], cap_b, b_o, h_b, hr_o, s_o, l_b, u_b, q_b, lam_o, tol,
-                  max_iter, a_b, r_o, t_b, residual, it_b)
-            kkt = np.empty(S)
-            _stationarity(h_b, t_b, a_b, l_b, u_b, kkt)
-            for s in range(S):
-                if not residual[s] <= tol:
-                    ok = False
-                for c in range(m):
-                    lam_new[k, s, o[c]] = lam_o[s, c]
-                    r[s, cs[o[c]]] = r_o[s, c]
-                for i in range(n):
-                    a[s, ms[i]] = a_b[s, i]
-                if it_b[s] > iters[s]:
-                    iters[s] = it_b[s]
-                if kkt[s] > stationarity[s] or kkt[s] != kkt[s]:  # np.maximum: a NaN propagates
-                    stationarity[s] = kkt[s]
-        if not ok:
+        if irls:
+            _irls_weights(weights, a_prev, exponent, floor, fast_full, h)
+        iters[:] = 0
+        settled = not irls
+        for sweep in range(irls_max if irls else 1):
+            a_old[:, :] = a
+            stationarity[:] = 0.0
+            for k in range(K):
+                if not _window_block(k, f, muscles, n_muscles, coordinates, n_coordinates, arms, order, cols, vals,
+                                     count, pairs, products, pair_count, factor_cols, factor_count, cap, passive, h,
+                                     ha, id_moments, reserve_strength, hr, q, lb, ub, exponent, floor, fast_block[k],
+                                     tol, max_iter, lam_new, a, r, stationarity, iters):
+                    return f
+            if not irls:
+                break
+            change = np.inf
+            if sweep:
+                change = 0.0
+                for s in range(S):
+                    for j in range(M):
+                        d = abs(a[s, j] - a_old[s, j])
+                        if not d <= change:  # numpy's max: a NaN propagates (and never settles)
+                            change = d
+            if change < irls_tol:
+                settled = True
+                break
+            _damped_weights(weights, a, exponent, floor, fast_full, h)
+        if not settled:
             return f
         lam[:, :, :] = lam_new
         for s in range(S):
@@ -652,3 +724,89 @@ def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, a
             iterations[s, f] = iters[s]
             converged[s, f] = True
     return F
+
+
+@njit(**_JIT)
+def _irls_weights(weights, a, p, floor, fast, out):
+    """``frame.irls_weights``: ``p * w * maximum(a, floor) ** (p - 2)``, left to right."""
+    S, M = a.shape
+    for s in range(S):
+        e = p[s] - 2.0
+        for j in range(M):
+            out[s, j] = p[s] * weights[s, j] * _npy_power(_npy_maximum(a[s, j], floor[s]), e, fast)
+
+
+@njit(**_JIT)
+def _damped_weights(weights, a, p, floor, fast, h):
+    """``newton_frame_exponent``'s update of the Hessian ``h`` at the activations ``a``: the new
+    weights, or for p > 2 their geometric mean with the old ones, ``sqrt(h * h_new)``."""
+    S, M = a.shape
+    for s in range(S):
+        e = p[s] - 2.0
+        for j in range(M):
+            new = p[s] * weights[s, j] * _npy_power(_npy_maximum(a[s, j], floor[s]), e, fast)
+            h[s, j] = np.sqrt(h[s, j] * new) if p[s] > 2.0 else new
+
+
+@njit(**_JIT)
+def _window_block(k, f, muscles, n_muscles, coordinates, n_coordinates, arms, order, cols, vals, count, pairs,
+                  products, pair_count, factor_cols, factor_count, cap, passive, h, ha, id_moments, reserve_strength,
+                  hr, q, lb, ub, exponent, floor, fast, tol, max_iter, lam, a, r, stationarity, iters):
+    """Muscle block ``k`` of frame ``f`` (``frame._newton_block`` without pairs or contact):
+    gather, the right-hand side, ``_rows`` with the Hessian ``h`` from the multipliers ``lam``
+    (updated), the stationarity check (with ``exponent``: the gradient of ``w a^p``, ``ha`` = 2 w);
+    writes ``a``, ``r`` and takes the maximum into ``stationarity`` and ``iters``. False when a
+    problem did not converge."""
+    S = cap.shape[0]
+    n, m = n_muscles[k], n_coordinates[k]
+    ms, cs, o = muscles[k, :n], coordinates[k, :m], order[k, f, :m]
+    ls, us, qs = lb.shape[0] > 1, ub.shape[0] > 1, q.shape[0] > 1
+    MA = np.ascontiguousarray(arms[k, f, :n, :m])
+    P = np.empty((S, n))
+    cap_b, h_b, l_b, u_b, q_b = np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n))
+    for s in range(S):
+        for i in range(n):
+            j = ms[i]
+            P[s, i] = passive[s, j]
+            cap_b[s, i] = cap[s, j]
+            h_b[s, i] = h[s, j]
+            l_b[s, i] = lb[s if ls else 0, f, j]
+            u_b[s, i] = ub[s if us else 0, f, j]
+            q_b[s, i] = q[s if qs else 0, f, j]
+    PM = np.dot(P, MA)
+    b_o, hr_o, s_o, lam_o = np.empty((S, m)), np.empty((S, m)), np.empty((S, m)), np.empty((S, m))
+    for s in range(S):
+        for c in range(m):
+            oc = o[c]
+            b_o[s, c] = id_moments[f, cs[oc]] - PM[s, oc]
+            hr_o[s, c] = hr[cs[oc]]
+            s_o[s, c] = reserve_strength[cs[oc]]
+            lam_o[s, c] = lam[k, s, oc]
+    a_b, r_o, t_b = np.empty((S, n)), np.empty((S, m)), np.empty((S, n))
+    residual, it_b = np.full(S, np.inf), np.zeros(S, dtype=np.int32)
+    _rows(cols[k, f], vals[k, f], count[k, f], pairs[k, f], products[k, f], pair_count[k, f], factor_cols[k, f],
+          factor_count[k, f], cap_b, b_o, h_b, hr_o, s_o, l_b, u_b, q_b, lam_o, tol, max_iter, a_b, r_o, t_b,
+          residual, it_b)
+    kkt = np.empty(S)
+    if exponent.size:
+        ha_b = np.empty((S, n))
+        for s in range(S):
+            for i in range(n):
+                ha_b[s, i] = ha[s, ms[i]]
+        _stationarity_exponent(ha_b, t_b, a_b, l_b, u_b, exponent, floor, fast, kkt)
+    else:
+        _stationarity(h_b, t_b, a_b, l_b, u_b, kkt)
+    ok = True
+    for s in range(S):
+        if not residual[s] <= tol:
+            ok = False
+        for c in range(m):
+            lam[k, s, o[c]] = lam_o[s, c]
+            r[s, cs[o[c]]] = r_o[s, c]
+        for i in range(n):
+            a[s, ms[i]] = a_b[s, i]
+        if it_b[s] > iters[s]:
+            iters[s] = it_b[s]
+        if kkt[s] > stationarity[s] or kkt[s] != kkt[s]:  # np.maximum: a NaN propagates
+            stationarity[s] = kkt[s]
+    return ok

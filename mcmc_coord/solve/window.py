@@ -15,8 +15,8 @@ import numpy as np
 from ..errors import SolveError
 from ..trial import PreparedTrial
 from . import newton
-from .frame import Frame, FrameResult, newton_frame, newton_frame_exponent, qp_frame
-from .kkt import moment_residual
+from .frame import IRLS_MAX, IRLS_TOL, Frame, FrameResult, newton_frame, newton_frame_exponent, qp_frame
+from .kkt import exponent_floor, moment_residual
 from .newton import default_kernel
 from .structure import frame_capacity, merged_blocks, reported_tendon_force, trial_blocks
 from .terms import ContactTerm, FrameContact, Ties
@@ -271,14 +271,34 @@ def _report(trial: PreparedTrial, problem: WindowProblem, out: _Window, f: int, 
     out.reported_forces[:, f] = force * (1.0 if problem.strength is None else problem.strength)
 
 
+class _IrlsArgs:
+    """The cost exponent's arguments of ``compiled.window``: the exponents (S,), their activation
+    floors (S,), numpy's ``power`` fast path for the (S, M) reweighting and each muscle block's
+    (S, n) check (``compiled.exponent_fast_path``), ``IRLS_TOL``, ``IRLS_MAX``; empty ones for p = 2."""
+
+    @staticmethod
+    def of(problem: WindowProblem, block_sizes: list[int], compiled) -> tuple | None:
+        S, M = problem.weights.shape
+        if problem.exponent is None:
+            return np.zeros(0), np.zeros(0), False, np.zeros(len(block_sizes), dtype=bool), IRLS_TOL, IRLS_MAX
+        fast = [compiled.exponent_fast_path(S, n) for n in (M, *block_sizes)]
+        if any(x is None for x in fast):  # numpy's power not one loop for these shapes: keep the per-frame path
+            return None
+        p = compiled.kernel_array(problem.exponent)
+        return (p, compiled.kernel_array(exponent_floor(p)[:, 0]), fast[0], np.array(fast[1:], dtype=bool),
+                IRLS_TOL, IRLS_MAX)
+
+
 @dataclass
 class _CompiledWindow:
-    """A plain window (Newton backend, numba kernel; no pair constraints, contact term, cost
-    exponent or length variants) solved frame after frame inside ``compiled.window``: one call
-    instead of 41 frames of Python (per frame and block: the capacities, the right-hand side, the
-    kernel's gathers, the stores; 12 ms of a 10-sample solve's 22). The same operations, so the
-    same bits, as the per-frame path (``tests/test_kernel.py``), which takes over at a frame where
-    a problem does not converge (its qpsolvers fallback) and hands back after it."""
+    """A window on the Newton backend and the numba kernel, without pair constraints, contact
+    term or length variants (with or without a cost exponent), solved frame after frame inside
+    ``compiled.window``: one call instead of 41 frames of Python (per frame and block: the
+    capacities, the right-hand side, the kernel's gathers, the stores; 12 ms of a 10-sample
+    solve's 22; for a cost exponent, per frame about 24 reweighted sweeps of them). The same
+    operations, so the same bits, as the per-frame path (``tests/test_kernel.py``,
+    ``tests/test_irls_window.py``), which takes over at a frame where a problem does not converge
+    (its qpsolvers fallback; for a cost exponent its ``SolveError``) and hands back after it."""
 
     keys: tuple  # the per-frame path's ``warm`` key of each muscle block: (its index, its coordinates)
     args: tuple  # the plan's arrays
@@ -287,8 +307,8 @@ class _CompiledWindow:
 
     @classmethod
     def of(cls, trial: PreparedTrial, problem: WindowProblem, blocks, idle, fixed: _FixedParts):
-        if (problem.backend != "newton" or problem.exponent is not None or problem.extended
-                or problem.variants is not None or fixed.kernel != "numba"):
+        if (problem.backend != "newton" or problem.extended or problem.variants is not None
+                or fixed.kernel != "numba"):
             return None
         from . import kernels
 
@@ -297,6 +317,9 @@ class _CompiledWindow:
         F = trial.n_frames
         muscled = [k for k, b in enumerate(blocks) if b.muscles.size]
         if not muscled:
+            return None
+        irls = _IrlsArgs.of(problem, [blocks[k].muscles.size for k in muscled], compiled)
+        if irls is None:
             return None
         plan = compiled.WindowPlan.of(blocks, lambda: (tuple(fixed.block_arms[k] for k in muscled),
                                                        tuple(blocks[k].muscles for k in muscled),
@@ -313,7 +336,7 @@ class _CompiledWindow:
                       f64(np.broadcast_to(trial.min_activation, (M,))), strength, f64(trial.id_moments),
                       f64(trial.reserve_strength), reserve_only, compiled.kernel_array(idle, np.int64), idle_a,
                       f64(fixed.ha), f64(fixed.hr), f64(problem.linear), f64(problem.lb), f64(problem.ub),
-                      float(problem.tol), newton.MAX_ITER)
+                      f64(problem.weights), *irls, float(problem.tol), newton.MAX_ITER)
         lam = np.zeros((len(muscled), S, plan.coordinates.shape[1]))
         return cls(tuple((k, blocks[k].coordinates.size) for k in muscled), plan.kernel_args(), fixed_args, lam)
 
