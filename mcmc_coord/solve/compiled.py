@@ -655,7 +655,7 @@ def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, a
     r = np.empty((S, C))
     lam_new = lam.copy()
     irls = exponent.size > 0
-    h, a_old = ha.copy(), np.empty((S, M))
+    h, a_old, t = ha.copy(), np.empty((S, M)), np.empty((S, M))
     stationarity = np.zeros(S)
     iters = np.zeros(S, dtype=np.int32)
     for f in range(first, F):
@@ -693,8 +693,8 @@ def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, a
             for k in range(K):
                 if not _window_block(k, f, muscles, n_muscles, coordinates, n_coordinates, arms, order, cols, vals,
                                      count, pairs, products, pair_count, factor_cols, factor_count, cap, passive, h,
-                                     ha, id_moments, reserve_strength, hr, q, lb, ub, exponent, floor, fast_block[k],
-                                     tol, max_iter, lam_new, a, r, stationarity, iters):
+                                     id_moments, reserve_strength, hr, q, lb, ub, tol, max_iter, lam_new, a, r, t,
+                                     stationarity, iters, not irls):
                     return f
             if not irls:
                 break
@@ -708,6 +708,9 @@ def window(first, a_prev, lam, muscles, n_muscles, coordinates, n_coordinates, a
                             change = d
             if change < irls_tol:
                 settled = True
+                for k in range(K):  # the last sweep's check (the per-frame path checks every sweep, keeps the last)
+                    _exponent_check(k, f, muscles, n_muscles, ha, lb, ub, exponent, floor, fast_block[k], a, t,
+                                    stationarity)
                 break
             _damped_weights(weights, a, exponent, floor, fast_full, h)
         if not settled:
@@ -750,12 +753,12 @@ def _damped_weights(weights, a, p, floor, fast, h):
 
 @njit(**_JIT)
 def _window_block(k, f, muscles, n_muscles, coordinates, n_coordinates, arms, order, cols, vals, count, pairs,
-                  products, pair_count, factor_cols, factor_count, cap, passive, h, ha, id_moments, reserve_strength,
-                  hr, q, lb, ub, exponent, floor, fast, tol, max_iter, lam, a, r, stationarity, iters):
+                  products, pair_count, factor_cols, factor_count, cap, passive, h, id_moments, reserve_strength,
+                  hr, q, lb, ub, tol, max_iter, lam, a, r, t, stationarity, iters, check):
     """Muscle block ``k`` of frame ``f`` (``frame._newton_block`` without pairs or contact):
     gather, the right-hand side, ``_rows`` with the Hessian ``h`` from the multipliers ``lam``
-    (updated), the stationarity check (with ``exponent``: the gradient of ``w a^p``, ``ha`` = 2 w);
-    writes ``a``, ``r`` and takes the maximum into ``stationarity`` and ``iters``. False when a
+    (updated); writes ``a``, ``r``, ``t`` (``cap * (MA @ lam) - q``, (S, M)) and takes the maximum
+    into ``iters`` and (``check``: the KKT check with ``h``, p = 2) ``stationarity``. False when a
     problem did not converge."""
     S = cap.shape[0]
     n, m = n_muscles[k], n_coordinates[k]
@@ -787,15 +790,10 @@ def _window_block(k, f, muscles, n_muscles, coordinates, n_coordinates, arms, or
     _rows(cols[k, f], vals[k, f], count[k, f], pairs[k, f], products[k, f], pair_count[k, f], factor_cols[k, f],
           factor_count[k, f], cap_b, b_o, h_b, hr_o, s_o, l_b, u_b, q_b, lam_o, tol, max_iter, a_b, r_o, t_b,
           residual, it_b)
-    kkt = np.empty(S)
-    if exponent.size:
-        ha_b = np.empty((S, n))
-        for s in range(S):
-            for i in range(n):
-                ha_b[s, i] = ha[s, ms[i]]
-        _stationarity_exponent(ha_b, t_b, a_b, l_b, u_b, exponent, floor, fast, kkt)
-    else:
+    if check:
+        kkt = np.empty(S)
         _stationarity(h_b, t_b, a_b, l_b, u_b, kkt)
+        _maximum_into(stationarity, kkt)
     ok = True
     for s in range(S):
         if not residual[s] <= tol:
@@ -805,8 +803,36 @@ def _window_block(k, f, muscles, n_muscles, coordinates, n_coordinates, arms, or
             r[s, cs[o[c]]] = r_o[s, c]
         for i in range(n):
             a[s, ms[i]] = a_b[s, i]
+            t[s, ms[i]] = t_b[s, i]
         if it_b[s] > iters[s]:
             iters[s] = it_b[s]
-        if kkt[s] > stationarity[s] or kkt[s] != kkt[s]:  # np.maximum: a NaN propagates
-            stationarity[s] = kkt[s]
     return ok
+
+
+@njit(**_JIT)
+def _exponent_check(k, f, muscles, n_muscles, ha, lb, ub, exponent, floor, fast, a, t, stationarity):
+    """Block ``k``'s KKT check with the cost exponent (``frame._newton_block``'s, with ``ha`` =
+    2 w: the gradient of ``w a^p``) of the solution in ``a`` and ``t``, its maximum into
+    ``stationarity``."""
+    S = a.shape[0]
+    n = n_muscles[k]
+    ms = muscles[k, :n]
+    ls, us = lb.shape[0] > 1, ub.shape[0] > 1
+    ha_b, t_b, a_b, l_b, u_b = np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n)), np.empty((S, n))
+    for s in range(S):
+        for i in range(n):
+            j = ms[i]
+            ha_b[s, i], t_b[s, i], a_b[s, i] = ha[s, j], t[s, j], a[s, j]
+            l_b[s, i] = lb[s if ls else 0, f, j]
+            u_b[s, i] = ub[s if us else 0, f, j]
+    kkt = np.empty(S)
+    _stationarity_exponent(ha_b, t_b, a_b, l_b, u_b, exponent, floor, fast, kkt)
+    _maximum_into(stationarity, kkt)
+
+
+@njit(**_JIT)
+def _maximum_into(out, x):
+    """``out = np.maximum(out, x)`` (a NaN propagates)."""
+    for s in range(out.size):
+        if x[s] > out[s] or x[s] != x[s]:
+            out[s] = x[s]
