@@ -169,3 +169,18 @@ def test_exponent_window_hands_over_at_the_sweep_limit(monkeypatch):
     with pytest.raises(SolveError) as ref:
         solve(trial, problem)
     assert str(fast.value) == str(ref.value) and stops == [0]
+
+
+def test_exponent_window_uses_the_warmed_up_signature(monkeypatch):
+    """A cost-exponent solve calls ``compiled.window`` with the argument types ``warm_up``
+    compiles (so a worker loads the cached code instead of compiling another version, 30-60 s):
+    no new signature after it. Planted bug: the resolved exponent passed as it is (a read-only
+    broadcast, another array type), not through ``kernel_array``."""
+    from mcmc_coord.solve import kernels
+
+    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
+    kernels.warm_up()
+    before = set(compiled.window.signatures)
+    trial = synthetic_trial(frames=3, per_leg=5, seed=1)
+    solve(trial, SOProblem(np.ones((2, trial.n_muscles)), exponent=3.0))
+    assert set(compiled.window.signatures) == before
