@@ -271,22 +271,21 @@ def _report(trial: PreparedTrial, problem: WindowProblem, out: _Window, f: int, 
     out.reported_forces[:, f] = force * (1.0 if problem.strength is None else problem.strength)
 
 
-class _IrlsArgs:
+def _irls_args(problem: WindowProblem, block_sizes: list[int], compiled) -> tuple | None:
     """The cost exponent's arguments of ``compiled.window``: the exponents (S,), their activation
-    floors (S,), numpy's ``power`` fast path for the (S, M) reweighting and each muscle block's
-    (S, n) check (``compiled.exponent_fast_path``), ``IRLS_TOL``, ``IRLS_MAX``; empty ones for p = 2."""
-
-    @staticmethod
-    def of(problem: WindowProblem, block_sizes: list[int], compiled) -> tuple | None:
-        S, M = problem.weights.shape
-        if problem.exponent is None:
-            return np.zeros(0), np.zeros(0), False, np.zeros(len(block_sizes), dtype=bool), IRLS_TOL, IRLS_MAX
-        fast = [compiled.exponent_fast_path(S, n) for n in (M, *block_sizes)]
-        if any(x is None for x in fast):  # numpy's power not one loop for these shapes: keep the per-frame path
-            return None
-        p = compiled.kernel_array(problem.exponent)
-        return (p, compiled.kernel_array(exponent_floor(p)[:, 0]), fast[0], np.array(fast[1:], dtype=bool),
-                IRLS_TOL, IRLS_MAX)
+    floors (S,), whether numpy's ``power`` takes its fast path for the (S, M) reweighting and for
+    each muscle block's (S, n) check (``compiled.exponent_fast_path``), ``IRLS_TOL``, ``IRLS_MAX``;
+    empty ones for p = 2. None when numpy's power is not one loop for these shapes (the per-frame
+    path then solves the window)."""
+    S, M = problem.weights.shape
+    if problem.exponent is None:
+        return np.zeros(0), np.zeros(0), False, np.zeros(len(block_sizes), dtype=bool), IRLS_TOL, IRLS_MAX
+    fast = [compiled.exponent_fast_path(S, n) for n in (M, *block_sizes)]
+    if any(x is None for x in fast):
+        return None
+    p = compiled.kernel_array(problem.exponent)
+    return (p, compiled.kernel_array(exponent_floor(p)[:, 0]), fast[0], np.array(fast[1:], dtype=bool),
+            IRLS_TOL, IRLS_MAX)
 
 
 @dataclass
@@ -318,7 +317,7 @@ class _CompiledWindow:
         muscled = [k for k, b in enumerate(blocks) if b.muscles.size]
         if not muscled:
             return None
-        irls = _IrlsArgs.of(problem, [blocks[k].muscles.size for k in muscled], compiled)
+        irls = _irls_args(problem, [blocks[k].muscles.size for k in muscled], compiled)
         if irls is None:
             return None
         plan = compiled.WindowPlan.of(blocks, lambda: (tuple(fixed.block_arms[k] for k in muscled),
