@@ -120,6 +120,11 @@ class _Scored:
         self.effects, self.gap = (a, b), gap
 
 
+def _each(pair):
+    """``forward_swap``'s step of fits from a one-pair ``pair(a, b)``."""
+    return lambda pairs: [pair(a, b) for a, b in pairs]
+
+
 def test_swap_passes_continue_until_the_best_pair_is_unchanged():
     """A best single that overlaps both planted groups: the forward step finds (A, C), the first
     swap pass (C, D), the second (D, E), the third nothing better. Planted bug caught: a single
@@ -134,7 +139,7 @@ def test_swap_passes_continue_until_the_best_pair_is_unchanged():
             tried.append(key)
             fits[key] = _Scored(x, y, table.get(key, 0.9))
 
-    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], pair, fits, top=1)
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], _each(pair), fits, top=1)
     best = min(fits.values(), key=lambda f: f.gap)
     assert {e.group for e in best.effects} == {"d", "e"} and passes == 3
     assert len(tried) == len(set(tried)) == 10  # every pair fitted once; all ten of five effects here
@@ -193,7 +198,7 @@ def test_swap_passes_start_from_the_best_pair_after_the_zoom():
         for key, f in fits.items():
             f.gap = zoomed.get(key, f.gap)
 
-    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], pair, fits, halve, top=1)
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], _each(pair), fits, halve, top=1)
     best = min(fits.values(), key=lambda f: f.gap)
     assert {e.group for e in best.effects} == {"d", "e"} and passes == 2
 
@@ -212,7 +217,7 @@ def test_swap_passes_keep_the_members_of_the_best_pairs_behind_the_best():
         if x is not y and key not in fits and key != frozenset(("b", "d")):  # (B, D): not pairable
             fits[key] = _Scored(x, y, table.get(key, 0.9))
 
-    pairs_mod.forward_swap([A, B, C, D], [A], pair, fits, top=2)
+    pairs_mod.forward_swap([A, B, C, D], [A], _each(pair), fits, top=2)
     assert {e.group for e in min(fits.values(), key=lambda f: f.gap).effects} == {"c", "d"}
 
 

@@ -17,7 +17,8 @@ Solving. Each effect's grid on a trial is one solve of its batch (one solve per 
 solver takes one value at a time: the contact-force penalty, passive force, tendons). Those solves
 and the sparse strength fit run ahead in worker processes (``prefetch``) and land
 in the trial's memo (``TrialContext.simulation``); a repeated solve (the Monte Carlo band's set,
-a fold's refit solved again for its held-out metrics) is looked up. Batches are never merged or
+a fold's refit solved again for its held-out metrics) is looked up. The pair search's fits run on
+the same workers, a step's fits at a time (``pairs``). Batches are never merged or
 split, because the solver's round-off depends on which rows share a batch: the result is the same
 bit for bit whatever the number of workers. The bootstrap refits read the solved grids' frame
 errors (no solve).
@@ -464,7 +465,8 @@ def _diagnose(targets, effects, pairs, bands, log, sparse, bootstrap, seed, ahea
     if pairs and len(used) > 1:
         from .pairs import SEEDS, pair_verdict, search_pairs
 
-        out["pair_search"] = search_pairs(targets, used, errors, base_errors, seeds=min(pairs, SEEDS), log=log)
+        out["pair_search"] = search_pairs(targets, used, errors, base_errors, seeds=min(pairs, SEEDS), log=log,
+                                          ahead=ahead)
         won = pair_verdict(out["pair_search"], noisy)
         out["single_verdict"] = {k: out[k] for k in ("verdict", "verdict_effects", "identifiable", "verdict_text")}
         if won:

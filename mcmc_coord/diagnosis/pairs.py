@@ -25,6 +25,11 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
    is below ``MIN_STEP`` of the range (TD05's planted knee-crossing 0.8 + hip-extensor 0.6 pair,
    held out: 0.127 BW on the coarse grid, 0.062 after one round, 0.025 after two, 0.011 at the end).
 
+Fitting. The fits of one step (the forward step's or a swap pass's new pairs, each a coarse grid
+and one zoom round; one halving round's zooms) are independent and all known before any is
+scored: the engine's workers fit them at the same time (``prefetch.Prefetch.map``), each pair's
+batches exactly the ones fitted here one after the other, so the search is the same bit for bit.
+
 Held-out scoring. With several trials: leave one trial out. With one trial: leave one of
 ``FRAME_FOLDS`` contiguous blocks of its scored frames out. In each fold the grid point with the
 smallest gap on the calibration part is scored on the held-out part; a candidate's gap is the mean
@@ -61,6 +66,7 @@ import numpy as np
 from ..errors import SolveError
 from ..solve import ContactTerm
 from .effects import CostExponent, Effect, JcfPenalty, PassiveForce, Simulation, Strength, TrialContext, simulate_weights
+from .prefetch import Prefetch
 from .target import MIN_SHRINK_PCT, NOISE_FLOOR_BW, TIE_BW, TrialTarget
 
 MARGIN_PCT = 10.0
@@ -245,29 +251,34 @@ def pairable(a: Effect, b: Effect, trial) -> bool:
 
 
 def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_errors: dict[str, list[np.ndarray]],
-                 base_errors: list[np.ndarray], seeds: int = SEEDS, log=None) -> dict:
+                 base_errors: list[np.ndarray], seeds: int = SEEDS, log=None, ahead: Prefetch | None = None) -> dict:
     """The forward selection of the module docstring. ``single_errors``: per effect name the engine's
-    per-trial (G, F_scored) frame errors over its grid; ``base_errors``: the same for the plain model."""
+    per-trial (G, F_scored) frame errors over its grid; ``base_errors``: the same for the plain model;
+    ``ahead``: the engine's workers, which fit each step's independent fits at the same time
+    (``Prefetch.map``; None: one after the other here). The result is the same whatever their number."""
     log = log or (lambda msg: None)
+    run = (Prefetch(targets, 1) if ahead is None else ahead).map
     t0 = time.perf_counter()
     fl = folds(targets)
     base_folds = np.array([float(part_gap(base_errors, held)[0]) for _, held in fl])
     singles = {name: held_out(errs, fl)[1] for name, errs in single_errors.items()}
     pool = sorted((e for e in effects if isinstance(e, PAIRABLE)), key=lambda e: singles[e.name].mean())
-    single_fits = {}
-    for e in pool[:REFINE]:  # the engine's grid, exactly (``Effect.grid``), then zoomed like the pairs
-        errs = single_errors[e.name]
-        single_fits[e.name] = zoom(Fit((e,), e.grid(errs[0].shape[0])[:, None], list(errs)), targets, fl)
-        singles[e.name] = single_fits[e.name].fold_gaps
+    # the engine's grid, exactly (``Effect.grid``), then zoomed like the pairs
+    refine = [Fit((e,), e.grid(single_errors[e.name][0].shape[0])[:, None], list(single_errors[e.name])) for e in pool[:REFINE]]
+    single_fits = {f.effects[0].name: f for f in run(_zoomed, [(f, fl, 99) for f in refine])}
+    singles.update({name: f.fold_gaps for name, f in single_fits.items()})
     best_single = min(singles, key=lambda n: singles[n].mean())
     trial = targets[0].ctx.trial
     fits: dict[frozenset, Fit] = {}
 
-    def pair(a, b):
-        key = frozenset((a.name, b.name))
-        if key not in fits and pairable(a, b, trial):  # ranked after one zoom round (halving's first)
-            fits[key] = zoom(fit_pair(a, b, targets, fl), targets, fl, rounds=1)
-        return fits.get(key)
+    def fit_new(candidates):
+        new = {}  # the pairs not fitted yet, each once in the order first asked (a pair's axes keep that order)
+        for a, b in candidates:
+            key = frozenset((a.name, b.name))
+            if key not in fits and key not in new and pairable(a, b, trial):
+                new[key] = (a, b)
+        # ranked after one zoom round (halving's first)
+        fits.update(zip(new, run(_first_fit, [(a, b, fl) for a, b in new.values()])))
 
     def halve():
         # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs
@@ -278,11 +289,12 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
         for k, width in enumerate(widths):
             if k == 0 and len(widths) > 1:
                 continue  # that first round
-            for f in sorted(fits.values(), key=lambda f: f.gap)[:width]:
-                zoom(f, targets, fl, rounds=99 if k == len(widths) - 1 else 1)
+            rounds = 99 if k == len(widths) - 1 else 1
+            keys = [key for key, _ in sorted(fits.items(), key=lambda kv: kv[1].gap)[:width]]
+            fits.update(zip(keys, run(_zoomed, [(fits[key], fl, rounds) for key in keys])))
 
     seeded = distinct_seeds(pool, seeds, trial)
-    swaps = forward_swap(pool, seeded, pair, fits, halve)
+    swaps = forward_swap(pool, seeded, fit_new, fits, halve)
     if not fits:
         return {"searched": 0, "pairs": [], "gap_before": float(base_folds.mean())}
     ranked = sorted(fits.values(), key=lambda f: f.gap)
@@ -295,6 +307,16 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             "best_single_params": single_fits[best_single].params() if best_single in single_fits else None,
             "searched": len(fits), "seeds": [e.name for e in seeded], "swap_passes": swaps, "pairable": len(pool), "library": len(effects),
             "pairs": [_row(f, fl, base_folds) for f in ranked[:10]], "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def _first_fit(targets: list[TrialTarget], a: Effect, b: Effect, fl) -> Fit:
+    """A new pair's coarse grid and one zoom round (a task of ``Prefetch.map``)."""
+    return zoom(fit_pair(a, b, targets, fl), targets, fl, rounds=1)
+
+
+def _zoomed(targets: list[TrialTarget], fit: Fit, fl, rounds: int) -> Fit:
+    """``zoom`` as a task of ``Prefetch.map``."""
+    return zoom(fit, targets, fl, rounds)
 
 
 def halving(n: int) -> list[int]:
@@ -324,21 +346,20 @@ def distinct_seeds(pool: list[Effect], n: int, trial) -> list[Effect]:
     return out
 
 
-def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict, halve=lambda: None,
+def forward_swap(pool: list[Effect], seeds: list[Effect], fit_new, fits: dict, halve=lambda: None,
                  top: int = KEEP_TOP) -> int:
     """Steps 2-4 of the module docstring: every seed joined with every pool effect and the pairs
     halved (``halve``: step 4); then, while the ``top`` best pairs have a member no pass has kept
     yet, a swap pass (those members kept, the other replaced by every pool effect) and the halving
-    again, at most SWAPS passes. ``pair(a, b)`` fits a pair into ``fits`` (once). One pass is not enough when the
-    best single overlaps both planted groups (the first pass swaps in one planted group, the next
-    swaps out the overlapping one), and the best pair after the halving need not be the best
+    again, at most SWAPS passes. ``fit_new([(a, b), ...])`` fits the pairs into ``fits`` (each
+    once), a step's pairs at once so that they can be fitted at the same time. One pass is not
+    enough when the best single overlaps both planted groups (the first pass swaps in one planted
+    group, the next swaps out the overlapping one), and the best pair after the halving need not be the best
     before it (on TD05 the halving's winner was knee flexors + hip extensors, whose hip extensors
     no pass had kept: the planted knee-crossing + hip-extensor pair was never tried), nor need
     its members lead to the planted pair (on GC5 the zoomed best was iliopsoas + hip adductors,
     with hip extensors in the pairs behind it). Returns the passes made."""
-    for a in seeds:
-        for b in pool:
-            pair(a, b)
+    fit_new([(a, b) for a in seeds for b in pool])
     if not fits:
         return 0
     halve()
@@ -350,10 +371,8 @@ def forward_swap(pool: list[Effect], seeds: list[Effect], pair, fits: dict, halv
         if not fresh:
             break
         passes += 1
-        for keep in fresh:
-            kept.add(keep.name)
-            for c in pool:
-                pair(keep, c)
+        kept.update(e.name for e in fresh)
+        fit_new([(keep, c) for keep in fresh for c in pool])
         halve()
     return passes
 

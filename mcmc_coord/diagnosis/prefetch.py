@@ -1,12 +1,20 @@
-"""The diagnosis's solves run ahead in worker processes, the numbers unchanged.
+"""The diagnosis's solves run in worker processes, the numbers unchanged.
 
-Each task is exactly a solve the engine's serial pass will ask for (one effect's grid on one
-trial, one pair's grid, the sparse strength fit), run by the same code on a forked copy of the
-trials. A solve's results go into that trial's memo (``TrialContext.simulation``), so the serial
-pass looks them up instead of solving; the sparse fit's result is returned whole. The numbers are
-the serial ones bit for bit because every batch is the batch the serial pass would solve: the
-solver's round-off depends on which rows share a batch (BLAS tiles rows; converged rows are
-gathered out), so batches are never merged or split here, only run at the same time.
+Two kinds of task, each run by the same code on a forked copy of the trials:
+
+- *ahead* (``solves``, ``value``): a solve the engine's serial pass will ask for (one effect's
+  grid on one trial, the sparse strength fit). A solve's results go into that trial's memo
+  (``TrialContext.simulation``), so the serial pass looks them up instead of solving; the sparse
+  fit's result is returned whole.
+- *a step's independent fits* (``map``): the pair search's fits of one step (the new pairs of the
+  forward step or of a swap pass, one halving round's zooms), every one known before any is
+  scored; they run at the same time and come back in the order asked, and the serial logic
+  decides on them as before.
+
+The numbers are the serial ones bit for bit because every batch is the batch the serial pass
+would solve: the solver's round-off depends on which rows share a batch (BLAS tiles rows;
+converged rows are gathered out), so batches are never merged or split here, only run at the
+same time.
 
 Workers are forked (they inherit the prepared trials without pickling them), on Linux only (macOS's
 Accelerate BLAS is not fork-safe; Windows cannot fork); elsewhere, or with one worker, nothing runs
@@ -61,6 +69,16 @@ class Prefetch:
     def value(self, fn: Callable, *args) -> Future | None:
         """``fn(targets, *args)`` ahead; None when nothing runs ahead (the caller computes it)."""
         return None if self.pool is None else self.pool.submit(_value, fn, *args)
+
+    def map(self, fn: Callable, calls: list[tuple]) -> list:
+        """``[fn(targets, *args) for args in calls]``, the calls at the same time on the pool (in
+        this process, one after the other, when there is none), the results in the order of
+        ``calls``. A task's arguments travel pickled: use what it returns, not an argument it
+        changed (that change stays in the worker)."""
+        if self.pool is None:
+            return [fn(self.targets, *args) for args in calls]
+        futures = [self.pool.submit(_value, fn, *args) for args in calls]
+        return [f.result() for f in futures]
 
     def wait(self, tag: str) -> None:
         for i, fut in self.pending.pop(tag, []):
