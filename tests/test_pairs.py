@@ -4,6 +4,9 @@ scored held-out, with the complexity rule that a pair must beat the best single 
 Known answers on synthetic trials whose "measured" loads come from our own solver with two
 strength groups changed at once (mechanics only; the withheld benchmark uses OpenSim's tools).
 """
+import copy
+import sys
+
 import numpy as np
 import pytest
 
@@ -11,6 +14,7 @@ from mcmc_coord.diagnosis import pairs as pairs_mod
 from mcmc_coord.diagnosis.effects import Strength, TrialContext
 from mcmc_coord.diagnosis.engine import MIN_SHRINK_PCT, TrialTarget, diagnose
 from mcmc_coord.diagnosis.pairs import folds, simulate_joint
+from mcmc_coord.diagnosis.prefetch import Prefetch
 
 from synthetic import synthetic_trial
 
@@ -244,3 +248,43 @@ def test_a_failed_batch_is_solved_row_by_row_and_a_failing_row_is_nan(monkeypatc
         alone = simulate_joint((KNEE, expo), t.ctx, values[r:r + 1])
         np.testing.assert_array_equal(sim.loads["knee"][r], alone.loads["knee"][0])
     assert np.all(np.isnan(t.frame_errors(sim)[1])) and not np.any(np.isnan(t.frame_errors(sim)[[0, 2]]))
+
+
+class _Recording(Prefetch):
+    """Every fit a step of the search gets back, as it got it (the serial path changes fits in place)."""
+
+    def __init__(self, targets, workers):
+        super().__init__(targets, workers)
+        self.fits = []
+
+    def map(self, fn, calls):
+        out = super().map(fn, calls)
+        self.fits.extend(copy.deepcopy(out))
+        return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers fork on Linux only")
+def test_the_search_on_two_workers_is_the_serial_search_bit_for_bit():
+    """Each step's fits run at the same time on the workers; every fit's grid, frame errors and
+    held-out score after every step, and the search's result, must be the serial ones bit for bit.
+    Planted bugs caught: the halving's zooms used as if changed in place (the workers' zoomed
+    copies dropped); a step's results collected in another order than asked."""
+    targets = _targets((KNEE, ANKLE), [0.7, 0.75])
+    library = [*LIBRARY, _group("hip_crossing")]
+    single = {e.name: [t.frame_errors(e.simulate(t.ctx, e.grid(9))) for t in targets] for e in library}
+    base = [t.frame_errors(KNEE.simulate(t.ctx, np.array([1.0]))) for t in targets]
+    runs = {}
+    for n in (1, 2):
+        with _Recording(targets, n) as ahead:
+            assert (ahead.pool is None) == (n == 1)
+            found = pairs_mod.search_pairs(targets, library, single, base, seeds=2, ahead=ahead)
+        found.pop("seconds")
+        runs[n] = found, ahead.fits
+    (serial, s_fits), (parallel, p_fits) = runs[1], runs[2]
+    assert repr(serial) == repr(parallel) and serial["searched"] > 8
+    assert serial["pairs"][0]["effect"] == "strength:knee_crossing + strength:ankle_crossing"
+    assert len(s_fits) == len(p_fits) > serial["searched"]
+    for s, p in zip(s_fits, p_fits):
+        assert s.name == p.name and s.steps == p.steps and s.picks == p.picks and s.zoomed == p.zoomed
+        for a, b in [(s.grid, p.grid), (s.fold_gaps, p.fold_gaps), *zip(s.errors, p.errors)]:
+            assert a.shape == b.shape and a.tobytes() == b.tobytes()
