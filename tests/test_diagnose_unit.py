@@ -243,3 +243,26 @@ def test_bootstrap_of_all_effects_at_once_equals_each_effect_alone():
         alone = np.array([np.nanmin(np.mean([np.sqrt(np.nanmean(errs[t][:, idx], axis=1)) for t, idx in rep], axis=0))
                           for rep in reps])
         assert many[name].tobytes() == alone.tobytes()
+
+
+def test_a_strength_groups_muscles_are_found_once_per_trial_and_are_that_trials():
+    """``Strength.factors`` reads the group's muscles from a memo per trial object: the factors
+    equal the groups found afresh, for each of two trials whose groups differ, and the memo goes
+    with its trial. Planted bug caught: the memo keyed by the group alone (the second trial would
+    get the first's muscles)."""
+    import gc
+
+    from mcmc_coord.diagnosis import effects as diag_effects
+    from mcmc_coord.effects import all_groups
+
+    a, b = synthetic_trial(frames=4, per_leg=6, seed=1), synthetic_trial(frames=4, per_leg=6, seed=2)
+    assert all_groups(a)["knee_crossing"] != all_groups(b)["knee_crossing"]
+    for trial in (a, b, a):
+        members = set(all_groups(trial)["knee_crossing"])
+        expected = np.where([m in members for m in trial.muscles], 0.6, 1.0)
+        assert np.array_equal(KNEE.factors(trial, np.array([0.6]))[0], expected)
+    assert id(a) in diag_effects._GROUPS
+    key = id(a)
+    del a, trial
+    gc.collect()
+    assert key not in diag_effects._GROUPS

@@ -25,6 +25,7 @@ effects join the library when the trials have EMG.
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from dataclasses import dataclass, field
 from collections.abc import Callable
 
@@ -130,14 +131,30 @@ class Strength(Effect):
     group: str = ""
 
     def factors(self, trial: PreparedTrial, values: np.ndarray) -> np.ndarray:
-        members = set(all_groups(trial).get(self.group, ()))
-        mask = np.array([m in members for m in trial.muscles])
-        return np.where(mask[None, :], np.asarray(values, float)[:, None], 1.0)
+        return np.where(group_mask(trial, self.group)[None, :], np.asarray(values, float)[:, None], 1.0)
 
     def simulate(self, ctx, values):
         t = ctx.trial
         return ctx.simulation(_key(self, values), lambda: simulate_weights(
             t, np.ones((len(values), t.n_muscles)), ctx.bounds, strength=self.factors(t, values)))
+
+
+_GROUPS: dict[int, tuple[dict, dict]] = {}  # id(trial) -> (its groups, masks asked so far), while it lives
+
+
+def group_mask(trial: PreparedTrial, group: str) -> np.ndarray:
+    """(M,) read-only bool: the muscles of ``group`` (``effects.all_groups``) in ``trial``; the
+    groups found once per trial object (a search asks a thousand times; a prepared trial is not
+    changed in place: a changed one is a new object, ``dataclasses.replace``)."""
+    if id(trial) not in _GROUPS:
+        _GROUPS[id(trial)] = all_groups(trial), {}
+        weakref.finalize(trial, _GROUPS.pop, id(trial), None)  # gone before the id can be reused
+    groups, masks = _GROUPS[id(trial)]
+    if group not in masks:
+        members = set(groups.get(group, ()))
+        masks[group] = np.array([m in members for m in trial.muscles])
+        masks[group].flags.writeable = False
+    return masks[group]
 
 
 @dataclass(frozen=True)
