@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mcmc_coord.diagnosis import pairs as pairs_mod
-from mcmc_coord.diagnosis.effects import Strength, TrialContext
+from mcmc_coord.diagnosis.effects import PassiveForce, Strength, TrialContext
 from mcmc_coord.diagnosis.engine import MIN_SHRINK_PCT, TrialTarget, diagnose
 from mcmc_coord.diagnosis.pairs import folds, simulate_joint
 from mcmc_coord.diagnosis.prefetch import Prefetch
@@ -257,8 +257,8 @@ class _Recording(Prefetch):
         super().__init__(targets, workers)
         self.fits = []
 
-    def map(self, fn, calls):
-        out = super().map(fn, calls)
+    def map(self, fn, calls, cost=None):
+        out = super().map(fn, calls, cost)
         self.fits.extend(copy.deepcopy(out))
         return out
 
@@ -267,10 +267,11 @@ class _Recording(Prefetch):
 def test_the_search_on_two_workers_is_the_serial_search_bit_for_bit():
     """Each step's fits run at the same time on the workers; every fit's grid, frame errors and
     held-out score after every step, and the search's result, must be the serial ones bit for bit.
-    Planted bugs caught: the halving's zooms used as if changed in place (the workers' zoomed
-    copies dropped); a step's results collected in another order than asked."""
+    The passive force's pairs are started first (they take longer). Planted bugs caught: the
+    halving's zooms used as if changed in place (the workers' zoomed copies dropped); a step's
+    results collected in the order they were started."""
     targets = _targets((KNEE, ANKLE), [0.7, 0.75])
-    library = [*LIBRARY, _group("hip_crossing")]
+    library = [*LIBRARY, _group("hip_crossing"), PassiveForce("passive_force", "scale", 0.0, 3.0, 1.0, batched=False)]
     single = {e.name: [t.frame_errors(e.simulate(t.ctx, e.grid(9))) for t in targets] for e in library}
     base = [t.frame_errors(KNEE.simulate(t.ctx, np.array([1.0]))) for t in targets]
     runs = {}

@@ -278,7 +278,7 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             if key not in fits and key not in new and pairable(a, b, trial):
                 new[key] = (a, b)
         # ranked after one zoom round (halving's first)
-        fits.update(zip(new, run(_first_fit, [(a, b, fl) for a, b in new.values()])))
+        fits.update(zip(new, run(_first_fit, [(a, b, fl) for a, b in new.values()], lambda a, b, _: _cost((a, b)))))
 
     def halve():
         # successive halving: a planted pair 0.075 off the coarse grid can rank below wrong pairs
@@ -291,7 +291,7 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
                 continue  # that first round
             rounds = 99 if k == len(widths) - 1 else 1
             keys = [key for key, _ in sorted(fits.items(), key=lambda kv: kv[1].gap)[:width]]
-            fits.update(zip(keys, run(_zoomed, [(fits[key], fl, rounds) for key in keys])))
+            fits.update(zip(keys, run(_zoomed, [(fits[key], fl, rounds) for key in keys], lambda f, *_: _cost(f.effects))))
 
     seeded = distinct_seeds(pool, seeds, trial)
     swaps = forward_swap(pool, seeded, fit_new, fits, halve)
@@ -307,6 +307,14 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
             "best_single_params": single_fits[best_single].params() if best_single in single_fits else None,
             "searched": len(fits), "seeds": [e.name for e in seeded], "swap_passes": swaps, "pairable": len(pool), "library": len(effects),
             "pairs": [_row(f, fl, base_folds) for f in ranked[:10]], "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def _cost(effects: tuple[Effect, ...]) -> int:
+    """A fit's rough duration relative to a pair of strength groups (one batched solve of its grid):
+    the cost exponent's reweighted QPs about ten such solves, the passive force and the penalty
+    one solve per value. Only the order the workers take the fits in, never their numbers."""
+    return (10 if any(isinstance(e, CostExponent) for e in effects) else 1) * \
+        (3 if any(isinstance(e, (PassiveForce, JcfPenalty)) for e in effects) else 1)
 
 
 def _first_fit(targets: list[TrialTarget], a: Effect, b: Effect, fl) -> Fit:

@@ -70,15 +70,17 @@ class Prefetch:
         """``fn(targets, *args)`` ahead; None when nothing runs ahead (the caller computes it)."""
         return None if self.pool is None else self.pool.submit(_value, fn, *args)
 
-    def map(self, fn: Callable, calls: list[tuple]) -> list:
+    def map(self, fn: Callable, calls: list[tuple], cost: Callable | None = None) -> list:
         """``[fn(targets, *args) for args in calls]``, the calls at the same time on the pool (in
         this process, one after the other, when there is none), the results in the order of
-        ``calls``. A task's arguments travel pickled: use what it returns, not an argument it
-        changed (that change stays in the worker)."""
+        ``calls``. ``cost(*args)``: a rough duration; the longest are started first, so that a
+        long task does not trail the step. A task's arguments travel pickled: use what it
+        returns, not an argument it changed (that change stays in the worker)."""
         if self.pool is None:
             return [fn(self.targets, *args) for args in calls]
-        futures = [self.pool.submit(_value, fn, *args) for args in calls]
-        return [f.result() for f in futures]
+        order = sorted(range(len(calls)), key=lambda k: -cost(*calls[k])) if cost else range(len(calls))
+        futures = {k: self.pool.submit(_value, fn, *calls[k]) for k in order}
+        return [futures[k].result() for k in range(len(calls))]
 
     def wait(self, tag: str) -> None:
         for i, fut in self.pending.pop(tag, []):
