@@ -50,7 +50,8 @@ def _value(fn: Callable, *args):
 
 
 class Prefetch:
-    """Tasks ahead of the serial pass; ``wait(tag)`` puts a task's solves into the trials' memos."""
+    """Tasks ahead of the serial pass (``wait(tag)`` puts a task's solves into the trials' memos),
+    and a step's independent fits at once (``map``)."""
 
     def __init__(self, targets: list, workers: int):
         global _TARGETS
