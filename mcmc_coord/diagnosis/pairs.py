@@ -257,17 +257,17 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
     ``ahead``: the engine's workers, which fit each step's independent fits at the same time
     (``Prefetch.map``; None: one after the other here). The result is the same whatever their number."""
     log = log or (lambda msg: None)
-    run = (Prefetch(targets, 1) if ahead is None else ahead).map
+    ahead = Prefetch(targets, 1) if ahead is None else ahead
+    run = ahead.map
     t0 = time.perf_counter()
     fl = folds(targets)
     base_folds = np.array([float(part_gap(base_errors, held)[0]) for _, held in fl])
     singles = {name: held_out(errs, fl)[1] for name, errs in single_errors.items()}
     pool = sorted((e for e in effects if isinstance(e, PAIRABLE)), key=lambda e: singles[e.name].mean())
-    # the engine's grid, exactly (``Effect.grid``), then zoomed like the pairs
+    # the engine's grid, exactly (``Effect.grid``), then zoomed like the pairs; the search does not
+    # wait for them (its seeds and order are the engine's singles'), so they are zoomed alongside
     refine = [Fit((e,), e.grid(single_errors[e.name][0].shape[0])[:, None], list(single_errors[e.name])) for e in pool[:REFINE]]
-    single_fits = {f.effects[0].name: f for f in run(_zoomed, [(f, fl, 99) for f in refine])}
-    singles.update({name: f.fold_gaps for name, f in single_fits.items()})
-    best_single = min(singles, key=lambda n: singles[n].mean())
+    refining = [ahead.value(_zoomed, f, fl, 99) for f in refine]  # None: zoomed here, after the search
     trial = targets[0].ctx.trial
     fits: dict[frozenset, Fit] = {}
 
@@ -295,6 +295,9 @@ def search_pairs(targets: list[TrialTarget], effects: list[Effect], single_error
 
     seeded = distinct_seeds(pool, seeds, trial)
     swaps = forward_swap(pool, seeded, fit_new, fits, halve)
+    single_fits = {f.effects[0].name: fut.result() if fut else _zoomed(targets, f, fl, 99) for f, fut in zip(refine, refining)}
+    singles.update({name: f.fold_gaps for name, f in single_fits.items()})
+    best_single = min(singles, key=lambda n: singles[n].mean())
     if not fits:
         return {"searched": 0, "pairs": [], "gap_before": float(base_folds.mean())}
     ranked = sorted(fits.values(), key=lambda f: f.gap)
