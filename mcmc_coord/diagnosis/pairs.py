@@ -27,8 +27,9 @@ the search here fits about (``SEEDS`` + ``SWAPS``) E of them:
 
 Fitting. The fits of one step (the forward step's or a swap pass's new pairs, each a coarse grid
 and one zoom round; one halving round's zooms) are independent and all known before any is
-scored: the engine's workers fit them at the same time (``prefetch.Prefetch.map``), each pair's
-batches exactly the ones fitted here one after the other, so the search is the same bit for bit.
+scored: the engine's workers fit them at the same time (``prefetch.Prefetch.map``; the refined
+singles of step 1 alongside the whole search), each fit's batches exactly the ones fitted here one
+after the other, so the search is the same bit for bit whatever the number of workers.
 
 Held-out scoring. With several trials: leave one trial out. With one trial: leave one of
 ``FRAME_FOLDS`` contiguous blocks of its scored frames out. In each fold the grid point with the
