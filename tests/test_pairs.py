@@ -4,13 +4,17 @@ scored held-out, with the complexity rule that a pair must beat the best single 
 Known answers on synthetic trials whose "measured" loads come from our own solver with two
 strength groups changed at once (mechanics only; the withheld benchmark uses OpenSim's tools).
 """
+import copy
+import sys
+
 import numpy as np
 import pytest
 
 from mcmc_coord.diagnosis import pairs as pairs_mod
-from mcmc_coord.diagnosis.effects import Strength, TrialContext
+from mcmc_coord.diagnosis.effects import PassiveForce, Strength, TrialContext
 from mcmc_coord.diagnosis.engine import MIN_SHRINK_PCT, TrialTarget, diagnose
 from mcmc_coord.diagnosis.pairs import folds, simulate_joint
+from mcmc_coord.diagnosis.prefetch import Prefetch
 
 from synthetic import synthetic_trial
 
@@ -120,6 +124,11 @@ class _Scored:
         self.effects, self.gap = (a, b), gap
 
 
+def _each(pair):
+    """``forward_swap``'s step of fits from a one-pair ``pair(a, b)``."""
+    return lambda pairs: [pair(a, b) for a, b in pairs]
+
+
 def test_swap_passes_continue_until_the_best_pair_is_unchanged():
     """A best single that overlaps both planted groups: the forward step finds (A, C), the first
     swap pass (C, D), the second (D, E), the third nothing better. Planted bug caught: a single
@@ -134,7 +143,7 @@ def test_swap_passes_continue_until_the_best_pair_is_unchanged():
             tried.append(key)
             fits[key] = _Scored(x, y, table.get(key, 0.9))
 
-    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], pair, fits, top=1)
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A, B], _each(pair), fits, top=1)
     best = min(fits.values(), key=lambda f: f.gap)
     assert {e.group for e in best.effects} == {"d", "e"} and passes == 3
     assert len(tried) == len(set(tried)) == 10  # every pair fitted once; all ten of five effects here
@@ -193,7 +202,7 @@ def test_swap_passes_start_from_the_best_pair_after_the_zoom():
         for key, f in fits.items():
             f.gap = zoomed.get(key, f.gap)
 
-    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], pair, fits, halve, top=1)
+    passes = pairs_mod.forward_swap([A, B, C, D, E], [A], _each(pair), fits, halve, top=1)
     best = min(fits.values(), key=lambda f: f.gap)
     assert {e.group for e in best.effects} == {"d", "e"} and passes == 2
 
@@ -212,7 +221,7 @@ def test_swap_passes_keep_the_members_of_the_best_pairs_behind_the_best():
         if x is not y and key not in fits and key != frozenset(("b", "d")):  # (B, D): not pairable
             fits[key] = _Scored(x, y, table.get(key, 0.9))
 
-    pairs_mod.forward_swap([A, B, C, D], [A], pair, fits, top=2)
+    pairs_mod.forward_swap([A, B, C, D], [A], _each(pair), fits, top=2)
     assert {e.group for e in min(fits.values(), key=lambda f: f.gap).effects} == {"c", "d"}
 
 
@@ -239,3 +248,44 @@ def test_a_failed_batch_is_solved_row_by_row_and_a_failing_row_is_nan(monkeypatc
         alone = simulate_joint((KNEE, expo), t.ctx, values[r:r + 1])
         np.testing.assert_array_equal(sim.loads["knee"][r], alone.loads["knee"][0])
     assert np.all(np.isnan(t.frame_errors(sim)[1])) and not np.any(np.isnan(t.frame_errors(sim)[[0, 2]]))
+
+
+class _Recording(Prefetch):
+    """Every fit a step of the search gets back, as it got it (the serial path changes fits in place)."""
+
+    def __init__(self, targets, workers):
+        super().__init__(targets, workers)
+        self.fits = []
+
+    def map(self, fn, calls, cost=None):
+        out = super().map(fn, calls, cost)
+        self.fits.extend(copy.deepcopy(out))
+        return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers fork on Linux only")
+def test_the_search_on_two_workers_is_the_serial_search_bit_for_bit():
+    """Each step's fits run at the same time on the workers; every fit's grid, frame errors and
+    held-out score after every step, and the search's result, must be the serial ones bit for bit.
+    The passive force's pairs are started first (they take longer). Planted bugs caught: the
+    halving's zooms used as if changed in place (the workers' zoomed copies dropped); a step's
+    results collected in the order they were started."""
+    targets = _targets((KNEE, ANKLE), [0.7, 0.75])
+    library = [*LIBRARY, _group("hip_crossing"), PassiveForce("passive_force", "scale", 0.0, 3.0, 1.0, batched=False)]
+    single = {e.name: [t.frame_errors(e.simulate(t.ctx, e.grid(9))) for t in targets] for e in library}
+    base = [t.frame_errors(KNEE.simulate(t.ctx, np.array([1.0]))) for t in targets]
+    runs = {}
+    for n in (1, 2):
+        with _Recording(targets, n) as ahead:
+            assert (ahead.pool is None) == (n == 1)
+            found = pairs_mod.search_pairs(targets, library, single, base, seeds=2, ahead=ahead)
+        found.pop("seconds")
+        runs[n] = found, ahead.fits
+    (serial, s_fits), (parallel, p_fits) = runs[1], runs[2]
+    assert repr(serial) == repr(parallel) and serial["searched"] > 8
+    assert serial["pairs"][0]["effect"] == "strength:knee_crossing + strength:ankle_crossing"
+    assert len(s_fits) == len(p_fits) > serial["searched"]
+    for s, p in zip(s_fits, p_fits):
+        assert s.name == p.name and s.steps == p.steps and s.picks == p.picks and s.zoomed == p.zoomed
+        for a, b in [(s.grid, p.grid), (s.fold_gaps, p.fold_gaps), *zip(s.errors, p.errors)]:
+            assert a.shape == b.shape and a.tobytes() == b.tobytes()
