@@ -84,18 +84,26 @@ def _unguarded_script() -> str | None:
     return None if guarded else script
 
 
-def _local_processes(spec) -> bool:
-    """Whether a ClusterSpec starts worker processes on this machine by spawning them."""
+def _local_processes(spec, several: bool = False) -> bool:
+    """Whether a ClusterSpec starts processes on this machine by spawning them (each re-imports
+    the main script): local worker processes (the numpy kernel, ``local_workers="processes"``),
+    dask-jobqueue's local jobs, and, for ``several`` runs (``run_many``, a cohort's missing
+    members), the prepares, which a cluster of threads runs in spawned processes
+    (``cluster.map_on_workers``). A single run on worker threads (the numba kernel) starts none."""
+    if spec.scheduler is not None or spec.scheduler_file is not None or spec.cluster not in ("local", "jobqueue-local"):
+        return False
+    if spec.cluster == "local" and spec.threaded():
+        return several
     import dask
 
-    method = dask.config.get("distributed.worker.multiprocessing-method", "spawn")
-    return spec.scheduler is None and spec.cluster in ("local", "jobqueue-local") and method != "fork"
+    return dask.config.get("distributed.worker.multiprocessing-method", "spawn") != "fork"
 
 
 @contextlib.contextmanager
-def _executor(executor, log):
+def _executor(executor, log, several: bool = False):
     """An open executor from ``"inline"``, ``"local"``, a scheduler address, a
-    ``mcmc_coord.cluster.ClusterSpec``, or an executor already open (anything with ``bind``)."""
+    ``mcmc_coord.cluster.ClusterSpec``, or an executor already open (anything with ``bind``);
+    ``several``: for more than one run (their prepares may start processes)."""
     if hasattr(executor, "bind"):
         yield executor
         return
@@ -107,7 +115,7 @@ def _executor(executor, log):
         spec = ClusterSpec()
     else:
         spec = ClusterSpec(scheduler=str(executor))
-    if _local_processes(spec) and (script := _unguarded_script()):
+    if _local_processes(spec, several) and (script := _unguarded_script()):
         # its line is printed here: an exit status of 2 (a usage error) is an integer SystemExit code,
         # which Python ends the script with silently
         raise MainGuardError(f'executor="local" can start worker processes (workers with the numpy kernel, the prepares of several runs) that re-run {script}: put the code that '
@@ -171,7 +179,7 @@ def run_many(configs: list, out: str | Path | None = None, *, executor="inline",
     log = log or (lambda msg: None)
     from .cluster import several_runs
 
-    with several_runs(), _executor(executor, log) as ex:
+    with several_runs(), _executor(executor, log, several=True) as ex:
         log(f"executor: {ex.description}")
         summaries = run_configs([(c, parent / c.name) for c in cfgs], ex, cache=cache, log=log, verbose=verbose)
     runs = []
@@ -298,6 +306,6 @@ def cohort(cohort_file: str | Path, out: str | Path | None = None, *, configs: P
         _quiet_opensim()
     from .cluster import several_runs
 
-    ctx = _executor(executor, log) if run_missing else contextlib.nullcontext(None)
+    ctx = _executor(executor, log, several=True) if run_missing else contextlib.nullcontext(None)
     with several_runs() if run_missing else contextlib.nullcontext(), ctx as ex:
         return run_cohort(c, configs or CONFIG_DIR, out, ex, run_missing, samples, cache, log=log)

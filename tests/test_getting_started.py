@@ -45,9 +45,10 @@ def unguarded(code: str) -> str:
     return head + textwrap.dedent(body)
 
 
-def _script(tmp_path, code: str, cache_dir, data_dir):
+def _script(tmp_path, code: str, cache_dir, data_dir, **extra_env):
     (tmp_path / "example.py").write_text(code)
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MCMC_COORD_CACHE": str(cache_dir), "MCMC_COORD_DATA": str(data_dir)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MCMC_COORD_CACHE": str(cache_dir), "MCMC_COORD_DATA": str(data_dir),
+           **extra_env}
     copy = subprocess.run([sys.executable, "-c", "import sys; from mcmc_coord.cli import main; sys.exit(main())",
                            "configs", "copy", "uhlrich2022_sub1", "."], capture_output=True, text=True,
                           cwd=tmp_path, env=env, timeout=120)
@@ -59,8 +60,10 @@ def _script(tmp_path, code: str, cache_dir, data_dir):
 
 def test_unguarded_local_run_fails_in_one_line(tmp_path, cache_dir, data_dir):
     """A usage error: one line, exit status 2, nothing started. Planted bug: the SystemExit's
-    code the message (Python prints it and exits 1), or 2 without the line printed."""
-    proc = _script(tmp_path, unguarded(api_example()), cache_dir, data_dir)
+    code the message (Python prints it and exits 1), or 2 without the line printed. With the
+    numpy kernel the local workers are processes (with the numba one they are threads, which
+    need no guard for one run: tests/test_main_guard.py)."""
+    proc = _script(tmp_path, unguarded(api_example()), cache_dir, data_dir, MCMC_COORD_KERNEL="numpy")
     assert proc.returncode == 2, proc.stderr
     (line,) = proc.stderr.strip().splitlines()
     assert 'if __name__ == "__main__":' in line and "example.py" in line
