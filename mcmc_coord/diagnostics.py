@@ -194,6 +194,19 @@ SOLUTION_RESERVE_COLUMNS = ["leg_reserve_max_nm", "leg_reserve_max_pct"]
 _LAST_READ: list = []
 
 
+def diagnostic_columns(trial) -> tuple[str, ...]:
+    """The result columns a run's diagnostics and feasibility verdict read: what a run's chunks
+    hand back (``runner.ChunkSpec.keep``) so that a run just made is not read back."""
+    return ("sample", "frame", knee_column(trial), *reserve_columns(trial), *SOLUTION_RESERVE_COLUMNS)
+
+
+def _values(table, name: str) -> np.ndarray:
+    """A column of an Arrow table, or of a mapping of numpy vectors (the chunks' own columns,
+    ``diagnostic_columns``), as numpy."""
+    column = table[name]
+    return column if isinstance(column, np.ndarray) else column.to_numpy()
+
+
 def _read_once(run, trial_name: str, condition: str, columns: list[str]):
     """``store.read_results`` of these columns, or their selection from the previous call's table
     when that one was read from the same chunks and has them all: the same SHA-256 in the manifest
@@ -233,11 +246,15 @@ def diagnostic_table(run, trial, condition: str):
         return _read_once(run, trial.name, condition, columns)
 
 
-def leg_reserve_per_solution(run, trial, condition: str) -> tuple[np.ndarray, np.ndarray]:
+def leg_reserve_per_solution(run, trial, condition: str, columns: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per solution of ``condition``: the analysed leg's largest |reserve| over the window (N.m)
-    and the same in % of that coordinate's ID peak (zeros for chunks written before that column)."""
+    and the same in % of that coordinate's ID peak (zeros for chunks written before that column).
+    ``columns``: the run's ``diagnostic_columns`` as its chunks handed them back (else read)."""
     from .store import read_results
 
+    if columns is not None:
+        _, first = np.unique(columns["sample"], return_index=True)
+        return columns["leg_reserve_max_nm"][first], columns["leg_reserve_max_pct"][first]
     try:
         t = _read_once(run, trial.name, condition, ["sample", *SOLUTION_RESERVE_COLUMNS])
     except Exception:  # chunks written before the per-solution columns: from the reserve columns
@@ -272,8 +289,8 @@ def reserve_load(trial, table, threshold: Threshold) -> dict:
     """Frames where the analysed leg's reserves exceed the run's threshold (constraints the
     muscles cannot meet)."""
     cols = reserve_columns(trial)
-    frames = table["frame"].to_numpy()
-    values = np.abs(np.column_stack([table[c].to_numpy() for c in cols]))
+    frames = _values(table, "frame")
+    values = np.abs(np.column_stack([_values(table, c) for c in cols]))
     load = values.max(axis=1)
     peak = np.abs(trial.id_moments[:, [trial.coordinates.index(c[8:]) for c in cols]]).max(axis=0)
     load_pct = (values / np.maximum(peak, 1e-12) * 100.0).max(axis=1)
@@ -292,13 +309,13 @@ def knee_statistics(trial, table) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per sample the analysed knee's peak (BW) and impulse (BW s), and its (S, F) curves in BW."""
     from .curves import impulse
 
-    samples, frames = table["sample"].to_numpy(), table["frame"].to_numpy()
+    samples, frames = _values(table, "sample"), _values(table, "frame")
     curves = np.zeros((samples.max() + 1, frames.max() + 1))
-    curves[samples, frames] = table[knee_column(trial)].to_numpy() / trial.body_weight_n
+    curves[samples, frames] = _values(table, knee_column(trial)) / trial.body_weight_n
     return {"knee_peak": curves.max(axis=1), "knee_impulse": impulse(trial.time, curves)}, curves
 
 
-def run_diagnostics(run, trial, condition: str, threshold: Threshold, draws=None) -> dict:
+def run_diagnostics(run, trial, condition: str, threshold: Threshold, draws=None, columns: dict | None = None) -> dict:
     """Diagnostics of a finished run, written to ``RUN/diagnostics/<trial>-<condition>.json``.
 
     Per sample: the analysed knee's peak contact force (BW) and impulse (BW s). Rank-normalised
@@ -308,10 +325,12 @@ def run_diagnostics(run, trial, condition: str, threshold: Threshold, draws=None
     band width (mean over frames of max - min) is given against the number of samples used, to
     show whether the band has converged. ``reserves``: the frames where the analysed leg's reserves
     exceed ``threshold`` (``run_threshold``, the one the run's feasibility verdict uses).
+    ``columns``: the run's ``diagnostic_columns`` as its chunks handed them back, over every
+    sample in chunk order (the same values the files hold); else the files are read.
     """
     from .store import RunLayout, write_json_atomic
 
-    table = diagnostic_table(run, trial, condition)
+    table = diagnostic_table(run, trial, condition) if columns is None else columns
     stats, curves = knee_statistics(trial, table)
     out = _summary(trial, condition, stats, curves, table, threshold, draws)
     write_json_atomic(RunLayout(run).diagnostics(trial.name, condition), out)

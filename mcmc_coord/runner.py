@@ -23,8 +23,8 @@ from .conditions import SolverConditions
 from .datasets import ensure_inside
 from .errors import PreparedTrialError, RunError
 from .solve import require_optimal, simulate
-from .store import (ChunkKey, RunLayout, claim_run_folder, plan_key, read_chunk_file, record_file, result_table,
-                    verify_chunk, weights_table, write_atomic, write_json_atomic, write_manifest)
+from .store import (ChunkKey, RunLayout, arrow_table, claim_run_folder, plan_key, read_chunk_file, record_file,
+                    result_columns, verify_chunk, weights_table, write_atomic, write_json_atomic, write_manifest)
 from .trial import PreparedTrial
 
 
@@ -38,6 +38,9 @@ class ChunkSpec:
     samples: np.ndarray  # sample numbers
     weights: np.ndarray  # (n, M) per-muscle weights
     conditions: SolverConditions = SolverConditions()
+    #: result columns handed back with the record (``record["columns"]``, numpy), so that the
+    #: run's diagnostics need not read the files back
+    keep: tuple[str, ...] = ()
 
     def key(self, trial_name: str) -> ChunkKey:
         return ChunkKey(trial_name, self.condition, self.index)
@@ -56,12 +59,15 @@ def write_chunk(spec: ChunkSpec, trial: PreparedTrial):
     t0 = time.perf_counter()
     sim = require_optimal(simulate(trial, spec.conditions.problem(spec.weights)), f"chunk {spec.index}")
     key = spec.key(trial.name)
-    table = result_table(trial, spec.condition, spec.samples, sim.solution, sim.loads, spec.conditions.report)
+    columns = result_columns(trial, spec.samples, sim.solution, sim.loads, spec.conditions.report)
+    table = arrow_table(columns)
     res = write_atomic(table, key.results_path(Path(spec.run)))
     wts = write_atomic(weights_table(trial, spec.samples, spec.weights), key.weights_path(Path(spec.run)))
     record = {"index": spec.index, "trial": trial.name, "condition": spec.condition,
               "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size),
               "results": res, "weights": wts, "seconds": round(time.perf_counter() - t0, 3), **sim.residuals()}
+    if spec.keep:  # copies: a column may be a row of a bigger transposed block
+        record["columns"] = {name: np.array(columns[name]) for name in spec.keep}
     return record, table
 
 
@@ -213,14 +219,15 @@ def grows(old: dict, new: dict, weights: np.ndarray) -> bool:
 
 
 def chunk_specs(run: Path, weights: np.ndarray, condition: str, chunk_size: int, conditions: SolverConditions,
-                first_index: int = 0, first_sample: int = 0) -> list[ChunkSpec]:
+                first_index: int = 0, first_sample: int = 0, keep: tuple[str, ...] = ()) -> list[ChunkSpec]:
     """``weights`` cut into chunks of ``chunk_size``, numbered from ``first_index``, their samples
-    from ``first_sample`` (a tempered run's step is a slice of the run)."""
+    from ``first_sample`` (a tempered run's step is a slice of the run); ``keep``: result columns
+    each chunk hands back (``ChunkSpec.keep``)."""
     run = os.path.abspath(run)  # workers write the chunks: a relative path would land in their cwd
     specs = []
     for k, start in enumerate(range(0, weights.shape[0], chunk_size)):
         rows = np.arange(start, min(start + chunk_size, weights.shape[0]))
-        specs.append(ChunkSpec(run, condition, first_index + k, first_sample + rows, weights[rows], conditions))
+        specs.append(ChunkSpec(run, condition, first_index + k, first_sample + rows, weights[rows], conditions, keep))
     return specs
 
 
@@ -380,10 +387,11 @@ def open_run_plan(run: Path, trial_name: str, condition: str, this_plan: dict, c
 def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray, run: Path, *, condition: str,
             sampler_info: dict, map_fn: Callable[[Callable, Iterable], Iterable] | None = None,
             conditions: SolverConditions | None = None, progress=None, extra_manifest: dict | None = None,
-            emg_info: dict | None = None) -> dict:
+            emg_info: dict | None = None, keep: tuple[str, ...] = (), kept: dict | None = None) -> dict:
     """Run (or resume) every chunk; returns the final manifest. ``conditions``: the solver
     conditions (``workflows.inputs.solver_conditions``); default the settings' report mode and
-    reserve weight with nothing else.
+    reserve weight with nothing else. ``keep``: result columns of each chunk computed here that go
+    into ``kept`` (chunk index -> {column: values}) instead of being read back from its file.
 
     ``map_fn(task, specs)`` yields ``task(spec, trial)`` records as chunks finish, in any order
     (default: in this process); a distributed executor finds the trial already on its workers.
@@ -398,7 +406,7 @@ def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray
         this_plan["emg"] = emg_info
     manifest = open_run_plan(run, trial.name, condition, this_plan, run_settings.config,
                              grown=lambda old: grows(old, this_plan, weights))
-    specs = chunk_specs(run, weights, condition, run_settings.chunk_size, conditions)
+    specs = chunk_specs(run, weights, condition, run_settings.chunk_size, conditions, keep=keep)
     todo = pending_chunks(run, manifest, specs, trial.name)
     refuse_other_weights(run, manifest, todo, trial.name, condition, this_plan)  # before anything is written
     manifest.update(extra_manifest or {})
@@ -411,6 +419,9 @@ def execute(run_settings: RunSettings, trial: PreparedTrial, weights: np.ndarray
     if progress:
         progress(finished, len(specs), weights.shape[0] * finished // max(len(specs), 1))
     for record in map_fn(compute_chunk, todo):
+        columns = record.pop("columns", None)
+        if columns is not None and kept is not None:
+            kept[record["index"]] = columns
         record = relative_record(run, record)
         manifest["chunks"][ChunkKey(record["trial"], record["condition"], record["index"]).manifest_key] = record
         write_manifest(run, manifest)

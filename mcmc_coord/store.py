@@ -160,24 +160,45 @@ class ChunkKey:
         return RunLayout(run).weights(self.trial, self.index)
 
 
-def _column_slices(rows: np.ndarray) -> list[pa.Array]:
-    """(K, N) values as K Arrow arrays of N, each owning its own buffer. Not zero-copy slices of
-    one array: a pickled slice carries its parent's whole buffer, and a tempered run's tasks send
-    their tables back pickled (220 columns made a 29 MB block 450 MB, and the run three times
-    slower)."""
-    return [pa.array(r) for r in np.ascontiguousarray(rows)]
+def _arrow(values: np.ndarray) -> pa.Array:
+    """A numeric vector as the Arrow array ``pa.array`` makes of it (no nulls, the same values,
+    its buffer shared), without ``pa.array``'s checks for pandas objects, which import pandas
+    (0.4 s of CPU in a run that never needs it)."""
+    values = np.ascontiguousarray(values)
+    if values.dtype.kind not in "iuf" or values.ndim != 1 or not values.dtype.isnative:
+        return pa.array(values)  # booleans are bits in Arrow, not bytes; other kinds as pyarrow makes them
+    return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), values.size, [None, pa.py_buffer(values)])
+
+
+def arrow_table(columns: dict[str, np.ndarray]) -> pa.Table:
+    """``pa.table`` of numeric vectors (name -> values), without importing pandas (``_arrow``)."""
+    return pa.Table.from_arrays([_arrow(v) for v in columns.values()], names=list(columns))
+
+
+def _column_slices(rows: np.ndarray) -> list[np.ndarray]:
+    """(K, N) values as K vectors of N, each made into an Arrow array of its own buffer. Not
+    zero-copy slices of one Arrow array: a pickled slice carries its parent's whole buffer, and a
+    tempered run's tasks send their tables back pickled (220 columns made a 29 MB block 450 MB,
+    and the run three times slower)."""
+    return list(np.ascontiguousarray(rows))
 
 
 def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol: SOSolution,
                  loads: JointLoads, report: str = "consistent") -> pa.Table:
     """Long table, sample-major: rows (s, f) for every sample s and frame f."""
+    return arrow_table(result_columns(trial, samples, sol, loads, report))
+
+
+def result_columns(trial: PreparedTrial, samples: np.ndarray, sol: SOSolution, loads: JointLoads,
+                   report: str = "consistent") -> dict[str, np.ndarray]:
+    """``result_table``'s columns as numpy vectors (name -> values, in the table's order and types)."""
     S, F = sol.activations.shape[:2]
     acts, forces = sol.reported(report)
     flat = lambda x: np.ascontiguousarray(x.reshape(S * F, *x.shape[2:]), dtype=np.float32)  # noqa: E731
-    cols: dict[str, pa.Array] = {
-        "sample": pa.array(np.repeat(samples.astype(np.int32), F)),
-        "frame": pa.array(np.tile(np.arange(F, dtype=np.int16), S)),
-        "time": pa.array(np.tile(trial.time, S)),
+    cols: dict[str, np.ndarray] = {
+        "sample": np.repeat(samples.astype(np.int32), F),
+        "frame": np.tile(np.arange(F, dtype=np.int16), S),
+        "time": np.tile(trial.time, S),
     }
     # speed (issue 24): each group of columns from one transposed copy (contiguous rows), not
     # from strided column views that pa.array gathers one by one; the same float32 values
@@ -196,18 +217,18 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
             cols[f"jcf_{name}_{axis}"] = jf[3 * j + k]
         cols[f"jcf_{name}_res"] = jr[j]
     for name, (medial, lateral) in loads.compartments().items():  # the knees' two contact points
-        cols[f"jcf_{name}_medial"] = pa.array(flat(medial))
-        cols[f"jcf_{name}_lateral"] = pa.array(flat(lateral))
+        cols[f"jcf_{name}_medial"] = flat(medial)
+        cols[f"jcf_{name}_lateral"] = flat(lateral)
     # per solution, on each of its rows: the analysed leg's largest reserve over the window
     # (``feasibility.leg_reserve_max``), N.m and % of that coordinate's inverse-dynamics peak
     from .feasibility import leg_reserve_max
 
     nm, pct, _ = leg_reserve_max(sol.reserve_actuation, trial.id_moments, trial.coordinates, trial.leg)
-    cols["leg_reserve_max_nm"] = pa.array(np.repeat(nm.astype(np.float32), F))
-    cols["leg_reserve_max_pct"] = pa.array(np.repeat(pct.astype(np.float32), F))
-    cols["so_moment_residual"] = pa.array(flat(sol.moment_residual))
-    cols["so_iterations"] = pa.array(sol.iterations.reshape(-1).astype(np.int16))
-    return pa.table(cols)
+    cols["leg_reserve_max_nm"] = np.repeat(nm.astype(np.float32), F)
+    cols["leg_reserve_max_pct"] = np.repeat(pct.astype(np.float32), F)
+    cols["so_moment_residual"] = flat(sol.moment_residual)
+    cols["so_iterations"] = sol.iterations.reshape(-1).astype(np.int16)
+    return cols
 
 
 def stored_curves(trial: PreparedTrial, sol: SOSolution, loads: JointLoads, columns, report: str = "consistent") -> dict:
@@ -227,10 +248,10 @@ def stored_curves(trial: PreparedTrial, sol: SOSolution, loads: JointLoads, colu
 
 
 def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray) -> pa.Table:
-    cols = {"sample": pa.array(samples.astype(np.int32))}
+    cols = {"sample": samples.astype(np.int32)}
     for m, name in enumerate(trial.muscles):
-        cols[f"w_{name}"] = pa.array(weights[:, m].astype(np.float64))
-    return pa.table(cols)
+        cols[f"w_{name}"] = weights[:, m].astype(np.float64)
+    return arrow_table(cols)
 
 
 def write_atomic(table: pa.Table, path: Path) -> dict:

@@ -162,3 +162,71 @@ def test_a_local_cluster_starts_in_the_background_and_its_failure_shows_at_first
             ex.client
     with open_executor(ClusterSpec(workers=2), log=lines.append):
         pass  # a failed start never used: no error on closing
+
+
+def _run_keeping(trial, out, n=10):
+    from mcmc_coord.diagnostics import diagnostic_columns
+    from mcmc_coord.workflows.run import solved_columns
+
+    sampled = leg_muscles(trial.muscles, "l")
+    weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(n))
+    kept = {}
+    manifest = execute(run_settings(config_from_dict(RAW, "synthetic")), trial, weights, out, condition="unconstrained",
+                       sampler_info={"name": "iid"}, keep=diagnostic_columns(trial), kept=kept)
+    assert not any("columns" in r for r in manifest["chunks"].values())  # never into the manifest
+    return solved_columns(manifest, trial.name, "unconstrained", kept)
+
+
+def test_a_fresh_runs_diagnostics_come_from_its_chunks_as_the_files_give_them(tmp_path, monkeypatch):
+    """A run's diagnostics and reserve verdict take the columns its chunks handed back instead of
+    reading the files back: the same bytes as from the files. A resumed run (a chunk solved before)
+    reads its files. Planted bugs: ``solved_columns`` taking the chunks solved now when others were
+    done before (the resumed diagnostics then miss samples); a kept column not the one stored."""
+    import json
+
+    from mcmc_coord import diagnostics as diag_module
+    from mcmc_coord.diagnostics import run_diagnostics
+    from mcmc_coord.feasibility import resolve_threshold
+
+    trial = synthetic_trial()
+    columns = _run_keeping(trial, tmp_path)
+    threshold = resolve_threshold("auto", None)
+    read = run_diagnostics(tmp_path, trial, "unconstrained", threshold)
+    diag_module._LAST_READ.clear()
+    monkeypatch.setattr(diag_module, "_read_once", lambda *a, **k: pytest.fail("read the files back"))
+    kept = run_diagnostics(tmp_path, trial, "unconstrained", threshold, columns=columns)
+    assert json.dumps(kept, sort_keys=True) == json.dumps(read, sort_keys=True)
+    nm, pct = leg_reserve_per_solution(tmp_path, trial, "unconstrained", columns)
+    monkeypatch.undo()
+    nm_read, pct_read = leg_reserve_per_solution(tmp_path, trial, "unconstrained")
+    assert nm.tobytes() == nm_read.tobytes() and pct.tobytes() == pct_read.tobytes() and nm.size == 10
+    full = read_results(tmp_path)
+    for name, values in columns.items():
+        assert values.dtype == full[name].to_numpy().dtype and values.tobytes() == full[name].to_numpy().tobytes()
+    rec = chunk_records(tmp_path)[1]  # resumed: one chunk lost, the others done before
+    (tmp_path / rec["results"]["path"]).unlink()
+    assert _run_keeping(trial, tmp_path) is None
+
+
+def test_a_run_builds_and_writes_its_tables_without_importing_pandas(tmp_path):
+    """pyarrow's ``pa.array``/``pa.table`` import pandas to check for its objects (0.4 s of CPU);
+    the chunks' tables are made without them, with the values, types and schema ``pa.table`` of
+    ``pa.array``'s gives. Planted bug: ``store._arrow`` back to ``pa.array`` (pandas imported)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.path.insert(0, 'tests'); import pyarrow as pa, numpy as np\n"
+            "from synthetic import synthetic_trial\n"
+            "from mcmc_coord.store import arrow_table\n"
+            "from test_run_overhead import _run_keeping\n"
+            f"columns = _run_keeping(synthetic_trial(), {str(tmp_path)!r})\n"
+            "assert columns is not None and 'pandas' not in sys.modules, 'pandas imported'\n"
+            "x = {'i': np.arange(3, dtype=np.int16), 'f': np.ones(3, np.float32), 'd': np.arange(3.0)[::-1].copy(),\n"
+            "     'b': np.array([True, False, True])}\n"
+            "t = arrow_table(x)\n"
+            "assert t.equals(pa.table({k: pa.array(v) for k, v in x.items()})) and t.schema == pa.table(x).schema\n")
+    from conftest import ROOT
+
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300,
+                          env={**__import__("os").environ, "PYTHONPATH": f"{ROOT}:{ROOT / 'tests'}"})
+    assert proc.returncode == 0, proc.stderr[-3000:]

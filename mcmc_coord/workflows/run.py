@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..conditions import SolverConditions
 from ..config import RunConfig, RunSpec
-from ..diagnostics import leg_reserve_per_solution, run_diagnostics, run_threshold
+from ..diagnostics import diagnostic_columns, leg_reserve_per_solution, run_diagnostics, run_threshold
 from ..effects import apply_effects
 from ..lock import RunLock
 from ..runner import RunSettings, TrialRef, execute, write_draws
@@ -139,29 +139,47 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     with RunLock(out):
         log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
         extra = {"versions": trial.versions, "input_sha256": trial.input_sha256}
+        kept: dict = {}  # the diagnostics' columns of every chunk solved now, so a fresh run is not read back
         manifest = execute(run_settings(cfg), trial, weights, out, condition=cfg.run.condition,
                            sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
-                           extra_manifest=extra, conditions=conditions, emg_info=emg_info)
+                           extra_manifest=extra, conditions=conditions, emg_info=emg_info,
+                           keep=diagnostic_columns(trial), kept=kept)
+        columns = solved_columns(manifest, trial.name, cfg.run.condition, kept)
         if draws is not None:
             write_draws(out, trial.name, draws, manifest)
             write_manifest(out, manifest)
         diag = run_diagnostics(out, trial, cfg.run.condition,
-                               run_threshold(out, trial, cfg.run.condition, cfg.run.reserve_threshold)[0], draws)
-    diag["feasibility"] = run_feasibility(cfg, out, trial, log)
+                               run_threshold(out, trial, cfg.run.condition, cfg.run.reserve_threshold)[0], draws,
+                               columns=columns)
+    diag["feasibility"] = run_feasibility(cfg, out, trial, log, columns=columns)
     chunks = sum(1 for r in manifest["chunks"].values()
                  if r["trial"] == trial.name and r["condition"] == cfg.run.condition)
     return RunSummary(Path(out), trial.name, cfg.run.condition, int(weights.shape[0]), chunks,
                       time.perf_counter() - t0, diag)
 
 
-def run_feasibility(cfg: RunConfig, out: Path, trial, log=print) -> dict:
+def solved_columns(manifest: dict, trial_name: str, condition: str, kept: dict) -> dict | None:
+    """The columns the chunks handed back (``runner.execute``'s ``kept``), joined in chunk order
+    as the files are read, when every chunk of the (trial, condition) was solved by this call;
+    None when some were done before (a resumed run reads its files)."""
+    indices = sorted(int(r["index"]) for r in manifest["chunks"].values()
+                     if (r["trial"], r["condition"]) == (trial_name, condition))
+    if not indices or sorted(kept) != indices:
+        return None
+    import numpy as np
+
+    return {name: np.concatenate([kept[i][name] for i in indices]) for name in kept[indices[0]]}
+
+
+def run_feasibility(cfg: RunConfig, out: Path, trial, log=print, columns: dict | None = None) -> dict:
     """The run's reserve verdict (``feasibility.verdict``) against ``[run] reserve_threshold``,
-    written to ``RUN/diagnostics/<trial>-<condition>-feasibility.json``; said loudly when flagged."""
+    written to ``RUN/diagnostics/<trial>-<condition>-feasibility.json``; said loudly when flagged.
+    ``columns``: the run's ``diagnostics.diagnostic_columns`` as its chunks handed them back."""
     from ..feasibility import verdict
     from ..store import RunLayout, write_json_atomic
 
     threshold, unconstrained = run_threshold(out, trial, cfg.run.condition, cfg.run.reserve_threshold)
-    nm, pct = leg_reserve_per_solution(out, trial, cfg.run.condition)
+    nm, pct = leg_reserve_per_solution(out, trial, cfg.run.condition, columns)
     layout = RunLayout(out)
     result = verdict(nm, pct, threshold)
     result["unconstrained_max_nm"] = unconstrained
