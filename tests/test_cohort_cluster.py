@@ -221,3 +221,28 @@ def test_run_with_several_configurations_equals_separate_runs(separate, cache_di
     assert main(args) == 0
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "many").rglob("chunk-*.parquet")} == stamp
 
+
+
+def test_the_cohort_page_module_imports_in_the_background_and_a_failure_stays_quiet(monkeypatch):
+    """``run_cohort`` imports the page's module (matplotlib, the figures) while its runs solve. A
+    failed import leaves no traceback there (the page's own import reports it). Planted bugs: the
+    import not made; its error printed by the thread."""
+    import sys
+    import threading
+
+    from mcmc_coord.workflows.cohort import _import_in_background
+
+    def join():
+        for thread in threading.enumerate():
+            if thread.name == "mcmc-coord-import":
+                thread.join(30)
+
+    raised = []
+    monkeypatch.setattr(threading, "excepthook", raised.append)  # what would print a thread's traceback
+    sys.modules.pop("tabnanny", None)
+    _import_in_background("tabnanny")  # a stdlib module nothing here imports
+    join()
+    assert "tabnanny" in sys.modules
+    _import_in_background("mcmc_coord.no_such_module")
+    join()
+    assert raised == []

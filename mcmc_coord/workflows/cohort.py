@@ -106,6 +106,23 @@ def unit_results(cohort, name: str, base: RunConfig, todo: set, executor, cache:
     return result
 
 
+def _import_in_background(module: str) -> None:
+    """Import ``module`` (the page's: matplotlib, the figures) in a daemon thread while the runs
+    solve, rather than on its own after them: at the end it is the only work and leaves a core
+    idle; during the runs it shares the cores with the solver. An error here is left to the
+    import the page makes itself."""
+    import importlib
+    import threading
+
+    def target():
+        try:
+            importlib.import_module(module)
+        except BaseException:  # noqa: BLE001 - raised again, with its traceback, where the page imports it
+            pass
+
+    threading.Thread(target=target, name="mcmc-coord-import", daemon=True).start()
+
+
 def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missing: bool = False,
                samples: int | None = None, cache: Path | None = None, log=print) -> Path:
     """Tables and figures of a cohort; runs the missing members (every condition) first when asked.
@@ -124,6 +141,8 @@ def run_cohort(cohort, config_dir: Path, out_dir: Path, executor=None, run_missi
     if missing:
         prepare_all([cfg for _, cfg, _ in missing], executor, cache, log=log)
     todo = {(name, cfg.run.condition) for name, cfg, _ in missing}
+    if missing:
+        _import_in_background("mcmc_coord.report.cohort")
     flat = [(name, base) for group_units in units.values() for name, base in group_units]
     results = dict(zip([n for n, _ in flat], side_by_side(
         [lambda n=n, b=b: unit_results(cohort, n, b, todo, executor, cache, log) for n, b in flat],
