@@ -192,7 +192,9 @@ def test_cohort_on_one_cluster_equals_separate_runs(separate, cache_dir, tmp_pat
     """``cohort --run-missing`` on a local cluster of 2 workers: both members run side by side
     (their prepared trials loaded once each) and each folder equals its separate inline run, byte
     for byte. Planted: the units' tasks closing over the last unit (every task runs one member),
-    a member's chunks solved on the other member's trial (wrong trial name and results)."""
+    a member's chunks solved on the other member's trial (wrong trial name and results). Its tables
+    (bands from the columns the chunks handed back) equal those of the same cohort read from the
+    separate runs' files; planted: a chunk's columns left out of the bands (``solved_columns``)."""
     configs, runs = separate
     cohort = _cohort_file(tmp_path / "c.toml", tmp_path / "runs")
     assert main(["cohort", str(cohort), "--run-missing", "--samples", str(SAMPLES), "--configs", str(configs),
@@ -203,6 +205,11 @@ def test_cohort_on_one_cluster_equals_separate_runs(separate, cache_dir, tmp_pat
         assert f"running {name}" in err
         _same_as_separate(tmp_path / "runs" / name, runs / name)
     assert (tmp_path / "out" / "cohort.html").is_file()
+    read = _cohort_file(tmp_path / "read.toml", runs)
+    assert main(["-q", "cohort", str(read), "--configs", str(configs), "--samples", str(SAMPLES),
+                 "--out", str(tmp_path / "read")]) == 0
+    for name in ("cohort.md", "cohort.json"):
+        assert (tmp_path / "out" / name).read_text() == (tmp_path / "read" / name).read_text(), name
 
 
 @pytest.mark.slow

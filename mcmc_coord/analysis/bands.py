@@ -182,8 +182,25 @@ def run_trials(run: Path) -> list[str]:
     return sorted({split_plan_key(key)[0] for key in (read_manifest(run) or {}).get("plans", {})})
 
 
-def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrained") -> Bands:
-    """Read the columns the band analysis needs from a run folder."""
+def band_columns(leg: str, joints_all, muscles, coordinates) -> list[str]:
+    """The result columns ``load_bands`` reads of a trial (its leg and names, as ``trial_info``
+    records them): the analysed leg's hip, knee and ankle contact forces, its knee muscles' forces
+    and its coordinates' reserves, after ``sample`` and ``frame``."""
+    from ..feasibility import leg_coordinates  # the leg's joints (not arm_*_r)
+
+    joints = [joint_for(joints_all, kind, leg) for kind in JOINT_KINDS]
+    knee_muscles = [f"{m}_{leg}" for m in KNEE_MUSCLES if f"{m}_{leg}" in muscles]
+    leg_coords = [coordinates[i] for i in leg_coordinates(coordinates, leg)]
+    return (["sample", "frame"] + [f"jcf_{j}_res" for j in joints] + [f"force_{m}" for m in knee_muscles]
+            + [f"reserve_{c}" for c in leg_coords])
+
+
+def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrained",
+               columns: dict | None = None) -> Bands:
+    """Read the columns the band analysis needs from a run folder. ``columns``: those result
+    columns (``band_columns``; name -> numpy values over every sample, in chunk order, as the
+    files give them) as the run's chunks handed them back, instead of reading the results."""
+    from ..feasibility import leg_coordinates
     from ..store import read_results, read_weights
 
     run = Path(run)
@@ -196,21 +213,20 @@ def load_bands(run: Path, trial: str | None = None, condition: str = "unconstrai
     leg, joints_all = info["leg"], info["joints"]
     joints = {kind: joint_for(joints_all, kind, leg) for kind in JOINT_KINDS}
     muscles = [f"{m}_{leg}" for m in KNEE_MUSCLES if f"{m}_{leg}" in info["muscles"]]
-    from ..feasibility import leg_coordinates  # the leg's joints (not arm_*_r)
-
     leg_coords = [info["coordinates"][i] for i in leg_coordinates(info["coordinates"], leg)]
-    columns = (["sample", "frame"] + [f"jcf_{j}_res" for j in joints.values()] + [f"force_{m}" for m in muscles]
-               + [f"reserve_{c}" for c in leg_coords])
-    table = read_results(run, columns=columns, trial=trial, condition=condition)
-    samples_col, frames = table["sample"].to_numpy(), table["frame"].to_numpy()
+    if columns is None:
+        table = read_results(run, columns=band_columns(leg, joints_all, info["muscles"], info["coordinates"]),
+                             trial=trial, condition=condition)
+        columns = {name: table[name].to_numpy() for name in table.column_names}
+    samples_col, frames = columns["sample"], columns["frame"]
     samples, row = np.unique(samples_col, return_inverse=True)
     F = len(info["time"])
-    if table.num_rows != samples.size * F:
-        raise RunError(f"{run}: {table.num_rows} rows for {samples.size} samples x {F} frames; is the run complete?")
+    if samples_col.size != samples.size * F:
+        raise RunError(f"{run}: {samples_col.size} rows for {samples.size} samples x {F} frames; is the run complete?")
 
     def grid(name):
         out = np.zeros((samples.size, F))
-        out[row, frames] = table[name].to_numpy()
+        out[row, frames] = columns[name]
         return out
 
     time = np.asarray(info["time"])

@@ -95,10 +95,12 @@ def unit_results(cohort, name: str, base: RunConfig, todo: set, executor, cache:
     per = {}
     for condition in cohort.conditions:
         cfg = base.with_run(condition=condition)
+        columns = None
         if (name, condition) in todo:
             log(f"cohort {cohort.name}: running {name} ({condition})")
-            run_config(cfg, folder, executor, cache=cache, log=log)
-        per[condition] = load_bands(folder, trial_label(cfg), condition)
+            # the bands from the columns the chunks hand back (same values), not read back from the files
+            columns = run_config(cfg, folder, executor, cache=cache, log=log, keep_bands=True).columns
+        per[condition] = load_bands(folder, trial_label(cfg), condition, columns=columns)
     result = {"bands": per["unconstrained"], "by_condition": {c: summarise(b) for c, b in per.items()}}
     if cohort.emg:
         result["comparison"] = compare_conditions(per["unconstrained"], per["emg_constrained"],

@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..conditions import SolverConditions
@@ -35,6 +35,9 @@ class RunSummary:
     chunks: int
     seconds: float
     diagnostics: dict
+    #: the result columns the chunks handed back (``run_config(keep_bands=True)``: the bands' too),
+    #: over every sample in chunk order; None for a resumed run, whose chunks are read
+    columns: dict | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         return {"out": str(self.out), "trial": self.trial, "condition": self.condition, "samples": self.samples,
@@ -85,8 +88,9 @@ def sampler_info(cfg: RunConfig, sampled, draws) -> dict:
 
 
 def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, log=print, progress=None,
-               verbose: bool = False) -> RunSummary:
-    """Run (or resume) one configured (trial, condition) into the run folder ``out``."""
+               verbose: bool = False, keep_bands: bool = False) -> RunSummary:
+    """Run (or resume) one configured (trial, condition) into the run folder ``out``.
+    ``keep_bands``: the summary carries the columns ``analysis.bands.load_bands`` reads too."""
     from .prepare import prepare
 
     t0 = time.perf_counter()
@@ -140,10 +144,15 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
         log(f"running {weights.shape[0]} samples in chunks of {cfg.run.chunk_size} -> {out}")
         extra = {"versions": trial.versions, "input_sha256": trial.input_sha256}
         kept: dict = {}  # the diagnostics' columns of every chunk solved now, so a fresh run is not read back
+        keep = diagnostic_columns(trial)
+        if keep_bands:
+            from ..analysis.bands import band_columns
+
+            keep = tuple(dict.fromkeys(keep + tuple(band_columns(trial.leg, trial.joints, trial.muscles,
+                                                                 trial.coordinates))))
         manifest = execute(run_settings(cfg), trial, weights, out, condition=cfg.run.condition,
                            sampler_info=sampler_info(cfg, sampled, draws), map_fn=map_fn, progress=progress,
-                           extra_manifest=extra, conditions=conditions, emg_info=emg_info,
-                           keep=diagnostic_columns(trial), kept=kept)
+                           extra_manifest=extra, conditions=conditions, emg_info=emg_info, keep=keep, kept=kept)
         columns = solved_columns(manifest, trial.name, cfg.run.condition, kept)
         if draws is not None:
             write_draws(out, trial.name, draws, manifest)
@@ -155,7 +164,7 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
     chunks = sum(1 for r in manifest["chunks"].values()
                  if r["trial"] == trial.name and r["condition"] == cfg.run.condition)
     return RunSummary(Path(out), trial.name, cfg.run.condition, int(weights.shape[0]), chunks,
-                      time.perf_counter() - t0, diag)
+                      time.perf_counter() - t0, diag, columns)
 
 
 def solved_columns(manifest: dict, trial_name: str, condition: str, kept: dict) -> dict | None:
