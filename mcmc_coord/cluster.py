@@ -587,6 +587,12 @@ def _one_blas_thread(on: bool) -> Iterator[None]:
     if not on:
         yield
         return
+    # threadpoolctl limits the BLAS libraries loaded when it is called. The compiled kernel's
+    # matmuls go to scipy's own OpenBLAS (numba calls it through scipy.linalg.cython_blas),
+    # loaded only when the kernel first loads, after this: unlimited, it kept one spinning
+    # thread per core in each worker thread and doubled a 10k run's wall (7.8 -> 14-19 s
+    # without OPENBLAS_NUM_THREADS=1 in the environment). Load it first.
+    import scipy.linalg  # noqa: F401
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):

@@ -63,6 +63,52 @@ def test_blas_runs_on_one_thread_while_a_thread_cluster_runs():
         assert _blas_threads() == 2
 
 
+_KERNEL_BLAS = """
+import json, sys
+sys.path.insert(0, {tests!r})
+from threadpoolctl import threadpool_info
+from mcmc_coord.cluster import ClusterSpec, open_executor
+from synthetic import synthetic_trial
+early = "scipy.linalg" in sys.modules
+
+
+def task(item, trial):
+    from mcmc_coord.solve.kernels import warm_up
+    warm_up()  # loads the compiled kernel, and with it scipy's OpenBLAS
+    return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+
+with open_executor(ClusterSpec(workers=2, local_workers="threads"), log=lambda msg: None) as ex:
+    inside = list(ex.bind(synthetic_trial())(task, range(2)))
+print(json.dumps({{"early": early, "inside": inside}}))
+"""
+
+
+def test_the_compiled_kernels_blas_is_held_to_one_thread_as_well(tmp_path):
+    """In a fresh process (as ``mcmc-coord run``), with no BLAS thread variable set: the compiled
+    kernel calls scipy's own OpenBLAS, which loads with the kernel, after the cluster's limit was
+    set; it must be held to one thread too (unlimited, its threads spun beside the workers and
+    doubled a 10k run's wall, and changed the run's bits). Planted bug: ``_one_blas_thread`` not
+    loading scipy.linalg before limiting (scipy's library then reports 2 threads)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("numba")
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one core: BLAS runs one thread anyway, the limit cannot show")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["MCMC_COORD_KERNEL"] = "numba"
+    tests = str(Path(__file__).parent)
+    out = subprocess.run([sys.executable, "-c", _KERNEL_BLAS.format(tests=tests)], env=env, cwd=tmp_path,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert not got["early"], "scipy.linalg is imported before the cluster opens: this test no longer tests the order"
+    assert got["inside"] == [[1, 1], [1, 1]], got
+
+
 def _weights(trial, n):
     sampled = leg_muscles(trial.muscles, "l")
     return expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=3).draw(n))
