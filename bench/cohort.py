@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 
+USER_ENV = dict(os.environ)  # the cohort command is timed in the environment users start it in
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one thread per worker process; set before numpy loads
 
@@ -48,8 +49,11 @@ def child_solver(name: str, samples: int | None, workers: int, chunk: int, cache
             "all_converged": r["all_converged"]}
 
 
-def timed_cohort(runs: Path, samples: int | None, workers: int, cache: Path | None) -> tuple[float, list[str]]:
-    """Wall time of the cohort command, its runs into ``runs`` (a copy of the cohort file pointing there)."""
+def timed_cohort(runs: Path, samples: int | None, workers: int, cache: Path | None,
+                 env: dict | None = None) -> tuple[float, list[str]]:
+    """Wall time of the cohort command, its runs into ``runs`` (a copy of the cohort file pointing
+    there), in ``env`` (default: the environment this script was started in, not its own BLAS
+    settings)."""
     text = COHORT.read_text().replace('runs = "runs"', f'runs = "{runs}"')
     assert f'runs = "{runs}"' in text, "the cohort file's runs line changed"
     cohort = runs.parent / COHORT.name
@@ -59,7 +63,7 @@ def timed_cohort(runs: Path, samples: int | None, workers: int, cache: Path | No
     cmd += ["--samples", str(samples)] if samples else []
     cmd += ["--cache", str(cache)] if cache else []
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=USER_ENV if env is None else env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")

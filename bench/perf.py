@@ -12,6 +12,8 @@ Everything in one run, so that the ratios compare like with like on a machine wh
   yardstick), and its achieved GFLOP/s on the flop estimate below, as a fraction of the dense rate.
 - ``iid``: ``mcmc-coord run`` of the default configuration, 10,000 samples, end to end (CLI
   start, local cluster start, solves, Parquet, diagnostics), against the solver alone.
+  The commands (iid, tempering, cohort) run in the environment this script was started in, as a
+  user starts them, not with the one-BLAS-thread variables its own solver pool is given.
 - ``tempering``: the same command with ``--sampler tempering`` and ``bench/mcmc.py``'s settings
   (4 chains x (1 edge + 4) rungs: 20 solves a step, 20 muscles per proposal, beta 7, surrogate
   proposal), 10,000 solves, against iid's wall.
@@ -38,6 +40,10 @@ from __future__ import annotations
 
 import os
 
+#: the environment the commands are timed in: the one this script was started in, as a user starts
+#: ``mcmc-coord`` (the line below is for this script's own solver pool; with it the CLI runs once
+#: hid a thread cluster whose compiled kernel's BLAS was not held to one thread: 2x the wall)
+USER_ENV = dict(os.environ)
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one thread per worker process; set before numpy loads
 
@@ -108,7 +114,7 @@ def timed_cli(out: Path, samples: int, workers: int, extra: list[str]) -> float:
     cmd = [sys.executable, "-m", "mcmc_coord.cli", "run", str(CONFIG), "--samples", str(samples),
            "--workers", str(workers), "--out", str(out), *extra]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=USER_ENV)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
@@ -130,7 +136,7 @@ def bench_cohort(tmp: Path, workers: int, chunk: int) -> dict:
     for name in members:  # OpenSim's one-off extraction is not what this measures
         prepare(load_config(ROOT / "configs" / f"{name}.toml"))
     before = child_solver(CHILD, None, workers, chunk, None)
-    wall, _ = timed_cohort(tmp / "runs", None, workers, None)
+    wall, _ = timed_cohort(tmp / "runs", None, workers, None, env=USER_ENV)
     after = child_solver(CHILD, None, workers, chunk, None)
     child_s = (before["wall_s"] + after["wall_s"]) / 2
     return {"members": len(members), "samples_per_member": before["samples"], "wall_s": wall,
