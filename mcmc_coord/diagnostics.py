@@ -361,16 +361,18 @@ def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, thre
     return out
 
 
-def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, threshold: Threshold) -> dict:
+def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, threshold: Threshold,
+                          columns: dict | None = None) -> dict:
     """A replica-exchange run's diagnostics, written where ``run_diagnostics`` writes: its content
     over all solves, with the knee's ESS and R-hat replaced by those of the cold chain after adaptation, and a
     ``tempering`` block: the target statistic's cold-chain R-hat, bulk and tail ESS, the frozen
     ladder (and which rung is the target's, after any edge rungs), swap rates per neighbouring pair,
     move acceptance per rung, and the extremes found
-    (over every solved proposal). Warnings when the cold chain has not converged."""
+    (over every solved proposal). Warnings when the cold chain has not converged. ``columns``: the
+    run's ``diagnostic_columns`` as its chunks handed them back, in chunk order (else read)."""
     from .store import RunLayout, write_json_atomic
 
-    table = diagnostic_table(run, trial, condition)  # the results are read once
+    table = diagnostic_table(run, trial, condition) if columns is None else columns  # read once, if at all
     knee, curves = knee_statistics(trial, table)
     base = _summary(trial, condition, knee, curves, table, threshold)
     stats = {"target": draws.value, **knee}

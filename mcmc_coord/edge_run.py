@@ -257,7 +257,11 @@ class ChunkBlocks:
     read_back: int = field(default=0)
     pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
     verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
-    writing: object = None  # the chunk files being written (a Future of [(manifest key, record)])
+    writing: object = None  # the chunk files being written (a Future of [(index, manifest key, record, columns)])
+    #: result columns of each chunk written here kept in ``kept`` (chunk index -> {column: values},
+    #: ``diagnostics.diagnostic_columns``), so that the run's diagnostics need not read it back
+    keep: tuple[str, ...] = ()
+    kept: dict = field(default_factory=dict)
 
     def chunk_steps(self, index: int) -> range:
         return range(index * self.block_steps, min((index + 1) * self.block_steps, self.total_steps + 1))
@@ -324,19 +328,32 @@ class ChunkBlocks:
         if self.writing is None:
             return
         writing, self.writing = self.writing, None
-        for key, record in writing.result():
+        for index, key, record, columns in writing.result():
             self.manifest["chunks"][key] = record
+            self.kept[index] = columns
             self.solved += 1
         write_manifest(self.run, self.manifest)
 
-    def _write(self, index: int, done: list) -> tuple[str, dict]:
-        """Chunk ``index`` from its solved pieces: results, weights; its manifest key and record.
-        In the writer thread: it reads nothing the sampler's thread changes."""
+    def solved_columns(self) -> dict | None:
+        """The ``keep`` columns of every chunk, joined in chunk order as the files are read, when
+        this run solved and wrote them all; None when some were read back (a resumed run reads
+        its files)."""
+        indices = sorted(int(r["index"]) for r in self.manifest["chunks"].values()
+                         if (r["trial"], r["condition"]) == (self.trial.name, self.condition))
+        if not self.keep or not indices or sorted(self.kept) != indices:
+            return None
+        return {name: np.concatenate([self.kept[i][name] for i in indices]) for name in self.keep}
+
+    def _write(self, index: int, done: list) -> tuple[int, str, dict, dict]:
+        """Chunk ``index`` from its solved pieces: results, weights; its index, manifest key and
+        record, and its ``keep`` columns (numpy, the values the file holds). In the writer thread:
+        it reads nothing the sampler's thread changes."""
         import pyarrow as pa
 
         spec = self._spec(index)
         key = spec.key(self.trial.name)
-        res = write_atomic(pa.concat_tables([d.table for d in done]), key.results_path(self.run))
+        table = pa.concat_tables([d.table for d in done])
+        res = write_atomic(table, key.results_path(self.run))
         wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
                            key.weights_path(self.run))
         residuals = {name: max(d.residuals[name] for d in done)
@@ -345,7 +362,8 @@ class ChunkBlocks:
                   "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
                   "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
                   "qp_fallbacks": sum(d.residuals["qp_fallbacks"] for d in done)}
-        return key.manifest_key, relative_record(self.run, record)
+        columns = {name: table.column(name).to_numpy() for name in self.keep}
+        return index, key.manifest_key, relative_record(self.run, record), columns
 
 
 def _writer():
@@ -419,7 +437,7 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     plan records it, whatever ``settings.chunk_size`` says). ``settings``: the run's; ``run``: the
     sampler's settings. ``one_task``: every block one task of every chain (``ONE_TASK``). The
     caller holds the run folder's lock."""
-    from .diagnostics import run_threshold, tempering_diagnostics
+    from .diagnostics import diagnostic_columns, run_threshold, tempering_diagnostics
 
     out = Path(out)
     batch = run.tempering_batch
@@ -438,7 +456,7 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
     evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
-                           conditions, steps, progress)
+                           conditions, steps, progress, keep=diagnostic_columns(trial))
     # after adaptation: tasks of whole chains that hold whole pieces
     blocks = Blocks(map_fn, block_steps, 1 if one_task else math.gcd(run.chains, run.pieces), coupled_steps)
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
@@ -456,7 +474,8 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     manifest["complete"] = {**manifest.get("complete", {}), plan_key(trial.name, run.condition): True}
     write_manifest(out, manifest)
     diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name,
-                                 run_threshold(out, trial, run.condition, run.reserve_threshold)[0])
+                                 run_threshold(out, trial, run.condition, run.reserve_threshold)[0],
+                                 columns=evaluate.solved_columns())
     for w in diag["warnings"]:
         log(f"warning: {w}")
     return draws, manifest, diag

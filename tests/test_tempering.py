@@ -22,7 +22,9 @@ Planted bugs each test catches (checked by planting them):
 - blocks: a group of chains drawing only its own rows' random numbers (``rng.random((n, m))``
   instead of the ensemble's, indexed), the groups' move counts not added up, a block's groups
   merged in the order the map yields them, and (executors) a block task mutating the shared state
-  instead of a copy (an in-process map then hands the second group the first group's result).
+  instead of a copy (an in-process map then hands the second group the first group's result);
+- a fresh run's diagnostics from its chunks: the chunks written now joined when others were read
+  back (a resumed run's diagnostics then miss the samples done before).
 """
 from __future__ import annotations
 
@@ -563,3 +565,37 @@ def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_resu
             np.testing.assert_array_equal(getattr(runs[key], name), getattr(one, name), err_msg=f"{key} {name}")
         assert read_results(tmp_path / "1True").sort_by("sample").equals(
             read_results(tmp_path / f"{key[0]}{key[1]}").sort_by("sample"))
+
+
+def test_a_fresh_tempered_runs_diagnostics_come_from_its_chunks_as_the_files_give_them(tmp_path, monkeypatch):
+    """A tempered run's diagnostics take the columns its chunks handed back to the chunk writer
+    instead of reading and verifying every file again: the same diagnostics as from the files. A
+    resumed run (chunks read back) reads its files, so its diagnostics cover every sample. Planted
+    bug: ``ChunkBlocks.solved_columns`` joining the chunks written now when others were read back
+    (the resumed run's diagnostics then miss the samples of the chunks done before)."""
+    import json
+
+    from mcmc_coord import diagnostics as diag_module
+    from mcmc_coord.diagnostics import run_threshold, tempering_diagnostics
+    from mcmc_coord.edge_run import run_tempering
+
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    run = lambda out, map_fn: run_tempering(*tempering_settings(cfg), trial, out, map_fn, log=lambda m: None,  # noqa: E731
+                                            block_steps=2)
+    monkeypatch.setattr(diag_module, "_read_once", lambda *a, **k: pytest.fail("read the files back"))
+    draws, _, kept = run(tmp_path / "fresh", CountingMap(trial))
+    monkeypatch.undo()
+    diag_module._LAST_READ.clear()
+    threshold = run_threshold(tmp_path / "fresh", trial, cfg.run.condition, cfg.run.reserve_threshold)[0]
+    read = tempering_diagnostics(tmp_path / "fresh", trial, cfg.run.condition, draws, "knee_impulse_high", threshold)
+    assert json.dumps(kept, sort_keys=True) == json.dumps(read, sort_keys=True)
+    assert kept["samples"] == 240
+
+    counted = CountingMap(trial)
+    run(tmp_path / "counted", counted)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "resumed", CountingMap(trial, fail_after=counted.solved // 2))
+    resumed, _, diag = run(tmp_path / "resumed", CountingMap(trial))
+    np.testing.assert_array_equal(resumed.value, draws.value)
+    assert json.dumps(diag, sort_keys=True) == json.dumps(kept, sort_keys=True)
