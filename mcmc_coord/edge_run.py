@@ -18,7 +18,7 @@ A chunk (one results and one weights Parquet file, one manifest record) is a blo
 contiguous like an iid run's chunk. Each task builds one result table of the pieces it solved
 once its steps are done (not one per piece and step: the statistic inside the block is taken from
 the solution's float32 values, what the table stores) and sends it back with the block; this process writes a chunk once all of its steps are solved, and the manifest once per
-block. (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
+block, both in its chunk-writer thread while the next block runs. (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
 written with an fsync and read back by the diagnostics: a fifth of the run's time.)
 
 Resume: the sampler is deterministic given the seed and the statistics. On a rerun a chunk that
@@ -257,11 +257,17 @@ class ChunkBlocks:
     read_back: int = field(default=0)
     pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
     verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
-    writing: object = None  # the chunk files being written (a Future of [(index, manifest key, record, columns)])
+    writing: object = None  # the chunk writer's block (a Future, ``_record``)
     #: result columns of each chunk written here kept in ``kept`` (chunk index -> {column: values},
     #: ``diagnostics.diagnostic_columns``), so that the run's diagnostics need not read it back
     keep: tuple[str, ...] = ()
     kept: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        # the chunks the folder held at the start, the ones a resumed run verifies (``_stored``
+        # asks once per chunk, before this run can have written it); the writer thread adds to
+        # the manifest while the sampler's thread runs
+        self.at_start = {"chunks": dict(self.manifest.get("chunks", {}))}
 
     def chunk_steps(self, index: int) -> range:
         return range(index * self.block_steps, min((index + 1) * self.block_steps, self.total_steps + 1))
@@ -276,7 +282,7 @@ class ChunkBlocks:
         if index not in self.verified:
             spec = self._spec(index)
             held = None
-            if not pending_chunks(self.run, self.manifest, [spec], self.trial.name):
+            if not pending_chunks(self.run, self.at_start, [spec], self.trial.name):
                 import pyarrow.parquet as pq
 
                 key = spec.key(self.trial.name)
@@ -309,30 +315,39 @@ class ChunkBlocks:
                            stored, threads)
 
     def finished(self, last: int, parts: list) -> None:
+        """The block's parts handed to the chunk writer (``_record``), which works while the next
+        block runs: the sampler's thread only waits for the block before's (at most one block
+        behind, its error raised here) and goes on (the workers would wait for it otherwise)."""
+        self.flush()
+        self.writing = _writer().submit(self._record, parts)
+        if self.progress:
+            self.progress(last + 1, self.total_steps + 1, (last + 1) * self.batch)
+
+    def _record(self, parts: list) -> None:
+        """In the writer thread: the parts' pieces; every chunk whose steps are all in written,
+        recorded and the manifest written (once per block: a block's chunks are one unit of work),
+        so a chunk is recorded once its files are complete. During the blocks only this thread
+        touches ``pending``, ``kept`` and the manifest (``_stored`` reads the one at the start)."""
         for part in parts:
             part.finish(self.trial)  # already done in the task, unless the map ran it here
             self.pending.update(part.pieces_solved())
         jobs = [(index, [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)])
                 for index in sorted({t // self.block_steps for t, _ in self.pending})
                 if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
-        self.flush()  # the block before's chunks, in the manifest first
-        if jobs:  # written while the next block runs (the workers would wait for this process otherwise)
-            self.writing = _writer().submit(lambda: [self._write(index, done) for index, done in jobs])
-        if self.progress:
-            self.progress(last + 1, self.total_steps + 1, (last + 1) * self.batch)
-
-    def flush(self) -> None:
-        """Wait for the chunks being written, record them and write the manifest (once per block:
-        a block's chunks are one unit of work). The chunk files are written in a thread of this
-        process, the manifest only here, so a chunk is recorded once its files are complete."""
-        if self.writing is None:
+        if not jobs:
             return
-        writing, self.writing = self.writing, None
-        for index, key, record, columns in writing.result():
+        for index, key, record, columns in [self._write(index, done) for index, done in jobs]:
             self.manifest["chunks"][key] = record
             self.kept[index] = columns
             self.solved += 1
         write_manifest(self.run, self.manifest)
+
+    def flush(self) -> None:
+        """Wait for the chunk writer's block (its chunks recorded, the manifest written)."""
+        if self.writing is None:
+            return
+        writing, self.writing = self.writing, None
+        writing.result()
 
     def solved_columns(self) -> dict | None:
         """The ``keep`` columns of every chunk, joined in chunk order as the files are read, when

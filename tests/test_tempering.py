@@ -24,7 +24,8 @@ Planted bugs each test catches (checked by planting them):
   merged in the order the map yields them, and (executors) a block task mutating the shared state
   instead of a copy (an in-process map then hands the second group the first group's result);
 - a fresh run's diagnostics from its chunks: the chunks written now joined when others were read
-  back (a resumed run's diagnostics then miss the samples done before).
+  back (a resumed run's diagnostics then miss the samples done before);
+- chunk writer: the manifest written by the sampler's thread once per block (as before).
 """
 from __future__ import annotations
 
@@ -599,3 +600,35 @@ def test_a_fresh_tempered_runs_diagnostics_come_from_its_chunks_as_the_files_giv
     resumed, _, diag = run(tmp_path / "resumed", CountingMap(trial))
     np.testing.assert_array_equal(resumed.value, draws.value)
     assert json.dumps(diag, sort_keys=True) == json.dumps(kept, sort_keys=True)
+
+
+def test_the_sampler_thread_leaves_the_chunks_and_manifest_to_the_chunk_writer(tmp_path, monkeypatch):
+    """Between blocks the sampler's thread only hands the parts to the chunk writer: the chunk
+    files and the manifest of every block are written in the writer thread, so the sampler's
+    thread writes the manifest as often (at the start and end) whatever the number of blocks, and
+    the run is the same. Planted bug: the manifest written by the sampler's thread in
+    ``ChunkBlocks.flush`` (as before), once per block."""
+    import threading
+
+    from mcmc_coord import edge_run
+    from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.store import read_results, verify_run
+
+    writes = []
+    real = edge_run.write_manifest
+    monkeypatch.setattr(edge_run, "write_manifest",
+                        lambda *a: (writes.append(threading.current_thread() is threading.main_thread()), real(*a)))
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    runs = {}
+    for steps in (2, 6):
+        writes.clear()
+        runs[steps] = run_tempering(*tempering_settings(cfg), trial, tmp_path / str(steps), CountingMap(trial),
+                                    log=lambda m: None, block_steps=steps)[0]
+        chunks = -(-240 // (steps * cfg.run.tempering_batch))
+        assert writes.count(False) == chunks  # one per block that completes chunks: here every block
+        runs[steps] = (runs[steps], writes.count(True))
+        assert verify_run(tmp_path / str(steps)).ok
+    assert runs[2][1] == runs[6][1]
+    np.testing.assert_array_equal(runs[2][0].value, runs[6][0].value)
+    assert read_results(tmp_path / "2").sort_by("sample").equals(read_results(tmp_path / "6").sort_by("sample"))
