@@ -160,6 +160,9 @@ class PieceSolver:
     conditions: SolverConditions
     stored: dict = field(default_factory=dict)
     threads: int = 1
+    #: the process that made the part (``ChunkBlocks``): a task there (a thread cluster's, an
+    #: inline map's) sends nothing, so ``finish`` is left to the chunk writer there
+    home: int = 0
     solved: dict = field(default_factory=dict)  # (step, piece) -> (first row, rows, weights, residuals, seconds)
     table: object = None  # the task's result table (pyarrow), after ``finish``
     _pending: dict = field(default_factory=dict)  # (step, piece) -> _Solved
@@ -190,11 +193,14 @@ class PieceSolver:
         self._pending[(step, piece)] = _Solved(samples, sim, w, time.perf_counter() - t0)
         return statistic_of_solution(self.statistic, trial, sim)
 
-    def finish(self, trial) -> None:
+    def finish(self, trial, *, writer: bool = False) -> None:
         """In the task, after its steps: the result table of every piece it solved (one table, in
         (step, piece) order), and the pieces' residuals; the solutions are dropped, so that the
-        part travels back with its table only."""
-        if not self._pending:
+        part travels back with its table only. In a task of the ``home`` process nothing travels:
+        done by the chunk writer (``writer``) instead, off the chain's critical path."""
+        import os
+
+        if not self._pending or (not writer and os.getpid() == self.home):
             return
         keys = sorted(self._pending)
         done = [self._pending.pop(key) for key in keys]
@@ -311,8 +317,10 @@ class ChunkBlocks:
                         stored[t] = (held[0][at], held[1][at])
         # a task of every chain is the block's only task: its pieces side by side on the cores
         threads = self.pieces if rows.size == self.batch else 1
+        import os
+
         return PieceSolver(self.condition, self.statistic, self.sampled, self.batch, self.pieces, self.conditions,
-                           stored, threads)
+                           stored, threads, os.getpid())
 
     def finished(self, last: int, parts: list) -> None:
         """The block's parts handed to the chunk writer (``_record``), which works while the next
@@ -329,7 +337,7 @@ class ChunkBlocks:
         so a chunk is recorded once its files are complete. During the blocks only this thread
         touches ``pending``, ``kept`` and the manifest (``_stored`` reads the one at the start)."""
         for part in parts:
-            part.finish(self.trial)  # already done in the task, unless the map ran it here
+            part.finish(self.trial, writer=True)  # done in the task, unless that ran in this process
             self.pending.update(part.pieces_solved())
         jobs = [(index, [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)])
                 for index in sorted({t // self.block_steps for t, _ in self.pending})

@@ -25,7 +25,8 @@ Planted bugs each test catches (checked by planting them):
   instead of a copy (an in-process map then hands the second group the first group's result);
 - a fresh run's diagnostics from its chunks: the chunks written now joined when others were read
   back (a resumed run's diagnostics then miss the samples done before);
-- chunk writer: the manifest written by the sampler's thread once per block (as before).
+- chunk writer: the manifest written by the sampler's thread once per block (as before);
+  ``PieceSolver.finish`` ignoring ``home`` (an in-process task building its table, as before).
 """
 from __future__ import annotations
 
@@ -632,3 +633,38 @@ def test_the_sampler_thread_leaves_the_chunks_and_manifest_to_the_chunk_writer(t
     assert runs[2][1] == runs[6][1]
     np.testing.assert_array_equal(runs[2][0].value, runs[6][0].value)
     assert read_results(tmp_path / "2").sort_by("sample").equals(read_results(tmp_path / "6").sort_by("sample"))
+
+
+def test_a_block_task_in_this_process_leaves_its_result_table_to_the_chunk_writer(tmp_path):
+    """A block task that runs in the process that made its part (a thread cluster's, an inline
+    map's) hands its solved pieces back untouched, nothing to send, and the chunk writer builds
+    the table off the chain's critical path; a task elsewhere builds it before travelling back
+    (a worker process sends the table, not the solutions). The same chunks either way. Planted
+    bug: ``PieceSolver.finish`` ignoring ``home`` (the table built in the task, as before)."""
+    import os
+    import pickle
+
+    from mcmc_coord.edge_run import PieceSolver, run_tempering
+    from mcmc_coord.store import read_results
+
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    seen = []
+
+    def elsewhere(task, items):  # as a worker process: the part made in another process
+        for item in items:
+            part = item[-1]
+            out = task(item[:-1] + (PieceSolver(**{**part.__dict__, "home": os.getpid() + 1}),), trial)
+            seen.append(("elsewhere", out[-1].table is not None and not out[-1]._pending))
+            yield pickle.loads(pickle.dumps(out))
+
+    def here(task, items):
+        for item in items:
+            out = task(item, trial)
+            seen.append(("here", out[-1].table is None and bool(out[-1]._pending)))
+            yield out
+
+    for name, map_fn in (("here", here), ("elsewhere", elsewhere)):
+        run_tempering(*tempering_settings(cfg), trial, tmp_path / name, map_fn, log=lambda m: None, block_steps=4)
+    assert seen and all(ok for _, ok in seen) and {kind for kind, _ in seen} == {"here", "elsewhere"}
+    assert read_results(tmp_path / "here").equals(read_results(tmp_path / "elsewhere"))
