@@ -17,8 +17,11 @@ A chunk (one results and one weights Parquet file, one manifest record) is a blo
 ``BLOCK_STEPS`` whole steps, every chain and rung: samples ``j * BLOCK_STEPS * batch`` onwards,
 contiguous like an iid run's chunk. Each task builds one result table of the pieces it solved
 once its steps are done (not one per piece and step: the statistic inside the block is taken from
-the solution's float32 values, what the table stores) and sends it back with the block; this process writes a chunk once all of its steps are solved, and the manifest once per
-block, both in its chunk-writer thread while the next block runs. (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
+the solution's float32 values, what the table stores) and sends it back with the block (a task
+in this process, a thread cluster's, leaves the table to the chunk writer); this process writes a
+chunk once all of its steps are solved, and the manifest once per block, both in its chunk-writer
+thread while the next block runs, and keeps the columns its diagnostics need from the tables
+(a fresh run is not read back). (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
 written with an fsync and read back by the diagnostics: a fifth of the run's time.)
 
 Resume: the sampler is deterministic given the seed and the statistics. On a rerun a chunk that
