@@ -17,8 +17,11 @@ A chunk (one results and one weights Parquet file, one manifest record) is a blo
 ``BLOCK_STEPS`` whole steps, every chain and rung: samples ``j * BLOCK_STEPS * batch`` onwards,
 contiguous like an iid run's chunk. Each task builds one result table of the pieces it solved
 once its steps are done (not one per piece and step: the statistic inside the block is taken from
-the solution's float32 values, what the table stores) and sends it back with the block; this process writes a chunk once all of its steps are solved, and the manifest once per
-block. (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
+the solution's float32 values, what the table stores) and sends it back with the block (a task
+in this process, a thread cluster's, leaves the table to the chunk writer); this process writes a
+chunk once all of its steps are solved, and the manifest once per block, both in its chunk-writer
+thread while the next block runs, and keeps the columns its diagnostics need from the tables
+(a fresh run is not read back). (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
 written with an fsync and read back by the diagnostics: a fifth of the run's time.)
 
 Resume: the sampler is deterministic given the seed and the statistics. On a rerun a chunk that
@@ -160,6 +163,9 @@ class PieceSolver:
     conditions: SolverConditions
     stored: dict = field(default_factory=dict)
     threads: int = 1
+    #: the process that made the part (``ChunkBlocks``): a task there (a thread cluster's, an
+    #: inline map's) sends nothing, so ``finish`` is left to the chunk writer there
+    home: int = 0
     solved: dict = field(default_factory=dict)  # (step, piece) -> (first row, rows, weights, residuals, seconds)
     table: object = None  # the task's result table (pyarrow), after ``finish``
     _pending: dict = field(default_factory=dict)  # (step, piece) -> _Solved
@@ -190,11 +196,14 @@ class PieceSolver:
         self._pending[(step, piece)] = _Solved(samples, sim, w, time.perf_counter() - t0)
         return statistic_of_solution(self.statistic, trial, sim)
 
-    def finish(self, trial) -> None:
+    def finish(self, trial, *, writer: bool = False) -> None:
         """In the task, after its steps: the result table of every piece it solved (one table, in
         (step, piece) order), and the pieces' residuals; the solutions are dropped, so that the
-        part travels back with its table only."""
-        if not self._pending:
+        part travels back with its table only. In a task of the ``home`` process nothing travels:
+        done by the chunk writer (``writer``) instead, off the chain's critical path."""
+        import os
+
+        if not self._pending or (not writer and os.getpid() == self.home):
             return
         keys = sorted(self._pending)
         done = [self._pending.pop(key) for key in keys]
@@ -257,7 +266,17 @@ class ChunkBlocks:
     read_back: int = field(default=0)
     pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
     verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
-    writing: object = None  # the chunk files being written (a Future of [(manifest key, record)])
+    writing: object = None  # the chunk writer's block (a Future, ``_record``)
+    #: result columns of each chunk written here kept in ``kept`` (chunk index -> {column: values},
+    #: ``diagnostics.diagnostic_columns``), so that the run's diagnostics need not read it back
+    keep: tuple[str, ...] = ()
+    kept: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        # the chunks the folder held at the start, the ones a resumed run verifies (``_stored``
+        # asks once per chunk, before this run can have written it); the writer thread adds to
+        # the manifest while the sampler's thread runs
+        self.at_start = {"chunks": dict(self.manifest.get("chunks", {}))}
 
     def chunk_steps(self, index: int) -> range:
         return range(index * self.block_steps, min((index + 1) * self.block_steps, self.total_steps + 1))
@@ -272,7 +291,7 @@ class ChunkBlocks:
         if index not in self.verified:
             spec = self._spec(index)
             held = None
-            if not pending_chunks(self.run, self.manifest, [spec], self.trial.name):
+            if not pending_chunks(self.run, self.at_start, [spec], self.trial.name):
                 import pyarrow.parquet as pq
 
                 key = spec.key(self.trial.name)
@@ -301,42 +320,66 @@ class ChunkBlocks:
                         stored[t] = (held[0][at], held[1][at])
         # a task of every chain is the block's only task: its pieces side by side on the cores
         threads = self.pieces if rows.size == self.batch else 1
+        import os
+
         return PieceSolver(self.condition, self.statistic, self.sampled, self.batch, self.pieces, self.conditions,
-                           stored, threads)
+                           stored, threads, os.getpid())
 
     def finished(self, last: int, parts: list) -> None:
+        """The block's parts handed to the chunk writer (``_record``), which works while the next
+        block runs: the sampler's thread only waits for the block before's (at most one block
+        behind, its error raised here) and goes on (the workers would wait for it otherwise)."""
+        self.flush()
+        self.writing = _writer().submit(self._record, parts)
+        if self.progress:
+            self.progress(last + 1, self.total_steps + 1, (last + 1) * self.batch)
+
+    def _record(self, parts: list) -> None:
+        """In the writer thread: the parts' pieces; every chunk whose steps are all in written,
+        recorded and the manifest written (once per block: a block's chunks are one unit of work),
+        so a chunk is recorded once its files are complete. During the blocks only this thread
+        touches ``pending``, ``kept`` and the manifest (``_stored`` reads the one at the start)."""
         for part in parts:
-            part.finish(self.trial)  # already done in the task, unless the map ran it here
+            part.finish(self.trial, writer=True)  # done in the task, unless that ran in this process
             self.pending.update(part.pieces_solved())
         jobs = [(index, [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)])
                 for index in sorted({t // self.block_steps for t, _ in self.pending})
                 if all((t, p) in self.pending for t in self.chunk_steps(index) for p in range(self.pieces))]
-        self.flush()  # the block before's chunks, in the manifest first
-        if jobs:  # written while the next block runs (the workers would wait for this process otherwise)
-            self.writing = _writer().submit(lambda: [self._write(index, done) for index, done in jobs])
-        if self.progress:
-            self.progress(last + 1, self.total_steps + 1, (last + 1) * self.batch)
-
-    def flush(self) -> None:
-        """Wait for the chunks being written, record them and write the manifest (once per block:
-        a block's chunks are one unit of work). The chunk files are written in a thread of this
-        process, the manifest only here, so a chunk is recorded once its files are complete."""
-        if self.writing is None:
+        if not jobs:
             return
-        writing, self.writing = self.writing, None
-        for key, record in writing.result():
+        for index, key, record, columns in [self._write(index, done) for index, done in jobs]:
             self.manifest["chunks"][key] = record
+            self.kept[index] = columns
             self.solved += 1
         write_manifest(self.run, self.manifest)
 
-    def _write(self, index: int, done: list) -> tuple[str, dict]:
-        """Chunk ``index`` from its solved pieces: results, weights; its manifest key and record.
-        In the writer thread: it reads nothing the sampler's thread changes."""
+    def flush(self) -> None:
+        """Wait for the chunk writer's block (its chunks recorded, the manifest written)."""
+        if self.writing is None:
+            return
+        writing, self.writing = self.writing, None
+        writing.result()
+
+    def solved_columns(self) -> dict | None:
+        """The ``keep`` columns of every chunk, joined in chunk order as the files are read, when
+        this run solved and wrote them all; None when some were read back (a resumed run reads
+        its files)."""
+        indices = sorted(int(r["index"]) for r in self.manifest["chunks"].values()
+                         if (r["trial"], r["condition"]) == (self.trial.name, self.condition))
+        if not self.keep or not indices or sorted(self.kept) != indices:
+            return None
+        return {name: np.concatenate([self.kept[i][name] for i in indices]) for name in self.keep}
+
+    def _write(self, index: int, done: list) -> tuple[int, str, dict, dict]:
+        """Chunk ``index`` from its solved pieces: results, weights; its index, manifest key and
+        record, and its ``keep`` columns (numpy, the values the file holds). In the writer thread:
+        it reads nothing the sampler's thread changes."""
         import pyarrow as pa
 
         spec = self._spec(index)
         key = spec.key(self.trial.name)
-        res = write_atomic(pa.concat_tables([d.table for d in done]), key.results_path(self.run))
+        table = pa.concat_tables([d.table for d in done])
+        res = write_atomic(table, key.results_path(self.run))
         wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
                            key.weights_path(self.run))
         residuals = {name: max(d.residuals[name] for d in done)
@@ -345,7 +388,8 @@ class ChunkBlocks:
                   "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
                   "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
                   "qp_fallbacks": sum(d.residuals["qp_fallbacks"] for d in done)}
-        return key.manifest_key, relative_record(self.run, record)
+        columns = {name: table.column(name).to_numpy() for name in self.keep}
+        return index, key.manifest_key, relative_record(self.run, record), columns
 
 
 def _writer():
@@ -419,7 +463,7 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     plan records it, whatever ``settings.chunk_size`` says). ``settings``: the run's; ``run``: the
     sampler's settings. ``one_task``: every block one task of every chain (``ONE_TASK``). The
     caller holds the run folder's lock."""
-    from .diagnostics import run_threshold, tempering_diagnostics
+    from .diagnostics import diagnostic_columns, run_threshold, tempering_diagnostics
 
     out = Path(out)
     batch = run.tempering_batch
@@ -438,7 +482,7 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     remove_stale_temporaries(out)
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
     evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
-                           conditions, steps, progress)
+                           conditions, steps, progress, keep=diagnostic_columns(trial))
     # after adaptation: tasks of whole chains that hold whole pieces
     blocks = Blocks(map_fn, block_steps, 1 if one_task else math.gcd(run.chains, run.pieces), coupled_steps)
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
@@ -456,7 +500,8 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     manifest["complete"] = {**manifest.get("complete", {}), plan_key(trial.name, run.condition): True}
     write_manifest(out, manifest)
     diag = tempering_diagnostics(out, trial, run.condition, draws, stat.spec.name,
-                                 run_threshold(out, trial, run.condition, run.reserve_threshold)[0])
+                                 run_threshold(out, trial, run.condition, run.reserve_threshold)[0],
+                                 columns=evaluate.solved_columns())
     for w in diag["warnings"]:
         log(f"warning: {w}")
     return draws, manifest, diag

@@ -22,7 +22,11 @@ Planted bugs each test catches (checked by planting them):
 - blocks: a group of chains drawing only its own rows' random numbers (``rng.random((n, m))``
   instead of the ensemble's, indexed), the groups' move counts not added up, a block's groups
   merged in the order the map yields them, and (executors) a block task mutating the shared state
-  instead of a copy (an in-process map then hands the second group the first group's result).
+  instead of a copy (an in-process map then hands the second group the first group's result);
+- a fresh run's diagnostics from its chunks: the chunks written now joined when others were read
+  back (a resumed run's diagnostics then miss the samples done before);
+- chunk writer: the manifest written by the sampler's thread once per block (as before);
+  ``PieceSolver.finish`` ignoring ``home`` (an in-process task building its table, as before).
 """
 from __future__ import annotations
 
@@ -563,3 +567,104 @@ def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_resu
             np.testing.assert_array_equal(getattr(runs[key], name), getattr(one, name), err_msg=f"{key} {name}")
         assert read_results(tmp_path / "1True").sort_by("sample").equals(
             read_results(tmp_path / f"{key[0]}{key[1]}").sort_by("sample"))
+
+
+def test_a_fresh_tempered_runs_diagnostics_come_from_its_chunks_as_the_files_give_them(tmp_path, monkeypatch):
+    """A tempered run's diagnostics take the columns its chunks handed back to the chunk writer
+    instead of reading and verifying every file again: the same diagnostics as from the files. A
+    resumed run (chunks read back) reads its files, so its diagnostics cover every sample. Planted
+    bug: ``ChunkBlocks.solved_columns`` joining the chunks written now when others were read back
+    (the resumed run's diagnostics then miss the samples of the chunks done before)."""
+    import json
+
+    from mcmc_coord import diagnostics as diag_module
+    from mcmc_coord.diagnostics import run_threshold, tempering_diagnostics
+    from mcmc_coord.edge_run import run_tempering
+
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    run = lambda out, map_fn: run_tempering(*tempering_settings(cfg), trial, out, map_fn, log=lambda m: None,  # noqa: E731
+                                            block_steps=2)
+    monkeypatch.setattr(diag_module, "_read_once", lambda *a, **k: pytest.fail("read the files back"))
+    draws, _, kept = run(tmp_path / "fresh", CountingMap(trial))
+    monkeypatch.undo()
+    diag_module._LAST_READ.clear()
+    threshold = run_threshold(tmp_path / "fresh", trial, cfg.run.condition, cfg.run.reserve_threshold)[0]
+    read = tempering_diagnostics(tmp_path / "fresh", trial, cfg.run.condition, draws, "knee_impulse_high", threshold)
+    assert json.dumps(kept, sort_keys=True) == json.dumps(read, sort_keys=True)
+    assert kept["samples"] == 240
+
+    counted = CountingMap(trial)
+    run(tmp_path / "counted", counted)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "resumed", CountingMap(trial, fail_after=counted.solved // 2))
+    resumed, _, diag = run(tmp_path / "resumed", CountingMap(trial))
+    np.testing.assert_array_equal(resumed.value, draws.value)
+    assert json.dumps(diag, sort_keys=True) == json.dumps(kept, sort_keys=True)
+
+
+def test_the_sampler_thread_leaves_the_chunks_and_manifest_to_the_chunk_writer(tmp_path, monkeypatch):
+    """Between blocks the sampler's thread only hands the parts to the chunk writer: the chunk
+    files and the manifest of every block are written in the writer thread, so the sampler's
+    thread writes the manifest as often (at the start and end) whatever the number of blocks, and
+    the run is the same. Planted bug: the manifest written by the sampler's thread in
+    ``ChunkBlocks.flush`` (as before), once per block."""
+    import threading
+
+    from mcmc_coord import edge_run
+    from mcmc_coord.edge_run import run_tempering
+    from mcmc_coord.store import read_results, verify_run
+
+    writes = []
+    real = edge_run.write_manifest
+    monkeypatch.setattr(edge_run, "write_manifest",
+                        lambda *a: (writes.append(threading.current_thread() is threading.main_thread()), real(*a)))
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    runs = {}
+    for steps in (2, 6):
+        writes.clear()
+        runs[steps] = run_tempering(*tempering_settings(cfg), trial, tmp_path / str(steps), CountingMap(trial),
+                                    log=lambda m: None, block_steps=steps)[0]
+        chunks = -(-240 // (steps * cfg.run.tempering_batch))
+        assert writes.count(False) == chunks  # one per block that completes chunks: here every block
+        runs[steps] = (runs[steps], writes.count(True))
+        assert verify_run(tmp_path / str(steps)).ok
+    assert runs[2][1] == runs[6][1]
+    np.testing.assert_array_equal(runs[2][0].value, runs[6][0].value)
+    assert read_results(tmp_path / "2").sort_by("sample").equals(read_results(tmp_path / "6").sort_by("sample"))
+
+
+def test_a_block_task_in_this_process_leaves_its_result_table_to_the_chunk_writer(tmp_path):
+    """A block task that runs in the process that made its part (a thread cluster's, an inline
+    map's) hands its solved pieces back untouched, nothing to send, and the chunk writer builds
+    the table off the chain's critical path; a task elsewhere builds it before travelling back
+    (a worker process sends the table, not the solutions). The same chunks either way. Planted
+    bug: ``PieceSolver.finish`` ignoring ``home`` (the table built in the task, as before)."""
+    import os
+    import pickle
+
+    from mcmc_coord.edge_run import PieceSolver, run_tempering
+    from mcmc_coord.store import read_results
+
+    cfg = config_from_dict(RAW, "synthetic")
+    trial = synthetic_trial()
+    seen = []
+
+    def elsewhere(task, items):  # as a worker process: the part made in another process
+        for item in items:
+            part = item[-1]
+            out = task(item[:-1] + (PieceSolver(**{**part.__dict__, "home": os.getpid() + 1}),), trial)
+            seen.append(("elsewhere", out[-1].table is not None and not out[-1]._pending))
+            yield pickle.loads(pickle.dumps(out))
+
+    def here(task, items):
+        for item in items:
+            out = task(item, trial)
+            seen.append(("here", out[-1].table is None and bool(out[-1]._pending)))
+            yield out
+
+    for name, map_fn in (("here", here), ("elsewhere", elsewhere)):
+        run_tempering(*tempering_settings(cfg), trial, tmp_path / name, map_fn, log=lambda m: None, block_steps=4)
+    assert seen and all(ok for _, ok in seen) and {kind for kind, _ in seen} == {"here", "elsewhere"}
+    assert read_results(tmp_path / "here").equals(read_results(tmp_path / "elsewhere"))
