@@ -45,7 +45,7 @@ from .conditions import SolverConditions
 from .config import RunSpec
 from .errors import RunError
 from .runner import (ChunkSpec, RunSettings, open_run_plan, pending_chunks, plan, relative_record, emg_record,
-                     remove_stale_temporaries, write_draws, write_trial_info)
+                     remove_stale_temporaries, solved_columns, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
 from .solve import require_optimal, simulate
 from .store import (RunLayout, plan_key, record_file, result_table, weights_table, write_atomic,
@@ -364,11 +364,9 @@ class ChunkBlocks:
         """The ``keep`` columns of every chunk, joined in chunk order as the files are read, when
         this run solved and wrote them all; None when some were read back (a resumed run reads
         its files)."""
-        indices = sorted(int(r["index"]) for r in self.manifest["chunks"].values()
-                         if (r["trial"], r["condition"]) == (self.trial.name, self.condition))
-        if not self.keep or not indices or sorted(self.kept) != indices:
+        if not self.keep:
             return None
-        return {name: np.concatenate([self.kept[i][name] for i in indices]) for name in self.keep}
+        return solved_columns(self.manifest, self.trial.name, self.condition, self.kept, self.keep)
 
     def _write(self, index: int, done: list) -> tuple[int, str, dict, dict]:
         """Chunk ``index`` from its solved pieces: results, weights; its index, manifest key and

@@ -71,6 +71,20 @@ def write_chunk(spec: ChunkSpec, trial: PreparedTrial):
     return record, table
 
 
+def solved_columns(manifest: dict, trial_name: str, condition: str, kept: dict,
+                   names: tuple[str, ...] | None = None) -> dict | None:
+    """The columns the chunks handed back (``kept``: chunk index -> its ``ChunkSpec.keep``
+    columns; ``names``: those to join, default all), joined in chunk order as the files are read,
+    when every chunk of the (trial, condition) was solved by this call; None when some were done
+    before (a resumed run reads its files)."""
+    indices = sorted(int(r["index"]) for r in manifest["chunks"].values()
+                     if (r["trial"], r["condition"]) == (trial_name, condition))
+    if not indices or sorted(kept) != indices:
+        return None
+    names = tuple(kept[indices[0]]) if names is None else names
+    return {name: np.concatenate([kept[i][name] for i in indices]) for name in names} if names else None
+
+
 def inline_map(trial: PreparedTrial) -> Callable:
     """An executor without a cluster: ``task(item, trial)`` for each item, in this process."""
     def map_fn(task, items):

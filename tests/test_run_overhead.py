@@ -166,7 +166,7 @@ def test_a_local_cluster_starts_in_the_background_and_its_failure_shows_at_first
 
 def _run_keeping(trial, out, n=10):
     from mcmc_coord.diagnostics import diagnostic_columns
-    from mcmc_coord.workflows.run import solved_columns
+    from mcmc_coord.runner import solved_columns
 
     sampled = leg_muscles(trial.muscles, "l")
     weights = expand_weights(trial.muscles, sampled, IIDSampler(len(sampled), seed=0).draw(n))

@@ -16,7 +16,7 @@ from ..config import RunConfig, RunSpec
 from ..diagnostics import diagnostic_columns, leg_reserve_per_solution, run_diagnostics, run_threshold
 from ..effects import apply_effects
 from ..lock import RunLock
-from ..runner import RunSettings, TrialRef, execute, write_draws
+from ..runner import RunSettings, TrialRef, execute, solved_columns, write_draws
 from ..samplers import MetropolisSampler, expand_weights
 from ..store import claim_run_folder, mark_run_folder, record_files, write_manifest
 from .inputs import check_inputs, solver_conditions
@@ -165,19 +165,6 @@ def run_config(cfg: RunConfig, out: Path, executor, cache: Path | None = None, l
                  if r["trial"] == trial.name and r["condition"] == cfg.run.condition)
     return RunSummary(Path(out), trial.name, cfg.run.condition, int(weights.shape[0]), chunks,
                       time.perf_counter() - t0, diag, columns)
-
-
-def solved_columns(manifest: dict, trial_name: str, condition: str, kept: dict) -> dict | None:
-    """The columns the chunks handed back (``runner.execute``'s ``kept``), joined in chunk order
-    as the files are read, when every chunk of the (trial, condition) was solved by this call;
-    None when some were done before (a resumed run reads its files)."""
-    indices = sorted(int(r["index"]) for r in manifest["chunks"].values()
-                     if (r["trial"], r["condition"]) == (trial_name, condition))
-    if not indices or sorted(kept) != indices:
-        return None
-    import numpy as np
-
-    return {name: np.concatenate([kept[i][name] for i in indices]) for name in kept[indices[0]]}
 
 
 def run_feasibility(cfg: RunConfig, out: Path, trial, log=print, columns: dict | None = None) -> dict:
