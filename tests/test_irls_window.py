@@ -123,6 +123,15 @@ def test_compiled_reweighting_and_check_are_numpys(S):
     assert compiled.exponent_fast_path(1, n) is True  # numpy 2.4's layout; the probe follows numpy's
 
 
+def _window_stops(monkeypatch) -> list[int]:
+    """The frames the compiled window stops at, appended as it runs (numba kernel)."""
+    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
+    stops: list[int] = []
+    run = window._CompiledWindow.run
+    monkeypatch.setattr(window._CompiledWindow, "run", lambda self, *a: stops.append(run(self, *a)) or stops[-1])
+    return stops
+
+
 def test_exponent_window_hands_over_to_the_per_frame_path(monkeypatch):
     """A frame where a Newton solve does not converge (a tolerance only some problems reach) is
     handed to the per-frame path, from the compiled window's activations and multipliers, and
@@ -135,10 +144,7 @@ def test_exponent_window_hands_over_to_the_per_frame_path(monkeypatch):
     S = 8
     w = 10.0 ** np.random.default_rng(2).integers(0, 3, (S, trial.n_muscles))
     problem = SOProblem(w, exponent=np.linspace(1.5, 3.5, S), tol=2e-14)
-    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
-    stops = []
-    run = window._CompiledWindow.run
-    monkeypatch.setattr(window._CompiledWindow, "run", lambda self, *a: stops.append(run(self, *a)) or stops[-1])
+    stops = _window_stops(monkeypatch)
     with pytest.raises(SolveError) as fast:
         solve(trial, problem)
     monkeypatch.undo()
@@ -159,10 +165,7 @@ def test_exponent_window_hands_over_at_the_sweep_limit(monkeypatch):
     problem = SOProblem(w, exponent=np.array([1.5, 3.0, 4.0, 3.5]))
     monkeypatch.setattr(window, "IRLS_MAX", 3)
     monkeypatch.setattr(frame, "IRLS_MAX", 3)
-    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
-    stops = []
-    run = window._CompiledWindow.run
-    monkeypatch.setattr(window._CompiledWindow, "run", lambda self, *a: stops.append(run(self, *a)) or stops[-1])
+    stops = _window_stops(monkeypatch)
     with pytest.raises(SolveError) as fast:
         solve(trial, problem)
     monkeypatch.setattr(window._CompiledWindow, "of", classmethod(lambda cls, *args: None))
