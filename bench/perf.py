@@ -1,7 +1,9 @@
 """Performance against the machine's own yardstick: `python bench/perf.py` -> bench/results/perf.json.
 
 Everything in one run, so that the ratios compare like with like on a machine whose load changes
-(the absolute times do not travel; the ratios do, roughly):
+(the absolute times do not travel; the ratios do, roughly). The solver, iid and tempering are
+timed in ``--repeats`` rounds (default 3) of all three, and their medians compared: one run of each
+moved by 10-15 % between otherwise quiet runs of this script.
 
 - ``dense_matmul``: numpy float64 matmul of two n x n matrices (n = 2048: BLAS at full speed),
   best of three, with one BLAS thread and with one per core (a separate process each, since the
@@ -49,6 +51,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -173,6 +176,8 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--chunk", type=int, default=500)
     p.add_argument("--out", default=str(RESULTS / "perf.json"))
+    p.add_argument("--repeats", type=int, default=3,
+                   help="rounds of (solver, iid, tempering); their medians are compared (default 3)")
     p.add_argument("--skip", nargs="*", default=[], choices=["diagnosis", "cohort"],
                    help="leave out the long sections (for a quick look; make bench runs all)")
     args = p.parse_args(argv)
@@ -182,14 +187,21 @@ def main(argv=None) -> int:
     t_all = time.perf_counter()
     dense = {"n": MATMUL_N, "threads": args.workers, "gflops": dense_gflops(args.workers),
              "gflops_1_thread": dense_gflops(1)}
-    solver = bench_solver(args.samples, args.workers, args.chunk)
     tempering_args = ["--sampler", "tempering", "--target", "knee_impulse_low"]
     for key, value in TEMPERING.items():
         tempering_args += ["--set", f"{key}={json.dumps(value)}"]
+    solvers, iid_walls, tempering_walls = [], [], []
     with tempfile.TemporaryDirectory(prefix="mcmc_coord_bench_perf_") as tmp:
-        iid_wall = timed_cli(Path(tmp) / "iid", args.samples, args.workers, [])
-        tempering_wall = timed_cli(Path(tmp) / "tempering", args.samples, args.workers, tempering_args)
+        # rounds of (solver, iid, tempering), so that a change of the machine's load meets all three;
+        # the ratios are of the medians
+        for k in range(args.repeats):
+            solvers.append(bench_solver(args.samples, args.workers, args.chunk))
+            iid_walls.append(timed_cli(Path(tmp) / f"iid{k}", args.samples, args.workers, []))
+            tempering_walls.append(timed_cli(Path(tmp) / f"tempering{k}", args.samples, args.workers, tempering_args))
         cohort = None if "cohort" in args.skip else bench_cohort(Path(tmp), args.workers, args.chunk)
+    solver = sorted(solvers, key=lambda r: r["wall_s"])[(len(solvers) - 1) // 2]  # median_low, as the walls
+    solver["wall_s_rounds"] = [r["wall_s"] for r in solvers]
+    iid_wall, tempering_wall = statistics.median_low(iid_walls), statistics.median_low(tempering_walls)
     diagnoses = None if "diagnosis" in args.skip else bench_diagnoses()
     dense["gflops_after"] = dense_gflops(args.workers)  # the load may have changed meanwhile
     result = {
@@ -197,9 +209,11 @@ def main(argv=None) -> int:
         "note": "one run on a shared machine: absolute times are noisy, the ratios are taken within this run",
         "dense_matmul": dense,
         "solver": {**solver, "fraction_of_dense": round(solver["gflops"] / dense["gflops"], 4)},
-        "iid": {"samples": args.samples, "wall_s": iid_wall, "ratio_to_solver": round(iid_wall / solver["wall_s"], 2)},
+        "iid": {"samples": args.samples, "wall_s": iid_wall, "wall_s_rounds": iid_walls,
+                "ratio_to_solver": round(iid_wall / solver["wall_s"], 2)},
         "tempering": {"solves": args.samples, "settings": TEMPERING, "target": "knee_impulse_low",
-                      "wall_s": tempering_wall, "ratio_to_iid": round(tempering_wall / iid_wall, 2)},
+                      "wall_s": tempering_wall, "wall_s_rounds": tempering_walls,
+                      "ratio_to_iid": round(tempering_wall / iid_wall, 2)},
         "diagnosis": diagnoses, "cohort": cohort,
         "targets": {"tempering_ratio_to_iid": 1.5, "iid_ratio_to_solver": 1.3, "solver_fraction_of_dense": 0.25,
                     "diagnosis_one_trial_s": 20, "invivo_five_trials_s": 150, "cohort_ratio_to_10_children_solver": 2.0},
