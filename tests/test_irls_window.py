@@ -11,35 +11,20 @@ from mcmc_coord.solve import SOProblem, frame, solve, window
 from mcmc_coord.solve.kkt import exponent_floor, stationarity_residual
 
 from synthetic import synthetic_trial
+from window_paths import SOLUTION_ARRAYS, per_frame, window_and_per_frame
 
 pytest.importorskip("numba")
 from mcmc_coord.solve import compiled  # noqa: E402
-
-SOLUTION_ARRAYS = ("activations", "reserves", "forces", "reserve_actuation", "moment_residual", "dual_residual",
-                   "iterations", "converged", "reported_activations", "reported_forces")
 
 #: exponents the diagnosis' grid reaches, and the ones numpy's power fast path gives exact forms
 #: for (p - 2 = -1, 0, 0.5, 1, 2: p = 1 is not a valid exponent)
 EXPONENTS = (1.2, 1.5, 2.0, 2.5, 3.0, 3.7, 4.0)
 
 
-def _per_frame(monkeypatch):
-    """Solve by the per-frame path only (the compiled window switched off)."""
-    monkeypatch.setattr(window._CompiledWindow, "of", classmethod(lambda cls, *args: None))
-
-
 def _both(monkeypatch, trial, problem):
-    """(compiled window, per-frame path) solutions of ``problem``; asserts the window ran."""
-    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
-    calls = []
-    run = window._CompiledWindow.run
-    monkeypatch.setattr(window._CompiledWindow, "run", lambda self, first, *a: calls.append(first) or run(self, first, *a))
-    fast = solve(trial, problem)
-    monkeypatch.undo()
+    """(compiled window, per-frame path) solutions of ``problem``; asserts the window ran once."""
+    fast, ref, calls = window_and_per_frame(monkeypatch, trial, problem)
     assert calls == [0]
-    _per_frame(monkeypatch)
-    ref = solve(trial, problem)
-    monkeypatch.undo()
     return fast, ref
 
 
@@ -148,7 +133,7 @@ def test_exponent_window_hands_over_to_the_per_frame_path(monkeypatch):
     with pytest.raises(SolveError) as fast:
         solve(trial, problem)
     monkeypatch.undo()
-    _per_frame(monkeypatch)
+    per_frame(monkeypatch)
     with pytest.raises(SolveError) as ref:
         solve(trial, problem)
     assert str(fast.value) == str(ref.value)

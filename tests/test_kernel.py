@@ -7,6 +7,8 @@ import pytest
 from mcmc_coord.errors import SolveError
 from mcmc_coord.solve import kernels, newton
 
+from window_paths import SOLUTION_ARRAYS, per_frame, window_and_per_frame
+
 pytest.importorskip("numba")
 from mcmc_coord.solve import compiled  # noqa: E402
 
@@ -226,17 +228,6 @@ def test_numba_is_imported_by_the_first_solve_not_by_the_package():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def _per_frame(monkeypatch):
-    """Solve by the per-frame path only (the compiled window switched off)."""
-    from mcmc_coord.solve import window
-
-    monkeypatch.setattr(window._CompiledWindow, "of", classmethod(lambda cls, *args: None))
-
-
-SOLUTION_ARRAYS = ("activations", "reserves", "forces", "reserve_actuation", "moment_residual", "dual_residual",
-                   "iterations", "converged", "reported_activations", "reported_forces")
-
-
 @pytest.mark.parametrize("tendon", ["compliant", "rigid"])
 def test_compiled_window_gives_the_per_frame_paths_bits(monkeypatch, tendon):
     """The whole window in one compiled call (``window._CompiledWindow``) against the per-frame
@@ -258,7 +249,7 @@ def test_compiled_window_gives_the_per_frame_paths_bits(monkeypatch, tendon):
                         linear=rng.normal(0, 0.3, (F, M)), strength=rng.uniform(0.8, 1.2, (S, M)), report="reference")
     monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
     fast = solve(trial, problem)
-    _per_frame(monkeypatch)
+    per_frame(monkeypatch)
     ref = solve(trial, problem)
     assert ref.is_optimal() and ref.iterations.max() >= 2 and not ref.info["qp_fallbacks"]
     for name in SOLUTION_ARRAYS:
@@ -271,21 +262,14 @@ def test_compiled_window_hands_over_to_the_per_frame_path_and_back(monkeypatch):
     next frame: at a tolerance only some (sample, frame) problems reach, the same bits as the
     per-frame path throughout. Planted bug: the compiled window restarts from its own multipliers,
     not the per-frame path's (``warm``)."""
-    from mcmc_coord.solve import SOProblem, solve, window
+    from mcmc_coord.solve import SOProblem
 
     from synthetic import synthetic_trial
 
     trial = synthetic_trial(frames=8, per_leg=6, seed=5)
     w = 10.0 ** np.random.default_rng(2).integers(0, 3, (10, trial.n_muscles))
     problem = SOProblem(w, tol=5e-15)
-    monkeypatch.delenv("MCMC_COORD_KERNEL", raising=False)
-    calls = []
-    run = window._CompiledWindow.run
-    monkeypatch.setattr(window._CompiledWindow, "run", lambda self, first, *a: calls.append(first) or run(self, first, *a))
-    fast = solve(trial, problem)
-    monkeypatch.undo()
-    _per_frame(monkeypatch)
-    ref = solve(trial, problem)
+    fast, ref, calls = window_and_per_frame(monkeypatch, trial, problem)
     assert 0 < ref.info["qp_fallbacks"] < ref.converged.size // 2 and len(calls) > 2
     assert fast.info["qp_fallbacks"] == ref.info["qp_fallbacks"]
     for name in SOLUTION_ARRAYS[:8]:
