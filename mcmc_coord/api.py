@@ -131,8 +131,10 @@ def run(config: RunConfig | str | Path, out: str | Path | None = None, *, execut
     ``runs/<config name>``); the same folder again resumes. Returns the folder as a ``Run``
     whose ``summary`` holds the timing and diagnostics.
 
-    executor: ``"inline"`` (this process, no dask; the default in a notebook), ``"local"`` (a dask
-    cluster of this machine's cores), a scheduler address, a ``ClusterSpec`` or an open executor.
+    executor: ``"inline"`` (this process, no dask; the default in a notebook), ``"local"`` (a worker
+    per core of this machine: threads of this process without dask with the compiled kernel, a
+    dask cluster of processes with numpy's; ``cluster.LOCAL_WORKERS``), a scheduler address, a
+    ``ClusterSpec`` or an open executor.
     overrides: dotted configuration keys, e.g. ``{"run.samples": 500, "run.condition": "emg_constrained"}``.
     log: a callable for progress lines (``print``); verbose: also log each OpenSim step of prepare.
     """

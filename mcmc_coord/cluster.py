@@ -2,11 +2,14 @@
 
 Where the workers come from (``ClusterSpec``, the ``--cluster`` / ``--scheduler`` options):
 
-- ``local`` (default): dask's ``LocalCluster`` in this process, one single-threaded worker per
-  core, scheduler and dashboard on loopback only. With the compiled (numba) kernel, which releases
-  the GIL, the workers are threads of this process (``--local-workers``; ``LOCAL_WORKERS``): no
-  worker processes to start, no numba cache to load in each, no trial scattered or results
-  pickled. With the numpy kernel, or ``--local-workers processes``, one worker process per core;
+- ``local`` (default): one single-threaded worker per core on this machine (``--local-workers``;
+  ``LOCAL_WORKERS``). With the compiled (numba) kernel, which releases the GIL, the workers are
+  threads of this process taking the tasks from one priority queue (``WorkerThreads``), without
+  dask: no scheduler to start or to share the GIL with, no worker processes, no numba cache to
+  load in each, no trial scattered or results pickled. ``--local-workers dask-threads`` gives the
+  same threads under dask's ``LocalCluster`` (its scheduler and dashboard, on loopback only). With
+  the numpy kernel, or ``--local-workers processes``, dask's ``LocalCluster`` of one worker process
+  per core;
 - ``slurm`` / ``pbs``: dask-jobqueue's ``SLURMCluster`` / ``PBSCluster``. The scheduler runs in
   this process (as dask-jobqueue's documentation does it); ``--jobs N`` batch jobs are submitted,
   each starting one single-threaded worker process per core. They join whenever the batch
@@ -24,7 +27,7 @@ whoever connects. A site's dask-jobqueue configuration (``jobqueue.yaml``: prolo
 cores, memory, account, queue, ...) is used for whatever the command line does not give.
 
 A bound executor is ``map_fn(task, items)``: it yields ``task(item, trial)`` for every item, in
-completion order. Workers may still be queued when a run starts, so binding waits for the first
+completion order (``WorkerThreads``' tasks likewise; the rest of this paragraph is dask's). Workers may still be queued when a run starts, so binding waits for the first
 one (``--wait-timeout``). The trial is scattered to the workers once (broadcast); a worker
 joining later copies it from a peer. When every worker holding it is gone the copy is lost, and
 the tasks fall back to a ``TrialRef``: each worker reads the prepared trial from the shared
@@ -40,15 +43,19 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import contextvars
+import itertools
 import json
+import math
 import os
+import queue
 import shutil
 import socket
 import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import CancelledError, Future
+from concurrent.futures import CancelledError, Future, as_completed
 from dataclasses import dataclass, fields
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -75,8 +82,13 @@ JOB_PROLOGUE = ["export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS
 CLUSTER_KINDS = ("local", "slurm", "pbs", "jobqueue-local")
 #: ``--local-workers``: "auto" is threads with the numba kernel (it runs without the GIL; on 2 cores a
 #: 10k iid run took 15 s of CPU against 22-23 s with worker processes, same bits), processes with the
-#: numpy one (numpy's many small calls hold the GIL)
-LOCAL_WORKERS = ("auto", "threads", "processes")
+#: numpy one (numpy's many small calls hold the GIL). "threads" are plain worker threads; "dask-threads"
+#: the same threads under dask's LocalCluster, for its dashboard: its start (0.7 s) and its
+#: scheduler's event loop, which takes the GIL between the solving threads at every task, cost a
+#: 10k iid run 0.5 s and a tempering run 1.7 s (7.83 -> 7.37 s, 12.74 -> 11.07 s, same values)
+LOCAL_WORKERS = ("auto", "threads", "processes", "dask-threads")
+#: the kinds whose workers are threads of this process
+THREAD_WORKERS = ("threads", "dask-threads")
 JOBQUEUE_KINDS = ("slurm", "pbs", "jobqueue-local")
 
 #: Seconds to wait for the first worker: batch jobs may sit in a queue; a local cluster's workers
@@ -95,6 +107,12 @@ MEMORY_PER_CORE_GB = 2
 DEFAULT_CORES = 8
 DEFAULT_WALLTIME = "01:00:00"
 LOOPBACK = "127.0.0.1"
+
+
+#: the priority of the tasks submitted in this context (``submission_priority``)
+_PRIORITY: contextvars.ContextVar[int] = contextvars.ContextVar("mcmc_coord_submission_priority", default=0)
+#: inside ``several_runs``
+_SEVERAL_RUNS: contextvars.ContextVar[bool] = contextvars.ContextVar("mcmc_coord_several_runs", default=False)
 
 
 def default_workers() -> int:
@@ -139,8 +157,8 @@ class ClusterSpec:
                            "TLS settings are in its dask configuration (distributed.comm.tls)")
         if self.local_workers not in LOCAL_WORKERS:
             raise RunError(f"unknown --local-workers {self.local_workers!r} (one of {', '.join(LOCAL_WORKERS)})")
-        if self.local_workers == "threads" and self.tls:
-            raise RunError("--local-workers threads talk to the scheduler inside this process: there is no "
+        if self.local_workers in THREAD_WORKERS and self.tls:
+            raise RunError(f"--local-workers {self.local_workers} are threads of this process: there is no "
                            "connection for --tls to protect; drop one of them")
         if self.interface and self.cluster not in ("slurm", "pbs"):
             raise RunError(f"--interface is for --cluster slurm/pbs; --cluster {self.cluster} listens on "
@@ -168,7 +186,7 @@ class ClusterSpec:
         """Whether a local cluster's workers are threads of this process (``LOCAL_WORKERS``)."""
         if self.external or self.cluster != "local" or self.local_workers == "processes" or self.use_tls:
             return False
-        if self.local_workers == "threads":
+        if self.local_workers in THREAD_WORKERS:
             return True
         from .errors import SolveError
         from .solve.kernels import default_kernel
@@ -177,6 +195,11 @@ class ClusterSpec:
             return default_kernel() == "numba"
         except SolveError:  # a bad MCMC_COORD_KERNEL: the run stops on it before any work (kernels.warm_up)
             return False
+
+    def plain_threads(self) -> bool:
+        """Whether the workers are threads of this process without dask (``WorkerThreads``): local
+        threads other than ``--local-workers dask-threads``."""
+        return self.local_workers != "dask-threads" and self.threaded()
 
     @property
     def use_tls(self) -> bool:
@@ -203,9 +226,11 @@ def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--workers", type=int, metavar="N",
                    help=f"--cluster local: workers (default: one per core, here {default_workers()})")
     g.add_argument("--local-workers", dest="local_workers", choices=LOCAL_WORKERS,
-                   help="--cluster local: the workers are threads of this process or worker processes; 'auto' is "
-                        "threads with the compiled (numba) kernel, which runs without Python's lock, processes with "
-                        "the numpy one (default: auto)")
+                   help="--cluster local: the workers are threads of this process ('threads': no dask scheduler, "
+                        "no dashboard; 'dask-threads': the same threads under a dask LocalCluster, with its "
+                        "dashboard, about 0.5-2 s slower per run) or dask worker processes ('processes'); 'auto' "
+                        "is 'threads' with the compiled (numba) kernel, which runs without Python's lock, "
+                        "'processes' with the numpy one (default: auto)")
     g.add_argument("--cluster", choices=CLUSTER_KINDS,
                    help="start the workers: 'local' (dask LocalCluster on this machine; default), 'slurm' or 'pbs' "
                         "(batch jobs through dask-jobqueue, scheduler in this process), 'jobqueue-local' "
@@ -303,6 +328,22 @@ class Executor:
             _close_cluster(self._cluster)
 
     @property
+    def has_workers(self) -> bool:
+        """Whether tasks run on workers (side by side), not inline one after another in this thread."""
+        return self.client is not None
+
+    @property
+    def threads_here(self) -> bool:
+        """Whether the workers are threads of this process (OpenSim's prepares then go to processes
+        of their own: ``map_on_workers``)."""
+        return self.spec.threaded() and self.cluster is not None
+
+    @property
+    def started_here(self) -> bool:
+        """Whether this process started the workers (not a joined scheduler's)."""
+        return self.cluster is not None
+
+    @property
     def n_workers(self) -> int:
         return 1 if self.client is None else len(self.client.nthreads())
 
@@ -320,7 +361,7 @@ class Executor:
             kind = (f"{self.spec.cluster} cluster ({self.spec.jobs} jobs x {self.spec.cores} workers requested), "
                     f"scheduler {self.address}")
         else:
-            kind = (f"local cluster ({'threads of this process' if self.spec.threaded() else 'worker processes'})"
+            kind = (f"local dask cluster ({'threads of this process' if self.spec.threaded() else 'worker processes'})"
                     if self.cluster is not None else f"cluster {self.address}")
         return f"{kind}, {self.n_workers} workers, dashboard {self.dashboard_link}"
 
@@ -429,7 +470,8 @@ class DaskMap:
     def _submit(self, task, items: list) -> list:
         from .runner import with_trial
 
-        return self.client.map(with_trial, items, task=task, trial=self.trial_future, ref=self.ref, pure=False)
+        return self.client.map(with_trial, items, task=task, trial=self.trial_future, ref=self.ref, pure=False,
+                               priority=_PRIORITY.get())
 
     def __call__(self, task, items) -> Iterator:
         from dask.distributed import as_completed
@@ -458,6 +500,127 @@ class DaskMap:
         finally:
             if pending:  # an error or an abandoned generator: leave no work behind on the cluster
                 self.client.cancel([f for f, _, _ in pending.values()])
+
+
+class WorkerThreads:
+    """``size`` single-threaded workers of this process taking tasks from one queue: the highest
+    submission priority first (``submission_priority``), then in the order submitted (dask's
+    workers with user priorities, without its scheduler). A task is a ``concurrent.futures.Future``:
+    its exception is raised by ``result()``; a task cancelled while queued never runs."""
+
+    #: the stop entries go ahead of every task still queued
+    STOP = -math.inf
+
+    def __init__(self, size: int, name: str = "mcmc-coord-worker"):
+        self.size = size
+        self._queue: queue.PriorityQueue = queue.PriorityQueue()
+        self._order = itertools.count()  # ties broken in submission order, never by comparing tasks
+        self._lock = threading.Lock()
+        self._closed = False
+        # daemons: a task still running when the interpreter exits (an interrupt) does not hold it
+        self._threads = [threading.Thread(target=self._work, name=f"{name}-{k}", daemon=True) for k in range(size)]
+        for thread in self._threads:
+            thread.start()
+
+    def submit(self, fn: Callable, *args, priority: int = 0) -> Future:
+        future: Future = Future()
+        with self._lock:
+            if self._closed:
+                raise RunError("the local worker threads are closed")
+            self._queue.put(((-priority, next(self._order)), future, fn, args))
+        return future
+
+    @property
+    def queued(self) -> int:
+        """Tasks waiting for a worker (cancelled ones until a worker drops them)."""
+        return self._queue.qsize()
+
+    def _work(self) -> None:
+        while True:
+            _, future, fn, args = self._queue.get()
+            if future is None:
+                return
+            if not future.set_running_or_notify_cancel():  # cancelled while queued
+                continue
+            try:
+                future.set_result(fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - handed to whoever waits, as dask does
+                future.set_exception(exc)
+            future = fn = args = None  # no task's arguments (a trial, weights) kept alive by an idle thread
+
+    def close(self) -> None:
+        """Cancel the queued tasks, let the running ones finish, and stop the threads."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            while True:
+                try:
+                    _, future, _, _ = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                future.cancel()
+            for _ in self._threads:
+                self._queue.put(((self.STOP, next(self._order)), None, None, None))
+        for thread in self._threads:
+            thread.join()
+
+
+class ThreadMap:
+    """``map_fn`` on ``WorkerThreads``: ``task(item, trial)``, the trial shared (no copy), results
+    in completion order; the tasks not started yet are cancelled when the caller stops or a task
+    raises (its exception reaches the caller)."""
+
+    def __init__(self, workers: WorkerThreads, trial):
+        self.workers, self.trial = workers, trial
+
+    def __call__(self, task, items) -> Iterator:
+        priority = _PRIORITY.get()  # the submitting thread's (a run of several side by side)
+        futures = [self.workers.submit(task, item, self.trial, priority=priority) for item in items]
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        finally:
+            for future in futures:
+                future.cancel()
+
+
+class LocalThreads(Executor):
+    """The local executor with the compiled kernel: ``WorkerThreads`` of this process, without
+    dask (no scheduler, no dashboard); ``open_executor`` holds BLAS to one thread meanwhile."""
+
+    has_workers = True
+    threads_here = True
+    started_here = True
+
+    def __init__(self, spec: ClusterSpec, log: Callable = _stderr):
+        super().__init__(spec=spec, log=log)
+        self.workers = WorkerThreads(spec.workers or default_workers())
+
+    @property
+    def n_workers(self) -> int:
+        return self.workers.size
+
+    @property
+    def address(self) -> str:
+        return ""
+
+    @property
+    def description(self) -> str:
+        return f"local worker threads (no dask scheduler), {self.n_workers} workers"
+
+    @property
+    def dashboard_link(self) -> str:
+        return ""
+
+    def wait_for_workers(self) -> None:
+        return
+
+    def close(self) -> None:
+        self.workers.close()
+
+    def bind(self, trial, ref=None) -> Callable:
+        return ThreadMap(self.workers, trial)
 
 
 def _import_jobqueue():
@@ -749,9 +912,11 @@ def _start(spec: ClusterSpec):
     from dask.distributed import Client
 
     if spec.cluster not in JOBQUEUE_KINDS:
-        cluster = _local_cluster(spec)
+        with _scheduler_configuration():
+            cluster = _local_cluster(spec)
         return Client(cluster), cluster
-    cluster = jobqueue_cluster(spec)
+    with _scheduler_configuration():
+        cluster = jobqueue_cluster(spec)
     try:
         submit = getattr(cluster.job_cls, "submit_command", None)
         if submit and shutil.which(submit.split()[0]) is None:  # else the jobs fail in the background, unseen
@@ -782,7 +947,9 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
         yield Executor(spec=spec, log=log)
         return
     with _one_blas_thread(spec.threaded()):
-        if starts_in_background(spec):
+        if spec.plain_threads():  # up at once: nothing to start in the background
+            executor = LocalThreads(spec, log)
+        elif starts_in_background(spec):
             executor = Executor(spec=spec, log=log, starting=_in_background(_connect, spec))
         else:  # joined schedulers and batch jobs fail fast, before anything is prepared
             executor = Executor(*_connect(spec), spec, log)
@@ -793,18 +960,21 @@ def open_executor(spec: ClusterSpec | str | None = None, n_workers: int | None =
 
 
 def starts_in_background(spec: ClusterSpec) -> bool:
-    """A local cluster starts while the caller goes on (a run loads its trial meanwhile): its
-    worker processes take seconds to start and import, on cores the caller leaves idle."""
-    return spec.cluster == "local" and not (spec.scheduler or spec.scheduler_file)
+    """A local dask cluster starts while the caller goes on (a run loads its trial meanwhile): its
+    worker processes take seconds to start and import, on cores the caller leaves idle (dask's
+    threads: 0.7 s to import and start). Plain worker threads start at once."""
+    return spec.cluster == "local" and not (spec.scheduler or spec.scheduler_file) and not spec.plain_threads()
 
 
 def _in_background(fn: Callable, *args) -> Future:
-    """``fn(*args)`` in a daemon thread, as a future."""
+    """``fn(*args)`` in a daemon thread, as a future, in a copy of the caller's context (e.g.
+    ``several_runs``)."""
     future: Future = Future()
+    context = contextvars.copy_context()
 
     def target():
         try:
-            future.set_result(fn(*args))
+            future.set_result(context.run(fn, *args))
         except BaseException as exc:  # noqa: BLE001 - handed to whoever waits
             future.set_exception(exc)
 
@@ -819,7 +989,7 @@ def local_workers(executor: Executor) -> bool:
     """Whether the executor's workers are processes of this machine that this process started
     (``--cluster local``): they run this Python environment, so they have what it has (OpenSim, the
     data). Workers of a batch system or of a joined scheduler need neither (docs/cluster.md)."""
-    return executor.client is not None and executor.cluster is not None and not executor.spec.external
+    return executor.has_workers and executor.started_here and not executor.spec.external
 
 
 def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
@@ -829,10 +999,10 @@ def map_on_workers(executor: Executor, task: Callable, items) -> Iterator:
     processes instead (OpenSim is not made for threads). Tasks not finished when the caller stops
     are cancelled."""
     items = list(items)
-    if executor.client is None:
+    if not executor.has_workers:
         yield from map(task, items)
         return
-    if executor.spec.threaded() and executor.cluster is not None:
+    if executor.threads_here:
         yield from _in_processes(task, items, executor.n_workers)
         return
     executor.wait_for_workers()
@@ -858,15 +1028,22 @@ def _in_processes(task: Callable, items: list, workers: int) -> Iterator:
                 future.cancel()
 
 
+def current_priority() -> int:
+    """The priority tasks submitted here now get (``submission_priority``; default 0)."""
+    return _PRIORITY.get()
+
+
 @contextlib.contextmanager
 def submission_priority(value: int) -> Iterator[None]:
     """Tasks this thread submits inside the block run before queued tasks of a lower ``value``
-    (dask's user priority, default 0; dask keeps annotations in a context variable, so the block
-    holds for this thread only). Without it dask does not run earlier submissions first."""
-    import dask
-
-    with dask.annotate(priority=value):
+    (default 0): the bound map of ``WorkerThreads`` queues them so, a dask one gives it as dask's
+    user priority. A context variable, like dask's annotations: the block holds for this thread
+    only. Without it neither runs earlier submissions of several runs first."""
+    token = _PRIORITY.set(value)
+    try:
         yield
+    finally:
+        _PRIORITY.reset(token)
 
 @contextlib.contextmanager
 def several_runs() -> Iterator[None]:
@@ -876,12 +1053,23 @@ def several_runs() -> Iterator[None]:
     group with few dependencies: the judgement flips as the runs' trials come and go) wait in the
     scheduler for a free worker slot while the others go straight to the workers and keep them
     full: a run whose chunks were queued starved until every later run was done (seen in the
-    cohort bench). A scheduler joined by address keeps its own setting."""
+    cohort bench). A scheduler joined by address keeps its own setting; ``WorkerThreads`` have one
+    queue in priority order already (and nothing of dask is imported for them)."""
+    token = _SEVERAL_RUNS.set(True)
+    try:
+        yield
+    finally:
+        _SEVERAL_RUNS.reset(token)
+
+
+def _scheduler_configuration():
+    """The dask configuration a scheduler started here gets (``several_runs``), as a context."""
     import dask
     import distributed  # noqa: F401  its defaults first: leaving the block restores the configuration as it found it
 
-    with dask.config.set({"distributed.scheduler.worker-saturation": "inf"}):
-        yield
+    if not _SEVERAL_RUNS.get():
+        return contextlib.nullcontext()
+    return dask.config.set({"distributed.scheduler.worker-saturation": "inf"})
 
 # --- end of helper "cohort"'s addition ------------------------------------------------------------
 

@@ -212,18 +212,19 @@ def listening(pids) -> set[tuple[int, str, int]]:
     return out
 
 
-@pytest.mark.parametrize("kind", ["local", "local-processes", "local-tls", "jobqueue-local"])
+@pytest.mark.parametrize("kind", ["local", "local-dask-threads", "local-processes", "local-tls", "jobqueue-local"])
 def test_every_socket_of_a_local_mode_listens_on_loopback_only(kind, tmp_path, monkeypatch):
     """Issue 21 row 12: jobqueue-local's scheduler listened on 0.0.0.0 and [::], its workers on
     0.0.0.0 and the nanny on the external address. The sockets of this process and all its
     children are listed while tasks run. Planted bugs: no host for jobqueue-local's scheduler or
     workers; the workers' HTTP server on dask's default ':0'; the dashboard link not the address
-    the dashboard listens on."""
+    the dashboard listens on; plain worker threads (``local``) opening a socket."""
     pytest.importorskip("dask_jobqueue")
     from mcmc_coord.cluster import ClusterSpec, open_executor
 
     monkeypatch.chdir(tmp_path)
     spec = {"local": ClusterSpec(workers=2, local_workers="threads"),
+            "local-dask-threads": ClusterSpec(workers=2, local_workers="dask-threads"),
             "local-processes": ClusterSpec(workers=2, local_workers="processes"),
             "local-tls": ClusterSpec(workers=1, tls=True),
             "jobqueue-local": ClusterSpec(cluster="jobqueue-local", jobs=1, cores=2, memory="2GB",
@@ -234,6 +235,7 @@ def test_every_socket_of_a_local_mode_listens_on_loopback_only(kind, tmp_path, m
         time.sleep(0.3)
         return x * x, trial.n_frames
 
+    before = listening([os.getpid()])
     with open_executor(spec, log=lambda msg: None) as ex:
         map_fn = ex.bind(trial)
         seen, results = set(), []
@@ -242,8 +244,11 @@ def test_every_socket_of_a_local_mode_listens_on_loopback_only(kind, tmp_path, m
             seen |= listening([me.pid, *(c.pid for c in me.children(recursive=True))])
             results.append(result)
         assert sorted(results) == [(x * x, trial.n_frames) for x in range(6)]
+        if kind == "local":  # plain worker threads: no scheduler, no dashboard, nothing listens
+            assert seen <= before and ex.dashboard_link == "" and ex.address == "", seen
+            return
         pids = {pid for pid, _, _ in seen}
-        threads = kind == "local"  # the workers are threads of this process: no network but the dashboard's
+        threads = kind == "local-dask-threads"  # the workers are threads of this process: no network but the dashboard's
         assert len(pids) >= 2 or threads, seen  # this process (scheduler, dashboard) and the workers
         assert {ip for _, ip, _ in seen} == {"127.0.0.1"}, seen
         link = ex.dashboard_link

@@ -21,8 +21,8 @@ SAMPLES, CHUNK = 50, 20  # 3 chunks each (20, 20, 10): the members' chunks inter
 
 
 class _Cluster:
-    """An executor as ``side_by_side`` sees one: a client (so tasks run side by side)."""
-    client = object()
+    """An executor as ``side_by_side`` sees one: with workers (so tasks run side by side)."""
+    has_workers = True
 
 
 # --- side_by_side and map_on_workers (no OpenSim, no dask) ---------------------------------------
@@ -54,16 +54,15 @@ def test_side_by_side_runs_tasks_at_once_in_order():
 
 
 def test_side_by_side_tasks_submit_in_their_order_of_priority():
-    """Each task's dask submissions carry a priority falling with its rank, so the workers take an
+    """Each task's submissions carry a priority falling with its rank, so the workers take an
     earlier member's chunks first (dask alone let later members' chunks overtake). Planted: no
-    priority (every task submits at dask's default 0)."""
-    import dask
-
+    priority (every task submits at the default 0)."""
+    from mcmc_coord.cluster import current_priority
     from mcmc_coord.workflows.run import side_by_side
 
-    tasks = [lambda: dask.get_annotations().get("priority") for _ in range(4)]
+    tasks = [current_priority for _ in range(4)]
     assert side_by_side(tasks, _Cluster(), in_flight=2) == [4, 3, 2, 1]
-    assert dask.get_annotations().get("priority") is None  # this thread's submissions untouched
+    assert current_priority() == 0  # this thread's submissions untouched
 
 
 def test_side_by_side_error_stops_the_tasks_not_started():
@@ -99,14 +98,17 @@ def test_side_by_side_error_stops_the_tasks_not_started():
 def test_several_runs_scheduler_assigns_every_task_at_once():
     """A scheduler started for several runs does not queue "root-ish" tasks (queued chunks of one
     member starved behind the later members' eagerly assigned ones); other schedulers keep dask's
-    default. Planted: the block setting nothing (dask's queue left on)."""
+    default. The scheduler starts in a background thread: the block must reach it there. Planted:
+    the block setting nothing (dask's queue left on); the start not run in the caller's context."""
     import math
 
-    from mcmc_coord.cluster import ClusterSpec, open_executor, several_runs
+    from mcmc_coord.cluster import ClusterSpec, open_executor, several_runs, starts_in_background
 
-    with several_runs(), open_executor(ClusterSpec(workers=1)) as ex:
+    spec = ClusterSpec(workers=1, local_workers="dask-threads")
+    assert starts_in_background(spec)
+    with several_runs(), open_executor(spec) as ex:
         assert math.isinf(ex.cluster.scheduler.WORKER_SATURATION)
-    with open_executor(ClusterSpec(workers=1)) as ex:
+    with open_executor(spec) as ex:
         assert not math.isinf(ex.cluster.scheduler.WORKER_SATURATION)
 
 

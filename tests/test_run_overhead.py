@@ -139,7 +139,7 @@ def test_a_local_cluster_starts_in_the_background_and_its_failure_shows_at_first
     monkeypatch.setattr(cluster_module, "_connect", slow_connect)
     lines = []
     t0 = time.perf_counter()
-    with open_executor(ClusterSpec(workers=2), log=lines.append) as ex:
+    with open_executor(ClusterSpec(workers=2, local_workers="dask-threads"), log=lines.append) as ex:
         assert time.perf_counter() - t0 < 0.4 and ex.starting
         assert "starting" in ex.description
         assert ex.n_workers == 2 and ex.client is client  # waits for the start
@@ -147,7 +147,7 @@ def test_a_local_cluster_starts_in_the_background_and_its_failure_shows_at_first
     assert client.closed
     unused = FakeClient()
     monkeypatch.setattr(cluster_module, "_connect", lambda spec: (time.sleep(0.3), (unused, None))[1])
-    with open_executor(ClusterSpec(workers=2), log=lines.append):
+    with open_executor(ClusterSpec(workers=2, local_workers="dask-threads"), log=lines.append):
         pass  # never used: closing waits for the start, then closes what it started
     assert unused.closed
 
@@ -155,12 +155,12 @@ def test_a_local_cluster_starts_in_the_background_and_its_failure_shows_at_first
         raise RunError("the workers could not start")
 
     monkeypatch.setattr(cluster_module, "_connect", failing)
-    with open_executor(ClusterSpec(workers=2), log=lines.append) as ex:
+    with open_executor(ClusterSpec(workers=2, local_workers="dask-threads"), log=lines.append) as ex:
         with pytest.raises(RunError, match="could not start"):
             ex.bind(object())
         with pytest.raises(RunError, match="could not start"):  # every use, not only the first
             ex.client
-    with open_executor(ClusterSpec(workers=2), log=lines.append):
+    with open_executor(ClusterSpec(workers=2, local_workers="dask-threads"), log=lines.append):
         pass  # a failed start never used: no error on closing
 
 

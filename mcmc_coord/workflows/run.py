@@ -205,14 +205,14 @@ RUNS_IN_FLIGHT = 3
 
 def side_by_side(tasks: list, executor, in_flight: int = RUNS_IN_FLIGHT) -> list:
     """The results of the callables ``tasks``, in their order. With a cluster, ``in_flight`` of
-    them run at once in threads of this process, so the chunks they submit share the workers (dask
-    takes submissions from any thread), an earlier task's chunks first: tasks finish one by one and
+    them run at once in threads of this process, so the chunks they submit share the workers (both
+    executors take submissions from any thread), an earlier task's chunks first: tasks finish one by one and
     each one's own work here (diagnostics) overlaps the next ones' chunks. Inline, one after another.
     The first error stops the tasks not started yet; the ones running finish (their folders stay
     resumable) and the error is raised."""
     from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
-    if getattr(executor, "client", None) is None or len(tasks) < 2:
+    if not getattr(executor, "has_workers", False) or len(tasks) < 2:
         return [task() for task in tasks]
     from ..cluster import submission_priority
 
