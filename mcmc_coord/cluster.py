@@ -27,16 +27,17 @@ whoever connects. A site's dask-jobqueue configuration (``jobqueue.yaml``: prolo
 cores, memory, account, queue, ...) is used for whatever the command line does not give.
 
 A bound executor is ``map_fn(task, items)``: it yields ``task(item, trial)`` for every item, in
-completion order (``WorkerThreads``' tasks likewise; the rest of this paragraph is dask's). Workers may still be queued when a run starts, so binding waits for the first
-one (``--wait-timeout``). The trial is scattered to the workers once (broadcast); a worker
+completion order (plain worker threads share the trial and stop there; the rest of this paragraph
+is about dask's workers). Workers may still be queued when a run starts, so binding waits for the
+first one (``--wait-timeout``). The trial is scattered to the workers once (broadcast); a worker
 joining later copies it from a peer. When every worker holding it is gone the copy is lost, and
 the tasks fall back to a ``TrialRef``: each worker reads the prepared trial from the shared
 cache itself (once per process; ``mcmc_coord.runner.with_trial``). Dask reschedules the tasks of
 a worker that dies; chunk files are written atomically and named by chunk, so a recomputed
 chunk can never duplicate samples.
 
-Nothing here is imported by the library; dask and dask-jobqueue are imported when a cluster is
-opened, so building the command line stays cheap.
+Nothing here is imported by the library; dask and dask-jobqueue are imported when a dask cluster
+is opened (never for plain worker threads), so building the command line stays cheap.
 """
 from __future__ import annotations
 
@@ -232,7 +233,7 @@ def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
                         "is 'threads' with the compiled (numba) kernel, which runs without Python's lock, "
                         "'processes' with the numpy one (default: auto)")
     g.add_argument("--cluster", choices=CLUSTER_KINDS,
-                   help="start the workers: 'local' (dask LocalCluster on this machine; default), 'slurm' or 'pbs' "
+                   help="start the workers: 'local' (on this machine, see --local-workers; default), 'slurm' or 'pbs' "
                         "(batch jobs through dask-jobqueue, scheduler in this process), 'jobqueue-local' "
                         "(dask-jobqueue's jobs as local processes, for trying it out)")
     g.add_argument("--jobs", type=int, metavar="N",

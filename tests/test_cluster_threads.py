@@ -167,8 +167,8 @@ def test_plain_tasks_of_a_thread_cluster_run_in_processes_of_their_own():
 
 @pytest.mark.slow
 def test_a_thread_cluster_run_matches_worker_processes_on_the_real_trial(tmp_path, uhlrich):
-    """The Uhlrich window (80 muscles: matrices large enough for BLAS to thread) on both kinds of
-    local cluster, 1,000 samples: every stored column bit for bit. Planted bug: no BLAS limit in
+    """The Uhlrich window (80 muscles: matrices large enough for BLAS to thread) on plain worker
+    threads, dask's threads and worker processes, 1,000 samples: every stored column bit for bit. Planted bug: no BLAS limit in
     ``open_executor`` (``so_moment_residual`` differs when BLAS runs on two threads)."""
     from threadpoolctl import threadpool_limits
 
@@ -179,10 +179,11 @@ def test_a_thread_cluster_run_matches_worker_processes_on_the_real_trial(tmp_pat
     cfg = load_config(CONFIGS / "uhlrich2022_sub1.toml").with_run(chunk_size=500)
     with threadpool_limits(limits=2, user_api="blas"):
         runs = {}
-        for kind in ("threads", "processes"):
+        for kind in ("threads", "dask-threads", "processes"):
             with open_executor(ClusterSpec(workers=2, local_workers=kind), log=lambda msg: None) as ex:
                 runs[kind] = _run(tmp_path / kind, ex.bind(uhlrich), uhlrich, n=1000, cfg=cfg)
     _assert_same_bits(runs["threads"], runs["processes"])
+    _assert_same_bits(runs["dask-threads"], runs["processes"])
 
 
 # --- the plain worker threads' contract (the map_fn dask's gives: DaskMap) -----------------------
