@@ -86,7 +86,8 @@ CLUSTER_KINDS = ("local", "slurm", "pbs", "jobqueue-local")
 #: numpy one (numpy's many small calls hold the GIL). "threads" are plain worker threads; "dask-threads"
 #: the same threads under dask's LocalCluster, for its dashboard: its start (0.7 s) and its
 #: scheduler's event loop, which takes the GIL between the solving threads at every task, cost a
-#: 10k iid run 0.5 s and a tempering run 1.7 s (7.83 -> 7.37 s, 12.74 -> 11.07 s, same values)
+#: 10k iid run 0.5 s and a tempering run 1.7 s on a quiet machine (7.83 -> 7.37 s, 12.74 -> 11.07 s,
+#: same values; docs/cluster.md)
 LOCAL_WORKERS = ("auto", "threads", "processes", "dask-threads")
 #: the kinds whose workers are threads of this process
 THREAD_WORKERS = ("threads", "dask-threads")
