@@ -155,11 +155,17 @@ def _pid(item):
     return item, os.getpid()
 
 
-def test_plain_tasks_of_a_thread_cluster_run_in_processes_of_their_own():
+@pytest.mark.parametrize("kind", ["threads", "dask-threads"])
+def test_plain_tasks_of_a_thread_cluster_run_in_processes_of_their_own(kind):
     """``map_on_workers`` (the cohort's OpenSim prepares, one per worker) runs a thread cluster's
     tasks in as many spawned processes, not in this process's threads (OpenSim is not made for
-    threads), in the items' order. Planted bug: the tasks submitted to the thread cluster."""
-    with open_executor(ClusterSpec(workers=2, local_workers="threads"), log=lambda msg: None) as ex:
+    threads), in the items' order; ``prepare_all`` sends its prepares there (``local_workers``).
+    Planted bugs: the tasks submitted to the thread cluster; plain threads not counted as local
+    workers (``LocalThreads.started_here`` False: the prepares then run here one after another)."""
+    from mcmc_coord.cluster import local_workers
+
+    with open_executor(ClusterSpec(workers=2, local_workers=kind), log=lambda msg: None) as ex:
+        assert local_workers(ex) and ex.has_workers and ex.threads_here
         out = list(map_on_workers(ex, _pid, range(3)))
     assert [item for item, _ in out] == [0, 1, 2]
     assert os.getpid() not in {pid for _, pid in out} and len({pid for _, pid in out}) <= 2

@@ -28,9 +28,27 @@ class _Cluster:
 # --- side_by_side and map_on_workers (no OpenSim, no dask) ---------------------------------------
 
 
-def test_side_by_side_runs_tasks_at_once_in_order():
-    """Planted: tasks run one after another (the barrier of two would time out), or results in
-    completion order (the second task finishes first here)."""
+@pytest.mark.parametrize("kind", ["fake", "threads"])
+def test_side_by_side_runs_tasks_at_once_in_order(kind):
+    """On an executor with workers (a stand-in, and plain local worker threads, which have no dask
+    client). Planted: tasks run one after another (the barrier of two would time out; so it did
+    with ``side_by_side`` asking for a client), or results in completion order (the second task
+    finishes first here)."""
+    from mcmc_coord.cluster import ClusterSpec, open_executor
+    from mcmc_coord.workflows.run import side_by_side
+
+    if kind == "threads":
+        with open_executor(ClusterSpec(workers=2, local_workers="threads"), log=lambda msg: None) as ex:
+            _side_by_side_at_once(ex)
+    else:
+        _side_by_side_at_once(_Cluster())
+    # inline (no client): one after another in this thread
+    names = []
+    assert side_by_side([lambda: names.append(threading.current_thread().name) or 1] * 2, None) == [1, 1]
+    assert names == [threading.main_thread().name] * 2
+
+
+def _side_by_side_at_once(executor):
     from mcmc_coord.workflows.run import side_by_side
 
     barrier = threading.Barrier(2, timeout=10)
@@ -46,11 +64,7 @@ def test_side_by_side_runs_tasks_at_once_in_order():
         second_done.set()
         return "second"
 
-    assert side_by_side([first, second], _Cluster()) == ["first", "second"]
-    # inline (no client): one after another in this thread
-    names = []
-    assert side_by_side([lambda: names.append(threading.current_thread().name) or 1] * 2, None) == [1, 1]
-    assert names == [threading.main_thread().name] * 2
+    assert side_by_side([first, second], executor) == ["first", "second"]
 
 
 def test_side_by_side_tasks_submit_in_their_order_of_priority():
