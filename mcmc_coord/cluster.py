@@ -988,8 +988,9 @@ def _in_background(fn: Callable, *args) -> Future:
 
 
 def local_workers(executor: Executor) -> bool:
-    """Whether the executor's workers are processes of this machine that this process started
-    (``--cluster local``): they run this Python environment, so they have what it has (OpenSim, the
+    """Whether the executor's workers are of this machine and this process started them
+    (``--cluster local``: worker processes, or threads whose plain tasks ``map_on_workers`` runs in
+    spawned processes): they run this Python environment, so they have what it has (OpenSim, the
     data). Workers of a batch system or of a joined scheduler need neither (docs/cluster.md)."""
     return executor.has_workers and executor.started_here and not executor.spec.external
 
