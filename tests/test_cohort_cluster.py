@@ -21,16 +21,34 @@ SAMPLES, CHUNK = 50, 20  # 3 chunks each (20, 20, 10): the members' chunks inter
 
 
 class _Cluster:
-    """An executor as ``side_by_side`` sees one: a client (so tasks run side by side)."""
-    client = object()
+    """An executor as ``side_by_side`` sees one: with workers (so tasks run side by side)."""
+    has_workers = True
 
 
 # --- side_by_side and map_on_workers (no OpenSim, no dask) ---------------------------------------
 
 
-def test_side_by_side_runs_tasks_at_once_in_order():
-    """Planted: tasks run one after another (the barrier of two would time out), or results in
-    completion order (the second task finishes first here)."""
+@pytest.mark.parametrize("kind", ["fake", "threads"])
+def test_side_by_side_runs_tasks_at_once_in_order(kind):
+    """On an executor with workers (a stand-in, and plain local worker threads, which have no dask
+    client). Planted: tasks run one after another (the barrier of two would time out; so it did
+    with ``side_by_side`` asking for a client), or results in completion order (the second task
+    finishes first here)."""
+    from mcmc_coord.cluster import ClusterSpec, open_executor
+    from mcmc_coord.workflows.run import side_by_side
+
+    if kind == "threads":
+        with open_executor(ClusterSpec(workers=2, local_workers="threads"), log=lambda msg: None) as ex:
+            _side_by_side_at_once(ex)
+    else:
+        _side_by_side_at_once(_Cluster())
+    # inline (no client): one after another in this thread
+    names = []
+    assert side_by_side([lambda: names.append(threading.current_thread().name) or 1] * 2, None) == [1, 1]
+    assert names == [threading.main_thread().name] * 2
+
+
+def _side_by_side_at_once(executor):
     from mcmc_coord.workflows.run import side_by_side
 
     barrier = threading.Barrier(2, timeout=10)
@@ -46,24 +64,19 @@ def test_side_by_side_runs_tasks_at_once_in_order():
         second_done.set()
         return "second"
 
-    assert side_by_side([first, second], _Cluster()) == ["first", "second"]
-    # inline (no client): one after another in this thread
-    names = []
-    assert side_by_side([lambda: names.append(threading.current_thread().name) or 1] * 2, None) == [1, 1]
-    assert names == [threading.main_thread().name] * 2
+    assert side_by_side([first, second], executor) == ["first", "second"]
 
 
 def test_side_by_side_tasks_submit_in_their_order_of_priority():
-    """Each task's dask submissions carry a priority falling with its rank, so the workers take an
+    """Each task's submissions carry a priority falling with its rank, so the workers take an
     earlier member's chunks first (dask alone let later members' chunks overtake). Planted: no
-    priority (every task submits at dask's default 0)."""
-    import dask
-
+    priority (every task submits at the default 0)."""
+    from mcmc_coord.cluster import current_priority
     from mcmc_coord.workflows.run import side_by_side
 
-    tasks = [lambda: dask.get_annotations().get("priority") for _ in range(4)]
+    tasks = [current_priority for _ in range(4)]
     assert side_by_side(tasks, _Cluster(), in_flight=2) == [4, 3, 2, 1]
-    assert dask.get_annotations().get("priority") is None  # this thread's submissions untouched
+    assert current_priority() == 0  # this thread's submissions untouched
 
 
 def test_side_by_side_error_stops_the_tasks_not_started():
@@ -99,14 +112,17 @@ def test_side_by_side_error_stops_the_tasks_not_started():
 def test_several_runs_scheduler_assigns_every_task_at_once():
     """A scheduler started for several runs does not queue "root-ish" tasks (queued chunks of one
     member starved behind the later members' eagerly assigned ones); other schedulers keep dask's
-    default. Planted: the block setting nothing (dask's queue left on)."""
+    default. The scheduler starts in a background thread: the block must reach it there. Planted:
+    the block setting nothing (dask's queue left on); the start not run in the caller's context."""
     import math
 
-    from mcmc_coord.cluster import ClusterSpec, open_executor, several_runs
+    from mcmc_coord.cluster import ClusterSpec, open_executor, several_runs, starts_in_background
 
-    with several_runs(), open_executor(ClusterSpec(workers=1)) as ex:
+    spec = ClusterSpec(workers=1, local_workers="dask-threads")
+    assert starts_in_background(spec)
+    with several_runs(), open_executor(spec) as ex:
         assert math.isinf(ex.cluster.scheduler.WORKER_SATURATION)
-    with open_executor(ClusterSpec(workers=1)) as ex:
+    with open_executor(spec) as ex:
         assert not math.isinf(ex.cluster.scheduler.WORKER_SATURATION)
 
 
