@@ -164,23 +164,37 @@ def _arrow(values: np.ndarray) -> pa.Array:
     """A numeric vector as the Arrow array ``pa.array`` makes of it (no nulls, the same values,
     its buffer shared), without ``pa.array``'s checks for pandas objects, which import pandas
     (0.4 s of CPU in a run that never needs it)."""
-    values = np.ascontiguousarray(values)
     if values.dtype.kind not in "iuf" or values.ndim != 1 or not values.dtype.isnative:
         return pa.array(values)  # booleans are bits in Arrow, not bytes; other kinds as pyarrow makes them
+    if not values.flags.c_contiguous:  # the columns ``result_columns`` makes already are
+        values = np.ascontiguousarray(values)
     return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), values.size, [None, pa.py_buffer(values)])
 
 
 def arrow_table(columns: dict[str, np.ndarray]) -> pa.Table:
     """``pa.table`` of numeric vectors (name -> values), without importing pandas (``_arrow``)."""
-    return pa.Table.from_arrays([_arrow(v) for v in columns.values()], names=list(columns))
+    return pa.Table.from_arrays([_arrow(np.asarray(v)) for v in columns.values()], names=list(columns))
 
 
-def _column_slices(rows: np.ndarray) -> list[np.ndarray]:
-    """(K, N) values as K vectors of N, each made into an Arrow array of its own buffer. Not
-    zero-copy slices of one Arrow array: a pickled slice carries its parent's whole buffer, and a
-    tempered run's tasks send their tables back pickled (220 columns made a 29 MB block 450 MB,
-    and the run three times slower)."""
-    return list(np.ascontiguousarray(rows))
+#: rows per block of ``_columns``' transposing copy: a block (2048 rows of up to 80 float64) and
+#: its transposed image stay in the core's cache; a whole chunk's transpose in one go (20k rows)
+#: misses the cache on every element and took 4x longer (10 -> 2.6 ms per group of 80 columns)
+_BLOCK_ROWS = 2048
+
+
+def _columns(values: np.ndarray, dtype=np.float32) -> list[np.ndarray]:
+    """(N, ...) values as one vector of N per trailing index (in C order: joint-major, then x,
+    y, z), cast to ``dtype`` (the same rounding as ``astype``) while transposed.
+
+    Each vector is a row of one C-contiguous block, so each becomes an Arrow array of its own
+    buffer (``pa.py_buffer`` of the row), not a zero-copy slice of one Arrow array: a pickled
+    slice carries its parent's whole buffer, and a tempered run's tasks send their tables back
+    pickled (220 columns made a 29 MB block 450 MB, and the run three times slower)."""
+    rows, axes = values.shape[0], (*range(1, values.ndim), 0)
+    out = np.empty((*values.shape[1:], rows), dtype)  # values may be a strided view: no reshape
+    for start in range(0, rows, _BLOCK_ROWS):
+        out[..., start:start + _BLOCK_ROWS] = values[start:start + _BLOCK_ROWS].transpose(axes)
+    return list(out.reshape(-1, rows))
 
 
 def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol: SOSolution,
@@ -191,34 +205,32 @@ def result_table(trial: PreparedTrial, condition: str, samples: np.ndarray, sol:
 
 def result_columns(trial: PreparedTrial, samples: np.ndarray, sol: SOSolution, loads: JointLoads,
                    report: str = "consistent") -> dict[str, np.ndarray]:
-    """``result_table``'s columns as numpy vectors (name -> values, in the table's order and types)."""
+    """``result_table``'s columns as numpy vectors (name -> values, in the table's order and
+    types), each C-contiguous (``arrow_table`` shares their buffers)."""
     S, F = sol.activations.shape[:2]
     acts, forces = sol.reported(report)
-    flat = lambda x: np.ascontiguousarray(x.reshape(S * F, *x.shape[2:]), dtype=np.float32)  # noqa: E731
+    # speed (issue 24): each group of columns from one blocked, casting transpose (``_columns``),
+    # not from strided column views gathered one by one; the same float32 values
+    group = lambda x: _columns(x.reshape(S * F, *x.shape[2:]))  # noqa: E731  (a view: S, F merge)
     cols: dict[str, np.ndarray] = {
         "sample": np.repeat(samples.astype(np.int32), F),
         "frame": np.tile(np.arange(F, dtype=np.int16), S),
         "time": np.tile(trial.time, S),
     }
-    # speed (issue 24): each group of columns from one transposed copy (contiguous rows), not
-    # from strided column views that pa.array gathers one by one; the same float32 values
-    act_cols, force_cols = (_column_slices(flat(x).T) for x in (acts, forces))
-    for name, col in zip(trial.muscles, act_cols, strict=True):
+    for name, col in zip(trial.muscles, group(acts), strict=True):
         cols[f"act_{name}"] = col
-    for name, col in zip(trial.muscles, force_cols, strict=True):
+    for name, col in zip(trial.muscles, group(forces), strict=True):
         cols[f"force_{name}"] = col
-    for name, col in zip(trial.coordinates, _column_slices(flat(sol.reserve_actuation).T), strict=True):
+    for name, col in zip(trial.coordinates, group(sol.reserve_actuation), strict=True):
         cols[f"reserve_{name}"] = col
-    J = len(loads.joints)
-    jf = _column_slices(flat(loads.forces).reshape(S * F, J * 3).T)  # joint-major, then x, y, z
-    jr = _column_slices(flat(loads.resultant).T)
+    jf, jr = group(loads.forces), group(loads.resultant)  # jf joint-major, then x, y, z
     for j, name in enumerate(loads.joints):
         for k, axis in enumerate("xyz"):
             cols[f"jcf_{name}_{axis}"] = jf[3 * j + k]
         cols[f"jcf_{name}_res"] = jr[j]
     for name, (medial, lateral) in loads.compartments().items():  # the knees' two contact points
-        cols[f"jcf_{name}_medial"] = flat(medial)
-        cols[f"jcf_{name}_lateral"] = flat(lateral)
+        cols[f"jcf_{name}_medial"] = medial.reshape(-1).astype(np.float32)
+        cols[f"jcf_{name}_lateral"] = lateral.reshape(-1).astype(np.float32)
     # per solution, on each of its rows: the analysed leg's largest reserve over the window
     # (``feasibility.leg_reserve_max``), N.m and % of that coordinate's inverse-dynamics peak
     from .feasibility import leg_reserve_max
@@ -226,7 +238,7 @@ def result_columns(trial: PreparedTrial, samples: np.ndarray, sol: SOSolution, l
     nm, pct, _ = leg_reserve_max(sol.reserve_actuation, trial.id_moments, trial.coordinates, trial.leg)
     cols["leg_reserve_max_nm"] = np.repeat(nm.astype(np.float32), F)
     cols["leg_reserve_max_pct"] = np.repeat(pct.astype(np.float32), F)
-    cols["so_moment_residual"] = flat(sol.moment_residual)
+    cols["so_moment_residual"] = sol.moment_residual.reshape(-1).astype(np.float32)
     cols["so_iterations"] = sol.iterations.reshape(-1).astype(np.int16)
     return cols
 
@@ -249,8 +261,8 @@ def stored_curves(trial: PreparedTrial, sol: SOSolution, loads: JointLoads, colu
 
 def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray) -> pa.Table:
     cols = {"sample": samples.astype(np.int32)}
-    for m, name in enumerate(trial.muscles):
-        cols[f"w_{name}"] = weights[:, m].astype(np.float64)
+    for name, col in zip(trial.muscles, _columns(weights, np.float64), strict=True):
+        cols[f"w_{name}"] = col
     return arrow_table(cols)
 
 
