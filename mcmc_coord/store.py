@@ -63,7 +63,18 @@ if TYPE_CHECKING:  # readers of a run folder need none of the solver's imports
     from .trial import PreparedTrial
 
 MANIFEST = "manifest.json"
+#: zstd at its fast level -3: the codec every Parquet reader has read from these files (pandas,
+#: polars, duckdb, pyarrow, Spark; a level is the writer's choice only, any zstd decoder reads
+#: it), a 500-sample chunk written in 36 ms of CPU instead of level 1's 53 ms and read in 23
+#: instead of 28, 12 % larger (6.9 against 6.1 MB). lz4 is no faster here and is LZ4_RAW in
+#: Parquet, which older readers lack
 COMPRESSION = "zstd"
+COMPRESSION_LEVEL = -3
+#: float columns that keep Parquet statistics (min/max per row group) besides every non-float
+#: one: the keys readers filter on (``sample``, ``frame``, ``time``, a chain's ``step``). The 220
+#: float32 measurements go without: a chunk file is one row group, so their min/max spares a
+#: filter nothing, and computing them took 4 ms of a chunk's CPU
+FLOAT_STATISTICS = ("time",)
 #: Parquet's dictionary encoding is for repeated values; solver outputs (float32 forces,
 #: activations, loads) hardly repeat, so pyarrow's default of trying a dictionary per column
 #: first is wasted work: without it a 500-sample chunk writes 3x faster (0.20 -> 0.07 s CPU) and
@@ -269,8 +280,10 @@ def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray
 def write_atomic(table: pa.Table, path: Path) -> dict:
     """Write ``table`` to ``path`` via a temporary file + rename; return its record."""
     path = Path(path)
+    statistics = [f.name for f in table.schema if f.name in FLOAT_STATISTICS or not pa.types.is_floating(f.type)]
     with atomic_output(path) as tmp:
-        pq.write_table(table, tmp, compression=COMPRESSION, use_dictionary=DICTIONARY)
+        pq.write_table(table, tmp, compression=COMPRESSION, compression_level=COMPRESSION_LEVEL,
+                       use_dictionary=DICTIONARY, write_statistics=statistics)
         digest = file_sha256(tmp)
     return {"path": str(path), "rows": table.num_rows, "sha256": digest, "bytes": path.stat().st_size}
 
