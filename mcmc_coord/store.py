@@ -53,7 +53,7 @@ import pyarrow.parquet as pq
 
 from typing import TYPE_CHECKING
 
-from .atomic import atomic_output, write_text_atomic  # noqa: F401  (write_text_atomic: re-exported)
+from .atomic import write_bytes_atomic, write_text_atomic  # noqa: F401  (write_text_atomic: re-exported)
 from .digests import file_sha256
 from .errors import RunError
 
@@ -278,14 +278,16 @@ def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray
 
 
 def write_atomic(table: pa.Table, path: Path) -> dict:
-    """Write ``table`` to ``path`` via a temporary file + rename; return its record."""
-    path = Path(path)
+    """Write ``table`` to ``path`` via a temporary file + rename; return its record. The file is
+    made in memory and written in one call, and its SHA-256 taken of those bytes (not of the file
+    read back: 3 ms less per chunk, and the many small writes of a Parquet writer become one)."""
     statistics = [f.name for f in table.schema if f.name in FLOAT_STATISTICS or not pa.types.is_floating(f.type)]
-    with atomic_output(path) as tmp:
-        pq.write_table(table, tmp, compression=COMPRESSION, compression_level=COMPRESSION_LEVEL,
-                       use_dictionary=DICTIONARY, write_statistics=statistics)
-        digest = file_sha256(tmp)
-    return {"path": str(path), "rows": table.num_rows, "sha256": digest, "bytes": path.stat().st_size}
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression=COMPRESSION, compression_level=COMPRESSION_LEVEL,
+                   use_dictionary=DICTIONARY, write_statistics=statistics)
+    data = sink.getvalue()
+    write_bytes_atomic(path, data)
+    return {"path": str(path), "rows": table.num_rows, "sha256": hashlib.sha256(data).hexdigest(), "bytes": data.size}
 
 
 def verify_chunk(path: Path, rows: int | None = None, sha256: str | None = None) -> bool:
