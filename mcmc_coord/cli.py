@@ -752,5 +752,22 @@ def main(argv=None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The process entry point (the ``mcmc-coord`` script, ``python -m mcmc_coord.cli``): ``main``'s
+    status as the exit code. Before the interpreter finalizes, every object is moved out of the
+    garbage collector's view (``gc.freeze``): finalization then runs as always (atexit handlers,
+    module teardown, stdout and stderr flushed, files closed), but without its repeated full
+    collections over the heap numba, OpenSim, pyarrow and dask leave, which took 0.3 s after a
+    run's last line. Cyclic garbage left at exit is given back with the process's memory; only a
+    ``__del__`` in such a cycle would not run, and every file this package writes is complete
+    and closed before ``main`` returns (``atomic``). Not in ``main``: a caller in a longer-lived
+    process (tests, notebooks) keeps its collector."""
+    import gc
+
+    code = main()
+    gc.freeze()
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()
