@@ -63,13 +63,16 @@ if TYPE_CHECKING:  # readers of a run folder need none of the solver's imports
     from .trial import PreparedTrial
 
 MANIFEST = "manifest.json"
-#: zstd at its fast level -3: the codec every Parquet reader has read from these files (pandas,
-#: polars, duckdb, pyarrow, Spark; a level is the writer's choice only, any zstd decoder reads
-#: it), a 500-sample chunk written in 36 ms of CPU instead of level 1's 53 ms and read in 23
-#: instead of 28, 12 % larger (6.9 against 6.1 MB). lz4 is no faster here and is LZ4_RAW in
-#: Parquet, which older readers lack
+#: zstd, the codec every Parquet reader has read from these files (pandas, polars, duckdb,
+#: pyarrow, Spark). Its level is the writer's choice only (any zstd decoder reads every level):
+#: tables of more than ``FAST_FROM_BYTES`` of values (a chunk's results) at the fast level -3,
+#: a 500-sample chunk written in 36 ms of CPU instead of level 1's 53 ms and read in 23 instead
+#: of 28, 12 % larger (6.9 against 6.1 MB); smaller ones (a chunk's weights, the sampler's
+#: files) at zstd's default, as fast for them (3.3 ms) and 4x smaller than at -3. lz4 is no
+#: faster here and is LZ4_RAW in Parquet, which older readers lack
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = -3
+FAST_FROM_BYTES = 1 << 20
 #: float columns that keep Parquet statistics (min/max per row group) besides every non-float
 #: one: the keys readers filter on (``sample``, ``frame``, ``time``, a chain's ``step``). The 220
 #: float32 measurements go without: a chunk file is one row group, so their min/max spares a
@@ -277,13 +280,18 @@ def weights_table(trial: PreparedTrial, samples: np.ndarray, weights: np.ndarray
     return arrow_table(cols)
 
 
+def compression_level(table: pa.Table) -> int | None:
+    """The zstd level ``write_atomic`` writes ``table`` at (``COMPRESSION``); None: zstd's default."""
+    return COMPRESSION_LEVEL if table.nbytes > FAST_FROM_BYTES else None
+
+
 def write_atomic(table: pa.Table, path: Path) -> dict:
     """Write ``table`` to ``path`` via a temporary file + rename; return its record. The file is
     made in memory and written in one call, and its SHA-256 taken of those bytes (not of the file
     read back: 3 ms less per chunk, and the many small writes of a Parquet writer become one)."""
     statistics = [f.name for f in table.schema if f.name in FLOAT_STATISTICS or not pa.types.is_floating(f.type)]
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink, compression=COMPRESSION, compression_level=COMPRESSION_LEVEL,
+    pq.write_table(table, sink, compression=COMPRESSION, compression_level=compression_level(table),
                    use_dictionary=DICTIONARY, write_statistics=statistics)
     data = sink.getvalue()
     write_bytes_atomic(path, data)

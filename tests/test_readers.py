@@ -100,19 +100,28 @@ def test_pyarrow_dataset(run_folder, expected):
            table[expected["muscle"]].to_numpy(), expected)
 
 
-def test_every_reader_reads_every_value_and_filters_on_the_keys(run_folder):
-    """The chunks' codec and level (``store.COMPRESSION``, ``COMPRESSION_LEVEL``) read back in
-    pandas, polars, duckdb and pyarrow with every column's values, and their filters on the key
-    columns (which keep their statistics) pick the right rows. Planted bugs caught: statistics
-    off for every column (``write_statistics=False``), or left on for the float measurements."""
+def test_every_reader_reads_every_value_and_filters_on_the_keys(tmp_path):
+    """A chunk written as a run writes one (``store.write_atomic``: zstd at the fast level for a
+    table of this size, statistics on the keys only) reads back in pandas, polars, duckdb and
+    pyarrow with every column's values, and their filters on the key columns pick the right
+    rows. Planted bugs caught: statistics off for every column (``write_statistics=False``), or
+    left on for the float measurements; the fast level for every table, or for none."""
     pd = pytest.importorskip("pandas")
     pl = pytest.importorskip("polars")
     duckdb = pytest.importorskip("duckdb")
-    from mcmc_coord.store import COMPRESSION, FLOAT_STATISTICS, chunk_records, read_chunk_file
+    from mcmc_coord.contact import joint_loads
+    from mcmc_coord.solve import SOProblem, solve
+    from mcmc_coord.store import (COMPRESSION, COMPRESSION_LEVEL, FLOAT_STATISTICS, compression_level, result_table,
+                                  weights_table, write_atomic)
 
-    rec = chunk_records(run_folder)[0]
-    path = run_folder / rec["results"]["path"]
-    expected = read_chunk_file(run_folder, rec, "results")
+    trial = synthetic_trial()
+    weights = 10.0 ** np.random.default_rng(6).uniform(-1, 1, (3000, trial.n_muscles))
+    sol = solve(trial, SOProblem(weights))
+    expected = result_table(trial, "x", np.arange(3000), sol, joint_loads(trial, sol.actuator_forces()))
+    assert compression_level(expected) == COMPRESSION_LEVEL  # a chunk's results: the fast level
+    assert compression_level(weights_table(trial, np.arange(3000), weights)) is None  # its weights: the default
+    path = tmp_path / "chunk-00000.parquet"
+    write_atomic(expected, path)
     meta = pq.read_metadata(path).row_group(0)
     for c in range(meta.num_columns):
         column = meta.column(c)
@@ -120,20 +129,19 @@ def test_every_reader_reads_every_value_and_filters_on_the_keys(run_folder):
         floating = column.physical_type in ("FLOAT", "DOUBLE") and column.path_in_schema not in FLOAT_STATISTICS
         assert column.is_stats_set != floating, column.path_in_schema
     names = expected.column_names
-    frames = {"pandas": pd.read_parquet(path), "polars": pl.read_parquet(path).to_pandas(),
+    frames = {"pyarrow": pq.read_table(path).to_pandas(), "pandas": pd.read_parquet(path),
+              "polars": pl.read_parquet(path).to_pandas(),
               "duckdb": duckdb.sql(f"select * from read_parquet('{path}', hive_partitioning = false)").df()}
     for reader, frame in frames.items():
         assert list(frame.columns) == names, reader
         for name in names:
             got, want = frame[name].to_numpy(), expected[name].to_numpy()
             assert got.dtype == want.dtype and got.tobytes() == want.tobytes(), (reader, name)
-    first = int(expected["sample"].to_numpy()[0])
+    sample = 2417
+    rows = expected.to_pandas().query("sample == @sample and frame >= 2")
     picked = duckdb.sql(f"select frame, time from read_parquet('{path}', hive_partitioning = false) "
-                        f"where sample = {first} and frame >= 2 "
-                        "order by frame").fetchall()
-    rows = expected.to_pandas().query("sample == @first and frame >= 2")
+                        f"where sample = {sample} and frame >= 2 order by frame").fetchall()
     assert [r[0] for r in picked] == rows["frame"].tolist() and [r[1] for r in picked] == rows["time"].tolist()
-    filtered = pq.read_table(path, filters=[("sample", "==", first), ("time", ">=", float(rows["time"].iloc[0]))])
-    assert filtered.num_rows == len(rows)
-    assert pl.scan_parquet(path).filter(pl.col("sample") == first).collect().height == \
-        int((expected["sample"].to_numpy() == first).sum()) > 0
+    filtered = pq.read_table(path, filters=[("sample", "==", sample), ("time", ">=", float(rows["time"].iloc[0]))])
+    assert filtered.num_rows == len(rows) > 0
+    assert pl.scan_parquet(path).filter(pl.col("sample") == sample).collect().height == trial.n_frames
