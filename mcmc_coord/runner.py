@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-import threading
 import time
-import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable, Iterable
@@ -55,46 +53,10 @@ def compute_chunk(spec: ChunkSpec, trial: PreparedTrial) -> dict:
     return write_chunk(spec, trial)[0]
 
 
-#: the trials whose solver structures this process has derived (``prime_solver``): id -> a weak
-#: reference (a trial is not hashable; the reference tells a reused id from the same trial)
-_PRIMED: dict[int, weakref.ref] = {}
-_PRIMING = threading.Lock()
-
-
-def _primed(trial: PreparedTrial) -> bool:
-    ref = _PRIMED.get(id(trial))
-    return ref is not None and ref() is trial
-
-
-def prime_solver(spec: ChunkSpec, trial: PreparedTrial) -> None:
-    """Derive the solver's structures of ``trial`` once per process, before a chunk solves: the
-    compiled window's plan of the muscle blocks and the other per-trial caches (about 0.2 s of
-    Python at a trial's first chunk). Worker threads that start their first chunks at once each
-    derived them, on Python's one lock (measured on a local cluster of two threads: two plans
-    derived, of 0.10 s CPU each, and the first two chunks 0.95 s against 0.52 s for the rest).
-    Here the first chunk of a process solves two of its own samples under a lock and the other
-    threads wait for it, then find everything derived. The caches are keyed by the values they
-    are derived from, so every result keeps its bits; the two solutions are dropped, and a
-    failure is left to the chunk's own solve, which reports it."""
-    if _primed(trial):
-        return
-    with _PRIMING:
-        if _primed(trial):
-            return
-        try:
-            simulate(trial, spec.conditions.problem(spec.weights[:2]))
-        except Exception:  # noqa: BLE001  (the chunk's solve raises it again, with its context)
-            pass
-        if len(_PRIMED) >= 16:  # runs follow each other in a process (cohorts): keep it small
-            _PRIMED.clear()
-        _PRIMED[id(trial)] = weakref.ref(trial)
-
-
 def write_chunk(spec: ChunkSpec, trial: PreparedTrial):
     """``compute_chunk``'s work, returning (record, the results table as written): a caller that
     needs statistics of the results takes them from the table instead of reading the file back."""
     t0 = time.perf_counter()
-    prime_solver(spec, trial)
     sim = require_optimal(simulate(trial, spec.conditions.problem(spec.weights)), f"chunk {spec.index}")
     key = spec.key(trial.name)
     columns = result_columns(trial, spec.samples, sim.solution, sim.loads, spec.conditions.report)
