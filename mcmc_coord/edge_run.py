@@ -9,8 +9,9 @@ by step, chain, rung, temperature, acceptance and log target; nothing is solved 
 The chain runs in blocks of ``BLOCK_STEPS`` steps inside the executor's tasks
 (``tempering.Blocks``): no round trip per step. While the ladder adapts a block holds every chain
 (one task, its pieces solved side by side on threads, one per usable core: the compiled solver
-releases the GIL); after that too by default (``ONE_TASK``), or ``gcd(chains, pieces)`` tasks of
-whole chains side by side, each solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
+releases the GIL); after that by default (``ONE_TASK``) one task too, its ``gcd(chains, pieces)``
+groups of whole chains side by side on threads (``GroupThreads``), each solving its own pieces of
+every step, or a task per group. The pieces are the same batches as a step-by-step run's, so
 the chain and every stored value are too, whatever the executor.
 
 A chunk (one results and one weights Parquet file, one manifest record) is a block of
@@ -63,12 +64,15 @@ BLOCK_STEPS = 20
 #: Off: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
 #: against 68 and 54 s for 600 solves that all adapt, load average 25-30); the chain is the same
 COUPLED_STEPS = False
-#: after adaptation too, a block is one task of every chain, its pieces solved on threads (one per
-#: usable core of its worker), rather than ``gcd(chains, pieces)`` tasks of whole chains: on the
-#: local cluster dask often queued a block's two group tasks on one worker, one after the other
-#: (the other idle; its first task also loads the compiled solver, 2-4 s), and 4,000 solves took
-#: 18.1 and 19.3 s against 20.6 and 20.5 (2 workers, load average 7). The chain is the same either
-#: way; False suits workers of one core each, many of them
+#: after adaptation too, a block is one task of every chain, rather than ``gcd(chains, pieces)``
+#: tasks of whole chains: on the local cluster dask often queued a block's two group tasks on one
+#: worker, one after the other (the other idle; its first task also loads the compiled solver,
+#: 2-4 s), and 4,000 solves took 18.1 and 19.3 s against 20.6 and 20.5 (2 workers, load average
+#: 7). Inside the task the groups of chains run side by side on threads (``GroupThreads``, one per
+#: usable core of its worker), each solving its own piece of every step, so that no group waits
+#: for the other's step (a step of every chain, its pieces on threads, waited for the slower piece
+#: and left a core idle during the sampler's own work). The chain is the same either way; False
+#: suits workers of one core each, many of them
 ONE_TASK = True
 
 
@@ -117,13 +121,14 @@ class _Solved:
     seconds: float
 
 
-def _pool(threads: int):
-    """The worker's thread pool for the pieces of one call (made once per process)."""
+def _pool(threads: int, name: str = "piece"):
+    """The worker's thread pool for the pieces of one call, or (``name`` "group") for the groups of
+    chains of one block task (made once per process; two pools, as a group's thread calls pieces)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="mcmc-coord-piece")
-    return _POOLS[threads]
+    if (name, threads) not in _POOLS:
+        _POOLS[name, threads] = ThreadPoolExecutor(threads, thread_name_prefix=f"mcmc-coord-{name}")
+    return _POOLS[name, threads]
 
 
 _POOLS: dict = {}
@@ -137,6 +142,16 @@ def usable_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class GroupThreads:
+    """``tempering.Blocks.group_map``: a block task's groups of chains side by side on threads of
+    the process the task runs in, at most one per usable core (one after the other on one core)."""
+
+    def __call__(self, task, items) -> list:
+        threads = min(len(items), usable_cores())
+        return list(_pool(threads, "group").map(task, items)) if threads > 1 else [task(item) for item in items]
 
 
 @dataclass
@@ -459,7 +474,8 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
     ``block_steps`` steps inside its tasks, and a chunk is a block (``tempered_chunk_size``: the
     plan records it, whatever ``settings.chunk_size`` says). ``settings``: the run's; ``run``: the
-    sampler's settings. ``one_task``: every block one task of every chain (``ONE_TASK``). The
+    sampler's settings. ``one_task``: every block one task of every chain, after adaptation its
+    groups of chains on threads (``ONE_TASK``). The
     caller holds the run folder's lock."""
     from .diagnostics import diagnostic_columns, run_threshold, tempering_diagnostics
 
@@ -481,8 +497,9 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
     evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
                            conditions, steps, progress, keep=diagnostic_columns(trial))
-    # after adaptation: tasks of whole chains that hold whole pieces
-    blocks = Blocks(map_fn, block_steps, 1 if one_task else math.gcd(run.chains, run.pieces), coupled_steps)
+    # after adaptation: groups of whole chains that hold whole pieces, in one task or a task each
+    blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces), coupled_steps,
+                    GroupThreads() if one_task else None)
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "

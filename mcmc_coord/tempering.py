@@ -38,7 +38,7 @@ process, whole blocks of steps run inside tasks of any ``map_fn(task, items)`` (
 ``map``, a cluster's), their state shipped only at block boundaries. While the ladder and the
 proposal adapt (steps 0 .. ``adapt_steps``) every chain takes part in them, so a block holds all
 chains; after that the chains are independent and run as ``groups`` parallel tasks of whole
-chains. The random numbers a step draws never depend on the values (their count and order are
+chains (or, with ``group_map``, as groups side by side inside one task). The random numbers a step draws never depend on the values (their count and order are
 fixed), so each task draws the whole ensemble's numbers and uses its own chains' rows: the chain
 is the same, bit for bit, whatever ``groups``, ``steps`` and ``map_fn`` are, and the same as
 without blocks when the evaluator returns the same values (``test_tempering``).
@@ -101,6 +101,11 @@ class Blocks:
     #: tasks (a round trip per step, ``groups`` workers busy) instead of one task of every chain
     #: (no round trip, one worker busy); the chain is the same either way
     coupled_steps: bool = False
+    #: after adaptation, a block's ``groups`` in ONE task of ``map_fn`` that runs them by
+    #: ``group_map(task, items)`` (a list in item order; ``task(item)`` runs one group), e.g. side
+    #: by side on threads of the process the task runs in, instead of one task of ``map_fn`` each.
+    #: Each group still advances its own copy of the state, so the chain is the same either way
+    group_map: Callable | None = None
 
     def __post_init__(self):
         if self.steps < 1 or self.groups < 1:
@@ -276,6 +281,19 @@ class _BlockTask:
         return group, run, rng, part
 
 
+@dataclass(frozen=True)
+class _GroupsTask:
+    """``task(items, *context)``: the groups of a block (each item a ``_BlockTask`` item) in one
+    task, run by ``group_map`` (side by side: no group waits for another's steps); their outputs
+    in item order."""
+
+    group_map: Callable
+
+    def __call__(self, items, *context):
+        task = _BlockTask()
+        return list(self.group_map(lambda item: task(item, *context), items))
+
+
 def _finish(part, context: tuple) -> None:
     """A part's optional ``finish(*context)``, in the task after its steps, before it travels back."""
     finish = getattr(part, "finish", None)
@@ -304,7 +322,11 @@ def _run_in_blocks(s: ReplicaExchange, run: _Run, rng: np.random.Generator, step
         parts = [np.arange(C)] if coupled else groups
         items = [(run, rng, t, last, g, chains, s.evaluate.part(t, last, _rows(chains, R)))
                  for g, chains in enumerate(parts)]
-        done = sorted(blocks.map_fn(_BlockTask(), items), key=lambda out: out[0])
+        if len(items) > 1 and blocks.group_map is not None:  # one task, its groups side by side in it
+            done = [out for outs in blocks.map_fn(_GroupsTask(blocks.group_map), [items]) for out in outs]
+        else:
+            done = list(blocks.map_fn(_BlockTask(), items))
+        done = sorted(done, key=lambda out: out[0])
         if len(done) != len(items):
             raise SamplerError(f"steps {t}-{last}: the map returned {len(done)} of {len(items)} blocks")
         run, rng = _merge(run, [(chains, out[1], out[2]) for chains, out in zip(parts, done)], t, last)

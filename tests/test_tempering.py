@@ -188,8 +188,9 @@ def row_statistic(step, w):
 def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
     """Blocks of any length, any number of groups after adaptation, any map order, the adapting
     steps in one task or as parallel per-step tasks (``coupled_steps``): the same chain as one
-    evaluation per step from the driver. Planted bugs: a block task advancing the state it was
-    handed, the per-step parts joined in the map's order instead of the rows'."""
+    evaluation per step from the driver, and with a block's groups side by side in one task
+    (``group_map``). Planted bugs: a block task advancing the state it was handed, the per-step
+    parts joined in the map's order instead of the rows'."""
     def reversed_map(task, items):
         return list(reversed([task(i) for i in items]))
 
@@ -197,9 +198,18 @@ def test_blocks_give_the_step_by_step_chain_bit_for_bit(proposal):
               seed=3, proposal=proposal, beta_max=2.0, beta_min=0.05)
     plain = ReplicaExchange(10, row_statistic, **kw).run(40)
     assert plain.move_attempts.sum() > 0 and plain.swap_attempts.sum() > 0
-    for steps, groups, map_fn, coupled in ((5, 1, map, False), (3, 2, reversed_map, False), (1, 3, map, False),
-                                           (40, 4, reversed_map, False), (3, 2, reversed_map, True), (6, 4, map, True)):
-        blocks = Blocks(map_fn, steps, groups, coupled_steps=coupled)
+    def threads_map(task, items):  # a block's groups in one task, on threads, the last group first
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(items)) as pool:
+            futures = [pool.submit(task, item) for item in reversed(items)]
+        return [f.result() for f in reversed(futures)]
+
+    for steps, groups, map_fn, coupled, group_map in (
+            (5, 1, map, False, None), (3, 2, reversed_map, False, None), (1, 3, map, False, None),
+            (40, 4, reversed_map, False, None), (3, 2, reversed_map, True, None), (6, 4, map, True, None),
+            (3, 2, reversed_map, False, threads_map), (7, 4, map, False, threads_map)):
+        blocks = Blocks(map_fn, steps, groups, coupled_steps=coupled, group_map=group_map)
         blocked = ReplicaExchange(10, StatisticBlocks(row_statistic), blocks=blocks, **kw).run(40)
         for name in ("weights", "value", "log_target", "state", "accepted", "beta", "ladder", "ladder_history",
                      "swap_attempts", "swap_accepts", "move_attempts", "move_accepts"):
@@ -533,11 +543,12 @@ def test_stored_curves_are_the_result_tables_columns():
 
 
 def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_results(tmp_path, monkeypatch):
-    """A block task of every chain (while the ladder adapts, and after it with ``one_task``) solves
-    its pieces on threads, one per usable core; the chain and every stored value are the same as
-    with one thread, and as with tasks of groups of chains after adaptation (one piece each, no
-    thread). Planted bug: the pieces' values put together in the order the threads finish
-    (reversed here), not in piece order."""
+    """A block task of every chain solves its pieces on threads, one per usable core, while the
+    ladder adapts; after it (``one_task``) its groups of chains run side by side on threads, each
+    solving its own piece of every step. The chain and every stored value are the same as with
+    one thread, and as with tasks of groups of chains after adaptation (one piece each, no
+    thread). Planted bugs: the pieces' values put together in the order the threads finish
+    (reversed here), not in piece order; the groups' outputs taken in the order they finish."""
     import threading
 
     from mcmc_coord import edge_run
@@ -552,16 +563,18 @@ def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_resu
         monkeypatch.setattr(edge_run, "usable_cores", lambda cores=cores: cores)
         seen = threaded[cores, one_task] = []
         monkeypatch.setattr(edge_run.PieceSolver, "_piece", lambda self, step, *a, seen=seen: (
-            seen.append((step, threading.current_thread().name.startswith("mcmc-coord-piece"))), piece(self, step, *a))[1])
+            seen.append((step, threading.current_thread().name.split("_")[0])), piece(self, step, *a))[1])
         runs[cores, one_task], _, _ = run_tempering(*tempering_settings(cfg), trial, tmp_path / f"{cores}{one_task}",
                                                     CountingMap(trial), log=lambda m: None, block_steps=4,
                                                     one_task=one_task)
     one = runs[1, True]
     steps, adapt = one.state.shape[0] - 1, one.adapt_steps
     assert 4 < adapt < steps
-    assert not any(on_thread for _, on_thread in threaded[1, True])
-    assert sorted(step for step, on_thread in threaded[2, False] if on_thread) == sorted(2 * list(range(adapt + 1)))
-    assert sorted(step for step, on_thread in threaded[2, True] if on_thread) == sorted(2 * list(range(steps + 1)))
+    on = lambda key, name: sorted(step for step, thread in threaded[key] if thread == name)  # noqa: E731
+    assert not on((1, True), "mcmc-coord-piece") and not on((1, True), "mcmc-coord-group")
+    assert on((2, False), "mcmc-coord-piece") == sorted(2 * list(range(adapt + 1)))
+    assert on((2, True), "mcmc-coord-piece") == sorted(2 * list(range(adapt + 1)))
+    assert on((2, True), "mcmc-coord-group") == sorted(2 * list(range(adapt + 1, steps + 1)))
     for key in ((2, False), (2, True)):
         for name in ("weights", "value", "state", "accepted", "ladder"):
             np.testing.assert_array_equal(getattr(runs[key], name), getattr(one, name), err_msg=f"{key} {name}")
@@ -651,17 +664,20 @@ def test_a_block_task_in_this_process_leaves_its_result_table_to_the_chunk_write
     trial = synthetic_trial()
     seen = []
 
+    # an item is one group's (a tuple ending in its part), or a list of them (groups in one task)
+    groups = lambda x: x if isinstance(x, list) else [x]  # noqa: E731
+    moved = lambda item: item[:-1] + (PieceSolver(**{**item[-1].__dict__, "home": os.getpid() + 1}),)  # noqa: E731
+
     def elsewhere(task, items):  # as a worker process: the part made in another process
         for item in items:
-            part = item[-1]
-            out = task(item[:-1] + (PieceSolver(**{**part.__dict__, "home": os.getpid() + 1}),), trial)
-            seen.append(("elsewhere", out[-1].table is not None and not out[-1]._pending))
+            out = task([moved(g) for g in item] if isinstance(item, list) else moved(item), trial)
+            seen.extend(("elsewhere", o[-1].table is not None and not o[-1]._pending) for o in groups(out))
             yield pickle.loads(pickle.dumps(out))
 
     def here(task, items):
         for item in items:
             out = task(item, trial)
-            seen.append(("here", out[-1].table is None and bool(out[-1]._pending)))
+            seen.extend(("here", o[-1].table is None and bool(o[-1]._pending)) for o in groups(out))
             yield out
 
     for name, map_fn in (("here", here), ("elsewhere", elsewhere)):
