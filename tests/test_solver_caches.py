@@ -125,3 +125,22 @@ def test_a_pickled_result_table_carries_only_its_own_values():
     sol = solve(trial, SOProblem(weights))
     table = result_table(trial, "x", np.arange(50), sol, joint_loads(trial, sol.actuator_forces()))
     assert len(pickle.dumps(table)) < 1.5 * table.nbytes + 100_000
+
+
+@pytest.mark.parametrize("samples", [1, 3, 10, 64])
+def test_stacked_moment_residual_has_the_per_frame_bits(samples):
+    """``kkt.moment_residual`` (one stacked product over the frames) equals the frame-by-frame
+    loop bit for bit, for single and several samples and for forces that are views of a larger
+    array (strided rows, as a solution's slices are). Planted bug: the reserves' actuation added
+    after the inverse-dynamics moments are subtracted in another order ((F + r) - M vs F - (M - r)),
+    which changes the last bits."""
+    from mcmc_coord.solve.kkt import moment_residual, moment_residual_by_frame
+
+    trial = synthetic_trial(frames=6)
+    rng = np.random.default_rng(samples)
+    S, F, M, C = samples, trial.n_frames, trial.n_muscles, len(trial.coordinates)
+    forces = rng.uniform(0, 800, (S, F, 2 * M))[:, :, ::2]
+    actuation = rng.normal(0, 5, (S, F, C))
+    got, expected = moment_residual(trial, forces, actuation), moment_residual_by_frame(trial, forces, actuation)
+    assert got.shape == (S, F) and got.flags.c_contiguous
+    assert got.tobytes() == expected.tobytes()

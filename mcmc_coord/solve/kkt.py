@@ -42,7 +42,18 @@ def stationarity_residual(a, ha, t, lb, ub, p=None) -> np.ndarray:
 
 
 def moment_residual(trial: PreparedTrial, forces: np.ndarray, reserve_actuation: np.ndarray) -> np.ndarray:
-    """Max |sum_i F_i r_ic + reserve_c - M_ID,c| per (sample, frame), from forces alone."""
+    """Max |sum_i F_i r_ic + reserve_c - M_ID,c| per (sample, frame), from forces alone.
+
+    One stacked product over the frames (speed: a loop of 41 small products was half a
+    millisecond of a 10-sample solve's fixed cost): numpy's matmul makes, frame by frame, the same
+    BLAS call on the same operands as ``forces[:, f] @ moment_arms[f]``, so the same bits
+    (``moment_residual_by_frame``, ``tests/test_solver_caches.py``)."""
+    moments = np.matmul(forces.transpose(1, 0, 2), trial.moment_arms) + reserve_actuation.transpose(1, 0, 2)
+    return np.ascontiguousarray(np.abs(moments - trial.id_moments[:, None]).max(axis=2).T)
+
+
+def moment_residual_by_frame(trial: PreparedTrial, forces: np.ndarray, reserve_actuation: np.ndarray) -> np.ndarray:
+    """``moment_residual`` one frame at a time (the reference its stacked product is tested against)."""
     out = np.empty(forces.shape[:2])
     for f in range(forces.shape[1]):
         moments = forces[:, f] @ trial.moment_arms[f] + reserve_actuation[:, f]
