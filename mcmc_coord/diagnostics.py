@@ -337,21 +337,27 @@ def run_diagnostics(run, trial, condition: str, threshold: Threshold, draws=None
     return out
 
 
-def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, threshold: Threshold, draws=None) -> dict:
-    """``run_diagnostics``' content from the run's knee statistics, curves and ``diagnostic_table``."""
+def _summary(trial, condition: str, stats: dict, curves: np.ndarray, table, threshold: Threshold, draws=None,
+             chain_stats: bool = True) -> dict:
+    """``run_diagnostics``' content from the run's knee statistics, curves and ``diagnostic_table``.
+    ``chain_stats`` False: each statistic's mean, min and max only (a tempered run puts its cold
+    chain's ESS and R-hat in their place; those over all its solves took 0.1 s to be dropped)."""
     from .curves import joint_for
 
     out = {"trial": trial.name, "condition": condition, "samples": int(curves.shape[0]),
            "joint": joint_for(trial.joints, "knee", trial.leg), "warnings": []}
     for name, values in stats.items():
+        moments = {"mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
+        if not chain_stats:
+            out[name] = moments
+            continue
         if draws is not None:
             order = np.lexsort((draws.step, draws.chain))
             chains = by_chain(values, draws.chain, order)
         else:
             chains = values[1:][None, :]
         summary = chain_summary(chains)
-        out[name] = {"ess": summary["ess_bulk"], "ess_tail": summary["ess_tail"], "rhat": summary["rhat"],
-                     "mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
+        out[name] = {"ess": summary["ess_bulk"], "ess_tail": summary["ess_tail"], "rhat": summary["rhat"], **moments}
         if draws is not None:
             out["warnings"] += chain_warnings(name, summary)
     out["bandwidth_vs_samples_bw"] = bandwidth_curve(curves)
@@ -374,13 +380,13 @@ def tempering_diagnostics(run, trial, condition: str, draws, target_name: str, t
 
     table = diagnostic_table(run, trial, condition) if columns is None else columns  # read once, if at all
     knee, curves = knee_statistics(trial, table)
-    base = _summary(trial, condition, knee, curves, table, threshold)
+    base = _summary(trial, condition, knee, curves, table, threshold, chain_stats=False)
     stats = {"target": draws.value, **knee}
     cold = {name: chain_summary(draws.cold_trace(values)) for name, values in stats.items()}
     out = dict(base)
     for name in ("knee_peak", "knee_impulse"):
-        out[name] = {**base[name], "ess": cold[name]["ess_bulk"], "ess_tail": cold[name]["ess_tail"],
-                     "rhat": cold[name]["rhat"], "chains_of": "cold chain after adaptation"}
+        out[name] = {"ess": cold[name]["ess_bulk"], "ess_tail": cold[name]["ess_tail"], "rhat": cold[name]["rhat"],
+                     **base[name], "chains_of": "cold chain after adaptation"}
     lo, hi = int(np.argmin(draws.value)), int(np.argmax(draws.value))
     out["tempering"] = {
         "target": target_name, "cold_chain": cold, "steps": int(draws.state.shape[0] - 1),
