@@ -19,7 +19,8 @@ A chunk (one results and one weights Parquet file, one manifest record) is a blo
 contiguous like an iid run's chunk. Each task builds one result table of the pieces it solved
 once its steps are done (not one per piece and step: the statistic inside the block is taken from
 the solution's float32 values, what the table stores) and sends it back with the block (a task
-in this process, a thread cluster's, leaves the table to the chunk writer); this process writes a
+in this process, a thread cluster's, leaves its solutions to the chunk writer, which builds one
+table per chunk from them, in the chunk's order: no slices joined again); this process writes a
 chunk once all of its steps are solved, and the manifest once per block, both in its chunk-writer
 thread while the next block runs, and keeps the columns its diagnostics need from the tables
 (a fresh run is not read back). (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
@@ -113,7 +114,8 @@ class SolvedPiece:
 
 @dataclass
 class _Solved:
-    """A piece solved in this task, its table not built yet (``PieceSolver.finish``)."""
+    """A piece solved in this task, its table not built yet (``PieceSolver.finish``, or in this
+    process the chunk writer's ``_chunk_table``)."""
 
     samples: np.ndarray
     sim: object  # solve.Simulation
@@ -211,14 +213,15 @@ class PieceSolver:
         self._pending[(step, piece)] = _Solved(samples, sim, w, time.perf_counter() - t0)
         return statistic_of_solution(self.statistic, trial, sim)
 
-    def finish(self, trial, *, writer: bool = False) -> None:
+    def finish(self, trial) -> None:
         """In the task, after its steps: the result table of every piece it solved (one table, in
         (step, piece) order), and the pieces' residuals; the solutions are dropped, so that the
         part travels back with its table only. In a task of the ``home`` process nothing travels:
-        done by the chunk writer (``writer``) instead, off the chain's critical path."""
+        the chunk writer takes the solutions (``take_unbuilt``) and builds each chunk's table
+        from them, off the chain's critical path."""
         import os
 
-        if not self._pending or (not writer and os.getpid() == self.home):
+        if not self._pending or os.getpid() == self.home:
             return
         keys = sorted(self._pending)
         done = [self._pending.pop(key) for key in keys]
@@ -229,6 +232,12 @@ class PieceSolver:
         for key, d in zip(keys, done):
             self.solved[key] = (at, d.samples.size * F, d.weights, d.sim.residuals(), d.seconds)
             at += d.samples.size * F
+
+    def take_unbuilt(self) -> dict:
+        """(step, piece) -> ``_Solved`` of the pieces whose table was not built (a task in the
+        ``home`` process), handed over to the caller and dropped here."""
+        unbuilt, self._pending = self._pending, {}
+        return unbuilt
 
     def pieces_solved(self) -> dict:
         """(step, piece) -> ``SolvedPiece`` of every piece this part solved (after ``finish``):
@@ -279,7 +288,9 @@ class ChunkBlocks:
     progress: Callable | None = None
     solved: int = field(default=0)  # chunks solved and written (the rest were read back)
     read_back: int = field(default=0)
-    pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
+    #: (step, piece) -> the piece of a chunk not written yet: a ``SolvedPiece`` (its table built in
+    #: the task) or, from a task in this process, a ``_Solved`` (its table built with the chunk's)
+    pending: dict = field(default_factory=dict)
     verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
     writing: object = None  # the chunk writer's block (a Future, ``_record``)
     #: result columns of each chunk written here kept in ``kept`` (chunk index -> {column: values},
@@ -355,7 +366,7 @@ class ChunkBlocks:
         so a chunk is recorded once its files are complete. During the blocks only this thread
         touches ``pending``, ``kept`` and the manifest (``_stored`` reads the one at the start)."""
         for part in parts:
-            part.finish(self.trial, writer=True)  # done in the task, unless that ran in this process
+            self.pending.update(part.take_unbuilt())  # a task in this process: its solutions, no table
             self.pending.update(part.pieces_solved())
         jobs = [(index, [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)])
                 for index in sorted({t // self.block_steps for t, _ in self.pending})
@@ -387,22 +398,43 @@ class ChunkBlocks:
         """Chunk ``index`` from its solved pieces: results, weights; its index, manifest key and
         record, and its ``keep`` columns (numpy, the values the file holds). In the writer thread:
         it reads nothing the sampler's thread changes."""
-        import pyarrow as pa
-
         spec = self._spec(index)
         key = spec.key(self.trial.name)
-        table = pa.concat_tables([d.table for d in done])
+        table = self._chunk_table(done)
         res = write_atomic(table, key.results_path(self.run))
         wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
                            key.weights_path(self.run))
-        residuals = {name: max(d.residuals[name] for d in done)
+        solved = [d.sim.residuals() if isinstance(d, _Solved) else d.residuals for d in done]
+        residuals = {name: max(r[name] for r in solved)
                      for name in ("max_moment_residual", "max_dual_residual", "max_iterations")}
         record = {"index": index, "trial": self.trial.name, "condition": self.condition,
                   "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
                   "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
-                  "qp_fallbacks": sum(d.residuals["qp_fallbacks"] for d in done)}
+                  "qp_fallbacks": sum(r["qp_fallbacks"] for r in solved)}
         columns = {name: table.column(name).to_numpy() for name in self.keep}
         return index, key.manifest_key, relative_record(self.run, record), columns
+
+
+    def _chunk_table(self, done: list):
+        """The result table of a chunk's pieces, in their order: built once from the solutions of
+        the pieces solved in this process (``_Solved``: one table, each column one array, so the
+        columns kept for the diagnostics are its buffers, not copies), joined with the tables of
+        pieces solved elsewhere. The same rows and values either way."""
+        import pyarrow as pa
+
+        tables, run = [], []
+        for d in done + [None]:
+            if isinstance(d, _Solved):
+                run.append(d)
+                continue
+            if run:  # the pieces solved here since the last table: one table of them
+                sim = _stacked([r.sim for r in run])
+                tables.append(result_table(self.trial, self.condition, np.concatenate([r.samples for r in run]),
+                                           sim.solution, sim.loads, self.conditions.report))
+                run = []
+            if d is not None:
+                tables.append(d.table)
+        return tables[0] if len(tables) == 1 else pa.concat_tables(tables)
 
 
 def _writer():
