@@ -415,20 +415,38 @@ def ladder_from_gaps(log_gaps: np.ndarray, beta_min: float) -> np.ndarray:
     return np.exp(-log_t)
 
 
-def additive_surrogate(idx: np.ndarray, y: np.ndarray, levels: int, ridge: float = 1.0) -> np.ndarray:
-    """(m, levels) theta of y ~ c + sum_i theta_i[idx_i] (theta_i[0] = 0), ridge least squares.
-
-    On the Uhlrich subject this explains 85 % of the knee impulse's variance over held-out uniform
-    draws (pairwise terms among the ten strongest muscles add 7 points, at 3x the parameters). ``ridge``
-    (on the log-target's scale) keeps a level no proposal has tried yet at zero effect."""
+def surrogate_design(idx: np.ndarray, levels: int) -> np.ndarray:
+    """(n, 1 + m (levels - 1)) design of ``additive_surrogate``: an intercept, then per level above
+    the first one indicator column per muscle."""
     idx = np.asarray(idx, dtype=np.int64)
     n, m = idx.shape
     X = np.ones((n, 1 + m * (levels - 1)))
     for level in range(1, levels):
         X[:, 1 + (level - 1) * m: 1 + level * m] = idx == level
+    return X
+
+
+def surrogate_gram(idx: np.ndarray, levels: int) -> np.ndarray:
+    """``X^T X`` of ``surrogate_design``: counts (X holds zeros and ones), so exact in floating
+    point however summed; the gram of rows a..c is that of a..b plus that of b..c, bit for bit."""
+    X = surrogate_design(idx, levels)
+    return X.T @ X
+
+
+def additive_surrogate(idx: np.ndarray, y: np.ndarray, levels: int, ridge: float = 1.0,
+                       gram: np.ndarray | None = None) -> np.ndarray:
+    """(m, levels) theta of y ~ c + sum_i theta_i[idx_i] (theta_i[0] = 0), ridge least squares.
+
+    On the Uhlrich subject this explains 85 % of the knee impulse's variance over held-out uniform
+    draws (pairwise terms among the ten strongest muscles add 7 points, at 3x the parameters). ``ridge``
+    (on the log-target's scale) keeps a level no proposal has tried yet at zero effect. ``gram``:
+    ``surrogate_gram(idx, levels)``, when the caller keeps it up to date row by row (the same
+    values as computed here: exact counts), instead of its n x p^2 product on every fit."""
+    X = surrogate_design(idx, levels)
+    m = np.asarray(idx).shape[1]
     penalty = ridge * np.eye(X.shape[1])
     penalty[0, 0] = 0.0  # the intercept is free
-    coef = np.linalg.solve(X.T @ X + penalty, X.T @ np.asarray(y, dtype=float))
+    coef = np.linalg.solve((X.T @ X if gram is None else gram) + penalty, X.T @ np.asarray(y, dtype=float))
     return np.concatenate([np.zeros((m, 1)), coef[1:].reshape(levels - 1, m).T], axis=1)
 
 
@@ -458,6 +476,8 @@ class _Run:
         self.reference = np.nan
         self.level_counts = np.zeros((R, m, len(s.levels)))  # states seen per rung while adapting
         self.q = np.full((R, m, len(s.levels)), 1.0 / len(s.levels))  # the marginal proposal
+        # the surrogate's ``surrogate_gram`` of samples 0 .. gram_rows - 1, grown by each fit's new rows
+        self.gram, self.gram_rows = np.zeros((1 + m * (len(s.levels) - 1),) * 2), 0
         self.evaluator: Callable | None = None  # (step, first_row, weights) -> values
         self.own(np.arange(C))
 
@@ -560,7 +580,9 @@ class _Run:
         the uniform (``floor``) so that no level becomes unreachable."""
         s = self.s
         n = (t + 1) * s.batch
-        theta = additive_surrogate(self.idx[:n], self.logp[:n], len(s.levels))
+        self.gram = self.gram + surrogate_gram(self.idx[self.gram_rows:n], len(s.levels))
+        self.gram_rows = n
+        theta = additive_surrogate(self.idx[:n], self.logp[:n], len(s.levels), gram=self.gram)
         logits = s.proposal_tilt * self.betas[:, None, None] * theta[None]
         q = np.exp(logits - logits.max(axis=-1, keepdims=True))
         self.q = (1 - s.floor) * q / q.sum(axis=-1, keepdims=True) + s.floor / len(s.levels)

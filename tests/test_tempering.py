@@ -112,6 +112,31 @@ def test_adaptive_ladder_keeps_the_edge_rungs_and_the_target_fixed():
     assert (ada.ladder_history[:, :3] == [4.0, 2.0, 1.0]).all()
 
 
+def test_surrogate_fits_from_the_kept_gram_are_the_fits_from_scratch(monkeypatch):
+    """The sampler keeps the surrogate's ``X^T X`` and adds each fit's new rows (counts: exact
+    however summed) instead of forming it from every row at each fit: the same theta bits, and
+    the same chain as fits from scratch. Planted bug: the kept gram missing the newest step's
+    rows (``gram_rows`` advanced before they are added)."""
+    import mcmc_coord.tempering as tempering
+    from mcmc_coord.tempering import surrogate_gram
+
+    rng = np.random.default_rng(5)
+    idx, y = rng.integers(0, 3, (300, 12)).astype(np.int8), rng.normal(size=300)
+    gram = surrogate_gram(idx[:7], 3) + surrogate_gram(idx[7:180], 3) + surrogate_gram(idx[180:], 3)
+    assert additive_surrogate(idx, y, 3, gram=gram).tobytes() == additive_surrogate(idx, y, 3).tobytes()
+    kw = dict(target=LinearTarget(1.0, 0.7, relative=False), chains=3, rungs=3, edge_rungs=1, k=2, adapt_steps=25,
+              seed=4, proposal="surrogate", beta_max=2.0, beta_min=0.05)
+    kept = ReplicaExchange(10, row_statistic, **kw).run(40)
+    fits = []
+    scratch = lambda idx, y, levels, ridge=1.0, gram=None: fits.append(len(y)) or additive_surrogate(  # noqa: E731
+        idx, y, levels, ridge)
+    monkeypatch.setattr(tempering, "additive_surrogate", scratch)
+    fresh = ReplicaExchange(10, row_statistic, **kw).run(40)
+    assert len(fits) == 25
+    for name in ("weights", "value", "state", "accepted", "ladder"):
+        np.testing.assert_array_equal(getattr(kept, name), getattr(fresh, name), err_msg=name)
+
+
 def test_additive_surrogate_recovers_planted_level_effects():
     rng = np.random.default_rng(4)
     theta = rng.normal(size=(9, 3))
