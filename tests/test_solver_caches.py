@@ -20,6 +20,8 @@ def same_blocks(got, expected):
 
 
 def test_trial_blocks_follow_the_moment_arms_even_when_changed_in_place():
+    """Planted bug caught: the array seen last found by its identity alone (no bitwise check of
+    its values), so a change in place keeps the old blocks."""
     arms = np.array(synthetic_trial().moment_arms)
     blocks, idle = trial_blocks(arms)
     assert same_blocks(blocks, coordinate_blocks(arms)) and np.array_equal(idle, idle_muscles(arms))
@@ -65,6 +67,7 @@ def test_repeated_solves_give_the_first_solves_bits(monkeypatch, kernel):
 
     def fresh_solve(t):
         structure._TRIAL_BLOCKS.clear()
+        structure._LAST_ARMS.clear()
         if kernel == "numba":
             compiled._STRUCTURES.clear()
             compiled._PLANS.clear()

@@ -51,18 +51,38 @@ def trial_blocks(moment_arms: np.ndarray) -> tuple[tuple[Block, ...], np.ndarray
     process for each distinct array (keyed by its shape and bytes, so a changed arm is a new
     entry; hashing them costs a tenth of a millisecond): every solve of a trial window needs
     them, and deriving them costs a few milliseconds of Python, a tenth of a 10-sample solve.
-    Treat the result as read-only."""
+    Treat the result as read-only.
+
+    The array seen last (a run solves one trial's arms over and over) is found first by its
+    identity and a bitwise comparison with a copy of its values (a changed value, even in place,
+    fails it), a sixth of the cost of hashing its bytes (27 against 177 us for the Uhlrich
+    window's 41 x 80 x 21)."""
     arms = np.asarray(moment_arms)
+    last = _LAST_ARMS.get(id(arms))
+    if last is not None and last[0] is arms and _same_bits(last[1], arms):
+        return last[2]
     key = (arms.shape, arms.dtype.str, arms.tobytes())
     found = _TRIAL_BLOCKS.get(key)
     if found is None:
         if len(_TRIAL_BLOCKS) >= 16:  # a worker solves one or a few trials
             _TRIAL_BLOCKS.clear()
         found = _TRIAL_BLOCKS[key] = (tuple(coordinate_blocks(arms)), idle_muscles(arms))
+    if arms.flags.c_contiguous:
+        if len(_LAST_ARMS) >= 4:
+            _LAST_ARMS.clear()
+        _LAST_ARMS[id(arms)] = (arms, arms.copy(), found)  # the array held: its id stays its own
     return found
 
 
+def _same_bits(held: np.ndarray, arms: np.ndarray) -> bool:
+    """The same shape, type and bytes (NaNs and signed zeros included), compared without hashing."""
+    return (held.shape == arms.shape and held.dtype == arms.dtype and arms.flags.c_contiguous
+            and np.array_equal(held.view(np.uint8), arms.view(np.uint8)))
+
+
 _TRIAL_BLOCKS: dict[tuple, tuple[tuple[Block, ...], np.ndarray]] = {}
+#: id(arms) -> (arms, a copy of their values, their ``trial_blocks``): the arrays seen last
+_LAST_ARMS: dict[int, tuple] = {}
 
 
 def merged_blocks(blocks: list[Block], coupled: np.ndarray) -> list[Block]:
