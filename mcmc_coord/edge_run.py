@@ -50,8 +50,8 @@ from .runner import (ChunkSpec, RunSettings, open_run_plan, pending_chunks, plan
                      remove_stale_temporaries, solved_columns, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
 from .solve import require_optimal, simulate
-from .store import (RunLayout, plan_key, record_file, result_table, weights_table, write_atomic,
-                    write_manifest)
+from .store import (RunLayout, arrow_table, plan_key, record_file, result_columns, result_table, weights_table,
+                    write_atomic, write_manifest)
 from .targets import TargetStatistic, resolve
 from .target_spec import parse_target
 from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
@@ -400,7 +400,7 @@ class ChunkBlocks:
         it reads nothing the sampler's thread changes."""
         spec = self._spec(index)
         key = spec.key(self.trial.name)
-        table = self._chunk_table(done)
+        table, columns = self._chunk_table(done)
         res = write_atomic(table, key.results_path(self.run))
         wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
                            key.weights_path(self.run))
@@ -411,15 +411,17 @@ class ChunkBlocks:
                   "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
                   "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
                   "qp_fallbacks": sum(r["qp_fallbacks"] for r in solved)}
-        columns = {name: table.column(name).to_numpy() for name in self.keep}
         return index, key.manifest_key, relative_record(self.run, record), columns
 
 
-    def _chunk_table(self, done: list):
-        """The result table of a chunk's pieces, in their order: built once from the solutions of
-        the pieces solved in this process (``_Solved``: one table, each column one array, so the
-        columns kept for the diagnostics are its buffers, not copies), joined with the tables of
-        pieces solved elsewhere. The same rows and values either way."""
+    def _chunk_table(self, done: list) -> tuple[object, dict]:
+        """The result table of a chunk's pieces, in their order, and its ``keep`` columns (numpy,
+        the values the table holds): built once from the solutions of the pieces solved in this
+        process (``_Solved``: one table, its columns the arrays ``store.result_columns`` made, so
+        the kept ones are those arrays, not copies), joined with the tables of pieces solved
+        elsewhere (their columns read out of Arrow chunk by chunk: a chunked column's
+        ``to_numpy`` imports pandas, 0.6 s of CPU in the writer while the chain runs). The same
+        rows and values either way."""
         import pyarrow as pa
 
         tables, run = [], []
@@ -429,12 +431,15 @@ class ChunkBlocks:
                 continue
             if run:  # the pieces solved here since the last table: one table of them
                 sim = _stacked([r.sim for r in run])
-                tables.append(result_table(self.trial, self.condition, np.concatenate([r.samples for r in run]),
-                                           sim.solution, sim.loads, self.conditions.report))
+                tables.append(result_columns(self.trial, np.concatenate([r.samples for r in run]), sim.solution,
+                                             sim.loads, self.conditions.report))
                 run = []
             if d is not None:
                 tables.append(d.table)
-        return tables[0] if len(tables) == 1 else pa.concat_tables(tables)
+        if len(tables) == 1 and isinstance(tables[0], dict):
+            return arrow_table(tables[0]), {name: tables[0][name] for name in self.keep}
+        table = pa.concat_tables([arrow_table(t) if isinstance(t, dict) else t for t in tables])
+        return table, {name: np.concatenate([c.to_numpy() for c in table.column(name).chunks]) for name in self.keep}
 
 
 def _writer():
