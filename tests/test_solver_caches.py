@@ -147,3 +147,37 @@ def test_stacked_moment_residual_has_the_per_frame_bits(samples):
     got, expected = moment_residual(trial, forces, actuation), moment_residual_by_frame(trial, forces, actuation)
     assert got.shape == (S, F) and got.flags.c_contiguous
     assert got.tobytes() == expected.tobytes()
+
+
+def test_two_threads_first_solves_derive_the_window_plan_once(monkeypatch):
+    """A block task's pieces start on two threads at once: the compiled window's plan (0.2 s of
+    Python for a 41-frame window) is derived by one of them, the other waits for it, and both
+    solve with it. Planted bug: the plan cache without its lock (both threads derive it)."""
+    import threading
+    import time
+
+    compiled = pytest.importorskip("mcmc_coord.solve.compiled")
+    monkeypatch.setenv("MCMC_COORD_KERNEL", "numba")
+    from mcmc_coord.solve import structure
+
+    trial = synthetic_trial(frames=4)
+    weights = 10.0 ** np.random.default_rng(4).integers(0, 3, (3, trial.n_muscles))
+    structure.trial_blocks(trial.moment_arms)  # the blocks (not what is tested) first
+    compiled._PLANS.clear()
+    derive, calls = compiled.WindowPlan._derive, []
+
+    def slow_derive(*parts):
+        calls.append(1)
+        time.sleep(0.3)  # both threads are inside ``of`` by then
+        return derive(*parts)
+
+    monkeypatch.setattr(compiled.WindowPlan, "_derive", staticmethod(slow_derive))
+    out = [None, None]
+    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, solve(trial, SOProblem(weights))))
+               for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1
+    np.testing.assert_array_equal(out[0].activations, out[1].activations)

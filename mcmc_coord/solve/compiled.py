@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -524,11 +525,15 @@ class WindowPlan:
         ``block_arms`` (F, n, c), ``muscles`` and ``coordinates`` per muscle block, or a callable
         giving them (called on a miss only)."""
         found = _PLANS.get(id(blocks))
-        if found is None or found[0] is not blocks:
-            if len(_PLANS) >= 16:
-                _PLANS.clear()
-            parts = (block_arms, muscles, coordinates) if not callable(block_arms) else block_arms()
-            found = _PLANS[id(blocks)] = (blocks, cls._derive(*parts))  # the blocks held: their id stays theirs
+        if found is not None and found[0] is blocks:
+            return found[1]
+        with _PLANS_LOCK:  # derived once (0.2 s of Python for the Uhlrich window) when two threads' first solves ask at once
+            found = _PLANS.get(id(blocks))
+            if found is None or found[0] is not blocks:
+                if len(_PLANS) >= 16:
+                    _PLANS.clear()
+                parts = (block_arms, muscles, coordinates) if not callable(block_arms) else block_arms()
+                found = _PLANS[id(blocks)] = (blocks, cls._derive(*parts))  # the blocks held: their id stays theirs
         return found[1]
 
     @classmethod
@@ -614,6 +619,7 @@ def exponent_fast_path(S: int, n: int) -> bool | None:
 
 #: window plans seen in this process, by the identity of their blocks (a worker solves one or a few trials)
 _PLANS: dict[int, tuple] = {}
+_PLANS_LOCK = threading.Lock()
 
 
 @njit(**_JIT)
