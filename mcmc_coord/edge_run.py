@@ -146,6 +146,35 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def side_by_side(fn: Callable, items: list, threads: int) -> list:
+    """``[fn(item) for item in items]``, the items taken in turn by this thread and ``threads - 1``
+    of the piece pool's (this thread works instead of waiting: one thread fewer to wake and wait
+    for per step). An error is raised once the other threads are done."""
+    if threads <= 1 or len(items) <= 1:
+        return [fn(item) for item in items]
+    import threading
+
+    out, lock, taken = [None] * len(items), threading.Lock(), iter(range(len(items)))
+
+    def work():
+        while True:
+            with lock:
+                i = next(taken, None)
+            if i is None:
+                return
+            out[i] = fn(items[i])
+
+    helpers = [_pool(threads - 1).submit(work) for _ in range(threads - 1)]
+    try:
+        work()
+    finally:
+        for h in helpers:
+            h.exception()  # waits; a helper's error is raised below, after all are done
+    for h in helpers:
+        h.result()
+    return out
+
+
 @dataclass(frozen=True)
 class GroupThreads:
     """``tempering.Blocks.group_map``: a block task's groups of chains side by side on threads of
@@ -200,8 +229,7 @@ class PieceSolver:
         starts = range(0, weights.shape[0], size)
         solve = lambda start: self._piece(step, (first_row + start) // size, weights[start:start + size], trial)  # noqa: E731
         threads = min(self.threads, len(starts), usable_cores())
-        values = list(_pool(threads).map(solve, starts)) if threads > 1 else [solve(start) for start in starts]
-        return np.concatenate(values)
+        return np.concatenate(side_by_side(solve, list(starts), threads))
 
     def _piece(self, step: int, piece: int, w: np.ndarray, trial) -> np.ndarray:
         from .targets import statistic_of_solution

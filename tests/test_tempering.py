@@ -595,10 +595,11 @@ def test_a_task_of_every_chain_solves_its_pieces_side_by_side_with_the_same_resu
     one = runs[1, True]
     steps, adapt = one.state.shape[0] - 1, one.adapt_steps
     assert 4 < adapt < steps
-    on = lambda key, name: sorted(step for step, thread in threaded[key] if thread == name)  # noqa: E731
-    assert not on((1, True), "mcmc-coord-piece") and not on((1, True), "mcmc-coord-group")
-    assert on((2, False), "mcmc-coord-piece") == sorted(2 * list(range(adapt + 1)))
-    assert on((2, True), "mcmc-coord-piece") == sorted(2 * list(range(adapt + 1)))
+    on = lambda key, *names: sorted(step for step, thread in threaded[key] if thread in names)  # noqa: E731
+    assert not on((1, True), "mcmc-coord-piece", "mcmc-coord-group")
+    for key in ((2, False), (2, True)):  # while adapting: the task's thread and the piece pool's take the pieces
+        assert on(key, "MainThread", "mcmc-coord-piece")[:2 * (adapt + 1)] == sorted(2 * list(range(adapt + 1)))
+        assert on(key, "mcmc-coord-piece")
     assert on((2, True), "mcmc-coord-group") == sorted(2 * list(range(adapt + 1, steps + 1)))
     for key in ((2, False), (2, True)):
         for name in ("weights", "value", "state", "accepted", "ladder"):
