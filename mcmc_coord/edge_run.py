@@ -193,13 +193,14 @@ class PieceSolver:
     caller) are read from there instead.
 
     The pieces of one call (while the ladder adapts a task holds every chain, so all the step's
-    pieces) are solved side by side on up to ``threads`` threads, at most one per usable core (the
-    compiled solver releases the GIL; while adapting, the block task is the only task of the run,
-    so the other workers' cores are idle). Each piece is the same batch whatever the threads, so
-    the values are too. The statistic is taken from the solution's stored (float32) values
+    pieces) are solved side by side on up to ``threads`` threads (``side_by_side``: the task's own
+    and the piece pool's), at most one per usable core (the compiled solver releases the GIL;
+    while adapting, the block task is the only task of the run, so the other workers' cores are
+    idle). Each piece is the same batch whatever the threads, so the values are too. The
+    statistic is taken from the solution's stored (float32) values
     (``targets.statistic_of_solution``, what the result table holds); the result table of every
     piece is built once at the end of the block (``finish``: one table for the task, its pieces
-    rows of it), not once per piece and step."""
+    rows of it; in this process by the chunk writer, one per chunk), not once per piece and step."""
 
     condition: str
     statistic: TargetStatistic
