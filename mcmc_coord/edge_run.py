@@ -518,13 +518,13 @@ def open_plan(settings: RunSettings, sampler: RunSpec, trial, run: Path, info: d
 
 
 def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
-    """``RUN/sampler/trial=<t>/states.parquet``: the sample each replica holds after each step."""
-    import pyarrow as pa
-
+    """``RUN/sampler/trial=<t>/states.parquet``: the sample each replica holds after each step
+    (``store.arrow_table``, the table ``pa.table`` makes of these numeric columns, without
+    importing pandas: 0.6 s at the end of the run)."""
     T, C, R = draws.state.shape
     step, chain, rung = np.meshgrid(np.arange(T), np.arange(C), np.arange(R), indexing="ij")
-    table = pa.table({"step": step.reshape(-1).astype(np.int64), "chain": chain.reshape(-1).astype(np.int32),
-                      "rung": rung.reshape(-1).astype(np.int32), "sample": draws.state.reshape(-1).astype(np.int64)})
+    table = arrow_table({"step": step.reshape(-1).astype(np.int64), "chain": chain.reshape(-1).astype(np.int32),
+                         "rung": rung.reshape(-1).astype(np.int32), "sample": draws.state.reshape(-1).astype(np.int64)})
     path = RunLayout(run).states(trial_name)
     write_atomic(table, path)
     return path
