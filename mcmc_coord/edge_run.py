@@ -9,8 +9,9 @@ by step, chain, rung, temperature, acceptance and log target; nothing is solved 
 The chain runs in blocks of ``BLOCK_STEPS`` steps inside the executor's tasks
 (``tempering.Blocks``): no round trip per step. While the ladder adapts a block holds every chain
 (one task, its pieces solved side by side on threads, one per usable core: the compiled solver
-releases the GIL); after that too by default (``ONE_TASK``), or ``gcd(chains, pieces)`` tasks of
-whole chains side by side, each solving its own pieces of every step. The pieces are the same batches as a step-by-step run's, so
+releases the GIL); after that by default (``ONE_TASK``) one task too, its ``gcd(chains, pieces)``
+groups of whole chains side by side on threads (``GroupThreads``), each solving its own pieces of
+every step, or a task per group. The pieces are the same batches as a step-by-step run's, so
 the chain and every stored value are too, whatever the executor.
 
 A chunk (one results and one weights Parquet file, one manifest record) is a block of
@@ -18,7 +19,8 @@ A chunk (one results and one weights Parquet file, one manifest record) is a blo
 contiguous like an iid run's chunk. Each task builds one result table of the pieces it solved
 once its steps are done (not one per piece and step: the statistic inside the block is taken from
 the solution's float32 values, what the table stores) and sends it back with the block (a task
-in this process, a thread cluster's, leaves the table to the chunk writer); this process writes a
+in this process, a thread cluster's, leaves its solutions to the chunk writer, which builds one
+table per chunk from them, in the chunk's order: no slices joined again); this process writes a
 chunk once all of its steps are solved, and the manifest once per block, both in its chunk-writer
 thread while the next block runs, and keeps the columns its diagnostics need from the tables
 (a fresh run is not read back). (One file per piece and step, as before, was 2,000 small files per 10,000 solves, each
@@ -48,8 +50,8 @@ from .runner import (ChunkSpec, RunSettings, open_run_plan, pending_chunks, plan
                      remove_stale_temporaries, solved_columns, write_draws, write_trial_info)
 from .samplers import expand_weights, leg_muscles
 from .solve import require_optimal, simulate
-from .store import (RunLayout, plan_key, record_file, result_table, weights_table, write_atomic,
-                    write_manifest)
+from .store import (RunLayout, arrow_table, plan_key, record_file, result_columns, result_table, weights_table,
+                    write_atomic, write_manifest)
 from .targets import TargetStatistic, resolve
 from .target_spec import parse_target
 from .tempering import Blocks, LinearTarget, ReplicaExchange, TemperingDraws
@@ -63,12 +65,15 @@ BLOCK_STEPS = 20
 #: Off: on the loaded 2-core machine it measured slower (``bench/tempering_coupled.py``: 76 and 58 s
 #: against 68 and 54 s for 600 solves that all adapt, load average 25-30); the chain is the same
 COUPLED_STEPS = False
-#: after adaptation too, a block is one task of every chain, its pieces solved on threads (one per
-#: usable core of its worker), rather than ``gcd(chains, pieces)`` tasks of whole chains: on the
-#: local cluster dask often queued a block's two group tasks on one worker, one after the other
-#: (the other idle; its first task also loads the compiled solver, 2-4 s), and 4,000 solves took
-#: 18.1 and 19.3 s against 20.6 and 20.5 (2 workers, load average 7). The chain is the same either
-#: way; False suits workers of one core each, many of them
+#: after adaptation too, a block is one task of every chain, rather than ``gcd(chains, pieces)``
+#: tasks of whole chains: on the local cluster dask often queued a block's two group tasks on one
+#: worker, one after the other (the other idle; its first task also loads the compiled solver,
+#: 2-4 s), and 4,000 solves took 18.1 and 19.3 s against 20.6 and 20.5 (2 workers, load average
+#: 7). Inside the task the groups of chains run side by side on threads (``GroupThreads``, one per
+#: usable core of its worker), each solving its own piece of every step, so that no group waits
+#: for the other's step (a step of every chain, its pieces on threads, waited for the slower piece
+#: and left a core idle during the sampler's own work). The chain is the same either way; False
+#: suits workers of one core each, many of them
 ONE_TASK = True
 
 
@@ -109,7 +114,8 @@ class SolvedPiece:
 
 @dataclass
 class _Solved:
-    """A piece solved in this task, its table not built yet (``PieceSolver.finish``)."""
+    """A piece solved in this task, its table not built yet (``PieceSolver.finish``, or in this
+    process the chunk writer's ``_chunk_table``)."""
 
     samples: np.ndarray
     sim: object  # solve.Simulation
@@ -117,13 +123,14 @@ class _Solved:
     seconds: float
 
 
-def _pool(threads: int):
-    """The worker's thread pool for the pieces of one call (made once per process)."""
+def _pool(threads: int, name: str = "piece"):
+    """The worker's thread pool for the pieces of one call, or (``name`` "group") for the groups of
+    chains of one block task (made once per process; two pools, as a group's thread calls pieces)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="mcmc-coord-piece")
-    return _POOLS[threads]
+    if (name, threads) not in _POOLS:
+        _POOLS[name, threads] = ThreadPoolExecutor(threads, thread_name_prefix=f"mcmc-coord-{name}")
+    return _POOLS[name, threads]
 
 
 _POOLS: dict = {}
@@ -139,6 +146,45 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def side_by_side(fn: Callable, items: list, threads: int) -> list:
+    """``[fn(item) for item in items]``, the items taken in turn by this thread and ``threads - 1``
+    of the piece pool's (this thread works instead of waiting: one thread fewer to wake and wait
+    for per step). An error is raised once the other threads are done."""
+    if threads <= 1 or len(items) <= 1:
+        return [fn(item) for item in items]
+    import threading
+
+    out, lock, taken = [None] * len(items), threading.Lock(), iter(range(len(items)))
+
+    def work():
+        while True:
+            with lock:
+                i = next(taken, None)
+            if i is None:
+                return
+            out[i] = fn(items[i])
+
+    helpers = [_pool(threads - 1).submit(work) for _ in range(threads - 1)]
+    try:
+        work()
+    finally:
+        for h in helpers:
+            h.exception()  # waits; a helper's error is raised below, after all are done
+    for h in helpers:
+        h.result()
+    return out
+
+
+@dataclass(frozen=True)
+class GroupThreads:
+    """``tempering.Blocks.group_map``: a block task's groups of chains side by side on threads of
+    the process the task runs in, at most one per usable core (one after the other on one core)."""
+
+    def __call__(self, task, items) -> list:
+        threads = min(len(items), usable_cores())
+        return list(_pool(threads, "group").map(task, items)) if threads > 1 else [task(item) for item in items]
+
+
 @dataclass
 class PieceSolver:
     """A block task's evaluator (``tempering.BlockPart``), called there with the trial: each piece
@@ -147,13 +193,14 @@ class PieceSolver:
     caller) are read from there instead.
 
     The pieces of one call (while the ladder adapts a task holds every chain, so all the step's
-    pieces) are solved side by side on up to ``threads`` threads, at most one per usable core (the
-    compiled solver releases the GIL; while adapting, the block task is the only task of the run,
-    so the other workers' cores are idle). Each piece is the same batch whatever the threads, so
-    the values are too. The statistic is taken from the solution's stored (float32) values
+    pieces) are solved side by side on up to ``threads`` threads (``side_by_side``: the task's own
+    and the piece pool's), at most one per usable core (the compiled solver releases the GIL;
+    while adapting, the block task is the only task of the run, so the other workers' cores are
+    idle). Each piece is the same batch whatever the threads, so the values are too. The
+    statistic is taken from the solution's stored (float32) values
     (``targets.statistic_of_solution``, what the result table holds); the result table of every
     piece is built once at the end of the block (``finish``: one table for the task, its pieces
-    rows of it), not once per piece and step."""
+    rows of it; in this process by the chunk writer, one per chunk), not once per piece and step."""
 
     condition: str
     statistic: TargetStatistic
@@ -183,8 +230,7 @@ class PieceSolver:
         starts = range(0, weights.shape[0], size)
         solve = lambda start: self._piece(step, (first_row + start) // size, weights[start:start + size], trial)  # noqa: E731
         threads = min(self.threads, len(starts), usable_cores())
-        values = list(_pool(threads).map(solve, starts)) if threads > 1 else [solve(start) for start in starts]
-        return np.concatenate(values)
+        return np.concatenate(side_by_side(solve, list(starts), threads))
 
     def _piece(self, step: int, piece: int, w: np.ndarray, trial) -> np.ndarray:
         from .targets import statistic_of_solution
@@ -196,14 +242,15 @@ class PieceSolver:
         self._pending[(step, piece)] = _Solved(samples, sim, w, time.perf_counter() - t0)
         return statistic_of_solution(self.statistic, trial, sim)
 
-    def finish(self, trial, *, writer: bool = False) -> None:
+    def finish(self, trial) -> None:
         """In the task, after its steps: the result table of every piece it solved (one table, in
         (step, piece) order), and the pieces' residuals; the solutions are dropped, so that the
         part travels back with its table only. In a task of the ``home`` process nothing travels:
-        done by the chunk writer (``writer``) instead, off the chain's critical path."""
+        the chunk writer takes the solutions (``take_unbuilt``) and builds each chunk's table
+        from them, off the chain's critical path."""
         import os
 
-        if not self._pending or (not writer and os.getpid() == self.home):
+        if not self._pending or os.getpid() == self.home:
             return
         keys = sorted(self._pending)
         done = [self._pending.pop(key) for key in keys]
@@ -214,6 +261,12 @@ class PieceSolver:
         for key, d in zip(keys, done):
             self.solved[key] = (at, d.samples.size * F, d.weights, d.sim.residuals(), d.seconds)
             at += d.samples.size * F
+
+    def take_unbuilt(self) -> dict:
+        """(step, piece) -> ``_Solved`` of the pieces whose table was not built (a task in the
+        ``home`` process), handed over to the caller and dropped here."""
+        unbuilt, self._pending = self._pending, {}
+        return unbuilt
 
     def pieces_solved(self) -> dict:
         """(step, piece) -> ``SolvedPiece`` of every piece this part solved (after ``finish``):
@@ -264,7 +317,9 @@ class ChunkBlocks:
     progress: Callable | None = None
     solved: int = field(default=0)  # chunks solved and written (the rest were read back)
     read_back: int = field(default=0)
-    pending: dict = field(default_factory=dict)  # (step, piece) -> SolvedPiece of unwritten chunks
+    #: (step, piece) -> the piece of a chunk not written yet: a ``SolvedPiece`` (its table built in
+    #: the task) or, from a task in this process, a ``_Solved`` (its table built with the chunk's)
+    pending: dict = field(default_factory=dict)
     verified: dict = field(default_factory=dict)  # chunk index -> (values, weights) read back, or None
     writing: object = None  # the chunk writer's block (a Future, ``_record``)
     #: result columns of each chunk written here kept in ``kept`` (chunk index -> {column: values},
@@ -340,7 +395,7 @@ class ChunkBlocks:
         so a chunk is recorded once its files are complete. During the blocks only this thread
         touches ``pending``, ``kept`` and the manifest (``_stored`` reads the one at the start)."""
         for part in parts:
-            part.finish(self.trial, writer=True)  # done in the task, unless that ran in this process
+            self.pending.update(part.take_unbuilt())  # a task in this process: its solutions, no table
             self.pending.update(part.pieces_solved())
         jobs = [(index, [self.pending.pop((t, p)) for t in self.chunk_steps(index) for p in range(self.pieces)])
                 for index in sorted({t // self.block_steps for t, _ in self.pending})
@@ -372,22 +427,48 @@ class ChunkBlocks:
         """Chunk ``index`` from its solved pieces: results, weights; its index, manifest key and
         record, and its ``keep`` columns (numpy, the values the file holds). In the writer thread:
         it reads nothing the sampler's thread changes."""
-        import pyarrow as pa
-
         spec = self._spec(index)
         key = spec.key(self.trial.name)
-        table = pa.concat_tables([d.table for d in done])
+        table, columns = self._chunk_table(done)
         res = write_atomic(table, key.results_path(self.run))
         wts = write_atomic(weights_table(self.trial, spec.samples, np.concatenate([d.weights for d in done])),
                            key.weights_path(self.run))
-        residuals = {name: max(d.residuals[name] for d in done)
+        solved = [d.sim.residuals() if isinstance(d, _Solved) else d.residuals for d in done]
+        residuals = {name: max(r[name] for r in solved)
                      for name in ("max_moment_residual", "max_dual_residual", "max_iterations")}
         record = {"index": index, "trial": self.trial.name, "condition": self.condition,
                   "first_sample": int(spec.samples[0]), "samples": int(spec.samples.size), "results": res,
                   "weights": wts, "seconds": round(sum(d.seconds for d in done), 3), **residuals,
-                  "qp_fallbacks": sum(d.residuals["qp_fallbacks"] for d in done)}
-        columns = {name: table.column(name).to_numpy() for name in self.keep}
+                  "qp_fallbacks": sum(r["qp_fallbacks"] for r in solved)}
         return index, key.manifest_key, relative_record(self.run, record), columns
+
+
+    def _chunk_table(self, done: list) -> tuple[object, dict]:
+        """The result table of a chunk's pieces, in their order, and its ``keep`` columns (numpy,
+        the values the table holds): built once from the solutions of the pieces solved in this
+        process (``_Solved``: one table, its columns the arrays ``store.result_columns`` made, so
+        the kept ones are those arrays, not copies), joined with the tables of pieces solved
+        elsewhere (their columns read out of Arrow chunk by chunk: a chunked column's
+        ``to_numpy`` imports pandas, 0.6 s of CPU in the writer while the chain runs). The same
+        rows and values either way."""
+        import pyarrow as pa
+
+        tables, run = [], []
+        for d in done + [None]:
+            if isinstance(d, _Solved):
+                run.append(d)
+                continue
+            if run:  # the pieces solved here since the last table: one table of them
+                sim = _stacked([r.sim for r in run])
+                tables.append(result_columns(self.trial, np.concatenate([r.samples for r in run]), sim.solution,
+                                             sim.loads, self.conditions.report))
+                run = []
+            if d is not None:
+                tables.append(d.table)
+        if len(tables) == 1 and isinstance(tables[0], dict):
+            return arrow_table(tables[0]), {name: tables[0][name] for name in self.keep}
+        table = pa.concat_tables([arrow_table(t) if isinstance(t, dict) else t for t in tables])
+        return table, {name: np.concatenate([c.to_numpy() for c in table.column(name).chunks]) for name in self.keep}
 
 
 def _writer():
@@ -437,13 +518,13 @@ def open_plan(settings: RunSettings, sampler: RunSpec, trial, run: Path, info: d
 
 
 def write_states(run: Path, trial_name: str, draws: TemperingDraws) -> Path:
-    """``RUN/sampler/trial=<t>/states.parquet``: the sample each replica holds after each step."""
-    import pyarrow as pa
-
+    """``RUN/sampler/trial=<t>/states.parquet``: the sample each replica holds after each step
+    (``store.arrow_table``, the table ``pa.table`` makes of these numeric columns, without
+    importing pandas: 0.6 s at the end of the run)."""
     T, C, R = draws.state.shape
     step, chain, rung = np.meshgrid(np.arange(T), np.arange(C), np.arange(R), indexing="ij")
-    table = pa.table({"step": step.reshape(-1).astype(np.int64), "chain": chain.reshape(-1).astype(np.int32),
-                      "rung": rung.reshape(-1).astype(np.int32), "sample": draws.state.reshape(-1).astype(np.int64)})
+    table = arrow_table({"step": step.reshape(-1).astype(np.int64), "chain": chain.reshape(-1).astype(np.int32),
+                         "rung": rung.reshape(-1).astype(np.int32), "sample": draws.state.reshape(-1).astype(np.int64)})
     path = RunLayout(run).states(trial_name)
     write_atomic(table, path)
     return path
@@ -459,7 +540,8 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     ``map_fn(task, items)`` yields ``task(item, trial)``; the chain runs in blocks of
     ``block_steps`` steps inside its tasks, and a chunk is a block (``tempered_chunk_size``: the
     plan records it, whatever ``settings.chunk_size`` says). ``settings``: the run's; ``run``: the
-    sampler's settings. ``one_task``: every block one task of every chain (``ONE_TASK``). The
+    sampler's settings. ``one_task``: every block one task of every chain, after adaptation its
+    groups of chains on threads (``ONE_TASK``). The
     caller holds the run folder's lock."""
     from .diagnostics import diagnostic_columns, run_threshold, tempering_diagnostics
 
@@ -481,8 +563,9 @@ def run_tempering(settings: RunSettings, run: RunSpec, trial, out: Path, map_fn,
     steps = run.samples // batch - 1  # make_replica_exchange refuses a partial last step
     evaluate = ChunkBlocks(out, trial, run.condition, stat, sampled, manifest, batch, run.pieces, block_steps,
                            conditions, steps, progress, keep=diagnostic_columns(trial))
-    # after adaptation: tasks of whole chains that hold whole pieces
-    blocks = Blocks(map_fn, block_steps, 1 if one_task else math.gcd(run.chains, run.pieces), coupled_steps)
+    # after adaptation: groups of whole chains that hold whole pieces, in one task or a task each
+    blocks = Blocks(map_fn, block_steps, math.gcd(run.chains, run.pieces), coupled_steps,
+                    GroupThreads() if one_task else None)
     sampler = make_replica_exchange(run, len(sampled), evaluate, blocks)
     rungs = f"({run.edge_rungs} edge + {run.rungs})" if run.edge_rungs else f"{run.rungs}"
     log(f"replica exchange on {stat.spec.name}: {run.chains} chains x {rungs} rungs, {steps} steps "

@@ -20,6 +20,8 @@ def same_blocks(got, expected):
 
 
 def test_trial_blocks_follow_the_moment_arms_even_when_changed_in_place():
+    """Planted bug caught: the array seen last found by its identity alone (no bitwise check of
+    its values), so a change in place keeps the old blocks."""
     arms = np.array(synthetic_trial().moment_arms)
     blocks, idle = trial_blocks(arms)
     assert same_blocks(blocks, coordinate_blocks(arms)) and np.array_equal(idle, idle_muscles(arms))
@@ -65,6 +67,7 @@ def test_repeated_solves_give_the_first_solves_bits(monkeypatch, kernel):
 
     def fresh_solve(t):
         structure._TRIAL_BLOCKS.clear()
+        structure._LAST_ARMS.clear()
         if kernel == "numba":
             compiled._STRUCTURES.clear()
             compiled._PLANS.clear()
@@ -125,3 +128,56 @@ def test_a_pickled_result_table_carries_only_its_own_values():
     sol = solve(trial, SOProblem(weights))
     table = result_table(trial, "x", np.arange(50), sol, joint_loads(trial, sol.actuator_forces()))
     assert len(pickle.dumps(table)) < 1.5 * table.nbytes + 100_000
+
+
+@pytest.mark.parametrize("samples", [1, 3, 10, 64])
+def test_stacked_moment_residual_has_the_per_frame_bits(samples):
+    """``kkt.moment_residual`` (one stacked product over the frames) equals the frame-by-frame
+    loop bit for bit, for single and several samples and for forces that are views of a larger
+    array (strided rows, as a solution's slices are). Planted bug: the reserves' actuation added
+    after the inverse-dynamics moments are subtracted in another order ((F + r) - M vs F - (M - r)),
+    which changes the last bits."""
+    from mcmc_coord.solve.kkt import moment_residual, moment_residual_by_frame
+
+    trial = synthetic_trial(frames=6)
+    rng = np.random.default_rng(samples)
+    S, F, M, C = samples, trial.n_frames, trial.n_muscles, len(trial.coordinates)
+    forces = rng.uniform(0, 800, (S, F, 2 * M))[:, :, ::2]
+    actuation = rng.normal(0, 5, (S, F, C))
+    got, expected = moment_residual(trial, forces, actuation), moment_residual_by_frame(trial, forces, actuation)
+    assert got.shape == (S, F) and got.flags.c_contiguous
+    assert got.tobytes() == expected.tobytes()
+
+
+def test_two_threads_first_solves_derive_the_window_plan_once(monkeypatch):
+    """A block task's pieces start on two threads at once: the compiled window's plan (0.2 s of
+    Python for a 41-frame window) is derived by one of them, the other waits for it, and both
+    solve with it. Planted bug: the plan cache without its lock (both threads derive it)."""
+    import threading
+    import time
+
+    compiled = pytest.importorskip("mcmc_coord.solve.compiled")
+    monkeypatch.setenv("MCMC_COORD_KERNEL", "numba")
+    from mcmc_coord.solve import structure
+
+    trial = synthetic_trial(frames=4)
+    weights = 10.0 ** np.random.default_rng(4).integers(0, 3, (3, trial.n_muscles))
+    structure.trial_blocks(trial.moment_arms)  # the blocks (not what is tested) first
+    compiled._PLANS.clear()
+    derive, calls = compiled.WindowPlan._derive, []
+
+    def slow_derive(*parts):
+        calls.append(1)
+        time.sleep(0.3)  # both threads are inside ``of`` by then
+        return derive(*parts)
+
+    monkeypatch.setattr(compiled.WindowPlan, "_derive", staticmethod(slow_derive))
+    out = [None, None]
+    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, solve(trial, SOProblem(weights))))
+               for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1
+    np.testing.assert_array_equal(out[0].activations, out[1].activations)
