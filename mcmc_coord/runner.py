@@ -316,10 +316,8 @@ def write_draws(run: Path, trial_name: str, draws, manifest: dict | None = None)
     """Chain provenance of every sample, for the diagnostics: chain, step, log target; a
     replica-exchange run adds rung, inverse temperature, temperature, accepted and the statistic
     (``draws.provenance()``)."""
-    import pyarrow as pa
-
-    table = pa.table({"sample": np.arange(draws.chain.size, dtype=np.int32),
-                      **{k: np.asarray(v) for k, v in draws.provenance().items()}})
+    table = arrow_table({"sample": np.arange(draws.chain.size, dtype=np.int32),
+                         **{k: np.asarray(v) for k, v in draws.provenance().items()}})
     path = RunLayout(run).draws(trial_name)
     write_atomic(table, path)
     if manifest is not None:  # recorded, so readers verify it

@@ -178,8 +178,10 @@ def _arrow(values: np.ndarray) -> pa.Array:
     """A numeric vector as the Arrow array ``pa.array`` makes of it (no nulls, the same values,
     its buffer shared), without ``pa.array``'s checks for pandas objects, which import pandas
     (0.4 s of CPU in a run that never needs it)."""
+    if values.dtype.kind == "b" and values.ndim == 1:  # bits in Arrow, not bytes (a tempered run's "accepted")
+        return pa.Array.from_buffers(pa.bool_(), values.size, [None, pa.py_buffer(np.packbits(values, bitorder="little"))])
     if values.dtype.kind not in "iuf" or values.ndim != 1 or not values.dtype.isnative:
-        return pa.array(values)  # booleans are bits in Arrow, not bytes; other kinds as pyarrow makes them
+        return pa.array(values)  # other kinds as pyarrow makes them
     if not values.flags.c_contiguous:  # the columns ``result_columns`` makes already are
         values = np.ascontiguousarray(values)
     return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), values.size, [None, pa.py_buffer(values)])

@@ -211,7 +211,8 @@ def test_a_fresh_runs_diagnostics_come_from_its_chunks_as_the_files_give_them(tm
 def test_a_run_builds_and_writes_its_tables_without_importing_pandas(tmp_path):
     """pyarrow's ``pa.array``/``pa.table`` import pandas to check for its objects (0.4 s of CPU);
     the chunks' tables are made without them, with the values, types and schema ``pa.table`` of
-    ``pa.array``'s gives. Planted bug: ``store._arrow`` back to ``pa.array`` (pandas imported)."""
+    ``pa.array``'s gives, booleans too (a tempered run's draws). Planted bugs: ``store._arrow`` back
+    to ``pa.array`` (pandas imported); booleans packed big-endian (other values)."""
     import subprocess
     import sys
 
@@ -222,8 +223,10 @@ def test_a_run_builds_and_writes_its_tables_without_importing_pandas(tmp_path):
             f"columns = _run_keeping(synthetic_trial(), {str(tmp_path)!r})\n"
             "assert columns is not None and 'pandas' not in sys.modules, 'pandas imported'\n"
             "x = {'i': np.arange(3, dtype=np.int16), 'f': np.ones(3, np.float32), 'd': np.arange(3.0)[::-1].copy(),\n"
-            "     'b': np.array([True, False, True])}\n"
+            "     'b': np.array([True, False, True] * 7 + [False, True])}\n"
+            "x = {k: np.resize(v, 23) for k, v in x.items()}\n"
             "t = arrow_table(x)\n"
+            "assert 'pandas' not in sys.modules, 'pandas imported by a boolean column'\n"
             "assert t.equals(pa.table({k: pa.array(v) for k, v in x.items()})) and t.schema == pa.table(x).schema\n")
     from conftest import ROOT
 
