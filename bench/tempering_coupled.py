@@ -6,7 +6,7 @@ task (its pieces on threads, one per usable core of its worker; no round trip);
 ``edge_run.run_tempering(coupled_steps=True, one_task=False)`` ("per_step") instead steps the
 chain in the driver and sends each step's groups as parallel tasks (every worker busy, a round
 trip per step). After adaptation a block is one task of every chain ("one_task", the default:
-``edge_run.ONE_TASK``) or ``gcd(chains, pieces)`` tasks of groups of chains ("groups"); use
+``edge_run.ONE_TASK``; its groups of chains side by side on threads, ``edge_run.GroupThreads``) or ``gcd(chains, pieces)`` tasks of groups of chains ("groups"); use
 ``--adapt 0.2`` (``bench/perf.py``'s) to see that part. Which is faster depends on the machine's load and the scheduler's
 latency: this runs both, alternating, on one local cluster (the settings of ``bench/perf.py``'s
 tempering run; ``--adapt 1.0``: every step adapts, the case where they differ) and prints the wall
