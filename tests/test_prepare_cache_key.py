@@ -157,9 +157,11 @@ def test_a_cache_hit_imports_no_opensim(world, tmp_path):
 def test_the_key_follows_the_opensim_build(world, tmp_path, monkeypatch):
     """The key reads OpenSim's version from its installed-file record, not from OpenSim: another
     build (another record) of the same version is a new entry, the same record the same entry,
-    and without a record OpenSim's own ``GetVersion()`` is used. Planted bug:
-    ``opensim_version`` returning the package version alone (a rebuilt OpenSim 4.6 would then
-    reuse entries extracted by the old one)."""
+    and so is a record that differs only in the console scripts pip writes into each environment's
+    ``bin`` (their shebang names its interpreter); without a record OpenSim's own ``GetVersion()``
+    is used. Planted bugs: ``opensim_version`` returning the package version alone (a rebuilt
+    OpenSim 4.6 would then reuse entries extracted by the old one); the whole record hashed (a
+    new venv prepares every trial again)."""
     import types
     from importlib import metadata
 
@@ -182,6 +184,9 @@ def test_the_key_follows_the_opensim_build(world, tmp_path, monkeypatch):
 
     installed("opensim/libosimCommon.so,sha256=AAAA,100\n")
     _, first = _prepare(raw, root, cache)
+    assert _prepare(raw, root, cache)[1] == first and len(calls) == 1
+    # another environment: pip's console script names its interpreter, the library is the same
+    installed("opensim/libosimCommon.so,sha256=AAAA,100\n../../../bin/opensim-cmd,sha256=CCCC,229\n")
     assert _prepare(raw, root, cache)[1] == first and len(calls) == 1
     installed("opensim/libosimCommon.so,sha256=BBBB,100\n")  # rebuilt: same version, other library
     _, second = _prepare(raw, root, cache)
@@ -211,7 +216,8 @@ def test_the_record_is_of_the_opensim_that_is_imported():
     dist = metadata.distribution("opensim")
     assert Path(dist.locate_file("opensim/__init__.py")).resolve() == Path(opensim.__file__).resolve()
     assert "opensim/__init__.py" in {str(f) for f in dist.files}
-    digest = hashlib.sha256(dist.read_text("RECORD").encode()).hexdigest()[:16]
+    own = "\n".join(line for line in dist.read_text("RECORD").splitlines() if not line.startswith("../"))
+    digest = hashlib.sha256(own.encode()).hexdigest()[:16]
     assert trial_cache.opensim_version() == f"{opensim.__version__}+record.{digest}"
     assert opensim.GetVersion().startswith(opensim.__version__)
 

@@ -54,10 +54,18 @@ def opensim_version() -> str:
     except metadata.PackageNotFoundError:
         record = None
     if record:
-        return f"{dist.version}+record.{hashlib.sha256(record.encode()).hexdigest()[:16]}"
+        return f"{dist.version}+record.{hashlib.sha256(_installed_files(record).encode()).hexdigest()[:16]}"
     import opensim
 
     return opensim.GetVersion()
+
+
+def _installed_files(record: str) -> str:
+    """The lines of a ``RECORD`` that name the distribution's own files (beside the package in
+    site-packages). The console scripts pip writes outside it (``../../../bin/...``) start with
+    the shebang of the environment they were installed into, so with them every venv, even of one
+    wheel, had its own keys and prepared every trial again."""
+    return "\n".join(line for line in record.splitlines() if not line.startswith("../"))
 
 
 def code_digest() -> str:
