@@ -146,7 +146,7 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def side_by_side(fn: Callable, items: list, threads: int) -> list:
+def in_turn(fn: Callable, items: list, threads: int) -> list:
     """``[fn(item) for item in items]``, the items taken in turn by this thread and ``threads - 1``
     of the piece pool's (this thread works instead of waiting: one thread fewer to wake and wait
     for per step). An error is raised once the other threads are done."""
@@ -193,7 +193,7 @@ class PieceSolver:
     caller) are read from there instead.
 
     The pieces of one call (while the ladder adapts a task holds every chain, so all the step's
-    pieces) are solved side by side on up to ``threads`` threads (``side_by_side``: the task's own
+    pieces) are solved side by side on up to ``threads`` threads (``in_turn``: the task's own
     and the piece pool's), at most one per usable core (the compiled solver releases the GIL;
     while adapting, the block task is the only task of the run, so the other workers' cores are
     idle). Each piece is the same batch whatever the threads, so the values are too. The
@@ -230,7 +230,7 @@ class PieceSolver:
         starts = range(0, weights.shape[0], size)
         solve = lambda start: self._piece(step, (first_row + start) // size, weights[start:start + size], trial)  # noqa: E731
         threads = min(self.threads, len(starts), usable_cores())
-        return np.concatenate(side_by_side(solve, list(starts), threads))
+        return np.concatenate(in_turn(solve, list(starts), threads))
 
     def _piece(self, step: int, piece: int, w: np.ndarray, trial) -> np.ndarray:
         from .targets import statistic_of_solution

@@ -130,6 +130,15 @@ def test_a_pickled_result_table_carries_only_its_own_values():
     assert len(pickle.dumps(table)) < 1.5 * table.nbytes + 100_000
 
 
+def _moment_residual_by_frame(trial, forces, reserve_actuation):
+    """``kkt.moment_residual`` one frame at a time: the reference its stacked product must equal."""
+    out = np.empty(forces.shape[:2])
+    for f in range(forces.shape[1]):
+        moments = forces[:, f] @ trial.moment_arms[f] + reserve_actuation[:, f]
+        out[:, f] = np.abs(moments - trial.id_moments[f]).max(axis=1)
+    return out
+
+
 @pytest.mark.parametrize("samples", [1, 3, 10, 64])
 def test_stacked_moment_residual_has_the_per_frame_bits(samples):
     """``kkt.moment_residual`` (one stacked product over the frames) equals the frame-by-frame
@@ -137,14 +146,14 @@ def test_stacked_moment_residual_has_the_per_frame_bits(samples):
     array (strided rows, as a solution's slices are). Planted bug: the reserves' actuation added
     after the inverse-dynamics moments are subtracted in another order ((F + r) - M vs F - (M - r)),
     which changes the last bits."""
-    from mcmc_coord.solve.kkt import moment_residual, moment_residual_by_frame
+    from mcmc_coord.solve.kkt import moment_residual
 
     trial = synthetic_trial(frames=6)
     rng = np.random.default_rng(samples)
     S, F, M, C = samples, trial.n_frames, trial.n_muscles, len(trial.coordinates)
     forces = rng.uniform(0, 800, (S, F, 2 * M))[:, :, ::2]
     actuation = rng.normal(0, 5, (S, F, C))
-    got, expected = moment_residual(trial, forces, actuation), moment_residual_by_frame(trial, forces, actuation)
+    got, expected = moment_residual(trial, forces, actuation), _moment_residual_by_frame(trial, forces, actuation)
     assert got.shape == (S, F) and got.flags.c_contiguous
     assert got.tobytes() == expected.tobytes()
 

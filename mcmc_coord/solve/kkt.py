@@ -47,15 +47,6 @@ def moment_residual(trial: PreparedTrial, forces: np.ndarray, reserve_actuation:
     One stacked product over the frames (speed: a loop of 41 small products was half a
     millisecond of a 10-sample solve's fixed cost): numpy's matmul makes, frame by frame, the same
     BLAS call on the same operands as ``forces[:, f] @ moment_arms[f]``, so the same bits
-    (``moment_residual_by_frame``, ``tests/test_solver_caches.py``)."""
+    (the frame-by-frame loop in ``tests/test_solver_caches.py``)."""
     moments = np.matmul(forces.transpose(1, 0, 2), trial.moment_arms) + reserve_actuation.transpose(1, 0, 2)
     return np.ascontiguousarray(np.abs(moments - trial.id_moments[:, None]).max(axis=2).T)
-
-
-def moment_residual_by_frame(trial: PreparedTrial, forces: np.ndarray, reserve_actuation: np.ndarray) -> np.ndarray:
-    """``moment_residual`` one frame at a time (the reference its stacked product is tested against)."""
-    out = np.empty(forces.shape[:2])
-    for f in range(forces.shape[1]):
-        moments = forces[:, f] @ trial.moment_arms[f] + reserve_actuation[:, f]
-        out[:, f] = np.abs(moments - trial.id_moments[f]).max(axis=1)
-    return out
